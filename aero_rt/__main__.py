@@ -1,0 +1,3 @@
+from aero_rt.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,89 @@
+"""The ``aero-rt`` command line: one console script, one subcommand per job.
+
+Each subcommand lives in :mod:`aero_rt.commands` as a module with ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``; modules import their heavy
+dependencies inside ``run`` so that ``aero-rt design`` never loads zmq or rerun.
+Errors of the project's families print one line naming the input and what was expected,
+exit code 2, no traceback unless ``--debug``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["COMMANDS", "main"]
+
+#: subcommand name -> module under aero_rt.commands
+COMMANDS: dict[str, str] = {
+    "design": "design",
+    "run": "run",
+    "bench": "bench",
+    "report": "report",
+    "view": "view",
+    "inject": "inject",
+    "keys": "keys",
+    "emulate": "emulate",
+}
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from aero_rt.config import ConfigError
+    from aero_rt.errors import AeroRtError
+    from aero_rt.model import ModelError
+    from drivers.errors import DriverError
+
+    families: list[type[BaseException]] = [AeroRtError, ConfigError, ModelError, DriverError]
+    try:
+        from controllers.errors import DesignError
+
+        families.append(DesignError)
+    except ImportError:  # pragma: no cover - during bootstrap only
+        pass
+    return tuple(families)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aero-rt",
+        description="DNRC controller service for the Quanser AERO (design, run, view, inject).",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(f"aero_rt.commands.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"aero_rt.commands.{module_name}":
+                raise
+            continue  # not built yet
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show tracebacks on errors")
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except _user_errors() as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"aero-rt {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"aero-rt {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

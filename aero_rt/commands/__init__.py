@@ -1,0 +1,1 @@
+"""One module per ``aero-rt`` subcommand (see :mod:`aero_rt.cli`)."""

@@ -1,0 +1,373 @@
+"""TOML configuration into validated, frozen dataclasses.
+
+One loader serves every section: each section is a frozen dataclass whose fields carry
+their type and range in ``field(metadata=...)`` (see :func:`spec`), and
+:func:`load_config` walks the TOML tables against them. Unknown keys, wrong types and
+out-of-range values raise :class:`ConfigError` with one line naming the key and what was
+expected. Degrees appear only in keys that end in ``_deg``; everything else is SI.
+
+Sections owned by other parts of the system (``[sim]``, ``[bank]``, ``[loop]``,
+``[safety]``, ``[telemetry]``) are declared here too, so that one file configures a run
+and one validator checks it. This module imports the standard library and
+:mod:`aero_rt.model` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from aero_rt.model import PlantParams
+
+__all__ = [
+    "BankConfig",
+    "Config",
+    "ConfigError",
+    "DesignConfig",
+    "LoopConfig",
+    "SafetyConfig",
+    "SimConfig",
+    "TelemetryConfig",
+    "WeightSpec",
+    "default_config_text",
+    "load_config",
+    "parse_config",
+    "spec",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key and what was expected."""
+
+
+def spec(
+    default: Any = dataclasses.MISSING,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+    min_len: int | None = None,
+    doc: str = "",
+    default_factory: Any = dataclasses.MISSING,
+) -> Any:
+    """A dataclass field with validation metadata (range, choices, minimum length)."""
+    meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "choices": choices, "min_len": min_len,
+            "doc": doc}
+    if default_factory is not dataclasses.MISSING:
+        return field(default_factory=default_factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class WeightSpec:
+    """One diagonal weight ``K_i(s) = num(s) / den(s)`` of ``K_d`` (eq. 24-25), descending powers."""
+
+    num: tuple[float, ...] = spec(min_len=1, doc="numerator coefficients, descending powers")
+    den: tuple[float, ...] = spec(min_len=1, doc="denominator coefficients, descending powers")
+
+
+def _paper_pitch_weight() -> WeightSpec:
+    return WeightSpec(num=(250.0, 15040.0, 4000.0), den=(1.0, 100.0, 0.0))
+
+
+def _paper_yaw_weight() -> WeightSpec:
+    return WeightSpec(num=(101.0, 105.0, 500.0), den=(1.0, 100.0, 0.0))
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Per-channel weights of ``K_d``, eq. (25)."""
+
+    pitch: WeightSpec = spec(default_factory=_paper_pitch_weight)
+    yaw: WeightSpec = spec(default_factory=_paper_yaw_weight)
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """``[design]``: Algorithm 1's choices. The defaults reproduce the paper."""
+
+    theta_eq_deg: tuple[float, ...] = spec(
+        (-57.29577951308232, 57.29577951308232), ge=-60.0, le=60.0, min_len=1,
+        doc="equilibrium pitch angles, deg (paper: +-1 rad, see paper-notes)",
+    )
+    gamma_factor: float = spec(1.01, ge=1.0, le=10.0, doc="gamma = gamma_factor * gamma_min")
+    period_s: float = spec(0.02, gt=0.0, le=1.0, doc="loop period T for discretisation, s")
+    discretisation: str = spec("tustin", choices=("tustin", "tustin-prewarp", "zoh"))
+    prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
+    weights: Weights = spec(default_factory=Weights)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """``[sim]``: the simulated AERO device."""
+
+    pitch_counts_per_rev: int = spec(4096, gt=0, doc="pitch encoder counts per revolution")
+    yaw_counts_per_rev: int = spec(8192, gt=0, doc="yaw encoder counts per revolution")
+    pitch_limit_deg: float = spec(60.0, gt=0.0, le=90.0, doc="hard pitch end stops, deg")
+    theta0_deg: float = spec(-60.0, ge=-90.0, le=90.0, doc="initial pitch (resting), deg")
+    noise_std_deg: float = spec(0.0, ge=0.0, doc="sensor noise standard deviation, deg")
+    motor_tau_s: float = spec(0.0, ge=0.0, doc="first-order motor lag time constant, s (0: off)")
+    substeps: int = spec(4, ge=1, le=1000, doc="RK4 integration steps per loop period")
+    stop_restitution: float = spec(0.0, ge=0.0, le=1.0, doc="end-stop bounce (0: velocity killed)")
+    seed: int = spec(0, ge=0)
+
+
+@dataclass(frozen=True)
+class BankConfig:
+    """``[bank]``: the run-time switched controller bank."""
+
+    voltage_limit: float = spec(24.0, gt=0.0, le=24.0, doc="motor saturation, V")
+    hysteresis_deg: float = spec(1.0, ge=0.0, le=30.0, doc="switching hysteresis half-band, deg")
+    dwell_s: float = spec(0.2, ge=0.0, le=10.0, doc="minimum time between switches, s")
+    bumpless: bool = spec(True)
+    antiwindup: bool = spec(True)
+    simplified: bool = spec(True, doc="use K~_f = P (.) K_f; false: the full K_f")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """``[loop]``: the deadline-scheduled loop."""
+
+    period_s: float = spec(0.02, gt=0.0, le=1.0)
+    rt: str = spec("auto", choices=("auto", "fifo", "deadline", "none"))
+    rt_priority: int = spec(80, ge=1, le=99)
+    spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), us")
+    max_consecutive_misses: int = spec(5, ge=1)
+    duration_s: float = spec(30.0, gt=0.0)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``[safety]``: the supervisor."""
+
+    pitch_soft_limit_deg: float = spec(58.0, gt=0.0, le=90.0)
+    stale_ticks: int = spec(5, ge=1, doc="ticks without a new timestamp before a trip")
+    rampdown_s: float = spec(0.5, ge=0.0, le=10.0, doc="voltage ramp-down on SIGINT/SIGTERM, s")
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """``[telemetry]``: the ZeroMQ stream and control socket."""
+
+    pub_endpoint: str = spec("tcp://127.0.0.1:9872")
+    control_endpoint: str = spec("tcp://127.0.0.1:9873")
+    sndhwm: int = spec(1000, ge=1)
+    enabled: bool = spec(True)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration: one frozen value, every section validated."""
+
+    plant: PlantParams = spec(default_factory=PlantParams)
+    design: DesignConfig = spec(default_factory=DesignConfig)
+    sim: SimConfig = spec(default_factory=SimConfig)
+    bank: BankConfig = spec(default_factory=BankConfig)
+    loop: LoopConfig = spec(default_factory=LoopConfig)
+    safety: SafetyConfig = spec(default_factory=SafetyConfig)
+    telemetry: TelemetryConfig = spec(default_factory=TelemetryConfig)
+
+
+# Plant parameters must be positive (Table 1); PlantParams lives in the model, which has
+# no validation metadata, so its range is stated here.
+_POSITIVE_PLANT = {"gt": 0.0}
+
+
+# --------------------------------------------------------------------------- loader
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is float:
+        return "a number"
+    if tp is int:
+        return "an integer"
+    if tp is bool:
+        return "true or false"
+    if tp is str:
+        return "a string"
+    if origin is tuple:
+        return f"a list of {_describe(typing.get_args(tp)[0]).removeprefix('a ').removeprefix('an ')}s"
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return str(tp)
+
+
+def _range_text(meta: typing.Mapping[str, Any]) -> str:
+    parts = []
+    for key, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+        if meta.get(key) is not None:
+            parts.append(f"{sym} {meta[key]:g}")
+    return " and ".join(parts)
+
+
+def _check_scalar(key: str, tp: Any, value: Any, meta: typing.Mapping[str, Any]) -> Any:
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}': expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}': expected a string, got {value!r}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(
+                f"config key '{key}': expected one of {', '.join(choices)}, got {value!r}"
+            )
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"config key '{key}': expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"config key '{key}': expected a finite number, got {value!r}")
+    rng = _range_text(meta)
+    bad = (
+        (meta.get("gt") is not None and not value > meta["gt"])
+        or (meta.get("ge") is not None and not value >= meta["ge"])
+        or (meta.get("lt") is not None and not value < meta["lt"])
+        or (meta.get("le") is not None and not value <= meta["le"])
+    )
+    if bad:
+        raise ConfigError(f"config key '{key}': expected {_describe(tp)} {rng}, got {value!r}")
+    return value
+
+
+def _build(cls: Any, table: Any, prefix: str, overrides: dict[str, Any] | None = None) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"config key '{prefix}': expected a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        where = f"[{prefix}]" if prefix else "the top level"
+        raise ConfigError(
+            f"config key '{_join(prefix, unknown[0])}': unknown key in {where}; expected one of "
+            f"{', '.join(known)}"
+        )
+    values: dict[str, Any] = {}
+    for name, fld in known.items():
+        if name not in table:
+            continue
+        key = _join(prefix, name)
+        tp = hints[name]
+        meta = dict(fld.metadata) if fld.metadata else dict(overrides or {})
+        value = table[name]
+        if dataclasses.is_dataclass(tp):
+            sub_overrides = _POSITIVE_PLANT if tp is PlantParams else None
+            values[name] = _build(tp, value, key, sub_overrides)
+        elif typing.get_origin(tp) is tuple:
+            (item_tp, *_rest) = typing.get_args(tp)
+            if not isinstance(value, list):
+                raise ConfigError(f"config key '{key}': expected {_describe(tp)}, got {value!r}")
+            if meta.get("min_len") and len(value) < meta["min_len"]:
+                raise ConfigError(
+                    f"config key '{key}': expected at least {meta['min_len']} element(s), got "
+                    f"{len(value)}"
+                )
+            values[name] = tuple(
+                _check_scalar(f"{key}[{i}]", item_tp, v, meta) for i, v in enumerate(value)
+            )
+        else:
+            values[name] = _check_scalar(key, tp, value, meta)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:  # pragma: no cover - dataclass post-init errors
+        raise ConfigError(f"config section '{prefix}': {exc}") from exc
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def _cross_checks(cfg: Config) -> Config:
+    for name in ("pitch", "yaw"):
+        w: WeightSpec = getattr(cfg.design.weights, name)
+        key = f"design.weights.{name}"
+        if all(c == 0.0 for c in w.den):
+            raise ConfigError(f"config key '{key}.den': expected a non-zero polynomial, got all zeros")
+        if all(c == 0.0 for c in w.num):
+            raise ConfigError(f"config key '{key}.num': expected a non-zero polynomial, got all zeros")
+        if len(_strip(w.num)) > len(_strip(w.den)):
+            raise ConfigError(
+                f"config key '{key}': expected a proper weight (degree of num <= degree of den), "
+                f"got degree {len(_strip(w.num)) - 1} over {len(_strip(w.den)) - 1}"
+            )
+    if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
+        raise ConfigError(
+            f"config key 'design.theta_eq_deg': expected distinct angles, got "
+            f"{list(cfg.design.theta_eq_deg)}"
+        )
+    if list(cfg.design.theta_eq_deg) != sorted(cfg.design.theta_eq_deg):
+        raise ConfigError(
+            f"config key 'design.theta_eq_deg': expected angles in increasing order, got "
+            f"{list(cfg.design.theta_eq_deg)}"
+        )
+    return cfg
+
+
+def _strip(poly: tuple[float, ...]) -> tuple[float, ...]:
+    i = 0
+    while i < len(poly) - 1 and poly[i] == 0.0:
+        i += 1
+    return poly[i:]
+
+
+def parse_config(text: str, source: str = "<config>") -> Config:
+    """Validate TOML text into a :class:`Config`. Raises :class:`ConfigError`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {source}: not valid TOML ({exc})") from exc
+    return _cross_checks(_build(Config, data, ""))
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a config file; ``None`` gives the default (the paper's) config."""
+    if path is None:
+        return parse_config(default_config_text(), "default.toml")
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p}: not found; expected a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {p}: cannot be read ({exc.strerror})") from None
+    return parse_config(text, str(p))
+
+
+def default_config_text() -> str:
+    """The shipped default config (``aero_rt/default.toml``), reproducing the paper."""
+    return resources.files("aero_rt").joinpath("default.toml").read_text(encoding="utf-8")
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain, TOML/JSON-friendly dict of a config (tuples as lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = config_to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+

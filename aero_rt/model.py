@@ -1,0 +1,232 @@
+"""The Quanser AERO's nonlinear model, its equilibria and its linearisation.
+
+State ``x = (theta, psi, theta_dot, psi_dot)`` in rad and rad/s (nose-up pitch positive,
+theta = 0 level; yaw multi-turn, never wrapped), inputs ``u = (V_mp, V_my)`` in volts, and
+optional external torques ``(tau_pitch, tau_yaw)`` in N m (disturbances).
+
+The paper's eq. (14) is used with two sign corrections, both derived from the Lagrangian
+``T = 1/2 (J_p + m l^2) theta_dot^2 + 1/2 (J_y + m l^2 cos^2 theta) psi_dot^2``,
+``V = m g l sin(theta)`` (see README, "reproducing the paper"):
+
+* gravity enters the pitch equation as ``-m g l cos(theta)`` (eq. 14 prints ``+``; eqs. 19,
+  22 and Table 2 all follow from the minus sign);
+* the centrifugal term in the pitch equation is ``-m l^2 sin(theta) cos(theta) psi_dot^2``
+  (``dT/dtheta`` moved to the right-hand side), as in Quanser's own 2-DOF helicopter model.
+  It vanishes at every equilibrium, so eqs. (19), (22) and Table 2 are unaffected.
+
+This module imports numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+__all__ = [
+    "PITCH_RANGE_RAD",
+    "LinearModel",
+    "ModelError",
+    "PlantParams",
+    "derivatives",
+    "dynamics",
+    "equilibrium",
+    "jacobian",
+    "linearize",
+]
+
+#: Mechanical pitch range of the paper's rig, eq. (20): -60 deg <= theta_eq <= 60 deg.
+PITCH_RANGE_RAD = math.radians(60.0)
+
+
+class ModelError(ValueError):
+    """A request the model cannot answer (equilibrium out of range, bad parameters)."""
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """AERO physical parameters, Table 1 of the paper (SI units).
+
+    ``Kpy`` is the pitch torque from the yaw motor, ``Kyp`` the yaw torque from the pitch
+    motor (paper-notes). Every field can be overridden from the ``[plant]`` config table.
+    """
+
+    Jp: float = 0.0384  #: moment of inertia about the pitch axis, kg m^2
+    Jy: float = 0.0432  #: moment of inertia about the yaw axis, kg m^2
+    Bp: float = 0.8  #: viscous damping about the pitch axis, N m s/rad
+    By: float = 0.318  #: viscous damping about the yaw axis, N m s/rad
+    Kpp: float = 0.204  #: pitch torque from the pitch motor, N m/V
+    Kyy: float = 0.072  #: yaw torque from the yaw motor, N m/V
+    Kpy: float = 0.0068  #: pitch torque from the yaw motor, N m/V
+    Kyp: float = 0.0219  #: yaw torque from the pitch motor, N m/V
+    m: float = 1.3872  #: total moving mass, kg
+    l: float = 0.186  #: centre-of-mass distance from the pitch axis, m
+    g: float = 9.81  #: gravitational acceleration, m/s^2
+
+    @property
+    def pitch_inertia(self) -> float:
+        """Total pitch inertia ``J_p + m l^2`` (kg m^2), the divisor of eq. (22)."""
+        return self.Jp + self.m * self.l**2
+
+    def yaw_inertia(self, theta: float) -> float:
+        """Total yaw inertia ``J_y + m l^2 cos^2(theta)`` (kg m^2), eq. (14)."""
+        return self.Jy + self.m * self.l**2 * math.cos(theta) ** 2
+
+    def scaled(self, **factors: float) -> PlantParams:
+        """A copy with parameters multiplied by the given factors (robustness studies).
+
+        >>> PlantParams().scaled(m=1.1).m == 1.3872 * 1.1
+        True
+        """
+        names = {f.name for f in fields(self)}
+        unknown = sorted(set(factors) - names)
+        if unknown:
+            raise ModelError(
+                f"unknown plant parameter(s) {', '.join(unknown)}; expected one of "
+                f"{', '.join(sorted(names))}"
+            )
+        values = {f.name: getattr(self, f.name) * factors.get(f.name, 1.0) for f in fields(self)}
+        return PlantParams(**values)
+
+
+def derivatives(
+    theta: float,
+    theta_dot: float,
+    psi_dot: float,
+    v_pitch: float,
+    v_yaw: float,
+    p: PlantParams,
+    tau_pitch: float = 0.0,
+    tau_yaw: float = 0.0,
+) -> tuple[float, float]:
+    """Angular accelerations ``(theta_ddot, psi_ddot)`` of eq. (14), scalar floats.
+
+    The fast path used by the simulated device: plain ``math`` on floats, no arrays.
+    ``psi`` itself plays no part in the dynamics. Signs as in the module docstring.
+    """
+    s = math.sin(theta)
+    c = math.cos(theta)
+    ml2 = p.m * p.l * p.l
+    theta_ddot = (
+        p.Kpp * v_pitch
+        + p.Kpy * v_yaw
+        - p.m * p.g * p.l * c
+        - p.Bp * theta_dot
+        - ml2 * s * c * psi_dot * psi_dot
+        + tau_pitch
+    ) / (p.Jp + ml2)
+    psi_ddot = (
+        p.Kyp * v_pitch
+        + p.Kyy * v_yaw
+        - p.By * psi_dot
+        + 2.0 * ml2 * s * c * psi_dot * theta_dot
+        + tau_yaw
+    ) / (p.Jy + ml2 * c * c)
+    return theta_ddot, psi_ddot
+
+
+def dynamics(
+    x: np.ndarray, u: np.ndarray, p: PlantParams, tau: np.ndarray | None = None
+) -> np.ndarray:
+    """State derivative ``f(x, u)`` of eq. (14)-(15) as an array.
+
+    Parameters
+    ----------
+    x : (4,) array, ``(theta, psi, theta_dot, psi_dot)``
+    u : (2,) array, ``(V_mp, V_my)``
+    tau : optional (2,) array of external ``(pitch, yaw)`` torques, N m
+    """
+    tp, ty = (0.0, 0.0) if tau is None else (float(tau[0]), float(tau[1]))
+    thdd, psdd = derivatives(
+        float(x[0]), float(x[2]), float(x[3]), float(u[0]), float(u[1]), p, tp, ty
+    )
+    return np.array([x[2], x[3], thdd, psdd], dtype=float)
+
+
+def equilibrium(theta_eq: float, p: PlantParams, psi_eq: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Equilibrium ``(x_eq, u_eq)`` for a pitch angle, eq. (17)-(19).
+
+    ``V_mp,eq = m g l cos(theta_eq) K_yy / (K_pp K_yy - K_py K_yp)`` and
+    ``V_my,eq = -(K_yp / K_yy) V_mp,eq``; ``psi_eq`` does not enter the dynamics.
+
+    Raises
+    ------
+    ModelError
+        if ``theta_eq`` lies outside the pitch range of eq. (20) or the input matrix is
+        singular.
+    """
+    if not math.isfinite(theta_eq) or abs(theta_eq) > PITCH_RANGE_RAD + 1e-12:
+        raise ModelError(
+            f"theta_eq = {math.degrees(theta_eq):.4g} deg is outside the pitch range "
+            f"[-60, 60] deg of eq. (20)"
+        )
+    det = p.Kpp * p.Kyy - p.Kpy * p.Kyp
+    if det == 0.0:
+        raise ModelError("K_pp K_yy - K_py K_yp = 0: the motors cannot hold an equilibrium")
+    v_mp = p.m * p.g * p.l * math.cos(theta_eq) * p.Kyy / det
+    v_my = -(p.Kyp / p.Kyy) * v_mp
+    return np.array([theta_eq, psi_eq, 0.0, 0.0]), np.array([v_mp, v_my])
+
+
+def jacobian(
+    x: np.ndarray, u: np.ndarray, p: PlantParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic Jacobians ``(df/dx, df/du)`` of eq. (14) at any state, eq. (22).
+
+    At an equilibrium this is exactly eq. (22) (where the yaw-torque term of ``A[3, 0]``
+    vanishes because ``K_yp V_mp,eq + K_yy V_my,eq = 0``); elsewhere it keeps every term.
+    """
+    th, _, thd, psd = (float(v) for v in x)
+    vp, vy = float(u[0]), float(u[1])
+    s, c = math.sin(th), math.cos(th)
+    ml2 = p.m * p.l**2
+    Jpt = p.Jp + ml2
+    Jyt = p.Jy + ml2 * c * c
+    s2 = s * s
+    c2 = c * c
+    # pitch: (J_p + m l^2) thdd = N_p
+    dNp_dth = p.m * p.g * p.l * s - ml2 * (c2 - s2) * psd * psd
+    dNp_dthd = -p.Bp
+    dNp_dpsd = -2.0 * ml2 * s * c * psd
+    # yaw: J_y(theta) psdd = N_y, J_y' = -2 m l^2 s c
+    Ny = p.Kyp * vp + p.Kyy * vy - p.By * psd + 2.0 * ml2 * s * c * psd * thd
+    dNy_dth = 2.0 * ml2 * (c2 - s2) * psd * thd
+    dJy_dth = -2.0 * ml2 * s * c
+    dNy_dthd = 2.0 * ml2 * s * c * psd
+    dNy_dpsd = -p.By + 2.0 * ml2 * s * c * thd
+    A = np.zeros((4, 4))
+    A[0, 2] = 1.0
+    A[1, 3] = 1.0
+    A[2, 0] = dNp_dth / Jpt
+    A[2, 2] = dNp_dthd / Jpt
+    A[2, 3] = dNp_dpsd / Jpt
+    A[3, 0] = dNy_dth / Jyt - Ny * dJy_dth / Jyt**2
+    A[3, 2] = dNy_dthd / Jyt
+    A[3, 3] = dNy_dpsd / Jyt
+    B = np.array([[0.0, 0.0], [0.0, 0.0], [p.Kpp / Jpt, p.Kpy / Jpt], [p.Kyp / Jyt, p.Kyy / Jyt]])
+    return A, B
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """Linear model ``G_eq`` of eq. (12) at one equilibrium point (deviation variables)."""
+
+    theta_eq: float
+    x_eq: np.ndarray
+    u_eq: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+
+def linearize(theta_eq: float, p: PlantParams) -> LinearModel:
+    """Linear model at the equilibrium of ``theta_eq`` (rad), eqs. (19) and (22).
+
+    Outputs ``y = (theta, psi)`` (eq. 15), so ``C = [I 0]`` and ``D = 0``.
+    """
+    x_eq, u_eq = equilibrium(theta_eq, p)
+    A, B = jacobian(x_eq, u_eq, p)
+    C = np.hstack([np.eye(2), np.zeros((2, 2))])
+    return LinearModel(theta_eq, x_eq, u_eq, A, B, C, np.zeros((2, 2)))

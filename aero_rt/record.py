@@ -1,0 +1,35 @@
+"""The tick record: one type shared by the recorder (CSV), the ZeroMQ stream, the Rerun
+bridge and the summary, so that every field is named, typed and documented once.
+
+:data:`FIELDS` lists ``(name, numpy dtype, unit, description)``; :data:`RECORD_DTYPE` is
+the matching structured dtype, used for the loop's preallocated record buffer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["FIELDS", "FIELD_NAMES", "RECORD_DTYPE", "SCHEMA_VERSION"]
+
+#: Bumped whenever a field is added, removed or changes meaning.
+SCHEMA_VERSION = 1
+
+FIELDS: tuple[tuple[str, str, str, str], ...] = (
+    ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
+    ("tick", "i8", "", "tick index k on the deadline grid t0 + k T"),
+    ("theta", "f8", "rad", "measured pitch"),
+    ("psi", "f8", "rad", "measured yaw (multi-turn)"),
+    ("theta_ref", "f8", "rad", "pitch reference"),
+    ("psi_ref", "f8", "rad", "yaw reference"),
+    ("v_pitch", "f8", "V", "pitch motor voltage actually applied (after clamping)"),
+    ("v_yaw", "f8", "V", "yaw motor voltage actually applied (after clamping)"),
+    ("i_s", "i4", "", "active controller index I_s (1-based, eq. 13/29)"),
+    ("d_pitch", "f8", "N m", "external pitch torque applied by the simulator (0 on hardware)"),
+    ("late_us", "f8", "us", "wake-up lateness behind the tick's deadline"),
+    ("compute_us", "f8", "us", "time from wake-up to the write returning"),
+    ("missed", "i4", "", "periods skipped before this tick (overrun)"),
+    ("fault", "i4", "", "controller/safety fault bits (0 = none)"),
+)
+
+FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
+RECORD_DTYPE = np.dtype([(name, dt) for name, dt, _, _ in FIELDS])

@@ -1,0 +1,243 @@
+"""The driver contract every AERO backend obeys.
+
+Lifecycle (as in ros2_control's hardware interface):
+
+=================  ===================================  ==========================================
+state              what works                           how to get there
+=================  ===================================  ==========================================
+``CLOSED``         nothing                              start; ``close()``
+``INACTIVE``       ``read()``; ``write()`` raises       ``open()`` (or ``with driver:``);
+                   :class:`DriverNotActive`; 0 V held,  ``deactivate()``
+                   amplifiers off
+``ACTIVE``         ``read()``, ``write()``; amplifiers  ``activate()`` from ``INACTIVE``
+                   on
+=================  ===================================  ==========================================
+
+Used as a context manager, ``with driver:`` opens on entry and on exit, whatever raised,
+writes 0 V, turns the amplifiers off and closes. ``deactivate()`` and ``close()`` never
+raise for a device that is already gone: the safe state is reached as far as the device
+can still be reached, and the first error is kept in :attr:`AeroDriver.last_error`.
+
+Units are SI: angles in rad (yaw multi-turn, never wrapped), rates in rad/s, volts, amps.
+``write()`` clamps each voltage to ``[-voltage_limit, voltage_limit]`` and reports the
+clamp in the next :class:`Measurement` (``clamped``) and in its return value.
+
+Backends subclass :class:`AeroDriver` and implement the ``_open``, ``_close``, ``_read``,
+``_write``, ``_set_amplifiers`` hooks; the base class owns the state machine, clamping
+and the safe exit, so no backend can forget them. Backends are found by URL scheme
+through the ``aero_rt.drivers`` entry-point group (see :mod:`drivers.registry`).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+from drivers.errors import DriverNotActive, DriverNotSupported
+
+__all__ = ["AeroDriver", "Disturbance", "DriverState", "Measurement"]
+
+
+class DriverState(enum.Enum):
+    """Where a driver is in its lifecycle (see the module docstring)."""
+
+    CLOSED = "closed"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+
+
+@dataclass(slots=True)
+class Measurement:
+    """One sample from the device, SI units.
+
+    ``t_s`` is the device's own timestamp in seconds (monotonic; on the lockstep sim the
+    simulated time). A watchdog trips when it stops advancing. Optional fields are
+    ``nan`` where the backend has no such sensor.
+    """
+
+    theta: float  #: pitch, rad (nose up positive)
+    psi: float  #: yaw, rad, multi-turn
+    t_s: float  #: device timestamp, s
+    theta_dot: float = math.nan  #: pitch rate, rad/s
+    psi_dot: float = math.nan  #: yaw rate, rad/s
+    current_pitch: float = math.nan  #: pitch motor current, A
+    current_yaw: float = math.nan  #: yaw motor current, A
+    clamped: bool = False  #: the last write() was clamped to the voltage limit
+    d_pitch: float = 0.0  #: external pitch torque the simulator applied, N m (0 on hardware)
+    status: int = 0  #: backend-specific status bits (0 = no error)
+
+
+@dataclass(frozen=True, slots=True)
+class Disturbance:
+    """A disturbance for a simulated device.
+
+    ``kind`` is ``"pitch_torque"`` (``amplitude`` N m for ``duration_s``),
+    ``"pitch_kick"`` (an instantaneous pitch-rate change of ``amplitude`` rad/s) or
+    ``"yaw_torque"`` (N m for ``duration_s``). ``t_s`` is the device time at which it starts;
+    ``None`` means "now" when injected while running.
+    """
+
+    kind: str
+    amplitude: float
+    duration_s: float = 0.0
+    t_s: float | None = None
+
+    KINDS = ("pitch_torque", "pitch_kick", "yaw_torque")
+
+    def __post_init__(self) -> None:
+        if self.kind not in self.KINDS:
+            raise ValueError(
+                f"disturbance kind {self.kind!r}: expected one of {', '.join(self.KINDS)}"
+            )
+        if not math.isfinite(self.amplitude):
+            raise ValueError(f"disturbance amplitude {self.amplitude!r}: expected a finite number")
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 0.0):
+            raise ValueError(f"disturbance duration {self.duration_s!r}: expected a number >= 0")
+        if self.kind.endswith("torque") and self.duration_s <= 0.0:
+            raise ValueError(f"disturbance {self.kind}: expected a duration > 0 s")
+
+
+class AeroDriver(ABC):
+    """Base class of every AERO backend; see the module docstring for the lifecycle.
+
+    Parameters
+    ----------
+    voltage_limit : float
+        Each written voltage is clamped to ``[-voltage_limit, voltage_limit]`` (V).
+    """
+
+    #: URL scheme the backend is registered under (``sim``, ``quanser-hil``, ...)
+    scheme: str = ""
+    #: True when the device advances one loop period per ``read()`` (lockstep simulation):
+    #: the loop then runs as fast as possible instead of sleeping to deadlines.
+    lockstep: bool = False
+    #: True when ``inject()`` works (simulated devices only).
+    supports_disturbances: bool = False
+
+    def __init__(self, voltage_limit: float = 24.0) -> None:
+        if not (math.isfinite(voltage_limit) and voltage_limit > 0.0):
+            raise ValueError(f"voltage_limit {voltage_limit!r}: expected a number > 0 V")
+        self.voltage_limit = float(voltage_limit)
+        self.state = DriverState.CLOSED
+        self.last_error: BaseException | None = None
+        self._clamped = False
+        self.last_applied = (0.0, 0.0)
+
+    # ------------------------------------------------------------------ hooks
+    @abstractmethod
+    def _open(self) -> None:
+        """Connect to the device; leave amplifiers off and 0 V on the motors."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Release the device (must tolerate a device that is already gone)."""
+
+    @abstractmethod
+    def _read(self) -> Measurement:
+        """Return one measurement."""
+
+    @abstractmethod
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        """Apply already-clamped voltages."""
+
+    @abstractmethod
+    def _set_amplifiers(self, on: bool) -> None:
+        """Enable or disable both motor amplifiers."""
+
+    def _inject(self, disturbance: Disturbance) -> None:
+        raise DriverNotSupported(
+            f"driver {self.scheme}:// cannot inject disturbances: only simulated devices "
+            "can (apply a manual disturbance by hand on real hardware)"
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> AeroDriver:
+        """CLOSED -> INACTIVE: connect; measurements readable, no commands."""
+        if self.state is not DriverState.CLOSED:
+            return self
+        self._open()
+        self.state = DriverState.INACTIVE
+        return self
+
+    def activate(self) -> None:
+        """INACTIVE -> ACTIVE: amplifiers on, commands accepted (starting from 0 V)."""
+        if self.state is DriverState.CLOSED:
+            raise DriverNotActive(f"driver {self.scheme}:// is closed: open it before activate()")
+        if self.state is DriverState.ACTIVE:
+            return
+        self._write(0.0, 0.0)
+        self.last_applied = (0.0, 0.0)
+        self._set_amplifiers(True)
+        self.state = DriverState.ACTIVE
+
+    def deactivate(self) -> None:
+        """ACTIVE -> INACTIVE: 0 V, amplifiers off. Never raises; errors go to ``last_error``."""
+        if self.state is DriverState.CLOSED:
+            return
+        for step in (lambda: self._write(0.0, 0.0), lambda: self._set_amplifiers(False)):
+            try:
+                step()
+            except Exception as exc:  # the safe path must go on whatever the device says
+                self.last_error = self.last_error or exc
+        self.last_applied = (0.0, 0.0)
+        self.state = DriverState.INACTIVE
+
+    def close(self) -> None:
+        """Any state -> CLOSED, through 0 V and amplifiers off. Never raises."""
+        if self.state is DriverState.CLOSED:
+            return
+        self.deactivate()
+        try:
+            self._close()
+        except Exception as exc:
+            self.last_error = self.last_error or exc
+        self.state = DriverState.CLOSED
+
+    def __enter__(self) -> AeroDriver:
+        return self.open()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ I/O
+    def read(self) -> Measurement:
+        """One measurement (INACTIVE or ACTIVE)."""
+        if self.state is DriverState.CLOSED:
+            raise DriverNotActive(f"driver {self.scheme}:// is closed: open it before read()")
+        m = self._read()
+        m.clamped = self._clamped
+        return m
+
+    def write(self, v_pitch: float, v_yaw: float) -> tuple[float, float]:
+        """Clamp to the voltage limit and apply; returns the voltages actually applied.
+
+        A non-finite voltage is applied as 0 V (and reported as clamped).
+        """
+        if self.state is not DriverState.ACTIVE:
+            raise DriverNotActive(
+                f"driver {self.scheme}:// is {self.state.value}: call activate() before write()"
+            )
+        lim = self.voltage_limit
+        vp = v_pitch if math.isfinite(v_pitch) else 0.0
+        vy = v_yaw if math.isfinite(v_yaw) else 0.0
+        cp = min(max(vp, -lim), lim)
+        cy = min(max(vy, -lim), lim)
+        self._clamped = cp != v_pitch or cy != v_yaw
+        self._write(cp, cy)
+        self.last_applied = (cp, cy)
+        return cp, cy
+
+    def inject(self, disturbance: Disturbance) -> None:
+        """Inject a disturbance (simulated devices only; others raise DriverNotSupported)."""
+        if self.state is DriverState.CLOSED:
+            raise DriverNotActive(f"driver {self.scheme}:// is closed: open it before inject()")
+        self._inject(disturbance)
+
+    def describe(self) -> str:
+        """A one-line description for logs and status output."""
+        return f"{self.scheme}://"
+
+

@@ -1,0 +1,67 @@
+"""Find and open a driver by URL through the ``aero_rt.drivers`` entry-point group.
+
+A URL is ``scheme://rest?key=value&...`` (``sim://``, ``sim://?seed=3&realtime=0``,
+``quanser-hil://0``, ``qflex2-serial:///dev/ttyACM0``, ``qflex2-hid://VID:PID``). The scheme
+names an entry point whose object is an :class:`~drivers.base.AeroDriver` subclass with a
+classmethod ``from_url(url: DriverURL, **context) -> AeroDriver``. A lab adds a backend by
+declaring an entry point in its own package; the service needs no edit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any
+from urllib.parse import parse_qsl, urlsplit
+
+from drivers.base import AeroDriver
+from drivers.errors import UnknownDriver
+
+__all__ = ["GROUP", "DriverURL", "known_drivers", "open_driver", "parse_url"]
+
+GROUP = "aero_rt.drivers"
+
+
+@dataclass(frozen=True)
+class DriverURL:
+    """A parsed driver URL: ``scheme``, ``target`` (netloc + path) and query ``options``."""
+
+    raw: str
+    scheme: str
+    target: str
+    options: dict[str, str]
+
+    def option(self, key: str, default: str) -> str:
+        return self.options.get(key, default)
+
+
+def parse_url(url: str) -> DriverURL:
+    """Split a driver URL; a missing ``scheme://`` is refused with the expected form."""
+    if "://" not in url:
+        raise UnknownDriver(
+            f"driver {url!r}: expected a URL like sim:// or qflex2-serial:///dev/ttyACM0"
+        )
+    parts = urlsplit(url)
+    target = (parts.netloc + parts.path) if parts.netloc else parts.path
+    return DriverURL(url, parts.scheme, target, dict(parse_qsl(parts.query, keep_blank_values=True)))
+
+
+def known_drivers() -> dict[str, Any]:
+    """Registered schemes and their (not yet loaded) entry points."""
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def open_driver(url: str, **context: Any) -> AeroDriver:
+    """Build (not yet open) the driver for ``url``.
+
+    ``context`` passes service objects the backend may use (``config``: the validated
+    :class:`~aero_rt.config.Config`, ``voltage_limit``...). Raises
+    :class:`~drivers.errors.UnknownDriver` listing the known schemes.
+    """
+    parsed = parse_url(url)
+    known = known_drivers()
+    if parsed.scheme not in known:
+        names = ", ".join(f"{n}://" for n in sorted(known)) or "none (is aero-rt installed?)"
+        raise UnknownDriver(f"driver {url!r}: unknown scheme {parsed.scheme!r}; known: {names}")
+    cls = known[parsed.scheme].load()
+    return cls.from_url(parsed, **context)
