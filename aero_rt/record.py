@@ -29,6 +29,7 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("compute_us", "f8", "us", "time from wake-up to the write returning"),
     ("missed", "i4", "", "periods skipped before this tick (overrun)"),
     ("fault", "i4", "", "controller/safety fault bits (0 = none)"),
+    ("drops", "i8", "", "telemetry messages dropped so far (never blocks the tick)"),
 )
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
