@@ -1,0 +1,521 @@
+"""The simulated Quanser AERO, ``sim://``: the nonlinear model of eq. (14) behind the contract.
+
+From the outside it looks like the hardware: encoder angles quantised to the configured
+counts per revolution, optional seeded sensor noise, voltages clamped by the contract,
+amplifiers that must be enabled, optional first-order motor lag, hard pitch end stops and a
+multi-turn yaw. On the inside it adds what hardware cannot do: disturbances (a pitch torque
+pulse, a pitch "shove", a yaw torque pulse), scheduled in advance or injected while running,
+each logged with the device time at which it began to act; scaled plant parameters for
+robustness studies; and a lockstep clock.
+
+Integration
+-----------
+Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
+with :func:`aero_rt.model.derivatives` (eq. 14, scalar floats, no arrays in the inner loop).
+The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
+The input is held constant between writes (zero-order hold, as the amplifier does). Steps
+are cut at every disturbance start and end, so a torque pulse delivers exactly
+``amplitude * duration`` and a kick happens exactly at its time, whatever the grid.
+With the motor lag on, the motor voltage is the exact solution of ``tau v' = v_cmd - v``
+evaluated at each RK4 stage time (no stiffness, whatever ``tau``).
+
+Accuracy (tests/sim_test.py, against ``scipy.integrate.solve_ivp`` with ``rtol=1e-10``):
+at the default 4 substeps the state error stays below 1e-7 rad (and 1e-6 rad/s) over 5 s
+of excited motion about the paper's point 1, and it falls 16-fold per halving of the step
+(fourth order). The fastest open-loop pole is about -11.4 rad/s (point 2), so
+``|lambda h| < 0.06``, far inside RK4's stability region (2.78).
+
+End stops
+---------
+After every step, a pitch beyond ``+-pitch_limit`` is put back on the stop and a velocity
+into the stop is reversed and scaled by ``stop_restitution`` (0: killed). The check runs
+on every step, so no speed tunnels through a stop.
+
+Clocks
+------
+Lockstep (``realtime=0``): the first ``read()`` after ``open()`` returns the state at
+``t = 0``; every further ``read()`` advances exactly one period, so time is ``k T`` and a
+run is bit-identical for a given seed. Real time (``realtime=1``, the default): every
+``read()``, ``write()`` and amplifier switch first advances the plant to the monotonic
+clock (``time.monotonic_ns``; injectable for tests), so inputs change at the instants they
+were written.
+
+URL
+---
+``sim://?seed=3&realtime=0&noise_deg=0.05&lag_s=0.01&theta0_deg=-57.3&scale_m=1.1``.
+Options: ``seed`` (integer >= 0), ``realtime`` (1/0), ``noise_deg`` (sensor noise standard
+deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pitch),
+``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1) and
+``scale_<param>`` for any Table 1 parameter (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``).
+Unset options come from the ``[sim]`` config section.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import fields
+from typing import Any
+
+from aero_rt.config import Config, ConfigError, SimConfig, load_config
+from aero_rt.model import PlantParams, derivatives
+from drivers.base import AeroDriver, Disturbance, Measurement
+from drivers.errors import DriverError
+from drivers.registry import DriverURL
+
+__all__ = ["PLANT_PARAMETER_NAMES", "URL_OPTIONS", "SimDriver"]
+
+TWO_PI = 2.0 * math.pi
+
+#: Table 1 parameters that ``scale_<name>`` URL options may scale.
+PLANT_PARAMETER_NAMES: tuple[str, ...] = tuple(f.name for f in fields(PlantParams))
+
+#: Plain URL options (besides ``scale_<param>``) and what each expects.
+URL_OPTIONS: dict[str, str] = {
+    "seed": "an integer >= 0",
+    "realtime": "1 or 0",
+    "noise_deg": "a number >= 0",
+    "lag_s": "a number >= 0",
+    "theta0_deg": "a number within the pitch limits",
+    "substeps": "an integer from 1 to 1000",
+    "restitution": "a number from 0 to 1",
+}
+
+#: Two event times closer than this (s) are the same instant.
+_TIME_EPS = 1e-12
+
+
+class SimDriver(AeroDriver):
+    """Simulated AERO device (see the module docstring).
+
+    Parameters
+    ----------
+    config : Config, optional
+        Plant parameters (``[plant]``) and device settings (``[sim]``); default config when
+        ``None``. Keyword arguments left at ``None`` take their value from it.
+    period_s : float, optional
+        Loop period ``T`` (s): one lockstep read advances this much; RK4 steps are
+        ``T / substeps``. Default ``config.loop.period_s``.
+    realtime : bool
+        True: the plant follows the monotonic clock; False: lockstep.
+    seed : int, optional
+        Seed of the sensor-noise generator (``[sim] seed``).
+    noise_std_deg : float, optional
+        Sensor noise standard deviation, deg, added to both angles before quantisation.
+    motor_tau_s : float, optional
+        First-order motor lag time constant, s (0: none).
+    theta0 : float, optional
+        Initial pitch, rad (``[sim] theta0_deg``: resting on the lower stop).
+    theta_dot0, psi0, psi_dot0 : float
+        Rest of the initial state (rad, rad/s).
+    scales : mapping, optional
+        Factors on Table 1 parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`).
+    substeps : int, optional
+        RK4 steps per period.
+    stop_restitution : float, optional
+        End-stop coefficient of restitution, 0 (velocity killed) to 1.
+    disturbances : iterable of Disturbance
+        Scheduled in advance; a ``t_s`` of ``None`` means ``t = 0``.
+    voltage_limit : float, optional
+        Clamp of the contract, V (``[bank] voltage_limit``).
+    clock_ns : callable
+        Monotonic clock in integer nanoseconds for real-time mode.
+    """
+
+    scheme = "sim"
+    supports_disturbances = True
+
+    def __init__(
+        self,
+        config: Config | None = None,
+        *,
+        period_s: float | None = None,
+        realtime: bool = True,
+        seed: int | None = None,
+        noise_std_deg: float | None = None,
+        motor_tau_s: float | None = None,
+        theta0: float | None = None,
+        theta_dot0: float = 0.0,
+        psi0: float = 0.0,
+        psi_dot0: float = 0.0,
+        scales: Mapping[str, float] | None = None,
+        substeps: int | None = None,
+        stop_restitution: float | None = None,
+        disturbances: Iterable[Disturbance] = (),
+        voltage_limit: float | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        cfg = config if config is not None else load_config(None)
+        sim: SimConfig = cfg.sim
+        super().__init__(cfg.bank.voltage_limit if voltage_limit is None else voltage_limit)
+        self.config = cfg
+        self.params: PlantParams = cfg.plant.scaled(**dict(scales or {}))
+        self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
+        self.realtime = bool(realtime)
+        self.lockstep = not self.realtime
+        self.seed = int(sim.seed if seed is None else seed)
+        self.noise_std = math.radians(sim.noise_std_deg if noise_std_deg is None else noise_std_deg)
+        self.motor_tau_s = float(sim.motor_tau_s if motor_tau_s is None else motor_tau_s)
+        self.substeps = int(sim.substeps if substeps is None else substeps)
+        self.restitution = float(
+            sim.stop_restitution if stop_restitution is None else stop_restitution
+        )
+        self.pitch_limit = math.radians(sim.pitch_limit_deg)
+        self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
+        self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
+        th0 = math.radians(sim.theta0_deg) if theta0 is None else float(theta0)
+        self._check(th0, theta_dot0, psi0, psi_dot0)
+        self._initial = (th0, float(psi0), float(theta_dot0), float(psi_dot0))
+        self._schedule = tuple(disturbances)
+        for d in self._schedule:
+            if d.t_s is not None and not (math.isfinite(d.t_s) and d.t_s >= 0.0):
+                raise ConfigError(
+                    f"scheduled disturbance {d.kind} at t_s = {d.t_s!r}: expected a time >= 0 s"
+                )
+        self._clock_ns = clock_ns
+        self.disturbance_log: list[tuple[float, Disturbance]] = []
+        self._reset()
+
+    # ------------------------------------------------------------------ construction
+    def _check(self, th0: float, thd0: float, psi0: float, psd0: float) -> None:
+        checks = (
+            ("period_s", self.period_s, self.period_s > 0.0, "a number > 0 s"),
+            ("noise_std_deg", math.degrees(self.noise_std), self.noise_std >= 0.0,
+             "a number >= 0"),
+            ("motor_tau_s", self.motor_tau_s, self.motor_tau_s >= 0.0, "a number >= 0 s"),
+            ("substeps", self.substeps, 1 <= self.substeps <= 1000, "an integer from 1 to 1000"),
+            ("stop_restitution", self.restitution, 0.0 <= self.restitution <= 1.0,
+             "a number from 0 to 1"),
+            ("theta0", th0, abs(th0) <= self.pitch_limit + 1e-12,
+             f"a pitch within +-{math.degrees(self.pitch_limit):g} deg (the end stops)"),
+            ("theta_dot0", thd0, True, "a finite number"),
+            ("psi0", psi0, True, "a finite number"),
+            ("psi_dot0", psd0, True, "a finite number"),
+        )
+        for name, value, ok, expected in checks:
+            if not (math.isfinite(value) and ok):
+                raise ConfigError(f"sim:// {name}: expected {expected}, got {value!r}")
+
+    @classmethod
+    def from_url(
+        cls,
+        parsed: DriverURL,
+        config: Config | None = None,
+        period_s: float | None = None,
+        disturbances: Iterable[Disturbance] = (),
+        seed: int | None = None,
+        voltage_limit: float | None = None,
+        **_context: Any,
+    ) -> SimDriver:
+        """Build from a ``sim://?...`` URL (see the module docstring for the options).
+
+        ``seed`` in the URL wins over the ``seed`` context argument, which wins over the
+        config. Other context keys (meant for other backends) are ignored.
+
+        Raises
+        ------
+        ConfigError
+            for a target after ``sim://``, an unknown option or a malformed value; the
+            message names the option and what it expects.
+        """
+        where = f"driver URL {parsed.raw!r}"
+        if parsed.target.strip("/"):
+            raise ConfigError(
+                f"{where}: expected nothing between sim:// and '?', got {parsed.target!r}"
+            )
+        kwargs: dict[str, Any] = {}
+        scales: dict[str, float] = {}
+        for key, text in parsed.options.items():
+            if key.startswith("scale_"):
+                name = key.removeprefix("scale_")
+                if name not in PLANT_PARAMETER_NAMES:
+                    raise ConfigError(
+                        f"{where}: option {key}: unknown plant parameter {name!r}; expected "
+                        f"scale_ followed by one of {', '.join(PLANT_PARAMETER_NAMES)}"
+                    )
+                factor = _number(where, key, text, "a factor > 0")
+                if not factor > 0.0:
+                    raise ConfigError(f"{where}: option {key}: expected a factor > 0, got {text!r}")
+                scales[name] = factor
+            elif key not in URL_OPTIONS:
+                raise ConfigError(
+                    f"{where}: unknown option {key!r}; expected one of "
+                    f"{', '.join(URL_OPTIONS)}, scale_<param>"
+                )
+            elif key == "realtime":
+                if text.lower() not in ("1", "0", "true", "false"):
+                    raise ConfigError(f"{where}: option realtime: expected 1 or 0, got {text!r}")
+                kwargs["realtime"] = text.lower() in ("1", "true")
+            elif key in ("seed", "substeps"):
+                try:
+                    count = int(text)
+                except ValueError:
+                    count = -1
+                if count < 0 or (key == "substeps" and not 1 <= count <= 1000):
+                    raise ConfigError(
+                        f"{where}: option {key}: expected {URL_OPTIONS[key]}, got {text!r}"
+                    )
+                kwargs[key] = count
+            else:
+                value = _number(where, key, text, URL_OPTIONS[key])
+                if (key != "theta0_deg" and value < 0.0) or (key == "restitution" and value > 1.0):
+                    raise ConfigError(
+                        f"{where}: option {key}: expected {URL_OPTIONS[key]}, got {text!r}"
+                    )
+                kwargs[{"noise_deg": "noise_std_deg", "lag_s": "motor_tau_s",
+                        "restitution": "stop_restitution"}.get(key, key)] = value
+        if "theta0_deg" in kwargs:
+            kwargs["theta0"] = math.radians(kwargs.pop("theta0_deg"))
+        if "seed" not in kwargs and seed is not None:
+            kwargs["seed"] = int(seed)
+        try:
+            return cls(
+                config, period_s=period_s, disturbances=disturbances,
+                voltage_limit=voltage_limit, scales=scales, **kwargs,
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+    # ------------------------------------------------------------------ state
+    def _reset(self) -> None:
+        """Back to the initial state, t = 0, schedule re-armed, noise re-seeded."""
+        self._th, self._psi, self._thd, self._psd = self._initial
+        self._t = 0.0
+        self._k = 0
+        self._fresh = True
+        self._amps = False
+        self._vc_p = self._vc_y = 0.0  # commanded (clamped) voltages
+        self._ve_p = self._ve_y = 0.0  # at the motors (after enable and lag)
+        self._tau_p = self._tau_y = 0.0  # external torques now acting
+        self._active: list[tuple[float, Disturbance]] = []  # (end time, torque pulse)
+        self._pending: list[tuple[float, int, Disturbance]] = []
+        self._seq = 0
+        for d in self._schedule:
+            self._push(0.0 if d.t_s is None else float(d.t_s), d)
+        self.disturbance_log = []
+        self._imp_p = 0.0  # pitch impulse since the last read, N m s
+        self._imp_t = 0.0  # time of the last read
+        self._rng = random.Random(self.seed)
+        self._counts = (0, 0)
+        self._t0_ns = self._clock_ns()
+
+    def _push(self, start: float, d: Disturbance) -> None:
+        heapq.heappush(self._pending, (start, self._seq, d))
+        self._seq += 1
+
+    @property
+    def time_s(self) -> float:
+        """Device time, s (simulated time in lockstep)."""
+        return self._t
+
+    @property
+    def true_state(self) -> tuple[float, float, float, float]:
+        """The model's state ``(theta, psi, theta_dot, psi_dot)``, rad and rad/s, unquantised."""
+        return (self._th, self._psi, self._thd, self._psd)
+
+    @property
+    def motor_voltages(self) -> tuple[float, float]:
+        """Amplifier output voltages now, V: the clamped command, or 0 with amplifiers off."""
+        return (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
+
+    @property
+    def effective_voltages(self) -> tuple[float, float]:
+        """Voltages that drive the model's torques now, V: the output after the motor lag."""
+        return (self._ve_p, self._ve_y)
+
+    @property
+    def amplifiers_on(self) -> bool:
+        """Whether the simulated amplifiers are enabled."""
+        return self._amps
+
+    def encoder_counts(self) -> tuple[int, int]:
+        """Pitch and yaw encoder counts of the last ``read()`` (multi-turn, signed)."""
+        return self._counts
+
+    def describe(self) -> str:
+        clock = "real time" if self.realtime else "lockstep"
+        return (
+            f"sim://?seed={self.seed}&realtime={int(self.realtime)} ({clock}, RK4 "
+            f"{self.substeps} x {1e3 * self.period_s / self.substeps:g} ms per period)"
+        )
+
+    # ------------------------------------------------------------------ hooks
+    def _open(self) -> None:
+        self._reset()
+
+    def _close(self) -> None:
+        self._amps = False
+        self._vc_p = self._vc_y = self._ve_p = self._ve_y = 0.0
+
+    def _read(self) -> Measurement:
+        if self.realtime:
+            self._advance_to_clock()
+        elif self._fresh:
+            self._fresh = False
+        else:
+            self._k += 1
+            self._advance(self._k * self.period_s)
+        t = self._t
+        elapsed = t - self._imp_t
+        d_pitch = self._imp_p / elapsed if elapsed > 0.0 else self._tau_p
+        self._imp_p = 0.0
+        self._imp_t = t
+        th, psi = self._th, self._psi
+        if self.noise_std > 0.0:
+            gauss = self._rng.gauss
+            th += gauss(0.0, self.noise_std)
+            psi += gauss(0.0, self.noise_std)
+        cp = round(th / self.pitch_quantum)
+        cy = round(psi / self.yaw_quantum)
+        self._counts = (cp, cy)
+        return Measurement(
+            theta=cp * self.pitch_quantum,
+            psi=cy * self.yaw_quantum,
+            t_s=t,
+            theta_dot=self._thd,
+            psi_dot=self._psd,
+            d_pitch=d_pitch,
+        )
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        if self.realtime:
+            self._advance_to_clock()
+        self._vc_p, self._vc_y = v_pitch, v_yaw
+        self._apply_command()
+
+    def _set_amplifiers(self, on: bool) -> None:
+        if self.realtime:
+            self._advance_to_clock()
+        self._amps = bool(on)
+        self._apply_command()
+
+    def _apply_command(self) -> None:
+        # Without a lag the motor voltage follows the command at once; with one, the
+        # integrator moves it (the command is the lag's input).
+        if self.motor_tau_s == 0.0:
+            self._ve_p, self._ve_y = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
+
+    def _inject(self, disturbance: Disturbance) -> None:
+        if self.realtime:
+            self._advance_to_clock()
+        start = self._t if disturbance.t_s is None else float(disturbance.t_s)
+        if not math.isfinite(start) or start < self._t - _TIME_EPS:
+            raise DriverError(
+                f"sim:// disturbance {disturbance.kind} at t_s = {disturbance.t_s!r}: expected "
+                f"None (now) or a device time >= {self._t:.6g} s (it is already past)"
+            )
+        self._push(max(start, self._t), disturbance)
+
+    # ------------------------------------------------------------------ integration
+    def _advance_to_clock(self) -> None:
+        t_now = (self._clock_ns() - self._t0_ns) * 1e-9
+        if t_now > self._t:
+            self._advance(t_now)
+
+    def _advance(self, t_end: float) -> None:
+        """Integrate from the device time to ``t_end``, cutting steps at disturbance events."""
+        t = self._t
+        pending = self._pending
+        if not pending and not self._active:  # the common case: no event in the way
+            self._integrate(t_end - t)
+            self._t = t_end
+            return
+        while True:
+            changed = False
+            while pending and pending[0][0] <= t + _TIME_EPS:
+                start, _, d = heapq.heappop(pending)
+                self.disturbance_log.append((start, d))
+                if d.kind == "pitch_kick":
+                    self._thd += d.amplitude
+                else:
+                    self._active.append((start + d.duration_s, d))
+                    changed = True
+            if self._active and min(end for end, _ in self._active) <= t + _TIME_EPS:
+                self._active = [(end, d) for end, d in self._active if end > t + _TIME_EPS]
+                changed = True
+            if changed:
+                self._tau_p = sum(d.amplitude for _, d in self._active if d.kind == "pitch_torque")
+                self._tau_y = sum(d.amplitude for _, d in self._active if d.kind == "yaw_torque")
+            if t >= t_end - _TIME_EPS:
+                break
+            nxt = t_end
+            if pending and pending[0][0] < nxt:
+                nxt = pending[0][0]
+            for end, _ in self._active:
+                if end < nxt:
+                    nxt = end
+            self._integrate(nxt - t)
+            t = nxt
+        self._t = t_end
+
+    def _integrate(self, span: float) -> None:
+        """RK4 over ``span`` seconds in steps of at most ``T / substeps``, eq. (14).
+
+        Inputs (motor voltages, external torques) are held over the span; end stops are
+        enforced after every step.
+        """
+        if span <= 0.0:
+            return
+        h_max = self.period_s / self.substeps
+        n = max(1, math.ceil(span / h_max - 1e-9))
+        h = span / n
+        hh = 0.5 * h
+        h6 = h / 6.0
+        p = self.params
+        f = derivatives
+        tau_p, tau_y = self._tau_p, self._tau_y
+        self._imp_p += tau_p * span
+        cp, cy = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
+        if self.motor_tau_s > 0.0:
+            a_half = math.exp(-hh / self.motor_tau_s)
+            a_full = a_half * a_half
+        else:
+            a_half = a_full = 0.0
+            self._ve_p, self._ve_y = cp, cy
+        vp, vy = self._ve_p, self._ve_y
+        lim = self.pitch_limit
+        rest = self.restitution
+        th, psi, thd, psd = self._th, self._psi, self._thd, self._psd
+        for _ in range(n):
+            vp_m = cp + (vp - cp) * a_half
+            vy_m = cy + (vy - cy) * a_half
+            vp_1 = cp + (vp - cp) * a_full
+            vy_1 = cy + (vy - cy) * a_full
+            a1, b1 = f(th, thd, psd, vp, vy, p, tau_p, tau_y)
+            thd2 = thd + hh * a1
+            psd2 = psd + hh * b1
+            a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, p, tau_p, tau_y)
+            thd3 = thd + hh * a2
+            psd3 = psd + hh * b2
+            a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, p, tau_p, tau_y)
+            thd4 = thd + h * a3
+            psd4 = psd + h * b3
+            a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, p, tau_p, tau_y)
+            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+            vp, vy = vp_1, vy_1
+            if th > lim:
+                th = lim
+                if thd > 0.0:
+                    thd = -rest * thd
+            elif th < -lim:
+                th = -lim
+                if thd < 0.0:
+                    thd = -rest * thd
+        self._th, self._psi, self._thd, self._psd = th, psi, thd, psd
+        self._ve_p, self._ve_y = vp, vy
+
+
+def _number(where: str, key: str, text: str, expected: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ConfigError(f"{where}: option {key}: expected {expected}, got {text!r}")
+    return value
