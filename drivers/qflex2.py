@@ -1,0 +1,679 @@
+"""QFLEX 2 Embedded AERO through the aero-rt bridge: ``qflex2-serial://PORT``, ``qflex2-hid://VID:PID``.
+
+The PC sends the public Base/Core SPI frame (:mod:`drivers.qflex2_frame`) wrapped in the
+aero-rt bridge framing (:mod:`drivers.bridge`) to a microcontroller that clocks it onto SPI
+and sends the answer back. Two transports carry the same bytes: a serial port (pyserial;
+USB CDC-ACM bridges, or the pseudo-terminal of ``aero-rt emulate``) and USB HID reports
+(hidapi, one 64-byte report per message). :class:`Qflex2Driver` holds everything else, so
+the two backends differ only in how they are opened.
+
+One tick is two SPI transactions: ``read()`` re-sends the command already applied and
+returns the fresh sensors; ``write()`` sends the new command (applied at once). Every
+transaction waits at most ``timeout_ms`` for the reply whose sequence number matches its
+request. A missing, corrupted or stale reply is counted (:attr:`Qflex2Driver.errors`) and
+tolerated: ``read()`` then returns the last good sample with the same timestamp and
+:data:`STATUS_NO_REPLY` set, so the loop's stale-timestamp watchdog sees it too. After
+``max_bad`` consecutive failed transactions the next ``read()``/``write()`` raises
+:class:`~drivers.errors.DriverTimeout` (nothing came back) or
+:class:`~drivers.errors.ProtocolError` (replies came back broken) naming the reason. A port
+that disappears (cable pulled, emulator gone) raises :class:`~drivers.errors.DeviceMissing`
+at once, on the same tick. The bridge's own watchdog turns the motors off if the PC stops
+sending (deploy/bridge.md).
+
+On ``open()`` the driver asks the bridge for its protocol version (``HELLO``), then runs
+one transaction with the amplifiers disabled that presets the pitch encoder so that the
+resting pitch reads ``theta0_deg`` and the yaw encoder to 0, and checks the module IDs
+(772 Base, 775 Core). Angles come from the 24-bit counters through
+:class:`~drivers.encoders.EncoderChannel` (counter wrap handled, yaw multi-turn); time from
+the bridge's microsecond clock (32-bit wrap handled); rates by differencing successive
+samples. The current, tachometer and accelerometer fields have no public units and are
+not converted (``current_*`` are ``nan``). The LED is green while active, red otherwise.
+
+URL options (both schemes): ``timeout_ms`` (default 8), ``max_bad`` (consecutive failed
+transactions tolerated, default 5), ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution,
+default 2048 / 4096, the AERO first generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
+``theta0_deg`` (pitch the rig rests at when opened; default ``[sim] theta0_deg`` of the
+config, -60), ``hello`` (1/0: ask the bridge's version on open). Serial only: ``baud``
+(default 1000000; a pseudo-terminal ignores it). HID only: ``serial`` (the USB serial
+number when several bridges are plugged in).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from abc import ABC, abstractmethod
+from typing import Any
+
+from drivers.base import AeroDriver, DriverState, Measurement
+from drivers.bridge import (
+    HELLO,
+    HELLO_REPLY,
+    MAX_FRAME,
+    PROTOCOL_VERSION,
+    TRANSFER,
+    TRANSFER_REPLY,
+    FrameDecoder,
+    encode_message,
+    parse_hello_reply,
+    parse_transfer_reply,
+)
+from drivers.encoders import EncoderChannel
+from drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
+from drivers.qflex2_frame import (
+    FRAME_LEN,
+    Command,
+    Sensors,
+    check_module_ids,
+    decode_sensors,
+    encode_command,
+)
+from drivers.registry import DriverURL
+
+__all__ = [
+    "STATUS_NO_REPLY",
+    "HidTransport",
+    "Qflex2Driver",
+    "Qflex2HidDriver",
+    "Qflex2SerialDriver",
+    "SerialTransport",
+    "Transport",
+    "parse_vid_pid",
+]
+
+log = logging.getLogger(__name__)
+
+#: Measurement.status bit: no fresh reply this tick (the sample is the previous one).
+STATUS_NO_REPLY = 0x100
+
+LED_GREEN = (0.0, 1.0, 0.0)
+LED_RED = (1.0, 0.0, 0.0)
+
+_REPLY_LEN = 5 + 1 + 4 + FRAME_LEN + 2  # framed TRANSFER_REPLY, 63 bytes
+
+
+# --------------------------------------------------------------------------- transports
+
+
+class Transport(ABC):
+    """A byte pipe to the bridge. ``read`` returns what arrived within the timeout."""
+
+    #: human-readable name for messages (``/dev/ttyACM0``, ``HID 2341:8036``)
+    name: str = ""
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect; raise :class:`DeviceMissing` saying what to check."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Disconnect; never raises."""
+
+    @abstractmethod
+    def write(self, data: bytes) -> None:
+        """Send one framed message; a vanished device raises :class:`DeviceMissing`."""
+
+    @abstractmethod
+    def read(self, size: int, timeout_s: float) -> bytes:
+        """Up to ``size`` bytes, returning early once ``size`` arrived; ``b""`` on timeout."""
+
+
+class SerialTransport(Transport):
+    """A serial port through pyserial (``serial_for_url``: device paths and pyserial URLs)."""
+
+    def __init__(self, port: str, baudrate: int = 1_000_000) -> None:
+        self.name = port
+        self.port = port
+        self.baudrate = baudrate
+        self._ser: Any = None
+        self._timeout: float | None = None
+
+    def open(self) -> None:
+        import serial
+
+        try:
+            self._ser = serial.serial_for_url(
+                self.port, baudrate=self.baudrate, timeout=0.0, write_timeout=0.5,
+                exclusive=True,
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceMissing(
+                f"serial port {self.port}: cannot open ({_reason(exc)}); check the port name, "
+                "that the bridge is plugged in and that you may use the port (dialout group)"
+            ) from None
+        self._timeout = 0.0
+        self._ser.reset_input_buffer()
+
+    def close(self) -> None:
+        if self._ser is not None:
+            with contextlib.suppress(Exception):  # closing a port that is already gone
+                self._ser.close()
+            self._ser = None
+
+    def _gone(self, exc: BaseException) -> DeviceMissing:
+        return DeviceMissing(
+            f"serial port {self.port}: the device went away ({_reason(exc)}); check the "
+            "cable and the bridge's power"
+        )
+
+    def write(self, data: bytes) -> None:
+        import serial
+
+        if self._ser is None:
+            raise DeviceMissing(f"serial port {self.port}: not open")
+        try:
+            self._ser.write(data)
+        except serial.SerialTimeoutException:
+            raise DriverTimeout(
+                f"serial port {self.port}: write timed out; the bridge is not reading "
+                "(check the bridge firmware and the baud rate)"
+            ) from None
+        except (serial.SerialException, OSError) as exc:
+            raise self._gone(exc) from None
+
+    def read(self, size: int, timeout_s: float) -> bytes:
+        import serial
+
+        if self._ser is None:
+            raise DeviceMissing(f"serial port {self.port}: not open")
+        t = max(0.0, timeout_s)
+        try:
+            if t != self._timeout:
+                self._ser.timeout = t
+                self._timeout = t
+            return bytes(self._ser.read(size))
+        except (serial.SerialException, OSError) as exc:
+            raise self._gone(exc) from None
+
+
+class HidTransport(Transport):
+    """USB HID through hidapi: one 64-byte report per message, report ID 0."""
+
+    REPORT_LEN = MAX_FRAME
+
+    def __init__(self, vid: int, pid: int, serial_number: str | None = None) -> None:
+        self.vid, self.pid, self.serial_number = vid, pid, serial_number
+        self.name = f"HID {vid:04x}:{pid:04x}"
+        self._dev: Any = None
+        self._pending = b""
+
+    def open(self) -> None:
+        try:
+            import hid
+        except ImportError:
+            raise DeviceMissing(
+                f"{self.name}: the hidapi Python package is not installed; install it with "
+                "pip install hidapi"
+            ) from None
+        dev = hid.device()
+        try:
+            if self.serial_number:
+                dev.open(self.vid, self.pid, self.serial_number)
+            else:
+                dev.open(self.vid, self.pid)
+            dev.set_nonblocking(0)
+        except (OSError, ValueError) as exc:
+            raise DeviceMissing(
+                f"{self.name}: cannot open the USB HID device ({_reason(exc)}); check that "
+                "the bridge is plugged in (lsusb) and that a udev rule lets you use it"
+            ) from None
+        self._dev = dev
+        self._pending = b""
+
+    def close(self) -> None:
+        if self._dev is not None:
+            with contextlib.suppress(Exception):
+                self._dev.close()
+            self._dev = None
+
+    def _gone(self, exc: BaseException) -> DeviceMissing:
+        return DeviceMissing(
+            f"{self.name}: the device went away ({_reason(exc)}); check the USB cable"
+        )
+
+    def write(self, data: bytes) -> None:
+        if self._dev is None:
+            raise DeviceMissing(f"{self.name}: not open")
+        if len(data) > self.REPORT_LEN:
+            raise ValueError(f"message of {len(data)} bytes: expected at most {self.REPORT_LEN}")
+        report = b"\x00" + data + bytes(self.REPORT_LEN - len(data))
+        try:
+            n = self._dev.write(report)
+        except (OSError, ValueError) as exc:
+            raise self._gone(exc) from None
+        if n < 0:
+            raise self._gone(OSError("hid write returned -1"))
+
+    def read(self, size: int, timeout_s: float) -> bytes:
+        if self._dev is None:
+            raise DeviceMissing(f"{self.name}: not open")
+        if not self._pending:
+            try:
+                report = bytes(self._dev.read(self.REPORT_LEN, max(0, round(timeout_s * 1e3))))
+            except (OSError, ValueError) as exc:
+                raise self._gone(exc) from None
+            self._pending = _trim_report(report)
+        out, self._pending = self._pending[:size], self._pending[size:]
+        return out
+
+
+def _trim_report(report: bytes) -> bytes:
+    """A report holds one message padded with zeros: cut the padding off when well formed."""
+    if len(report) >= 5 and report[:2] == b"\xa5\x5a":
+        n = 5 + report[4] + 2
+        if n <= len(report):
+            return report[:n]
+    return report
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0]
+
+
+def parse_vid_pid(text: str) -> tuple[int, int]:
+    """``"2341:8036"`` (hex) -> ``(0x2341, 0x8036)``; anything else raises DriverError."""
+    parts = text.strip("/").split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        vid, pid = int(parts[0], 16), int(parts[1], 16)
+        if not (0 <= vid <= 0xFFFF and 0 <= pid <= 0xFFFF):
+            raise ValueError
+    except ValueError:
+        raise DriverError(
+            f"qflex2-hid:// target {text!r}: expected VID:PID as two 4-digit hex numbers, "
+            "e.g. qflex2-hid://2341:8036 (see lsusb)"
+        ) from None
+    return vid, pid
+
+
+# --------------------------------------------------------------------------- driver
+
+
+class Qflex2Driver(AeroDriver):
+    """AERO (first generation) QFLEX 2 Embedded panel through an aero-rt bridge.
+
+    Parameters
+    ----------
+    transport : Transport
+        The byte pipe to the bridge.
+    voltage_limit : float
+        Clamp of the contract, V.
+    timeout_s : float
+        Longest wait for one reply, s.
+    max_bad : int
+        Consecutive failed transactions tolerated before ``read()``/``write()`` raise.
+    pitch_cpr, yaw_cpr : int
+        Encoder counts per revolution (4X quadrature).
+    pitch_sign, yaw_sign : int
+        ``1`` or ``-1``.
+    theta0 : float
+        Pitch (rad) the rig rests at when opened: the pitch encoder is preset to it.
+    hello : bool
+        Ask the bridge's protocol version on open.
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        voltage_limit: float = 24.0,
+        timeout_s: float = 0.008,
+        max_bad: int = 5,
+        pitch_cpr: int = 2048,
+        yaw_cpr: int = 4096,
+        pitch_sign: int = 1,
+        yaw_sign: int = 1,
+        theta0: float = math.radians(-60.0),
+        hello: bool = True,
+        url: str = "",
+    ) -> None:
+        super().__init__(voltage_limit)
+        if not (math.isfinite(timeout_s) and timeout_s > 0.0):
+            raise DriverError(f"{url or self.scheme}: timeout {timeout_s!r}: expected > 0 s")
+        if not (isinstance(max_bad, int) and max_bad >= 1):
+            raise DriverError(
+                f"{url or self.scheme}: max_bad {max_bad!r}: expected an integer >= 1"
+            )
+        self.transport = transport
+        self.url = url or f"{self.scheme}://{transport.name}"
+        self.timeout_s = float(timeout_s)
+        self.max_bad = max_bad
+        self.theta0 = float(theta0)
+        self.hello = hello
+        self.pitch = EncoderChannel(pitch_cpr, pitch_sign, 24, offset_rad=0.0)
+        self.yaw = EncoderChannel(yaw_cpr, yaw_sign, 24, offset_rad=0.0)
+        self.bridge_name = ""
+        self._decoder = FrameDecoder()
+        self._seq = 0
+        self._cmd = Command(led=LED_RED)
+        self._reset_counters()
+
+    def _reset_counters(self) -> None:
+        self.transactions = 0
+        self.timeouts = 0
+        self.stale_replies = 0
+        self.bad_replies = 0
+        self.consecutive_bad = 0
+        self.bridge_rejected = 0
+        self._last_rejected: int | None = None
+        self._last_failure = ""
+        self._t_raw: int | None = None
+        self._t_us = 0
+        self._last: Measurement | None = None
+
+    # ------------------------------------------------------------------ counters
+    @property
+    def errors(self) -> dict[str, int]:
+        """Wire error counters since open: what was lost and why."""
+        d = self._decoder
+        return {
+            "timeouts": self.timeouts,
+            "crc_errors": d.crc_errors,
+            "length_errors": d.length_errors,
+            "garbage_bytes": d.garbage_bytes,
+            "stale_replies": self.stale_replies,
+            "bad_replies": self.bad_replies,
+            "bridge_rejected": self.bridge_rejected,
+        }
+
+    @property
+    def failed_transactions(self) -> int:
+        """Transactions that got no valid reply in time."""
+        return self.timeouts + self.bad_replies
+
+    def describe(self) -> str:
+        e = self.errors
+        lost = ", ".join(f"{k} {v}" for k, v in e.items() if v)
+        bridge = f"bridge {self.bridge_name!r}, " if self.bridge_name else ""
+        return (f"{self.url} ({bridge}{self.transactions} transactions, "
+                f"{self.failed_transactions} failed{'; ' + lost if lost else ''})")
+
+    # ------------------------------------------------------------------ one transaction
+    def _exchange(self, msg_type: int, payload: bytes, want: int) -> bytes | None:
+        """Send one request and wait for its reply; ``None`` (counted) when none came."""
+        self._seq = (self._seq + 1) & 0xFF
+        seq = self._seq
+        self.transactions += 1
+        self.transport.write(encode_message(msg_type, seq, payload))
+        deadline = time.monotonic() + self.timeout_s
+        crc_before = self._decoder.crc_errors + self._decoder.length_errors
+        broken = ""
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            need = max(1, _REPLY_LEN - self._decoder.pending)
+            for msg in self._decoder.feed(self.transport.read(need, remaining)):
+                if msg.seq != seq:
+                    self.stale_replies += 1
+                elif msg.type != want:
+                    broken = f"bridge answered type 0x{msg.type:02x} (payload {msg.payload.hex()})"
+                else:
+                    self.consecutive_bad = 0
+                    return msg.payload
+            if broken:
+                break
+        if broken or self._decoder.crc_errors + self._decoder.length_errors > crc_before:
+            self.bad_replies += 1
+            self._last_failure = broken or "reply with a bad CRC or length"
+        else:
+            self.timeouts += 1
+            self._last_failure = f"no reply within {1e3 * self.timeout_s:g} ms"
+        self.consecutive_bad += 1
+        return None
+
+    def _transfer(self) -> tuple[int, Sensors] | None:
+        payload = self._exchange(TRANSFER, encode_command(self._cmd), TRANSFER_REPLY)
+        if payload is None:
+            return None
+        try:
+            reply = parse_transfer_reply(payload)
+            sensors = decode_sensors(reply.miso)
+        except ProtocolError as exc:
+            self.bad_replies += 1
+            self.consecutive_bad += 1
+            self._last_failure = str(exc)
+            return None
+        if self._last_rejected is not None:
+            self.bridge_rejected += (reply.rejected - self._last_rejected) & 0xFF
+        self._last_rejected = reply.rejected
+        return reply.t_us, sensors
+
+    def _check_health(self) -> None:
+        if self.consecutive_bad < self.max_bad:
+            return
+        cls = DriverTimeout if self._last_failure.startswith("no reply") else ProtocolError
+        raise cls(
+            f"{self.url}: {self.consecutive_bad} consecutive failed transactions with the bridge "
+            f"(last: {self._last_failure}; {self.failed_transactions} of {self.transactions} "
+            "failed since open); check the cable, the bridge firmware and its power"
+        )
+
+    # ------------------------------------------------------------------ hooks
+    def _open(self) -> None:
+        self._reset_counters()
+        self._decoder = FrameDecoder()
+        self.transport.open()
+        try:
+            self._handshake()
+        except BaseException:
+            self.transport.close()
+            raise
+
+    def _handshake(self) -> None:
+        if self.hello:
+            payload = None
+            for _ in range(3):
+                payload = self._exchange(HELLO, b"", HELLO_REPLY)
+                if payload is not None:
+                    break
+            if payload is None:
+                raise DriverTimeout(
+                    f"{self.url}: the bridge does not answer HELLO ({self._last_failure}); "
+                    "check that the aero-rt bridge firmware is flashed and running, and the baud "
+                    "rate"
+                )
+            hello = parse_hello_reply(payload)
+            if hello.version != PROTOCOL_VERSION or hello.frame_len != FRAME_LEN:
+                raise ProtocolError(
+                    f"{self.url}: bridge {hello.name!r} speaks protocol {hello.version} with "
+                    f"{hello.frame_len}-byte SPI frames: expected protocol {PROTOCOL_VERSION} "
+                    f"with {FRAME_LEN}-byte frames (flash the matching aero-rt bridge firmware)"
+                )
+            self.bridge_name = hello.name
+        preset = {0: 0, 1: 0, 2: self.pitch.counts_for(self.theta0), 3: 0}
+        self._cmd = Command(enable=False, led=LED_RED, encoder_preset=preset)
+        got = None
+        for _ in range(3):
+            got = self._transfer()
+            if got is not None:
+                break
+        self._cmd.encoder_preset = {}
+        if got is None:
+            raise DriverTimeout(
+                f"{self.url}: no valid frame from the AERO through the bridge on open "
+                f"({self._last_failure}); check the SPI wiring and the panel's power"
+            )
+        check_module_ids(got[1], self.url)
+        # The preset takes effect with that frame; the next transfer reads it back.
+        self.pitch.reset()
+        self.yaw.reset()
+        self._last = None
+        first = self._transfer()
+        if first is None:
+            raise DriverTimeout(f"{self.url}: the bridge stopped answering on open "
+                                f"({self._last_failure})")
+        self._sample(*first)
+
+    def _close(self) -> None:
+        try:
+            if self.failed_transactions or self.stale_replies:
+                log.warning("closing %s", self.describe())
+        finally:
+            self.transport.close()
+
+    def _sample(self, t_raw: int, s: Sensors) -> Measurement:
+        if self._t_raw is None:
+            self._t_us = 0
+        else:
+            self._t_us += (t_raw - self._t_raw) & 0xFFFFFFFF
+        self._t_raw = t_raw
+        t = self._t_us * 1e-6
+        theta = self.pitch.update(s.encoders[2])
+        psi = self.yaw.update(s.encoders[3])
+        prev = self._last
+        if prev is not None and t > prev.t_s:
+            dt = t - prev.t_s
+            thd, psd = (theta - prev.theta) / dt, (psi - prev.psi) / dt
+        else:
+            thd = psd = math.nan
+        m = Measurement(theta=theta, psi=psi, t_s=t, theta_dot=thd, psi_dot=psd,
+                        status=s.status)
+        self._last = m
+        return m
+
+    def _read(self) -> Measurement:
+        got = self._transfer()
+        if got is None:
+            self._check_health()
+            last = self._last
+            assert last is not None  # open() took a first sample
+            return Measurement(theta=last.theta, psi=last.psi, t_s=last.t_s,
+                               theta_dot=last.theta_dot, psi_dot=last.psi_dot,
+                               status=last.status | STATUS_NO_REPLY)
+        return self._sample(*got)
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        self._cmd.v_pitch, self._cmd.v_yaw = v_pitch, v_yaw
+        if self._transfer() is None and self.state is DriverState.ACTIVE:
+            self._check_health()
+
+    def _set_amplifiers(self, on: bool) -> None:
+        self._cmd.enable = bool(on)
+        self._cmd.led = LED_GREEN if on else LED_RED
+        if not on:
+            self._cmd.v_pitch = self._cmd.v_yaw = 0.0
+        for _ in range(1 if on else 3):  # switching off: try harder to get it acknowledged
+            if self._transfer() is not None:
+                return
+        raise DriverTimeout(
+            f"{self.url}: amplifiers {'on' if on else 'off'} not acknowledged by the bridge "
+            f"({self._last_failure})"
+        )
+
+    # ------------------------------------------------------------------ URL
+    @classmethod
+    def _common_options(cls, parsed: DriverURL, context: dict[str, Any],
+                        extra: tuple[str, ...]) -> dict[str, Any]:
+        opts = _Options(parsed, ("timeout_ms", "max_bad", "pitch_cpr", "yaw_cpr", "pitch_sign",
+                                 "yaw_sign", "theta0_deg", "hello", *extra))
+        config = context.get("config")
+        theta0_deg = config.sim.theta0_deg if config is not None else -60.0
+        vlim = context.get("voltage_limit")
+        if vlim is None:
+            vlim = config.bank.voltage_limit if config is not None else 24.0
+        return {
+            "voltage_limit": float(vlim),
+            "timeout_s": opts.number("timeout_ms", 8.0, gt=0.0) * 1e-3,
+            "max_bad": opts.integer("max_bad", 5, lo=1),
+            "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
+            "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
+            "pitch_sign": opts.sign("pitch_sign"),
+            "yaw_sign": opts.sign("yaw_sign"),
+            "theta0": math.radians(opts.number("theta0_deg", theta0_deg)),
+            "hello": opts.flag("hello", True),
+            "url": parsed.raw,
+            "_opts": opts,
+        }
+
+
+class _Options:
+    """URL option parsing with one-line errors naming the option and what it expects."""
+
+    def __init__(self, parsed: DriverURL, known: tuple[str, ...]) -> None:
+        self.parsed = parsed
+        unknown = sorted(set(parsed.options) - set(known))
+        if unknown:
+            raise DriverError(
+                f"driver URL {parsed.raw!r}: unknown option {unknown[0]!r}; expected one of "
+                f"{', '.join(known)}"
+            )
+
+    def _bad(self, key: str, expected: str, got: str) -> DriverError:
+        return DriverError(f"driver URL {self.parsed.raw!r}: option {key}: expected {expected}, "
+                           f"got {got!r}")
+
+    def number(self, key: str, default: float, gt: float | None = None) -> float:
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or (gt is not None and not v > gt):
+            raise self._bad(key, "a number" + (f" > {gt:g}" if gt is not None else ""), text)
+        return v
+
+    def integer(self, key: str, default: int, lo: int) -> int:
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        try:
+            v = int(text)
+        except ValueError:
+            v = lo - 1
+        if v < lo:
+            raise self._bad(key, f"an integer >= {lo}", text)
+        return v
+
+    def sign(self, key: str) -> int:
+        text = self.parsed.options.get(key, "1")
+        if text not in ("1", "-1", "+1"):
+            raise self._bad(key, "1 or -1", text)
+        return int(text)
+
+    def flag(self, key: str, default: bool) -> bool:
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        if text.lower() not in ("1", "0", "true", "false"):
+            raise self._bad(key, "1 or 0", text)
+        return text.lower() in ("1", "true")
+
+
+class Qflex2SerialDriver(Qflex2Driver):
+    """``qflex2-serial://PORT``: the bridge on a serial port (``qflex2-serial:///dev/ttyACM0``)."""
+
+    scheme = "qflex2-serial"
+
+    @classmethod
+    def from_url(cls, parsed: DriverURL, **context: Any) -> Qflex2SerialDriver:
+        """Build from ``qflex2-serial://PORT?baud=...`` (options in the module docstring)."""
+        kw = cls._common_options(parsed, context, ("baud",))
+        opts: _Options = kw.pop("_opts")
+        if not parsed.target:
+            raise DriverError(
+                f"driver URL {parsed.raw!r}: expected a serial port, e.g. "
+                "qflex2-serial:///dev/ttyACM0"
+            )
+        baud = opts.integer("baud", 1_000_000, lo=1)
+        return cls(SerialTransport(parsed.target, baud), **kw)
+
+
+class Qflex2HidDriver(Qflex2Driver):
+    """``qflex2-hid://VID:PID``: the bridge as a USB HID device (``qflex2-hid://2341:8036``)."""
+
+    scheme = "qflex2-hid"
+
+    @classmethod
+    def from_url(cls, parsed: DriverURL, **context: Any) -> Qflex2HidDriver:
+        """Build from ``qflex2-hid://VID:PID?serial=...`` (options in the module docstring)."""
+        kw = cls._common_options(parsed, context, ("serial",))
+        kw.pop("_opts")
+        vid, pid = parse_vid_pid(parsed.target)
+        return cls(HidTransport(vid, pid, parsed.options.get("serial") or None), **kw)
