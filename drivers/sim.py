@@ -383,7 +383,8 @@ class SimDriver(AeroDriver):
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         if self.realtime:
             self._advance_to_clock()
-        self._vc_p, self._vc_y = v_pitch, v_yaw
+        # plain floats: numpy scalars (a bank's output array) would slow the integrator ~10x
+        self._vc_p, self._vc_y = float(v_pitch), float(v_yaw)
         self._apply_command()
 
     def _set_amplifiers(self, on: bool) -> None:
