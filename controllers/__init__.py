@@ -1,0 +1,12 @@
+"""Controller synthesis (offline) and the run-time controller bank.
+
+Offline, Algorithm 1 of the paper: :mod:`controllers.rga` (eq. 1-2, 10),
+:mod:`controllers.lsdp` (eq. 3-5), :mod:`controllers.design` (eq. 7-9, discretisation,
+``design_bank``), :mod:`controllers.checks` (stability, cross-stability, nu-gap) and
+:mod:`controllers.bankfile` (the versioned bank file). State-space plumbing shared by them
+lives in :mod:`controllers.statespace`.
+
+Importing this package is cheap: nothing is imported here.
+"""
+
+__all__: list[str] = []

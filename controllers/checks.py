@@ -1,0 +1,245 @@
+"""Robustness checks of a controller bank: stability, cross-stability and nu-gap coverage.
+
+* **Stability** of each point's simplified controller ``K~_f`` (error form, eq. 8) with its
+  own linear model, in continuous time and as the sampled loop actually run (ZOH plant at
+  the period, discrete controller).
+* **Cross-stability**: the matrix ``cross[i][j]`` = controller ``i`` stabilises model ``j``
+  (both continuous and sampled); the same for the full ``K_f`` (eq. 9).
+* **nu-gap coverage** (Vinnicombe, *Uncertainty and Feedback*, 2001): a controller ``K``
+  that stabilises ``G_1`` with generalised stability margin
+  ``b(G_1, K) = || [G; I] (I - K G)^-1 [-K  I] ||_inf^-1`` (positive feedback ``u = K y``)
+  stabilises every ``G_2`` with ``delta_nu(G_1, G_2) < b(G_1, K)``. For neighbouring
+  points the report says whether each neighbour lies inside that ball, and warns where
+  it does not (a sufficient condition: an uncovered neighbour may still be stabilised, as
+  the cross-stability matrix shows).
+
+``delta_nu(G_1, G_2) = sup_w kappa(G_1(jw), G_2(jw))`` when the winding-number condition
+``wno det(I + G_2~ G_1) + eta(G_1) - eta(G_2) - eta_0(G_2) = 0`` holds (``G~(s) = G(-s)^T``,
+``eta`` open right-half-plane poles, ``eta_0`` imaginary-axis poles, the Nyquist contour
+indented into the right half-plane around imaginary-axis poles), and 1 otherwise. The
+winding number is counted exactly from the poles and zeros of ``det(I + G_2~ G_1)``, the
+supremum on a logarithmic frequency grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controllers.statespace import (
+    StateSpace,
+    closed_loop_poles,
+    four_block,
+    hinf_norm,
+    minreal,
+    negative,
+    series,
+)
+from controllers.statespace import zoh as _zoh
+
+__all__ = [
+    "NU_GAP_OMEGA",
+    "CheckReport",
+    "NuGapResult",
+    "check_bank",
+    "chordal_distance",
+    "is_stable",
+    "nu_gap",
+    "stability_margin",
+    "winding_condition",
+]
+
+#: frequency grid of the nu-gap supremum, rad/s
+NU_GAP_OMEGA = np.logspace(-4, 4, 801)
+
+
+def is_stable(plant: StateSpace, controller: StateSpace) -> bool:
+    """Closed loop of ``plant`` with the error-form controller ``u = K (r - y)`` stable?
+
+    Continuous: every pole in ``Re < 0``; discrete: every pole inside the unit circle.
+    """
+    poles = closed_loop_poles(plant, controller, negative_feedback=True)
+    if plant.dt:
+        return bool(np.all(np.abs(poles) < 1.0 - 1e-12))
+    return bool(np.all(poles.real < -1e-12))
+
+
+def stability_margin(plant: StateSpace, controller: StateSpace) -> float:
+    """Vinnicombe's ``b(G, K)`` for the error-form controller ``K`` (0 if unstable).
+
+    ``b = 1 / || [K'; I] (I - G K')^-1 [I  G] ||_inf`` with ``K' = -K`` the
+    positive-feedback controller (the same norm as Vinnicombe's ``[G; I](I - K'G)^-1
+    [-K' I]``, whose blocks are a rearrangement with unitary signs).
+    """
+    if not is_stable(plant, controller):
+        return 0.0
+    return 1.0 / hinf_norm(four_block(plant, negative(controller)))
+
+
+def chordal_distance(G1: np.ndarray, G2: np.ndarray) -> np.ndarray:
+    """Pointwise chordal distance ``kappa`` for stacks of frequency responses ``(N, p, m)``.
+
+    ``kappa = sigma_max((I + G2 G2^*)^-1/2 (G2 - G1) (I + G1^* G1)^-1/2)``.
+    """
+    def inv_sqrt(H: np.ndarray) -> np.ndarray:
+        vals, vecs = np.linalg.eigh(H)
+        return np.asarray((vecs / np.sqrt(vals)[:, None, :]) @ np.conj(np.swapaxes(vecs, 1, 2)))
+
+    p, m = G1.shape[1], G1.shape[2]
+    H2 = np.eye(p) + G2 @ np.conj(np.swapaxes(G2, 1, 2))
+    H1 = np.eye(m) + np.conj(np.swapaxes(G1, 1, 2)) @ G1
+    K = inv_sqrt(H2) @ (G2 - G1) @ inv_sqrt(H1)
+    return np.asarray(np.linalg.svd(K, compute_uv=False)[:, 0])
+
+
+def _count(values: np.ndarray, tol: float) -> tuple[int, int]:
+    """(open right half-plane, imaginary axis) counts."""
+    scale = np.maximum(1.0, np.abs(values))
+    on_axis = np.abs(values.real) <= tol * scale
+    return int(np.sum((values.real > 0) & ~on_axis)), int(np.sum(on_axis))
+
+
+def winding_condition(G1: StateSpace, G2: StateSpace, tol: float = 1e-8) -> bool:
+    """Vinnicombe's winding-number condition for ``delta_nu(G1, G2) < 1``.
+
+    ``F = I + G2~ G1`` is realised as a series connection; its poles are ``eig(A_F)`` and
+    the zeros of ``det F`` are ``eig(A_F - B_F D_F^-1 C_F)``; coinciding pole/zero pairs
+    (non-minimal modes) cancel. ``wno det F`` is the number of right-half-plane zeros
+    minus poles; a zero left on the imaginary axis means ``det F`` vanishes there (the
+    condition fails).
+    """
+    g1, g2 = minreal(G1), minreal(G2)
+    g2_adj = StateSpace(-g2.A.T, -g2.C.T, g2.B.T, g2.D.T)  # G2~(s) = G2(-s)^T
+    prod = series(g1, g2_adj)
+    DF = np.eye(prod.n_outputs) + prod.D
+    AF = prod.A
+    zeros = np.linalg.eigvals(AF - prod.B @ np.linalg.solve(DF, prod.C)) if AF.size else np.zeros(0)
+    poles = np.linalg.eigvals(AF) if AF.size else np.zeros(0)
+    pole_list = list(poles)
+    kept_zeros = []
+    for z in zeros:
+        match = [i for i, p in enumerate(pole_list) if abs(p - z) <= 1e-7 * max(1.0, abs(z))]
+        if match:
+            pole_list.pop(match[0])
+        else:
+            kept_zeros.append(z)
+    z_rhp, z_axis = _count(np.array(kept_zeros, dtype=complex), tol)
+    if z_axis:
+        return False
+    p_rhp, _ = _count(np.array(pole_list, dtype=complex), tol)
+    eta1, _ = _count(g1.poles(), tol)
+    eta2, eta0_2 = _count(g2.poles(), tol)
+    return (z_rhp - p_rhp) + eta1 - eta2 - eta0_2 == 0
+
+
+def nu_gap(G1: StateSpace, G2: StateSpace, omega: np.ndarray = NU_GAP_OMEGA) -> float:
+    """Vinnicombe nu-gap ``delta_nu(G1, G2)`` in ``[0, 1]`` (continuous time).
+
+    The supremum of the chordal distance is taken on ``omega`` and at infinite frequency
+    (``D1`` vs ``D2``).
+    """
+    if not winding_condition(G1, G2):
+        return 1.0
+    k = chordal_distance(G1.freqresp(omega), G2.freqresp(omega))
+    k_inf = chordal_distance(G1.D[None].astype(complex), G2.D[None].astype(complex))
+    return float(min(1.0, max(np.max(k), np.max(k_inf))))
+
+
+@dataclass(frozen=True)
+class NuGapResult:
+    """nu-gap between points ``i`` and ``i + 1`` against both points' margins."""
+
+    i: int
+    j: int
+    nu_gap: float
+    margin_i: float
+    margin_j: float
+
+    @property
+    def covered_by_i(self) -> bool:
+        """Controller ``i`` provably stabilises model ``j`` (``delta_nu < b_i``)."""
+        return self.nu_gap < self.margin_i
+
+    @property
+    def covered_by_j(self) -> bool:
+        """Controller ``j`` provably stabilises model ``i``."""
+        return self.nu_gap < self.margin_j
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """All checks of a bank; indices are point indices (0-based, sorted by theta_eq)."""
+
+    stable: tuple[bool, ...]
+    stable_continuous: tuple[bool, ...]
+    cross_stable: tuple[tuple[bool, ...], ...]
+    full_cross_stable: tuple[tuple[bool, ...], ...]
+    margins: tuple[float, ...]
+    neighbours: tuple[NuGapResult, ...]
+    warnings: tuple[str, ...] = field(default=())
+
+    def nu_gap_dict(self) -> list[dict[str, Any]]:
+        """JSON-friendly list of the neighbour checks."""
+        return [
+            {"points": [r.i, r.j], "nu_gap": r.nu_gap, "margins": [r.margin_i, r.margin_j],
+             "covered": [r.covered_by_i, r.covered_by_j]}
+            for r in self.neighbours
+        ]
+
+
+def check_bank(
+    plants: list[StateSpace],
+    simplified_c: list[StateSpace],
+    simplified_d: list[StateSpace],
+    full_c: list[StateSpace],
+    full_d: list[StateSpace],
+    period_s: float,
+    shaped: list[StateSpace] | None = None,
+    shaped_simplified: list[StateSpace] | None = None,
+) -> CheckReport:
+    """Run every check on a bank (controllers in error form, point order).
+
+    ``cross_stable[i][j]``: simplified controller ``i`` stabilises model ``j``, both in
+    continuous time and as a sampled loop (ZOH model, discrete controller).
+
+    The nu-gap and the margins ``b`` are computed on ``shaped`` plants ``G_sh = G K_d``
+    with the simplified controllers in shaped coordinates ``shaped_simplified`` (where the
+    LSDP's guarantee lives, and where volts and radians are weighted alike) when given,
+    else on the plants with the simplified controllers.
+    """
+    n = len(plants)
+    sampled = [_zoh(G, period_s) for G in plants]
+
+    def both(i: int, j: int, cont: list[StateSpace], disc: list[StateSpace]) -> bool:
+        return is_stable(plants[j], cont[i]) and is_stable(sampled[j], disc[i])
+
+    cross = tuple(tuple(both(i, j, simplified_c, simplified_d) for j in range(n)) for i in range(n))
+    full_cross = tuple(tuple(both(i, j, full_c, full_d) for j in range(n)) for i in range(n))
+    stable_c = tuple(is_stable(plants[i], simplified_c[i]) for i in range(n))
+    gap_plants = shaped if shaped is not None else plants
+    gap_ctrl = shaped_simplified if shaped_simplified is not None else simplified_c
+    margins = tuple(stability_margin(gap_plants[i], gap_ctrl[i]) for i in range(n))
+    neighbours = []
+    warnings = []
+    for i in range(n):
+        if not cross[i][i]:
+            warnings.append(
+                f"point {i + 1}: the simplified controller does not stabilise its own model"
+            )
+    for i in range(n - 1):
+        gap = nu_gap(gap_plants[i], gap_plants[i + 1])
+        r = NuGapResult(i, i + 1, gap, margins[i], margins[i + 1])
+        neighbours.append(r)
+        for a, b, ok in ((i, i + 1, r.covered_by_i), (i + 1, i, r.covered_by_j)):
+            if not ok:
+                warnings.append(
+                    f"point {b + 1} is not covered by controller {a + 1}: nu-gap "
+                    f"{r.nu_gap:.3f} >= margin b = {(r.margin_i if a == i else r.margin_j):.3f}"
+                    f" (cross-stability {'holds' if cross[a][b] else 'FAILS'})"
+                )
+    return CheckReport(
+        tuple(cross[i][i] for i in range(n)), stable_c, cross, full_cross, margins,
+        tuple(neighbours), tuple(warnings),
+    )

@@ -1,0 +1,327 @@
+"""Algorithm 1 of the paper: from the AERO's model to a bank of simplified, discretised
+robust controllers.
+
+For every equilibrium point ``theta_eq^i`` (step 2) this module linearises the model
+(step 3, eqs. 19 and 22), computes the RGA and the pairing (step 4, eqs. 1-2), builds the
+decentralised weights ``K_d`` from the config and the shaped plant ``G_sh = G K_d``
+(eq. 7), designs the LSDP controller ``K_inf`` (step 5, eqs. 4-5, :mod:`controllers.lsdp`),
+forms ``K_f = K_d K_inf`` (step 6, eq. 9) and the simplified controller
+``K~_f = P (.) K_f`` (step 7, eqs. 8 and 10) as one minimal, balanced SISO realisation
+per kept element, and discretises everything for the loop period.
+
+Sign convention: every controller stored or returned here is in NEGATIVE-FEEDBACK ERROR
+FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``), i.e.
+``K = -K_d K_inf`` since ``K_inf`` is the LSDP's positive-feedback controller.
+
+Discretisation (``[design] discretisation``): Tustin by default. It maps the stable
+left half-plane onto the unit disc, so stability is preserved; it keeps the DC gain
+exactly (``K_d(z = 1) = K(s = 0)``) and maps the weights' integrators ``s = 0`` onto
+``z = 1`` exactly (see :func:`controllers.statespace.tustin`), so the low-frequency
+behaviour, zero steady-state error included, is that of the continuous design. The
+frequency warping ``w_d = (2/T) tan(w T/2)`` is below 1 % up to 8.6 rad/s at T = 0.02 s,
+well above the loops' crossover; ``tustin-prewarp`` moves the exact match to
+``prewarp_rad_s``, ``zoh`` is offered for comparison.
+
+Realisations, never polynomial coefficients: Appendix A's coefficients span 14 decades;
+the balanced realisations used here keep the controllers well conditioned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from aero_rt.config import Config, DesignConfig, WeightSpec, config_to_dict
+from aero_rt.model import LinearModel, PlantParams, linearize
+from controllers.checks import CheckReport, check_bank
+from controllers.errors import DesignError
+from controllers.lsdp import LsdpResult, lsdp
+from controllers.rga import pairing, rga, selection_matrix
+from controllers.statespace import StateSpace, balanced, minreal, negative, series, tf_to_ss
+from controllers.statespace import tustin as _tustin
+from controllers.statespace import zoh as _zoh
+
+__all__ = [
+    "BANK_FORMAT",
+    "BANK_VERSION",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "BankDesign",
+    "PointDesign",
+    "assemble",
+    "canonical_json",
+    "content_hash",
+    "design",
+    "design_bank",
+    "design_hash",
+    "design_point",
+    "discretise",
+    "plant_system",
+    "reduce",
+    "weighting",
+]
+
+BANK_FORMAT = "aero-rt-bank"
+BANK_VERSION = 1
+INPUT_NAMES = ("V_mp", "V_my")
+OUTPUT_NAMES = ("theta", "psi")
+
+#: rank tolerance of the minimal realisations (SLICOT TB01PD, scaled system)
+MINREAL_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class PointDesign:
+    """Algorithm 1 at one equilibrium point (continuous and discrete controllers).
+
+    Every controller is in negative-feedback error form ``u = K (r - y)``.
+    """
+
+    theta_eq: float
+    model: LinearModel
+    plant: StateSpace
+    rga: np.ndarray
+    shaped: StateSpace
+    lsdp: LsdpResult
+    shaped_simplified: StateSpace
+    full_continuous: StateSpace
+    simplified_continuous: tuple[tuple[int, int, StateSpace], ...]
+    full: StateSpace
+    simplified: tuple[tuple[int, int, StateSpace], ...]
+
+
+@dataclass(frozen=True)
+class BankDesign:
+    """The whole bank: points sorted by ``theta_eq``, pairing, selection and checks."""
+
+    points: tuple[PointDesign, ...]
+    rga: np.ndarray
+    pairing: tuple[tuple[int, int], ...]
+    selection: np.ndarray
+    period_s: float
+    discretisation: str
+    checks: CheckReport
+
+
+def plant_system(model: LinearModel) -> StateSpace:
+    """The linear model ``G_eq`` of eq. (12) as a :class:`StateSpace` (deviation variables)."""
+    return StateSpace(model.A, model.B, model.C, model.D)
+
+
+def weighting(weights: tuple[WeightSpec, ...], pairs: tuple[tuple[int, int], ...]) -> StateSpace:
+    """Decentralised weight ``K_d`` of eqs. (2), (24): ``K_d[k, j] = W_j`` on the pairing.
+
+    ``weights[j]`` is the weight of output ``j``'s loop; ``K_d`` maps the shaped plant's
+    inputs (one per output) to the physical inputs, so ``G_sh = G K_d`` is ``p x p``.
+    """
+    n = len(weights)
+    parts = [tf_to_ss(w.num, w.den) for w in weights]
+    A = sla.block_diag(*[s.A for s in parts])
+    B = sla.block_diag(*[s.B for s in parts])
+    C = sla.block_diag(*[s.C for s in parts])
+    D = sla.block_diag(*[s.D for s in parts])
+    Pi = selection_matrix(list(pairs), n)  # [input][output]
+    return StateSpace(A, B, Pi @ C, Pi @ D)
+
+
+def reduce(sys: StateSpace) -> StateSpace:
+    """Minimal (SLICOT TB01PD) and balanced (:func:`~controllers.statespace.balanced`)."""
+    return balanced(minreal(sys, MINREAL_TOL))
+
+
+def discretise(sys: StateSpace, cfg: DesignConfig) -> StateSpace:
+    """Discretise a continuous controller for ``cfg.period_s`` with ``cfg.discretisation``."""
+    if cfg.discretisation == "tustin":
+        return _tustin(sys, cfg.period_s)
+    if cfg.discretisation == "tustin-prewarp":
+        return _tustin(sys, cfg.period_s, cfg.prewarp_rad_s)
+    if cfg.discretisation == "zoh":
+        return _zoh(sys, cfg.period_s)
+    raise DesignError(  # pragma: no cover - the config validator refuses other names
+        f"config key 'design.discretisation': expected tustin, tustin-prewarp or zoh, got "
+        f"{cfg.discretisation!r}"
+    )
+
+
+def assemble(
+    elements: tuple[tuple[int, int, StateSpace], ...], n_in: int, n_out: int
+) -> StateSpace:
+    """A MIMO controller (``n_in`` outputs = plant inputs, ``n_out`` inputs = errors) from
+    SISO elements ``(input k, output j, K_kj)``: ``K~_f = P (.) K_f`` of eq. (8)."""
+    dt = elements[0][2].dt if elements else None
+    A = sla.block_diag(*[e.A for _, _, e in elements]) if elements else np.zeros((0, 0))
+    nx = A.shape[0]
+    B = np.zeros((nx, n_out))
+    C = np.zeros((n_in, nx))
+    D = np.zeros((n_in, n_out))
+    i = 0
+    for k, j, e in elements:
+        B[i : i + e.n_states, j] = e.B[:, 0]
+        C[k, i : i + e.n_states] = e.C[0, :]
+        D[k, j] += e.D[0, 0]
+        i += e.n_states
+    return StateSpace(A, B, C, D, dt)
+
+
+def design_point(
+    theta_eq: float,
+    params: PlantParams,
+    cfg: DesignConfig,
+    pairs: tuple[tuple[int, int], ...] | None = None,
+) -> PointDesign:
+    """Algorithm 1, steps 3-7 and discretisation, at one equilibrium pitch (rad).
+
+    Parameters
+    ----------
+    theta_eq : float
+        Equilibrium pitch, rad (eq. 19).
+    params : PlantParams
+        Table 1.
+    cfg : DesignConfig
+        Weights (eq. 25), ``gamma_factor``, period and discretisation.
+    pairs : tuple of (input, output), optional
+        Pairing to use; default: from this point's RGA (eq. 2).
+    """
+    model = linearize(theta_eq, params)
+    G = plant_system(model)
+    Lam = rga(G)
+    if pairs is None:
+        pairs = tuple(pairing(Lam))
+    weights = (cfg.weights.pitch, cfg.weights.yaw)
+    Kd = weighting(weights, pairs)
+    shaped = series(Kd, G)  # eq. (7): G_sh = G K_d
+    res = lsdp(shaped, cfg.gamma_factor)
+    Kf = negative(series(res.controller, Kd))  # eq. (9), error form: -K_d K_inf
+    full_c = reduce(Kf)
+    simp_c = tuple((k, j, reduce(Kf.element(k, j))) for k, j in pairs)  # eq. (8), (10)
+    # the same selection in shaped coordinates: K~_f = K_d diag(K_inf,jj), so the loop
+    # G_sh with the diagonal of -K_inf is the simplified loop (for the nu-gap check)
+    n = len(weights)
+    neg_inf = negative(res.controller)
+    shaped_simp = assemble(tuple((j, j, reduce(neg_inf.element(j, j))) for j in range(n)), n, n)
+    full_d = discretise(full_c, cfg)
+    simp_d = tuple((k, j, discretise(s, cfg)) for k, j, s in simp_c)
+    return PointDesign(
+        theta_eq, model, G, Lam, shaped, res, shaped_simp, full_c, simp_c, full_d, simp_d
+    )
+
+
+def design(cfg: Config) -> BankDesign:
+    """Algorithm 1 for every point of ``cfg.design.theta_eq_deg``, plus the checks.
+
+    One pairing serves the bank (the RGA of the first point); a point whose own RGA
+    would pair differently is refused.
+    """
+    dcfg = cfg.design
+    thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
+    first = rga(plant_system(linearize(thetas[0], cfg.plant)))
+    pairs = tuple(pairing(first))
+    points = []
+    for th in thetas:
+        pt = design_point(th, cfg.plant, dcfg, pairs)
+        own = tuple(pairing(pt.rga))
+        if own != pairs:
+            raise DesignError(
+                f"design: the RGA at theta_eq = {math.degrees(th):.4g} deg pairs {list(own)}, "
+                f"the first point {list(pairs)}; expected one pairing across the bank"
+            )
+        points.append(pt)
+    n = len(OUTPUT_NAMES)
+    checks = check_bank(
+        [p.plant for p in points],
+        [assemble(p.simplified_continuous, n, n) for p in points],
+        [assemble(p.simplified, n, n) for p in points],
+        [p.full_continuous for p in points],
+        [p.full for p in points],
+        dcfg.period_s,
+        shaped=[p.shaped for p in points],
+        shaped_simplified=[p.shaped_simplified for p in points],
+    )
+    return BankDesign(
+        tuple(points), first, pairs, selection_matrix(list(pairs), n), dcfg.period_s,
+        dcfg.discretisation, checks,
+    )
+
+
+def canonical_json(data: Any) -> str:
+    """Canonical JSON: sorted keys, compact separators, no NaN (the hashed form)."""
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def content_hash(data: dict[str, Any]) -> str:
+    """``sha256:<hex>`` of the canonical JSON of every key but ``content_hash``."""
+    body = {k: v for k, v in data.items() if k != "content_hash"}
+    return "sha256:" + hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
+
+def design_hash(cfg: Config) -> str:
+    """Hash of what a bank depends on (bank format, ``[plant]`` and ``[design]``)."""
+    full = config_to_dict(cfg)
+    body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
+            "design": full["design"]}
+    return hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
+
+def _siso(elements: tuple[tuple[int, int, StateSpace], ...]) -> list[dict[str, Any]]:
+    return [{"input": k, "output": j, **s.to_dict()} for k, j, s in elements]
+
+
+def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
+    """The bank file's content (see :mod:`controllers.bankfile`), hash included."""
+    from aero_rt import __version__
+
+    checks = bank.checks
+    pts = []
+    for i, p in enumerate(bank.points):
+        pts.append({
+            "theta_eq": p.theta_eq,
+            "theta_eq_deg": math.degrees(p.theta_eq),
+            "u_eq": p.model.u_eq.tolist(),
+            "x_eq": p.model.x_eq.tolist(),
+            "eps_max": p.lsdp.eps_max,
+            "gamma": p.lsdp.gamma,
+            "gamma_min": p.lsdp.gamma_min,
+            "gamma_achieved": p.lsdp.gamma_achieved,
+            "riccati_residuals": [p.lsdp.residual_x, p.lsdp.residual_z],
+            "rga": p.rga.tolist(),
+            "orders": [s.n_states for _, _, s in p.simplified],
+            "full_order": p.full.n_states,
+            "stable": bool(checks.stable[i]),
+            "cross_stable": [bool(v) for v in checks.cross_stable[i]],
+            "full_cross_stable": [bool(v) for v in checks.full_cross_stable[i]],
+            "stability_margin": checks.margins[i],
+            "simplified": _siso(p.simplified),
+            "simplified_continuous": _siso(p.simplified_continuous),
+            "full": p.full.to_dict(),
+            "full_continuous": p.full_continuous.to_dict(),
+        })
+    data: dict[str, Any] = {
+        "format": BANK_FORMAT,
+        "version": BANK_VERSION,
+        "created_by": f"aero-rt {__version__}",
+        "config": config_to_dict(cfg),
+        "design_hash": design_hash(cfg),
+        "period_s": bank.period_s,
+        "discretisation": bank.discretisation,
+        "inputs": list(INPUT_NAMES),
+        "outputs": list(OUTPUT_NAMES),
+        "rga": bank.rga.tolist(),
+        "pairing": [[k, j] for k, j in bank.pairing],
+        "selection": bank.selection.astype(int).tolist(),
+        "nu_gap": checks.nu_gap_dict(),
+        "warnings": list(checks.warnings),
+        "points": pts,
+    }
+    data["content_hash"] = content_hash(data)
+    return data
+
+
+def design_bank(cfg: Config) -> dict[str, Any]:
+    """Run Algorithm 1 on ``cfg`` and return the bank file's content (the dict saved)."""
+    return bank_dict(design(cfg), cfg)

@@ -1,0 +1,26 @@
+"""The controller package's exception family.
+
+Every error raised by offline synthesis (RGA, pairing, LSDP, Algorithm 1, checks) and by
+the bank file is a :class:`DesignError` (a :class:`ValueError`), whose message is one line
+naming the input and what was expected, fit for the CLI.
+"""
+
+from __future__ import annotations
+
+__all__ = ["BankFileError", "DesignError", "PairingError", "RiccatiError"]
+
+
+class DesignError(ValueError):
+    """A design request that cannot be met; the message names the input and what was expected."""
+
+
+class PairingError(DesignError):
+    """No acceptable input/output pairing (eq. 2): e.g. it would sit on a negative RGA element."""
+
+
+class RiccatiError(DesignError):
+    """An LSDP Riccati equation has no stabilising solution or fails its residual check."""
+
+
+class BankFileError(DesignError):
+    """A controller bank file that cannot be used (format, version, hash, period, dimensions)."""

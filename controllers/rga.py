@@ -1,0 +1,260 @@
+"""Relative gain array, pairing and selection matrix, eqs. (1), (2) and (10).
+
+``Lambda = G(0) (.) G(0)^-T`` (eq. 1), ``lambda_jk`` for output ``j`` and input ``k``.
+When rows or columns of ``G(s)`` have poles (or zeros) at ``s = 0`` (the AERO's yaw row
+has a free integrator), ``G(0)`` is not finite; the RGA is invariant to scaling rows and
+columns, so the steady-state RGA is the limit ``s -> 0`` of
+``Lambda(diag(s^a_j) G(s) diag(s^b_k))`` with integer exponents chosen so that the scaled
+matrix has a finite, non-singular limit. :func:`low_frequency_limit` finds them exactly
+from the Laurent expansion of each element at ``s = 0``: with ``g_jk(s) ~ c_jk s^-n_jk``
+the exponents are the dual potentials ``a_j + b_k >= n_jk`` of the maximum-weight
+assignment on ``n_jk`` (tight on the assignment), and the limit keeps ``c_jk`` where the
+potential is tight, 0 elsewhere.
+
+Pairing (eq. 2) for any ``n`` is the permutation whose RGA elements are closest to 1, an
+assignment problem on ``|lambda_jk - 1|`` solved with
+:func:`scipy.optimize.linear_sum_assignment`; a pairing on a negative element is refused.
+The selection matrix ``P`` of eq. (10) is indexed ``[input][output]``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from controllers.errors import DesignError, PairingError
+from controllers.statespace import StateSpace
+
+__all__ = [
+    "laurent_coefficients",
+    "low_frequency_limit",
+    "pairing",
+    "rga",
+    "rga_at",
+    "rga_matrix",
+    "selection_matrix",
+]
+
+
+def _as_system(G: Any) -> StateSpace | np.ndarray:
+    if isinstance(G, StateSpace):
+        return G
+    if all(hasattr(G, k) for k in ("A", "B", "C", "D")):
+        return StateSpace(G.A, G.B, G.C, G.D)
+    M = np.asarray(G)
+    if M.ndim != 2:
+        raise DesignError(
+            f"RGA: expected a square matrix or a state-space system, got shape {M.shape}"
+        )
+    return M
+
+
+def _square(n_out: int, n_in: int) -> None:
+    if n_out != n_in or n_out == 0:
+        raise DesignError(f"RGA: expected a square n x n plant, got {n_out} x {n_in}")
+
+
+def rga_matrix(M: np.ndarray) -> np.ndarray:
+    """``M (.) M^-T`` for a non-singular square (real or complex) matrix, eq. (1)."""
+    M = np.asarray(M)
+    _square(*M.shape)
+    cond = np.linalg.cond(M)
+    if not np.isfinite(cond) or cond > 1e14:
+        raise DesignError(
+            f"RGA: expected a non-singular gain matrix, got condition number {cond:.3g}"
+        )
+    return np.asarray(M * np.linalg.inv(M).T)
+
+
+def rga_at(G: Any, omega_rad_s: float) -> np.ndarray:
+    """RGA at one frequency, ``Lambda(G(j omega))`` (complex), eq. (1) at ``s = j omega``."""
+    sys = _as_system(G)
+    if isinstance(sys, np.ndarray):
+        return rga_matrix(sys.astype(complex))
+    _square(sys.n_outputs, sys.n_inputs)
+    if omega_rad_s == 0.0:
+        return rga(sys).astype(complex)
+    return rga_matrix(sys.freqresp(np.array([omega_rad_s]))[0])
+
+
+def laurent_coefficients(sys: StateSpace, tol: float = 1e-9) -> dict[int, np.ndarray]:
+    """Laurent coefficients ``T_m`` of ``G(s) = sum_m T_m s^m`` at ``s = 0``, ``m >= -k``.
+
+    Modes with ``|lambda| <= tol * max(1, ||A||)`` form the pole part at ``s = 0``
+    (``T_-m = C_0 N^(m-1) B_0``); the rest gives ``T_0 = D - C_1 A_1^-1 B_1`` and
+    ``T_m = -C_1 A_1^-(m+1) B_1``. Returns ``m -> T_m`` for ``-k <= m <= n``.
+    """
+    n = sys.n_states
+    if n == 0:
+        return {0: sys.D.copy()}
+    scale = max(1.0, float(np.linalg.norm(sys.A, 1)))
+    T, Z, n1 = sla.schur(
+        sys.A, output="real", sort=lambda re, im: abs(complex(re, im)) > tol * scale
+    )
+    B = Z.T @ sys.B
+    C = sys.C @ Z
+    A11, A12, A22 = T[:n1, :n1], T[:n1, n1:], T[n1:, n1:]
+    if 0 < n1 < n:
+        X = sla.solve_sylvester(A11, -A22, -A12)
+        B = np.vstack([B[:n1] - X @ B[n1:], B[n1:]])
+        C = np.hstack([C[:, :n1], C[:, :n1] @ X + C[:, n1:]])
+    B1, C1, B0, C0 = B[:n1], C[:, :n1], B[n1:], C[:, n1:]
+    out: dict[int, np.ndarray] = {}
+    k = n - n1
+    N = A22.copy()
+    np.fill_diagonal(N, 0.0)
+    term = B0
+    for m in range(1, k + 1):
+        out[-m] = C0 @ term
+        term = N @ term
+    if n1:
+        Ainv_B = np.linalg.solve(A11, B1)
+        out[0] = sys.D - C1 @ Ainv_B
+        for m in range(1, n + 1):
+            Ainv_B = np.linalg.solve(A11, Ainv_B)
+            out[m] = -C1 @ Ainv_B
+    else:
+        out[0] = sys.D.copy()
+        for m in range(1, n + 1):
+            out[m] = np.zeros_like(sys.D)
+    return out
+
+
+def _potentials(order: np.ndarray, assign: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Dual potentials ``a_j + b_k >= order_jk``, tight on the assignment ``k = assign[j]``.
+
+    Bellman-Ford on the constraints ``b_assign[j] <= b_k + order_j,assign[j] - order_jk``.
+    """
+    n = order.shape[0]
+    b = np.zeros(n)
+    finite = np.isfinite(order)
+    for _ in range(n + 1):
+        changed = False
+        for j in range(n):
+            kj = assign[j]
+            for k in range(n):
+                if finite[j, k]:
+                    cand = b[k] + order[j, kj] - order[j, k]
+                    if cand < b[kj] - 1e-12:
+                        b[kj] = cand
+                        changed = True
+        if not changed:
+            break
+    a = np.array([order[j, assign[j]] - b[assign[j]] for j in range(n)])
+    return a, b
+
+
+def low_frequency_limit(G: Any, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finite, non-singular limit ``M = lim_{s->0} diag(s^a) G(s) diag(s^b)``.
+
+    Returns ``(M, a, b)``: ``a`` per output (row), ``b`` per input (column); for a plant
+    without poles or zeros at ``s = 0``, ``a = b = 0`` and ``M = G(0)``.
+
+    Raises
+    ------
+    DesignError
+        if ``G`` is not square, or no scaling gives a non-singular limit (the plant is
+        structurally singular).
+    """
+    sys = _as_system(G)
+    if isinstance(sys, np.ndarray):
+        _square(*sys.shape)
+        n = sys.shape[0]
+        return np.asarray(sys, dtype=float), np.zeros(n), np.zeros(n)
+    _square(sys.n_outputs, sys.n_inputs)
+    n = sys.n_outputs
+    coeffs = laurent_coefficients(sys, tol)
+    powers = sorted(coeffs)
+    stack = np.array([coeffs[m] for m in powers])  # (len, n, n)
+    mag = np.abs(stack)
+    peak = mag.max(axis=0)
+    order = np.full((n, n), -np.inf)  # pole order n_jk = -(leading power)
+    lead = np.zeros((n, n))
+    for j in range(n):
+        for k in range(n):
+            if peak[j, k] == 0.0:
+                continue
+            for idx, m in enumerate(powers):
+                if mag[idx, j, k] > tol * peak[j, k]:
+                    order[j, k] = -m
+                    lead[j, k] = stack[idx, j, k]
+                    break
+    from scipy.optimize import linear_sum_assignment
+
+    big = np.where(np.isfinite(order), order, -1e6)
+    rows, cols = linear_sum_assignment(big, maximize=True)
+    assign = cols[np.argsort(rows)]
+    if not all(np.isfinite(order[j, assign[j]]) for j in range(n)):
+        raise DesignError(
+            "RGA: the plant is structurally singular at s = 0; expected a full-rank G(s)"
+        )
+    a, b = _potentials(order, assign)
+    M = np.where(np.isclose(a[:, None] + b[None, :], order), lead, 0.0)
+    return M, a, b
+
+
+def rga(G: Any, tol: float = 1e-9) -> np.ndarray:
+    """Steady-state RGA ``Lambda`` (eq. 1), well defined with poles or zeros at ``s = 0``.
+
+    Parameters
+    ----------
+    G : StateSpace, object with ``A, B, C, D``, or (n, n) array
+        A square plant (outputs x inputs) or its steady-state gain matrix.
+
+    Returns
+    -------
+    ndarray
+        ``Lambda[j, k]`` for output ``j``, input ``k``; rows and columns sum to 1.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rga(np.array([[1.0, 0.0], [0.0, 2.0]])).tolist()
+    [[1.0, 0.0], [0.0, 1.0]]
+    """
+    M, _, _ = low_frequency_limit(G, tol)
+    return rga_matrix(M)
+
+
+def pairing(Lambda: np.ndarray) -> list[tuple[int, int]]:
+    """Input/output pairing of eq. (2): the permutation with RGA elements closest to 1.
+
+    Solves ``min sum |lambda_j,sigma(j) - 1|`` over permutations (an assignment problem).
+
+    Returns
+    -------
+    list of (input, output)
+        Sorted by input index.
+
+    Raises
+    ------
+    PairingError
+        if the best pairing sits on a negative (real part) RGA element.
+    """
+    L = np.asarray(Lambda)
+    _square(*L.shape)
+    if not np.all(np.isfinite(L)):
+        raise PairingError("pairing: expected a finite RGA, got non-finite elements")
+    from scipy.optimize import linear_sum_assignment
+
+    outs, ins = linear_sum_assignment(np.abs(L - 1.0))
+    pairs = sorted((int(k), int(j)) for j, k in zip(outs, ins, strict=True))
+    for k, j in pairs:
+        lam = L[j, k]
+        if np.real(lam) < 0.0:
+            raise PairingError(
+                f"pairing: the closest-to-1 assignment pairs input {k} with output {j} on a "
+                f"negative RGA element (lambda = {np.real(lam):.4g}); expected positive "
+                f"paired elements (a negative pairing loses integrity)"
+            )
+    return pairs
+
+
+def selection_matrix(pairs: list[tuple[int, int]], n: int) -> np.ndarray:
+    """Selection matrix ``P`` of eq. (10), ``P[input][output] = 1`` on the pairing."""
+    P = np.zeros((n, n))
+    for k, j in pairs:
+        P[k, j] = 1.0
+    return P

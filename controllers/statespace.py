@@ -1,0 +1,395 @@
+"""State-space plumbing shared by the synthesis modules: one place for each operation.
+
+A :class:`StateSpace` is a frozen value ``(A, B, C, D, dt)`` (``dt = None``: continuous
+time). The operations here are the ones Algorithm 1 needs: realisation of a SISO weight
+from its polynomials, series connection, element selection, minimal realisation (SLICOT
+``TB01PD`` through slycot, the routine ``control.minreal`` calls), balanced realisation
+(square-root method on the stable part; poles at or right of the imaginary axis, such as
+the weights' integrators, are split off exactly and kept), Tustin and ZOH
+discretisation, frequency response, the H-infinity norm (SLICOT ``AB13DD``) and the
+four-block closed loop of the LSDP.
+
+python-control is deliberately not imported here: importing it costs about a second, more
+than the whole design of the paper's bank. The tests cross-check these routines against
+python-control.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from controllers.errors import DesignError
+
+__all__ = [
+    "StateSpace",
+    "balanced",
+    "closed_loop_poles",
+    "four_block",
+    "hinf_norm",
+    "minreal",
+    "negative",
+    "series",
+    "tf_to_ss",
+    "tustin",
+    "zoh",
+]
+
+
+def _arr(x: Any, shape: tuple[int, int] | None = None) -> np.ndarray:
+    a = np.array(x, dtype=float, ndmin=2)
+    if a.size == 0 and shape is not None:
+        a = np.zeros(shape)
+    return a
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """A linear system ``x' = A x + B u, y = C x + D u`` (or ``x[k+1] = ...`` when ``dt``).
+
+    Parameters
+    ----------
+    A, B, C, D : array_like
+        Realisation matrices, shapes ``(n, n), (n, m), (p, n), (p, m)``.
+    dt : float or None
+        Sampling period in seconds; ``None`` for continuous time.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt: float | None = None
+
+    def __post_init__(self) -> None:
+        D = _arr(self.D)
+        p, m = D.shape
+        A = np.array(self.A, dtype=float)
+        n = int(A.shape[0]) if A.size else 0
+        A = A.reshape(n, n)
+        B = np.array(self.B, dtype=float).reshape(n, m)
+        C = np.array(self.C, dtype=float).reshape(p, n)
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B", B)
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "D", D)
+
+    @property
+    def n_states(self) -> int:
+        """Order ``n`` of the realisation."""
+        return int(self.A.shape[0])
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of inputs ``m``."""
+        return int(self.D.shape[1])
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of outputs ``p``."""
+        return int(self.D.shape[0])
+
+    def poles(self) -> np.ndarray:
+        """Eigenvalues of ``A``."""
+        return np.linalg.eigvals(self.A) if self.n_states else np.zeros(0, complex)
+
+    def element(self, i: int, j: int) -> StateSpace:
+        """The SISO system from input ``j`` to output ``i`` (not reduced)."""
+        return StateSpace(self.A, self.B[:, [j]], self.C[[i], :], self.D[[i]][:, [j]], self.dt)
+
+    def freqresp(self, omega: np.ndarray) -> np.ndarray:
+        """Frequency response ``G(jw)`` (or ``G(e^{jwT})``), shape ``(len(omega), p, m)``."""
+        w = np.atleast_1d(np.asarray(omega, dtype=float))
+        s = np.exp(1j * w * self.dt) if self.dt else 1j * w
+        out = np.empty((w.size, self.n_outputs, self.n_inputs), dtype=complex)
+        n = self.n_states
+        if n == 0:
+            out[:] = self.D
+            return out
+        # Hessenberg form once, then one small solve per frequency
+        H, Q = sla.hessenberg(self.A, calc_q=True)
+        Bh = Q.T @ self.B
+        Ch = self.C @ Q
+        eye = np.eye(n)
+        for k, sk in enumerate(s):
+            out[k] = Ch @ np.linalg.solve(sk * eye - H, Bh) + self.D
+        return out
+
+    def to_dict(self) -> dict[str, list[list[float]]]:
+        """``{"A": ..., "B": ..., "C": ..., "D": ...}`` as nested lists (JSON-friendly)."""
+        return {k: getattr(self, k).tolist() for k in ("A", "B", "C", "D")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], dt: float | None = None) -> StateSpace:
+        """Inverse of :meth:`to_dict`."""
+        D = _arr(d["D"])
+        n = len(d["A"])
+        return cls(
+            _arr(d["A"], (0, 0)).reshape(n, n),
+            _arr(d["B"], (0, D.shape[1])).reshape(n, D.shape[1]),
+            _arr(d["C"], (D.shape[0], 0)).reshape(D.shape[0], n),
+            D,
+            dt,
+        )
+
+
+def tf_to_ss(num: Any, den: Any) -> StateSpace:
+    """Realise a proper SISO transfer function ``num(s)/den(s)`` (descending powers).
+
+    Observable canonical form; used for the weights ``K_i(s)`` of eq. (25) only, never for
+    controllers (their coefficients span 14 decades).
+    """
+    num_a = np.trim_zeros(np.atleast_1d(np.asarray(num, dtype=float)), "f")
+    den_a = np.trim_zeros(np.atleast_1d(np.asarray(den, dtype=float)), "f")
+    if den_a.size == 0:
+        raise DesignError("transfer function: expected a non-zero denominator, got all zeros")
+    if num_a.size == 0:
+        num_a = np.zeros(1)
+    if num_a.size > den_a.size:
+        raise DesignError(
+            f"transfer function: expected a proper one (deg num <= deg den), got degree "
+            f"{num_a.size - 1} over {den_a.size - 1}"
+        )
+    num_a = num_a / den_a[0]
+    den_a = den_a / den_a[0]
+    n = den_a.size - 1
+    num_a = np.concatenate([np.zeros(n + 1 - num_a.size), num_a])
+    d = num_a[0]
+    if n == 0:
+        return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[d]])
+    b = num_a[1:] - d * den_a[1:]
+    A = np.zeros((n, n))
+    A[:, 0] = -den_a[1:]
+    A[: n - 1, 1:] = np.eye(n - 1)
+    return StateSpace(A, b.reshape(n, 1), np.eye(1, n), [[d]])
+
+
+def series(first: StateSpace, second: StateSpace) -> StateSpace:
+    """``second * first``: the output of ``first`` drives ``second`` (``y = G2 G1 u``)."""
+    if first.n_outputs != second.n_inputs:
+        raise DesignError(
+            f"series connection: expected {second.n_inputs} outputs from the first system, "
+            f"got {first.n_outputs}"
+        )
+    n1, n2 = first.n_states, second.n_states
+    A = np.zeros((n1 + n2, n1 + n2))
+    A[:n1, :n1] = first.A
+    A[n1:, :n1] = second.B @ first.C
+    A[n1:, n1:] = second.A
+    B = np.vstack([first.B, second.B @ first.D])
+    C = np.hstack([second.D @ first.C, second.C])
+    D = second.D @ first.D
+    return StateSpace(A, B, C, D, first.dt)
+
+
+def negative(sys: StateSpace) -> StateSpace:
+    """``-G`` (sign flip of the output): converts between positive and negative feedback."""
+    return StateSpace(sys.A, sys.B, -sys.C, -sys.D, sys.dt)
+
+
+def minreal(sys: StateSpace, tol: float = 1e-9) -> StateSpace:
+    """Minimal realisation (controllable and observable part), SLICOT ``TB01PD``.
+
+    ``tol`` is the rank tolerance relative to the (balanced-scaled) matrices.
+    """
+    n = sys.n_states
+    if n == 0:
+        return sys
+    import slycot
+
+    A, B, C, nr = slycot.tb01pd(
+        n, sys.n_inputs, sys.n_outputs, sys.A.copy(), sys.B.copy(), sys.C.copy(),
+        job="M", equil="S", tol=tol,
+    )[:4]
+    return StateSpace(A[:nr, :nr], B[:nr, : sys.n_inputs], C[: sys.n_outputs, :nr], sys.D, sys.dt)
+
+
+def _sqrt_psd(W: np.ndarray) -> np.ndarray:
+    """A factor ``L`` with ``W = L L^T`` for a symmetric positive semidefinite ``W``."""
+    W = 0.5 * (W + W.T)
+    try:
+        return np.asarray(np.linalg.cholesky(W))
+    except np.linalg.LinAlgError:
+        vals, vecs = np.linalg.eigh(W)
+        return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
+
+
+def balanced(sys: StateSpace, marginal_tol: float = 1e-7, hsv_tol: float = 1e-12) -> StateSpace:
+    """A balanced realisation, continuous time; poles with ``Re >= -tol`` kept apart.
+
+    The realisation is ``diag(A_s, A_0)``: ``A_s`` holds the asymptotically stable modes
+    in a square-root balanced realisation (equal, diagonal controllability and
+    observability Gramians, the Hankel singular values); ``A_0`` holds the remaining modes
+    (integrators, unstable modes) in real Schur form with diagonally scaled ``B``/``C``.
+    Real eigenvalues within ``marginal_tol * max(1, ||A||)`` of zero are set to exactly
+    0, so that an integrator stays an integrator (and maps to ``z = 1`` under Tustin).
+    Stable modes whose Hankel singular value is below ``hsv_tol`` times the largest are
+    removed (they are numerically uncontrollable or unobservable).
+    """
+    n = sys.n_states
+    if n == 0:
+        return sys
+    scale = max(1.0, float(np.linalg.norm(sys.A, 1)))
+    tol = marginal_tol * scale
+    T, Z, ns = sla.schur(sys.A, output="real", sort=lambda re, im: re < -tol)
+    B = Z.T @ sys.B
+    C = sys.C @ Z
+    A11, A12, A22 = T[:ns, :ns], T[:ns, ns:], T[ns:, ns:]
+    if 0 < ns < n:
+        X = sla.solve_sylvester(A11, -A22, -A12)  # [[I, X], [0, I]] decouples the blocks
+        B = np.vstack([B[:ns] - X @ B[ns:], B[ns:]])
+        C = np.hstack([C[:, :ns], C[:, :ns] @ X + C[:, ns:]])
+    blocks_A: list[np.ndarray] = []
+    blocks_B: list[np.ndarray] = []
+    blocks_C: list[np.ndarray] = []
+    if ns:
+        B1, C1 = B[:ns], C[:, :ns]
+        Wc = sla.solve_continuous_lyapunov(A11, -B1 @ B1.T)
+        Wo = sla.solve_continuous_lyapunov(A11.T, -C1.T @ C1)
+        Lc, Lo = _sqrt_psd(Wc), _sqrt_psd(Wo)
+        U, hsv, Vt = np.linalg.svd(Lo.T @ Lc)
+        keep = hsv > hsv_tol * (hsv[0] if hsv.size else 1.0)
+        U, hsv, Vt = U[:, keep], hsv[keep], Vt[keep]
+        s_inv = 1.0 / np.sqrt(hsv)
+        Tb = Lc @ Vt.T * s_inv  # x = Tb z
+        Ti = (s_inv[:, None] * U.T) @ Lo.T  # z = Ti x
+        blocks_A.append(Ti @ A11 @ Tb)
+        blocks_B.append(Ti @ B1)
+        blocks_C.append(C1 @ Tb)
+    if ns < n:
+        A0 = A22.copy()
+        B0, C0 = B[ns:], C[:, ns:]
+        k = A0.shape[0]
+        for i in range(k):
+            real_1x1 = (i == 0 or A0[i, i - 1] == 0.0) and (i == k - 1 or A0[i + 1, i] == 0.0)
+            if real_1x1 and abs(A0[i, i]) <= tol:
+                A0[i, i] = 0.0
+        # diagonal scaling so that each mode's input and output weights match
+        bn = np.linalg.norm(B0, axis=1)
+        cn = np.linalg.norm(C0, axis=0)
+        d = np.where((bn > 0) & (cn > 0), np.sqrt(cn / np.where(bn > 0, bn, 1.0)), 1.0)
+        blocks_A.append(A0 * d[:, None] / d[None, :])
+        blocks_B.append(B0 * d[:, None])
+        blocks_C.append(C0 / d[None, :])
+    A = sla.block_diag(*blocks_A)
+    return StateSpace(A, np.vstack(blocks_B), np.hstack(blocks_C), sys.D, sys.dt)
+
+
+def tustin(sys: StateSpace, period_s: float, prewarp_rad_s: float | None = None) -> StateSpace:
+    """Bilinear (Tustin) discretisation, optionally prewarped at ``prewarp_rad_s``.
+
+    ``s = a (z - 1)/(z + 1)`` with ``a = 2/T`` (or ``w/tan(w T/2)`` when prewarped), in the
+    square-root form ``Ad = (aI + A)(aI - A)^-1``, ``Bd = sqrt(2a) (aI - A)^-1 B``,
+    ``Cd = sqrt(2a) C (aI - A)^-1``, ``Dd = D + C (aI - A)^-1 B``, which maps a balanced
+    realisation to a balanced one. ``G_d(z=1) = G(s=0)``: the DC gain is kept exactly, and
+    a mode at ``s = 0`` (an exact zero on the diagonal of a triangular ``A``) is placed at
+    exactly ``z = 1``.
+    """
+    if sys.dt is not None:
+        raise DesignError("tustin: expected a continuous-time system, got a discrete one")
+    if prewarp_rad_s is None:
+        a = 2.0 / period_s
+    else:
+        a = prewarp_rad_s / np.tan(prewarp_rad_s * period_s / 2.0)
+    n = sys.n_states
+    if n == 0:
+        return StateSpace(sys.A, sys.B, sys.C, sys.D, period_s)
+    eye = np.eye(n)
+    M = np.linalg.inv(a * eye - sys.A)
+    Ad = (a * eye + sys.A) @ M
+    tri = np.allclose(np.tril(sys.A, -2), 0.0, atol=0.0)
+    if tri:
+        for i in range(n):
+            sub_free = (i == 0 or sys.A[i, i - 1] == 0.0) and (i == n - 1 or sys.A[i + 1, i] == 0.0)
+            if sub_free and sys.A[i, i] == 0.0:
+                Ad[i, i] = 1.0
+    r = np.sqrt(2.0 * a)
+    return StateSpace(Ad, r * (M @ sys.B), r * (sys.C @ M), sys.D + sys.C @ M @ sys.B, period_s)
+
+
+def zoh(sys: StateSpace, period_s: float) -> StateSpace:
+    """Zero-order-hold discretisation (exact for piecewise-constant inputs), via ``expm``."""
+    n, m = sys.n_states, sys.n_inputs
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = sys.A
+    M[:n, n:] = sys.B
+    E = sla.expm(M * period_s)
+    return StateSpace(E[:n, :n], E[:n, n:], sys.C, sys.D, period_s)
+
+
+def hinf_norm(sys: StateSpace, tol: float = 1e-10) -> float:
+    """The H-infinity (L-infinity) norm, SLICOT ``AB13DD``; ``inf`` for poles on the boundary.
+
+    For a stable system this is the peak of the largest singular value over frequency.
+    """
+    n = sys.n_states
+    if n == 0:
+        return float(np.linalg.norm(sys.D, 2))
+    poles = sys.poles()
+    if sys.dt:
+        on_boundary = bool(np.any(np.abs(np.abs(poles) - 1.0) < 1e-12))
+    else:
+        on_boundary = bool(np.any(np.abs(poles.real) < 1e-12))
+    if on_boundary:
+        return float("inf")
+    import slycot
+
+    gpeak = slycot.ab13dd(
+        "D" if sys.dt else "C", "I", "S", "D", n, sys.n_inputs, sys.n_outputs,
+        sys.A.copy(), np.eye(n), sys.B.copy(), sys.C.copy(), sys.D.copy(), tol,
+    )[0]
+    return float(gpeak)
+
+
+def _loop(plant: StateSpace, controller: StateSpace) -> tuple[np.ndarray, ...]:
+    """Positive-feedback loop ``u = K y``, ``y = G (u + w_u) + w_y``: the common algebra.
+
+    Returns ``(A_cl, B_cl, C_cl, D_cl)`` from ``[w_y; w_u]`` to ``[u; y]``, after
+    removing the algebraic loop through ``D_G D_K``.
+    """
+    G, K = plant, controller
+    p, m = G.n_outputs, G.n_inputs
+    if K.n_inputs != p or K.n_outputs != m:
+        raise DesignError(
+            f"feedback loop: expected a {m}x{p} controller for a {p}x{m} plant, got "
+            f"{K.n_outputs}x{K.n_inputs}"
+        )
+    ng = G.n_states
+    # y = Cg x + Dg (u + w_u) + w_y,  u = Ck xk + Dk y
+    # => (I - Dg Dk) y = Cg x + Dg Ck xk + w_y + Dg w_u
+    Ei = np.linalg.inv(np.eye(p) - G.D @ K.D)
+    Cy = Ei @ np.hstack([G.C, G.D @ K.C])
+    Dy = Ei @ np.hstack([np.eye(p), G.D])
+    Cu = np.hstack([np.zeros((m, ng)), K.C]) + K.D @ Cy
+    Du = K.D @ Dy
+    Dplant = Du + np.hstack([np.zeros((m, p)), np.eye(m)])  # the plant sees u + w_u
+    A = sla.block_diag(G.A, K.A) + np.vstack([G.B @ Cu, K.B @ Cy])
+    Bm = np.vstack([G.B @ Dplant, K.B @ Dy])
+    return A, Bm, np.vstack([Cu, Cy]), np.vstack([Du, Dy])
+
+
+def closed_loop_poles(
+    plant: StateSpace, controller: StateSpace, *, negative_feedback: bool
+) -> np.ndarray:
+    """Closed-loop poles of ``plant`` with ``controller``.
+
+    ``negative_feedback=True``: ``u = -K y`` (error form ``u = K (r - y)``); otherwise
+    ``u = K y`` (the LSDP's positive-feedback convention, eq. 4). Both systems must be
+    continuous, or discrete with the same period.
+    """
+    K = negative(controller) if negative_feedback else controller
+    return np.linalg.eigvals(_loop(plant, K)[0])
+
+
+def four_block(plant: StateSpace, controller: StateSpace) -> StateSpace:
+    """``[K; I] (I - G K)^-1 [I  G]`` for the positive-feedback loop ``u = K y``.
+
+    Inputs ``[w_y; w_u]`` (output and input disturbances), outputs ``[u; y]``. Its
+    H-infinity norm is ``gamma`` of the LSDP (Theorem 1 (ii)) and ``1/b(G, K)``, the
+    inverse of Vinnicombe's generalised stability margin.
+    """
+    A, B, C, D = _loop(plant, controller)
+    return StateSpace(A, B, C, D, plant.dt)
