@@ -145,6 +145,9 @@ class LoopConfig:
     spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), us")
     max_consecutive_misses: int = spec(5, ge=1)
     duration_s: float = spec(30.0, gt=0.0)
+    deadline_runtime_us: int = spec(8000, ge=5000, le=1000000,
+                                    doc="SCHED_DEADLINE runtime budget per period, us")
+    lock_memory: bool = spec(True, doc="mlockall when allowed")
 
 
 @dataclass(frozen=True)

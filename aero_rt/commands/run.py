@@ -1,0 +1,291 @@
+"""``aero-rt run``: fly the AERO (the simulated one by default) with the switched bank.
+
+With no arguments: the sim device in real time, the paper's bank (designed and cached on
+first use), the paper-like profile, a manual-push-like pitch disturbance part-way through,
+30 s; a live one-line status, then the tracking and timing summary. Exit code 0 when the
+run ended cleanly, 1 when it tripped (the reason is printed), 2 for usage/config errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "build_run", "run"]
+
+HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--driver", default="sim://", metavar="URL",
+                   help="device URL (default sim://; e.g. qflex2-serial:///dev/ttyACM0)")
+    p.add_argument("--bank", metavar="FILE", help="controller bank file (default: the paper's, "
+                   "designed and cached when missing)")
+    p.add_argument("--duration", type=float, metavar="S", help="run length, s (default: "
+                   "loop.duration_s, 30)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated device only: advance one period per tick, as fast as possible")
+    p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
+                   help="reference profile (default paper: Figure 6-like)")
+    p.add_argument("--disturb", action="append", metavar="SPEC",
+                   help="time,kind,amplitude,duration (kind pitch_torque|pitch_kick|yaw_torque); "
+                   "repeatable; 'none' for no disturbance (default: one pitch push at 17 s)")
+    p.add_argument("--record", metavar="FILE.csv", help="write the tick record to a CSV file")
+    p.add_argument("--rt", choices=("auto", "fifo", "deadline", "none"),
+                   help="real-time policy (default: loop.rt, auto)")
+    p.add_argument("--seed", type=int, metavar="N", help="simulator seed")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--no-bumpless", action="store_true", help="switch without bumpless transfer")
+    p.add_argument("--no-antiwindup", action="store_true", help="no anti-windup")
+    p.add_argument("--hysteresis-deg", type=float, metavar="X", help="switching hysteresis, deg")
+    p.add_argument("--dwell-s", type=float, metavar="X", help="minimum time between switches, s")
+    p.add_argument("--pub", metavar="ENDPOINT", help="telemetry endpoint (default: config)")
+    p.add_argument("--control", metavar="ENDPOINT", help="control endpoint (default: config)")
+    p.add_argument("--no-telemetry", action="store_true", help="no ZeroMQ stream or control socket")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from aero_rt.config import load_config
+
+    cfg = load_config(args.config)
+    bank = cfg.bank
+    changes: dict[str, Any] = {}
+    if args.no_bumpless:
+        changes["bumpless"] = False
+    if args.no_antiwindup:
+        changes["antiwindup"] = False
+    if args.hysteresis_deg is not None:
+        if not (math.isfinite(args.hysteresis_deg) and 0.0 <= args.hysteresis_deg <= 30.0):
+            raise AeroRtError(f"--hysteresis-deg {args.hysteresis_deg}: expected 0 to 30 deg")
+        changes["hysteresis_deg"] = args.hysteresis_deg
+    if args.dwell_s is not None:
+        if not (math.isfinite(args.dwell_s) and 0.0 <= args.dwell_s <= 10.0):
+            raise AeroRtError(f"--dwell-s {args.dwell_s}: expected 0 to 10 s")
+        changes["dwell_s"] = args.dwell_s
+    if changes:
+        cfg = dataclasses.replace(cfg, bank=dataclasses.replace(bank, **changes))
+    return cfg
+
+
+def _driver_url(args: argparse.Namespace) -> str:
+    from drivers.registry import parse_url
+
+    url = args.driver
+    parsed = parse_url(url)
+    extra = []
+    if args.lockstep:
+        if parsed.scheme != "sim":
+            raise AeroRtError(f"--lockstep: expected the sim:// driver, got {url!r}")
+        if parsed.options.get("realtime", "0") not in ("0", "false"):
+            raise AeroRtError(f"--lockstep: the driver URL {url!r} asks for realtime=1")
+        if "realtime" not in parsed.options:
+            extra.append("realtime=0")
+    if args.seed is not None and args.seed < 0:
+        raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
+    if extra:
+        url += ("&" if "?" in url else "?") + "&".join(extra)
+    return url
+
+
+def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
+    from controllers.bank import SwitchedBank
+
+    if path is not None:
+        if not Path(path).is_file():
+            raise AeroRtError(
+                f"--bank {path}: not found; expected a bank file from `aero-rt design --out FILE`"
+            )
+        return SwitchedBank.from_file(path, cfg.bank, period_s), path
+    from controllers.bankfile import ensure_bank
+
+    cached = ensure_bank(cfg)
+    return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
+
+
+def build_run(args: argparse.Namespace) -> dict[str, Any]:
+    """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
+    from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
+
+    cfg = _config(args)
+    period_s = cfg.loop.period_s
+    if abs(cfg.design.period_s - period_s) > 1e-12:
+        raise AeroRtError(
+            f"config: loop.period_s {period_s:g} s and design.period_s {cfg.design.period_s:g} s "
+            "differ: the bank is discretised for the design period"
+        )
+    duration = args.duration if args.duration is not None else cfg.loop.duration_s
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise AeroRtError(f"--duration {duration}: expected a number of seconds > 0")
+    profile = make_profile(args.profile)
+    lim = cfg.safety.pitch_soft_limit_deg
+    if math.degrees(profile.max_abs_theta) >= lim:
+        raise AeroRtError(
+            f"--profile {args.profile}: pitch reference reaches "
+            f"{math.degrees(profile.max_abs_theta):.1f} deg; expected within +-{lim:g} deg "
+            "(safety.pitch_soft_limit_deg)"
+        )
+    disturbances = parse_disturbances(args.disturb)
+    explicit = disturbances is not None
+    if disturbances is None:  # the default run's push, if it falls inside the run
+        disturbances = [d for d in parse_disturbances([DEFAULT_DISTURBANCE]) or []
+                        if (d.t_s or 0.0) < duration]
+    return {
+        "cfg": cfg,
+        "period_s": period_s,
+        "duration_s": duration,
+        "profile": profile,
+        "disturbances": disturbances,
+        "explicit_disturbances": explicit,
+        "url": _driver_url(args),
+        "rt": args.rt or cfg.loop.rt,
+    }
+
+
+class _Status:
+    """The live one-line status (carriage return), called a few times a second."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+
+    def __call__(self, loop: Any) -> None:
+        s = loop.status_dict()
+        self.stream.write(
+            f"\r t {s['t_s']:6.2f} s  pitch {s['theta_deg']:+6.1f} "
+            f"(ref {s['theta_ref_deg']:+5.1f}) deg  yaw {s['psi_deg']:+7.1f} "
+            f"(ref {s['psi_ref_deg']:+6.1f}) deg  I_s {s['i_s']}  "
+            f"V {s['v_pitch']:+5.1f} {s['v_yaw']:+5.1f}  late ticks {s['late_ticks']}   "
+        )
+        self.stream.flush()
+
+
+def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
+    from aero_rt.safety import describe_fault
+
+    rec = result.records
+    print(file=out)
+    if result.clean:
+        print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
+    else:
+        print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
+    tr = _tracking(rec, plan)
+    if tr:
+        print(tr, file=out)
+    st = result.timing()
+    print(
+        f"timing ({result.rt_policy}): lateness median {st.late_median_us:.0f} us, "
+        f"p99 {st.late_p99_us:.0f} us, max {st.late_max_us:.0f} us; compute median "
+        f"{st.compute_median_us:.0f} us, p99 {st.compute_p99_us:.0f} us; mean period "
+        f"{st.period_mean_us / 1000:.4f} ms; late ticks {st.late_ticks}, "
+        f"missed periods {st.missed}",
+        file=out,
+    )
+
+
+def _tracking(rec: Any, plan: dict[str, Any]) -> str:
+    """Tracking figures from :mod:`aero_rt.metrics` when it is available."""
+    if len(rec) < 2:
+        return ""
+    try:
+        from aero_rt import metrics  # type: ignore[attr-defined]
+    except ImportError:
+        import numpy as np
+
+        iae = [float(np.sum(np.abs(rec[r] - rec[y])) * plan["period_s"])
+               for y, r in (("theta", "theta_ref"), ("psi", "psi_ref"))]
+        return f"tracking: IAE pitch {iae[0]:.3f} rad s, yaw {iae[1]:.3f} rad s"
+    return str(metrics.format_summary(metrics.summarize(rec, plan["period_s"])))
+
+
+def run(args: argparse.Namespace) -> int:
+    from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.recorder import CsvRecorder
+    from aero_rt.rtpolicy import apply_policy, restore
+    from aero_rt.safety import Supervisor
+    from drivers.registry import open_driver
+
+    out = sys.stdout
+    plan = build_run(args)
+    cfg = plan["cfg"]
+    driver = open_driver(
+        plan["url"], config=cfg, period_s=plan["period_s"], seed=args.seed,
+        voltage_limit=cfg.bank.voltage_limit,
+    )
+    disturbances = plan["disturbances"]
+    if disturbances and not driver.supports_disturbances:
+        if plan["explicit_disturbances"]:
+            raise AeroRtError(
+                f"--disturb: driver {driver.describe()} cannot inject disturbances (only "
+                "simulated devices can); push the AERO by hand and use --disturb none"
+            )
+        print(f"run: {driver.describe()} cannot inject disturbances; none scheduled", file=out)
+        disturbances = []
+    bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
+    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+    recorder = CsvRecorder(args.record) if args.record else None
+    publisher = control = None
+    resources: list[Any] = [r for r in (recorder,) if r is not None]
+    rt_restore = False
+    try:
+        with driver:
+            loop = ControlLoop(
+                driver, bank, plan["profile"], supervisor,
+                period_s=plan["period_s"], duration_s=plan["duration_s"],
+                recorder=recorder, disturbances=disturbances,
+                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
+            )
+            if not args.no_telemetry and cfg.telemetry.enabled:
+                from aero_rt.control import ControlServer
+                from aero_rt.telemetry import Publisher
+
+                publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm)
+                resources.append(publisher)
+                control = ControlServer(args.control or cfg.telemetry.control_endpoint,
+                                        loop.handle_command)
+                resources.append(control)
+                loop.publisher, loop.control = publisher, control
+            # the real-time policy comes last: every socket and its threads exist already
+            if driver.lockstep:
+                policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
+                loop.rt_policy = "lockstep"
+            else:
+                rt = apply_policy(
+                    plan["rt"], priority=cfg.loop.rt_priority,
+                    period_ns=round(plan["period_s"] * 1e9),
+                    runtime_ns=cfg.loop.deadline_runtime_us * 1000,
+                    memory_lock=cfg.loop.lock_memory,
+                )
+                rt_restore = True
+                policy_text = rt.describe()
+                spin = cfg.loop.spin_us if rt.realtime else 0
+                loop.rt_policy = rt.policy
+            loop.extra["rt_policy"] = loop.rt_policy
+            loop.clock = MonotonicClock(spin)
+            dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
+                             for d in disturbances) or "none"
+            print(f"run: {driver.describe()}, bank {bank_src} ({bank.n_points} points), "
+                  f"profile {args.profile}, {plan['duration_s']:g} s", file=out)
+            print(f"run: disturbances: {dist}", file=out)
+            print(f"run: scheduling: {policy_text}", file=out)
+            if publisher is not None and control is not None:
+                print(f"run: telemetry {publisher.last_endpoint}, control {control.last_endpoint}",
+                      file=out)
+            out.flush()
+            result = loop.run()
+    finally:
+        if rt_restore:
+            restore()
+        for r in resources:
+            r.close()
+    _print_summary(result, plan, out)
+    if args.record:
+        print(f"run: record {args.record} ({result.ticks} rows)", file=out)
+    if result.exception is not None and getattr(args, "debug", False):
+        raise result.exception
+    return result.exit_code

@@ -1,0 +1,226 @@
+"""What a run is asked to do: reference profiles and scheduled disturbances.
+
+Profiles give ``at(t_s) -> (theta_ref, psi_ref)`` in rad (SI inside; degrees only in the
+tables below and in CSV files, which are human input):
+
+``paper``
+    Like the paper's Figure 6: a pitch square wave across 0, +-25 deg with a 10 s period
+    (5 s per level, starting at -25 deg, i.e. 35 deg above the rest position), so every
+    level change crosses theta = 0 and the scheduler switches between the two controllers
+    (eq. 13, 29); yaw moves of 45 deg: 0, +45 deg from 7.5 s, -45 deg from 17.5 s, back to
+    0 at 27.5 s. Repeats every 30 s. +-25 deg keeps the overshoot of a 50 deg pitch step
+    clear of the 58 deg soft limit (the paper's figure does not print its amplitudes).
+``steps``
+    Pitch steps -20, 0, +20, 0 deg every 8 s (32 s cycle), yaw held at 0: clean step
+    responses for overshoot and settling figures.
+``sine``
+    Pitch 20 deg sin(2 pi t / 10 s), yaw 30 deg sin(2 pi t / 20 s).
+``FILE.csv``
+    Columns ``t_s,theta_deg,psi_deg`` (header required), times strictly increasing from
+    >= 0; linear interpolation, the first value before the first time and the last after
+    the last.
+
+Disturbances (``--disturb SPEC``): ``time,kind,amplitude,duration`` with ``kind`` one of
+``pitch_torque`` (N m), ``pitch_kick`` (rad/s, duration 0) or ``yaw_torque`` (N m), e.g.
+``17,pitch_torque,-1.2,0.4``; ``none`` means no disturbance at all. The default run
+applies :data:`DEFAULT_DISTURBANCE`, a manual-push-like pitch torque part-way through,
+like the paper's Figure 7.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+from drivers.base import Disturbance
+
+__all__ = [
+    "DEFAULT_DISTURBANCE",
+    "PROFILE_NAMES",
+    "CsvProfile",
+    "PiecewiseProfile",
+    "ProfileError",
+    "SineProfile",
+    "make_profile",
+    "paper_profile",
+    "parse_disturbance",
+    "parse_disturbances",
+    "steps_profile",
+]
+
+PROFILE_NAMES = ("paper", "steps", "sine")
+
+#: the default run's manual pitch disturbance (like Figure 7): 17 s into the run, during
+#: the +25 deg pitch level, a firm nose-down push of -3 N m for 0.5 s that takes the pitch
+#: across 0, so that I_s switches as in the paper's Figure 11
+DEFAULT_DISTURBANCE = "17,pitch_torque,-3,0.5"
+
+
+class ProfileError(AeroRtError):
+    """A profile or disturbance specification that cannot be used."""
+
+
+@dataclass(frozen=True)
+class PiecewiseProfile:
+    """Piecewise-constant references, optionally periodic.
+
+    Parameters
+    ----------
+    times_s : sequence of float
+        Start time of each level, increasing, the first 0.
+    theta_rad, psi_rad : sequence of float
+        The levels, rad.
+    cycle_s : float
+        Repeat period (``inf``: hold the last level).
+    """
+
+    times_s: tuple[float, ...]
+    theta_rad: tuple[float, ...]
+    psi_rad: tuple[float, ...]
+    cycle_s: float = math.inf
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        if self.cycle_s != math.inf:
+            t_s = t_s % self.cycle_s
+        j = 0
+        times = self.times_s
+        while j + 1 < len(times) and times[j + 1] <= t_s:
+            j += 1
+        return self.theta_rad[j], self.psi_rad[j]
+
+    @property
+    def max_abs_theta(self) -> float:
+        return max(abs(v) for v in self.theta_rad)
+
+
+def _deg(values: Sequence[float]) -> tuple[float, ...]:
+    return tuple(math.radians(v) for v in values)
+
+
+def paper_profile() -> PiecewiseProfile:
+    """Figure 6-like: pitch square wave +-25 deg across 0, yaw moves of 45 deg (30 s cycle)."""
+    times = (0.0, 5.0, 7.5, 10.0, 15.0, 17.5, 20.0, 25.0, 27.5)
+    theta = (-25, 25, 25, -25, 25, 25, -25, 25, 25)
+    psi = (0, 0, 45, 45, 45, -45, -45, -45, 0)
+    return PiecewiseProfile(times, _deg(theta), _deg(psi), 30.0)
+
+
+def steps_profile() -> PiecewiseProfile:
+    """Pitch steps -20, 0, +20, 0 deg every 8 s, yaw 0 (32 s cycle)."""
+    return PiecewiseProfile(
+        (0.0, 8.0, 16.0, 24.0), _deg((-20, 0, 20, 0)), _deg((0, 0, 0, 0)), 32.0
+    )
+
+
+@dataclass(frozen=True)
+class SineProfile:
+    """``theta = A_p sin(2 pi t / T_p)``, ``psi = A_y sin(2 pi t / T_y)`` (rad, s)."""
+
+    theta_amp_rad: float = math.radians(20.0)
+    theta_period_s: float = 10.0
+    psi_amp_rad: float = math.radians(30.0)
+    psi_period_s: float = 20.0
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return (
+            self.theta_amp_rad * math.sin(2.0 * math.pi * t_s / self.theta_period_s),
+            self.psi_amp_rad * math.sin(2.0 * math.pi * t_s / self.psi_period_s),
+        )
+
+    @property
+    def max_abs_theta(self) -> float:
+        return abs(self.theta_amp_rad)
+
+
+class CsvProfile:
+    """References from a CSV file ``t_s,theta_deg,psi_deg``, linearly interpolated."""
+
+    def __init__(self, path: str | Path) -> None:
+        p = Path(path)
+        where = f"--profile {p}"
+        try:
+            with open(p, encoding="utf-8", newline="") as f:
+                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+        except OSError as exc:
+            raise ProfileError(f"{where}: cannot be read ({exc.strerror})") from None
+        header = [h.strip() for h in rows[0]] if rows else []
+        if header != ["t_s", "theta_deg", "psi_deg"]:
+            raise ProfileError(f"{where}: expected the header t_s,theta_deg,psi_deg, got {header}")
+        if len(rows) < 2:
+            raise ProfileError(f"{where}: expected at least one data row")
+        data = np.empty((len(rows) - 1, 3))
+        for n, row in enumerate(rows[1:], start=2):
+            if len(row) != 3:
+                raise ProfileError(f"{where}: line {n}: expected 3 values, got {len(row)}")
+            try:
+                data[n - 2] = [float(v) for v in row]
+            except ValueError:
+                raise ProfileError(f"{where}: line {n}: expected numbers, got {row}") from None
+        if not np.all(np.isfinite(data)):
+            raise ProfileError(f"{where}: expected finite numbers (found nan or inf)")
+        t = data[:, 0]
+        if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
+            raise ProfileError(f"{where}: expected t_s >= 0 and strictly increasing")
+        self.t = t
+        self.theta = np.radians(data[:, 1])
+        self.psi = np.radians(data[:, 2])
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return (
+            float(np.interp(t_s, self.t, self.theta)),
+            float(np.interp(t_s, self.t, self.psi)),
+        )
+
+    @property
+    def max_abs_theta(self) -> float:
+        return float(np.max(np.abs(self.theta)))
+
+
+def make_profile(spec: str) -> PiecewiseProfile | SineProfile | CsvProfile:
+    """``paper``, ``steps``, ``sine`` or a path to a ``.csv`` file."""
+    if spec == "paper":
+        return paper_profile()
+    if spec == "steps":
+        return steps_profile()
+    if spec == "sine":
+        return SineProfile()
+    if spec.lower().endswith(".csv"):
+        return CsvProfile(spec)
+    raise ProfileError(f"--profile {spec!r}: expected paper, steps, sine or a FILE.csv")
+
+
+def parse_disturbance(spec: str) -> Disturbance:
+    """``time,kind,amplitude,duration`` -> :class:`drivers.base.Disturbance` (t_s = time)."""
+    parts = [p.strip() for p in spec.split(",")]
+    form = "time,kind,amplitude,duration (e.g. 17,pitch_torque,-1.2,0.4) or none"
+    if len(parts) != 4:
+        raise ProfileError(f"--disturb {spec!r}: expected {form}")
+    t_text, kind, a_text, d_text = parts
+    try:
+        t, a, d = float(t_text), float(a_text), float(d_text)
+    except ValueError:
+        raise ProfileError(f"--disturb {spec!r}: expected numbers in {form}") from None
+    if not (math.isfinite(t) and t >= 0.0):
+        raise ProfileError(f"--disturb {spec!r}: time: expected a number >= 0 s, got {t_text}")
+    try:
+        return Disturbance(kind, a, d, t)
+    except ValueError as exc:
+        raise ProfileError(f"--disturb {spec!r}: {exc}") from None
+
+
+def parse_disturbances(specs: Sequence[str] | None) -> list[Disturbance] | None:
+    """All ``--disturb`` options; ``None`` when none were given (the run's default applies),
+    ``[]`` for ``none``. ``none`` cannot be mixed with other specs."""
+    if not specs:
+        return None
+    if any(s.strip().lower() == "none" for s in specs):
+        if len(specs) > 1:
+            raise ProfileError("--disturb none: expected on its own, not with other --disturb")
+        return []
+    return sorted((parse_disturbance(s) for s in specs), key=lambda d: d.t_s or 0.0)

@@ -1,0 +1,285 @@
+"""Real-time scheduling policy for the loop process: ``--rt auto|fifo|deadline|none``.
+
+``auto``
+    Tries SCHED_FIFO at ``loop.rt_priority``, then ``nice -20``, then stays normal; the
+    result says which it got and why the others failed.
+``fifo``
+    SCHED_FIFO or an error (exit 2) saying why (no privilege: run as root, or grant
+    ``LimitRTPRIO`` in the systemd unit).
+``deadline``
+    SCHED_DEADLINE through the ``sched_setattr`` system call (314 on x86_64, 274 on
+    arm64; a 56-byte ``struct sched_attr``), runtime ``loop.deadline_runtime_us`` (at
+    least 5 ms: a budget shorter than one GC pass or one slow tick is throttled into a lost
+    period), deadline = period = the loop period. Pitfalls handled: a task pinned to a
+    subset of CPUs is refused with EPERM (the error says so); ``SCHED_FLAG_RESET_ON_FORK``
+    is set so that a child process or thread started later falls back to SCHED_OTHER
+    instead of failing with EAGAIN; the policy is applied last, after every socket and
+    its threads exist (the caller's order), and the number of threads at that moment is
+    reported.
+``none``
+    Normal scheduling.
+
+Memory is locked (``mlockall(MCL_CURRENT | MCL_FUTURE)``) when ``loop.lock_memory`` is set
+and allowed; a refusal is reported, not fatal. :func:`restore` returns the process to
+SCHED_OTHER, nice 0 and unlocked memory (used by the benchmark between policies).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import errno
+import os
+import platform
+import threading
+from dataclasses import dataclass, field
+
+from aero_rt.errors import AeroRtError
+
+__all__ = [
+    "POLICIES",
+    "SCHED_DEADLINE",
+    "SCHED_FLAG_RESET_ON_FORK",
+    "RtPolicyError",
+    "RtResult",
+    "SchedAttr",
+    "apply_policy",
+    "current_policy",
+    "lock_memory",
+    "restore",
+    "sched_setattr_syscall_number",
+    "set_deadline",
+]
+
+POLICIES = ("auto", "fifo", "deadline", "none")
+SCHED_DEADLINE = 6
+SCHED_FLAG_RESET_ON_FORK = 0x01
+_SYSCALLS = {"x86_64": (314, 315), "amd64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275)}
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+class RtPolicyError(AeroRtError):
+    """An explicitly requested real-time policy could not be applied."""
+
+
+class SchedAttr(ctypes.Structure):
+    """``struct sched_attr`` of ``sched_setattr(2)`` (56 bytes, SCHED_ATTR_SIZE_VER1)."""
+
+    _fields_ = [
+        ("size", ctypes.c_uint32),
+        ("sched_policy", ctypes.c_uint32),
+        ("sched_flags", ctypes.c_uint64),
+        ("sched_nice", ctypes.c_int32),
+        ("sched_priority", ctypes.c_uint32),
+        ("sched_runtime", ctypes.c_uint64),
+        ("sched_deadline", ctypes.c_uint64),
+        ("sched_period", ctypes.c_uint64),
+        ("sched_util_min", ctypes.c_uint32),
+        ("sched_util_max", ctypes.c_uint32),
+    ]
+
+
+@dataclass
+class RtResult:
+    """What the process got: ``policy`` (``fifo``, ``deadline``, ``nice``, ``normal``),
+    a human ``detail``, why the better ones failed (``failures``), memory lock status."""
+
+    requested: str
+    policy: str
+    detail: str
+    failures: list[str] = field(default_factory=list)
+    memory_locked: bool = False
+    memory_note: str = ""
+    threads: int = 1
+
+    @property
+    def realtime(self) -> bool:
+        """True under SCHED_FIFO or SCHED_DEADLINE (spinning before a deadline pays off)."""
+        return self.policy in ("fifo", "deadline")
+
+    def describe(self) -> str:
+        text = self.detail
+        if self.failures:
+            text += " (" + "; ".join(self.failures) + ")"
+        mem = "locked" if self.memory_locked else f"not locked: {self.memory_note}"
+        text += ", memory " + mem
+        return text
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
+
+
+def sched_setattr_syscall_number(machine: str | None = None) -> int:
+    """The ``sched_setattr`` system call number for this architecture."""
+    m = (machine or platform.machine()).lower()
+    if m not in _SYSCALLS:
+        raise RtPolicyError(
+            f"--rt deadline: sched_setattr syscall number unknown for {m!r}; "
+            "expected x86_64 or arm64"
+        )
+    return _SYSCALLS[m][0]
+
+
+def _native_threads() -> int:
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return threading.active_count()
+
+
+def set_deadline(runtime_ns: int, period_ns: int, deadline_ns: int | None = None) -> None:
+    """Put the calling thread under SCHED_DEADLINE (``SCHED_FLAG_RESET_ON_FORK`` set).
+
+    Raises :class:`RtPolicyError` with the errno's meaning for this policy.
+    """
+    deadline_ns = period_ns if deadline_ns is None else deadline_ns
+    if runtime_ns < 5_000_000:
+        raise RtPolicyError(
+            f"--rt deadline: runtime {runtime_ns / 1e6:g} ms: expected >= 5 ms (a shorter "
+            "budget is throttled by one GC pass or a slow tick)"
+        )
+    if not runtime_ns <= deadline_ns <= period_ns:
+        raise RtPolicyError(
+            f"--rt deadline: expected runtime <= deadline <= period, got {runtime_ns} ns, "
+            f"{deadline_ns} ns, {period_ns} ns"
+        )
+    attr = SchedAttr(
+        size=ctypes.sizeof(SchedAttr),
+        sched_policy=SCHED_DEADLINE,
+        sched_flags=SCHED_FLAG_RESET_ON_FORK,
+        sched_runtime=runtime_ns,
+        sched_deadline=deadline_ns,
+        sched_period=period_ns,
+    )
+    libc = _libc()
+    libc.syscall.restype = ctypes.c_long
+    rc = libc.syscall(
+        ctypes.c_long(sched_setattr_syscall_number()), 0, ctypes.byref(attr), ctypes.c_uint(0)
+    )
+    if rc != 0:
+        err = ctypes.get_errno()
+        why = os.strerror(err)
+        if err == errno.EPERM:
+            n_cpu = os.cpu_count() or 1
+            pinned = len(os.sched_getaffinity(0)) < n_cpu
+            why += (
+                " (the task is pinned to a subset of CPUs: SCHED_DEADLINE needs the whole "
+                "root domain)" if pinned else " (needs root or CAP_SYS_NICE)"
+            )
+        elif err == errno.EBUSY:
+            why += " (admission control: not enough deadline bandwidth left)"
+        raise RtPolicyError(f"--rt deadline: sched_setattr failed: {why}")
+
+
+def lock_memory() -> tuple[bool, str]:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``; (locked, reason when not)."""
+    libc = _libc()
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        return True, ""
+    err = ctypes.get_errno()
+    return False, f"mlockall: {os.strerror(err)} (raise LimitMEMLOCK or run as root)"
+
+
+def current_policy() -> str:
+    """The calling process's scheduling policy name (``SCHED_OTHER``, ``SCHED_FIFO``...)."""
+    names = {
+        os.SCHED_OTHER: "SCHED_OTHER",
+        os.SCHED_FIFO: "SCHED_FIFO",
+        os.SCHED_RR: "SCHED_RR",
+        getattr(os, "SCHED_BATCH", 3): "SCHED_BATCH",
+        getattr(os, "SCHED_IDLE", 5): "SCHED_IDLE",
+        SCHED_DEADLINE: "SCHED_DEADLINE",
+    }
+    p = os.sched_getscheduler(0)
+    return names.get(p, str(p))
+
+
+def _try_fifo(priority: int) -> str | None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return None
+    except OSError as exc:
+        return f"SCHED_FIFO {priority}: {exc.strerror} (needs root or LimitRTPRIO >= {priority})"
+
+
+def _try_nice() -> str | None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -20)
+        return None
+    except OSError as exc:
+        return f"nice -20: {exc.strerror} (needs root or LimitNICE)"
+
+
+def apply_policy(
+    requested: str,
+    *,
+    priority: int = 80,
+    period_ns: int = 20_000_000,
+    runtime_ns: int = 8_000_000,
+    memory_lock: bool = True,
+) -> RtResult:
+    """Apply ``requested`` (one of :data:`POLICIES`) to the calling process.
+
+    Call it last in start-up, after sockets and their threads exist. ``fifo`` and
+    ``deadline`` raise :class:`RtPolicyError` when refused; ``auto`` falls back and lists
+    the reasons in :attr:`RtResult.failures`.
+    """
+    if requested not in POLICIES:
+        raise RtPolicyError(f"--rt {requested!r}: expected one of {', '.join(POLICIES)}")
+    threads = _native_threads()
+    res: RtResult
+    if requested == "none":
+        res = RtResult(requested, "normal", "normal scheduling (--rt none)")
+    elif requested == "fifo":
+        err = _try_fifo(priority)
+        if err:
+            raise RtPolicyError(f"--rt fifo: {err}")
+        res = RtResult(requested, "fifo", f"SCHED_FIFO priority {priority}")
+    elif requested == "deadline":
+        set_deadline(runtime_ns, period_ns)
+        res = RtResult(
+            requested,
+            "deadline",
+            f"SCHED_DEADLINE runtime {runtime_ns / 1e6:g} ms / period {period_ns / 1e6:g} ms "
+            f"(reset-on-fork; {threads} thread(s) at start)",
+        )
+    else:
+        failures: list[str] = []
+        err = _try_fifo(priority)
+        if err is None:
+            res = RtResult(requested, "fifo", f"SCHED_FIFO priority {priority}")
+        else:
+            failures.append(err)
+            err = _try_nice()
+            if err is None:
+                res = RtResult(requested, "nice", "SCHED_OTHER nice -20", failures)
+            else:
+                failures.append(err)
+                res = RtResult(requested, "normal", "normal scheduling", failures)
+    res.threads = threads
+    if memory_lock:
+        res.memory_locked, res.memory_note = lock_memory()
+    else:
+        res.memory_note = "loop.lock_memory = false"
+    return res
+
+
+def restore() -> None:
+    """Back to SCHED_OTHER, nice 0, memory unlocked (best effort, never raises)."""
+    try:
+        attr = SchedAttr(size=ctypes.sizeof(SchedAttr), sched_policy=os.SCHED_OTHER)
+        libc = _libc()
+        libc.syscall.restype = ctypes.c_long
+        if os.sched_getscheduler(0) == SCHED_DEADLINE:
+            libc.syscall(
+                ctypes.c_long(sched_setattr_syscall_number()), 0, ctypes.byref(attr),
+                ctypes.c_uint(0),
+            )
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, RtPolicyError):
+        pass
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    _libc().munlockall()

@@ -1,0 +1,250 @@
+"""The deadline loop's scheduling logic against a fake clock (deterministic, no wall time).
+
+Stalls are injected by a fake driver that advances the fake clock inside ``read()``, so
+each overrun case is exact: which deadlines are skipped, where the grid resumes, when the
+consecutive-miss rule trips.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
+
+from aero_rt.config import SafetyConfig
+from aero_rt.loop import ControlLoop, timing_stats
+from aero_rt.record import FIELD_NAMES
+from aero_rt.safety import FAULT_OVERRUN, Supervisor
+from drivers.base import Disturbance, DriverState
+
+T = 20_000_000  # ns
+
+
+def make_loop(
+    driver: FakeDriver,
+    *,
+    duration_s: float = 1.0,
+    clock: FakeClock | None = None,
+    rampdown_s: float = 0.0,
+    max_misses: int = 5,
+    bank: FakeBank | None = None,
+    **kw: object,
+) -> tuple[ControlLoop, FakeClock, FakeBank]:
+    clock = clock or FakeClock()
+    bank = bank or FakeBank()
+    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_consecutive_misses=max_misses)
+    loop = ControlLoop(
+        driver.open(), bank, ConstantProfile(), sup, period_s=0.02, duration_s=duration_s,
+        clock=clock, freeze_gc=False, **kw,  # type: ignore[arg-type]
+    )
+    return loop, clock, bank
+
+
+def test_tick_count_exact_and_deadlines_on_the_grid() -> None:
+    loop, clock, _ = make_loop(FakeDriver(), duration_s=1.0)
+    res = loop.run()
+    assert res.clean and res.reason.startswith("completed")
+    rec = res.records
+    assert len(rec) == 50
+    assert list(rec["tick"]) == list(range(50))
+    # every sleep targets t0 + k T exactly, t0 one period after start-up
+    t0 = clock.sleeps[0]
+    assert clock.sleeps == [t0 + k * T for k in range(50)]
+    assert np.all(rec["late_us"] == 0.0)
+    assert np.all(rec["missed"] == 0)
+    assert np.allclose(rec["t_s"], np.arange(50) * 0.02)
+    assert np.allclose(rec["period_us"][1:], 20_000.0)
+
+
+def test_wake_latency_is_measured_not_accumulated() -> None:
+    # a constant 300 us wake-up latency must show as lateness on every tick, never drift
+    clock = FakeClock(wake_latency_ns=300_000)
+    loop, _, _ = make_loop(FakeDriver(), duration_s=1.0, clock=clock)
+    rec = loop.run().records
+    assert np.allclose(rec["late_us"], 300.0)
+    t0 = clock.sleeps[0]
+    assert clock.sleeps[-1] == t0 + 49 * T  # the grid did not move
+
+
+def test_stall_skips_missed_periods_without_a_burst_and_the_grid_resumes() -> None:
+    clock = FakeClock()
+    stall_ns = int(2.5 * T)
+
+    def on_read(n: int) -> None:
+        if n == 11:  # read #0 is start-up; read 11 is tick k = 10
+            clock.advance(stall_ns)
+
+    loop, _, _ = make_loop(FakeDriver(on_read=on_read), duration_s=1.0, clock=clock)
+    res = loop.run()
+    rec = res.records
+    ticks = list(rec["tick"])
+    # tick 10 stalled for 2.5 T: deadlines 11 and 12 have passed, 12 is run late, 11 skipped
+    assert ticks[:11] == list(range(11))
+    assert ticks[11] == 12
+    assert rec["missed"][11] == 1
+    assert rec["late_us"][11] == pytest.approx(0.5 * T / 1000)
+    # no burst: every later tick is one grid period after the previous, on time
+    assert ticks[12:] == list(range(13, 50))
+    assert np.all(rec["late_us"][12:] == 0.0)
+    assert res.missed == 1 and res.late_ticks == 1
+    assert res.clean  # one stall (2 deadlines) is under the limit of 5
+    assert len(rec) == 49  # 50 grid deadlines, one skipped
+
+
+def test_overrun_into_next_period_is_a_late_tick_without_skip() -> None:
+    clock = FakeClock()
+
+    def on_read(n: int) -> None:
+        if n == 6:
+            clock.advance(int(1.3 * T))
+
+    loop, _, _ = make_loop(FakeDriver(on_read=on_read), duration_s=0.4, clock=clock)
+    res = loop.run()
+    rec = res.records
+    assert list(rec["tick"]) == list(range(20))
+    assert rec["missed"][6] == 0
+    assert rec["late_us"][6] == pytest.approx(0.3 * T / 1000)  # ran 0.3 T behind deadline 6
+    assert res.late_ticks == 1 and res.missed == 0
+
+
+@pytest.mark.parametrize("limit", [3, 5])
+def test_consecutive_misses_trip_the_safe_state(limit: int) -> None:
+    clock = FakeClock()
+    driver = FakeDriver()
+
+    def on_read(n: int) -> None:
+        if n >= 5:  # from tick 4 on, every read overruns its period by 10 %
+            clock.advance(int(1.1 * T))
+
+    driver.on_read = on_read
+    loop, _, _ = make_loop(driver, duration_s=2.0, clock=clock, max_misses=limit)
+    res = loop.run()
+    assert not res.clean and res.exit_code == 1
+    assert res.fault & FAULT_OVERRUN
+    assert f"{limit} consecutive deadlines missed" in res.reason
+    # the tripping tick is recorded with 0 V and the fault; the driver is left safe
+    last = res.records[-1]
+    assert last["v_pitch"] == 0.0 and last["v_yaw"] == 0.0
+    assert last["fault"] & FAULT_OVERRUN
+    assert driver.state is DriverState.INACTIVE
+    assert driver.amps[-1] is False and driver.writes[-1] == (0.0, 0.0)
+    assert len(res.records) == 5 + limit  # ticks 0-4 on time, then `limit` late ones
+
+
+def test_one_long_stall_of_n_periods_trips() -> None:
+    clock = FakeClock()
+
+    def on_read(n: int) -> None:
+        if n == 3:
+            clock.advance(7 * T)
+
+    loop, _, _ = make_loop(FakeDriver(on_read=on_read), duration_s=1.0, clock=clock)
+    res = loop.run()
+    assert res.fault & FAULT_OVERRUN
+    assert res.records["missed"][-1] == 6
+
+
+def test_lockstep_never_sleeps_and_takes_time_from_the_device() -> None:
+    driver = FakeDriver(lockstep=True, on_read=lambda n: (0.0, 0.0, 0.02 * n + 100.0))
+    loop, clock, _ = make_loop(driver, duration_s=0.5)
+    res = loop.run()
+    assert clock.sleeps == []
+    assert len(res.records) == 25
+    # loop time = device time since the first tick's read (the start-up read is at 100 s)
+    assert np.allclose(res.records["t_s"], 0.02 * np.arange(25))
+
+
+def test_orderly_stop_ramps_down_then_stops() -> None:
+    driver = FakeDriver()
+    loop, _, _ = make_loop(driver, duration_s=0.2, rampdown_s=0.1, bank=FakeBank((10.0, -4.0)))
+    res = loop.run()
+    assert res.clean
+    rec = res.records
+    assert len(rec) == 10 + 5 + 1
+    assert np.allclose(rec["v_pitch"][:10], 10.0)
+    assert np.allclose(rec["v_pitch"][10:], [10.0, 8.0, 6.0, 4.0, 2.0, 0.0])
+    assert np.allclose(rec["v_yaw"][10:], [-4.0, -3.2, -2.4, -1.6, -0.8, 0.0])
+    assert driver.amps[-1] is False
+
+
+def test_stop_command_is_clean_and_status_reports() -> None:
+    driver = FakeDriver()
+    replies: list[dict[str, object]] = []
+
+    class Control:
+        def __init__(self) -> None:
+            self.loop: ControlLoop | None = None
+            self.n = 0
+
+        def poll(self) -> int:
+            self.n += 1
+            assert self.loop is not None
+            if self.n == 5:
+                replies.append(self.loop.handle_command({"cmd": "status"}))
+            if self.n == 10:
+                replies.append(self.loop.handle_command({"cmd": "stop"}))
+            return 0
+
+    ctl = Control()
+    loop, _, _ = make_loop(driver, duration_s=5.0, control=ctl)
+    ctl.loop = loop
+    res = loop.run()
+    assert res.clean and res.reason == "stop command"
+    assert len(res.records) == 11
+    assert replies[0]["ok"] is True and replies[0]["tick"] == 4
+    assert replies[1] == {"ok": True, "stopping": True}
+
+
+def test_reference_commands_set_step_and_refuse_beyond_the_soft_limit() -> None:
+    loop, _, bank = make_loop(FakeDriver(), duration_s=0.1)
+    ref = {"cmd": "reference", "psi_deg": None}
+    ok = loop.handle_command({**ref, "mode": "set", "theta_deg": 10.0})
+    assert ok["ok"] and ok["theta_ref_deg"] == pytest.approx(10.0)
+    ok = loop.handle_command({**ref, "mode": "step", "theta_deg": 5.0, "psi_deg": 90.0})
+    assert ok["theta_ref_deg"] == pytest.approx(15.0)
+    assert ok["psi_ref_deg"] == pytest.approx(90.0)  # profile psi 0 + step 90
+    bad = loop.handle_command({**ref, "mode": "set", "theta_deg": 70.0})
+    assert bad["ok"] is False and "soft limit" in bad["error"]
+    loop.run()
+    assert bank.refs[-1] == pytest.approx((math.radians(15.0), math.radians(90.0)))
+
+
+def test_pause_freezes_the_profile_clock() -> None:
+    class Ramp:
+        def at(self, t_s: float) -> tuple[float, float]:
+            return 0.01 * t_s, 0.0
+
+    loop, _, bank = make_loop(FakeDriver(), duration_s=0.1)
+    loop.profile = Ramp()
+    loop.t_s = 0.04
+    loop.handle_command({"cmd": "pause"})
+    loop.run()
+    assert all(r[0] == pytest.approx(0.0004) for r in bank.refs)
+
+
+def test_disturb_command_on_hardware_is_refused_with_clear_text() -> None:
+    loop, _, _ = make_loop(FakeDriver(supports_disturbances=False), duration_s=0.1)
+    rep = loop.handle_command(
+        {"cmd": "disturb", "kind": "pitch_torque", "amplitude": 1.0, "duration_s": 0.2}
+    )
+    assert rep["ok"] is False and "cannot inject" in rep["error"]
+
+
+def test_scheduled_disturbances_are_injected_at_their_time() -> None:
+    driver = FakeDriver()
+    d = Disturbance("pitch_torque", -1.0, 0.3, t_s=0.1)
+    loop, _, _ = make_loop(driver, duration_s=0.3, disturbances=[d])
+    loop.run()
+    # t_s = 0.1 s is tick 5: injected right after its read (the 7th, counting start-up)
+    assert driver.injected == [(7, Disturbance("pitch_torque", -1.0, 0.3, None))]
+
+
+def test_record_buffer_is_the_shared_record_type_and_timing_stats() -> None:
+    loop, _, _ = make_loop(FakeDriver(), duration_s=0.2, clock=FakeClock(wake_latency_ns=1000))
+    res = loop.run()
+    assert res.records.dtype.names == FIELD_NAMES
+    st = timing_stats(res.records)
+    assert st.ticks == 10 and st.late_median_us == pytest.approx(1.0)
+    assert st.period_mean_us == pytest.approx(20_000.0)
