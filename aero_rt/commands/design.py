@@ -1,0 +1,147 @@
+"""``aero-rt design``: Algorithm 1 on a config, a controller bank file and a report.
+
+Without arguments it reproduces the paper (the default config) and writes the bank where
+``aero-rt run`` looks for it by default (the cache, named by the config's design hash).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+__all__ = ["HELP", "add_arguments", "report_dict", "report_text", "run"]
+
+HELP = "design the controller bank (Algorithm 1) from a config and print the report"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt design``."""
+    parser.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    parser.add_argument(
+        "--out", metavar="FILE",
+        help="bank file to write (default: the cache path that `aero-rt run` loads, "
+             "$XDG_CACHE_HOME/aero-rt/bank-<design hash>.json)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]:
+    """The machine-readable report of a bank dict (the keys of ``--json``).
+
+    ``controllers`` lists, per diagonal channel of ``K~_f``, the continuous-time
+    realisation in negative-feedback error form ``u = K (r - y)``.
+    """
+    points = []
+    for p in bank["points"]:
+        points.append({
+            "theta_eq_deg": p["theta_eq_deg"],
+            "u_eq": p["u_eq"],
+            "eps_max": p["eps_max"],
+            "gamma": p["gamma"],
+            "gamma_min": p["gamma_min"],
+            "gamma_achieved": p["gamma_achieved"],
+            "orders": p["orders"],
+            "full_order": p["full_order"],
+            "stable": p["stable"],
+            "cross_stable": p["cross_stable"],
+            "full_cross_stable": p["full_cross_stable"],
+            "stability_margin": p["stability_margin"],
+            "controllers": [
+                {"input": c["input"], "output": c["output"],
+                 "A": c["A"], "B": c["B"], "C": c["C"], "D": c["D"]}
+                for c in p["simplified_continuous"]
+            ],
+        })
+    return {
+        "bank": path,
+        "content_hash": bank["content_hash"],
+        "period_s": bank["period_s"],
+        "discretisation": bank["discretisation"],
+        "inputs": bank["inputs"],
+        "outputs": bank["outputs"],
+        "rga": bank["rga"],
+        "pairing": bank["pairing"],
+        "selection": bank["selection"],
+        "nu_gap": bank["nu_gap"],
+        "warnings": bank["warnings"],
+        "points": points,
+    }
+
+
+def _yes(v: bool) -> str:
+    return "yes" if v else "NO"
+
+
+def report_text(bank: dict[str, Any], path: str | None = None) -> str:
+    """The human-readable report (degrees at this edge only)."""
+    ins, outs = bank["inputs"], bank["outputs"]
+    pts = bank["points"]
+    lines = [
+        f"aero-rt design: {len(pts)} equilibrium point(s), period {bank['period_s']:g} s "
+        f"({bank['discretisation']})",
+        "",
+        f"RGA (rows: outputs {', '.join(outs)}; columns: inputs {', '.join(ins)}), eq. (1):",
+    ]
+    for row in bank["rga"]:
+        lines.append("  " + "  ".join(f"{v:9.4f}" for v in row))
+    pairs = ", ".join(f"{ins[k]} -> {outs[j]}" for k, j in bank["pairing"])
+    lines += [f"pairing (eq. 2): {pairs}", ""]
+    head = (f"{'pt':>3} {'theta_eq':>9} {'u_eq [V]':>18} {'eps_max':>8} {'gamma':>7} "
+            f"{'orders':>7} {'stable':>6}  cross-stable (simplified | full K_f) with models")
+    lines += [head, f"{'':>3} {'[deg]':>9}"]
+    for i, p in enumerate(pts):
+        u = ", ".join(f"{v:.4f}" for v in p["u_eq"])
+        orders = ",".join(str(o) for o in p["orders"])
+        cross = " ".join(f"{j + 1}:{_yes(v)}" for j, v in enumerate(p["cross_stable"]))
+        full = " ".join(f"{j + 1}:{_yes(v)}" for j, v in enumerate(p["full_cross_stable"]))
+        lines.append(
+            f"{i + 1:>3} {p['theta_eq_deg']:>9.3f} {'(' + u + ')':>18} {p['eps_max']:>8.4f} "
+            f"{p['gamma']:>7.4f} {orders:>7} {_yes(p['stable']):>6}  {cross} | {full}"
+        )
+    lines.append("")
+    if bank["nu_gap"]:
+        lines.append("nu-gap between neighbours (shaped plants) vs margins b(G_sh, K~):")
+        for g in bank["nu_gap"]:
+            i, j = g["points"]
+            cov = ", ".join(
+                f"{a + 1} covers {b + 1}: {_yes(c)}"
+                for (a, b), c in zip(((i, j), (j, i)), g["covered"], strict=True)
+            )
+            lines.append(
+                f"  {i + 1}-{j + 1}: nu-gap {g['nu_gap']:.4f}, b = {g['margins'][0]:.4f} / "
+                f"{g['margins'][1]:.4f}; {cov}"
+            )
+    for w in bank["warnings"]:
+        lines.append(f"warning: {w}")
+    if path:
+        lines += ["", f"bank written to {path} ({bank['content_hash'][:19]}...)"]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Design, write the bank, print the report; 0 on success (2 on a user error)."""
+    from aero_rt.config import load_config
+    from controllers.bankfile import default_bank_path, save_bank
+    from controllers.design import design_bank
+
+    cfg = load_config(args.config)
+    bank = design_bank(cfg)
+    out = args.out if args.out else str(default_bank_path(cfg))
+    try:
+        save_bank(out, bank)
+    except OSError as exc:
+        from controllers.errors import BankFileError
+
+        raise BankFileError(
+            f"bank file {out}: cannot be written ({exc.strerror}); expected a writable path"
+        ) from None
+    if args.json:
+        json.dump(report_dict(bank, out), sys.stdout, indent=1, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(report_text(bank, out))
+    if not all(p["stable"] for p in bank["points"]):
+        return 1
+    return 0
