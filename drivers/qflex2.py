@@ -71,6 +71,7 @@ from drivers.qflex2_frame import (
     encode_command,
 )
 from drivers.registry import DriverURL
+from drivers.url_options import URLOptions
 
 __all__ = [
     "STATUS_NO_REPLY",
@@ -569,7 +570,7 @@ class Qflex2Driver(AeroDriver):
     @classmethod
     def _common_options(cls, parsed: DriverURL, context: dict[str, Any],
                         extra: tuple[str, ...]) -> dict[str, Any]:
-        opts = _Options(parsed, ("timeout_ms", "max_bad", "pitch_cpr", "yaw_cpr", "pitch_sign",
+        opts = URLOptions(parsed, ("timeout_ms", "max_bad", "pitch_cpr", "yaw_cpr", "pitch_sign",
                                  "yaw_sign", "theta0_deg", "hello", *extra))
         config = context.get("config")
         theta0_deg = config.sim.theta0_deg if config is not None else -60.0
@@ -591,61 +592,6 @@ class Qflex2Driver(AeroDriver):
         }
 
 
-class _Options:
-    """URL option parsing with one-line errors naming the option and what it expects."""
-
-    def __init__(self, parsed: DriverURL, known: tuple[str, ...]) -> None:
-        self.parsed = parsed
-        unknown = sorted(set(parsed.options) - set(known))
-        if unknown:
-            raise DriverError(
-                f"driver URL {parsed.raw!r}: unknown option {unknown[0]!r}; expected one of "
-                f"{', '.join(known)}"
-            )
-
-    def _bad(self, key: str, expected: str, got: str) -> DriverError:
-        return DriverError(f"driver URL {self.parsed.raw!r}: option {key}: expected {expected}, "
-                           f"got {got!r}")
-
-    def number(self, key: str, default: float, gt: float | None = None) -> float:
-        text = self.parsed.options.get(key)
-        if text is None:
-            return default
-        try:
-            v = float(text)
-        except ValueError:
-            v = math.nan
-        if not math.isfinite(v) or (gt is not None and not v > gt):
-            raise self._bad(key, "a number" + (f" > {gt:g}" if gt is not None else ""), text)
-        return v
-
-    def integer(self, key: str, default: int, lo: int) -> int:
-        text = self.parsed.options.get(key)
-        if text is None:
-            return default
-        try:
-            v = int(text)
-        except ValueError:
-            v = lo - 1
-        if v < lo:
-            raise self._bad(key, f"an integer >= {lo}", text)
-        return v
-
-    def sign(self, key: str) -> int:
-        text = self.parsed.options.get(key, "1")
-        if text not in ("1", "-1", "+1"):
-            raise self._bad(key, "1 or -1", text)
-        return int(text)
-
-    def flag(self, key: str, default: bool) -> bool:
-        text = self.parsed.options.get(key)
-        if text is None:
-            return default
-        if text.lower() not in ("1", "0", "true", "false"):
-            raise self._bad(key, "1 or 0", text)
-        return text.lower() in ("1", "true")
-
-
 class Qflex2SerialDriver(Qflex2Driver):
     """``qflex2-serial://PORT``: the bridge on a serial port (``qflex2-serial:///dev/ttyACM0``)."""
 
@@ -655,7 +601,7 @@ class Qflex2SerialDriver(Qflex2Driver):
     def from_url(cls, parsed: DriverURL, **context: Any) -> Qflex2SerialDriver:
         """Build from ``qflex2-serial://PORT?baud=...`` (options in the module docstring)."""
         kw = cls._common_options(parsed, context, ("baud",))
-        opts: _Options = kw.pop("_opts")
+        opts: URLOptions = kw.pop("_opts")
         if not parsed.target:
             raise DriverError(
                 f"driver URL {parsed.raw!r}: expected a serial port, e.g. "

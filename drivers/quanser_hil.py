@@ -1,0 +1,345 @@
+"""QFLEX 2 USB AERO through Quanser's HIL SDK: ``quanser-hil://0?board=quanser_aero_usb``.
+
+Quanser's USB protocol is closed; this backend drives the AERO only through Quanser's own
+Python API, ``quanser.hardware.HIL`` (the ``quanser-sdk`` package for Linux, not on PyPI),
+imported when the backend is opened and not before. Verified against a fake of the
+documented API only (tests/quanser_hil_test.py), never on a real board.
+
+Channel map (both AERO generations): encoders 2 (pitch) and 3 (yaw); analog outputs 0 and
+1 (pitch and yaw motor, V); analog inputs 0 and 1 (motor currents, A); digital outputs 0
+and 1 (amplifier enables); other inputs 14002 and 14003 (pitch and yaw tachometers,
+counts/s); other outputs 11000-11002 (LED red, green, blue, 0..1).
+
+Sequence, per the call pattern of Quanser's own Python classes:
+
+=====================  ===============================================================
+when                   calls
+=====================  ===============================================================
+``open()``             ``HIL()``, ``open(board, id)``; ``set_encoder_counts`` (motor
+                       encoders 0, pitch so that the rest angle reads ``theta0_deg``, yaw
+                       0); ``write_analog`` 0 V; ``write_digital`` amplifiers off; LED red;
+                       ``watchdog_set_analog/digital/other_expiration_state``: 0 V,
+                       amplifiers off, LED blue
+``activate()``         ``watchdog_clear`` if expired, 0 V, ``watchdog_start(watchdog_s)``,
+                       amplifiers on, LED green
+each ``read()``        ``watchdog_reload`` (while active; ``False`` = expired, raises),
+                       ``read_encoder``, ``read_analog``, ``read_other``
+each ``write()``       ``write_analog``
+``deactivate()``       0 V, amplifiers off, LED red, ``watchdog_stop``
+``close()``            the above, then ``close``
+=====================  ===============================================================
+
+Each step of the safe path is attempted even when an earlier one failed; the first error
+is kept in ``last_error``. If the process dies without any of this, the board's watchdog
+expires within ``watchdog_s`` and applies 0 V, amplifiers off, LED blue by itself. I/O is
+immediate (no hardware-clocked reader task: the loop owns the clock), so there is no
+``task_*`` call. Encoder counts are unwrapped across the counter's 24-bit range and yaw is
+multi-turn. The time stamp is the host's monotonic clock at the read (immediate I/O has
+no device clock).
+
+URL options: ``board`` (``quanser_aero_usb``, the default, or ``quanser_aero2_usb``),
+``watchdog_s`` (default 0.1), ``pitch_cpr`` / ``yaw_cpr`` (default 2048 / 4096, the AERO
+first generation; check the AERO 2 manual for its encoders), ``pitch_sign`` / ``yaw_sign``,
+``theta0_deg`` (rest pitch; default ``[sim] theta0_deg``, -60). The board identifier is the
+URL's target: ``0``, or ``0@tcpip://localhost:18950`` for Quanser's virtual twin.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from drivers.base import AeroDriver, DriverState, Measurement
+from drivers.encoders import EncoderChannel
+from drivers.errors import DeviceMissing, DriverError
+from drivers.registry import DriverURL
+from drivers.url_options import URLOptions
+
+__all__ = ["BOARDS", "BOARD_LOCKED", "QuanserHILDriver"]
+
+BOARDS = ("quanser_aero_usb", "quanser_aero2_usb")
+#: HIL error code of "board already open" (left locked by a process that died uncleanly).
+BOARD_LOCKED = 1073
+
+ENC_ALL = np.array([0, 1, 2, 3], dtype=np.uint32)
+ENC_PY = np.array([2, 3], dtype=np.uint32)
+AO_MOTORS = np.array([0, 1], dtype=np.uint32)
+AI_CURRENTS = np.array([0, 1], dtype=np.uint32)
+DO_AMPS = np.array([0, 1], dtype=np.uint32)
+OTHER_TACH = np.array([14002, 14003], dtype=np.uint32)
+OTHER_LED = np.array([11000, 11001, 11002], dtype=np.uint32)
+
+LED_RED = (1.0, 0.0, 0.0)
+LED_GREEN = (0.0, 1.0, 0.0)
+LED_BLUE = (0.0, 0.0, 1.0)
+
+
+def _code(exc: BaseException) -> int | None:
+    code = getattr(exc, "error_code", None)
+    return abs(int(code)) if isinstance(code, int) else None
+
+
+def _message(exc: BaseException) -> str:
+    get = getattr(exc, "get_error_message", None)
+    text = ""
+    if callable(get):
+        try:
+            text = str(get())
+        except Exception:
+            text = ""
+    text = text or str(exc) or type(exc).__name__
+    code = _code(exc)
+    return f"{text.strip().splitlines()[0]}" + (f" (error {code})" if code is not None else "")
+
+
+class QuanserHILDriver(AeroDriver):
+    """AERO on a QFLEX 2 USB panel through ``quanser.hardware.HIL``.
+
+    Parameters
+    ----------
+    board_id : str
+        Board identifier (``"0"``; ``"0@tcpip://localhost:18950"`` for the virtual twin).
+    board_type : str
+        One of :data:`BOARDS`.
+    voltage_limit : float
+        Clamp of the contract, V.
+    watchdog_s : float
+        Hardware watchdog timeout, s: the board goes to 0 V, amplifiers off, LED blue if
+        not reloaded for this long.
+    pitch_cpr, yaw_cpr : int
+        Encoder counts per revolution.
+    pitch_sign, yaw_sign : int
+        ``1`` or ``-1``.
+    theta0 : float
+        Pitch (rad) the rig rests at on open; the pitch encoder is preset to it.
+    clock : callable
+        Monotonic clock for the time stamps, s.
+    """
+
+    scheme = "quanser-hil"
+
+    def __init__(
+        self,
+        board_id: str = "0",
+        board_type: str = "quanser_aero_usb",
+        *,
+        voltage_limit: float = 24.0,
+        watchdog_s: float = 0.1,
+        pitch_cpr: int = 2048,
+        yaw_cpr: int = 4096,
+        pitch_sign: int = 1,
+        yaw_sign: int = 1,
+        theta0: float = math.radians(-60.0),
+        clock: Callable[[], float] = time.monotonic,
+        url: str = "",
+    ) -> None:
+        super().__init__(voltage_limit)
+        self.url = url or f"quanser-hil://{board_id}?board={board_type}"
+        if board_type not in BOARDS:
+            raise DriverError(f"{self.url}: board {board_type!r}: expected one of "
+                              f"{', '.join(BOARDS)}")
+        if not (math.isfinite(watchdog_s) and watchdog_s > 0.0):
+            raise DriverError(f"{self.url}: watchdog_s {watchdog_s!r}: expected a time > 0 s")
+        self.board_id = board_id
+        self.board_type = board_type
+        self.watchdog_s = float(watchdog_s)
+        self.theta0 = float(theta0)
+        self.pitch = EncoderChannel(pitch_cpr, pitch_sign, 24)
+        self.yaw = EncoderChannel(yaw_cpr, yaw_sign, 24)
+        self._clock = clock
+        self._card: Any = None
+        self._watchdog_running = False
+        self._enc = np.zeros(2, dtype=np.int32)
+        self._cur = np.zeros(2, dtype=np.float64)
+        self._tach = np.zeros(2, dtype=np.float64)
+        self._volts = np.zeros(2, dtype=np.float64)
+        self._amps = np.zeros(2, dtype=np.int8)
+        self._led = np.zeros(3, dtype=np.float64)
+        self._t0 = 0.0
+
+    def describe(self) -> str:
+        return f"quanser-hil://{self.board_id}?board={self.board_type}"
+
+    # ------------------------------------------------------------------ SDK access
+    def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
+        try:
+            return fn(*args)
+        except Exception as exc:
+            raise DriverError(f"{self.url}: {what} failed: {_message(exc)}; check the USB "
+                              "cable and the AERO's power") from exc
+
+    def _set_led(self, rgb: tuple[float, float, float]) -> None:
+        self._led[:] = rgb
+        self._call("write_other (LED)", self._card.write_other, OTHER_LED, 3, self._led)
+
+    @staticmethod
+    def _load_sdk() -> Any:
+        try:
+            from quanser.hardware import HIL  # type: ignore[import-not-found]
+        except ImportError:
+            raise DeviceMissing(
+                "quanser-hil://: the Quanser SDK's Python API (quanser.hardware) is not "
+                "installed; install Quanser's quanser-sdk package for Linux and its Python "
+                "wheels (Quanser's SDK installation guide), or use qflex2-serial:// or sim://"
+            ) from None
+        return HIL
+
+    # ------------------------------------------------------------------ hooks
+    def _open(self) -> None:
+        HIL = self._load_sdk()
+        card = HIL()
+        try:
+            card.open(self.board_type, self.board_id)
+        except Exception as exc:
+            if _code(exc) == BOARD_LOCKED:
+                raise DeviceMissing(
+                    f"{self.url}: the board is already open (HIL error {BOARD_LOCKED}): another "
+                    "program holds it, or a run that died uncleanly left its lock; stop other "
+                    "aero-rt or QUARC processes, then remove the stale Quanser semaphore from "
+                    "/dev/shm (or reboot) and try again"
+                ) from None
+            raise DeviceMissing(
+                f"{self.url}: cannot open board {self.board_type} {self.board_id!r}: "
+                f"{_message(exc)}; check the USB cable, the AERO's power and the board type"
+            ) from None
+        self._card = card
+        try:
+            self._configure()
+        except BaseException:
+            self._close()
+            raise
+
+    def _configure(self) -> None:
+        card = self._card
+        preset = np.array([0, 0, self.pitch.counts_for(self.theta0), 0], dtype=np.int32)
+        self._call("set_encoder_counts", card.set_encoder_counts, ENC_ALL, 4, preset)
+        self._volts[:] = 0.0
+        self._call("write_analog", card.write_analog, AO_MOTORS, 2, self._volts)
+        self._amps[:] = 0
+        self._call("write_digital", card.write_digital, DO_AMPS, 2, self._amps)
+        self._set_led(LED_RED)
+        low = self._digital_low()
+        self._call("watchdog_set_analog_expiration_state",
+                   card.watchdog_set_analog_expiration_state, AO_MOTORS, 2,
+                   np.zeros(2, dtype=np.float64))
+        self._call("watchdog_set_digital_expiration_state",
+                   card.watchdog_set_digital_expiration_state, DO_AMPS, 2,
+                   np.full(2, low, dtype=np.int32))
+        self._call("watchdog_set_other_expiration_state",
+                   card.watchdog_set_other_expiration_state, OTHER_LED, 3,
+                   np.array(LED_BLUE, dtype=np.float64))
+        self.pitch.reset()
+        self.yaw.reset()
+        self._t0 = self._clock()
+
+    @staticmethod
+    def _digital_low() -> int:
+        try:
+            from quanser.hardware import DigitalState  # type: ignore[import-not-found]
+
+            return int(DigitalState.LOW)
+        except (ImportError, AttributeError):
+            return 0  # DigitalState.LOW
+
+    def _close(self) -> None:
+        card, self._card = self._card, None
+        if card is None:
+            return
+        errors: list[BaseException] = []
+        if self._watchdog_running:
+            self._attempt(errors, card.watchdog_stop)
+            self._watchdog_running = False
+        self._attempt(errors, card.close)
+        if errors:
+            raise DriverError(f"{self.url}: closing the board: {_message(errors[0])}")
+
+    @staticmethod
+    def _attempt(errors: list[BaseException], fn: Callable[..., Any], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:
+            errors.append(exc)
+
+    def _read(self) -> Measurement:
+        card = self._card
+        if self.state is DriverState.ACTIVE and self._watchdog_running:
+            ok = self._call("watchdog_reload", card.watchdog_reload)
+            if ok is False:
+                raise DriverError(
+                    f"{self.url}: the hardware watchdog expired (no reload for "
+                    f"{self.watchdog_s:g} s): the board applied 0 V, amplifiers off, LED blue; "
+                    "the loop stalled (check the loop's overruns)"
+                )
+        self._call("read_encoder", card.read_encoder, ENC_PY, 2, self._enc)
+        self._call("read_analog", card.read_analog, AI_CURRENTS, 2, self._cur)
+        self._call("read_other", card.read_other, OTHER_TACH, 2, self._tach)
+        t = self._clock() - self._t0
+        theta = self.pitch.update(int(self._enc[0]))
+        psi = self.yaw.update(int(self._enc[1]))
+        p, y = self.pitch, self.yaw
+        return Measurement(
+            theta=theta, psi=psi, t_s=t,
+            theta_dot=p.sign * float(self._tach[0]) * p.rad_per_count,
+            psi_dot=y.sign * float(self._tach[1]) * y.rad_per_count,
+            current_pitch=float(self._cur[0]), current_yaw=float(self._cur[1]),
+        )
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        if self.state is DriverState.INACTIVE:  # activate(): its 0 V write comes first
+            self._clear_expired_watchdog()
+        self._volts[0], self._volts[1] = v_pitch, v_yaw
+        self._call("write_analog", self._card.write_analog, AO_MOTORS, 2, self._volts)
+
+    def _clear_expired_watchdog(self) -> None:
+        card = self._card
+        if self._call("watchdog_is_expired", card.watchdog_is_expired):
+            self._call("watchdog_clear", card.watchdog_clear)
+
+    def _set_amplifiers(self, on: bool) -> None:
+        card = self._card
+        if on:
+            self._clear_expired_watchdog()
+            self._call("watchdog_start", card.watchdog_start, self.watchdog_s)
+            self._watchdog_running = True
+            self._amps[:] = 1
+            self._call("write_digital", card.write_digital, DO_AMPS, 2, self._amps)
+            self._set_led(LED_GREEN)
+            return
+        errors: list[BaseException] = []
+        self._amps[:] = 0
+        self._attempt(errors, card.write_digital, DO_AMPS, 2, self._amps)
+        self._led[:] = LED_RED
+        self._attempt(errors, card.write_other, OTHER_LED, 3, self._led)
+        if self._watchdog_running:
+            self._attempt(errors, card.watchdog_stop)
+            self._watchdog_running = False
+        if errors:
+            raise DriverError(f"{self.url}: switching the amplifiers off: {_message(errors[0])}")
+
+    # ------------------------------------------------------------------ URL
+    @classmethod
+    def from_url(cls, parsed: DriverURL, **context: Any) -> QuanserHILDriver:
+        """Build from ``quanser-hil://ID?board=...`` (options in the module docstring)."""
+        opts = URLOptions(parsed, ("board", "watchdog_s", "pitch_cpr", "yaw_cpr", "pitch_sign",
+                                   "yaw_sign", "theta0_deg"))
+        config = context.get("config")
+        vlim = context.get("voltage_limit")
+        if vlim is None:
+            vlim = config.bank.voltage_limit if config is not None else 24.0
+        theta0_deg = config.sim.theta0_deg if config is not None else -60.0
+        return cls(
+            parsed.target or "0",
+            opts.choice("board", "quanser_aero_usb", BOARDS),
+            voltage_limit=float(vlim),
+            watchdog_s=opts.number("watchdog_s", 0.1, gt=0.0),
+            pitch_cpr=opts.integer("pitch_cpr", 2048, lo=1),
+            yaw_cpr=opts.integer("yaw_cpr", 4096, lo=1),
+            pitch_sign=opts.sign("pitch_sign"),
+            yaw_sign=opts.sign("yaw_sign"),
+            theta0=math.radians(opts.number("theta0_deg", theta0_deg)),
+            url=parsed.raw,
+        )

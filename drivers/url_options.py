@@ -1,0 +1,83 @@
+"""Typed access to a driver URL's ``?key=value`` options, with one-line errors.
+
+Shared by the hardware backends (``quanser-hil``, ``qflex2-serial``, ``qflex2-hid``): an
+unknown option or a malformed value raises :class:`~drivers.errors.DriverError` naming the
+URL, the option and what it expects.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+from drivers.errors import DriverError
+from drivers.registry import DriverURL
+
+__all__ = ["URLOptions"]
+
+
+class URLOptions:
+    """The options of ``parsed``; any key not in ``known`` is refused at once."""
+
+    def __init__(self, parsed: DriverURL, known: Iterable[str]) -> None:
+        self.parsed = parsed
+        self.known = tuple(known)
+        unknown = sorted(set(parsed.options) - set(self.known))
+        if unknown:
+            raise DriverError(
+                f"driver URL {parsed.raw!r}: unknown option {unknown[0]!r}; expected one of "
+                f"{', '.join(self.known)}"
+            )
+
+    def _bad(self, key: str, expected: str, got: str) -> DriverError:
+        return DriverError(f"driver URL {self.parsed.raw!r}: option {key}: expected {expected}, "
+                           f"got {got!r}")
+
+    def number(self, key: str, default: float, gt: float | None = None) -> float:
+        """A finite float (``> gt`` when given)."""
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or (gt is not None and not v > gt):
+            raise self._bad(key, "a number" + (f" > {gt:g}" if gt is not None else ""), text)
+        return v
+
+    def integer(self, key: str, default: int, lo: int) -> int:
+        """An integer ``>= lo``."""
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        try:
+            v = int(text)
+        except ValueError:
+            v = lo - 1
+        if v < lo:
+            raise self._bad(key, f"an integer >= {lo}", text)
+        return v
+
+    def sign(self, key: str) -> int:
+        """``1`` or ``-1`` (default 1)."""
+        text = self.parsed.options.get(key, "1")
+        if text not in ("1", "-1", "+1"):
+            raise self._bad(key, "1 or -1", text)
+        return int(text)
+
+    def flag(self, key: str, default: bool) -> bool:
+        """``1``/``0`` (or ``true``/``false``)."""
+        text = self.parsed.options.get(key)
+        if text is None:
+            return default
+        if text.lower() not in ("1", "0", "true", "false"):
+            raise self._bad(key, "1 or 0", text)
+        return text.lower() in ("1", "true")
+
+    def choice(self, key: str, default: str, choices: tuple[str, ...]) -> str:
+        """One of ``choices``."""
+        text = self.parsed.options.get(key, default)
+        if text not in choices:
+            raise self._bad(key, "one of " + ", ".join(choices), text)
+        return text
