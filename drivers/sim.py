@@ -317,6 +317,11 @@ class SimDriver(AeroDriver):
         return (self._th, self._psi, self._thd, self._psd)
 
     @property
+    def command_voltages(self) -> tuple[float, float]:
+        """The last (clamped) voltages written to the device, V, amplifiers on or off."""
+        return (self._vc_p, self._vc_y)
+
+    @property
     def motor_voltages(self) -> tuple[float, float]:
         """Amplifier output voltages now, V: the clamped command, or 0 with amplifiers off."""
         return (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
