@@ -47,7 +47,8 @@ Options: ``seed`` (integer >= 0), ``realtime`` (1/0), ``noise_deg`` (sensor nois
 deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pitch),
 ``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1) and
 ``scale_<param>`` for any Table 1 parameter (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``).
-Unset options come from the ``[sim]`` config section.
+Unset options come from the ``[sim]`` config section. A bad option raises a one-line
+:class:`~drivers.errors.DriverError` naming the URL, the option and what it expects.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ from aero_rt.model import PlantParams, derivatives
 from drivers.base import AeroDriver, Disturbance, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
+from drivers.url_options import URLOptions
 
 __all__ = ["PLANT_PARAMETER_NAMES", "URL_OPTIONS", "SimDriver"]
 
@@ -217,56 +219,50 @@ class SimDriver(AeroDriver):
 
         Raises
         ------
-        ConfigError
-            for a target after ``sim://``, an unknown option or a malformed value; the
-            message names the option and what it expects.
+        DriverError
+            for a target after ``sim://``, an unknown option or a value out of range; the
+            one-line message names the URL, the option and what it expects (the same form
+            as every backend's, :class:`drivers.url_options.URLOptions`).
         """
         where = f"driver URL {parsed.raw!r}"
         if parsed.target.strip("/"):
-            raise ConfigError(
+            raise DriverError(
                 f"{where}: expected nothing between sim:// and '?', got {parsed.target!r}"
             )
+        scale_keys = {f"scale_{name}": name for name in PLANT_PARAMETER_NAMES}
+        opts = URLOptions(parsed, (*URL_OPTIONS, *scale_keys))
+        given = parsed.options
+
+        def refuse(key: str) -> DriverError:
+            expected = URL_OPTIONS.get(key, "a factor > 0")
+            return DriverError(f"{where}: option {key}: expected {expected}, got {given[key]!r}")
+
         kwargs: dict[str, Any] = {}
-        scales: dict[str, float] = {}
-        for key, text in parsed.options.items():
-            if key.startswith("scale_"):
-                name = key.removeprefix("scale_")
-                if name not in PLANT_PARAMETER_NAMES:
-                    raise ConfigError(
-                        f"{where}: option {key}: unknown plant parameter {name!r}; expected "
-                        f"scale_ followed by one of {', '.join(PLANT_PARAMETER_NAMES)}"
-                    )
-                factor = _number(where, key, text, "a factor > 0")
-                if not factor > 0.0:
-                    raise ConfigError(f"{where}: option {key}: expected a factor > 0, got {text!r}")
-                scales[name] = factor
-            elif key not in URL_OPTIONS:
-                raise ConfigError(
-                    f"{where}: unknown option {key!r}; expected one of "
-                    f"{', '.join(URL_OPTIONS)}, scale_<param>"
-                )
-            elif key == "realtime":
-                if text.lower() not in ("1", "0", "true", "false"):
-                    raise ConfigError(f"{where}: option realtime: expected 1 or 0, got {text!r}")
-                kwargs["realtime"] = text.lower() in ("1", "true")
-            elif key in ("seed", "substeps"):
+        if "realtime" in given:
+            kwargs["realtime"] = opts.flag("realtime", True)
+        for key in ("seed", "substeps"):
+            if key in given:
                 try:
-                    count = int(text)
+                    kwargs[key] = int(given[key])
                 except ValueError:
-                    count = -1
-                if count < 0 or (key == "substeps" and not 1 <= count <= 1000):
-                    raise ConfigError(
-                        f"{where}: option {key}: expected {URL_OPTIONS[key]}, got {text!r}"
-                    )
-                kwargs[key] = count
-            else:
-                value = _number(where, key, text, URL_OPTIONS[key])
-                if (key != "theta0_deg" and value < 0.0) or (key == "restitution" and value > 1.0):
-                    raise ConfigError(
-                        f"{where}: option {key}: expected {URL_OPTIONS[key]}, got {text!r}"
-                    )
-                kwargs[{"noise_deg": "noise_std_deg", "lag_s": "motor_tau_s",
-                        "restitution": "stop_restitution"}.get(key, key)] = value
+                    raise refuse(key) from None
+        for key, arg in (("noise_deg", "noise_std_deg"), ("lag_s", "motor_tau_s"),
+                         ("restitution", "stop_restitution"), ("theta0_deg", "theta0_deg")):
+            if key in given:
+                kwargs[arg] = opts.number(key, 0.0)
+        bad = (
+            kwargs.get("seed", 0) < 0,
+            not 1 <= kwargs.get("substeps", 1) <= 1000,
+            kwargs.get("noise_std_deg", 0.0) < 0.0,
+            kwargs.get("motor_tau_s", 0.0) < 0.0,
+            not 0.0 <= kwargs.get("stop_restitution", 0.0) <= 1.0,
+        )
+        for key, wrong in zip(("seed", "substeps", "noise_deg", "lag_s", "restitution"), bad,
+                              strict=True):
+            if wrong:
+                raise refuse(key)
+        scales = {name: opts.number(key, 1.0, gt=0.0) for key, name in scale_keys.items()
+                  if key in given}
         if "theta0_deg" in kwargs:
             kwargs["theta0"] = math.radians(kwargs.pop("theta0_deg"))
         if "seed" not in kwargs and seed is not None:
@@ -277,7 +273,7 @@ class SimDriver(AeroDriver):
                 voltage_limit=voltage_limit, scales=scales, **kwargs,
             )
         except ConfigError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
+            raise DriverError(f"{where}: {exc}") from None
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
@@ -515,13 +511,3 @@ class SimDriver(AeroDriver):
                     thd = -rest * thd
         self._th, self._psi, self._thd, self._psd = th, psi, thd, psd
         self._ve_p, self._ve_y = vp, vy
-
-
-def _number(where: str, key: str, text: str, expected: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: option {key}: expected {expected}, got {text!r}")
-    return value

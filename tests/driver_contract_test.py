@@ -20,7 +20,6 @@ from typing import Any
 
 import pytest
 
-from aero_rt.config import ConfigError
 from drivers.base import AeroDriver, Disturbance, DriverState, Measurement
 from drivers.errors import (
     DeviceMissing,
@@ -345,12 +344,12 @@ def test_bad_disturbances_are_refused_in_one_line(kwargs: dict[str, Any], match:
 
 
 def test_url_errors_are_user_errors_of_the_cli_families() -> None:
-    """A bad sim:// option is a ConfigError (one line, exit 2 in the CLI); an unknown
-    scheme is a DriverError: both are in the families the CLI prints without traceback."""
+    """A bad sim:// option and an unknown scheme are DriverErrors: a family the CLI
+    prints as one line, without traceback (exit 2)."""
     from aero_rt.cli import _user_errors
 
     families = _user_errors()
-    for url, cls in (("sim://?seed=x", ConfigError), ("nope://", UnknownDriver)):
+    for url, cls in (("sim://?seed=x", DriverError), ("nope://", UnknownDriver)):
         with pytest.raises(cls) as info:
             open_driver(url)
         assert isinstance(info.value, families)

@@ -17,7 +17,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from aero_rt.config import ConfigError, parse_config
+from aero_rt.config import parse_config
 from aero_rt.model import ModelError, PlantParams, derivatives, equilibrium, linearize
 from drivers.base import Disturbance
 from drivers.errors import DriverError
@@ -572,19 +572,19 @@ def test_url_defaults_come_from_the_config_and_seed_from_the_context() -> None:
         ("sim://?seed=-1", r"option seed: expected an integer >= 0, got '-1'"),
         ("sim://?seed=x", r"option seed: expected an integer >= 0, got 'x'"),
         ("sim://?realtime=maybe", r"option realtime: expected 1 or 0, got 'maybe'"),
-        ("sim://?noise_deg=-0.1", r"option noise_deg: expected a number >= 0"),
-        ("sim://?lag_s=nan", r"option lag_s: expected a number >= 0"),
-        ("sim://?substeps=0", r"option substeps: expected an integer from 1 to 1000"),
-        ("sim://?restitution=2", r"option restitution: expected a number from 0 to 1"),
+        ("sim://?noise_deg=-0.1", r"option noise_deg: expected a number >= 0, got '-0.1'"),
+        ("sim://?lag_s=nan", r"option lag_s: expected a number, got 'nan'"),
+        ("sim://?substeps=0", r"option substeps: expected an integer from 1 to 1000, got '0'"),
+        ("sim://?restitution=2", r"option restitution: expected a number from 0 to 1, got '2'"),
         ("sim://?theta0_deg=75", r"theta0: expected a pitch within \+-60 deg"),
-        ("sim://?scale_mass=2", r"unknown plant parameter 'mass'; expected scale_ followed by"),
-        ("sim://?scale_m=0", r"option scale_m: expected a factor > 0"),
+        ("sim://?scale_mass=2", r"unknown option 'scale_mass'; expected one of seed, .*scale_m,"),
+        ("sim://?scale_m=0", r"option scale_m: expected a number > 0, got '0'"),
         ("sim://?sed=3", r"unknown option 'sed'; expected one of seed, realtime"),
         ("sim://board0", r"expected nothing between sim:// and '\?'"),
     ],
 )
 def test_bad_url_options_are_refused_in_one_line(url: str, match: str) -> None:
-    with pytest.raises(ConfigError, match=match) as info:
+    with pytest.raises(DriverError, match=match) as info:
         open_driver(url)
     assert "\n" not in str(info.value)
-    assert repr(url) in str(info.value)
+    assert str(info.value).startswith(f"driver URL {url!r}: ")
