@@ -41,7 +41,7 @@ import numpy as np
 __all__ = ["Scheduler", "region_boundaries", "region_of", "select_index"]
 
 
-def region_boundaries(theta_eq: Sequence[float]) -> np.ndarray:
+def region_boundaries(theta_eq: Sequence[float] | np.ndarray) -> np.ndarray:
     """Boundaries (rad) between the scheduling regions of sorted equilibrium pitches.
 
     Parameters
@@ -145,7 +145,8 @@ class Scheduler:
         Switches since :meth:`reset`.
     """
 
-    def __init__(self, theta_eq: Sequence[float], hysteresis: float, dwell_s: float) -> None:
+    def __init__(self, theta_eq: Sequence[float] | np.ndarray, hysteresis: float,
+                 dwell_s: float) -> None:
         if not (math.isfinite(hysteresis) and hysteresis >= 0.0):
             raise ValueError(f"hysteresis: expected a finite angle >= 0 rad, got {hysteresis!r}")
         if not (math.isfinite(dwell_s) and dwell_s >= 0.0):

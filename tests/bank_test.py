@@ -1,0 +1,383 @@
+"""Unit tests of controllers.bank on generic realisations (no loop, no plant).
+
+Test controllers are made with python-control: PI-lead SISO blocks with an integrator,
+``k (s + z1)(s + z2) / (s (s + p))``, Tustin-discretised at 50 Hz, so that they share the
+structure that matters of the paper's K~_f elements (one pole at z = 1, biproper in
+discrete time). Expected values come from python-control's own simulation
+(``forced_response``) of the same realisations, an independent computation.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tracemalloc
+from typing import Any
+
+import control as ct
+import numpy as np
+import pytest
+
+from aero_rt.config import BankConfig
+from controllers.bank import (
+    FAULT_MEASUREMENT,
+    FAULT_STATE,
+    Realisation,
+    SwitchedBank,
+    assemble_blocks,
+    bumpless_transfer,
+    conditioned_update,
+    tracking_gain,
+)
+from controllers.errors import BankFileError
+
+T = 0.02
+U_EQ = [6.7726, -2.06]
+
+
+def _block(k: float, z1: float, z2: float, p: float) -> ct.StateSpace:
+    s = ct.tf("s")
+    return ct.c2d(ct.ss(k * (s + z1) * (s + z2) / (s * (s + p))), T, "tustin")
+
+
+def _as_dict(sys: ct.StateSpace) -> dict[str, Any]:
+    return {k: np.atleast_2d(getattr(sys, k)).tolist() for k in "ABCD"}
+
+
+def synthetic_bank(gain2: float = 1.6) -> dict[str, Any]:
+    """Two points at -+1 rad, simplified (diagonal SISO) and full (2x2) controllers."""
+    points = []
+    for theta, g in ((-1.0, 1.0), (1.0, gain2)):
+        pitch = _block(30.0 * g, 1.0, 5.0, 40.0)
+        yaw = _block(20.0 * g, 0.5, 3.0, 30.0)
+        cross = _block(0.5 * g, 1.0, 2.0, 20.0)
+        full = ct.ss(ct.tf([[pitch.to_tf().num[0][0], cross.to_tf().num[0][0]],
+                            [cross.to_tf().num[0][0], yaw.to_tf().num[0][0]]],
+                           [[pitch.to_tf().den[0][0], cross.to_tf().den[0][0]],
+                            [cross.to_tf().den[0][0], yaw.to_tf().den[0][0]]], T))
+        points.append({
+            "theta_eq": theta,
+            "u_eq": U_EQ,
+            "simplified": [
+                {"input": 0, "output": 0, **_as_dict(pitch)},
+                {"input": 1, "output": 1, **_as_dict(yaw)},
+            ],
+            "full": _as_dict(full),
+        })
+    return {"period_s": T, "points": points}
+
+
+def _lsim(real: Realisation, e: np.ndarray) -> np.ndarray:
+    """python-control's simulation of a realisation driven by errors ``e`` (N, 2)."""
+    sys = ct.ss(real.A, real.B, real.C, real.D, T)
+    resp = ct.forced_response(sys, U=e.T)
+    return np.asarray(resp.outputs).T
+
+
+@pytest.fixture
+def data() -> dict[str, Any]:
+    return synthetic_bank()
+
+
+# ---------------------------------------------------------------------- realisations
+
+
+@pytest.mark.parametrize(
+    ("mats", "match"),
+    [
+        ((np.eye(2), np.ones((3, 1)), np.ones((1, 2)), np.zeros((1, 1))), "expected A"),
+        ((np.eye(2), np.ones((2, 1)), np.ones((1, 3)), np.zeros((1, 1))), "expected A"),
+        ((np.eye(2), np.ones((2, 1)), np.ones((1, 2)), np.zeros((2, 2))), "expected A"),
+        ((np.full((1, 1), np.nan), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1))),
+         "matrix A has non-finite"),
+    ],
+)
+def test_realisation_refuses_bad_matrices(mats: tuple[np.ndarray, ...], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Realisation(*mats)
+
+
+def test_realisation_is_read_only() -> None:
+    r = Realisation(np.eye(1), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
+    with pytest.raises(ValueError, match="read-only"):
+        r.A[0, 0] = 2.0
+
+
+def test_assemble_blocks_matches_each_siso_block(data: dict[str, Any]) -> None:
+    blocks = data["points"][0]["simplified"]
+    real = assemble_blocks(blocks)
+    rng = np.random.default_rng(1)
+    e = rng.normal(size=(200, 2))
+    u = _lsim(real, e)
+    for blk in blocks:
+        siso = ct.ss(*(np.asarray(blk[k]) for k in "ABCD"), T)
+        expected = np.asarray(ct.forced_response(siso, U=e[:, blk["output"]]).outputs)
+        np.testing.assert_allclose(u[:, blk["input"]], expected, rtol=1e-10, atol=1e-10)
+
+
+def test_assemble_blocks_refuses_out_of_range_block(data: dict[str, Any]) -> None:
+    blk = dict(data["points"][0]["simplified"][0], input=2)
+    with pytest.raises(ValueError, match=r"simplified block \(2, 0\)"):
+        assemble_blocks([blk])
+
+
+# ---------------------------------------------------------------------- pure functions
+
+
+def test_tracking_gain_makes_the_observer_stable(data: dict[str, Any]) -> None:
+    for pt in data["points"]:
+        for real in (assemble_blocks(pt["simplified"]), Realisation.from_dict(pt["full"])):
+            assert np.max(np.abs(np.linalg.eigvals(real.A))) == pytest.approx(1.0)  # integrators
+            L = tracking_gain(real)
+            assert np.max(np.abs(np.linalg.eigvals(real.A - L @ real.C))) < 0.999
+
+
+def test_conditioned_update_is_the_plain_controller_when_output_was_applied(
+    data: dict[str, Any],
+) -> None:
+    real = assemble_blocks(data["points"][0]["simplified"])
+    L = tracking_gain(real)
+    rng = np.random.default_rng(2)
+    x, e = rng.normal(size=real.n_states), rng.normal(size=2)
+    got = conditioned_update(real, L, x, e, real.output(x, e))
+    np.testing.assert_allclose(got, real.A @ x + real.B @ e, rtol=1e-12, atol=1e-12)
+
+
+def test_conditioned_update_tracks_the_applied_voltage(data: dict[str, Any]) -> None:
+    real = assemble_blocks(data["points"][1]["simplified"])
+    L = tracking_gain(real)
+    x = np.zeros(real.n_states)
+    e = np.zeros(2)
+    v = np.array([3.0, -1.5])
+    for _ in range(2000):
+        x = conditioned_update(real, L, x, e, v)
+    np.testing.assert_allclose(real.output(x, e), v, atol=1e-6)
+
+
+def test_bumpless_transfer_reproduces_old_output_with_least_change(
+    data: dict[str, Any],
+) -> None:
+    old = assemble_blocks(data["points"][0]["simplified"])
+    new = assemble_blocks(data["points"][1]["simplified"])
+    rng = np.random.default_rng(3)
+    x_old, x_new, e = rng.normal(size=old.n_states), rng.normal(size=new.n_states), \
+        rng.normal(size=2)
+    ueq_old, ueq_new = np.array([6.0, -2.0]), np.array([7.0, -1.0])
+    x = bumpless_transfer(old, x_old, new, x_new, e, ueq_old, ueq_new)
+    np.testing.assert_allclose(ueq_new + new.output(x, e), ueq_old + old.output(x_old, e),
+                               rtol=1e-12, atol=1e-10)
+    dx = x - x_new
+    # least change: dx lies in the row space of C (orthogonal to C's null space)
+    null = np.linalg.svd(new.C)[2][2:]
+    np.testing.assert_allclose(null @ dx, 0.0, atol=1e-10)
+
+
+# ---------------------------------------------------------------------- the bank
+
+
+def _bank(data: dict[str, Any], **opts: Any) -> SwitchedBank:
+    return SwitchedBank.from_data(data, BankConfig(**opts), T)
+
+
+def _run(bank: SwitchedBank, ys: np.ndarray, r: np.ndarray) -> np.ndarray:
+    bank.reset(ys[0], r)
+    return np.array([bank.step(k * T, y, r).copy() for k, y in enumerate(ys)])
+
+
+def test_step_is_the_linear_controller_without_switch_or_saturation(
+    data: dict[str, Any],
+) -> None:
+    bank = _bank(data)
+    rng = np.random.default_rng(4)
+    n = 400
+    ys = np.column_stack([-0.8 + 0.01 * rng.normal(size=n), 0.01 * rng.normal(size=n)])
+    r = np.array([-0.8, 0.0])
+    u = _run(bank, ys, r)
+    assert bank.switch_count == 0 and bank.i_s == 1
+    expected = np.asarray(U_EQ) + _lsim(bank.realisations[0], r - ys)
+    assert np.max(np.abs(expected)) < 24.0  # the premise: no saturation
+    np.testing.assert_allclose(u, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_full_bank_uses_the_full_controller(data: dict[str, Any]) -> None:
+    bank = _bank(data, simplified=False)
+    assert bank.realisations[0].n_states == Realisation.from_dict(
+        data["points"][0]["full"]).n_states
+    rng = np.random.default_rng(5)
+    ys = np.column_stack([-0.8 + 0.01 * rng.normal(size=100), 0.01 * rng.normal(size=100)])
+    r = np.array([-0.8, 0.0])
+    u = _run(bank, ys, r)
+    expected = np.asarray(U_EQ) + _lsim(Realisation.from_dict(data["points"][0]["full"]),
+                                        r - ys)
+    np.testing.assert_allclose(u, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_saturation_clamps_and_antiwindup_off_keeps_the_linear_states(
+    data: dict[str, Any],
+) -> None:
+    bank = _bank(data, antiwindup=False)
+    ys = np.tile([-0.8, 0.0], (600, 1))
+    r = np.array([0.2, 1.0])  # a large, constant error: the integrators wind up
+    u = _run(bank, ys, r)
+    assert np.all(np.abs(u) <= 24.0)
+    assert u[-1, 0] == 24.0
+    linear = np.asarray(U_EQ) + _lsim(bank.realisations[0], r - ys)
+    np.testing.assert_allclose(u, np.clip(linear, -24.0, 24.0), rtol=1e-9, atol=1e-9)
+    assert linear[-1, 0] > 40.0  # wound up far beyond what the motors receive
+
+
+def test_antiwindup_keeps_the_state_consistent_with_the_applied_voltage(
+    data: dict[str, Any],
+) -> None:
+    ys = np.tile([-0.8, 0.0], (600, 1))
+    r = np.array([0.2, 1.0])
+    unsat = {}
+    for aw in (True, False):
+        bank = _bank(data, antiwindup=aw)
+        _run(bank, ys, r)
+        real = bank.realisations[0]
+        unsat[aw] = np.asarray(U_EQ) + real.output(bank.states[0], r - ys[-1])
+    # pitch is held at +24 V: with anti-windup the controller's own output stays at the
+    # limit (within 10 %), without it the integrator runs on past twice the limit
+    assert abs(unsat[True][0] - 24.0) < 2.4
+    assert unsat[False][0] > 2 * 24.0
+
+
+def _crossing(n: int = 300) -> np.ndarray:
+    t = np.arange(n) * T
+    return np.column_stack([0.3 * np.sin(2 * np.pi * t / 2.0) - 0.05, 0.05 * np.sin(t)])
+
+
+def test_bumpless_switch_continues_the_outgoing_voltage() -> None:
+    data = synthetic_bank(gain2=3.0)
+    ys = _crossing()
+    r = np.array([0.3, 0.1])  # a pitch error at the crossing, as during a reference step
+    bank = _bank(data, hysteresis_deg=0.0, dwell_s=0.0)
+    u = _run(bank, ys, r)
+    # the same run with switching suppressed (the band covers the whole swing); before the
+    # first switch both banks are identical, and at it the voltage must be the outgoing one
+    ref = _bank(data, hysteresis_deg=30.0)
+    u_ref = _run(ref, ys, r)
+    first = next(k for k in range(len(ys)) if ys[k, 0] > 0.0)
+    np.testing.assert_allclose(u[:first], u_ref[:first], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(u[first], u_ref[first], rtol=1e-9, atol=1e-9)
+    hard = _run(_bank(data, hysteresis_deg=0.0, dwell_s=0.0, bumpless=False), ys, r)
+    assert np.max(np.abs(hard[first] - u_ref[first])) > 1.0  # the bump bumpless removes
+
+
+def test_switch_flag_and_count(data: dict[str, Any]) -> None:
+    ys = _crossing(400)
+    bank = _bank(data, hysteresis_deg=0.0, dwell_s=0.0)
+    bank.reset(ys[0], np.zeros(2))
+    flags, idx = [], []
+    for k, y in enumerate(ys):
+        bank.step(k * T, y, np.zeros(2))
+        flags.append(bank.switched)
+        idx.append(bank.i_s)
+    expected = [1 if y[0] <= 0.0 else 2 for y in ys]  # eq. (29)
+    assert idx == expected
+    changes = [k for k in range(1, len(idx)) if idx[k] != idx[k - 1]]
+    assert [k for k, f in enumerate(flags) if f] == changes
+    assert bank.switch_count == len(changes) > 2
+
+
+def test_bumpless_off_runs_the_inactive_controller_free(data: dict[str, Any]) -> None:
+    ys = np.tile([-0.8, 0.0], (200, 1)) + 0.01
+    r = np.array([-0.7, 0.1])
+    bank = _bank(data, bumpless=False)
+    _run(bank, ys, r)
+    # a free-running inactive controller: its state is the plain linear simulation's
+    real = bank.realisations[1]
+    sys = ct.ss(real.A, real.B, np.eye(real.n_states), np.zeros((real.n_states, 2)), T)
+    x_free = np.asarray(ct.forced_response(sys, U=np.tile(r, (200, 1)).T - ys.T).outputs)
+    # forced_response reports x(k) at each k; the bank has advanced one more step
+    x_next = real.A @ x_free[:, -1] + real.B @ (r - ys[-1])
+    np.testing.assert_allclose(bank.states[1], x_next, rtol=1e-9, atol=1e-9)
+
+
+# ---------------------------------------------------------------------- faults
+
+
+@pytest.mark.parametrize(
+    ("y", "r"),
+    [((math.nan, 0.0), (0.0, 0.0)), ((0.0, math.inf), (0.0, 0.0)),
+     ((-0.5, 0.0), (math.nan, 0.0))],
+)
+def test_non_finite_input_gives_zero_volts_and_a_measurement_fault(
+    data: dict[str, Any], y: tuple[float, float], r: tuple[float, float],
+) -> None:
+    bank = _bank(data)
+    bank.reset(np.array([-0.5, 0.0]), np.zeros(2))
+    bank.step(0.0, np.array([-0.5, 0.0]), np.array([-0.4, 0.0]))
+    before = [s.copy() for s in bank.states]
+    out = bank.step(T, np.array(y), np.array(r))
+    assert bank.fault == FAULT_MEASUREMENT
+    assert out.tolist() == [0.0, 0.0]
+    for a, b in zip(before, bank.states, strict=True):
+        np.testing.assert_array_equal(a, b)  # the states were not advanced
+    out = bank.step(2 * T, np.array([-0.5, 0.0]), np.array([-0.4, 0.0]))
+    assert bank.fault == 0 and np.all(out != 0.0)
+
+
+def test_state_blow_up_is_latched_until_reset(data: dict[str, Any]) -> None:
+    bad = copy.deepcopy(data)
+    blk = bad["points"][0]["simplified"][0]
+    blk["A"] = (np.asarray(blk["A"]) * 1.5).tolist()  # an unstable controller
+    bank = _bank(bad, bumpless=False, antiwindup=False)  # no conditioning to hold it
+    bank.reset(np.array([-0.5, 0.0]), np.zeros(2))
+    faults = []
+    for k in range(400):
+        out = bank.step(k * T, np.array([-0.5, 0.0]), np.array([-0.4, 0.0]))
+        faults.append(bank.fault)
+        if bank.fault:
+            assert out.tolist() == [0.0, 0.0]
+    first = faults.index(FAULT_STATE)
+    assert all(f == FAULT_STATE for f in faults[first:])
+    bank.reset(np.array([-0.5, 0.0]), np.zeros(2))
+    assert bank.fault == 0
+    bank.step(0.0, np.array([-0.5, 0.0]), np.array([-0.4, 0.0]))
+    assert bank.fault == 0
+
+
+def test_step_never_raises(data: dict[str, Any]) -> None:
+    bank = _bank(data)
+    bank.reset(np.zeros(2), np.zeros(2))
+    out = bank.step(0.0, np.zeros(1), np.zeros(2))  # wrong shape: a bug upstream
+    assert out.tolist() == [0.0, 0.0] and bank.fault
+
+
+def test_output_is_preallocated_and_memory_does_not_grow(data: dict[str, Any]) -> None:
+    bank = _bank(data, hysteresis_deg=0.0, dwell_s=0.0)
+    ys = _crossing(2000)
+    r = np.zeros(2)
+    bank.reset(ys[0], r)
+    first = bank.step(0.0, ys[0], r)
+    for k in range(1, 200):
+        assert bank.step(k * T, ys[k], r) is first
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    for k in range(200, 2000):
+        bank.step(k * T, ys[k], r)
+    grown = tracemalloc.get_traced_memory()[0] - base
+    tracemalloc.stop()
+    assert grown < 4096, f"{grown} bytes kept after 1800 ticks"
+
+
+# ---------------------------------------------------------------------- loading
+
+
+def test_from_data_refuses_a_period_mismatch(data: dict[str, Any]) -> None:
+    with pytest.raises(BankFileError, match=r"period 0.02 s, expected the loop's 0.01 s.*"
+                                            r"aero-rt design --out FILE"):
+        SwitchedBank.from_data(data, BankConfig(), 0.01)
+
+
+def test_from_data_refuses_a_malformed_point(data: dict[str, Any]) -> None:
+    bad = copy.deepcopy(data)
+    del bad["points"][1]["simplified"][0]["A"]
+    with pytest.raises(BankFileError, match="bank point 2: malformed controller"):
+        SwitchedBank.from_data(bad, BankConfig(), T)
+    bad = copy.deepcopy(data)
+    bad["points"] = []
+    with pytest.raises(BankFileError, match="at least one point"):
+        SwitchedBank.from_data(bad, BankConfig(), T)
