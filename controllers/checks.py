@@ -94,44 +94,32 @@ def chordal_distance(G1: np.ndarray, G2: np.ndarray) -> np.ndarray:
     return np.asarray(np.linalg.svd(K, compute_uv=False)[:, 0])
 
 
-def _count(values: np.ndarray, tol: float) -> tuple[int, int]:
-    """(open right half-plane, imaginary axis) counts."""
-    scale = np.maximum(1.0, np.abs(values))
-    on_axis = np.abs(values.real) <= tol * scale
-    return int(np.sum((values.real > 0) & ~on_axis)), int(np.sum(on_axis))
-
-
-def winding_condition(G1: StateSpace, G2: StateSpace, tol: float = 1e-8) -> bool:
+def winding_condition(G1: StateSpace, G2: StateSpace, tol: float = 1e-9) -> bool:
     """Vinnicombe's winding-number condition for ``delta_nu(G1, G2) < 1``.
 
-    ``F = I + G2~ G1`` is realised as a series connection; its poles are ``eig(A_F)`` and
-    the zeros of ``det F`` are ``eig(A_F - B_F D_F^-1 C_F)``; coinciding pole/zero pairs
-    (non-minimal modes) cancel. ``wno det F`` is the number of right-half-plane zeros
-    minus poles; a zero left on the imaginary axis means ``det F`` vanishes there (the
-    condition fails).
+    ``F = I + G2~ G1`` is realised as a series connection of the minimal realisations of
+    ``G1`` (order ``n1``) and ``G2~`` (order ``n2``); exactly,
+    ``det F(s) = det(D_F) det(sI - A_F^x) / det(sI - A_F)`` with
+    ``A_F^x = A_F - B_F D_F^-1 C_F``. The poles of ``F`` are those of ``G1`` and the
+    mirror images of those of ``G2``, so the number inside the indented contour is
+    ``eta(G1) + (n2 - eta(G2) - eta_0(G2))``, and the condition
+    ``wno det F + eta(G1) - eta(G2) - eta_0(G2) = 0`` (``wno`` = zeros minus poles
+    inside) reduces to: ``det F`` has exactly ``n2`` zeros in the open right half-plane
+    and none on the imaginary axis. No pole of either plant has to be classified, which
+    matters because integrators in series (Jordan blocks at ``s = 0``) have numerically
+    ill-conditioned eigenvalues.
     """
     g1, g2 = minreal(G1), minreal(G2)
     g2_adj = StateSpace(-g2.A.T, -g2.C.T, g2.B.T, g2.D.T)  # G2~(s) = G2(-s)^T
     prod = series(g1, g2_adj)
     DF = np.eye(prod.n_outputs) + prod.D
-    AF = prod.A
-    zeros = np.linalg.eigvals(AF - prod.B @ np.linalg.solve(DF, prod.C)) if AF.size else np.zeros(0)
-    poles = np.linalg.eigvals(AF) if AF.size else np.zeros(0)
-    pole_list = list(poles)
-    kept_zeros = []
-    for z in zeros:
-        match = [i for i, p in enumerate(pole_list) if abs(p - z) <= 1e-7 * max(1.0, abs(z))]
-        if match:
-            pole_list.pop(match[0])
-        else:
-            kept_zeros.append(z)
-    z_rhp, z_axis = _count(np.array(kept_zeros, dtype=complex), tol)
-    if z_axis:
-        return False
-    p_rhp, _ = _count(np.array(pole_list, dtype=complex), tol)
-    eta1, _ = _count(g1.poles(), tol)
-    eta2, eta0_2 = _count(g2.poles(), tol)
-    return (z_rhp - p_rhp) + eta1 - eta2 - eta0_2 == 0
+    if prod.n_states == 0:
+        return abs(np.linalg.det(DF)) > 0.0
+    zeros = np.linalg.eigvals(prod.A - prod.B @ np.linalg.solve(DF, prod.C))
+    scale = np.maximum(1.0, np.abs(zeros))
+    if np.any(np.abs(zeros.real) <= tol * scale):
+        return False  # det(I + G2~ G1) vanishes on the imaginary axis
+    return int(np.sum(zeros.real > 0)) == g2.n_states
 
 
 def nu_gap(G1: StateSpace, G2: StateSpace, omega: np.ndarray = NU_GAP_OMEGA) -> float:
