@@ -1,0 +1,111 @@
+"""Lockstep speed of the simulated AERO: 60 s of simulated time at 50 Hz.
+
+Target (issue 3): at least 500x faster than real time, i.e. 60 s in under 0.12 s, with the
+integrator's default settings (RK4, 4 substeps per 20 ms period). The figure is reported,
+never asserted. Also printed: where a tick's time goes (the model's eq. 14 evaluations,
+the rest of the RK4 step, the driver's read/write), and the cost of the options.
+
+Run: ``python -m benchmarks.sim``.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+from aero_rt.model import PlantParams, derivatives, equilibrium
+from drivers.base import Disturbance
+from drivers.registry import open_driver
+from drivers.sim import SimDriver
+
+__all__ = ["main", "run_lockstep"]
+
+SIM_SECONDS = 60.0
+TARGET_FACTOR = 500.0
+#: Default settings, starting at the paper's point 1 (theta_eq = -1 rad = -57.29578 deg).
+URL = "sim://?realtime=0&theta0_deg=-57.29577951308232"
+
+
+def run_lockstep(options: str = "", **context: object) -> tuple[float, int]:
+    """Fly ``SIM_SECONDS`` lockstep from the paper's point 1 (-1 rad) under its u_eq plus
+    a 1 Hz wiggle; extra URL ``options`` (``&key=value...``). Returns (seconds, ticks)."""
+    d = open_driver(f"{URL}{options}", **context)
+    assert isinstance(d, SimDriver)
+    n = round(SIM_SECONDS / d.period_s)
+    u_eq = equilibrium(-1.0, d.params)[1]
+    vp0, vy0 = float(u_eq[0]), float(u_eq[1])
+    wiggle = [0.5 * math.sin(2.0 * math.pi * k * d.period_s) for k in range(n)]
+    with d:
+        d.activate()
+        d.read()
+        t0 = time.perf_counter()
+        for k in range(n):
+            d.write(vp0 + wiggle[k], vy0)
+            d.read()
+        elapsed = time.perf_counter() - t0
+    return elapsed, n
+
+
+def _best_and_median(fn: Callable[[], float], repeats: int) -> tuple[float, float]:
+    times = [fn() for _ in range(repeats)]
+    return min(times), statistics.median(times)
+
+
+def _time_derivatives(calls: int) -> float:
+    p = PlantParams()
+    f = derivatives
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        f(-1.0, 0.01, 0.2, 6.77, -2.06, p, 0.0, 0.0)
+    return time.perf_counter() - t0
+
+
+def _time_integrator(ticks: int) -> float:
+    d = SimDriver(realtime=False, theta0=-1.0)
+    d.open()
+    t0 = time.perf_counter()
+    for _ in range(ticks):
+        d._integrate(d.period_s)  # the RK4 loop alone, no read/write
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    repeats = 7
+    best, median = _best_and_median(lambda: run_lockstep()[0], repeats)
+    _, ticks = run_lockstep()
+    print(f"lockstep {URL}, {SIM_SECONDS:g} s simulated at 50 Hz ({ticks} ticks), "
+          f"RK4 4 substeps, best/median of {repeats}:")
+    print(f"  wall time      {best * 1e3:8.1f} ms / {median * 1e3:.1f} ms")
+    print(f"  per tick       {best / ticks * 1e6:8.1f} us / {median / ticks * 1e6:.1f} us")
+    verdict = "met" if SIM_SECONDS / median >= TARGET_FACTOR else "NOT met"
+    print(f"  real-time x    {SIM_SECONDS / best:8.0f} / {SIM_SECONDS / median:.0f}  "
+          f"(target >= {TARGET_FACTOR:g} on the median: {verdict})")
+
+    calls = 16 * ticks  # 4 RK4 stages x 4 substeps per tick
+    t_f, _ = _best_and_median(lambda: _time_derivatives(calls), repeats)
+    t_i, _ = _best_and_median(lambda: _time_integrator(ticks), repeats)
+    print("where a tick goes (best of each, per tick):")
+    print(f"  eq. (14) derivatives, 16 calls   {t_f / ticks * 1e6:6.1f} us "
+          f"({100 * t_f / best:.0f} %)")
+    print(f"  rest of the RK4 steps, stops     {(t_i - t_f) / ticks * 1e6:6.1f} us "
+          f"({100 * (t_i - t_f) / best:.0f} %)")
+    print(f"  read + write (contract, sensors) {(best - t_i) / ticks * 1e6:6.1f} us "
+          f"({100 * (best - t_i) / best:.0f} %)")
+
+    print("options (median of 5, real-time x):")
+    variants = [
+        ("noise_deg=0.05", "&noise_deg=0.05", {}),
+        ("lag_s=0.01", "&lag_s=0.01", {}),
+        ("substeps=8", "&substeps=8", {}),
+        ("a pulse pending at t = 59 s", "",
+         {"disturbances": [Disturbance("pitch_torque", 0.1, 0.5, t_s=59.0)]}),
+    ]
+    for name, opts, ctx in variants:
+        _, med = _best_and_median(lambda o=opts, c=ctx: run_lockstep(o, **c)[0], 5)
+        print(f"  {name:30s} {SIM_SECONDS / med:6.0f}x  ({med / ticks * 1e6:.1f} us/tick)")
+
+
+if __name__ == "__main__":
+    main()
