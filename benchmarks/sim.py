@@ -95,7 +95,7 @@ def main() -> None:
           f"({100 * (best - t_i) / best:.0f} %)")
 
     print("options (median of 5, real-time x):")
-    variants = [
+    variants: list[tuple[str, str, dict[str, object]]] = [
         ("noise_deg=0.05", "&noise_deg=0.05", {}),
         ("lag_s=0.01", "&lag_s=0.01", {}),
         ("substeps=8", "&substeps=8", {}),
@@ -103,7 +103,11 @@ def main() -> None:
          {"disturbances": [Disturbance("pitch_torque", 0.1, 0.5, t_s=59.0)]}),
     ]
     for name, opts, ctx in variants:
-        _, med = _best_and_median(lambda o=opts, c=ctx: run_lockstep(o, **c)[0], 5)
+
+        def one(o: str = opts, c: dict[str, object] = ctx) -> float:
+            return run_lockstep(o, **c)[0]
+
+        _, med = _best_and_median(one, 5)
         print(f"  {name:30s} {SIM_SECONDS / med:6.0f}x  ({med / ticks * 1e6:.1f} us/tick)")
 
 
