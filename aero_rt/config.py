@@ -101,7 +101,10 @@ class DesignConfig:
         (-57.29577951308232, 57.29577951308232), ge=-60.0, le=60.0, min_len=1,
         doc="equilibrium pitch angles, deg (paper: +-1 rad, see paper-notes)",
     )
-    gamma_factor: float = spec(1.01, ge=1.0, le=10.0, doc="gamma = gamma_factor * gamma_min")
+    gamma_factor: float = spec(
+        1.01, gt=1.0, le=10.0,
+        doc="gamma = gamma_factor * gamma_min (> 1: at gamma_min the controller is singular)",
+    )
     period_s: float = spec(0.02, gt=0.0, le=1.0, doc="loop period T for discretisation, s")
     discretisation: str = spec("tustin", choices=("tustin", "tustin-prewarp", "zoh"))
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
@@ -312,6 +315,12 @@ def _cross_checks(cfg: Config) -> Config:
                 f"config key '{key}': expected a proper weight (degree of num <= degree of den), "
                 f"got degree {len(_strip(w.num)) - 1} over {len(_strip(w.den)) - 1}"
             )
+    nyquist = math.pi / cfg.design.period_s
+    if cfg.design.prewarp_rad_s >= nyquist:
+        raise ConfigError(
+            f"config key 'design.prewarp_rad_s': expected a frequency below pi/period_s = "
+            f"{nyquist:.4g} rad/s, got {cfg.design.prewarp_rad_s!r}"
+        )
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(
             f"config key 'design.theta_eq_deg': expected distinct angles, got "
