@@ -19,11 +19,24 @@ are cut at every disturbance start and end, so a torque pulse delivers exactly
 With the motor lag on, the motor voltage is the exact solution of ``tau v' = v_cmd - v``
 evaluated at each RK4 stage time (no stiffness, whatever ``tau``).
 
-Accuracy (tests/sim_test.py, against ``scipy.integrate.solve_ivp`` with ``rtol=1e-10``):
-at the default 4 substeps the state error stays below 1e-7 rad (and 1e-6 rad/s) over 5 s
-of excited motion about the paper's point 1, and it falls 16-fold per halving of the step
+Accuracy (tests/sim_test.py, against ``scipy.integrate.solve_ivp``, DOP853 with
+``rtol=1e-10``): with the default 4 substeps, over 5 s of excited motion (pitch +-0.5 V
+at 1 Hz, yaw spinning up to 1 rad/s), the state error stays below 1e-9 rad and 1e-8 rad/s
+(measured 2.4e-10 rad, 1.8e-9 rad/s); with a 50 ms motor lag below 1e-7 rad and 1e-6 rad/s
+(measured 9.5e-9 rad, 4.8e-8 rad/s). The error falls 16-fold per halving of the step
 (fourth order). The fastest open-loop pole is about -11.4 rad/s (point 2), so
-``|lambda h| < 0.06``, far inside RK4's stability region (2.78).
+``|lambda h| < 0.06``, far inside RK4's stability region (2.78); a closed loop up to about
+100 rad/s still gives ``|lambda h| = 0.5``.
+
+Sensors
+-------
+Each angle plus its noise (Gaussian, ``noise_std_deg``, from a ``random.Random(seed)``
+re-seeded at every ``open()``) is rounded to the nearest encoder count, ``2 pi / counts``
+(error at most half a count; yaw counts are multi-turn, never wrapped).
+``Measurement.theta_dot``/``psi_dot`` are the model's rates without noise (where the
+hardware has tachometers); motor currents are ``nan`` (Table 1 has no armature
+resistance); ``d_pitch`` is the mean external pitch torque over the span since the last
+read (one period in lockstep).
 
 End stops
 ---------
