@@ -14,6 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
@@ -588,3 +590,31 @@ def test_bad_url_options_are_refused_in_one_line(url: str, match: str) -> None:
         open_driver(url)
     assert "\n" not in str(info.value)
     assert str(info.value).startswith(f"driver URL {url!r}: ")
+
+
+# --------------------------------------------------------------------------- properties
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    volts=st.lists(
+        st.tuples(st.floats(-40.0, 40.0), st.floats(-40.0, 40.0)), min_size=1, max_size=60
+    ),
+    theta0_deg=st.floats(-60.0, 60.0),
+    restitution=st.floats(0.0, 1.0),
+)
+def test_invariants_hold_for_any_voltage_sequence(
+    volts: list[tuple[float, float]], theta0_deg: float, restitution: float
+) -> None:
+    """Whatever is written: time is k T, the pitch never leaves the stops, every angle is a
+    whole number of counts, and ``clamped`` says whether the write exceeded 24 V."""
+    d = lockstep(theta0=math.radians(theta0_deg), stop_restitution=restitution)
+    for k, (vp, vy) in enumerate(volts, start=1):
+        applied = d.write(vp, vy)
+        m = d.read()
+        assert m.t_s == k * T
+        assert abs(d.true_state[0]) <= LIMIT
+        assert m.theta / Q_PITCH == pytest.approx(round(m.theta / Q_PITCH), abs=1e-9)
+        assert m.psi / Q_YAW == pytest.approx(round(m.psi / Q_YAW), abs=1e-9)
+        assert m.clamped is (abs(vp) > 24.0 or abs(vy) > 24.0)
+        assert d.motor_voltages == applied
