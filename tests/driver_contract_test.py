@@ -6,8 +6,9 @@ Every test runs against each backend in :data:`BACKENDS`:
   order of the safe exit (0 V first, then amplifiers off, then close) is checked exactly;
 * ``sim``: the simulated AERO, whose motor voltages and amplifier state are observable;
 * ``hardware``: the real device at ``$AERO_RT_DRIVER`` (default ``quanser-hil://0``), only
-  under the ``hardware`` marker (``AERO_RT_HARDWARE=1``); there the outputs are checked
-  through what the contract itself reports (``last_applied``, ``state``).
+  under the ``hardware`` marker (``AERO_RT_HARDWARE=1``), with a 3 V limit so the AERO
+  barely moves; there the outputs are checked through what the contract itself reports
+  (``last_applied``, ``state``).
 """
 
 from __future__ import annotations
@@ -80,8 +81,14 @@ def _sim() -> AeroDriver:
     return open_driver("sim://?realtime=0")
 
 
+#: On a real AERO the tests write at most this much (the clamp test asks for 9 V).
+HARDWARE_VOLTAGE_LIMIT = 3.0
+
+
 def _hardware() -> AeroDriver:
-    return open_driver(os.environ.get("AERO_RT_DRIVER", "quanser-hil://0"))
+    return open_driver(
+        os.environ.get("AERO_RT_DRIVER", "quanser-hil://0"), voltage_limit=HARDWARE_VOLTAGE_LIMIT
+    )
 
 
 BACKENDS = [
