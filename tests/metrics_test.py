@@ -1,0 +1,124 @@
+"""Tests of aero_rt.metrics against closed-form responses.
+
+Golden values are analytic: a first-order lag ``1 - exp(-t/tau)`` has IAE ``tau`` and 2 %
+settling time ``tau ln 50``; an underdamped second-order system has overshoot
+``exp(-pi zeta / sqrt(1 - zeta^2))``; an error decaying as ``A exp(-t/tau)`` is back inside
+a band ``b`` after ``tau ln(A / b)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aero_rt.metrics import (
+    axis_metrics,
+    disturbance_onsets,
+    format_summary,
+    format_table,
+    overshoot_pct,
+    settling_time,
+    step_changes,
+    summarize,
+)
+from aero_rt.record import RECORD_DTYPE
+
+DT = 1e-3
+
+
+def _first_order(tau: float, t_end: float, t_step: float = 1.0, size: float = 0.5):
+    t = np.arange(0.0, t_end, DT)
+    r = np.where(t >= t_step, size, 0.0)
+    y = np.where(t >= t_step, size * (1.0 - np.exp(-(t - t_step) / tau)), 0.0)
+    return t, y, r
+
+
+def test_first_order_step_iae_and_settling() -> None:
+    tau = 0.3
+    t, y, r = _first_order(tau, 8.0)
+    m = axis_metrics(t, y, r)
+    assert m.n_steps == 1
+    assert m.iae == pytest.approx(0.5 * tau, rel=2e-3)
+    assert m.settling_s == pytest.approx(tau * math.log(50.0), abs=2 * DT)
+    assert m.overshoot_pct == 0.0
+    assert math.isnan(m.recovery_s)  # no disturbance
+
+
+@pytest.mark.parametrize("zeta", [0.2, 0.5, 0.7])
+def test_second_order_overshoot(zeta: float) -> None:
+    wn = 5.0
+    t = np.arange(0.0, 10.0, DT)
+    wd = wn * math.sqrt(1 - zeta**2)
+    y = 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2)
+                                       * np.sin(wd * t))
+    expected = 100.0 * math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
+    assert overshoot_pct(y, 0.0, 1.0) == pytest.approx(expected, abs=1e-3)
+    # a downward step of the mirrored response has the same overshoot
+    assert overshoot_pct(-y, 0.0, -1.0) == pytest.approx(expected, abs=1e-3)
+
+
+def test_settling_edge_cases() -> None:
+    t = np.arange(5) * 0.1
+    assert settling_time(t, np.zeros(5), 0.0, 0.01) == 0.0
+    assert settling_time(t, np.array([0, 0, 0, 0, 1.0]), 0.0, 0.01) == math.inf
+    assert settling_time(t, np.array([1.0, 1, 0, 0, 0]), 0.0, 0.01) == pytest.approx(0.2)
+
+
+def test_largest_over_steps_and_step_detection() -> None:
+    t1, y1, r1 = _first_order(0.2, 5.0)
+    t2, y2, r2 = _first_order(0.4, 5.0, size=-0.5)
+    t = np.concatenate([t1, t1[-1] + DT + t2])
+    y = np.concatenate([y1, 0.5 + y2])
+    r = np.concatenate([r1, 0.5 + r2])
+    assert step_changes(r).tolist() == [1000, 6000]
+    m = axis_metrics(t, y, r)
+    assert m.n_steps == 2
+    assert m.settling_s == pytest.approx(0.4 * math.log(50.0), abs=2 * DT)
+
+
+def test_recovery_after_disturbance() -> None:
+    tau, amp = 0.25, math.radians(10.0)
+    t = np.arange(0.0, 10.0, DT)
+    r = np.where(t >= 1.0, 0.5, 0.0)
+    y = r.copy()
+    k = round(4.0 / DT)
+    y[k:] -= amp * np.exp(-(t[k:] - t[k]) / tau)
+    m = axis_metrics(t, y, r, onsets=[k])
+    band = 0.02 * 0.5
+    assert m.recovery_s == pytest.approx(tau * math.log(amp / band), abs=2 * DT)
+    # the disturbed level is left out of the settling figure (a perfect step otherwise)
+    assert math.isnan(m.settling_s)
+    # without any earlier step the band is 1 deg
+    m0 = axis_metrics(t, y - r, np.zeros_like(r), onsets=[k])
+    assert m0.recovery_s == pytest.approx(tau * math.log(amp / math.radians(1.0)), abs=2 * DT)
+
+
+def test_disturbance_onsets_are_rising_edges() -> None:
+    d = np.array([0, 0, -1.2, -1.2, 0, 0, 0.5, 0, 0.5])
+    assert disturbance_onsets(d).tolist() == [2, 6, 8]
+
+
+def test_summarize_records_and_duration_cut() -> None:
+    t, y, r = _first_order(0.3, 6.0)
+    rec = np.zeros(len(t), dtype=RECORD_DTYPE)
+    rec["t_s"], rec["theta"], rec["theta_ref"] = t, y, r
+    rec["psi"], rec["psi_ref"] = 0.1 * y, 0.1 * r
+    rec["d_pitch"][4000:4100] = -1.0
+    s = summarize(rec, 0.02)
+    assert set(s) == {"pitch", "yaw"}
+    assert s["pitch"].recovery_s == 0.0  # the torque column alone moves nothing here
+    cut = summarize(rec, duration_s=3.0)
+    assert math.isnan(cut["pitch"].recovery_s)  # the disturbance is after the cut
+    assert cut["pitch"].iae < s["pitch"].iae + 1e-12
+    text = format_summary(s)
+    assert "tracking pitch: IAE" in text and "deg s" in text
+    table = format_table({"a": s}, {"a": {"switches": "3"}})
+    assert table.splitlines()[0].startswith("| variant | axis | IAE (deg s)")
+    assert table.count("\n") == 3 and "| 3 |" in table
+
+
+def test_too_short_a_run_gives_nan() -> None:
+    m = axis_metrics(np.zeros(1), np.zeros(1), np.zeros(1))
+    assert math.isnan(m.iae) and m.n_steps == 0
