@@ -350,6 +350,10 @@ class PtyEmulator:
         self._close_fds()
         self.bridge.nodes.close()
 
+    def request_stop(self) -> None:
+        """Ask :meth:`serve` to return (safe from a signal handler or another thread)."""
+        self._stop.set()
+
     def vanish(self) -> None:
         """Close the port mid-run (both pty ends): the host's next I/O fails."""
         self.vanished = True
@@ -370,8 +374,8 @@ class PtyEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def serve(self) -> None:
-        """Run until :meth:`stop` (or the port vanished and the thread is told to stop)."""
+    def serve(self, until_vanished: bool = False) -> None:
+        """Run until :meth:`stop`; with ``until_vanished``, also return once the port vanished."""
         bridge = self.bridge
         vanish_at = bridge.faults.vanish_after_s
         while not self._stop.is_set():
@@ -380,6 +384,8 @@ class PtyEmulator:
             master = self._master
             if master is None:  # vanished: the device is gone, keep its motors safe
                 bridge.nodes.safe_stop()
+                if until_vanished:
+                    return
                 self._stop.wait(0.01)
                 continue
             nxt = bridge.next_due()

@@ -348,6 +348,7 @@ class Qflex2Driver(AeroDriver):
         self.pitch = EncoderChannel(pitch_cpr, pitch_sign, 24, offset_rad=0.0)
         self.yaw = EncoderChannel(yaw_cpr, yaw_sign, 24, offset_rad=0.0)
         self.bridge_name = ""
+        self._stopping = False
         self._decoder = FrameDecoder()
         self._seq = 0
         self._cmd = Command(led=LED_RED)
@@ -550,15 +551,24 @@ class Qflex2Driver(AeroDriver):
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         self._cmd.v_pitch, self._cmd.v_yaw = v_pitch, v_yaw
-        if self._transfer() is None and self.state is DriverState.ACTIVE:
+        if self._transfer() is None and self.state is DriverState.ACTIVE and not self._stopping:
             self._check_health()
+
+    def deactivate(self) -> None:
+        """0 V and amplifiers off, as the base class does; the wire limit is not enforced
+        on this path (every frame is still sent, however bad the wire)."""
+        self._stopping = True
+        try:
+            super().deactivate()
+        finally:
+            self._stopping = False
 
     def _set_amplifiers(self, on: bool) -> None:
         self._cmd.enable = bool(on)
         self._cmd.led = LED_GREEN if on else LED_RED
         if not on:
             self._cmd.v_pitch = self._cmd.v_yaw = 0.0
-        for _ in range(1 if on else 3):  # switching off: try harder to get it acknowledged
+        for _ in range(3):  # the frame is idempotent: re-send until acknowledged
             if self._transfer() is not None:
                 return
         raise DriverTimeout(

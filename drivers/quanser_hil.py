@@ -179,7 +179,7 @@ class QuanserHILDriver(AeroDriver):
     @staticmethod
     def _load_sdk() -> Any:
         try:
-            from quanser.hardware import HIL  # type: ignore[import-not-found]
+            from quanser.hardware import HIL
         except ImportError:
             raise DeviceMissing(
                 "quanser-hil://: the Quanser SDK's Python API (quanser.hardware) is not "
@@ -239,7 +239,7 @@ class QuanserHILDriver(AeroDriver):
     @staticmethod
     def _digital_low() -> int:
         try:
-            from quanser.hardware import DigitalState  # type: ignore[import-not-found]
+            from quanser.hardware import DigitalState
 
             return int(DigitalState.LOW)
         except (ImportError, AttributeError):

@@ -1,0 +1,142 @@
+"""``aero-rt emulate``: a simulated AERO behind the bridge framing, on a pseudo-terminal.
+
+Prints the terminal's path, then serves the aero-rt bridge protocol (deploy/bridge.md) in
+real time until Ctrl-C (or ``--duration``), so ``aero-rt run --driver
+qflex2-serial://<path>`` flies the emulated helicopter through the real serial code path.
+Wire faults can be injected: corrupted CRCs, dropped and delayed replies, garbage bytes, a
+stalled device and a vanished port.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = "serve a simulated AERO on a pseudo-terminal through the bridge protocol (Ctrl-C stops)"
+
+_RATES = ("crc_error_rate", "drop_rate", "delay_rate", "garbage_rate")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt emulate``."""
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="seed of the simulator's noise and of the fault draws (default 0)")
+    p.add_argument("--noise-deg", type=float, metavar="X", help="sensor noise std, deg")
+    p.add_argument("--theta0-deg", type=float, metavar="X",
+                   help="pitch the emulated AERO rests at, deg (default: [sim] theta0_deg)")
+    p.add_argument("--pitch-cpr", type=int, default=2048, metavar="N",
+                   help="pitch encoder counts/rev (default 2048, AERO gen 1)")
+    p.add_argument("--yaw-cpr", type=int, default=4096, metavar="N",
+                   help="yaw encoder counts/rev (default 4096, AERO gen 1)")
+    f = p.add_argument_group("wire faults (rates are per reply, 0..1)")
+    f.add_argument("--crc-error-rate", type=float, default=0.0, metavar="P",
+                   help="replies sent with a corrupted CRC")
+    f.add_argument("--drop-rate", type=float, default=0.0, metavar="P", help="replies not sent")
+    f.add_argument("--delay-rate", type=float, default=0.0, metavar="P", help="replies sent late")
+    f.add_argument("--delay-ms", type=float, default=50.0, metavar="X",
+                   help="how late a delayed reply is, ms (default 50)")
+    f.add_argument("--garbage-rate", type=float, default=0.0, metavar="P",
+                   help="replies preceded by random bytes")
+    f.add_argument("--stall-after", type=float, metavar="S",
+                   help="stop answering after S seconds (the port stays open)")
+    f.add_argument("--vanish-after", type=float, metavar="S",
+                   help="close the port after S seconds, as a pulled cable would")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--link", metavar="PATH",
+                   help="also make PATH a symbolic link to the terminal (removed on exit)")
+
+
+def _faults(args: argparse.Namespace) -> Any:
+    from drivers.emulator import WireFaults
+
+    for name in _RATES:
+        v = getattr(args, name)
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise AeroRtError(f"--{name.replace('_', '-')} {v:g}: expected a probability "
+                              "from 0 to 1")
+    for opt, v in (("--delay-ms", args.delay_ms), ("--stall-after", args.stall_after),
+                   ("--vanish-after", args.vanish_after), ("--duration", args.duration)):
+        if v is not None and not (math.isfinite(v) and v >= 0.0):
+            raise AeroRtError(f"{opt} {v:g}: expected a number >= 0")
+    for opt, n in (("--pitch-cpr", args.pitch_cpr), ("--yaw-cpr", args.yaw_cpr)):
+        if n <= 0:
+            raise AeroRtError(f"{opt} {n}: expected an integer > 0")
+    if args.seed < 0:
+        raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
+    return WireFaults(
+        crc_error_rate=args.crc_error_rate, drop_rate=args.drop_rate,
+        delay_rate=args.delay_rate, delay_s=args.delay_ms * 1e-3,
+        garbage_rate=args.garbage_rate, stall_after_s=args.stall_after,
+        vanish_after_s=args.vanish_after,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
+    from aero_rt.config import load_config
+    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+    from drivers.sim import SimDriver
+
+    faults = _faults(args)
+    cfg = load_config(args.config)
+    sim = SimDriver(
+        cfg, realtime=True, seed=args.seed, noise_std_deg=args.noise_deg,
+        theta0=None if args.theta0_deg is None else math.radians(args.theta0_deg),
+    )
+    nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr)
+    emu = PtyEmulator(BridgeEmulator(nodes, faults, seed=args.seed))
+    out = sys.stdout
+    if args.link:
+        try:
+            if os.path.islink(args.link):
+                os.unlink(args.link)
+            os.symlink(emu.path, args.link)
+        except OSError as exc:
+            emu.stop()
+            raise AeroRtError(f"--link {args.link}: cannot create the link ({exc.strerror})") \
+                from None
+    print(f"aero-rt emulate: emulated AERO on {emu.path} (drive it with --driver "
+          f"qflex2-serial://{emu.path}); Ctrl-C to stop", file=out, flush=True)
+    active = [f"{n.replace('_', ' ')} {getattr(faults, n):g}" for n in _RATES
+              if getattr(faults, n)]
+    if faults.delay_rate:
+        active.append(f"delay {faults.delay_s * 1e3:g} ms")
+    if faults.stall_after_s is not None:
+        active.append(f"stall after {faults.stall_after_s:g} s")
+    if faults.vanish_after_s is not None:
+        active.append(f"vanish after {faults.vanish_after_s:g} s")
+    print(f"aero-rt emulate: faults: {', '.join(active) or 'none'}", file=out, flush=True)
+
+    old = {s: signal.signal(s, lambda *_: emu.request_stop())
+           for s in (signal.SIGINT, signal.SIGTERM)}
+    timer = None
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, emu.request_stop)
+        timer.daemon = True
+        timer.start()
+    t0 = time.monotonic()
+    try:
+        emu.serve(until_vanished=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if timer is not None:
+            timer.cancel()
+        emu.stop()
+        if args.link and os.path.islink(args.link):
+            os.unlink(args.link)
+    how = "port closed (vanish)" if emu.vanished else "stopped"
+    print(f"aero-rt emulate: {how} after {time.monotonic() - t0:.1f} s: "
+          f"{emu.bridge.stats.summary()}", file=out, flush=True)
+    return 0

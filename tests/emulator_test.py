@@ -1,0 +1,428 @@
+"""qflex2-serial:// and qflex2-hid:// against the emulated AERO, and every wire fault.
+
+The serial tests are real: the emulator serves the bridge protocol on a pseudo-terminal and
+the driver opens that terminal with pyserial, exactly as it opens a USB CDC bridge. The HID
+tests use a fake ``hid`` module (the part of hidapi's ``hid.device`` the transport calls:
+``open``, ``set_nonblocking``, ``write``, ``read``, ``close``) wired to the same emulated
+bridge, since no USB HID device exists here.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import subprocess
+import sys
+import time
+import types
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drivers.base import DriverState
+from drivers.bridge import BRIDGE_WATCHDOG_MS
+from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator, WireFaults
+from drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
+from drivers.qflex2 import STATUS_NO_REPLY, Qflex2Driver
+from drivers.registry import open_driver
+from drivers.sim import SimDriver
+
+REPO = Path(__file__).resolve().parents[1]
+
+Factory = Callable[..., PtyEmulator]
+
+
+@pytest.fixture
+def emulator() -> Iterator[Factory]:
+    made: list[PtyEmulator] = []
+
+    def make(faults: WireFaults | None = None, seed: int = 1, **nodes: Any) -> PtyEmulator:
+        sim = SimDriver(None, realtime=True, seed=seed)
+        emu = PtyEmulator(BridgeEmulator(AeroNodes(sim, **nodes), faults, seed=seed)).start()
+        made.append(emu)
+        return emu
+
+    yield make
+    for emu in made:
+        emu.stop()
+
+
+def drive(drv: Qflex2Driver, ticks: int, volts: tuple[float, float] = (6.0, 0.0)) -> list[Any]:
+    """``ticks`` read/write pairs without sleeping; returns the measurements."""
+    out = []
+    for _ in range(ticks):
+        out.append(drv.read())
+        drv.write(*volts)
+    return out
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+# --------------------------------------------------------------------------- clean wire
+
+
+def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
+    emu = emulator()
+    drv = open_driver(f"qflex2-serial://{emu.path}")
+    with drv:
+        assert isinstance(drv, Qflex2Driver)
+        assert drv.bridge_name == "aero-rt emulator"
+        m = drv.read()
+        # rests on the lower stop (-60 deg); read back through the preset, 2048 counts/rev
+        assert m.theta == pytest.approx(math.radians(-60.0), abs=2 * 2 * math.pi / 2048)
+        assert m.psi == 0.0
+        assert m.status == 0
+        assert emu.bridge.nodes.led == (999, 0, 0)  # red: stopped
+        assert not emu.bridge.nodes.amplifiers_on
+        drv.activate()
+        assert emu.bridge.nodes.amplifiers_on and emu.bridge.nodes.led == (0, 999, 0)
+        t = [x.t_s for x in drive(drv, 20, (12.0, 3.0))]
+        assert all(b > a for a, b in itertools.pairwise(t))  # bridge clock advances
+        assert emu.bridge.nodes.sim.motor_voltages == pytest.approx((12.0, 3.0), abs=0.024)
+    assert not emu.bridge.nodes.amplifiers_on  # 0 V, amplifiers off on exit
+    assert emu.bridge.nodes.sim.motor_voltages == (0.0, 0.0)
+    assert emu.bridge.nodes.led == (999, 0, 0)
+    assert drv.failed_transactions == 0 and drv.errors["crc_errors"] == 0
+
+
+def test_angles_follow_the_simulated_plant(emulator: Factory) -> None:
+    emu = emulator()
+    sim = emu.bridge.nodes.sim
+    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+        drv.activate()
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:  # full pitch voltage: the nose rises, yaw turns
+            m = drv.read()
+            drv.write(20.0, 10.0)
+            time.sleep(0.01)
+        m = drv.read()
+        th, psi, _, _ = sim.true_state
+    assert m.theta > math.radians(-50)
+    assert m.theta == pytest.approx(th, abs=math.radians(1.0))
+    assert m.psi == pytest.approx(psi, abs=math.radians(1.0))
+
+
+def test_wrong_module_ids_refused_on_open(emulator: Factory) -> None:
+    emu = emulator(base_id=777)
+    drv = open_driver(f"qflex2-serial://{emu.path}")
+    with pytest.raises(ProtocolError, match=r"Base node module ID 777 \(that is a Qube-Servo 2\)"):
+        drv.open()
+    assert drv.state is DriverState.CLOSED
+
+
+@pytest.mark.parametrize("url, exc, match", [
+    ("qflex2-serial://", DriverError, "expected a serial port"),
+    ("qflex2-serial:///dev/does-not-exist", DeviceMissing, "cannot open"),
+    ("qflex2-serial:///dev/null?baud=fast", DriverError, "option baud: expected an integer"),
+    ("qflex2-serial:///dev/null?timeout_ms=0", DriverError, "option timeout_ms: expected a number"),
+    ("qflex2-serial:///dev/null?colour=red", DriverError, "unknown option 'colour'"),
+    ("qflex2-hid://2341", DriverError, "expected VID:PID"),
+    ("qflex2-hid://zz:01", DriverError, "expected VID:PID"),
+])
+def test_bad_urls_one_line(url: str, exc: type[Exception], match: str) -> None:
+    with pytest.raises(exc, match=match) as info:
+        open_driver(url).open()
+    assert "\n" not in str(info.value)
+
+
+def test_no_bridge_on_port_times_out_on_open() -> None:
+    master, slave = os.openpty()  # a terminal nobody answers on
+    try:
+        drv = open_driver(f"qflex2-serial://{os.ttyname(slave)}?timeout_ms=5")
+        with pytest.raises(DriverTimeout, match="does not answer HELLO"):
+            drv.open()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+# --------------------------------------------------------------------------- wire faults
+
+
+def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
+    emu = emulator(WireFaults(crc_error_rate=0.1), seed=3)
+    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+        drv.activate()
+        ms = drive(drv, 150)
+        assert drv.state is DriverState.ACTIVE
+    injected = emu.bridge.stats.crc_corrupted
+    assert injected > 5
+    assert drv.errors["crc_errors"] == injected
+    assert drv.bad_replies == injected and drv.timeouts == 0
+    stale = sum(1 for m in ms if m.status & STATUS_NO_REPLY)
+    assert 0 < stale <= injected
+    assert all(m.t_s == p.t_s for p, m in itertools.pairwise(ms)
+               if m.status & STATUS_NO_REPLY)  # a lost read repeats the last time stamp
+
+
+def test_dropped_replies_are_timeouts(emulator: Factory) -> None:
+    emu = emulator(WireFaults(drop_rate=0.1), seed=4)
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+        drv.activate()
+        drive(drv, 100)
+    assert emu.bridge.stats.dropped > 5
+    assert drv.timeouts == emu.bridge.stats.dropped
+    assert drv.errors["crc_errors"] == 0
+
+
+def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory) -> None:
+    emu = emulator(WireFaults(delay_rate=0.1, delay_s=0.02), seed=5)
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+        drv.activate()
+        drive(drv, 100)
+        emu.bridge.faults.delay_rate = 0.0
+        time.sleep(0.05)
+        drive(drv, 2)  # collect the last late reply, if any
+    delayed = emu.bridge.stats.delayed
+    assert delayed > 5
+    assert drv.timeouts == delayed
+    assert drv.stale_replies == delayed  # each late reply arrived later and was thrown away
+
+
+def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
+    emu = emulator(WireFaults(garbage_rate=0.3), seed=6)
+    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+        drv.activate()
+        drive(drv, 80)
+    assert emu.bridge.stats.garbage > 10
+    assert drv.errors["garbage_bytes"] > 0
+    assert drv.failed_transactions == 0
+
+
+def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) -> None:
+    emu = emulator(WireFaults(), seed=7)
+    with open_driver(f"qflex2-serial://{emu.path}?max_bad=4") as drv:
+        drv.activate()
+        drive(drv, 5, (10.0, 2.0))
+        assert emu.bridge.nodes.amplifiers_on
+        emu.bridge.faults.crc_error_rate = 1.0  # every reply broken from now on
+        with pytest.raises(ProtocolError, match=r"4 consecutive failed transactions .*bad CRC"):
+            drive(drv, 10)
+        assert drv.consecutive_bad == 4
+    # the commands still reach the bridge: the disable frame switched the amplifiers off
+    assert not emu.bridge.nodes.amplifiers_on
+    assert isinstance(drv.last_error, DriverTimeout)  # the off switch was never acknowledged
+
+
+def test_stalled_device_times_out_and_bridge_watchdog_stops_motors(emulator: Factory) -> None:
+    emu = emulator()
+    drv = open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5&max_bad=3")
+    with drv:
+        drv.activate()
+        drive(drv, 5, (10.0, 2.0))
+        emu.bridge.stall()
+        t0 = time.monotonic()
+        with pytest.raises(DriverTimeout, match=r"3 consecutive .*no reply within 5 ms"):
+            drive(drv, 10)
+        assert time.monotonic() - t0 < 0.2
+        # the stalled bridge's own watchdog stops the motors
+        assert wait_until(lambda: not emu.bridge.nodes.amplifiers_on,
+                          3 * BRIDGE_WATCHDOG_MS * 1e-3)
+    assert emu.bridge.stats.watchdog_stops == 1
+
+
+def test_stall_after_fault_option(emulator: Factory) -> None:
+    emu = emulator(WireFaults(stall_after_s=0.3))
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+        drv.activate()
+        with pytest.raises(DriverTimeout, match="5 consecutive"):
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                drive(drv, 1)
+    assert emu.bridge.elapsed_s < 3.0
+    assert emu.bridge.stats.ignored_stalled > 0
+
+
+def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Factory) -> None:
+    emu = emulator()
+    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv.open()
+    drv.activate()
+    drive(drv, 5, (10.0, 2.0))
+    emu.vanish()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceMissing, match="went away"):
+        drive(drv, 1)  # the very next read
+    assert time.monotonic() - t0 < 0.02  # one period
+    drv.close()  # never raises, even with the device gone
+    assert drv.state is DriverState.CLOSED
+    assert isinstance(drv.last_error, DeviceMissing)
+    assert wait_until(lambda: not emu.bridge.nodes.amplifiers_on, 0.5)  # gone device is safe
+
+
+def test_host_that_stops_sending_gets_motors_stopped_by_bridge_watchdog(
+        emulator: Factory) -> None:
+    emu = emulator()
+    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv.open()
+    drv.activate()
+    drive(drv, 3, (10.0, 0.0))
+    assert emu.bridge.nodes.amplifiers_on
+    # the host hangs (no close): within the watchdog time the bridge turns the motors off
+    assert wait_until(lambda: not emu.bridge.nodes.amplifiers_on,
+                      3 * BRIDGE_WATCHDOG_MS * 1e-3)
+    drv.transport.close()
+
+
+def test_host_rejected_messages_reported_by_bridge(emulator: Factory) -> None:
+    emu = emulator()
+    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+        drv.activate()
+        drive(drv, 2)
+        drv.transport.write(b"\xa5\x5a\x01\x00\x00\x00\x00")  # bad CRC
+        drive(drv, 2)
+        assert drv.errors["bridge_rejected"] == 1
+    assert emu.bridge.stats.rejected == 1
+
+
+# --------------------------------------------------------------------------- HID transport
+
+
+class FakeHidDevice:
+    """hidapi's ``hid.device`` as the transport uses it, wired to an emulated bridge."""
+
+    bridge: BridgeEmulator
+    vid_pid = (0x2341, 0x8036)
+    written: list[bytes]
+
+    def __init__(self) -> None:
+        self.opened = False
+        self._queue: list[bytes] = []
+        self.written = []
+        FakeHidDevice.last = self  # type: ignore[attr-defined]
+
+    def open(self, vendor_id: int, product_id: int, serial_number: str | None = None) -> None:
+        if (vendor_id, product_id) != self.vid_pid:
+            raise OSError("open failed")
+        self.opened = True
+
+    def set_nonblocking(self, v: int) -> int:
+        return 0
+
+    def write(self, data: bytes | list[int]) -> int:
+        data = bytes(data)
+        assert len(data) == 65 and data[0] == 0  # report ID 0 + one 64-byte report
+        self.written.append(data)
+        self.bridge.receive(data[1:])
+        return len(data)
+
+    def read(self, max_length: int, timeout_ms: int = 0) -> list[int]:
+        end = time.monotonic() + timeout_ms / 1000
+        while not self._queue:
+            self._queue += self.bridge.due()
+            if self._queue or time.monotonic() >= end:
+                break
+            time.sleep(0.0005)
+        if not self._queue:
+            return []
+        report = self._queue.pop(0)
+        return list(report + bytes(64 - len(report)))[:max_length]
+
+    def close(self) -> None:
+        self.opened = False
+
+
+@pytest.fixture
+def fake_hid(monkeypatch: pytest.MonkeyPatch) -> Iterator[BridgeEmulator]:
+    sim = SimDriver(None, realtime=True, seed=2)
+    bridge = BridgeEmulator(AeroNodes(sim))
+    FakeHidDevice.bridge = bridge
+    module = types.ModuleType("hid")
+    module.device = FakeHidDevice  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "hid", module)
+    yield bridge
+    bridge.nodes.close()
+
+
+def test_hid_transport_same_frames_one_report_each(fake_hid: BridgeEmulator) -> None:
+    drv = open_driver("qflex2-hid://2341:8036")
+    with drv:
+        drv.activate()
+        ms = drive(drv, 10, (12.0, -3.0))
+        assert fake_hid.nodes.sim.motor_voltages == pytest.approx((12.0, -3.0), abs=0.024)
+        dev = FakeHidDevice.last  # type: ignore[attr-defined]
+        assert all(len(r) == 65 for r in dev.written)
+    assert ms[-1].theta == pytest.approx(math.radians(-60), abs=math.radians(3))
+    assert not fake_hid.nodes.amplifiers_on
+    assert drv.failed_transactions == 0
+
+
+def test_hid_missing_device_says_what_to_check(fake_hid: BridgeEmulator) -> None:
+    with pytest.raises(DeviceMissing, match=r"HID 2341:0001: cannot open .*lsusb"):
+        open_driver("qflex2-hid://2341:0001").open()
+
+
+def test_hid_crc_faults_counted(fake_hid: BridgeEmulator) -> None:
+    fake_hid.faults.crc_error_rate = 0.1
+    with open_driver("qflex2-hid://2341:8036") as drv:
+        drv.activate()
+        drive(drv, 100)
+    assert fake_hid.stats.crc_corrupted > 5
+    assert drv.errors["crc_errors"] == fake_hid.stats.crc_corrupted
+
+
+# --------------------------------------------------------------------------- aero-rt emulate
+
+
+def _start_emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "emulate", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line.startswith("aero-rt emulate: emulated AERO on /dev/"), line
+    return proc, line.split(" on ", 1)[1].split()[0]
+
+
+def test_emulate_command_serves_prints_path_and_stops_on_sigint() -> None:
+    proc, path = _start_emulate("--seed", "3")
+    try:
+        with open_driver(f"qflex2-serial://{path}") as drv:
+            drv.activate()
+            drive(drv, 10)
+        proc.send_signal(2)  # Ctrl-C
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "requests" in out and "0 bad CRC" in out
+
+
+def test_emulate_command_vanish_after() -> None:
+    proc, path = _start_emulate("--vanish-after", "0.5")
+    try:
+        drv = open_driver(f"qflex2-serial://{path}")
+        drv.open()
+        drv.activate()
+        with pytest.raises(DeviceMissing):
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end:
+                drive(drv, 1)
+                time.sleep(0.01)
+        drv.close()
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "port closed (vanish)" in out
+
+
+def test_emulate_command_bad_option_one_line() -> None:
+    r = subprocess.run([sys.executable, "-m", "aero_rt", "emulate", "--crc-error-rate", "2"],
+                       capture_output=True, text=True, cwd=REPO, timeout=30)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0
+    assert "--crc-error-rate 2" in r.stderr and "expected a probability from 0 to 1" in r.stderr
