@@ -172,13 +172,15 @@ class LoopResult:
 
     ``clean`` is true when the run ended as planned (duration reached or a ``stop``
     command); ``reason`` says why it ended in one line; ``fault`` holds the trip bits of
-    :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer.
+    :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer, of which
+    the first ``run_ticks`` are the controlled run (the rest is the final ramp-down).
     """
 
     clean: bool
     reason: str
     fault: int
     records: np.ndarray
+    run_ticks: int
     grid_ticks: int
     late_ticks: int
     missed: int
@@ -294,6 +296,7 @@ class ControlLoop:
         self._ref_fixed = [math.nan, math.nan]
         self._ref_offset = [0.0, 0.0]
         self._stop_requested = ""
+        self.n_run = 0  # ticks before an orderly stop's ramp-down began
         self._flushed = 0
 
     # ------------------------------------------------------------------ commands
@@ -434,6 +437,7 @@ class ControlLoop:
             reason=sup.reason or "completed",
             fault=sup.fault,
             records=self.buffer[: self.n],
+            run_ticks=self.n_run if self.n_run else self.n,
             grid_ticks=self.k,
             late_ticks=self.late_ticks,
             missed=self.missed,
@@ -504,6 +508,7 @@ class ControlLoop:
                 if not self._can_ramp(last_applied):
                     break
                 mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                self.n_run = i
             # ---- wait for deadline k (skip whole periods that already passed)
             deadline = t0 + k * T
             missed = 0
@@ -571,13 +576,15 @@ class ControlLoop:
                         if not self._can_ramp(last_applied):
                             raise _StopError
                         mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        self.n_run = i
                 elif self._stop_requested and mode == _RUN:
                     sup.stopping(self._stop_requested)
                     if not self._can_ramp(last_applied):
                         raise _StopError
                     mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                    self.n_run = i
                 # ---- guard on the measurement and on timing
-                fault = sup.check_measurement(theta, m.t_s, limits=mode == _RUN)
+                fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN)
                 if not fault and streak >= max_streak:
                     fault = sup.trip(
                         FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"
@@ -628,8 +635,8 @@ class ControlLoop:
             if done:
                 break
             if pub is not None:
+                c_drops[i - 1] = pub.drops  # dropped before this tick's message
                 pub.publish(buf[i - 1], extra)
-                c_drops[i - 1] = pub.drops
             if ctl is not None:
                 ctl.poll()
             # ---- slack-time chores, throttled

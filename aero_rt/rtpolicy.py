@@ -56,6 +56,7 @@ SCHED_DEADLINE = 6
 SCHED_FLAG_RESET_ON_FORK = 0x01
 _SYSCALLS = {"x86_64": (314, 315), "amd64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275)}
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_SCHED_RESET_ON_FORK = 0x40000000  # or'ed into sched_getscheduler()'s result
 
 
 class RtPolicyError(AeroRtError):
@@ -191,7 +192,7 @@ def current_policy() -> str:
         getattr(os, "SCHED_IDLE", 5): "SCHED_IDLE",
         SCHED_DEADLINE: "SCHED_DEADLINE",
     }
-    p = os.sched_getscheduler(0)
+    p = os.sched_getscheduler(0) & ~_SCHED_RESET_ON_FORK
     return names.get(p, str(p))
 
 
@@ -271,7 +272,7 @@ def restore() -> None:
         attr = SchedAttr(size=ctypes.sizeof(SchedAttr), sched_policy=os.SCHED_OTHER)
         libc = _libc()
         libc.syscall.restype = ctypes.c_long
-        if os.sched_getscheduler(0) == SCHED_DEADLINE:
+        if os.sched_getscheduler(0) & ~_SCHED_RESET_ON_FORK == SCHED_DEADLINE:
             libc.syscall(
                 ctypes.c_long(sched_setattr_syscall_number()), 0, ctypes.byref(attr),
                 ctypes.c_uint(0),

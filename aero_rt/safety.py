@@ -130,10 +130,14 @@ class Supervisor:
         """Record the reason of an orderly (clean) stop; a trip's reason takes precedence."""
         self.stop_reason = self.stop_reason or reason
 
-    def check_measurement(self, theta: float, t_dev: float, *, limits: bool = True) -> int:
-        """Soft pitch limit, finiteness and the stale-timestamp watchdog; trip bits or 0."""
-        if not math.isfinite(theta):
-            return self.trip(FAULT_MEASUREMENT, f"pitch measurement not finite ({theta!r})")
+    def check_measurement(
+        self, theta: float, psi: float, t_dev: float, *, limits: bool = True
+    ) -> int:
+        """Finiteness, the stale-timestamp watchdog and the soft pitch limit; trip bits or 0."""
+        if not (math.isfinite(theta) and math.isfinite(psi)):
+            return self.trip(
+                FAULT_MEASUREMENT, f"measurement not finite (pitch {theta!r}, yaw {psi!r})"
+            )
         if t_dev > self._last_t:
             self._last_t = t_dev
             self._stale = 0

@@ -174,7 +174,7 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
-    tr = _tracking(rec, plan)
+    tr = _tracking(rec[: result.run_ticks], plan)
     if tr:
         print(tr, file=out)
     st = result.timing()
@@ -189,17 +189,13 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
 
 
 def _tracking(rec: Any, plan: dict[str, Any]) -> str:
-    """Tracking figures from :mod:`aero_rt.metrics` when it is available."""
+    """Tracking figures (:mod:`aero_rt.metrics`) of the controlled part of the run."""
     if len(rec) < 2:
         return ""
     try:
-        from aero_rt import metrics  # type: ignore[attr-defined]
-    except ImportError:
-        import numpy as np
-
-        iae = [float(np.sum(np.abs(rec[r] - rec[y])) * plan["period_s"])
-               for y, r in (("theta", "theta_ref"), ("psi", "psi_ref"))]
-        return f"tracking: IAE pitch {iae[0]:.3f} rad s, yaw {iae[1]:.3f} rad s"
+        from aero_rt import metrics
+    except ImportError:  # pragma: no cover - the metrics module ships with the service
+        return ""
     return str(metrics.format_summary(metrics.summarize(rec, plan["period_s"])))
 
 

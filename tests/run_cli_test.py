@@ -1,0 +1,241 @@
+"""``aero-rt run`` end to end: the real CLI process, the real sim device, the real bank,
+real ZeroMQ sockets and real signals.
+
+Lockstep runs (``--lockstep``) take well under a second of wall time per simulated
+10 s; the real-time ones (telemetry/control, SIGINT) take 2-4 s each.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aero_rt.cli import build_parser
+from aero_rt.commands.run import build_run
+from aero_rt.record import FIELD_NAMES
+from aero_rt.recorder import read_record
+from aero_rt.safety import FAULT_PITCH_LIMIT
+
+TIMING = ("late_us", "compute_us", "period_us")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """The bank is designed once into a private cache for the whole module."""
+    e = dict(os.environ)
+    e["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("cache"))
+    return e
+
+
+def aero(env: dict[str, str], *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "aero_rt", *args], capture_output=True, text=True, env=env,
+        timeout=timeout,
+    )
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_defaults_are_the_paper_run() -> None:
+    args = build_parser().parse_args(["run"])
+    plan = build_run(args)
+    assert plan["url"] == "sim://"
+    assert plan["duration_s"] == 30.0
+    assert plan["rt"] == "auto"
+    (d,) = plan["disturbances"]
+    assert (d.kind, d.t_s) == ("pitch_torque", 17.0)
+    th = [plan["profile"].at(t)[0] for t in (1.0, 6.0, 11.0)]
+    assert th == pytest.approx([math.radians(-25), math.radians(25), math.radians(-25)])
+
+
+def test_lockstep_run_writes_a_complete_record(env: dict[str, str], tmp_path: Path) -> None:
+    path = tmp_path / "run.csv"
+    out = aero(env, "run", "--lockstep", "--no-telemetry", "--duration", "8", "--record",
+               str(path), "--disturb", "6,pitch_torque,-1.5,0.3", "--seed", "3")
+    assert out.returncode == 0, out.stderr
+    assert "ended cleanly (completed 8 s)" in out.stdout
+    assert "timing (lockstep)" in out.stdout
+    header = path.read_text().splitlines()[0]
+    assert tuple(header.split(",")) == FIELD_NAMES
+    rec = read_record(path)
+    assert len(rec) == 400 + 25 + 1  # 8 s at 50 Hz, then the 0.5 s ramp-down to 0 V
+    assert np.array_equal(rec["tick"], np.arange(len(rec)))
+    assert np.all(np.abs(rec["v_pitch"]) <= 24.0) and np.all(np.abs(rec["v_yaw"]) <= 24.0)
+    assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0
+    # the disturbance shows in d_pitch from 6.0 s for 0.3 s, nowhere else
+    on = rec["d_pitch"] != 0.0
+    assert on.any()
+    assert rec["t_s"][on].min() == pytest.approx(6.02, abs=0.021)
+    assert rec["t_s"][on].max() == pytest.approx(6.30, abs=0.021)
+    assert np.allclose(rec["d_pitch"][on & (rec["t_s"] > 6.05) & (rec["t_s"] < 6.28)], -1.5)
+    # both controllers flew: the profile crosses theta = 0
+    assert set(np.unique(rec["i_s"])) == {1, 2}
+
+
+def test_lockstep_runs_are_reproducible(env: dict[str, str], tmp_path: Path) -> None:
+    recs = []
+    for name in ("a.csv", "b.csv"):
+        out = aero(env, "run", "--lockstep", "--no-telemetry", "--duration", "4", "--record",
+                   str(tmp_path / name), "--seed", "7")
+        assert out.returncode == 0, out.stderr
+        recs.append(read_record(tmp_path / name))
+    a, b = recs
+    for name in FIELD_NAMES:
+        if name not in TIMING:
+            assert np.array_equal(a[name], b[name]), name
+
+
+def test_trip_leaves_zero_volts_and_every_row(env: dict[str, str], tmp_path: Path) -> None:
+    # an upward pitch kick of 50 rad/s throws the AERO onto its +60 deg end stop, past the
+    # +58 deg soft limit (20 rad/s is not enough: the pitch damping takes it)
+    path = tmp_path / "trip.csv"
+    out = aero(env, "run", "--lockstep", "--no-telemetry", "--duration", "10", "--record",
+               str(path), "--disturb", "3,pitch_kick,50,0")
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "TRIPPED: pitch" in out.stdout and "beyond the soft limit" in out.stdout
+    rec = read_record(path)
+    assert 150 < len(rec) < 200  # up to the trip, a little after 3 s
+    assert np.array_equal(rec["tick"], np.arange(len(rec)))
+    last = rec[-1]
+    assert last["fault"] & FAULT_PITCH_LIMIT
+    assert last["v_pitch"] == 0.0 and last["v_yaw"] == 0.0
+    assert math.degrees(last["theta"]) > 58.0
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--disturb", "3,pitch_torque,1"], "--disturb '3,pitch_torque,1': expected time,kind"),
+        (["--disturb", "3,push,1,1"], "disturbance kind 'push': expected one of"),
+        (["--disturb", "none", "--disturb", "3,pitch_kick,1,0"], "--disturb none: expected on"),
+        (["--profile", "zigzag"], "--profile 'zigzag': expected paper, steps, sine or a FILE.csv"),
+        (["--duration", "-1"], "--duration -1.0: expected a number of seconds > 0"),
+        (["--lockstep", "--driver", "qflex2-serial:///dev/null"], "--lockstep: expected the sim"),
+        (["--driver", "warp://"], "unknown scheme 'warp'"),
+        (["--bank", "/nonexistent/bank.json"], "--bank /nonexistent/bank.json: not found"),
+        (["--config", "/nonexistent/c.toml"], "config file /nonexistent/c.toml: not found"),
+        (["--hysteresis-deg", "45"], "--hysteresis-deg 45.0: expected 0 to 30 deg"),
+        (["--driver", "sim://?realtime=2"], "option realtime: expected 1 or 0"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(env: dict[str, str], args: list[str], message: str) -> None:
+    out = aero(env, "run", "--no-telemetry", "--duration", "0.5", *args)
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("aero-rt run: error: ")
+    assert message in lines[0]
+
+
+def test_bad_profile_csv_is_refused(env: dict[str, str], tmp_path: Path) -> None:
+    bad = tmp_path / "p.csv"
+    bad.write_text("t,theta\n0,1\n")
+    out = aero(env, "run", "--lockstep", "--no-telemetry", "--profile", str(bad))
+    assert out.returncode == 2
+    assert "expected the header t_s,theta_deg,psi_deg" in out.stderr
+    steep = tmp_path / "s.csv"
+    steep.write_text("t_s,theta_deg,psi_deg\n0,0,0\n2,70,0\n")
+    out = aero(env, "run", "--lockstep", "--no-telemetry", "--profile", str(steep))
+    assert out.returncode == 2 and "reaches 70.0 deg; expected within +-58 deg" in out.stderr
+
+
+def test_csv_profile_is_followed(env: dict[str, str], tmp_path: Path) -> None:
+    prof = tmp_path / "p.csv"
+    prof.write_text("t_s,theta_deg,psi_deg\n0,-20,0\n2,-20,0\n4,10,30\n")
+    path = tmp_path / "r.csv"
+    out = aero(env, "run", "--lockstep", "--no-telemetry", "--duration", "5", "--profile",
+               str(prof), "--disturb", "none", "--record", str(path))
+    assert out.returncode == 0, out.stderr
+    rec = read_record(path)
+    j = int(np.argmin(np.abs(rec["t_s"] - 3.0)))
+    assert math.degrees(rec["theta_ref"][j]) == pytest.approx(-5.0, abs=0.2)  # interpolated
+    assert math.degrees(rec["psi_ref"][j]) == pytest.approx(15.0, abs=0.2)
+    assert not np.any(rec["d_pitch"])
+
+
+@pytest.mark.realtime
+def test_realtime_run_streams_and_obeys_control(env: dict[str, str], tmp_path: Path) -> None:
+    from aero_rt.control import send_request
+    from aero_rt.telemetry import Subscriber
+
+    pub = f"tcp://127.0.0.1:{free_port()}"
+    ctl = f"tcp://127.0.0.1:{free_port()}"
+    path = tmp_path / "rt.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--duration", "20", "--pub", pub, "--control",
+         ctl, "--record", str(path), "--disturb", "none"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    try:
+        with Subscriber(pub) as sub:
+            msgs = sub.recv_until(25, timeout_s=15.0)
+            assert len(msgs) == 25
+            assert all(m["rt_policy"] in ("fifo", "nice", "normal") for m in msgs)
+            ticks = [m["tick"] for m in msgs]
+            assert ticks == sorted(ticks)
+            st = send_request(ctl, {"cmd": "status"}, timeout_s=5.0)
+            assert st["ok"] is True and st["tick"] >= ticks[0]
+            rep = send_request(ctl, {"cmd": "disturb", "kind": "pitch_torque", "amplitude": -0.5,
+                                     "duration_s": 0.2}, timeout_s=5.0)
+            assert rep["ok"] is True
+            rep = send_request(ctl, {"cmd": "reference", "mode": "set", "theta_deg": 10.0,
+                                     "psi_deg": None}, timeout_s=5.0)
+            assert rep["ok"] is True and rep["theta_ref_deg"] == pytest.approx(10.0)
+            time.sleep(0.3)
+            rep = send_request(ctl, {"cmd": "stop"}, timeout_s=5.0)
+            assert rep == {"ok": True, "stopping": True}
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out + err
+    assert "ended cleanly (stop command)" in out
+    rec = read_record(path)
+    assert len(rec) < 20 * 50  # stopped early
+    assert np.any(rec["d_pitch"] == -0.5)
+    assert math.degrees(rec["theta_ref"][-1]) == pytest.approx(10.0)
+    assert rec["v_pitch"][-1] == 0.0
+
+
+@pytest.mark.realtime
+def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> None:
+    path = tmp_path / "sig.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--duration", "20", "--no-telemetry",
+         "--record", str(path), "--disturb", "none"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # wait until the loop has flushed its first rows
+            if path.exists() and len(path.read_text().splitlines()) > 60:
+                break
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, out + err
+    assert "TRIPPED: SIGINT received: ramped down to 0 V and stopped" in out
+    rec = read_record(path)
+    v = rec["v_pitch"]
+    assert v[-1] == 0.0 and rec["v_yaw"][-1] == 0.0
+    # the last 26 ticks are the linear ramp from the last applied voltage to 0
+    ramp = v[-26:]
+    assert np.allclose(ramp, ramp[0] * np.arange(25, -1, -1) / 25, atol=1e-9)
+    assert abs(ramp[0]) > 1.0

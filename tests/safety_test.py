@@ -1,0 +1,256 @@
+"""The safety supervisor, alone and inside the loop: every trip leaves 0 V, amplifiers off
+and a record complete up to the tripping tick.
+
+The loop cases use the fake clock and fake driver of ``loop_fakes`` (deterministic); the
+signal cases deliver real SIGINT/SIGTERM to this process while a real-clock loop runs.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
+
+from aero_rt.config import SafetyConfig
+from aero_rt.loop import ControlLoop
+from aero_rt.recorder import CsvRecorder, read_record
+from aero_rt.safety import (
+    FAULT_CONTROLLER,
+    FAULT_DRIVER,
+    FAULT_EXCEPTION,
+    FAULT_MEASUREMENT,
+    FAULT_PITCH_LIMIT,
+    FAULT_SIGNAL,
+    FAULT_STALE,
+    Supervisor,
+    describe_fault,
+)
+from drivers.base import DriverState
+from drivers.errors import DriverTimeout
+
+
+def run_loop(
+    driver: FakeDriver,
+    bank: FakeBank | None = None,
+    *,
+    duration_s: float = 1.0,
+    cfg: SafetyConfig | None = None,
+    recorder: CsvRecorder | None = None,
+    clock: FakeClock | None = None,
+):
+    sup = Supervisor(cfg or SafetyConfig(rampdown_s=0.0), max_consecutive_misses=5)
+    loop = ControlLoop(
+        driver.open(), bank or FakeBank(), ConstantProfile(), sup, period_s=0.02,
+        duration_s=duration_s, clock=clock or FakeClock(), recorder=recorder, freeze_gc=False,
+    )
+    return loop.run()
+
+
+def assert_safe(driver: FakeDriver) -> None:
+    assert driver.state is DriverState.CLOSED or driver.state is DriverState.INACTIVE
+    assert driver.amps[-1] is False
+    assert driver.writes[-1] == (0.0, 0.0)
+    assert driver.last_applied == (0.0, 0.0)
+
+
+# ---------------------------------------------------------------------- supervisor alone
+
+
+def test_soft_limit_is_armed_only_after_the_pitch_has_been_inside() -> None:
+    sup = Supervisor(SafetyConfig(pitch_soft_limit_deg=58.0))
+    rest = math.radians(-60.0)  # the AERO rests on its end stop, beyond the soft limit
+    assert sup.check_measurement(rest, 0.0, 0.0) == 0
+    assert sup.check_measurement(math.radians(-40.0), 0.0, 0.02) == 0
+    assert sup.armed
+    bits = sup.check_measurement(math.radians(58.5), 0.0, 0.04)
+    assert bits == FAULT_PITCH_LIMIT and sup.tripped
+    assert "58.5 deg beyond the soft limit +-58 deg" in sup.reason
+
+
+def test_soft_limit_is_off_during_the_final_ramp_down() -> None:
+    sup = Supervisor(SafetyConfig())
+    sup.check_measurement(0.0, 0.0, 0.0)
+    assert sup.check_measurement(math.radians(-60.0), 0.0, 0.02, limits=False) == 0
+    assert not sup.tripped
+
+
+def test_stale_watchdog_counts_ticks_without_a_new_timestamp() -> None:
+    sup = Supervisor(SafetyConfig(stale_ticks=3))
+    assert sup.check_measurement(0.0, 0.0, 1.0) == 0
+    assert sup.check_measurement(0.0, 0.0, 1.0) == 0  # 1 stale
+    assert sup.check_measurement(0.0, 0.0, 1.0) == 0  # 2 stale
+    assert sup.check_measurement(0.0, 0.0, 1.0) == FAULT_STALE  # 3 stale: trip
+    assert "stuck at 1.000000 s for 3 ticks" in sup.reason
+
+
+def test_stale_count_resets_when_time_advances() -> None:
+    sup = Supervisor(SafetyConfig(stale_ticks=2))
+    for t in (0.0, 0.0, 0.02, 0.02, 0.04):
+        assert sup.check_measurement(0.0, 0.0, t) == 0
+    assert not sup.tripped
+
+
+@pytest.mark.parametrize("theta,psi", [(math.nan, 0.0), (0.0, math.inf), (-math.inf, 0.0)])
+def test_non_finite_measurement_trips(theta: float, psi: float) -> None:
+    sup = Supervisor(SafetyConfig())
+    assert sup.check_measurement(theta, psi, 0.0) == FAULT_MEASUREMENT
+
+
+def test_reasons_accumulate_in_order_and_fault_names() -> None:
+    sup = Supervisor(SafetyConfig())
+    sup.stopping("completed 30 s")
+    assert sup.reason == "completed 30 s" and not sup.tripped
+    sup.trip(FAULT_DRIVER, "driver read failed: x")
+    sup.trip(FAULT_EXCEPTION, "ValueError: y")
+    assert sup.reason == "driver read failed: x; then ValueError: y"
+    assert describe_fault(sup.fault) == "driver, exception"
+    assert describe_fault(0) == "none"
+
+
+# ---------------------------------------------------------------------- trips in the loop
+
+
+def test_pitch_beyond_soft_limit_trips_with_zero_volts_and_complete_record() -> None:
+    # rests at -60 deg, lifts to 0, then runs away upward past +58 deg at tick 20
+    def theta(n: int) -> float:
+        return math.radians(-60.0) if n < 3 else math.radians(0.0 if n < 21 else 59.0)
+
+    driver = FakeDriver(theta_fn=theta)
+    res = run_loop(driver)
+    assert not res.clean and res.exit_code == 1
+    assert res.fault & FAULT_PITCH_LIMIT
+    assert len(res.records) == 21  # ticks 0..20, the tripping tick recorded
+    last = res.records[-1]
+    assert last["fault"] & FAULT_PITCH_LIMIT and last["v_pitch"] == 0.0
+    assert np.all(res.records["v_pitch"][:-1] == 5.0)
+    assert_safe(driver)
+
+
+def test_driver_timeout_on_read_trips() -> None:
+    def on_read(n: int) -> None:
+        if n == 8:
+            raise DriverTimeout("no answer from the device within 50 ms (check the cable)")
+
+    driver = FakeDriver(on_read=on_read)
+    res = run_loop(driver)
+    assert res.fault & FAULT_DRIVER
+    assert "driver read failed: no answer from the device" in res.reason
+    assert len(res.records) == 8
+    assert_safe(driver)
+
+
+def test_driver_error_on_write_trips() -> None:
+    driver = FakeDriver()
+    driver.write_error = DriverTimeout("write timed out")
+    res = run_loop(driver)
+    assert res.fault & FAULT_DRIVER and "driver write failed: write timed out" in res.reason
+    assert len(res.records) == 1
+    assert res.records[0]["v_pitch"] == 0.0
+
+
+def test_controller_fault_trips_and_its_bits_are_recorded() -> None:
+    driver = FakeDriver()
+    res = run_loop(driver, FakeBank(fault_at=12))
+    assert res.fault & FAULT_CONTROLLER and res.fault & 1
+    assert "controller fault 0x1" in res.reason
+    assert len(res.records) == 13
+    assert res.records[-1]["fault"] & 1
+    assert_safe(driver)
+
+
+def test_stale_measurement_trips_in_the_loop() -> None:
+    driver = FakeDriver(on_read=lambda n: (0.0, 0.0, 0.02 * min(n, 10)))
+    res = run_loop(driver, cfg=SafetyConfig(stale_ticks=5, rampdown_s=0.0))
+    assert res.fault & FAULT_STALE
+    # reads 0..10 advance (start-up read + ticks 0..9); ticks 10..14 are stale
+    assert len(res.records) == 15
+    assert_safe(driver)
+
+
+def test_any_exception_in_the_tick_trips_and_keeps_every_row(tmp_path: Path) -> None:
+    class Exploding(FakeBank):
+        def step(self, t_s, y, r):  # type: ignore[no-untyped-def]
+            if self.steps == 30:
+                raise ZeroDivisionError("boom")
+            return super().step(t_s, y, r)
+
+    driver = FakeDriver()
+    path = tmp_path / "rec.csv"
+    with CsvRecorder(path) as rec:
+        res = run_loop(driver, Exploding(), recorder=rec)
+    assert res.fault & FAULT_EXCEPTION and "ZeroDivisionError: boom" in res.reason
+    back = read_record(path)
+    assert len(back) == len(res.records) == 31
+    assert np.array_equal(back["tick"], np.arange(31))
+    assert back["v_pitch"][-1] == 0.0
+    assert_safe(driver)
+
+
+def test_exception_outside_the_tick_body_still_reaches_the_safe_state(tmp_path: Path) -> None:
+    class BadPublisher:
+        drops = 0
+
+        def __init__(self) -> None:
+            self.n = 0
+
+        def publish(self, row, extra) -> bool:  # type: ignore[no-untyped-def]
+            self.n += 1
+            if self.n == 7:
+                raise RuntimeError("socket gone")
+            return True
+
+    driver = FakeDriver()
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0))
+    path = tmp_path / "rec.csv"
+    with CsvRecorder(path) as rec:
+        loop = ControlLoop(
+            driver.open(), FakeBank(), ConstantProfile(), sup, duration_s=1.0,
+            clock=FakeClock(), publisher=BadPublisher(), recorder=rec, freeze_gc=False,
+        )
+        res = loop.run()
+    assert not res.clean and "RuntimeError: socket gone" in res.reason
+    assert len(read_record(path)) == 7
+    assert_safe(driver)
+
+
+# ---------------------------------------------------------------------- real signals
+
+
+def _signal_after(sig: int, delay_s: float) -> threading.Timer:
+    t = threading.Timer(delay_s, os.kill, (os.getpid(), sig))
+    t.start()
+    return t
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_ramps_down_then_stops(sig: int) -> None:
+    driver = FakeDriver(on_read=None)
+    # real clock, 50 Hz, a 0.2 s ramp (10 ticks); the signal arrives ~0.3 s in
+    sup = Supervisor(SafetyConfig(rampdown_s=0.2), max_consecutive_misses=50)
+    bank = FakeBank((12.0, -2.0))
+    import time
+
+    driver.on_read = lambda n: (0.0, 0.0, time.monotonic())
+    loop = ControlLoop(driver.open(), bank, ConstantProfile(), sup, duration_s=5.0,
+                       freeze_gc=False)
+    timer = _signal_after(sig, 0.3)
+    try:
+        res = loop.run()
+    finally:
+        timer.cancel()
+    name = signal.Signals(sig).name
+    assert not res.clean and res.exit_code == 1
+    assert res.fault & FAULT_SIGNAL
+    assert f"{name} received: ramped down to 0 V and stopped" == res.reason
+    v = res.records["v_pitch"]
+    assert len(res.records) < 50  # stopped long before 5 s
+    tail = v[-11:]
+    assert np.allclose(tail, 12.0 * np.arange(10, -1, -1) / 10)  # linear ramp to 0
+    assert_safe(driver)
+    assert signal.getsignal(sig) is not sup._on_signal  # handlers restored

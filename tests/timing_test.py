@@ -1,0 +1,141 @@
+"""Wall-clock timing of the deadline loop: CI-safe on a shared, noisy machine.
+
+What is asserted (see the loop docs, "Timing"): tick count exact, end drift < 2 periods,
+mean period within 0.1 %, median lateness < 10 % of the period, fewer than 1 % of ticks
+later than half a period, overrun handling with an injected stall, and the deadline
+loop's drift at least 10x smaller than a naive ``sleep(T)`` loop's, measured side by side.
+No bare microsecond figure is asserted. The loop runs the real simulated device in real
+time and the real switched bank, under the normal scheduler (no privilege needed).
+Each test runs 1.5-3 s of wall time.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from aero_rt.config import Config, SafetyConfig, load_config
+from aero_rt.loop import ControlLoop, MonotonicClock
+from aero_rt.profiles import paper_profile
+from aero_rt.safety import Supervisor
+from controllers.bank import SwitchedBank
+from controllers.bankfile import ensure_bank
+from drivers.registry import open_driver
+
+pytestmark = pytest.mark.realtime
+
+T_S = 0.02
+T_NS = 20_000_000
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def bank_path(cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return ensure_bank(cfg, tmp_path_factory.mktemp("bank") / "paper.json")
+
+
+def real_loop(cfg: Config, bank_path: Path, duration_s: float, **kw: Any) -> ControlLoop:
+    driver = open_driver("sim://?realtime=1", config=cfg, period_s=T_S).open()
+    bank = SwitchedBank.from_file(bank_path, cfg.bank, T_S)
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_consecutive_misses=5)
+    return ControlLoop(driver, bank, paper_profile(), sup, period_s=T_S, duration_s=duration_s,
+                       clock=MonotonicClock(0), **kw)
+
+
+def test_tick_count_drift_period_and_lateness(cfg: Config, bank_path: Path) -> None:
+    loop = real_loop(cfg, bank_path, 3.0)
+    t_start = time.monotonic_ns()
+    res = loop.run()
+    loop.driver.close()
+    rec = res.records
+    n = 150
+    assert res.clean, res.reason
+    assert len(rec) == n and list(rec["tick"]) == list(range(n))  # exact, none skipped
+    assert res.missed == 0
+    # drift: the last wake-up against its ideal deadline, and the total span
+    late_ns = rec["late_us"] * 1000.0
+    assert late_ns[-1] < 2 * T_NS
+    span = np.sum(rec["period_us"][1:]) * 1000.0  # wake-to-wake over n - 1 periods
+    assert abs(span - (n - 1) * T_NS) < 2 * T_NS
+    assert abs(np.mean(rec["period_us"][1:]) * 1000.0 - T_NS) < 1e-3 * T_NS
+    assert np.median(late_ns) < 0.1 * T_NS
+    assert np.count_nonzero(late_ns > 0.5 * T_NS) < 0.01 * n
+    assert time.monotonic_ns() - t_start < 3.0e9 + 2.0e9  # no hidden waits around the run
+
+
+def test_injected_stall_skips_periods_and_the_grid_resumes(cfg: Config, bank_path: Path) -> None:
+    loop = real_loop(cfg, bank_path, 1.5)
+    drv = loop.driver
+    real_read = drv.read
+    count = {"n": 0}
+
+    def stalling_read() -> Any:
+        count["n"] += 1
+        if count["n"] == 22:  # read 1 is the start-up read: read 22 is tick 20
+            time.sleep(0.055)  # 2.75 periods
+        return real_read()
+
+    drv.read = stalling_read  # type: ignore[method-assign]
+    res = loop.run()
+    drv.close()
+    rec = res.records
+    ticks = list(rec["tick"])
+    assert res.clean, res.reason  # 2 late/skipped deadlines < the limit of 5
+    assert ticks[:21] == list(range(21))
+    assert 21 not in ticks and ticks[21] == 22  # deadline 21 skipped, 22 run late
+    assert rec["missed"][21] == 1
+    assert res.missed == 1 and res.late_ticks == 1
+    assert ticks[21:] == list(range(22, 75))  # the grid resumed: no burst, no shift
+    assert len(rec) == 74
+    # after the late tick every wake-up is back on its deadline (no catch-up burst)
+    late_after = rec["late_us"][22:] * 1000.0
+    assert np.median(late_after) < 0.1 * T_NS
+
+
+def _naive_loop(n: int, work: Any) -> np.ndarray:
+    """The wrong way: sleep one period after each tick's work. Returns wake times, ns."""
+    wakes = np.empty(n, dtype=np.int64)
+    t = time.monotonic_ns()
+    for j in range(n):
+        time.sleep(T_S)
+        wakes[j] = time.monotonic_ns()
+        work()
+    return wakes - t
+
+
+def test_deadline_loop_drifts_at_least_10x_less_than_a_naive_sleep_loop(
+    cfg: Config, bank_path: Path
+) -> None:
+    n = 100
+    # the same per-tick work for both: one real sim read and one real bank step
+    drv = open_driver("sim://?realtime=1", config=cfg, period_s=T_S).open()
+    bank = SwitchedBank.from_file(bank_path, cfg.bank, T_S)
+    y = np.zeros(2)
+    r = np.zeros(2)
+    bank.reset(y, r)
+
+    def work() -> None:
+        m = drv.read()
+        y[0], y[1] = m.theta, m.psi
+        bank.step(0.0, y, r)
+
+    naive = _naive_loop(n, work)
+    drv.close()
+    naive_late = naive - (np.arange(n) + 1) * T_NS  # behind the ideal grid t + (j+1) T
+    naive_drift = float(np.median(naive_late[-10:]))
+
+    loop = real_loop(cfg, bank_path, n * T_S)
+    res = loop.run()
+    loop.driver.close()
+    assert len(res.records) == n
+    deadline_drift = float(np.median(res.records["late_us"][-10:] * 1000.0))
+    assert naive_drift > 0.0
+    assert deadline_drift * 10.0 <= naive_drift, (deadline_drift, naive_drift)
