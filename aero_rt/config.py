@@ -71,7 +71,10 @@ def spec(
 
 @dataclass(frozen=True)
 class WeightSpec:
-    """One diagonal weight ``K_i(s) = num(s) / den(s)`` of ``K_d`` (eq. 24-25), descending powers."""
+    """One diagonal weight ``K_i(s) = num(s) / den(s)`` of ``K_d`` (eq. 24-25).
+
+    Coefficients in descending powers of s.
+    """
 
     num: tuple[float, ...] = spec(min_len=1, doc="numerator coefficients, descending powers")
     den: tuple[float, ...] = spec(min_len=1, doc="denominator coefficients, descending powers")
@@ -204,7 +207,8 @@ def _describe(tp: Any) -> str:
     if tp is str:
         return "a string"
     if origin is tuple:
-        return f"a list of {_describe(typing.get_args(tp)[0]).removeprefix('a ').removeprefix('an ')}s"
+        item = _describe(typing.get_args(tp)[0]).removeprefix("a ").removeprefix("an ")
+        return f"a list of {item}s"
     if dataclasses.is_dataclass(tp):
         return "a table"
     return str(tp)
@@ -307,9 +311,13 @@ def _cross_checks(cfg: Config) -> Config:
         w: WeightSpec = getattr(cfg.design.weights, name)
         key = f"design.weights.{name}"
         if all(c == 0.0 for c in w.den):
-            raise ConfigError(f"config key '{key}.den': expected a non-zero polynomial, got all zeros")
+            raise ConfigError(
+                f"config key '{key}.den': expected a non-zero polynomial, got all zeros"
+            )
         if all(c == 0.0 for c in w.num):
-            raise ConfigError(f"config key '{key}.num': expected a non-zero polynomial, got all zeros")
+            raise ConfigError(
+                f"config key '{key}.num': expected a non-zero polynomial, got all zeros"
+            )
         if len(_strip(w.num)) > len(_strip(w.den)):
             raise ConfigError(
                 f"config key '{key}': expected a proper weight (degree of num <= degree of den), "

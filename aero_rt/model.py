@@ -144,7 +144,9 @@ def dynamics(
     return np.array([x[2], x[3], thdd, psdd], dtype=float)
 
 
-def equilibrium(theta_eq: float, p: PlantParams, psi_eq: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def equilibrium(
+    theta_eq: float, p: PlantParams, psi_eq: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Equilibrium ``(x_eq, u_eq)`` for a pitch angle, eq. (17)-(19).
 
     ``V_mp,eq = m g l cos(theta_eq) K_yy / (K_pp K_yy - K_py K_yp)`` and

@@ -43,7 +43,8 @@ def parse_url(url: str) -> DriverURL:
         )
     parts = urlsplit(url)
     target = (parts.netloc + parts.path) if parts.netloc else parts.path
-    return DriverURL(url, parts.scheme, target, dict(parse_qsl(parts.query, keep_blank_values=True)))
+    options = dict(parse_qsl(parts.query, keep_blank_values=True))
+    return DriverURL(url, parts.scheme, target, options)
 
 
 def known_drivers() -> dict[str, Any]:
