@@ -17,10 +17,14 @@ Overshoot
     The run's figure is the largest over its steps.
 Recovery time
     After a manual pitch disturbance (the onset of a non-zero ``d_pitch`` in the record,
-    i.e. a torque pulse from the simulator), the time until ``|r - y|`` is back, for good,
-    within the settling band of the last reference step on that axis before the
-    disturbance (1 deg when there was none); ``inf`` when it is not back before the next
-    reference step or the end of the run; 0 when the disturbance never pushes it out.
+    i.e. a torque pulse from the simulator), the time until the deviation is back, for
+    good, within the settling band of the last reference step on that axis before the
+    disturbance (1 deg when there was none); 0 when the disturbance never pushes it out.
+    The deviation is ``y - y_0`` against an undisturbed twin run when one is given (the
+    report does this on the simulator: same seed, same references, no push; this isolates
+    the disturbance from the tracking of later reference steps, and it is measured to the
+    end of the run); otherwise it is ``r - y`` up to the next reference step on that axis
+    (``inf`` when it is not back by then).
 
 Steps whose level is hit by a disturbance are left out of the overshoot and settling
 figures (the recovery time covers them). Radians and seconds inside; degrees only in
@@ -41,6 +45,7 @@ import numpy as np
 __all__ = [
     "AXES",
     "AxisMetrics",
+    "SwitchSteps",
     "axis_metrics",
     "disturbance_onsets",
     "format_summary",
@@ -50,6 +55,7 @@ __all__ = [
     "settling_time",
     "step_changes",
     "summarize",
+    "switch_voltage_steps",
 ]
 
 #: axis name -> (measured field, reference field) in the tick record
@@ -121,7 +127,8 @@ def disturbance_onsets(d_pitch: np.ndarray) -> np.ndarray:
 
 
 def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
-                 onsets: Sequence[int] = ()) -> AxisMetrics:
+                 onsets: Sequence[int] = (), y_undisturbed: np.ndarray | None = None,
+                 ) -> AxisMetrics:
     """The figures of the module docstring for one axis.
 
     Parameters
@@ -130,6 +137,8 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
         Time (s), measurement and reference (rad), one sample per tick.
     onsets : sequence of int
         Sample indices where disturbances begin.
+    y_undisturbed : numpy.ndarray, optional
+        The same axis in an undisturbed twin run, sample by sample (recovery baseline).
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -157,9 +166,13 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
             band = BAND * abs(float(r[s]) - float(r[s - 1]))
         else:
             band = DEFAULT_RECOVERY_BAND
-        after = steps[steps > k]
-        end = int(after[0]) if after.size else n
-        recovery = recovery_time(t[k:end], r[k:end] - y[k:end], band)
+        if y_undisturbed is not None:
+            base = np.asarray(y_undisturbed, dtype=float)[:n]
+            recovery = recovery_time(t[k:len(base)], y[k:len(base)] - base[k:], band)
+        else:
+            after = steps[steps > k]
+            end = int(after[0]) if after.size else n
+            recovery = recovery_time(t[k:end], r[k:end] - y[k:end], band)
     return AxisMetrics(
         iae=iae,
         overshoot_pct=max(overs) if overs else math.nan,
@@ -170,7 +183,8 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
 
 
 def summarize(records: np.ndarray, period_s: float | None = None,
-              duration_s: float | None = None) -> dict[str, AxisMetrics]:
+              duration_s: float | None = None,
+              undisturbed: np.ndarray | None = None) -> dict[str, AxisMetrics]:
     """Per-axis metrics of a run's records.
 
     Parameters
@@ -183,6 +197,8 @@ def summarize(records: np.ndarray, period_s: float | None = None,
     duration_s : float, optional
         Only records with ``t_s < duration_s`` count: leaves out the ramp-down ticks that
         follow the run's duration.
+    undisturbed : numpy.ndarray, optional
+        Records of the same run without the disturbance (recovery baseline).
 
     Returns
     -------
@@ -194,15 +210,45 @@ def summarize(records: np.ndarray, period_s: float | None = None,
     if duration_s is not None:
         rec = rec[rec["t_s"] < duration_s - 1e-9]
     onsets = disturbance_onsets(rec["d_pitch"]).tolist() if len(rec) else []
-    return {axis: axis_metrics(rec["t_s"], rec[y], rec[r], onsets)
+    if undisturbed is not None and duration_s is not None:
+        undisturbed = undisturbed[undisturbed["t_s"] < duration_s - 1e-9]
+    return {axis: axis_metrics(rec["t_s"], rec[y], rec[r], onsets,
+                               None if undisturbed is None else undisturbed[y])
             for axis, (y, r) in AXES.items()}
 
 
-def _fmt(v: float, unit: str = "", digits: int = 2) -> str:
+@dataclass(frozen=True)
+class SwitchSteps:
+    """Voltage steps ``max_j |v_j(k) - v_j(k-1)|`` at switching and at other ticks, V."""
+
+    at_switch_v: float
+    elsewhere_v: float
+    switches: int
+
+
+def switch_voltage_steps(records: np.ndarray) -> SwitchSteps:
+    """Largest voltage step at ticks where ``I_s`` changed and at all other ticks.
+
+    The step of tick ``k`` is the larger of the two motors' ``|v(k) - v(k-1)|`` (applied
+    volts); a switching tick is one whose ``i_s`` differs from the previous tick's.
+    ``at_switch_v`` is 0 when the run never switches.
+    """
+    if len(records) < 2:
+        return SwitchSteps(0.0, 0.0, 0)
+    dv = np.maximum(np.abs(np.diff(records["v_pitch"])), np.abs(np.diff(records["v_yaw"])))
+    sw = np.diff(records["i_s"]) != 0
+    return SwitchSteps(
+        at_switch_v=float(dv[sw].max()) if sw.any() else 0.0,
+        elsewhere_v=float(dv[~sw].max()) if (~sw).any() else 0.0,
+        switches=int(sw.sum()),
+    )
+
+
+def _fmt(v: float, unit: str = "", digits: int = 2, never: str = "not settled") -> str:
     if math.isnan(v):
         return "-"
     if math.isinf(v):
-        return "not settled"
+        return never
     return f"{v:.{digits}f}{unit}"
 
 
@@ -213,7 +259,8 @@ def format_summary(summary: Mapping[str, AxisMetrics]) -> str:
         lines.append(
             f"tracking {axis}: IAE {_fmt(math.degrees(m.iae), ' deg s', 1)}, overshoot "
             f"{_fmt(m.overshoot_pct, ' %', 1)}, 2 % settling {_fmt(m.settling_s, ' s')}, "
-            f"recovery after disturbance {_fmt(m.recovery_s, ' s')} ({m.n_steps} steps)"
+            f"recovery after disturbance {_fmt(m.recovery_s, ' s', never='not back')} "
+            f"({m.n_steps} steps)"
         )
     return "\n".join(lines)
 
@@ -236,7 +283,7 @@ def format_table(rows: Mapping[str, Mapping[str, AxisMetrics]],
     for name, summary in rows.items():
         for axis, m in summary.items():
             cells = [name, axis, _fmt(math.degrees(m.iae), "", 1), _fmt(m.overshoot_pct, "", 1),
-                     _fmt(m.settling_s), _fmt(m.recovery_s)]
+                     _fmt(m.settling_s), _fmt(m.recovery_s, never="not back")]
             cells += [(extra or {}).get(name, {}).get(c, "") for c in cols]
             out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)

@@ -122,3 +122,19 @@ def test_summarize_records_and_duration_cut() -> None:
 def test_too_short_a_run_gives_nan() -> None:
     m = axis_metrics(np.zeros(1), np.zeros(1), np.zeros(1))
     assert math.isnan(m.iae) and m.n_steps == 0
+
+
+def test_recovery_against_an_undisturbed_twin() -> None:
+    # the disturbed run differs from its twin by A exp(-t/tau) after the push, while the
+    # reference keeps stepping (which would end an r - y recovery window)
+    tau, amp = 0.4, math.radians(8.0)
+    t = np.arange(0.0, 10.0, DT)
+    r = np.where(t >= 1.0, 0.5, 0.0) + np.where(t >= 4.5, 0.3, 0.0)
+    twin = r + 0.001 * np.sin(t)
+    k = round(4.0 / DT)
+    y = twin.copy()
+    y[k:] += amp * np.exp(-(t[k:] - t[k]) / tau)
+    m = axis_metrics(t, y, r, onsets=[k], y_undisturbed=twin)
+    band = 0.02 * 0.5  # the last step before the push was 0.5 rad
+    assert m.recovery_s == pytest.approx(tau * math.log(amp / band), abs=2 * DT)
+    assert axis_metrics(t, y, r, onsets=[k]).recovery_s == math.inf  # not back by 4.5 s

@@ -1,0 +1,224 @@
+"""``aero-rt report``: the tracking report of the switched bank on the simulated AERO.
+
+Runs the real loop (:class:`aero_rt.loop.ControlLoop`) in lockstep against the simulated
+device, the paper's scenario (the ``paper`` profile, Figure 6-like, with the default
+manual pitch push, Figure 7-like) for three banks:
+
+* ``simplified``: the default, ``K~_f = P (.) K_f`` (eq. 8-10) with bumpless transfer,
+  anti-windup, hysteresis and dwell;
+* ``full K_f``: the same with the full (non-simplified) ``K_f`` of eq. (9);
+* ``hard switching``: the simplified bank with no bumpless transfer, no hysteresis and no
+  dwell (eq. 29 as printed);
+
+and prints per axis IAE, overshoot, 2 % settling time and recovery time after the push
+(:mod:`aero_rt.metrics`; the recovery is measured against a twin run without the push),
+with the switch count and the largest voltage steps at and away from switching ticks. It
+then prints the anti-windup comparison: a saturating reference step (a two-turn yaw move,
+which holds the yaw motor at its limit for over a second) with anti-windup on and off.
+
+:func:`simulate` is the one lockstep scenario runner; the closed-loop tests use it too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ANTIWINDUP_STEP_DEG",
+    "HELP",
+    "add_arguments",
+    "antiwindup_profile",
+    "run",
+    "simulate",
+    "variants",
+]
+
+HELP = ("tracking report on the simulated AERO (lockstep): simplified vs full K_f bank vs "
+        "hard switching, and anti-windup on vs off")
+
+#: the saturating reference step of the anti-windup comparison: yaw 0 -> 720 deg at 5 s
+ANTIWINDUP_STEP_DEG = 720.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--bank", metavar="FILE", help="controller bank file (default: the paper's, "
+                   "designed and cached when missing)")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="length of the paper scenario, s (default 30: one profile cycle)")
+    p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
+                   help="reference profile (default paper)")
+    p.add_argument("--disturb", action="append", metavar="SPEC",
+                   help="time,kind,amplitude,duration; repeatable; 'none' (default: the run's "
+                   "default pitch push)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="simulator seed (default 0)")
+    p.add_argument("--noise-deg", type=float, default=0.0, metavar="X",
+                   help="sensor noise standard deviation, deg (default 0)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def variants(bank_cfg: Any) -> dict[str, Any]:
+    """The report's three bank configurations, from the configured ``[bank]`` section."""
+    return {
+        "simplified": bank_cfg,
+        "full K_f": dataclasses.replace(bank_cfg, simplified=False),
+        "hard switching": dataclasses.replace(bank_cfg, bumpless=False, hysteresis_deg=0.0,
+                                              dwell_s=0.0),
+    }
+
+
+def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
+    """Pitch held at -30 deg; yaw steps from 0 to ``step_deg`` at 5 s (saturates yaw)."""
+    from aero_rt.profiles import PiecewiseProfile
+
+    th = math.radians(-30.0)
+    return PiecewiseProfile((0.0, 5.0), (th, th), (0.0, math.radians(step_deg)))
+
+
+def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
+             disturbances: Sequence[Any] = (), seed: int = 0, noise_deg: float = 0.0,
+             **sim_options: Any) -> Any:
+    """One lockstep run of the real loop on the simulated AERO.
+
+    Parameters
+    ----------
+    cfg : aero_rt.config.Config
+        Plant, sim, bank, loop and safety settings (``cfg.bank`` configures the bank).
+    bank_data : mapping
+        A bank (the bank file's dict, e.g. :func:`controllers.bankfile.load_bank`).
+    profile : object with ``at(t_s) -> (theta_ref, psi_ref)``
+        The references, rad.
+    duration_s : float
+        Run length, s (the loop's ramp-down ticks follow it).
+    disturbances : sequence of drivers.base.Disturbance
+        Injected at their ``t_s``.
+    seed, noise_deg : int, float
+        Simulator seed and sensor noise (deg).
+    **sim_options
+        Further :class:`drivers.sim.SimDriver` keywords (e.g. ``theta0``, ``scales``).
+
+    Returns
+    -------
+    aero_rt.loop.LoopResult
+        ``records`` holds every tick, ramp-down included; cut at ``duration_s`` for
+        metrics (:func:`aero_rt.metrics.summarize` ``duration_s``).
+    """
+    from aero_rt.loop import ControlLoop
+    from aero_rt.safety import Supervisor
+    from controllers.bank import SwitchedBank
+    from drivers.sim import SimDriver
+
+    period_s = cfg.loop.period_s
+    bank = SwitchedBank.from_data(bank_data, cfg.bank, period_s)
+    driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
+                       noise_std_deg=noise_deg, **sim_options)
+    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+    with driver:
+        loop = ControlLoop(driver, bank, profile, supervisor, period_s=period_s,
+                           duration_s=duration_s, disturbances=list(disturbances),
+                           freeze_gc=False)
+        result = loop.run()
+    result.extra["switch_count"] = bank.switch_count
+    return result
+
+
+def _load(args: argparse.Namespace) -> tuple[Any, Any]:
+    from aero_rt.config import load_config
+    from controllers.bankfile import ensure_bank, load_bank
+
+    cfg = load_config(args.config)
+    path = args.bank if args.bank is not None else ensure_bank(cfg)
+    return cfg, load_bank(path, expected_period_s=cfg.loop.period_s)
+
+
+def _disturbances(args: argparse.Namespace) -> list[Any]:
+    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+
+    ds = parse_disturbances(args.disturb)
+    if ds is None:
+        ds = [d for d in parse_disturbances([DEFAULT_DISTURBANCE]) or []
+              if (d.t_s or 0.0) < args.duration]
+    return ds
+
+
+def run(args: argparse.Namespace) -> int:
+    from aero_rt import metrics
+    from aero_rt.errors import AeroRtError
+    from aero_rt.profiles import make_profile
+
+    if not (math.isfinite(args.duration) and args.duration > 0.0):
+        raise AeroRtError(f"--duration {args.duration}: expected a number of seconds > 0")
+    if not (math.isfinite(args.noise_deg) and args.noise_deg >= 0.0):
+        raise AeroRtError(f"--noise-deg {args.noise_deg}: expected a number >= 0")
+    cfg, bank = _load(args)
+    profile = make_profile(args.profile)
+    dist = _disturbances(args)
+    rows: dict[str, Any] = {}
+    extra: dict[str, dict[str, str]] = {}
+    figures: dict[str, Any] = {"scenario": {"profile": args.profile,
+                                            "duration_s": args.duration,
+                                            "seed": args.seed, "noise_deg": args.noise_deg},
+                               "variants": {}}
+    for name, bank_cfg in variants(cfg.bank).items():
+        c = dataclasses.replace(cfg, bank=bank_cfg)
+        res = simulate(c, bank, profile, args.duration, disturbances=dist, seed=args.seed,
+                       noise_deg=args.noise_deg)
+        rec = res.records[res.records["t_s"] < args.duration - 1e-9]
+        twin = None
+        if dist:  # the recovery baseline: the same run without the push
+            twin = simulate(c, bank, profile, args.duration, seed=args.seed,
+                            noise_deg=args.noise_deg).records
+        summary = metrics.summarize(rec, duration_s=args.duration, undisturbed=twin)
+        steps = metrics.switch_voltage_steps(rec)
+        rows[name] = summary
+        extra[name] = {"switches": str(steps.switches),
+                       "max step at switch (V)": f"{steps.at_switch_v:.2f}",
+                       "max step elsewhere (V)": f"{steps.elsewhere_v:.2f}",
+                       "ended": "clean" if res.clean else f"TRIPPED: {res.reason}"}
+        figures["variants"][name] = {
+            "axes": {a: m.as_dict() for a, m in summary.items()},
+            "switch_steps": dataclasses.asdict(steps), "clean": res.clean,
+            "reason": res.reason,
+        }
+    aw_profile = antiwindup_profile()
+    aw_duration = 20.0
+    aw: dict[str, dict[str, float]] = {}
+    for on in (True, False):
+        c = dataclasses.replace(cfg, bank=dataclasses.replace(cfg.bank, antiwindup=on))
+        res = simulate(c, bank, aw_profile, aw_duration, seed=args.seed,
+                       noise_deg=args.noise_deg)
+        rec = res.records[res.records["t_s"] < aw_duration - 1e-9]
+        m = metrics.summarize(rec)["yaw"]
+        lim = cfg.bank.voltage_limit
+        sat = int(np.sum(np.abs(rec["v_yaw"]) >= lim - 1e-9))
+        aw["on" if on else "off"] = {"overshoot_pct": m.overshoot_pct,
+                                     "settling_s": m.settling_s,
+                                     "saturated_s": sat * cfg.loop.period_s}
+    figures["antiwindup"] = {"step_deg": ANTIWINDUP_STEP_DEG, **aw}
+    if args.json:
+        json.dump(figures, sys.stdout, indent=1, default=float)
+        print()
+        return 0
+    pushes = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
+                       for d in dist) or "none"
+    print(f"tracking, {args.profile} profile, {args.duration:g} s, lockstep sim "
+          f"(seed {args.seed}, noise {args.noise_deg:g} deg), disturbance: {pushes}; "
+          "recovery: back within the 2 % band of the undisturbed twin run")
+    print(metrics.format_table(rows, extra))
+    print()
+    print(f"anti-windup, yaw step 0 -> {ANTIWINDUP_STEP_DEG:g} deg at 5 s (pitch held at -30 deg):")
+    print("| anti-windup | yaw overshoot (%) | 2 % settling (s) | yaw motor saturated (s) |")
+    print("|---|---|---|---|")
+    for key in ("on", "off"):
+        a = aw[key]
+        st = "not settled" if math.isinf(a["settling_s"]) else f"{a['settling_s']:.2f}"
+        print(f"| {key} | {a['overshoot_pct']:.1f} | {st} | {a['saturated_s']:.2f} |")
+    return 0
