@@ -7,7 +7,8 @@ columns, so the steady-state RGA is the limit ``s -> 0`` of
 ``Lambda(diag(s^a_j) G(s) diag(s^b_k))`` with integer exponents chosen so that the scaled
 matrix has a finite, non-singular limit. :func:`low_frequency_limit` finds them exactly
 from the Laurent expansion of each element at ``s = 0``: with ``g_jk(s) ~ c_jk s^-n_jk``
-the exponents are the dual potentials ``a_j + b_k >= n_jk`` of the maximum-weight
+(from a minimal realisation of each element) the exponents are the dual potentials
+``a_j + b_k >= n_jk`` of the maximum-weight
 assignment on ``n_jk`` (tight on the assignment), and the limit keeps ``c_jk`` where the
 potential is tight, 0 elsewhere.
 
@@ -25,7 +26,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from controllers.errors import DesignError, PairingError
-from controllers.statespace import StateSpace
+from controllers.statespace import StateSpace, minreal
 
 __all__ = [
     "laurent_coefficients",
@@ -79,41 +80,64 @@ def rga_at(G: Any, omega_rad_s: float) -> np.ndarray:
     return rga_matrix(sys.freqresp(np.array([omega_rad_s]))[0])
 
 
-def laurent_coefficients(sys: StateSpace, tol: float = 1e-9) -> dict[int, np.ndarray]:
+def _zero_block(A: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Orthogonal ``Q`` with ``Q^T A Q = [[N, X], [0, A_1]]``: ``N`` (k x k) nilpotent.
+
+    Deflates one zero eigenvalue at a time by a null vector of the trailing block (found
+    by SVD: a singular value below ``tol * max(1, ||A||)``), so the multiplicity ``k`` of
+    the eigenvalue 0 is found from ranks, not from eigenvalues (those of a Jordan block
+    at 0 are perturbed by ``eps^(1/k)``). ``N`` is upper triangular with exact zeros on
+    its diagonal.
+    """
+    n = A.shape[0]
+    T = A.copy()
+    Q = np.eye(n)
+    scale = max(1.0, float(np.linalg.norm(A, 2)))
+    k = 0
+    while k < n:
+        sub = T[k:, k:]
+        _, sv, Vt = np.linalg.svd(sub)
+        if sv[-1] > tol * scale:
+            break
+        H, _ = np.linalg.qr(Vt[-1].reshape(-1, 1), mode="complete")  # first column: null vector
+        T[:, k:] = T[:, k:] @ H
+        T[k:, :] = H.T @ T[k:, :]
+        Q[:, k:] = Q[:, k:] @ H
+        T[k:, k] = 0.0
+        k += 1
+    return T, Q, k
+
+
+def laurent_coefficients(sys: StateSpace, tol: float = 1e-10) -> dict[int, np.ndarray]:
     """Laurent coefficients ``T_m`` of ``G(s) = sum_m T_m s^m`` at ``s = 0``, ``m >= -k``.
 
-    Modes with ``|lambda| <= tol * max(1, ||A||)`` form the pole part at ``s = 0``
-    (``T_-m = C_0 N^(m-1) B_0``); the rest gives ``T_0 = D - C_1 A_1^-1 B_1`` and
+    With the zero eigenvalues deflated (``[[N, X], [0, A_1]]``, ``N`` nilpotent, see
+    :func:`_zero_block`) and the blocks decoupled by a Sylvester equation, the pole part
+    is ``T_-m = C_0 N^(m-1) B_0`` and the regular part ``T_0 = D - C_1 A_1^-1 B_1``,
     ``T_m = -C_1 A_1^-(m+1) B_1``. Returns ``m -> T_m`` for ``-k <= m <= n``.
     """
     n = sys.n_states
     if n == 0:
         return {0: sys.D.copy()}
-    scale = max(1.0, float(np.linalg.norm(sys.A, 1)))
-    T, Z, n1 = sla.schur(
-        sys.A, output="real", sort=lambda re, im: abs(complex(re, im)) > tol * scale
-    )
-    B = Z.T @ sys.B
-    C = sys.C @ Z
-    A11, A12, A22 = T[:n1, :n1], T[:n1, n1:], T[n1:, n1:]
-    if 0 < n1 < n:
-        X = sla.solve_sylvester(A11, -A22, -A12)
-        B = np.vstack([B[:n1] - X @ B[n1:], B[n1:]])
-        C = np.hstack([C[:, :n1], C[:, :n1] @ X + C[:, n1:]])
-    B1, C1, B0, C0 = B[:n1], C[:, :n1], B[n1:], C[:, n1:]
+    T, Q, k = _zero_block(sys.A, tol)
+    B = Q.T @ sys.B
+    C = sys.C @ Q
+    N, X, A1 = T[:k, :k], T[:k, k:], T[k:, k:]
+    if 0 < k < n:
+        Y = sla.solve_sylvester(N, -A1, -X)  # [[I, Y], [0, I]] decouples the blocks
+        B = np.vstack([B[:k] - Y @ B[k:], B[k:]])
+        C = np.hstack([C[:, :k], C[:, :k] @ Y + C[:, k:]])
+    B0, C0, B1, C1 = B[:k], C[:, :k], B[k:], C[:, k:]
     out: dict[int, np.ndarray] = {}
-    k = n - n1
-    N = A22.copy()
-    np.fill_diagonal(N, 0.0)
     term = B0
     for m in range(1, k + 1):
         out[-m] = C0 @ term
         term = N @ term
-    if n1:
-        Ainv_B = np.linalg.solve(A11, B1)
+    if k < n:
+        Ainv_B = np.linalg.solve(A1, B1)
         out[0] = sys.D - C1 @ Ainv_B
         for m in range(1, n + 1):
-            Ainv_B = np.linalg.solve(A11, Ainv_B)
+            Ainv_B = np.linalg.solve(A1, Ainv_B)
             out[m] = -C1 @ Ainv_B
     else:
         out[0] = sys.D.copy()
@@ -146,7 +170,7 @@ def _potentials(order: np.ndarray, assign: np.ndarray) -> tuple[np.ndarray, np.n
     return a, b
 
 
-def low_frequency_limit(G: Any, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def low_frequency_limit(G: Any, tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Finite, non-singular limit ``M = lim_{s->0} diag(s^a) G(s) diag(s^b)``.
 
     Returns ``(M, a, b)``: ``a`` per output (row), ``b`` per input (column); for a plant
@@ -165,21 +189,30 @@ def low_frequency_limit(G: Any, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarr
         return np.asarray(sys, dtype=float), np.zeros(n), np.zeros(n)
     _square(sys.n_outputs, sys.n_inputs)
     n = sys.n_outputs
-    coeffs = laurent_coefficients(sys, tol)
-    powers = sorted(coeffs)
-    stack = np.array([coeffs[m] for m in powers])  # (len, n, n)
-    mag = np.abs(stack)
-    peak = mag.max(axis=0)
-    order = np.full((n, n), -np.inf)  # pole order n_jk = -(leading power)
+    order = np.full((n, n), -np.inf)  # pole order n_jk = -(leading power); -inf: g_jk = 0
     lead = np.zeros((n, n))
+    d_scale = max(1.0, float(np.max(np.abs(sys.D))))
     for j in range(n):
         for k in range(n):
-            if peak[j, k] == 0.0:
+            # a minimal realisation per element: an identically zero element (numerical
+            # dust of a series connection) has order 0 and no feed-through
+            e = minreal(sys.element(j, k))
+            if e.n_states == 0 and abs(e.D[0, 0]) <= 1e-14 * d_scale:
                 continue
+            coeffs = laurent_coefficients(e)
+            # compare powers on a dimensionless frequency s / w0 (w0: slowest non-zero
+            # pole), so that a slow pole's large high-order coefficients do not swamp
+            # the leading one
+            nonzero = np.abs(e.poles())
+            nonzero = nonzero[nonzero > 1e-10 * max(1.0, float(nonzero.max(initial=0.0)))]
+            w0 = float(nonzero.min()) if nonzero.size else 1.0
+            powers = sorted(coeffs)
+            mags = np.array([abs(coeffs[m][0, 0]) * w0**m for m in powers])
+            peak = float(mags.max())
             for idx, m in enumerate(powers):
-                if mag[idx, j, k] > tol * peak[j, k]:
+                if mags[idx] > tol * peak:
                     order[j, k] = -m
-                    lead[j, k] = stack[idx, j, k]
+                    lead[j, k] = coeffs[m][0, 0]
                     break
     from scipy.optimize import linear_sum_assignment
 
@@ -195,7 +228,7 @@ def low_frequency_limit(G: Any, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarr
     return M, a, b
 
 
-def rga(G: Any, tol: float = 1e-9) -> np.ndarray:
+def rga(G: Any, tol: float = 1e-8) -> np.ndarray:
     """Steady-state RGA ``Lambda`` (eq. 1), well defined with poles or zeros at ``s = 0``.
 
     Parameters
