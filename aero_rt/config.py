@@ -173,6 +173,8 @@ class TelemetryConfig:
     control_endpoint: str = spec("tcp://127.0.0.1:9873")
     sndhwm: int = spec(1000, ge=1)
     enabled: bool = spec(True)
+    curve_dir: str = spec("", doc="CURVE keys from `aero-rt keys DIR`; required off loopback")
+    max_requests_per_tick: int = spec(8, ge=1, le=1000, doc="control requests served per tick")
 
 
 @dataclass(frozen=True)
