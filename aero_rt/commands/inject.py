@@ -1,0 +1,116 @@
+"""``aero-rt inject``: send one command to a running loop's control socket, print the reply.
+
+Examples::
+
+    aero-rt inject pitch --torque 0.4 --duration 0.2   # pitch torque pulse, N m for s
+    aero-rt inject pitch --kick 0.5                     # pitch-rate kick, rad/s
+    aero-rt inject yaw --torque 0.1 --duration 0.5      # yaw torque pulse
+    aero-rt inject ref --theta-deg 10 [--psi-deg 30] [--step]
+    aero-rt inject pause | resume | status | stop
+
+Exit code 0 when the loop accepted the request, 1 when it refused it (the reply's error
+is printed), 2 for usage errors or when no loop answers within ``--timeout``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "TARGETS", "add_arguments", "build_request", "format_reply", "run"]
+
+HELP = "send a command (disturbance, reference, pause/resume, status, stop) to a running loop"
+
+TARGETS = ("pitch", "yaw", "ref", "pause", "resume", "status", "stop")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt inject``."""
+    p.add_argument("target", choices=TARGETS, help="what to send")
+    p.add_argument("--torque", type=float, metavar="NM", help="pitch/yaw: torque pulse, N m")
+    p.add_argument("--duration", type=float, metavar="S", help="pitch/yaw: pulse length, s")
+    p.add_argument("--kick", type=float, metavar="RAD_S", help="pitch: pitch-rate kick, rad/s")
+    p.add_argument("--theta-deg", type=float, metavar="DEG", help="ref: pitch reference, deg")
+    p.add_argument("--psi-deg", type=float, metavar="DEG", help="ref: yaw reference, deg")
+    p.add_argument("--step", action="store_true", help="ref: add to the reference instead of set")
+    p.add_argument("--control", metavar="ENDPOINT",
+                   help="the loop's control endpoint (default: [telemetry] control_endpoint)")
+    p.add_argument("--keys", metavar="DIR", help="CURVE key directory from `aero-rt keys` "
+                   "(default: [telemetry] curve_dir; needed off loopback)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--timeout", type=float, default=2.0, metavar="S",
+                   help="seconds to wait for the reply (default 2)")
+    p.add_argument("--json", action="store_true", help="print the reply as JSON")
+
+
+def _refuse(args: argparse.Namespace, *names: str) -> None:
+    for name in names:
+        value = getattr(args, name.replace("-", "_"))
+        if value not in (None, False):
+            raise AeroRtError(f"--{name}: not used by `inject {args.target}`")
+
+
+def build_request(args: argparse.Namespace) -> dict[str, Any]:
+    """The request dict for the parsed arguments; raises AeroRtError on a bad combination."""
+    t = args.target
+    if t in ("pitch", "yaw"):
+        _refuse(args, "theta-deg", "psi-deg", "step")
+        if t == "pitch" and args.kick is not None:
+            _refuse(args, "torque", "duration")
+            return {"cmd": "disturb", "kind": "pitch_kick", "amplitude": args.kick}
+        if t == "yaw" and args.kick is not None:
+            raise AeroRtError("--kick: only `inject pitch` takes a kick; yaw takes --torque")
+        if args.torque is None:
+            raise AeroRtError(f"inject {t}: expected --torque NM (and --duration S)"
+                              + (" or --kick RAD_S" if t == "pitch" else ""))
+        if args.duration is None:
+            raise AeroRtError(f"inject {t}: expected --duration S with --torque")
+        return {"cmd": "disturb", "kind": f"{t}_torque", "amplitude": args.torque,
+                "duration_s": args.duration}
+    if t == "ref":
+        _refuse(args, "torque", "duration", "kick")
+        if args.theta_deg is None and args.psi_deg is None:
+            raise AeroRtError("inject ref: expected --theta-deg DEG and/or --psi-deg DEG")
+        req: dict[str, Any] = {"cmd": "reference", "mode": "step" if args.step else "set"}
+        if args.theta_deg is not None:
+            req["theta_deg"] = args.theta_deg
+        if args.psi_deg is not None:
+            req["psi_deg"] = args.psi_deg
+        return req
+    _refuse(args, "torque", "duration", "kick", "theta-deg", "psi-deg", "step")
+    return {"cmd": t}
+
+
+def format_reply(reply: dict[str, Any]) -> str:
+    """One human line: ``ok key=value ...`` or ``refused: <error>``."""
+    if not reply.get("ok"):
+        return f"refused: {reply.get('error', '(no reason given)')}"
+    parts = []
+    for key, value in reply.items():
+        if key == "ok":
+            continue
+        parts.append(f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}")
+    return " ".join(["ok", *parts])
+
+
+def run(args: argparse.Namespace) -> int:
+    """Send the request, print the reply; 0 accepted, 1 refused."""
+    from aero_rt.config import load_config
+    from aero_rt.control import send_request
+
+    request = build_request(args)
+    if not (args.timeout > 0.0):
+        raise AeroRtError(f"--timeout {args.timeout}: expected a number of seconds > 0")
+    cfg = load_config(args.config)
+    endpoint = args.control or cfg.telemetry.control_endpoint
+    keys = args.keys or cfg.telemetry.curve_dir or None
+    reply = send_request(endpoint, request, args.timeout, curve_dir=keys)
+    if args.json:
+        print(json.dumps(reply, sort_keys=True))
+    else:
+        print(format_reply(reply), file=sys.stdout if reply.get("ok") else sys.stderr)
+    return 0 if reply.get("ok") else 1

@@ -1,0 +1,34 @@
+"""``aero-rt keys DIR``: create the ZeroMQ CURVE keys that authenticate the control socket.
+
+The control socket binds only on loopback unless ``[telemetry] curve_dir`` names such a
+directory; then only clients holding a key in ``DIR/authorized_clients`` may connect.
+Give the operator ``client.key_secret`` and ``server.key``; keep ``server.key_secret``
+with the loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = "create CURVE keys for an authenticated control socket off loopback"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt keys``."""
+    p.add_argument("directory", metavar="DIR", help="new directory for the keys")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the key set and say which file goes where."""
+    from aero_rt.control import generate_keys
+
+    paths = generate_keys(args.directory)
+    print(f"keys: server (keep with the loop): {paths['server_secret']}")
+    print(f"keys: client (give to the operator, with {paths['server_public']}): "
+          f"{paths['client_secret']}")
+    print(f"keys: authorised client public keys: {paths['authorized']}/")
+    print(f"keys: set [telemetry] curve_dir = \"{args.directory}\" in the loop's config and pass "
+          f"--keys {args.directory} to `aero-rt inject`")
+    return 0
