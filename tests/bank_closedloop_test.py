@@ -1,0 +1,237 @@
+"""Closed-loop tests of the switched bank: the real loop, lockstep, on the simulated AERO.
+
+Every run goes through :func:`aero_rt.commands.report.simulate` (the real
+:class:`aero_rt.loop.ControlLoop` against :class:`drivers.sim.SimDriver` in lockstep) with
+the paper's bank designed by :func:`controllers.design.design_bank`. Each run takes well
+under a second; the whole file runs in a few seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from aero_rt import metrics
+from aero_rt.commands.report import antiwindup_profile, simulate
+from aero_rt.config import Config, load_config
+from aero_rt.model import derivatives
+from aero_rt.profiles import PiecewiseProfile, paper_profile
+from controllers.bank import assemble_blocks
+from controllers.design import design_bank
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config(None)
+
+
+@pytest.fixture(scope="module")
+def bank(cfg: Config) -> dict[str, Any]:
+    return design_bank(cfg)
+
+
+def _with_bank(cfg: Config, **bank_opts: Any) -> Config:
+    return dataclasses.replace(cfg, bank=dataclasses.replace(cfg.bank, **bank_opts))
+
+
+def _cut(res: Any, duration_s: float) -> np.ndarray:
+    assert res.clean, res.reason
+    return res.records[res.records["t_s"] < duration_s - 1e-9]
+
+
+# ---------------------------------------------------------------------- equivalence
+
+
+def _continuous_response(cfg: Config, point: dict[str, Any], profile: PiecewiseProfile,
+                         t_eval: np.ndarray, period_s: float) -> np.ndarray:
+    """The continuous-time design in closed loop with the nonlinear plant (eq. 14).
+
+    ``solve_ivp`` (RK45, rtol 1e-10) on the plant state and the continuous simplified
+    controller ``K~_f`` (the bank's ``simplified_continuous``), ``u = u_eq + C x_c + D e``.
+    The plant starts as the simulated one does at the loop's first tick: one period of
+    free fall from rest at ``theta_eq`` with 0 V (the loop enables the amplifiers after
+    its start-up read and writes its first voltage on the first tick).
+    """
+    p = cfg.plant
+    K = assemble_blocks(point["simplified_continuous"])
+    u_eq = np.asarray(point["u_eq"])
+    n = K.n_states
+
+    def f(t: float, z: np.ndarray, closed: bool) -> np.ndarray:
+        th, ps, thd, psd = z[:4]
+        xc = z[4:]
+        if closed:
+            r = np.asarray(profile.at(t))
+            e = r - np.array([th, ps])
+            u = u_eq + K.C @ xc + K.D @ e
+            dxc = K.A @ xc + K.B @ e
+        else:
+            u, dxc = np.zeros(2), np.zeros(n)
+        thdd, psdd = derivatives(th, thd, psd, float(u[0]), float(u[1]), p)
+        return np.concatenate([[thd, psd, thdd, psdd], dxc])
+
+    z0 = np.concatenate([[point["theta_eq"], 0.0, 0.0, 0.0], np.zeros(n)])
+    tol = {"rtol": 1e-10, "atol": 1e-12}
+    z0 = solve_ivp(f, (0.0, period_s), z0, args=(False,), **tol).y[:, -1]
+    edges = [0.0, *[t for t in profile.times_s[1:] if t < t_eval[-1]], t_eval[-1] + 1e-9]
+    out = []
+    for a, b in itertools.pairwise(edges):  # cut at reference steps
+        sel = t_eval[(t_eval >= a) & (t_eval < b)]
+        sol = solve_ivp(f, (a, b), z0, args=(True,), t_eval=np.append(sel, b),
+                        max_step=period_s / 4, **tol)
+        out.append(sol.y[:2, :-1].T)
+        z0 = sol.y[:, -1]
+    return np.vstack(out)
+
+
+def test_discrete_bank_matches_the_continuous_design(cfg: Config, bank: dict[str, Any]) -> None:
+    """Switching disabled, no saturation: small pitch and yaw steps about point 1.
+
+    Tolerances, per axis: (1) the largest deviation may not exceed the distance the
+    continuous response travels in one period T (max |dy/dt| T): in the first ticks after a
+    step a sampled loop differs from its continuous design by the zero-order hold (T/2)
+    and by Tustin's warping of the controller's poles beyond the 157 rad/s Nyquist
+    frequency, so one period of motion is the scale of the honest difference; (2) from
+    0.5 s after the step, within 1 % of the step size. The encoders are made fine (2^24
+    counts/rev) so that quantisation does not enter.
+    """
+    fine = dataclasses.replace(cfg, sim=dataclasses.replace(
+        cfg.sim, pitch_counts_per_rev=1 << 24, yaw_counts_per_rev=1 << 24))
+    fine = _with_bank(fine, hysteresis_deg=30.0)
+    point = bank["points"][0]
+    th_eq = point["theta_eq"]
+    profile = PiecewiseProfile((0.0, 1.0), (th_eq, th_eq + math.radians(3.0)),
+                               (0.0, math.radians(10.0)))
+    duration = 6.0
+    rec = _cut(simulate(fine, bank, profile, duration, theta0=th_eq), duration)
+    assert np.all(rec["i_s"] == 1)  # no switch
+    assert np.max(np.abs(rec[["v_pitch", "v_yaw"]].tolist())) < cfg.bank.voltage_limit
+    t = rec["t_s"]
+    y_c = _continuous_response(cfg, point, profile, t, cfg.loop.period_s)
+    late = t >= 1.5
+    for j, (name, step) in enumerate((("theta", 3.0), ("psi", 10.0))):
+        dev = np.max(np.abs(rec[name] - y_c[:, j]))
+        slope = np.max(np.abs(np.gradient(y_c[:, j], t)))
+        tol = slope * cfg.loop.period_s
+        dev_late = np.max(np.abs(rec[name][late] - y_c[late, j]))
+        print(f"equivalence {name}: max |y_d - y_c| = {math.degrees(dev):.4f} deg "
+              f"(tolerance, one period of motion: {math.degrees(tol):.4f} deg); from 0.5 s "
+              f"after the step {math.degrees(dev_late):.4f} deg (tolerance 1 % of the "
+              f"{step:g} deg step)")
+        assert dev <= tol
+        assert dev_late <= 0.01 * math.radians(step)
+
+
+# ---------------------------------------------------------------------- bumpless
+
+
+class SlewedSquare:
+    """Pitch square wave +-amp (period 10 s, first level -amp), edges slewed at ``rate``;
+    yaw moves to +60 deg from 2.5 s to 12.5 s of every 20 s (Figure 6-like)."""
+
+    def __init__(self, amp_deg: float = 30.0, rate_deg_s: float = math.inf) -> None:
+        self.amp = math.radians(amp_deg)
+        self.rate = math.radians(rate_deg_s)
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        ph = t_s % 10.0
+        sign = -1.0 if ph < 5.0 else 1.0
+        since = ph if ph < 5.0 else ph - 5.0
+        if t_s < 5.0:
+            th = -self.amp
+        else:
+            th = sign * self.amp - sign * max(0.0, 2 * self.amp - since * self.rate)
+        psi = math.radians(60.0) if 2.5 <= t_s % 20.0 < 12.5 else 0.0
+        return th, psi
+
+
+def _steps(cfg: Config, bank: dict[str, Any], profile: Any, duration: float,
+           **opts: Any) -> metrics.SwitchSteps:
+    rec = _cut(simulate(_with_bank(cfg, **opts), bank, profile, duration, seed=1,
+                        theta0=math.radians(-30.0)), duration)
+    return metrics.switch_voltage_steps(rec)
+
+
+def test_bumpless_transfer_on_a_pitch_square_wave(cfg: Config, bank: dict[str, Any]) -> None:
+    """+-30 deg square wave across 0 with a yaw move; edges slewed at 60 deg/s.
+
+    The slew keeps the crossing of 0 from happening mid-way through a saturated 60 deg
+    jump, where the controllers' own one-tick voltage step is ~12 V whatever the
+    switching does (see the unslewed test below).
+    """
+    profile = SlewedSquare(30.0, 60.0)
+    on = _steps(cfg, bank, profile, 40.0)
+    off = _steps(cfg, bank, profile, 40.0, bumpless=False)
+    print(f"bumpless on: switches {on.switches}, largest step at a switch "
+          f"{on.at_switch_v:.3f} V, elsewhere {on.elsewhere_v:.3f} V; bumpless off: "
+          f"switches {off.switches}, largest step at a switch {off.at_switch_v:.3f} V")
+    assert on.switches >= 7 and off.switches >= 7
+    assert on.at_switch_v <= 1.5 * on.elsewhere_v
+    assert 10.0 * on.at_switch_v <= off.at_switch_v
+
+
+def test_bumpless_on_the_paper_profile(cfg: Config, bank: dict[str, Any]) -> None:
+    """The run's ``paper`` profile: unslewed +-25 deg pitch steps with 45 deg yaw moves.
+
+    (Unslewed +-30 deg steps with bumpless transfer off overshoot past the 58 deg soft
+    limit and trip.) The switching tick is no worse than the run's other ticks, and
+    bumpless off makes the largest switching step several times larger, up to the motors'
+    full 48 V swing; the 10x ratio is out of reach here because the controllers' own step
+    at the crossing tick is ~12 V (see docs/bank.md).
+    """
+    profile = paper_profile()
+    on = _steps(cfg, bank, profile, 30.0)
+    off = _steps(cfg, bank, profile, 30.0, bumpless=False)
+    print(f"unslewed: bumpless on {on.at_switch_v:.3f} V at a switch, "
+          f"{on.elsewhere_v:.3f} V elsewhere; off {off.at_switch_v:.3f} V at a switch")
+    assert on.at_switch_v <= 1.5 * on.elsewhere_v
+    assert 3.0 * on.at_switch_v <= off.at_switch_v
+
+
+# ---------------------------------------------------------------------- anti-windup
+
+
+def test_antiwindup_halves_the_overshoot_of_a_saturating_step(
+    cfg: Config, bank: dict[str, Any],
+) -> None:
+    profile = antiwindup_profile()
+    duration = 20.0
+    figures = {}
+    for aw in (True, False):
+        rec = _cut(simulate(_with_bank(cfg, antiwindup=aw), bank, profile, duration,
+                            theta0=math.radians(-30.0)), duration)
+        saturated = np.sum(np.abs(rec["v_yaw"]) >= cfg.bank.voltage_limit - 1e-9)
+        assert saturated * cfg.loop.period_s > 1.0  # a long saturated transient
+        figures[aw] = metrics.summarize(rec)["yaw"].overshoot_pct
+    print(f"yaw 720 deg step: overshoot {figures[True]:.1f} % with anti-windup, "
+          f"{figures[False]:.1f} % without")
+    assert figures[True] <= 0.5 * figures[False]
+
+
+# ---------------------------------------------------------------------- chatter
+
+
+def _hold_at_zero(cfg: Config, bank: dict[str, Any], **opts: Any) -> int:
+    profile = PiecewiseProfile((0.0,), (0.0,), (0.0,))
+    res = simulate(_with_bank(cfg, **opts), bank, profile, 60.0, seed=3, noise_deg=0.3,
+                   theta0=0.0)
+    _cut(res, 60.0)
+    return int(res.extra["switch_count"])
+
+
+def test_no_chatter_with_pitch_held_at_the_boundary(cfg: Config, bank: dict[str, Any]) -> None:
+    """Pitch held at 0 (the boundary of eq. 29), 0.3 deg sensor noise, 60 s."""
+    default = _hold_at_zero(cfg, bank)
+    no_band = _hold_at_zero(cfg, bank, hysteresis_deg=0.0)
+    neither = _hold_at_zero(cfg, bank, hysteresis_deg=0.0, dwell_s=0.0)
+    print(f"switches in 60 s: default {default}, hysteresis off {no_band}, "
+          f"hysteresis and dwell off {neither}")
+    assert default <= 60.0 / cfg.bank.dwell_s
+    assert no_band <= 60.0 / cfg.bank.dwell_s + 1
+    assert default < no_band <= neither
