@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -113,6 +113,8 @@ class Realisation:
     B: np.ndarray
     C: np.ndarray
     D: np.ndarray
+    #: Moore-Penrose pseudo-inverse of ``C`` (computed once; used at switches)
+    C_pinv: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=float)) for M in
@@ -131,6 +133,9 @@ class Realisation:
                 raise ValueError(f"realisation: matrix {name} has non-finite entries")
             M.setflags(write=False)
             object.__setattr__(self, name, M)
+        pinv = np.linalg.pinv(C) if C.size else np.zeros((C.shape[1], C.shape[0]))
+        pinv.setflags(write=False)
+        object.__setattr__(self, "C_pinv", pinv)
 
     @property
     def n_states(self) -> int:
@@ -271,7 +276,7 @@ def bumpless_transfer(old: Realisation, x_old: np.ndarray, new: Realisation,
     """
     v = u_eq_old + old.C @ x_old + old.D @ e
     mismatch = v - u_eq_new - new.C @ x_new - new.D @ e
-    return np.asarray(x_new + np.linalg.pinv(new.C) @ mismatch)
+    return np.asarray(x_new + new.C_pinv @ mismatch)
 
 
 class SwitchedBank:
