@@ -381,3 +381,20 @@ def test_from_data_refuses_a_malformed_point(data: dict[str, Any]) -> None:
     bad["points"] = []
     with pytest.raises(BankFileError, match="at least one point"):
         SwitchedBank.from_data(bad, BankConfig(), T)
+
+
+def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: Any) -> None:
+    from aero_rt.config import load_config
+    from controllers.bankfile import save_bank
+    from controllers.design import design_bank
+
+    cfg = load_config(None)
+    path = save_bank(tmp_path / "bank.json", design_bank(cfg))
+    bank = SwitchedBank.from_file(path, cfg.bank, 0.02)
+    assert bank.n_points == 2
+    np.testing.assert_allclose(bank.theta_eq, [-1.0, 1.0], atol=1e-12)  # +-1 rad (Table 2)
+    np.testing.assert_allclose(bank.u_eq[0], [6.7726, -2.06], atol=5e-4)  # eq. (21)
+    assert [r.n_states for r in bank.realisations] == [
+        sum(len(b["A"]) for b in p["simplified"]) for p in design_bank(cfg)["points"]]
+    with pytest.raises(BankFileError, match="regenerate with `aero-rt design --out FILE`"):
+        SwitchedBank.from_file(path, cfg.bank, 0.01)
