@@ -269,8 +269,10 @@ class Subscriber:
         sock: zmq.Socket[Any] = ctx.socket(zmq.SUB)
         sock.setsockopt(zmq.RCVHWM, int(rcvhwm))
         sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.RECONNECT_IVL, 100)
-        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
+        # retry every 10 ms without back-off, so a reader started before the loop joins
+        # within a tick of the publisher binding (messages before that are lost: slow joiner)
+        sock.setsockopt(zmq.RECONNECT_IVL, 10)
+        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
         sock.setsockopt(zmq.SUBSCRIBE, self.topic)
         try:
             sock.connect(endpoint)

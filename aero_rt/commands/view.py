@@ -1,0 +1,105 @@
+"""``aero-rt view``: watch a running loop in Rerun (the bridge of :mod:`aero_rt.viewer`).
+
+Sinks, in any combination: a local viewer window (the default when a display is
+available), ``--save FILE.rrd``, ``--serve [PORT]`` (a gRPC server on 127.0.0.1 for
+``rerun --connect rerun+http://127.0.0.1:PORT/proxy``). Start it before or after
+``aero-rt run``; either side can restart without restarting the other. Stops on Ctrl-C,
+SIGTERM, ``--duration`` or ``--idle-exit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from typing import Any
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = "watch the live telemetry stream in Rerun (viewer window, --save FILE.rrd, --serve)"
+
+_DEFAULT_GRPC_PORT = 9876
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt view``."""
+    p.add_argument("--pub", metavar="ENDPOINT",
+                   help="the loop's telemetry endpoint (default: [telemetry] pub_endpoint)")
+    p.add_argument("--save", metavar="FILE.rrd", help="write the recording to an .rrd file")
+    p.add_argument("--serve", nargs="?", type=int, const=_DEFAULT_GRPC_PORT, metavar="PORT",
+                   help=f"host a gRPC server on 127.0.0.1 (default port {_DEFAULT_GRPC_PORT})")
+    spawn = p.add_mutually_exclusive_group()
+    spawn.add_argument("--spawn", dest="spawn", action="store_true", default=None,
+                       help="open a viewer window (default: when a display is available)")
+    spawn.add_argument("--no-spawn", dest="spawn", action="store_false",
+                       help="no viewer window")
+    p.add_argument("--memory-limit", default="1GiB", metavar="SIZE",
+                   help="memory cap of the viewer and of the gRPC server (default 1GiB)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--idle-exit", type=float, metavar="S",
+                   help="stop S seconds after the stream goes quiet (once data has arrived)")
+    p.add_argument("--batch", type=float, default=0.1, metavar="S",
+                   help="send to Rerun every S seconds (default 0.1)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+
+
+def _positive(name: str, value: float | None) -> None:
+    if value is not None and not value > 0.0:
+        raise AeroRtError(f"--{name} {value}: expected a number of seconds > 0")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Subscribe, bridge to Rerun until stopped, print the counters."""
+    from aero_rt.config import load_config
+    from aero_rt.telemetry import Subscriber
+    from aero_rt.viewer import (
+        Bridge,
+        ViewerError,
+        display_available,
+        make_recording,
+        pump,
+        spawn_viewer,
+    )
+
+    for name in ("duration", "idle_exit", "batch"):
+        _positive(name.replace("_", "-"), getattr(args, name))
+    cfg = load_config(args.config)
+    endpoint = args.pub or cfg.telemetry.pub_endpoint
+    spawn = display_available() if args.spawn is None else args.spawn
+    if not (spawn or args.save or args.serve):
+        raise ViewerError("no sink: no display to open a viewer on; expected --save FILE.rrd "
+                          "and/or --serve [PORT] (or --spawn with a display)")
+    serve_port = args.serve if args.serve is not None else (_DEFAULT_GRPC_PORT if spawn else None)
+    rec = make_recording(save=args.save, serve_port=serve_port,
+                         server_memory_limit=args.memory_limit)
+    viewer: Any = None
+    if spawn and serve_port is not None:
+        viewer = spawn_viewer(serve_port, args.memory_limit)
+    sinks = [s for s in (f"file {args.save}" if args.save else "",
+                         f"gRPC rerun+http://127.0.0.1:{serve_port}/proxy" if serve_port else "",
+                         "viewer window" if viewer is not None else "") if s]
+    stop = {"flag": False}
+
+    def _on_signal(_signum: int, _frame: Any) -> None:
+        stop["flag"] = True
+
+    old = signal.signal(signal.SIGTERM, _on_signal)
+    sub = Subscriber(endpoint)
+    bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit)
+    print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
+    try:
+        pump(sub, bridge, duration_s=args.duration, idle_exit_s=args.idle_exit,
+             batch_s=args.batch, should_stop=lambda: stop["flag"])
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        sub.close()
+        bridge.close()
+    s = bridge.stats
+    print(f"view: {s.received} messages (ticks {s.first_tick}..{s.last_tick}), lost {s.lost}, "
+          f"loop restarts {s.restarts}, {s.batches} batches, malformed {sub.malformed}",
+          file=sys.stdout)
+    return 0

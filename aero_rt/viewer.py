@@ -1,0 +1,391 @@
+"""The Rerun bridge: subscribes to the telemetry stream and logs it to Rerun in batches.
+
+Runs in its own process (``aero-rt view``), never in the loop: each Python ``rr.log``
+costs tens of microseconds, so the bridge buffers messages in preallocated columns and
+sends each entity's batch with one ``rr.send_columns`` call (about ten times a second),
+never one call per scalar.
+
+Entities (angles in degrees, the human edge; everything else as in the record):
+
+==========================  ===================================================
+``/pitch/theta``            measured pitch, deg; ``/pitch/theta_ref`` its reference
+``/yaw/psi``                measured yaw (multi-turn), deg; ``/yaw/psi_ref``
+``/voltage/v_pitch``        applied pitch voltage, V; ``v_yaw``; ``limit_pos``/``limit_neg``
+``/controller/i_s``         active controller I_s (``rr.StateChange``: ``"I_s = 1"``, ...)
+``/controller/state``       ``"ok"`` or ``"tripped: <reason>"`` (``rr.StateChange``)
+``/timing/late_us``         wake-up lateness, us; ``compute_us``; ``period_us``
+``/counters/missed``        periods skipped; ``drops`` (publisher), ``fault`` bits,
+                            ``lost`` (ticks that never reached the bridge)
+``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m
+==========================  ===================================================
+
+Timelines: ``time`` (the tick's ``t_s`` in seconds, continued across a loop restart) and
+``tick``. I_s, the state and the counters are logged every tick (scalars logged only
+occasionally render badly in cursor-relative windows).
+
+Memory is bounded on every side: the subscriber's receive queue (``RCVHWM``), the
+bridge's fixed column buffers, and the Rerun sinks (a file; a gRPC server on 127.0.0.1
+with a ``server_memory_limit`` that drops the oldest data; a spawned viewer with its own
+``--memory-limit`` that connects to that server, so closing the viewer loses nothing and
+buffers nothing).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+from aero_rt.record import FIELD_NAMES
+
+__all__ = [
+    "SCALAR_ENTITIES",
+    "Bridge",
+    "BridgeStats",
+    "ViewerError",
+    "default_blueprint",
+    "display_available",
+    "make_recording",
+    "pump",
+    "read_rrd",
+    "rerun_executable",
+    "spawn_viewer",
+]
+
+_DEG = 180.0 / math.pi
+
+#: Scalar entities: (entity path, record field, factor applied, series name, RGB colour).
+SCALAR_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] = (
+    ("pitch/theta", "theta", _DEG, "pitch theta (deg)", (31, 119, 180)),
+    ("pitch/theta_ref", "theta_ref", _DEG, "reference (deg)", (255, 127, 14)),
+    ("yaw/psi", "psi", _DEG, "yaw psi (deg)", (44, 160, 44)),
+    ("yaw/psi_ref", "psi_ref", _DEG, "reference (deg)", (255, 127, 14)),
+    ("voltage/v_pitch", "v_pitch", 1.0, "V pitch (V)", (31, 119, 180)),
+    ("voltage/v_yaw", "v_yaw", 1.0, "V yaw (V)", (44, 160, 44)),
+    ("timing/late_us", "late_us", 1.0, "lateness (us)", (214, 39, 40)),
+    ("timing/compute_us", "compute_us", 1.0, "compute (us)", (148, 103, 189)),
+    ("counters/missed", "missed", 1.0, "missed periods", (214, 39, 40)),
+    ("counters/drops", "drops", 1.0, "stream drops (publisher)", (140, 86, 75)),
+    ("counters/fault", "fault", 1.0, "fault bits", (227, 119, 194)),
+    ("disturbance/d_pitch", "d_pitch", 1.0, "pitch disturbance (N m)", (127, 127, 127)),
+)
+_OPTIONAL_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] = (
+    ("timing/period_us", "period_us", 1.0, "period (us)", (23, 190, 207)),
+)
+_LIMIT_COLOUR = (200, 0, 0)
+
+
+class ViewerError(AeroRtError):
+    """The viewer cannot start: no sink, no rerun executable, a file that cannot be written."""
+
+
+def display_available() -> bool:
+    """Whether a local viewer window can open (an X11/Wayland display, or macOS/Windows)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` viewer binary shipped with rerun-sdk (next to this Python, else PATH)."""
+    here = Path(sys.executable).with_name("rerun")
+    if here.exists():
+        return str(here)
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError("rerun viewer executable not found; expected rerun-sdk installed "
+                          "in this environment (it ships the `rerun` binary)")
+    return found
+
+
+def default_blueprint() -> Any:
+    """The layout a new user sees: pitch, yaw, voltages, I_s lanes, timing, counters."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/pitch", name="Pitch (deg)"),
+                rrb.TimeSeriesView(origin="/yaw", name="Yaw (deg)"),
+                rrb.TimeSeriesView(origin="/voltage", name="Motor voltages (V)"),
+                row_shares=[1.0, 1.0, 1.0],
+            ),
+            rrb.Vertical(
+                rrb.StateTimelineView(origin="/controller", name="Active controller I_s, state"),
+                rrb.TimeSeriesView(origin="/timing", name="Timing (us)"),
+                rrb.TimeSeriesView(origin="/counters", name="Misses, drops, faults, lost"),
+                rrb.TimeSeriesView(origin="/disturbance", name="Disturbance (N m)"),
+                row_shares=[0.6, 1.0, 1.0, 0.7],
+            ),
+            column_shares=[1.4, 1.0],
+        ),
+        rrb.TimePanel(timeline="time", expanded=False),
+        collapse_panels=True,
+    )
+
+
+def make_recording(
+    *,
+    save: str | Path | None = None,
+    serve_port: int | None = None,
+    server_memory_limit: str = "1GiB",
+    application_id: str = "aero-rt",
+) -> Any:
+    """A RecordingStream with the requested sinks and the default blueprint.
+
+    Parameters
+    ----------
+    save : path, optional
+        Write an ``.rrd`` file (``rr.FileSink``).
+    serve_port : int, optional
+        Host a gRPC server bound to 127.0.0.1 on this port (``rr.GrpcServerSink``) for a
+        viewer (``rerun --connect rerun+http://127.0.0.1:PORT/proxy``). Its buffer is
+        bounded by ``server_memory_limit`` (oldest data dropped first).
+    """
+    import rerun as rr
+
+    sinks: list[Any] = []
+    if save is not None:
+        path = Path(save)
+        if not path.parent.is_dir():
+            raise ViewerError(f"--save {path}: directory {path.parent} does not exist")
+        sinks.append(rr.FileSink(str(path)))
+    if serve_port is not None:
+        if not 0 < serve_port < 65536:
+            raise ViewerError(f"--serve {serve_port}: expected a port 1-65535")
+        sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port),
+                                       server_memory_limit=server_memory_limit))
+    if not sinks:
+        raise ViewerError("no sink; expected --save FILE.rrd, --serve [PORT] or a viewer")
+    rec = rr.RecordingStream(application_id)
+    rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+    return rec
+
+
+def spawn_viewer(port: int, memory_limit: str = "1GiB") -> subprocess.Popen[bytes]:
+    """Start the native viewer as a client of the bridge's gRPC server on 127.0.0.1.
+
+    Its own listener is bound to 127.0.0.1 as well (the viewer binds all interfaces unless
+    told), and its memory is capped with ``--memory-limit``.
+    """
+    cmd = [
+        rerun_executable(), "--connect", f"rerun+http://127.0.0.1:{port}/proxy",
+        "--bind", "127.0.0.1", "--port", "auto", "--memory-limit", memory_limit,
+    ]
+    try:
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+    except OSError as exc:
+        raise ViewerError(f"cannot start the viewer {cmd[0]} ({exc.strerror})") from None
+
+
+class BridgeStats:
+    """Counters of a bridge: messages in, ticks lost on the way, restarts seen, batches out."""
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.lost = 0
+        self.restarts = 0
+        self.batches = 0
+        self.first_tick: int | None = None
+        self.last_tick: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dict for printing."""
+        return dict(vars(self))
+
+
+class Bridge:
+    """Buffers stream messages in fixed columns and sends them to Rerun in batches.
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+        Where to log (see :func:`make_recording`).
+    voltage_limit : float
+        Motor saturation, V, drawn as the ``limit_pos``/``limit_neg`` lines.
+    capacity : int
+        Rows buffered before a batch is sent regardless of time (memory bound).
+    """
+
+    def __init__(self, recording: Any, voltage_limit: float = 24.0, capacity: int = 512) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.rec = recording
+        self.voltage_limit = float(voltage_limit)
+        self.capacity = int(capacity)
+        self.stats = BridgeStats()
+        self._n = 0
+        self._time = np.zeros(self.capacity)
+        self._tick = np.zeros(self.capacity, dtype=np.int64)
+        self._cols = {name: np.zeros(self.capacity) for name in FIELD_NAMES}
+        self._lost = np.zeros(self.capacity)
+        self._i_s: list[str] = [""] * self.capacity
+        self._state: list[str] = [""] * self.capacity
+        self._entities = SCALAR_ENTITIES + tuple(
+            e for e in _OPTIONAL_ENTITIES if e[1] in FIELD_NAMES
+        )
+        self._t_offset = 0.0
+        self._last_time = -math.inf
+        self._log_styles()
+
+    def _log_styles(self) -> None:
+        rr = self._rr
+        for path, _field, _k, name, colour in self._entities:
+            self.rec.log(path, rr.SeriesLines(names=name, colors=[colour]), static=True)
+        for path, name in (("voltage/limit_pos", "+limit"), ("voltage/limit_neg", "-limit")):
+            self.rec.log(path, rr.SeriesLines(names=name, colors=[_LIMIT_COLOUR], widths=0.5),
+                         static=True)
+        self.rec.log("counters/lost", rr.SeriesLines(names="lost on the way (bridge)",
+                                                     colors=[(23, 190, 207)]), static=True)
+
+    def add(self, msg: dict[str, Any]) -> None:
+        """Buffer one decoded stream message (see :func:`aero_rt.telemetry.decode_message`)."""
+        st = self.stats
+        tick = int(msg["tick"])
+        t_s = float(msg["t_s"])
+        if st.last_tick is not None:
+            if tick < st.last_tick:  # the loop restarted: continue the time axis after it
+                st.restarts += 1
+                self._t_offset = self._last_time + 0.02 - t_s
+                self.rec.log("events", self._rr.TextLog(
+                    f"loop restarted (tick {st.last_tick} -> {tick})", level="WARN"))
+            elif tick > st.last_tick + 1:
+                st.lost += tick - st.last_tick - 1
+        else:
+            st.first_tick = tick
+        st.last_tick = tick
+        st.received += 1
+        i = self._n
+        self._last_time = self._time[i] = t_s + self._t_offset
+        self._tick[i] = tick
+        for name, col in self._cols.items():
+            col[i] = msg.get(name, math.nan)
+        self._lost[i] = st.lost
+        self._i_s[i] = f"I_s = {int(msg['i_s'])}"
+        self._state[i] = (f"tripped: {msg.get('trip_reason') or '?'}" if msg.get("tripped")
+                          else "ok")
+        self._n = i + 1
+        if self._n >= self.capacity:
+            self.flush()
+
+    def flush(self) -> int:
+        """Send the buffered rows, one ``send_columns`` per entity; returns the row count."""
+        n = self._n
+        if n == 0:
+            return 0
+        rr = self._rr
+        idx = [rr.TimeColumn("time", duration=self._time[:n].copy()),
+               rr.TimeColumn("tick", sequence=self._tick[:n].copy())]
+        send = self.rec.send_columns
+        for path, field, factor, _name, _c in self._entities:
+            values = self._cols[field][:n] * factor
+            send(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+        lim = np.full(n, self.voltage_limit)
+        send("voltage/limit_pos", indexes=idx, columns=rr.Scalars.columns(scalars=lim))
+        send("voltage/limit_neg", indexes=idx, columns=rr.Scalars.columns(scalars=-lim))
+        send("counters/lost", indexes=idx, columns=rr.Scalars.columns(scalars=self._lost[:n]))
+        send("controller/i_s", indexes=idx, columns=rr.StateChange.columns(state=self._i_s[:n]))
+        send("controller/state", indexes=idx,
+             columns=rr.StateChange.columns(state=self._state[:n]))
+        self._n = 0
+        self.stats.batches += 1
+        return n
+
+    def close(self) -> None:
+        """Send what is buffered and flush the recording (the .rrd gets its footer)."""
+        self.flush()
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def pump(
+    subscriber: Any,
+    bridge: Bridge,
+    *,
+    duration_s: float | None = None,
+    idle_exit_s: float | None = None,
+    batch_s: float = 0.1,
+    should_stop: Callable[[], bool] | None = None,
+) -> BridgeStats:
+    """Move messages from the subscriber into the bridge until told to stop.
+
+    Parameters
+    ----------
+    subscriber : aero_rt.telemetry.Subscriber
+    bridge : Bridge
+    duration_s : float, optional
+        Stop after this long.
+    idle_exit_s : float, optional
+        Stop once this long has passed without a message, after at least one arrived (the
+        run ended). Before the first message the bridge waits (start it before the loop).
+    batch_s : float
+        Send to Rerun at least this often while data flows.
+    should_stop : callable, optional
+        Polled between batches (e.g. a signal flag).
+    """
+    start = last_msg = last_flush = time.monotonic()
+    got_any = False
+    while True:
+        now = time.monotonic()
+        if duration_s is not None and now - start >= duration_s:
+            break
+        if should_stop is not None and should_stop():
+            break
+        if idle_exit_s is not None and got_any and now - last_msg >= idle_exit_s:
+            break
+        msgs = subscriber.recv_batch(max_messages=bridge.capacity, timeout_s=batch_s)
+        now = time.monotonic()
+        if msgs:
+            got_any = True
+            last_msg = now
+            for m in msgs:
+                bridge.add(m)
+        if now - last_flush >= batch_s:
+            bridge.flush()
+            last_flush = now
+    bridge.flush()
+    return bridge.stats
+
+
+def read_rrd(path: str | Path) -> dict[str, dict[int, Any]]:
+    """Read a bridge recording back with Rerun's own reader (``rr.chunk.RrdReader``).
+
+    Returns
+    -------
+    dict
+        Entity path (without the leading ``/``) -> {tick: value}: a float for scalar
+        entities, a string for ``StateChange`` ones. Static rows (styles) are skipped.
+    """
+    import rerun as rr
+
+    p = Path(path)
+    if not p.is_file():
+        raise ViewerError(f"recording {p}: not found; expected an .rrd written by `aero-rt view`")
+    out: dict[str, dict[int, Any]] = {}
+    for chunk in rr.chunk.RrdReader(str(p)).stream():
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if "tick" not in names:
+            continue
+        if "Scalars:scalars" in names:
+            column = "Scalars:scalars"
+        elif "StateChange:state" in names:
+            column = "StateChange:state"
+        else:
+            continue
+        series = out.setdefault(chunk.entity_path.lstrip("/"), {})
+        for tick, cell in zip(batch.column("tick").to_pylist(),
+                              batch.column(column).to_pylist(), strict=True):
+            if cell:
+                series[int(tick)] = cell[0]
+    return out
