@@ -83,8 +83,9 @@ def test_point2_orders_are_appendix_a_degree(bank) -> None:  # type: ignore[no-u
 
 def test_balanced_gramians_equal_and_diagonal(bank) -> None:  # type: ignore[no-untyped-def]
     K = bank.points[1].simplified_continuous[0][2]
-    stable = np.abs(np.diag(K.A)) > 0  # the integrator block is the last state
-    ns = int(np.sum(np.any(K.A != 0, axis=0) & stable))
+    # realisation diag(A_s, 0): the integrator is the last state, decoupled
+    assert np.all(K.A[-1, :] == 0.0) and np.all(K.A[:, -1] == 0.0)
+    ns = K.n_states - 1
     A, B, C = K.A[:ns, :ns], K.B[:ns], K.C[:, :ns]
     Wc = sla.solve_continuous_lyapunov(A, -B @ B.T)
     Wo = sla.solve_continuous_lyapunov(A.T, -C.T @ C)
