@@ -204,8 +204,9 @@ def test_antiwindup_halves_the_overshoot_of_a_saturating_step(
     duration = 20.0
     figures = {}
     for aw in (True, False):
-        rec = _cut(simulate(_with_bank(cfg, antiwindup=aw), bank, profile, duration,
-                            theta0=math.radians(-30.0)), duration)
+        # the same runs as the anti-windup table of ``aero-rt report``
+        rec = _cut(simulate(_with_bank(cfg, antiwindup=aw), bank, profile, duration),
+                   duration)
         saturated = np.sum(np.abs(rec["v_yaw"]) >= cfg.bank.voltage_limit - 1e-9)
         assert saturated * cfg.loop.period_s > 1.0  # a long saturated transient
         figures[aw] = metrics.summarize(rec)["yaw"].overshoot_pct
