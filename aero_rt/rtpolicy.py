@@ -33,6 +33,7 @@ import os
 import platform
 import threading
 from dataclasses import dataclass, field
+from typing import Any
 
 from aero_rt.errors import AeroRtError
 
@@ -43,6 +44,7 @@ __all__ = [
     "RtPolicyError",
     "RtResult",
     "SchedAttr",
+    "apply_loop_policy",
     "apply_policy",
     "current_policy",
     "lock_memory",
@@ -284,3 +286,19 @@ def restore() -> None:
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, 0)
     _libc().munlockall()
+
+
+def apply_loop_policy(loop_cfg: Any, requested: str | None = None) -> tuple[RtResult, int]:
+    """Apply the policy of a ``[loop]`` config section; returns it and the spin to use, us.
+
+    ``requested`` overrides ``loop_cfg.rt``. The spin (``loop.spin_us``) is used only under
+    a real-time policy: under the normal scheduler it makes misses worse.
+    """
+    res = apply_policy(
+        requested or loop_cfg.rt,
+        priority=loop_cfg.rt_priority,
+        period_ns=round(loop_cfg.period_s * 1e9),
+        runtime_ns=loop_cfg.deadline_runtime_us * 1000,
+        memory_lock=loop_cfg.lock_memory,
+    )
+    return res, (loop_cfg.spin_us if res.realtime else 0)

@@ -239,3 +239,11 @@ def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> N
     ramp = v[-26:]
     assert np.allclose(ramp, ramp[0] * np.arange(25, -1, -1) / 25, atol=1e-9)
     assert abs(ramp[0]) > 1.0
+
+
+def test_deploy_example_config_is_valid() -> None:
+    from aero_rt.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "deploy" / "example.toml")
+    assert cfg.loop.rt == "fifo" and cfg.bank.voltage_limit == 18.0
+    assert cfg.loop.period_s == cfg.design.period_s

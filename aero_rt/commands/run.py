@@ -202,7 +202,7 @@ def _tracking(rec: Any, plan: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from aero_rt.loop import ControlLoop, MonotonicClock
     from aero_rt.recorder import CsvRecorder
-    from aero_rt.rtpolicy import apply_policy, restore
+    from aero_rt.rtpolicy import apply_loop_policy, restore
     from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
@@ -251,15 +251,9 @@ def run(args: argparse.Namespace) -> int:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
                 loop.rt_policy = "lockstep"
             else:
-                rt = apply_policy(
-                    plan["rt"], priority=cfg.loop.rt_priority,
-                    period_ns=round(plan["period_s"] * 1e9),
-                    runtime_ns=cfg.loop.deadline_runtime_us * 1000,
-                    memory_lock=cfg.loop.lock_memory,
-                )
+                rt, spin = apply_loop_policy(cfg.loop, plan["rt"])
                 rt_restore = True
-                policy_text = rt.describe()
-                spin = cfg.loop.spin_us if rt.realtime else 0
+                policy_text = rt.describe() + (f", spin {spin} us" if spin else "")
                 loop.rt_policy = rt.policy
             loop.extra["rt_policy"] = loop.rt_policy
             loop.clock = MonotonicClock(spin)

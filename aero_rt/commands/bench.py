@@ -1,0 +1,352 @@
+"""``aero-rt bench``: the loop's timing under each available policy, idle and loaded,
+beside ``cyclictest`` (Debian package rt-tests) run in the same invocation.
+
+Each configuration runs in a child process (a policy such as SCHED_DEADLINE or mlockall
+cannot be undone cleanly inside one process): the real loop, the simulated AERO in real
+time, the paper's bank, the telemetry and control sockets bound (no subscriber), the
+paper profile. The CPU load is one busy process per CPU (``--hogs``), started by the
+bench itself at normal priority, bounded: each hog ends by itself after the
+configuration's duration plus 5 s and is killed by PID when the configuration ends.
+
+Figures (microseconds): wake-up lateness behind the deadline (median, p99, p99.9,
+max), compute time from wake-up to the write returning (median, p99), and misses (late
+ticks and skipped periods; for cyclictest, samples later than one period). The target
+for this machine kind: under SCHED_FIFO the loop's p99 lateness within 2x of
+cyclictest's p99, and no missed deadline over 10 minutes with a two-core CPU hog.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "available_policies", "cyclictest", "run"]
+
+HELP = "measure the loop's timing per real-time policy, idle and under CPU load, beside cyclictest"
+
+_ALL = ("none", "nice", "fifo", "deadline")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="seconds per configuration (default 10)")
+    p.add_argument("--policies", default="available", metavar="LIST",
+                   help="comma-separated from none,nice,fifo,deadline (default: all available)")
+    p.add_argument("--loads", default="idle,hog", metavar="LIST",
+                   help="comma-separated from idle,hog (default both)")
+    p.add_argument("--hogs", type=int, default=os.cpu_count() or 1, metavar="N",
+                   help="busy processes for the 'hog' load (default: one per CPU)")
+    p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest rows")
+    p.add_argument("--json", metavar="FILE", help="also write the table as JSON ('-': stdout)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--spin", choices=("both", "config", "off"), default="both",
+                   help="under fifo/deadline, run the loop with loop.spin_us, without, or both "
+                   "(default both: cyclictest never spins)")
+    p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
+    p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
+
+
+# --------------------------------------------------------------------------- policies
+
+
+def available_policies() -> tuple[list[str], dict[str, str]]:
+    """Policies this process may use, and why the others are not available."""
+    why: dict[str, str] = {}
+    ok = ["none"]
+    probe = (
+        "import os,sys\n"
+        "from aero_rt.rtpolicy import set_deadline\n"
+        "p=sys.argv[1]\n"
+        "if p=='nice': os.setpriority(os.PRIO_PROCESS,0,-20)\n"
+        "elif p=='fifo': os.sched_setscheduler(0,os.SCHED_FIFO,os.sched_param(1))\n"
+        "else: set_deadline(8_000_000,20_000_000)\n"
+    )
+    for pol in ("nice", "fifo", "deadline"):
+        out = subprocess.run([sys.executable, "-c", probe, pol], capture_output=True, text=True,
+                             timeout=30)
+        if out.returncode == 0:
+            ok.append(pol)
+        else:
+            lines = out.stderr.strip().splitlines()
+            why[pol] = lines[-1] if lines else f"exit {out.returncode}"
+    return ok, why
+
+
+def _policy_request(policy: str) -> str:
+    return {"none": "none", "fifo": "fifo", "deadline": "deadline", "nice": "auto"}[policy]
+
+
+# --------------------------------------------------------------------------- load
+
+
+def _start_hogs(n: int, seconds: float) -> list[subprocess.Popen[bytes]]:
+    end = seconds + 5.0
+    code = f"import time\nend=time.monotonic()+{end!r}\nwhile time.monotonic()<end: pass\n"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
+
+
+def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
+    for h in hogs:
+        if h.poll() is None:
+            h.send_signal(signal.SIGKILL)
+    for h in hogs:
+        h.wait()
+
+
+# --------------------------------------------------------------------------- one loop run
+
+
+def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> dict[str, Any]:
+    """One configuration, in this (child) process; returns the row."""
+    from aero_rt.config import load_config
+    from aero_rt.control import ControlServer
+    from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.profiles import paper_profile
+    from aero_rt.rtpolicy import apply_loop_policy, apply_policy
+    from aero_rt.safety import Supervisor
+    from aero_rt.telemetry import Publisher
+    from controllers.bank import SwitchedBank
+    from controllers.bankfile import ensure_bank
+    from drivers.registry import open_driver
+
+    cfg = load_config(config)
+    T = cfg.loop.period_s
+    bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, T)
+    driver = open_driver("sim://?realtime=1", config=cfg, period_s=T)
+    sup = Supervisor(
+        dataclasses.replace(cfg.safety, rampdown_s=0.0),
+        max_consecutive_misses=10**9,  # measure, never trip, under load
+    )
+    with driver, Publisher("tcp://127.0.0.1:*") as pub:
+        loop = ControlLoop(driver, bank, paper_profile(), sup, period_s=T, duration_s=duration_s,
+                           publisher=pub)
+        with ControlServer("tcp://127.0.0.1:*", loop.handle_command) as ctl:
+            loop.control = ctl
+            if policy == "nice":
+                rt = apply_policy("none", memory_lock=cfg.loop.lock_memory)
+                os.setpriority(os.PRIO_PROCESS, 0, -20)
+                rt.policy, rt.detail, spin = "nice", "SCHED_OTHER nice -20", 0
+            else:
+                rt, spin = apply_loop_policy(cfg.loop, _policy_request(policy))
+                if spin_us >= 0 and rt.realtime:
+                    spin = spin_us
+            loop.clock = MonotonicClock(spin)
+            loop.rt_policy = rt.policy
+            res = loop.run()
+    st = res.timing()
+    return {
+        "source": "aero-rt loop",
+        "policy": policy,
+        "spin_us": spin,
+        "detail": rt.describe() + (f", spin {spin} us" if spin else ""),
+        "samples": st.ticks,
+        "late_median_us": st.late_median_us,
+        "late_p99_us": st.late_p99_us,
+        "late_p999_us": st.late_p999_us,
+        "late_max_us": st.late_max_us,
+        "compute_median_us": st.compute_median_us,
+        "compute_p99_us": st.compute_p99_us,
+        "misses": st.late_ticks,
+        "skipped": st.missed,
+        "clean": res.clean,
+        "reason": res.reason,
+    }
+
+
+def _loop_row(policy: str, duration_s: float, config: str | None, spin_us: int) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
+           str(duration_s), "--child-spin", str(spin_us)]
+    if config:
+        cmd += ["--config", config]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 120)
+    if out.returncode != 0:
+        lines = (out.stderr or out.stdout).strip().splitlines()
+        raise AeroRtError(f"bench {policy}: child failed: {lines[-1] if lines else out.returncode}")
+    row: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return row
+
+
+# --------------------------------------------------------------------------- cyclictest
+
+
+def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) -> dict[str, Any]:
+    """Run ``cyclictest`` (one thread, mlockall, interval = the loop period) and summarise
+    its latency histogram (1 us buckets up to 100 ms)."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        raise AeroRtError("cyclictest: not installed (Debian package rt-tests)")
+    loops = max(1, round(duration_s * 1e6 / period_us))
+    cmd = [exe, "-m", "-q", "-t", "1", "-i", str(period_us), "-l", str(loops), "-h", "100000"]
+    if policy == "fifo":
+        cmd += ["-p", str(priority)]
+    elif policy == "nice":
+        cmd = ["nice", "-n", "-20", *cmd]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
+    if out.returncode != 0:
+        raise AeroRtError(f"cyclictest: failed ({out.stderr.strip()[:200]})")
+    counts = np.zeros(100_000, dtype=np.int64)
+    overflows = 0
+    max_us = 0.0
+    for line in out.stdout.splitlines():
+        if line.startswith("# Histogram Overflows"):
+            overflows = int(line.split(":")[1].split()[0])
+        elif line.startswith("# Max Latencies"):
+            max_us = float(line.split(":")[1].split()[0])
+        elif line and line[0].isdigit():
+            b, c = line.split()[:2]
+            counts[int(b)] = int(c)
+    samples = int(counts.sum()) + overflows
+
+    def pct(q: float) -> float:
+        target = q * samples
+        idx = int(np.searchsorted(np.cumsum(counts), target, side="left"))
+        return float(min(idx, 100_000))
+
+    return {
+        "source": "cyclictest",
+        "policy": policy,
+        "spin_us": 0,
+        "detail": " ".join(cmd[cmd.index(exe):]),
+        "samples": samples,
+        "late_median_us": pct(0.5),
+        "late_p99_us": pct(0.99),
+        "late_p999_us": pct(0.999),
+        "late_max_us": max_us,
+        "compute_median_us": None,
+        "compute_p99_us": None,
+        "misses": int(counts[period_us:].sum()) + overflows,
+        "skipped": None,
+    }
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.0f}" if abs(v) >= 10 else f"{v:.1f}"
+    return str(v)
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    cols = ("source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
+            "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses")
+    heads = ("source", "policy", "load", "spin us", "ticks", "late med", "p99", "p99.9", "max",
+             "compute med", "p99", "misses")
+    table = [heads] + [tuple(_fmt(r.get(c)) for c in cols) for r in rows]
+    widths = [max(len(row[j]) for row in table) for j in range(len(heads))]
+    lines = ["  ".join(cell.rjust(w) if j >= 4 else cell.ljust(w)
+                       for j, (cell, w) in enumerate(zip(row, widths, strict=True)))
+             for row in table]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _ratios(rows: list[dict[str, Any]]) -> list[str]:
+    out = []
+    for load in ("idle", "hog"):
+        ref = [r for r in rows if r["source"] == "cyclictest" and r["policy"] == "fifo"
+               and r["load"] == load]
+        for mine in rows:
+            if not (mine["source"] == "aero-rt loop" and mine["policy"] == "fifo"
+                    and mine["load"] == load and ref and ref[0]["late_p99_us"]):
+                continue
+            ratio = mine["late_p99_us"] / ref[0]["late_p99_us"]
+            out.append(f"SCHED_FIFO, {load}, spin {mine['spin_us']} us: loop p99 / cyclictest "
+                       f"p99 = {mine['late_p99_us']:.1f} / {ref[0]['late_p99_us']:.0f} us = "
+                       f"{ratio:.3g} (target <= 2); loop misses {mine['misses']}")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.child:
+        if args.child not in _ALL:
+            raise AeroRtError(f"--child {args.child!r}: expected one of {', '.join(_ALL)}")
+        print(json.dumps(_child(args.child, args.duration, args.config, args.child_spin)))
+        return 0
+    if not (args.duration > 0):
+        raise AeroRtError(f"--duration {args.duration}: expected seconds > 0")
+    loads = [s.strip() for s in args.loads.split(",") if s.strip()]
+    bad = [s for s in loads if s not in ("idle", "hog")]
+    if bad or not loads:
+        raise AeroRtError(f"--loads {args.loads!r}: expected a comma-separated list of idle, hog")
+    if args.hogs < 1:
+        raise AeroRtError(f"--hogs {args.hogs}: expected an integer >= 1")
+    ok, why = available_policies()
+    if args.policies == "available":
+        policies = ok
+    else:
+        policies = [s.strip() for s in args.policies.split(",") if s.strip()]
+        unknown = [p for p in policies if p not in _ALL]
+        if unknown or not policies:
+            raise AeroRtError(f"--policies {args.policies!r}: expected a comma-separated list "
+                              f"of {', '.join(_ALL)}")
+        missing = [p for p in policies if p not in ok]
+        if missing:
+            raise AeroRtError(f"--policies: {missing[0]} is not available here ({why[missing[0]]})")
+    from aero_rt.config import load_config
+
+    cfg = load_config(args.config)
+    from controllers.bankfile import ensure_bank
+
+    ensure_bank(cfg)  # designed once here, not inside a timed child
+    period_us = round(cfg.loop.period_s * 1e6)
+    use_ct = not args.no_cyclictest and shutil.which("cyclictest") is not None
+    print(f"bench: {args.duration:g} s per configuration; policies {', '.join(policies)}; "
+          f"loads {', '.join(loads)} ({args.hogs} hog process(es)); cyclictest "
+          f"{'yes' if use_ct else 'no (not installed: apt-get install rt-tests)'}")
+    for pol, reason in why.items():
+        print(f"bench: {pol} not available: {reason}")
+    rows: list[dict[str, Any]] = []
+    for load in loads:
+        for pol in policies:
+            spins = [-1]  # the config's spin (used only under a real-time policy)
+            if pol in ("fifo", "deadline") and cfg.loop.spin_us:
+                spins = {"both": [-1, 0], "config": [-1], "off": [0]}[args.spin]
+            jobs = [("loop", pol, sp) for sp in spins]
+            if use_ct and pol != "deadline":  # cyclictest has no SCHED_DEADLINE mode
+                jobs.append(("cyclictest", pol, 0))
+            for kind, p, sp in jobs:
+                hogs = _start_hogs(args.hogs, args.duration + 30) if load == "hog" else []
+                try:
+                    time.sleep(0.2 if hogs else 0.0)
+                    if kind == "loop":
+                        row = _loop_row(p, args.duration, args.config, sp)
+                    else:
+                        row = cyclictest(p, args.duration, period_us, cfg.loop.rt_priority)
+                finally:
+                    _stop_hogs(hogs)
+                row["load"] = load
+                rows.append(row)
+                print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
+                      f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
+                      f"misses {row['misses']}", flush=True)
+    print()
+    print(format_table(rows))
+    for line in _ratios(rows):
+        print(line)
+    if args.json:
+        doc = {"period_us": period_us, "duration_s": args.duration, "hogs": args.hogs,
+               "cpus": os.cpu_count(), "kernel": os.uname().release, "unavailable": why,
+               "rows": rows}
+        text = json.dumps(doc, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            with open(args.json, "w", encoding="utf-8") as f:
+                f.write(text + "\n")
+    return 0

@@ -1,0 +1,102 @@
+"""``aero-rt bench``, briefly: real child loops, a real CPU hog that it cleans up, real
+cyclictest when installed. The figures themselves are not asserted (they belong to the
+machine); the table's structure, the hog's bounds and the histogram reading are.
+About 5 s in all.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aero_rt.commands.bench import cyclictest, format_table
+
+KEYS = {"source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
+        "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses"}
+
+
+def _hog_pids() -> list[int]:
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                cmd = Path(f"/proc/{d}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"end=time.monotonic()+" in cmd:
+                pids.append(int(d))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    e = dict(os.environ)
+    e["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("cache"))
+    return e
+
+
+@pytest.mark.realtime
+def test_bench_runs_idle_and_loaded_and_writes_json(env: dict[str, str], tmp_path: Path) -> None:
+    out_json = tmp_path / "bench.json"
+    before = set(_hog_pids())
+    out = subprocess.run(
+        [sys.executable, "-m", "aero_rt", "bench", "--duration", "0.6", "--policies", "none",
+         "--loads", "idle,hog", "--hogs", "1", "--json", str(out_json)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out_json.read_text())
+    rows = doc["rows"]
+    loops = [r for r in rows if r["source"] == "aero-rt loop"]
+    assert [(r["policy"], r["load"]) for r in loops] == [("none", "idle"), ("none", "hog")]
+    for r in rows:
+        assert set(r) >= KEYS
+    for r in loops:
+        assert r["samples"] == 30 and r["clean"] is True
+        assert r["late_median_us"] <= r["late_p99_us"] <= r["late_p999_us"] <= r["late_max_us"]
+    if shutil.which("cyclictest"):
+        assert [r["load"] for r in rows if r["source"] == "cyclictest"] == ["idle", "hog"]
+    assert "late med" in out.stdout and "compute med" in out.stdout
+    assert set(_hog_pids()) - before == set()  # the bench killed its own load
+
+
+def test_bad_options_are_one_line_errors(env: dict[str, str]) -> None:
+    for args, msg in (
+        (["--loads", "idle,storm"], "--loads 'idle,storm': expected"),
+        (["--policies", "rr"], "--policies 'rr': expected a comma-separated list"),
+        (["--duration", "0"], "--duration 0.0: expected seconds > 0"),
+    ):
+        out = subprocess.run([sys.executable, "-m", "aero_rt", "bench", *args],
+                             capture_output=True, text=True, env=env, timeout=60)
+        assert out.returncode == 2
+        assert msg in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(shutil.which("cyclictest") is None, reason="cyclictest (rt-tests) missing")
+def test_cyclictest_histogram_is_read() -> None:
+    row = cyclictest("none", 0.5, 20_000, 80)
+    assert row["samples"] == 25
+    assert 0 <= row["late_median_us"] <= row["late_p99_us"] <= row["late_max_us"] + 1
+    assert row["misses"] == 0
+
+
+def test_table_has_one_line_per_row_and_aligned_columns() -> None:
+    rows = [
+        {"source": "aero-rt loop", "policy": "fifo", "load": "idle", "spin_us": 300,
+         "samples": 10, "late_median_us": 1.5, "late_p99_us": 12.0, "late_p999_us": 13.0,
+         "late_max_us": 14.0, "compute_median_us": 100.0, "compute_p99_us": 200.0, "misses": 0},
+        {"source": "cyclictest", "policy": "fifo", "load": "idle", "spin_us": 0,
+         "samples": 10, "late_median_us": 30.0, "late_p99_us": 80.0, "late_p999_us": 90.0,
+         "late_max_us": 99.0, "compute_median_us": None, "compute_p99_us": None, "misses": 0},
+    ]
+    lines = format_table(rows).splitlines()
+    assert len(lines) == 4
+    assert len({len(line) for line in lines}) == 1
+    assert "1.5" in lines[2] and lines[3].split()[-2] == "-"
