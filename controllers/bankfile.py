@@ -99,11 +99,16 @@ def save_bank(path: str | Path, data: Mapping[str, Any]) -> Path:
 
     The content hash is recomputed so that the file is always self-consistent.
     """
-    from controllers.design import canonical_json, content_hash
+    from controllers.design import content_hash
 
     body = dict(data)
-    body["content_hash"] = content_hash(body)
-    canonical_json(body)  # refuses NaN/inf before anything is written
+    try:
+        body["content_hash"] = content_hash(body)  # refuses NaN/inf before anything is written
+    except ValueError:
+        raise BankFileError(
+            f"bank file {path}: not written, the bank holds non-finite numbers (NaN or inf); "
+            f"expected finite controllers"
+        ) from None
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
@@ -158,7 +163,11 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
     version = data.get("version")
     if version != BANK_VERSION:
         raise _fail(where, f"version is {version!r}, this aero-rt reads version {BANK_VERSION}")
-    if data.get("content_hash") != content_hash(data):
+    try:
+        expected_hash = content_hash(data)
+    except ValueError:
+        raise _fail(where, "holds non-finite numbers (NaN or inf)") from None
+    if data.get("content_hash") != expected_hash:
         raise _fail(where, "content hash does not match its content (edited or corrupted)")
     period = data.get("period_s")
     if not isinstance(period, int | float) or not period > 0:
