@@ -8,6 +8,7 @@ consecutive-miss rule trips.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -248,3 +249,43 @@ def test_record_buffer_is_the_shared_record_type_and_timing_stats() -> None:
     st = timing_stats(res.records)
     assert st.ticks == 10 and st.late_median_us == pytest.approx(1.0)
     assert st.period_mean_us == pytest.approx(20_000.0)
+
+
+def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path) -> None:
+    """Over 1200 lockstep ticks of the real sim and the real switched bank, the number of
+    live container objects (gc generation-0 count; collection is off in the loop) and the
+    traced heap do not grow: the tick allocates nothing that outlives it."""
+    import gc
+    import tracemalloc
+
+    from aero_rt.config import load_config
+    from aero_rt.profiles import paper_profile
+    from controllers.bank import SwitchedBank
+    from controllers.bankfile import ensure_bank
+    from drivers.registry import open_driver
+
+    cfg = load_config()
+    bank = SwitchedBank.from_file(ensure_bank(cfg, tmp_path / "bank.json"), cfg.bank, 0.02)
+    drv = open_driver("sim://?realtime=0", config=cfg, period_s=0.02).open()
+    counts = np.zeros(24, dtype=np.int64)
+    heap = np.zeros(24, dtype=np.int64)
+    j = np.zeros(1, dtype=np.int64)
+
+    def sample(loop: ControlLoop) -> None:  # stores into preallocated arrays only
+        counts[j[0]] = gc.get_count()[0]
+        heap[j[0]] = tracemalloc.get_traced_memory()[0]
+        j[0] += 1
+
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0))
+    loop = ControlLoop(drv, bank, paper_profile(), sup, duration_s=24.0, status=sample,
+                       status_every_s=1.0)
+    tracemalloc.start()
+    try:
+        res = loop.run()
+    finally:
+        tracemalloc.stop()
+    drv.close()
+    assert res.clean and j[0] == 24
+    # from the 5th second on (after the first switches and injections have happened)
+    assert counts[-1] - counts[4] <= 1
+    assert heap[-1] - heap[4] < 2048  # bytes, over 950 ticks
