@@ -418,9 +418,12 @@ class SwitchedBank:
                 top[sl, k + 4] = -f * g @ self.u_eq[i]
             self._M.append(np.ascontiguousarray(np.vstack([top, Cblk @ top])))
         self._Dflat = [rl.D.reshape(-1).tolist() for rl in self.realisations]
+        self._u_eq_list = [(float(u[0]), float(u[1])) for u in self.u_eq]
         # ping-pong buffers: one tick's product is written into the other buffer
         self._va = np.zeros(n + 2 * L + 5)
         self._vb = np.zeros(n + 2 * L + 5)
+        # the product's target in each buffer ([x+; C x+]), as views made once
+        self._head = {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
         self._out = np.zeros(2)
         self._e = np.zeros(2)
 
@@ -491,9 +494,9 @@ class SwitchedBank:
         a = self.i_s - 1
         h = n + 2 * a                      # C x of the active controller, from the last product
         d = self._Dflat[a]
-        ueq = self.u_eq[a]
-        u0 = float(ueq[0]) + float(v[h]) + d[0] * e0 + d[1] * e1
-        u1 = float(ueq[1]) + float(v[h + 1]) + d[2] * e0 + d[3] * e1
+        ueq = self._u_eq_list[a]
+        u0 = ueq[0] + float(v[h]) + d[0] * e0 + d[1] * e1
+        u1 = ueq[1] + float(v[h + 1]) + d[2] * e0 + d[3] * e1
         lim = self.voltage_limit
         u0 = lim if u0 > lim else (-lim if u0 < -lim else u0)
         u1 = lim if u1 > lim else (-lim if u1 < -lim else u1)
@@ -503,9 +506,10 @@ class SwitchedBank:
         v[k + 2] = u0
         v[k + 3] = u1
         v[k + 4] = 1.0
-        np.dot(self._M[a], v, out=w[:k])
+        head = self._head[id(w)]
+        np.dot(self._M[a], v, out=head)
         self._v, self._w = w, v
-        size = float(np.dot(w[:k], w[:k]))
+        size = float(np.dot(head, head))
         if not (math.isfinite(size) and size < STATE_LIMIT_V * STATE_LIMIT_V):
             self.fault = FAULT_STATE
             out[:] = 0.0

@@ -398,3 +398,32 @@ def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: An
         sum(len(b["A"]) for b in p["simplified"]) for p in design_bank(cfg)["points"]]
     with pytest.raises(BankFileError, match="regenerate with `aero-rt design --out FILE`"):
         SwitchedBank.from_file(path, cfg.bank, 0.01)
+
+
+def test_a_tick_allocates_less_than_one_state_vector() -> None:
+    """On the paper's bank, a tick without a switch creates no state-sized array: the
+    tracemalloc peak of one step stays below the size of an array of the bank's states
+    (what is left is a few Python and numpy scalars)."""
+    import sys
+
+    from aero_rt.config import load_config
+    from controllers.design import design_bank
+
+    cfg = load_config(None)
+    bank = SwitchedBank.from_data(design_bank(cfg), cfg.bank, T)
+    y, r = np.array([-0.5, 0.0]), np.array([-0.45, 0.1])
+    bank.reset(y, r)
+    for k in range(50):
+        bank.step(k * T, y, r)
+    n = sum(rl.n_states for rl in bank.realisations)
+    limit = sys.getsizeof(np.zeros(n))
+    tracemalloc.start()
+    peaks = []
+    for k in range(50, 250):
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        bank.step(k * T, y, r)
+        peaks.append(tracemalloc.get_traced_memory()[1] - base)
+    tracemalloc.stop()
+    assert bank.switch_count == 0
+    assert max(peaks) < limit, f"peak {max(peaks)} bytes per tick, a state array is {limit}"
