@@ -236,3 +236,38 @@ def test_no_chatter_with_pitch_held_at_the_boundary(cfg: Config, bank: dict[str,
     assert default <= 60.0 / cfg.bank.dwell_s
     assert no_band <= 60.0 / cfg.bank.dwell_s + 1
     assert default < no_band <= neither
+
+
+# ---------------------------------------------------------------------- aero-rt report
+
+
+def test_report_command_prints_the_three_banks_and_antiwindup(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import json
+
+    from aero_rt.cli import main
+
+    assert main(["report", "--duration", "8", "--json"]) == 0
+    fig = json.loads(capsys.readouterr().out)
+    assert list(fig["variants"]) == ["simplified", "full K_f", "hard switching"]
+    for v in fig["variants"].values():
+        assert set(v["axes"]) == {"pitch", "yaw"} and v["clean"]
+        assert v["switch_steps"]["switches"] >= 1  # the 5 s pitch step crosses 0
+    assert fig["antiwindup"]["on"]["overshoot_pct"] < fig["antiwindup"]["off"]["overshoot_pct"]
+    assert main(["report", "--duration", "8"]) == 0
+    text = capsys.readouterr().out
+    assert "| variant | axis | IAE (deg s) |" in text and "| hard switching | pitch |" in text
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    (["--duration", "-1"], "--duration -1.0: expected a number of seconds > 0"),
+    (["--noise-deg", "nan"], "--noise-deg nan: expected a number >= 0"),
+])
+def test_report_refuses_bad_options(argv: list[str], match: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from aero_rt.cli import main
+
+    assert main(["report", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"aero-rt report: error: {match}"

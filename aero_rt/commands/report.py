@@ -149,6 +149,20 @@ def _disturbances(args: argparse.Namespace) -> list[Any]:
     return ds
 
 
+def _plain(obj: Any) -> Any:
+    """JSON-safe figures: ``nan`` (nothing to measure) as null, ``inf`` as ``"inf"``."""
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        f = float(obj)
+        return None if math.isnan(f) else ("inf" if math.isinf(f) else f)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def run(args: argparse.Namespace) -> int:
     from aero_rt import metrics
     from aero_rt.errors import AeroRtError
@@ -204,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
                                      "saturated_s": sat * cfg.loop.period_s}
     figures["antiwindup"] = {"step_deg": ANTIWINDUP_STEP_DEG, **aw}
     if args.json:
-        json.dump(figures, sys.stdout, indent=1, default=float)
+        json.dump(_plain(figures), sys.stdout, indent=1, allow_nan=False)
         print()
         return 0
     pushes = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
