@@ -172,14 +172,14 @@ class Supervisor:
         The handler only sets :attr:`signal_name`; the loop turns it into a ramp-down at
         its next tick (a sleep interrupted by the signal resumes to its deadline).
         """
-        old: dict[int, Any] = {}
+        old: dict[signal.Signals, Any] = {}
         try:
-            for s in (signal.SIGINT, signal.SIGTERM):
-                old[s] = signal.signal(s, self._on_signal)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, self._on_signal)
         except ValueError:  # not the main thread
             pass
         try:
             yield
         finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
