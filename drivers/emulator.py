@@ -143,6 +143,10 @@ class AeroNodes:
         else:
             sim.deactivate()
 
+    def advance(self) -> None:
+        """Let the simulated plant catch up with the clock (no frame exchanged)."""
+        self.sim.read()
+
     @property
     def amplifiers_on(self) -> bool:
         """Whether the emulated amplifiers are enabled."""
@@ -166,8 +170,10 @@ class WireFaults:
     delay_rate: float = 0.0  #: reply sent ``delay_s`` late
     delay_s: float = 0.05
     garbage_rate: float = 0.0  #: 1-16 random bytes sent before the reply
-    stall_after_s: float | None = None  #: stop answering this long after start (port stays)
-    vanish_after_s: float | None = None  #: close the port this long after start (pty only)
+    #: stop answering this long after the first host message (the port stays open)
+    stall_after_s: float | None = None
+    #: close the port this long after the first host message (pty only)
+    vanish_after_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("crc_error_rate", "drop_rate", "delay_rate", "garbage_rate"):
@@ -225,12 +231,20 @@ class BridgeEmulator:
         self._out: list[tuple[float, int, bytes]] = []
         self._n = 0
         self._last_transfer = self._t0
+        self._last_advance = self._t0
+        self._t_first: float | None = None
         self._stalled = False
 
     # ------------------------------------------------------------------ control
     @property
     def elapsed_s(self) -> float:
+        """Time since the emulator started, s."""
         return self._clock() - self._t0
+
+    @property
+    def served_s(self) -> float | None:
+        """Time since the first valid host message, s (``None`` before it)."""
+        return None if self._t_first is None else self._clock() - self._t_first
 
     def stall(self) -> None:
         """Stop answering from now on (the port stays open)."""
@@ -238,8 +252,8 @@ class BridgeEmulator:
 
     @property
     def stalled(self) -> bool:
-        f = self.faults.stall_after_s
-        return self._stalled or (f is not None and self.elapsed_s >= f)
+        f, served = self.faults.stall_after_s, self.served_s
+        return self._stalled or (f is not None and served is not None and served >= f)
 
     # ------------------------------------------------------------------ wire
     def receive(self, data: bytes) -> None:
@@ -249,6 +263,8 @@ class BridgeEmulator:
         msgs = dec.feed(data)
         self.stats.rejected += dec.crc_errors + dec.length_errors - before
         for msg in msgs:
+            if self._t_first is None:
+                self._t_first = self._clock()
             if self.stalled:
                 self.stats.ignored_stalled += 1
                 continue
@@ -308,11 +324,16 @@ class BridgeEmulator:
         return out
 
     def poll(self) -> None:
-        """Bridge watchdog: motors off when no valid transfer came for the watchdog time."""
-        if (self.nodes.amplifiers_on
-                and self._clock() - self._last_transfer > BRIDGE_WATCHDOG_MS * 1e-3):
+        """Bridge watchdog (motors off when no valid transfer came for the watchdog time);
+        while idle, keep the plant on the wall clock so the next transfer is quick."""
+        now = self._clock()
+        idle = now - self._last_transfer
+        if self.nodes.amplifiers_on and idle > BRIDGE_WATCHDOG_MS * 1e-3:
             self.nodes.safe_stop()
             self.stats.watchdog_stops += 1
+        if idle > 0.02 and now - self._last_advance > 0.02:
+            self.nodes.advance()
+            self._last_advance = now
 
 
 class PtyEmulator:
@@ -379,7 +400,9 @@ class PtyEmulator:
         bridge = self.bridge
         vanish_at = bridge.faults.vanish_after_s
         while not self._stop.is_set():
-            if vanish_at is not None and not self.vanished and bridge.elapsed_s >= vanish_at:
+            served = bridge.served_s
+            if (vanish_at is not None and not self.vanished and served is not None
+                    and served >= vanish_at):
                 self.vanish()
             master = self._master
             if master is None:  # vanished: the device is gone, keep its motors safe

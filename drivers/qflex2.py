@@ -29,11 +29,13 @@ the bridge's microsecond clock (32-bit wrap handled); rates by differencing succ
 samples. The current, tachometer and accelerometer fields have no public units and are
 not converted (``current_*`` are ``nan``). The LED is green while active, red otherwise.
 
-URL options (both schemes): ``timeout_ms`` (default 8), ``max_bad`` (consecutive failed
+URL options (both schemes): ``timeout_ms`` (default 5), ``max_bad`` (consecutive failed
 transactions tolerated, default 5), ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution,
 default 2048 / 4096, the AERO first generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
 ``theta0_deg`` (pitch the rig rests at when opened; default ``[sim] theta0_deg`` of the
-config, -60), ``hello`` (1/0: ask the bridge's version on open). Serial only: ``baud``
+config, -60), ``hello`` (1/0: ask the bridge's version on open), ``open_timeout_ms`` (how
+long ``open()`` keeps asking a bridge that does not answer yet, default 2500: an Arduino
+resets when its port opens). Serial only: ``baud``
 (default 1000000; a pseudo-terminal ignores it). HID only: ``serial`` (the USB serial
 number when several bridges are plugged in).
 """
@@ -315,6 +317,8 @@ class Qflex2Driver(AeroDriver):
         Pitch (rad) the rig rests at when opened: the pitch encoder is preset to it.
     hello : bool
         Ask the bridge's protocol version on open.
+    open_timeout_s : float
+        How long ``open()`` keeps asking a silent bridge (replies waited for up to 0.1 s).
     """
 
     def __init__(
@@ -322,7 +326,7 @@ class Qflex2Driver(AeroDriver):
         transport: Transport,
         *,
         voltage_limit: float = 24.0,
-        timeout_s: float = 0.008,
+        timeout_s: float = 0.005,
         max_bad: int = 5,
         pitch_cpr: int = 2048,
         yaw_cpr: int = 4096,
@@ -330,6 +334,7 @@ class Qflex2Driver(AeroDriver):
         yaw_sign: int = 1,
         theta0: float = math.radians(-60.0),
         hello: bool = True,
+        open_timeout_s: float = 2.5,
         url: str = "",
     ) -> None:
         super().__init__(voltage_limit)
@@ -345,6 +350,7 @@ class Qflex2Driver(AeroDriver):
         self.max_bad = max_bad
         self.theta0 = float(theta0)
         self.hello = hello
+        self.open_timeout_s = float(open_timeout_s)
         self.pitch = EncoderChannel(pitch_cpr, pitch_sign, 24, offset_rad=0.0)
         self.yaw = EncoderChannel(yaw_cpr, yaw_sign, 24, offset_rad=0.0)
         self.bridge_name = ""
@@ -467,49 +473,57 @@ class Qflex2Driver(AeroDriver):
             raise
 
     def _handshake(self) -> None:
-        if self.hello:
-            payload = None
-            for _ in range(3):
+        # A bridge may need a while after the port opens (an Arduino resets on open and runs
+        # its boot loader first): keep asking, with a longer per-reply wait, up to the budget.
+        tick_timeout = self.timeout_s
+        self.timeout_s = max(tick_timeout, 0.1)
+        deadline = time.monotonic() + self.open_timeout_s
+        try:
+            if self.hello:
                 payload = self._exchange(HELLO, b"", HELLO_REPLY)
-                if payload is not None:
-                    break
-            if payload is None:
-                raise DriverTimeout(
-                    f"{self.url}: the bridge does not answer HELLO ({self._last_failure}); "
-                    "check that the aero-rt bridge firmware is flashed and running, and the baud "
-                    "rate"
-                )
-            hello = parse_hello_reply(payload)
-            if hello.version != PROTOCOL_VERSION or hello.frame_len != FRAME_LEN:
-                raise ProtocolError(
-                    f"{self.url}: bridge {hello.name!r} speaks protocol {hello.version} with "
-                    f"{hello.frame_len}-byte SPI frames: expected protocol {PROTOCOL_VERSION} "
-                    f"with {FRAME_LEN}-byte frames (flash the matching aero-rt bridge firmware)"
-                )
-            self.bridge_name = hello.name
-        preset = {0: 0, 1: 0, 2: self.pitch.counts_for(self.theta0), 3: 0}
-        self._cmd = Command(enable=False, led=LED_RED, encoder_preset=preset)
-        got = None
-        for _ in range(3):
+                while payload is None and time.monotonic() < deadline:
+                    payload = self._exchange(HELLO, b"", HELLO_REPLY)
+                if payload is None:
+                    raise DriverTimeout(
+                        f"{self.url}: the bridge does not answer HELLO within "
+                        f"{self.open_timeout_s:g} s ({self._last_failure}); check that the "
+                        "aero-rt bridge firmware is flashed and running, and the baud rate"
+                    )
+                hello = parse_hello_reply(payload)
+                if hello.version != PROTOCOL_VERSION or hello.frame_len != FRAME_LEN:
+                    raise ProtocolError(
+                        f"{self.url}: bridge {hello.name!r} speaks protocol {hello.version} "
+                        f"with {hello.frame_len}-byte SPI frames: expected protocol "
+                        f"{PROTOCOL_VERSION} with {FRAME_LEN}-byte frames (flash the matching "
+                        "aero-rt bridge firmware)"
+                    )
+                self.bridge_name = hello.name
+            preset = {0: 0, 1: 0, 2: self.pitch.counts_for(self.theta0), 3: 0}
+            self._cmd = Command(enable=False, led=LED_RED, encoder_preset=preset)
             got = self._transfer()
-            if got is not None:
-                break
-        self._cmd.encoder_preset = {}
-        if got is None:
-            raise DriverTimeout(
-                f"{self.url}: no valid frame from the AERO through the bridge on open "
-                f"({self._last_failure}); check the SPI wiring and the panel's power"
-            )
-        check_module_ids(got[1], self.url)
-        # The preset takes effect with that frame; the next transfer reads it back.
-        self.pitch.reset()
-        self.yaw.reset()
-        self._last = None
-        first = self._transfer()
-        if first is None:
-            raise DriverTimeout(f"{self.url}: the bridge stopped answering on open "
-                                f"({self._last_failure})")
-        self._sample(*first)
+            while got is None and time.monotonic() < deadline:
+                got = self._transfer()
+            self._cmd.encoder_preset = {}
+            if got is None:
+                raise DriverTimeout(
+                    f"{self.url}: no valid frame from the AERO through the bridge on open "
+                    f"({self._last_failure}); check the SPI wiring and the panel's power"
+                )
+            check_module_ids(got[1], self.url)
+            # The preset takes effect with that frame; the next transfer reads it back.
+            self.pitch.reset()
+            self.yaw.reset()
+            self._last = None
+            first = self._transfer()
+            while first is None and time.monotonic() < deadline:
+                first = self._transfer()
+            if first is None:
+                raise DriverTimeout(f"{self.url}: the bridge stopped answering on open "
+                                    f"({self._last_failure})")
+            self._sample(*first)
+        finally:
+            self.timeout_s = tick_timeout
+        self.consecutive_bad = 0
 
     def _close(self) -> None:
         try:
@@ -581,7 +595,8 @@ class Qflex2Driver(AeroDriver):
     def _common_options(cls, parsed: DriverURL, context: dict[str, Any],
                         extra: tuple[str, ...]) -> dict[str, Any]:
         opts = URLOptions(parsed, ("timeout_ms", "max_bad", "pitch_cpr", "yaw_cpr", "pitch_sign",
-                                 "yaw_sign", "theta0_deg", "hello", *extra))
+                                 "yaw_sign", "theta0_deg", "hello", "open_timeout_ms",
+                                   *extra))
         config = context.get("config")
         theta0_deg = config.sim.theta0_deg if config is not None else -60.0
         vlim = context.get("voltage_limit")
@@ -589,7 +604,7 @@ class Qflex2Driver(AeroDriver):
             vlim = config.bank.voltage_limit if config is not None else 24.0
         return {
             "voltage_limit": float(vlim),
-            "timeout_s": opts.number("timeout_ms", 8.0, gt=0.0) * 1e-3,
+            "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0) * 1e-3,
             "max_bad": opts.integer("max_bad", 5, lo=1),
             "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
             "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
@@ -597,6 +612,7 @@ class Qflex2Driver(AeroDriver):
             "yaw_sign": opts.sign("yaw_sign"),
             "theta0": math.radians(opts.number("theta0_deg", theta0_deg)),
             "hello": opts.flag("hello", True),
+            "open_timeout_s": opts.number("open_timeout_ms", 2500.0, gt=0.0) * 1e-3,
             "url": parsed.raw,
             "_opts": opts,
         }

@@ -138,9 +138,11 @@ def test_bad_urls_one_line(url: str, exc: type[Exception], match: str) -> None:
 def test_no_bridge_on_port_times_out_on_open() -> None:
     master, slave = os.openpty()  # a terminal nobody answers on
     try:
-        drv = open_driver(f"qflex2-serial://{os.ttyname(slave)}?timeout_ms=5")
-        with pytest.raises(DriverTimeout, match="does not answer HELLO"):
+        drv = open_driver(f"qflex2-serial://{os.ttyname(slave)}?open_timeout_ms=300")
+        t0 = time.monotonic()
+        with pytest.raises(DriverTimeout, match=r"does not answer HELLO within 0\.3 s"):
             drv.open()
+        assert 0.3 <= time.monotonic() - t0 < 0.6
     finally:
         os.close(master)
         os.close(slave)
@@ -239,7 +241,8 @@ def test_stall_after_fault_option(emulator: Factory) -> None:
             end = time.monotonic() + 3.0
             while time.monotonic() < end:
                 drive(drv, 1)
-    assert emu.bridge.elapsed_s < 3.0
+    served = emu.bridge.served_s
+    assert served is not None and 0.3 <= served < 3.0
     assert emu.bridge.stats.ignored_stalled > 0
 
 
@@ -426,3 +429,105 @@ def test_emulate_command_bad_option_one_line() -> None:
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0
     assert "--crc-error-rate 2" in r.stderr and "expected a probability from 0 to 1" in r.stderr
+
+
+# --------------------------------------------------------------------------- end to end
+#
+# `aero-rt run` flies the emulated AERO through qflex2-serial:// (subprocesses, real time,
+# a real pty, the default real-time policy). The tracking pair runs side by side, then the
+# two fault runs side by side: about 30 s of wall time.
+# Tolerance, stated up front: over the paper's 20 s profile, the run through the emulator
+# (on a wire with 2 % corrupted CRCs, 1 % dropped replies, 2 % garbage) has the same IAE as
+# the in-process sim run within 2 % per axis, and the two pitch and yaw trajectories differ
+# by less than 1 deg RMS. (Measured when written: IAE pitch 171.0 vs 171.4 deg s, yaw
+# 233.2 vs 233.1 deg s; RMS difference 0.26 deg pitch, 0.10 deg yaw.) The emulated encoder
+# has 2048 counts/rev against the sim's 4096, so the two cannot agree exactly.
+
+
+def _record(path: Path) -> Any:
+    import numpy as np
+
+    return np.genfromtxt(path, delimiter=",", names=True)
+
+
+def _emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
+    return _start_emulate(*args)
+
+
+def _run(driver: str, bank: Path, record: Path, duration: float) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--driver", driver, "--bank", str(bank),
+         "--duration", str(duration), "--disturb", "none", "--record", str(record),
+         "--no-telemetry", "--quiet", "--rt", "auto"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+
+
+def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]:
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.slow
+def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
+    import numpy as np
+
+    bank = tmp_path / "bank.json"
+    subprocess.run([sys.executable, "-m", "aero_rt", "design", "--out", str(bank)],
+                   check=True, capture_output=True, cwd=REPO, timeout=120)
+    emu_a, pty_a = _emulate("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",
+                            "--garbage-rate", "0.02")
+    procs = {
+        "A": _run(f"qflex2-serial://{pty_a}", bank, tmp_path / "A.csv", 20.0),
+        "B": _run("sim://", bank, tmp_path / "B.csv", 20.0),
+    }
+    out = {k: _finish(p) for k, p in procs.items()}
+    emu_a.send_signal(2)
+    out_a = _finish(emu_a, 10)
+    emu_c, pty_c = _emulate("--vanish-after", "3")
+    emu_d, pty_d = _emulate("--stall-after", "3")
+    procs["C"] = _run(f"qflex2-serial://{pty_c}", bank, tmp_path / "C.csv", 10.0)
+    procs["D"] = _run(f"qflex2-serial://{pty_d}", bank, tmp_path / "D.csv", 10.0)
+    out.update({k: _finish(procs[k]) for k in "CD"})
+    out_c = _finish(emu_c, 10)  # exits by itself once its port vanished
+    emu_d.send_signal(2)
+    out_d = _finish(emu_d, 10)
+
+    # A vs B: tracking like the in-process sim, frame errors counted
+    assert procs["A"].returncode == 0, out["A"]
+    assert procs["B"].returncode == 0, out["B"]
+    a, b = _record(tmp_path / "A.csv"), _record(tmp_path / "B.csv")
+    # the same ticks of the deadline grid (a loaded machine may skip a period in one run)
+    _, ia, ib = np.intersect1d(a["tick"], b["tick"], return_indices=True)
+    assert len(ia) >= 990 and a["t_s"][-1] >= 19.9 and b["t_s"][-1] >= 19.9
+    a, b = a[ia], b[ib]
+    for y in ("theta", "psi"):
+        iae_a = np.sum(np.abs(a[f"{y}_ref"] - a[y])) * 0.02
+        iae_b = np.sum(np.abs(b[f"{y}_ref"] - b[y])) * 0.02
+        assert iae_a == pytest.approx(iae_b, rel=0.02), y
+        assert np.degrees(np.sqrt(np.mean((a[y] - b[y]) ** 2))) < 1.0, y
+    crc_injected = int(out_a[0].split(" bad CRC")[0].rsplit(" ", 1)[1])
+    assert crc_injected > 10
+    assert f"crc_errors {crc_injected}," in out["A"][1]  # the driver counted every one
+
+    # C: the port vanished mid-run: trip on that tick, record complete, emulator gone
+    assert procs["C"].returncode == 1, out["C"]
+    assert "TRIPPED: driver" in out["C"][0] and "went away" in out["C"][0], out["C"][0]
+    c = _record(tmp_path / "C.csv")
+    assert len(c) > 50 and c["fault"][-1] != 0 and np.all(c["fault"][:-1] == 0)
+    assert np.all(np.diff(c["tick"]) == 1)  # every tick up to the trip is recorded
+    assert emu_c.returncode == 0 and "port closed (vanish)" in out_c[0]
+    assert "amplifiers off at exit" in out_c[0]
+
+    # D: the device stalled: bad frames tolerated up to the limit, then the safe state
+    assert procs["D"].returncode == 1, out["D"]
+    assert "5 consecutive failed transactions" in out["D"][0]
+    assert "no reply within 5 ms" in out["D"][0]
+    d = _record(tmp_path / "D.csv")
+    assert len(d) > 50 and d["fault"][-1] != 0 and np.all(d["fault"][:-1] == 0)
+    assert "1 watchdog stops" in out_d[0]  # the bridge stopped the motors by itself
+    assert "amplifiers off at exit" in out_d[0]

@@ -49,9 +49,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--garbage-rate", type=float, default=0.0, metavar="P",
                    help="replies preceded by random bytes")
     f.add_argument("--stall-after", type=float, metavar="S",
-                   help="stop answering after S seconds (the port stays open)")
+                   help="stop answering S seconds after the first host message (the port stays "
+                   "open)")
     f.add_argument("--vanish-after", type=float, metavar="S",
-                   help="close the port after S seconds, as a pulled cable would")
+                   help="close the port S seconds after the first host message, as a pulled "
+                   "cable would")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--link", metavar="PATH",
                    help="also make PATH a symbolic link to the terminal (removed on exit)")
@@ -126,8 +128,10 @@ def run(args: argparse.Namespace) -> int:
         timer.daemon = True
         timer.start()
     t0 = time.monotonic()
+    amps_on = False
     try:
         emu.serve(until_vanished=True)
+        amps_on = nodes.amplifiers_on
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -138,5 +142,6 @@ def run(args: argparse.Namespace) -> int:
             os.unlink(args.link)
     how = "port closed (vanish)" if emu.vanished else "stopped"
     print(f"aero-rt emulate: {how} after {time.monotonic() - t0:.1f} s: "
-          f"{emu.bridge.stats.summary()}", file=out, flush=True)
+          f"{emu.bridge.stats.summary()}; amplifiers {'on' if amps_on else 'off'} at exit",
+          file=out, flush=True)
     return 0
