@@ -271,3 +271,44 @@ def test_report_refuses_bad_options(argv: list[str], match: str,
     assert main(["report", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"aero-rt report: error: {match}"
+
+
+# ---------------------------------------------------------------------- L points
+
+
+def test_five_point_bank_schedules_by_eq_13_without_bumps(cfg: Config) -> None:
+    """A bank of L = 5 points (-50, -25, 0, 25, 50 deg), whose u_eq differ (8.1 to 12.5 V),
+    on the paper profile: I_s follows eq. (13) (midpoint boundaries, with the band), and
+    the transfer also carries the change of u_eq."""
+    from controllers.scheduling import region_boundaries, region_of
+
+    pts = (-50.0, -25.0, 0.0, 25.0, 50.0)
+    c5 = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, theta_eq_deg=pts))
+    bank5 = design_bank(c5)
+    u_eq = [p["u_eq"][0] for p in bank5["points"]]
+    assert max(u_eq) - min(u_eq) > 4.0
+    recs = {}
+    for bl in (True, False):
+        recs[bl] = _cut(simulate(_with_bank(c5, bumpless=bl), bank5, paper_profile(), 30.0),
+                        30.0)
+    rec = recs[True]
+    b = region_boundaries(np.radians(pts))
+    h = math.radians(cfg.bank.hysteresis_deg)
+    assert set(np.unique(rec["i_s"])) >= {2, 3, 4}
+    last_switch = -math.inf
+    for k in range(1, len(rec)):
+        th, t = rec["theta"][k], rec["t_s"][k]
+        if rec["i_s"][k] != rec["i_s"][k - 1]:  # a switch: into the region of eq. (13)
+            assert rec["i_s"][k] == region_of(th, b)
+            last_switch = t
+        else:  # no switch: inside the active region widened by the band, or in the dwell
+            i = int(rec["i_s"][k])
+            lo = b[i - 2] - h if i >= 2 else -math.inf
+            hi = b[i - 1] + h if i <= len(b) else math.inf
+            assert lo < th <= hi or t - last_switch < cfg.bank.dwell_s
+    on, off = (metrics.switch_voltage_steps(recs[bl]) for bl in (True, False))
+    print(f"5 points: bumpless on {on.switches} switches, largest step at a switch "
+          f"{on.at_switch_v:.2f} V (elsewhere {on.elsewhere_v:.2f} V); off {off.switches} "
+          f"switches, {off.at_switch_v:.2f} V")
+    assert on.at_switch_v <= 1.5 * on.elsewhere_v
+    assert 3.0 * on.at_switch_v <= off.at_switch_v
