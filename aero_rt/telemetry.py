@@ -21,6 +21,7 @@ fills its own queue and only causes drops; a vanished one costs nothing.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -54,7 +55,7 @@ HEADER_FIELDS: tuple[tuple[str, str, str, str], ...] = (
 
 #: Loop state carried after the record fields: (name, type, unit, description).
 EXTRA_FIELDS: tuple[tuple[str, str, str, str], ...] = (
-    ("rt_policy", "str", "", "real-time policy in force: fifo, deadline or none"),
+    ("rt_policy", "str", "", "real-time policy in force: fifo, deadline, none or lockstep"),
     ("tripped", "bool", "", "true once the safety supervisor has tripped (0 V, amplifiers off)"),
     ("trip_reason", "str", "", "why it tripped; empty while not tripped"),
 )
@@ -135,13 +136,18 @@ def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[st
     return payload
 
 
+def _why(exc: zmq.ZMQError) -> str:
+    """The OS reason of a ZeroMQ error, without pyzmq's address suffix."""
+    return os.strerror(exc.errno) if exc.errno else str(exc)
+
+
 def _bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
     try:
         sock.bind(endpoint)
     except zmq.ZMQError as exc:
         sock.close(linger=0)
         raise StreamError(
-            f"{what} endpoint '{endpoint}': cannot bind ({exc.strerror}); expected a free "
+            f"{what} endpoint '{endpoint}': cannot bind ({_why(exc)}); expected a free "
             "endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using it?)"
         ) from None
 
@@ -279,7 +285,7 @@ class Subscriber:
         except zmq.ZMQError as exc:
             sock.close(linger=0)
             raise StreamError(
-                f"telemetry endpoint '{endpoint}': cannot connect ({exc.strerror}); expected "
+                f"telemetry endpoint '{endpoint}': cannot connect ({_why(exc)}); expected "
                 "an endpoint such as tcp://127.0.0.1:9872"
             ) from None
         self._sock: zmq.Socket[Any] | None = sock

@@ -13,7 +13,8 @@ Entities (angles in degrees, the human edge; everything else as in the record):
 ``/voltage/v_pitch``        applied pitch voltage, V; ``v_yaw``; ``limit_pos``/``limit_neg``
 ``/controller/i_s``         active controller I_s (``rr.StateChange``: ``"I_s = 1"``, ...)
 ``/controller/state``       ``"ok"`` or ``"tripped: <reason>"`` (``rr.StateChange``)
-``/timing/late_us``         wake-up lateness, us; ``compute_us``; ``period_us``
+``/timing/late_us``         wake-up lateness, us; ``compute_us``
+``/period/period_us``       wake-up to wake-up, us (own view: it would flatten the timing plot)
 ``/counters/missed``        periods skipped; ``drops`` (publisher), ``fault`` bits,
                             ``lost`` (ticks that never reached the bridge)
 ``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m
@@ -79,7 +80,7 @@ SCALAR_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] =
     ("disturbance/d_pitch", "d_pitch", 1.0, "pitch disturbance (N m)", (127, 127, 127)),
 )
 _OPTIONAL_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] = (
-    ("timing/period_us", "period_us", 1.0, "period (us)", (23, 190, 207)),
+    ("period/period_us", "period_us", 1.0, "period (us)", (23, 190, 207)),
 )
 _LIMIT_COLOUR = (200, 0, 0)
 
@@ -124,11 +125,12 @@ def default_blueprint() -> Any:
                 rrb.TimeSeriesView(origin="/timing", name="Timing (us)"),
                 rrb.TimeSeriesView(origin="/counters", name="Misses, drops, faults, lost"),
                 rrb.TimeSeriesView(origin="/disturbance", name="Disturbance (N m)"),
-                row_shares=[0.6, 1.0, 1.0, 0.7],
+                rrb.TimeSeriesView(origin="/period", name="Period (us)"),
+                row_shares=[0.6, 1.0, 1.0, 0.7, 0.7],
             ),
             column_shares=[1.4, 1.0],
         ),
-        rrb.TimePanel(timeline="time", expanded=False),
+        rrb.TimePanel(timeline="time", expanded=False, play_state="following"),
         collapse_panels=True,
     )
 
