@@ -129,6 +129,7 @@ def test_trip_leaves_zero_volts_and_every_row(env: dict[str, str], tmp_path: Pat
         (["--config", "/nonexistent/c.toml"], "config file /nonexistent/c.toml: not found"),
         (["--hysteresis-deg", "45"], "--hysteresis-deg 45.0: expected 0 to 30 deg"),
         (["--driver", "sim://?realtime=2"], "option realtime: expected 1 or 0"),
+        (["--record", "/nonexistent/dir/r.csv"], "--record /nonexistent/dir/r.csv: cannot be"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(env: dict[str, str], args: list[str], message: str) -> None:
@@ -247,3 +248,15 @@ def test_deploy_example_config_is_valid() -> None:
     cfg = load_config(Path(__file__).resolve().parent.parent / "deploy" / "example.toml")
     assert cfg.loop.rt == "fifo" and cfg.bank.voltage_limit == 18.0
     assert cfg.loop.period_s == cfg.design.period_s
+
+
+def test_busy_telemetry_port_is_a_one_line_error(env: dict[str, str]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        out = aero(env, "run", "--lockstep", "--duration", "1", "--pub",
+                   f"tcp://127.0.0.1:{port}", "--control", f"tcp://127.0.0.1:{free_port()}")
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot bind" in lines[0]
