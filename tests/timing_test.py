@@ -4,13 +4,15 @@ What is asserted (see the loop docs, "Timing"): tick count exact, end drift < 2 
 mean period within 0.1 %, median lateness < 10 % of the period, fewer than 1 % of ticks
 later than half a period, overrun handling with an injected stall, and the deadline
 loop's drift at least 10x smaller than a naive ``sleep(T)`` loop's, measured side by side.
-No bare microsecond figure is asserted. The loop runs the real simulated device in real
+No bare microsecond figure is asserted, except in the opt-in test for a tuned target
+(``AERO_RT_TUNED_P99_US``). The loop runs the real simulated device in real
 time and the real switched bank, under the normal scheduler (no privilege needed).
 Each test runs 1.5-3 s of wall time.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -139,3 +141,26 @@ def test_deadline_loop_drifts_at_least_10x_less_than_a_naive_sleep_loop(
     deadline_drift = float(np.median(res.records["late_us"][-10:] * 1000.0))
     assert naive_drift > 0.0
     assert deadline_drift * 10.0 <= naive_drift, (deadline_drift, naive_drift)
+
+
+@pytest.mark.skipif(
+    not os.environ.get("AERO_RT_TUNED_P99_US"),
+    reason="absolute tail limit is opt-in: set AERO_RT_TUNED_P99_US on a tuned real-time target",
+)
+def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
+    """On a tuned lab PC (PREEMPT_RT, isolated CPU): 10 s under SCHED_FIFO with the spin,
+    p99 lateness below ``AERO_RT_TUNED_P99_US`` and no late tick."""
+    from aero_rt.rtpolicy import apply_loop_policy, restore
+
+    limit_us = float(os.environ["AERO_RT_TUNED_P99_US"])
+    loop = real_loop(cfg, bank_path, 10.0)
+    try:
+        _, spin = apply_loop_policy(cfg.loop, "fifo")
+        loop.clock = MonotonicClock(spin)
+        res = loop.run()
+    finally:
+        restore()
+        loop.driver.close()
+    st = res.timing()
+    assert st.late_ticks == 0 and st.missed == 0
+    assert st.late_p99_us < limit_us, st
