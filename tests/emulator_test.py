@@ -439,8 +439,9 @@ def test_emulate_command_bad_option_one_line() -> None:
 # Tolerance, stated up front: over the paper's 20 s profile, the run through the emulator
 # (on a wire with 2 % corrupted CRCs, 1 % dropped replies, 2 % garbage) has the same IAE as
 # the in-process sim run within 2 % per axis, and the two pitch and yaw trajectories differ
-# by less than 1 deg RMS. (Measured when written: IAE pitch 171.0 vs 171.4 deg s, yaw
-# 233.2 vs 233.1 deg s; RMS difference 0.26 deg pitch, 0.10 deg yaw.) The emulated encoder
+# by less than 1 deg RMS. (Measured when written, SCHED_FIFO: IAE pitch 171.6 vs 171.3 deg s,
+# yaw 233.0 vs 233.1 deg s; RMS difference 0.09 deg pitch, 0.09 deg yaw; under plain CFS
+# 0.26 and 0.10 deg.) The emulated encoder
 # has 2048 counts/rev against the sim's 4096, so the two cannot agree exactly.
 
 
