@@ -323,5 +323,13 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
 
 
 def design_bank(cfg: Config) -> dict[str, Any]:
-    """Run Algorithm 1 on ``cfg`` and return the bank file's content (the dict saved)."""
-    return bank_dict(design(cfg), cfg)
+    """Run Algorithm 1 on ``cfg`` and return the bank file's content (the dict saved).
+
+    The design is hundreds of small dense problems (8 to 24 states): BLAS threads only
+    contend for them, so BLAS is limited to one thread for the duration (threadpoolctl),
+    which measured 2-3 times faster on the 2-core target machine.
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return bank_dict(design(cfg), cfg)

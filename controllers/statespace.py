@@ -109,13 +109,13 @@ class StateSpace:
         if n == 0:
             out[:] = self.D
             return out
-        # Hessenberg form once, then one small solve per frequency
+        # Hessenberg form once, then one batched solve over all frequencies
         H, Q = sla.hessenberg(self.A, calc_q=True)
         Bh = Q.T @ self.B
         Ch = self.C @ Q
-        eye = np.eye(n)
-        for k, sk in enumerate(s):
-            out[k] = Ch @ np.linalg.solve(sk * eye - H, Bh) + self.D
+        M = s[:, None, None] * np.eye(n)[None] - H[None].astype(complex)
+        X = np.linalg.solve(M, np.broadcast_to(Bh.astype(complex), (w.size, n, self.n_inputs)))
+        out[:] = Ch @ X + self.D
         return out
 
     def to_dict(self) -> dict[str, list[list[float]]]:

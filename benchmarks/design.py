@@ -1,0 +1,100 @@
+"""Benchmark of ``aero-rt design``: the paper's config and a 25-point grid.
+
+Targets (reported, not asserted): under 1 s for the paper's bank and under 5 s for the
+25-point grid. Figures: the in-process ``design_bank`` (warm: imports done), the same
+without its one-thread BLAS limit, and the whole command as a fresh process (interpreter
+start and imports included: numpy, scipy.linalg, scipy.optimize and slycot take most of
+it), wall clock and CPU time. The load average is printed: the machine may be shared.
+
+Run: ``python -m benchmarks.design``.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+GRID_TOML = "[design]\ntheta_eq_deg = [{}]\n".format(
+    ", ".join(repr(float(a)) for a in np.linspace(-60.0, 60.0, 25))
+)
+
+
+def _times(fn, repeat: int) -> list[float]:  # type: ignore[no-untyped-def]
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _fmt(ts: list[float]) -> str:
+    med, low = statistics.median(ts) * 1e3, min(ts) * 1e3
+    return f"median {med:7.1f} ms, min {low:7.1f} ms (n={len(ts)})"
+
+
+def _cli(config: Path | None, out: Path, repeat: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and CPU (user + system) seconds of the whole command, per run."""
+    cmd = [sys.executable, "-m", "aero_rt", "design", "--out", str(out)]
+    if config is not None:
+        cmd += ["--config", str(config)]
+    wall, cpu = [], []
+    for _ in range(repeat):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        wall.append(time.perf_counter() - t0)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
+def _load() -> str:
+    try:
+        return "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:  # pragma: no cover - not on Linux
+        return "load average unknown"
+
+
+def main() -> None:
+    """Print the timings."""
+    from aero_rt.config import load_config, parse_config
+    from controllers.design import bank_dict, design, design_bank
+
+    paper = load_config()
+    grid = parse_config(GRID_TOML)
+    design_bank(paper)  # warm-up: lazy imports (slycot, scipy.optimize, threadpoolctl)
+    print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} cores, "
+          f"{_load()}")
+    for name, cfg, rep, target in (("paper (2 points)", paper, 20, 1.0),
+                                   ("grid (25 points)", grid, 5, 5.0)):
+        total = _times(lambda c=cfg: design_bank(c), rep)
+        free = _times(lambda c=cfg: bank_dict(design(c), c), rep)
+        print(f"{name}: design_bank (in process)      {_fmt(total)}   target < {target:g} s")
+        print(f"{name}:   same without the BLAS limit {_fmt(free)}")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        grid_file = d / "grid.toml"
+        grid_file.write_text(GRID_TOML)
+        for name, conf, out, rep, target in (("paper", None, d / "paper.json", 5, 1.0),
+                                             ("grid", grid_file, d / "grid.json", 3, 5.0)):
+            wall, cpu = _cli(conf, out, rep)
+            print(f"{name}: `aero-rt design` process wall {_fmt(wall)}, CPU median "
+                  f"{statistics.median(cpu) * 1e3:.0f} ms   target < {target:g} s")
+        print(f"bank file sizes: paper {(d / 'paper.json').stat().st_size / 1024:.0f} KiB, "
+              f"grid {(d / 'grid.json').stat().st_size / 1024:.0f} KiB")
+    print(_load())
+
+
+if __name__ == "__main__":
+    main()
