@@ -325,9 +325,23 @@ class SwitchedBank:
         self.voltage_limit = float(bank_cfg.voltage_limit)
         self.bumpless = bool(bank_cfg.bumpless)
         self.antiwindup = bool(bank_cfg.antiwindup)
-        self.scheduler = Scheduler(self.theta_eq, math.radians(bank_cfg.hysteresis_deg),
-                                   bank_cfg.dwell_s)
-        self.gains = tuple(tracking_gain(rl) for rl in self.realisations)
+        try:
+            self.scheduler = Scheduler(self.theta_eq, math.radians(bank_cfg.hysteresis_deg),
+                                       bank_cfg.dwell_s)
+        except ValueError as exc:
+            raise BankFileError(f"bank: {exc}; regenerate with `aero-rt design --out FILE`"
+                                ) from None
+        gains = []
+        for i, rl in enumerate(self.realisations):
+            try:
+                gains.append(tracking_gain(rl))
+            except (ValueError, np.linalg.LinAlgError):
+                raise BankFileError(
+                    f"bank point {i + 1}: no stable conditioning gain (the controller's "
+                    f"modes are not all observable from its output); expected a minimal "
+                    f"realisation; regenerate with `aero-rt design --out FILE`"
+                ) from None
+        self.gains = tuple(gains)
         self._build()
         self.i_s = 1
         self.fault = 0

@@ -427,3 +427,24 @@ def test_a_tick_allocates_less_than_one_state_vector() -> None:
     tracemalloc.stop()
     assert bank.switch_count == 0
     assert max(peaks) < limit, f"peak {max(peaks)} bytes per tick, a state array is {limit}"
+
+
+def test_from_data_refuses_unsorted_points_and_unobservable_controllers(
+    data: dict[str, Any],
+) -> None:
+    bad = copy.deepcopy(data)
+    bad["points"].reverse()
+    with pytest.raises(BankFileError, match="strictly increasing"):
+        SwitchedBank.from_data(bad, BankConfig(), T)
+    bad = copy.deepcopy(data)
+    blk = bad["points"][0]["simplified"][0]
+    n = len(blk["A"])
+    # an extra unstable mode that the output cannot see: no stable conditioning gain
+    A = np.zeros((n + 1, n + 1))
+    A[:n, :n] = blk["A"]
+    A[n, n] = 1.5
+    blk["A"] = A.tolist()
+    blk["B"] = [*blk["B"], [1.0]]
+    blk["C"] = [[*blk["C"][0], 0.0]]
+    with pytest.raises(BankFileError, match="bank point 1: no stable conditioning gain"):
+        SwitchedBank.from_data(bad, BankConfig(), T)
