@@ -101,8 +101,9 @@ def _show(value: Any) -> str:
 def _keys(cmd: str, req: Mapping[str, Any], required: set[str], optional: set[str]) -> None:
     extra = sorted(str(k) for k in set(req) - required - optional - {"cmd"})
     if extra:
-        allowed = ", ".join(sorted(required | optional)) or "none"
-        raise RequestError(f"{cmd}: unknown key '{_show(extra[0])[:40]}'; expected keys: {allowed}")
+        allowed = ", ".join(sorted(required | optional))
+        expected = f"expected keys: {allowed}" if allowed else "expected no other key"
+        raise RequestError(f"{cmd}: unknown key {_show(extra[0])}; {expected}")
     missing = sorted(required - set(req))
     if missing:
         raise RequestError(f"{cmd}: missing key '{missing[0]}'")
