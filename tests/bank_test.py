@@ -74,9 +74,12 @@ def _lsim(real: Realisation, e: np.ndarray) -> np.ndarray:
     return np.asarray(resp.outputs).T
 
 
+_SYNTHETIC = synthetic_bank()
+
+
 @pytest.fixture
 def data() -> dict[str, Any]:
-    return synthetic_bank()
+    return copy.deepcopy(_SYNTHETIC)
 
 
 # ---------------------------------------------------------------------- realisations
