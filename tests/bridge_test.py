@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import math
 import random
+import shutil
+import subprocess
+import time
+from pathlib import Path
 
 import pytest
 from hypothesis import given
@@ -155,3 +160,79 @@ def test_payload_helpers() -> None:
     assert (h.version, h.frame_len, h.name) == (1, 51, "lab bridge")
     with pytest.raises(ProtocolError, match="expected at least 2"):
         parse_hello_reply(b"\x01")
+
+
+# --------------------------------------------------------------------------- the firmware sketch
+#
+# The reference bridge sketch, compiled for this PC against deploy/firmware/host (Arduino
+# calls on Linux: Serial is a pty, SPI a fake AERO that logs every frame) and driven by the
+# real qflex2-serial driver. This checks the sketch's framing, CRC, resync and watchdog
+# logic; it does not check the sketch on a board (SPI timing, AVR, USB serial).
+
+REPO = Path(__file__).resolve().parents[1]
+FIRMWARE = REPO / "deploy" / "firmware"
+
+
+@pytest.fixture(scope="module")
+def bridge_host(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cxx = shutil.which("g++")
+    if cxx is None:
+        pytest.skip("g++ not installed: cannot build the bridge sketch for the host")
+    exe = tmp_path_factory.mktemp("fw") / "aero_bridge_host"
+    host = FIRMWARE / "host"
+    subprocess.run(
+        [cxx, "-std=c++17", "-Wall", "-Wextra", "-Werror", "-O1", f"-I{host}",
+         "-include", str(host / "arduino_host.h"),
+         "-x", "c++", str(FIRMWARE / "aero_bridge" / "aero_bridge.ino"),
+         "-x", "none", str(host / "host_main.cpp"), "-o", str(exe)],
+        check=True, capture_output=True, timeout=120,
+    )
+    return exe
+
+
+def _spi_log(path: Path) -> list[tuple[int, int, bytes]]:
+    rows = []
+    for line in path.read_text().splitlines():
+        mode, clock, frame = line.split()
+        rows.append((int(mode), int(clock), bytes.fromhex(frame)))
+    return rows
+
+
+def test_firmware_sketch_speaks_the_protocol(bridge_host: Path, tmp_path: Path) -> None:
+    from drivers.qflex2 import Qflex2Driver
+    from drivers.registry import open_driver
+
+    log = tmp_path / "spi.log"
+    proc = subprocess.Popen([str(bridge_host), str(log)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        drv = open_driver(f"qflex2-serial://{path}")
+        assert isinstance(drv, Qflex2Driver)
+        with drv:
+            assert drv.bridge_name == "aero-rt bridge (Arduino, untested)"
+            m = drv.read()  # the fake AERO counts one pitch count per frame after the preset
+            assert abs(m.theta - math.radians(-60.0)) < 4 * 2 * math.pi / 2048
+            drv.activate()
+            drv.read()
+            drv.write(12.0, -6.0)
+            drv.transport.write(b"\xff\xa5\x5a\xa5" + encode_message(TRANSFER, 0, bytes(51))[:-1]
+                                + b"\x00")  # garbage, then a request with a broken CRC
+            drv.read()
+            assert drv.errors["bridge_rejected"] >= 1
+            assert drv.failed_transactions == 0
+        time.sleep(0.25)  # silence: the sketch's watchdog must send its safe frame
+    finally:
+        proc.kill()
+        proc.wait()
+    frames = _spi_log(log)
+    assert all(mode == 2 and clock == 1_000_000 and len(f) == 51 for mode, clock, f in frames)
+    core = [f[15:] for _, _, f in frames]
+    assert any(c[3:7] == bytes.fromhex("81f4ff06") for c in core)  # 12 V / -6 V, enabled
+    i_last_host = max(i for i, f in enumerate(frames) if f[2][3:5] == b"\x03\xe7")  # LED red
+    assert core[i_last_host][2] & 0x0F and core[i_last_host][3:7] == bytes(4)  # disabled, 0
+    watchdog = frames[i_last_host + 1:]
+    assert watchdog, "no watchdog frame after the host went quiet"
+    for _, _, f in watchdog:
+        assert f[7:9] == b"\x03\xe7" and f[3:7] == bytes(4)  # LED blue only
+        assert f[17] & 0x0F and f[18:22] == bytes(4)  # motor words written as 0, enable clear

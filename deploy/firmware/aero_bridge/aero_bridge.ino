@@ -1,9 +1,12 @@
 // aero-rt reference bridge: serial <-> SPI for the Quanser AERO (first generation)
 // QFLEX 2 Embedded panel. Framing: deploy/bridge.md (protocol version 1).
 //
-// UNTESTED ON HARDWARE. This sketch follows the public SPI layout and the aero-rt framing
-// and compiles for AVR Arduino boards as written, but nobody has run it against a real
-// AERO. Check it on the bench with the propellers clear and a hand on the power switch.
+// UNTESTED ON HARDWARE. This sketch follows the public SPI layout and the aero-rt framing,
+// but it has never run on a board or against a real AERO. Only its protocol logic has
+// been exercised: tests/bridge_test.py compiles it for a PC against the Arduino stand-ins
+// in deploy/firmware/host (a pty as Serial, a fake AERO on SPI) and drives it with the
+// real qflex2-serial driver. Check it on the bench with the propellers clear and a hand on
+// the power switch.
 //
 // Wiring (Arduino Uno / Nano): D13 SCK, D12 MISO, D11 MOSI, D10 chip select (active low),
 // GND common with the QFLEX 2 Embedded panel. SPI mode 2, 1 MHz, MSB first.
