@@ -45,6 +45,7 @@ __all__ = [
     "NuGapResult",
     "check_bank",
     "chordal_distance",
+    "cross_matrix",
     "is_stable",
     "nu_gap",
     "stability_margin",
@@ -177,6 +178,24 @@ class CheckReport:
         ]
 
 
+def cross_matrix(
+    plants: list[StateSpace],
+    controllers_c: list[StateSpace],
+    controllers_d: list[StateSpace],
+    period_s: float,
+) -> tuple[tuple[bool, ...], ...]:
+    """``m[i][j]``: controller ``i`` stabilises model ``j`` in continuous time AND as the
+    sampled loop (ZOH model at ``period_s``, discrete controller ``i``), error form."""
+    sampled = [_zoh(G, period_s) for G in plants]
+    return tuple(
+        tuple(
+            is_stable(plants[j], controllers_c[i]) and is_stable(sampled[j], controllers_d[i])
+            for j in range(len(plants))
+        )
+        for i in range(len(controllers_c))
+    )
+
+
 def check_bank(
     plants: list[StateSpace],
     simplified_c: list[StateSpace],
@@ -198,13 +217,8 @@ def check_bank(
     else on the plants with the simplified controllers.
     """
     n = len(plants)
-    sampled = [_zoh(G, period_s) for G in plants]
-
-    def both(i: int, j: int, cont: list[StateSpace], disc: list[StateSpace]) -> bool:
-        return is_stable(plants[j], cont[i]) and is_stable(sampled[j], disc[i])
-
-    cross = tuple(tuple(both(i, j, simplified_c, simplified_d) for j in range(n)) for i in range(n))
-    full_cross = tuple(tuple(both(i, j, full_c, full_d) for j in range(n)) for i in range(n))
+    cross = cross_matrix(plants, simplified_c, simplified_d, period_s)
+    full_cross = cross_matrix(plants, full_c, full_d, period_s)
     stable_c = tuple(is_stable(plants[i], simplified_c[i]) for i in range(n))
     gap_plants = shaped if shaped is not None else plants
     gap_ctrl = shaped_simplified if shaped_simplified is not None else simplified_c

@@ -300,3 +300,29 @@ def test_cli_unwritable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     err = capsys.readouterr().err
     assert err.startswith(f"aero-rt design: error: bank file {blocker / 'bank.json'}: cannot be")
     assert err.count("\n") == 1
+
+
+def test_cli_extra_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "b.json"
+    assert main(["design", "--json", "--out", str(out), "--check-deg", "0",
+                 "--check-deg", "60"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [x["theta_deg"] for x in rep["extra_checks"]] == [0.0, 60.0]
+    for x in rep["extra_checks"]:
+        assert len(x["simplified"]) == len(x["full"]) == 2
+        assert all(isinstance(v, bool) for v in x["simplified"] + x["full"])
+    # agrees with the design's own check at the bank's points
+    assert main(["design", "--json", "--out", str(out), "--check-deg",
+                 str(math.degrees(1.0))]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["extra_checks"][0]["simplified"] == [p["cross_stable"][1] for p in rep["points"]]
+    assert rep["extra_checks"][0]["full"] == [p["full_cross_stable"][1] for p in rep["points"]]
+
+
+def test_cli_extra_check_out_of_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "b.json"
+    assert main(["design", "--out", str(out), "--check-deg", "70"]) == 2
+    assert capsys.readouterr().err == (
+        "aero-rt design: error: --check-deg 70: expected a pitch angle within [-60, 60] deg\n"
+    )
+    assert not out.exists()

@@ -11,7 +11,7 @@ import json
 import sys
 from typing import Any
 
-__all__ = ["HELP", "add_arguments", "report_dict", "report_text", "run"]
+__all__ = ["HELP", "add_arguments", "extra_checks", "report_dict", "report_text", "run"]
 
 HELP = "design the controller bank (Algorithm 1) from a config and print the report"
 
@@ -25,6 +25,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "$XDG_CACHE_HOME/aero-rt/bank-<design hash>.json)",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--check-deg", metavar="DEG", type=float, action="append", default=[],
+        help="also check every controller on the linear model at this pitch, deg "
+             "(repeatable; e.g. --check-deg 0 --check-deg 60)",
+    )
+
+
+def extra_checks(cfg: Any, bank: dict[str, Any], angles_deg: list[float]) -> list[dict[str, Any]]:
+    """Stability of each point's controllers on the models at ``angles_deg``.
+
+    Returns one entry per angle: ``{"theta_deg", "simplified": [bool per point],
+    "full": [bool per point]}`` (continuous and sampled loop, as in the bank's checks).
+    """
+    import math
+
+    from aero_rt.model import ModelError, linearize
+    from controllers.checks import cross_matrix
+    from controllers.design import assemble, plant_system
+    from controllers.errors import DesignError
+    from controllers.statespace import StateSpace
+
+    T = bank["period_s"]
+    n = len(bank["outputs"])
+
+    def siso(elements: list[dict[str, Any]], dt: float | None) -> StateSpace:
+        return assemble(
+            tuple((e["input"], e["output"], StateSpace.from_dict(e, dt)) for e in elements), n, n
+        )
+
+    pts = bank["points"]
+    simp_c = [siso(p["simplified_continuous"], None) for p in pts]
+    simp_d = [siso(p["simplified"], T) for p in pts]
+    full_c = [StateSpace.from_dict(p["full_continuous"]) for p in pts]
+    full_d = [StateSpace.from_dict(p["full"], T) for p in pts]
+    out = []
+    for deg in angles_deg:
+        try:
+            G = plant_system(linearize(math.radians(deg), cfg.plant))
+        except ModelError as exc:
+            raise DesignError(f"check at {deg:g} deg: {exc}") from None
+        simp = cross_matrix([G], simp_c, simp_d, T)
+        full = cross_matrix([G], full_c, full_d, T)
+        out.append({"theta_deg": deg, "simplified": [r[0] for r in simp],
+                    "full": [r[0] for r in full]})
+    return out
 
 
 def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]:
@@ -67,6 +112,7 @@ def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]
         "nu_gap": bank["nu_gap"],
         "warnings": bank["warnings"],
         "points": points,
+        "extra_checks": bank.get("extra_checks", []),
     }
 
 
@@ -113,11 +159,30 @@ def report_text(bank: dict[str, Any], path: str | None = None) -> str:
                 f"  {i + 1}-{j + 1}: nu-gap {g['nu_gap']:.4f}, b = {g['margins'][0]:.4f} / "
                 f"{g['margins'][1]:.4f}; {cov}"
             )
+    for x in bank.get("extra_checks", []):
+        simp = " ".join(f"{i + 1}:{_yes(v)}" for i, v in enumerate(x["simplified"]))
+        full = " ".join(f"{i + 1}:{_yes(v)}" for i, v in enumerate(x["full"]))
+        lines.append(f"model at {x['theta_deg']:g} deg stabilised by controller "
+                     f"(simplified | full K_f): {simp} | {full}")
     for w in bank["warnings"]:
         lines.append(f"warning: {w}")
     if path:
         lines += ["", f"bank written to {path} ({bank['content_hash'][:19]}...)"]
     return "\n".join(lines)
+
+
+def _check_angles(angles_deg: list[float]) -> None:
+    import math
+
+    from aero_rt.model import PITCH_RANGE_RAD
+    from controllers.errors import DesignError
+
+    limit = round(math.degrees(PITCH_RANGE_RAD), 9)
+    for deg in angles_deg:
+        if not (math.isfinite(deg) and abs(math.radians(deg)) <= PITCH_RANGE_RAD + 1e-12):
+            raise DesignError(
+                f"--check-deg {deg:g}: expected a pitch angle within [-{limit:g}, {limit:g}] deg"
+            )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     from controllers.design import design_bank
 
     cfg = load_config(args.config)
+    _check_angles(args.check_deg)
     bank = design_bank(cfg)
     out = args.out if args.out else str(default_bank_path(cfg))
     try:
@@ -137,11 +203,14 @@ def run(args: argparse.Namespace) -> int:
         raise BankFileError(
             f"bank file {out}: cannot be written ({exc.strerror}); expected a writable path"
         ) from None
+    shown = dict(bank)
+    if args.check_deg:
+        shown["extra_checks"] = extra_checks(cfg, bank, args.check_deg)
     if args.json:
-        json.dump(report_dict(bank, out), sys.stdout, indent=1, allow_nan=False)
+        json.dump(report_dict(shown, out), sys.stdout, indent=1, allow_nan=False)
         sys.stdout.write("\n")
     else:
-        print(report_text(bank, out))
+        print(report_text(shown, out))
     if not all(p["stable"] for p in bank["points"]):
         return 1
     return 0
