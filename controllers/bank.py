@@ -30,13 +30,14 @@ Conditioning on the applied voltage (bumpless transfer and anti-windup)
     conditioning never changes the linear design. ``L_i`` is the steady-state Kalman
     (predictor) gain of the pair ``(A_i, C_i)`` (:func:`tracking_gain`), so ``A_i - L_i C_i``
     is stable: the integrators of the weights (one pole at ``z = 1`` per channel) and the
-    Tustin images of the fast poles (near ``z = 0`` and ``z = -1``) are all observed through
-    the output. This is why conditioning fits these 9-10 state controllers with
-    integrators, where the textbook alternatives do not: Hanus' self-conditioned form needs
-    ``D`` invertible and runs on the controller's zeros (``A - B D^-1 C``), and ``K_f`` is
-    strictly proper in continuous time (its Tustin ``D`` is small) with zeros that need not
-    be stable; resetting or holding the states throws away the integrator that carries the
-    equilibrium offset.
+    Tustin images of the fast poles (near ``z = 0`` and on the negative real axis) are all
+    observed through the output. This is why conditioning fits these 9-10 state
+    controllers with integrators, where the textbook alternatives do not: Hanus'
+    self-conditioned form runs on the controller's zeros, ``A - B D^-1 C``, and ``K_f`` is
+    strictly proper in continuous time, so Tustin puts its zeros at infinity on the unit
+    circle (``z = -1``; for the paper's bank the largest ``|z|`` of ``A - B D^-1 C`` is
+    1.0000): a conditioned inactive controller would never converge. Resetting or holding
+    the inactive states throws away the integrator that carries the equilibrium offset.
 
     On the tick of a switch, :func:`bumpless_transfer` removes the residual mismatch: the
     new controller's state is moved, by the smallest change, to the state whose output
@@ -44,11 +45,13 @@ Conditioning on the applied voltage (bumpless transfer and anti-windup)
     continuous through the switch.
 
 One matrix product per tick
-    The ``L`` realisations are stacked into one block matrix ``M`` (built once) that maps
-    ``[x; c; e]`` (all states, all corrections, the error) to ``[x+; C x+]``: the next
-    states and the state part of the next outputs, so the next tick needs only ``D e`` on
-    top. Everything runs on preallocated arrays with ``np.dot(M, v, out=...)``; nothing is
-    allocated on a tick without a switch.
+    Expanding (*), ``x_i+ = (A_i - f_i L_i C_i) x_i + (B_i - f_i L_i D_i) e + f_i L_i (v -
+    u_eq_i)`` with ``f_i`` = 1 where conditioning applies. All ``L`` controllers are
+    stacked into one matrix per possible active controller (built once, swapped in O(1)
+    at a switch) that maps ``[x; C x; e; v; 1]`` to ``[x+; C x+]``: the next states and
+    the state part of the next outputs, so the next tick needs only ``D e`` on top. A tick
+    is a few scalar operations, the saturation and one ``np.dot(M, v, out=...)`` on
+    preallocated ping-pong buffers; no array is created on a tick without a switch.
 
 Faults
     :meth:`SwitchedBank.step` never raises. A non-finite measurement or reference returns
