@@ -175,7 +175,7 @@ def test_stale_measurement_trips_in_the_loop() -> None:
 
 def test_any_exception_in_the_tick_trips_and_keeps_every_row(tmp_path: Path) -> None:
     class Exploding(FakeBank):
-        def step(self, t_s, y, r):  # type: ignore[no-untyped-def]
+        def step(self, t_s, y, r):
             if self.steps == 30:
                 raise ZeroDivisionError("boom")
             return super().step(t_s, y, r)
@@ -199,7 +199,7 @@ def test_exception_outside_the_tick_body_still_reaches_the_safe_state(tmp_path: 
         def __init__(self) -> None:
             self.n = 0
 
-        def publish(self, row, extra) -> bool:  # type: ignore[no-untyped-def]
+        def publish(self, row, extra) -> bool:
             self.n += 1
             if self.n == 7:
                 raise RuntimeError("socket gone")

@@ -85,7 +85,7 @@ def test_injected_stall_skips_periods_and_the_grid_resumes(cfg: Config, bank_pat
             time.sleep(0.055)  # 2.75 periods
         return real_read()
 
-    drv.read = stalling_read  # type: ignore[method-assign]
+    drv.read = stalling_read
     res = loop.run()
     drv.close()
     rec = res.records
