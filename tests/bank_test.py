@@ -17,6 +17,8 @@ from typing import Any
 import control as ct
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from aero_rt.config import BankConfig
 from controllers.bank import (
@@ -451,3 +453,30 @@ def test_from_data_refuses_unsorted_points_and_unobservable_controllers(
     blk["C"] = [[*blk["C"][0], 0.0]]
     with pytest.raises(BankFileError, match="bank point 1: no stable conditioning gain"):
         SwitchedBank.from_data(bad, BankConfig(), T)
+
+
+_BANKS: dict[tuple[bool, bool], SwitchedBank] = {}
+_SAMPLE = st.one_of(st.floats(-3.0, 3.0), st.sampled_from([math.nan, math.inf, -math.inf]))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(_SAMPLE, _SAMPLE, st.floats(-1.0, 1.0)), min_size=1, max_size=80),
+       st.booleans(), st.booleans())
+def test_step_never_raises_and_stays_within_the_limit(
+    seq: list[tuple[float, float, float]], bumpless: bool, antiwindup: bool,
+) -> None:
+    key = (bumpless, antiwindup)
+    if key not in _BANKS:
+        _BANKS[key] = SwitchedBank.from_data(
+            _SYNTHETIC, BankConfig(bumpless=bumpless, antiwindup=antiwindup), T)
+    bank = _BANKS[key]
+    bank.reset(np.zeros(2), np.zeros(2))
+    for k, (th, ps, ref) in enumerate(seq):
+        out = bank.step(k * T, np.array([th, ps]), np.array([ref, 0.0]))
+        finite = math.isfinite(th) and math.isfinite(ps)
+        assert np.all(np.abs(out) <= 24.0)
+        if not finite:
+            assert bank.fault == FAULT_MEASUREMENT and out.tolist() == [0.0, 0.0]
+        else:
+            assert bank.fault == 0
+            assert bank.i_s in (1, 2)
