@@ -18,7 +18,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +32,7 @@ GRID_TOML = "[design]\ntheta_eq_deg = [{}]\n".format(
 )
 
 
-def _times(fn, repeat: int) -> list[float]:  # type: ignore[no-untyped-def]
+def _times(fn: Callable[[], object], repeat: int) -> list[float]:
     out = []
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -66,10 +69,17 @@ def _load() -> str:
         return "load average unknown"
 
 
+def _unlimited(cfg: Any) -> object:
+    """``design_bank`` without its one-thread BLAS limit."""
+    from controllers.design import bank_dict, design
+
+    return bank_dict(design(cfg), cfg)
+
+
 def main() -> None:
     """Print the timings."""
     from aero_rt.config import load_config, parse_config
-    from controllers.design import bank_dict, design, design_bank
+    from controllers.design import design_bank
 
     paper = load_config()
     grid = parse_config(GRID_TOML)
@@ -78,8 +88,8 @@ def main() -> None:
           f"{_load()}")
     for name, cfg, rep, target in (("paper (2 points)", paper, 20, 1.0),
                                    ("grid (25 points)", grid, 5, 5.0)):
-        total = _times(lambda c=cfg: design_bank(c), rep)
-        free = _times(lambda c=cfg: bank_dict(design(c), c), rep)
+        total = _times(partial(design_bank, cfg), rep)
+        free = _times(partial(_unlimited, cfg), rep)
         print(f"{name}: design_bank (in process)      {_fmt(total)}   target < {target:g} s")
         print(f"{name}:   same without the BLAS limit {_fmt(free)}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -217,10 +217,13 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
             raise _fail(where, f"{tag}.simplified has not one element per pairing entry")
         simp = []
         for e, el in enumerate(simp_raw):
-            k, j = (el.get("input"), el.get("output")) if isinstance(el, dict) else (None, None)
-            if (k, j) not in pairs:
-                raise _fail(where, f"{tag}.simplified[{e}] is for ({k}, {j}), not a paired element")
-            simp.append((k, j, _system(where, f"{tag}.simplified[{e}]", el, 1, 1, period)))
+            kj = (el.get("input"), el.get("output")) if isinstance(el, dict) else (None, None)
+            if kj not in pairs:
+                raise _fail(
+                    where, f"{tag}.simplified[{e}] is for ({kj[0]}, {kj[1]}), not a paired element"
+                )
+            sys_kj = _system(where, f"{tag}.simplified[{e}]", el, 1, 1, period)
+            simp.append((int(el["input"]), int(el["output"]), sys_kj))
         full = _system(where, f"{tag}.full", pt.get("full"), n, n, period)
         for key in ("simplified_continuous", "full_continuous"):
             if key not in pt:

@@ -159,12 +159,12 @@ def tf_to_ss(num: Any, den: Any) -> StateSpace:
     num_a = np.concatenate([np.zeros(n + 1 - num_a.size), num_a])
     d = num_a[0]
     if n == 0:
-        return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[d]])
+        return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[d]]))
     b = num_a[1:] - d * den_a[1:]
     A = np.zeros((n, n))
     A[:, 0] = -den_a[1:]
     A[: n - 1, 1:] = np.eye(n - 1)
-    return StateSpace(A, b.reshape(n, 1), np.eye(1, n), [[d]])
+    return StateSpace(A, b.reshape(n, 1), np.eye(1, n), np.array([[d]]))
 
 
 def series(first: StateSpace, second: StateSpace) -> StateSpace:
