@@ -1,0 +1,263 @@
+"""The Rerun bridge (aero_rt.viewer, aero-rt view): real Rerun recordings read back with
+Rerun's own reader (rr.chunk.RrdReader), real ZeroMQ sockets, the real `rerun rrd verify`."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import rerun as rr
+
+from aero_rt import cli
+from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
+from aero_rt.telemetry import Publisher, StreamError, Subscriber, encode_payload
+from aero_rt.viewer import (
+    SCALAR_ENTITIES,
+    Bridge,
+    ViewerError,
+    make_recording,
+    pump,
+    read_rrd,
+    rerun_executable,
+)
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _messages(ticks: list[int], t0: float = 0.0) -> list[dict[str, Any]]:
+    """Stream payloads with values that differ per field and per tick."""
+    buf = np.zeros(len(ticks), RECORD_DTYPE)
+    k = np.asarray(ticks, dtype=float)
+    for j, name in enumerate(FIELD_NAMES):
+        buf[name] = np.sin(0.1 * k + j) * (j + 1)
+    buf["tick"] = ticks
+    buf["t_s"] = t0 + 0.02 * k
+    buf["i_s"] = 1 + (np.asarray(ticks) // 50) % 2
+    buf["missed"] = np.asarray(ticks) % 3
+    buf["drops"] = np.asarray(ticks) // 10
+    return [encode_payload(row, {"rt_policy": "fifo"}) for row in buf]
+
+
+class _CountingRecording:
+    """Wraps a RecordingStream to count send_columns calls (everything else passes)."""
+
+    def __init__(self, rec: Any) -> None:
+        self._rec = rec
+        self.send_columns_calls = 0
+        self.log_calls = 0
+
+    def send_columns(self, *a: Any, **k: Any) -> None:
+        self.send_columns_calls += 1
+        self._rec.send_columns(*a, **k)
+
+    def log(self, *a: Any, **k: Any) -> None:
+        self.log_calls += 1
+        self._rec.log(*a, **k)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._rec, name)
+
+
+def test_bridge_batches_and_the_rrd_holds_every_tick_with_equal_values(tmp_path: Path) -> None:
+    path = tmp_path / "x.rrd"
+    msgs = _messages(list(range(300)))
+    rec = _CountingRecording(make_recording(save=path))
+    bridge = Bridge(rec, voltage_limit=24.0, capacity=64)
+    styles = rec.log_calls
+    for m in msgs:
+        bridge.add(m)
+    bridge.close()
+    # batches, not one call per scalar: ceil(300 / 64) = 5 batches, one call per entity each
+    n_entities = len(SCALAR_ENTITIES) + 1 + 5  # + period, limits x2, lost, i_s, state
+    assert bridge.stats.batches == 5
+    assert rec.send_columns_calls == 5 * n_entities
+    assert rec.log_calls == styles  # nothing logged row by row
+
+    back = read_rrd(path)
+    for entity, field, factor, _name, _c in SCALAR_ENTITIES:
+        series = back[entity]
+        assert sorted(series) == list(range(300)), entity
+        for m in msgs:
+            want = m[field] * factor
+            assert series[m["tick"]] == pytest.approx(want, rel=1e-15, abs=0.0), entity
+    assert back["pitch/theta"][10] == pytest.approx(math.degrees(msgs[10]["theta"]), rel=1e-15)
+    assert all(back["controller/i_s"][m["tick"]] == f"I_s = {m['i_s']}" for m in msgs)
+    assert set(back["controller/state"].values()) == {"ok"}
+    assert set(back["voltage/limit_pos"].values()) == {24.0}
+    assert set(back["voltage/limit_neg"].values()) == {-24.0}
+    reader = rr.chunk.RrdReader(str(path))
+    assert reader.blueprints(), "the default blueprint is stored with the recording"
+    verify = subprocess.run([rerun_executable(), "rrd", "verify", str(path)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_lost_ticks_trips_and_a_loop_restart_are_shown(tmp_path: Path) -> None:
+    path = tmp_path / "r.rrd"
+    first = _messages([0, 1, 2, 5, 6])  # 3, 4 lost on the way
+    tripped = dict(first[-1], tripped=True, trip_reason="pitch beyond the soft limit")
+    second = _messages([0, 1, 2], t0=0.0)  # the loop restarted: ticks from 0 again
+    bridge = Bridge(make_recording(save=path), capacity=4)
+    for m in [*first, tripped, *second]:
+        bridge.add(m)
+    bridge.close()
+    assert (bridge.stats.lost, bridge.stats.restarts, bridge.stats.received) == (2, 1, 9)
+    back = read_rrd(path)
+    assert back["counters/lost"][6] == 2.0
+    assert back["controller/state"][6] == "tripped: pitch beyond the soft limit"
+    # the time axis continues after a restart instead of overwriting the first run
+    times = []
+    for chunk in rr.chunk.RrdReader(str(path)).stream():
+        if chunk.entity_path == "/pitch/theta":
+            batch = chunk.to_record_batch()
+            if "time" in batch.schema.names:
+                times += [ns * 1e-9 for ns in batch.column("time").cast(pa.int64()).to_pylist()]
+    # first run at 0..0.12 s (tick 6 twice: the trip message), the second from 0.14 s on
+    assert sorted(times) == pytest.approx([0.0, 0.02, 0.04, 0.10, 0.12, 0.12, 0.14, 0.16, 0.18],
+                                          abs=1e-9)
+
+
+def test_memory_is_bounded_by_the_column_capacity() -> None:
+    rec = _CountingRecording(rr.RecordingStream("aero-rt-test"))
+    rec.set_sinks(rr.FileSink(os.devnull))
+    bridge = Bridge(rec, capacity=32)
+    arrays = [id(a) for a in bridge._cols.values()]
+    for m in _messages(list(range(1000))):
+        bridge.add(m)
+        assert bridge._n < 32
+    assert [id(a) for a in bridge._cols.values()] == arrays
+    assert all(a.shape == (32,) for a in bridge._cols.values())
+    bridge.close()
+
+
+def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None = None) -> None:
+    deadline = time.monotonic() + 5.0
+    while True:  # ZeroMQ frees a listening port asynchronously after a close
+        try:
+            pub = Publisher(endpoint)
+            break
+        except StreamError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+    if started is not None:
+        started.set()
+    buf = np.zeros(1, RECORD_DTYPE)
+    for k in ticks:
+        buf["tick"], buf["t_s"] = k, 0.02 * k
+        pub.publish(buf[0])
+        time.sleep(0.002)
+    pub.close()
+
+
+def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path: Path) -> None:
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    path = tmp_path / "restart.rrd"
+    sub = Subscriber(endpoint)  # no publisher yet
+
+    def two_runs() -> None:
+        time.sleep(0.3)
+        _publish_ticks(endpoint, range(200))
+        time.sleep(0.3)
+        _publish_ticks(endpoint, range(200))
+
+    th = threading.Thread(target=two_runs)
+    th.start()
+    bridge = Bridge(make_recording(save=path))
+    stats = pump(sub, bridge, idle_exit_s=1.5, duration_s=20.0)
+    th.join()
+    sub.close()
+    bridge.close()
+    assert stats.restarts == 1
+    assert stats.received >= 380  # only a slow-joiner tick or two at each start may be lost
+    assert len(read_rrd(path)["pitch/theta"]) >= 190
+
+
+def test_a_restarted_bridge_picks_up_a_running_loop(tmp_path: Path) -> None:
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    started = threading.Event()
+    th = threading.Thread(target=_publish_ticks, args=(endpoint, range(1500), started))
+    th.start()
+    started.wait(5.0)
+    got = []
+    for i in range(2):
+        with Subscriber(endpoint) as sub:
+            bridge = Bridge(make_recording(save=tmp_path / f"v{i}.rrd"))
+            got.append(pump(sub, bridge, duration_s=0.5).received)
+            bridge.close()
+    th.join()
+    assert min(got) > 50, got
+
+
+def test_serve_binds_the_grpc_server_to_loopback_only() -> None:
+    port = _free_port()
+    rec = make_recording(serve_port=port)
+    try:
+        listening = Path("/proc/net/tcp").read_text().splitlines()[1:]
+        local = {ln.split()[1] for ln in listening if ln.split()[3] == "0A"}  # LISTEN
+        assert f"0100007F:{port:04X}" in local  # 127.0.0.1
+        assert f"00000000:{port:04X}" not in local  # not 0.0.0.0
+    finally:
+        rec.disconnect()
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["view", "--no-spawn"], "no sink: no display"),
+        (["view", "--save", "/nonexistent-dir/x.rrd", "--no-spawn"], "does not exist"),
+        (["view", "--save", "x.rrd", "--idle-exit", "0"], "--idle-exit 0.0: expected"),
+    ],
+)
+def test_view_cli_refuses_with_one_line(argv: list[str], match: str, capsys, monkeypatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert match in err and err.count("\n") == 1
+
+
+def test_make_recording_without_sinks_is_refused() -> None:
+    with pytest.raises(ViewerError, match="no sink"):
+        make_recording()
+
+
+def test_view_cli_saves_a_stream_and_stops_on_sigterm(tmp_path: Path) -> None:
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    path = tmp_path / "cli.rrd"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "view", "--pub", endpoint, "--save", str(path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()  # printed once subscribed: the bridge is listening
+        assert first.startswith("view: subscribed to"), first
+        time.sleep(0.2)
+        _publish_ticks(endpoint, range(300))
+        time.sleep(0.5)
+        proc.terminate()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "lost 0" in out
+    ticks = sorted(read_rrd(path)["pitch/theta"])
+    assert len(ticks) >= 290 and ticks == list(range(ticks[0], 300))
