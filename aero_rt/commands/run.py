@@ -243,7 +243,9 @@ def run(args: argparse.Namespace) -> int:
                 publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm)
                 resources.append(publisher)
                 control = ControlServer(args.control or cfg.telemetry.control_endpoint,
-                                        loop.handle_command)
+                                        loop.handle_command,
+                                        max_per_poll=cfg.telemetry.max_requests_per_tick,
+                                        curve_dir=cfg.telemetry.curve_dir or None)
                 resources.append(control)
                 loop.publisher, loop.control = publisher, control
             # the real-time policy comes last: every socket and its threads exist already
