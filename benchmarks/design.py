@@ -71,9 +71,9 @@ def _load() -> str:
 
 def _unlimited(cfg: Any) -> object:
     """``design_bank`` without its one-thread BLAS limit."""
-    from controllers.design import bank_dict, design
+    from controllers.design import design_bank
 
-    return bank_dict(design(cfg), cfg)
+    return design_bank(cfg, blas_threads=None)
 
 
 def main() -> None:

@@ -212,12 +212,24 @@ def design_point(
     )
 
 
-def design(cfg: Config) -> BankDesign:
+def design(cfg: Config, blas_threads: int | None = 1) -> BankDesign:
     """Algorithm 1 for every point of ``cfg.design.theta_eq_deg``, plus the checks.
 
     One pairing serves the bank (the RGA of the first point); a point whose own RGA
     would pair differently is refused.
+
+    The design is hundreds of small dense problems (8 to 24 states), for which BLAS
+    threads only contend: BLAS is limited to ``blas_threads`` threads for the duration
+    (threadpoolctl; ``None`` leaves it alone), 2 to 4 times faster on the 2-core target
+    machine (``python -m benchmarks.design``).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        return _design(cfg)
+
+
+def _design(cfg: Config) -> BankDesign:
     dcfg = cfg.design
     thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
     first = rga(plant_system(linearize(thetas[0], cfg.plant)))
@@ -322,14 +334,9 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     return data
 
 
-def design_bank(cfg: Config) -> dict[str, Any]:
+def design_bank(cfg: Config, blas_threads: int | None = 1) -> dict[str, Any]:
     """Run Algorithm 1 on ``cfg`` and return the bank file's content (the dict saved).
 
-    The design is hundreds of small dense problems (8 to 24 states): BLAS threads only
-    contend for them, so BLAS is limited to one thread for the duration (threadpoolctl),
-    which measured 2-3 times faster on the 2-core target machine.
+    ``blas_threads`` as in :func:`design`.
     """
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
-        return bank_dict(design(cfg), cfg)
+    return bank_dict(design(cfg, blas_threads), cfg)
