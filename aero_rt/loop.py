@@ -632,10 +632,11 @@ class ControlLoop:
             c_comp[i] = (clock.now_ns() - wake) * 1e-3
             i += 1
             self.n = i
+            if pub is not None:
+                c_drops[i - 1] = pub.drops  # dropped before this tick's message
             if done:
                 break
             if pub is not None:
-                c_drops[i - 1] = pub.drops  # dropped before this tick's message
                 pub.publish(buf[i - 1], extra)
             if ctl is not None:
                 ctl.poll()

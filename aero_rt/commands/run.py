@@ -276,6 +276,9 @@ def run(args: argparse.Namespace) -> int:
         for r in resources:
             r.close()
     _print_summary(result, plan, out)
+    if publisher is not None:
+        print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
+              "(queue full: a slow subscriber)", file=out)
     if args.record:
         print(f"run: record {args.record} ({result.ticks} rows)", file=out)
     if result.exception is not None and getattr(args, "debug", False):
