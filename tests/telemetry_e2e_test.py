@@ -1,0 +1,310 @@
+"""End to end: `aero-rt run` on the simulated AERO as a subprocess, with `aero-rt view`,
+`aero-rt inject`, a sleeping reader and a request flood attached through real sockets.
+
+Slow: the two real-time runs take 10 s each (marked ``realtime`` and ``slow``); the
+lockstep run takes about a second.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from aero_rt.recorder import read_record
+from aero_rt.viewer import SCALAR_ENTITIES, read_rrd, rerun_executable
+
+T = 0.02  # the loop period, s
+DURATION = 10.0
+RAMP_TICKS = 25  # [safety] rampdown_s 0.5 s of the default config, recorded after the run
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cli(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "aero_rt", *argv]
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["RERUN_ANALYTICS"] = "0"
+    return env
+
+
+@pytest.fixture
+def endpoints() -> tuple[str, str]:
+    return f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+
+
+@pytest.fixture
+def flat_profile(tmp_path: Path) -> Path:
+    """Pitch and yaw references held at 0 deg: a disturbance stands out against it."""
+    p = tmp_path / "flat.csv"
+    p.write_text("t_s,theta_deg,psi_deg\n0,0,0\n1000,0,0\n", encoding="utf-8")
+    return p
+
+
+def _status(control: str) -> dict[str, Any] | None:
+    out = subprocess.run(_cli("inject", "status", "--control", control, "--json",
+                              "--timeout", "0.5"), capture_output=True, text=True, env=_env())
+    return json.loads(out.stdout) if out.returncode == 0 else None
+
+
+def _wait_flying(control: str, t_s: float, timeout_s: float = 30.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = _status(control)
+        if st is not None and st["t_s"] >= t_s:
+            return st
+        time.sleep(0.2)
+    pytest.fail(f"the loop did not reach t = {t_s} s")
+
+
+def _timing_within_the_timing_tests_bounds(rec: np.ndarray) -> None:
+    """The bounds of tests/timing_test.py (realtime-notes: what a fair timing test asserts)."""
+    n = len(rec)
+    assert list(rec["tick"]) == list(range(n))  # exact, none skipped
+    assert int(rec["missed"].sum()) == 0
+    late_ns = rec["late_us"] * 1e3
+    T_ns = T * 1e9
+    assert late_ns[-1] < 2 * T_ns
+    assert abs(np.mean(rec["period_us"][1:]) * 1e3 - T_ns) < 1e-3 * T_ns
+    assert np.median(late_ns) < 0.1 * T_ns
+    assert np.count_nonzero(late_ns > 0.5 * T_ns) < 0.01 * n
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
+    tmp_path: Path, endpoints: tuple[str, str], flat_profile: Path,
+) -> None:
+    pub, control = endpoints
+    rrd, csv, twin_csv = tmp_path / "x.rrd", tmp_path / "run.csv", tmp_path / "twin.csv"
+    view = subprocess.Popen(
+        _cli("view", "--pub", pub, "--save", str(rrd), "--no-spawn", "--idle-exit", "2"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    run: subprocess.Popen[str] | None = None
+    try:
+        assert view.stdout is not None
+        assert view.stdout.readline().startswith("view: subscribed to")  # viewer first
+        run = subprocess.Popen(
+            _cli("run", "--duration", str(DURATION), "--record", str(csv), "--pub", pub,
+                 "--control", control, "--profile", str(flat_profile), "--disturb", "none",
+                 "--seed", "0", "--quiet"),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+        _wait_flying(control, 5.0)
+        injected = subprocess.run(
+            _cli("inject", "pitch", "--torque", "0.4", "--duration", "0.2", "--control",
+                 control, "--json"), capture_output=True, text=True, env=_env(), timeout=10)
+        assert injected.returncode == 0, injected.stderr
+        reply = json.loads(injected.stdout)
+        assert reply["ok"] is True and reply["kind"] == "pitch_torque"
+        run_out, run_err = run.communicate(timeout=60)
+        assert run.returncode == 0, run_out + run_err
+        view_out, view_err = view.communicate(timeout=60)
+        assert view.returncode == 0, view_err
+    finally:
+        for proc in (view, run):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    rec = read_record(csv)
+    assert len(rec) == round(DURATION / T) + 1 + RAMP_TICKS
+
+    # -- the recording: every tick the stream delivered is there with the record's values
+    back = read_rrd(rrd)
+    ticks = sorted(back["pitch/theta"])
+    share = 100.0 * len(ticks) / len(rec)
+    print(f"\nstream -> rrd: {len(ticks)} of {len(rec)} ticks ({share:.2f} %)")
+    assert len(ticks) >= 0.99 * len(rec), (len(ticks), len(rec))
+    by_tick = {int(t): i for i, t in enumerate(rec["tick"])}
+    rows = rec[[by_tick[t] for t in ticks]]
+    for entity, field, factor, _n, _c in SCALAR_ENTITIES:
+        got = np.array([back[entity][t] for t in ticks])
+        # the CSV keeps 10 significant digits (%.10g): equal to that precision
+        np.testing.assert_allclose(got, rows[field] * factor, rtol=1e-9, atol=1e-12,
+                                   err_msg=entity)
+    assert [back["controller/i_s"][t] for t in ticks] == [f"I_s = {i}" for i in rows["i_s"]]
+    assert f"lost {0}" in view_out
+    verify = subprocess.run([rerun_executable(), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+
+    # -- the disturbance is in the record at the time the loop acknowledged it
+    on = np.flatnonzero(rec["d_pitch"] != 0.0)
+    assert on.size > 0
+    t_on = rec["t_s"][on]
+    assert reply["t_s"] <= t_on[0] <= reply["t_s"] + 3 * T
+    assert 0.2 - 2 * T <= t_on[-1] - t_on[0] <= 0.2 + 2 * T  # 0.2 s pulse
+    assert rec["d_pitch"][on].max() == pytest.approx(0.4, rel=1e-6)
+
+    # -- and the pitch recovers: back onto an undisturbed twin (lockstep, same sim)
+    twin = subprocess.run(
+        _cli("run", "--lockstep", "--duration", str(DURATION), "--record", str(twin_csv),
+             "--profile", str(flat_profile), "--disturb", "none", "--seed", "0",
+             "--no-telemetry", "--quiet"), capture_output=True, text=True, env=_env())
+    assert twin.returncode == 0, twin.stderr
+    tw = read_record(twin_csv)
+    n = round(DURATION / T)
+    dev = np.degrees(np.abs(rec["theta"][:n] - tw["theta"][:n]))
+    k0 = on[0]
+    before, during = dev[k0 - 50 : k0], dev[k0 : k0 + 50]
+    after = dev[k0 + round(3.0 / T) : n]
+    print(f"pitch vs undisturbed twin (deg): before {before.max():.3f}, during "
+          f"{during.max():.3f}, from 3 s after {after.max():.3f}; pulse at {t_on[0]:.2f} s, "
+          f"acknowledged at {reply['t_s']:.2f} s")
+    assert during.max() > 0.5  # the push moved the pitch visibly (deg)
+    assert during.max() > 5 * before.max()
+    assert after.size > 0 and after.max() < 0.25 * during.max()
+
+
+class _SleepingReader(threading.Thread):
+    """A subscriber that takes one message per second (the queue ahead of it fills)."""
+
+    def __init__(self, endpoint: str) -> None:
+        super().__init__(daemon=True)
+        self.sock = zmq.Context.instance().socket(zmq.SUB)
+        self.sock.setsockopt(zmq.RCVHWM, 1)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
+        self.sock.connect(endpoint)
+        self.stop = threading.Event()
+        self.got = 0
+
+    def run(self) -> None:
+        while not self.stop.wait(1.0):
+            if self.sock.poll(0):
+                self.sock.recv_multipart()
+                self.got += 1
+        self.sock.close()
+
+
+class _Flood(threading.Thread):
+    """Control requests as fast as the socket takes them: status, garbage, unknown."""
+
+    def __init__(self, endpoint: str) -> None:
+        super().__init__(daemon=True)
+        self.sock = zmq.Context.instance().socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.SNDTIMEO, 100)
+        self.sock.connect(endpoint)
+        self.stop = threading.Event()
+        self.sent = 0
+        self.ok = 0
+        self.errors = 0
+        self.payloads = [msgpack.packb({"cmd": "status"}), b"\xc1",
+                         msgpack.packb({"cmd": "launch"}), b"x" * 2000]
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            if self.sent - self.ok - self.errors < 64:
+                try:
+                    self.sock.send(self.payloads[self.sent % 4])
+                    self.sent += 1
+                except zmq.Again:
+                    pass
+            while self.sock.poll(0):
+                reply = msgpack.unpackb(self.sock.recv())
+                if reply["ok"]:
+                    self.ok += 1
+                else:
+                    self.errors += 1
+            if self.sent - self.ok - self.errors >= 64:
+                self.sock.poll(5)
+        self.sock.close()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_sleeping_reader_and_request_flood_leave_the_loop_timing_within_bounds(
+    tmp_path: Path, endpoints: tuple[str, str], flat_profile: Path,
+) -> None:
+    pub, control = endpoints
+    csv = tmp_path / "run.csv"
+    reader, flood = _SleepingReader(pub), _Flood(control)
+    run = subprocess.Popen(
+        _cli("run", "--duration", str(DURATION), "--record", str(csv), "--pub", pub,
+             "--control", control, "--profile", str(flat_profile), "--disturb", "none",
+             "--quiet"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        reader.start()
+        _wait_flying(control, 0.5)
+        flood.start()
+        out, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        flood.stop.set()
+        reader.stop.set()
+        flood.join(5)
+        reader.join(5)
+    assert run.returncode == 0, out + err
+    rec = read_record(csv)
+    _timing_within_the_timing_tests_bounds(rec)
+    # the flood was served at the bounded rate (8 per tick at most), and every request got
+    # its answer: status ok, each malformed one an error
+    print(f"\nflood: {flood.sent} sent, {flood.ok} ok, {flood.errors} error replies; sleeping "
+          f"reader got {reader.got}; late_us median {np.median(rec['late_us']):.1f}, "
+          f"max {rec['late_us'].max():.1f}; drops {rec['drops'][-1]}")
+    assert flood.ok + flood.errors > 1000
+    assert flood.ok + flood.errors <= 8 * len(rec) + 64
+    assert flood.errors >= 2 * flood.ok  # 3 of every 4 requests are malformed
+    assert reader.got >= 5
+    assert np.all(np.diff(rec["drops"]) >= 0)
+    assert "run: telemetry:" in out
+
+
+def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
+    tmp_path: Path, endpoints: tuple[str, str],
+) -> None:
+    """Lockstep (as fast as the sim goes): 6000 ticks in about a second overflow a
+    subscriber that never reads; every message is either delivered or counted."""
+    pub, control = endpoints
+    cfg = tmp_path / "hwm.toml"
+    cfg.write_text("[telemetry]\nsndhwm = 10\n", encoding="utf-8")
+    csv = tmp_path / "lockstep.csv"
+    sock = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.RCVHWM, 1)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RECONNECT_IVL, 10)
+    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
+    sock.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
+    sock.connect(pub)
+    try:
+        run = subprocess.run(
+            _cli("run", "--lockstep", "--duration", "120", "--record", str(csv), "--pub", pub,
+                 "--control", control, "--config", str(cfg), "--disturb", "none", "--quiet"),
+            capture_output=True, text=True, env=_env(), timeout=120)
+        assert run.returncode == 0, run.stdout + run.stderr
+        got = []
+        while sock.poll(300):
+            got.append(msgpack.unpackb(sock.recv_multipart()[1])["tick"])
+    finally:
+        sock.close()
+    rec = read_record(csv)
+    drops = rec["drops"]
+    assert drops[-1] > 0 and np.all(np.diff(drops) >= 0)  # counted, visible in the record
+    assert got == sorted(got) and len(set(got)) == len(got)
+    # the record's last row says how many were dropped before its own message; the run's
+    # summary line gives the total including that last message
+    total = int(run.stdout.split(" dropped")[0].rsplit(", ", 1)[1])
+    assert total - drops[-1] in (0, 1)
+    # every message after the subscriber joined (tick got[0]) was delivered or counted
+    published_after_join = len(rec) - got[0]
+    print(f"\nlockstep: {len(rec)} ticks, joined at {got[0]}, delivered {len(got)}, "
+          f"dropped {total}")
+    assert len(got) + total == published_after_join
