@@ -53,8 +53,9 @@ _MAX_FRAME_BYTES = 65536
 
 COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop")
 DISTURBANCE_KINDS: tuple[str, ...] = ("pitch_torque", "pitch_kick", "yaw_torque")
-#: Bounds of a manual disturbance: torque pulse (N m), its length (s), pitch kick (rad/s).
-MAX_TORQUE_NM = 2.0
+#: Bounds of a manual disturbance: torque pulse (N m; about the pitch motor's full
+#: authority, Kpp x 24 V = 4.9 N m), its length (s), pitch kick (rad/s).
+MAX_TORQUE_NM = 5.0
 MAX_DURATION_S = 5.0
 MAX_KICK_RAD_S = 5.0
 #: Bounds of a reference request, degrees (the loop's safety limits apply on top).
