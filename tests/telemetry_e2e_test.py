@@ -42,7 +42,6 @@ def _cli(*argv: str) -> list[str]:
 
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    env["RERUN_ANALYTICS"] = "0"
     return env
 
 

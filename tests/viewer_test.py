@@ -31,8 +31,6 @@ from aero_rt.viewer import (
     rerun_executable,
 )
 
-os.environ.setdefault("RERUN_ANALYTICS", "0")
-
 
 def _free_port() -> int:
     with socket.socket() as s:
