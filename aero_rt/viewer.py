@@ -184,7 +184,9 @@ def spawn_viewer(port: int, memory_limit: str = "1GiB") -> subprocess.Popen[byte
         "--bind", "127.0.0.1", "--port", "auto", "--memory-limit", memory_limit,
     ]
     try:
-        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        # the viewer logs renderer chatter to the terminal; keep the bridge's output readable
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
     except OSError as exc:
         raise ViewerError(f"cannot start the viewer {cmd[0]} ({exc.strerror})") from None
 

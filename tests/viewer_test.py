@@ -3,8 +3,11 @@ Rerun's own reader (rr.chunk.RrdReader), real ZeroMQ sockets, the real `rerun rr
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -259,3 +262,72 @@ def test_view_cli_saves_a_stream_and_stops_on_sigterm(tmp_path: Path) -> None:
     assert "lost 0" in out
     ticks = sorted(read_rrd(path)["pitch/theta"])
     assert len(ticks) >= 290 and ticks == list(range(ticks[0], 300))
+
+
+def _pids_with(text: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("xvfb-run") is None,
+                    reason="needs xvfb-run (Debian xvfb) for a headless display")
+def test_with_a_display_view_spawns_a_viewer_that_connects_on_loopback(tmp_path: Path) -> None:
+    """A display (Xvfb here) makes `aero-rt view` open the native viewer as a client of
+    its gRPC server; both listen on 127.0.0.1 only, and the bridge still writes --save."""
+    endpoint, port = f"tcp://127.0.0.1:{_free_port()}", _free_port()
+    marker = f"127.0.0.1:{port}/proxy"
+    proc = subprocess.Popen(
+        ["xvfb-run", "-a", sys.executable, "-m", "aero_rt", "view", "--pub", endpoint,
+         "--serve", str(port), "--save", str(tmp_path / "s.rrd"), "--duration", "8"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewers: list[int] = []
+    try:
+        deadline = time.monotonic() + 20.0
+        connected = False
+        while time.monotonic() < deadline and not connected:
+            time.sleep(0.5)
+            viewers = _pids_with(marker)
+            table = Path("/proc/net/tcp").read_text().splitlines()[1:]
+            connected = any(ln.split()[2] == f"0100007F:{port:04X}" and ln.split()[3] == "01"
+                            for ln in table)  # ESTABLISHED, to 127.0.0.1:port
+        assert viewers, "no viewer process was started"
+        assert connected, "the viewer did not connect to the bridge's gRPC server"
+        listening = [ln.split()[1] for ln in Path("/proc/net/tcp").read_text().splitlines()[1:]
+                     if ln.split()[3] == "0A"]
+        assert f"00000000:{port:04X}" not in listening
+        # every socket the viewer itself listens on is bound to 127.0.0.1
+        inodes = set()
+        for pid in viewers:
+            with contextlib.suppress(OSError):
+                for fd in Path(f"/proc/{pid}/fd").iterdir():
+                    target = os.readlink(fd)
+                    if target.startswith("socket:["):
+                        inodes.add(target[8:-1])
+        own = []
+        for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+            for ln in Path(table).read_text().splitlines()[1:]:
+                cols = ln.split()
+                if cols[3] == "0A" and cols[9] in inodes:
+                    own.append(cols[1])
+        assert own, "the viewer listens on nothing"
+        assert all(a.startswith("0100007F:") for a in own), own
+        _publish_ticks(endpoint, range(100))
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        assert "viewer window" in out
+        assert len(read_rrd(tmp_path / "s.rrd")["pitch/theta"]) > 50
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in viewers or _pids_with(marker):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)

@@ -99,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
         sub.close()
         bridge.close()
     s = bridge.stats
-    print(f"view: {s.received} messages (ticks {s.first_tick}..{s.last_tick}), lost {s.lost}, "
+    span = f"ticks {s.first_tick}..{s.last_tick}" if s.received else "none yet"
+    print(f"view: {s.received} messages ({span}), lost {s.lost}, "
           f"loop restarts {s.restarts}, {s.batches} batches, malformed {sub.malformed}",
           file=sys.stdout)
     return 0
