@@ -277,9 +277,13 @@ def _pids_with(text: str) -> list[int]:
     return pids
 
 
+_HEADLESS = shutil.which("xvfb-run") is not None and any(
+    Path("/usr/share/vulkan/icd.d").glob("lvp_icd*.json"))
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("xvfb-run") is None,
-                    reason="needs xvfb-run (Debian xvfb) for a headless display")
+@pytest.mark.skipif(not _HEADLESS, reason="needs a headless display and renderer: Debian "
+                    "packages xvfb and mesa-vulkan-drivers")
 def test_with_a_display_view_spawns_a_viewer_that_connects_on_loopback(tmp_path: Path) -> None:
     """A display (Xvfb here) makes `aero-rt view` open the native viewer as a client of
     its gRPC server; both listen on 127.0.0.1 only, and the bridge still writes --save."""
