@@ -307,3 +307,47 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     print(f"\nlockstep: {len(rec)} ticks, joined at {got[0]}, delivered {len(got)}, "
           f"dropped {total}")
     assert len(got) + total == published_after_join
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_inject_reference_step_then_stop_ramps_down_and_exits_cleanly(
+    tmp_path: Path, endpoints: tuple[str, str], flat_profile: Path,
+) -> None:
+    pub, control = endpoints
+    csv = tmp_path / "stop.csv"
+    run = subprocess.Popen(
+        _cli("run", "--duration", "30", "--record", str(csv), "--pub", pub, "--control",
+             control, "--profile", str(flat_profile), "--disturb", "none", "--quiet"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        _wait_flying(control, 1.0)
+
+        def inject(*argv: str) -> dict[str, Any]:
+            done = subprocess.run(_cli("inject", *argv, "--control", control, "--json"),
+                                  capture_output=True, text=True, env=_env(), timeout=10)
+            assert done.returncode == 0, done.stderr
+            return json.loads(done.stdout)
+
+        ref = inject("ref", "--theta-deg", "10")
+        assert ref["ok"] and ref["theta_ref_deg"] == pytest.approx(10.0)
+        bad = subprocess.run(_cli("inject", "ref", "--theta-deg", "80", "--control", control),
+                             capture_output=True, text=True, env=_env(), timeout=10)
+        assert bad.returncode == 1 and "soft limit" in bad.stderr  # refused, nothing changed
+        time.sleep(1.0)
+        status = inject("status")
+        assert status["theta_ref_deg"] == pytest.approx(10.0)
+        stop = inject("stop")
+        assert stop == {"ok": True, "stopping": True}
+        out, err = run.communicate(timeout=30)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, out + err
+    rec = read_record(csv)
+    assert len(rec) < 10 / T  # stopped long before the 30 s
+    t_ref = rec["t_s"][np.flatnonzero(np.isclose(np.degrees(rec["theta_ref"]), 10.0))]
+    assert t_ref.size > 0 and t_ref[0] <= status["t_s"]
+    assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0  # safe state at the end
+    tail = np.abs(rec["v_pitch"][-RAMP_TICKS:])
+    assert np.all(np.diff(tail) <= 1e-9)  # ramped down, not cut
