@@ -55,6 +55,7 @@ __all__ = [
     "BankDesign",
     "PointDesign",
     "assemble",
+    "bank_dict",
     "canonical_json",
     "content_hash",
     "design",
