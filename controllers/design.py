@@ -15,11 +15,11 @@ FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``)
 
 Discretisation (``[design] discretisation``): Tustin by default. It maps the stable
 left half-plane onto the unit disc, so stability is preserved; it keeps the DC gain
-exactly (``K_d(z = 1) = K(s = 0)``) and maps the weights' integrators ``s = 0`` onto
-``z = 1`` exactly (see :func:`controllers.statespace.tustin`), so the low-frequency
-behaviour, zero steady-state error included, is that of the continuous design. The
-frequency warping ``w_d = (2/T) tan(w T/2)`` is below 1 % up to 8.6 rad/s at T = 0.02 s,
-well above the loops' crossover; ``tustin-prewarp`` moves the exact match to
+exactly (the discrete ``K_T(z = 1)`` equals ``K(s = 0)``) and maps the weights'
+integrators ``s = 0`` onto ``z = 1`` exactly (see :func:`controllers.statespace.tustin`),
+so the low-frequency behaviour, zero steady-state error included, is that of the
+continuous design. Its frequency warping, ``tan(w T/2) / (w T/2) - 1``, is below 1 %
+up to 17 rad/s at T = 0.02 s; ``tustin-prewarp`` moves the exact match to
 ``prewarp_rad_s``, ``zoh`` is offered for comparison.
 
 Realisations, never polynomial coefficients: Appendix A's coefficients span 14 decades;

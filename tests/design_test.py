@@ -127,8 +127,8 @@ def test_tustin_keeps_low_frequency_behaviour(bank) -> None:  # type: ignore[no-
             w = np.array([1e-4, 1e-3])
             assert np.allclose(np.abs(Kd.freqresp(w)[:, 0, 0]), np.abs(Kc.freqresp(w)[:, 0, 0]),
                                rtol=1e-6)
-            # and the response below the crossover region is kept to 0.1 dB and 1 deg
-            w = np.logspace(-3, 0.5, 100)
+            # and the response up to 10 rad/s is kept to 0.1 dB and 1 deg
+            w = np.logspace(-3, 1, 100)
             ratio = Kd.freqresp(w)[:, 0, 0] / Kc.freqresp(w)[:, 0, 0]
             assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) < 0.1
             assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 1.0
