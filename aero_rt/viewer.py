@@ -218,15 +218,19 @@ class Bridge:
         Motor saturation, V, drawn as the ``limit_pos``/``limit_neg`` lines.
     capacity : int
         Rows buffered before a batch is sent regardless of time (memory bound).
+    period_s : float
+        The loop period: the gap left on the time axis after a loop restart.
     """
 
-    def __init__(self, recording: Any, voltage_limit: float = 24.0, capacity: int = 512) -> None:
+    def __init__(self, recording: Any, voltage_limit: float = 24.0, capacity: int = 512,
+                 period_s: float = 0.02) -> None:
         import rerun as rr
 
         self._rr = rr
         self.rec = recording
         self.voltage_limit = float(voltage_limit)
         self.capacity = int(capacity)
+        self.period_s = float(period_s)
         self.stats = BridgeStats()
         self._n = 0
         self._time = np.zeros(self.capacity)
@@ -260,7 +264,7 @@ class Bridge:
         if st.last_tick is not None:
             if tick < st.last_tick:  # the loop restarted: continue the time axis after it
                 st.restarts += 1
-                self._t_offset = self._last_time + 0.02 - t_s
+                self._t_offset = self._last_time + self.period_s - t_s
                 self.rec.log("events", self._rr.TextLog(
                     f"loop restarted (tick {st.last_tick} -> {tick})", level="WARN"))
             elif tick > st.last_tick + 1:

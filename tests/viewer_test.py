@@ -262,6 +262,10 @@ def test_view_cli_saves_a_stream_and_stops_on_sigterm(tmp_path: Path) -> None:
     assert "lost 0" in out
     ticks = sorted(read_rrd(path)["pitch/theta"])
     assert len(ticks) >= 290 and ticks == list(range(ticks[0], 300))
+    # --save alone batches every 2 s: the ~0.7 s of data is one or two chunks per entity
+    chunks = [c for c in rr.chunk.RrdReader(str(path)).stream()
+              if c.entity_path == "/pitch/theta" and not c.is_static]
+    assert 1 <= len(chunks) <= 2
 
 
 def _pids_with(text: str) -> list[int]:

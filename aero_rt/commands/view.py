@@ -21,6 +21,8 @@ __all__ = ["HELP", "add_arguments", "run"]
 HELP = "watch the live telemetry stream in Rerun (viewer window, --save FILE.rrd, --serve)"
 
 _DEFAULT_GRPC_PORT = 9876
+_LIVE_BATCH_S = 0.1  # someone is watching: a tenth of a second behind the loop
+_FILE_BATCH_S = 2.0  # --save alone: latency does not matter, chunk overhead does
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,8 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--idle-exit", type=float, metavar="S",
                    help="stop S seconds after the stream goes quiet (once data has arrived)")
-    p.add_argument("--batch", type=float, default=0.1, metavar="S",
-                   help="send to Rerun every S seconds (default 0.1)")
+    p.add_argument("--batch", type=float, metavar="S",
+                   help="send to Rerun every S seconds (default 0.1 with a viewer or --serve, "
+                        "2 with --save alone: fewer, larger chunks make a file ~6x smaller)")
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
 
 
@@ -72,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         raise ViewerError("no sink: no display to open a viewer on; expected --save FILE.rrd "
                           "and/or --serve [PORT] (or --spawn with a display)")
     serve_port = args.serve if args.serve is not None else (_DEFAULT_GRPC_PORT if spawn else None)
+    live = spawn or serve_port is not None
+    batch_s = args.batch if args.batch is not None else (_LIVE_BATCH_S if live else _FILE_BATCH_S)
     rec = make_recording(save=args.save, serve_port=serve_port,
                          server_memory_limit=args.memory_limit)
     viewer: Any = None
@@ -87,11 +92,11 @@ def run(args: argparse.Namespace) -> int:
 
     old = signal.signal(signal.SIGTERM, _on_signal)
     sub = Subscriber(endpoint)
-    bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit)
+    bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.loop.period_s)
     print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
     try:
         pump(sub, bridge, duration_s=args.duration, idle_exit_s=args.idle_exit,
-             batch_s=args.batch, should_stop=lambda: stop["flag"])
+             batch_s=batch_s, should_stop=lambda: stop["flag"])
     except KeyboardInterrupt:
         pass
     finally:
