@@ -120,18 +120,30 @@ def test_tustin_and_zoh_match_scipy() -> None:
         assert np.allclose(ours.freqresp(w), ref.freqresp(w), rtol=1e-9, atol=1e-12)
 
 
+def _mismatch(Kd: StateSpace, Kc: StateSpace, w_max: float) -> tuple[float, float]:
+    """Worst |dB| and |deg| of Kd(e^{jwT}) / Kc(jw) for 1e-3 <= w <= w_max."""
+    w = np.logspace(-3, math.log10(w_max), 300)
+    ratio = Kd.freqresp(w)[:, 0, 0] / Kc.freqresp(w)[:, 0, 0]
+    return (float(np.max(np.abs(20 * np.log10(np.abs(ratio))))),
+            float(np.max(np.abs(np.degrees(np.angle(ratio))))))
+
+
 def test_tustin_keeps_low_frequency_behaviour(bank) -> None:  # type: ignore[no-untyped-def]
+    worst = {10.0: (0.0, 0.0), 30.0: (0.0, 0.0)}
     for pt in bank.points:
         for (_, _, Kc), (_, _, Kd) in zip(pt.simplified_continuous, pt.simplified, strict=True):
             # the integrator's gain: w |K(jw)| as w -> 0 is kept to 1e-6
             w = np.array([1e-4, 1e-3])
             assert np.allclose(np.abs(Kd.freqresp(w)[:, 0, 0]), np.abs(Kc.freqresp(w)[:, 0, 0]),
                                rtol=1e-6)
-            # and the response up to 10 rad/s is kept to 0.1 dB and 1 deg
-            w = np.logspace(-3, 1, 100)
-            ratio = Kd.freqresp(w)[:, 0, 0] / Kc.freqresp(w)[:, 0, 0]
-            assert np.max(np.abs(20 * np.log10(np.abs(ratio)))) < 0.1
-            assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 1.0
+            for w_max in worst:
+                db, deg = _mismatch(Kd, Kc, w_max)
+                worst[w_max] = (max(worst[w_max][0], db), max(worst[w_max][1], deg))
+    print(f"\ndiscrete vs continuous K~_f, worst over the bank: up to 10 rad/s "
+          f"{worst[10.0][0]:.4f} dB {worst[10.0][1]:.3f} deg; up to 30 rad/s "
+          f"{worst[30.0][0]:.4f} dB {worst[30.0][1]:.3f} deg")
+    # the response up to 10 rad/s is kept to 0.1 dB and 1 deg (30 rad/s: reported only)
+    assert worst[10.0][0] < 0.1 and worst[10.0][1] < 1.0
 
 
 def _stable_independent(G: StateSpace, K: StateSpace, dt: float | None) -> bool:
@@ -199,6 +211,10 @@ def test_grid_of_25_points() -> None:
     assert len(b.points) == 25
     assert all(b.checks.stable)
     assert all(all(row) for row in b.checks.cross_stable)
+    gaps = [r.nu_gap for r in b.checks.neighbours]
+    print(f"\n25-point grid: neighbour nu-gap max {max(gaps):.4f}, margin b min "
+          f"{min(b.checks.margins):.4f}, eps_max {min(p.lsdp.eps_max for p in b.points):.4f}"
+          f"..{max(p.lsdp.eps_max for p in b.points):.4f}")
     # neighbours 5 deg apart are inside each other's nu-gap ball
     assert all(r.covered_by_i and r.covered_by_j for r in b.checks.neighbours)
     assert not b.checks.warnings
