@@ -285,8 +285,8 @@ def tustin(sys: StateSpace, period_s: float, prewarp_rad_s: float | None = None)
     square-root form ``Ad = (aI + A)(aI - A)^-1``, ``Bd = sqrt(2a) (aI - A)^-1 B``,
     ``Cd = sqrt(2a) C (aI - A)^-1``, ``Dd = D + C (aI - A)^-1 B``, which maps a balanced
     realisation to a balanced one. ``G_d(z=1) = G(s=0)``: the DC gain is kept exactly, and
-    a mode at ``s = 0`` (an exact zero on the diagonal of a triangular ``A``) is placed at
-    exactly ``z = 1``.
+    a decoupled integrator (a state whose row and column of ``A`` are zero, as
+    :func:`balanced` realises the weights' integrators) is placed at exactly ``z = 1``.
     """
     if sys.dt is not None:
         raise DesignError("tustin: expected a continuous-time system, got a discrete one")
@@ -300,12 +300,15 @@ def tustin(sys: StateSpace, period_s: float, prewarp_rad_s: float | None = None)
     eye = np.eye(n)
     M = np.linalg.inv(a * eye - sys.A)
     Ad = (a * eye + sys.A) @ M
-    tri = np.allclose(np.tril(sys.A, -2), 0.0, atol=0.0)
-    if tri:
-        for i in range(n):
-            sub_free = (i == 0 or sys.A[i, i - 1] == 0.0) and (i == n - 1 or sys.A[i + 1, i] == 0.0)
-            if sub_free and sys.A[i, i] == 0.0:
-                Ad[i, i] = 1.0
+    # a decoupled integrator state (its row and column of A exactly zero, as
+    # :func:`balanced` leaves it) is exactly z = 1 and stays decoupled
+    for i in np.flatnonzero(~np.any(sys.A != 0.0, axis=0) & ~np.any(sys.A != 0.0, axis=1)):
+        Ad[i, :] = 0.0
+        Ad[:, i] = 0.0
+        Ad[i, i] = 1.0
+        M[i, :] = 0.0
+        M[:, i] = 0.0
+        M[i, i] = 1.0 / a
     r = np.sqrt(2.0 * a)
     return StateSpace(Ad, r * (M @ sys.B), r * (sys.C @ M), sys.D + sys.C @ M @ sys.B, period_s)
 
