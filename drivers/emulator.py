@@ -200,13 +200,16 @@ class EmulatorStats:
     ignored_stalled: int = 0  #: messages ignored while stalled
     watchdog_stops: int = 0  #: times the bridge watchdog turned the motors off
     overflow: int = 0  #: replies the host did not take (pty buffer full)
+    max_loop_gap_ms: float = 0.0  #: longest time the pty server spent away from its port
+    max_service_ms: float = 0.0  #: longest time from a request read to its reply written
     faults: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
         return (f"{self.requests} requests, {self.replies} replies; injected: "
                 f"{self.crc_corrupted} bad CRC, {self.dropped} dropped, {self.delayed} delayed, "
                 f"{self.garbage} garbage; {self.rejected} host messages rejected, "
-                f"{self.watchdog_stops} watchdog stops")
+                f"{self.watchdog_stops} watchdog stops; longest loop gap "
+                f"{self.max_loop_gap_ms:.1f} ms, longest service {self.max_service_ms:.1f} ms")
 
 
 class BridgeEmulator:
@@ -398,7 +401,9 @@ class PtyEmulator:
     def serve(self, until_vanished: bool = False) -> None:
         """Run until :meth:`stop`; with ``until_vanished``, also return once the port vanished."""
         bridge = self.bridge
+        st = bridge.stats
         vanish_at = bridge.faults.vanish_after_s
+        last = time.monotonic()
         while not self._stop.is_set():
             served = bridge.served_s
             if (vanish_at is not None and not self.vanished and served is not None
@@ -415,15 +420,21 @@ class PtyEmulator:
             wait = 0.005 if nxt is None else min(0.005, max(0.0, nxt - time.monotonic()))
             try:
                 ready, _, _ = select.select([master], [], [], wait)
+                t_in = time.monotonic()
+                st.max_loop_gap_ms = max(st.max_loop_gap_ms, 1e3 * (t_in - last - wait))
                 if ready:
                     data = os.read(master, 4096)
                     if data:
                         bridge.receive(data)
-                for reply in bridge.due():
+                replies = bridge.due()
+                for reply in replies:
                     try:
                         os.write(master, reply)
                     except BlockingIOError:
-                        bridge.stats.overflow += 1
+                        st.overflow += 1
+                if ready and replies:
+                    st.max_service_ms = max(st.max_service_ms, 1e3 * (time.monotonic() - t_in))
+                last = time.monotonic()
             except (OSError, ValueError):
                 if self._master is None:
                     continue  # closed under us by vanish()

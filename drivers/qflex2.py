@@ -30,8 +30,10 @@ samples. The current, tachometer and accelerometer fields have no public units a
 not converted (``current_*`` are ``nan``). The LED is green while active, red otherwise.
 
 URL options (both schemes): ``timeout_ms`` (default 5), ``max_bad`` (consecutive failed
-transactions tolerated, default 5), ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution,
-default 2048 / 4096, the AERO first generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
+transactions tolerated, default 8: four ticks of two transactions, one tick inside the
+loop's stale-timestamp watchdog of five, so the driver's more specific reason is the one
+reported), ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution, default 2048 / 4096, the
+AERO first generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
 ``theta0_deg`` (pitch the rig rests at when opened; default ``[sim] theta0_deg`` of the
 config, -60), ``hello`` (1/0: ask the bridge's version on open), ``open_timeout_ms`` (how
 long ``open()`` keeps asking a bridge that does not answer yet, default 2500: an Arduino
@@ -327,7 +329,7 @@ class Qflex2Driver(AeroDriver):
         *,
         voltage_limit: float = 24.0,
         timeout_s: float = 0.005,
-        max_bad: int = 5,
+        max_bad: int = 8,
         pitch_cpr: int = 2048,
         yaw_cpr: int = 4096,
         pitch_sign: int = 1,
@@ -605,7 +607,7 @@ class Qflex2Driver(AeroDriver):
         return {
             "voltage_limit": float(vlim),
             "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0) * 1e-3,
-            "max_bad": opts.integer("max_bad", 5, lo=1),
+            "max_bad": opts.integer("max_bad", 8, lo=1),
             "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
             "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
             "pitch_sign": opts.sign("pitch_sign"),

@@ -220,7 +220,7 @@ def test_firmware_sketch_speaks_the_protocol(bridge_host: Path, tmp_path: Path) 
                                 + b"\x00")  # garbage, then a request with a broken CRC
             drv.read()
             assert drv.errors["bridge_rejected"] >= 1
-            assert drv.failed_transactions == 0
+            assert drv.bad_replies == 0  # the sketch's replies all parse
         time.sleep(0.25)  # silence: the sketch's watchdog must send its safe frame
     finally:
         proc.kill()

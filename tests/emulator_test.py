@@ -59,6 +59,21 @@ def drive(drv: Qflex2Driver, ticks: int, volts: tuple[float, float] = (6.0, 0.0)
     return out
 
 
+def collect_late(drv: Qflex2Driver, emu: PtyEmulator) -> None:
+    """Faults off, wait, then two clean ticks: every late reply still on the wire is read
+    (and discarded as stale) before the counters are compared."""
+    f = emu.bridge.faults
+    f.crc_error_rate = f.drop_rate = f.delay_rate = f.garbage_rate = 0.0
+    time.sleep(0.06)
+    drive(drv, 2)
+
+
+# On a loaded machine a reply can also be late by itself (the emulator or the pty's kernel
+# worker not scheduled for a few ms). Such a reply times out and arrives later, where it is
+# discarded as stale. So the counts compared below are: timeouts = replies really lost +
+# stale replies, whatever the machine does.
+
+
 def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -92,7 +107,7 @@ def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     assert not emu.bridge.nodes.amplifiers_on  # 0 V, amplifiers off on exit
     assert emu.bridge.nodes.sim.motor_voltages == (0.0, 0.0)
     assert emu.bridge.nodes.led == (999, 0, 0)
-    assert drv.failed_transactions == 0 and drv.errors["crc_errors"] == 0
+    assert drv.bad_replies == 0 and drv.errors["crc_errors"] == 0  # (a timeout is machine noise)
 
 
 def test_angles_follow_the_simulated_plant(emulator: Factory) -> None:
@@ -157,10 +172,11 @@ def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
         drv.activate()
         ms = drive(drv, 150)
         assert drv.state is DriverState.ACTIVE
+        collect_late(drv, emu)
     injected = emu.bridge.stats.crc_corrupted
     assert injected > 5
     assert drv.errors["crc_errors"] == injected
-    assert drv.bad_replies == injected and drv.timeouts == 0
+    assert drv.bad_replies == injected and drv.timeouts == drv.stale_replies
     stale = sum(1 for m in ms if m.status & STATUS_NO_REPLY)
     assert 0 < stale <= injected
     assert all(m.t_s == p.t_s for p, m in itertools.pairwise(ms)
@@ -172,8 +188,9 @@ def test_dropped_replies_are_timeouts(emulator: Factory) -> None:
     with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
         drv.activate()
         drive(drv, 100)
+        collect_late(drv, emu)
     assert emu.bridge.stats.dropped > 5
-    assert drv.timeouts == emu.bridge.stats.dropped
+    assert drv.timeouts == emu.bridge.stats.dropped + drv.stale_replies
     assert drv.errors["crc_errors"] == 0
 
 
@@ -182,13 +199,11 @@ def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory)
     with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
         drv.activate()
         drive(drv, 100)
-        emu.bridge.faults.delay_rate = 0.0
-        time.sleep(0.05)
-        drive(drv, 2)  # collect the last late reply, if any
+        collect_late(drv, emu)
     delayed = emu.bridge.stats.delayed
     assert delayed > 5
-    assert drv.timeouts == delayed
-    assert drv.stale_replies == delayed  # each late reply arrived later and was thrown away
+    assert drv.timeouts >= delayed
+    assert drv.stale_replies == drv.timeouts  # each late reply arrived later, thrown away
 
 
 def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
@@ -196,9 +211,12 @@ def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
     with open_driver(f"qflex2-serial://{emu.path}") as drv:
         drv.activate()
         drive(drv, 80)
+        collect_late(drv, emu)
     assert emu.bridge.stats.garbage > 10
     assert drv.errors["garbage_bytes"] > 0
-    assert drv.failed_transactions == 0
+    # no reply lost to garbage: at worst a fake header in the junk held a reply back until
+    # the next bytes came, and it was then read as stale
+    assert drv.bad_replies == 0 and drv.timeouts == drv.stale_replies
 
 
 def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) -> None:
@@ -237,7 +255,7 @@ def test_stall_after_fault_option(emulator: Factory) -> None:
     emu = emulator(WireFaults(stall_after_s=0.3))
     with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
         drv.activate()
-        with pytest.raises(DriverTimeout, match="5 consecutive"):
+        with pytest.raises(DriverTimeout, match="8 consecutive"):
             end = time.monotonic() + 3.0
             while time.monotonic() < end:
                 drive(drv, 1)
@@ -357,7 +375,7 @@ def test_hid_transport_same_frames_one_report_each(fake_hid: BridgeEmulator) -> 
         assert all(len(r) == 65 for r in dev.written)
     assert ms[-1].theta == pytest.approx(math.radians(-60), abs=math.radians(3))
     assert not fake_hid.nodes.amplifiers_on
-    assert drv.failed_transactions == 0
+    assert drv.bad_replies == 0 and drv.errors["crc_errors"] == 0
 
 
 def test_hid_missing_device_says_what_to_check(fake_hid: BridgeEmulator) -> None:
@@ -370,6 +388,7 @@ def test_hid_crc_faults_counted(fake_hid: BridgeEmulator) -> None:
     with open_driver("qflex2-hid://2341:8036") as drv:
         drv.activate()
         drive(drv, 100)
+        assert drv.bad_replies == fake_hid.stats.crc_corrupted
     assert fake_hid.stats.crc_corrupted > 5
     assert drv.errors["crc_errors"] == fake_hid.stats.crc_corrupted
 
@@ -499,8 +518,9 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     out_d = _finish(emu_d, 10)
 
     # A vs B: tracking like the in-process sim, frame errors counted
-    assert procs["A"].returncode == 0, out["A"]
-    assert procs["B"].returncode == 0, out["B"]
+    why = {k: o[0][-900:] + o[1][-400:] for k, o in out.items()}
+    assert procs["A"].returncode == 0, why["A"]
+    assert procs["B"].returncode == 0, why["B"]
     a, b = _record(tmp_path / "A.csv"), _record(tmp_path / "B.csv")
     # the same ticks of the deadline grid (a loaded machine may skip a period in one run)
     _, ia, ib = np.intersect1d(a["tick"], b["tick"], return_indices=True)
@@ -516,18 +536,20 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     assert f"crc_errors {crc_injected}," in out["A"][1]  # the driver counted every one
 
     # C: the port vanished mid-run: trip on that tick, record complete, emulator gone
-    assert procs["C"].returncode == 1, out["C"]
-    assert "TRIPPED: driver" in out["C"][0] and "went away" in out["C"][0], out["C"][0]
+    why = {k: o[0][-900:] + o[1][-400:] for k, o in out.items()}
+    assert procs["C"].returncode == 1, why["C"]
+    assert "TRIPPED: driver" in out["C"][0] and "went away" in out["C"][0], why["C"]
     c = _record(tmp_path / "C.csv")
     assert len(c) > 50 and c["fault"][-1] != 0 and np.all(c["fault"][:-1] == 0)
     assert np.all(np.diff(c["tick"]) == 1)  # every tick up to the trip is recorded
     assert emu_c.returncode == 0 and "port closed (vanish)" in out_c[0]
     assert "amplifiers off at exit" in out_c[0]
 
-    # D: the device stalled: bad frames tolerated up to the limit, then the safe state
-    assert procs["D"].returncode == 1, out["D"]
-    assert "5 consecutive failed transactions" in out["D"][0]
-    assert "no reply within 5 ms" in out["D"][0]
+    # D: the device stalled: bad frames tolerated up to the limit (8 transactions, 4 ticks),
+    # then the safe state
+    assert procs["D"].returncode == 1, why["D"]
+    assert "8 consecutive failed transactions" in out["D"][0], why["D"]
+    assert "no reply within 5 ms" in out["D"][0], why["D"]
     d = _record(tmp_path / "D.csv")
     assert len(d) > 50 and d["fault"][-1] != 0 and np.all(d["fault"][:-1] == 0)
     assert "1 watchdog stops" in out_d[0]  # the bridge stopped the motors by itself

@@ -54,6 +54,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--vanish-after", type=float, metavar="S",
                    help="close the port S seconds after the first host message, as a pulled "
                    "cable would")
+    p.add_argument("--rt", choices=("auto", "fifo", "none"), default="auto",
+                   help="real-time policy of the emulator (default auto: SCHED_FIFO when "
+                   "allowed, like the loop; a real bridge is a microcontroller that never "
+                   "waits for a CPU)")
+    p.add_argument("--rt-priority", type=int, default=85, metavar="N",
+                   help="SCHED_FIFO priority (default 85: above the loop's 80, as hardware is)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--link", metavar="PATH",
                    help="also make PATH a symbolic link to the terminal (removed on exit)")
@@ -76,6 +82,8 @@ def _faults(args: argparse.Namespace) -> Any:
             raise AeroRtError(f"{opt} {n}: expected an integer > 0")
     if args.seed < 0:
         raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
+    if not 1 <= args.rt_priority <= 99:
+        raise AeroRtError(f"--rt-priority {args.rt_priority}: expected an integer from 1 to 99")
     return WireFaults(
         crc_error_rate=args.crc_error_rate, drop_rate=args.drop_rate,
         delay_rate=args.delay_rate, delay_s=args.delay_ms * 1e-3,
@@ -87,6 +95,7 @@ def _faults(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
     from aero_rt.config import load_config
+    from aero_rt.rtpolicy import apply_policy
     from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
     from drivers.sim import SimDriver
 
@@ -119,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
     if faults.vanish_after_s is not None:
         active.append(f"vanish after {faults.vanish_after_s:g} s")
     print(f"aero-rt emulate: faults: {', '.join(active) or 'none'}", file=out, flush=True)
+    rt = apply_policy(args.rt, priority=args.rt_priority, memory_lock=True)
+    print(f"aero-rt emulate: scheduling: {rt.describe()}", file=out, flush=True)
 
     old = {s: signal.signal(s, lambda *_: emu.request_stop())
            for s in (signal.SIGINT, signal.SIGTERM)}
