@@ -4,7 +4,8 @@ Offline, Algorithm 1 of the paper: :mod:`controllers.rga` (eq. 1-2, 10),
 :mod:`controllers.lsdp` (eq. 3-5), :mod:`controllers.design` (eq. 7-9, discretisation,
 ``design_bank``), :mod:`controllers.checks` (stability, cross-stability, nu-gap) and
 :mod:`controllers.bankfile` (the versioned bank file). State-space plumbing shared by them
-lives in :mod:`controllers.statespace`.
+lives in :mod:`controllers.statespace`. On line, :mod:`controllers.bank` runs a loaded
+bank (the switched controller of eqs. 13 and 29).
 
 Importing this package is cheap: nothing is imported here.
 """

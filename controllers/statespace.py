@@ -109,13 +109,10 @@ class StateSpace:
         if n == 0:
             out[:] = self.D
             return out
-        # Hessenberg form once, then one batched solve over all frequencies
-        H, Q = sla.hessenberg(self.A, calc_q=True)
-        Bh = Q.T @ self.B
-        Ch = self.C @ Q
-        M = s[:, None, None] * np.eye(n)[None] - H[None].astype(complex)
-        X = np.linalg.solve(M, np.broadcast_to(Bh.astype(complex), (w.size, n, self.n_inputs)))
-        out[:] = Ch @ X + self.D
+        # one batched solve of (sI - A) X = B over all frequencies
+        M = s[:, None, None] * np.eye(n)[None] - self.A[None].astype(complex)
+        X = np.linalg.solve(M, np.broadcast_to(self.B.astype(complex), (w.size, n, self.n_inputs)))
+        out[:] = self.C @ X + self.D
         return out
 
     def to_dict(self) -> dict[str, list[list[float]]]:
