@@ -351,3 +351,45 @@ def test_inject_reference_step_then_stop_ramps_down_and_exits_cleanly(
     assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0  # safe state at the end
     tail = np.abs(rec["v_pitch"][-RAMP_TICKS:])
     assert np.all(np.diff(tail) <= 1e-9)  # ramped down, not cut
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_disturb_on_a_hardware_backend_is_refused_with_a_clear_reply(
+    tmp_path: Path, endpoints: tuple[str, str],
+) -> None:
+    """The hardware code path (qflex2-serial:// over a pseudo-terminal to `aero-rt
+    emulate`, the project's emulated AERO): a disturbance request is refused, saying
+    why, and changes nothing; status is still served."""
+    pub, control = endpoints
+    emu = subprocess.Popen(_cli("emulate", "--duration", "30"), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, env=_env())
+    run: subprocess.Popen[str] | None = None
+    try:
+        assert emu.stdout is not None
+        line = emu.stdout.readline()
+        assert " on /dev/" in line, line
+        tty = line.split(" on ", 1)[1].split()[0]
+        csv = tmp_path / "hw.csv"
+        run = subprocess.Popen(
+            _cli("run", "--driver", f"qflex2-serial://{tty}", "--duration", "4", "--record",
+                 str(csv), "--pub", pub, "--control", control, "--disturb", "none", "--quiet"),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+        _wait_flying(control, 1.0)
+        refused = subprocess.run(
+            _cli("inject", "pitch", "--torque", "0.4", "--duration", "0.2", "--control",
+                 control), capture_output=True, text=True, env=_env(), timeout=10)
+        assert refused.returncode == 1
+        assert refused.stderr.startswith("refused: disturb: driver ")
+        assert "cannot inject disturbances" in refused.stderr
+        assert refused.stderr.count("\n") == 1
+        assert _status(control) is not None
+        out, err = run.communicate(timeout=30)
+        assert run.returncode == 0, out + err
+    finally:
+        for proc in (run, emu):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                proc.wait(10)
+    rec = read_record(csv)
+    assert np.all(rec["d_pitch"] == 0.0)
