@@ -27,7 +27,7 @@ import msgpack
 import zmq
 
 from aero_rt.errors import AeroRtError
-from aero_rt.telemetry import _why
+from aero_rt.telemetry import zmq_reason
 
 __all__ = [
     "COMMANDS",
@@ -389,7 +389,7 @@ class ControlServer:
             if self._auth is not None:
                 self._auth.stop()
             raise ControlError(
-                f"control endpoint '{endpoint}': cannot bind ({_why(exc)}); expected a free "
+                f"control endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected a free "
                 "endpoint such as tcp://127.0.0.1:9873 (is another aero-rt run using it?)"
             ) from None
         self.last_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -520,7 +520,7 @@ def send_request(
             sock.connect(endpoint)
         except zmq.ZMQError as exc:
             raise ControlError(
-                f"control endpoint '{endpoint}': cannot connect ({_why(exc)}); expected an "
+                f"control endpoint '{endpoint}': cannot connect ({zmq_reason(exc)}); expected an "
                 "endpoint such as tcp://127.0.0.1:9873"
             ) from None
         sock.send(msgpack.packb(dict(request), use_bin_type=True))

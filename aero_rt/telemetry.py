@@ -43,6 +43,7 @@ __all__ = [
     "Subscriber",
     "decode_message",
     "encode_payload",
+    "zmq_reason",
 ]
 
 DEFAULT_TOPIC = b"aero.tick"
@@ -136,7 +137,7 @@ def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[st
     return payload
 
 
-def _why(exc: zmq.ZMQError) -> str:
+def zmq_reason(exc: zmq.ZMQError) -> str:
     """The OS reason of a ZeroMQ error, without pyzmq's address suffix."""
     return os.strerror(exc.errno) if exc.errno else str(exc)
 
@@ -147,7 +148,7 @@ def _bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
     except zmq.ZMQError as exc:
         sock.close(linger=0)
         raise StreamError(
-            f"{what} endpoint '{endpoint}': cannot bind ({_why(exc)}); expected a free "
+            f"{what} endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected a free "
             "endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using it?)"
         ) from None
 
@@ -285,7 +286,7 @@ class Subscriber:
         except zmq.ZMQError as exc:
             sock.close(linger=0)
             raise StreamError(
-                f"telemetry endpoint '{endpoint}': cannot connect ({_why(exc)}); expected "
+                f"telemetry endpoint '{endpoint}': cannot connect ({zmq_reason(exc)}); expected "
                 "an endpoint such as tcp://127.0.0.1:9872"
             ) from None
         self._sock: zmq.Socket[Any] | None = sock
