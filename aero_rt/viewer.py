@@ -2,8 +2,8 @@
 
 Runs in its own process (``aero-rt view``), never in the loop: each Python ``rr.log``
 costs tens of microseconds, so the bridge buffers messages in preallocated columns and
-sends each entity's batch with one ``rr.send_columns`` call (about ten times a second),
-never one call per scalar.
+sends each entity's batch with one ``rr.send_columns`` call (ten times a second while
+someone watches live), never one call per scalar.
 
 Entities (angles in degrees, the human edge; everything else as in the record):
 
@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -164,6 +165,7 @@ def make_recording(
     if serve_port is not None:
         if not 0 < serve_port < 65536:
             raise ViewerError(f"--serve {serve_port}: expected a port 1-65535")
+        _check_port_free(serve_port)
         sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(serve_port),
                                        server_memory_limit=server_memory_limit))
     if not sinks:
@@ -171,6 +173,18 @@ def make_recording(
     rec = rr.RecordingStream(application_id)
     rec.set_sinks(*sinks, default_blueprint=default_blueprint())
     return rec
+
+
+def _check_port_free(port: int) -> None:
+    """Rerun's gRPC server fails later and obscurely on a busy port: say so up front."""
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ViewerError(
+                f"--serve {port}: 127.0.0.1:{port} is taken ({exc.strerror}); expected a free "
+                "port (another viewer or bridge running?): pass --serve PORT"
+            ) from None
 
 
 def spawn_viewer(port: int, memory_limit: str = "1GiB") -> subprocess.Popen[bytes]:

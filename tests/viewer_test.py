@@ -239,6 +239,15 @@ def test_make_recording_without_sinks_is_refused() -> None:
         make_recording()
 
 
+def test_a_busy_serve_port_is_one_clear_line() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(ViewerError, match=rf"--serve {port}: 127.0.0.1:{port} is taken"):
+            make_recording(serve_port=port)
+
+
 def test_view_cli_saves_a_stream_and_stops_on_sigterm(tmp_path: Path) -> None:
     endpoint = f"tcp://127.0.0.1:{_free_port()}"
     path = tmp_path / "cli.rrd"
