@@ -352,3 +352,20 @@ def test_integrator_exactly_at_one_for_any_period(period_s: float) -> None:
             assert Kd.dt == period_s
             assert int(np.sum(Kd.poles() == 1.0)) == 1
     assert all(b.checks.stable)
+
+
+def test_unstable_simplification_is_reported(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A weight for which the decentralised K~_f fails while the full K_f holds."""
+    cfg = tmp_path / "w.toml"
+    cfg.write_text("[design]\ntheta_eq_deg = [40.0]\ngamma_factor = 1.5\n"
+                   "[design.weights.pitch]\nnum = [440.0, 30.0, 170.0]\nden = [1.0, 54.0, 0.0]\n")
+    out = tmp_path / "b.json"
+    assert main(["design", "--config", str(cfg), "--out", str(out), "--json"]) == 1
+    rep = json.loads(capsys.readouterr().out)
+    (pt,) = rep["points"]
+    assert pt["stable"] is False and pt["full_cross_stable"] == [True]
+    assert rep["warnings"] == [
+        "point 1: the simplified controller does not stabilise its own model"
+    ]
+    assert load_bank(out)["points"][0]["stable"] is False  # written, for inspection
