@@ -126,14 +126,28 @@ def winding_condition(G1: StateSpace, G2: StateSpace, tol: float = 1e-9) -> bool
 def nu_gap(G1: StateSpace, G2: StateSpace, omega: np.ndarray = NU_GAP_OMEGA) -> float:
     """Vinnicombe nu-gap ``delta_nu(G1, G2)`` in ``[0, 1]`` (continuous time).
 
-    The supremum of the chordal distance is taken on ``omega`` and at infinite frequency
-    (``D1`` vs ``D2``).
+    The supremum of the chordal distance is taken on ``omega``, refined around the grid's
+    peak by a bounded scalar search (a grid alone can only under-estimate it, the unsafe
+    direction for a coverage test), and at infinite frequency (``D1`` vs ``D2``).
     """
     if not winding_condition(G1, G2):
         return 1.0
-    k = chordal_distance(G1.freqresp(omega), G2.freqresp(omega))
+    w = np.asarray(omega, dtype=float)
+    k = chordal_distance(G1.freqresp(w), G2.freqresp(w))
     k_inf = chordal_distance(G1.D[None].astype(complex), G2.D[None].astype(complex))
-    return float(min(1.0, max(np.max(k), np.max(k_inf))))
+    peak = float(np.max(k))
+    i = int(np.argmax(k))
+    if 0 < i < w.size - 1:
+        from scipy.optimize import minimize_scalar
+
+        def neg(log_w: float) -> float:
+            x = np.array([10.0**log_w])
+            return -float(chordal_distance(G1.freqresp(x), G2.freqresp(x))[0])
+
+        res = minimize_scalar(neg, bounds=(np.log10(w[i - 1]), np.log10(w[i + 1])),
+                              method="bounded", options={"xatol": 1e-6})
+        peak = max(peak, -float(res.fun))
+    return float(min(1.0, max(peak, float(np.max(k_inf)))))
 
 
 @dataclass(frozen=True)

@@ -151,3 +151,16 @@ def test_paper_bank_report() -> None:
     d = c.nu_gap_dict()[0]
     assert d["points"] == [0, 1] and d["covered"] == [False, False]
     assert NU_GAP_OMEGA[0] == 1e-4 and NU_GAP_OMEGA[-1] == 1e4
+
+
+def test_sharp_peak_between_grid_points_is_found() -> None:
+    # a resonance of damping 1e-4 placed half-way between two grid frequencies, against 0:
+    # kappa = |g| / sqrt(1 + |g|^2), largest at the resonance peak |g| = 1/(2 z sqrt(1 - z^2))
+    z, wr = 1e-4, 10**0.005
+    g = tf([wr * wr], [1.0, 2 * z * wr, wr * wr])
+    zero = StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[0.0]])
+    m = 1 / (2 * z * math.sqrt(1 - z * z))
+    by_hand = m / math.sqrt(1 + m * m)
+    on_grid = float(np.max(chordal_distance(g.freqresp(NU_GAP_OMEGA), zero.freqresp(NU_GAP_OMEGA))))
+    assert on_grid < by_hand - 1e-4  # the grid alone misses it
+    assert nu_gap(g, zero) == pytest.approx(by_hand, abs=1e-7)
