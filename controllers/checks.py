@@ -129,6 +129,14 @@ def nu_gap(G1: StateSpace, G2: StateSpace, omega: np.ndarray = NU_GAP_OMEGA) -> 
     The supremum of the chordal distance is taken on ``omega``, refined around the grid's
     peak by a bounded scalar search (a grid alone can only under-estimate it, the unsafe
     direction for a coverage test), and at infinite frequency (``D1`` vs ``D2``).
+
+    Examples
+    --------
+    ``1/s`` against ``1/(s + a)``: ``a / sqrt(1 + a^2)`` (the supremum is at ``w -> 0``).
+
+    >>> from controllers.statespace import tf_to_ss
+    >>> round(nu_gap(tf_to_ss([1.0], [1.0, 0.0]), tf_to_ss([1.0], [1.0, 0.5])), 4)
+    0.4472
     """
     if not winding_condition(G1, G2):
         return 1.0

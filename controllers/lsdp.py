@@ -147,6 +147,15 @@ def lsdp(shaped: StateSpace, gamma_factor: float = 1.01) -> LsdpResult:
     DesignError
         if ``gamma_factor <= 1``, the controller does not stabilise ``G_sh``, or the
         achieved four-block norm exceeds ``gamma``.
+
+    Examples
+    --------
+    An integrator ``G = 1/s`` has ``X = Z = 1``, so ``gamma_min = sqrt(2)``:
+
+    >>> from controllers.statespace import tf_to_ss
+    >>> res = lsdp(tf_to_ss([1.0], [1.0, 0.0]), gamma_factor=1.1)
+    >>> round(res.gamma_min, 6), res.gamma_achieved <= res.gamma
+    (1.414214, True)
     """
     if shaped.dt is not None:
         raise DesignError("LSDP: expected a continuous-time shaped plant, got a discrete one")

@@ -369,3 +369,12 @@ def test_unstable_simplification_is_reported(tmp_path: Path,
         "point 1: the simplified controller does not stabilise its own model"
     ]
     assert load_bank(out)["points"][0]["stable"] is False  # written, for inspection
+
+
+@pytest.mark.parametrize("module", ["controllers.rga", "controllers.lsdp", "controllers.checks"])
+def test_docstring_examples(module: str) -> None:
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module))
+    assert result.attempted > 0 and result.failed == 0
