@@ -493,6 +493,7 @@ def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     import numpy as np
 
