@@ -331,6 +331,11 @@ def _cross_checks(cfg: Config) -> Config:
             f"config key 'design.prewarp_rad_s': expected a frequency below pi/period_s = "
             f"{nyquist:.4g} rad/s, got {cfg.design.prewarp_rad_s!r}"
         )
+    if cfg.loop.period_s != cfg.design.period_s:
+        raise ConfigError(
+            f"config key 'loop.period_s': expected the period the bank is designed for, "
+            f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
+        )
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(
             f"config key 'design.theta_eq_deg': expected distinct angles, got "

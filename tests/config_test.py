@@ -182,3 +182,14 @@ def test_cli_debug_shows_traceback(tmp_path: Path) -> None:
     res = _cli("--debug", "design", "--config", str(cfg), "--out", str(tmp_path / "b.json"))
     assert res.returncode != 0
     assert "Traceback" in res.stderr and "ConfigError" in res.stderr
+
+
+def test_loop_period_must_match_the_design_period() -> None:
+    # The bank is discretised for design.period_s; a loop at another period would run it
+    # at the wrong rate, and load_bank would refuse it later with a less direct message.
+    with pytest.raises(ConfigError) as err:
+        parse_config("[loop]\nperiod_s = 0.01\n")
+    assert str(err.value) == (
+        "config key 'loop.period_s': expected the period the bank is designed for, "
+        "design.period_s = 0.02 s, got 0.01"
+    )
