@@ -492,6 +492,23 @@ def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]
             proc.communicate()
 
 
+def _aero_rt_processes_holding(path: str) -> list[int]:
+    """PIDs of aero-rt processes with ``path`` open (read from /proc)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes()
+            if b"aero_rt" not in cmd and b"aero-rt" not in cmd:
+                continue
+            if any(os.readlink(fd) == path for fd in (proc / "fd").iterdir()):
+                pids.append(int(proc.name))
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return pids
+
+
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
@@ -544,6 +561,7 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     assert len(c) > 50 and c["fault"][-1] != 0 and np.all(c["fault"][:-1] == 0)
     assert np.all(np.diff(c["tick"]) == 1)  # every tick up to the trip is recorded
     assert emu_c.returncode == 0 and "port closed (vanish)" in out_c[0]
+    assert _aero_rt_processes_holding(pty_c) == []  # nothing left running on that port
     assert "amplifiers off at exit" in out_c[0]
 
     # D: the device stalled: bad frames tolerated up to the limit (8 transactions, 4 ticks),
