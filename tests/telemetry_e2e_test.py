@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -138,7 +139,8 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
         np.testing.assert_allclose(got, rows[field] * factor, rtol=1e-9, atol=1e-12,
                                    err_msg=entity)
     assert [back["controller/i_s"][t] for t in ticks] == [f"I_s = {i}" for i in rows["i_s"]]
-    assert f"lost {0}" in view_out
+    received = int(re.search(r"view: (\d+) messages", view_out).group(1))  # type: ignore[union-attr]
+    assert received == len(ticks)  # every message the bridge took is in the file
     verify = subprocess.run([rerun_executable(), "rrd", "verify", str(rrd)],
                             capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
