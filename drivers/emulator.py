@@ -32,7 +32,7 @@ import threading
 import time
 import tty
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from drivers.base import Measurement
 from drivers.bridge import (
@@ -202,7 +202,6 @@ class EmulatorStats:
     overflow: int = 0  #: replies the host did not take (pty buffer full)
     max_loop_gap_ms: float = 0.0  #: longest time the pty server spent away from its port
     max_service_ms: float = 0.0  #: longest time from a request read to its reply written
-    faults: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
         return (f"{self.requests} requests, {self.replies} replies; injected: "
