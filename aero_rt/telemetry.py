@@ -3,7 +3,7 @@
 Wire format (written down field by field in ``docs/telemetry.md``): two frames
 ``[topic, msgpack(payload)]``; the payload is a map holding ``schema``
 (:data:`aero_rt.record.SCHEMA_VERSION`), a numeric ``timestamp`` in seconds (the tick's
-``t_s``, so PlotJuggler's ZMQ subscriber reads it as is), every field of
+``t_s``, the field PlotJuggler's ZMQ subscriber can take its time from), every field of
 :data:`aero_rt.record.FIELDS` under its own name, and the loop's state
 ``rt_policy``, ``tripped`` and ``trip_reason`` (:data:`EXTRA_FIELDS`).
 
