@@ -154,6 +154,7 @@ class LoopConfig:
     deadline_runtime_us: int = spec(8000, ge=5000, le=1000000,
                                     doc="SCHED_DEADLINE runtime budget per period, us")
     lock_memory: bool = spec(True, doc="mlockall when allowed")
+    hold_cpu_latency: bool = spec(True, doc="hold /dev/cpu_dma_latency at 0 (not with rt none)")
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,13 @@
     Normal scheduling.
 
 Memory is locked (``mlockall(MCL_CURRENT | MCL_FUTURE)``) when ``loop.lock_memory`` is set
-and allowed; a refusal is reported, not fatal. :func:`restore` returns the process to
-SCHED_OTHER, nice 0 and unlocked memory (used by the benchmark between policies).
+and allowed; a refusal is reported, not fatal. Unless the request is ``none``, the process
+also holds ``/dev/cpu_dma_latency`` at 0 while it runs (``loop.hold_cpu_latency``), the
+PM-QoS request cyclictest makes by default: it keeps the CPUs out of idle states whose
+exit costs hundreds of microseconds and leaves the caches cold (measured here under
+SCHED_FIFO, idle machine: median lateness 149 -> 34 us, median compute 231 -> 51 us).
+:func:`restore` returns the process to SCHED_OTHER, nice 0, unlocked memory and no
+latency request.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import ctypes
 import errno
 import os
 import platform
+import struct
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +53,7 @@ __all__ = [
     "apply_loop_policy",
     "apply_policy",
     "current_policy",
+    "hold_cpu_latency",
     "lock_memory",
     "restore",
     "sched_setattr_syscall_number",
@@ -59,6 +66,8 @@ SCHED_FLAG_RESET_ON_FORK = 0x01
 _SYSCALLS = {"x86_64": (314, 315), "amd64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275)}
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _SCHED_RESET_ON_FORK = 0x40000000  # or'ed into sched_getscheduler()'s result
+_CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
+_latency_fd: int | None = None  # held open while the request is to stay in force
 
 
 class RtPolicyError(AeroRtError):
@@ -94,6 +103,8 @@ class RtResult:
     memory_locked: bool = False
     memory_note: str = ""
     threads: int = 1
+    cpu_latency_held: bool = False
+    cpu_latency_note: str = ""
 
     @property
     def realtime(self) -> bool:
@@ -106,6 +117,10 @@ class RtResult:
             text += " (" + "; ".join(self.failures) + ")"
         mem = "locked" if self.memory_locked else f"not locked: {self.memory_note}"
         text += ", memory " + mem
+        if self.cpu_latency_held:
+            text += ", cpu_dma_latency 0"
+        elif self.cpu_latency_note:
+            text += f", cpu_dma_latency not held: {self.cpu_latency_note}"
         return text
 
 
@@ -184,6 +199,24 @@ def lock_memory() -> tuple[bool, str]:
     return False, f"mlockall: {os.strerror(err)} (raise LimitMEMLOCK or run as root)"
 
 
+def hold_cpu_latency() -> tuple[bool, str]:
+    """Request 0 us CPU wake-up latency (PM QoS) until :func:`restore`; (held, why not)."""
+    global _latency_fd
+    if _latency_fd is not None:
+        return True, ""
+    try:
+        fd = os.open(_CPU_LATENCY_DEV, os.O_WRONLY)
+    except OSError as exc:
+        return False, f"{_CPU_LATENCY_DEV}: {exc.strerror}"
+    try:
+        os.write(fd, struct.pack("i", 0))
+    except OSError as exc:
+        os.close(fd)
+        return False, f"{_CPU_LATENCY_DEV}: {exc.strerror}"
+    _latency_fd = fd
+    return True, ""
+
+
 def current_policy() -> str:
     """The calling process's scheduling policy name (``SCHED_OTHER``, ``SCHED_FIFO``...)."""
     names = {
@@ -221,6 +254,7 @@ def apply_policy(
     period_ns: int = 20_000_000,
     runtime_ns: int = 8_000_000,
     memory_lock: bool = True,
+    cpu_latency: bool = True,
 ) -> RtResult:
     """Apply ``requested`` (one of :data:`POLICIES`) to the calling process.
 
@@ -265,6 +299,8 @@ def apply_policy(
         res.memory_locked, res.memory_note = lock_memory()
     else:
         res.memory_note = "loop.lock_memory = false"
+    if cpu_latency and requested != "none":
+        res.cpu_latency_held, res.cpu_latency_note = hold_cpu_latency()
     return res
 
 
@@ -286,6 +322,11 @@ def restore() -> None:
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, 0)
     _libc().munlockall()
+    global _latency_fd
+    if _latency_fd is not None:
+        with contextlib.suppress(OSError):
+            os.close(_latency_fd)  # closing the file withdraws the request
+        _latency_fd = None
 
 
 def apply_loop_policy(loop_cfg: Any, requested: str | None = None) -> tuple[RtResult, int]:
@@ -300,5 +341,6 @@ def apply_loop_policy(loop_cfg: Any, requested: str | None = None) -> tuple[RtRe
         period_ns=round(loop_cfg.period_s * 1e9),
         runtime_ns=loop_cfg.deadline_runtime_us * 1000,
         memory_lock=loop_cfg.lock_memory,
+        cpu_latency=loop_cfg.hold_cpu_latency,
     )
     return res, (loop_cfg.spin_us if res.realtime else 0)

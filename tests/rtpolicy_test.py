@@ -12,6 +12,7 @@ import ctypes
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 
@@ -174,3 +175,22 @@ print(json.dumps({"policy": res.policy, "failures": res.failures, "fifo_err": fi
 
 def test_deadline_constant_is_the_kernel_value() -> None:
     assert SCHED_DEADLINE == 6
+
+
+@needs_root
+@pytest.mark.skipif(not os.path.exists("/dev/cpu_dma_latency"), reason="no PM QoS device")
+def test_cpu_latency_request_is_held_and_withdrawn() -> None:
+    def current() -> int:
+        with open("/dev/cpu_dma_latency", "rb") as f:
+            return int(struct.unpack("i", f.read(4))[0])
+
+    before = current()
+    try:
+        res = apply_policy("fifo", priority=10, memory_lock=False)
+        assert res.cpu_latency_held and "cpu_dma_latency 0" in res.describe()
+        assert current() == 0
+    finally:
+        restore()
+    assert current() == before
+    res = apply_policy("none", memory_lock=False)  # --rt none leaves the machine alone
+    assert not res.cpu_latency_held and current() == before

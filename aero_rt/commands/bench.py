@@ -114,7 +114,7 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
     from aero_rt.control import ControlServer
     from aero_rt.loop import ControlLoop, MonotonicClock
     from aero_rt.profiles import paper_profile
-    from aero_rt.rtpolicy import apply_loop_policy, apply_policy
+    from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
     from aero_rt.safety import Supervisor
     from aero_rt.telemetry import Publisher
     from controllers.bank import SwitchedBank
@@ -138,6 +138,8 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
                 rt = apply_policy("none", memory_lock=cfg.loop.lock_memory)
                 os.setpriority(os.PRIO_PROCESS, 0, -20)
                 rt.policy, rt.detail, spin = "nice", "SCHED_OTHER nice -20", 0
+                if cfg.loop.hold_cpu_latency:  # as --rt auto does when it gets nice
+                    rt.cpu_latency_held, rt.cpu_latency_note = hold_cpu_latency()
             else:
                 rt, spin = apply_loop_policy(cfg.loop, _policy_request(policy))
                 if spin_us >= 0 and rt.realtime:
@@ -183,7 +185,8 @@ def _loop_row(policy: str, duration_s: float, config: str | None, spin_us: int) 
 
 def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) -> dict[str, Any]:
     """Run ``cyclictest`` (one thread, mlockall, interval = the loop period) and summarise
-    its latency histogram (1 us buckets up to 100 ms)."""
+    its latency histogram (1 us buckets up to 100 ms). Like the loop, it holds
+    ``/dev/cpu_dma_latency`` at 0 except under the ``none`` policy (``--laptop``)."""
     exe = shutil.which("cyclictest")
     if exe is None:
         raise AeroRtError("cyclictest: not installed (Debian package rt-tests)")
@@ -193,6 +196,8 @@ def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) ->
         cmd += ["-p", str(priority)]
     elif policy == "nice":
         cmd = ["nice", "-n", "-20", *cmd]
+    elif policy == "none":
+        cmd += ["--laptop"]  # like the loop under --rt none: no cpu_dma_latency request
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
     if out.returncode != 0:
         raise AeroRtError(f"cyclictest: failed ({out.stderr.strip()[:200]})")
