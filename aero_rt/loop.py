@@ -571,7 +571,7 @@ class ControlLoop:
                         fault = sup.trip(FAULT_SIGNAL, f"{sig} received again: stopped at once")
                         raise _TripError
                     sig_seen = sup.signal_count
-                    sup.trip(FAULT_SIGNAL, f"{sig} received: ramped down to 0 V and stopped")
+                    sup.trip(FAULT_SIGNAL, f"{sig} received: ramp-down to 0 V, then stop")
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError

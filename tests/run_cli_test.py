@@ -232,7 +232,7 @@ def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> N
             proc.kill()
             proc.wait()
     assert proc.returncode == 1, out + err
-    assert "TRIPPED: SIGINT received: ramped down to 0 V and stopped" in out
+    assert "TRIPPED: SIGINT received: ramp-down to 0 V, then stop" in out
     rec = read_record(path)
     v = rec["v_pitch"]
     assert v[-1] == 0.0 and rec["v_yaw"][-1] == 0.0

@@ -247,10 +247,31 @@ def test_signal_ramps_down_then_stops(sig: int) -> None:
     name = signal.Signals(sig).name
     assert not res.clean and res.exit_code == 1
     assert res.fault & FAULT_SIGNAL
-    assert f"{name} received: ramped down to 0 V and stopped" == res.reason
+    assert f"{name} received: ramp-down to 0 V, then stop" == res.reason
     v = res.records["v_pitch"]
     assert len(res.records) < 50  # stopped long before 5 s
     tail = v[-11:]
     assert np.allclose(tail, 12.0 * np.arange(10, -1, -1) / 10)  # linear ramp to 0
     assert_safe(driver)
     assert signal.getsignal(sig) is not sup._on_signal  # handlers restored
+
+
+def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
+    import time
+
+    driver = FakeDriver(on_read=lambda n: (0.0, 0.0, time.monotonic()))
+    sup = Supervisor(SafetyConfig(rampdown_s=1.0), max_consecutive_misses=50)
+    loop = ControlLoop(driver.open(), FakeBank((12.0, -2.0)), ConstantProfile(), sup,
+                       duration_s=5.0, freeze_gc=False)
+    timers = [_signal_after(signal.SIGINT, 0.3), _signal_after(signal.SIGTERM, 0.5)]
+    try:
+        res = loop.run()
+    finally:
+        for t in timers:
+            t.cancel()
+    assert res.reason == ("SIGINT received: ramp-down to 0 V, then stop; then SIGTERM "
+                          "received again: stopped at once")
+    v = res.records["v_pitch"]
+    assert 0.0 < v[-2] < 12.0  # part-way down the 1 s ramp when the second signal came
+    assert v[-1] == 0.0 and len(res.records) < 0.3 / 0.02 + 50
+    assert_safe(driver)
