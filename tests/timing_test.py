@@ -137,7 +137,7 @@ def test_deadline_loop_drifts_at_least_10x_less_than_a_naive_sleep_loop(
     loop = real_loop(cfg, bank_path, n * T_S)
     res = loop.run()
     loop.driver.close()
-    assert len(res.records) == n
+    assert res.records["tick"][-1] == n - 1  # ran to the end of its grid
     deadline_drift = float(np.median(res.records["late_us"][-10:] * 1000.0))
     assert naive_drift > 0.0
     assert deadline_drift * 10.0 <= naive_drift, (deadline_drift, naive_drift)
