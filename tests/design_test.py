@@ -346,7 +346,7 @@ def test_cli_extra_check_out_of_range(tmp_path: Path, capsys: pytest.CaptureFixt
 
 @pytest.mark.parametrize("period_s", [0.007, 0.013, 0.0333])
 def test_integrator_exactly_at_one_for_any_period(period_s: float) -> None:
-    b = design(parse_config(f"[design]\nperiod_s = {period_s}\n"))
+    b = design(parse_config(f"[design]\nperiod_s = {period_s}\n[loop]\nperiod_s = {period_s}\n"))
     for pt in b.points:
         for _, _, Kd in pt.simplified:
             assert Kd.dt == period_s
