@@ -270,32 +270,27 @@ def generate_keys(directory: str | Path) -> dict[str, Path]:
     }
 
 
-def _load_public(directory: str | Path, name: str) -> bytes:
+def _load_certificate(directory: str | Path, name: str) -> tuple[bytes, bytes | None]:
     from zmq.auth import load_certificate
 
     path = Path(directory) / name
     try:
-        public, _secret = load_certificate(path)
+        return load_certificate(path)
     except (OSError, ValueError) as exc:
         raise ControlError(
             f"CURVE key {path}: cannot be loaded ({exc}); expected a directory made by "
             "`aero-rt keys DIR`"
         ) from None
-    return public
+
+
+def _load_public(directory: str | Path, name: str) -> bytes:
+    return _load_certificate(directory, name)[0]
 
 
 def _load_keys(directory: str | Path, name: str) -> tuple[bytes, bytes]:
-    from zmq.auth import load_certificate
-
-    path = Path(directory) / name
-    try:
-        public, secret = load_certificate(path)
-    except (OSError, ValueError) as exc:
-        raise ControlError(
-            f"CURVE key {path}: cannot be loaded ({exc}); expected a directory made by "
-            "`aero-rt keys DIR`"
-        ) from None
+    public, secret = _load_certificate(directory, name)
     if secret is None:
+        path = Path(directory) / name
         raise ControlError(f"CURVE key {path}: holds no secret key; expected a *.key_secret file")
     return public, secret
 
