@@ -114,12 +114,7 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = _config(args)
-    period_s = cfg.loop.period_s
-    if abs(cfg.design.period_s - period_s) > 1e-12:
-        raise AeroRtError(
-            f"config: loop.period_s {period_s:g} s and design.period_s {cfg.design.period_s:g} s "
-            "differ: the bank is discretised for the design period"
-        )
+    period_s = cfg.loop.period_s  # the config loader checks it equals design.period_s
     duration = args.duration if args.duration is not None else cfg.loop.duration_s
     if not (math.isfinite(duration) and duration > 0.0):
         raise AeroRtError(f"--duration {duration}: expected a number of seconds > 0")
