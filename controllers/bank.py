@@ -28,12 +28,26 @@ Conditioning on the applied voltage (bumpless transfer and anti-windup)
 
     Unsaturated, the active controller's mismatch is zero and (*) is the plain controller:
     conditioning never changes the linear design. ``L_i`` is the steady-state Kalman
-    (predictor) gain of the pair ``(A_i, C_i)`` (:func:`tracking_gain`), so ``A_i - L_i C_i``
-    is stable: the integrators of the weights (one pole at ``z = 1`` per channel) and the
-    Tustin images of the fast poles (near ``z = 0`` and on the negative real axis) are all
-    observed through the output. This is why conditioning fits these 9-10 state
-    controllers with integrators, where the textbook alternatives do not: Hanus'
-    self-conditioned form runs on the controller's zeros, ``A - B D^-1 C``, and ``K_f`` is
+    (predictor) gain of the pair ``(A_i, C_i)`` (:func:`tracking_gain`), with the output
+    weight set per role:
+
+    * anti-windup (active controller) in volts, ``R = 0.01 I``: the mismatch is the
+      saturation excess, a quantity in volts against the motors' limit;
+    * bumpless (inactive controllers) in error units, ``R = 0.03 diag(D_i D_i')`` rad^2:
+      the mismatch is the difference between two controllers, and weighing ``D_j d`` volts
+      as an error ``d`` makes the tracking equally fast on the pitch elements (``D`` about
+      200-245 V/rad) and the yaw ones (about 17 V/rad), and independent of each
+      controller's gain. Weighted in volts, the inactive pitch element is pulled hard
+      enough that its integrator is set against the proportional kick of a saturated step
+      and, once it takes over, the pitch creeps back at the slow integral rate (default
+      pitch IAE on the paper profile 214.8 deg s in volts, 154.5 in error units).
+
+    Either way ``A_i - L_i C_i`` is stable: the integrators of the weights (one pole at
+    ``z = 1`` per channel) and the Tustin images of the fast poles (near ``z = 0`` and on
+    the negative real axis) are all observed through the output. This is why
+    conditioning fits these 9-10 state controllers with integrators, where the textbook
+    alternatives do not: Hanus' self-conditioned
+    form runs on the controller's zeros, ``A - B D^-1 C``, and ``K_f`` is
     strictly proper in continuous time, so Tustin puts its zeros at infinity on the unit
     circle (``z = -1``; for the paper's bank the largest ``|z|`` of ``A - B D^-1 C`` is
     1.0000): a conditioned inactive controller would never converge. Resetting or holding
@@ -97,9 +111,13 @@ FAULT_STATE = 2
 #: diverged (the motors saturate at 24 V; windup without anti-windup stays far below this).
 STATE_LIMIT_V = 1.0e6
 
-#: Tracking-gain weights of :func:`tracking_gain` (state noise per unit, output noise).
+#: Tracking-gain weights of :func:`tracking_gain`: state noise per unit, and output
+#: noise in volts^2 (the anti-windup gain of the active controller).
 _TRACK_Q = 1.0
 _TRACK_R = 1.0e-2
+#: Output weight in error units, rad^2, of the bumpless gain of the inactive controllers
+#: (``tracking_gain(..., r=_TRACK_R_ERROR, error_units=True)``).
+_TRACK_R_ERROR = 3.0e-2
 
 
 @dataclass(frozen=True)
@@ -196,15 +214,20 @@ def assemble_blocks(blocks: Sequence[Mapping[str, Any]], n_in: int = 2,
     return Realisation(A, B, C, D)
 
 
-def tracking_gain(real: Realisation, q: float = _TRACK_Q, r: float = _TRACK_R) -> np.ndarray:
+def tracking_gain(real: Realisation, q: float = _TRACK_Q, r: float = _TRACK_R,
+                  error_units: bool = False) -> np.ndarray:
     """Gain ``L`` of the conditioning observer (*) of the module docstring.
 
     The steady-state Kalman predictor gain of ``(A, C)``: with ``P`` the stabilising
     solution of the filter Riccati equation ``P = A P A' - A P C' (C P C' + R)^-1 C P A' +
     Q`` (``Q = q I``, ``R = r I``; scipy's ``solve_discrete_are`` on the dual pair),
     ``L = A P C' (C P C' + R)^-1``, so that ``A - L C`` has all eigenvalues inside the
-    unit circle. Each SISO block of a simplified controller gets its own gain (the blocks
-    are decoupled in ``A``, ``C``, ``Q`` and ``R``).
+    unit circle. With ``error_units`` the output weight is ``R = r diag(D D')``: a mismatch
+    of ``D_j d`` volts on voltage ``j`` weighs as an error ``d`` (a zero row of ``D`` falls
+    back to ``r`` in volts^2); scaling the controller's output by ``k`` then scales ``L``
+    by ``1/k`` and leaves ``A - L C`` unchanged. Each SISO block of a simplified
+    controller gets its own gain (the blocks are decoupled in ``A``, ``C``, ``Q`` and
+    ``R``).
 
     Parameters
     ----------
@@ -212,6 +235,8 @@ def tracking_gain(real: Realisation, q: float = _TRACK_Q, r: float = _TRACK_R) -
         The controller; ``(A, C)`` must be detectable (true for a minimal realisation).
     q, r : float
         State and output weights; a small ``r`` gives fast tracking.
+    error_units : bool
+        Read ``r`` in error units (rad^2, through ``D``) instead of volts^2.
 
     Returns
     -------
@@ -223,7 +248,11 @@ def tracking_gain(real: Realisation, q: float = _TRACK_Q, r: float = _TRACK_R) -
         return np.zeros((0, m))
     A, C = real.A, real.C
     Q = q * np.eye(n)
-    R = r * np.eye(m)
+    if error_units:
+        d2 = np.sum(real.D * real.D, axis=1)
+        R = r * np.diag(np.where(d2 > 0.0, d2, 1.0))
+    else:
+        R = r * np.eye(m)
     P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)
     return np.asarray(A @ P @ C.T @ np.linalg.inv(C @ P @ C.T + R))
 
@@ -306,6 +335,9 @@ class SwitchedBank:
         ``(L, 2)`` equilibrium voltages (eq. 19).
     realisations : tuple of Realisation
         The discrete controllers in use (simplified or full).
+    gains, aw_gains : tuple of numpy.ndarray
+        Conditioning gains of each controller when inactive (bumpless, error units) and
+        when active (anti-windup, volts); see :func:`tracking_gain`.
     """
 
     def __init__(self, realisations: Sequence[Realisation], u_eq: np.ndarray,
@@ -334,10 +366,11 @@ class SwitchedBank:
         except ValueError as exc:
             raise BankFileError(f"bank: {exc}; regenerate with `aero-rt design --out FILE`"
                                 ) from None
-        gains = []
+        gains, aw_gains = [], []
         for i, rl in enumerate(self.realisations):
             try:
-                gains.append(tracking_gain(rl))
+                aw_gains.append(tracking_gain(rl))
+                gains.append(tracking_gain(rl, r=_TRACK_R_ERROR, error_units=True))
             except (ValueError, np.linalg.LinAlgError):
                 raise BankFileError(
                     f"bank point {i + 1}: no stable conditioning gain (the controller's "
@@ -345,6 +378,7 @@ class SwitchedBank:
                     f"realisation; regenerate with `aero-rt design --out FILE`"
                 ) from None
         self.gains = tuple(gains)
+        self.aw_gains = tuple(aw_gains)
         self._build()
         self.i_s = 1
         self.fault = 0
@@ -405,8 +439,9 @@ class SwitchedBank:
 
         ``v = [x (n); C x (2L); e (2); v_applied (2); 1]`` and ``w = M_a v = [x+ (n); C x+
         (2L)]`` (the ``C x`` slot of ``v`` feeds the outputs, its columns of ``M_a`` are 0)
-        where, for controller ``i`` with conditioning flag ``f_i`` (anti-windup for the
-        active one, bumpless for the others), (*) of the module docstring expands to
+        where, for controller ``i`` with conditioning flag ``f_i`` and gain ``L_i``
+        (anti-windup flag and gain for the active one, bumpless for the others), (*) of
+        the module docstring expands to
         ``x_i+ = (A_i - f_i L_i C_i) x_i + (B_i - f_i L_i D_i) e + f_i L_i (v - u_eq_i)``.
         A switch swaps ``M_a`` in O(1).
         """
@@ -426,8 +461,9 @@ class SwitchedBank:
         self._M: list[np.ndarray] = []
         for active in range(L):
             top = np.zeros((n, k + 5))
-            for i, (rl, g, sl) in enumerate(zip(self.realisations, self.gains, self._slices,
-                                                strict=True)):
+            for i, (rl, gb, ga, sl) in enumerate(zip(self.realisations, self.gains,
+                                                     self.aw_gains, self._slices, strict=True)):
+                g = ga if i == active else gb
                 f = 1.0 if (self.antiwindup if i == active else self.bumpless) else 0.0
                 top[sl, sl] = rl.A - f * g @ rl.C
                 top[sl, k:k + 2] = rl.B - f * g @ rl.D
