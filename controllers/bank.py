@@ -33,14 +33,14 @@ Conditioning on the applied voltage (bumpless transfer and anti-windup)
 
     * anti-windup (active controller) in volts, ``R = 0.01 I``: the mismatch is the
       saturation excess, a quantity in volts against the motors' limit;
-    * bumpless (inactive controllers) in error units, ``R = 0.03 diag(D_i D_i')`` rad^2:
+    * bumpless (inactive controllers) in error units, ``R = 0.01 diag(D_i D_i')`` rad^2:
       the mismatch is the difference between two controllers, and weighing ``D_j d`` volts
       as an error ``d`` makes the tracking equally fast on the pitch elements (``D`` about
       200-245 V/rad) and the yaw ones (about 17 V/rad), and independent of each
       controller's gain. Weighted in volts, the inactive pitch element is pulled hard
       enough that its integrator is set against the proportional kick of a saturated step
       and, once it takes over, the pitch creeps back at the slow integral rate (default
-      pitch IAE on the paper profile 214.8 deg s in volts, 154.5 in error units).
+      pitch IAE on the paper profile 214.8 deg s in volts, 177.0 in error units).
 
     Either way ``A_i - L_i C_i`` is stable: the integrators of the weights (one pole at
     ``z = 1`` per channel) and the Tustin images of the fast poles (near ``z = 0`` and on
@@ -117,7 +117,7 @@ _TRACK_Q = 1.0
 _TRACK_R = 1.0e-2
 #: Output weight in error units, rad^2, of the bumpless gain of the inactive controllers
 #: (``tracking_gain(..., r=_TRACK_R_ERROR, error_units=True)``).
-_TRACK_R_ERROR = 3.0e-2
+_TRACK_R_ERROR = 1.0e-2
 
 
 @dataclass(frozen=True)

@@ -142,12 +142,12 @@ def test_error_unit_gain_is_stable_and_independent_of_the_controller_gain(
 ) -> None:
     for pt in data["points"]:
         for real in (assemble_blocks(pt["simplified"]), Realisation.from_dict(pt["full"])):
-            L = tracking_gain(real, r=0.03, error_units=True)
+            L = tracking_gain(real, r=0.01, error_units=True)
             poles = np.sort_complex(np.linalg.eigvals(real.A - L @ real.C))
             assert np.max(np.abs(poles)) < 1.0
             # the output scaled by 10 (C and D): the gain scales by 1/10, A - L C is unchanged
             big = Realisation(real.A, real.B, 10.0 * real.C, 10.0 * real.D)
-            L10 = tracking_gain(big, r=0.03, error_units=True)
+            L10 = tracking_gain(big, r=0.01, error_units=True)
             # (exact in theory; 1e-4 covers solve_discrete_are's accuracy, ~5e-6 measured)
             np.testing.assert_allclose(L10, L / 10.0, rtol=1e-4, atol=1e-12)
             # in volts the same scaling changes the conditioning's poles
@@ -163,7 +163,7 @@ def test_bank_conditions_inactive_controllers_in_error_units_and_the_active_in_v
 ) -> None:
     bank = _bank(data)
     for rl, gb, ga in zip(bank.realisations, bank.gains, bank.aw_gains, strict=True):
-        np.testing.assert_allclose(gb, tracking_gain(rl, r=0.03, error_units=True))
+        np.testing.assert_allclose(gb, tracking_gain(rl, r=0.01, error_units=True))
         np.testing.assert_allclose(ga, tracking_gain(rl))
 
 
