@@ -37,10 +37,10 @@ Conditioning on the applied voltage (bumpless transfer and anti-windup)
       the mismatch is the difference between two controllers, and weighing ``D_j d`` volts
       as an error ``d`` makes the tracking equally fast on the pitch elements (``D`` about
       200-245 V/rad) and the yaw ones (about 17 V/rad), and independent of each
-      controller's gain. Weighted in volts, the inactive pitch element is pulled hard
-      enough that its integrator is set against the proportional kick of a saturated step
-      and, once it takes over, the pitch creeps back at the slow integral rate (default
-      pitch IAE on the paper profile 214.8 deg s in volts, 177.0 in error units).
+      controller's gain. Weighted in volts, the inactive pitch elements are conditioned
+      about 150 times harder, in error terms, than the yaw ones (``(D_pitch /
+      D_yaw)^2``), and the pitch tracks worse after each switch (default pitch IAE on
+      the paper profile 214.8 deg s in volts, 177.0 in error units; docs/bank.md).
 
     Either way ``A_i - L_i C_i`` is stable: the integrators of the weights (one pole at
     ``z = 1`` per channel) and the Tustin images of the fast poles (near ``z = 0`` and on
