@@ -49,16 +49,11 @@ ANTIWINDUP_STEP_DEG = 720.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
-    p.add_argument("--bank", metavar="FILE", help="controller bank file (default: the paper's, "
-                   "designed and cached when missing)")
+    from aero_rt.commands.run import add_scenario_arguments
+
+    add_scenario_arguments(p)
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
                    help="length of the paper scenario, s (default 30: one profile cycle)")
-    p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
-                   help="reference profile (default paper)")
-    p.add_argument("--disturb", action="append", metavar="SPEC",
-                   help="time,kind,amplitude,duration; repeatable; 'none' (default: the run's "
-                   "default pitch push)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="simulator seed (default 0)")
     p.add_argument("--noise-deg", type=float, default=0.0, metavar="X",
                    help="sensor noise standard deviation, deg (default 0)")

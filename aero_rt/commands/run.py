@@ -17,30 +17,35 @@ from typing import Any
 
 from aero_rt.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "build_run", "run"]
+__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "run"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--driver", default="sim://", metavar="URL",
-                   help="device URL (default sim://; e.g. qflex2-serial:///dev/ttyACM0)")
+def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """Options that pick a scenario, shared by ``aero-rt run`` and ``aero-rt report``."""
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
     p.add_argument("--bank", metavar="FILE", help="controller bank file (default: the paper's, "
                    "designed and cached when missing)")
-    p.add_argument("--duration", type=float, metavar="S", help="run length, s (default: "
-                   "loop.duration_s, 30)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="simulated device only: advance one period per tick, as fast as possible")
     p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
                    help="reference profile (default paper: Figure 6-like)")
     p.add_argument("--disturb", action="append", metavar="SPEC",
                    help="time,kind,amplitude,duration (kind pitch_torque|pitch_kick|yaw_torque); "
                    "repeatable; 'none' for no disturbance (default: one pitch push at 17 s)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--driver", default="sim://", metavar="URL",
+                   help="device URL (default sim://; e.g. qflex2-serial:///dev/ttyACM0)")
+    add_scenario_arguments(p)
+    p.add_argument("--duration", type=float, metavar="S", help="run length, s (default: "
+                   "loop.duration_s, 30)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated device only: advance one period per tick, as fast as possible")
     p.add_argument("--record", metavar="FILE.csv", help="write the tick record to a CSV file")
     p.add_argument("--rt", choices=("auto", "fifo", "deadline", "none"),
                    help="real-time policy (default: loop.rt, auto)")
     p.add_argument("--seed", type=int, metavar="N", help="simulator seed")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
     p.add_argument("--no-bumpless", action="store_true", help="switch without bumpless transfer")
     p.add_argument("--no-antiwindup", action="store_true", help="no anti-windup")
     p.add_argument("--hysteresis-deg", type=float, metavar="X", help="switching hysteresis, deg")
