@@ -23,10 +23,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 
 from controllers.errors import DesignError, PairingError
-from controllers.statespace import StateSpace, minreal
+from controllers.statespace import StateSpace, decouple_blocks, minreal
 
 __all__ = [
     "laurent_coefficients",
@@ -122,11 +121,8 @@ def laurent_coefficients(sys: StateSpace, tol: float = 1e-10) -> dict[int, np.nd
     T, Q, k = _zero_block(sys.A, tol)
     B = Q.T @ sys.B
     C = sys.C @ Q
-    N, X, A1 = T[:k, :k], T[:k, k:], T[k:, k:]
-    if 0 < k < n:
-        Y = sla.solve_sylvester(N, -A1, -X)  # [[I, Y], [0, I]] decouples the blocks
-        B = np.vstack([B[:k] - Y @ B[k:], B[k:]])
-        C = np.hstack([C[:, :k], C[:, :k] @ Y + C[:, k:]])
+    N, A1 = T[:k, :k], T[k:, k:]
+    B, C = decouple_blocks(T, B, C, k)
     B0, C0, B1, C1 = B[:k], C[:, :k], B[k:], C[:, k:]
     out: dict[int, np.ndarray] = {}
     term = B0

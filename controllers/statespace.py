@@ -214,6 +214,25 @@ def _sqrt_psd(W: np.ndarray) -> np.ndarray:
         return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
 
 
+def decouple_blocks(
+    T: np.ndarray, B: np.ndarray, C: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Decouple a block upper-triangular ``T = [[T11, T12], [0, T22]]`` (``T11`` is k x k).
+
+    Solves the Sylvester equation ``T11 Y - Y T22 = -T12``, so that the similarity
+    ``[[I, Y], [0, I]]`` makes ``T`` block diagonal, and returns the input and output
+    matrices ``(B, C)`` in the decoupled coordinates. Needs ``T11`` and ``T22`` to share no
+    eigenvalue (true for a sorted Schur form split between distinct sets).
+    """
+    n = T.shape[0]
+    if not 0 < k < n:
+        return B, C
+    Y = sla.solve_sylvester(T[:k, :k], -T[k:, k:], -T[:k, k:])
+    B = np.vstack([B[:k] - Y @ B[k:], B[k:]])
+    C = np.hstack([C[:, :k], C[:, :k] @ Y + C[:, k:]])
+    return B, C
+
+
 def balanced(sys: StateSpace, marginal_tol: float = 1e-7, hsv_tol: float = 1e-12) -> StateSpace:
     """A balanced realisation, continuous time; poles with ``Re >= -tol`` kept apart.
 
@@ -234,11 +253,8 @@ def balanced(sys: StateSpace, marginal_tol: float = 1e-7, hsv_tol: float = 1e-12
     T, Z, ns = sla.schur(sys.A, output="real", sort=lambda re, im: re < -tol)
     B = Z.T @ sys.B
     C = sys.C @ Z
-    A11, A12, A22 = T[:ns, :ns], T[:ns, ns:], T[ns:, ns:]
-    if 0 < ns < n:
-        X = sla.solve_sylvester(A11, -A22, -A12)  # [[I, X], [0, I]] decouples the blocks
-        B = np.vstack([B[:ns] - X @ B[ns:], B[ns:]])
-        C = np.hstack([C[:, :ns], C[:, :ns] @ X + C[:, ns:]])
+    A11, A22 = T[:ns, :ns], T[ns:, ns:]
+    B, C = decouple_blocks(T, B, C, ns)
     blocks_A: list[np.ndarray] = []
     blocks_B: list[np.ndarray] = []
     blocks_C: list[np.ndarray] = []
