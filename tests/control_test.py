@@ -6,6 +6,7 @@ Real ZeroMQ sockets on loopback throughout; CURVE with keys made by the real com
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import math
 import threading
@@ -251,24 +252,31 @@ def test_a_failing_handler_becomes_an_error_reply_and_the_server_keeps_serving()
     assert server.handler_errors == 2
 
 
+@contextlib.contextmanager
+def _served(server: ControlServer) -> Iterator[None]:
+    """Poll ``server`` from a thread every 5 ms (as the loop would) while the block runs."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            server.poll()
+            time.sleep(0.005)
+
+    th = threading.Thread(target=loop)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+
+
 def test_send_request_round_trip_and_timeout_message() -> None:
     handler = Handler()
     with ControlServer("tcp://127.0.0.1:0", handler) as server:
-        stop = threading.Event()
-
-        def loop() -> None:
-            while not stop.is_set():
-                server.poll()
-                time.sleep(0.005)
-
-        th = threading.Thread(target=loop)
-        th.start()
-        try:
+        with _served(server):
             assert send_request(server.last_endpoint, {"cmd": "status"}) == {
                 "ok": True, "cmd": "status"}
-        finally:
-            stop.set()
-            th.join()
         with pytest.raises(ControlError, match=r"no reply from the control socket at .* within "
                                                r"0\.2 s; is `aero-rt run` running"):
             send_request(server.last_endpoint, {"cmd": "status"}, timeout_s=0.2)
@@ -393,25 +401,13 @@ def test_inject_cli_prints_the_reply_and_exit_codes(capsys) -> None:
         return next(replies)
 
     with ControlServer("tcp://127.0.0.1:0", handler) as server:
-        stop = threading.Event()
-
-        def loop() -> None:
-            while not stop.is_set():
-                server.poll()
-                time.sleep(0.005)
-
-        th = threading.Thread(target=loop)
-        th.start()
-        try:
-            ep = server.last_endpoint
+        ep = server.last_endpoint
+        with _served(server):
             assert cli.main(["inject", "pitch", "--torque", "0.4", "--duration", "0.2",
                              "--control", ep]) == 0
             assert capsys.readouterr().out.strip() == "ok t_s=3.142 kind=pitch_torque"
             assert cli.main(["inject", "pitch", "--kick", "0.5", "--control", ep]) == 1
             assert capsys.readouterr().err.strip() == "refused: disturb: driver cannot inject"
-        finally:
-            stop.set()
-            th.join()
         assert cli.main(["inject", "status", "--control", ep, "--timeout", "0.2"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("aero-rt inject: error: no reply from the control socket")
