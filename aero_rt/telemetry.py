@@ -24,7 +24,7 @@ import math
 import os
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Self
 
 import msgpack
 import numpy as np
@@ -153,7 +153,25 @@ def _bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
         ) from None
 
 
-class Publisher:
+class _SocketOwner:
+    """Owns one ZeroMQ socket: ``close()`` (linger 0, idempotent) and context-manager use."""
+
+    _sock: Any = None
+
+    def close(self) -> None:
+        """Close the socket; queued messages are discarded (linger 0). Idempotent."""
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Publisher(_SocketOwner):
     """Publishes one message per tick on an XPUB socket; never blocks, counts drops.
 
     Parameters
@@ -234,20 +252,9 @@ class Publisher:
         self.sent += 1
         return True
 
-    def close(self) -> None:
-        """Close the socket (queued messages are discarded: linger 0). Idempotent."""
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
-
-    def __enter__(self) -> Publisher:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
-class Subscriber:
+class Subscriber(_SocketOwner):
     """Reads the stream: a SUB socket that connects (and reconnects) to a publisher.
 
     Parameters
@@ -324,14 +331,3 @@ class Subscriber:
             out.extend(self.recv_batch(n - len(out), min(left, 0.1)))
         return out
 
-    def close(self) -> None:
-        """Close the socket. Idempotent."""
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
-
-    def __enter__(self) -> Subscriber:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
