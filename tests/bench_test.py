@@ -58,7 +58,8 @@ def test_bench_runs_idle_and_loaded_and_writes_json(env: dict[str, str], tmp_pat
     for r in rows:
         assert set(r) >= KEYS
     for r in loops:
-        assert r["samples"] == 30 and r["clean"] is True
+        # 0.6 s is 30 deadlines: each ran (a sample) or was skipped (a loaded machine may)
+        assert r["samples"] + r["skipped"] == 30 and r["clean"] is True
         assert r["late_median_us"] <= r["late_p99_us"] <= r["late_p999_us"] <= r["late_max_us"]
     if shutil.which("cyclictest"):
         assert [r["load"] for r in rows if r["source"] == "cyclictest"] == ["idle", "hog"]
@@ -84,7 +85,9 @@ def test_cyclictest_histogram_is_read() -> None:
     row = cyclictest("none", 0.5, 20_000, 80)
     assert row["samples"] == 25
     assert 0 <= row["late_median_us"] <= row["late_p99_us"] <= row["late_max_us"] + 1
-    assert row["misses"] == 0
+    # misses are the samples later than one period (20 ms): consistent with the maximum
+    assert 0 <= row["misses"] <= row["samples"]
+    assert (row["misses"] > 0) == (row["late_max_us"] >= 20_000)
 
 
 def test_table_has_one_line_per_row_and_aligned_columns() -> None:

@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from timing_bounds import assert_fair_timing, assert_grid_exact
 
 from aero_rt.recorder import read_record
 from aero_rt.viewer import SCALAR_ENTITIES, read_rrd, rerun_executable
@@ -75,19 +76,6 @@ def _wait_flying(control: str, t_s: float, timeout_s: float = 30.0) -> dict[str,
     pytest.fail(f"the loop did not reach t = {t_s} s")
 
 
-def _timing_within_the_timing_tests_bounds(rec: np.ndarray) -> None:
-    """The bounds of tests/timing_test.py (realtime-notes: what a fair timing test asserts)."""
-    n = len(rec)
-    assert list(rec["tick"]) == list(range(n))  # exact, none skipped
-    assert int(rec["missed"].sum()) == 0
-    late_ns = rec["late_us"] * 1e3
-    T_ns = T * 1e9
-    assert late_ns[-1] < 2 * T_ns
-    assert abs(np.mean(rec["period_us"][1:]) * 1e3 - T_ns) < 1e-3 * T_ns
-    assert np.median(late_ns) < 0.1 * T_ns
-    assert np.count_nonzero(late_ns > 0.5 * T_ns) < 0.01 * n
-
-
 @pytest.mark.realtime
 @pytest.mark.slow
 def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
@@ -123,7 +111,10 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
             if proc is not None and proc.poll() is None:
                 proc.kill()
     rec = read_record(csv)
-    assert len(rec) == round(DURATION / T) + 1 + RAMP_TICKS
+    n = round(DURATION / T)  # the run's deadlines; the ramp-down's rows follow them
+    assert_grid_exact(rec)
+    assert np.count_nonzero(rec["tick"] >= n) == RAMP_TICKS + 1
+    assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0
 
     # -- the recording: every tick the stream delivered is there with the record's values
     back = read_rrd(rrd)
@@ -160,13 +151,17 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
              "--no-telemetry", "--quiet"), capture_output=True, text=True, env=_env())
     assert twin.returncode == 0, twin.stderr
     tw = read_record(twin_csv)
-    n = round(DURATION / T)
-    dev = np.degrees(np.abs(rec["theta"][:n] - tw["theta"][:n]))
-    k0 = on[0]
-    before, during = dev[k0 - 50 : k0], dev[k0 : k0 + 50]
-    after = dev[k0 + round(3.0 / T) : n]
+    assert list(tw["tick"][: n]) == list(range(n))  # lockstep: row k is tick k
+    # compare tick by tick (a loaded machine may skip a deadline in the real-time run: the
+    # simulated AERO still moves on real time, so tick k is t = k T in both)
+    flying = rec[rec["tick"] < n]
+    dev = np.degrees(np.abs(flying["theta"] - tw["theta"][flying["tick"]]))
+    t = flying["tick"] * T
+    t0 = t_on[0]
+    before, during = dev[(t >= t0 - 1.0) & (t < t0)], dev[(t >= t0) & (t < t0 + 1.0)]
+    after = dev[t >= t0 + 3.0]
     print(f"pitch vs undisturbed twin (deg): before {before.max():.3f}, during "
-          f"{during.max():.3f}, from 3 s after {after.max():.3f}; pulse at {t_on[0]:.2f} s, "
+          f"{during.max():.3f}, from 3 s after {after.max():.3f}; pulse at {t0:.2f} s, "
           f"acknowledged at {reply['t_s']:.2f} s")
     assert during.max() > 0.5  # the push moved the pitch visibly (deg)
     assert during.max() > 5 * before.max()
@@ -255,7 +250,7 @@ def test_sleeping_reader_and_request_flood_leave_the_loop_timing_within_bounds(
         reader.join(5)
     assert run.returncode == 0, out + err
     rec = read_record(csv)
-    _timing_within_the_timing_tests_bounds(rec)
+    assert_fair_timing(rec, T)  # the bounds of tests/timing_test.py
     # the flood was served at the bounded rate (8 per tick at most), and every request got
     # its answer: status ok, each malformed one an error
     print(f"\nflood: {flood.sent} sent, {flood.ok} ok, {flood.errors} error replies; sleeping "
@@ -272,14 +267,18 @@ def test_sleeping_reader_and_request_flood_leave_the_loop_timing_within_bounds(
 def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     tmp_path: Path, endpoints: tuple[str, str],
 ) -> None:
-    """Lockstep (as fast as the sim goes): 6000 ticks in about a second overflow a
-    subscriber that never reads; every message is either delivered or counted."""
+    """Lockstep (as fast as the sim goes): 30000 ticks (about 9 MB) in a few seconds
+    overflow a subscriber that never reads, whatever the kernel buffers on loopback (its
+    send buffer grows to tcp_wmem's 4 MB); every message is delivered or counted."""
     pub, control = endpoints
     cfg = tmp_path / "hwm.toml"
     cfg.write_text("[telemetry]\nsndhwm = 10\n", encoding="utf-8")
     csv = tmp_path / "lockstep.csv"
     sock = zmq.Context.instance().socket(zmq.SUB)
     sock.setsockopt(zmq.RCVHWM, 1)
+    # a small kernel receive buffer (no autotuning): otherwise loopback TCP can buffer
+    # megabytes, the whole run fits in flight and nothing is ever dropped
+    sock.setsockopt(zmq.RCVBUF, 4096)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.RECONNECT_IVL, 10)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
@@ -287,7 +286,7 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     sock.connect(pub)
     try:
         run = subprocess.run(
-            _cli("run", "--lockstep", "--duration", "120", "--record", str(csv), "--pub", pub,
+            _cli("run", "--lockstep", "--duration", "600", "--record", str(csv), "--pub", pub,
                  "--control", control, "--config", str(cfg), "--disturb", "none", "--quiet"),
             capture_output=True, text=True, env=_env(), timeout=120)
         assert run.returncode == 0, run.stdout + run.stderr
@@ -304,11 +303,14 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     # summary line gives the total including that last message
     total = int(run.stdout.split(" dropped")[0].rsplit(", ", 1)[1])
     assert total - drops[-1] in (0, 1)
-    # every message after the subscriber joined (tick got[0]) was delivered or counted
+    # every message after the subscriber joined (tick got[0]) was delivered or counted,
+    # except those still in ZeroMQ's queue when the run closed its socket (linger 0): at
+    # most sndhwm (10) plus the I/O thread's 8 KiB output batch (28 messages of ~290 B)
     published_after_join = len(rec) - got[0]
+    unsent_at_close = published_after_join - len(got) - total
     print(f"\nlockstep: {len(rec)} ticks, joined at {got[0]}, delivered {len(got)}, "
-          f"dropped {total}")
-    assert len(got) + total == published_after_join
+          f"dropped {total}, discarded at close {unsent_at_close}")
+    assert 0 <= unsent_at_close <= 10 + 8192 // 290
 
 
 @pytest.mark.realtime

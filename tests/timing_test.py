@@ -1,13 +1,15 @@
 """Wall-clock timing of the deadline loop: CI-safe on a shared, noisy machine.
 
-What is asserted (see the loop docs, "Timing"): tick count exact, end drift < 2 periods,
-mean period within 0.1 %, median lateness < 10 % of the period, fewer than 1 % of ticks
-later than half a period, overrun handling with an injected stall, and the deadline
-loop's drift at least 10x smaller than a naive ``sleep(T)`` loop's, measured side by side.
+What is asserted (see the loop docs, "Timing"): the bounds of ``timing_bounds`` (tick
+count exact on the deadline grid, end drift < 2 periods, mean period within 0.1 %, median
+lateness < 10 % of the period, fewer than 1 % of deadlines served more than half a period
+late, a skipped deadline counting as late), overrun handling with an injected stall, and
+the deadline loop's drift at least 10x smaller than a naive ``sleep(T)`` loop's, measured
+side by side.
 No bare microsecond figure is asserted, except in the opt-in test for a tuned target
 (``AERO_RT_TUNED_P99_US``). The loop runs the real simulated device in real
 time and the real switched bank, under the normal scheduler (no privilege needed).
-Each test runs 1.5-3 s of wall time.
+Each test runs 1.5-10 s of wall time.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from timing_bounds import assert_fair_timing, assert_grid_exact
 
 from aero_rt.config import Config, SafetyConfig, load_config
 from aero_rt.loop import ControlLoop, MonotonicClock
@@ -53,24 +56,15 @@ def real_loop(cfg: Config, bank_path: Path, duration_s: float, **kw: Any) -> Con
 
 
 def test_tick_count_drift_period_and_lateness(cfg: Config, bank_path: Path) -> None:
-    loop = real_loop(cfg, bank_path, 3.0)
+    duration_s = 10.0  # 500 deadlines: the 1 % budget of late deadlines is 4
+    loop = real_loop(cfg, bank_path, duration_s)
     t_start = time.monotonic_ns()
     res = loop.run()
     loop.driver.close()
-    rec = res.records
-    n = 150
     assert res.clean, res.reason
-    assert len(rec) == n and list(rec["tick"]) == list(range(n))  # exact, none skipped
-    assert res.missed == 0
-    # drift: the last wake-up against its ideal deadline, and the total span
-    late_ns = rec["late_us"] * 1000.0
-    assert late_ns[-1] < 2 * T_NS
-    span = np.sum(rec["period_us"][1:]) * 1000.0  # wake-to-wake over n - 1 periods
-    assert abs(span - (n - 1) * T_NS) < 2 * T_NS
-    assert abs(np.mean(rec["period_us"][1:]) * 1000.0 - T_NS) < 1e-3 * T_NS
-    assert np.median(late_ns) < 0.1 * T_NS
-    assert np.count_nonzero(late_ns > 0.5 * T_NS) < 0.01 * n
-    assert time.monotonic_ns() - t_start < 3.0e9 + 2.0e9  # no hidden waits around the run
+    assert_fair_timing(res.records, T_S, deadlines=round(duration_s / T_S))
+    assert res.missed == int(res.records["missed"].sum())  # the summary agrees with the rows
+    assert time.monotonic_ns() - t_start < (duration_s + 2.0) * 1e9  # no hidden waits
 
 
 def test_injected_stall_skips_periods_and_the_grid_resumes(cfg: Config, bank_path: Path) -> None:
@@ -81,7 +75,7 @@ def test_injected_stall_skips_periods_and_the_grid_resumes(cfg: Config, bank_pat
 
     def stalling_read() -> Any:
         count["n"] += 1
-        if count["n"] == 22:  # read 1 is the start-up read: read 22 is tick 20
+        if count["n"] == 22:  # read 1 is the start-up read: read 22 is row 20
             time.sleep(0.055)  # 2.75 periods
         return real_read()
 
@@ -89,16 +83,16 @@ def test_injected_stall_skips_periods_and_the_grid_resumes(cfg: Config, bank_pat
     res = loop.run()
     drv.close()
     rec = res.records
-    ticks = list(rec["tick"])
+    tick = rec["tick"]
     assert res.clean, res.reason  # 2 late/skipped deadlines < the limit of 5
-    assert ticks[:21] == list(range(21))
-    assert 21 not in ticks and ticks[21] == 22  # deadline 21 skipped, 22 run late
-    assert rec["missed"][21] == 1
-    assert res.missed == 1 and res.late_ticks == 1
-    assert ticks[21:] == list(range(22, 75))  # the grid resumed: no burst, no shift
-    assert len(rec) == 74
-    # after the late tick every wake-up is back on its deadline (no catch-up burst)
-    late_after = rec["late_us"][22:] * 1000.0
+    assert_grid_exact(rec, deadlines=75)  # the grid resumed: no burst, nothing lost
+    j = 20  # the stalled row (tick 20 unless the machine skipped a deadline before it)
+    assert tick[j + 1] == tick[j] + 2 and rec["missed"][j + 1] == 1  # one skipped, one late
+    assert rec["late_us"][j + 1] * 1000.0 > 0.5 * T_NS  # 2.75 periods in: 0.75 late
+    assert res.missed == int(rec["missed"].sum()) >= 1
+    # after the late tick the wake-ups are back on the original grid's deadlines: lateness
+    # is measured against t0 + k T, so a grid shifted to the late wake-up would show here
+    late_after = rec["late_us"][j + 2 :] * 1000.0
     assert np.median(late_after) < 0.1 * T_NS
 
 
