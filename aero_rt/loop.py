@@ -483,7 +483,7 @@ class ControlLoop:
         c_thr, c_psr, c_vp, c_vy = buf["theta_ref"], buf["psi_ref"], buf["v_pitch"], buf["v_yaw"]
         c_is, c_d, c_late, c_comp = buf["i_s"], buf["d_pitch"], buf["late_us"], buf["compute_us"]
         c_miss, c_fault, c_drops = buf["missed"], buf["fault"], buf["drops"]
-        c_per = buf["period_us"]
+        c_per, c_wire = buf["period_us"], buf["wire_errors"]
         y, r = self.y, self.r
         T = self.period_ns
         lockstep = bool(getattr(drv, "lockstep", False))
@@ -629,6 +629,7 @@ class ControlLoop:
             c_vp[i], c_vy[i] = applied
             c_is[i] = bank.i_s
             c_fault[i] = fault | bank.fault
+            c_wire[i] = drv.wire_errors
             c_comp[i] = (clock.now_ns() - wake) * 1e-3
             i += 1
             self.n = i

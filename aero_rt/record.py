@@ -12,7 +12,7 @@ import numpy as np
 __all__ = ["FIELDS", "FIELD_NAMES", "RECORD_DTYPE", "SCHEMA_VERSION"]
 
 #: Bumped whenever a field is added, removed or changes meaning.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
@@ -31,6 +31,7 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("fault", "i4", "", "controller/safety fault bits (0 = none)"),
     ("drops", "i8", "", "telemetry messages dropped so far (never blocks the tick)"),
     ("period_us", "f8", "us", "wake-up to wake-up time since the previous tick (0 on the first)"),
+    ("wire_errors", "i8", "", "driver transactions with no valid reply so far (0 with no wire)"),
 )
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)

@@ -16,6 +16,7 @@ Entities (angles in degrees, the human edge; everything else as in the record):
 ``/timing/late_us``         wake-up lateness, us; ``compute_us``
 ``/period/period_us``       wake-up to wake-up, us (own view: it would flatten the timing plot)
 ``/counters/missed``        periods skipped; ``drops`` (publisher), ``fault`` bits,
+                            ``wire_errors`` (driver transactions with no valid reply),
                             ``lost`` (ticks that never reached the bridge)
 ``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m
 ==========================  ===================================================
@@ -78,6 +79,7 @@ SCALAR_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] =
     ("counters/missed", "missed", 1.0, "missed periods", (214, 39, 40)),
     ("counters/drops", "drops", 1.0, "stream drops (publisher)", (140, 86, 75)),
     ("counters/fault", "fault", 1.0, "fault bits", (227, 119, 194)),
+    ("counters/wire_errors", "wire_errors", 1.0, "wire errors (driver)", (188, 189, 34)),
     ("disturbance/d_pitch", "d_pitch", 1.0, "pitch disturbance (N m)", (127, 127, 127)),
 )
 _OPTIONAL_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] = (

@@ -236,6 +236,14 @@ class AeroDriver(ABC):
             raise DriverNotActive(f"driver {self.scheme}:// is closed: open it before inject()")
         self._inject(disturbance)
 
+    @property
+    def wire_errors(self) -> int:
+        """Transactions with the device that got no valid reply, since open (a count that
+        never decreases). 0 for backends with no wire of their own to lose a reply on (the
+        simulator; the Quanser SDK, whose failures raise instead); the loop records it every
+        tick (the record's ``wire_errors``)."""
+        return 0
+
     def describe(self) -> str:
         """A one-line description for logs and status output."""
         return f"{self.scheme}://"

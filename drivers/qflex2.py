@@ -395,6 +395,11 @@ class Qflex2Driver(AeroDriver):
         """Transactions that got no valid reply in time."""
         return self.timeouts + self.bad_replies
 
+    @property
+    def wire_errors(self) -> int:
+        """The contract's count: :attr:`failed_transactions` (timeouts and bad replies)."""
+        return self.timeouts + self.bad_replies
+
     def describe(self) -> str:
         e = self.errors
         lost = ", ".join(f"{k} {v}" for k, v in e.items() if v)

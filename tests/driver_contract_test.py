@@ -368,3 +368,18 @@ def _no_stray_sigint() -> Iterator[None]:
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGINT, previous)
+
+
+def test_wire_error_count_is_a_never_decreasing_integer(make: Callable[[], AeroDriver]) -> None:
+    """The loop records ``wire_errors`` every tick: an int >= 0 that only grows (0 for a
+    backend with no wire; the qflex2 backends' own counting is tested in emulator_test)."""
+    with make() as d:
+        d.activate()
+        seen = [d.wire_errors]
+        for _ in range(5):
+            d.read()
+            d.write(0.0, 0.0)
+            seen.append(d.wire_errors)
+        d.deactivate()
+    assert all(isinstance(n, int) and n >= 0 for n in seen)
+    assert seen == sorted(seen)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from timing_bounds import assert_grid_exact
 
 from drivers.base import DriverState
 from drivers.bridge import BRIDGE_WATCHDOG_MS
@@ -177,6 +179,7 @@ def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
     assert injected > 5
     assert drv.errors["crc_errors"] == injected
     assert drv.bad_replies == injected and drv.timeouts == drv.stale_replies
+    assert drv.wire_errors == injected + drv.timeouts  # the count the loop records
     stale = sum(1 for m in ms if m.status & STATUS_NO_REPLY)
     assert 0 < stale <= injected
     assert all(m.t_s == p.t_s for p, m in itertools.pairwise(ms)
@@ -192,6 +195,7 @@ def test_dropped_replies_are_timeouts(emulator: Factory) -> None:
     assert emu.bridge.stats.dropped > 5
     assert drv.timeouts == emu.bridge.stats.dropped + drv.stale_replies
     assert drv.errors["crc_errors"] == 0
+    assert drv.wire_errors == drv.timeouts  # no bad replies: every loss was a timeout
 
 
 def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory) -> None:
@@ -540,6 +544,13 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     assert procs["A"].returncode == 0, why["A"]
     assert procs["B"].returncode == 0, why["B"]
     a, b = _record(tmp_path / "A.csv"), _record(tmp_path / "B.csv")
+    # the wire errors are in the record as they happen: a running count on the faulty wire,
+    # the driver's own total at close (after the last row only the 0 V write and at most 3
+    # amplifiers-off frames remain, so at most 4 more), and none on the simulator
+    failed = int(re.search(r"transactions, (\d+) failed", out["A"][1]).group(1))  # type: ignore[union-attr]
+    assert np.all(np.diff(a["wire_errors"]) >= 0) and a["wire_errors"][-1] > 10
+    assert 0 <= failed - a["wire_errors"][-1] <= 4, (failed, a["wire_errors"][-1])
+    assert not np.any(b["wire_errors"])
     # the same ticks of the deadline grid (a loaded machine may skip a period in one run)
     _, ia, ib = np.intersect1d(a["tick"], b["tick"], return_indices=True)
     assert len(ia) >= 990 and a["t_s"][-1] >= 19.9 and b["t_s"][-1] >= 19.9
@@ -559,7 +570,7 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     assert "TRIPPED: driver" in out["C"][0] and "went away" in out["C"][0], why["C"]
     c = _record(tmp_path / "C.csv")
     assert len(c) > 50 and c["fault"][-1] != 0 and np.all(c["fault"][:-1] == 0)
-    assert np.all(np.diff(c["tick"]) == 1)  # every tick up to the trip is recorded
+    assert_grid_exact(c)  # every tick up to the trip is recorded (or counted as skipped)
     assert emu_c.returncode == 0 and "port closed (vanish)" in out_c[0]
     assert _aero_rt_processes_holding(pty_c) == []  # nothing left running on that port
     assert "amplifiers off at exit" in out_c[0]
@@ -571,5 +582,6 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     assert "no reply within 5 ms" in out["D"][0], why["D"]
     d = _record(tmp_path / "D.csv")
     assert len(d) > 50 and d["fault"][-1] != 0 and np.all(d["fault"][:-1] == 0)
+    assert d["wire_errors"][0] == 0 and d["wire_errors"][-1] >= 8  # the stall, as it happened
     assert "1 watchdog stops" in out_d[0]  # the bridge stopped the motors by itself
     assert "amplifiers off at exit" in out_d[0]

@@ -289,3 +289,21 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
     # from the 5th second on (after the first switches and injections have happened)
     assert counts[-1] - counts[4] <= 1
     assert heap[-1] - heap[4] < 2048  # bytes, over 950 ticks
+
+
+class _LossyDriver(FakeDriver):
+    """A fake device whose wire loses a reply on every third read."""
+
+    @property
+    def wire_errors(self) -> int:
+        return self.reads // 3
+
+
+def test_the_drivers_wire_error_count_is_recorded_on_every_tick() -> None:
+    drv = _LossyDriver()
+    loop, _, _ = make_loop(drv, duration_s=0.4)
+    rec = loop.run().records
+    # read 0 is the start-up read; row k is recorded after read k + 1
+    assert list(rec["wire_errors"]) == [(k + 2) // 3 for k in range(len(rec))]
+    plain, _, _ = make_loop(FakeDriver(), duration_s=0.2)
+    assert not np.any(plain.run().records["wire_errors"])  # the contract's default: 0
