@@ -97,6 +97,8 @@ LED_GREEN = (0.0, 1.0, 0.0)
 LED_RED = (1.0, 0.0, 0.0)
 
 _REPLY_LEN = 5 + 1 + 4 + FRAME_LEN + 2  # framed TRANSFER_REPLY, 63 bytes
+#: Reply wait off the tick path (open handshake, amplifiers on/off), s.
+_SETUP_REPLY_WAIT_S = 0.1
 
 
 # --------------------------------------------------------------------------- transports
@@ -483,7 +485,7 @@ class Qflex2Driver(AeroDriver):
         # A bridge may need a while after the port opens (an Arduino resets on open and runs
         # its boot loader first): keep asking, with a longer per-reply wait, up to the budget.
         tick_timeout = self.timeout_s
-        self.timeout_s = max(tick_timeout, 0.1)
+        self.timeout_s = max(tick_timeout, _SETUP_REPLY_WAIT_S)
         deadline = time.monotonic() + self.open_timeout_s
         try:
             if self.hello:
@@ -585,16 +587,30 @@ class Qflex2Driver(AeroDriver):
             self._stopping = False
 
     def _set_amplifiers(self, on: bool) -> None:
+        """Switch the amplifiers: re-send the (idempotent) frame until it is acknowledged,
+        up to 3 times, each with the open handshake's reply wait of at least 100 ms.
+
+        This is off the tick path (before the loop's first deadline, or on the way to the
+        safe state), so it can afford a wait that rides out a scheduling hiccup of the link
+        (a loaded host delays the USB or pty hand-over by tens of ms); at the tick's own
+        5 ms such a hiccup made a start-up fail. Off is sent with 0 V, and the bridge turns
+        the motors off by itself after 100 ms without a valid transfer anyway.
+        """
         self._cmd.enable = bool(on)
         self._cmd.led = LED_GREEN if on else LED_RED
         if not on:
             self._cmd.v_pitch = self._cmd.v_yaw = 0.0
-        for _ in range(3):  # the frame is idempotent: re-send until acknowledged
-            if self._transfer() is not None:
-                return
+        tick_timeout = self.timeout_s
+        self.timeout_s = max(tick_timeout, _SETUP_REPLY_WAIT_S)
+        try:
+            for _ in range(3):
+                if self._transfer() is not None:
+                    return
+        finally:
+            self.timeout_s = tick_timeout
         raise DriverTimeout(
             f"{self.url}: amplifiers {'on' if on else 'off'} not acknowledged by the bridge "
-            f"({self._last_failure})"
+            f"in 3 tries ({self._last_failure})"
         )
 
     # ------------------------------------------------------------------ URL
