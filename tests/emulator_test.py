@@ -210,6 +210,23 @@ def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory)
     assert drv.stale_replies == drv.timeouts  # each late reply arrived later, thrown away
 
 
+def test_amplifier_switching_rides_out_a_slow_link_the_tick_path_does_not(
+    emulator: Factory,
+) -> None:
+    """Every reply 30 ms late (a loaded host's USB or pty hand-over): open and the
+    amplifiers on/off, off the tick path, wait up to 100 ms per reply and succeed; a tick's
+    read keeps its 5 ms and counts the late reply as lost."""
+    emu = emulator(WireFaults(delay_rate=1.0, delay_s=0.03), seed=8)
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+        drv.activate()
+        assert drv.state is DriverState.ACTIVE
+        before = drv.timeouts
+        m = drv.read()
+        assert m.status & STATUS_NO_REPLY and drv.timeouts == before + 1
+        drv.deactivate()
+        assert drv.state is DriverState.INACTIVE
+
+
 def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
     emu = emulator(WireFaults(garbage_rate=0.3), seed=6)
     with open_driver(f"qflex2-serial://{emu.path}") as drv:
