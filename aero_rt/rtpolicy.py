@@ -20,7 +20,9 @@
     Normal scheduling.
 
 Memory is locked (``mlockall(MCL_CURRENT | MCL_FUTURE)``) when ``loop.lock_memory`` is set
-and allowed; a refusal is reported, not fatal. Unless the request is ``none``, the process
+and allowed; a refusal is reported, not fatal. It is locked before the policy is raised,
+so that paging the process in (86 ms of kernel work here) runs under the normal scheduler
+instead of holding a CPU at real-time priority. Unless the request is ``none``, the process
 also holds ``/dev/cpu_dma_latency`` at 0 while it runs (``loop.hold_cpu_latency``), the
 PM-QoS request cyclictest makes by default: it keeps the CPUs out of idle states whose
 exit costs hundreds of microseconds and leaves the caches cold (measured here under
@@ -265,6 +267,14 @@ def apply_policy(
     if requested not in POLICIES:
         raise RtPolicyError(f"--rt {requested!r}: expected one of {', '.join(POLICIES)}")
     threads = _native_threads()
+    # Lock memory first, still under the normal scheduler: mlockall pages in the whole
+    # process (about 260 MB, 86 ms of kernel work for `aero-rt run` here), and at a real-time
+    # priority that would hold a CPU against everything else real-time on the machine (a
+    # bridge's USB or pty hand-over, an emulator, another loop) for as long.
+    if memory_lock:
+        locked, note = lock_memory()
+    else:
+        locked, note = False, "loop.lock_memory = false"
     res: RtResult
     if requested == "none":
         res = RtResult(requested, "normal", "normal scheduling (--rt none)")
@@ -295,10 +305,7 @@ def apply_policy(
                 failures.append(err)
                 res = RtResult(requested, "normal", "normal scheduling", failures)
     res.threads = threads
-    if memory_lock:
-        res.memory_locked, res.memory_note = lock_memory()
-    else:
-        res.memory_note = "loop.lock_memory = false"
+    res.memory_locked, res.memory_note = locked, note
     if cpu_latency and requested != "none":
         res.cpu_latency_held, res.cpu_latency_note = hold_cpu_latency()
     return res
