@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from timing_bounds import assert_grid_exact
+from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 from drivers.base import DriverState
 from drivers.bridge import BRIDGE_WATCHDOG_MS
@@ -495,11 +495,12 @@ def _emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
     return _start_emulate(*args)
 
 
-def _run(driver: str, bank: Path, record: Path, duration: float) -> subprocess.Popen[str]:
+def _run(driver: str, bank: Path, record: Path, duration: float,
+         *config: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "run", "--driver", driver, "--bank", str(bank),
          "--duration", str(duration), "--disturb", "none", "--record", str(record),
-         "--no-telemetry", "--quiet", "--rt", "auto"],
+         "--no-telemetry", "--quiet", "--rt", "auto", *config],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
     )
 
@@ -540,16 +541,21 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
                    check=True, capture_output=True, cwd=REPO, timeout=120)
     emu_a, pty_a = _emulate("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",
                             "--garbage-rate", "0.02")
+    # A, B and C are about tracking, counting and a vanished port, not about the limits:
+    # they run on the shared-machine config and A's wire tolerates 50 failed transactions,
+    # so that a host stall cannot trip them; D, about the wire's limit, has the defaults
+    shared = ("--config", SHARED_MACHINE_CONFIG)
     procs = {
-        "A": _run(f"qflex2-serial://{pty_a}", bank, tmp_path / "A.csv", 20.0),
-        "B": _run("sim://", bank, tmp_path / "B.csv", 20.0),
+        "A": _run(f"qflex2-serial://{pty_a}?max_bad=50", bank, tmp_path / "A.csv", 20.0,
+                  *shared),
+        "B": _run("sim://", bank, tmp_path / "B.csv", 20.0, *shared),
     }
     out = {k: _finish(p) for k, p in procs.items()}
     emu_a.send_signal(2)
     out_a = _finish(emu_a, 10)
     emu_c, pty_c = _emulate("--vanish-after", "3")
     emu_d, pty_d = _emulate("--stall-after", "3")
-    procs["C"] = _run(f"qflex2-serial://{pty_c}", bank, tmp_path / "C.csv", 10.0)
+    procs["C"] = _run(f"qflex2-serial://{pty_c}", bank, tmp_path / "C.csv", 10.0, *shared)
     procs["D"] = _run(f"qflex2-serial://{pty_d}", bank, tmp_path / "D.csv", 10.0)
     out.update({k: _finish(procs[k]) for k in "CD"})
     out_c = _finish(emu_c, 10)  # exits by itself once its port vanished

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt.cli import build_parser
 from aero_rt.commands.run import build_run
@@ -176,7 +177,7 @@ def test_realtime_run_streams_and_obeys_control(env: dict[str, str], tmp_path: P
     path = tmp_path / "rt.csv"
     proc = subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "run", "--duration", "20", "--pub", pub, "--control",
-         ctl, "--record", str(path), "--disturb", "none"],
+         ctl, "--record", str(path), "--disturb", "none", "--config", SHARED_MACHINE_CONFIG],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
     try:
@@ -216,6 +217,7 @@ def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> N
     path = tmp_path / "sig.csv"
     proc = subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "run", "--duration", "20", "--no-telemetry",
+         "--config", SHARED_MACHINE_CONFIG,
          "--record", str(path), "--disturb", "none"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
@@ -248,6 +250,21 @@ def test_deploy_example_config_is_valid() -> None:
     cfg = load_config(Path(__file__).resolve().parent.parent / "deploy" / "example.toml")
     assert cfg.loop.rt == "fifo" and cfg.bank.voltage_limit == 18.0
     assert cfg.loop.period_s == cfg.design.period_s
+
+
+def test_shared_machine_config_is_the_default_but_for_two_limits() -> None:
+    """The end-to-end runs' config (tests/shared_machine.toml) changes only the overrun and
+    stale-timestamp limits, so those runs fly exactly the default controller."""
+    import dataclasses
+
+    from aero_rt.config import load_config
+
+    default, shared = load_config(), load_config(SHARED_MACHINE_CONFIG)
+    assert shared.loop.max_consecutive_misses == 25 and shared.safety.stale_ticks == 25
+    assert dataclasses.replace(shared.loop, max_consecutive_misses=5) == default.loop
+    assert dataclasses.replace(shared.safety, stale_ticks=5) == default.safety
+    for section in ("plant", "design", "sim", "bank", "telemetry"):
+        assert getattr(shared, section) == getattr(default, section), section
 
 
 def test_busy_telemetry_port_is_a_one_line_error(env: dict[str, str]) -> None:

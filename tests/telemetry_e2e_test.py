@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from timing_bounds import assert_fair_timing, assert_grid_exact
+from timing_bounds import SHARED_MACHINE_CONFIG, assert_fair_timing, assert_grid_exact
 
 from aero_rt.recorder import read_record
 from aero_rt.viewer import SCALAR_ENTITIES, read_rrd, rerun_executable
@@ -93,7 +93,7 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
         run = subprocess.Popen(
             _cli("run", "--duration", str(DURATION), "--record", str(csv), "--pub", pub,
                  "--control", control, "--profile", str(flat_profile), "--disturb", "none",
-                 "--seed", "0", "--quiet"),
+                 "--seed", "0", "--quiet", "--config", SHARED_MACHINE_CONFIG),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
         _wait_flying(control, 5.0)
         injected = subprocess.run(
@@ -322,7 +322,8 @@ def test_inject_reference_step_then_stop_ramps_down_and_exits_cleanly(
     csv = tmp_path / "stop.csv"
     run = subprocess.Popen(
         _cli("run", "--duration", "30", "--record", str(csv), "--pub", pub, "--control",
-             control, "--profile", str(flat_profile), "--disturb", "none", "--quiet"),
+             control, "--profile", str(flat_profile), "--disturb", "none", "--quiet",
+             "--config", SHARED_MACHINE_CONFIG),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
         _wait_flying(control, 1.0)
@@ -376,7 +377,8 @@ def test_disturb_on_a_hardware_backend_is_refused_with_a_clear_reply(
         tty = line.split(" on ", 1)[1].split()[0]
         csv = tmp_path / "hw.csv"
         run = subprocess.Popen(
-            _cli("run", "--driver", f"qflex2-serial://{tty}", "--duration", "4", "--record",
+            _cli("run", "--driver", f"qflex2-serial://{tty}?max_bad=50", "--config",
+                 SHARED_MACHINE_CONFIG, "--duration", "4", "--record",
                  str(csv), "--pub", pub, "--control", control, "--disturb", "none", "--quiet"),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
         _wait_flying(control, 1.0)

@@ -18,9 +18,16 @@ allowance of a few late deadlines, never of zero.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-__all__ = ["assert_fair_timing", "assert_grid_exact", "late_deadlines"]
+__all__ = ["SHARED_MACHINE_CONFIG", "assert_fair_timing", "assert_grid_exact", "late_deadlines"]
+
+#: The config for end-to-end real-time runs whose subject is not the supervisor's limits:
+#: the defaults with the overrun and stale-timestamp limits raised past the host stalls of a
+#: shared machine (the file says why, and where each limit is tested instead).
+SHARED_MACHINE_CONFIG = str(Path(__file__).with_name("shared_machine.toml"))
 
 
 def late_deadlines(rec: np.ndarray, period_s: float) -> int:
