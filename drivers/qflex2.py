@@ -49,6 +49,7 @@ import logging
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from typing import Any
 
 from drivers.base import AeroDriver, DriverState, Measurement
@@ -400,7 +401,7 @@ class Qflex2Driver(AeroDriver):
     @property
     def wire_errors(self) -> int:
         """The contract's count: :attr:`failed_transactions` (timeouts and bad replies)."""
-        return self.timeouts + self.bad_replies
+        return self.failed_transactions
 
     def describe(self) -> str:
         e = self.errors
@@ -484,10 +485,8 @@ class Qflex2Driver(AeroDriver):
     def _handshake(self) -> None:
         # A bridge may need a while after the port opens (an Arduino resets on open and runs
         # its boot loader first): keep asking, with a longer per-reply wait, up to the budget.
-        tick_timeout = self.timeout_s
-        self.timeout_s = max(tick_timeout, _SETUP_REPLY_WAIT_S)
         deadline = time.monotonic() + self.open_timeout_s
-        try:
+        with self._setup_replies():
             if self.hello:
                 payload = self._exchange(HELLO, b"", HELLO_REPLY)
                 while payload is None and time.monotonic() < deadline:
@@ -530,9 +529,18 @@ class Qflex2Driver(AeroDriver):
                 raise DriverTimeout(f"{self.url}: the bridge stopped answering on open "
                                     f"({self._last_failure})")
             self._sample(*first)
+        self.consecutive_bad = 0
+
+    @contextlib.contextmanager
+    def _setup_replies(self) -> Iterator[None]:
+        """Off the tick path (open, amplifiers on/off): wait at least
+        :data:`_SETUP_REPLY_WAIT_S` for each reply, then back to the tick's ``timeout_s``."""
+        tick_timeout = self.timeout_s
+        self.timeout_s = max(tick_timeout, _SETUP_REPLY_WAIT_S)
+        try:
+            yield
         finally:
             self.timeout_s = tick_timeout
-        self.consecutive_bad = 0
 
     def _close(self) -> None:
         try:
@@ -600,14 +608,10 @@ class Qflex2Driver(AeroDriver):
         self._cmd.led = LED_GREEN if on else LED_RED
         if not on:
             self._cmd.v_pitch = self._cmd.v_yaw = 0.0
-        tick_timeout = self.timeout_s
-        self.timeout_s = max(tick_timeout, _SETUP_REPLY_WAIT_S)
-        try:
+        with self._setup_replies():
             for _ in range(3):
                 if self._transfer() is not None:
                     return
-        finally:
-            self.timeout_s = tick_timeout
         raise DriverTimeout(
             f"{self.url}: amplifiers {'on' if on else 'off'} not acknowledged by the bridge "
             f"in 3 tries ({self._last_failure})"
