@@ -33,6 +33,15 @@ def _time(fn: Callable[[], object], n: int, sleep_s: float = 0.0) -> tuple[float
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
+def _subscriber(ctx: zmq.Context, endpoint: str, rcvhwm: int) -> zmq.Socket:  # type: ignore[type-arg]
+    """A SUB socket on every topic with a receive queue of ``rcvhwm`` (0: unbounded)."""
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVHWM, rcvhwm)
+    sub.connect(endpoint)
+    return sub
+
+
 def measure(n: int = 20_000, n_sleep: int = 200) -> dict[str, tuple[float, float]]:
     """Median and p99 (us) of each call; see the module docstring."""
     from aero_rt.control import ControlServer
@@ -52,10 +61,7 @@ def measure(n: int = 20_000, n_sleep: int = 200) -> dict[str, tuple[float, float
             lambda: pub.publish(row, extra), n_sleep, 0.02)
 
     with Publisher("tcp://127.0.0.1:0", sndhwm=100_000) as pub:
-        sub = ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.setsockopt(zmq.RCVHWM, 0)
-        sub.connect(pub.last_endpoint)
+        sub = _subscriber(ctx, pub.last_endpoint, rcvhwm=0)
         time.sleep(0.3)
 
         # the subscriber's queue is unbounded (RCVHWM 0) and read afterwards: all delivered
@@ -65,10 +71,7 @@ def measure(n: int = 20_000, n_sleep: int = 200) -> dict[str, tuple[float, float
         sub.close(linger=0)
 
     with Publisher("tcp://127.0.0.1:0", sndhwm=1) as pub:
-        sub = ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.setsockopt(zmq.RCVHWM, 1)
-        sub.connect(pub.last_endpoint)
+        sub = _subscriber(ctx, pub.last_endpoint, rcvhwm=1)
         time.sleep(0.3)
         refused, deadline = 0, time.monotonic() + 10.0
         while refused < 1000 and time.monotonic() < deadline:

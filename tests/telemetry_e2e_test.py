@@ -168,16 +168,25 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
     assert after.size > 0 and after.max() < 0.25 * during.max()
 
 
+def _tick_subscriber(endpoint: str, **options: int) -> zmq.Socket[Any]:
+    """A SUB socket on the tick topic with a one-message queue (RCVHWM 1) and no linger;
+    ``options`` are further socket options by name (``RCVBUF=4096``), set before connect."""
+    sock: zmq.Socket[Any] = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.RCVHWM, 1)
+    sock.setsockopt(zmq.LINGER, 0)
+    for name, value in options.items():
+        sock.setsockopt(getattr(zmq, name), value)
+    sock.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
+    sock.connect(endpoint)
+    return sock
+
+
 class _SleepingReader(threading.Thread):
     """A subscriber that takes one message per second (the queue ahead of it fills)."""
 
     def __init__(self, endpoint: str) -> None:
         super().__init__(daemon=True)
-        self.sock = zmq.Context.instance().socket(zmq.SUB)
-        self.sock.setsockopt(zmq.RCVHWM, 1)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
-        self.sock.connect(endpoint)
+        self.sock = _tick_subscriber(endpoint)
         self.stop = threading.Event()
         self.got = 0
 
@@ -274,16 +283,9 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     cfg = tmp_path / "hwm.toml"
     cfg.write_text("[telemetry]\nsndhwm = 10\n", encoding="utf-8")
     csv = tmp_path / "lockstep.csv"
-    sock = zmq.Context.instance().socket(zmq.SUB)
-    sock.setsockopt(zmq.RCVHWM, 1)
     # a small kernel receive buffer (no autotuning): otherwise loopback TCP can buffer
     # megabytes, the whole run fits in flight and nothing is ever dropped
-    sock.setsockopt(zmq.RCVBUF, 4096)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.setsockopt(zmq.RECONNECT_IVL, 10)
-    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
-    sock.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
-    sock.connect(pub)
+    sock = _tick_subscriber(pub, RCVBUF=4096, RECONNECT_IVL=10, RECONNECT_IVL_MAX=0)
     try:
         run = subprocess.run(
             _cli("run", "--lockstep", "--duration", "600", "--record", str(csv), "--pub", pub,
