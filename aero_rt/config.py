@@ -139,6 +139,14 @@ class BankConfig:
     bumpless: bool = spec(True)
     antiwindup: bool = spec(True)
     simplified: bool = spec(True, doc="use K~_f = P (.) K_f; false: the full K_f")
+    conditioning: str = spec("weight", choices=("weight", "observer", "none"),
+                             doc="anti-windup and bumpless tracking: Hanus on the weight "
+                                 "factor, the observer on the whole controller, or none")
+    u_eq: str = spec("reference", choices=("design", "reference", "measured"),
+                     doc="feedforward of eq. (19) at the active point's theta_eq, at the "
+                         "pitch reference, or at the measured pitch")
+    decouple: str = spec("static", choices=("none", "static"),
+                         doc="static pitch-to-yaw decoupler: V_my -= (K_yp/K_yy) dV_mp")
 
 
 @dataclass(frozen=True)

@@ -1,34 +1,40 @@
-"""Tracking metrics of a run, shared by ``aero-rt report`` and the loop's summary.
+"""Tracking metrics of a run: one definition for ``aero-rt run``'s summary and ``aero-rt report``.
 
-Per axis (pitch, yaw), from the tick records (:data:`aero_rt.record.RECORD_DTYPE`):
+Per axis (pitch, yaw), from the tick records (:data:`aero_rt.record.RECORD_DTYPE`). A
+*level* is a stretch of constant reference: it begins at a reference step (or at the
+run's start) and ends at the next step (or at the run's end).
 
 IAE
     Integral of the absolute tracking error ``|r - y|`` over the run, rad s (left
     rectangles on the record's own time stamps, so skipped periods count for their time).
-Overshoot
-    For every reference step, the largest excursion of ``y`` beyond the new level in the
-    direction of the step, as a percentage of the step size (0 when it never passes the
-    level); the run's figure is the largest over its steps.
-2 % settling time
-    For every reference step, the time from the step until ``y`` enters, for good, the band
-    of +-2 % of the step size around the new level (the last sample outside the band before
-    the next step: the time of the first sample of the final stretch inside the band);
-    ``inf`` when it has not settled when the level ends.
-    The run's figure is the largest over its steps.
+Overshoot, per level
+    The largest excursion of ``y`` beyond the new level in the direction of the step, as a
+    percentage of the step size (0 when it never passes the level).
+2 % settling time, per level
+    The time from the step until ``y`` enters, for good, the band of +-2 % of the step size
+    around the new level; ``inf`` (not settled) when it is outside the band at the level's
+    end. The run's first level has no step: no overshoot, no settling.
+Error at the level's end, per level
+    The largest ``|r - y|`` over the level's last :data:`END_WINDOW_S` (0.2 s): how far
+    from its reference the axis is when the reference moves on.
+Cut short
+    The last level of a run ends with the run, not with a reference step. When it is
+    shorter than the level before it on the same axis, the run's end cut it short: it is
+    labelled so ("cut short", not "not settled"), and it is left out of the run's settling
+    and end-error figures.
 Recovery time
-    After a manual pitch disturbance (the onset of a non-zero ``d_pitch`` in the record,
-    i.e. a torque pulse from the simulator), the time until the deviation is back, for
-    good, within the settling band of the last reference step on that axis before the
-    disturbance (1 deg when there was none); 0 when the disturbance never pushes it out.
-    The deviation is ``y - y_0`` against an undisturbed twin run when one is given (the
-    report does this on the simulator: same seed, same references, no push; this isolates
-    the disturbance from the tracking of later reference steps, and it is measured to the
-    end of the run); otherwise it is ``r - y`` up to the next reference step on that axis
-    (``inf`` when it is not back by then).
+    After a manual pitch disturbance (the onset of a non-zero ``d_pitch`` in the record),
+    the time until the deviation ``y - y_0`` from an *undisturbed twin run* (same seed,
+    same references, no push) is back, for good, within the settling band of the last
+    reference step on that axis before the disturbance (1 deg when there was none); 0 when
+    the disturbance never pushes it out, ``inf`` when it is not back by the run's end.
+    Without a twin the recovery is not measured (``nan``, printed "not measured"):
+    comparing with the reference instead would count the tracking of later steps.
 
-Steps whose level is hit by a disturbance are left out of the overshoot and settling
-figures (the recovery time covers them). Radians and seconds inside; degrees only in
-:func:`format_summary` and :func:`format_table`.
+The run's figures are the largest over its levels; levels hit by a disturbance are left
+out of the overshoot and settling figures (the recovery time covers them) but not of the
+error at the level's end. Radians and seconds inside; degrees only in
+:func:`format_summary`, :func:`format_table` and :func:`format_levels`.
 
 This module imports numpy only.
 """
@@ -44,12 +50,17 @@ import numpy as np
 
 __all__ = [
     "AXES",
+    "END_WINDOW_S",
+    "KEY",
     "AxisMetrics",
+    "LevelMetrics",
     "SwitchSteps",
     "axis_metrics",
     "disturbance_onsets",
+    "format_levels",
     "format_summary",
     "format_table",
+    "levels",
     "overshoot_pct",
     "recovery_time",
     "settling_time",
@@ -65,22 +76,52 @@ AXES: dict[str, tuple[str, str]] = {"pitch": ("theta", "theta_ref"), "yaw": ("ps
 BAND = 0.02
 #: recovery band when no reference step preceded the disturbance, rad (1 deg)
 DEFAULT_RECOVERY_BAND = math.radians(1.0)
+#: the window at a level's end over which its end error is taken, s
+END_WINDOW_S = 0.2
 #: a reference change smaller than this is not a step, rad
 _MIN_STEP = 1e-9
+
+#: what the summary's words mean, printed under it
+KEY = ("key: a level is a stretch of constant reference; overshoot and 2 % settling are "
+       "the largest over the levels that follow a step (levels hit by a disturbance left "
+       "out); end error is the largest |r - y| over a level's last 0.2 s; a last level "
+       "shorter than the one before is cut short by the run's end (left out); recovery is "
+       "measured "
+       "against an undisturbed twin run; \"-\": nothing to measure")
+
+
+@dataclass(frozen=True)
+class LevelMetrics:
+    """One level of one axis (SI: s, rad, %); ``nan`` where there is nothing to measure."""
+
+    t_start_s: float
+    t_end_s: float
+    ref_from: float
+    ref_to: float
+    overshoot_pct: float
+    settling_s: float
+    end_error: float
+    cut_short: bool
+    disturbed: bool
+    ends_run: bool = False
 
 
 @dataclass(frozen=True)
 class AxisMetrics:
-    """Tracking figures of one axis (SI: rad s, %, s); ``nan`` where there is nothing to
-    measure (no step, no disturbance), ``inf`` for never settled / never recovered."""
+    """Tracking figures of one axis (SI: rad s, %, s, rad); ``nan`` where there is nothing
+    to measure (no step, no disturbance, no twin), ``inf`` for never settled / never
+    recovered."""
 
     iae: float
     overshoot_pct: float
     settling_s: float
+    end_error: float
     recovery_s: float
     n_steps: int
+    disturbed: bool = False
+    levels: tuple[LevelMetrics, ...] = ()
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, object]:
         """A plain dict (JSON-friendly)."""
         return asdict(self)
 
@@ -126,6 +167,38 @@ def disturbance_onsets(d_pitch: np.ndarray) -> np.ndarray:
     return np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
 
 
+def levels(t: np.ndarray, y: np.ndarray, r: np.ndarray,
+           onsets: Sequence[int] = ()) -> tuple[LevelMetrics, ...]:
+    """The levels of one axis with their figures (see the module docstring)."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    r = np.asarray(r, dtype=float)
+    n = len(t)
+    if n < 2:
+        return ()
+    dt_last = float(t[-1] - t[-2])
+    bounds = [0, *step_changes(r).tolist(), n]
+    out = []
+    for a, b in itertools.pairwise(bounds):
+        last = b == n
+        t_end = float(t[-1] + dt_last) if last else float(t[b])
+        tail = slice(a + int(np.searchsorted(t[a:b], t_end - END_WINDOW_S - 1e-9)), b)
+        end_error = float(np.max(np.abs(r[tail] - y[tail])))
+        disturbed = any(a <= k < b for k in onsets)
+        r1 = float(r[a])
+        if a == 0:
+            r0 = over = settle = math.nan
+        else:
+            r0 = float(r[a - 1])
+            over = overshoot_pct(y[a:b], r0, r1)
+            settle = settling_time(t[a:b], y[a:b], r1, BAND * abs(r1 - r0))
+        prev = out[-1].t_end_s - out[-1].t_start_s if out else math.inf
+        cut = last and (t_end - float(t[a])) < prev - 0.5 * dt_last
+        out.append(LevelMetrics(float(t[a]), t_end, r0, r1, over, settle, end_error, cut,
+                                disturbed, last))
+    return tuple(out)
+
+
 def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
                  onsets: Sequence[int] = (), y_undisturbed: np.ndarray | None = None,
                  ) -> AxisMetrics:
@@ -138,52 +211,48 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
     onsets : sequence of int
         Sample indices where disturbances begin.
     y_undisturbed : numpy.ndarray, optional
-        The same axis in an undisturbed twin run, sample by sample (recovery baseline).
+        The same axis in an undisturbed twin run, sample by sample (the recovery
+        baseline); without it the recovery is not measured.
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
     r = np.asarray(r, dtype=float)
     n = len(t)
-    if n < 2:
-        return AxisMetrics(math.nan, math.nan, math.nan, math.nan, 0)
-    dt = np.diff(t)
-    iae = float(np.sum(np.abs(r[:-1] - y[:-1]) * dt))
-    steps = step_changes(r)
-    bounds = [*steps.tolist(), n]
     onsets = sorted(int(k) for k in onsets)
-    overs, settles = [], []
-    for a, b in itertools.pairwise(bounds):
-        if any(a <= k < b for k in onsets):
-            continue
-        r0, r1 = float(r[a - 1]), float(r[a])
-        overs.append(overshoot_pct(y[a:b], r0, r1))
-        settles.append(settling_time(t[a:b], y[a:b], r1, BAND * abs(r1 - r0)))
+    if n < 2:
+        return AxisMetrics(math.nan, math.nan, math.nan, math.nan, math.nan, 0, bool(onsets))
+    iae = float(np.sum(np.abs(r[:-1] - y[:-1]) * np.diff(t)))
+    steps = step_changes(r)
+    lv = levels(t, y, r, onsets)
+    stepped = [m for m in lv if not math.isnan(m.ref_from) and not m.disturbed]
+    overs = [m.overshoot_pct for m in stepped]
+    settles = [m.settling_s for m in stepped if not (m.cut_short and math.isinf(m.settling_s))]
+    ends = [m.end_error for m in lv if not m.cut_short]
     recovery = math.nan
     for k in onsets[:1]:
+        if y_undisturbed is None:
+            break
         before = steps[steps <= k]
         if before.size:
             s = int(before[-1])
             band = BAND * abs(float(r[s]) - float(r[s - 1]))
         else:
             band = DEFAULT_RECOVERY_BAND
-        if y_undisturbed is not None:
-            base = np.asarray(y_undisturbed, dtype=float)[:n]
-            recovery = recovery_time(t[k:len(base)], y[k:len(base)] - base[k:], band)
-        else:
-            after = steps[steps > k]
-            end = int(after[0]) if after.size else n
-            recovery = recovery_time(t[k:end], r[k:end] - y[k:end], band)
+        base = np.asarray(y_undisturbed, dtype=float)[:n]
+        recovery = recovery_time(t[k:len(base)], y[k:len(base)] - base[k:], band)
     return AxisMetrics(
         iae=iae,
         overshoot_pct=max(overs) if overs else math.nan,
         settling_s=max(settles) if settles else math.nan,
+        end_error=max(ends) if ends else math.nan,
         recovery_s=recovery,
         n_steps=len(steps),
+        disturbed=bool(onsets),
+        levels=lv,
     )
 
 
-def summarize(records: np.ndarray, period_s: float | None = None,
-              duration_s: float | None = None,
+def summarize(records: np.ndarray, duration_s: float | None = None,
               undisturbed: np.ndarray | None = None) -> dict[str, AxisMetrics]:
     """Per-axis metrics of a run's records.
 
@@ -191,9 +260,6 @@ def summarize(records: np.ndarray, period_s: float | None = None,
     ----------
     records : numpy.ndarray
         Tick records (:data:`aero_rt.record.RECORD_DTYPE`), in time order.
-    period_s : float, optional
-        Unused (the records carry their own time stamps); accepted so that callers can
-        pass the loop period.
     duration_s : float, optional
         Only records with ``t_s < duration_s`` count: leaves out the ramp-down ticks that
         follow the run's duration.
@@ -205,7 +271,6 @@ def summarize(records: np.ndarray, period_s: float | None = None,
     dict
         ``{"pitch": AxisMetrics, "yaw": AxisMetrics}``.
     """
-    del period_s
     rec = records
     if duration_s is not None:
         rec = rec[rec["t_s"] < duration_s - 1e-9]
@@ -252,17 +317,55 @@ def _fmt(v: float, unit: str = "", digits: int = 2, never: str = "not settled") 
     return f"{v:.{digits}f}{unit}"
 
 
-def format_summary(summary: Mapping[str, AxisMetrics]) -> str:
-    """One line per axis, degrees at the edge: ``tracking pitch: IAE 12.3 deg s, ...``."""
+def _recovery(m: AxisMetrics, unit: str = "") -> str:
+    if m.disturbed and math.isnan(m.recovery_s):
+        return "not measured"
+    return _fmt(m.recovery_s, unit, never="not back by the run's end")
+
+
+def _settling(m: AxisMetrics, unit: str = "") -> str:
+    text = _fmt(m.settling_s, unit)
+    cut = m.levels and m.levels[-1].cut_short and math.isinf(m.levels[-1].settling_s)
+    return text + (" (last level cut short)" if cut and len(m.levels) > 1 else "")
+
+
+def format_summary(summary: Mapping[str, AxisMetrics], key: bool = True,
+                   recovery_note: str = "") -> str:
+    """One line per axis, degrees at the edge, then :data:`KEY` (when ``key``).
+
+    ``recovery_note`` follows the recovery figure (e.g. why it is not measured).
+    """
     lines = []
     for axis, m in summary.items():
+        rec = _recovery(m, " s")
+        if recovery_note and m.disturbed:
+            rec += f" ({recovery_note})"
         lines.append(
-            f"tracking {axis}: IAE {_fmt(math.degrees(m.iae), ' deg s', 1)}, overshoot "
-            f"{_fmt(m.overshoot_pct, ' %', 1)}, 2 % settling {_fmt(m.settling_s, ' s')}, "
-            f"recovery after disturbance {_fmt(m.recovery_s, ' s', never='not back')} "
-            f"({m.n_steps} steps)"
+            f"tracking {axis}: IAE {_fmt(math.degrees(m.iae), ' deg s', 1)}; {len(m.levels)} "
+            f"levels: overshoot {_fmt(m.overshoot_pct, ' %', 1)}, 2 % settling "
+            f"{_settling(m, ' s')}, end error {_fmt(math.degrees(m.end_error), ' deg')}; "
+            f"recovery from the push {rec if m.disturbed else '- (no disturbance)'}"
         )
+    if key:
+        lines.append(KEY)
     return "\n".join(lines)
+
+
+def format_levels(summary: Mapping[str, AxisMetrics]) -> str:
+    """A Markdown table of every level of every axis, degrees at the edge."""
+    out = ["| axis | from (s) | reference (deg) | overshoot (%) | 2 % settling (s) | "
+           "end error (deg) | note |", "|---|---|---|---|---|---|---|"]
+    for axis, m in summary.items():
+        for lv in m.levels:
+            note = ", ".join(w for w, on in (("disturbed", lv.disturbed),
+                                             ("cut short by the run's end", lv.cut_short),
+                                             ("ends with the run", lv.ends_run
+                                              and not lv.cut_short)) if on)
+            never = "cut short" if lv.cut_short else "not settled"
+            out.append(f"| {axis} | {lv.t_start_s:.2f} | {math.degrees(lv.ref_to):+.1f} | "
+                       f"{_fmt(lv.overshoot_pct, '', 1)} | {_fmt(lv.settling_s, never=never)} | "
+                       f"{math.degrees(lv.end_error):.2f} | {note} |")
+    return "\n".join(out)
 
 
 def format_table(rows: Mapping[str, Mapping[str, AxisMetrics]],
@@ -278,12 +381,12 @@ def format_table(rows: Mapping[str, Mapping[str, AxisMetrics]],
     """
     cols = list(next(iter(extra.values())).keys()) if extra else []
     head = ["variant", "axis", "IAE (deg s)", "overshoot (%)", "2 % settling (s)",
-            "recovery (s)", *cols]
+            "end error (deg)", "recovery (s)", *cols]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, summary in rows.items():
         for axis, m in summary.items():
             cells = [name, axis, _fmt(math.degrees(m.iae), "", 1), _fmt(m.overshoot_pct, "", 1),
-                     _fmt(m.settling_s), _fmt(m.recovery_s, never="not back")]
+                     _settling(m), _fmt(math.degrees(m.end_error)), _recovery(m)]
             cells += [(extra or {}).get(name, {}).get(c, "") for c in cols]
             out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)

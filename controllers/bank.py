@@ -85,6 +85,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.linalg
 
+from aero_rt.model import PlantParams, equilibrium
 from controllers.errors import BankFileError
 from controllers.scheduling import Scheduler
 
@@ -95,12 +96,14 @@ __all__ = [
     "FAULT_MEASUREMENT",
     "FAULT_STATE",
     "STATE_LIMIT_V",
+    "TRANSFER_HORIZON_TICKS",
     "Realisation",
     "SwitchedBank",
     "assemble_blocks",
     "bumpless_transfer",
     "conditioned_update",
     "tracking_gain",
+    "weight_factored",
 ]
 
 #: Fault bit: the measurement (or reference) was NaN or infinite on this tick.
@@ -110,6 +113,11 @@ FAULT_STATE = 2
 #: Blow-up bound: a controller whose state part of the output exceeds this many volts has
 #: diverged (the motors saturate at 24 V; windup without anti-windup stays far below this).
 STATE_LIMIT_V = 1.0e6
+
+#: Ticks over which :func:`bumpless_transfer` matches the outgoing voltages at a switch
+#: (measured on the paper profile: 1 tick leaves a 29.7 V step on the tick after the
+#: switch, 2 ticks 13.3 V for +3.3 deg s of pitch IAE, 5 ticks +41.6 deg s; docs/bank.md)
+TRANSFER_HORIZON_TICKS = 2
 
 #: Tracking-gain weights of :func:`tracking_gain`: state noise per unit, and output
 #: noise in volts^2 (the anti-windup gain of the active controller).
@@ -134,8 +142,9 @@ class Realisation:
     B: np.ndarray
     C: np.ndarray
     D: np.ndarray
-    #: Moore-Penrose pseudo-inverse of ``C`` (computed once; used at switches)
-    C_pinv: np.ndarray = field(init=False, repr=False, compare=False)
+    #: prediction maps per horizon (:meth:`predictor`, computed once each)
+    _predictors: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(
+        init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         A, B, C, D = (np.atleast_2d(np.asarray(M, dtype=float)) for M in
@@ -154,9 +163,7 @@ class Realisation:
                 raise ValueError(f"realisation: matrix {name} has non-finite entries")
             M.setflags(write=False)
             object.__setattr__(self, name, M)
-        pinv = np.linalg.pinv(C) if C.size else np.zeros((C.shape[1], C.shape[0]))
-        pinv.setflags(write=False)
-        object.__setattr__(self, "C_pinv", pinv)
+        object.__setattr__(self, "_predictors", {})
 
     @property
     def n_states(self) -> int:
@@ -167,6 +174,32 @@ class Realisation:
     def from_dict(cls, d: Mapping[str, Any]) -> Realisation:
         """From a bank file's ``{"A": ..., "B": ..., "C": ..., "D": ...}`` (nested lists)."""
         return cls(*(np.asarray(d[k], dtype=float) for k in "ABCD"))
+
+    def predictor(self, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(O, G, O^+)`` of the outputs over ``horizon`` ticks with the input held.
+
+        ``O = [C; C A; ...; C A^(H-1)]`` and ``G = [D; C B + D; ...]``, so that the outputs
+        ``[u_0; ...; u_(H-1)]`` from state ``x`` under a constant input ``e`` are ``O x +
+        G e``; ``O^+`` is the pseudo-inverse of ``O`` (singular values below 1e-8 of the
+        largest dropped). Computed once per horizon (off the tick path).
+        """
+        got = self._predictors.get(horizon)
+        if got is None:
+            n, (m, p) = self.n_states, self.D.shape
+            O = np.zeros((m * horizon, n))
+            G = np.zeros((m * horizon, p))
+            Ak, S = np.eye(n), np.zeros((n, p))
+            for h in range(horizon):
+                O[m * h:m * h + m] = self.C @ Ak
+                G[m * h:m * h + m] = self.C @ S + self.D
+                S = self.A @ S + self.B
+                Ak = self.A @ Ak
+            pinv = np.linalg.pinv(O, rcond=1e-8) if O.size else np.zeros((n, m * horizon))
+            for M in (O, G, pinv):
+                M.setflags(write=False)
+            got = (O, G, pinv)
+            self._predictors[horizon] = got
+        return got
 
     def output(self, x: np.ndarray, e: np.ndarray) -> np.ndarray:
         """``u = C x + D e``."""
@@ -212,6 +245,54 @@ def assemble_blocks(blocks: Sequence[Mapping[str, Any]], n_in: int = 2,
         D[j, k] += r.D[0, 0]
         s += q
     return Realisation(A, B, C, D)
+
+
+def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
+                    ) -> tuple[Realisation, np.ndarray]:
+    """A controller as the product of its factors, ``K = K_d (-K_inf)`` (eq. 9, 24), with
+    the Hanus self-conditioning gain of its weight factor.
+
+    The realisation is the series connection: the ``K_inf`` part (the kept elements
+    ``-K_inf,jj`` of eq. 8 when ``simplified``, the whole ``-K_inf`` otherwise) runs on the
+    error and drives the weight ``K_d = (A_w, B_w, C_w, D_w)``, whose output is the
+    voltage. The weight is biproper (``D_w`` invertible), so the shaped-plant input that
+    would have produced the applied voltage ``v`` is ``z^r = D_w^-1 (v - C_w x_w)``, and the
+    weight's state driven by ``z^r`` instead of its own ``z`` is Hanus' conditioned weight:
+    ``x_w+ = A_w x_w + B_w z + B_w D_w^-1 (v - u)``. In the form (*) of the module
+    docstring this is the gain ``L = [0; B_w D_w^-1]``; ``A - L C`` is then block
+    triangular with the ``K_inf`` poles and the weight's zeros (``|z| <= 0.9947`` for eq.
+    25 at 50 Hz): stable, so a conditioned controller converges. Unsaturated and active,
+    ``v = u`` and the controller is the linear design.
+
+    Parameters
+    ----------
+    factors : mapping
+        A bank point's ``factors`` (``weights``, ``inf_simplified``, ``inf_full``; see
+        :mod:`controllers.bankfile`).
+    simplified : bool
+        ``K~_f`` (eq. 8) or the full ``K_f``.
+
+    Returns
+    -------
+    realisation : Realisation
+        States ``[x_inf; x_w]``.
+    gain : numpy.ndarray
+        ``(n, 2)`` Hanus gain ``[0; B_w D_w^-1]``.
+    """
+    from controllers.statespace import StateSpace, assemble, series
+
+    w = tuple((int(el["input"]), int(el["output"]), StateSpace.from_dict(el))
+              for el in factors["weights"])
+    Kd = assemble(w, 2, 2)
+    if simplified:
+        inf = assemble(tuple((int(el["output"]), int(el["output"]), StateSpace.from_dict(el))
+                             for el in factors["inf_simplified"]), 2, 2)
+    else:
+        inf = StateSpace.from_dict(factors["inf_full"])
+    prod = series(inf, Kd)
+    n1 = inf.n_states
+    L = np.vstack([np.zeros((n1, 2)), Kd.B @ np.linalg.inv(Kd.D)])
+    return Realisation(prod.A, prod.B, prod.C, prod.D), L
 
 
 def tracking_gain(real: Realisation, q: float = _TRACK_Q, r: float = _TRACK_R,
@@ -280,15 +361,23 @@ def conditioned_update(real: Realisation, L: np.ndarray, x: np.ndarray, e: np.nd
 
 def bumpless_transfer(old: Realisation, x_old: np.ndarray, new: Realisation,
                       x_new: np.ndarray, e: np.ndarray, u_eq_old: np.ndarray,
-                      u_eq_new: np.ndarray) -> np.ndarray:
+                      u_eq_new: np.ndarray, horizon: int = 1) -> np.ndarray:
     """State of the incoming controller at a switch, so the voltage does not step.
 
-    The old controller would command ``v = u_eq_old + C_o x_o + D_o e`` at this tick; the
-    new state is the one nearest ``x_new`` (least Euclidean change) for which the new
-    controller commands the same voltage: ``x = x_new + C_n^+ (v - u_eq_new - C_n x_new -
-    D_n e)``. A pure function of both controllers, their states and the error; with the
-    inactive controllers tracked by (*), the change is small, and it makes the switching
-    tick exactly continuous.
+    Over the next ``horizon`` ticks, with the error held at ``e``, the old controller
+    would command ``v_h = u_eq_old + C_o A_o^h x_o + G_o,h e`` (``G_h = C sum_{i<h} A^i B +
+    D``); the new state is ``x = x_new + O_n^+ m``, the least-squares change that makes
+    the new controller's predicted voltages ``u_eq_new + O_n x + G_n e`` match them
+    (``O = [C; C A; ...; C A^(H-1)]``, ``m`` the predicted mismatch; the pseudo-inverse
+    drops singular values below 1e-8 of the largest, and gives the least change when the
+    match is exact). With ``horizon = 1`` this is the least Euclidean change that makes the
+    switching tick exactly continuous, ``x_new + C_n^+ (v - u_eq_new - C_n x_new - D_n
+    e)``; a one-tick match can put the change into the controller's fast modes (the
+    Tustin images of its fast poles, on the negative real axis) and move the bump to the
+    next tick (measured: 0.35 V at the switch, 3.9 V one tick later on a slewed square
+    wave); two ticks halve that step, longer horizons cost tracking because the error
+    does not hold still during a saturated step (:data:`TRANSFER_HORIZON_TICKS`,
+    docs/bank.md). A pure function of both controllers, their states and the error.
 
     Parameters
     ----------
@@ -299,16 +388,21 @@ def bumpless_transfer(old: Realisation, x_old: np.ndarray, new: Realisation,
     e : numpy.ndarray
         Error ``r - y`` at this tick.
     u_eq_old, u_eq_new : numpy.ndarray
-        Their equilibrium voltages (eq. 19).
+        Their feedforward voltages (eq. 19).
+    horizon : int
+        Ticks ``H`` over which the voltages are matched.
 
     Returns
     -------
     numpy.ndarray
         The incoming controller's state.
     """
-    v = u_eq_old + old.C @ x_old + old.D @ e
-    mismatch = v - u_eq_new - new.C @ x_new - new.D @ e
-    return np.asarray(x_new + new.C_pinv @ mismatch)
+    Oo, Go, _ = old.predictor(horizon)
+    On, Gn, On_pinv = new.predictor(horizon)
+    du = np.tile(np.asarray(u_eq_old, dtype=float) - np.asarray(u_eq_new, dtype=float),
+                 horizon)
+    mismatch = Oo @ x_old + Go @ e - On @ x_new - Gn @ e + du
+    return np.asarray(x_new + On_pinv @ mismatch)
 
 
 class SwitchedBank:
@@ -341,7 +435,9 @@ class SwitchedBank:
     """
 
     def __init__(self, realisations: Sequence[Realisation], u_eq: np.ndarray,
-                 theta_eq: Sequence[float], bank_cfg: BankConfig) -> None:
+                 theta_eq: Sequence[float], bank_cfg: BankConfig, *,
+                 weight_gains: Sequence[np.ndarray] | None = None,
+                 plant: PlantParams | None = None) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
                 f"bank: expected one controller per equilibrium point, got "
@@ -360,12 +456,55 @@ class SwitchedBank:
         self.voltage_limit = float(bank_cfg.voltage_limit)
         self.bumpless = bool(bank_cfg.bumpless)
         self.antiwindup = bool(bank_cfg.antiwindup)
+        self.conditioning = str(bank_cfg.conditioning)
+        self.u_eq_mode = str(bank_cfg.u_eq)
+        self.decouple = str(bank_cfg.decouple)
+        needs_plant = self.u_eq_mode != "design" or self.decouple != "none"
+        if needs_plant and plant is None:
+            raise BankFileError(
+                f"bank: [bank] u_eq = {self.u_eq_mode!r}, decouple = {self.decouple!r} need "
+                f"the design plant (the bank's config.plant), the bank has none; "
+                f"regenerate with `aero-rt design --out FILE`"
+            )
+        #: eq. (19): u_eq(theta) = cos(theta) * ueq_per_cos; static decoupler gain, V/V
+        self._ueq_per_cos = (0.0, 0.0)
+        self.decoupler_gain = 0.0
+        if plant is not None:
+            _, u1 = equilibrium(0.0, plant)
+            self._ueq_per_cos = (float(u1[0]), float(u1[1]))
+            if self.decouple == "static":
+                self.decoupler_gain = -plant.Kyp / plant.Kyy
         try:
             self.scheduler = Scheduler(self.theta_eq, math.radians(bank_cfg.hysteresis_deg),
                                        bank_cfg.dwell_s)
         except ValueError as exc:
             raise BankFileError(f"bank: {exc}; regenerate with `aero-rt design --out FILE`"
                                 ) from None
+        self.gains, self.aw_gains = self._conditioning_gains(weight_gains)
+        #: ticks over which :func:`bumpless_transfer` matches the voltages
+        self._horizon = TRANSFER_HORIZON_TICKS
+        for rl in self.realisations:
+            rl.predictor(self._horizon)  # off the tick path
+        self._build()
+        self.i_s = 1
+        self.fault = 0
+        self.switched = False
+        self.reset(np.zeros(2), np.zeros(2))
+
+    def _conditioning_gains(self, weight_gains: Sequence[np.ndarray] | None,
+                            ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+        """Gains of (*) for the inactive (bumpless) and the active (anti-windup) role."""
+        if self.conditioning == "weight":
+            if weight_gains is None or len(weight_gains) != self.n_points:
+                raise BankFileError(
+                    "bank: [bank] conditioning = 'weight' needs the controllers' factors "
+                    "(K_d and K_inf apart); regenerate with `aero-rt design --out FILE`"
+                )
+            g = tuple(np.asarray(L, dtype=float) for L in weight_gains)
+            return g, g
+        if self.conditioning == "none":
+            z = tuple(np.zeros((rl.n_states, 2)) for rl in self.realisations)
+            return z, z
         gains, aw_gains = [], []
         for i, rl in enumerate(self.realisations):
             try:
@@ -377,20 +516,19 @@ class SwitchedBank:
                     f"modes are not all observable from its output); expected a minimal "
                     f"realisation; regenerate with `aero-rt design --out FILE`"
                 ) from None
-        self.gains = tuple(gains)
-        self.aw_gains = tuple(aw_gains)
-        self._build()
-        self.i_s = 1
-        self.fault = 0
-        self.switched = False
-        self.reset(np.zeros(2), np.zeros(2))
+        return tuple(gains), tuple(aw_gains)
 
     # ------------------------------------------------------------------ construction
 
     @classmethod
     def from_data(cls, data: Mapping[str, Any], bank_cfg: BankConfig,
                   period_s: float) -> SwitchedBank:
-        """From a bank dict (the bank file's layout); ``bank_cfg.simplified`` picks the bank.
+        """From a bank dict (the bank file's layout); ``bank_cfg`` picks the controllers.
+
+        ``bank_cfg.simplified`` picks ``K~_f`` (eq. 8-10) or the full ``K_f`` (eq. 9);
+        with ``bank_cfg.conditioning = "weight"`` each is run as the product of its stored
+        factors, ``K_d (-K_inf)`` (:func:`weight_factored`), otherwise as the stored
+        minimal realisation.
 
         Raises
         ------
@@ -407,16 +545,23 @@ class SwitchedBank:
         if not points:
             raise BankFileError("bank: expected at least one point, got none; "
                                 "regenerate with `aero-rt design --out FILE`")
-        reals, u_eq, theta = [], [], []
+        weighted = bank_cfg.conditioning == "weight"
+        reals, u_eq, theta, gains = [], [], [], []
         for i, pt in enumerate(points):
             try:
-                if bank_cfg.simplified:
-                    reals.append(assemble_blocks(pt["simplified"]))
+                if weighted:
+                    if "factors" not in pt:
+                        raise KeyError("factors")
+                    rl, L = weight_factored(pt["factors"], bank_cfg.simplified)
+                    gains.append(L)
+                elif bank_cfg.simplified:
+                    rl = assemble_blocks(pt["simplified"])
                 else:
-                    reals.append(Realisation.from_dict(pt["full"]))
+                    rl = Realisation.from_dict(pt["full"])
+                reals.append(rl)
                 u_eq.append([float(v) for v in pt["u_eq"]])
                 theta.append(float(pt["theta_eq"]))
-            except (KeyError, TypeError, ValueError) as exc:
+            except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
                 raise BankFileError(
                     f"bank point {i + 1}: malformed controller ({exc}); "
                     f"regenerate with `aero-rt design --out FILE`"
@@ -424,7 +569,8 @@ class SwitchedBank:
         if any(len(u) != 2 for u in u_eq):
             raise BankFileError("bank: expected u_eq with 2 voltages per point; "
                                 "regenerate with `aero-rt design --out FILE`")
-        return cls(reals, np.asarray(u_eq), theta, bank_cfg)
+        return cls(reals, np.asarray(u_eq), theta, bank_cfg,
+                   weight_gains=gains if weighted else None, plant=_design_plant(data))
 
     @classmethod
     def from_file(cls, path: str | Path, bank_cfg: BankConfig, period_s: float) -> SwitchedBank:
@@ -437,13 +583,16 @@ class SwitchedBank:
     def _build(self) -> None:
         """Precompute one fused matrix per possible active controller (off the hot path).
 
-        ``v = [x (n); C x (2L); e (2); v_applied (2); 1]`` and ``w = M_a v = [x+ (n); C x+
+        ``v = [x (n); C x (2L); e (2); v_dev (2); 1]`` and ``w = M_a v = [x+ (n); C x+
         (2L)]`` (the ``C x`` slot of ``v`` feeds the outputs, its columns of ``M_a`` are 0)
-        where, for controller ``i`` with conditioning flag ``f_i`` and gain ``L_i``
-        (anti-windup flag and gain for the active one, bumpless for the others), (*) of
-        the module docstring expands to
-        ``x_i+ = (A_i - f_i L_i C_i) x_i + (B_i - f_i L_i D_i) e + f_i L_i (v - u_eq_i)``.
-        A switch swaps ``M_a`` in O(1).
+        where ``v_dev`` is the applied voltage less the feedforward of this tick (and less
+        the decoupler's share), i.e. the part the active controller delivered. For
+        controller ``i`` with conditioning flag ``f_i`` and gain ``L_i`` (anti-windup flag
+        for the active one, bumpless for the others), (*) of the module docstring expands
+        to ``x_i+ = (A_i - f_i L_i C_i) x_i + (B_i - f_i L_i D_i) e + f_i L_i (v_dev -
+        (u_eq_i - u_eq_a))``; the last term is zero when the feedforward is common to all
+        controllers (``u_eq`` at the reference or the measurement). A switch swaps ``M_a``
+        in O(1).
         """
         L = self.n_points
         sizes = [rl.n_states for rl in self.realisations]
@@ -458,20 +607,24 @@ class SwitchedBank:
         for i, (rl, sl) in enumerate(zip(self.realisations, self._slices, strict=True)):
             Cblk[2 * i:2 * i + 2, sl] = rl.C
         k = n + 2 * L
+        on = self.conditioning != "none"
+        per_point = self.u_eq_mode == "design"
         self._M: list[np.ndarray] = []
         for active in range(L):
             top = np.zeros((n, k + 5))
             for i, (rl, gb, ga, sl) in enumerate(zip(self.realisations, self.gains,
                                                      self.aw_gains, self._slices, strict=True)):
                 g = ga if i == active else gb
-                f = 1.0 if (self.antiwindup if i == active else self.bumpless) else 0.0
+                f = 1.0 if on and (self.antiwindup if i == active else self.bumpless) else 0.0
                 top[sl, sl] = rl.A - f * g @ rl.C
                 top[sl, k:k + 2] = rl.B - f * g @ rl.D
                 top[sl, k + 2:k + 4] = f * g
-                top[sl, k + 4] = -f * g @ self.u_eq[i]
+                if per_point:
+                    top[sl, k + 4] = -f * g @ (self.u_eq[i] - self.u_eq[active])
             self._M.append(np.ascontiguousarray(np.vstack([top, Cblk @ top])))
         self._Dflat = [rl.D.reshape(-1).tolist() for rl in self.realisations]
         self._u_eq_list = [(float(u[0]), float(u[1])) for u in self.u_eq]
+        self._ff_mode = {"design": 0, "reference": 1, "measured": 2}[self.u_eq_mode]
         # ping-pong buffers: one tick's product is written into the other buffer
         self._va = np.zeros(n + 2 * L + 5)
         self._vb = np.zeros(n + 2 * L + 5)
@@ -479,6 +632,19 @@ class SwitchedBank:
         self._head = {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
         self._out = np.zeros(2)
         self._e = np.zeros(2)
+        self._no_ff = np.zeros(2)  # the feedforward of both sides when common
+
+    def feedforward(self, theta_ref: float, theta: float) -> tuple[float, float]:
+        """The feedforward voltages ``u_eq`` of this tick (eq. 19), per ``[bank] u_eq``.
+
+        ``design``: the active point's ``u_eq^i`` (the paper's structure); ``reference``:
+        eq. (19) at the pitch reference, ``u_eq(theta_ref) = m g l cos(theta_ref) [K_yy,
+        -K_yp] / (K_pp K_yy - K_py K_yp)``; ``measured``: eq. (19) at the measured pitch.
+        """
+        if self._ff_mode == 0:
+            return self._u_eq_list[self.i_s - 1]
+        c = math.cos(theta_ref if self._ff_mode == 1 else theta)
+        return c * self._ueq_per_cos[0], c * self._ueq_per_cos[1]
 
     def reset(self, y: np.ndarray, r: np.ndarray) -> None:
         """Start afresh: ``I_s`` from the pitch ``y[0]`` (eq. 13/29), all states zero.
@@ -531,7 +697,9 @@ class SwitchedBank:
         if self.fault & FAULT_STATE:
             out[:] = 0.0
             return out
-        e0 = float(r[0]) - float(y[0])
+        y0 = float(y[0])
+        r0 = float(r[0])
+        e0 = r0 - y0
         e1 = float(r[1]) - float(y[1])
         if not (math.isfinite(e0) and math.isfinite(e1)):
             self.fault = FAULT_MEASUREMENT
@@ -542,22 +710,25 @@ class SwitchedBank:
         e = self._e
         e[0] = e0
         e[1] = e1
-        if self.scheduler.update(t_s, float(y[0])):
+        if self.scheduler.update(t_s, y0):
             self._switch(self.i_s, self.scheduler.i_s)
         a = self.i_s - 1
         h = n + 2 * a                      # C x of the active controller, from the last product
         d = self._Dflat[a]
-        ueq = self._u_eq_list[a]
-        u0 = ueq[0] + float(v[h]) + d[0] * e0 + d[1] * e1
-        u1 = ueq[1] + float(v[h + 1]) + d[2] * e0 + d[3] * e1
+        f0, f1 = self.feedforward(r0, y0)
         lim = self.voltage_limit
+        u0 = f0 + float(v[h]) + d[0] * e0 + d[1] * e1
         u0 = lim if u0 > lim else (-lim if u0 < -lim else u0)
+        # the static decoupler (eq. 14's yaw torque K_yp V_mp cancelled by the yaw motor)
+        # acts on the pitch voltage actually applied
+        dec = self.decoupler_gain * (u0 - f0)
+        u1 = f1 + dec + float(v[h + 1]) + d[2] * e0 + d[3] * e1
         u1 = lim if u1 > lim else (-lim if u1 < -lim else u1)
         k = n + 2 * self.n_points
         v[k] = e0
         v[k + 1] = e1
-        v[k + 2] = u0
-        v[k + 3] = u1
+        v[k + 2] = u0 - f0
+        v[k + 3] = u1 - f1 - dec
         v[k + 4] = 1.0
         head = self._head[id(w)]
         np.dot(self._M[a], v, out=head)
@@ -585,11 +756,25 @@ class SwitchedBank:
             i, j = old - 1, new - 1
             si, sj = self._slices[i], self._slices[j]
             new_rl = self.realisations[j]
+            common = self._ff_mode != 0
             x = bumpless_transfer(self.realisations[i], self._v[si], new_rl, self._v[sj],
-                                  self._e, self.u_eq[i], self.u_eq[j])
+                                  self._e, self._no_ff if common else self.u_eq[i],
+                                  self._no_ff if common else self.u_eq[j], self._horizon)
             self._v[sj] = x
             h = self._n + 2 * j
             self._v[h:h + 2] = new_rl.C @ x
+
+
+def _design_plant(data: Mapping[str, Any]) -> PlantParams | None:
+    """The plant the bank was designed for (its ``config.plant``), or None."""
+    plant = (data.get("config") or {}).get("plant")
+    if not isinstance(plant, Mapping):
+        return None
+    try:
+        return PlantParams(**{k: float(v) for k, v in plant.items()})
+    except (TypeError, ValueError):
+        raise BankFileError("bank: config.plant is not a table of Table 1's parameters; "
+                            "regenerate with `aero-rt design --out FILE`") from None
 
 
 def _bank_dict(bank: Any) -> Mapping[str, Any]:

@@ -10,18 +10,25 @@ Layout (version 1)::
       "nu_gap": [...], "warnings": [...],
       "points": [ { "theta_eq", "theta_eq_deg", "u_eq", "x_eq", "eps_max", "gamma",
                     "stable", "cross_stable", "simplified", "simplified_continuous",
-                    "full", "full_continuous", ... }, ... ] }
+                    "full", "full_continuous",
+                    "factors": {"weights", "inf_simplified", "inf_full"}, ... }, ... ] }
 
 ``content_hash`` is the SHA-256 of the canonical JSON (sorted keys, compact separators)
 of every other key. Controllers are realisations ``A, B, C, D`` in NEGATIVE-FEEDBACK
 ERROR FORM ``u = K (r - y)`` (deviation volts; applied voltage ``u_eq + u``);
 ``simplified`` holds one discrete SISO element per pairing entry, ``full`` the discrete
-``n x n`` ``K_f``; ``*_continuous`` the same before discretisation. Points are sorted by
+``n x n`` ``K_f``; ``*_continuous`` the same before discretisation. ``factors`` holds the
+discrete factors of both (eq. 9): per pairing entry ``(k, j)`` the weight ``W_j``
+(``weights``) and ``-K_inf,jj`` (``inf_simplified``), and the whole ``-K_inf``
+(``inf_full``), so that ``simplified[e] = weights[e] inf_simplified[e]`` and ``full =
+K_d inf_full`` (the run-time bank conditions the weight factor). Points are sorted by
 ``theta_eq`` ascending.
 
-:func:`load_bank` checks format, version, hash, period and every dimension, and refuses a
-mismatch with one line saying which and how to regenerate; :func:`ensure_bank` designs and
-caches the bank of a config when it is missing.
+:func:`load_bank` checks format, version, hash, period and every dimension, and that the
+factors' products equal the stored controllers (frequency responses within
+:data:`FACTOR_RTOL`); it refuses a mismatch with one line saying which and how to
+regenerate. :func:`ensure_bank` designs and caches the bank of a config when it is
+missing.
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from controllers.errors import BankFileError
-from controllers.statespace import StateSpace
+from controllers.statespace import StateSpace, assemble, series
 
 __all__ = [
     "BankData",
@@ -53,6 +60,14 @@ __all__ = [
 
 _REGEN = "regenerate with `aero-rt design --out FILE`"
 
+#: largest relative difference allowed between a stored controller and the product of its
+#: stored factors, over :data:`FACTOR_CHECK_POINTS` frequencies up to 0.95 Nyquist (a
+#: product of Tustin maps is the Tustin map of the product: only the realisations' rounding
+#: and the minimal realisation's rank tolerance separate them: 1e-12 to 4e-12 on the
+#: paper's bank)
+FACTOR_RTOL = 1e-6
+FACTOR_CHECK_POINTS = 60
+
 
 @dataclass(frozen=True)
 class BankPoint:
@@ -62,6 +77,11 @@ class BankPoint:
     u_eq: np.ndarray
     simplified: tuple[tuple[int, int, StateSpace], ...]
     full: StateSpace
+    #: the weight ``W_j`` and the ``-K_inf,jj`` of each simplified element (same order)
+    weights: tuple[StateSpace, ...]
+    inf_simplified: tuple[StateSpace, ...]
+    #: the whole ``-K_inf`` (``n x n``) of the full ``K_f = K_d (-K_inf)``
+    inf_full: StateSpace
 
 
 @dataclass(frozen=True)
@@ -154,6 +174,53 @@ def _system(where: str, name: str, d: Any, n_in: int, n_out: int, dt: float | No
     return StateSpace(A, B, C, D, dt)
 
 
+def _siso_list(where: str, tag: str, raw: Any, simp: list[tuple[int, int, StateSpace]],
+               dt: float) -> tuple[StateSpace, ...]:
+    if not isinstance(raw, list) or len(raw) != len(simp):
+        raise _fail(where, f"{tag} has not one element per simplified element")
+    out = []
+    for e, (el, (k, j, _)) in enumerate(zip(raw, simp, strict=True)):
+        kj = (el.get("input"), el.get("output")) if isinstance(el, dict) else (None, None)
+        if kj != (k, j):
+            raise _fail(where, f"{tag}[{e}] is for ({kj[0]}, {kj[1]}), expected ({k}, {j})")
+        out.append(_system(where, f"{tag}[{e}]", el, 1, 1, dt))
+    return tuple(out)
+
+
+def _mismatch(product: StateSpace, stored: StateSpace, dt: float) -> float:
+    """Largest relative difference of two frequency responses up to 0.95 Nyquist."""
+    w = np.geomspace(1e-3, 0.95 * math.pi / dt, FACTOR_CHECK_POINTS)
+    a, b = product.freqresp(w), stored.freqresp(w)
+    scale = np.maximum(np.abs(b), 1e-12 * max(1.0, float(np.abs(b).max())))
+    return float(np.max(np.abs(a - b) / scale))
+
+
+def _factors(where: str, tag: str, raw: Any, simp: list[tuple[int, int, StateSpace]],
+             full: StateSpace, n: int,
+             dt: float) -> tuple[tuple[StateSpace, ...], tuple[StateSpace, ...], StateSpace]:
+    """Parse a point's ``factors`` and check that their products are its controllers."""
+    if not isinstance(raw, dict):
+        raise _fail(where, f"{tag}.factors is missing (a bank of an older aero-rt)")
+    weights = _siso_list(where, f"{tag}.factors.weights", raw.get("weights"), simp, dt)
+    inf_simp = _siso_list(where, f"{tag}.factors.inf_simplified", raw.get("inf_simplified"),
+                          simp, dt)
+    inf_full = _system(where, f"{tag}.factors.inf_full", raw.get("inf_full"), n, n, dt)
+    for e, ((k, j, s), w, f) in enumerate(zip(simp, weights, inf_simp, strict=True)):
+        if abs(float(w.D[0, 0])) < 1e-9:
+            raise _fail(where, f"{tag}.factors.weights[{e}] is strictly proper, expected a "
+                               f"biproper weight (D != 0)")
+        err = _mismatch(series(f, w), s, dt)
+        if not err <= FACTOR_RTOL:
+            raise _fail(where, f"{tag}.simplified[{e}] differs from the product of its factors "
+                               f"(relative {err:.3g}, expected <= {FACTOR_RTOL:g})")
+    Kd = assemble(tuple((k, j, w) for (k, j, _), w in zip(simp, weights, strict=True)), n, n)
+    err = _mismatch(series(inf_full, Kd), full, dt)
+    if not err <= FACTOR_RTOL:
+        raise _fail(where, f"{tag}.full differs from the product of its factors "
+                           f"(relative {err:.3g}, expected <= {FACTOR_RTOL:g})")
+    return weights, inf_simp, inf_full
+
+
 def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
     from controllers.design import BANK_FORMAT, BANK_VERSION, content_hash
 
@@ -228,7 +295,10 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
         for key in ("simplified_continuous", "full_continuous"):
             if key not in pt:
                 raise _fail(where, f"{tag}.{key} is missing")
-        points.append(BankPoint(float(th), u_eq, tuple(simp), full))
+        weights, inf_simp, inf_full = _factors(where, tag, pt.get("factors"), simp, full, n,
+                                               float(period))
+        points.append(BankPoint(float(th), u_eq, tuple(simp), full, weights, inf_simp,
+                                inf_full))
     thetas = np.array([p.theta_eq for p in points])
     if np.any(np.diff(thetas) <= 0):
         raise _fail(where, "points are not sorted by theta_eq ascending")

@@ -43,7 +43,15 @@ from controllers.checks import CheckReport, check_bank
 from controllers.errors import DesignError
 from controllers.lsdp import LsdpResult, lsdp
 from controllers.rga import pairing, rga, selection_matrix
-from controllers.statespace import StateSpace, balanced, minreal, negative, series, tf_to_ss
+from controllers.statespace import (
+    StateSpace,
+    assemble,
+    balanced,
+    minreal,
+    negative,
+    series,
+    tf_to_ss,
+)
 from controllers.statespace import tustin as _tustin
 from controllers.statespace import zoh as _zoh
 
@@ -53,6 +61,7 @@ __all__ = [
     "INPUT_NAMES",
     "OUTPUT_NAMES",
     "BankDesign",
+    "Factors",
     "PointDesign",
     "assemble",
     "bank_dict",
@@ -69,7 +78,7 @@ __all__ = [
 ]
 
 BANK_FORMAT = "aero-rt-bank"
-BANK_VERSION = 1
+BANK_VERSION = 2
 INPUT_NAMES = ("V_mp", "V_my")
 OUTPUT_NAMES = ("theta", "psi")
 
@@ -95,6 +104,24 @@ class PointDesign:
     simplified_continuous: tuple[tuple[int, int, StateSpace], ...]
     full: StateSpace
     simplified: tuple[tuple[int, int, StateSpace], ...]
+    factors: Factors
+
+
+@dataclass(frozen=True)
+class Factors:
+    """The discrete factors of one point's controllers, ``K_f = K_d K_inf`` (eq. 9).
+
+    ``weights`` holds the weight ``W_j`` of each pairing element ``(input k, output j)``
+    (eq. 25; biproper, minimum phase), ``inf_simplified`` the kept elements
+    ``-K_inf,jj`` of the LSDP controller (eq. 4, error form) and ``inf_full`` the whole
+    ``-K_inf`` (``n x n``). The simplified element ``K~_f,kj`` is ``W_j (-K_inf,jj)`` and
+    the full ``K_f`` is ``K_d (-K_inf)``; the run-time bank conditions the weight factor
+    (Hanus self-conditioning, :mod:`controllers.bank`), which needs them apart.
+    """
+
+    weights: tuple[tuple[int, int, StateSpace], ...]
+    inf_simplified: tuple[tuple[int, int, StateSpace], ...]
+    inf_full: StateSpace
 
 
 @dataclass(frozen=True)
@@ -150,26 +177,6 @@ def discretise(sys: StateSpace, cfg: DesignConfig) -> StateSpace:
     )
 
 
-def assemble(
-    elements: tuple[tuple[int, int, StateSpace], ...], n_in: int, n_out: int
-) -> StateSpace:
-    """A MIMO controller (``n_in`` outputs = plant inputs, ``n_out`` inputs = errors) from
-    SISO elements ``(input k, output j, K_kj)``: ``K~_f = P (.) K_f`` of eq. (8)."""
-    dt = elements[0][2].dt if elements else None
-    A = sla.block_diag(*[e.A for _, _, e in elements]) if elements else np.zeros((0, 0))
-    nx = A.shape[0]
-    B = np.zeros((nx, n_out))
-    C = np.zeros((n_in, nx))
-    D = np.zeros((n_in, n_out))
-    i = 0
-    for k, j, e in elements:
-        B[i : i + e.n_states, j] = e.B[:, 0]
-        C[k, i : i + e.n_states] = e.C[0, :]
-        D[k, j] += e.D[0, 0]
-        i += e.n_states
-    return StateSpace(A, B, C, D, dt)
-
-
 def design_point(
     theta_eq: float,
     params: PlantParams,
@@ -206,10 +213,23 @@ def design_point(
     n = len(weights)
     neg_inf = negative(res.controller)
     shaped_simp = assemble(tuple((j, j, reduce(neg_inf.element(j, j))) for j in range(n)), n, n)
-    full_d = discretise(full_c, cfg)
-    simp_d = tuple((k, j, discretise(s, cfg)) for k, j, s in simp_c)
+    w_d = tuple((k, j, discretise(reduce(tf_to_ss(weights[j].num, weights[j].den)), cfg))
+                for k, j in pairs)
+    inf_simp_d = tuple((k, j, discretise(reduce(neg_inf.element(j, j)), cfg)) for k, j in pairs)
+    inf_full_d = discretise(reduce(neg_inf), cfg)
+    factors = Factors(w_d, inf_simp_d, inf_full_d)
+    if cfg.discretisation == "zoh":
+        # a zero-order hold of a product is not the product of the factors' holds: the
+        # discrete controllers are defined as the products, so the factors stay exact
+        simp_d = tuple((k, j, series(f, w)) for (k, j, w), (_, _, f) in zip(
+            w_d, inf_simp_d, strict=True))
+        full_d = series(inf_full_d, discretise(Kd, cfg))
+    else:  # Tustin maps a product onto the product of the factors' maps
+        full_d = discretise(full_c, cfg)
+        simp_d = tuple((k, j, discretise(s, cfg)) for k, j, s in simp_c)
     return PointDesign(
-        theta_eq, model, G, Lam, shaped, res, shaped_simp, full_c, simp_c, full_d, simp_d
+        theta_eq, model, G, Lam, shaped, res, shaped_simp, full_c, simp_c, full_d, simp_d,
+        factors,
     )
 
 
@@ -313,6 +333,11 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
             "simplified_continuous": _siso(p.simplified_continuous),
             "full": p.full.to_dict(),
             "full_continuous": p.full_continuous.to_dict(),
+            "factors": {
+                "weights": _siso(p.factors.weights),
+                "inf_simplified": _siso(p.factors.inf_simplified),
+                "inf_full": p.factors.inf_full.to_dict(),
+            },
         })
     data: dict[str, Any] = {
         "format": BANK_FORMAT,

@@ -26,6 +26,7 @@ from controllers.errors import DesignError
 
 __all__ = [
     "StateSpace",
+    "assemble",
     "balanced",
     "closed_loop_poles",
     "four_block",
@@ -180,6 +181,27 @@ def series(first: StateSpace, second: StateSpace) -> StateSpace:
     C = np.hstack([second.D @ first.C, second.C])
     D = second.D @ first.D
     return StateSpace(A, B, C, D, first.dt)
+
+
+def assemble(
+    elements: tuple[tuple[int, int, StateSpace], ...], n_in: int, n_out: int
+) -> StateSpace:
+    """A MIMO system (``n_in`` outputs = plant inputs, ``n_out`` inputs = errors) from
+    SISO elements ``(input k, output j, K_kj)``: ``K~_f = P (.) K_f`` of eq. (8),
+    and the weight ``K_d`` of eq. (24) from its elements."""
+    dt = elements[0][2].dt if elements else None
+    A = sla.block_diag(*[e.A for _, _, e in elements]) if elements else np.zeros((0, 0))
+    nx = A.shape[0]
+    B = np.zeros((nx, n_out))
+    C = np.zeros((n_in, nx))
+    D = np.zeros((n_in, n_out))
+    i = 0
+    for k, j, e in elements:
+        B[i : i + e.n_states, j] = e.B[:, 0]
+        C[k, i : i + e.n_states] = e.C[0, :]
+        D[k, j] += e.D[0, 0]
+        i += e.n_states
+    return StateSpace(A, B, C, D, dt)
 
 
 def negative(sys: StateSpace) -> StateSpace:

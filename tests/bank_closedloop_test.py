@@ -99,11 +99,14 @@ def test_discrete_bank_matches_the_continuous_design(cfg: Config, bank: dict[str
     and by Tustin's warping of the controller's poles beyond the 157 rad/s Nyquist
     frequency, so one period of motion is the scale of the honest difference; (2) from
     0.5 s after the step, within 1 % of the step size. The encoders are made fine (2^24
-    counts/rev) so that quantisation does not enter.
+    counts/rev) so that quantisation does not enter. The feedforward is the design's
+    (``u_eq`` of the point, no decoupler), as in the continuous loop it is compared with;
+    the controller runs as the product of its factors (weight conditioning, the default).
     """
     fine = dataclasses.replace(cfg, sim=dataclasses.replace(
         cfg.sim, pitch_counts_per_rev=1 << 24, yaw_counts_per_rev=1 << 24))
-    fine = _with_bank(fine, hysteresis_deg=30.0)
+    fine = _with_bank(fine, hysteresis_deg=30.0, u_eq="design", decouple="none")
+    assert fine.bank.conditioning == "weight"
     point = bank["points"][0]
     th_eq = point["theta_eq"]
     profile = PiecewiseProfile((0.0, 1.0), (th_eq, th_eq + math.radians(3.0)),

@@ -57,17 +57,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="N", help="simulator seed (default 0)")
     p.add_argument("--noise-deg", type=float, default=0.0, metavar="X",
                    help="sensor noise standard deviation, deg (default 0)")
+    p.add_argument("--all", action="store_true", help="every conditioning x u_eq x decoupler "
+                   "combination (default: the configured bank and one change at a time)")
+    p.add_argument("--levels", action="store_true",
+                   help="also print every level of the configured bank's run")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
-def variants(bank_cfg: Any) -> dict[str, Any]:
-    """The report's three bank configurations, from the configured ``[bank]`` section."""
-    return {
-        "simplified": bank_cfg,
-        "full K_f": dataclasses.replace(bank_cfg, simplified=False),
-        "hard switching": dataclasses.replace(bank_cfg, bumpless=False, hysteresis_deg=0.0,
-                                              dwell_s=0.0),
-    }
+def variants(bank_cfg: Any, every: bool = False) -> dict[str, Any]:
+    """The report's bank configurations, from the configured ``[bank]`` section.
+
+    The configured bank first, then one change at a time: each conditioning, each
+    feedforward, the decoupler toggled, the full ``K_f``, and hard switching (no bumpless
+    transfer, hysteresis or dwell: eq. 29 as printed); ``observer, u_eq design, no
+    decoupler`` is this project's earlier bank, ``weight, u_eq design, no decoupler`` the
+    paper's structure with the weight conditioning. With ``every``, the whole product
+    conditioning x u_eq x decoupler instead of the one-at-a-time changes.
+    """
+    rep = dataclasses.replace
+
+    def label(c: Any) -> str:
+        dec = "decoupler" if c.decouple == "static" else "no decoupler"
+        return f"{c.conditioning}, u_eq {c.u_eq}, {dec}"
+
+    out: dict[str, Any] = {f"{label(bank_cfg)} (configured)": bank_cfg}
+    if every:
+        combos = [rep(bank_cfg, conditioning=c, u_eq=u, decouple=d)
+                  for c in ("weight", "observer", "none")
+                  for u in ("design", "reference", "measured") for d in ("none", "static")]
+    else:
+        combos = [rep(bank_cfg, conditioning="observer", u_eq="design", decouple="none"),
+                  rep(bank_cfg, u_eq="design", decouple="none")]
+        combos += [rep(bank_cfg, conditioning=c) for c in ("weight", "observer", "none")]
+        combos += [rep(bank_cfg, u_eq=u) for u in ("design", "reference", "measured")]
+        combos += [rep(bank_cfg, decouple=d) for d in ("none", "static")]
+    for c in combos:
+        if c != bank_cfg:
+            out.setdefault(label(c), c)
+    other = "full K_f" if bank_cfg.simplified else "simplified K~_f"
+    out[f"{label(bank_cfg)}, {other}"] = rep(bank_cfg, simplified=not bank_cfg.simplified)
+    out[f"{label(bank_cfg)}, hard switching"] = rep(bank_cfg, bumpless=False,
+                                                    hysteresis_deg=0.0, dwell_s=0.0)
+    return out
 
 
 def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
@@ -80,7 +111,7 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
 def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
              disturbances: Sequence[Any] = (), seed: int = 0, noise_deg: float = 0.0,
-             **sim_options: Any) -> Any:
+             driver: Any = None, **sim_options: Any) -> Any:
     """One lockstep run of the real loop on the simulated AERO.
 
     Parameters
@@ -97,6 +128,9 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
         Injected at their ``t_s``.
     seed, noise_deg : int, float
         Simulator seed and sensor noise (deg).
+    driver : drivers.base.Driver, optional
+        A lockstep device to fly instead of the one built from ``cfg`` (``seed``,
+        ``noise_deg`` and ``sim_options`` then do not apply); it is opened and closed here.
     **sim_options
         Further :class:`drivers.sim.SimDriver` keywords (e.g. ``theta0``, ``scales``).
 
@@ -113,8 +147,9 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
 
     period_s = cfg.loop.period_s
     bank = SwitchedBank.from_data(bank_data, cfg.bank, period_s)
-    driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
-                       noise_std_deg=noise_deg, **sim_options)
+    if driver is None:
+        driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
+                           noise_std_deg=noise_deg, **sim_options)
     supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
     with driver:
         loop = ControlLoop(driver, bank, profile, supervisor, period_s=period_s,
@@ -176,7 +211,10 @@ def run(args: argparse.Namespace) -> int:
                                             "duration_s": args.duration,
                                             "seed": args.seed, "noise_deg": args.noise_deg},
                                "variants": {}}
-    for name, bank_cfg in variants(cfg.bank).items():
+    levels_text = ""
+    names = variants(cfg.bank, every=args.all)
+    for done, (name, bank_cfg) in enumerate(names.items()):
+        print(f"report: {done + 1}/{len(names)} {name}", file=sys.stderr, flush=True)
         c = dataclasses.replace(cfg, bank=bank_cfg)
         res = simulate(c, bank, profile, args.duration, disturbances=dist, seed=args.seed,
                        noise_deg=args.noise_deg)
@@ -186,6 +224,8 @@ def run(args: argparse.Namespace) -> int:
             twin = simulate(c, bank, profile, args.duration, seed=args.seed,
                             noise_deg=args.noise_deg).records
         summary = metrics.summarize(rec, duration_s=args.duration, undisturbed=twin)
+        if not levels_text:
+            levels_text = metrics.format_levels(summary)
         steps = metrics.switch_voltage_steps(rec)
         rows[name] = summary
         extra[name] = {"switches": str(steps.switches),
@@ -222,6 +262,11 @@ def run(args: argparse.Namespace) -> int:
           f"(seed {args.seed}, noise {args.noise_deg:g} deg), disturbance: {pushes}; "
           "recovery: back within the 2 % band of the undisturbed twin run")
     print(metrics.format_table(rows, extra))
+    print(metrics.KEY)
+    if args.levels:
+        print()
+        print(f"levels of {next(iter(names))}:")
+        print(levels_text)
     print()
     print(f"anti-windup, yaw step 0 -> {ANTIWINDUP_STEP_DEG:g} deg at 5 s (pitch held at -30 deg):")
     print("| anti-windup | yaw overshoot (%) | 2 % settling (s) | yaw motor saturated (s) |")

@@ -165,7 +165,8 @@ class _Status:
         self.stream.flush()
 
 
-def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
+def _print_summary(result: Any, plan: dict[str, Any], out: Any,
+                   twin: Any = None) -> None:
     from aero_rt.safety import describe_fault
 
     rec = result.records
@@ -174,7 +175,7 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
-    tr = _tracking(rec[: result.run_ticks], plan)
+    tr = _tracking(rec[: result.run_ticks], twin)
     if tr:
         print(tr, file=out)
     st = result.timing()
@@ -188,15 +189,56 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
     )
 
 
-def _tracking(rec: Any, plan: dict[str, Any]) -> str:
-    """Tracking figures (:mod:`aero_rt.metrics`) of the controlled part of the run."""
+def _tracking(rec: Any, twin: Any) -> str:
+    """Tracking figures (:mod:`aero_rt.metrics`) of the controlled part of the run.
+
+    ``twin`` is the undisturbed twin's records (the recovery baseline), or a sentence
+    saying why there is none.
+    """
+    from aero_rt import metrics
+
     if len(rec) < 2:
         return ""
-    try:
-        from aero_rt import metrics
-    except ImportError:  # pragma: no cover - the metrics module ships with the service
-        return ""
-    return str(metrics.format_summary(metrics.summarize(rec, plan["period_s"])))
+    if isinstance(twin, str):
+        return metrics.format_summary(metrics.summarize(rec), recovery_note=twin)
+    return metrics.format_summary(metrics.summarize(rec, undisturbed=twin),
+                                  recovery_note="against the undisturbed twin run")
+
+
+def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: Any,
+          bank_src: str) -> Any:
+    """The undisturbed twin of a lockstep run (its records), or why there is none.
+
+    The twin flies the same device URL, seed, bank, profile and duration with no
+    disturbance; a lockstep simulation is deterministic, so it differs from the run only by
+    the push. Where the run's references differ from the twin's (a reference changed
+    through the control socket), the twin is no baseline and recovery is not measured.
+    """
+    import numpy as np
+
+    from aero_rt import metrics
+    from aero_rt.commands.report import simulate
+    from controllers.bankfile import load_bank
+    from drivers.registry import open_driver
+
+    rec = result.records[: result.run_ticks]
+    if not len(metrics.disturbance_onsets(rec["d_pitch"])):
+        return None
+    if not driver.lockstep:
+        return "needs an undisturbed twin run: lockstep simulation only"
+    if not result.clean:
+        return "the run did not end cleanly"
+    cfg = plan["cfg"]
+    twin_driver = open_driver(plan["url"], config=cfg, period_s=plan["period_s"],
+                              seed=args.seed, voltage_limit=cfg.bank.voltage_limit)
+    bank = load_bank(bank_src, expected_period_s=plan["period_s"])
+    res = simulate(cfg, bank, plan["profile"], plan["duration_s"], driver=twin_driver)
+    tw = res.records[: res.run_ticks]
+    n = min(len(tw), len(rec))
+    for field in ("theta_ref", "psi_ref"):
+        if not np.array_equal(tw[field][:n], rec[field][:n]):
+            return "the references were changed during the run"
+    return tw
 
 
 def run(args: argparse.Namespace) -> int:
@@ -275,7 +317,7 @@ def run(args: argparse.Namespace) -> int:
             restore()
         for r in resources:
             r.close()
-    _print_summary(result, plan, out)
+    _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
     if publisher is not None:
         print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
               "(queue full: a slow subscriber)", file=out)
