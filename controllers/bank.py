@@ -551,7 +551,10 @@ class SwitchedBank:
             try:
                 if weighted:
                     if "factors" not in pt:
-                        raise KeyError("factors")
+                        raise BankFileError(
+                            f"bank point {i + 1}: no factors (K_d and K_inf apart), which "
+                            f"[bank] conditioning = 'weight' needs; regenerate with "
+                            f"`aero-rt design --out FILE`, or set conditioning = 'observer'")
                     rl, L = weight_factored(pt["factors"], bank_cfg.simplified)
                     gains.append(L)
                 elif bank_cfg.simplified:

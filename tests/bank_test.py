@@ -30,11 +30,16 @@ from controllers.bank import (
     bumpless_transfer,
     conditioned_update,
     tracking_gain,
+    weight_factored,
 )
 from controllers.errors import BankFileError
 
 T = 0.02
 U_EQ = [6.7726, -2.06]
+#: the observer conditioning on the stored controllers with the point's u_eq and no
+#: decoupler: the bank the unit tests below check against python-control (the weight
+#: conditioning, u_eq modes and the decoupler have their own tests at the end)
+OBSERVER = {"conditioning": "observer", "u_eq": "design", "decouple": "none"}
 
 
 def _block(k: float, z1: float, z2: float, p: float) -> ct.StateSpace:
@@ -46,25 +51,44 @@ def _as_dict(sys: ct.StateSpace) -> dict[str, Any]:
     return {k: np.atleast_2d(getattr(sys, k)).tolist() for k in "ABCD"}
 
 
+def _lag(k: float, a: float) -> ct.StateSpace:
+    s = ct.tf("s")
+    return ct.c2d(ct.ss(k * a / (s + a)), T, "tustin")
+
+
 def synthetic_bank(gain2: float = 1.6) -> dict[str, Any]:
-    """Two points at -+1 rad, simplified (diagonal SISO) and full (2x2) controllers."""
+    """Two points at -+1 rad, simplified (diagonal SISO) and full (2x2) controllers.
+
+    Each is the product of its factors, as in a designed bank: a weight (the PI-lead
+    blocks, biproper with an integrator) after a stable ``K_inf`` part (first-order lags;
+    for the full controller with cross terms). python-control forms the products.
+    """
     points = []
     for theta, g in ((-1.0, 1.0), (1.0, gain2)):
-        pitch = _block(30.0 * g, 1.0, 5.0, 40.0)
-        yaw = _block(20.0 * g, 0.5, 3.0, 30.0)
-        cross = _block(0.5 * g, 1.0, 2.0, 20.0)
-        full = ct.ss(ct.tf([[pitch.to_tf().num[0][0], cross.to_tf().num[0][0]],
-                            [cross.to_tf().num[0][0], yaw.to_tf().num[0][0]]],
-                           [[pitch.to_tf().den[0][0], cross.to_tf().den[0][0]],
-                            [cross.to_tf().den[0][0], yaw.to_tf().den[0][0]]], T))
+        w_pitch = _block(30.0 * g, 1.0, 5.0, 40.0)
+        w_yaw = _block(20.0 * g, 0.5, 3.0, 30.0)
+        inf_pitch, inf_yaw = _lag(1.0, 20.0), _lag(0.8, 15.0)
+        cross = _lag(0.05 * g, 10.0)
+        inf_full = ct.ss(ct.tf([[inf_pitch.to_tf().num[0][0], cross.to_tf().num[0][0]],
+                                [cross.to_tf().num[0][0], inf_yaw.to_tf().num[0][0]]],
+                               [[inf_pitch.to_tf().den[0][0], cross.to_tf().den[0][0]],
+                                [cross.to_tf().den[0][0], inf_yaw.to_tf().den[0][0]]], T))
+        Kd = ct.append(w_pitch, w_yaw)
         points.append({
             "theta_eq": theta,
             "u_eq": U_EQ,
             "simplified": [
-                {"input": 0, "output": 0, **_as_dict(pitch)},
-                {"input": 1, "output": 1, **_as_dict(yaw)},
+                {"input": 0, "output": 0, **_as_dict(ct.series(inf_pitch, w_pitch))},
+                {"input": 1, "output": 1, **_as_dict(ct.series(inf_yaw, w_yaw))},
             ],
-            "full": _as_dict(full),
+            "full": _as_dict(ct.minreal(ct.series(inf_full, Kd), verbose=False)),
+            "factors": {
+                "weights": [{"input": 0, "output": 0, **_as_dict(w_pitch)},
+                            {"input": 1, "output": 1, **_as_dict(w_yaw)}],
+                "inf_simplified": [{"input": 0, "output": 0, **_as_dict(inf_pitch)},
+                                   {"input": 1, "output": 1, **_as_dict(inf_yaw)}],
+                "inf_full": _as_dict(inf_full),
+            },
         })
     return {"period_s": T, "points": points}
 
@@ -207,11 +231,35 @@ def test_bumpless_transfer_reproduces_old_output_with_least_change(
     np.testing.assert_allclose(null @ dx, 0.0, atol=1e-10)
 
 
+def test_bumpless_transfer_over_a_horizon_matches_the_predicted_voltages(
+    data: dict[str, Any],
+) -> None:
+    """With ``horizon = H`` the incoming controller's next H outputs under a held error
+    equal the outgoing one's, each simulated here step by step (independent of the
+    prediction matrices), and the change is the least one that does so."""
+    old = assemble_blocks(data["points"][0]["simplified"])
+    new = assemble_blocks(data["points"][1]["simplified"])
+    rng = np.random.default_rng(8)
+    x_old, x_new, e = rng.normal(size=old.n_states), rng.normal(size=new.n_states), \
+        rng.normal(size=2)
+    ueq_old, ueq_new = np.array([6.0, -2.0]), np.array([7.0, -1.0])
+    H = 2
+    x = bumpless_transfer(old, x_old, new, x_new, e, ueq_old, ueq_new, horizon=H)
+    xo, xn = x_old.copy(), x.copy()
+    for _ in range(H):
+        np.testing.assert_allclose(ueq_new + new.output(xn, e), ueq_old + old.output(xo, e),
+                                   rtol=1e-9, atol=1e-8)
+        xo, xn = old.A @ xo + old.B @ e, new.A @ xn + new.B @ e
+    O = np.vstack([new.C, new.C @ new.A])
+    null = np.linalg.svd(O)[2][2 * H:]
+    np.testing.assert_allclose(null @ (x - x_new), 0.0, atol=1e-8)
+
+
 # ---------------------------------------------------------------------- the bank
 
 
 def _bank(data: dict[str, Any], **opts: Any) -> SwitchedBank:
-    return SwitchedBank.from_data(data, BankConfig(**opts), T)
+    return SwitchedBank.from_data(data, BankConfig(**{**OBSERVER, **opts}), T)
 
 
 def _run(bank: SwitchedBank, ys: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -283,20 +331,22 @@ def _crossing(n: int = 300) -> np.ndarray:
     return np.column_stack([0.3 * np.sin(2 * np.pi * t / 2.0) - 0.05, 0.05 * np.sin(t)])
 
 
-def test_bumpless_switch_continues_the_outgoing_voltage() -> None:
+@pytest.mark.parametrize("cond", ["observer", "weight"])
+def test_bumpless_switch_continues_the_outgoing_voltage(cond: str) -> None:
     data = synthetic_bank(gain2=3.0)
     ys = _crossing()
     r = np.array([0.3, 0.1])  # a pitch error at the crossing, as during a reference step
-    bank = _bank(data, hysteresis_deg=0.0, dwell_s=0.0)
+    bank = _bank(data, hysteresis_deg=0.0, dwell_s=0.0, conditioning=cond)
     u = _run(bank, ys, r)
     # the same run with switching suppressed (the band covers the whole swing); before the
     # first switch both banks are identical, and at it the voltage must be the outgoing one
-    ref = _bank(data, hysteresis_deg=30.0)
+    ref = _bank(data, hysteresis_deg=30.0, conditioning=cond)
     u_ref = _run(ref, ys, r)
     first = next(k for k in range(len(ys)) if ys[k, 0] > 0.0)
     np.testing.assert_allclose(u[:first], u_ref[:first], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(u[first], u_ref[first], rtol=1e-9, atol=1e-9)
-    hard = _run(_bank(data, hysteresis_deg=0.0, dwell_s=0.0, bumpless=False), ys, r)
+    hard = _run(_bank(data, hysteresis_deg=0.0, dwell_s=0.0, bumpless=False,
+                      conditioning=cond), ys, r)
     assert np.max(np.abs(hard[first] - u_ref[first])) > 1.0  # the bump bumpless removes
 
 
@@ -404,18 +454,18 @@ def test_output_is_preallocated_and_memory_does_not_grow(data: dict[str, Any]) -
 def test_from_data_refuses_a_period_mismatch(data: dict[str, Any]) -> None:
     with pytest.raises(BankFileError, match=r"period 0.02 s, expected the loop's 0.01 s.*"
                                             r"aero-rt design --out FILE"):
-        SwitchedBank.from_data(data, BankConfig(), 0.01)
+        SwitchedBank.from_data(data, BankConfig(**OBSERVER), 0.01)
 
 
 def test_from_data_refuses_a_malformed_point(data: dict[str, Any]) -> None:
     bad = copy.deepcopy(data)
     del bad["points"][1]["simplified"][0]["A"]
     with pytest.raises(BankFileError, match="bank point 2: malformed controller"):
-        SwitchedBank.from_data(bad, BankConfig(), T)
+        SwitchedBank.from_data(bad, BankConfig(**OBSERVER), T)
     bad = copy.deepcopy(data)
     bad["points"] = []
     with pytest.raises(BankFileError, match="at least one point"):
-        SwitchedBank.from_data(bad, BankConfig(), T)
+        SwitchedBank.from_data(bad, BankConfig(**OBSERVER), T)
 
 
 def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: Any) -> None:
@@ -429,8 +479,11 @@ def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: An
     assert bank.n_points == 2
     np.testing.assert_allclose(bank.theta_eq, [-1.0, 1.0], atol=1e-12)  # +-1 rad (Table 2)
     np.testing.assert_allclose(bank.u_eq[0], [6.7726, -2.06], atol=5e-4)  # eq. (21)
+    # weight conditioning (the default) runs each controller as the product of its factors
+    assert cfg.bank.conditioning == "weight"
     assert [r.n_states for r in bank.realisations] == [
-        sum(len(b["A"]) for b in p["simplified"]) for p in design_bank(cfg)["points"]]
+        sum(len(b["A"]) for key in ("weights", "inf_simplified") for b in p["factors"][key])
+        for p in design_bank(cfg)["points"]]
     with pytest.raises(BankFileError, match="regenerate with `aero-rt design --out FILE`"):
         SwitchedBank.from_file(path, cfg.bank, 0.01)
 
@@ -470,7 +523,7 @@ def test_from_data_refuses_unsorted_points_and_unobservable_controllers(
     bad = copy.deepcopy(data)
     bad["points"].reverse()
     with pytest.raises(BankFileError, match="strictly increasing"):
-        SwitchedBank.from_data(bad, BankConfig(), T)
+        SwitchedBank.from_data(bad, BankConfig(**OBSERVER), T)
     bad = copy.deepcopy(data)
     blk = bad["points"][0]["simplified"][0]
     n = len(blk["A"])
@@ -482,7 +535,7 @@ def test_from_data_refuses_unsorted_points_and_unobservable_controllers(
     blk["B"] = [*blk["B"], [1.0]]
     blk["C"] = [[*blk["C"][0], 0.0]]
     with pytest.raises(BankFileError, match="bank point 1: no stable conditioning gain"):
-        SwitchedBank.from_data(bad, BankConfig(), T)
+        SwitchedBank.from_data(bad, BankConfig(**OBSERVER), T)
 
 
 _BANKS: dict[tuple[bool, bool], SwitchedBank] = {}
@@ -498,7 +551,7 @@ def test_step_never_raises_and_stays_within_the_limit(
     key = (bumpless, antiwindup)
     if key not in _BANKS:
         _BANKS[key] = SwitchedBank.from_data(
-            _SYNTHETIC, BankConfig(bumpless=bumpless, antiwindup=antiwindup), T)
+            _SYNTHETIC, BankConfig(bumpless=bumpless, antiwindup=antiwindup, **OBSERVER), T)
     bank = _BANKS[key]
     bank.reset(np.zeros(2), np.zeros(2))
     for k, (th, ps, ref) in enumerate(seq):
@@ -510,3 +563,173 @@ def test_step_never_raises_and_stays_within_the_limit(
         else:
             assert bank.fault == 0
             assert bank.i_s in (1, 2)
+
+
+# ---------------------------------------------------------------------- weight conditioning
+
+
+def _weight_bank(data: dict[str, Any], **opts: Any) -> SwitchedBank:
+    base = {"conditioning": "weight", "u_eq": "design", "decouple": "none"}
+    return SwitchedBank.from_data(data, BankConfig(**{**base, **opts}), T)
+
+
+def _ct(el: dict[str, Any]) -> ct.StateSpace:
+    return ct.ss(*(np.asarray(el[k], dtype=float) for k in "ABCD"), T)
+
+
+def test_weight_factored_is_the_product_and_its_gain_is_hanus(data: dict[str, Any]) -> None:
+    """The realisation has the stored K~_f's frequency response; its gain is ``[0; B_w
+    D_w^-1]``, so ``A - L C`` has the K_inf poles and the weights' zeros (python-control's
+    ``poles`` and ``zeros`` of the factors, an independent computation)."""
+    pt = data["points"][1]
+    rl, L = weight_factored(pt["factors"])
+    stored = assemble_blocks(pt["simplified"])
+    w = np.linspace(0.01, 150.0, 40)
+    np.testing.assert_allclose(ct.ss(rl.A, rl.B, rl.C, rl.D, T).frequency_response(w).complex,
+                               ct.ss(stored.A, stored.B, stored.C, stored.D, T)
+                               .frequency_response(w).complex, rtol=1e-9, atol=1e-9)
+    f = pt["factors"]
+    n_inf = sum(len(el["A"]) for el in f["inf_simplified"])
+    assert np.all(L[:n_inf] == 0.0)
+    expected = np.concatenate([*(ct.poles(_ct(el)) for el in f["inf_simplified"]),
+                               *(ct.zeros(_ct(el)) for el in f["weights"])])
+    got = np.linalg.eigvals(rl.A - L @ rl.C)
+    np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(expected), atol=1e-9)
+    assert np.max(np.abs(got)) < 1.0
+
+
+def test_weight_conditioning_is_the_linear_controller_when_unsaturated(
+    data: dict[str, Any],
+) -> None:
+    bank = _weight_bank(data)
+    rng = np.random.default_rng(4)
+    n = 400
+    ys = np.column_stack([-0.8 + 0.01 * rng.normal(size=n), 0.01 * rng.normal(size=n)])
+    r = np.array([-0.8, 0.0])
+    u = _run(bank, ys, r)
+    stored = assemble_blocks(data["points"][0]["simplified"])
+    expected = np.asarray(U_EQ) + _lsim(stored, r - ys)
+    assert np.max(np.abs(expected)) < 24.0  # the premise: no saturation
+    np.testing.assert_allclose(u, expected, rtol=1e-8, atol=1e-8)
+
+
+def test_weight_antiwindup_drives_the_weight_with_the_realisable_input(
+    data: dict[str, Any],
+) -> None:
+    """Saturated: the K_inf states run on the error as designed, and each weight's state
+    advances on ``z^r = D_w^-1 (v - u_eq - C_w x_w)``, the shaped input that would have
+    given the applied voltage (Hanus), computed here from the weight factor alone."""
+    bank = _weight_bank(data)
+    f = data["points"][0]["factors"]
+    inf = [_ct(el) for el in f["inf_simplified"]]
+    wts = [_ct(el) for el in f["weights"]]
+    sizes = [inf[0].nstates, inf[1].nstates, wts[0].nstates, wts[1].nstates]
+    y, r = np.array([-0.8, 0.0]), np.array([5.0, 20.0])  # large errors: both saturate
+    bank.reset(y, r)
+    e = r - y
+    for k in range(30):
+        x = bank.states[0]
+        xi = np.split(x, np.cumsum(sizes)[:-1])
+        v = bank.step(k * T, y, r).copy()
+        assert np.all(np.abs(v) == 24.0)
+        nxt = np.split(bank.states[0], np.cumsum(sizes)[:-1])
+        for j in range(2):
+            np.testing.assert_allclose(nxt[j], inf[j].A @ xi[j] + inf[j].B[:, 0] * e[j],
+                                       rtol=1e-9, atol=1e-9)
+            zr = (v[j] - U_EQ[j] - (wts[j].C @ xi[2 + j])[0]) / wts[j].D[0, 0]
+            np.testing.assert_allclose(nxt[2 + j], wts[j].A @ xi[2 + j] + wts[j].B[:, 0] * zr,
+                                       rtol=1e-9, atol=1e-9)
+
+
+def test_weight_antiwindup_keeps_the_controller_output_bounded(data: dict[str, Any]) -> None:
+    """Held in saturation, the conditioned controller's own output settles; without
+    anti-windup the weights' integrators wind up without bound."""
+    y, r = np.array([-0.8, 0.0]), np.array([5.0, 20.0])
+    size: dict[bool, list[float]] = {}
+    for aw in (True, False):
+        bank = _weight_bank(data, antiwindup=aw)
+        bank.reset(y, r)
+        size[aw] = []
+        for k in range(1000):
+            assert np.all(np.abs(bank.step(k * T, y, r)) == 24.0)
+            if k in (499, 999):
+                u = bank.realisations[0].output(bank.states[0], r - y)
+                size[aw].append(float(np.max(np.abs(u))))
+    growth = {aw: v[1] - v[0] for aw, v in size.items()}  # over the second 10 s
+    print(f"controller output after 10 s / 20 s held in saturation: anti-windup "
+          f"{size[True]}, without {size[False]}")
+    assert size[False][1] > 1.5 * size[False][0]
+    assert abs(growth[True]) < 0.02 * growth[False]
+
+
+def test_weight_conditioning_needs_the_factors(data: dict[str, Any]) -> None:
+    for pt in data["points"]:
+        del pt["factors"]
+    with pytest.raises(BankFileError, match=r"bank point 1: no factors .* regenerate"):
+        _weight_bank(data)
+
+
+def test_conditioning_none_runs_every_controller_free(data: dict[str, Any]) -> None:
+    """``none`` (anti-windup flag on) is the observer bank with both roles off: the same
+    volts, tick by tick, through saturation and a switch."""
+    ys = np.column_stack([np.linspace(-0.9, 0.9, 200), np.linspace(0.0, -1.0, 200)])
+    r = np.array([2.5, 20.0])  # saturates
+    a = _run(_bank(data, conditioning="none", bumpless=False), ys, r)
+    b = _run(_bank(data, bumpless=False, antiwindup=False), ys, r)
+    np.testing.assert_array_equal(a, b)
+    assert np.any(np.abs(a) == 24.0)
+
+
+# ---------------------------------------------------------------------- feedforward
+
+
+@pytest.fixture(scope="module")
+def designed() -> dict[str, Any]:
+    from aero_rt.config import load_config
+    from controllers.design import design_bank
+
+    return design_bank(load_config(None))
+
+
+@pytest.mark.parametrize("mode", ["reference", "measured"])
+def test_feedforward_is_eq_19_at_the_reference_or_the_measurement(
+    designed: dict[str, Any], mode: str,
+) -> None:
+    """From reset (zero states) the first tick's volts differ from the design-point bank's
+    by exactly ``u_eq(theta) - u_eq^i`` of eq. (19) (``aero_rt.model.equilibrium``)."""
+    from aero_rt.model import PlantParams, equilibrium
+
+    y, r = np.array([0.30, 0.0]), np.array([0.31, 0.02])  # small errors: no saturation
+    base = SwitchedBank.from_data(designed, BankConfig(u_eq="design", decouple="none"), T)
+    ff = SwitchedBank.from_data(designed, BankConfig(u_eq=mode, decouple="none"), T)
+    for b in (base, ff):
+        b.reset(y, r)
+    u0 = base.step(0.0, y, r).copy()
+    u1 = ff.step(0.0, y, r).copy()
+    assert np.all(np.abs(np.concatenate([u0, u1])) < 24.0)
+    theta = r[0] if mode == "reference" else y[0]
+    expected = equilibrium(theta, PlantParams())[1] - base.u_eq[base.i_s - 1]
+    np.testing.assert_allclose(u1 - u0, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_static_decoupler_cancels_the_pitch_motors_yaw_torque(designed: dict[str, Any]) -> None:
+    """``K_yp dV_mp + K_yy dV_my = 0`` for the decoupler's share (eq. 14's yaw torque)."""
+    from aero_rt.model import PlantParams
+
+    p = PlantParams()
+    y, r = np.array([0.30, 0.0]), np.array([0.36, 0.05])
+    out = {}
+    for d in ("none", "static"):
+        b = SwitchedBank.from_data(designed, BankConfig(decouple=d), T)
+        b.reset(y, r)
+        out[d] = b.step(0.0, y, r).copy()
+    f0 = b.feedforward(r[0], y[0])[0]
+    assert out["static"][0] == out["none"][0]
+    assert abs(out["static"][0] - f0) > 1.0  # the premise: a pitch voltage to decouple
+    torque = p.Kyp * (out["static"][0] - f0) + p.Kyy * (out["static"][1] - out["none"][1])
+    assert torque == pytest.approx(0.0, abs=1e-12)
+
+
+def test_feedforward_modes_need_the_design_plant(data: dict[str, Any]) -> None:
+    with pytest.raises(BankFileError, match="need the design plant"):
+        SwitchedBank.from_data(data, BankConfig(conditioning="observer"), T)

@@ -4,6 +4,7 @@ cache."""
 from __future__ import annotations
 
 import copy
+import re
 import json
 from pathlib import Path
 from typing import Any
@@ -82,7 +83,19 @@ def _edit(key: str) -> Any:
         d["format"] = "other-bank"
 
     def set_version(d: dict[str, Any]) -> None:
-        d["version"] = 2
+        d["version"] = 1
+
+    def no_factors(d: dict[str, Any]) -> None:
+        del d["points"][1]["factors"]
+
+    def tampered_weight(d: dict[str, Any]) -> None:  # the product no longer matches
+        d["points"][0]["factors"]["weights"][1]["D"][0][0] *= 1.001
+
+    def tampered_inf(d: dict[str, Any]) -> None:
+        d["points"][1]["factors"]["inf_full"]["C"][0][0] += 0.01
+
+    def proper_weight(d: dict[str, Any]) -> None:
+        d["points"][0]["factors"]["weights"][0]["D"] = [[0.0]]
 
     def bad_b(d: dict[str, Any]) -> None:
         d["points"][1]["simplified"][0]["B"] = d["points"][1]["simplified"][0]["B"][:-1]
@@ -115,13 +128,21 @@ def _edit(key: str) -> Any:
         "format": set_format, "version": set_version, "dims_B": bad_b, "dims_D": bad_full_d,
         "unsorted": unsorted, "pairing": not_permutation, "unpaired": unpaired_element,
         "u_eq": short_u_eq, "no_points": no_points, "missing": missing_continuous,
-        "cross": cross_length,
+        "cross": cross_length, "no_factors": no_factors, "tampered_weight": tampered_weight,
+        "tampered_inf": tampered_inf, "proper_weight": proper_weight,
     }[key]
 
 
 REFUSALS = [
     ("format", "format is 'other-bank', expected 'aero-rt-bank'"),
-    ("version", "version is 2, this aero-rt reads version 1"),
+    ("version", "version is 1, this aero-rt reads version 2"),
+    ("no_factors", "points[1].factors is missing (a bank of an older aero-rt)"),
+    ("tampered_weight", "points[0].simplified[1] differs from the product of its factors "
+                        "(relative {rel}, expected <= 1e-06)"),
+    ("tampered_inf", "points[1].full differs from the product of its factors "
+                     "(relative {rel}, expected <= 1e-06)"),
+    ("proper_weight", "points[0].factors.weights[0] is strictly proper, expected a biproper "
+                      "weight (D != 0)"),
     ("dims_B", "points[1].simplified[0].B is {n1}x1, expected {n}x1"),
     ("dims_D", "points[0].full.D is 1x2, expected 2x2"),
     ("unsorted", "points are not sorted by theta_eq ascending"),
@@ -142,6 +163,13 @@ def test_refusals_exact_message(tmp_path: Path, bank: dict[str, Any], edit: str,
     n = len(bank["points"][1]["simplified"][0]["A"])
     with pytest.raises(BankFileError) as info:
         load_bank(p)
+    if "{rel}" in what:  # the measured relative difference, a number above the tolerance
+        head, tail = (re.escape(f"bank file {p}: {part}") if i == 0 else re.escape(part)
+                      for i, part in enumerate(what.split("{rel}")))
+        m = re.fullmatch(f"{head}([0-9.e+-]+){tail}; {re.escape(REGEN)}", str(info.value))
+        assert m is not None, str(info.value)
+        assert float(m.group(1)) > 1e-6
+        return
     assert str(info.value) == f"bank file {p}: {what.format(n=n, n1=n - 1)}; {REGEN}"
 
 

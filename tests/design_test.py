@@ -178,7 +178,7 @@ def test_cross_stability_matches_independent_computation(bank) -> None:  # type:
 
 def test_bank_dict_has_the_interface_layout() -> None:
     data = design_bank(CFG)
-    assert data["format"] == "aero-rt-bank" and data["version"] == 1
+    assert data["format"] == "aero-rt-bank" and data["version"] == 2
     assert data["content_hash"] == content_hash(data)
     assert data["period_s"] == 0.02 and data["discretisation"] == "tustin"
     assert data["inputs"] == ["V_mp", "V_my"] and data["outputs"] == ["theta", "psi"]
@@ -188,6 +188,7 @@ def test_bank_dict_has_the_interface_layout() -> None:
     assert thetas == sorted(thetas) and thetas == pytest.approx([-1.0, 1.0])
     for p in data["points"]:
         assert p["theta_eq_deg"] == pytest.approx(math.degrees(p["theta_eq"]))
+        assert set(p["factors"]) == {"weights", "inf_simplified", "inf_full"}
         assert p["u_eq"] == pytest.approx([6.7726, -2.06], abs=5e-5)
         assert len(p["x_eq"]) == 4 and isinstance(p["stable"], bool)
         assert len(p["cross_stable"]) == 2

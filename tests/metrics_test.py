@@ -16,6 +16,7 @@ import pytest
 from aero_rt.metrics import (
     axis_metrics,
     disturbance_onsets,
+    format_levels,
     format_summary,
     format_table,
     overshoot_pct,
@@ -85,14 +86,18 @@ def test_recovery_after_disturbance() -> None:
     y = r.copy()
     k = round(4.0 / DT)
     y[k:] -= amp * np.exp(-(t[k:] - t[k]) / tau)
-    m = axis_metrics(t, y, r, onsets=[k])
+    m = axis_metrics(t, y, r, onsets=[k], y_undisturbed=r)
     band = 0.02 * 0.5
     assert m.recovery_s == pytest.approx(tau * math.log(amp / band), abs=2 * DT)
     # the disturbed level is left out of the settling figure (a perfect step otherwise)
     assert math.isnan(m.settling_s)
     # without any earlier step the band is 1 deg
-    m0 = axis_metrics(t, y - r, np.zeros_like(r), onsets=[k])
+    m0 = axis_metrics(t, y - r, np.zeros_like(r), onsets=[k], y_undisturbed=np.zeros_like(r))
     assert m0.recovery_s == pytest.approx(tau * math.log(amp / math.radians(1.0)), abs=2 * DT)
+    # without an undisturbed twin the recovery is not measured, and says so
+    nt = axis_metrics(t, y, r, onsets=[k])
+    assert nt.disturbed and math.isnan(nt.recovery_s)
+    assert "recovery from the push not measured" in format_summary({"pitch": nt})
 
 
 def test_disturbance_onsets_are_rising_edges() -> None:
@@ -106,7 +111,7 @@ def test_summarize_records_and_duration_cut() -> None:
     rec["t_s"], rec["theta"], rec["theta_ref"] = t, y, r
     rec["psi"], rec["psi_ref"] = 0.1 * y, 0.1 * r
     rec["d_pitch"][4000:4100] = -1.0
-    s = summarize(rec, 0.02)
+    s = summarize(rec, undisturbed=rec)
     assert set(s) == {"pitch", "yaw"}
     assert s["pitch"].recovery_s == 0.0  # the torque column alone moves nothing here
     cut = summarize(rec, duration_s=3.0)
@@ -116,6 +121,7 @@ def test_summarize_records_and_duration_cut() -> None:
     assert "tracking pitch: IAE" in text and "deg s" in text
     table = format_table({"a": s}, {"a": {"switches": "3"}})
     assert table.splitlines()[0].startswith("| variant | axis | IAE (deg s)")
+    assert "end error (deg)" in table.splitlines()[0]
     assert table.count("\n") == 3 and "| 3 |" in table
 
 
@@ -137,4 +143,45 @@ def test_recovery_against_an_undisturbed_twin() -> None:
     m = axis_metrics(t, y, r, onsets=[k], y_undisturbed=twin)
     band = 0.02 * 0.5  # the last step before the push was 0.5 rad
     assert m.recovery_s == pytest.approx(tau * math.log(amp / band), abs=2 * DT)
-    assert axis_metrics(t, y, r, onsets=[k]).recovery_s == math.inf  # not back by 4.5 s
+    assert math.isnan(axis_metrics(t, y, r, onsets=[k]).recovery_s)  # no twin: not measured
+
+
+def test_levels_end_error_and_cut_short() -> None:
+    """Three levels of a first-order lag: 0 -> 0.5 at 1 s, -> 0 at 6 s, run ends at 7.5 s.
+
+    The end error of a level is the error over its last 0.2 s: for a lag that has not
+    settled it is ``size exp(-(t_end - 0.2 - t_step) / tau)`` (the window's first sample,
+    within one sample); the last level (1.5 s) is shorter than the one before (5 s), so it
+    is cut short by the run's end and left out of the run's settling and end-error figures.
+    """
+    tau, size = 1.2, 0.5
+    t = np.arange(0.0, 7.5, DT)
+    r = np.where((t >= 1.0) & (t < 6.0), size, 0.0)
+    y = np.zeros_like(t)
+    up = (t >= 1.0) & (t < 6.0)
+    y[up] = size * (1.0 - np.exp(-(t[up] - 1.0) / tau))
+    y6 = size * (1.0 - math.exp(-5.0 / tau))
+    down = t >= 6.0
+    y[down] = y6 * np.exp(-(t[down] - 6.0) / tau)
+    m = axis_metrics(t, y, r)
+    lv = m.levels
+    assert [round(x.t_start_s, 6) for x in lv] == [0.0, 1.0, 6.0]
+    assert [x.cut_short for x in lv] == [False, False, True]
+    assert lv[-1].ends_run and not lv[1].ends_run
+    assert math.isnan(lv[0].overshoot_pct) and math.isnan(lv[0].settling_s)
+    assert lv[1].end_error == pytest.approx(size * math.exp(-(4.8 - DT) / tau), rel=1e-2)
+    assert lv[1].settling_s == pytest.approx(tau * math.log(50.0), abs=2 * DT)
+    assert math.isinf(lv[2].settling_s)  # 1.5 s is not enough for tau ln 50 = 4.7 s
+    assert m.end_error == pytest.approx(lv[1].end_error)  # the cut-short level left out
+    assert m.settling_s == pytest.approx(lv[1].settling_s)
+    table = format_levels({"pitch": m})
+    assert "cut short by the run's end" in table and "| cut short |" in table
+    assert "(last level cut short)" in format_summary({"pitch": m})
+
+
+def test_a_last_level_as_long_as_the_one_before_is_complete() -> None:
+    t = np.arange(0.0, 10.0, DT)
+    r = np.where(t >= 5.0, 0.3, 0.0)
+    m = axis_metrics(t, r.copy(), r)
+    assert not m.levels[-1].cut_short and m.levels[-1].ends_run
+    assert m.end_error == 0.0
