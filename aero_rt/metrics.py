@@ -178,7 +178,7 @@ def levels(t: np.ndarray, y: np.ndarray, r: np.ndarray,
         return ()
     dt_last = float(t[-1] - t[-2])
     bounds = [0, *step_changes(r).tolist(), n]
-    out = []
+    out: list[LevelMetrics] = []
     for a, b in itertools.pairwise(bounds):
         last = b == n
         t_end = float(t[-1] + dt_last) if last else float(t[b])

@@ -103,6 +103,7 @@ __all__ = [
     "bumpless_transfer",
     "conditioned_update",
     "tracking_gain",
+    "transfer_maps",
     "weight_factored",
 ]
 
@@ -397,12 +398,25 @@ def bumpless_transfer(old: Realisation, x_old: np.ndarray, new: Realisation,
     numpy.ndarray
         The incoming controller's state.
     """
+    Mn, Mo, Me, c = transfer_maps(old, new, u_eq_old, u_eq_new, horizon)
+    return np.asarray(Mn @ x_new + Mo @ x_old + Me @ e + c)
+
+
+def transfer_maps(old: Realisation, new: Realisation, u_eq_old: np.ndarray,
+                  u_eq_new: np.ndarray, horizon: int = 1,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`bumpless_transfer` as affine maps, ``x = M_n x_new + M_o x_old + M_e e + c``.
+
+    ``M_n = I - O_n^+ O_n``, ``M_o = O_n^+ O_o``, ``M_e = O_n^+ (G_o - G_n)`` and ``c =
+    O_n^+ [u_eq_old - u_eq_new; ...]``: computed once per pair of controllers, so that a
+    switching tick costs three small products.
+    """
     Oo, Go, _ = old.predictor(horizon)
     On, Gn, On_pinv = new.predictor(horizon)
     du = np.tile(np.asarray(u_eq_old, dtype=float) - np.asarray(u_eq_new, dtype=float),
                  horizon)
-    mismatch = Oo @ x_old + Go @ e - On @ x_new - Gn @ e + du
-    return np.asarray(x_new + On_pinv @ mismatch)
+    return (np.eye(new.n_states) - On_pinv @ On, On_pinv @ Oo, On_pinv @ (Go - Gn),
+            On_pinv @ du)
 
 
 class SwitchedBank:
@@ -481,10 +495,6 @@ class SwitchedBank:
             raise BankFileError(f"bank: {exc}; regenerate with `aero-rt design --out FILE`"
                                 ) from None
         self.gains, self.aw_gains = self._conditioning_gains(weight_gains)
-        #: ticks over which :func:`bumpless_transfer` matches the voltages
-        self._horizon = TRANSFER_HORIZON_TICKS
-        for rl in self.realisations:
-            rl.predictor(self._horizon)  # off the tick path
         self._build()
         self.i_s = 1
         self.fault = 0
@@ -635,7 +645,15 @@ class SwitchedBank:
         self._head = {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
         self._out = np.zeros(2)
         self._e = np.zeros(2)
-        self._no_ff = np.zeros(2)  # the feedforward of both sides when common
+        # the maps of :func:`bumpless_transfer` per (old, new) pair, off the tick path; a
+        # feedforward common to all controllers is the same on both sides of a switch
+        common = self._ff_mode != 0
+        self._transfer = {
+            (i, j): transfer_maps(self.realisations[i], self.realisations[j],
+                                  np.zeros(2) if common else self.u_eq[i],
+                                  np.zeros(2) if common else self.u_eq[j],
+                                  TRANSFER_HORIZON_TICKS)
+            for i in range(L) for j in range(L) if i != j}
 
     def feedforward(self, theta_ref: float, theta: float) -> tuple[float, float]:
         """The feedforward voltages ``u_eq`` of this tick (eq. 19), per ``[bank] u_eq``.
@@ -759,10 +777,8 @@ class SwitchedBank:
             i, j = old - 1, new - 1
             si, sj = self._slices[i], self._slices[j]
             new_rl = self.realisations[j]
-            common = self._ff_mode != 0
-            x = bumpless_transfer(self.realisations[i], self._v[si], new_rl, self._v[sj],
-                                  self._e, self._no_ff if common else self.u_eq[i],
-                                  self._no_ff if common else self.u_eq[j], self._horizon)
+            Mn, Mo, Me, c = self._transfer[(i, j)]  # bumpless_transfer, precomputed
+            x = Mn @ self._v[sj] + Mo @ self._v[si] + Me @ self._e + c
             self._v[sj] = x
             h = self._n + 2 * j
             self._v[h:h + 2] = new_rl.C @ x

@@ -205,7 +205,7 @@ def _factors(where: str, tag: str, raw: Any, simp: list[tuple[int, int, StateSpa
     inf_simp = _siso_list(where, f"{tag}.factors.inf_simplified", raw.get("inf_simplified"),
                           simp, dt)
     inf_full = _system(where, f"{tag}.factors.inf_full", raw.get("inf_full"), n, n, dt)
-    for e, ((k, j, s), w, f) in enumerate(zip(simp, weights, inf_simp, strict=True)):
+    for e, ((_, _, s), w, f) in enumerate(zip(simp, weights, inf_simp, strict=True)):
         if abs(float(w.D[0, 0])) < 1e-9:
             raise _fail(where, f"{tag}.factors.weights[{e}] is strictly proper, expected a "
                                f"biproper weight (D != 0)")
