@@ -30,6 +30,8 @@ __all__ = [
     "Config",
     "ConfigError",
     "DesignConfig",
+    "LqriConfig",
+    "PidConfig",
     "LoopConfig",
     "SafetyConfig",
     "SimConfig",
@@ -97,6 +99,28 @@ class Weights:
 
 
 @dataclass(frozen=True)
+class LqriConfig:
+    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`)."""
+
+    q: tuple[float, ...] = spec((3e4, 3e4, 1.0, 1.0, 9e3, 3e3), ge=0.0, min_len=6,
+                                doc="state weights: theta, psi, rates, error integrals")
+    r: tuple[float, ...] = spec((1.0, 1.0), gt=0.0, min_len=2, doc="input weights, 1/V^2")
+    rate_filter_rad_s: float = spec(50.0, gt=0.0, le=1000.0,
+                                    doc="bandwidth of the rate estimate from the angles")
+
+
+@dataclass(frozen=True)
+class PidConfig:
+    """``[design.pid]``: the PID baseline (:mod:`controllers.pid`)."""
+
+    pitch_rad_s: float = spec(10.0, gt=0.0, le=100.0, doc="pitch poles at (s + w)^3")
+    yaw_rad_s: float = spec(6.0, gt=0.0, le=100.0, doc="yaw poles at (s + w)^3")
+    setpoint_weight: float = spec(0.7, ge=0.0, le=1.0, doc="beta of K_p (beta r - y)")
+    derivative_filter_rad_s: float = spec(50.0, gt=0.0, le=1000.0,
+                                          doc="bandwidth of the derivative on the measurement")
+
+
+@dataclass(frozen=True)
 class DesignConfig:
     """``[design]``: Algorithm 1's choices. The defaults reproduce the paper."""
 
@@ -112,6 +136,10 @@ class DesignConfig:
     discretisation: str = spec("tustin", choices=("tustin", "tustin-prewarp", "zoh"))
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
     weights: Weights = spec(default_factory=Weights)
+    method: str = spec("dnrc", choices=("dnrc", "lqri", "pid"),
+                       doc="controller kind: the paper's DNRC, or the LQR-I / PID baselines")
+    lqri: LqriConfig = spec(default_factory=LqriConfig)
+    pid: PidConfig = spec(default_factory=PidConfig)
 
 
 @dataclass(frozen=True)

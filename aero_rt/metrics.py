@@ -26,10 +26,14 @@ Recovery time
     After a manual pitch disturbance (the onset of a non-zero ``d_pitch`` in the record),
     the time until the deviation ``y - y_0`` from an *undisturbed twin run* (same seed,
     same references, no push) is back, for good, within the settling band of the last
-    reference step on that axis before the disturbance (1 deg when there was none); 0 when
-    the disturbance never pushes it out, ``inf`` when it is not back by the run's end.
-    Without a twin the recovery is not measured (``nan``, printed "not measured"):
-    comparing with the reference instead would count the tracking of later steps.
+    reference step on that axis before the disturbance (1 deg when there was none), up to
+    the end of the level that follows the disturbed one; 0 when the disturbance never
+    pushes it out, ``inf`` when it is not back by then. Later levels are left out: there
+    the two runs differ by the loop's sensitivity to small state differences (a saturation
+    that starts one tick apart), not by the push (seen: 1.6-2.4 deg for one tick at later
+    steps with the PID baseline's conditional integration). Without a twin the recovery is
+    not measured (``nan``, printed "not measured"): comparing with the reference instead
+    would count the tracking of the next step.
 
 The run's figures are the largest over its levels; levels hit by a disturbance are left
 out of the overshoot and settling figures (the recovery time covers them) but not of the
@@ -239,7 +243,9 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
         else:
             band = DEFAULT_RECOVERY_BAND
         base = np.asarray(y_undisturbed, dtype=float)[:n]
-        recovery = recovery_time(t[k:len(base)], y[k:len(base)] - base[k:], band)
+        after = steps[steps > k]
+        end = min(len(base), int(after[1]) if after.size > 1 else n)
+        recovery = recovery_time(t[k:end], y[k:end] - base[k:end], band)
     return AxisMetrics(
         iae=iae,
         overshoot_pct=max(overs) if overs else math.nan,

@@ -115,6 +115,9 @@ FAULT_STATE = 2
 #: diverged (the motors saturate at 24 V; windup without anti-windup stays far below this).
 STATE_LIMIT_V = 1.0e6
 
+#: Slots of the fused vector after ``[x; C x]``: ``e`` (2), ``y`` (2), ``v_dev`` (2), 1
+N_SLOTS = 7
+
 #: Ticks over which :func:`bumpless_transfer` matches the outgoing voltages at a switch
 #: (measured on the paper profile: 1 tick leaves a 29.7 V step on the tick after the
 #: switch, 2 ticks 13.3 V for +3.3 deg s of pitch IAE, 5 ticks +41.6 deg s; docs/bank.md)
@@ -451,6 +454,7 @@ class SwitchedBank:
     def __init__(self, realisations: Sequence[Realisation], u_eq: np.ndarray,
                  theta_eq: Sequence[float], bank_cfg: BankConfig, *,
                  weight_gains: Sequence[np.ndarray] | None = None,
+                 integrators: Sequence[Sequence[tuple[int, int]]] | None = None,
                  plant: PlantParams | None = None) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
@@ -458,14 +462,16 @@ class SwitchedBank:
                 f"{len(realisations)} for {len(theta_eq)} points"
             )
         self.realisations = tuple(realisations)
+        #: the controller kind of the bank file (`dnrc`, `lqri`, `pid`)
+        self.kind = "dnrc"
         self.n_points = len(self.realisations)
         self.theta_eq = np.asarray(theta_eq, dtype=float)
         self.u_eq = np.array(u_eq, dtype=float).reshape(self.n_points, 2)
         for i, rl in enumerate(self.realisations):
-            if rl.C.shape[0] != 2 or rl.B.shape[1] != 2:
+            if rl.C.shape[0] != 2 or rl.B.shape[1] not in (2, 4):
                 raise BankFileError(
-                    f"bank point {i + 1}: expected a controller from 2 errors to 2 voltages, "
-                    f"got {rl.B.shape[1]} to {rl.C.shape[0]}"
+                    f"bank point {i + 1}: expected a controller from 2 errors (or 2 errors "
+                    f"and 2 measurements) to 2 voltages, got {rl.B.shape[1]} to {rl.C.shape[0]}"
                 )
         self.voltage_limit = float(bank_cfg.voltage_limit)
         self.bumpless = bool(bank_cfg.bumpless)
@@ -495,6 +501,11 @@ class SwitchedBank:
             raise BankFileError(f"bank: {exc}; regenerate with `aero-rt design --out FILE`"
                                 ) from None
         self.gains, self.aw_gains = self._conditioning_gains(weight_gains)
+        #: per controller, ``(state, motor)`` of the integrators that conditional
+        #: integration holds while that motor saturates (the baseline kinds' anti-windup);
+        #: empty for the DNRC, whose anti-windup is its conditioning gain
+        self.integrators = tuple(tuple((int(q), int(j)) for q, j in rows)
+                                 for rows in (integrators or [()] * self.n_points))
         self._build()
         self.i_s = 1
         self.fault = 0
@@ -535,10 +546,13 @@ class SwitchedBank:
                   period_s: float) -> SwitchedBank:
         """From a bank dict (the bank file's layout); ``bank_cfg`` picks the controllers.
 
-        ``bank_cfg.simplified`` picks ``K~_f`` (eq. 8-10) or the full ``K_f`` (eq. 9);
-        with ``bank_cfg.conditioning = "weight"`` each is run as the product of its stored
-        factors, ``K_d (-K_inf)`` (:func:`weight_factored`), otherwise as the stored
-        minimal realisation.
+        A ``dnrc`` bank: ``bank_cfg.simplified`` picks ``K~_f`` (eq. 8-10) or the full
+        ``K_f`` (eq. 9); with ``bank_cfg.conditioning = "weight"`` each is run as the product
+        of its stored factors, ``K_d (-K_inf)`` (:func:`weight_factored`), otherwise as the
+        stored minimal realisation. A baseline bank (``lqri``, ``pid``,
+        :mod:`controllers.baseline`): its one controller per point, inputs ``[e; y]``;
+        ``conditioning = "weight"`` then means the design's own conditioning gain (its
+        integrators), ``observer`` and ``none`` as for the DNRC.
 
         Raises
         ------
@@ -555,11 +569,17 @@ class SwitchedBank:
         if not points:
             raise BankFileError("bank: expected at least one point, got none; "
                                 "regenerate with `aero-rt design --out FILE`")
-        weighted = bank_cfg.conditioning == "weight"
+        kind = data.get("kind", "dnrc")
+        own = bank_cfg.conditioning == "weight"
         reals, u_eq, theta, gains = [], [], [], []
+        integ: list[list[tuple[int, int]]] = []
         for i, pt in enumerate(points):
             try:
-                if weighted:
+                if kind != "dnrc":  # a baseline kind: one controller from [e; y]
+                    rl = Realisation.from_dict(pt["controller"])
+                    gains.append(np.asarray(pt["conditioning_gain"], dtype=float))
+                    integ.append([(int(q), int(j)) for q, j in pt["integrators"]])
+                elif own:
                     if "factors" not in pt:
                         raise BankFileError(
                             f"bank point {i + 1}: no factors (K_d and K_inf apart), which "
@@ -582,8 +602,11 @@ class SwitchedBank:
         if any(len(u) != 2 for u in u_eq):
             raise BankFileError("bank: expected u_eq with 2 voltages per point; "
                                 "regenerate with `aero-rt design --out FILE`")
-        return cls(reals, np.asarray(u_eq), theta, bank_cfg,
-                   weight_gains=gains if weighted else None, plant=_design_plant(data))
+        bank = cls(reals, np.asarray(u_eq), theta, bank_cfg,
+                   weight_gains=gains if own else None, plant=_design_plant(data),
+                   integrators=integ if (kind != "dnrc" and own) else None)
+        bank.kind = str(kind)
+        return bank
 
     @classmethod
     def from_file(cls, path: str | Path, bank_cfg: BankConfig, period_s: float) -> SwitchedBank:
@@ -622,34 +645,54 @@ class SwitchedBank:
         k = n + 2 * L
         on = self.conditioning != "none"
         per_point = self.u_eq_mode == "design"
-        self._M: list[np.ndarray] = []
+        wide = [_with_measurements(rl) for rl in self.realisations]
+        #: ``_M[a][s]``: the fused matrix with controller ``a`` active and the motors'
+        #: saturation pattern ``s`` (bit 0 pitch, bit 1 yaw), which only conditional
+        #: integration tells apart
+        self._M: list[list[np.ndarray]] = []
         for active in range(L):
-            top = np.zeros((n, k + 5))
-            for i, (rl, gb, ga, sl) in enumerate(zip(self.realisations, self.gains,
-                                                     self.aw_gains, self._slices, strict=True)):
+            top = np.zeros((n, k + N_SLOTS))
+            clamp = on and self.antiwindup and bool(self.integrators[active])
+            for i, (rl, gb, ga, sl) in enumerate(zip(wide, self.gains, self.aw_gains,
+                                                     self._slices, strict=True)):
                 g = ga if i == active else gb
                 f = 1.0 if on and (self.antiwindup if i == active else self.bumpless) else 0.0
+                if i == active and clamp:
+                    f = 0.0  # anti-windup by conditional integration instead
                 top[sl, sl] = rl.A - f * g @ rl.C
-                top[sl, k:k + 2] = rl.B - f * g @ rl.D
-                top[sl, k + 2:k + 4] = f * g
+                top[sl, k:k + 4] = rl.B - f * g @ rl.D
+                top[sl, k + 4:k + 6] = f * g
                 if per_point:
-                    top[sl, k + 4] = -f * g @ (self.u_eq[i] - self.u_eq[active])
-            self._M.append(np.ascontiguousarray(np.vstack([top, Cblk @ top])))
-        self._Dflat = [rl.D.reshape(-1).tolist() for rl in self.realisations]
+                    top[sl, k + 6] = -f * g @ (self.u_eq[i] - self.u_eq[active])
+            patterns = []
+            for sat in range(4):
+                t = top.copy()
+                if clamp:
+                    base = self._slices[active].start
+                    for q, j in self.integrators[active]:
+                        if sat >> j & 1:  # motor j saturated: its integrators hold
+                            t[base + q, :] = 0.0
+                            t[base + q, base + q] = 1.0
+                patterns.append(np.ascontiguousarray(np.vstack([t, Cblk @ t])))
+                if not clamp:
+                    patterns *= 4  # one matrix serves every pattern
+                    break
+            self._M.append(patterns)
+        self._Dflat = [rl.D.reshape(-1).tolist() for rl in wide]
         self._u_eq_list = [(float(u[0]), float(u[1])) for u in self.u_eq]
         self._ff_mode = {"design": 0, "reference": 1, "measured": 2}[self.u_eq_mode]
         # ping-pong buffers: one tick's product is written into the other buffer
-        self._va = np.zeros(n + 2 * L + 5)
-        self._vb = np.zeros(n + 2 * L + 5)
+        self._va = np.zeros(k + N_SLOTS)
+        self._vb = np.zeros(k + N_SLOTS)
         # the product's target in each buffer ([x+; C x+]), as views made once
         self._head = {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
         self._out = np.zeros(2)
-        self._e = np.zeros(2)
+        self._in = np.zeros(4)  # [e; y] of this tick
         # the maps of :func:`bumpless_transfer` per (old, new) pair, off the tick path; a
         # feedforward common to all controllers is the same on both sides of a switch
         common = self._ff_mode != 0
         self._transfer = {
-            (i, j): transfer_maps(self.realisations[i], self.realisations[j],
+            (i, j): transfer_maps(wide[i], wide[j],
                                   np.zeros(2) if common else self.u_eq[i],
                                   np.zeros(2) if common else self.u_eq[j],
                                   TRANSFER_HORIZON_TICKS)
@@ -727,10 +770,13 @@ class SwitchedBank:
             out[:] = 0.0
             return out
         self.fault = 0
+        y1 = float(y[1])
         v, w, n = self._v, self._w, self._n
-        e = self._e
-        e[0] = e0
-        e[1] = e1
+        w_in = self._in
+        w_in[0] = e0
+        w_in[1] = e1
+        w_in[2] = y0
+        w_in[3] = y1
         if self.scheduler.update(t_s, y0):
             self._switch(self.i_s, self.scheduler.i_s)
         a = self.i_s - 1
@@ -738,21 +784,24 @@ class SwitchedBank:
         d = self._Dflat[a]
         f0, f1 = self.feedforward(r0, y0)
         lim = self.voltage_limit
-        u0 = f0 + float(v[h]) + d[0] * e0 + d[1] * e1
+        u0 = f0 + float(v[h]) + d[0] * e0 + d[1] * e1 + d[2] * y0 + d[3] * y1
         u0 = lim if u0 > lim else (-lim if u0 < -lim else u0)
         # the static decoupler (eq. 14's yaw torque K_yp V_mp cancelled by the yaw motor)
         # acts on the pitch voltage actually applied
         dec = self.decoupler_gain * (u0 - f0)
-        u1 = f1 + dec + float(v[h + 1]) + d[2] * e0 + d[3] * e1
+        u1 = f1 + dec + float(v[h + 1]) + d[4] * e0 + d[5] * e1 + d[6] * y0 + d[7] * y1
         u1 = lim if u1 > lim else (-lim if u1 < -lim else u1)
         k = n + 2 * self.n_points
         v[k] = e0
         v[k + 1] = e1
-        v[k + 2] = u0 - f0
-        v[k + 3] = u1 - f1 - dec
-        v[k + 4] = 1.0
+        v[k + 2] = y0
+        v[k + 3] = y1
+        v[k + 4] = u0 - f0
+        v[k + 5] = u1 - f1 - dec
+        v[k + 6] = 1.0
         head = self._head[id(w)]
-        np.dot(self._M[a], v, out=head)
+        sat = (u0 == lim or u0 == -lim) + 2 * (u1 == lim or u1 == -lim)
+        np.dot(self._M[a][sat], v, out=head)
         self._v, self._w = w, v
         size = float(np.dot(head, head))
         if not (math.isfinite(size) and size < STATE_LIMIT_V * STATE_LIMIT_V):
@@ -778,10 +827,19 @@ class SwitchedBank:
             si, sj = self._slices[i], self._slices[j]
             new_rl = self.realisations[j]
             Mn, Mo, Me, c = self._transfer[(i, j)]  # bumpless_transfer, precomputed
-            x = Mn @ self._v[sj] + Mo @ self._v[si] + Me @ self._e + c
+            x = Mn @ self._v[sj] + Mo @ self._v[si] + Me @ self._in + c
             self._v[sj] = x
             h = self._n + 2 * j
             self._v[h:h + 2] = new_rl.C @ x
+
+
+def _with_measurements(rl: Realisation) -> Realisation:
+    """``rl`` with inputs ``[e; y]``: an error-form controller gets zero columns for ``y``."""
+    if rl.B.shape[1] == 4:
+        return rl
+    n = rl.n_states
+    return Realisation(rl.A, np.hstack([rl.B, np.zeros((n, 2))]), rl.C,
+                       np.hstack([rl.D, np.zeros((2, 2))]))
 
 
 def _design_plant(data: Mapping[str, Any]) -> PlantParams | None:

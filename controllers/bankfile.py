@@ -33,6 +33,7 @@ missing.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -48,15 +49,47 @@ from controllers.errors import BankFileError
 from controllers.statespace import StateSpace, assemble, series
 
 __all__ = [
+    "BANK_FORMAT",
+    "BANK_VERSION",
+    "INPUT_NAMES",
+    "KINDS",
+    "OUTPUT_NAMES",
     "BankData",
     "BankPoint",
     "cache_dir",
+    "canonical_json",
     "check_bank_data",
+    "content_hash",
     "default_bank_path",
     "ensure_bank",
     "load_bank",
     "save_bank",
 ]
+
+BANK_FORMAT = "aero-rt-bank"
+BANK_VERSION = 2
+
+#: controller kinds: name -> the module that designs it (a baseline kind's module has
+#: ``design_points(cfg)``; ``dnrc`` is Algorithm 1, here). A new kind is one module plus
+#: its line here and in ``[design] method``'s choices.
+KINDS: dict[str, str] = {
+    "dnrc": "controllers.design",
+    "lqri": "controllers.lqri",
+    "pid": "controllers.pid",
+}
+INPUT_NAMES = ("V_mp", "V_my")
+OUTPUT_NAMES = ("theta", "psi")
+
+def canonical_json(data: Any) -> str:
+    """Canonical JSON: sorted keys, compact separators, no NaN (the hashed form)."""
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def content_hash(data: dict[str, Any]) -> str:
+    """``sha256:<hex>`` of the canonical JSON of every key but ``content_hash``."""
+    body = {k: v for k, v in data.items() if k != "content_hash"}
+    return "sha256:" + hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
 
 _REGEN = "regenerate with `aero-rt design --out FILE`"
 
@@ -71,17 +104,24 @@ FACTOR_CHECK_POINTS = 60
 
 @dataclass(frozen=True)
 class BankPoint:
-    """One equilibrium point of a loaded bank (discrete controllers ready to run)."""
+    """One equilibrium point of a loaded bank (discrete controllers ready to run).
+
+    A ``dnrc`` point has the simplified and full controllers and their factors; a baseline
+    point (``lqri``, ``pid``) has one ``controller`` with inputs ``[e; y]`` and its
+    ``conditioning_gain`` (:mod:`controllers.baseline`).
+    """
 
     theta_eq: float
     u_eq: np.ndarray
-    simplified: tuple[tuple[int, int, StateSpace], ...]
-    full: StateSpace
+    simplified: tuple[tuple[int, int, StateSpace], ...] = ()
+    full: StateSpace | None = None
     #: the weight ``W_j`` and the ``-K_inf,jj`` of each simplified element (same order)
-    weights: tuple[StateSpace, ...]
-    inf_simplified: tuple[StateSpace, ...]
+    weights: tuple[StateSpace, ...] = ()
+    inf_simplified: tuple[StateSpace, ...] = ()
     #: the whole ``-K_inf`` (``n x n``) of the full ``K_f = K_d (-K_inf)``
-    inf_full: StateSpace
+    inf_full: StateSpace | None = None
+    controller: StateSpace | None = None
+    conditioning_gain: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +139,7 @@ class BankData(Mapping[str, Any]):
     points: tuple[BankPoint, ...]
     pairing: tuple[tuple[int, int], ...]
     selection: np.ndarray
+    kind: str = "dnrc"
 
     def __getitem__(self, key: str) -> Any:
         return self.data[key]
@@ -119,8 +160,6 @@ def save_bank(path: str | Path, data: Mapping[str, Any]) -> Path:
 
     The content hash is recomputed so that the file is always self-consistent.
     """
-    from controllers.design import content_hash
-
     body = dict(data)
     try:
         body["content_hash"] = content_hash(body)  # refuses NaN/inf before anything is written
@@ -222,8 +261,6 @@ def _factors(where: str, tag: str, raw: Any, simp: list[tuple[int, int, StateSpa
 
 
 def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
-    from controllers.design import BANK_FORMAT, BANK_VERSION, content_hash
-
     if not isinstance(data, dict) or data.get("format") != BANK_FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise _fail(where, f"format is {got!r}, expected {BANK_FORMAT!r}")
@@ -249,6 +286,44 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
     if not isinstance(inputs, list) or not isinstance(outputs, list) or len(inputs) != len(outputs):
         raise _fail(where, "inputs/outputs are not two lists of the same length")
     n = len(inputs)
+    kind = data.get("kind")
+    if kind not in KINDS:
+        raise _fail(where, f"kind is {kind!r}, expected one of {', '.join(KINDS)}")
+    pts_raw = data.get("points")
+    if not isinstance(pts_raw, list) or not pts_raw:
+        raise _fail(where, "points is empty, expected at least one equilibrium point")
+    if kind == "dnrc":
+        pairs, selection = _pairing(data, where, n)
+    else:
+        pairs, selection = tuple((j, j) for j in range(n)), np.eye(n)
+    points = []
+    for i, pt in enumerate(pts_raw):
+        tag = f"points[{i}]"
+        if not isinstance(pt, dict):
+            raise _fail(where, f"{tag} is not an object")
+        th = pt.get("theta_eq")
+        if not isinstance(th, int | float) or not math.isfinite(th):
+            raise _fail(where, f"{tag}.theta_eq is {th!r}, expected a number (rad)")
+        u_eq = _matrix(where, f"{tag}.u_eq", [pt.get("u_eq")], 1, n)[0]
+        cross = pt.get("cross_stable")
+        if not isinstance(cross, list) or len(cross) != len(pts_raw):
+            raise _fail(where, f"{tag}.cross_stable has not one entry per point")
+        if kind == "dnrc":
+            points.append(_dnrc_point(where, tag, pt, float(th), u_eq, pairs, n, float(period)))
+        else:
+            points.append(_baseline_point(where, tag, pt, float(th), u_eq, n, float(period)))
+    thetas = np.array([p.theta_eq for p in points])
+    if np.any(np.diff(thetas) <= 0):
+        raise _fail(where, "points are not sorted by theta_eq ascending")
+    return BankData(
+        data, None if where == "<data>" else Path(where), float(period), thetas, tuple(points),
+        tuple(pairs), selection, str(kind),
+    )
+
+
+def _pairing(data: dict[str, Any], where: str,
+             n: int) -> tuple[tuple[tuple[int, int], ...], np.ndarray]:
+    """A DNRC bank's RGA, pairing (eq. 2) and selection matrix, checked."""
     _matrix(where, "rga", data.get("rga"), n, n)
     selection = _matrix(where, "selection", data.get("selection"), n, n)
     pairs_raw = data.get("pairing")
@@ -264,48 +339,39 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
         range(n)
     ):
         raise _fail(where, "pairing is not a permutation")
-    pts_raw = data.get("points")
-    if not isinstance(pts_raw, list) or not pts_raw:
-        raise _fail(where, "points is empty, expected at least one equilibrium point")
-    points = []
-    for i, pt in enumerate(pts_raw):
-        tag = f"points[{i}]"
-        if not isinstance(pt, dict):
-            raise _fail(where, f"{tag} is not an object")
-        th = pt.get("theta_eq")
-        if not isinstance(th, int | float) or not math.isfinite(th):
-            raise _fail(where, f"{tag}.theta_eq is {th!r}, expected a number (rad)")
-        u_eq = _matrix(where, f"{tag}.u_eq", [pt.get("u_eq")], 1, n)[0]
-        cross = pt.get("cross_stable")
-        if not isinstance(cross, list) or len(cross) != len(pts_raw):
-            raise _fail(where, f"{tag}.cross_stable has not one entry per point")
-        simp_raw = pt.get("simplified")
-        if not isinstance(simp_raw, list) or len(simp_raw) != n:
-            raise _fail(where, f"{tag}.simplified has not one element per pairing entry")
-        simp = []
-        for e, el in enumerate(simp_raw):
-            kj = (el.get("input"), el.get("output")) if isinstance(el, dict) else (None, None)
-            if kj not in pairs:
-                raise _fail(
-                    where, f"{tag}.simplified[{e}] is for ({kj[0]}, {kj[1]}), not a paired element"
-                )
-            sys_kj = _system(where, f"{tag}.simplified[{e}]", el, 1, 1, period)
-            simp.append((int(el["input"]), int(el["output"]), sys_kj))
-        full = _system(where, f"{tag}.full", pt.get("full"), n, n, period)
-        for key in ("simplified_continuous", "full_continuous"):
-            if key not in pt:
-                raise _fail(where, f"{tag}.{key} is missing")
-        weights, inf_simp, inf_full = _factors(where, tag, pt.get("factors"), simp, full, n,
-                                               float(period))
-        points.append(BankPoint(float(th), u_eq, tuple(simp), full, weights, inf_simp,
-                                inf_full))
-    thetas = np.array([p.theta_eq for p in points])
-    if np.any(np.diff(thetas) <= 0):
-        raise _fail(where, "points are not sorted by theta_eq ascending")
-    return BankData(
-        data, None if where == "<data>" else Path(where), float(period), thetas, tuple(points),
-        tuple(pairs), selection,
-    )
+    return tuple(pairs), selection
+
+
+def _dnrc_point(where: str, tag: str, pt: dict[str, Any], th: float, u_eq: np.ndarray,
+                pairs: tuple[tuple[int, int], ...], n: int, period: float) -> BankPoint:
+    """A DNRC point: simplified elements, full ``K_f`` and their factors, checked."""
+    simp_raw = pt.get("simplified")
+    if not isinstance(simp_raw, list) or len(simp_raw) != n:
+        raise _fail(where, f"{tag}.simplified has not one element per pairing entry")
+    simp = []
+    for e, el in enumerate(simp_raw):
+        kj = (el.get("input"), el.get("output")) if isinstance(el, dict) else (None, None)
+        if kj not in pairs:
+            raise _fail(
+                where, f"{tag}.simplified[{e}] is for ({kj[0]}, {kj[1]}), not a paired element"
+            )
+        sys_kj = _system(where, f"{tag}.simplified[{e}]", el, 1, 1, period)
+        simp.append((int(el["input"]), int(el["output"]), sys_kj))
+    full = _system(where, f"{tag}.full", pt.get("full"), n, n, period)
+    for key in ("simplified_continuous", "full_continuous"):
+        if key not in pt:
+            raise _fail(where, f"{tag}.{key} is missing")
+    weights, inf_simp, inf_full = _factors(where, tag, pt.get("factors"), simp, full, n, period)
+    return BankPoint(th, u_eq, tuple(simp), full, weights, inf_simp, inf_full)
+
+
+def _baseline_point(where: str, tag: str, pt: dict[str, Any], th: float, u_eq: np.ndarray,
+                    n: int, period: float) -> BankPoint:
+    """A baseline point: one controller from ``[e; y]`` and its conditioning gain."""
+    ctrl = _system(where, f"{tag}.controller", pt.get("controller"), 2 * n, n, period)
+    gain = _matrix(where, f"{tag}.conditioning_gain", pt.get("conditioning_gain"),
+                   ctrl.n_states, n)
+    return BankPoint(th, u_eq, controller=ctrl, conditioning_gain=gain)
 
 
 def load_bank(path: str | Path, expected_period_s: float | None = None) -> BankData:

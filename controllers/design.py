@@ -29,7 +29,6 @@ the balanced realisations used here keep the controllers well conditioned.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -39,6 +38,15 @@ import scipy.linalg as sla
 
 from aero_rt.config import Config, DesignConfig, WeightSpec, config_to_dict
 from aero_rt.model import LinearModel, PlantParams, linearize
+from controllers.bankfile import (
+    BANK_FORMAT,
+    BANK_VERSION,
+    INPUT_NAMES,
+    KINDS,
+    OUTPUT_NAMES,
+    canonical_json,
+    content_hash,
+)
 from controllers.checks import CheckReport, check_bank
 from controllers.errors import DesignError
 from controllers.lsdp import LsdpResult, lsdp
@@ -59,6 +67,7 @@ __all__ = [
     "BANK_FORMAT",
     "BANK_VERSION",
     "INPUT_NAMES",
+    "KINDS",
     "OUTPUT_NAMES",
     "BankDesign",
     "Factors",
@@ -76,11 +85,6 @@ __all__ = [
     "reduce",
     "weighting",
 ]
-
-BANK_FORMAT = "aero-rt-bank"
-BANK_VERSION = 2
-INPUT_NAMES = ("V_mp", "V_my")
-OUTPUT_NAMES = ("theta", "psi")
 
 #: rank tolerance of the minimal realisations (SLICOT TB01PD, scaled system)
 MINREAL_TOL = 1e-9
@@ -282,22 +286,18 @@ def _design(cfg: Config) -> BankDesign:
     )
 
 
-def canonical_json(data: Any) -> str:
-    """Canonical JSON: sorted keys, compact separators, no NaN (the hashed form)."""
-    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+def design_hash(cfg: Config, method: str | None = None) -> str:
+    """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind).
 
-
-def content_hash(data: dict[str, Any]) -> str:
-    """``sha256:<hex>`` of the canonical JSON of every key but ``content_hash``."""
-    body = {k: v for k, v in data.items() if k != "content_hash"}
-    return "sha256:" + hashlib.sha256(canonical_json(body).encode()).hexdigest()
-
-
-def design_hash(cfg: Config) -> str:
-    """Hash of what a bank depends on (bank format, ``[plant]`` and ``[design]``)."""
+    The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
+    so that tuning one kind does not redesign another's cached bank.
+    """
+    kind = method or cfg.design.method
     full = config_to_dict(cfg)
+    design = {k: v for k, v in full["design"].items()
+              if k not in KINDS or k == kind} | {"method": kind}
     body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
-            "design": full["design"]}
+            "design": design}
     return hashlib.sha256(canonical_json(body).encode()).hexdigest()
 
 
@@ -307,8 +307,6 @@ def _siso(elements: tuple[tuple[int, int, StateSpace], ...]) -> list[dict[str, A
 
 def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     """The bank file's content (see :mod:`controllers.bankfile`), hash included."""
-    from aero_rt import __version__
-
     checks = bank.checks
     pts = []
     for i, p in enumerate(bank.points):
@@ -342,9 +340,10 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     data: dict[str, Any] = {
         "format": BANK_FORMAT,
         "version": BANK_VERSION,
-        "created_by": f"aero-rt {__version__}",
+        "kind": "dnrc",
+        "created_by": _created_by(),
         "config": config_to_dict(cfg),
-        "design_hash": design_hash(cfg),
+        "design_hash": design_hash(cfg, "dnrc"),
         "period_s": bank.period_s,
         "discretisation": bank.discretisation,
         "inputs": list(INPUT_NAMES),
@@ -360,9 +359,42 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     return data
 
 
-def design_bank(cfg: Config, blas_threads: int | None = 1) -> dict[str, Any]:
-    """Run Algorithm 1 on ``cfg`` and return the bank file's content (the dict saved).
+def design_bank(cfg: Config, blas_threads: int | None = 1,
+                method: str | None = None) -> dict[str, Any]:
+    """The bank file's content (the dict saved) of a controller kind on ``cfg``.
 
-    ``blas_threads`` as in :func:`design`.
+    ``method`` (default ``cfg.design.method``) names the kind in :data:`KINDS`: ``dnrc``
+    runs Algorithm 1 (``blas_threads`` as in :func:`design`); a baseline kind designs its
+    points with its module's ``design_points(cfg)`` (:mod:`controllers.baseline`).
     """
-    return bank_dict(design(cfg, blas_threads), cfg)
+    kind = method or cfg.design.method
+    if kind not in KINDS:
+        raise DesignError(f"design: controller kind {kind!r}: expected one of "
+                          f"{', '.join(KINDS)}")
+    if kind == "dnrc":
+        return bank_dict(design(cfg, blas_threads), cfg)
+    import importlib
+
+    module = importlib.import_module(KINDS[kind])
+    data: dict[str, Any] = {
+        "format": BANK_FORMAT,
+        "version": BANK_VERSION,
+        "kind": kind,
+        "created_by": _created_by(),
+        "config": config_to_dict(cfg),
+        "design_hash": design_hash(cfg, kind),
+        "period_s": cfg.design.period_s,
+        "discretisation": "zoh",
+        "inputs": list(INPUT_NAMES),
+        "outputs": list(OUTPUT_NAMES),
+        "warnings": [],
+        "points": module.design_points(cfg),
+    }
+    data["content_hash"] = content_hash(data)
+    return data
+
+
+def _created_by() -> str:
+    from aero_rt import __version__
+
+    return f"aero-rt {__version__}"
