@@ -455,6 +455,7 @@ class SwitchedBank:
                  theta_eq: Sequence[float], bank_cfg: BankConfig, *,
                  weight_gains: Sequence[np.ndarray] | None = None,
                  integrators: Sequence[Sequence[tuple[int, int]]] | None = None,
+                 filters: Sequence[Sequence[tuple[int, int]]] | None = None,
                  plant: PlantParams | None = None) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
@@ -506,6 +507,10 @@ class SwitchedBank:
         #: empty for the DNRC, whose anti-windup is its conditioning gain
         self.integrators = tuple(tuple((int(q), int(j)) for q, j in rows)
                                  for rows in (integrators or [()] * self.n_points))
+        #: per controller, ``(state, measurement)`` of the measurement filters that
+        #: :meth:`reset` starts at the measurement (the baseline kinds' rate filters)
+        self.filters = tuple(tuple((int(q), int(j)) for q, j in rows)
+                             for rows in (filters or [()] * self.n_points))
         self._build()
         self.i_s = 1
         self.fault = 0
@@ -573,12 +578,14 @@ class SwitchedBank:
         own = bank_cfg.conditioning == "weight"
         reals, u_eq, theta, gains = [], [], [], []
         integ: list[list[tuple[int, int]]] = []
+        filt: list[list[tuple[int, int]]] = []
         for i, pt in enumerate(points):
             try:
                 if kind != "dnrc":  # a baseline kind: one controller from [e; y]
                     rl = Realisation.from_dict(pt["controller"])
                     gains.append(np.asarray(pt["conditioning_gain"], dtype=float))
                     integ.append([(int(q), int(j)) for q, j in pt["integrators"]])
+                    filt.append([(int(q), int(j)) for q, j in pt["filters"]])
                 elif own:
                     if "factors" not in pt:
                         raise BankFileError(
@@ -604,7 +611,8 @@ class SwitchedBank:
                                 "regenerate with `aero-rt design --out FILE`")
         bank = cls(reals, np.asarray(u_eq), theta, bank_cfg,
                    weight_gains=gains if own else None, plant=_design_plant(data),
-                   integrators=integ if (kind != "dnrc" and own) else None)
+                   integrators=integ if (kind != "dnrc" and own) else None,
+                   filters=filt if kind != "dnrc" else None)
         bank.kind = str(kind)
         return bank
 
@@ -711,12 +719,20 @@ class SwitchedBank:
         return c * self._ueq_per_cos[0], c * self._ueq_per_cos[1]
 
     def reset(self, y: np.ndarray, r: np.ndarray) -> None:
-        """Start afresh: ``I_s`` from the pitch ``y[0]`` (eq. 13/29), all states zero.
+        """Start afresh: ``I_s`` from the pitch ``y[0]`` (eq. 13/29), all states zero but
+        the measurement filters of the baseline kinds, which start at the measurement (so
+        that a rate estimate starts at 0, not at ``a y``).
 
-        With zero states every controller commands its ``u_eq`` plus ``D (r - y)``.
+        With zero states a DNRC controller commands its ``u_eq`` plus ``D (r - y)``.
         """
         self._va[:] = 0.0
         self._vb[:] = 0.0
+        for sl, rows in zip(self._slices, self.filters, strict=True):
+            for q, j in rows:
+                self._va[sl.start + q] = float(y[j])
+        k = self._n
+        for i, (rl, sl) in enumerate(zip(self.realisations, self._slices, strict=True)):
+            self._va[k + 2 * i:k + 2 * i + 2] = rl.C @ self._va[sl]  # the stored C x
         self._v, self._w = self._va, self._vb
         self.i_s = self.scheduler.reset(float(y[0]))
         self.switch_count = 0

@@ -21,6 +21,7 @@ Bank-file point (besides ``theta_eq``, ``theta_eq_deg``, ``u_eq``, ``x_eq``)::
     "controller": {"A", "B", "C", "D"}    discrete, inputs w (4), outputs (V_mp, V_my)
     "conditioning_gain": [[...]]          n x 2
     "integrators": [[state, motor], ...]  held while that motor saturates (anti-windup)
+    "filters": [[state, output], ...]     measurement filters, started at the measurement
     "gains": {...}                        the kind's design figures, for the report
     "stable", "cross_stable", "stability_margin"
 
@@ -43,6 +44,7 @@ __all__ = [
     "N_INPUTS",
     "BaselinePoint",
     "bank_points",
+    "closed_loop_radius",
     "error_form",
 ]
 
@@ -60,6 +62,8 @@ class BaselinePoint:
     gains: dict[str, Any]
     #: ``(state, motor)``: integrator states and the motor each one drives
     integrators: tuple[tuple[int, int], ...]
+    #: ``(state, measurement)``: filter states that start at the measurement
+    filters: tuple[tuple[int, int], ...]
 
 
 def error_form(controller: StateSpace) -> StateSpace:
@@ -73,7 +77,8 @@ def error_form(controller: StateSpace) -> StateSpace:
                       controller.dt)
 
 
-def _closed_loop_radius(model: Any, controller: StateSpace, period_s: float) -> float:
+def closed_loop_radius(model: Any, controller: StateSpace, period_s: float) -> float:
+    """Largest ``|z|`` of the sampled loop: the ZOH model of eq. (22) with the controller."""
     G = zoh(StateSpace(model.A, model.B, model.C, model.D), period_s)
     poles = closed_loop_poles(G, error_form(controller), negative_feedback=True)
     return float(np.max(np.abs(poles)))
@@ -96,7 +101,7 @@ def bank_points(cfg: Any, kind: str,
     designed = [design_point(th, cfg.plant, cfg) for th in thetas]
     out = []
     for i, (th, model, pt) in enumerate(zip(thetas, models, designed, strict=True)):
-        radius = [_closed_loop_radius(m, pt.controller, T) for m in models]
+        radius = [closed_loop_radius(m, pt.controller, T) for m in models]
         if not radius[i] < 1.0:
             raise DesignError(
                 f"design ({kind}): the controller at theta_eq = {math.degrees(th):.4g} deg does "
@@ -111,6 +116,7 @@ def bank_points(cfg: Any, kind: str,
             "controller": pt.controller.to_dict(),
             "conditioning_gain": np.asarray(pt.conditioning_gain).tolist(),
             "integrators": [list(qj) for qj in pt.integrators],
+            "filters": [list(qj) for qj in pt.filters],
             "gains": pt.gains,
             "stable": True,
             "cross_stable": [bool(r < 1.0) for r in radius],

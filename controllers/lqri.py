@@ -83,7 +83,7 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     gains = {"K": K.tolist(), "closed_loop_poles_abs_max": float(np.max(np.abs(
         np.linalg.eigvals(Ad - Bd @ K))))}
     return BaselinePoint(theta_eq, StateSpace(A, B, C, D, T), L, gains,
-                         tuple((q + j, j) for j in range(p)))
+                         tuple((q + j, j) for j in range(p)), tuple((j, j) for j in range(q)))
 
 
 def design_points(cfg: Any) -> list[dict[str, Any]]:

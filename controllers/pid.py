@@ -62,7 +62,7 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     for ch, (name, w) in enumerate((("pitch", pc.pitch_rad_s), ("yaw", pc.yaw_rad_s))):
         b = float(m.B[2 + ch, ch])
         a1 = -float(m.A[2 + ch, 2 + ch])
-        a0 = -float(m.A[2 + ch, ch])
+        a0 = 0.0 - float(m.A[2 + ch, ch])
         if b <= 0.0:
             raise DesignError(f"design (pid): the {name} motor has no authority at theta_eq "
                               f"= {math.degrees(theta_eq):.4g} deg; expected b > 0")
@@ -76,7 +76,8 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
         D[ch, 2 + ch] = Kp * (beta - 1.0) - Kd * N
         L[z, ch] = 1.0 / Ki
         gains[name] = {"Kp": Kp, "Ki": Ki, "Kd": Kd, "b": b, "a1": a1, "a0": a0, "w": w}
-    return BaselinePoint(theta_eq, StateSpace(A, B, C, D, T), L, gains, ((1, 0), (3, 1)))
+    return BaselinePoint(theta_eq, StateSpace(A, B, C, D, T), L, gains, ((1, 0), (3, 1)),
+                         ((0, 0), (2, 1)))
 
 
 def design_points(cfg: Any) -> list[dict[str, Any]]:

@@ -11,7 +11,8 @@ import json
 import sys
 from typing import Any
 
-__all__ = ["HELP", "add_arguments", "extra_checks", "report_dict", "report_text", "run"]
+__all__ = ["HELP", "add_arguments", "baseline_checks", "baseline_text", "extra_checks",
+           "report_dict", "report_text", "run"]
 
 HELP = "design the controller bank (Algorithm 1) from a config and print the report"
 
@@ -24,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="bank file to write (default: the cache path that `aero-rt run` loads, "
              "$XDG_CACHE_HOME/aero-rt/bank-<design hash>.json)",
     )
+    parser.add_argument("--method", choices=("dnrc", "lqri", "pid"),
+                        help="controller kind (default: design.method, dnrc: the paper's "
+                             "DNRC; lqri and pid: the baselines)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
         "--check-deg", metavar="DEG", type=float, action="append", default=[],
@@ -171,6 +175,45 @@ def report_text(bank: dict[str, Any], path: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def baseline_checks(cfg: Any, bank: dict[str, Any],
+                    angles_deg: list[float]) -> list[dict[str, Any]]:
+    """Each baseline controller as the sampled loop with the linear model at each angle."""
+    import math
+
+    from aero_rt.model import linearize
+    from controllers.baseline import closed_loop_radius
+    from controllers.statespace import StateSpace
+
+    T = bank["period_s"]
+    ctrls = [StateSpace.from_dict(p["controller"], T) for p in bank["points"]]
+    return [{"theta_deg": deg,
+             "radius": [closed_loop_radius(linearize(math.radians(deg), cfg.plant), c, T)
+                        for c in ctrls]}
+            for deg in angles_deg]
+
+
+def baseline_text(bank: dict[str, Any], path: str | None = None) -> str:
+    """The report of a baseline bank (``lqri``, ``pid``): per point its gains and checks."""
+    pts = bank["points"]
+    lines = [f"aero-rt design --method {bank['kind']}: {len(pts)} equilibrium point(s), period "
+             f"{bank['period_s']:g} s; the baseline was tuned on the nominal scenario, the "
+             f"DNRC is the paper's design, untuned", ""]
+    for i, p in enumerate(pts):
+        u = ", ".join(f"{v:.4f}" for v in p["u_eq"])
+        rad = ", ".join(f"{r:.4f}" for r in p["closed_loop_radius"])
+        cross = " ".join(f"{j + 1}:{_yes(v)}" for j, v in enumerate(p["cross_stable"]))
+        lines.append(f"point {i + 1}: theta_eq {p['theta_eq_deg']:.3f} deg, u_eq ({u}) V; "
+                     f"sampled closed loop |z| max with each point's model: {rad} "
+                     f"(stabilises: {cross})")
+        lines.append(f"  gains: {json.dumps(p['gains'], sort_keys=True)}")
+    for x in bank.get("extra_checks", []):
+        rad = ", ".join(f"{i + 1}:{_yes(r < 1.0)} ({r:.4f})" for i, r in enumerate(x["radius"]))
+        lines.append(f"model at {x['theta_deg']:g} deg stabilised by controller: {rad}")
+    if path:
+        lines += ["", f"bank written to {path} ({bank['content_hash'][:19]}...)"]
+    return "\n".join(lines)
+
+
 def _check_angles(angles_deg: list[float]) -> None:
     import math
 
@@ -192,6 +235,11 @@ def run(args: argparse.Namespace) -> int:
     from controllers.design import design_bank
 
     cfg = load_config(args.config)
+    if args.method:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design,
+                                                                  method=args.method))
     _check_angles(args.check_deg)
     bank = design_bank(cfg)
     out = args.out if args.out else str(default_bank_path(cfg))
@@ -204,6 +252,15 @@ def run(args: argparse.Namespace) -> int:
             f"bank file {out}: cannot be written ({exc.strerror}); expected a writable path"
         ) from None
     shown = dict(bank)
+    if bank["kind"] != "dnrc":
+        if args.check_deg:
+            shown["extra_checks"] = baseline_checks(cfg, bank, args.check_deg)
+        if args.json:
+            json.dump({"bank": out, **shown}, sys.stdout, indent=1, allow_nan=False)
+            sys.stdout.write("\n")
+        else:
+            print(baseline_text(shown, out))
+        return 0
     if args.check_deg:
         shown["extra_checks"] = extra_checks(cfg, bank, args.check_deg)
     if args.json:

@@ -64,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
-def variants(bank_cfg: Any, every: bool = False) -> dict[str, Any]:
+def variants(bank_cfg: Any, every: bool = False, kind: str = "dnrc") -> dict[str, Any]:
     """The report's bank configurations, from the configured ``[bank]`` section.
 
     The configured bank first, then one change at a time: each conditioning, each
@@ -72,7 +72,8 @@ def variants(bank_cfg: Any, every: bool = False) -> dict[str, Any]:
     transfer, hysteresis or dwell: eq. 29 as printed); ``observer, u_eq design, no
     decoupler`` is this project's earlier bank, ``weight, u_eq design, no decoupler`` the
     paper's structure with the weight conditioning. With ``every``, the whole product
-    conditioning x u_eq x decoupler instead of the one-at-a-time changes.
+    conditioning x u_eq x decoupler instead of the one-at-a-time changes. A baseline bank
+    (``kind`` ``lqri`` or ``pid``) has one controller per point: no full ``K_f``.
     """
     rep = dataclasses.replace
 
@@ -94,8 +95,9 @@ def variants(bank_cfg: Any, every: bool = False) -> dict[str, Any]:
     for c in combos:
         if c != bank_cfg:
             out.setdefault(label(c), c)
-    other = "full K_f" if bank_cfg.simplified else "simplified K~_f"
-    out[f"{label(bank_cfg)}, {other}"] = rep(bank_cfg, simplified=not bank_cfg.simplified)
+    if kind == "dnrc":
+        other = "full K_f" if bank_cfg.simplified else "simplified K~_f"
+        out[f"{label(bank_cfg)}, {other}"] = rep(bank_cfg, simplified=not bank_cfg.simplified)
     out[f"{label(bank_cfg)}, hard switching"] = rep(bank_cfg, bumpless=False,
                                                     hysteresis_deg=0.0, dwell_s=0.0)
     return out
@@ -207,12 +209,12 @@ def run(args: argparse.Namespace) -> int:
     dist = _disturbances(args)
     rows: dict[str, Any] = {}
     extra: dict[str, dict[str, str]] = {}
-    figures: dict[str, Any] = {"scenario": {"profile": args.profile,
+    figures: dict[str, Any] = {"kind": bank.kind, "scenario": {"profile": args.profile,
                                             "duration_s": args.duration,
                                             "seed": args.seed, "noise_deg": args.noise_deg},
                                "variants": {}}
     levels_text = ""
-    names = variants(cfg.bank, every=args.all)
+    names = variants(cfg.bank, every=args.all, kind=bank.kind)
     for done, (name, bank_cfg) in enumerate(names.items()):
         print(f"report: {done + 1}/{len(names)} {name}", file=sys.stderr, flush=True)
         c = dataclasses.replace(cfg, bank=bank_cfg)
@@ -258,7 +260,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     pushes = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
                        for d in dist) or "none"
-    print(f"tracking, {args.profile} profile, {args.duration:g} s, lockstep sim "
+    print(f"tracking of the {bank.kind} bank, {args.profile} profile, {args.duration:g} s, "
+          f"lockstep sim "
           f"(seed {args.seed}, noise {args.noise_deg:g} deg), disturbance: {pushes}; "
           "recovery: back within the 2 % band of the undisturbed twin run")
     print(metrics.format_table(rows, extra))

@@ -303,8 +303,9 @@ def run(args: argparse.Namespace) -> int:
             loop.clock = MonotonicClock(spin)
             dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
                              for d in disturbances) or "none"
-            print(f"run: {driver.describe()}, bank {bank_src} ({bank.n_points} points), "
-                  f"profile {args.profile}, {plan['duration_s']:g} s", file=out)
+            print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
+                  f"{bank.n_points} points), profile {args.profile}, "
+                  f"{plan['duration_s']:g} s", file=out)
             print(f"run: disturbances: {dist}", file=out)
             print(f"run: scheduling: {policy_text}", file=out)
             if publisher is not None and control is not None:

@@ -1,0 +1,256 @@
+"""The controller kinds: LQR-I and PID baselines beside the DNRC.
+
+Design figures are checked against independent computations (python-control's ``dlqr``
+on the same augmented model; the closed-loop characteristic polynomial of the PID loop
+multiplied out with numpy). The closed-loop checks fly every kind through the same loop
+code as ``aero-rt run`` (:func:`aero_rt.commands.report.simulate`, lockstep) and ask of the
+baselines what the DNRC's tests ask of it: bumpless switching, anti-windup at saturation,
+0 V on a trip, a file that ``aero-rt run --bank`` flies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import control as ct
+import numpy as np
+import pytest
+
+from aero_rt import metrics
+from aero_rt.commands.report import antiwindup_profile, simulate
+from aero_rt.config import BankConfig, Config, load_config
+from aero_rt.model import linearize
+from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+from controllers import lqri, pid
+from controllers.bank import SwitchedBank
+from controllers.bankfile import KINDS, check_bank_data, load_bank, save_bank
+from controllers.design import design_bank, design_hash
+from controllers.errors import BankFileError, DesignError
+
+T = 0.02
+BASELINES = ("lqri", "pid")
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config(None)
+
+
+@pytest.fixture(scope="module")
+def banks(cfg: Config) -> dict[str, Any]:
+    return {kind: check_bank_data(design_bank(cfg, method=kind)) for kind in KINDS}
+
+
+def _with_bank(cfg: Config, **opts: Any) -> Config:
+    return dataclasses.replace(cfg, bank=dataclasses.replace(cfg.bank, **opts))
+
+
+# ---------------------------------------------------------------------- design
+
+
+def test_lqri_gain_is_python_controls_dlqr(cfg: Config) -> None:
+    """The same augmented model (eq. 22 plus the error integrals, ZOH at T), python-control's
+    ``dlqr``: the same gain."""
+    th = 1.0
+    m = linearize(th, cfg.plant)
+    Aa = np.block([[m.A, np.zeros((4, 2))], [-m.C, np.zeros((2, 2))]])
+    Ba = np.vstack([m.B, np.zeros((2, 2))])
+    sysd = ct.c2d(ct.ss(Aa, Ba, np.eye(6), np.zeros((6, 2))), T, "zoh")
+    K, _, _ = ct.dlqr(sysd.A, sysd.B, np.diag(cfg.design.lqri.q), np.diag(cfg.design.lqri.r))
+    got = np.asarray(lqri.design_point(th, cfg.plant, cfg).gains["K"])
+    np.testing.assert_allclose(got, K, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("theta", [-1.0, 1.0])
+def test_pid_places_the_channel_poles_at_s_plus_w_cubed(cfg: Config, theta: float) -> None:
+    """Each channel ``b / (s^2 + a_1 s + a_0)`` of eq. (22) with ``K_p + K_i/s + K_d s``:
+    the characteristic polynomial ``s (s^2 + a_1 s + a_0) + b (K_d s^2 + K_p s + K_i)``
+    is ``(s + w)^3``."""
+    gains = pid.design_point(theta, cfg.plant, cfg).gains
+    m = linearize(theta, cfg.plant)
+    for ch, name in enumerate(("pitch", "yaw")):
+        g = gains[name]
+        b, a1, a0 = m.B[2 + ch, ch], -m.A[2 + ch, 2 + ch], -m.A[2 + ch, ch]
+        char = np.polyadd(np.polymul([1.0, 0.0], [1.0, a1, a0]),
+                          b * np.array([g["Kd"], g["Kp"], g["Ki"]]))
+        w = g["w"]
+        np.testing.assert_allclose(char, np.poly([-w, -w, -w]), rtol=1e-9, atol=1e-9)
+
+
+def test_lqri_refuses_weights_of_the_wrong_length(cfg: Config) -> None:
+    bad = dataclasses.replace(cfg, design=dataclasses.replace(
+        cfg.design, lqri=dataclasses.replace(cfg.design.lqri, q=(1.0,) * 7)))
+    with pytest.raises(DesignError, match=r"'design.lqri.q' .* expected 6 state weights"):
+        design_bank(bad, method="lqri")
+
+
+def test_each_kind_has_its_own_design_hash(cfg: Config) -> None:
+    hashes = {kind: design_hash(cfg, kind) for kind in KINDS}
+    assert len(set(hashes.values())) == len(KINDS)
+    # tuning one kind does not redesign another's bank
+    tuned = dataclasses.replace(cfg, design=dataclasses.replace(
+        cfg.design, pid=dataclasses.replace(cfg.design.pid, yaw_rad_s=5.0)))
+    assert design_hash(tuned, "dnrc") == hashes["dnrc"]
+    assert design_hash(tuned, "lqri") == hashes["lqri"]
+    assert design_hash(tuned, "pid") != hashes["pid"]
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_baseline_bank_files_round_trip_and_are_checked(
+    tmp_path: Path, banks: dict[str, Any], kind: str,
+) -> None:
+    data = dict(banks[kind].data)
+    path = save_bank(tmp_path / f"{kind}.json", data)
+    loaded = load_bank(path)
+    assert loaded.kind == kind and len(loaded.points) == 2
+    assert all(p["cross_stable"] == [True, True] for p in data["points"])
+    bad = json.loads(path.read_text())
+    bad["points"][0]["conditioning_gain"] = [[1.0, 0.0]]
+    save_bank(tmp_path / "bad.json", bad)
+    with pytest.raises(BankFileError, match=r"points\[0\]\.conditioning_gain is 1x2, expected "
+                                            r"4x2"):
+        load_bank(tmp_path / "bad.json")
+    bad["kind"] = "mpc"
+    save_bank(tmp_path / "bad.json", bad)
+    with pytest.raises(BankFileError, match="kind is 'mpc', expected one of dnrc, lqri, pid"):
+        load_bank(tmp_path / "bad.json")
+
+
+# ---------------------------------------------------------------------- the bank
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_conditional_integration_holds_the_integrators_while_saturated(
+    banks: dict[str, Any], kind: str,
+) -> None:
+    bank = SwitchedBank.from_data(banks[kind], BankConfig(), T)
+    integ = bank.integrators[0]
+    assert integ  # every baseline point names its integrators
+    y, r = np.array([-1.0, 0.0]), np.array([-0.2, 3.0])  # far off: both motors saturate
+    bank.reset(y, r)
+    assert bank.i_s == 1
+    bank.step(0.0, y, r)
+    before = bank.states[0]
+    v = bank.step(T, y, r)
+    assert np.all(np.abs(v) == 24.0)
+    after = bank.states[0]
+    for q, _ in integ:
+        assert after[q] == before[q]
+    # unsaturated, the same integrators integrate the error
+    y2 = np.array([0.05, 0.0])  # near level: the PID's K_p (beta - 1) y is small
+    r2 = y2 + np.array([0.002, 0.002])
+    bank.reset(y2, r2)
+    bank.step(0.0, y2, r2)
+    a = bank.i_s - 1  # the active controller
+    b2 = bank.states[a]
+    v2 = bank.step(T, y2, r2)
+    assert np.all(np.abs(v2) < 24.0)
+    a2 = bank.states[a]
+    for q, _ in bank.integrators[a]:
+        assert a2[q] == pytest.approx(b2[q] + T * 0.002, rel=1e-9)
+
+
+# ---------------------------------------------------------------------- closed loop
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_baseline_flies_the_default_scenario(cfg: Config, banks: dict[str, Any],
+                                             kind: str) -> None:
+    dist = parse_disturbances([DEFAULT_DISTURBANCE])
+    res = simulate(cfg, banks[kind], paper_profile(), 60.0, disturbances=dist)
+    twin = simulate(cfg, banks[kind], paper_profile(), 60.0)
+    assert res.clean, res.reason
+    m = metrics.summarize(res.records, 60.0, twin.records)
+    print(f"{kind}: pitch IAE {math.degrees(m['pitch'].iae):.1f} deg s, yaw IAE "
+          f"{math.degrees(m['yaw'].iae):.1f} deg s, recovery {m['pitch'].recovery_s:.2f} s, "
+          f"level ends {math.degrees(m['pitch'].end_error):.2f} deg")
+    assert math.degrees(m["pitch"].end_error) <= 1.0
+    assert math.isfinite(m["pitch"].recovery_s)
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_baseline_switches_bumplessly(cfg: Config, banks: dict[str, Any], kind: str) -> None:
+    """The paper profile crosses theta = 0 at every pitch step: the switching ticks are no
+    worse than the run's other ticks, and hard switching is worse (it steps more at its
+    switches, or it trips)."""
+    steps, clean = {}, {}
+    for bl in (True, False):
+        c = _with_bank(cfg, bumpless=bl, hysteresis_deg=0.0 if not bl else 1.0,
+                       dwell_s=0.0 if not bl else 0.2)
+        res = simulate(c, banks[kind], paper_profile(), 30.0)
+        clean[bl] = res.clean
+        rec = res.records[: res.run_ticks]
+        steps[bl] = metrics.switch_voltage_steps(rec[rec["t_s"] < 30.0])
+    on, off = steps[True], steps[False]
+    print(f"{kind}: bumpless {on.at_switch_v:.2f} V at a switch ({on.elsewhere_v:.2f} V "
+          f"elsewhere), hard switching {off.at_switch_v:.2f} V"
+          f"{'' if clean[False] else ' (tripped)'}")
+    assert clean[True] and on.switches >= 5
+    assert on.at_switch_v <= 1.5 * on.elsewhere_v
+    assert not clean[False] or on.at_switch_v < off.at_switch_v
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_baseline_antiwindup_halves_the_overshoot(cfg: Config, banks: dict[str, Any],
+                                                  kind: str) -> None:
+    """The report's saturating step (yaw 0 -> 720 deg, pitch held at -30 deg)."""
+    over = {}
+    for aw in (True, False):
+        res = simulate(_with_bank(cfg, antiwindup=aw), banks[kind], antiwindup_profile(), 20.0)
+        assert res.clean, res.reason
+        rec = res.records[res.records["t_s"] < 20.0]
+        assert np.sum(np.abs(rec["v_yaw"]) >= 24.0 - 1e-9) * T > 0.5  # it saturates
+        over[aw] = metrics.summarize(rec)["yaw"].overshoot_pct
+    print(f"{kind}: 720 deg yaw step overshoot {over[True]:.1f} % with anti-windup, "
+          f"{over[False]:.1f} % without")
+    assert over[True] <= 0.5 * over[False]
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_baseline_trip_leaves_zero_volts(cfg: Config, banks: dict[str, Any], kind: str) -> None:
+    """A push far beyond what the motors hold drives the pitch past the soft limit: the
+    run trips, the tripping tick and the ramp-down are 0 V."""
+    from drivers.base import Disturbance
+
+    push = [Disturbance("pitch_torque", 8.0, 1.0, t_s=6.0)]
+    res = simulate(cfg, banks[kind], paper_profile(), 15.0, disturbances=push)
+    assert not res.clean and "soft limit" in res.reason
+    tail = res.records[res.run_ticks - 1:]
+    assert np.all(tail["v_pitch"] == 0.0) and np.all(tail["v_yaw"] == 0.0)
+
+
+def test_run_flies_and_records_a_baseline_bank(tmp_path: Path, banks: dict[str, Any],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """``aero-rt run --bank lqri.json`` flies, records and streams like the DNRC."""
+    from aero_rt.cli import main
+    from aero_rt.recorder import read_record
+
+    path = save_bank(tmp_path / "lqri.json", dict(banks["lqri"].data))
+    rec_path = tmp_path / "r.csv"
+    code = main(["run", "--lockstep", "--bank", str(path), "--duration", "8", "--record",
+                 str(rec_path), "--quiet", "--pub", "tcp://127.0.0.1:0", "--control",
+                 "tcp://127.0.0.1:0"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "(lqri, 2 points)" in out and "ended cleanly" in out
+    rec = read_record(rec_path)
+    assert len(rec) > 8 / T and set(np.unique(rec["i_s"])) == {1, 2}
+
+
+def test_design_command_writes_each_kind(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from aero_rt.cli import main
+
+    for kind in BASELINES:
+        out = tmp_path / f"{kind}.json"
+        assert main(["design", "--method", kind, "--out", str(out), "--check-deg", "0"]) == 0
+        text = capsys.readouterr().out
+        assert f"aero-rt design --method {kind}" in text and "model at 0 deg" in text
+        assert load_bank(out).kind == kind
+    with pytest.raises(SystemExit) as info:
+        main(["design", "--method", "mpc"])
+    assert info.value.code == 2
