@@ -326,7 +326,7 @@ def _fmt(v: float, unit: str = "", digits: int = 2, never: str = "not settled") 
 def _recovery(m: AxisMetrics, unit: str = "") -> str:
     if m.disturbed and math.isnan(m.recovery_s):
         return "not measured"
-    return _fmt(m.recovery_s, unit, never="not back by the run's end")
+    return _fmt(m.recovery_s, unit, never="not back by the next level's end")
 
 
 def _settling(m: AxisMetrics, unit: str = "") -> str:

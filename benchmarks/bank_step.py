@@ -51,7 +51,7 @@ def measure(n: int = 50_000) -> dict[str, tuple[float, float]]:
             times[k] = clock() - t0
             switched[k] = bank.switched
         # the same per-tick linear algebra, fused versus separate products
-        M = bank._M[0]
+        M = bank._M[0][0]  # controller 1 active, no motor saturated
         v = np.zeros(M.shape[1])
         w = np.zeros(M.shape[0])
         rl = bank.realisations[0]

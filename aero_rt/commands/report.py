@@ -2,17 +2,15 @@
 
 Runs the real loop (:class:`aero_rt.loop.ControlLoop`) in lockstep against the simulated
 device, the paper's scenario (the ``paper`` profile, Figure 6-like, with the default
-manual pitch push, Figure 7-like) for three banks:
-
-* ``simplified``: the default, ``K~_f = P (.) K_f`` (eq. 8-10) with bumpless transfer,
-  anti-windup, hysteresis and dwell;
-* ``full K_f``: the same with the full (non-simplified) ``K_f`` of eq. (9);
-* ``hard switching``: the simplified bank with no bumpless transfer, no hysteresis and no
-  dwell (eq. 29 as printed);
-
-and prints per axis IAE, overshoot, 2 % settling time and recovery time after the push
-(:mod:`aero_rt.metrics`; the recovery is measured against a twin run without the push),
-with the switch count and the largest voltage steps at and away from switching ticks. It
+manual pitch push, Figure 7-like) for the bank's variants (:func:`variants`): the
+configured ``[bank]`` first, then each conditioning (``weight``, ``observer``, ``none``),
+feedforward (``u_eq`` at the design point, the reference or the measurement) and decoupler
+setting changed one at a time (``--all``: every combination), the full ``K_f`` of eq. (9)
+(DNRC banks), and hard switching (no bumpless transfer, hysteresis or dwell: eq. 29 as
+printed). It prints per axis IAE, overshoot, 2 % settling, error at the levels' ends and
+recovery after the push (:mod:`aero_rt.metrics`; the recovery is measured against a twin
+run without the push), with the switch count and the largest voltage steps at and away
+from switching ticks; ``--levels`` adds every level of the configured bank's run. It
 then prints the anti-windup comparison: a saturating reference step (a two-turn yaw move,
 which holds the yaw motor at its limit for over a second) with anti-windup on and off.
 
@@ -41,8 +39,9 @@ __all__ = [
     "variants",
 ]
 
-HELP = ("tracking report on the simulated AERO (lockstep): simplified vs full K_f bank vs "
-        "hard switching, and anti-windup on vs off")
+HELP = ("tracking report on the simulated AERO (lockstep): the configured bank beside its "
+        "conditioning, feedforward and decoupler variants, full K_f and hard switching, and "
+        "anti-windup on vs off")
 
 #: the saturating reference step of the anti-windup comparison: yaw 0 -> 720 deg at 5 s
 ANTIWINDUP_STEP_DEG = 720.0
