@@ -228,27 +228,20 @@ def assemble_blocks(blocks: Sequence[Mapping[str, Any]], n_in: int = 2,
     Realisation
         Block-diagonal ``A``; ``u_j = sum_k K_jk e_k``.
     """
-    reals = [Realisation.from_dict(b) for b in blocks]
-    n = sum(r.n_states for r in reals)
-    A = np.zeros((n, n))
-    B = np.zeros((n, n_out))
-    C = np.zeros((n_in, n))
-    D = np.zeros((n_in, n_out))
-    s = 0
-    for blk, r in zip(blocks, reals, strict=True):
+    from controllers.statespace import StateSpace, assemble
+
+    elements = []
+    for blk in blocks:
         j, k = int(blk["input"]), int(blk["output"])
-        if not (0 <= j < n_in and 0 <= k < n_out) or r.B.shape[1] != 1 or r.C.shape[0] != 1:
+        el = StateSpace.from_dict(dict(blk))
+        if not (0 <= j < n_in and 0 <= k < n_out) or el.n_inputs != 1 or el.n_outputs != 1:
             raise ValueError(
                 f"simplified block ({j}, {k}): expected a SISO block with input < {n_in} "
                 f"and output < {n_out}"
             )
-        q = r.n_states
-        A[s:s + q, s:s + q] = r.A
-        B[s:s + q, k] = r.B[:, 0]
-        C[j, s:s + q] = r.C[0, :]
-        D[j, k] += r.D[0, 0]
-        s += q
-    return Realisation(A, B, C, D)
+        elements.append((j, k, el))
+    K = assemble(tuple(elements), n_in, n_out)
+    return Realisation(K.A, K.B, K.C, K.D)
 
 
 def weight_factored(factors: Mapping[str, Any], simplified: bool = True,

@@ -61,6 +61,7 @@ __all__ = [
     "check_bank_data",
     "content_hash",
     "default_bank_path",
+    "design_hash",
     "ensure_bank",
     "load_bank",
     "save_bank",
@@ -89,6 +90,23 @@ def content_hash(data: dict[str, Any]) -> str:
     """``sha256:<hex>`` of the canonical JSON of every key but ``content_hash``."""
     body = {k: v for k, v in data.items() if k != "content_hash"}
     return "sha256:" + hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
+
+def design_hash(cfg: Any, method: str | None = None) -> str:
+    """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind).
+
+    The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
+    so that tuning one kind does not redesign another's cached bank.
+    """
+    from aero_rt.config import config_to_dict
+
+    kind = method or cfg.design.method
+    full = config_to_dict(cfg)
+    design = {k: v for k, v in full["design"].items()
+              if k not in KINDS or k == kind} | {"method": kind}
+    body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
+            "design": design}
+    return hashlib.sha256(canonical_json(body).encode()).hexdigest()
 
 
 _REGEN = "regenerate with `aero-rt design --out FILE`"
@@ -417,8 +435,6 @@ def cache_dir() -> Path:
 
 def default_bank_path(cfg: Any) -> Path:
     """Cache path of the bank of ``cfg``, named by its design hash."""
-    from controllers.design import design_hash
-
     return cache_dir() / f"bank-{design_hash(cfg)[:16]}.json"
 
 
@@ -431,7 +447,7 @@ def ensure_bank(cfg: Any, path: str | Path | None = None) -> Path:
     a cached file that fails the check is redesigned, an explicit ``path`` that fails it
     is refused (it is the user's file).
     """
-    from controllers.design import design_bank, design_hash
+    from controllers.design import design_bank
 
     explicit = path is not None
     p = Path(path) if path is not None else default_bank_path(cfg)

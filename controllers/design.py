@@ -28,7 +28,6 @@ the balanced realisations used here keep the controllers well conditioned.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -46,6 +45,7 @@ from controllers.bankfile import (
     OUTPUT_NAMES,
     canonical_json,
     content_hash,
+    design_hash,
 )
 from controllers.checks import CheckReport, check_bank
 from controllers.errors import DesignError
@@ -284,21 +284,6 @@ def _design(cfg: Config) -> BankDesign:
         tuple(points), first, pairs, selection_matrix(list(pairs), n), dcfg.period_s,
         dcfg.discretisation, checks,
     )
-
-
-def design_hash(cfg: Config, method: str | None = None) -> str:
-    """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind).
-
-    The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
-    so that tuning one kind does not redesign another's cached bank.
-    """
-    kind = method or cfg.design.method
-    full = config_to_dict(cfg)
-    design = {k: v for k, v in full["design"].items()
-              if k not in KINDS or k == kind} | {"method": kind}
-    body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
-            "design": design}
-    return hashlib.sha256(canonical_json(body).encode()).hexdigest()
 
 
 def _siso(elements: tuple[tuple[int, int, StateSpace], ...]) -> list[dict[str, Any]]:
