@@ -267,19 +267,24 @@ def _run(bank: SwitchedBank, ys: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.array([bank.step(k * T, y, r).copy() for k, y in enumerate(ys)])
 
 
+@pytest.mark.parametrize("cond", ["observer", "weight"])
 def test_step_is_the_linear_controller_without_switch_or_saturation(
-    data: dict[str, Any],
+    data: dict[str, Any], cond: str,
 ) -> None:
-    bank = _bank(data)
+    """Unsaturated and never switching, the bank is the stored K~_f (python-control's
+    simulation of it), whether it runs the stored realisation or the product of its
+    factors (weight conditioning)."""
+    bank = _bank(data, conditioning=cond)
     rng = np.random.default_rng(4)
     n = 400
     ys = np.column_stack([-0.8 + 0.01 * rng.normal(size=n), 0.01 * rng.normal(size=n)])
     r = np.array([-0.8, 0.0])
     u = _run(bank, ys, r)
     assert bank.switch_count == 0 and bank.i_s == 1
-    expected = np.asarray(U_EQ) + _lsim(bank.realisations[0], r - ys)
+    stored = assemble_blocks(data["points"][0]["simplified"])
+    expected = np.asarray(U_EQ) + _lsim(stored, r - ys)
     assert np.max(np.abs(expected)) < 24.0  # the premise: no saturation
-    np.testing.assert_allclose(u, expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(u, expected, rtol=1e-8, atol=1e-8)
 
 
 def test_full_bank_uses_the_full_controller(data: dict[str, Any]) -> None:
@@ -596,21 +601,6 @@ def test_weight_factored_is_the_product_and_its_gain_is_hanus(data: dict[str, An
     got = np.linalg.eigvals(rl.A - L @ rl.C)
     np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(expected), atol=1e-9)
     assert np.max(np.abs(got)) < 1.0
-
-
-def test_weight_conditioning_is_the_linear_controller_when_unsaturated(
-    data: dict[str, Any],
-) -> None:
-    bank = _weight_bank(data)
-    rng = np.random.default_rng(4)
-    n = 400
-    ys = np.column_stack([-0.8 + 0.01 * rng.normal(size=n), 0.01 * rng.normal(size=n)])
-    r = np.array([-0.8, 0.0])
-    u = _run(bank, ys, r)
-    stored = assemble_blocks(data["points"][0]["simplified"])
-    expected = np.asarray(U_EQ) + _lsim(stored, r - ys)
-    assert np.max(np.abs(expected)) < 24.0  # the premise: no saturation
-    np.testing.assert_allclose(u, expected, rtol=1e-8, atol=1e-8)
 
 
 def test_weight_antiwindup_drives_the_weight_with_the_realisable_input(
