@@ -213,45 +213,29 @@ def test_conditioned_update_tracks_the_applied_voltage(data: dict[str, Any]) -> 
     np.testing.assert_allclose(real.output(x, e), v, atol=1e-6)
 
 
-def test_bumpless_transfer_reproduces_old_output_with_least_change(
-    data: dict[str, Any],
+@pytest.mark.parametrize("H", [1, 2])
+def test_bumpless_transfer_matches_the_outgoing_voltages_with_least_change(
+    data: dict[str, Any], H: int,
 ) -> None:
-    old = assemble_blocks(data["points"][0]["simplified"])
-    new = assemble_blocks(data["points"][1]["simplified"])
-    rng = np.random.default_rng(3)
-    x_old, x_new, e = rng.normal(size=old.n_states), rng.normal(size=new.n_states), \
-        rng.normal(size=2)
-    ueq_old, ueq_new = np.array([6.0, -2.0]), np.array([7.0, -1.0])
-    x = bumpless_transfer(old, x_old, new, x_new, e, ueq_old, ueq_new)
-    np.testing.assert_allclose(ueq_new + new.output(x, e), ueq_old + old.output(x_old, e),
-                               rtol=1e-12, atol=1e-10)
-    dx = x - x_new
-    # least change: dx lies in the row space of C (orthogonal to C's null space)
-    null = np.linalg.svd(new.C)[2][2:]
-    np.testing.assert_allclose(null @ dx, 0.0, atol=1e-10)
-
-
-def test_bumpless_transfer_over_a_horizon_matches_the_predicted_voltages(
-    data: dict[str, Any],
-) -> None:
-    """With ``horizon = H`` the incoming controller's next H outputs under a held error
+    """Over ``horizon = H`` ticks under a held error the incoming controller's outputs
     equal the outgoing one's, each simulated here step by step (independent of the
-    prediction matrices), and the change is the least one that does so."""
+    prediction matrices); the change is the least one that does so (it lies in the row
+    space of ``[C; C A; ...]``). ``H = 1`` is the one-tick least change ``C^+``."""
     old = assemble_blocks(data["points"][0]["simplified"])
     new = assemble_blocks(data["points"][1]["simplified"])
-    rng = np.random.default_rng(8)
+    rng = np.random.default_rng(3 + H)
     x_old, x_new, e = rng.normal(size=old.n_states), rng.normal(size=new.n_states), \
         rng.normal(size=2)
     ueq_old, ueq_new = np.array([6.0, -2.0]), np.array([7.0, -1.0])
-    H = 2
     x = bumpless_transfer(old, x_old, new, x_new, e, ueq_old, ueq_new, horizon=H)
     xo, xn = x_old.copy(), x.copy()
-    for _ in range(H):
+    rows = []
+    for h in range(H):
         np.testing.assert_allclose(ueq_new + new.output(xn, e), ueq_old + old.output(xo, e),
                                    rtol=1e-9, atol=1e-8)
+        rows.append(new.C @ np.linalg.matrix_power(new.A, h))
         xo, xn = old.A @ xo + old.B @ e, new.A @ xn + new.B @ e
-    O = np.vstack([new.C, new.C @ new.A])
-    null = np.linalg.svd(O)[2][2 * H:]
+    null = np.linalg.svd(np.vstack(rows))[2][2 * H:]
     np.testing.assert_allclose(null @ (x - x_new), 0.0, atol=1e-8)
 
 
