@@ -1,0 +1,64 @@
+"""``aero-rt export``: a tick record in the formats analysis tools read.
+
+``aero-rt export RECORD.csv --mat [--out FILE.mat]`` writes a MATLAB file (``scipy.io``,
+format 5, which MATLAB's ``load`` reads, as does Octave): one column vector per record field
+(:data:`aero_rt.record.FIELDS`, SI units as in the CSV), plus ``units`` and
+``descriptions`` (structs of strings keyed by field) and ``schema_version``. In MATLAB::
+
+    r = load('run.mat');
+    plot(r.t_s, rad2deg(r.theta), r.t_s, rad2deg(r.theta_ref))
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["HELP", "add_arguments", "mat_dict", "run"]
+
+HELP = "export a tick record (CSV from `aero-rt run --record`) to a MATLAB .mat file"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("record", metavar="RECORD.csv", help="tick record written by --record")
+    p.add_argument("--mat", action="store_true", required=True,
+                   help="write a MATLAB .mat file (format 5, scipy.io)")
+    p.add_argument("--out", metavar="FILE.mat",
+                   help="output file (default: the record's name with .mat)")
+
+
+def mat_dict(records: object) -> dict[str, object]:
+    """The variables of the .mat file for a record array (see the module docstring)."""
+    import numpy as np
+
+    from aero_rt.record import FIELDS, SCHEMA_VERSION
+
+    rec = np.asarray(records)
+    out: dict[str, object] = {name: rec[name].astype(float if dt.startswith("f") else np.int64)
+                                    .reshape(-1, 1) for name, dt, _, _ in FIELDS}
+    out["units"] = {name: unit for name, _, unit, _ in FIELDS}
+    out["descriptions"] = {name: doc for name, _, _, doc in FIELDS}
+    out["schema_version"] = SCHEMA_VERSION
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import scipy.io
+
+    from aero_rt.errors import AeroRtError
+    from aero_rt.recorder import read_record
+
+    src = Path(args.record)
+    if not src.is_file():
+        raise AeroRtError(f"record {src}: not found; expected a CSV from `aero-rt run --record`")
+    records = read_record(src)
+    out = Path(args.out) if args.out else src.with_suffix(".mat")
+    if out.suffix != ".mat":
+        raise AeroRtError(f"--out {out}: expected a file name ending in .mat")
+    variables = mat_dict(records)
+    try:
+        scipy.io.savemat(out, variables, format="5", do_compression=True, oned_as="column")
+    except OSError as exc:
+        raise AeroRtError(f"--out {out}: cannot be written ({exc.strerror})") from None
+    print(f"export: {len(records)} ticks, {len(variables) - 3} fields -> {out}")
+    return 0

@@ -1,0 +1,51 @@
+"""``aero-rt export --mat``: a real run's record, written by scipy.io and read back by it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+
+from aero_rt.cli import main
+from aero_rt.record import FIELD_NAMES, SCHEMA_VERSION
+from aero_rt.recorder import read_record
+
+
+@pytest.fixture(scope="module")
+def record(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("export") / "run.csv"
+    assert main(["run", "--lockstep", "--duration", "3", "--record", str(path), "--quiet",
+                 "--no-telemetry"]) == 0
+    return path
+
+
+def test_mat_file_reads_back_equal(record: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run.mat"
+    assert main(["export", str(record), "--mat", "--out", str(out)]) == 0
+    assert f"-> {out}" in capsys.readouterr().out
+    rec = read_record(record)
+    mat = scipy.io.loadmat(out, squeeze_me=False)
+    for name in FIELD_NAMES:
+        assert mat[name].shape == (len(rec), 1)  # MATLAB column vectors
+        np.testing.assert_array_equal(mat[name][:, 0], rec[name])
+    assert int(mat["schema_version"][0, 0]) == SCHEMA_VERSION
+    units = mat["units"][0, 0]
+    assert str(units["v_pitch"][0]) == "V" and str(units["theta"][0]) == "rad"
+
+
+def test_default_output_name_and_bad_inputs(record: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", str(record), "--mat"]) == 0
+    assert record.with_suffix(".mat").is_file()
+    capsys.readouterr()
+    assert main(["export", str(tmp_path / "none.csv"), "--mat"]) == 2
+    assert "none.csv: not found; expected a CSV" in capsys.readouterr().err
+    assert main(["export", str(record), "--mat", "--out", str(tmp_path / "x.txt")]) == 2
+    assert "expected a file name ending in .mat" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert main(["export", str(bad), "--mat"]) == 2
+    assert "expected the header" in capsys.readouterr().err
