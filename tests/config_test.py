@@ -17,7 +17,7 @@ BAD_CONFIGS = [
         "unknown key",
         "[design]\nfoo = 1\n",
         "config key 'design.foo': unknown key in [design]; expected one of theta_eq_deg, "
-        "gamma_factor, period_s, discretisation, prewarp_rad_s, weights",
+        "gamma_factor, period_s, discretisation, prewarp_rad_s, weights, method, lqri, pid",
     ),
     (
         "unknown section",
