@@ -164,6 +164,20 @@ class SafetyConfig:
     pitch_soft_limit_deg: float = spec(58.0, gt=0.0, le=90.0)
     stale_ticks: int = spec(5, ge=1, doc="ticks without a new timestamp before a trip")
     rampdown_s: float = spec(0.5, ge=0.0, le=10.0, doc="voltage ramp-down on SIGINT/SIGTERM, s")
+    # plausibility supervision (aero_rt.safety): what a wrong, stuck or blocked sensor shows
+    pitch_travel_deg: float = spec(66.0, gt=0.0, le=70.0, doc="measured pitch beyond this "
+                                   "trips at once, always armed: the end stops (about +-62 "
+                                   "deg) plus 4 deg for the encoder preset")
+    stall_window_s: float = spec(0.8, ge=0.1, le=1.0, doc="a motor at >= stall_fraction of "
+                                 "the voltage limit this long must move its axis its way")
+    stall_fraction: float = spec(0.85, ge=0.6, le=1.0, doc="a 'large' voltage, of the limit")
+    stall_progress_deg: float = spec(1.0, gt=0.0, le=10.0, doc="movement expected in the "
+                                     "window, deg")
+    chatter_window_s: float = spec(2.0, ge=0.1, le=5.0, doc="window of the chatter detector, s")
+    chatter_v_per_s: float = spec(300.0, gt=0.0, le=2000.0, doc="total variation of a motor "
+                                  "voltage over the window that trips, V per s")
+    yaw_rate_limit_deg_s: float = spec(600.0, gt=0.0, le=2000.0, doc="measured yaw rate that "
+                                       "trips, deg/s (the model's top speed at 24 V: 311)")
 
 
 @dataclass(frozen=True)
@@ -336,6 +350,12 @@ def _cross_checks(cfg: Config) -> Config:
         raise ConfigError(
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
+        )
+    if cfg.safety.pitch_travel_deg <= cfg.safety.pitch_soft_limit_deg:
+        raise ConfigError(
+            f"config key 'safety.pitch_travel_deg': expected more than safety."
+            f"pitch_soft_limit_deg = {cfg.safety.pitch_soft_limit_deg!r} deg, got "
+            f"{cfg.safety.pitch_travel_deg!r}"
         )
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(

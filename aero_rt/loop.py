@@ -16,9 +16,17 @@ deadlines in a row trip the safe state.
 Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period per read)
 the loop never sleeps and takes its time from the device.
 
-Orderly stops (end of the duration, a ``stop`` command, SIGINT/SIGTERM) ramp the voltages
-linearly to 0 over ``safety.rampdown_s`` and then switch the amplifiers off; faults go to
-0 V at once. Garbage collection is frozen after start-up and disabled during the loop.
+Orderly stops (end of the duration, a ``stop`` command, a stop signal: SIGINT, SIGTERM,
+SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) ramp the voltages linearly to 0 over
+``safety.rampdown_s`` and then switch the amplifiers off; so does a record that can no
+longer be written (a trip). Other faults go to 0 V at once.
+
+The pitch reference that reaches the controller is clamped, on every tick, to the soft
+limit ``+-safety.pitch_soft_limit_deg`` whatever composed it (profile, offset, step);
+clamped ticks are counted (``LoopResult.ref_clamped``). A ``reference`` request that could
+take the composed reference there at any time of the profile is refused.
+
+Garbage collection is frozen after start-up and disabled during the loop.
 
 The clock is injectable (:class:`Clock`: ``now_ns()``, ``sleep_until_ns()``), so the
 scheduling logic is tested deterministically against a fake clock.
@@ -43,7 +51,10 @@ from aero_rt.safety import (
     FAULT_DRIVER,
     FAULT_EXCEPTION,
     FAULT_OVERRUN,
+    FAULT_RECORD,
     FAULT_SIGNAL,
+    STOP_COMMAND,
+    STOP_SIGNAL,
     Supervisor,
 )
 from drivers.base import Disturbance
@@ -170,10 +181,12 @@ def timing_stats(records: np.ndarray, late_ticks: int | None = None) -> TimingSt
 class LoopResult:
     """How a run ended and what it recorded.
 
-    ``clean`` is true when the run ended as planned (duration reached or a ``stop``
-    command); ``reason`` says why it ended in one line; ``fault`` holds the trip bits of
+    ``clean`` is true when the run ended without a trip: its duration reached, or an
+    operator's orderly stop (a ``stop`` command or a stop signal; then ``operator_stop`` is
+    true); ``reason`` says why it ended in one line; ``fault`` holds the trip bits of
     :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer, of which
-    the first ``run_ticks`` are the controlled run (the rest is the final ramp-down).
+    the first ``run_ticks`` are the controlled run (the rest is the final ramp-down);
+    ``ref_clamped`` counts the ticks whose pitch reference was clamped to the soft limit.
     """
 
     clean: bool
@@ -187,10 +200,12 @@ class LoopResult:
     rt_policy: str
     exception: BaseException | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    operator_stop: bool = False
+    ref_clamped: int = 0
 
     @property
     def exit_code(self) -> int:
-        """0 when the run ended cleanly, 1 when it tripped (or was stopped by a signal)."""
+        """0 when the run ended cleanly (an operator's stop included), 1 when it tripped."""
         return 0 if self.clean else 1
 
     @property
@@ -263,6 +278,7 @@ class ControlLoop:
         self.bank = bank
         self.profile = profile
         self.supervisor = supervisor
+        supervisor.bind(float(period_s), float(getattr(driver, "voltage_limit", 24.0)))
         self.period_s = float(period_s)
         self.period_ns = round(period_s * 1e9)
         self.n_grid = max(1, round(duration_s / period_s))
@@ -296,6 +312,8 @@ class ControlLoop:
         self._ref_fixed = [math.nan, math.nan]
         self._ref_offset = [0.0, 0.0]
         self._stop_requested = ""
+        self._record_error = ""
+        self.ref_clamped = 0
         self.n_run = 0  # ticks before an orderly stop's ramp-down began
         self._flushed = 0
 
@@ -369,6 +387,15 @@ class ControlLoop:
                     "error": f"reference: pitch {math.degrees(theta_now):.1f} deg: expected "
                     f"within +-{math.degrees(lim):.1f} deg (the pitch soft limit)",
                 }
+            reach = self._reach(new_fixed, new_offset)
+            if reach >= lim:
+                return {
+                    "ok": False,
+                    "error": f"reference: the profile plus an offset of "
+                    f"{math.degrees(new_offset[0]):+.1f} deg reaches "
+                    f"{math.degrees(reach):.1f} deg: expected within "
+                    f"+-{math.degrees(lim):.1f} deg (the pitch soft limit) at every time",
+                }
             self._ref_fixed, self._ref_offset = new_fixed, new_offset
             th, ps = self._reference(self.t_s, new_fixed, new_offset)
             return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}
@@ -395,6 +422,15 @@ class ControlLoop:
             "tripped": bool(self.extra["tripped"]),
             "trip_reason": str(self.extra["trip_reason"]),
         }
+
+    def _reach(self, fixed: list[float], offset: list[float]) -> float:
+        """The largest |pitch reference| the profile plus ``offset`` can compose, rad."""
+        if not math.isnan(fixed[0]):
+            return abs(fixed[0])
+        top = getattr(self.profile, "max_abs_theta", None)
+        if top is None:  # a profile that does not say: the per-tick clamp still holds
+            return 0.0
+        return float(top) + abs(offset[0])
 
     def _reference(
         self, t_s: float, fixed: list[float], offset: list[float]
@@ -443,6 +479,8 @@ class ControlLoop:
             missed=self.missed,
             rt_policy=self.rt_policy,
             exception=exc_seen,
+            operator_stop=sup.operator_stop and not sup.tripped,
+            ref_clamped=self.ref_clamped,
         )
 
     def _start(self) -> None:
@@ -450,7 +488,8 @@ class ControlLoop:
         m = drv.read()
         self.y[0], self.y[1] = m.theta, m.psi
         th, ps = self._reference(0.0, self._ref_fixed, self._ref_offset)
-        self.r[0], self.r[1] = th, ps
+        lim = self.supervisor.pitch_limit_rad
+        self.r[0], self.r[1] = min(max(th, -lim), lim), ps
         self.bank.reset(self.y, self.r)
         self._t_dev0 = m.t_s  # lockstep: replaced by the first tick's device time
         drv.activate()
@@ -471,7 +510,8 @@ class ControlLoop:
                 self._flushed = self.n
                 self.recorder.flush()
             except Exception as exc:  # never lose the safe state for a disk error
-                sup.trip(FAULT_EXCEPTION, f"recorder: {exc}")
+                if not sup.fault & FAULT_RECORD:
+                    sup.trip(FAULT_RECORD, f"record: {exc}")
         if self.publisher is not None and self.n:
             with contextlib.suppress(Exception):
                 self.publisher.publish(self.buffer[self.n - 1], ex)
@@ -492,6 +532,9 @@ class ControlLoop:
         extra = self.extra
         pending = self._pending
         n_grid = self.n_grid
+        lim = sup.pitch_limit_rad
+        stop_bits = 0
+        t_last = -self.period_s
         mode = _RUN
         ramp_left = 0
         ramp_v0 = (0.0, 0.0)
@@ -541,11 +584,16 @@ class ControlLoop:
             prev_wake = wake
             fault = 0
             applied = (0.0, 0.0)
+            recorded = applied
             try:
                 # ---- read
                 try:
                     m = drv.read()
                 except DriverError as exc:
+                    # the row keeps the real time; no measurement: NaN, not a level AERO at 0
+                    t_s = t_last + self.period_s if lockstep else (deadline - t0) * 1e-9
+                    c_t[i], c_th[i], c_ps[i] = t_s, math.nan, math.nan
+                    c_thr[i], c_psr[i] = r[0], r[1]
                     fault = sup.trip(FAULT_DRIVER, f"driver read failed: {exc}")
                     raise _TripError from None
                 if lockstep:
@@ -555,6 +603,7 @@ class ControlLoop:
                 else:
                     t_s = (deadline - t0) * 1e-9
                 self.t_s = t_s
+                t_last = t_s
                 theta = m.theta
                 y[0], y[1] = theta, m.psi
                 c_t[i], c_th[i], c_ps[i], c_d[i] = t_s, theta, m.psi, m.d_pitch
@@ -562,29 +611,44 @@ class ControlLoop:
                     d = pending.pop(0)
                     drv.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
                 th_r, ps_r = self._reference(t_s, self._ref_fixed, self._ref_offset)
+                if not -lim <= th_r <= lim:  # whatever composed it: never past the limit
+                    th_r = lim if th_r > 0.0 else -lim
+                    self.ref_clamped += 1
                 r[0], r[1] = th_r, ps_r
                 c_thr[i], c_psr[i] = th_r, ps_r
-                # ---- signals and stop requests turn into a ramp-down
+                # ---- signals, stop requests and a failed record turn into a ramp-down
                 if sup.signal_count > sig_seen:
                     sig = sup.signal_name
                     if sig_seen:
                         fault = sup.trip(FAULT_SIGNAL, f"{sig} received again: stopped at once")
                         raise _TripError
                     sig_seen = sup.signal_count
-                    sup.trip(FAULT_SIGNAL, f"{sig} received: ramp-down to 0 V, then stop")
+                    stop_bits |= STOP_SIGNAL
+                    sup.operator(f"{sig} received", STOP_SIGNAL)
+                    if mode == _RUN:
+                        if not self._can_ramp(last_applied):
+                            raise _StopError
+                        mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        self.n_run = i
+                elif self._record_error and not sup.fault & FAULT_RECORD:
+                    sup.trip(FAULT_RECORD, self._record_error)
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError
                         mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
                         self.n_run = i
                 elif self._stop_requested and mode == _RUN:
-                    sup.stopping(self._stop_requested)
+                    stop_bits |= STOP_COMMAND
+                    sup.operator(self._stop_requested, STOP_COMMAND)
                     if not self._can_ramp(last_applied):
                         raise _StopError
                     mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
                     self.n_run = i
-                # ---- guard on the measurement and on timing
-                fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN)
+                # ---- guard on the measurement, on motion and on timing
+                fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN,
+                                              v_pitch=last_applied[0])
+                if not fault:
+                    fault = sup.check_motion(t_s, theta, m.psi, last_applied[0], last_applied[1])
                 if not fault and streak >= max_streak:
                     fault = sup.trip(
                         FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"
@@ -613,22 +677,24 @@ class ControlLoop:
                     fault = sup.trip(FAULT_DRIVER, f"driver write failed: {exc}")
                     raise _TripError from None
                 last_applied = applied
+                # a write the device did not acknowledge: what it applied is not known
+                recorded = applied if getattr(drv, "write_confirmed", True) else _UNKNOWN
                 done = mode == _RAMP and ramp_left <= 0
                 ramp_left -= 1
             except (_TripError, _StopError) as flow:
-                applied = (0.0, 0.0)
+                recorded = (0.0, 0.0)
                 done = True
                 if isinstance(flow, _TripError):
                     drv.deactivate()  # 0 V, amplifiers off, before anything else
             except Exception as exc:
                 drv.deactivate()
                 fault = sup.trip(FAULT_EXCEPTION, f"{type(exc).__name__}: {exc}")
-                applied = (0.0, 0.0)
+                recorded = (0.0, 0.0)
                 done = True
             # ---- record (the tripping tick too), publish, serve control
-            c_vp[i], c_vy[i] = applied
+            c_vp[i], c_vy[i] = recorded
             c_is[i] = bank.i_s
-            c_fault[i] = fault | bank.fault
+            c_fault[i] = fault | bank.fault | stop_bits
             c_wire[i] = drv.wire_errors
             c_comp[i] = (clock.now_ns() - wake) * 1e-3
             i += 1
@@ -643,10 +709,16 @@ class ControlLoop:
                 ctl.poll()
             # ---- slack-time chores, throttled
             if rec is not None and i - self._flushed >= self.flush_every:
-                rec.write_rows(buf[self._flushed : i])
+                try:
+                    rec.write_rows(buf[self._flushed : i])
+                except Exception as exc:  # a full disk: stop in order, the record kept whole
+                    self._record_error = self._record_error or f"record: {exc}"
                 self._flushed = i
             if self.status is not None and i % self.status_every == 0:
-                self.status(self)
+                try:
+                    self.status(self)
+                except Exception:  # a terminal gone (SIGHUP): no status line, fly on
+                    self.status = None
             if i >= len(buf):
                 sup.trip(FAULT_EXCEPTION, "record buffer full (internal error)")
                 drv.deactivate()
@@ -657,6 +729,9 @@ class ControlLoop:
     def _can_ramp(self, last_applied: tuple[float, float]) -> bool:
         """Whether an orderly stop has anything to ramp down (else it stops at once)."""
         return self.ramp_ticks > 0 and any(v != 0.0 for v in last_applied)
+
+
+_UNKNOWN = (math.nan, math.nan)
 
 
 class _TripError(Exception):

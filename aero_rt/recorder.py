@@ -2,19 +2,35 @@
 
 The loop hands the recorder slices of its preallocated record buffer from its slack time
 (about once a second) and the remainder on every exit path, including a trip or an
-exception, so the file holds every tick up to the end of the run. Each write is flushed
-to the operating system, so a later crash of the process loses at most the unwritten
-second, never a row already written. Angles in rad, volts in V, times as in
-:mod:`aero_rt.record`.
+exception, so the file holds every tick up to the end of the run. Angles in rad, volts in
+V, times as in :mod:`aero_rt.record`.
+
+Durability:
+
+* every write goes to the operating system at once (``os.write`` on the file descriptor,
+  short writes continued), so a later crash of the process loses at most the unwritten
+  second, never a row already written;
+* a background thread calls ``fsync`` on the file every ``fsync_every_s`` (5 s) while
+  rows keep coming, and :meth:`CsvRecorder.close` calls it once more, so a power cut
+  loses at most those seconds; the loop's thread never waits for the disk;
+* a write that fails (a full disk: ``ENOSPC``) is cut back to the last complete row
+  (``ftruncate``), so the file never ends in a partial line; the recorder then stops
+  writing, :attr:`CsvRecorder.rows` is the number of rows the file holds and
+  :attr:`CsvRecorder.error` says why the rest is missing;
+* with ``defer=True`` the file is neither created nor truncated until :meth:`open`:
+  ``aero-rt run`` opens it only once the device is open and the ports are bound, so a
+  start that fails leaves the previous record as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
+import os
+import threading
 from pathlib import Path
 from types import TracebackType
-from typing import TextIO
 
 import numpy as np
 
@@ -43,34 +59,134 @@ class CsvRecorder:
     ----------
     path : str or Path
         Output CSV file.
+    defer : bool
+        Check now that ``path`` can be written, but create or truncate it only at
+        :meth:`open` (default: open at once).
+    fsync_every_s : float
+        Period of the background ``fsync`` while rows are written, s (0: only at close).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, defer: bool = False,
+                 fsync_every_s: float = 5.0) -> None:
         self.path = Path(path)
-        try:
-            self._f: TextIO = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
-        except OSError as exc:
-            raise RecordError(f"--record {self.path}: cannot be written ({exc.strerror})") from None
-        self._fmt = _row_format()
         self.rows = 0
-        self._f.write(",".join(FIELD_NAMES) + "\n")
-        self._f.flush()
+        self.error = ""
+        self.fsyncs = 0
+        self._fd: int | None = None
+        self._good = 0  # bytes of the file that end in a complete row
+        self._fmt = _row_format()
+        self._fsync_every = float(fsync_every_s)
+        self._dirty = threading.Event()
+        self._closing = threading.Event()
+        self._lock = threading.Lock()
+        self._syncer: threading.Thread | None = None
+        self._check()
+        if not defer:
+            self.open()
+
+    def _check(self) -> None:
+        p = self.path
+        parent = p.parent if str(p.parent) else Path(".")
+        if p.is_dir():
+            raise RecordError(f"--record {p}: cannot be written (it is a directory)")
+        if not parent.is_dir():
+            raise RecordError(f"--record {p}: cannot be written (no directory {parent})")
+        target = p if p.exists() else parent
+        if not os.access(target, os.W_OK):
+            raise RecordError(f"--record {p}: cannot be written (permission denied)")
+
+    @property
+    def is_open(self) -> bool:
+        """Whether the file has been opened (and so truncated)."""
+        return self._fd is not None
+
+    def open(self) -> None:
+        """Create or truncate the file and write the header; starts the fsync thread."""
+        if self._fd is not None:
+            return
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as exc:
+            raise RecordError(f"--record {self.path}: cannot be written ({exc.strerror})") \
+                from None
+        self._append((",".join(FIELD_NAMES) + "\n").encode())
+        if self.error:
+            raise RecordError(f"--record {self.path}: {self.error}")
+        if self._fsync_every > 0.0:
+            self._syncer = threading.Thread(target=self._sync_loop, name="record-fsync",
+                                            daemon=True)
+            self._syncer.start()
+
+    def _append(self, data: bytes) -> bool:
+        """Write ``data`` whole or, on an error, cut the file back to its last whole row."""
+        fd = self._fd
+        if fd is None or self.error:
+            return False
+        view = memoryview(data)
+        try:
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+        except OSError as exc:
+            self.error = f"write failed after {self.rows} rows ({exc.strerror or exc})"
+            try:  # a truncation frees space: it works on a full disk
+                os.ftruncate(fd, self._good)
+                os.lseek(fd, self._good, os.SEEK_SET)
+            except OSError:
+                pass
+            return False
+        self._good += len(data)
+        self._dirty.set()
+        return True
 
     def write_rows(self, rows: np.ndarray) -> None:
-        """Append rows of :data:`~aero_rt.record.RECORD_DTYPE` and flush them to the OS."""
-        if len(rows) == 0:
+        """Append rows of :data:`~aero_rt.record.RECORD_DTYPE`, straight to the OS.
+
+        Raises
+        ------
+        RecordError
+            when the write fails (the file is cut back to its last complete row, and no
+            later row is written); later calls then do nothing.
+        """
+        if len(rows) == 0 or self._fd is None or self.error:
             return
         fmt = self._fmt
-        self._f.write("".join(fmt % r for r in rows.tolist()))
-        self._f.flush()
+        data = "".join(fmt % r for r in rows.tolist()).encode()
+        if not self._append(data):
+            raise RecordError(f"{self.path}: {self.error}")
         self.rows += len(rows)
 
     def flush(self) -> None:
-        self._f.flush()
+        """Nothing to do: every write already went to the operating system."""
+
+    def _sync_loop(self) -> None:
+        while not self._closing.is_set():
+            if self._dirty.wait(0.5):
+                if self._closing.wait(self._fsync_every):
+                    return
+                self._dirty.clear()
+                self._fsync()
+
+    def _fsync(self) -> None:
+        with self._lock:
+            if self._fd is not None:
+                try:
+                    os.fsync(self._fd)
+                    self.fsyncs += 1
+                except OSError as exc:
+                    self.error = self.error or f"fsync failed ({exc.strerror or exc})"
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.close()
+        """Stop the fsync thread, fsync and close (never raises)."""
+        self._closing.set()
+        if self._syncer is not None and self._syncer is not threading.current_thread():
+            self._syncer.join(timeout=5.0)
+        if self._fd is not None:
+            self._fsync()
+            with self._lock:
+                fd, self._fd = self._fd, None
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
     def __enter__(self) -> CsvRecorder:
         return self

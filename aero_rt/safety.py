@@ -2,15 +2,46 @@
 
 The safe state is 0 V on both motors and the amplifiers off (the driver's
 ``deactivate()``). The supervisor decides and keeps the books; the loop
-(:mod:`aero_rt.loop`) acts on its verdicts at once. Trips:
+(:mod:`aero_rt.loop`) acts on its verdicts at once. Trips (every window and limit is
+stated in seconds or degrees in ``[safety]``; :meth:`Supervisor.bind` turns windows into
+ticks of the run's period):
 
-==========================  ===================================================  ===========
+==========================  ===================================================  ===============
 cause                       rule                                                 bit
-==========================  ===================================================  ===========
-pitch soft limit            ``|theta| > safety.pitch_soft_limit_deg``, armed     FAULT_PITCH_LIMIT
-                            once the pitch has been inside the limit (the AERO
-                            rests on its end stop, beyond the limit, before
-                            lift-off); off during the final ramp-down
+==========================  ===================================================  ===============
+pitch outside its travel    ``|theta| > safety.pitch_travel_deg`` (66: the end   FAULT_TRAVEL
+                            stops, about +-62 deg, plus 4 deg for the encoder
+                            preset). Armed from the first reading, in every
+                            mode: no real pitch reads there, so the encoder
+                            sign, offset or counts per revolution are wrong
+pitch soft limit            ``|theta| > safety.pitch_soft_limit_deg``. On the    FAULT_PITCH_LIMIT
+                            nose-up side always; on the nose-down (resting)
+                            side once the pitch has been inside the limit (the
+                            AERO rests on its -60 deg stop before lift-off) or
+                            whenever the pitch motor pushes nose-down. During a
+                            ramp-down the AERO may settle onto its resting stop
+                            (the motor not pushing it there); everything else
+                            still trips
+motor against its axis      an axis whose motor has been at >=                   FAULT_MOTION
+                            ``safety.stall_fraction`` of the voltage limit, one
+                            sign, for ``safety.stall_window_s`` (0.8 s) and has
+                            not moved ``safety.stall_progress_deg`` (1 deg) its
+                            way within that window: a reversed encoder sign
+                            (the reading moves against the motor), a stuck
+                            encoder (the reading does not change) or an axis
+                            held on a stop or jammed. At 85 % of 24 V the pitch
+                            motor's torque is 1.6 times gravity's largest, so
+                            a free AERO always moves its way; only a push of
+                            more than 1.6 N m against it, for as long as the
+                            window, looks the same
+command chatter             the total variation of a motor voltage over          FAULT_CHATTER
+                            ``safety.chatter_window_s`` (2 s) exceeds
+                            ``safety.chatter_v_per_s`` (300 V/s) times the
+                            window: bang-bang between the limits
+yaw rate                    the measured yaw moves faster than                   FAULT_YAW_RATE
+                            ``safety.yaw_rate_limit_deg_s`` (600 deg/s; the
+                            model's top speed at 24 V is 311 deg/s): a glitch
+                            in the multi-turn count
 stale measurement           the driver timestamp has not advanced for            FAULT_STALE
                             ``safety.stale_ticks`` ticks
 measurement not finite      NaN/inf pitch or yaw                                 FAULT_MEASUREMENT
@@ -20,15 +51,23 @@ controller output           a non-finite voltage                                
 overruns                    ``loop.max_consecutive_misses`` late or skipped      FAULT_OVERRUN
                             deadlines in a row
 driver error / timeout      any :class:`drivers.errors.DriverError`              FAULT_DRIVER
-SIGINT / SIGTERM            ramp the voltages to 0 over ``safety.rampdown_s``,   FAULT_SIGNAL
-                            then stop; a second signal stops at once
+record write failed         the record cannot be written (a full disk): ramp     FAULT_RECORD
+                            down, then stop
+second signal               a stop signal during the ramp-down of the first:     FAULT_SIGNAL
+                            0 V at once
 any other exception         0 V at once, the exception is the reason             FAULT_EXCEPTION
-==========================  ===================================================  ===========
+==========================  ===================================================  ===============
 
-A run that ends by its duration or by a ``stop`` command also ramps down, and is
-*clean* (exit code 0); every trip above makes the run not clean (exit code 1). Bits
-0-7 of the record's ``fault`` are the controller's own
-(``controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
+The yaw has no travel limit: it turns freely through a slip ring (multi-turn counts by
+design); a runaway is caught by the motor-against-its-axis rule and the yaw-rate limit.
+
+Orderly stops are not trips. The end of the duration ramps down and ends *cleanly*; an
+operator's stop, a ``stop`` command or any of :data:`STOP_SIGNALS` (SIGINT, SIGTERM,
+SIGHUP, SIGQUIT, SIGUSR1, ...), ramps the voltages to 0 over ``safety.rampdown_s``, ends
+cleanly too (exit code 0) and marks the ramp-down's rows in the record's ``fault`` with
+:data:`STOP_SIGNAL` or :data:`STOP_COMMAND` (status bits, not trips). Every trip makes
+the run not clean (exit code 1). Bits 0-7 of the record's ``fault`` are the controller's
+own (``controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
 """
 
 from __future__ import annotations
@@ -42,17 +81,26 @@ from typing import Any
 from aero_rt.config import SafetyConfig
 
 __all__ = [
+    "FAULT_CHATTER",
     "FAULT_COMMAND",
     "FAULT_CONTROLLER",
     "FAULT_DRIVER",
     "FAULT_EXCEPTION",
     "FAULT_MEASUREMENT",
+    "FAULT_MOTION",
     "FAULT_OVERRUN",
     "FAULT_PITCH_LIMIT",
+    "FAULT_RECORD",
     "FAULT_SIGNAL",
     "FAULT_STALE",
+    "FAULT_TRAVEL",
+    "FAULT_YAW_RATE",
+    "STOP_COMMAND",
+    "STOP_SIGNAL",
+    "STOP_SIGNALS",
     "Supervisor",
     "describe_fault",
+    "signal_name",
 ]
 
 FAULT_PITCH_LIMIT = 1 << 8
@@ -64,6 +112,14 @@ FAULT_OVERRUN = 1 << 13
 FAULT_DRIVER = 1 << 14
 FAULT_SIGNAL = 1 << 15
 FAULT_EXCEPTION = 1 << 16
+FAULT_TRAVEL = 1 << 17
+FAULT_MOTION = 1 << 18
+FAULT_CHATTER = 1 << 19
+FAULT_YAW_RATE = 1 << 20
+FAULT_RECORD = 1 << 21
+#: Status bits (not trips): the rows of an operator's orderly stop, by signal or command.
+STOP_SIGNAL = 1 << 24
+STOP_COMMAND = 1 << 25
 
 _NAMES = {
     1: "controller: measurement",
@@ -77,7 +133,43 @@ _NAMES = {
     FAULT_DRIVER: "driver",
     FAULT_SIGNAL: "signal",
     FAULT_EXCEPTION: "exception",
+    FAULT_TRAVEL: "pitch outside its travel",
+    FAULT_MOTION: "motor against its axis",
+    FAULT_CHATTER: "command chatter",
+    FAULT_YAW_RATE: "yaw rate",
+    FAULT_RECORD: "record",
+    STOP_SIGNAL: "operator stop (signal)",
+    STOP_COMMAND: "operator stop (command)",
 }
+
+_ASYNC_FATAL = ("SIGHUP", "SIGINT", "SIGQUIT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGALRM",
+                "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGSTKFLT", "SIGXCPU")
+
+
+def _stop_signals() -> tuple[int, ...]:
+    sigs = [int(getattr(signal, n)) for n in _ASYNC_FATAL if hasattr(signal, n)]
+    if hasattr(signal, "SIGRTMIN"):
+        sigs += range(int(signal.SIGRTMIN), int(signal.SIGRTMAX) + 1)
+    return tuple(dict.fromkeys(sigs))
+
+
+#: Signals whose default action ends the process and that can arrive from outside at any
+#: time; during a run each one is an operator's stop (ramp-down, exit code 0), like SIGINT.
+#: Left alone: SIGKILL and SIGSTOP (cannot be caught), SIGSEGV, SIGBUS, SIGILL, SIGFPE,
+#: SIGABRT, SIGTRAP and SIGSYS (raised by a fault in the process itself, where a Python
+#: handler never runs), SIGPIPE and SIGXFSZ (the interpreter ignores them: the failed write
+#: raises instead), and any signal whose disposition is not the default when the run
+#: starts (``nohup`` ignores SIGHUP on purpose; a profiler owns SIGPROF).
+STOP_SIGNALS: tuple[int, ...] = _stop_signals()
+
+
+def signal_name(signum: int) -> str:
+    """``SIGHUP``, ``SIGRTMIN+3``, ...: the name of a signal number."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        rtmin = int(getattr(signal, "SIGRTMIN", 0))
+        return f"SIGRTMIN+{signum - rtmin}" if rtmin and signum >= rtmin else f"signal {signum}"
 
 
 def describe_fault(bits: int) -> str:
@@ -86,13 +178,69 @@ def describe_fault(bits: int) -> str:
     return ", ".join(names) if names else "none"
 
 
+class _Window:
+    """Readings of one axis while its motor is held at a large voltage of one sign.
+
+    A ring of ``(t, y)`` samples, preallocated: the tick allocates nothing that outlives it.
+    """
+
+    __slots__ = ("count", "i", "n", "sign", "t", "t0", "y")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.t = [0.0] * n
+        self.y = [0.0] * n
+        self.i = 0
+        self.count = 0
+        self.sign = 0
+        self.t0 = 0.0
+
+    def start(self, sign: int, t0: float, y0: float) -> None:
+        self.sign, self.t0, self.count, self.i = sign, t0, 0, 0
+        self.push(t0, y0)
+
+    def push(self, t: float, y: float) -> None:
+        self.t[self.i] = t
+        self.y[self.i] = y
+        self.i = (self.i + 1) % self.n
+        if self.count < self.n:
+            self.count += 1
+
+
+class _Chatter:
+    """Running total variation of one motor voltage over the last ``n`` ticks."""
+
+    __slots__ = ("count", "d", "i", "n", "total", "v")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.d = [0.0] * n
+        self.i = 0
+        self.count = 0
+        self.total = 0.0
+        self.v = 0.0
+
+    def push(self, v: float) -> float:
+        dv = abs(v - self.v)
+        self.v = v
+        i = self.i
+        self.total += dv - self.d[i]
+        self.d[i] = dv
+        self.i = (i + 1) % self.n
+        if self.i == 0:
+            self.total = math.fsum(self.d)  # no drift from the running sum
+        if self.count < self.n:
+            self.count += 1
+        return self.total
+
+
 class Supervisor:
     """Trip rules and trip bookkeeping for one run (see the module docstring).
 
     Parameters
     ----------
     cfg : aero_rt.config.SafetyConfig
-        Soft pitch limit, stale-tick count, ramp-down time.
+        Limits, windows (seconds) and the ramp-down time.
     max_consecutive_misses : int
         Late or skipped deadlines in a row that trip (``loop.max_consecutive_misses``).
     """
@@ -101,21 +249,52 @@ class Supervisor:
         self.cfg = cfg
         self.max_consecutive_misses = int(max_consecutive_misses)
         self.pitch_limit_rad = math.radians(cfg.pitch_soft_limit_deg)
+        self.travel_rad = math.radians(cfg.pitch_travel_deg)
+        self.yaw_rate_limit = math.radians(cfg.yaw_rate_limit_deg_s)
         self.tripped = False
         self.fault = 0
         self.reasons: list[str] = []
         self.stop_reason = ""
+        self.operator_stop = False
+        self.stop_bits = 0
         self.signal_name = ""
         self.signal_count = 0
         self.armed = False
         self._last_t = -math.inf
         self._stale = 0
+        self._rate_t = math.nan
+        self._rate_psi = math.nan
+        self.bind(0.02, 24.0)
+
+    def bind(self, period_s: float, voltage_limit: float) -> None:
+        """Set the run's period (s) and motor voltage limit (V); resets the motion watch.
+
+        The windows of ``[safety]`` are in seconds; here they become ring sizes in ticks of
+        this period. The loop calls it with its own period and the driver's limit.
+        """
+        if not (period_s > 0.0 and voltage_limit > 0.0):
+            raise ValueError(f"period {period_s!r} s, voltage limit {voltage_limit!r} V: "
+                             "expected numbers > 0")
+        cfg = self.cfg
+        self.period_s = float(period_s)
+        self.voltage_limit = float(voltage_limit)
+        self.large_v = cfg.stall_fraction * self.voltage_limit
+        self.stall_window = cfg.stall_window_s
+        self.stall_progress = math.radians(cfg.stall_progress_deg)
+        n = math.ceil(cfg.stall_window_s / period_s - 1e-9) + 2
+        self._windows = (_Window(n), _Window(n))
+        nc = max(1, round(cfg.chatter_window_s / period_s))
+        self._chatter = (_Chatter(nc), _Chatter(nc))
+        self.chatter_limit_v = cfg.chatter_v_per_s * nc * period_s
+        self._prev_t = math.nan
+        self._prev_y = [math.nan, math.nan]
 
     @property
     def reason(self) -> str:
         """One line: the trip reasons in order, or the reason of a clean stop."""
         if self.reasons:
-            return "; then ".join(self.reasons)
+            first = [self.stop_reason] if self.operator_stop else []
+            return "; then ".join(first + self.reasons)
         return self.stop_reason
 
     def trip(self, bits: int, reason: str) -> int:
@@ -130,10 +309,37 @@ class Supervisor:
         """Record the reason of an orderly (clean) stop; a trip's reason takes precedence."""
         self.stop_reason = self.stop_reason or reason
 
+    def operator(self, reason: str, bits: int) -> None:
+        """An operator's orderly stop (a signal or a ``stop`` command): clean, marked ``bits``."""
+        self.operator_stop = self.operator_stop or not self.stop_reason
+        if not self.stop_reason:
+            self.stop_bits |= bits
+        self.stopping(reason)
+
+    # ------------------------------------------------------------------ measurement
     def check_measurement(
-        self, theta: float, psi: float, t_dev: float, *, limits: bool = True
+        self, theta: float, psi: float, t_dev: float, *, limits: bool = True,
+        v_pitch: float = 0.0,
     ) -> int:
-        """Finiteness, the stale-timestamp watchdog and the soft pitch limit; trip bits or 0."""
+        """Finiteness, the stale watchdog, the pitch travel and soft limit, the yaw rate.
+
+        Parameters
+        ----------
+        theta, psi : float
+            Measured pitch and yaw, rad.
+        t_dev : float
+            The driver's timestamp, s.
+        limits : bool
+            False during a ramp-down: the AERO may then settle onto its resting stop.
+        v_pitch : float
+            The pitch voltage acting since the last tick, V (its sign says whether the motor
+            pushes the pitch into the nose-down stop).
+
+        Returns
+        -------
+        int
+            The trip bits, or 0.
+        """
         if not (math.isfinite(theta) and math.isfinite(psi)):
             return self.trip(
                 FAULT_MEASUREMENT, f"measurement not finite (pitch {theta!r}, yaw {psi!r})"
@@ -149,33 +355,137 @@ class Supervisor:
                     f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
                     f"{self._stale} ticks (limit {self.cfg.stale_ticks})",
                 )
+        if abs(theta) > self.travel_rad:
+            return self.trip(
+                FAULT_TRAVEL,
+                f"pitch reads {math.degrees(theta):.1f} deg, outside the physical travel "
+                f"+-{self.cfg.pitch_travel_deg:g} deg: pitch encoder sign, preset or counts "
+                "per revolution wrong",
+            )
         lim = self.pitch_limit_rad
         if abs(theta) <= lim:
             self.armed = True
-        elif limits and self.armed:
-            return self.trip(
-                FAULT_PITCH_LIMIT,
-                f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
-                f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
-            )
+        else:
+            resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
+            if (limits and self.armed) or not resting:
+                return self.trip(
+                    FAULT_PITCH_LIMIT,
+                    f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
+                    f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
+                )
+        t_r = self._rate_t
+        if t_dev > t_r:
+            rate = abs(psi - self._rate_psi) / (t_dev - t_r)
+            self._rate_t, self._rate_psi = t_dev, psi
+            if rate > self.yaw_rate_limit:
+                return self.trip(
+                    FAULT_YAW_RATE,
+                    f"yaw rate {math.degrees(rate):.0f} deg/s beyond "
+                    f"{self.cfg.yaw_rate_limit_deg_s:g} deg/s: a glitch in the yaw count",
+                )
+        elif t_r != t_r:  # the first reading
+            self._rate_t, self._rate_psi = t_dev, psi
         return 0
+
+    # ------------------------------------------------------------------ motion
+    def check_motion(self, t_s: float, theta: float, psi: float, v_pitch: float,
+                     v_yaw: float) -> int:
+        """The motor-against-its-axis rule and the chatter detector; trip bits or 0.
+
+        Parameters
+        ----------
+        t_s : float
+            Loop time of this reading, s.
+        theta, psi : float
+            This tick's (finite) measurement, rad.
+        v_pitch, v_yaw : float
+            The voltages applied at the previous tick, V: what has acted since then.
+        """
+        bits = 0
+        large = self.large_v
+        prev_t = self._prev_t
+        for axis, y, v in ((0, theta, v_pitch), (1, psi, v_yaw)):
+            c = self._chatter[axis]
+            if c.push(v) > self.chatter_limit_v and c.count == c.n:
+                bits |= self._chatter_trip(axis, c.total)
+            w = self._windows[axis]
+            s = 1 if v >= large else (-1 if v <= -large else 0)
+            if s == 0 or prev_t != prev_t:
+                w.sign = 0
+            else:
+                if s != w.sign:
+                    w.start(s, prev_t, self._prev_y[axis])
+                w.push(t_s, y)
+                if t_s - w.t0 >= self.stall_window - 1e-9:
+                    bits |= self._judge(axis, w, t_s, y, v)
+            self._prev_y[axis] = y
+        self._prev_t = t_s
+        return bits
+
+    def _judge(self, axis: int, w: _Window, t_s: float, y: float, v: float) -> int:
+        s = w.sign
+        lo = t_s - self.stall_window - 1e-9
+        y_min = y_max = y
+        t_first, y_first = t_s, y
+        for j in range(w.count):
+            tj = w.t[j]
+            if tj < lo:
+                continue
+            yj = w.y[j]
+            y_min = min(y_min, yj)
+            y_max = max(y_max, yj)
+            if tj < t_first:
+                t_first, y_first = tj, yj
+        progress = (y - y_min) if s > 0 else (y_max - y)
+        if progress >= self.stall_progress:
+            return 0
+        name = ("pitch", "yaw")[axis]
+        win = f"{t_s - t_first:.2f} s"
+        net = s * (y - y_first)
+        if y_max == y_min:
+            why = (f"{name} reading unchanged at {math.degrees(y):.1f} deg for {win} with the "
+                   f"{name} motor at {v:+.1f} V: stuck encoder, or the {name} held (on a stop, "
+                   "by hand)")
+        elif net <= -self.stall_progress:
+            why = (f"{name} moved {math.degrees(s * net):+.1f} deg in {win} against the {name} "
+                   f"motor at {v:+.1f} V: {name} encoder sign reversed, or pushed harder than "
+                   "the motor")
+        else:
+            why = (f"{name} moved only {math.degrees(progress):.2f} deg its way in {win} with "
+                   f"the {name} motor at {v:+.1f} V (expected "
+                   f"{self.cfg.stall_progress_deg:g} deg): held on a stop, jammed or stuck")
+        w.sign = 0
+        return self.trip(FAULT_MOTION, why)
+
+    def _chatter_trip(self, axis: int, total: float) -> int:
+        name = ("pitch", "yaw")[axis]
+        win = self.cfg.chatter_window_s
+        return self.trip(
+            FAULT_CHATTER,
+            f"{name} voltage chatter: {total:.0f} V of change in {win:g} s ("
+            f"{total / win:.0f} V/s, limit {self.cfg.chatter_v_per_s:g} V/s)",
+        )
 
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum: int, _frame: Any) -> None:
-        self.signal_name = signal.Signals(signum).name
+        self.signal_name = signal_name(signum)
         self.signal_count += 1
 
     @contextmanager
     def signals(self) -> Iterator[None]:
-        """Catch SIGINT and SIGTERM for the duration (main thread only; elsewhere a no-op).
+        """Catch :data:`STOP_SIGNALS` for the duration (main thread only; elsewhere a no-op).
 
-        The handler only sets :attr:`signal_name`; the loop turns it into a ramp-down at
-        its next tick (a sleep interrupted by the signal resumes to its deadline).
+        Only signals whose disposition is the default (or Python's SIGINT handler) are
+        taken over: one that is ignored stays ignored. The handler only sets
+        :attr:`signal_name`; the loop turns it into a ramp-down at its next tick (a sleep
+        interrupted by the signal resumes to its deadline).
         """
-        old: dict[signal.Signals, Any] = {}
+        old: dict[int, Any] = {}
         try:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old[sig] = signal.signal(sig, self._on_signal)
+            for sig in STOP_SIGNALS:
+                current = signal.getsignal(sig)
+                if current is signal.SIG_DFL or current is signal.default_int_handler:
+                    old[sig] = signal.signal(sig, self._on_signal)
         except ValueError:  # not the main thread
             pass
         try:

@@ -116,6 +116,11 @@ class AeroDriver(ABC):
     lockstep: bool = False
     #: True when ``inject()`` works (simulated devices only).
     supports_disturbances: bool = False
+    #: False after a ``write()`` whose transaction the device did not acknowledge (a lost
+    #: reply tolerated on a wire): what the motors got is then not known, and the loop
+    #: records NaN, not the commanded voltage, as applied. Backends whose failed writes
+    #: raise leave it True.
+    write_confirmed: bool = True
 
     def __init__(self, voltage_limit: float = 24.0) -> None:
         if not (math.isfinite(voltage_limit) and voltage_limit > 0.0):

@@ -88,11 +88,23 @@ class AeroNodes:
         Counting direction (``1`` or ``-1``).
     base_id, core_id : int
         Module IDs to answer with (772, 775; change them to test the ID check).
+    stuck_pitch_after_s : float, optional
+        A stuck pitch encoder: its counter stops this long after the first transfer
+        (presets still apply).
     """
 
     def __init__(self, sim: SimDriver, pitch_cpr: int = 2048, yaw_cpr: int = 4096,
                  pitch_sign: int = 1, yaw_sign: int = 1, base_id: int = BASE_MODULE_ID,
-                 core_id: int = CORE_MODULE_ID) -> None:
+                 core_id: int = CORE_MODULE_ID, stuck_pitch_after_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if stuck_pitch_after_s is not None and not (math.isfinite(stuck_pitch_after_s)
+                                                    and stuck_pitch_after_s >= 0.0):
+            raise ValueError(f"stuck_pitch_after_s {stuck_pitch_after_s!r}: expected a time "
+                             ">= 0 s")
+        self.stuck_pitch_after_s = stuck_pitch_after_s
+        self._clock = clock
+        self._t_first: float | None = None
+        self._stuck: int | None = None
         self.sim = sim
         self.cpr = (pitch_cpr, yaw_cpr)
         self.signs = (pitch_sign, yaw_sign)
@@ -115,6 +127,12 @@ class AeroNodes:
         self.frames += 1
         m = self.sim.read()
         pitch, yaw = self._true_counts(m)
+        if self.stuck_pitch_after_s is not None:
+            now = self._clock()
+            self._t_first = now if self._t_first is None else self._t_first
+            if now - self._t_first >= self.stuck_pitch_after_s:
+                self._stuck = pitch if self._stuck is None else self._stuck
+                pitch = self._stuck
         true = (0, 0, pitch, yaw)
         for ch, count in cmd.encoder_preset.items():
             self._offset[ch] = count - true[ch]

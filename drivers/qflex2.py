@@ -582,7 +582,9 @@ class Qflex2Driver(AeroDriver):
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         self._cmd.v_pitch, self._cmd.v_yaw = v_pitch, v_yaw
-        if self._transfer() is None and self.state is DriverState.ACTIVE and not self._stopping:
+        got = self._transfer()
+        self.write_confirmed = got is not None
+        if got is None and self.state is DriverState.ACTIVE and not self._stopping:
             self._check_health()
 
     def deactivate(self) -> None:

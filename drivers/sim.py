@@ -32,7 +32,15 @@ Sensors
 -------
 Each angle plus its noise (Gaussian, ``noise_std_deg``, from a ``random.Random(seed)``
 re-seeded at every ``open()``) is rounded to the nearest encoder count, ``2 pi / counts``
-(error at most half a count; yaw counts are multi-turn, never wrapped).
+(error at most half a count; yaw counts are multi-turn, never wrapped). A state that is
+no longer finite (a torque of 1e6 N m overflows the model) reads as NaN, for the
+supervisor to trip on ("measurement not finite").
+
+Sensor faults, for the supervisor's plausibility rules (``aero_rt.safety``):
+``pitch_sign=-1`` / ``yaw_sign=-1`` count the encoder the wrong way round its preset (the
+reading at the initial state is right, every movement reads reversed: a reversed encoder
+on a rig whose encoder is preset at rest), and ``stuck_pitch_s=T`` freezes the pitch
+counts from device time ``T`` on (a stuck encoder). ``stop_deg`` moves the end stops.
 ``Measurement.theta_dot``/``psi_dot`` are the model's rates without noise (where the
 hardware has tachometers); motor currents are ``nan`` (Table 1 has no armature
 resistance); ``d_pitch`` is the mean external pitch torque over the span since the last
@@ -58,8 +66,10 @@ URL
 ``sim://?seed=3&realtime=0&noise_deg=0.05&lag_s=0.01&theta0_deg=-57.3&scale_m=1.1``.
 Options: ``seed`` (integer >= 0), ``realtime`` (1/0), ``noise_deg`` (sensor noise standard
 deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pitch),
-``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1) and
-``scale_<param>`` for any Table 1 parameter (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``).
+``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1),
+``stop_deg`` (end stops, deg), ``pitch_sign`` / ``yaw_sign`` (1 or -1), ``stuck_pitch_s``
+(time the pitch encoder sticks, s) and ``scale_<param>`` for any Table 1 parameter
+(``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``).
 Unset options come from the ``[sim]`` config section. A bad option raises a one-line
 :class:`~drivers.errors.DriverError` naming the URL, the option and what it expects.
 """
@@ -97,6 +107,10 @@ URL_OPTIONS: dict[str, str] = {
     "theta0_deg": "a number within the pitch limits",
     "substeps": "an integer from 1 to 1000",
     "restitution": "a number from 0 to 1",
+    "stop_deg": "a number of degrees from 1 to 90",
+    "pitch_sign": "1 or -1",
+    "yaw_sign": "1 or -1",
+    "stuck_pitch_s": "a time >= 0 s",
 }
 
 #: Two event times closer than this (s) are the same instant.
@@ -138,6 +152,13 @@ class SimDriver(AeroDriver):
         Clamp of the contract, V (``[bank] voltage_limit``).
     clock_ns : callable
         Monotonic clock in integer nanoseconds for real-time mode.
+    pitch_limit : float, optional
+        End stops, rad (``[sim] pitch_limit_deg``).
+    pitch_sign, yaw_sign : int
+        Encoder counting direction about the initial state: -1 reads every movement
+        reversed (a wrong encoder sign).
+    stuck_pitch_s : float, optional
+        Device time from which the pitch counts stay frozen (a stuck encoder).
     """
 
     scheme = "sim"
@@ -162,6 +183,10 @@ class SimDriver(AeroDriver):
         disturbances: Iterable[Disturbance] = (),
         voltage_limit: float | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        pitch_limit: float | None = None,
+        pitch_sign: int = 1,
+        yaw_sign: int = 1,
+        stuck_pitch_s: float | None = None,
     ) -> None:
         cfg = config if config is not None else load_config(None)
         sim: SimConfig = cfg.sim
@@ -178,7 +203,19 @@ class SimDriver(AeroDriver):
         self.restitution = float(
             sim.stop_restitution if stop_restitution is None else stop_restitution
         )
-        self.pitch_limit = math.radians(sim.pitch_limit_deg)
+        self.pitch_limit = (math.radians(sim.pitch_limit_deg) if pitch_limit is None
+                            else float(pitch_limit))
+        if pitch_sign not in (1, -1) or yaw_sign not in (1, -1):
+            raise ConfigError(f"sim:// pitch_sign {pitch_sign!r}, yaw_sign {yaw_sign!r}: "
+                              "expected 1 or -1")
+        if stuck_pitch_s is not None and not (math.isfinite(stuck_pitch_s)
+                                              and stuck_pitch_s >= 0.0):
+            raise ConfigError(f"sim:// stuck_pitch_s: expected a time >= 0 s, got "
+                              f"{stuck_pitch_s!r}")
+        if not (math.isfinite(self.pitch_limit) and 0.0 < self.pitch_limit <= math.pi / 2):
+            raise ConfigError(f"sim:// end stops {self.pitch_limit!r} rad: expected 1 to 90 deg")
+        self.signs = (int(pitch_sign), int(yaw_sign))
+        self.stuck_pitch_s = stuck_pitch_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
         th0 = math.radians(sim.theta0_deg) if theta0 is None else float(theta0)
@@ -263,6 +300,18 @@ class SimDriver(AeroDriver):
                          ("restitution", "stop_restitution"), ("theta0_deg", "theta0_deg")):
             if key in given:
                 kwargs[arg] = opts.number(key, 0.0)
+        for key in ("pitch_sign", "yaw_sign"):
+            if key in given:
+                kwargs[key] = opts.sign(key)
+        if "stuck_pitch_s" in given:
+            kwargs["stuck_pitch_s"] = opts.number("stuck_pitch_s", 0.0)
+            if kwargs["stuck_pitch_s"] < 0.0:
+                raise refuse("stuck_pitch_s")
+        if "stop_deg" in given:
+            stop = opts.number("stop_deg", 60.0)
+            if not 1.0 <= stop <= 90.0:
+                raise refuse("stop_deg")
+            kwargs["pitch_limit"] = math.radians(stop)
         bad = (
             kwargs.get("seed", 0) < 0,
             not 1 <= kwargs.get("substeps", 1) <= 1000,
@@ -309,6 +358,7 @@ class SimDriver(AeroDriver):
         self._imp_t = 0.0  # time of the last read
         self._rng = random.Random(self.seed)
         self._counts = (0, 0)
+        self._frozen_pitch: int | None = None
         self._t0_ns = self._clock_ns()
 
     def _push(self, start: float, d: Disturbance) -> None:
@@ -382,8 +432,19 @@ class SimDriver(AeroDriver):
             gauss = self._rng.gauss
             th += gauss(0.0, self.noise_std)
             psi += gauss(0.0, self.noise_std)
+        if not (math.isfinite(th) and math.isfinite(psi)):  # the model blew up: say so
+            return Measurement(theta=math.nan, psi=math.nan, t_s=t, theta_dot=self._thd,
+                               psi_dot=self._psd, d_pitch=d_pitch)
+        if self.signs != (1, 1):  # counted the wrong way round the (preset) initial state
+            th0, psi0 = self._initial[0], self._initial[1]
+            th = th0 + self.signs[0] * (th - th0)
+            psi = psi0 + self.signs[1] * (psi - psi0)
         cp = round(th / self.pitch_quantum)
         cy = round(psi / self.yaw_quantum)
+        if self.stuck_pitch_s is not None and t >= self.stuck_pitch_s - _TIME_EPS:
+            if self._frozen_pitch is None:
+                self._frozen_pitch = cp
+            cp = self._frozen_pitch
         self._counts = (cp, cy)
         return Measurement(
             theta=cp * self.pitch_quantum,

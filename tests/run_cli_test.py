@@ -24,7 +24,7 @@ from aero_rt.cli import build_parser
 from aero_rt.commands.run import build_run
 from aero_rt.record import FIELD_NAMES
 from aero_rt.recorder import read_record
-from aero_rt.safety import FAULT_PITCH_LIMIT
+from aero_rt.safety import FAULT_PITCH_LIMIT, STOP_SIGNAL
 
 TIMING = ("late_us", "compute_us", "period_us")
 
@@ -204,7 +204,7 @@ def test_realtime_run_streams_and_obeys_control(env: dict[str, str], tmp_path: P
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, out + err
-    assert "ended cleanly (stop command)" in out
+    assert "stopped (orderly ramp-down): stop command" in out
     rec = read_record(path)
     assert len(rec) < 20 * 50  # stopped early
     assert np.any(rec["d_pitch"] == -0.5)
@@ -213,7 +213,8 @@ def test_realtime_run_streams_and_obeys_control(env: dict[str, str], tmp_path: P
 
 
 @pytest.mark.realtime
-def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> None:
+def test_sigint_ramps_down_and_exits_0_as_an_operator_stop(env: dict[str, str],
+                                                           tmp_path: Path) -> None:
     path = tmp_path / "sig.csv"
     proc = subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "run", "--duration", "20", "--no-telemetry",
@@ -233,15 +234,65 @@ def test_sigint_ramps_down_and_exits_1(env: dict[str, str], tmp_path: Path) -> N
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 1, out + err
-    assert "TRIPPED: SIGINT received: ramp-down to 0 V, then stop" in out
+    assert proc.returncode == 0, out + err
+    assert "run: stopped (orderly ramp-down): SIGINT received" in out
     rec = read_record(path)
     v = rec["v_pitch"]
     assert v[-1] == 0.0 and rec["v_yaw"][-1] == 0.0
-    # the last 26 ticks are the linear ramp from the last applied voltage to 0
+    # the last 26 ticks are the linear ramp from the last applied voltage to 0, and the
+    # record says why: the ramp's rows carry the operator-stop bit, the rows before none
     ramp = v[-26:]
     assert np.allclose(ramp, ramp[0] * np.arange(25, -1, -1) / 25, atol=1e-9)
     assert abs(ramp[0]) > 1.0
+    assert np.all(rec["fault"][-26:] == STOP_SIGNAL)
+    assert np.all(rec["fault"][:-26] == 0)
+
+
+# Every stop signal (default action: end the process) ends the run like SIGINT. Lockstep
+# runs of 600 s (about 10 s of wall time each, all at once) are signalled once their record
+# has rows: the loop is running, whatever the machine's speed.
+STOP_SIGNALS_TESTED = ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",
+                       "SIGRTMIN+2")
+
+
+def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path) -> None:
+    procs = {}
+    for name in STOP_SIGNALS_TESTED:
+        path = tmp_path / f"{name}.csv"
+        procs[name] = (path, subprocess.Popen(
+            [sys.executable, "-m", "aero_rt", "run", "--lockstep", "--duration", "600",
+             "--no-telemetry", "--record", str(path), "--disturb", "none"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        ))
+    results = {}
+    try:
+        for name, (path, proc) in procs.items():
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and proc.poll() is None:
+                if path.exists() and len(path.read_text().splitlines()) > 200:
+                    break
+                time.sleep(0.02)
+            signum = (signal.SIGRTMIN + 2 if name == "SIGRTMIN+2"
+                      else getattr(signal, name))
+            proc.send_signal(signum)
+        for name, (_, proc) in procs.items():
+            results[name] = proc.communicate(timeout=60)
+    finally:
+        for _, proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for name, (path, proc) in procs.items():
+        out, err = results[name]
+        assert proc.returncode == 0, (name, out[-600:], err[-600:])
+        assert f"run: stopped (orderly ramp-down): {name} received" in out, (name, out)
+        rec = read_record(path)
+        assert 200 < len(rec) < 30000, name  # stopped mid-run, every row kept
+        assert f"({len(rec)} rows)" in out, name
+        assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0, name
+        assert np.all(rec["fault"][-26:] == STOP_SIGNAL), name
+        ramp = rec["v_pitch"][-26:]
+        assert np.allclose(ramp, ramp[0] * np.arange(25, -1, -1) / 25, atol=1e-9), name
 
 
 def test_deploy_example_config_is_valid() -> None:

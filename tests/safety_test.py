@@ -28,6 +28,7 @@ from aero_rt.safety import (
     FAULT_PITCH_LIMIT,
     FAULT_SIGNAL,
     FAULT_STALE,
+    STOP_SIGNAL,
     Supervisor,
     describe_fault,
 )
@@ -245,13 +246,16 @@ def test_signal_ramps_down_then_stops(sig: int) -> None:
     finally:
         timer.cancel()
     name = signal.Signals(sig).name
-    assert not res.clean and res.exit_code == 1
-    assert res.fault & FAULT_SIGNAL
-    assert f"{name} received: ramp-down to 0 V, then stop" == res.reason
+    # an operator's stop: orderly, clean (exit code 0), and the record says which
+    assert res.clean and res.exit_code == 0 and res.operator_stop
+    assert res.fault == 0
+    assert f"{name} received" == res.reason
     v = res.records["v_pitch"]
     assert len(res.records) < 50  # stopped long before 5 s
     tail = v[-11:]
     assert np.allclose(tail, 12.0 * np.arange(10, -1, -1) / 10)  # linear ramp to 0
+    assert np.all(res.records["fault"][-11:] == STOP_SIGNAL)
+    assert np.all(res.records["fault"][:-11] == 0)
     assert_safe(driver)
     assert signal.getsignal(sig) is not sup._on_signal  # handlers restored
 
@@ -269,8 +273,8 @@ def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
     finally:
         for t in timers:
             t.cancel()
-    assert res.reason == ("SIGINT received: ramp-down to 0 V, then stop; then SIGTERM "
-                          "received again: stopped at once")
+    assert res.reason == "SIGINT received; then SIGTERM received again: stopped at once"
+    assert not res.clean and res.exit_code == 1 and res.fault & FAULT_SIGNAL
     v = res.records["v_pitch"]
     assert 0.0 < v[-2] < 12.0  # part-way down the 1 s ramp when the second signal came
     assert v[-1] == 0.0 and len(res.records) < 0.3 / 0.02 + 50

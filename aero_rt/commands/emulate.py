@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--stall-after", type=float, metavar="S",
                    help="stop answering S seconds after the first host message (the port stays "
                    "open)")
+    f.add_argument("--stuck-pitch-after", type=float, metavar="S",
+                   help="a stuck pitch encoder: its counter stops S seconds after the first "
+                   "transfer")
     f.add_argument("--vanish-after", type=float, metavar="S",
                    help="close the port S seconds after the first host message, as a pulled "
                    "cable would")
@@ -74,7 +77,8 @@ def _faults(args: argparse.Namespace) -> Any:
             raise AeroRtError(f"--{name.replace('_', '-')} {v:g}: expected a probability "
                               "from 0 to 1")
     for opt, v in (("--delay-ms", args.delay_ms), ("--stall-after", args.stall_after),
-                   ("--vanish-after", args.vanish_after), ("--duration", args.duration)):
+                   ("--vanish-after", args.vanish_after), ("--duration", args.duration),
+                   ("--stuck-pitch-after", args.stuck_pitch_after)):
         if v is not None and not (math.isfinite(v) and v >= 0.0):
             raise AeroRtError(f"{opt} {v:g}: expected a number >= 0")
     for opt, n in (("--pitch-cpr", args.pitch_cpr), ("--yaw-cpr", args.yaw_cpr)):
@@ -105,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
         cfg, realtime=True, seed=args.seed, noise_std_deg=args.noise_deg,
         theta0=None if args.theta0_deg is None else math.radians(args.theta0_deg),
     )
-    nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr)
+    nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr,
+                      stuck_pitch_after_s=args.stuck_pitch_after)
     emu = PtyEmulator(BridgeEmulator(nodes, faults, seed=args.seed))
     out = sys.stdout
     if args.link:
@@ -127,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
         active.append(f"stall after {faults.stall_after_s:g} s")
     if faults.vanish_after_s is not None:
         active.append(f"vanish after {faults.vanish_after_s:g} s")
+    if args.stuck_pitch_after is not None:
+        active.append(f"pitch encoder stuck after {args.stuck_pitch_after:g} s")
     print(f"aero-rt emulate: faults: {', '.join(active) or 'none'}", file=out, flush=True)
     rt = apply_policy(args.rt, priority=args.rt_priority, memory_lock=True)
     print(f"aero-rt emulate: scheduling: {rt.describe()}", file=out, flush=True)

@@ -3,7 +3,9 @@
 With no arguments: the sim device in real time, the paper's bank (designed and cached on
 first use), the paper-like profile, a manual-push-like pitch disturbance part-way through,
 30 s; a live one-line status, then the tracking and timing summary. Exit code 0 when the
-run ended cleanly, 1 when it tripped (the reason is printed), 2 for usage/config errors.
+run ended cleanly (its duration, or an operator's orderly stop: Ctrl-C, SIGTERM, any stop
+signal, ``aero-rt inject stop``), 1 when it tripped (the reason is printed), 2 for
+usage/config errors.
 """
 
 from __future__ import annotations
@@ -166,15 +168,24 @@ class _Status:
 
 
 def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
+    import numpy as np
+
     from aero_rt.safety import describe_fault
 
     rec = result.records
     print(file=out)
-    if result.clean:
+    if result.clean and result.operator_stop:
+        print(f"run: stopped (orderly ramp-down): {result.reason}, {result.ticks} ticks",
+              file=out)
+    elif result.clean:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
-    tr = _tracking(rec[: result.run_ticks], plan)
+    if result.ref_clamped:
+        print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
+              file=out)
+    ctl = rec[: result.run_ticks]
+    tr = _tracking(ctl[np.isfinite(ctl["theta"]) & np.isfinite(ctl["psi"])], plan)
     if tr:
         print(tr, file=out)
     st = result.timing()
@@ -224,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
     supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
-    recorder = CsvRecorder(args.record) if args.record else None
+    # checked now, created or truncated only once the device is open and the ports bound
+    recorder = CsvRecorder(args.record, defer=True) if args.record else None
     publisher = control = None
     resources: list[Any] = [r for r in (recorder,) if r is not None]
     rt_restore = False
@@ -248,6 +260,8 @@ def run(args: argparse.Namespace) -> int:
                                         curve_dir=cfg.telemetry.curve_dir or None)
                 resources.append(control)
                 loop.publisher, loop.control = publisher, control
+            if recorder is not None:  # a failed start above left the previous record alone
+                recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
@@ -279,8 +293,10 @@ def run(args: argparse.Namespace) -> int:
     if publisher is not None:
         print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
               "(queue full: a slow subscriber)", file=out)
-    if args.record:
-        print(f"run: record {args.record} ({result.ticks} rows)", file=out)
+    if recorder is not None:
+        lost = f"; {recorder.error}, the last {result.ticks - recorder.rows} rows are not in " \
+            "it" if recorder.error else ""
+        print(f"run: record {args.record} ({recorder.rows} rows{lost})", file=out)
     if result.exception is not None and getattr(args, "debug", False):
         raise result.exception
     return result.exit_code
