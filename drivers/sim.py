@@ -555,33 +555,36 @@ class SimDriver(AeroDriver):
         lim = self.pitch_limit
         rest = self.restitution
         th, psi, thd, psd = self._th, self._psi, self._thd, self._psd
-        for _ in range(n):
-            vp_m = cp + (vp - cp) * a_half
-            vy_m = cy + (vy - cy) * a_half
-            vp_1 = cp + (vp - cp) * a_full
-            vy_1 = cy + (vy - cy) * a_full
-            a1, b1 = f(th, thd, psd, vp, vy, p, tau_p, tau_y)
-            thd2 = thd + hh * a1
-            psd2 = psd + hh * b1
-            a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, p, tau_p, tau_y)
-            thd3 = thd + hh * a2
-            psd3 = psd + hh * b2
-            a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, p, tau_p, tau_y)
-            thd4 = thd + h * a3
-            psd4 = psd + h * b3
-            a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, p, tau_p, tau_y)
-            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
-            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
-            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-            vp, vy = vp_1, vy_1
-            if th > lim:
-                th = lim
-                if thd > 0.0:
-                    thd = -rest * thd
-            elif th < -lim:
-                th = -lim
-                if thd < 0.0:
-                    thd = -rest * thd
+        try:
+            for _ in range(n):
+                vp_m = cp + (vp - cp) * a_half
+                vy_m = cy + (vy - cy) * a_half
+                vp_1 = cp + (vp - cp) * a_full
+                vy_1 = cy + (vy - cy) * a_full
+                a1, b1 = f(th, thd, psd, vp, vy, p, tau_p, tau_y)
+                thd2 = thd + hh * a1
+                psd2 = psd + hh * b1
+                a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, p, tau_p, tau_y)
+                thd3 = thd + hh * a2
+                psd3 = psd + hh * b2
+                a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, p, tau_p, tau_y)
+                thd4 = thd + h * a3
+                psd4 = psd + h * b3
+                a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, p, tau_p, tau_y)
+                th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+                psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+                thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+                psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+                vp, vy = vp_1, vy_1
+                if th > lim:
+                    th = lim
+                    if thd > 0.0:
+                        thd = -rest * thd
+                elif th < -lim:
+                    th = -lim
+                    if thd < 0.0:
+                        thd = -rest * thd
+        except (ValueError, OverflowError):  # the state overflowed: it reads as NaN
+            th = psi = thd = psd = math.nan
         self._th, self._psi, self._thd, self._psd = th, psi, thd, psd
         self._ve_p, self._ve_y = vp, vy
