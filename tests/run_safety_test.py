@@ -1,0 +1,290 @@
+"""The run path's safety on every exit: the reference within limits on every tick, the
+record never wiped by a failed start, never ending in a partial line, synced to disk, and
+truthful about a failed read or an unacknowledged write.
+
+Loop cases use the fakes of ``loop_fakes`` (deterministic); the CLI cases run ``aero-rt
+run`` (in-process where a system call is replaced, else as a real subprocess).
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
+
+import aero_rt.recorder as recorder_mod
+from aero_rt.cli import main
+from aero_rt.config import SafetyConfig
+from aero_rt.loop import ControlLoop
+from aero_rt.profiles import make_profile
+from aero_rt.record import RECORD_DTYPE
+from aero_rt.recorder import CsvRecorder, read_record
+from aero_rt.safety import FAULT_DRIVER, FAULT_PITCH_LIMIT, FAULT_RECORD, Supervisor
+from drivers.errors import DriverTimeout
+
+DEG = math.radians(1.0)
+
+
+def make_loop(driver: FakeDriver, *, duration_s: float = 1.0, rampdown_s: float = 0.0,
+              bank: FakeBank | None = None, profile: Any = None,
+              **kw: Any) -> tuple[ControlLoop, FakeBank]:
+    bank = bank or FakeBank()
+    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_consecutive_misses=5)
+    loop = ControlLoop(driver.open(), bank, profile or ConstantProfile(), sup, period_s=0.02,
+                       duration_s=duration_s, clock=FakeClock(), freeze_gc=False, **kw)
+    return loop, bank
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def test_a_step_that_the_profile_would_carry_past_the_limit_is_refused() -> None:
+    # the issue: at -25 deg (first 5 s of the paper profile) a +50 deg step is 25 deg now,
+    # but 75 deg once the profile goes to +25 deg
+    loop, _ = make_loop(FakeDriver(), profile=make_profile("paper"))
+    rep = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": 50.0,
+                               "psi_deg": None})
+    assert rep["ok"] is False
+    assert "reaches 75.0 deg: expected within +-58.0 deg" in rep["error"]
+    ok = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": 20.0,
+                              "psi_deg": None})
+    assert ok["ok"] is True and ok["theta_ref_deg"] == pytest.approx(-5.0)
+
+
+class _RunawayProfile:
+    """A profile that does not declare its range and goes to 70 deg after 0.2 s."""
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return (70.0 * DEG if t_s >= 0.2 else 10.0 * DEG), 0.0
+
+
+def test_the_reference_reaching_the_controller_is_clamped_on_every_tick() -> None:
+    loop, bank = make_loop(FakeDriver(), profile=_RunawayProfile())
+    res = loop.run()
+    refs = np.array([r[0] for r in bank.refs])
+    assert refs.max() == pytest.approx(58.0 * DEG)  # never past the soft limit
+    assert res.ref_clamped == 40 and res.clean  # ticks 10..49, reported
+    assert np.all(res.records["theta_ref"] <= 58.0 * DEG + 1e-12)
+
+
+# --------------------------------------------------------------------------- failed read
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_the_row_of_a_failed_read_keeps_the_time_and_records_no_angle(lockstep: bool) -> None:
+    def on_read(n: int) -> None:
+        if n == 8:  # the start-up read is n = 0: this is tick 7
+            raise DriverTimeout("no answer from the device within 5 ms")
+
+    loop, _ = make_loop(FakeDriver(on_read=on_read, lockstep=lockstep))
+    res = loop.run()
+    last = res.records[-1]
+    assert res.fault & FAULT_DRIVER and last["fault"] & FAULT_DRIVER
+    assert len(res.records) == 8
+    assert last["t_s"] == pytest.approx(7 * 0.02)  # not 0
+    assert math.isnan(last["theta"]) and math.isnan(last["psi"])  # not a level AERO
+    assert last["theta_ref"] == pytest.approx(res.records[-2]["theta_ref"])
+    assert last["v_pitch"] == 0.0
+
+
+# --------------------------------------------------------------------------- unacknowledged write
+
+
+class _LossyWrites(FakeDriver):
+    """A device whose 5th and 6th writes get no acknowledgement."""
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        super()._write(v_pitch, v_yaw)
+        self.write_confirmed = len(self.writes) not in (6, 7)  # (the first is activate's)
+
+
+def test_an_unacknowledged_write_is_recorded_as_unknown_not_as_applied() -> None:
+    loop, _ = make_loop(_LossyWrites(), duration_s=0.2, rampdown_s=0.06,
+                        bank=FakeBank((12.0, -3.0)))
+    res = loop.run()
+    v = res.records["v_pitch"]
+    assert np.isnan(v[4]) and np.isnan(v[5]) and np.isnan(res.records["v_yaw"][4])
+    assert np.all(v[:4] == 12.0) and np.all(v[6:10] == 12.0)
+    assert np.allclose(v[10:], [12.0, 8.0, 4.0, 0.0])  # the ramp starts from what was sent
+
+
+def test_qflex2_write_without_a_reply_is_unconfirmed() -> None:
+    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+    from drivers.registry import open_driver
+    from drivers.sim import SimDriver
+
+    emu = PtyEmulator(BridgeEmulator(AeroNodes(SimDriver(None, realtime=True)))).start()
+    try:
+        with open_driver(f"qflex2-serial://{emu.path}") as drv:
+            drv.activate()
+            drv.read()
+            drv.write(6.0, 0.0)
+            assert drv.write_confirmed
+            emu.bridge.faults.drop_rate = 1.0
+            drv.write(6.0, 0.0)
+            assert not drv.write_confirmed
+            emu.bridge.faults.drop_rate = 0.0
+            time.sleep(0.02)
+            drv.read()
+            drv.write(6.0, 0.0)
+            assert drv.write_confirmed
+    finally:
+        emu.stop()
+
+
+# --------------------------------------------------------------------------- ramp-down, status
+
+
+def test_pitch_limit_holds_during_the_ramp_down() -> None:
+    # the duration ends at tick 10; during the ramp the pitch climbs past +58 deg
+    def theta(n: int) -> float:
+        return 59.0 * DEG if n >= 13 else 10.0 * DEG
+
+    loop, _ = make_loop(FakeDriver(theta_fn=theta), duration_s=0.2, rampdown_s=0.5,
+                        bank=FakeBank((20.0, 0.0)))
+    res = loop.run()
+    assert not res.clean and res.fault == FAULT_PITCH_LIMIT, res.reason
+    assert len(res.records) == 13 and res.records["v_pitch"][-1] == 0.0
+
+
+def test_a_status_line_that_fails_does_not_stop_the_run() -> None:
+    calls = []
+
+    def status(loop: ControlLoop) -> None:
+        calls.append(loop.n)
+        raise OSError(errno.EIO, "Input/output error")  # the terminal hung up
+
+    loop, _ = make_loop(FakeDriver(), status=status, status_every_s=0.1)
+    res = loop.run()
+    assert res.clean and len(calls) == 1, res.reason
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+class _Disk:
+    """``os.write`` on a disk with ``room`` bytes left: a short write, then ENOSPC."""
+
+    def __init__(self, room: int) -> None:
+        self.room = room
+        self.real = os.write
+
+    def write(self, fd: int, data: Any) -> int:
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = self.real(fd, bytes(data[: self.room]))
+        self.room -= n
+        return n
+
+
+def _check_whole(path: Path) -> np.ndarray:
+    text = path.read_bytes()
+    assert text.endswith(b"\n")  # no partial line
+    rec = read_record(path)
+    assert len(rec) == text.count(b"\n") - 1  # every line is a readable row
+    return rec
+
+
+def test_a_full_disk_mid_run_stops_in_order_with_every_written_row_whole(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    disk = _Disk(20_000)
+    monkeypatch.setattr(recorder_mod.os, "write", disk.write)
+    path = tmp_path / "rec.csv"
+    with CsvRecorder(path, fsync_every_s=0.0) as rec:
+        loop, _ = make_loop(FakeDriver(), duration_s=10.0, rampdown_s=0.1, recorder=rec,
+                            bank=FakeBank((10.0, 0.0)))
+        res = loop.run()
+    back = _check_whole(path)
+    assert 0 < len(back) == rec.rows < len(res.records)
+    assert np.array_equal(back["tick"], np.arange(len(back)))
+    assert "No space left on device" in rec.error
+    # a trip, in order: a ramp-down from the tick after the failed write, then 0 V
+    assert not res.clean and res.fault == FAULT_RECORD
+    assert "record: " in res.reason and "No space left on device" in res.reason
+    assert np.allclose(res.records["v_pitch"][-6:], [10.0, 8.0, 6.0, 4.0, 2.0, 0.0])
+    assert res.records["fault"][-1] == 0  # the ramp's rows: the trip is in the result
+
+
+def test_the_run_summary_counts_the_rows_the_file_holds(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    disk = _Disk(30_000)
+    monkeypatch.setattr(recorder_mod.os, "write", disk.write)
+    path = tmp_path / "run.csv"
+    code = main(["run", "--lockstep", "--no-telemetry", "--duration", "10", "--record",
+                 str(path), "--quiet"])
+    out = capsys.readouterr().out
+    back = _check_whole(path)
+    assert code == 1 and "TRIPPED: record: " in out
+    assert f"run: record {path} ({len(back)} rows; write failed after {len(back)} rows " \
+           "(No space left on device)" in out
+
+
+# --------------------------------------------------------------------------- fsync
+
+
+def test_the_record_is_fsynced_off_the_loop_thread_and_at_close(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    synced: list[str] = []
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(threading.current_thread().name)
+        real(fd)
+
+    monkeypatch.setattr(recorder_mod.os, "fsync", fsync)
+    rows = np.zeros(50, dtype=RECORD_DTYPE)
+    rec = CsvRecorder(tmp_path / "r.csv", fsync_every_s=0.05)
+    for _ in range(4):
+        rec.write_rows(rows)
+        assert "MainThread" not in synced  # the writer never waits for the disk
+        time.sleep(0.1)
+    assert synced.count("record-fsync") >= 2
+    rec.close()
+    assert synced[-1] == "MainThread"  # and once more at close
+    assert len(read_record(tmp_path / "r.csv")) == 200
+
+
+# --------------------------------------------------------------------------- failed start
+
+
+def _aero(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    return subprocess.run([sys.executable, "-m", "aero_rt", "run", *args], capture_output=True,
+                          text=True, timeout=120, env=env)
+
+
+def test_a_failed_start_leaves_the_previous_record_alone(tmp_path: Path) -> None:
+    path = tmp_path / "trip.csv"
+    path.write_text("the record of the last trip\n")
+    # the device cannot be opened
+    out = _aero(tmp_path, "--driver", "qflex2-serial:///dev/does-not-exist", "--disturb",
+                "none", "--record", str(path))
+    assert out.returncode == 2 and "cannot open" in out.stderr, out.stderr
+    assert path.read_text() == "the record of the last trip\n"
+    # the telemetry port is taken
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        out = _aero(tmp_path, "--lockstep", "--pub", f"tcp://127.0.0.1:{port}", "--record",
+                    str(path))
+    assert out.returncode == 2, out.stderr
+    assert path.read_text() == "the record of the last trip\n"
+    # a run that starts does write it
+    out = _aero(tmp_path, "--lockstep", "--no-telemetry", "--duration", "1", "--record",
+                str(path))
+    assert out.returncode == 0 and len(read_record(path)) == 51 + 25
+
+
