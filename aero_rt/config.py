@@ -351,11 +351,11 @@ def _cross_checks(cfg: Config) -> Config:
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
         )
-    if cfg.safety.pitch_travel_deg <= cfg.safety.pitch_soft_limit_deg:
+    if cfg.safety.pitch_soft_limit_deg >= cfg.safety.pitch_travel_deg:
         raise ConfigError(
-            f"config key 'safety.pitch_travel_deg': expected more than safety."
-            f"pitch_soft_limit_deg = {cfg.safety.pitch_soft_limit_deg!r} deg, got "
-            f"{cfg.safety.pitch_travel_deg!r}"
+            f"config key 'safety.pitch_soft_limit_deg': expected less than safety."
+            f"pitch_travel_deg = {cfg.safety.pitch_travel_deg!r} deg (the physical travel), "
+            f"got {cfg.safety.pitch_soft_limit_deg!r}"
         )
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(

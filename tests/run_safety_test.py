@@ -288,3 +288,19 @@ def test_a_failed_start_leaves_the_previous_record_alone(tmp_path: Path) -> None
     assert out.returncode == 0 and len(read_record(path)) == 51 + 25
 
 
+
+
+def test_a_disk_full_at_start_is_a_one_line_error(tmp_path: Path) -> None:
+    out = _aero(tmp_path, "--lockstep", "--no-telemetry", "--record", "/dev/full")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.strip() == ("aero-rt run: error: --record /dev/full: write failed after "
+                                  "0 rows (No space left on device)")
+
+
+def test_the_soft_limit_cannot_be_configured_past_the_physical_travel() -> None:
+    from aero_rt.config import ConfigError, parse_config
+
+    with pytest.raises(ConfigError, match=r"config key 'safety.pitch_soft_limit_deg': expected "
+                       r"less than safety.pitch_travel_deg = 66.0 deg \(the physical travel\), "
+                       r"got 90.0"):
+        parse_config("[safety]\npitch_soft_limit_deg = 90\n")
