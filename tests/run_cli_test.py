@@ -249,8 +249,8 @@ def test_sigint_ramps_down_and_exits_0_as_an_operator_stop(env: dict[str, str],
 
 
 # Every stop signal (default action: end the process) ends the run like SIGINT. Lockstep
-# runs of 600 s (about 10 s of wall time each, all at once) are signalled once their record
-# has rows: the loop is running, whatever the machine's speed.
+# runs of 3000 s (2.5 s of wall time per 600 s alone; far longer all at once) are each
+# signalled as soon as their record has rows: the loop is running, whatever the speed.
 STOP_SIGNALS_TESTED = ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",
                        "SIGRTMIN+2")
 
@@ -260,21 +260,23 @@ def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path)
     for name in STOP_SIGNALS_TESTED:
         path = tmp_path / f"{name}.csv"
         procs[name] = (path, subprocess.Popen(
-            [sys.executable, "-m", "aero_rt", "run", "--lockstep", "--duration", "600",
+            [sys.executable, "-m", "aero_rt", "run", "--lockstep", "--duration", "3000",
              "--no-telemetry", "--record", str(path), "--disturb", "none"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         ))
     results = {}
     try:
-        for name, (path, proc) in procs.items():
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and proc.poll() is None:
-                if path.exists() and len(path.read_text().splitlines()) > 200:
-                    break
-                time.sleep(0.02)
-            signum = (signal.SIGRTMIN + 2 if name == "SIGRTMIN+2"
-                      else getattr(signal, name))
-            proc.send_signal(signum)
+        waiting = dict(procs)
+        deadline = time.monotonic() + 60
+        while waiting and time.monotonic() < deadline:  # signal each once it has rows
+            for name, (path, proc) in list(waiting.items()):
+                if proc.poll() is None and not (path.exists()
+                                                and path.stat().st_size > 40_000):
+                    continue  # (200 rows are about 30 kB)
+                proc.send_signal(signal.SIGRTMIN + 2 if name == "SIGRTMIN+2"
+                                 else getattr(signal, name))
+                del waiting[name]
+            time.sleep(0.005)
         for name, (_, proc) in procs.items():
             results[name] = proc.communicate(timeout=60)
     finally:
@@ -287,7 +289,7 @@ def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path)
         assert proc.returncode == 0, (name, out[-600:], err[-600:])
         assert f"run: stopped (orderly ramp-down): {name} received" in out, (name, out)
         rec = read_record(path)
-        assert 200 < len(rec) < 30000, name  # stopped mid-run, every row kept
+        assert 200 < len(rec) < 150000, name  # stopped mid-run, every row kept
         assert f"({len(rec)} rows)" in out, name
         assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0, name
         assert np.all(rec["fault"][-26:] == STOP_SIGNAL), name
