@@ -304,3 +304,28 @@ def test_the_soft_limit_cannot_be_configured_past_the_physical_travel() -> None:
                        r"less than safety.pitch_travel_deg = 66.0 deg \(the physical travel\), "
                        r"got 90.0"):
         parse_config("[safety]\npitch_soft_limit_deg = 90\n")
+
+
+@pytest.mark.realtime
+def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
+    """`aero-rt run | head -1`: the reader goes away while the AERO flies. The interpreter
+    ignores SIGPIPE; the failed writes are dropped and the run ends as it would have."""
+    path = tmp_path / "pipe.csv"
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--duration", "2", "--no-telemetry",
+         "--rt", "none", "--disturb", "none", "--record", str(path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        assert proc.stdout.readline().startswith("run: ")
+        proc.stdout.close()  # the start-up lines are flushed just before the loop starts
+        err = proc.stderr.read()
+        assert proc.wait(timeout=60) == 0, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "Traceback" not in err and "Broken pipe" not in err, err
+    rec = read_record(path)
+    assert len(rec) == 100 + 26 and rec["v_pitch"][-1] == 0.0

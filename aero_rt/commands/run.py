@@ -150,6 +150,42 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+class _Output:
+    """stdout that cannot end the run: once its reader is gone (a closed pipe: EPIPE, the
+    interpreter ignores SIGPIPE; a terminal hung up: EIO) the output is dropped, and
+    stdout is pointed at /dev/null so the interpreter's own flush at exit cannot fail."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return int(self.stream.write(text))
+            except OSError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except OSError:
+                self._drop()
+
+    def _drop(self) -> None:
+        import os
+
+        self.broken = True
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):  # not a real file: nothing to flush
+            pass
+
+
 class _Status:
     """The live one-line status (carriage return), called a few times a second."""
 
@@ -217,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
-    out = sys.stdout
+    out = _Output(sys.stdout)
     plan = build_run(args)
     cfg = plan["cfg"]
     driver = open_driver(
