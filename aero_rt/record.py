@@ -17,18 +17,21 @@ SCHEMA_VERSION = 3
 FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
     ("tick", "i8", "", "tick index k on the deadline grid t0 + k T"),
-    ("theta", "f8", "rad", "measured pitch"),
-    ("psi", "f8", "rad", "measured yaw (multi-turn)"),
+    ("theta", "f8", "rad", "measured pitch (NaN on the row of a failed read)"),
+    ("psi", "f8", "rad", "measured yaw (multi-turn; NaN on the row of a failed read)"),
     ("theta_ref", "f8", "rad", "pitch reference"),
     ("psi_ref", "f8", "rad", "yaw reference"),
-    ("v_pitch", "f8", "V", "pitch motor voltage actually applied (after clamping)"),
-    ("v_yaw", "f8", "V", "yaw motor voltage actually applied (after clamping)"),
+    ("v_pitch", "f8", "V", "pitch motor voltage actually applied (after clamping; NaN when "
+     "the device did not acknowledge the write)"),
+    ("v_yaw", "f8", "V", "yaw motor voltage actually applied (after clamping; NaN when the "
+     "device did not acknowledge the write)"),
     ("i_s", "i4", "", "active controller index I_s (1-based, eq. 13/29)"),
     ("d_pitch", "f8", "N m", "external pitch torque applied by the simulator (0 on hardware)"),
     ("late_us", "f8", "us", "wake-up lateness behind the tick's deadline"),
     ("compute_us", "f8", "us", "time from wake-up to the write returning"),
     ("missed", "i4", "", "periods skipped before this tick (overrun)"),
-    ("fault", "i4", "", "controller/safety fault bits (0 = none)"),
+    ("fault", "i4", "", "controller/safety fault bits (0 = none), and the operator-stop "
+     "status bits on the rows of an orderly stop (aero_rt.safety)"),
     ("drops", "i8", "", "telemetry messages dropped so far (never blocks the tick)"),
     ("period_us", "f8", "us", "wake-up to wake-up time since the previous tick (0 on the first)"),
     ("wire_errors", "i8", "", "driver transactions with no valid reply so far (0 with no wire)"),
