@@ -329,3 +329,27 @@ def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
     assert "Traceback" not in err and "Broken pipe" not in err, err
     rec = read_record(path)
     assert len(rec) == 100 + 26 and rec["v_pitch"][-1] == 0.0
+
+
+def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
+    from aero_rt.safety import STOP_COMMAND
+
+    class Control:
+        loop: ControlLoop | None = None
+        n = 0
+
+        def poll(self) -> int:
+            self.n += 1
+            if self.n == 10 and self.loop is not None:
+                self.loop.handle_command({"cmd": "stop"})
+            return 0
+
+    ctl = Control()
+    loop, _ = make_loop(FakeDriver(), duration_s=5.0, rampdown_s=0.1, control=ctl,
+                        bank=FakeBank((10.0, 0.0)))
+    ctl.loop = loop
+    res = loop.run()
+    assert res.clean and res.operator_stop and res.exit_code == 0 and res.fault == 0
+    assert res.reason == "stop command"
+    f = res.records["fault"]
+    assert np.all(f[:10] == 0) and np.all(f[10:] == STOP_COMMAND) and len(f) == 16
