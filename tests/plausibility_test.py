@@ -159,7 +159,7 @@ def test_reversed_yaw_reading_trips_on_the_yaw() -> None:
 
 
 def test_bang_bang_commands_trip_the_chatter_detector() -> None:
-    # the bang-bang: a mean |dV| of 9 V per tick (450 V/s) against 300 V/s
+    # bang-bang as a tampered bank gave it: a mean |dV| of 9 V per tick (450 V/s) against 300 V/s
     sup = Supervisor(SafetyConfig())
     t, bits = feed(sup, 300, lambda t: 0.0, lambda t: 4.5 if round(t / 0.02) % 2 else -4.5)
     assert bits == FAULT_CHATTER

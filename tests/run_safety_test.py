@@ -50,7 +50,7 @@ def make_loop(driver: FakeDriver, *, duration_s: float = 1.0, rampdown_s: float 
 
 
 def test_a_step_that_the_profile_would_carry_past_the_limit_is_refused() -> None:
-    # the issue: at -25 deg (first 5 s of the paper profile) a +50 deg step is 25 deg now,
+    # at -25 deg (first 5 s of the paper profile) a +50 deg step is 25 deg now,
     # but 75 deg once the profile goes to +25 deg
     loop, _ = make_loop(FakeDriver(), profile=make_profile("paper"))
     rep = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": 50.0,
