@@ -372,7 +372,8 @@ def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]
 @pytest.mark.realtime
 def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulator(
         tmp_path: Path, bank_path: Path) -> None:
-    """The issue's reproduction and its two siblings, through `aero-rt run` on
+    """A reversed pitch encoder (`?pitch_sign=-1` on the driver URL), a stuck one and an
+    AERO held on a stop, through `aero-rt run` on
     `qflex2-serial://` against `aero-rt emulate`, all three side by side (about 5 s)."""
     from aero_rt.recorder import read_record
 
