@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt.config import SafetyConfig, load_config
 from aero_rt.loop import ControlLoop, LoopResult
@@ -377,12 +378,18 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
     `qflex2-serial://` against `aero-rt emulate`, all three side by side (about 5 s)."""
     from aero_rt.recorder import read_record
 
-    stops = tmp_path / "stops.toml"  # an emulated AERO whose stops are at +-10 deg
-    stops.write_text("[sim]\npitch_limit_deg = 10.0\ntheta0_deg = -10.0\n")
+    # The subject is the plausibility rules: the runs have the shared machine's overrun and
+    # stale limits and a wire that tolerates 50 failed transactions, so that a host stall
+    # cannot trip them first (as the other end-to-end tests, tests/shared_machine.toml).
+    stops = tmp_path / "stops.toml"  # and an emulated AERO whose stops are at +-10 deg
+    stops.write_text(Path(SHARED_MACHINE_CONFIG).read_text()
+                     + "\n[sim]\npitch_limit_deg = 10.0\ntheta0_deg = -10.0\n")
+    shared = ("--config", SHARED_MACHINE_CONFIG)
     cases: dict[str, dict[str, Any]] = {
-        "sign": {"emu": (), "query": "?pitch_sign=-1", "config": ()},
-        "stuck": {"emu": ("--stuck-pitch-after", "0"), "query": "", "config": ()},
-        "held": {"emu": ("--config", str(stops)), "query": "",
+        "sign": {"emu": (), "query": "?pitch_sign=-1&max_bad=50", "config": shared},
+        "stuck": {"emu": ("--stuck-pitch-after", "0"), "query": "?max_bad=50",
+                  "config": shared},
+        "held": {"emu": ("--config", str(stops)), "query": "?max_bad=50",
                  "config": ("--config", str(stops))},
     }
     emus = {k: _emulate("--seed", "1", *c["emu"]) for k, c in cases.items()}

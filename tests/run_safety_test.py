@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
+from timing_bounds import SHARED_MACHINE_CONFIG
 
 import aero_rt.recorder as recorder_mod
 from aero_rt.cli import main
@@ -314,7 +315,8 @@ def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "run", "--duration", "2", "--no-telemetry",
-         "--rt", "none", "--disturb", "none", "--record", str(path)],
+         "--rt", "none", "--disturb", "none", "--record", str(path),
+         "--config", SHARED_MACHINE_CONFIG],  # a host stall must not trip it
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert proc.stdout is not None and proc.stderr is not None
