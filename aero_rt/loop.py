@@ -185,7 +185,8 @@ class LoopResult:
     operator's orderly stop (a ``stop`` command or a stop signal; then ``operator_stop`` is
     true); ``reason`` says why it ended in one line; ``fault`` holds the trip bits of
     :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer, of which
-    the first ``run_ticks`` are the controlled run (the rest is the final ramp-down);
+    the first ``run_ticks`` are the controlled run (the rest is the final ramp-down, or
+    the tripping row of a failed read, which has no measurement);
     ``ref_clamped`` counts the ticks whose pitch reference was clamped to the soft limit.
     """
 
@@ -313,6 +314,7 @@ class ControlLoop:
         self._ref_offset = [0.0, 0.0]
         self._stop_requested = ""
         self._record_error = ""
+        self._unmeasured = 0  # 1 when the last row is a failed read (NaN angles)
         self.ref_clamped = 0
         self.n_run = 0  # ticks before an orderly stop's ramp-down began
         self._flushed = 0
@@ -473,7 +475,7 @@ class ControlLoop:
             reason=sup.reason or "completed",
             fault=sup.fault,
             records=self.buffer[: self.n],
-            run_ticks=self.n_run if self.n_run else self.n,
+            run_ticks=self.n_run if self.n_run else self.n - self._unmeasured,
             grid_ticks=self.k,
             late_ticks=self.late_ticks,
             missed=self.missed,
@@ -594,6 +596,7 @@ class ControlLoop:
                     t_s = t_last + self.period_s if lockstep else (deadline - t0) * 1e-9
                     c_t[i], c_th[i], c_ps[i] = t_s, math.nan, math.nan
                     c_thr[i], c_psr[i] = r[0], r[1]
+                    self._unmeasured = 1
                     fault = sup.trip(FAULT_DRIVER, f"driver read failed: {exc}")
                     raise _TripError from None
                 if lockstep:

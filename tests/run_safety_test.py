@@ -97,6 +97,7 @@ def test_the_row_of_a_failed_read_keeps_the_time_and_records_no_angle(lockstep: 
     assert math.isnan(last["theta"]) and math.isnan(last["psi"])  # not a level AERO
     assert last["theta_ref"] == pytest.approx(res.records[-2]["theta_ref"])
     assert last["v_pitch"] == 0.0
+    assert res.run_ticks == 7  # the summary's tracking figures leave the NaN row out
 
 
 # --------------------------------------------------------------------------- unacknowledged write

@@ -204,8 +204,6 @@ class _Status:
 
 
 def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
-    import numpy as np
-
     from aero_rt.safety import describe_fault
 
     rec = result.records
@@ -217,11 +215,7 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any) -> None:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
-    if result.ref_clamped:
-        print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
-              file=out)
-    ctl = rec[: result.run_ticks]
-    tr = _tracking(ctl[np.isfinite(ctl["theta"]) & np.isfinite(ctl["psi"])], plan)
+    tr = _tracking(rec[: result.run_ticks], plan)
     if tr:
         print(tr, file=out)
     st = result.timing()
@@ -329,6 +323,9 @@ def run(args: argparse.Namespace) -> int:
     if publisher is not None:
         print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
               "(queue full: a slow subscriber)", file=out)
+    if result.ref_clamped:
+        print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
+              file=out)
     if recorder is not None:
         lost = f"; {recorder.error}, the last {result.ticks - recorder.rows} rows are not in " \
             "it" if recorder.error else ""
