@@ -324,6 +324,12 @@ def _join(prefix: str, name: str) -> str:
 
 
 def _cross_checks(cfg: Config) -> Config:
+    if cfg.safety.pitch_soft_limit_deg >= cfg.safety.pitch_travel_deg:
+        raise ConfigError(
+            f"config key 'safety.pitch_soft_limit_deg': expected less than safety."
+            f"pitch_travel_deg = {cfg.safety.pitch_travel_deg!r} deg (the physical travel), "
+            f"got {cfg.safety.pitch_soft_limit_deg!r}"
+        )
     for name in ("pitch", "yaw"):
         w: WeightSpec = getattr(cfg.design.weights, name)
         key = f"design.weights.{name}"
@@ -350,12 +356,6 @@ def _cross_checks(cfg: Config) -> Config:
         raise ConfigError(
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
-        )
-    if cfg.safety.pitch_soft_limit_deg >= cfg.safety.pitch_travel_deg:
-        raise ConfigError(
-            f"config key 'safety.pitch_soft_limit_deg': expected less than safety."
-            f"pitch_travel_deg = {cfg.safety.pitch_travel_deg!r} deg (the physical travel), "
-            f"got {cfg.safety.pitch_soft_limit_deg!r}"
         )
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(

@@ -17,7 +17,8 @@ Durability:
   (``ftruncate``), so the file never ends in a partial line; the recorder then stops
   writing, :attr:`CsvRecorder.rows` is the number of rows the file holds and
   :attr:`CsvRecorder.error` says why the rest is missing;
-* with ``defer=True`` the file is neither created nor truncated until :meth:`open`:
+* the constructor only checks that the path can be written; the file is created (or
+  truncated) at :meth:`open` or at the first :meth:`write_rows`, whichever comes first.
   ``aero-rt run`` opens it only once the device is open and the ports are bound, so a
   start that fails leaves the previous record as it was.
 """
@@ -53,21 +54,18 @@ def _row_format() -> str:
 
 
 class CsvRecorder:
-    """Write tick records to ``path`` (created or truncated; the header first).
+    """Write tick records to ``path`` (created or truncated at :meth:`open`; the header first).
 
     Parameters
     ----------
     path : str or Path
-        Output CSV file.
-    defer : bool
-        Check now that ``path`` can be written, but create or truncate it only at
-        :meth:`open` (default: open at once).
+        Output CSV file. Checked now (its directory exists, it can be written); created or
+        truncated only at :meth:`open` or the first :meth:`write_rows`.
     fsync_every_s : float
         Period of the background ``fsync`` while rows are written, s (0: only at close).
     """
 
-    def __init__(self, path: str | Path, *, defer: bool = False,
-                 fsync_every_s: float = 5.0) -> None:
+    def __init__(self, path: str | Path, *, fsync_every_s: float = 5.0) -> None:
         self.path = Path(path)
         self.rows = 0
         self.error = ""
@@ -80,9 +78,8 @@ class CsvRecorder:
         self._closing = threading.Event()
         self._lock = threading.Lock()
         self._syncer: threading.Thread | None = None
+        self._closed = False
         self._check()
-        if not defer:
-            self.open()
 
     def _check(self) -> None:
         p = self.path
@@ -102,7 +99,7 @@ class CsvRecorder:
 
     def open(self) -> None:
         """Create or truncate the file and write the header; starts the fsync thread."""
-        if self._fd is not None:
+        if self._fd is not None or self._closed:
             return
         try:
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
@@ -148,6 +145,8 @@ class CsvRecorder:
             when the write fails (the file is cut back to its last complete row, and no
             later row is written); later calls then do nothing.
         """
+        if self._fd is None:
+            self.open()
         if len(rows) == 0 or self._fd is None or self.error:
             return
         fmt = self._fmt
@@ -177,7 +176,8 @@ class CsvRecorder:
                     self.error = self.error or f"fsync failed ({exc.strerror or exc})"
 
     def close(self) -> None:
-        """Stop the fsync thread, fsync and close (never raises)."""
+        """Stop the fsync thread, fsync and close (never raises); no reopening after it."""
+        self._closed = True
         self._closing.set()
         if self._syncer is not None and self._syncer is not threading.current_thread():
             self._syncer.join(timeout=5.0)

@@ -186,6 +186,14 @@ class _Output:
             pass
 
 
+def _record_rows(recorder: Any, result: Any) -> str:
+    """The rows the record file holds, and why any are missing (a full disk)."""
+    if recorder.error:
+        return (f"{recorder.rows} rows; {recorder.error}, the last "
+                f"{result.ticks - recorder.rows} rows are not in it")
+    return f"{recorder.rows} rows"
+
+
 class _Status:
     """The live one-line status (carriage return), called a few times a second."""
 
@@ -265,8 +273,7 @@ def run(args: argparse.Namespace) -> int:
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
     supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
-    # checked now, created or truncated only once the device is open and the ports bound
-    recorder = CsvRecorder(args.record, defer=True) if args.record else None
+    recorder = CsvRecorder(args.record) if args.record else None
     publisher = control = None
     resources: list[Any] = [r for r in (recorder,) if r is not None]
     rt_restore = False
@@ -290,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
                                         curve_dir=cfg.telemetry.curve_dir or None)
                 resources.append(control)
                 loop.publisher, loop.control = publisher, control
-            if recorder is not None:  # a failed start above left the previous record alone
+            if recorder is not None:  # created only now: a failed start left the last record
                 recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
@@ -323,13 +330,11 @@ def run(args: argparse.Namespace) -> int:
     if publisher is not None:
         print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
               "(queue full: a slow subscriber)", file=out)
+    if args.record:
+        print(f"run: record {args.record} ({_record_rows(recorder, result)})", file=out)
     if result.ref_clamped:
         print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
               file=out)
-    if recorder is not None:
-        lost = f"; {recorder.error}, the last {result.ticks - recorder.rows} rows are not in " \
-            "it" if recorder.error else ""
-        print(f"run: record {args.record} ({recorder.rows} rows{lost})", file=out)
     if result.exception is not None and getattr(args, "debug", False):
         raise result.exception
     return result.exit_code
