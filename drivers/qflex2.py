@@ -410,6 +410,14 @@ class Qflex2Driver(AeroDriver):
         return (f"{self.url} ({bridge}{self.transactions} transactions, "
                 f"{self.failed_transactions} failed{'; ' + lost if lost else ''})")
 
+    def write(self, v_pitch: float, v_yaw: float) -> tuple[float, float]:
+        """The contract's ``write()``; afterwards :attr:`write_confirmed` says whether the
+        bridge acknowledged the command (no failed transaction on the way)."""
+        before = self.failed_transactions
+        applied = super().write(v_pitch, v_yaw)
+        self.write_confirmed = self.failed_transactions == before
+        return applied
+
     # ------------------------------------------------------------------ one transaction
     def _exchange(self, msg_type: int, payload: bytes, want: int) -> bytes | None:
         """Send one request and wait for its reply; ``None`` (counted) when none came."""
@@ -582,9 +590,7 @@ class Qflex2Driver(AeroDriver):
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         self._cmd.v_pitch, self._cmd.v_yaw = v_pitch, v_yaw
-        got = self._transfer()
-        self.write_confirmed = got is not None
-        if got is None and self.state is DriverState.ACTIVE and not self._stopping:
+        if self._transfer() is None and self.state is DriverState.ACTIVE and not self._stopping:
             self._check_health()
 
     def deactivate(self) -> None:
