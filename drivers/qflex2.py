@@ -410,6 +410,14 @@ class Qflex2Driver(AeroDriver):
         return (f"{self.url} ({bridge}{self.transactions} transactions, "
                 f"{self.failed_transactions} failed{'; ' + lost if lost else ''})")
 
+    def write(self, v_pitch: float, v_yaw: float) -> tuple[float, float]:
+        """The contract's ``write()``; afterwards :attr:`write_confirmed` says whether the
+        bridge acknowledged the command (no failed transaction on the way)."""
+        before = self.failed_transactions
+        applied = super().write(v_pitch, v_yaw)
+        self.write_confirmed = self.failed_transactions == before
+        return applied
+
     # ------------------------------------------------------------------ one transaction
     def _exchange(self, msg_type: int, payload: bytes, want: int) -> bytes | None:
         """Send one request and wait for its reply; ``None`` (counted) when none came."""

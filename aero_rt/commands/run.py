@@ -3,7 +3,9 @@
 With no arguments: the sim device in real time, the paper's bank (designed and cached on
 first use), the paper-like profile, a manual-push-like pitch disturbance part-way through,
 30 s; a live one-line status, then the tracking and timing summary. Exit code 0 when the
-run ended cleanly, 1 when it tripped (the reason is printed), 2 for usage/config errors.
+run ended cleanly (its duration, or an operator's orderly stop: Ctrl-C, SIGTERM, any stop
+signal, ``aero-rt inject stop``), 1 when it tripped (the reason is printed), 2 for
+usage/config errors.
 """
 
 from __future__ import annotations
@@ -148,6 +150,50 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+class _Output:
+    """stdout that cannot end the run: once its reader is gone (a closed pipe: EPIPE, the
+    interpreter ignores SIGPIPE; a terminal hung up: EIO) the output is dropped, and
+    stdout is pointed at /dev/null so the interpreter's own flush at exit cannot fail."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return int(self.stream.write(text))
+            except OSError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except OSError:
+                self._drop()
+
+    def _drop(self) -> None:
+        import os
+
+        self.broken = True
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):  # not a real file: nothing to flush
+            pass
+
+
+def _record_rows(recorder: Any, result: Any) -> str:
+    """The rows the record file holds, and why any are missing (a full disk)."""
+    if recorder.error:
+        return (f"{recorder.rows} rows; {recorder.error}, the last "
+                f"{result.ticks - recorder.rows} rows are not in it")
+    return f"{recorder.rows} rows"
+
+
 class _Status:
     """The live one-line status (carriage return), called a few times a second."""
 
@@ -171,7 +217,10 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any,
 
     rec = result.records
     print(file=out)
-    if result.clean:
+    if result.clean and result.operator_stop:
+        print(f"run: stopped (orderly ramp-down): {result.reason}, {result.ticks} ticks",
+              file=out)
+    elif result.clean:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
@@ -248,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
-    out = sys.stdout
+    out = _Output(sys.stdout)
     plan = build_run(args)
     cfg = plan["cfg"]
     driver = open_driver(
@@ -290,6 +339,8 @@ def run(args: argparse.Namespace) -> int:
                                         curve_dir=cfg.telemetry.curve_dir or None)
                 resources.append(control)
                 loop.publisher, loop.control = publisher, control
+            if recorder is not None:  # created only now: a failed start left the last record
+                recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
@@ -323,7 +374,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
               "(queue full: a slow subscriber)", file=out)
     if args.record:
-        print(f"run: record {args.record} ({result.ticks} rows)", file=out)
+        print(f"run: record {args.record} ({_record_rows(recorder, result)})", file=out)
+    if result.ref_clamped:
+        print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
+              file=out)
     if result.exception is not None and getattr(args, "debug", False):
         raise result.exception
     return result.exit_code
