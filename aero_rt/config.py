@@ -26,6 +26,11 @@ from typing import Any
 from aero_rt.model import PlantParams
 
 __all__ = [
+    "MAX_RUN_S",
+    "MAX_RUN_TICKS",
+    "MAX_WATCHDOG_S",
+    "MIN_PERIOD_S",
+    "PITCH_END_STOP_DEG",
     "BankConfig",
     "Config",
     "ConfigError",
@@ -35,6 +40,7 @@ __all__ = [
     "SimConfig",
     "TelemetryConfig",
     "WeightSpec",
+    "check_duration",
     "default_config_text",
     "load_config",
     "parse_config",
@@ -64,6 +70,72 @@ def spec(
     if default_factory is not dataclasses.MISSING:
         return field(default_factory=default_factory, metadata=meta)
     return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- bounds
+
+#: The AERO's mechanical pitch stops, deg (hardware notes: the paper says +-60 deg; the
+#: rig's own stops measured about +-62). A soft limit must trip before the nose reaches
+#: them, so ``safety.pitch_soft_limit_deg`` must be below this.
+PITCH_END_STOP_DEG = 60.0
+
+#: Longest time any watchdog may let pass before it trips, s, whatever the period:
+#: ``safety.stale_ticks`` and ``loop.max_consecutive_misses`` (times ``loop.period_s``) and
+#: the qflex2 driver's ``max_bad`` (two transactions per tick). At 24 V the pitch motor
+#: accelerates the rig at about Kpp 24 V / (Jp + m l^2) = 57 rad/s^2 (Table 1, time constant
+#: (Jp + m l^2) / Bp = 0.11 s), so it crosses its whole 120 deg of travel in about 0.45 s:
+#: a watchdog slower than that cannot act before the stop. 0.5 s is 5 times the defaults
+#: (5 ticks of 20 ms) and what a shared CI host needs (tests/shared_machine.toml).
+MAX_WATCHDOG_S = 0.5
+
+#: Shortest loop period, s (1 kHz): below it the deadline runtime, the drivers' reply
+#: budgets and the watchdogs (which follow the period) stop making sense.
+MIN_PERIOD_S = 0.001
+
+#: Longest run, s (a day), and most ticks in one run: the loop preallocates its record
+#: (124 bytes a tick, locked in memory with ``lock_memory``), so 4 320 000 ticks (a day at
+#: 50 Hz) is 536 MB.
+MAX_RUN_S = 86400.0
+MAX_RUN_TICKS = 4_320_000
+
+#: Upper bound of every ``[plant]`` parameter: guards the design's arithmetic (a value of
+#: 1e200 overflowed), far above any laboratory helicopter (Table 1 is below 10).
+_PLANT_MAX = 1e6
+
+#: Largest ``telemetry.sndhwm``: messages queued per subscriber (about 0.5 kB each, so
+#: 100 000 is about 50 MB per subscriber).
+_MAX_SNDHWM = 100_000
+
+
+def check_duration(duration_s: float, period_s: float, what: str) -> float:
+    """Check a run length against :data:`MAX_RUN_S` and :data:`MAX_RUN_TICKS`.
+
+    Parameters
+    ----------
+    duration_s, period_s : float
+        Run length and loop period, s.
+    what : str
+        The input's name for the message (``--duration`` or ``config key 'loop.duration_s'``).
+
+    Returns
+    -------
+    float
+        ``duration_s``.
+
+    Raises
+    ------
+    ConfigError
+        One line naming ``what`` and the bound.
+    """
+    limit = min(MAX_RUN_S, MAX_RUN_TICKS * period_s)
+    if not (isinstance(duration_s, int | float) and math.isfinite(duration_s)
+            and 0.0 < duration_s <= limit):
+        raise ConfigError(
+            f"{what}: expected a number of seconds > 0 and <= {limit:g} (at most {MAX_RUN_S:g} s "
+            f"and {MAX_RUN_TICKS} ticks of {period_s:g} s: the record is preallocated), got "
+            f"{duration_s!r}"
+        )
+    return float(duration_s)
 
 
 # --------------------------------------------------------------------------- sections
@@ -108,7 +180,8 @@ class DesignConfig:
         1.01, gt=1.0, le=10.0,
         doc="gamma = gamma_factor * gamma_min (> 1: at gamma_min the controller is singular)",
     )
-    period_s: float = spec(0.02, gt=0.0, le=1.0, doc="loop period T for discretisation, s")
+    period_s: float = spec(0.02, ge=MIN_PERIOD_S, le=1.0,
+                           doc="loop period T for discretisation, s")
     discretisation: str = spec("tustin", choices=("tustin", "tustin-prewarp", "zoh"))
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
     weights: Weights = spec(default_factory=Weights)
@@ -145,12 +218,15 @@ class BankConfig:
 class LoopConfig:
     """``[loop]``: the deadline-scheduled loop."""
 
-    period_s: float = spec(0.02, gt=0.0, le=1.0)
+    period_s: float = spec(0.02, ge=MIN_PERIOD_S, le=1.0)
     rt: str = spec("auto", choices=("auto", "fifo", "deadline", "none"))
     rt_priority: int = spec(80, ge=1, le=99)
     spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), us")
-    max_consecutive_misses: int = spec(5, ge=1)
-    duration_s: float = spec(30.0, gt=0.0)
+    max_consecutive_misses: int = spec(
+        5, ge=1, le=1000,
+        doc="late or skipped deadlines in a row that trip (at most MAX_WATCHDOG_S of periods)",
+    )
+    duration_s: float = spec(30.0, gt=0.0, le=MAX_RUN_S)
     deadline_runtime_us: int = spec(8000, ge=5000, le=1000000,
                                     doc="SCHED_DEADLINE runtime budget per period, us")
     lock_memory: bool = spec(True, doc="mlockall when allowed")
@@ -161,8 +237,13 @@ class LoopConfig:
 class SafetyConfig:
     """``[safety]``: the supervisor."""
 
-    pitch_soft_limit_deg: float = spec(58.0, gt=0.0, le=90.0)
-    stale_ticks: int = spec(5, ge=1, doc="ticks without a new timestamp before a trip")
+    pitch_soft_limit_deg: float = spec(
+        58.0, gt=0.0, lt=PITCH_END_STOP_DEG, doc="trip beyond this pitch, below the end stops"
+    )
+    stale_ticks: int = spec(
+        5, ge=1, le=1000,
+        doc="ticks without a new timestamp before a trip (at most MAX_WATCHDOG_S of periods)",
+    )
     rampdown_s: float = spec(0.5, ge=0.0, le=10.0, doc="voltage ramp-down on SIGINT/SIGTERM, s")
 
 
@@ -172,7 +253,7 @@ class TelemetryConfig:
 
     pub_endpoint: str = spec("tcp://127.0.0.1:9872")
     control_endpoint: str = spec("tcp://127.0.0.1:9873")
-    sndhwm: int = spec(1000, ge=1)
+    sndhwm: int = spec(1000, ge=1, le=_MAX_SNDHWM)
     enabled: bool = spec(True)
     curve_dir: str = spec("", doc="CURVE keys from `aero-rt keys DIR`; required off loopback")
     max_requests_per_tick: int = spec(8, ge=1, le=1000, doc="control requests served per tick")
@@ -193,7 +274,7 @@ class Config:
 
 # Plant parameters must be positive (Table 1); PlantParams lives in the model, which has
 # no validation metadata, so its range is stated here.
-_POSITIVE_PLANT = {"gt": 0.0}
+_POSITIVE_PLANT = {"gt": 0.0, "le": _PLANT_MAX}
 
 
 # --------------------------------------------------------------------------- loader
@@ -337,6 +418,17 @@ def _cross_checks(cfg: Config) -> Config:
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
         )
+    period = cfg.loop.period_s
+    for key, ticks in (("safety.stale_ticks", cfg.safety.stale_ticks),
+                       ("loop.max_consecutive_misses", cfg.loop.max_consecutive_misses)):
+        if ticks * period > MAX_WATCHDOG_S + 1e-12:
+            raise ConfigError(
+                f"config key '{key}': expected at most {MAX_WATCHDOG_S:g} s of ticks "
+                f"({math.floor(MAX_WATCHDOG_S / period + 1e-9)} at loop.period_s = {period:g} s; "
+                f"a slower watchdog cannot act before the end stop), got {ticks} "
+                f"({ticks * period:g} s)"
+            )
+    check_duration(cfg.loop.duration_s, period, "config key 'loop.duration_s'")
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(
             f"config key 'design.theta_eq_deg': expected distinct angles, got "
@@ -363,6 +455,11 @@ def parse_config(text: str, source: str = "<config>") -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {source}: not valid TOML ({exc})") from exc
+    except RecursionError:
+        raise ConfigError(
+            f"config file {source}: nested too deeply; expected a TOML config of tables and "
+            "values"
+        ) from None
     return _cross_checks(_build(Config, data, ""))
 
 
@@ -375,6 +472,10 @@ def load_config(path: str | Path | None = None) -> Config:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"config file {p}: not found; expected a TOML file") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"config file {p}: not UTF-8 text (byte {exc.start}); expected a TOML file"
+        ) from None
     except OSError as exc:
         raise ConfigError(f"config file {p}: cannot be read ({exc.strerror})") from None
     return parse_config(text, str(p))

@@ -27,7 +27,9 @@ import msgpack
 import zmq
 
 from aero_rt.errors import AeroRtError
+from aero_rt.profiles import MAX_PSI_REF_DEG
 from aero_rt.telemetry import zmq_reason
+from drivers.base import MAX_DISTURBANCE_DURATION_S, MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S
 
 __all__ = [
     "COMMANDS",
@@ -53,14 +55,14 @@ _MAX_FRAME_BYTES = 65536
 
 COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop")
 DISTURBANCE_KINDS: tuple[str, ...] = ("pitch_torque", "pitch_kick", "yaw_torque")
-#: Bounds of a manual disturbance: torque pulse (N m; about the pitch motor's full
-#: authority, Kpp x 24 V = 4.9 N m), its length (s), pitch kick (rad/s).
-MAX_TORQUE_NM = 5.0
-MAX_DURATION_S = 5.0
-MAX_KICK_RAD_S = 5.0
-#: Bounds of a reference request, degrees (the loop's safety limits apply on top).
+#: Bounds of a manual disturbance, shared with ``--disturb`` (defined once, in
+#: :mod:`drivers.base`): torque pulse (N m), its length (s), pitch kick (rad/s).
+MAX_TORQUE_NM = MAX_DISTURBANCE_TORQUE_NM
+MAX_DURATION_S = MAX_DISTURBANCE_DURATION_S
+#: Bounds of a reference request, degrees (the loop's safety limits apply on top); the
+#: yaw bound is the one every profile is held to (:mod:`aero_rt.profiles`).
 _MAX_THETA = 90.0
-_MAX_PSI = 36000.0
+_MAX_PSI = MAX_PSI_REF_DEG
 
 _SERVER_SECRET = "server.key_secret"
 _SERVER_PUBLIC = "server.key"

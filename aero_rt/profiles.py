@@ -17,11 +17,13 @@ tables below and in CSV files, which are human input):
     Pitch 20 deg sin(2 pi t / 10 s), yaw 30 deg sin(2 pi t / 20 s).
 ``FILE.csv``
     Columns ``t_s,theta_deg,psi_deg`` (header required), times strictly increasing from
-    >= 0; linear interpolation, the first value before the first time and the last after
+    >= 0, yaw within +-:data:`MAX_PSI_REF_DEG` (pitch within the soft limit, checked by the
+    run); linear interpolation, the first value before the first time and the last after
     the last.
 
 Disturbances (``--disturb SPEC``): ``time,kind,amplitude,duration`` with ``kind`` one of
-``pitch_torque`` (N m), ``pitch_kick`` (rad/s, duration 0) or ``yaw_torque`` (N m), e.g.
+``pitch_torque`` (N m), ``pitch_kick`` (rad/s, duration 0) or ``yaw_torque`` (N m), within
+the bounds of :func:`drivers.base.check_disturbance` (the control socket's too), e.g.
 ``17,pitch_torque,-1.2,0.4``; ``none`` means no disturbance at all. The default run
 applies :data:`DEFAULT_DISTURBANCE`, a manual-push-like pitch torque part-way through,
 like the paper's Figure 7.
@@ -38,10 +40,11 @@ from pathlib import Path
 import numpy as np
 
 from aero_rt.errors import AeroRtError
-from drivers.base import Disturbance
+from drivers.base import Disturbance, check_disturbance
 
 __all__ = [
     "DEFAULT_DISTURBANCE",
+    "MAX_PSI_REF_DEG",
     "PROFILE_NAMES",
     "CsvProfile",
     "PiecewiseProfile",
@@ -55,6 +58,12 @@ __all__ = [
 ]
 
 PROFILE_NAMES = ("paper", "steps", "sine")
+
+#: Largest yaw reference, deg, in a profile or a control request: ten turns. Yaw turns
+#: freely (slip ring), but at full voltage the yaw runs at about Kyy 24 V / By = 5.4 rad/s
+#: (Table 1), so ten turns already take some 12 s of saturated yaw motor; a reference
+#: beyond that is a typo, not an experiment.
+MAX_PSI_REF_DEG = 3600.0
 
 #: the default run's manual pitch disturbance (like Figure 7): 17 s into the run, during
 #: the +25 deg pitch level, a firm nose-down push of -3 N m for 0.5 s that takes the pitch
@@ -147,6 +156,14 @@ class CsvProfile:
         try:
             with open(p, encoding="utf-8", newline="") as f:
                 rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+        except UnicodeDecodeError as exc:
+            raise ProfileError(
+                f"{where}: not UTF-8 text (byte {exc.start}); expected a CSV file "
+                "t_s,theta_deg,psi_deg"
+            ) from None
+        except csv.Error as exc:
+            raise ProfileError(f"{where}: not a CSV file ({exc}); expected t_s,theta_deg,psi_deg"
+                               ) from None
         except OSError as exc:
             raise ProfileError(f"{where}: cannot be read ({exc.strerror})") from None
         header = [h.strip() for h in rows[0]] if rows else []
@@ -164,6 +181,12 @@ class CsvProfile:
                 raise ProfileError(f"{where}: line {n}: expected numbers, got {row}") from None
         if not np.all(np.isfinite(data)):
             raise ProfileError(f"{where}: expected finite numbers (found nan or inf)")
+        worst = int(np.argmax(np.abs(data[:, 2])))
+        if abs(data[worst, 2]) > MAX_PSI_REF_DEG:
+            raise ProfileError(
+                f"{where}: line {worst + 2}: psi_deg {data[worst, 2]:g}: expected a yaw "
+                f"reference within +-{MAX_PSI_REF_DEG:g} deg"
+            )
         t = data[:, 0]
         if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
             raise ProfileError(f"{where}: expected t_s >= 0 and strictly increasing")
@@ -209,6 +232,7 @@ def parse_disturbance(spec: str) -> Disturbance:
     if not (math.isfinite(t) and t >= 0.0):
         raise ProfileError(f"--disturb {spec!r}: time: expected a number >= 0 s, got {t_text}")
     try:
+        check_disturbance(kind, a, d)
         return Disturbance(kind, a, d, t)
     except ValueError as exc:
         raise ProfileError(f"--disturb {spec!r}: {exc}") from None

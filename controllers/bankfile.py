@@ -259,12 +259,16 @@ def load_bank(path: str | Path, expected_period_s: float | None = None) -> BankD
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise _fail(str(p), "not found") from None
+    except UnicodeDecodeError as exc:
+        raise _fail(str(p), f"not UTF-8 text (byte {exc.start}), so not a bank file") from None
     except OSError as exc:
         raise _fail(str(p), f"cannot be read ({exc.strerror})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise _fail(str(p), f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise _fail(str(p), "JSON nested too deeply for a bank file") from None
     return _check(data, str(p), expected_period_s)
 
 

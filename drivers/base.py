@@ -38,7 +38,16 @@ from typing import Any
 
 from drivers.errors import DriverNotActive, DriverNotSupported
 
-__all__ = ["AeroDriver", "Disturbance", "DriverState", "Measurement"]
+__all__ = [
+    "MAX_DISTURBANCE_DURATION_S",
+    "MAX_DISTURBANCE_TORQUE_NM",
+    "MAX_KICK_RAD_S",
+    "AeroDriver",
+    "Disturbance",
+    "DriverState",
+    "Measurement",
+    "check_disturbance",
+]
 
 
 class DriverState(enum.Enum):
@@ -70,14 +79,67 @@ class Measurement:
     status: int = 0  #: backend-specific status bits (0 = no error)
 
 
+#: Bounds of a disturbance asked for by a user, the one place every input path checks
+#: them (``--disturb`` and the control socket, through :func:`check_disturbance`): a torque
+#: pulse in N m (about the pitch motor's full authority, Kpp x 24 V = 4.9 N m; 1e6 N m made
+#: the simulator's state NaN), its length in s, and a pitch-rate kick in rad/s (simulated
+#: devices only: 50 rad/s is what throws the simulated AERO from level onto its stop, the
+#: fault a trip test needs; 20 rad/s is taken by the pitch damping).
+MAX_DISTURBANCE_TORQUE_NM = 5.0
+MAX_DISTURBANCE_DURATION_S = 5.0
+MAX_KICK_RAD_S = 50.0
+
+
+def check_disturbance(kind: str, amplitude: float, duration_s: float) -> None:
+    """Check a user's disturbance against the bounds above.
+
+    Parameters
+    ----------
+    kind : str
+        ``pitch_torque``, ``pitch_kick`` or ``yaw_torque``.
+    amplitude : float
+        N m for a torque, rad/s for a kick.
+    duration_s : float
+        s; must be 0 for a kick.
+
+    Raises
+    ------
+    ValueError
+        One line naming the quantity and the bound (``amplitude``, ``duration_s``).
+    """
+    if kind not in Disturbance.KINDS:
+        raise ValueError(
+            f"disturbance kind {kind!r}: expected one of {', '.join(Disturbance.KINDS)}"
+        )
+    kick = kind == "pitch_kick"
+    bound, unit = (MAX_KICK_RAD_S, "rad/s") if kick else (MAX_DISTURBANCE_TORQUE_NM, "N m")
+    if not (math.isfinite(amplitude) and abs(amplitude) <= bound):
+        raise ValueError(
+            f"amplitude {amplitude!r}: expected a number in [-{bound:g}, {bound:g}] {unit} "
+            f"for {kind}"
+        )
+    if kick:
+        if duration_s != 0.0:
+            raise ValueError(
+                f"duration_s {duration_s!r}: expected 0 for a pitch_kick (a kick is "
+                "instantaneous)"
+            )
+    elif not (math.isfinite(duration_s) and 0.0 < duration_s <= MAX_DISTURBANCE_DURATION_S):
+        raise ValueError(
+            f"duration_s {duration_s!r}: expected a number in "
+            f"(0, {MAX_DISTURBANCE_DURATION_S:g}] s for {kind}"
+        )
+
+
 @dataclass(frozen=True, slots=True)
 class Disturbance:
     """A disturbance for a simulated device.
 
     ``kind`` is ``"pitch_torque"`` (``amplitude`` N m for ``duration_s``),
-    ``"pitch_kick"`` (an instantaneous pitch-rate change of ``amplitude`` rad/s) or
-    ``"yaw_torque"`` (N m for ``duration_s``). ``t_s`` is the device time at which it starts;
-    ``None`` means "now" when injected while running.
+    ``"pitch_kick"`` (an instantaneous pitch-rate change of ``amplitude`` rad/s; it has no
+    duration: ``duration_s`` must be 0) or ``"yaw_torque"`` (N m for ``duration_s``). ``t_s``
+    is the device time at which it starts; ``None`` means "now" when injected while
+    running. What a user may ask for is bounded by :func:`check_disturbance`.
     """
 
     kind: str
@@ -98,6 +160,11 @@ class Disturbance:
             raise ValueError(f"disturbance duration {self.duration_s!r}: expected a number >= 0")
         if self.kind.endswith("torque") and self.duration_s <= 0.0:
             raise ValueError(f"disturbance {self.kind}: expected a duration > 0 s")
+        if self.kind == "pitch_kick" and self.duration_s != 0.0:
+            raise ValueError(
+                f"disturbance duration {self.duration_s!r}: expected 0 for a pitch_kick (a kick "
+                "is instantaneous)"
+            )
 
 
 class AeroDriver(ABC):

@@ -89,6 +89,12 @@ __all__ = [
     "parse_vid_pid",
 ]
 
+#: Longest wire outage tolerated, s, whatever the period: ``max_bad`` consecutive failed
+#: transactions (two a tick) must fit in it. The same bound as the loop's own watchdogs
+#: (``aero_rt.config.MAX_WATCHDOG_S``, where the reason is written down; a test keeps the
+#: two equal): at 50 Hz, ``max_bad`` <= 50.
+MAX_WIRE_OUTAGE_S = 0.5
+
 log = logging.getLogger(__name__)
 
 #: Measurement.status bit: no fresh reply this tick (the sample is the previous one).
@@ -629,10 +635,15 @@ class Qflex2Driver(AeroDriver):
         vlim = context.get("voltage_limit")
         if vlim is None:
             vlim = config.bank.voltage_limit if config is not None else 24.0
+        period_s = context.get("period_s")
+        if period_s is None:
+            period_s = config.loop.period_s if config is not None else 0.02
+        # max_bad failed transactions in a row at two a tick: at most MAX_WIRE_OUTAGE_S
+        max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / float(period_s) + 1e-9))
         return {
             "voltage_limit": float(vlim),
             "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0) * 1e-3,
-            "max_bad": opts.integer("max_bad", 8, lo=1),
+            "max_bad": opts.integer("max_bad", 8, lo=1, hi=max_bad_hi),
             "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
             "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
             "pitch_sign": opts.sign("pitch_sign"),

@@ -46,8 +46,8 @@ class URLOptions:
             raise self._bad(key, "a number" + (f" > {gt:g}" if gt is not None else ""), text)
         return v
 
-    def integer(self, key: str, default: int, lo: int) -> int:
-        """An integer ``>= lo``."""
+    def integer(self, key: str, default: int, lo: int, hi: int | None = None) -> int:
+        """An integer ``>= lo`` (and ``<= hi`` when given)."""
         text = self.parsed.options.get(key)
         if text is None:
             return default
@@ -55,8 +55,9 @@ class URLOptions:
             v = int(text)
         except ValueError:
             v = lo - 1
-        if v < lo:
-            raise self._bad(key, f"an integer >= {lo}", text)
+        if v < lo or (hi is not None and v > hi):
+            expected = f"an integer >= {lo}" + ("" if hi is None else f" and <= {hi}")
+            raise self._bad(key, expected, text)
         return v
 
     def sign(self, key: str) -> int:

@@ -38,7 +38,7 @@ BAD_CONFIGS = [
     (
         "non-positive parameter",
         "[plant]\nJp = -0.1\n",
-        "config key 'plant.Jp': expected a number > 0, got -0.1",
+        "config key 'plant.Jp': expected a number > 0 and <= 1e+06, got -0.1",
     ),
     ("not finite", "[plant]\ng = nan\n", "config key 'plant.g': expected a finite number, got nan"),
     (
@@ -49,7 +49,7 @@ BAD_CONFIGS = [
     (
         "zero period",
         "[design]\nperiod_s = 0\n",
-        "config key 'design.period_s': expected a number > 0 and <= 1, got 0.0",
+        "config key 'design.period_s': expected a number >= 0.001 and <= 1, got 0.0",
     ),
     (
         "angle out of range",

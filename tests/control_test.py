@@ -127,7 +127,7 @@ BAD = [
      r"'duration_s' expected a number in \(0, 5\]"),
     ({"cmd": "disturb", "kind": "yaw_torque", "amplitude": 1, "duration_s": 6},
      r"'duration_s' expected a number in \(0, 5\]"),
-    ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 9}, r"in \[-5, 5\]"),
+    ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 60}, r"in \[-50, 50\]"),
     ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 1, "duration_s": 0.3},
      "expected 0 or absent for a pitch_kick"),
     ({"cmd": "reference", "mode": "set"}, "got neither"),

@@ -27,6 +27,9 @@ HELP = "send a command (disturbance, reference, pause/resume, status, stop) to a
 
 TARGETS = ("pitch", "yaw", "ref", "pause", "resume", "status", "stop")
 
+#: Longest wait for a reply, s (ZeroMQ's poll takes whole milliseconds in a C int).
+MAX_TIMEOUT_S = 3600.0
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt inject``."""
@@ -103,8 +106,10 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.control import send_request
 
     request = build_request(args)
-    if not (args.timeout > 0.0):
-        raise AeroRtError(f"--timeout {args.timeout}: expected a number of seconds > 0")
+    if not (0.0 < args.timeout <= MAX_TIMEOUT_S):  # false for nan; inf is refused too
+        raise AeroRtError(
+            f"--timeout {args.timeout}: expected a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}"
+        )
     cfg = load_config(args.config)
     endpoint = args.control or cfg.telemetry.control_endpoint
     keys = args.keys or cfg.telemetry.curve_dir or None

@@ -116,13 +116,14 @@ def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
 
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
     """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
+    from aero_rt.config import check_duration
     from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = _config(args)
     period_s = cfg.loop.period_s  # the config loader checks it equals design.period_s
-    duration = args.duration if args.duration is not None else cfg.loop.duration_s
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise AeroRtError(f"--duration {duration}: expected a number of seconds > 0")
+    duration = cfg.loop.duration_s
+    if args.duration is not None:
+        duration = check_duration(args.duration, period_s, f"--duration {args.duration}")
     profile = make_profile(args.profile)
     lim = cfg.safety.pitch_soft_limit_deg
     if math.degrees(profile.max_abs_theta) >= lim:
@@ -224,7 +225,13 @@ def run(args: argparse.Namespace) -> int:
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
     supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
-    recorder = CsvRecorder(args.record) if args.record else None
+    try:
+        recorder = CsvRecorder(args.record) if args.record else None
+    except OSError as exc:  # e.g. the header's flush on a disk that is already full
+        raise AeroRtError(
+            f"--record {args.record}: cannot be written ({exc.strerror}); expected a writable "
+            "file on a disk with free space"
+        ) from None
     publisher = control = None
     resources: list[Any] = [r for r in (recorder,) if r is not None]
     rt_restore = False

@@ -1,0 +1,120 @@
+"""Safety limits cannot be configured past the hardware's: the soft limit stays below the
+end stops and every watchdog is bounded in seconds, whatever the period; user bounds
+(disturbances, yaw references) are one definition shared by every input path."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from aero_rt.config import MAX_WATCHDOG_S, PITCH_END_STOP_DEG, ConfigError, parse_config
+from aero_rt.control import RequestError, validate_request
+from aero_rt.profiles import MAX_PSI_REF_DEG, CsvProfile, ProfileError, parse_disturbance
+from aero_rt.safety import Supervisor
+from drivers.base import MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S, Disturbance
+from drivers.errors import DriverError
+from drivers.qflex2 import MAX_WIRE_OUTAGE_S
+from drivers.registry import open_driver
+
+
+def _period(period_s: float) -> str:
+    return f"[loop]\nperiod_s = {period_s}\n[design]\nperiod_s = {period_s}\n"
+
+
+def test_soft_limit_at_or_past_the_end_stop_is_refused_in_one_line() -> None:
+    assert PITCH_END_STOP_DEG == 60.0
+    for bad in (90.0, 60.0):
+        with pytest.raises(ConfigError) as info:
+            parse_config(f"[safety]\npitch_soft_limit_deg = {bad}\n")
+        assert str(info.value) == (
+            f"config key 'safety.pitch_soft_limit_deg': expected a number > 0 and < 60, "
+            f"got {bad}"
+        )
+    cfg = parse_config("[safety]\npitch_soft_limit_deg = 59.5\n")
+    assert Supervisor(cfg.safety).pitch_limit_rad == pytest.approx(math.radians(59.5))
+
+
+@pytest.mark.parametrize("key", ["safety.stale_ticks", "loop.max_consecutive_misses"])
+@pytest.mark.parametrize("period_s", [0.02, 0.01, 0.1])
+def test_watchdogs_are_bounded_in_seconds_whatever_the_period(key: str, period_s: float) -> None:
+    section, name = key.split(".")
+    most = round(MAX_WATCHDOG_S / period_s)  # 25 at 50 Hz, 50 at 100 Hz, 5 at 10 Hz
+    base = _period(period_s)
+    ok = parse_config(base.replace(f"[{section}]\n", f"[{section}]\n{name} = {most}\n")
+                      if section == "loop" else base + f"[safety]\n{name} = {most}\n")
+    assert getattr(getattr(ok, section), name) == most
+    text = (base.replace("[loop]\n", f"[loop]\n{name} = {most + 1}\n") if section == "loop"
+            else base + f"[safety]\n{name} = {most + 1}\n")
+    with pytest.raises(ConfigError, match=rf"'{key}': expected at most 0.5 s of ticks \({most} at"
+                       ) as info:
+        parse_config(text)
+    assert "\n" not in str(info.value)
+
+
+def test_wire_outage_bound_is_the_watchdogs_bound() -> None:
+    assert MAX_WIRE_OUTAGE_S == MAX_WATCHDOG_S
+
+
+@pytest.mark.parametrize(("period_s", "most"), [(0.02, 50), (0.01, 100)])
+def test_qflex2_max_bad_is_bounded_in_seconds(period_s: float, most: int) -> None:
+    # two transactions a tick: max_bad / 2 ticks of period_s must fit in 0.5 s
+    ok = open_driver(f"qflex2-serial:///dev/null?max_bad={most}", period_s=period_s)
+    assert ok.max_bad == most  # type: ignore[attr-defined]
+    with pytest.raises(DriverError, match=rf"option max_bad: expected an integer >= 1 and <= "
+                       rf"{most}, got '{most + 1}'"):
+        open_driver(f"qflex2-serial:///dev/null?max_bad={most + 1}", period_s=period_s)
+
+
+# --------------------------------------------------------------------------- user bounds
+
+
+@pytest.mark.parametrize(("kind", "amplitude", "duration"), [
+    ("pitch_torque", 1e6, 0.5),            # NaN in the simulator before
+    ("yaw_torque", -MAX_DISTURBANCE_TORQUE_NM - 0.1, 0.5),
+    ("pitch_torque", 1.0, 6.0),
+    ("pitch_kick", MAX_KICK_RAD_S + 1.0, 0.0),
+    ("pitch_kick", 1.0, 0.3),              # a kick has no duration
+])
+def test_a_disturbance_out_of_bounds_is_refused_by_the_cli_and_the_socket_alike(
+    kind: str, amplitude: float, duration: float
+) -> None:
+    with pytest.raises(ProfileError, match=r"--disturb .*expected"):
+        parse_disturbance(f"1,{kind},{amplitude},{duration}")
+    request = {"cmd": "disturb", "kind": kind, "amplitude": amplitude, "duration_s": duration}
+    with pytest.raises(RequestError, match="expected"):
+        validate_request(request)
+
+
+@pytest.mark.parametrize(("kind", "amplitude", "duration"), [
+    ("pitch_torque", MAX_DISTURBANCE_TORQUE_NM, 5.0),
+    ("yaw_torque", -MAX_DISTURBANCE_TORQUE_NM, 0.01),
+    ("pitch_kick", -MAX_KICK_RAD_S, 0.0),
+])
+def test_a_disturbance_at_the_bounds_is_accepted_by_both_paths(
+    kind: str, amplitude: float, duration: float
+) -> None:
+    assert parse_disturbance(f"1,{kind},{amplitude},{duration}") == Disturbance(
+        kind, amplitude, duration, 1.0)
+    req = validate_request({"cmd": "disturb", "kind": kind, "amplitude": amplitude,
+                            "duration_s": duration})
+    assert (req["amplitude"], req["duration_s"]) == (amplitude, duration)
+
+
+def test_a_kick_with_a_duration_is_not_a_disturbance() -> None:
+    with pytest.raises(ValueError, match="expected 0 for a pitch_kick"):
+        Disturbance("pitch_kick", 1.0, 0.2)
+
+
+def test_profile_yaw_is_bounded_like_a_control_request(tmp_path: Path) -> None:
+    edge = tmp_path / "edge.csv"
+    edge.write_text(f"t_s,theta_deg,psi_deg\n0,0,0\n5,10,{-MAX_PSI_REF_DEG}\n", encoding="utf-8")
+    assert CsvProfile(edge).at(5.0)[1] == pytest.approx(math.radians(-MAX_PSI_REF_DEG))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,theta_deg,psi_deg\n0,0,0\n5,10,3600.5\n", encoding="utf-8")
+    with pytest.raises(ProfileError, match=r"line 3: psi_deg 3600.5: expected a yaw reference "
+                       r"within \+-3600 deg"):
+        CsvProfile(bad)
+    with pytest.raises(RequestError, match=r"in \[-3600, 3600\]"):
+        validate_request({"cmd": "reference", "mode": "set", "psi_deg": 3600.5})
