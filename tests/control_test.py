@@ -524,3 +524,59 @@ def test_fuzz_multi_frame_requests_get_an_error_reply_and_change_nothing(
 ) -> None:
     assume(frames[0] != b"" or len(frames) > 2)  # [b"", payload] is a valid REQ envelope
     _assert_refused(frames)
+
+
+def test_a_junk_file_in_authorized_clients_is_skipped_with_a_warning_and_good_keys_kept(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    good = generate_keys(tmp_path / "keys")
+    auth = good["authorized"]
+    (auth / "junk.key").write_bytes(bytes(range(256)))
+    (auth / "truncated.key").write_text(
+        (auth / "client.key").read_text(encoding="utf-8")[:60], encoding="utf-8")
+    (auth / "notes.txt").write_text("not a key file: ignored", encoding="utf-8")
+    handler = Handler()
+    with caplog.at_level("WARNING", logger="aero_rt.control"), \
+            ControlServer("tcp://0.0.0.0:0", handler, curve_dir=tmp_path / "keys") as server:
+        assert sorted(p.name for p, _why in server.skipped_keys) == ["junk.key", "truncated.key"]
+        port = server.last_endpoint.rsplit(":", 1)[1]
+        pub, sec = zmq.auth.load_certificate(good["client_secret"])
+        srv, _ = zmq.auth.load_certificate(good["server_public"])
+        client = _dealer(f"tcp://127.0.0.1:{port}", curve_publickey=pub, curve_secretkey=sec,
+                         curve_serverkey=srv)
+        assert _exchange(server, client, [msgpack.packb({"cmd": "status"})],
+                         timeout_s=2.0) == {"ok": True, "cmd": "status"}
+        client.close()
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 2
+    assert any(str(auth / "junk.key") in w for w in warned)
+    assert any(str(auth / "truncated.key") in w for w in warned)
+
+
+def test_authorized_clients_with_no_good_key_is_one_clear_line(tmp_path: Path) -> None:
+    keys = generate_keys(tmp_path / "keys")
+    (keys["authorized"] / "client.key").write_bytes(b"\x00junk")
+    with pytest.raises(ControlError, match=r"no valid client public key .*1 skipped, e\.g\. "
+                                           r"client\.key") as info:
+        ControlServer("tcp://0.0.0.0:0", Handler(), curve_dir=tmp_path / "keys")
+    assert "\n" not in str(info.value)
+
+
+def test_a_reply_to_a_client_that_left_is_counted_not_lost_silently() -> None:
+    """ROUTER_MANDATORY: the reply to a client that disconnected between its request and
+    the loop's poll raises EHOSTUNREACH instead of vanishing, and is counted."""
+    handler = Handler()
+    with ControlServer("tcp://127.0.0.1:0", handler) as server:
+        client = _dealer(server.last_endpoint)
+        assert _exchange(server, client, [msgpack.packb({"cmd": "status"})]) == {
+            "ok": True, "cmd": "status"}
+        client.send(msgpack.packb({"cmd": "status"}))
+        sock = server._sock
+        assert sock is not None
+        assert sock.poll(2000, zmq.POLLIN)  # the request is queued in the server
+        client.close()
+        time.sleep(0.2)  # the disconnect reaches the server's I/O thread
+        assert server.poll() == 1
+        assert handler.calls == [{"cmd": "status"}] * 2
+        assert server.reply_drops == 1
+        assert server.reply_drops_by_cause == {"client gone": 1, "queue full": 0}
