@@ -7,12 +7,11 @@ Wire format (written down field by field in ``docs/telemetry.md``): two frames
 :data:`aero_rt.record.FIELDS` under its own name, and the loop's state
 ``rt_policy``, ``tripped`` and ``trip_reason`` (:data:`EXTRA_FIELDS`).
 
-:class:`Publisher` binds an XPUB socket with ``XPUB_NODROP``: a plain PUB socket drops
-silently at its high-water mark, whereas XPUB_NODROP makes the non-blocking send raise
-``zmq.Again``, so every dropped message is counted in :attr:`Publisher.drops` (the loop
-copies it into the record's ``drops`` field). The queue per subscriber is bounded by
-``SNDHWM``. With no subscriber, a send is discarded at the same cost; a slow subscriber
-fills its own queue and only causes drops; a vanished one costs nothing.
+:class:`Publisher` serves the stream to every subscriber with a queue of its own (ZeroMQ's
+wire protocol on a plain non-blocking TCP listener, so any ZeroMQ SUB socket reads it): a
+stalled subscriber loses its own newest messages and nobody else's, and every message that
+does not reach a subscriber is counted by cause (full queue, subscriber gone, discarded at
+close), as are the messages published with nobody subscribed. It binds loopback only.
 
 :class:`Subscriber` is the matching reader, used by the Rerun bridge
 (:mod:`aero_rt.viewer`) and the tests.
@@ -20,8 +19,15 @@ fills its own queue and only causes drops; a vanished one costs nothing.
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import fcntl
+import ipaddress
 import math
 import os
+import select
+import socket
+import struct
 import time
 from collections.abc import Mapping
 from typing import Any, Self
@@ -43,6 +49,7 @@ __all__ = [
     "Subscriber",
     "decode_message",
     "encode_payload",
+    "is_loopback",
     "zmq_reason",
 ]
 
@@ -142,17 +149,6 @@ def zmq_reason(exc: zmq.ZMQError) -> str:
     return os.strerror(exc.errno) if exc.errno else str(exc)
 
 
-def _bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
-    try:
-        sock.bind(endpoint)
-    except zmq.ZMQError as exc:
-        sock.close(linger=0)
-        raise StreamError(
-            f"{what} endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected a free "
-            "endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using it?)"
-        ) from None
-
-
 class _SocketOwner:
     """Owns one ZeroMQ socket: ``close()`` (linger 0, idempotent) and context-manager use."""
 
@@ -171,25 +167,168 @@ class _SocketOwner:
         self.close()
 
 
-class Publisher(_SocketOwner):
-    """Publishes one message per tick on an XPUB socket; never blocks, counts drops.
+#: ZMTP 3.0 greeting of a NULL-mechanism server (RFC 23): signature, version 3.0, "NULL",
+#: as-server 0, filler.
+_GREETING = b"\xff" + bytes(8) + b"\x7f" + bytes((3, 0)) + b"NULL".ljust(20, b"\0") + bytes(32)
+_READY_BODY = b"\x05READY" + bytes((11,)) + b"Socket-Type" + struct.pack(">I", 3) + b"PUB"
+_READY = bytes((0x04, len(_READY_BODY))) + _READY_BODY
+#: Peers allowed to talk to the stream: ZeroMQ SUB and XSUB sockets.
+_SUB_TYPES = (b"SUB", b"XSUB")
+#: Largest frame accepted from a subscriber (subscriptions are a topic long).
+_MAX_IN_FRAME = 4096
+#: Bytes read from one subscriber per publish at most (a chatty peer cannot stretch a tick).
+_MAX_READ = 4096
+#: A connection that has not finished its handshake after this long is closed, s.
+_HANDSHAKE_S = 5.0
+#: Connections accepted per publish at most.
+_MAX_ACCEPT = 8
+#: Messages handed to the kernel in one sendmsg call at most.
+_MAX_IOV = 64
+#: End offsets remembered per subscriber to count what the kernel still holds at close.
+_MAX_TRACKED = 1 << 16
+_SIOCOUTQ = 0x5411  # Linux: bytes in a socket's send queue not yet acknowledged by the peer
+
+
+def _frame(body: bytes, more: bool) -> bytes:
+    if len(body) <= 255:
+        return bytes((1 if more else 0, len(body))) + body
+    return bytes((3 if more else 2,)) + struct.pack(">Q", len(body)) + body
+
+
+def _tcp_address(endpoint: str) -> tuple[int, tuple[Any, ...]]:
+    """``tcp://HOST:PORT`` -> (address family, bind address); port ``0`` or ``*``: any."""
+    rest = endpoint.partition("://")[2]
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise StreamError(
+            f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:9872"
+        )
+    host = host.split(";")[-1].strip("[]")
+    if host in ("lo", "localhost"):
+        host = "127.0.0.1"
+    try:
+        port = 0 if port_text == "*" else int(port_text)
+        if not 0 <= port <= 65535:
+            raise ValueError
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        raise StreamError(
+            f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT with a loopback address "
+            "and a port number, e.g. tcp://127.0.0.1:9872"
+        ) from None
+    if addr.version == 6:
+        return socket.AF_INET6, (str(addr), port, 0, 0)
+    return socket.AF_INET, (str(addr), port)
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for ``tcp://`` on a loopback address or ``lo``, and for ``ipc://``/``inproc://``."""
+    scheme, sep, rest = endpoint.partition("://")
+    if not sep:
+        return False
+    if scheme in ("ipc", "inproc"):
+        return True
+    if scheme != "tcp":
+        return False
+    host, _, _port = rest.rpartition(":")
+    host = host.split(";")[-1]  # "tcp://src;dst:port" form: the bind side is after ';'
+    host = host.strip("[]")
+    if host in ("localhost", "lo"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class _Peer:
+    """One subscriber connection: its handshake, subscriptions and its own bounded queue."""
+
+    __slots__ = ("dropped", "ends", "fd", "greeted", "head_sent", "live", "out_bytes", "queue",
+                 "rbuf", "since", "sock", "subs")
+
+    def __init__(self, sock: socket.socket, now: float) -> None:
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.rbuf = bytearray()
+        self.greeted = False  # its 64-byte ZMTP greeting received
+        self.live = False  # greeting and READY received, a SUB or XSUB
+        self.since = now
+        self.subs: list[bytes] = []
+        self.queue: collections.deque[bytes] = collections.deque()
+        self.head_sent = 0  # bytes of queue[0] already in the kernel
+        self.dropped = 0
+        self.out_bytes = 0  # bytes handed to the kernel so far
+        self.ends: collections.deque[int] = collections.deque(maxlen=_MAX_TRACKED)
+
+
+class Publisher:
+    """Publishes one message per tick to every subscriber, each with its own queue; never
+    blocks, and counts every message that does not reach a subscriber, by cause.
+
+    The stream speaks ZeroMQ's wire protocol (ZMTP 3.0, NULL mechanism, a PUB socket) on a
+    plain non-blocking TCP listener, so any ZeroMQ SUB socket (PlotJuggler's, the viewer's,
+    :class:`Subscriber`) reads it unchanged. It does the fan-out itself instead of a ZeroMQ
+    XPUB socket because XPUB cannot do both things the loop needs: with ``XPUB_NODROP`` a
+    single stalled subscriber's full queue refuses the message for *every* subscriber (a
+    healthy viewer starved), and without it drops are silent, per subscriber. Here each
+    subscriber has a queue of at most ``sndhwm`` messages in front of its kernel socket
+    buffer; a full queue drops the new message for that subscriber only, and counts it.
 
     Parameters
     ----------
     endpoint : str
-        ZeroMQ endpoint to bind, e.g. ``tcp://127.0.0.1:9872`` (the ``[telemetry]``
-        ``pub_endpoint`` default, loopback).
+        ``tcp://HOST:PORT`` to bind on a loopback address (``127.0.0.1``, ``[::1]``,
+        ``localhost``); port ``0`` or ``*`` picks a free one (:attr:`last_endpoint`). The
+        stream has no authentication, so any other address is refused (an SSH tunnel
+        carries it off the machine).
     sndhwm : int
-        Send high-water mark: at most this many messages are queued per subscriber.
+        Messages queued per subscriber, in front of the kernel's socket buffer.
     topic : bytes
         First frame of every message.
+    max_subscribers : int
+        Connections served at once; more are accepted and closed at once (counted in
+        :attr:`refused_connections`).
+    sndbuf_bytes : int
+        Kernel send buffer per subscriber (``SO_SNDBUF``; Linux doubles it), which bounds
+        what a stalled subscriber holds beyond its queue: with the default 64 KiB, some 300
+        messages (left to the kernel's autotuning it grew to 4 MB, 10 000 messages, 3 min
+        at 50 Hz before the first drop). 0 leaves it to the kernel.
     context : zmq.Context, optional
-        Defaults to the process-wide instance.
+        Unused (the stream needs no ZeroMQ context); accepted for compatibility.
+
+    Attributes
+    ----------
+    sent : int
+        Messages published (every call of :meth:`publish` that encoded a message).
+    drops : int
+        Messages that did not reach a subscriber that was there, summed over subscribers:
+        ``dropped_slow + dropped_gone + dropped_at_close``. The loop records it per tick.
+    dropped_slow : int
+        Dropped because that subscriber's queue was full (it reads slower than 50 Hz).
+    dropped_gone : int
+        Queued for a subscriber that disconnected before they were sent.
+    dropped_at_close : int
+        Still queued (not yet in the kernel) when the stream closed, after one last
+        non-blocking flush: discarded.
+    in_kernel_at_close : int
+        Messages fully handed to the kernel but not yet acknowledged by the subscriber's
+        side when the stream closed: the kernel still delivers them if the subscriber reads
+        on (counted apart: not lost unless it never reads).
+    no_subscriber : int
+        Messages published while no subscriber was subscribed (nobody to lose them).
+    refused_connections, bad_peers : int
+        Connections closed because :attr:`max_subscribers` were connected, and because
+        they did not follow the protocol (not a SUB, no handshake within 5 s, oversized
+        frames).
 
     Notes
     -----
-    Real-time safe in the ros2_control sense: :meth:`publish` returns ``False`` instead of
-    waiting. The socket does its I/O in ZeroMQ's own thread.
+    Real-time safe in the ros2_control sense: :meth:`publish` does a bounded amount of
+    non-blocking socket work (one ``poll``, at most 8 accepts, one read per readable
+    subscriber, one ``sendmsg`` per subscriber with something queued) and returns ``False``
+    instead of waiting. Queued messages move to the kernel on each call, so the loop's
+    tick drives the stream; :meth:`flush` does the same between ticks.
     """
 
     def __init__(
@@ -198,26 +337,94 @@ class Publisher(_SocketOwner):
         sndhwm: int = 1000,
         topic: bytes = DEFAULT_TOPIC,
         *,
+        max_subscribers: int = 32,
+        sndbuf_bytes: int = 65536,
         context: zmq.Context[Any] | None = None,
     ) -> None:
-        if sndhwm < 1:
-            raise StreamError(f"telemetry sndhwm: expected an integer >= 1, got {sndhwm!r}")
+        if isinstance(sndhwm, bool) or not isinstance(sndhwm, int) or not 1 <= sndhwm <= 100_000:
+            raise StreamError(
+                f"telemetry sndhwm: expected an integer >= 1 and <= 100000, got {sndhwm!r}"
+            )
+        if not 1 <= len(topic) <= 255:
+            raise StreamError(f"telemetry topic {topic!r}: expected 1 to 255 bytes")
         self.endpoint = endpoint
         self.topic = bytes(topic)
-        self.drops = 0
+        self.sndhwm = int(sndhwm)
+        self.max_subscribers = int(max_subscribers)
+        self.sndbuf_bytes = int(sndbuf_bytes)
         self.sent = 0
-        ctx = context or zmq.Context.instance()
-        sock: zmq.Socket[Any] = ctx.socket(zmq.XPUB)
-        sock.setsockopt(zmq.SNDHWM, int(sndhwm))
-        sock.setsockopt(zmq.XPUB_NODROP, 1)
-        sock.setsockopt(zmq.LINGER, 0)
-        _bind(sock, endpoint, "telemetry")
-        self._sock: zmq.Socket[Any] | None = sock
+        self.dropped_slow = 0
+        self.dropped_gone = 0
+        self.dropped_at_close = 0
+        self.in_kernel_at_close = 0
+        self.no_subscriber = 0
+        self.refused_connections = 0
+        self.bad_peers = 0
+        self._peers: dict[int, _Peer] = {}
+        self._topic_frame = _frame(self.topic, more=True)
         self._packer = msgpack.Packer(use_bin_type=True)
-        self.last_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        scheme = endpoint.partition("://")[0]
+        if scheme != "tcp":
+            raise StreamError(
+                f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT on loopback, e.g. "
+                "tcp://127.0.0.1:9872"
+            )
+        if not is_loopback(endpoint):
+            raise StreamError(
+                f"telemetry endpoint '{endpoint}': refusing to publish off loopback (the stream "
+                "has no authentication: anyone reaching it could read every tick and load the "
+                "loop with connections); bind tcp://127.0.0.1:PORT and carry it with an SSH "
+                "tunnel (ssh -L 9872:127.0.0.1:9872 lab-pc)"
+            )
+        family, address = _tcp_address(endpoint)
+        listener = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            listener.bind(address)
+            listener.listen(64)
+            listener.setblocking(False)
+        except OSError as exc:
+            listener.close()
+            raise StreamError(
+                f"telemetry endpoint '{endpoint}': cannot bind ({exc.strerror}); expected a free "
+                "endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using it?)"
+            ) from None
+        self._listener: socket.socket | None = listener
+        host, port = listener.getsockname()[:2]
+        self.last_endpoint = f"tcp://[{host}]:{port}" if family == socket.AF_INET6 else (
+            f"tcp://{host}:{port}")
+        self._poller = select.poll()
+        self._poller.register(listener.fileno(), select.POLLIN)
 
+    # ------------------------------------------------------------------ counters
+    @property
+    def drops(self) -> int:
+        """Messages lost for subscribers that were there (see the class docstring)."""
+        return self.dropped_slow + self.dropped_gone + self.dropped_at_close
+
+    @property
+    def connections(self) -> int:
+        """Connections open now (subscribed or not, handshake done or not)."""
+        return len(self._peers)
+
+    @property
+    def subscribers(self) -> int:
+        """Subscribers connected and subscribed to :attr:`topic` now."""
+        return sum(1 for p in self._peers.values() if self._wants(p))
+
+    def counts(self) -> dict[str, int]:
+        """Every counter by name, for the run summary."""
+        return {
+            "sent": self.sent, "no_subscriber": self.no_subscriber,
+            "dropped_slow": self.dropped_slow, "dropped_gone": self.dropped_gone,
+            "dropped_at_close": self.dropped_at_close,
+            "in_kernel_at_close": self.in_kernel_at_close,
+            "refused_connections": self.refused_connections, "bad_peers": self.bad_peers,
+        }
+
+    # ------------------------------------------------------------------ the tick's call
     def publish(self, row: Any, extra: Mapping[str, Any] | None = None) -> bool:
-        """Send one tick without blocking.
+        """Send one tick to every subscriber without blocking.
 
         Parameters
         ----------
@@ -229,29 +436,258 @@ class Publisher(_SocketOwner):
         Returns
         -------
         bool
-            ``True`` if queued (or discarded for lack of subscribers), ``False`` if dropped
-            because a subscriber's queue is full; then :attr:`drops` is incremented.
+            ``True`` if every subscriber got it queued (or there was none), ``False`` if it
+            was dropped for at least one subscriber whose queue was full (counted in
+            :attr:`dropped_slow`, once per such subscriber), or could not be encoded or the
+            stream is closed.
         """
-        sock = self._sock
-        if sock is None:
-            self.drops += 1
+        if self._listener is None:
             return False
-        # Subscription messages arrive on the XPUB socket; drain them so they never pile up.
-        while int(sock.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
-            sock.recv(zmq.NOBLOCK)
+        self._service()
         try:
-            data = self._packer.pack(encode_payload(row, extra))
+            data = self._topic_frame + _frame(self._packer.pack(encode_payload(row, extra)), False)
         except (TypeError, ValueError, OverflowError):
-            self.drops += 1
-            return False
-        try:
-            sock.send_multipart((self.topic, data), flags=zmq.NOBLOCK)
-        except zmq.Again:
-            self.drops += 1
+            self._packer.reset()
             return False
         self.sent += 1
+        ok = True
+        anyone = False
+        for peer in self._peers.values():
+            if not self._wants(peer):
+                continue
+            anyone = True
+            if len(peer.queue) >= self.sndhwm:
+                peer.dropped += 1
+                self.dropped_slow += 1
+                ok = False
+            else:
+                peer.queue.append(data)
+        if not anyone:
+            self.no_subscriber += 1
+        self._flush_all()
+        return ok
+
+    def flush(self) -> None:
+        """Serve connections and hand queued messages to the kernel, without blocking (what
+        :meth:`publish` does before and after queueing; for use between ticks)."""
+        if self._listener is not None:
+            self._service()
+            self._flush_all()
+
+    def close(self) -> None:
+        """One last non-blocking flush, then close; what is still queued is counted in
+        :attr:`dropped_at_close`, what the kernel holds unread in
+        :attr:`in_kernel_at_close`. Idempotent."""
+        if self._listener is None:
+            return
+        self._flush_all()
+        for peer in list(self._peers.values()):
+            self.dropped_at_close += len(peer.queue)
+            self.in_kernel_at_close += self._unacked(peer)
+            peer.queue.clear()
+            self._drop_peer(peer)
+        self._listener.close()
+        self._listener = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+    def _wants(self, peer: _Peer) -> bool:
+        return peer.live and any(self.topic.startswith(s) for s in peer.subs)
+
+    def _service(self) -> None:
+        """Accept, read handshakes and subscriptions, close dead or stuck connections."""
+        assert self._listener is not None
+        now = time.monotonic()
+        events = self._poller.poll(0)
+        for fd, ev in events:
+            if fd == self._listener.fileno():
+                self._accept(now)
+                continue
+            peer = self._peers.get(fd)
+            if peer is None:
+                continue
+            if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
+                self._read(peer)
+        for peer in [p for p in self._peers.values()
+                     if not p.live and now - p.since > _HANDSHAKE_S]:
+            self.bad_peers += 1
+            self._drop_peer(peer)
+
+    def _accept(self, now: float) -> None:
+        assert self._listener is not None
+        for _ in range(_MAX_ACCEPT):
+            try:
+                conn, _addr = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. EMFILE: leave it in the backlog for a later tick
+                return
+            if len(self._peers) >= self.max_subscribers:
+                self.refused_connections += 1
+                conn.close()
+                continue
+            conn.setblocking(False)
+            with contextlib.suppress(OSError):
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                if self.sndbuf_bytes > 0:
+                    conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.sndbuf_bytes)
+            peer = _Peer(conn, now)
+            try:
+                conn.send(_GREETING + _READY)  # 90 bytes into an empty buffer: all of it
+            except OSError:
+                conn.close()
+                continue
+            self._peers[peer.fd] = peer
+            self._poller.register(peer.fd, select.POLLIN)
+
+    def _read(self, peer: _Peer) -> None:
+        try:
+            data = peer.sock.recv(_MAX_READ)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:  # the subscriber went away
+            self._gone(peer)
+            return
+        peer.rbuf += data
+        if not self._parse(peer):
+            self.bad_peers += 1
+            self._gone(peer)
+
+    def _parse(self, peer: _Peer) -> bool:
+        """Consume the greeting, then complete frames of ``peer.rbuf``; False on a
+        protocol violation."""
+        buf = peer.rbuf
+        if not peer.greeted:
+            if len(buf) >= 10 and (buf[0] != 0xFF or not buf[9] & 1):
+                return False  # no ZMTP signature
+            if len(buf) < 64:
+                return True
+            if buf[10] < 3 or bytes(buf[12:32]).rstrip(b"\0") != b"NULL":
+                return False  # ZMTP < 3, or a security mechanism this stream does not offer
+            del buf[:64]
+            peer.greeted = True
+        pos = 0
+        while len(buf) - pos >= 2:
+            flags = buf[pos]
+            if flags & 0x02:
+                if len(buf) - pos < 9:
+                    break
+                size = struct.unpack_from(">Q", buf, pos + 1)[0]
+                head = 9
+            else:
+                size, head = buf[pos + 1], 2
+            if size > _MAX_IN_FRAME:
+                return False
+            if len(buf) - pos < head + size:
+                break
+            body = bytes(buf[pos + head : pos + head + size])
+            pos += head + size
+            if flags & 0x04:
+                if not self._command(peer, body):
+                    return False
+            elif not peer.live:
+                return False  # a message before READY
+            elif body[:1] == b"\x01":
+                peer.subs.append(body[1:])
+            elif body[:1] == b"\x00" and body[1:] in peer.subs:
+                peer.subs.remove(body[1:])
+        del buf[:pos]
         return True
 
+    def _command(self, peer: _Peer, body: bytes) -> bool:
+        if not body:
+            return False
+        name = body[1 : 1 + body[0]]
+        rest = body[1 + body[0] :]
+        if name == b"READY":
+            props = _properties(rest)
+            if props is None or props.get(b"socket-type") not in _SUB_TYPES:
+                return False
+            peer.live = True
+        elif name == b"SUBSCRIBE":  # ZMTP 3.1 form
+            peer.subs.append(rest)
+        elif name == b"CANCEL":
+            if rest in peer.subs:
+                peer.subs.remove(rest)
+        elif name == b"PING":  # heartbeat: answer with its context, as ZMTP 3.1 says
+            pong = b"\x04PONG" + rest[2:]
+            # ahead of the queued messages, never inside one already half sent
+            peer.queue.insert(1 if peer.head_sent else 0, bytes((0x04, len(pong))) + pong)
+        elif name == b"ERROR":
+            return False
+        return True
+
+    def _flush_all(self) -> None:
+        for peer in list(self._peers.values()):
+            if peer.queue:
+                self._flush(peer)
+
+    def _flush(self, peer: _Peer) -> None:
+        q = peer.queue
+        bufs = [memoryview(q[0])[peer.head_sent :]]
+        for i in range(1, min(len(q), _MAX_IOV)):
+            bufs.append(memoryview(q[i]))
+        try:
+            n = peer.sock.sendmsg(bufs)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._gone(peer)
+            return
+        peer.out_bytes += n
+        n += peer.head_sent
+        while q and n >= len(q[0]):
+            n -= len(q[0])
+            q.popleft()
+            peer.ends.append(peer.out_bytes - n)
+        peer.head_sent = n
+
+    def _unacked(self, peer: _Peer) -> int:
+        """Messages in the kernel the subscriber's side has not acknowledged yet."""
+        try:
+            buf = fcntl.ioctl(peer.fd, _SIOCOUTQ, b"\0\0\0\0")
+        except OSError:
+            return 0
+        pending = struct.unpack("i", buf)[0]
+        acked = peer.out_bytes - pending
+        return sum(1 for end in peer.ends if end > acked)
+
+    def _gone(self, peer: _Peer) -> None:
+        self.dropped_gone += len(peer.queue)
+        peer.queue.clear()
+        self._drop_peer(peer)
+
+    def _drop_peer(self, peer: _Peer) -> None:
+        with contextlib.suppress(KeyError, ValueError):
+            self._poller.unregister(peer.fd)
+        self._peers.pop(peer.fd, None)
+        peer.sock.close()
+
+
+def _properties(data: bytes) -> dict[bytes, bytes] | None:
+    """ZMTP metadata: name-length, name, 4-byte value-length, value; names lower-cased."""
+    out: dict[bytes, bytes] = {}
+    pos = 0
+    while pos < len(data):
+        n = data[pos]
+        name = data[pos + 1 : pos + 1 + n]
+        pos += 1 + n
+        if pos + 4 > len(data):
+            return None
+        (size,) = struct.unpack_from(">I", data, pos)
+        pos += 4
+        if pos + size > len(data):
+            return None
+        out[name.lower()] = data[pos : pos + size]
+        pos += size
+    return out
 
 
 class Subscriber(_SocketOwner):

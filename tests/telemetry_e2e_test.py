@@ -301,18 +301,23 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     drops = rec["drops"]
     assert drops[-1] > 0 and np.all(np.diff(drops) >= 0)  # counted, visible in the record
     assert got == sorted(got) and len(set(got)) == len(got)
-    # the record's last row says how many were dropped before its own message; the run's
-    # summary line gives the total including that last message
-    total = int(run.stdout.split(" dropped")[0].rsplit(", ", 1)[1])
-    assert total - drops[-1] in (0, 1)
-    # every message after the subscriber joined (tick got[0]) was delivered or counted,
-    # except those still in ZeroMQ's queue when the run closed its socket (linger 0): at
-    # most sndhwm (10) plus the I/O thread's 8 KiB output batch (28 messages of ~290 B)
-    published_after_join = len(rec) - got[0]
-    unsent_at_close = published_after_join - len(got) - total
-    print(f"\nlockstep: {len(rec)} ticks, joined at {got[0]}, delivered {len(got)}, "
-          f"dropped {total}, discarded at close {unsent_at_close}")
-    assert 0 <= unsent_at_close <= 10 + 8192 // 290
+    # the summary counts every message by cause; with one subscriber, each message
+    # published while it was subscribed was delivered, or dropped at its full queue, or
+    # discarded at close: exactly, nothing uncounted (an XPUB socket discarded up to
+    # sndhwm plus its 8 KiB output batch at close without counting them)
+    m = re.search(r"run: telemetry: (\d+) messages published, (\d+) dropped for a subscriber "
+                  r"\((\d+) at a full queue: a slow subscriber, (\d+) queued for one that left, "
+                  r"(\d+) discarded at close; (\d+) more were still in the kernel at close\), "
+                  r"(\d+) with no subscriber", run.stdout)
+    assert m, run.stdout
+    published, dropped, slow, gone, at_close, in_kernel, nobody = map(int, m.groups())
+    assert dropped == slow + gone + at_close and gone == 0
+    assert published - nobody == len(got) + slow + at_close
+    assert 0 < at_close <= 10  # sndhwm
+    assert drops[-1] <= slow  # the record's last row: dropped before its own message
+    print(f"\nlockstep: {len(rec)} ticks, {published} published, {nobody} before the "
+          f"subscriber joined, delivered {len(got)}, dropped {slow} at the full queue, "
+          f"{at_close} discarded at close ({in_kernel} still in the kernel at close)")
 
 
 @pytest.mark.realtime

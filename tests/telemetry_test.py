@@ -117,14 +117,18 @@ def test_without_subscribers_every_publish_succeeds_and_nothing_is_dropped() -> 
 def test_stalled_subscriber_drops_are_counted_exactly_and_only_dropped_ticks_are_missing() -> None:
     """A reader that does not read: the queue fills (SNDHWM), sends fail instead of
     blocking, each failure is counted; once the reader drains, it holds exactly the
-    ticks whose publish returned True, in order (the oldest are kept)."""
+    ticks whose publish returned True, in order (the oldest are kept). The publisher moves
+    its queue to the kernel on each call (the loop's tick), so the drain calls flush()."""
     n = 20000
     with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
         sub = _raw_sub(pub.last_endpoint, rcvhwm=1)
         _join(pub, sub)
         ok = np.array([pub.publish(_row(k)) for k in range(n)])
         got = []
-        while sub.poll(300):
+        while True:
+            pub.flush()
+            if not sub.poll(300):
+                break
             got.append(msgpack.unpackb(sub.recv_multipart()[1])["tick"])
         sub.close()
     assert pub.drops > 0
@@ -249,3 +253,61 @@ def test_the_docs_list_every_stream_field_with_its_unit() -> None:
         assert rows, f"docs/telemetry.md has no table row for {name}"
         if unit:
             assert f"| {unit} |" in rows[0], f"{name}: unit {unit} not in {rows[0]!r}"
+
+
+@pytest.mark.parametrize("endpoint", ["tcp://0.0.0.0:0", "tcp://*:0", "tcp://10.1.2.3:9872"])
+def test_the_stream_refuses_to_bind_off_loopback_saying_why(endpoint: str) -> None:
+    with pytest.raises(StreamError, match=r"refusing to publish off loopback \(the stream has no "
+                                          r"authentication.*SSH tunnel"):
+        Publisher(endpoint)
+
+
+def test_run_pub_off_loopback_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    from aero_rt.cli import main
+
+    rc = main(["run", "--lockstep", "--duration", "1", "--disturb", "none", "--quiet",
+               "--pub", "tcp://0.0.0.0:9872"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith("aero-rt run: error: telemetry endpoint 'tcp://0.0.0.0:9872': "
+                             "refusing to publish off loopback")
+
+
+def test_publisher_on_ipv6_loopback_serves_a_zeromq_subscriber() -> None:
+    with Publisher("tcp://[::1]:0") as pub:
+        assert pub.last_endpoint.startswith("tcp://[::1]:")
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.setsockopt(zmq.IPV6, 1)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, DEFAULT_TOPIC)
+        sub.connect(pub.last_endpoint)
+        _join(pub, sub)
+        assert pub.publish(_row(3))
+        assert sub.poll(2000)
+        assert decode_message(sub.recv_multipart())["tick"] == 3
+        sub.close()
+
+
+def test_peers_that_are_not_subscribers_are_closed_and_counted() -> None:
+    """A raw TCP client that sends junk (closed and counted as a bad peer) and a ZeroMQ
+    PUSH socket (the wrong socket type: whichever side sees the mismatch first closes it):
+    both are gone, and a real subscriber is served meanwhile."""
+    with Publisher("tcp://127.0.0.1:0") as pub:
+        port = int(pub.last_endpoint.rsplit(":", 1)[1])
+        junk = socket.create_connection(("127.0.0.1", port))
+        junk.sendall(b"GET / HTTP/1.1\r\n\r\n")
+        push = zmq.Context.instance().socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 0)
+        push.connect(pub.last_endpoint)
+        sub = _raw_sub(pub.last_endpoint)
+        _join(pub, sub)
+        deadline = time.monotonic() + 5.0
+        while pub.connections > 1 and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert pub.connections == 1 and pub.subscribers == 1 and pub.bad_peers >= 1
+        assert pub.publish(_row(4)) and sub.poll(2000)
+        assert decode_message(sub.recv_multipart())["tick"] == 4
+        junk.close()
+        push.close()
+        sub.close()

@@ -284,8 +284,15 @@ def run(args: argparse.Namespace) -> int:
             r.close()
     _print_summary(result, plan, out)
     if publisher is not None:
-        print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
-              "(queue full: a slow subscriber)", file=out)
+        c = publisher.counts()
+        print(f"run: telemetry: {c['sent']} messages published, {publisher.drops} dropped for a "
+              f"subscriber ({c['dropped_slow']} at a full queue: a slow subscriber, "
+              f"{c['dropped_gone']} queued for one that left, {c['dropped_at_close']} discarded "
+              f"at close; {c['in_kernel_at_close']} more were still in the kernel at close), "
+              f"{c['no_subscriber']} with no subscriber", file=out)
+    if control is not None:
+        print(f"run: control: {control.served} requests served, {control.rejected} refused, "
+              f"{control.reply_drops} replies dropped", file=out)
     if args.record:
         print(f"run: record {args.record} ({result.ticks} rows)", file=out)
     if result.exception is not None and getattr(args, "debug", False):
