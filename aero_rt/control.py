@@ -34,6 +34,7 @@ from drivers.base import MAX_DISTURBANCE_DURATION_S, MAX_DISTURBANCE_TORQUE_NM, 
 __all__ = [
     "COMMANDS",
     "DISTURBANCE_KINDS",
+    "HANDSHAKE_IVL_MS",
     "MAX_DURATION_S",
     "MAX_KICK_RAD_S",
     "MAX_REQUEST_BYTES",
@@ -45,6 +46,7 @@ __all__ = [
     "is_loopback",
     "load_authorized_keys",
     "parse_request",
+    "raise_open_file_limit",
     "send_request",
     "validate_request",
 ]
@@ -330,6 +332,40 @@ def load_authorized_keys(directory: str | Path) -> tuple[frozenset[bytes], list[
     return frozenset(keys), skipped
 
 
+#: A connection that has not finished ZeroMQ's handshake within this long is closed, ms
+#: (ZeroMQ's default is 30 s): idle connections cannot hold the process's file
+#: descriptors, and a CURVE handshake takes a few round trips.
+HANDSHAKE_IVL_MS = 2000
+
+
+def raise_open_file_limit() -> tuple[int, int]:
+    """Raise the soft open-file limit (RLIMIT_NOFILE) to the hard limit.
+
+    Every connection to the control socket or the stream holds a file descriptor of this
+    process. At a soft limit of 1024 (the usual default), about 1000 idle loopback
+    connections exhausted it: ZeroMQ could no longer accept, and status requests went
+    unanswered while they were held. The hard limit is usually far higher (systemd gives
+    services 524288). An unlimited hard limit raises the soft one to 1 048 576.
+
+    Returns
+    -------
+    (int, int)
+        The soft limit before and after.
+    """
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        except (ValueError, OSError) as exc:  # e.g. above the kernel's nr_open
+            log.warning("cannot raise the open-file limit from %d to %d (%s)", soft, target, exc)
+            return soft, soft
+        return soft, target
+    return soft, soft
+
+
 class _KeySet:
     """The authenticator's credentials provider: a fixed set of Z85 public keys."""
 
@@ -369,6 +405,9 @@ class ControlServer:
         Counters: valid requests handled, invalid ones refused, handler exceptions turned
         into error replies, replies that could not be queued (``ROUTER_MANDATORY``: none
         vanishes uncounted).
+    open_file_limit : int
+        The process's soft open-file limit after :func:`raise_open_file_limit`, which
+        the server calls (idle connections must not exhaust it).
     reply_drops_by_cause : dict
         ``reply_drops`` by cause: ``client gone`` (it disconnected before its reply),
         ``queue full`` (it does not read its replies), or another ZeroMQ reason.
@@ -401,6 +440,7 @@ class ControlServer:
         self.endpoint = endpoint
         self.handler = handler
         self.max_per_poll = int(max_per_poll)
+        self.open_file_limit = raise_open_file_limit()[1]
         self.served = 0
         self.rejected = 0
         self.handler_errors = 0
@@ -417,6 +457,7 @@ class ControlServer:
         # a reply that cannot be routed (the client left) or queued (its queue is full)
         # raises instead of vanishing, so it is counted (reply_drops)
         sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)
         if curve_dir is not None:
             from zmq.auth.thread import ThreadAuthenticator
 

@@ -9,6 +9,9 @@ import argparse
 import contextlib
 import functools
 import math
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,6 +28,7 @@ from aero_rt import cli
 from aero_rt.commands import inject
 from aero_rt.control import (
     COMMANDS,
+    HANDSHAKE_IVL_MS,
     MAX_REQUEST_BYTES,
     ControlError,
     ControlServer,
@@ -580,3 +584,54 @@ def test_a_reply_to_a_client_that_left_is_counted_not_lost_silently() -> None:
         assert handler.calls == [{"cmd": "status"}] * 2
         assert server.reply_drops == 1
         assert server.reply_drops_by_cause == {"client gone": 1, "queue full": 0}
+
+
+_IDLE_SERVER = """
+import resource, sys, time
+resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]), int(sys.argv[2])))
+from aero_rt.control import ControlServer
+srv = ControlServer("tcp://127.0.0.1:0", lambda c: {"ok": True, "cmd": c["cmd"]})
+print(srv.last_endpoint, srv.open_file_limit, flush=True)
+end = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < end:  # the loop's call, at 50 Hz
+    srv.poll()
+    time.sleep(0.02)
+srv.close()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("soft", "hard", "limit_after", "wait_s"), [
+    # the soft limit is raised to the hard one: served at once
+    (256, 4096, 4096, 2.0),
+    # no room to raise it: idle connections are closed after the handshake interval
+    (256, 256, 256, 2.0 * HANDSHAKE_IVL_MS / 1000.0),
+])
+def test_idle_connections_past_the_open_file_limit_do_not_block_status(
+    soft: int, hard: int, limit_after: int, wait_s: float
+) -> None:
+    """300 real idle TCP connections (connected, never a byte sent) against a server whose
+    soft open-file limit is 256, held while a status request is sent. Before, ZeroMQ could
+    not accept anything more (EMFILE) and the request got no reply for as long as they
+    were held (30 s at least: ZeroMQ's default handshake interval)."""
+    server = subprocess.Popen(
+        [sys.executable, "-c", _IDLE_SERVER, str(soft), str(hard), "20"],
+        stdout=subprocess.PIPE, text=True)
+    idle: list[socket.socket] = []
+    try:
+        assert server.stdout is not None
+        endpoint, limit = server.stdout.readline().split()
+        assert int(limit) == limit_after
+        port = int(endpoint.rsplit(":", 1)[1])
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(300)]
+        t0 = time.monotonic()
+        reply = send_request(endpoint, {"cmd": "status"}, timeout_s=wait_s)
+        assert reply == {"ok": True, "cmd": "status"}
+        assert time.monotonic() - t0 <= wait_s
+        # the idle connections are still open on this side: they were held throughout
+        assert all(s.fileno() >= 0 for s in idle)
+    finally:
+        for s in idle:
+            s.close()
+        server.kill()
+        server.wait()
