@@ -207,8 +207,12 @@ class AeroDriver(ABC):
         """Return one measurement."""
 
     @abstractmethod
-    def _write(self, v_pitch: float, v_yaw: float) -> None:
-        """Apply already-clamped voltages."""
+    def _write(self, v_pitch: float, v_yaw: float) -> tuple[float, float] | None:
+        """Apply already-clamped voltages.
+
+        Returns ``None`` when they were applied, or the voltages the device is known to
+        apply instead (a backend whose command was not acknowledged: the last
+        acknowledged ones); :meth:`write` returns and records those."""
 
     @abstractmethod
     def _set_amplifiers(self, on: bool) -> None:
@@ -279,7 +283,8 @@ class AeroDriver(ABC):
         return m
 
     def write(self, v_pitch: float, v_yaw: float) -> tuple[float, float]:
-        """Clamp to the voltage limit and apply; returns the voltages actually applied.
+        """Clamp to the voltage limit and apply; returns the voltages actually applied
+        (after a command the device did not acknowledge: the ones it is known to hold).
 
         A non-finite voltage is applied as 0 V (and reported as clamped).
         """
@@ -293,7 +298,9 @@ class AeroDriver(ABC):
         cp = min(max(vp, -lim), lim)
         cy = min(max(vy, -lim), lim)
         self._clamped = cp != v_pitch or cy != v_yaw
-        self._write(cp, cy)
+        instead = self._write(cp, cy)
+        if instead is not None:  # not acknowledged: report what the device holds
+            cp, cy = instead
         self.last_applied = (cp, cy)
         return cp, cy
 

@@ -143,6 +143,11 @@ class AeroNodes:
         else:
             sim.deactivate()
 
+    def power_on(self) -> None:
+        """The panel restarts: every encoder counter reads 0 again (presets lost)."""
+        pitch, yaw = self._true_counts(self.sim.read())
+        self._offset = [0, 0, -pitch, -yaw]
+
     def advance(self) -> None:
         """Let the simulated plant catch up with the clock (no frame exchanged)."""
         self.sim.read()
@@ -247,6 +252,13 @@ class BridgeEmulator:
     def served_s(self) -> float | None:
         """Time since the first valid host message, s (``None`` before it)."""
         return None if self._t_first is None else self._clock() - self._t_first
+
+    def reset(self) -> None:
+        """The bridge reboots (a brown-out, its reset button): its microsecond clock starts
+        again at 0 and the panel's encoder counters at 0, the host's presets lost."""
+        self._t0 = self._clock()
+        self._t_us_start = 0
+        self.nodes.power_on()
 
     def stall(self) -> None:
         """Stop answering from now on (the port stays open)."""

@@ -47,6 +47,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import select
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -86,6 +87,7 @@ __all__ = [
     "Qflex2SerialDriver",
     "SerialTransport",
     "Transport",
+    "WriteTimeout",
     "parse_vid_pid",
 ]
 
@@ -96,6 +98,11 @@ __all__ = [
 MAX_WIRE_OUTAGE_S = 0.5
 
 log = logging.getLogger(__name__)
+
+#: Largest step of the bridge's microsecond clock between two replies taken as real, us:
+#: longer than any gap the driver tolerates (MAX_WIRE_OUTAGE_S, the open handshake's
+#: open_timeout_ms), far shorter than the 71.6 min a clock that restarted at 0 reads as.
+_MAX_CLOCK_STEP_US = 10_000_000
 
 #: Measurement.status bit: no fresh reply this tick (the sample is the previous one).
 STATUS_NO_REPLY = 0x100
@@ -135,13 +142,36 @@ class Transport(ABC):
 
 
 class SerialTransport(Transport):
-    """A serial port through pyserial (``serial_for_url``: device paths and pyserial URLs)."""
+    """A serial port through pyserial (``serial_for_url``: device paths and pyserial URLs).
 
-    def __init__(self, port: str, baudrate: int = 1_000_000) -> None:
+    Parameters
+    ----------
+    port : str
+        Device path or pyserial URL.
+    baudrate : int
+        Line speed (a pseudo-terminal ignores it).
+    write_timeout_s : float
+        Longest a write may block when the bridge does not read: the driver's reply
+        budget per transaction (``timeout_ms``, 5 ms), so one tick cannot be held for
+        many periods (pyserial's 0.5 s held it for 25).
+
+    Notes
+    -----
+    The port's pyserial ``timeout`` stays 0 (non-blocking): :meth:`read` waits for data
+    with ``select`` on the port's descriptor. Setting pyserial's ``timeout`` reconfigures
+    the port (``tcsetattr`` and an ``flock``) every time, and the remaining time of a
+    transaction changes on every call (463 ``flock`` calls for 462 transactions).
+    Transports without a descriptor (pyserial URL handlers) set it only when it changes.
+    """
+
+    def __init__(self, port: str, baudrate: int = 1_000_000, write_timeout_s: float = 0.005
+                 ) -> None:
         self.name = port
         self.port = port
         self.baudrate = baudrate
+        self.write_timeout_s = float(write_timeout_s)
         self._ser: Any = None
+        self._fd: int | None = None
         self._timeout: float | None = None
 
     def open(self) -> None:
@@ -149,8 +179,8 @@ class SerialTransport(Transport):
 
         try:
             self._ser = serial.serial_for_url(
-                self.port, baudrate=self.baudrate, timeout=0.0, write_timeout=0.5,
-                exclusive=True,
+                self.port, baudrate=self.baudrate, timeout=0.0,
+                write_timeout=self.write_timeout_s, exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceMissing(
@@ -158,6 +188,10 @@ class SerialTransport(Transport):
                 "that the bridge is plugged in and that you may use the port (dialout group)"
             ) from None
         self._timeout = 0.0
+        try:
+            self._fd = int(self._ser.fileno())
+        except (AttributeError, OSError, ValueError, serial.SerialException):
+            self._fd = None
         self._ser.reset_input_buffer()
 
     def close(self) -> None:
@@ -165,6 +199,7 @@ class SerialTransport(Transport):
             with contextlib.suppress(Exception):  # closing a port that is already gone
                 self._ser.close()
             self._ser = None
+            self._fd = None
 
     def _gone(self, exc: BaseException) -> DeviceMissing:
         return DeviceMissing(
@@ -180,9 +215,10 @@ class SerialTransport(Transport):
         try:
             self._ser.write(data)
         except serial.SerialTimeoutException:
-            raise DriverTimeout(
-                f"serial port {self.port}: write timed out; the bridge is not reading "
-                "(check the bridge firmware and the baud rate)"
+            raise WriteTimeout(
+                f"serial port {self.port}: write timed out after "
+                f"{1e3 * self.write_timeout_s:g} ms; the bridge is not reading (check the "
+                "bridge firmware and the baud rate)"
             ) from None
         except (serial.SerialException, OSError) as exc:
             raise self._gone(exc) from None
@@ -190,16 +226,28 @@ class SerialTransport(Transport):
     def read(self, size: int, timeout_s: float) -> bytes:
         import serial
 
-        if self._ser is None:
+        ser = self._ser
+        if ser is None:
             raise DeviceMissing(f"serial port {self.port}: not open")
         t = max(0.0, timeout_s)
         try:
-            if t != self._timeout:
-                self._ser.timeout = t
-                self._timeout = t
-            return bytes(self._ser.read(size))
+            if self._fd is None:  # no descriptor to wait on: pyserial waits
+                if t != self._timeout:
+                    ser.timeout = t
+                    self._timeout = t
+                return bytes(ser.read(size))
+            data = ser.read(size)  # timeout 0: what has arrived
+            if data or t == 0.0:
+                return bytes(data)
+            ready, _, _ = select.select([self._fd], [], [], t)
+            return bytes(ser.read(size)) if ready else b""
         except (serial.SerialException, OSError) as exc:
             raise self._gone(exc) from None
+
+
+class WriteTimeout(DriverTimeout):
+    """A write to the bridge did not complete within its budget (counted, tolerated up to
+    ``max_bad`` like a missing reply)."""
 
 
 class HidTransport(Transport):
@@ -374,6 +422,7 @@ class Qflex2Driver(AeroDriver):
     def _reset_counters(self) -> None:
         self.transactions = 0
         self.timeouts = 0
+        self.write_timeouts = 0
         self.stale_replies = 0
         self.bad_replies = 0
         self.consecutive_bad = 0
@@ -383,6 +432,7 @@ class Qflex2Driver(AeroDriver):
         self._t_raw: int | None = None
         self._t_us = 0
         self._last: Measurement | None = None
+        self.acknowledged = (0.0, 0.0)
 
     # ------------------------------------------------------------------ counters
     @property
@@ -391,6 +441,7 @@ class Qflex2Driver(AeroDriver):
         d = self._decoder
         return {
             "timeouts": self.timeouts,
+            "write_timeouts": self.write_timeouts,
             "crc_errors": d.crc_errors,
             "length_errors": d.length_errors,
             "garbage_bytes": d.garbage_bytes,
@@ -401,8 +452,8 @@ class Qflex2Driver(AeroDriver):
 
     @property
     def failed_transactions(self) -> int:
-        """Transactions that got no valid reply in time."""
-        return self.timeouts + self.bad_replies
+        """Transactions that got no valid reply in time (or could not be written)."""
+        return self.timeouts + self.write_timeouts + self.bad_replies
 
     @property
     def wire_errors(self) -> int:
@@ -422,7 +473,13 @@ class Qflex2Driver(AeroDriver):
         self._seq = (self._seq + 1) & 0xFF
         seq = self._seq
         self.transactions += 1
-        self.transport.write(encode_message(msg_type, seq, payload))
+        try:
+            self.transport.write(encode_message(msg_type, seq, payload))
+        except WriteTimeout as exc:
+            self.write_timeouts += 1
+            self.consecutive_bad += 1
+            self._last_failure = f"no reply: {exc}"
+            return None
         deadline = time.monotonic() + self.timeout_s
         crc_before = self._decoder.crc_errors + self._decoder.length_errors
         broken = ""
@@ -451,7 +508,9 @@ class Qflex2Driver(AeroDriver):
         return None
 
     def _transfer(self) -> tuple[int, Sensors] | None:
-        payload = self._exchange(TRANSFER, encode_command(self._cmd), TRANSFER_REPLY)
+        cmd = self._cmd
+        sent = (cmd.v_pitch, cmd.v_yaw) if cmd.enable else (0.0, 0.0)
+        payload = self._exchange(TRANSFER, encode_command(cmd), TRANSFER_REPLY)
         if payload is None:
             return None
         try:
@@ -465,6 +524,7 @@ class Qflex2Driver(AeroDriver):
         if self._last_rejected is not None:
             self.bridge_rejected += (reply.rejected - self._last_rejected) & 0xFF
         self._last_rejected = reply.rejected
+        self.acknowledged = sent  # the bridge answered this frame: it applies these volts
         return reply.t_us, sensors
 
     def _check_health(self) -> None:
@@ -559,7 +619,18 @@ class Qflex2Driver(AeroDriver):
         if self._t_raw is None:
             self._t_us = 0
         else:
-            self._t_us += (t_raw - self._t_raw) & 0xFFFFFFFF
+            step = (t_raw - self._t_raw) & 0xFFFFFFFF
+            if step > _MAX_CLOCK_STEP_US:
+                # the 32-bit microsecond clock went backwards (or jumped ahead by more than
+                # any tolerated outage): the bridge restarted, and its encoder counters with
+                # it, so the presets made on open are gone and the angles are wrong
+                raise ProtocolError(
+                    f"{self.url}: the bridge's clock went from {self._t_raw} us to {t_raw} us "
+                    f"(a step of {step * 1e-6:.1f} s, more than {_MAX_CLOCK_STEP_US * 1e-6:g} s):"
+                    " the bridge reset, and its encoder presets are lost; check its power and "
+                    "the cable, then start the run again"
+                )
+            self._t_us += step
         self._t_raw = t_raw
         t = self._t_us * 1e-6
         theta = self.pitch.update(s.encoders[2])
@@ -586,10 +657,16 @@ class Qflex2Driver(AeroDriver):
                                status=last.status | STATUS_NO_REPLY)
         return self._sample(*got)
 
-    def _write(self, v_pitch: float, v_yaw: float) -> None:
+    def _write(self, v_pitch: float, v_yaw: float) -> tuple[float, float] | None:
+        """Send the new command; when the bridge did not acknowledge it, the voltages it is
+        known to apply are the last acknowledged ones, and those are returned (the next
+        ``read()`` re-sends the new command)."""
         self._cmd.v_pitch, self._cmd.v_yaw = v_pitch, v_yaw
-        if self._transfer() is None and self.state is DriverState.ACTIVE and not self._stopping:
-            self._check_health()
+        if self._transfer() is None:
+            if self.state is DriverState.ACTIVE and not self._stopping:
+                self._check_health()
+            return self.acknowledged
+        return None
 
     def deactivate(self) -> None:
         """0 V and amplifiers off, as the base class does; the wire limit is not enforced
@@ -672,7 +749,7 @@ class Qflex2SerialDriver(Qflex2Driver):
                 "qflex2-serial:///dev/ttyACM0"
             )
         baud = opts.integer("baud", 1_000_000, lo=1)
-        return cls(SerialTransport(parsed.target, baud), **kw)
+        return cls(SerialTransport(parsed.target, baud, write_timeout_s=kw["timeout_s"]), **kw)
 
 
 class Qflex2HidDriver(Qflex2Driver):
