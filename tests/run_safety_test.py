@@ -302,10 +302,15 @@ def test_a_disk_full_at_start_is_a_one_line_error(tmp_path: Path) -> None:
 def test_the_soft_limit_cannot_be_configured_past_the_physical_travel() -> None:
     from aero_rt.config import ConfigError, parse_config
 
+    # past the end stops: the key's own bound
     with pytest.raises(ConfigError, match=r"config key 'safety.pitch_soft_limit_deg': expected "
-                       r"less than safety.pitch_travel_deg = 66.0 deg \(the physical travel\), "
-                       r"got 90.0"):
+                       r"a number > 0 and < 60, got 90.0"):
         parse_config("[safety]\npitch_soft_limit_deg = 90\n")
+    # within the end stops but past a configured (shorter) travel: the cross-check
+    with pytest.raises(ConfigError, match=r"config key 'safety.pitch_soft_limit_deg': expected "
+                       r"less than safety.pitch_travel_deg = 50.0 deg \(the physical travel\), "
+                       r"got 55.0"):
+        parse_config("[safety]\npitch_soft_limit_deg = 55\npitch_travel_deg = 50\n")
 
 
 @pytest.mark.realtime
