@@ -539,7 +539,6 @@ class ControlLoop:
         t_last = -self.period_s
         mode = _RUN
         ramp_left = 0
-        ramp_v0 = (0.0, 0.0)
         streak = 0
         sig_seen = 0
         prev_wake = 0
@@ -552,7 +551,7 @@ class ControlLoop:
                 sup.stopping(f"completed {n_grid * T * 1e-9:g} s")
                 if not self._can_ramp(last_applied):
                     break
-                mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                mode, ramp_left = _RAMP, self.ramp_ticks
                 self.n_run = i
             # ---- wait for deadline k (skip whole periods that already passed)
             deadline = t0 + k * T
@@ -631,21 +630,21 @@ class ControlLoop:
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError
-                        mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        mode, ramp_left = _RAMP, self.ramp_ticks
                         self.n_run = i
                 elif self._record_error and not sup.fault & FAULT_RECORD:
                     sup.trip(FAULT_RECORD, self._record_error)
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError
-                        mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        mode, ramp_left = _RAMP, self.ramp_ticks
                         self.n_run = i
                 elif self._stop_requested and mode == _RUN:
                     stop_bits |= STOP_COMMAND
                     sup.operator(self._stop_requested, STOP_COMMAND)
                     if not self._can_ramp(last_applied):
                         raise _StopError
-                    mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                    mode, ramp_left = _RAMP, self.ramp_ticks
                     self.n_run = i
                 # ---- guard on the measurement, on motion and on timing
                 fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN,
@@ -670,9 +669,14 @@ class ControlLoop:
                         fault = sup.trip(FAULT_COMMAND, "controller output not finite")
                         raise _TripError
                 else:
+                    # the controller fades out: its output scaled down to 0 V, so that a
+                    # stop during a saturated climb does not hold the climb's voltage
+                    # (a frozen 24 V carried the nose past the soft limit)
                     frac = ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
-                    vp, vy = ramp_v0[0] * frac, ramp_v0[1] * frac
-                    bank.step(t_s, y, r)  # keep its clock and state consistent; output unused
+                    u = bank.step(t_s, y, r)
+                    vp, vy = float(u[0]) * frac, float(u[1]) * frac
+                    if not (math.isfinite(vp) and math.isfinite(vy)):
+                        vp = vy = 0.0
                 # ---- write
                 try:
                     applied = drv.write(vp, vy)

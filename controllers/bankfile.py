@@ -27,8 +27,8 @@ K_d inf_full`` (the run-time bank conditions the weight factor). Points are sort
 :func:`load_bank` checks format, version, hash, period and every dimension, and that the
 factors' products equal the stored controllers (frequency responses within
 :data:`FACTOR_RTOL`); it refuses a mismatch with one line saying which and how to
-regenerate. :func:`ensure_bank` designs and caches the bank of a config when it is
-missing.
+regenerate. Loading a bank imports no synthesis code; :mod:`controllers.bankcache`
+designs and caches the bank of a config when it is missing.
 """
 
 from __future__ import annotations
@@ -56,13 +56,10 @@ __all__ = [
     "OUTPUT_NAMES",
     "BankData",
     "BankPoint",
-    "cache_dir",
     "canonical_json",
     "check_bank_data",
     "content_hash",
-    "default_bank_path",
     "design_hash",
-    "ensure_bank",
     "load_bank",
     "save_bank",
 ]
@@ -429,40 +426,3 @@ def load_bank(path: str | Path, expected_period_s: float | None = None) -> BankD
 def check_bank_data(data: Mapping[str, Any], expected_period_s: float | None = None) -> BankData:
     """The checks of :func:`load_bank` on an in-memory bank dict."""
     return _check(dict(data), "<data>", expected_period_s)
-
-
-def cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/aero-rt``, or ``~/.cache/aero-rt``."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "aero-rt"
-
-
-def default_bank_path(cfg: Any) -> Path:
-    """Cache path of the bank of ``cfg``, named by its design hash."""
-    return cache_dir() / f"bank-{design_hash(cfg)[:16]}.json"
-
-
-def ensure_bank(cfg: Any, path: str | Path | None = None) -> Path:
-    """A path to a valid bank for ``cfg``, designing (and caching) it when missing.
-
-    With ``path=None`` the bank lives in :func:`cache_dir`, named by the hash of the
-    config's ``[plant]`` and ``[design]`` sections, so a changed config gets a new bank.
-    An existing file is checked with :func:`load_bank` (period ``cfg.design.period_s``);
-    a cached file that fails the check is redesigned, an explicit ``path`` that fails it
-    is refused (it is the user's file).
-    """
-    from controllers.design import design_bank
-
-    explicit = path is not None
-    p = Path(path) if path is not None else default_bank_path(cfg)
-    if p.exists():
-        try:
-            bank = load_bank(p, expected_period_s=cfg.design.period_s)
-        except BankFileError:
-            if explicit:
-                raise
-        else:
-            if explicit or bank.data.get("design_hash") == design_hash(cfg):
-                return p
-    save_bank(p, design_bank(cfg))
-    return p

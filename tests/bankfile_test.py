@@ -14,12 +14,10 @@ import pytest
 
 import controllers.design as design_module
 from aero_rt.config import load_config, parse_config
+from controllers.bankcache import cache_dir, default_bank_path, ensure_bank
 from controllers.bankfile import (
     BankData,
-    cache_dir,
     check_bank_data,
-    default_bank_path,
-    ensure_bank,
     load_bank,
     save_bank,
 )

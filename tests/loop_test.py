@@ -261,7 +261,7 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
     from aero_rt.config import load_config
     from aero_rt.profiles import paper_profile
     from controllers.bank import SwitchedBank
-    from controllers.bankfile import ensure_bank
+    from controllers.bankcache import ensure_bank
     from drivers.registry import open_driver
 
     cfg = load_config()

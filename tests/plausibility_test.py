@@ -263,7 +263,7 @@ def test_sim_fault_options_bad_values_are_one_line(opt: str, expected: str) -> N
 
 @pytest.fixture(scope="module")
 def bank_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from controllers.bankfile import ensure_bank
+    from controllers.bankcache import ensure_bank
 
     return Path(ensure_bank(load_config(), tmp_path_factory.mktemp("bank") / "bank.json"))
 

@@ -361,3 +361,43 @@ def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
     assert res.reason == "stop command"
     f = res.records["fault"]
     assert np.all(f[:10] == 0) and np.all(f[10:] == STOP_COMMAND) and len(f) == 16
+
+
+def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
+    """The paper profile's pitch steps climb at 24 V; an orderly stop during a climb
+    fades the controller out (its output scaled to 0 V over the ramp) instead of holding
+    the climb's voltage, which carried the nose past the 58 deg soft limit (59.2 deg,
+    measured with a stop 10.2 s into ``aero-rt run --lockstep``)."""
+    from aero_rt.config import load_config
+    from aero_rt.loop import ControlLoop
+    from aero_rt.profiles import paper_profile
+    from aero_rt.safety import Supervisor
+    from controllers.bank import SwitchedBank
+    from controllers.design import design_bank
+    from drivers.sim import SimDriver
+
+    cfg = load_config()
+    data = design_bank(cfg)
+    worst = 0.0
+    for stop_tick in range(250, 290, 4):  # across the 5 s climb from -25 to +25 deg
+        class Stop:
+            def __init__(self, at: int) -> None:
+                self.loop: ControlLoop | None = None
+                self.at = at
+
+            def poll(self) -> int:
+                assert self.loop is not None
+                if self.loop.n == self.at:
+                    self.loop.handle_command({"cmd": "stop"})
+                return 0
+
+        ctl = Stop(stop_tick)
+        with SimDriver(cfg, period_s=0.02, realtime=False) as drv:
+            loop = ControlLoop(drv, SwitchedBank.from_data(data, cfg.bank, 0.02),
+                               paper_profile(), Supervisor(cfg.safety), duration_s=20.0,
+                               control=ctl, freeze_gc=False)
+            ctl.loop = loop
+            res = loop.run()
+        assert res.clean and res.operator_stop, (stop_tick, res.reason)
+        worst = max(worst, float(np.max(res.records["theta"])))
+    assert math.degrees(worst) < 58.0

@@ -362,7 +362,9 @@ def test_inject_reference_step_then_stop_ramps_down_and_exits_cleanly(
     assert t_ref.size > 0 and t_ref[0] <= status["t_s"]
     assert rec["v_pitch"][-1] == 0.0 and rec["v_yaw"][-1] == 0.0  # safe state at the end
     tail = np.abs(rec["v_pitch"][-RAMP_TICKS:])
-    assert np.all(np.diff(tail) <= 1e-9)  # ramped down, not cut
+    envelope = 24.0 * np.arange(RAMP_TICKS - 1, -1, -1) / (RAMP_TICKS - 1)
+    assert np.all(tail <= envelope + 1e-9)  # the controller faded out to 0 V...
+    assert tail[0] > 1.0  # ...from where it was: ramped down, not cut
 
 
 @pytest.mark.realtime

@@ -28,7 +28,7 @@ from aero_rt.loop import ControlLoop, MonotonicClock
 from aero_rt.profiles import paper_profile
 from aero_rt.safety import Supervisor
 from controllers.bank import SwitchedBank
-from controllers.bankfile import ensure_bank
+from controllers.bankcache import ensure_bank
 from drivers.registry import open_driver
 
 pytestmark = pytest.mark.realtime

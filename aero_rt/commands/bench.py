@@ -118,7 +118,7 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
     from aero_rt.safety import Supervisor
     from aero_rt.telemetry import Publisher
     from controllers.bank import SwitchedBank
-    from controllers.bankfile import ensure_bank
+    from controllers.bankcache import ensure_bank
     from drivers.registry import open_driver
 
     cfg = load_config(config)
@@ -306,7 +306,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.config import load_config
 
     cfg = load_config(args.config)
-    from controllers.bankfile import ensure_bank
+    from controllers.bankcache import ensure_bank
 
     ensure_bank(cfg)  # designed once here, not inside a timed child
     period_us = round(cfg.loop.period_s * 1e6)

@@ -231,7 +231,8 @@ def _check_angles(angles_deg: list[float]) -> None:
 def run(args: argparse.Namespace) -> int:
     """Design, write the bank, print the report; 0 on success (2 on a user error)."""
     from aero_rt.config import load_config
-    from controllers.bankfile import default_bank_path, save_bank
+    from controllers.bankcache import default_bank_path
+    from controllers.bankfile import save_bank
     from controllers.design import design_bank
 
     cfg = load_config(args.config)

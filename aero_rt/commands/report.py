@@ -163,7 +163,8 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:
     from aero_rt.config import load_config
-    from controllers.bankfile import ensure_bank, load_bank
+    from controllers.bankcache import ensure_bank
+    from controllers.bankfile import load_bank
 
     cfg = load_config(args.config)
     path = args.bank if args.bank is not None else ensure_bank(cfg)

@@ -110,7 +110,7 @@ def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
                 f"--bank {path}: not found; expected a bank file from `aero-rt design --out FILE`"
             )
         return SwitchedBank.from_file(path, cfg.bank, period_s), path
-    from controllers.bankfile import ensure_bank
+    from controllers.bankcache import ensure_bank
 
     cached = ensure_bank(cfg)
     return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
