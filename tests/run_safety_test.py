@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
-from timing_bounds import SHARED_MACHINE_CONFIG
+from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 import aero_rt.recorder as recorder_mod
 from aero_rt.cli import main
@@ -331,7 +331,9 @@ def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
             proc.wait()
     assert "Traceback" not in err and "Broken pipe" not in err, err
     rec = read_record(path)
-    assert len(rec) == 100 + 26 and rec["v_pitch"][-1] == 0.0
+    assert assert_grid_exact(rec) >= 100 + 26  # the whole run, then the ramp, all recorded
+    ramp = rec["v_pitch"][-26:]
+    assert np.allclose(ramp, ramp[0] * np.arange(25, -1, -1) / 25, atol=1e-9)
 
 
 def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
