@@ -652,6 +652,8 @@ class ControlLoop:
                                               v_pitch=last_applied[0])
                 if not fault:
                     fault = sup.check_motion(t_s, theta, m.psi, last_applied[0], last_applied[1])
+                if not fault and mode == _RAMP and sup.settled:
+                    raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
                 if not fault and streak >= max_streak:
                     fault = sup.trip(
                         FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"

@@ -19,9 +19,9 @@ pitch soft limit            ``|theta| > safety.pitch_soft_limit_deg``. On the   
                             side once the pitch has been inside the limit (the
                             AERO rests on its -60 deg stop before lift-off) or
                             whenever the pitch motor pushes nose-down. During a
-                            ramp-down the AERO may settle onto its resting stop
-                            (the motor not pushing it there); everything else
-                            still trips
+                            ramp-down the AERO may settle onto its resting stop;
+                            a ramp that drives it there ends at once (0 V, an
+                            orderly end); everything else still trips
 motor against its axis      an axis whose motor has been at >=                   FAULT_MOTION
                             ``safety.stall_fraction`` of the voltage limit, one
                             sign, for ``safety.stall_window_s`` (0.8 s) and has
@@ -260,6 +260,7 @@ class Supervisor:
         self.signal_name = ""
         self.signal_count = 0
         self.armed = False
+        self.settled = False
         self._last_t = -math.inf
         self._stale = 0
         self._rate_t = math.nan
@@ -330,7 +331,9 @@ class Supervisor:
         t_dev : float
             The driver's timestamp, s.
         limits : bool
-            False during a ramp-down: the AERO may then settle onto its resting stop.
+            False during a ramp-down: the AERO may then settle onto its resting stop; if the
+            ramp's voltage drives it there, :attr:`settled` becomes true and the loop ends
+            the ramp at once.
         v_pitch : float
             The pitch voltage acting since the last tick, V (its sign says whether the motor
             pushes the pitch into the nose-down stop).
@@ -367,7 +370,11 @@ class Supervisor:
             self.armed = True
         else:
             resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
-            if (limits and self.armed) or not resting:
+            if not limits and theta < 0.0 and not resting:
+                # a ramp-down that drives the AERO onto its resting stop: it is down, so the
+                # ramp ends here (0 V, amplifiers off), an orderly end, not a trip
+                self.settled = True
+            elif (limits and self.armed) or not resting:
                 return self.trip(
                     FAULT_PITCH_LIMIT,
                     f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "

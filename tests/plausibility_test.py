@@ -92,13 +92,14 @@ def test_resting_nose_down_stop_beyond_the_limit_is_fine_unless_pushed_into() ->
     (59.0, 0.0, True),     # nose up past the limit: trips in a ramp-down too
     (59.0, -5.0, True),
     (-60.0, 3.0, False),   # settling onto the resting stop as the voltage falls
-    (-60.0, -3.0, True),   # the motor pushing it into the stop
+    (-60.0, -3.0, False),  # the ramp's voltage pushing it there: it is down, the ramp ends
 ])
 def test_pitch_limit_in_a_ramp_down(theta_deg: float, v: float, trips: bool) -> None:
     sup = Supervisor(SafetyConfig())
     assert sup.check_measurement(0.0, 0.0, 0.0) == 0  # armed
     bits = sup.check_measurement(theta_deg * DEG, 0.0, 0.02, limits=False, v_pitch=v)
     assert bits == (FAULT_PITCH_LIMIT if trips else 0)
+    assert sup.settled == (theta_deg < 0 and v < 0)
 
 
 @pytest.mark.parametrize("period_s", [0.02, 0.01])

@@ -358,3 +358,18 @@ def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
     assert res.reason == "stop command"
     f = res.records["fault"]
     assert np.all(f[:10] == 0) and np.all(f[10:] == STOP_COMMAND) and len(f) == 16
+
+
+def test_a_ramp_down_that_drives_the_aero_onto_its_resting_stop_ends_there() -> None:
+    # the stop comes while the controller pushes nose-down at -20 V (a step down); the ramp
+    # from -20 V drives the AERO past -58 deg onto its stop at tick 14: 0 V at once, an
+    # orderly end (not a trip), the rest of the ramp skipped
+    def theta(n: int) -> float:
+        return -60.0 * DEG if n >= 15 else -40.0 * DEG
+
+    loop, _ = make_loop(FakeDriver(theta_fn=theta), duration_s=0.2, rampdown_s=0.5,
+                        bank=FakeBank((-20.0, 0.0)))
+    res = loop.run()
+    assert res.clean and res.fault == 0, res.reason
+    v = res.records["v_pitch"]
+    assert len(v) == 15 and v[-1] == 0.0 and np.allclose(v[10:14], -20.0 * (1 - np.arange(4) / 25))
