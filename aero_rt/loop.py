@@ -17,9 +17,9 @@ Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period p
 the loop never sleeps and takes its time from the device.
 
 Orderly stops (end of the duration, a ``stop`` command, a stop signal: SIGINT, SIGTERM,
-SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) ramp the voltages linearly to 0 over
-``safety.rampdown_s`` and then switch the amplifiers off; so does a record that can no
-longer be written (a trip). Other faults go to 0 V at once.
+SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) fade the controller out, its output
+scaled linearly to 0 over ``safety.rampdown_s``, and then switch the amplifiers off; so
+does a record that can no longer be written (a trip). Other faults go to 0 V at once.
 
 The pitch reference that reaches the controller is clamped, on every tick, to the soft
 limit ``+-safety.pitch_soft_limit_deg`` whatever composed it (profile, offset, step);
@@ -651,6 +651,8 @@ class ControlLoop:
                                               v_pitch=last_applied[0])
                 if not fault:
                     fault = sup.check_motion(t_s, theta, m.psi, last_applied[0], last_applied[1])
+                if not fault and mode == _RAMP and sup.settled:
+                    raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
                 if not fault and streak >= max_streak:
                     fault = sup.trip(
                         FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
-from timing_bounds import SHARED_MACHINE_CONFIG
+from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 import aero_rt.recorder as recorder_mod
 from aero_rt.cli import main
@@ -336,7 +336,10 @@ def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
             proc.wait()
     assert "Traceback" not in err and "Broken pipe" not in err, err
     rec = read_record(path)
-    assert len(rec) == 100 + 26 and rec["v_pitch"][-1] == 0.0
+    assert assert_grid_exact(rec) >= 100 + 26  # the whole run, then the ramp, all recorded
+    ramp = rec["v_pitch"][-26:]
+    # the controller faded out to 0 V within a linearly shrinking envelope
+    assert np.all(np.abs(ramp) <= 24.0 * np.arange(25, -1, -1) / 25 + 1e-9) and ramp[-1] == 0.0
 
 
 def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
@@ -401,3 +404,18 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
         assert res.clean and res.operator_stop, (stop_tick, res.reason)
         worst = max(worst, float(np.max(res.records["theta"])))
     assert math.degrees(worst) < 58.0
+
+
+def test_a_ramp_down_that_drives_the_aero_onto_its_resting_stop_ends_there() -> None:
+    # the stop comes while the controller pushes nose-down at -20 V (a step down); the ramp
+    # from -20 V drives the AERO past -58 deg onto its stop at tick 14: 0 V at once, an
+    # orderly end (not a trip), the rest of the ramp skipped
+    def theta(n: int) -> float:
+        return -60.0 * DEG if n >= 15 else -40.0 * DEG
+
+    loop, _ = make_loop(FakeDriver(theta_fn=theta), duration_s=0.2, rampdown_s=0.5,
+                        bank=FakeBank((-20.0, 0.0)))
+    res = loop.run()
+    assert res.clean and res.fault == 0, res.reason
+    v = res.records["v_pitch"]
+    assert len(v) == 15 and v[-1] == 0.0 and np.allclose(v[10:14], -20.0 * (1 - np.arange(4) / 25))
