@@ -47,6 +47,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import select
 import time
 from abc import ABC, abstractmethod
@@ -158,7 +159,9 @@ class SerialTransport(Transport):
     Notes
     -----
     The port's pyserial ``timeout`` stays 0 (non-blocking): :meth:`read` waits for data
-    with ``select`` on the port's descriptor. Setting pyserial's ``timeout`` reconfigures
+    with ``select`` on the port's descriptor, and :meth:`write` writes to it directly
+    within ``write_timeout_s`` (pyserial's own write raised a timeout after a complete
+    write that a loaded host had merely delayed). Setting pyserial's ``timeout`` reconfigures
     the port (``tcsetattr`` and an ``flock``) every time, and the remaining time of a
     transaction changes on every call (463 ``flock`` calls for 462 transactions).
     Transports without a descriptor (pyserial URL handlers) set it only when it changes.
@@ -212,6 +215,9 @@ class SerialTransport(Transport):
 
         if self._ser is None:
             raise DeviceMissing(f"serial port {self.port}: not open")
+        if self._fd is not None:
+            self._write_fd(self._fd, data)
+            return
         try:
             self._ser.write(data)
         except serial.SerialTimeoutException:
@@ -222,6 +228,32 @@ class SerialTransport(Transport):
             ) from None
         except (serial.SerialException, OSError) as exc:
             raise self._gone(exc) from None
+
+    def _write_fd(self, fd: int, data: bytes) -> None:
+        """All of ``data`` on the (non-blocking) descriptor within the write budget.
+
+        Not pyserial's ``write``: it raises a timeout after a complete write whose system
+        call took longer than the budget (a preempted process on a loaded host), with the
+        bytes already sent."""
+        view = memoryview(data)
+        deadline = time.monotonic() + self.write_timeout_s
+        while True:
+            try:
+                view = view[os.write(fd, view):]
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError as exc:
+                raise self._gone(exc) from None
+            if not view:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                raise WriteTimeout(
+                    f"serial port {self.port}: write timed out after "
+                    f"{1e3 * self.write_timeout_s:g} ms; the bridge is not reading (check the "
+                    "bridge firmware and the baud rate)"
+                )
+            select.select([], [fd], [], left)
 
     def read(self, size: int, timeout_s: float) -> bytes:
         import serial
