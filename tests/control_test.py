@@ -29,6 +29,7 @@ from aero_rt.commands import inject
 from aero_rt.control import (
     COMMANDS,
     HANDSHAKE_IVL_MS,
+    MAX_KICK_RAD_S,
     MAX_REQUEST_BYTES,
     ControlError,
     ControlServer,
@@ -479,7 +480,7 @@ def _mutations() -> st.SearchStrategy[dict[str, Any]]:
     base = st.sampled_from([v[0] for v in VALID])
     not_number = st.none() | st.booleans() | st.text(max_size=5) | st.lists(st.integers(-9, 9),
                                                                              max_size=2)
-    out_of_range = (st.floats(min_value=5.0001, max_value=1e300)
+    out_of_range = (st.floats(min_value=MAX_KICK_RAD_S + 1e-4, max_value=1e300)
                     | st.sampled_from([math.nan, math.inf, -math.inf]))
     unknown_key = st.text(min_size=1, max_size=10).filter(
         lambda k: k not in {"cmd", "kind", "amplitude", "duration_s", "mode", "theta_deg",
