@@ -20,6 +20,7 @@ This module imports numpy only.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -30,6 +31,7 @@ __all__ = [
     "ModelError",
     "PlantParams",
     "derivatives",
+    "derivatives_fn",
     "dynamics",
     "equilibrium",
     "jacobian",
@@ -102,28 +104,42 @@ def derivatives(
 ) -> tuple[float, float]:
     """Angular accelerations ``(theta_ddot, psi_ddot)`` of eq. (14), scalar floats.
 
-    The fast path used by the simulated device: plain ``math`` on floats, no arrays.
-    ``psi`` itself plays no part in the dynamics. Signs as in the module docstring.
+    ``psi`` itself plays no part in the dynamics. Signs as in the module docstring. The
+    formula is :func:`derivatives_fn`'s, for one call.
     """
-    s = math.sin(theta)
-    c = math.cos(theta)
+    return derivatives_fn(p)(theta, theta_dot, psi_dot, v_pitch, v_yaw, tau_pitch, tau_yaw)
+
+
+def derivatives_fn(p: PlantParams) -> Callable[..., tuple[float, float]]:
+    """Eq. (14) for the plant ``p`` as a function of the state and inputs, constants bound.
+
+    ``f(theta, theta_dot, psi_dot, v_pitch, v_yaw, tau_pitch, tau_yaw) -> (theta_ddot,
+    psi_ddot)``: the simulated device's inner loop (16 calls a period), so the
+    parameter combinations are computed once here, not on every call::
+
+        (J_p + m l^2) theta'' = K_pp V_mp + K_py V_my - m g l cos(theta) - B_p theta'
+                                - m l^2 sin(theta) cos(theta) psi'^2 + tau_p
+        (J_y + m l^2 cos^2(theta)) psi'' = K_yp V_mp + K_yy V_my - B_y psi'
+                                + 2 m l^2 sin(theta) cos(theta) psi' theta' + tau_y
+    """
+    kpp, kpy, kyp, kyy = p.Kpp, p.Kpy, p.Kyp, p.Kyy
+    bp, by, jy = p.Bp, p.By, p.Jy
     ml2 = p.m * p.l * p.l
-    theta_ddot = (
-        p.Kpp * v_pitch
-        + p.Kpy * v_yaw
-        - p.m * p.g * p.l * c
-        - p.Bp * theta_dot
-        - ml2 * s * c * psi_dot * psi_dot
-        + tau_pitch
-    ) / (p.Jp + ml2)
-    psi_ddot = (
-        p.Kyp * v_pitch
-        + p.Kyy * v_yaw
-        - p.By * psi_dot
-        + 2.0 * ml2 * s * c * psi_dot * theta_dot
-        + tau_yaw
-    ) / (p.Jy + ml2 * c * c)
-    return theta_ddot, psi_ddot
+    mgl = p.m * p.g * p.l
+    jtp = p.Jp + ml2
+    sin, cos = math.sin, math.cos
+
+    def f(theta: float, theta_dot: float, psi_dot: float, v_pitch: float, v_yaw: float,
+          tau_pitch: float = 0.0, tau_yaw: float = 0.0) -> tuple[float, float]:
+        c = cos(theta)
+        msc = ml2 * sin(theta) * c
+        theta_ddot = (kpp * v_pitch + kpy * v_yaw - mgl * c - bp * theta_dot
+                      - msc * psi_dot * psi_dot + tau_pitch) / jtp
+        psi_ddot = (kyp * v_pitch + kyy * v_yaw - by * psi_dot
+                    + 2.0 * msc * psi_dot * theta_dot + tau_yaw) / (jy + ml2 * c * c)
+        return theta_ddot, psi_ddot
+
+    return f
 
 
 def dynamics(

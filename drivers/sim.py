@@ -11,7 +11,8 @@ robustness studies; and a lockstep clock.
 Integration
 -----------
 Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
-with :func:`aero_rt.model.derivatives` (eq. 14, scalar floats, no arrays in the inner loop).
+with :func:`aero_rt.model.derivatives_fn` (eq. 14, scalar floats, constants bound once, no
+arrays in the inner loop).
 The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
 The input is held constant between writes (zero-order hold, as the amplifier does). Steps
 are cut at every disturbance start and end, so a torque pulse delivers exactly
@@ -85,7 +86,7 @@ from dataclasses import fields
 from typing import Any
 
 from aero_rt.config import Config, ConfigError, SimConfig, load_config
-from aero_rt.model import PlantParams, derivatives
+from aero_rt.model import PlantParams, derivatives_fn
 from drivers.base import AeroDriver, Disturbance, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
@@ -193,6 +194,7 @@ class SimDriver(AeroDriver):
         super().__init__(cfg.bank.voltage_limit if voltage_limit is None else voltage_limit)
         self.config = cfg
         self.params: PlantParams = cfg.plant.scaled(**dict(scales or {}))
+        self._f = derivatives_fn(self.params)  # eq. (14) with the constants bound
         self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
@@ -540,8 +542,7 @@ class SimDriver(AeroDriver):
         h = span / n
         hh = 0.5 * h
         h6 = h / 6.0
-        p = self.params
-        f = derivatives
+        f = self._f
         tau_p, tau_y = self._tau_p, self._tau_y
         self._imp_p += tau_p * span
         cp, cy = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
@@ -561,16 +562,16 @@ class SimDriver(AeroDriver):
                 vy_m = cy + (vy - cy) * a_half
                 vp_1 = cp + (vp - cp) * a_full
                 vy_1 = cy + (vy - cy) * a_full
-                a1, b1 = f(th, thd, psd, vp, vy, p, tau_p, tau_y)
+                a1, b1 = f(th, thd, psd, vp, vy, tau_p, tau_y)
                 thd2 = thd + hh * a1
                 psd2 = psd + hh * b1
-                a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, p, tau_p, tau_y)
+                a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, tau_p, tau_y)
                 thd3 = thd + hh * a2
                 psd3 = psd + hh * b2
-                a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, p, tau_p, tau_y)
+                a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, tau_p, tau_y)
                 thd4 = thd + h * a3
                 psd4 = psd + h * b3
-                a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, p, tau_p, tau_y)
+                a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, tau_p, tau_y)
                 th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
                 psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
                 thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
