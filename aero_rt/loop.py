@@ -44,6 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from aero_rt.operator import Operator, Profile, Reference
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.safety import (
     FAULT_COMMAND,
@@ -67,6 +68,7 @@ __all__ = [
     "MonotonicClock",
     "Profile",
     "TimingStats",
+    "build_loop",
     "timing_stats",
 ]
 
@@ -115,12 +117,6 @@ class MonotonicClock:
             mono = time.monotonic_ns
             while mono() < deadline_ns:
                 pass
-
-
-class Profile(Protocol):
-    """A reference profile: ``at(t_s) -> (theta_ref, psi_ref)`` in rad."""
-
-    def at(self, t_s: float) -> tuple[float, float]: ...
 
 
 class Bank(Protocol):
@@ -223,6 +219,15 @@ _RUN, _RAMP = 0, 1
 class ControlLoop:
     """The deadline loop; see the module docstring.
 
+    A tick reads like the paragraph of the README's "How it works"::
+
+        wait for the deadline -> read -> orders (requests, signals, the reference)
+          -> guard -> control -> write -> record -> chores (publish, serve, flush, status)
+
+    each phase one method below. Construction builds everything a run needs (the record
+    buffer, the reference, the operator's request handler and the control server, through
+    its factory); :meth:`run` flies it.
+
     Parameters
     ----------
     driver : drivers.base.AeroDriver
@@ -238,10 +243,13 @@ class ControlLoop:
         Grid period T and run length; the run has ``round(duration_s / period_s)`` grid
         deadlines, followed by the ramp-down ticks.
     clock : Clock, optional
-        Defaults to :class:`MonotonicClock` (no spin).
-    publisher, control, recorder : optional
-        ``publish(row, extra) -> bool`` (never blocks); ``poll() -> int`` serving
-        :meth:`handle_command`; ``write_rows(rows)`` and ``flush()``.
+        Defaults to :class:`MonotonicClock` (no spin); :meth:`run` may be given another
+        (the real-time policy, and with it the spin, is chosen after the sockets exist).
+    publisher, recorder : optional
+        ``publish(row, extra) -> bool`` (never blocks); ``write_rows(rows)`` and ``flush()``.
+    control : callable, optional
+        ``control(handler) -> server``: builds the control server that serves ``handler``
+        (:meth:`handle_command`); the server's ``poll() -> int`` runs once a tick.
     disturbances : sequence of Disturbance
         Injected into the device when the loop time reaches their ``t_s``.
     status : callable, optional
@@ -258,11 +266,11 @@ class ControlLoop:
         profile: Profile,
         supervisor: Supervisor,
         *,
-        period_s: float = 0.02,
+        period_s: float,
         duration_s: float = 30.0,
         clock: Clock | None = None,
         publisher: Any = None,
-        control: Any = None,
+        control: Callable[[Callable[[dict[str, Any]], dict[str, Any]]], Any] | None = None,
         recorder: Any = None,
         disturbances: Sequence[Disturbance] = (),
         status: Callable[[ControlLoop], None] | None = None,
@@ -277,131 +285,70 @@ class ControlLoop:
             raise ValueError(f"duration_s {duration_s!r}: expected a number > 0")
         self.driver = driver
         self.bank = bank
-        self.profile = profile
         self.supervisor = supervisor
         supervisor.bind(float(period_s), float(getattr(driver, "voltage_limit", 24.0)))
+        self.reference = Reference(profile, supervisor.pitch_limit_rad)
+        self.operator = Operator(self.reference, driver, self.status_dict)
         self.period_s = float(period_s)
         self.period_ns = round(period_s * 1e9)
         self.n_grid = max(1, round(duration_s / period_s))
         self.ramp_ticks = round(supervisor.cfg.rampdown_s / period_s)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.publisher = publisher
-        self.control = control
+        self.control: Any = control(self.handle_command) if control is not None else None
         self.recorder = recorder
         self.status = status
         self.status_every = max(1, round(status_every_s / period_s))
         self.flush_every = max(1, round(flush_every_s / period_s))
         self.rt_policy = rt_policy
         self.freeze_gc = freeze_gc
+        self.lockstep = bool(getattr(driver, "lockstep", False))
         self._pending = sorted(
             (d for d in disturbances), key=lambda d: (d.t_s if d.t_s is not None else 0.0)
         )
         # preallocated state (the tick allocates nothing that lives beyond it)
         self.buffer = np.zeros(self.n_grid + self.ramp_ticks + 2, dtype=RECORD_DTYPE)
+        self._cols = {name: self.buffer[name] for name in RECORD_DTYPE.names or ()}
         self.y = np.zeros(2)
         self.r = np.zeros(2)
-        self.extra: dict[str, Any] = {"rt_policy": rt_policy, "tripped": False, "trip_reason": ""}
-        # live state, also read by handle_command("status") and the status line
+        self.extra: dict[str, Any] = {"rt_policy": rt_policy, "tripped": False, "trip_reason": "",
+                                      "period_s": self.period_s}
+        # live state, also read by the status request and the status line
         self.n = 0
         self.t_s = 0.0
         self.k = 0
         self.late_ticks = 0
         self.missed = 0
-        self.paused = False
-        self._pause_t = 0.0
-        self._paused_total = 0.0
-        self._ref_fixed = [math.nan, math.nan]
-        self._ref_offset = [0.0, 0.0]
-        self._stop_requested = ""
         self._record_error = ""
         self._unmeasured = 0  # 1 when the last row is a failed read (NaN angles)
-        self.ref_clamped = 0
         self.n_run = 0  # ticks before an orderly stop's ramp-down began
         self._flushed = 0
+        # the tick's own state, carried from one tick to the next
+        self._mode = _RUN
+        self._ramp_left = 0
+        self._streak = 0
+        self._sig_seen = 0
+        self._stop_bits = 0
+        self._t_last = -self.period_s
+        self._prev_wake = 0
+        self._last_applied = (0.0, 0.0)
+        self._t0 = 0
+        self._t_dev0 = 0.0
 
-    # ------------------------------------------------------------------ commands
+    @property
+    def paused(self) -> bool:
+        """Whether the profile's clock is paused."""
+        return self.reference.paused
+
+    @property
+    def ref_clamped(self) -> int:
+        """Ticks whose pitch reference was clamped to the soft limit."""
+        return self.reference.clamped
+
+    # ------------------------------------------------------------------ requests
     def handle_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        """Serve one control request (already validated by :mod:`aero_rt.control`).
-
-        ``disturb`` injects now (simulated devices only); ``reference`` ``set`` fixes a
-        channel's reference (deg), ``step`` adds to it; ``pause`` freezes the profile's
-        clock (the controller keeps flying: the reference holds), ``resume`` continues it;
-        ``status`` reports; ``stop`` requests an orderly stop (ramp-down, clean exit).
-        Never raises: a request that cannot be served gets ``{"ok": False, "error": ...}``.
-        """
-        try:
-            return self._handle(cmd)
-        except Exception as exc:  # a bad request must never disturb the loop
-            return {"ok": False, "error": f"{cmd.get('cmd', '?')}: {exc}"}
-
-    def _handle(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        name = cmd.get("cmd")
-        if name == "status":
-            return {"ok": True, **self.status_dict()}
-        if name == "stop":
-            self._stop_requested = self._stop_requested or "stop command"
-            return {"ok": True, "stopping": True}
-        if name == "pause":
-            if not self.paused:
-                self.paused, self._pause_t = True, self.t_s
-            return {"ok": True, "paused": True}
-        if name == "resume":
-            if self.paused:
-                self._paused_total += self.t_s - self._pause_t
-                self.paused = False
-            return {"ok": True, "paused": False}
-        if name == "disturb":
-            if not getattr(self.driver, "supports_disturbances", False):
-                return {
-                    "ok": False,
-                    "error": f"disturb: driver {self.driver.describe()} cannot inject "
-                    "disturbances (only simulated devices can; push the AERO by hand)",
-                }
-            d = Disturbance(
-                str(cmd["kind"]), float(cmd["amplitude"]), float(cmd.get("duration_s", 0.0))
-            )
-            self.driver.inject(d)
-            return {"ok": True, "t_s": self.t_s, "kind": d.kind}
-        if name == "reference":
-            mode = cmd.get("mode")
-            if mode not in ("set", "step"):
-                return {"ok": False, "error": f"reference: mode {mode!r}: expected set or step"}
-            lim = self.supervisor.pitch_limit_rad
-            new_fixed = list(self._ref_fixed)
-            new_offset = list(self._ref_offset)
-            for ch, key in ((0, "theta_deg"), (1, "psi_deg")):
-                v = cmd.get(key)
-                if v is None:
-                    continue
-                v = math.radians(float(v))
-                if not math.isfinite(v):
-                    return {"ok": False, "error": f"reference: {key} must be a finite number"}
-                if mode == "set":
-                    new_fixed[ch] = v
-                elif math.isnan(new_fixed[ch]):
-                    new_offset[ch] += v
-                else:
-                    new_fixed[ch] += v
-            theta_now = self._reference(self.t_s, new_fixed, new_offset)[0]
-            if abs(theta_now) >= lim:
-                return {
-                    "ok": False,
-                    "error": f"reference: pitch {math.degrees(theta_now):.1f} deg: expected "
-                    f"within +-{math.degrees(lim):.1f} deg (the pitch soft limit)",
-                }
-            reach = self._reach(new_fixed, new_offset)
-            if reach >= lim:
-                return {
-                    "ok": False,
-                    "error": f"reference: the profile plus an offset of "
-                    f"{math.degrees(new_offset[0]):+.1f} deg reaches "
-                    f"{math.degrees(reach):.1f} deg: expected within "
-                    f"+-{math.degrees(lim):.1f} deg (the pitch soft limit) at every time",
-                }
-            self._ref_fixed, self._ref_offset = new_fixed, new_offset
-            th, ps = self._reference(self.t_s, new_fixed, new_offset)
-            return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}
-        return {"ok": False, "error": f"unknown command {name!r}"}
+        """Serve one control request (:class:`aero_rt.operator.Operator`); never raises."""
+        return self.operator.handle(cmd)
 
     def status_dict(self) -> dict[str, Any]:
         """The live state, SI plus degrees for humans."""
@@ -425,28 +372,17 @@ class ControlLoop:
             "trip_reason": str(self.extra["trip_reason"]),
         }
 
-    def _reach(self, fixed: list[float], offset: list[float]) -> float:
-        """The largest |pitch reference| the profile plus ``offset`` can compose, rad."""
-        if not math.isnan(fixed[0]):
-            return abs(fixed[0])
-        top = getattr(self.profile, "max_abs_theta", None)
-        if top is None:  # a profile that does not say: the per-tick clamp still holds
-            return 0.0
-        return float(top) + abs(offset[0])
+    # ------------------------------------------------------------------ the run
+    def run(self, clock: Clock | None = None, rt_policy: str | None = None) -> LoopResult:
+        """Run to the end of the duration, a stop or a trip; always ends in the safe state.
 
-    def _reference(
-        self, t_s: float, fixed: list[float], offset: list[float]
-    ) -> tuple[float, float]:
-        tp = (self._pause_t if self.paused else t_s) - self._paused_total
-        th, ps = self.profile.at(tp)
-        return (
-            fixed[0] if not math.isnan(fixed[0]) else th + offset[0],
-            fixed[1] if not math.isnan(fixed[1]) else ps + offset[1],
-        )
-
-    # ------------------------------------------------------------------ the loop
-    def run(self) -> LoopResult:
-        """Run to the end of the duration, a stop or a trip; always ends in the safe state."""
+        ``clock`` and ``rt_policy``, when given, are the ones chosen with the real-time
+        policy (applied after construction, once every socket exists).
+        """
+        if clock is not None:
+            self.clock = clock
+        if rt_policy is not None:
+            self.rt_policy = self.extra["rt_policy"] = rt_policy
         sup = self.supervisor
         gc_was_enabled = gc.isenabled()
         exc_seen: BaseException | None = None
@@ -489,9 +425,8 @@ class ControlLoop:
         drv = self.driver
         m = drv.read()
         self.y[0], self.y[1] = m.theta, m.psi
-        th, ps = self._reference(0.0, self._ref_fixed, self._ref_offset)
-        lim = self.supervisor.pitch_limit_rad
-        self.r[0], self.r[1] = min(max(th, -lim), lim), ps
+        self.r[0], self.r[1] = self.reference.at(0.0)
+        self.reference.clamped = 0  # the start-up read is no tick
         self.bank.reset(self.y, self.r)
         self._t_dev0 = m.t_s  # lockstep: replaced by the first tick's device time
         drv.activate()
@@ -519,232 +454,263 @@ class ControlLoop:
                 self.publisher.publish(self.buffer[self.n - 1], ex)
 
     def _loop(self) -> None:
-        drv, bank, sup, clock = self.driver, self.bank, self.supervisor, self.clock
-        buf = self.buffer
-        c_t, c_tick, c_th, c_ps = buf["t_s"], buf["tick"], buf["theta"], buf["psi"]
-        c_thr, c_psr, c_vp, c_vy = buf["theta_ref"], buf["psi_ref"], buf["v_pitch"], buf["v_yaw"]
-        c_is, c_d, c_late, c_comp = buf["i_s"], buf["d_pitch"], buf["late_us"], buf["compute_us"]
-        c_miss, c_fault, c_drops = buf["missed"], buf["fault"], buf["drops"]
-        c_per, c_wire = buf["period_us"], buf["wire_errors"]
-        y, r = self.y, self.r
-        T = self.period_ns
-        lockstep = bool(getattr(drv, "lockstep", False))
-        max_streak = sup.max_consecutive_misses
-        pub, ctl, rec = self.publisher, self.control, self.recorder
-        extra = self.extra
-        pending = self._pending
-        n_grid = self.n_grid
-        lim = sup.pitch_limit_rad
-        stop_bits = 0
-        t_last = -self.period_s
-        mode = _RUN
-        ramp_left = 0
-        streak = 0
-        sig_seen = 0
-        prev_wake = 0
-        last_applied = (0.0, 0.0)
-        t0 = clock.now_ns() + (0 if lockstep else T)
-        k = 0
-        i = 0
+        """Ticks until one ends the run: the paragraph of the class docstring."""
+        self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
+        k = i = 0
         while True:
-            if mode == _RUN and k >= n_grid:
-                sup.stopping(f"completed {n_grid * T * 1e-9:g} s")
-                if not self._can_ramp(last_applied):
+            if self._mode == _RUN and k >= self.n_grid:
+                self.supervisor.stopping(f"completed {self.n_grid * self.period_s:g} s")
+                if not self._begin_ramp(i):
                     break
-                mode, ramp_left = _RAMP, self.ramp_ticks
-                self.n_run = i
-            # ---- wait for deadline k (skip whole periods that already passed)
-            deadline = t0 + k * T
-            missed = 0
-            late_tick = False
-            if lockstep:
-                wake = deadline = clock.now_ns()  # no grid: the device sets the pace
-            else:
-                now = clock.now_ns()
-                if now > deadline:
-                    late_tick = True  # the previous tick ran into this period
-                else:
-                    clock.sleep_until_ns(deadline)
-                    now = clock.now_ns()
-                if now - deadline >= T:
-                    missed = (now - deadline) // T
-                    k += missed
-                    deadline += missed * T
-                    late_tick = True
-                wake = now
-            if late_tick:
-                self.late_ticks += 1
-                self.missed += missed
-                streak += missed + 1
-            else:
-                streak = 0
-            c_tick[i] = k
-            c_late[i] = (wake - deadline) * 1e-3
-            c_per[i] = (wake - prev_wake) * 1e-3 if i else 0.0
-            c_miss[i] = missed
-            prev_wake = wake
-            fault = 0
-            applied = (0.0, 0.0)
-            recorded = applied
-            try:
-                # ---- read
-                try:
-                    m = drv.read()
-                except DriverError as exc:
-                    # the row keeps the real time; no measurement: NaN, not a level AERO at 0
-                    t_s = t_last + self.period_s if lockstep else (deadline - t0) * 1e-9
-                    c_t[i], c_th[i], c_ps[i] = t_s, math.nan, math.nan
-                    c_thr[i], c_psr[i] = r[0], r[1]
-                    self._unmeasured = 1
-                    fault = sup.trip(FAULT_DRIVER, f"driver read failed: {exc}")
-                    raise _TripError from None
-                if lockstep:
-                    if i == 0:
-                        self._t_dev0 = m.t_s
-                    t_s = m.t_s - self._t_dev0
-                else:
-                    t_s = (deadline - t0) * 1e-9
-                self.t_s = t_s
-                t_last = t_s
-                theta = m.theta
-                y[0], y[1] = theta, m.psi
-                c_t[i], c_th[i], c_ps[i], c_d[i] = t_s, theta, m.psi, m.d_pitch
-                while pending and (pending[0].t_s or 0.0) <= t_s:
-                    d = pending.pop(0)
-                    drv.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
-                th_r, ps_r = self._reference(t_s, self._ref_fixed, self._ref_offset)
-                if not -lim <= th_r <= lim:  # whatever composed it: never past the limit
-                    th_r = lim if th_r > 0.0 else -lim
-                    self.ref_clamped += 1
-                r[0], r[1] = th_r, ps_r
-                c_thr[i], c_psr[i] = th_r, ps_r
-                # ---- signals, stop requests and a failed record turn into a ramp-down
-                if sup.signal_count > sig_seen:
-                    sig = sup.signal_name
-                    if sig_seen:
-                        fault = sup.trip(FAULT_SIGNAL, f"{sig} received again: stopped at once")
-                        raise _TripError
-                    sig_seen = sup.signal_count
-                    stop_bits |= STOP_SIGNAL
-                    sup.operator(f"{sig} received", STOP_SIGNAL)
-                    if mode == _RUN:
-                        if not self._can_ramp(last_applied):
-                            raise _StopError
-                        mode, ramp_left = _RAMP, self.ramp_ticks
-                        self.n_run = i
-                elif self._record_error and not sup.fault & FAULT_RECORD:
-                    sup.trip(FAULT_RECORD, self._record_error)
-                    if mode == _RUN:
-                        if not self._can_ramp(last_applied):
-                            raise _StopError
-                        mode, ramp_left = _RAMP, self.ramp_ticks
-                        self.n_run = i
-                elif self._stop_requested and mode == _RUN:
-                    stop_bits |= STOP_COMMAND
-                    sup.operator(self._stop_requested, STOP_COMMAND)
-                    if not self._can_ramp(last_applied):
-                        raise _StopError
-                    mode, ramp_left = _RAMP, self.ramp_ticks
-                    self.n_run = i
-                # ---- guard on the measurement, on motion and on timing
-                fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN,
-                                              v_pitch=last_applied[0])
-                if not fault:
-                    fault = sup.check_motion(t_s, theta, m.psi, last_applied[0], last_applied[1])
-                if not fault and mode == _RAMP and sup.settled:
-                    raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
-                if not fault and streak >= max_streak:
-                    fault = sup.trip(
-                        FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"
-                    )
-                if fault:
-                    raise _TripError
-                # ---- controller (or the ramp)
-                if mode == _RUN:
-                    u = bank.step(t_s, y, r)
-                    bf = bank.fault
-                    if bf:
-                        fault = sup.trip(FAULT_CONTROLLER | bf, f"controller fault {bf:#x}")
-                        raise _TripError
-                    vp, vy = float(u[0]), float(u[1])
-                    if not (math.isfinite(vp) and math.isfinite(vy)):
-                        fault = sup.trip(FAULT_COMMAND, "controller output not finite")
-                        raise _TripError
-                else:
-                    # the controller fades out: its output scaled down to 0 V, so that a
-                    # stop during a saturated climb does not hold the climb's voltage
-                    # (a frozen 24 V carried the nose past the soft limit)
-                    frac = ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
-                    u = bank.step(t_s, y, r)
-                    vp, vy = float(u[0]) * frac, float(u[1]) * frac
-                    if not (math.isfinite(vp) and math.isfinite(vy)):
-                        vp = vy = 0.0
-                # ---- write
-                try:
-                    applied = drv.write(vp, vy)
-                except DriverError as exc:
-                    fault = sup.trip(FAULT_DRIVER, f"driver write failed: {exc}")
-                    raise _TripError from None
-                last_applied = applied
-                # a write the device did not acknowledge: what it applied is not known
-                recorded = applied if getattr(drv, "write_confirmed", True) else _UNKNOWN
-                done = mode == _RAMP and ramp_left <= 0
-                ramp_left -= 1
-            except (_TripError, _StopError) as flow:
-                recorded = (0.0, 0.0)
-                done = True
-                if isinstance(flow, _TripError):
-                    drv.deactivate()  # 0 V, amplifiers off, before anything else
-            except Exception as exc:
-                drv.deactivate()
-                fault = sup.trip(FAULT_EXCEPTION, f"{type(exc).__name__}: {exc}")
-                recorded = (0.0, 0.0)
-                done = True
-            # ---- record (the tripping tick too), publish, serve control
-            c_vp[i], c_vy[i] = recorded
-            c_is[i] = bank.i_s
-            c_fault[i] = fault | bank.fault | stop_bits
-            c_wire[i] = drv.wire_errors
-            c_comp[i] = (clock.now_ns() - wake) * 1e-3
+            k, deadline, wake = self._wait(i, k)
+            fault, recorded, done = self._tick(i, deadline)
+            self._record(i, wake, fault, recorded)
             i += 1
             self.n = i
-            if pub is not None:
-                c_drops[i - 1] = pub.drops  # dropped before this tick's message
-            if done:
-                break
-            if pub is not None:
-                pub.publish(buf[i - 1], extra)
-            if ctl is not None:
-                ctl.poll()
-            # ---- slack-time chores, throttled
-            if rec is not None and i - self._flushed >= self.flush_every:
-                try:
-                    rec.write_rows(buf[self._flushed : i])
-                except Exception as exc:  # a full disk: stop in order, the record kept whole
-                    self._record_error = self._record_error or f"record: {exc}"
-                self._flushed = i
-            if self.status is not None and i % self.status_every == 0:
-                try:
-                    self.status(self)
-                except Exception:  # a terminal gone (SIGHUP): no status line, fly on
-                    self.status = None
-            if i >= len(buf):
-                sup.trip(FAULT_EXCEPTION, "record buffer full (internal error)")
-                drv.deactivate()
+            if done or not self._chores(i):
                 break
             k += 1
         self.k = k + 1
 
-    def _can_ramp(self, last_applied: tuple[float, float]) -> bool:
-        """Whether an orderly stop has anything to ramp down (else it stops at once)."""
-        return self.ramp_ticks > 0 and any(v != 0.0 for v in last_applied)
+    def _tick(self, i: int, deadline: int) -> tuple[int, tuple[float, float], bool]:
+        """Read, orders, guard, control and write for row ``i``: ``(fault, volts, done)``.
+
+        A trip or an orderly stop with nothing to ramp ends the tick at once, at 0 V (a trip
+        deactivates the driver before anything else).
+        """
+        drv, sup = self.driver, self.supervisor
+        try:
+            m = self._read(i, deadline)
+            self._orders(i)
+            self._guard(m)
+            vp, vy = self._control()
+            applied = self._write(vp, vy)
+            # a write the device did not acknowledge: what it applied is not known
+            recorded = applied if getattr(drv, "write_confirmed", True) else _UNKNOWN
+            done = self._mode == _RAMP and self._ramp_left <= 0
+            self._ramp_left -= 1
+            return 0, recorded, done
+        except _TripError as trip:
+            drv.deactivate()  # 0 V, amplifiers off, before anything else
+            return trip.fault, (0.0, 0.0), True
+        except _StopError:
+            return 0, (0.0, 0.0), True
+        except Exception as exc:
+            drv.deactivate()
+            return sup.trip(FAULT_EXCEPTION, f"{type(exc).__name__}: {exc}"), (0.0, 0.0), True
+
+    # ---- wait for the deadline
+    def _wait(self, i: int, k: int) -> tuple[int, int, int]:
+        """Wait for deadline ``k`` (skipping whole periods that already passed): ``(k,
+        deadline, wake)`` in monotonic ns; lateness and skips go into row ``i``."""
+        T, clock = self.period_ns, self.clock
+        deadline = self._t0 + k * T
+        missed = 0
+        late_tick = False
+        if self.lockstep:
+            wake = deadline = clock.now_ns()  # no grid: the device sets the pace
+        else:
+            now = clock.now_ns()
+            if now > deadline:
+                late_tick = True  # the previous tick ran into this period
+            else:
+                clock.sleep_until_ns(deadline)
+                now = clock.now_ns()
+            if now - deadline >= T:
+                missed = (now - deadline) // T
+                k += missed
+                deadline += missed * T
+                late_tick = True
+            wake = now
+        if late_tick:
+            self.late_ticks += 1
+            self.missed += missed
+            self._streak += missed + 1
+        else:
+            self._streak = 0
+        c = self._cols
+        c["tick"][i] = k
+        c["late_us"][i] = (wake - deadline) * 1e-3
+        c["period_us"][i] = (wake - self._prev_wake) * 1e-3 if i else 0.0
+        c["missed"][i] = missed
+        self._prev_wake = wake
+        return k, deadline, wake
+
+    # ---- read
+    def _read(self, i: int, deadline: int) -> Any:
+        """Read the device into ``y`` and row ``i``; the loop's time from the grid (or, in
+        lockstep, from the device). A failed read keeps the real time and records NaN
+        angles (no measurement, not a level AERO at 0)."""
+        c, r = self._cols, self.r
+        try:
+            m = self.driver.read()
+        except DriverError as exc:
+            t_s = (self._t_last + self.period_s if self.lockstep
+                   else (deadline - self._t0) * 1e-9)
+            c["t_s"][i], c["theta"][i], c["psi"][i] = t_s, math.nan, math.nan
+            c["theta_ref"][i], c["psi_ref"][i] = r[0], r[1]
+            self._unmeasured = 1
+            raise _TripError(self.supervisor.trip(FAULT_DRIVER, f"driver read failed: {exc}")
+                             ) from None
+        if self.lockstep:
+            if i == 0:
+                self._t_dev0 = m.t_s
+            t_s = m.t_s - self._t_dev0
+        else:
+            t_s = (deadline - self._t0) * 1e-9
+        self.t_s = self.operator.t_s = self._t_last = t_s
+        self.y[0], self.y[1] = m.theta, m.psi
+        c["t_s"][i], c["theta"][i], c["psi"][i], c["d_pitch"][i] = t_s, m.theta, m.psi, m.d_pitch
+        return m
+
+    # ---- orders: scheduled disturbances, the reference, signals and stop requests
+    def _orders(self, i: int) -> None:
+        """This tick's disturbances and reference; a signal, a stop request or a failed
+        record turns the run into an orderly ramp-down (or ends it when there is nothing
+        to ramp)."""
+        t_s, sup, pending = self.t_s, self.supervisor, self._pending
+        while pending and (pending[0].t_s or 0.0) <= t_s:
+            d = pending.pop(0)
+            self.driver.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
+        th_r, ps_r = self.reference.at(t_s)
+        self.r[0], self.r[1] = th_r, ps_r
+        self._cols["theta_ref"][i], self._cols["psi_ref"][i] = th_r, ps_r
+        if sup.signal_count > self._sig_seen:
+            sig = sup.signal_name
+            if self._sig_seen:
+                raise _TripError(sup.trip(FAULT_SIGNAL, f"{sig} received again: stopped at once"))
+            self._sig_seen = sup.signal_count
+            self._stop_bits |= STOP_SIGNAL
+            sup.operator(f"{sig} received", STOP_SIGNAL)
+            self._stop(i)
+        elif self._record_error and not sup.fault & FAULT_RECORD:
+            sup.trip(FAULT_RECORD, self._record_error)
+            self._stop(i)
+        elif self.operator.stop_requested and self._mode == _RUN:
+            self._stop_bits |= STOP_COMMAND
+            sup.operator(self.operator.stop_requested, STOP_COMMAND)
+            self._stop(i)
+
+    def _stop(self, i: int) -> None:
+        """An orderly stop at row ``i``: the ramp-down, or the end if nothing is to ramp."""
+        if self._mode == _RUN and not self._begin_ramp(i):
+            raise _StopError
+
+    def _begin_ramp(self, i: int) -> bool:
+        """Start the ramp-down at row ``i``; False when there is nothing to ramp down."""
+        if not (self.ramp_ticks > 0 and any(v != 0.0 for v in self._last_applied)):
+            return False
+        self._mode, self._ramp_left, self.n_run = _RAMP, self.ramp_ticks, i
+        return True
+
+    # ---- guard
+    def _guard(self, m: Any) -> None:
+        """The supervisor on the measurement, on motion and on timing."""
+        sup, last = self.supervisor, self._last_applied
+        fault = sup.check_measurement(m.theta, m.psi, m.t_s, limits=self._mode == _RUN,
+                                      v_pitch=last[0])
+        if not fault:
+            fault = sup.check_motion(self.t_s, m.theta, m.psi, last[0], last[1])
+        if not fault and self._mode == _RAMP and sup.settled:
+            raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
+        max_streak = sup.max_consecutive_misses
+        if not fault and self._streak >= max_streak:
+            fault = sup.trip(FAULT_OVERRUN, f"{self._streak} consecutive deadlines missed "
+                                            f"(limit {max_streak})")
+        if fault:
+            raise _TripError(fault)
+
+    # ---- control
+    def _control(self) -> tuple[float, float]:
+        """The bank's volts; in a ramp-down the controller fades out (its output scaled
+        linearly to 0 V), so that a stop during a saturated climb does not hold the
+        climb's voltage (a frozen 24 V carried the nose past the soft limit)."""
+        u = self.bank.step(self.t_s, self.y, self.r)
+        vp, vy = float(u[0]), float(u[1])
+        if self._mode == _RAMP:
+            frac = self._ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
+            vp, vy = vp * frac, vy * frac
+            return (vp, vy) if math.isfinite(vp) and math.isfinite(vy) else (0.0, 0.0)
+        sup, bf = self.supervisor, self.bank.fault
+        if bf:
+            raise _TripError(sup.trip(FAULT_CONTROLLER | bf, f"controller fault {bf:#x}"))
+        if not (math.isfinite(vp) and math.isfinite(vy)):
+            raise _TripError(sup.trip(FAULT_COMMAND, "controller output not finite"))
+        return vp, vy
+
+    # ---- write
+    def _write(self, vp: float, vy: float) -> tuple[float, float]:
+        try:
+            applied = self.driver.write(vp, vy)
+        except DriverError as exc:
+            raise _TripError(self.supervisor.trip(FAULT_DRIVER, f"driver write failed: {exc}")
+                             ) from None
+        self._last_applied = applied
+        return applied
+
+    # ---- record
+    def _record(self, i: int, wake: int, fault: int, volts: tuple[float, float]) -> None:
+        """Row ``i``'s volts, controller and fault columns (the tripping tick too)."""
+        c, bank = self._cols, self.bank
+        c["v_pitch"][i], c["v_yaw"][i] = volts
+        c["i_s"][i] = bank.i_s
+        c["fault"][i] = fault | bank.fault | self._stop_bits
+        c["wire_errors"][i] = self.driver.wire_errors
+        c["compute_us"][i] = (self.clock.now_ns() - wake) * 1e-3
+        if self.publisher is not None:
+            c["drops"][i] = self.publisher.drops  # dropped before this tick's message
+
+    # ---- chores: publish, serve, flush, status (slack time)
+    def _chores(self, n: int) -> bool:
+        """The slack-time chores after row ``n - 1``; False when the record buffer is full."""
+        pub, ctl, rec = self.publisher, self.control, self.recorder
+        if pub is not None:
+            pub.publish(self.buffer[n - 1], self.extra)
+        if ctl is not None:
+            ctl.poll()
+        if rec is not None and n - self._flushed >= self.flush_every:
+            try:
+                rec.write_rows(self.buffer[self._flushed : n])
+            except Exception as exc:  # a full disk: stop in order, the record kept whole
+                self._record_error = self._record_error or f"record: {exc}"
+            self._flushed = n
+        if self.status is not None and n % self.status_every == 0:
+            try:
+                self.status(self)
+            except Exception:  # a terminal gone (SIGHUP): no status line, fly on
+                self.status = None
+        if n >= len(self.buffer):
+            self.supervisor.trip(FAULT_EXCEPTION, "record buffer full (internal error)")
+            self.driver.deactivate()
+            return False
+        return True
+
+
+def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_s: float,
+               supervisor: Supervisor | None = None, **options: Any) -> ControlLoop:
+    """The loop of a run of ``cfg``: the one assembly every command that flies uses.
+
+    ``aero-rt run``, ``report`` (:func:`aero_rt.scenario.simulate`), ``bench`` and the
+    campaign build their loop here: the period is the config's (``loop.period_s``, which the
+    bank was designed for), the supervisor the config's ``[safety]`` with the loop's
+    overrun watchdog unless ``supervisor`` is given; ``options`` are the keywords of
+    :class:`ControlLoop` (publisher, control, recorder, disturbances, status, clock, ...).
+    """
+    if supervisor is None:
+        supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+    return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.loop.period_s,
+                       duration_s=duration_s, **options)
 
 
 _UNKNOWN = (math.nan, math.nan)
 
 
 class _TripError(Exception):
-    """Internal: the supervisor tripped during a tick (already recorded)."""
+    """Internal: the supervisor tripped during a tick; ``fault`` holds its bits."""
+
+    def __init__(self, fault: int = 0) -> None:
+        super().__init__(fault)
+        self.fault = fault
 
 
 class _StopError(Exception):

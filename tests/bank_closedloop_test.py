@@ -1,6 +1,6 @@
 """Closed-loop tests of the switched bank: the real loop, lockstep, on the simulated AERO.
 
-Every run goes through :func:`aero_rt.commands.report.simulate` (the real
+Every run goes through :func:`aero_rt.scenario.simulate` (the real
 :class:`aero_rt.loop.ControlLoop` against :class:`drivers.sim.SimDriver` in lockstep) with
 the paper's bank designed by :func:`controllers.design.design_bank`. Each run takes well
 under a second; the whole file runs in a few seconds.
@@ -18,10 +18,11 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from aero_rt import metrics
-from aero_rt.commands.report import antiwindup_profile, simulate
+from aero_rt.commands.report import antiwindup_profile
 from aero_rt.config import Config, load_config
 from aero_rt.model import derivatives
 from aero_rt.profiles import PiecewiseProfile, paper_profile
+from aero_rt.scenario import simulate
 from controllers.bank import assemble_blocks
 from controllers.design import design_bank
 

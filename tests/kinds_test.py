@@ -3,7 +3,7 @@
 Design figures are checked against independent computations (python-control's ``dlqr``
 on the same augmented model; the closed-loop characteristic polynomial of the PID loop
 multiplied out with numpy). The closed-loop checks fly every kind through the same loop
-code as ``aero-rt run`` (:func:`aero_rt.commands.report.simulate`, lockstep) and ask of the
+code as ``aero-rt run`` (:func:`aero_rt.scenario.simulate`, lockstep) and ask of the
 baselines what the DNRC's tests ask of it: bumpless switching, anti-windup at saturation,
 0 V on a trip, a file that ``aero-rt run --bank`` flies.
 """
@@ -21,10 +21,11 @@ import numpy as np
 import pytest
 
 from aero_rt import metrics
-from aero_rt.commands.report import antiwindup_profile, simulate
+from aero_rt.commands.report import antiwindup_profile
 from aero_rt.config import BankConfig, Config, load_config
 from aero_rt.model import linearize
 from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+from aero_rt.scenario import simulate
 from controllers import lqri, pid
 from controllers.bank import SwitchedBank
 from controllers.bankfile import KINDS, check_bank_data, load_bank, save_bank

@@ -31,13 +31,15 @@ def make_loop(
     rampdown_s: float = 0.0,
     max_misses: int = 5,
     bank: FakeBank | None = None,
+    profile: object = None,
     **kw: object,
 ) -> tuple[ControlLoop, FakeClock, FakeBank]:
     clock = clock or FakeClock()
     bank = bank or FakeBank()
     sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_consecutive_misses=max_misses)
     loop = ControlLoop(
-        driver.open(), bank, ConstantProfile(), sup, period_s=0.02, duration_s=duration_s,
+        driver.open(), bank, profile or ConstantProfile(), sup,  # type: ignore[arg-type]
+        period_s=0.02, duration_s=duration_s,
         clock=clock, freeze_gc=False, **kw,  # type: ignore[arg-type]
     )
     return loop, clock, bank
@@ -189,7 +191,7 @@ def test_stop_command_is_clean_and_status_reports() -> None:
             return 0
 
     ctl = Control()
-    loop, _, _ = make_loop(driver, duration_s=5.0, control=ctl)
+    loop, _, _ = make_loop(driver, duration_s=5.0, control=lambda _handler: ctl)
     ctl.loop = loop
     res = loop.run()
     assert res.clean and res.reason == "stop command"
@@ -217,9 +219,8 @@ def test_pause_freezes_the_profile_clock() -> None:
         def at(self, t_s: float) -> tuple[float, float]:
             return 0.01 * t_s, 0.0
 
-    loop, _, bank = make_loop(FakeDriver(), duration_s=0.1)
-    loop.profile = Ramp()
-    loop.t_s = 0.04
+    loop, _, bank = make_loop(FakeDriver(), duration_s=0.1, profile=Ramp())
+    loop.operator.t_s = 0.04  # a pause request served at 0.04 s of loop time
     loop.handle_command({"cmd": "pause"})
     loop.run()
     assert all(r[0] == pytest.approx(0.0004) for r in bank.refs)
@@ -277,8 +278,8 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
         j[0] += 1
 
     sup = Supervisor(SafetyConfig(rampdown_s=0.0))
-    loop = ControlLoop(drv, bank, paper_profile(), sup, duration_s=24.0, status=sample,
-                       status_every_s=1.0)
+    loop = ControlLoop(drv, bank, paper_profile(), sup, period_s=0.02, duration_s=24.0,
+                       status=sample, status_every_s=1.0)
     tracemalloc.start()
     try:
         res = loop.run()

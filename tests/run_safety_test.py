@@ -356,8 +356,8 @@ def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
             return 0
 
     ctl = Control()
-    loop, _ = make_loop(FakeDriver(), duration_s=5.0, rampdown_s=0.1, control=ctl,
-                        bank=FakeBank((10.0, 0.0)))
+    loop, _ = make_loop(FakeDriver(), duration_s=5.0, rampdown_s=0.1,
+                        control=lambda _handler: ctl, bank=FakeBank((10.0, 0.0)))
     ctl.loop = loop
     res = loop.run()
     assert res.clean and res.operator_stop and res.exit_code == 0 and res.fault == 0
@@ -372,9 +372,8 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
     the climb's voltage, which carried the nose past the 58 deg soft limit (59.2 deg,
     measured with a stop 10.2 s into ``aero-rt run --lockstep``)."""
     from aero_rt.config import load_config
-    from aero_rt.loop import ControlLoop
+    from aero_rt.loop import build_loop
     from aero_rt.profiles import paper_profile
-    from aero_rt.safety import Supervisor
     from controllers.bank import SwitchedBank
     from controllers.design import design_bank
     from drivers.sim import SimDriver
@@ -382,24 +381,21 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
     cfg = load_config()
     data = design_bank(cfg)
     worst = 0.0
+    class Stop:  # the control server: asks for a stop after ``at`` ticks
+        def __init__(self, handler: Any, at: int) -> None:
+            self.handler, self.at, self.n = handler, at, 0
+
+        def poll(self) -> int:
+            self.n += 1
+            if self.n == self.at:
+                self.handler({"cmd": "stop"})
+            return 0
+
     for stop_tick in range(250, 290, 4):  # across the 5 s climb from -25 to +25 deg
-        class Stop:
-            def __init__(self, at: int) -> None:
-                self.loop: ControlLoop | None = None
-                self.at = at
-
-            def poll(self) -> int:
-                assert self.loop is not None
-                if self.loop.n == self.at:
-                    self.loop.handle_command({"cmd": "stop"})
-                return 0
-
-        ctl = Stop(stop_tick)
         with SimDriver(cfg, period_s=0.02, realtime=False) as drv:
-            loop = ControlLoop(drv, SwitchedBank.from_data(data, cfg.bank, 0.02),
-                               paper_profile(), Supervisor(cfg.safety), duration_s=20.0,
-                               control=ctl, freeze_gc=False)
-            ctl.loop = loop
+            loop = build_loop(cfg, drv, SwitchedBank.from_data(data, cfg.bank, 0.02),
+                              paper_profile(), duration_s=20.0, freeze_gc=False,
+                              control=lambda handler, at=stop_tick: Stop(handler, at))
             res = loop.run()
         assert res.clean and res.operator_stop, (stop_tick, res.reason)
         worst = max(worst, float(np.max(res.records["theta"])))

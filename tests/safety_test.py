@@ -211,7 +211,7 @@ def test_exception_outside_the_tick_body_still_reaches_the_safe_state(tmp_path: 
     path = tmp_path / "rec.csv"
     with CsvRecorder(path) as rec:
         loop = ControlLoop(
-            driver.open(), FakeBank(), ConstantProfile(), sup, duration_s=1.0,
+            driver.open(), FakeBank(), ConstantProfile(), sup, period_s=0.02, duration_s=1.0,
             clock=FakeClock(), publisher=BadPublisher(), recorder=rec, freeze_gc=False,
         )
         res = loop.run()
@@ -238,7 +238,7 @@ def test_signal_ramps_down_then_stops(sig: int) -> None:
     import time
 
     driver.on_read = lambda n: (0.0, 0.0, time.monotonic())
-    loop = ControlLoop(driver.open(), bank, ConstantProfile(), sup, duration_s=5.0,
+    loop = ControlLoop(driver.open(), bank, ConstantProfile(), sup, period_s=0.02, duration_s=5.0,
                        freeze_gc=False)
     timer = _signal_after(sig, 0.3)
     try:
@@ -265,7 +265,7 @@ def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
 
     driver = FakeDriver(on_read=lambda n: (0.0, 0.0, time.monotonic()))
     sup = Supervisor(SafetyConfig(rampdown_s=1.0), max_consecutive_misses=50)
-    loop = ControlLoop(driver.open(), FakeBank((12.0, -2.0)), ConstantProfile(), sup,
+    loop = ControlLoop(driver.open(), FakeBank((12.0, -2.0)), ConstantProfile(), sup, period_s=0.02,
                        duration_s=5.0, freeze_gc=False)
     timers = [_signal_after(signal.SIGINT, 0.3), _signal_after(signal.SIGTERM, 0.5)]
     try:

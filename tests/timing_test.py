@@ -150,8 +150,7 @@ def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
     loop = real_loop(cfg, bank_path, 10.0)
     try:
         _, spin = apply_loop_policy(cfg.loop, "fifo")
-        loop.clock = MonotonicClock(spin)
-        res = loop.run()
+        res = loop.run(clock=MonotonicClock(spin))
     finally:
         restore()
         loop.driver.close()

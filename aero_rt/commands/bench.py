@@ -112,7 +112,7 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
     """One configuration, in this (child) process; returns the row."""
     from aero_rt.config import load_config
     from aero_rt.control import ControlServer
-    from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.loop import MonotonicClock, build_loop
     from aero_rt.profiles import paper_profile
     from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
     from aero_rt.safety import Supervisor
@@ -130,10 +130,10 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
         max_consecutive_misses=10**9,  # measure, never trip, under load
     )
     with driver, Publisher("tcp://127.0.0.1:*") as pub:
-        loop = ControlLoop(driver, bank, paper_profile(), sup, period_s=T, duration_s=duration_s,
-                           publisher=pub)
-        with ControlServer("tcp://127.0.0.1:*", loop.handle_command) as ctl:
-            loop.control = ctl
+        loop = build_loop(cfg, driver, bank, paper_profile(), duration_s=duration_s,
+                          supervisor=sup, publisher=pub,
+                          control=lambda handler: ControlServer("tcp://127.0.0.1:*", handler))
+        with loop.control:
             if policy == "nice":
                 rt = apply_policy("none", memory_lock=cfg.loop.lock_memory)
                 os.setpriority(os.PRIO_PROCESS, 0, -20)
@@ -144,9 +144,7 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
                 rt, spin = apply_loop_policy(cfg.loop, _policy_request(policy))
                 if spin_us >= 0 and rt.realtime:
                     spin = spin_us
-            loop.clock = MonotonicClock(spin)
-            loop.rt_policy = rt.policy
-            res = loop.run()
+            res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
     st = res.timing()
     return {
         "source": "aero-rt loop",

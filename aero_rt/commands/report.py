@@ -14,7 +14,8 @@ from switching ticks; ``--levels`` adds every level of the configured bank's run
 then prints the anti-windup comparison: a saturating reference step (a two-turn yaw move,
 which holds the yaw motor at its limit for over a second) with anti-windup on and off.
 
-:func:`simulate` is the one lockstep scenario runner; the closed-loop tests use it too.
+:func:`aero_rt.scenario.simulate` is the one lockstep scenario runner; the closed-loop tests
+use it too.
 """
 
 from __future__ import annotations
@@ -24,10 +25,12 @@ import dataclasses
 import json
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
+from aero_rt.scenario import simulate
 
 __all__ = [
     "ANTIWINDUP_STEP_DEG",
@@ -35,7 +38,6 @@ __all__ = [
     "add_arguments",
     "antiwindup_profile",
     "run",
-    "simulate",
     "variants",
 ]
 
@@ -108,57 +110,6 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
     th = math.radians(-30.0)
     return PiecewiseProfile((0.0, 5.0), (th, th), (0.0, math.radians(step_deg)))
-
-
-def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
-             disturbances: Sequence[Any] = (), seed: int = 0, noise_deg: float = 0.0,
-             driver: Any = None, **sim_options: Any) -> Any:
-    """One lockstep run of the real loop on the simulated AERO.
-
-    Parameters
-    ----------
-    cfg : aero_rt.config.Config
-        Plant, sim, bank, loop and safety settings (``cfg.bank`` configures the bank).
-    bank_data : mapping
-        A bank (the bank file's dict, e.g. :func:`controllers.bankfile.load_bank`).
-    profile : object with ``at(t_s) -> (theta_ref, psi_ref)``
-        The references, rad.
-    duration_s : float
-        Run length, s (the loop's ramp-down ticks follow it).
-    disturbances : sequence of drivers.base.Disturbance
-        Injected at their ``t_s``.
-    seed, noise_deg : int, float
-        Simulator seed and sensor noise (deg).
-    driver : drivers.base.Driver, optional
-        A lockstep device to fly instead of the one built from ``cfg`` (``seed``,
-        ``noise_deg`` and ``sim_options`` then do not apply); it is opened and closed here.
-    **sim_options
-        Further :class:`drivers.sim.SimDriver` keywords (e.g. ``theta0``, ``scales``).
-
-    Returns
-    -------
-    aero_rt.loop.LoopResult
-        ``records`` holds every tick, ramp-down included; cut at ``duration_s`` for
-        metrics (:func:`aero_rt.metrics.summarize` ``duration_s``).
-    """
-    from aero_rt.loop import ControlLoop
-    from aero_rt.safety import Supervisor
-    from controllers.bank import SwitchedBank
-    from drivers.sim import SimDriver
-
-    period_s = cfg.loop.period_s
-    bank = SwitchedBank.from_data(bank_data, cfg.bank, period_s)
-    if driver is None:
-        driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
-                           noise_std_deg=noise_deg, **sim_options)
-    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
-    with driver:
-        loop = ControlLoop(driver, bank, profile, supervisor, period_s=period_s,
-                           duration_s=duration_s, disturbances=list(disturbances),
-                           freeze_gc=False)
-        result = loop.run()
-    result.extra["switch_count"] = bank.switch_count
-    return result
 
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:

@@ -267,7 +267,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     import numpy as np
 
     from aero_rt import metrics
-    from aero_rt.commands.report import simulate
+    from aero_rt.scenario import simulate
     from controllers.bankfile import load_bank
     from drivers.registry import open_driver
 
@@ -292,10 +292,9 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.loop import MonotonicClock, build_loop
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
-    from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
     out = _Output(sys.stdout)
@@ -315,7 +314,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"run: {driver.describe()} cannot inject disturbances; none scheduled", file=out)
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
-    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
     try:
         recorder = CsvRecorder(args.record) if args.record else None
     except OSError as exc:  # e.g. the header's flush on a disk that is already full
@@ -328,37 +326,40 @@ def run(args: argparse.Namespace) -> int:
     rt_restore = False
     try:
         with driver:
-            loop = ControlLoop(
-                driver, bank, plan["profile"], supervisor,
-                period_s=plan["period_s"], duration_s=plan["duration_s"],
-                recorder=recorder, disturbances=disturbances,
-                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
-            )
+            serve = None
             if not args.no_telemetry and cfg.telemetry.enabled:
                 from aero_rt.control import ControlServer
                 from aero_rt.telemetry import Publisher
 
                 publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm)
                 resources.append(publisher)
-                control = ControlServer(args.control or cfg.telemetry.control_endpoint,
-                                        loop.handle_command,
-                                        max_per_poll=cfg.telemetry.max_requests_per_tick,
-                                        curve_dir=cfg.telemetry.curve_dir or None)
-                resources.append(control)
-                loop.publisher, loop.control = publisher, control
+
+                def serve(handler: Any) -> Any:
+                    server = ControlServer(args.control or cfg.telemetry.control_endpoint,
+                                           handler,
+                                           max_per_poll=cfg.telemetry.max_requests_per_tick,
+                                           curve_dir=cfg.telemetry.curve_dir or None)
+                    resources.append(server)
+                    return server
+
+            loop = build_loop(
+                cfg, driver, bank, plan["profile"], duration_s=plan["duration_s"],
+                recorder=recorder, disturbances=disturbances, publisher=publisher,
+                control=serve,
+                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
+            )
+            control = loop.control
             if recorder is not None:  # created only now: a failed start left the last record
                 recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
-                loop.rt_policy = "lockstep"
+                policy = "lockstep"
             else:
                 rt, spin = apply_loop_policy(cfg.loop, plan["rt"])
                 rt_restore = True
                 policy_text = rt.describe() + (f", spin {spin} us" if spin else "")
-                loop.rt_policy = rt.policy
-            loop.extra["rt_policy"] = loop.rt_policy
-            loop.clock = MonotonicClock(spin)
+                policy = rt.policy
             dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
                              for d in disturbances) or "none"
             print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
@@ -370,7 +371,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"run: telemetry {publisher.last_endpoint}, control {control.last_endpoint}",
                       file=out)
             out.flush()
-            result = loop.run()
+            result = loop.run(clock=MonotonicClock(spin), rt_policy=policy)
     finally:
         if rt_restore:
             restore()

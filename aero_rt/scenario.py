@@ -1,0 +1,61 @@
+"""The lockstep scenario runner: the real loop on the simulated AERO, as fast as it goes.
+
+:func:`simulate` flies a config's bank through :func:`aero_rt.loop.build_loop` (the same
+assembly as ``aero-rt run``) against the lockstep simulator. ``aero-rt report``, the
+run's undisturbed twin, the campaign and the closed-loop tests use it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+__all__ = ["simulate"]
+
+
+def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
+             disturbances: Sequence[Any] = (), seed: int = 0, noise_deg: float = 0.0,
+             driver: Any = None, **sim_options: Any) -> Any:
+    """One lockstep run of the real loop on the simulated AERO.
+
+    Parameters
+    ----------
+    cfg : aero_rt.config.Config
+        Plant, sim, bank, loop and safety settings (``cfg.bank`` configures the bank).
+    bank_data : mapping
+        A bank (the bank file's dict, e.g. :func:`controllers.bankfile.load_bank`).
+    profile : object with ``at(t_s) -> (theta_ref, psi_ref)``
+        The references, rad.
+    duration_s : float
+        Run length, s (the loop's ramp-down ticks follow it).
+    disturbances : sequence of drivers.base.Disturbance
+        Injected at their ``t_s``.
+    seed, noise_deg : int, float
+        Simulator seed and sensor noise (deg).
+    driver : drivers.base.Driver, optional
+        A lockstep device to fly instead of the one built from ``cfg`` (``seed``,
+        ``noise_deg`` and ``sim_options`` then do not apply); it is opened and closed here.
+    **sim_options
+        Further :class:`drivers.sim.SimDriver` keywords (e.g. ``theta0``, ``scales``).
+
+    Returns
+    -------
+    aero_rt.loop.LoopResult
+        ``records`` holds every tick, ramp-down included; cut at ``duration_s`` for
+        metrics (:func:`aero_rt.metrics.summarize` ``duration_s``).
+    """
+    from aero_rt.loop import build_loop
+    from controllers.bank import SwitchedBank
+    from drivers.sim import SimDriver
+
+    period_s = cfg.loop.period_s
+    bank = SwitchedBank.from_data(bank_data, cfg.bank, period_s)
+    if driver is None:
+        driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
+                           noise_std_deg=noise_deg, **sim_options)
+    with driver:
+        loop = build_loop(cfg, driver, bank, profile, duration_s=duration_s,
+                          disturbances=list(disturbances), freeze_gc=False)
+        result = loop.run()
+    result.extra["switch_count"] = bank.switch_count
+    return result
