@@ -426,3 +426,29 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
                 start -= 1
             assert t_trip - float(rec["t_s"][start]) <= 1.0, (k, t_trip)
             assert t_trip <= (1.0 if k == "stuck" else 5.0), (k, t_trip)
+
+
+def test_every_stop_signal_is_caught_in_process() -> None:
+    """Each of STOP_SIGNALS, really sent to this process inside ``signals()``, reaches the
+    supervisor (the subprocess test in run_cli_test.py flies eight of them end to end)."""
+    import os
+    import time
+
+    from aero_rt.safety import STOP_SIGNALS, signal_name
+
+    names = {signal_name(s) for s in STOP_SIGNALS}
+    assert {"SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",
+            "SIGXCPU", "SIGRTMIN", "SIGRTMAX"} <= names
+    assert not names & {"SIGKILL", "SIGSTOP", "SIGSEGV", "SIGBUS", "SIGPIPE", "SIGCHLD"}
+    # a signal someone else handles is left to them (here pytest-timeout owns SIGALRM)
+    before = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    ours = [s for s, h in before.items() if h in (signal.SIG_DFL, signal.default_int_handler)]
+    assert len(ours) >= len(STOP_SIGNALS) - 2
+    sup = Supervisor(SafetyConfig())
+    with sup.signals():
+        assert all(signal.getsignal(s) is before[s] for s in STOP_SIGNALS if s not in ours)
+        for n, sig in enumerate(ours, start=1):
+            os.kill(os.getpid(), sig)
+            time.sleep(0)  # the handler runs at the next bytecode boundary
+            assert (sup.signal_count, sup.signal_name) == (n, signal_name(sig))
+    assert all(signal.getsignal(s) is before[s] for s in STOP_SIGNALS)  # all restored
