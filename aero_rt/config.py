@@ -47,6 +47,7 @@ __all__ = [
     "load_config",
     "parse_config",
     "spec",
+    "with_period",
 ]
 
 
@@ -82,8 +83,8 @@ def spec(
 PITCH_END_STOP_DEG = 60.0
 
 #: Longest time any watchdog may let pass before it trips, s, whatever the period:
-#: ``safety.stale_ticks`` and ``loop.max_consecutive_misses`` (times ``loop.period_s``) and
-#: the qflex2 driver's ``max_bad`` (two transactions per tick). At 24 V the pitch motor
+#: ``safety.stale_s``, ``loop.max_miss_s`` and the qflex2 driver's ``max_bad`` (two
+#: transactions per tick). At 24 V the pitch motor
 #: accelerates the rig at about Kpp 24 V / (Jp + m l^2) = 57 rad/s^2 (Table 1, time constant
 #: (Jp + m l^2) / Bp = 0.11 s), so it crosses its whole 120 deg of travel in about 0.45 s:
 #: a watchdog slower than that cannot act before the stop. 0.5 s is 5 times the defaults
@@ -258,13 +259,13 @@ class LoopConfig:
     rt: str = spec("auto", choices=("auto", "fifo", "deadline", "none"))
     rt_priority: int = spec(80, ge=1, le=99)
     spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), us")
-    max_consecutive_misses: int = spec(
-        5, ge=1, le=1000,
-        doc="late or skipped deadlines in a row that trip (at most MAX_WATCHDOG_S of periods)",
+    max_miss_s: float = spec(
+        0.1, gt=0.0, le=MAX_WATCHDOG_S,
+        doc="late or skipped deadlines in a row for this long trip, s (5 ticks at 50 Hz)",
     )
     duration_s: float = spec(30.0, gt=0.0, le=MAX_RUN_S)
-    deadline_runtime_us: int = spec(8000, ge=5000, le=1000000,
-                                    doc="SCHED_DEADLINE runtime budget per period, us")
+    deadline_runtime_fraction: float = spec(
+        0.4, ge=0.05, le=1.0, doc="SCHED_DEADLINE runtime budget, fraction of the period")
     lock_memory: bool = spec(True, doc="mlockall when allowed")
     hold_cpu_latency: bool = spec(True, doc="hold /dev/cpu_dma_latency at 0 (not with rt none)")
 
@@ -276,9 +277,9 @@ class SafetyConfig:
     pitch_soft_limit_deg: float = spec(
         58.0, gt=0.0, lt=PITCH_END_STOP_DEG, doc="trip beyond this pitch, below the end stops"
     )
-    stale_ticks: int = spec(
-        5, ge=1, le=1000,
-        doc="ticks without a new timestamp before a trip (at most MAX_WATCHDOG_S of periods)",
+    stale_s: float = spec(
+        0.1, gt=0.0, le=MAX_WATCHDOG_S,
+        doc="time without a new device timestamp before a trip, s (5 ticks at 50 Hz)",
     )
     rampdown_s: float = spec(0.5, ge=0.0, le=10.0, doc="voltage ramp-down on SIGINT/SIGTERM, s")
     # plausibility supervision (aero_rt.safety): what a wrong, stuck or blocked sensor shows
@@ -475,15 +476,6 @@ def _cross_checks(cfg: Config) -> Config:
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
         )
     period = cfg.loop.period_s
-    for key, ticks in (("safety.stale_ticks", cfg.safety.stale_ticks),
-                       ("loop.max_consecutive_misses", cfg.loop.max_consecutive_misses)):
-        if ticks * period > MAX_WATCHDOG_S + 1e-12:
-            raise ConfigError(
-                f"config key '{key}': expected at most {MAX_WATCHDOG_S:g} s of ticks "
-                f"({math.floor(MAX_WATCHDOG_S / period + 1e-9)} at loop.period_s = {period:g} s; "
-                f"a slower watchdog cannot act before the end stop), got {ticks} "
-                f"({ticks * period:g} s)"
-            )
     check_duration(cfg.loop.duration_s, period, "config key 'loop.duration_s'")
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(
@@ -516,7 +508,24 @@ def parse_config(text: str, source: str = "<config>") -> Config:
             f"config file {source}: nested too deeply; expected a TOML config of tables and "
             "values"
         ) from None
-    return _cross_checks(_build(Config, data, ""))
+    cfg = _build(Config, data, "")
+    design = data.get("design") if isinstance(data, dict) else None
+    if not (isinstance(design, dict) and "period_s" in design):
+        cfg = with_period(cfg, cfg.loop.period_s)  # one period: the design follows the loop
+    return _cross_checks(cfg)
+
+
+def with_period(cfg: Config, period_s: float) -> Config:
+    """``cfg`` flown and designed at ``period_s``: the run's one timebase.
+
+    ``loop.period_s`` is the period of a run; the bank's discretisation
+    (``design.period_s``) follows it, and so do the deadline runtime, the drivers' reply
+    budgets and the watchdogs, which are stated in seconds. ``aero-rt run --rate-hz``
+    comes here.
+    """
+    return dataclasses.replace(
+        cfg, loop=dataclasses.replace(cfg.loop, period_s=float(period_s)),
+        design=dataclasses.replace(cfg.design, period_s=float(period_s)))
 
 
 def load_config(path: str | Path | None = None) -> Config:

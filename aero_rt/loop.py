@@ -10,8 +10,8 @@ monotonic clock (never a relative sleep of one period)::
 Overruns: when a tick's deadline has already passed by the time the loop comes to wait for
 it, or the wake-up is a whole period late, the tick is *late* (counted); whole periods that
 passed without a tick are *skipped* (``missed`` in the record), never caught up in a burst,
-and the grid resumes at the most recent deadline. ``max_consecutive_misses`` late-or-skipped
-deadlines in a row trip the safe state.
+and the grid resumes at the most recent deadline. Late-or-skipped deadlines in a row for
+``loop.max_miss_s`` (in ticks of the period) trip the safe state.
 
 Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period per read)
 the loop never sleeps and takes its time from the device.
@@ -616,7 +616,8 @@ class ControlLoop:
         max_streak = sup.max_consecutive_misses
         if not fault and self._streak >= max_streak:
             fault = sup.trip(FAULT_OVERRUN, f"{self._streak} consecutive deadlines missed "
-                                            f"(limit {max_streak})")
+                                            f"(limit {max_streak}: loop.max_miss_s = "
+                                            f"{sup.max_miss_s:g} s)")
         if fault:
             raise _TripError(fault)
 
@@ -697,7 +698,7 @@ def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_
     :class:`ControlLoop` (publisher, control, recorder, disturbances, status, clock, ...).
     """
     if supervisor is None:
-        supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+        supervisor = Supervisor(cfg.safety, cfg.loop.max_miss_s)
     return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.loop.period_s,
                        duration_s=duration_s, **options)
 

@@ -8,9 +8,10 @@
     ``LimitRTPRIO`` in the systemd unit).
 ``deadline``
     SCHED_DEADLINE through the ``sched_setattr`` system call (314 on x86_64, 274 on
-    arm64; a 56-byte ``struct sched_attr``), runtime ``loop.deadline_runtime_us`` (at
-    least 5 ms: a budget shorter than one GC pass or one slow tick is throttled into a lost
-    period), deadline = period = the loop period. Pitfalls handled: a task pinned to a
+    arm64; a 56-byte ``struct sched_attr``), runtime ``loop.deadline_runtime_fraction`` of
+    the period (0.4: 8 ms at 50 Hz, 0.8 ms at 500 Hz; at least :data:`MIN_RUNTIME_NS`, one
+    tick's work; the loop's garbage collection is frozen, so no GC pass needs the budget),
+    deadline = period = the loop period. Pitfalls handled: a task pinned to a
     subset of CPUs is refused with EPERM (the error says so); ``SCHED_FLAG_RESET_ON_FORK``
     is set so that a child process or thread started later falls back to SCHED_OTHER
     instead of failing with EAGAIN; the policy is applied last, after every socket and
@@ -148,16 +149,22 @@ def _native_threads() -> int:
         return threading.active_count()
 
 
+#: Shortest SCHED_DEADLINE runtime, ns: one tick's work on these machines (the lockstep
+#: tick takes about 25 us; 200 us leaves room for a slow wake-up's first computation)
+MIN_RUNTIME_NS = 200_000
+
+
 def set_deadline(runtime_ns: int, period_ns: int, deadline_ns: int | None = None) -> None:
     """Put the calling thread under SCHED_DEADLINE (``SCHED_FLAG_RESET_ON_FORK`` set).
 
     Raises :class:`RtPolicyError` with the errno's meaning for this policy.
     """
     deadline_ns = period_ns if deadline_ns is None else deadline_ns
-    if runtime_ns < 5_000_000:
+    if runtime_ns < MIN_RUNTIME_NS:
         raise RtPolicyError(
-            f"--rt deadline: runtime {runtime_ns / 1e6:g} ms: expected >= 5 ms (a shorter "
-            "budget is throttled by one GC pass or a slow tick)"
+            f"--rt deadline: runtime {runtime_ns / 1e3:g} us: expected >= "
+            f"{MIN_RUNTIME_NS / 1e3:g} us (one tick's work: the loop's GC is frozen, a "
+            "shorter budget is throttled by the tick itself)"
         )
     if not runtime_ns <= deadline_ns <= period_ns:
         raise RtPolicyError(
@@ -253,8 +260,8 @@ def apply_policy(
     requested: str,
     *,
     priority: int = 80,
-    period_ns: int = 20_000_000,
-    runtime_ns: int = 8_000_000,
+    period_ns: int | None = None,
+    runtime_ns: int | None = None,
     memory_lock: bool = True,
     cpu_latency: bool = True,
 ) -> RtResult:
@@ -262,7 +269,8 @@ def apply_policy(
 
     Call it last in start-up, after sockets and their threads exist. ``fifo`` and
     ``deadline`` raise :class:`RtPolicyError` when refused; ``auto`` falls back and lists
-    the reasons in :attr:`RtResult.failures`.
+    the reasons in :attr:`RtResult.failures`. ``deadline`` needs the loop's ``period_ns``
+    and ``runtime_ns`` (:func:`apply_loop_policy` passes the config's).
     """
     if requested not in POLICIES:
         raise RtPolicyError(f"--rt {requested!r}: expected one of {', '.join(POLICIES)}")
@@ -284,6 +292,9 @@ def apply_policy(
             raise RtPolicyError(f"--rt fifo: {err}")
         res = RtResult(requested, "fifo", f"SCHED_FIFO priority {priority}")
     elif requested == "deadline":
+        if period_ns is None or runtime_ns is None:
+            raise RtPolicyError("--rt deadline: expected the loop's period and runtime budget "
+                                "(a periodic task only)")
         set_deadline(runtime_ns, period_ns)
         res = RtResult(
             requested,
@@ -346,7 +357,7 @@ def apply_loop_policy(loop_cfg: Any, requested: str | None = None) -> tuple[RtRe
         requested or loop_cfg.rt,
         priority=loop_cfg.rt_priority,
         period_ns=round(loop_cfg.period_s * 1e9),
-        runtime_ns=loop_cfg.deadline_runtime_us * 1000,
+        runtime_ns=round(loop_cfg.deadline_runtime_fraction * loop_cfg.period_s * 1e9),
         memory_lock=loop_cfg.lock_memory,
         cpu_latency=loop_cfg.hold_cpu_latency,
     )

@@ -43,13 +43,13 @@ yaw rate                    the measured yaw moves faster than                  
                             model's top speed at 24 V is 311 deg/s): a glitch
                             in the multi-turn count
 stale measurement           the driver timestamp has not advanced for            FAULT_STALE
-                            ``safety.stale_ticks`` ticks
+                            ``safety.stale_s`` (0.1 s)
 measurement not finite      NaN/inf pitch or yaw                                 FAULT_MEASUREMENT
 controller fault            the bank's ``fault`` bits are non-zero (kept in      FAULT_CONTROLLER
                             the low bits of the record's ``fault``)
 controller output           a non-finite voltage                                 FAULT_COMMAND
-overruns                    ``loop.max_consecutive_misses`` late or skipped      FAULT_OVERRUN
-                            deadlines in a row
+overruns                    late or skipped deadlines in a row for               FAULT_OVERRUN
+                            ``loop.max_miss_s`` (0.1 s)
 driver error / timeout      any :class:`drivers.errors.DriverError`              FAULT_DRIVER
 record write failed         the record cannot be written (a full disk): ramp     FAULT_RECORD
                             down, then stop
@@ -241,13 +241,16 @@ class Supervisor:
     ----------
     cfg : aero_rt.config.SafetyConfig
         Limits, windows (seconds) and the ramp-down time.
-    max_consecutive_misses : int
-        Late or skipped deadlines in a row that trip (``loop.max_consecutive_misses``).
+    max_miss_s : float
+        Late or skipped deadlines in a row for this long trip (``loop.max_miss_s``), s.
+
+    Every watchdog is stated in seconds; :meth:`bind` turns it into ticks of the run's
+    period (``max_consecutive_misses``, ``stale_ticks``: at least one).
     """
 
-    def __init__(self, cfg: SafetyConfig, max_consecutive_misses: int = 5) -> None:
+    def __init__(self, cfg: SafetyConfig, max_miss_s: float = 0.1) -> None:
         self.cfg = cfg
-        self.max_consecutive_misses = int(max_consecutive_misses)
+        self.max_miss_s = float(max_miss_s)
         self.pitch_limit_rad = math.radians(cfg.pitch_soft_limit_deg)
         self.travel_rad = math.radians(cfg.pitch_travel_deg)
         self.yaw_rate_limit = math.radians(cfg.yaw_rate_limit_deg_s)
@@ -279,6 +282,8 @@ class Supervisor:
         cfg = self.cfg
         self.period_s = float(period_s)
         self.voltage_limit = float(voltage_limit)
+        self.max_consecutive_misses = max(1, round(self.max_miss_s / period_s))
+        self.stale_ticks = max(1, round(cfg.stale_s / period_s))
         self.large_v = cfg.stall_fraction * self.voltage_limit
         self.stall_window = cfg.stall_window_s
         self.stall_progress = math.radians(cfg.stall_progress_deg)
@@ -352,11 +357,12 @@ class Supervisor:
             self._stale = 0
         else:
             self._stale += 1
-            if self._stale >= self.cfg.stale_ticks:
+            if self._stale >= self.stale_ticks:
                 return self.trip(
                     FAULT_STALE,
                     f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
-                    f"{self._stale} ticks (limit {self.cfg.stale_ticks})",
+                    f"{self._stale} ticks (limit {self.stale_ticks}: "
+                    f"safety.stale_s = {self.cfg.stale_s:g} s)",
                 )
         if abs(theta) > self.travel_rad:
             return self.trip(

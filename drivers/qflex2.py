@@ -29,11 +29,12 @@ the bridge's microsecond clock (32-bit wrap handled); rates by differencing succ
 samples. The current, tachometer and accelerometer fields have no public units and are
 not converted (``current_*`` are ``nan``). The LED is green while active, red otherwise.
 
-URL options (both schemes): ``timeout_ms`` (default 5), ``max_bad`` (consecutive failed
-transactions tolerated, default 8: four ticks of two transactions, one tick inside the
-loop's stale-timestamp watchdog of five, so the driver's more specific reason is the one
-reported), ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution, default 2048 / 4096, the
-AERO first generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
+URL options (both schemes): ``timeout_ms`` (default a quarter of the loop period: 5 ms at
+50 Hz, 0.5 ms at 500 Hz), ``max_bad`` (consecutive failed transactions tolerated, default
+8: four ticks of two transactions at any rate, one tick inside the loop's stale-timestamp
+watchdog of five, so the driver's more specific reason is the one reported),
+``pitch_cpr`` / ``yaw_cpr`` (counts per revolution, default 2048 / 4096, the AERO first
+generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
 ``theta0_deg`` (pitch the rig rests at when opened; default ``[sim] theta0_deg`` of the
 config, -60), ``hello`` (1/0: ask the bridge's version on open), ``open_timeout_ms`` (how
 long ``open()`` keeps asking a bridge that does not answer yet, default 2500: an Arduino
@@ -97,6 +98,11 @@ __all__ = [
 #: (``aero_rt.config.MAX_WATCHDOG_S``, where the reason is written down; a test keeps the
 #: two equal): at 50 Hz, ``max_bad`` <= 50.
 MAX_WIRE_OUTAGE_S = 0.5
+
+#: Default reply budget of one transaction, in periods (``timeout_ms`` = 5 at 50 Hz)
+REPLY_BUDGET_PERIODS = 0.25
+#: Default wire outage tolerated, in ticks of two transactions (``max_bad`` = 8)
+OUTAGE_TICKS = 4
 
 log = logging.getLogger(__name__)
 
@@ -755,12 +761,17 @@ class Qflex2Driver(AeroDriver):
         period_s = context.get("period_s")
         if period_s is None:
             period_s = config.loop.period_s if config is not None else 0.02
+        period_s = float(period_s)
         # max_bad failed transactions in a row at two a tick: at most MAX_WIRE_OUTAGE_S
-        max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / float(period_s) + 1e-9))
+        max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / period_s + 1e-9))
+        # the defaults follow the period: a reply budget of a quarter period (5 ms at 50 Hz)
+        # and an outage of four ticks (8 transactions at any rate: 80 ms at 50 Hz), one tick
+        # inside the loop's stale-timestamp watchdog of five
         return {
             "voltage_limit": float(vlim),
-            "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0) * 1e-3,
-            "max_bad": opts.integer("max_bad", 8, lo=1, hi=max_bad_hi),
+            "timeout_s": opts.number("timeout_ms", REPLY_BUDGET_PERIODS * period_s * 1e3,
+                                     gt=0.0) * 1e-3,
+            "max_bad": opts.integer("max_bad", 2 * OUTAGE_TICKS, lo=1, hi=max_bad_hi),
             "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
             "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
             "pitch_sign": opts.sign("pitch_sign"),

@@ -36,20 +36,27 @@ def test_soft_limit_at_or_past_the_end_stop_is_refused_in_one_line() -> None:
     assert Supervisor(cfg.safety).pitch_limit_rad == pytest.approx(math.radians(59.5))
 
 
-@pytest.mark.parametrize("key", ["safety.stale_ticks", "loop.max_consecutive_misses"])
-@pytest.mark.parametrize("period_s", [0.02, 0.01, 0.1])
+@pytest.mark.parametrize("key", ["safety.stale_s", "loop.max_miss_s"])
+@pytest.mark.parametrize("period_s", [0.02, 0.002, 0.1])
 def test_watchdogs_are_bounded_in_seconds_whatever_the_period(key: str, period_s: float) -> None:
+    """Stated in seconds, at most MAX_WATCHDOG_S whatever the period; the supervisor counts
+    them in ticks of the run's period (at least one)."""
     section, name = key.split(".")
-    most = round(MAX_WATCHDOG_S / period_s)  # 25 at 50 Hz, 50 at 100 Hz, 5 at 10 Hz
     base = _period(period_s)
-    ok = parse_config(base.replace(f"[{section}]\n", f"[{section}]\n{name} = {most}\n")
-                      if section == "loop" else base + f"[safety]\n{name} = {most}\n")
-    assert getattr(getattr(ok, section), name) == most
-    text = (base.replace("[loop]\n", f"[loop]\n{name} = {most + 1}\n") if section == "loop"
-            else base + f"[safety]\n{name} = {most + 1}\n")
-    with pytest.raises(ConfigError, match=rf"'{key}': expected at most 0.5 s of ticks \({most} at"
+
+    def with_key(value: float) -> str:
+        return (base.replace("[loop]\n", f"[loop]\n{name} = {value}\n") if section == "loop"
+                else base + f"[safety]\n{name} = {value}\n")
+
+    ok = parse_config(with_key(MAX_WATCHDOG_S))
+    assert getattr(getattr(ok, section), name) == MAX_WATCHDOG_S
+    sup = Supervisor(ok.safety, ok.loop.max_miss_s)
+    sup.bind(period_s, 24.0)
+    ticks = sup.stale_ticks if section == "safety" else sup.max_consecutive_misses
+    assert ticks == max(1, round(MAX_WATCHDOG_S / period_s))  # 25 at 50 Hz, 250 at 500 Hz
+    with pytest.raises(ConfigError, match=rf"'{key}': expected a number > 0 and <= 0.5, got"
                        ) as info:
-        parse_config(text)
+        parse_config(with_key(MAX_WATCHDOG_S + 0.1))
     assert "\n" not in str(info.value)
 
 

@@ -184,11 +184,14 @@ def test_cli_debug_shows_traceback(tmp_path: Path) -> None:
     assert "Traceback" in res.stderr and "ConfigError" in res.stderr
 
 
-def test_loop_period_must_match_the_design_period() -> None:
-    # The bank is discretised for design.period_s; a loop at another period would run it
-    # at the wrong rate, and load_bank would refuse it later with a less direct message.
+def test_loop_period_is_the_runs_one_period() -> None:
+    # The bank is discretised for the loop's period: set alone, loop.period_s sets both; a
+    # [design] period_s that disagrees is refused (a loop at another period would run the
+    # bank at the wrong rate, and load_bank would refuse it later with a less direct message).
+    cfg = parse_config("[loop]\nperiod_s = 0.01\n")
+    assert cfg.loop.period_s == cfg.design.period_s == 0.01
     with pytest.raises(ConfigError) as err:
-        parse_config("[loop]\nperiod_s = 0.01\n")
+        parse_config("[loop]\nperiod_s = 0.01\n[design]\nperiod_s = 0.02\n")
     assert str(err.value) == (
         "config key 'loop.period_s': expected the period the bank is designed for, "
         "design.period_s = 0.02 s, got 0.01"

@@ -36,7 +36,7 @@ def make_loop(
 ) -> tuple[ControlLoop, FakeClock, FakeBank]:
     clock = clock or FakeClock()
     bank = bank or FakeBank()
-    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_consecutive_misses=max_misses)
+    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_miss_s=max_misses * 0.02)
     loop = ControlLoop(
         driver.open(), bank, profile or ConstantProfile(), sup,  # type: ignore[arg-type]
         period_s=0.02, duration_s=duration_s,

@@ -277,7 +277,7 @@ def fly(bank_path: Path, url: str, duration_s: float = 20.0,
     cfg = load_config()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, 0.02)
     drv = open_driver(url, config=cfg, period_s=0.02).open()
-    sup = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+    sup = Supervisor(cfg.safety, cfg.loop.max_miss_s)
     loop = ControlLoop(drv, bank, make_profile("paper"), sup, period_s=0.02, duration_s=duration_s,
                        disturbances=disturbances, freeze_gc=False)
     try:

@@ -112,9 +112,9 @@ print(json.dumps(out))
     assert "runtime 8 ms / period 20 ms" in str(out["detail"])
 
 
-def test_deadline_runtime_below_5_ms_is_refused() -> None:
-    with pytest.raises(RtPolicyError, match="expected >= 5 ms"):
-        set_deadline(2_000_000, 20_000_000)
+def test_deadline_runtime_below_one_ticks_work_is_refused() -> None:
+    with pytest.raises(RtPolicyError, match=r"runtime 100 us: expected >= 200 us"):
+        set_deadline(100_000, 2_000_000)
     with pytest.raises(RtPolicyError, match="runtime <= deadline <= period"):
         set_deadline(30_000_000, 20_000_000)
 
@@ -194,3 +194,15 @@ def test_cpu_latency_request_is_held_and_withdrawn() -> None:
     assert current() == before
     res = apply_policy("none", memory_lock=False)  # --rt none leaves the machine alone
     assert not res.cpu_latency_held and current() == before
+
+
+def test_deadline_runtime_follows_the_period() -> None:
+    """The runtime budget is a fraction of the run's period, so 2 ms (500 Hz) is accepted:
+    0.4 x 2 ms = 0.8 ms, where the former 5 ms floor refused it."""
+    from aero_rt.config import parse_config
+
+    cfg = parse_config("[loop]\nperiod_s = 0.002\n")
+    assert cfg.design.period_s == 0.002  # the design follows the loop's one period
+    assert round(cfg.loop.deadline_runtime_fraction * cfg.loop.period_s * 1e9) == 800_000
+    with pytest.raises(RtPolicyError, match="expected the loop's period"):
+        apply_policy("deadline", memory_lock=False)

@@ -313,9 +313,9 @@ def test_shared_machine_config_is_the_default_but_for_two_limits() -> None:
     from aero_rt.config import load_config
 
     default, shared = load_config(), load_config(SHARED_MACHINE_CONFIG)
-    assert shared.loop.max_consecutive_misses == 25 and shared.safety.stale_ticks == 25
-    assert dataclasses.replace(shared.loop, max_consecutive_misses=5) == default.loop
-    assert dataclasses.replace(shared.safety, stale_ticks=5) == default.safety
+    assert shared.loop.max_miss_s == 0.5 and shared.safety.stale_s == 0.5
+    assert dataclasses.replace(shared.loop, max_miss_s=0.1) == default.loop
+    assert dataclasses.replace(shared.safety, stale_s=0.1) == default.safety
     for section in ("plant", "design", "sim", "bank", "telemetry"):
         assert getattr(shared, section) == getattr(default, section), section
 

@@ -41,7 +41,7 @@ def make_loop(driver: FakeDriver, *, duration_s: float = 1.0, rampdown_s: float 
               bank: FakeBank | None = None, profile: Any = None,
               **kw: Any) -> tuple[ControlLoop, FakeBank]:
     bank = bank or FakeBank()
-    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_consecutive_misses=5)
+    sup = Supervisor(SafetyConfig(rampdown_s=rampdown_s), max_miss_s=0.1)
     loop = ControlLoop(driver.open(), bank, profile or ConstantProfile(), sup, period_s=0.02,
                        duration_s=duration_s, clock=FakeClock(), freeze_gc=False, **kw)
     return loop, bank

@@ -45,7 +45,7 @@ def run_loop(
     recorder: CsvRecorder | None = None,
     clock: FakeClock | None = None,
 ):
-    sup = Supervisor(cfg or SafetyConfig(rampdown_s=0.0), max_consecutive_misses=5)
+    sup = Supervisor(cfg or SafetyConfig(rampdown_s=0.0), max_miss_s=0.1)
     loop = ControlLoop(
         driver.open(), bank or FakeBank(), ConstantProfile(), sup, period_s=0.02,
         duration_s=duration_s, clock=clock or FakeClock(), recorder=recorder, freeze_gc=False,
@@ -82,7 +82,7 @@ def test_soft_limit_is_off_during_the_final_ramp_down() -> None:
 
 
 def test_stale_watchdog_counts_ticks_without_a_new_timestamp() -> None:
-    sup = Supervisor(SafetyConfig(stale_ticks=3))
+    sup = Supervisor(SafetyConfig(stale_s=0.06))
     assert sup.check_measurement(0.0, 0.0, 1.0) == 0
     assert sup.check_measurement(0.0, 0.0, 1.0) == 0  # 1 stale
     assert sup.check_measurement(0.0, 0.0, 1.0) == 0  # 2 stale
@@ -91,7 +91,7 @@ def test_stale_watchdog_counts_ticks_without_a_new_timestamp() -> None:
 
 
 def test_stale_count_resets_when_time_advances() -> None:
-    sup = Supervisor(SafetyConfig(stale_ticks=2))
+    sup = Supervisor(SafetyConfig(stale_s=0.04))
     for t in (0.0, 0.0, 0.02, 0.02, 0.04):
         assert sup.check_measurement(0.0, 0.0, t) == 0
     assert not sup.tripped
@@ -167,7 +167,7 @@ def test_controller_fault_trips_and_its_bits_are_recorded() -> None:
 
 def test_stale_measurement_trips_in_the_loop() -> None:
     driver = FakeDriver(on_read=lambda n: (0.0, 0.0, 0.02 * min(n, 10)))
-    res = run_loop(driver, cfg=SafetyConfig(stale_ticks=5, rampdown_s=0.0))
+    res = run_loop(driver, cfg=SafetyConfig(stale_s=0.1, rampdown_s=0.0))
     assert res.fault & FAULT_STALE
     # reads 0..10 advance (start-up read + ticks 0..9); ticks 10..14 are stale
     assert len(res.records) == 15
@@ -233,7 +233,7 @@ def _signal_after(sig: int, delay_s: float) -> threading.Timer:
 def test_signal_ramps_down_then_stops(sig: int) -> None:
     driver = FakeDriver(on_read=None)
     # real clock, 50 Hz, a 0.2 s ramp (10 ticks); the signal arrives ~0.3 s in
-    sup = Supervisor(SafetyConfig(rampdown_s=0.2), max_consecutive_misses=50)
+    sup = Supervisor(SafetyConfig(rampdown_s=0.2), max_miss_s=1)
     bank = FakeBank((12.0, -2.0))
     import time
 
@@ -264,7 +264,7 @@ def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
     import time
 
     driver = FakeDriver(on_read=lambda n: (0.0, 0.0, time.monotonic()))
-    sup = Supervisor(SafetyConfig(rampdown_s=1.0), max_consecutive_misses=50)
+    sup = Supervisor(SafetyConfig(rampdown_s=1.0), max_miss_s=1)
     loop = ControlLoop(driver.open(), FakeBank((12.0, -2.0)), ConstantProfile(), sup, period_s=0.02,
                        duration_s=5.0, freeze_gc=False)
     timers = [_signal_after(signal.SIGINT, 0.3), _signal_after(signal.SIGTERM, 0.5)]

@@ -50,7 +50,7 @@ def bank_path(cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def real_loop(cfg: Config, bank_path: Path, duration_s: float, **kw: Any) -> ControlLoop:
     driver = open_driver("sim://?realtime=1", config=cfg, period_s=T_S).open()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, T_S)
-    sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_consecutive_misses=5)
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_miss_s=0.1)
     return ControlLoop(driver, bank, paper_profile(), sup, period_s=T_S, duration_s=duration_s,
                        clock=MonotonicClock(0), **kw)
 

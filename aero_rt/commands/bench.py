@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest rows")
     p.add_argument("--json", metavar="FILE", help="also write the table as JSON ('-': stdout)")
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    p.add_argument("--rate-hz", type=float, metavar="HZ",
+                   help="loop rate (default: 1 / loop.period_s, 50 Hz); cyclictest runs at "
+                        "the same interval")
     p.add_argument("--spin", choices=("both", "config", "off"), default="both",
                    help="under fifo/deadline, run the loop with loop.spin_us, without, or both "
                    "(default both: cyclictest never spins)")
@@ -108,9 +111,10 @@ def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
 # --------------------------------------------------------------------------- one loop run
 
 
-def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> dict[str, Any]:
+def _child(policy: str, duration_s: float, args: argparse.Namespace,
+           spin_us: int) -> dict[str, Any]:
     """One configuration, in this (child) process; returns the row."""
-    from aero_rt.config import load_config
+    from aero_rt.commands.run import load_run_config
     from aero_rt.control import ControlServer
     from aero_rt.loop import MonotonicClock, build_loop
     from aero_rt.profiles import paper_profile
@@ -121,13 +125,13 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
     from controllers.bankcache import ensure_bank
     from drivers.registry import open_driver
 
-    cfg = load_config(config)
+    cfg = load_run_config(args)
     T = cfg.loop.period_s
     bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, T)
     driver = open_driver("sim://?realtime=1", config=cfg, period_s=T)
     sup = Supervisor(
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
-        max_consecutive_misses=10**9,  # measure, never trip, under load
+        max_miss_s=1e9,  # measure, never trip, under load
     )
     with driver, Publisher("tcp://127.0.0.1:*") as pub:
         loop = build_loop(cfg, driver, bank, paper_profile(), duration_s=duration_s,
@@ -165,11 +169,14 @@ def _child(policy: str, duration_s: float, config: str | None, spin_us: int) -> 
     }
 
 
-def _loop_row(policy: str, duration_s: float, config: str | None, spin_us: int) -> dict[str, Any]:
+def _loop_row(policy: str, duration_s: float, args: argparse.Namespace,
+              spin_us: int) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
            str(duration_s), "--child-spin", str(spin_us)]
-    if config:
-        cmd += ["--config", config]
+    if args.config:
+        cmd += ["--config", args.config]
+    if args.rate_hz is not None:
+        cmd += ["--rate-hz", repr(args.rate_hz)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 120)
     if out.returncode != 0:
         lines = (out.stderr or out.stdout).strip().splitlines()
@@ -279,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
     if args.child:
         if args.child not in _ALL:
             raise AeroRtError(f"--child {args.child!r}: expected one of {', '.join(_ALL)}")
-        print(json.dumps(_child(args.child, args.duration, args.config, args.child_spin)))
+        print(json.dumps(_child(args.child, args.duration, args, args.child_spin)))
         return 0
     if not (args.duration > 0):
         raise AeroRtError(f"--duration {args.duration}: expected seconds > 0")
@@ -301,9 +308,9 @@ def run(args: argparse.Namespace) -> int:
         missing = [p for p in policies if p not in ok]
         if missing:
             raise AeroRtError(f"--policies: {missing[0]} is not available here ({why[missing[0]]})")
-    from aero_rt.config import load_config
+    from aero_rt.commands.run import load_run_config
 
-    cfg = load_config(args.config)
+    cfg = load_run_config(args)
     from controllers.bankcache import ensure_bank
 
     ensure_bank(cfg)  # designed once here, not inside a timed child
@@ -328,7 +335,7 @@ def run(args: argparse.Namespace) -> int:
                 try:
                     time.sleep(0.2 if hogs else 0.0)
                     if kind == "loop":
-                        row = _loop_row(p, args.duration, args.config, sp)
+                        row = _loop_row(p, args.duration, args, sp)
                     else:
                         row = cyclictest(p, args.duration, period_us, cfg.loop.rt_priority)
                 finally:

@@ -113,11 +113,11 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:
-    from aero_rt.config import load_config
+    from aero_rt.commands.run import load_run_config
     from controllers.bankcache import ensure_bank
     from controllers.bankfile import load_bank
 
-    cfg = load_config(args.config)
+    cfg = load_run_config(args)
     path = args.bank if args.bank is not None else ensure_bank(cfg)
     return cfg, load_bank(path, expected_period_s=cfg.loop.period_s)
 

@@ -19,7 +19,8 @@ from typing import Any
 
 from aero_rt.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "run"]
+__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "load_run_config",
+           "run"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -31,6 +32,9 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
                    "designed and cached when missing)")
     p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
                    help="reference profile (default paper: Figure 6-like)")
+    p.add_argument("--rate-hz", type=float, metavar="HZ",
+                   help="loop rate (default: 1 / loop.period_s, 50 Hz); the bank is designed "
+                        "(or loaded) for that period, every watchdog and budget follows it")
     p.add_argument("--disturb", action="append", metavar="SPEC",
                    help="time,kind,amplitude,duration (kind pitch_torque|pitch_kick|yaw_torque); "
                    "repeatable; 'none' for no disturbance (default: one pitch push at 17 s)")
@@ -58,10 +62,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
-def _config(args: argparse.Namespace) -> Any:
-    from aero_rt.config import load_config
+def load_run_config(args: argparse.Namespace) -> Any:
+    """The config of ``--config`` at the rate of ``--rate-hz`` (one period for the run)."""
+    from aero_rt.config import MIN_PERIOD_S, load_config, with_period
 
     cfg = load_config(args.config)
+    rate = getattr(args, "rate_hz", None)
+    if rate is not None:
+        if not (math.isfinite(rate) and 1.0 <= rate <= 1.0 / MIN_PERIOD_S):
+            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from 1 to "
+                              f"{1.0 / MIN_PERIOD_S:g} Hz")
+        cfg = with_period(cfg, 1.0 / rate)
+    return cfg
+
+
+def _config(args: argparse.Namespace) -> Any:
+    cfg = load_run_config(args)
     bank = cfg.bank
     changes: dict[str, Any] = {}
     if args.no_bumpless:
