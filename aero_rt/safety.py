@@ -352,18 +352,27 @@ class Supervisor:
             return self.trip(
                 FAULT_MEASUREMENT, f"measurement not finite (pitch {theta!r}, yaw {psi!r})"
             )
+        return (self._check_stale(t_dev) or self._check_pitch(theta, limits, v_pitch)
+                or self._check_yaw_rate(psi, t_dev))
+
+    def _check_stale(self, t_dev: float) -> int:
+        """The stale watchdog: the driver's timestamp must advance."""
         if t_dev > self._last_t:
             self._last_t = t_dev
             self._stale = 0
-        else:
-            self._stale += 1
-            if self._stale >= self.stale_ticks:
-                return self.trip(
-                    FAULT_STALE,
-                    f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
-                    f"{self._stale} ticks (limit {self.stale_ticks}: "
-                    f"safety.stale_s = {self.cfg.stale_s:g} s)",
-                )
+            return 0
+        self._stale += 1
+        if self._stale < self.stale_ticks:
+            return 0
+        return self.trip(
+            FAULT_STALE,
+            f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
+            f"{self._stale} ticks (limit {self.stale_ticks}: "
+            f"safety.stale_s = {self.cfg.stale_s:g} s)",
+        )
+
+    def _check_pitch(self, theta: float, limits: bool, v_pitch: float) -> int:
+        """The pitch travel (always) and the soft limit (see :meth:`check_measurement`)."""
         if abs(theta) > self.travel_rad:
             return self.trip(
                 FAULT_TRAVEL,
@@ -371,21 +380,25 @@ class Supervisor:
                 f"+-{self.cfg.pitch_travel_deg:g} deg: pitch encoder sign, preset or counts "
                 "per revolution wrong",
             )
-        lim = self.pitch_limit_rad
-        if abs(theta) <= lim:
+        if abs(theta) <= self.pitch_limit_rad:
             self.armed = True
-        else:
-            resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
-            if not limits and theta < 0.0 and not resting:
-                # a ramp-down that drives the AERO onto its resting stop: it is down, so the
-                # ramp ends here (0 V, amplifiers off), an orderly end, not a trip
-                self.settled = True
-            elif (limits and self.armed) or not resting:
-                return self.trip(
-                    FAULT_PITCH_LIMIT,
-                    f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
-                    f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
-                )
+            return 0
+        resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
+        if not limits and theta < 0.0 and not resting:
+            # a ramp-down that drives the AERO onto its resting stop: it is down, so the
+            # ramp ends here (0 V, amplifiers off), an orderly end, not a trip
+            self.settled = True
+            return 0
+        if (limits and self.armed) or not resting:
+            return self.trip(
+                FAULT_PITCH_LIMIT,
+                f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
+                f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
+            )
+        return 0
+
+    def _check_yaw_rate(self, psi: float, t_dev: float) -> int:
+        """The yaw rate between readings: a multi-turn count that jumps is a glitch."""
         t_r = self._rate_t
         if t_dev > t_r:
             rate = abs(psi - self._rate_psi) / (t_dev - t_r)
