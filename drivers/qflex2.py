@@ -749,9 +749,12 @@ class Qflex2Driver(AeroDriver):
             period_s = config.loop.period_s if config is not None else 0.02
         # max_bad failed transactions in a row at two a tick: at most MAX_WIRE_OUTAGE_S
         max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / float(period_s) + 1e-9))
+        # a tick's two transactions, each a write and a reply wait of up to timeout_ms,
+        # fit in one period: timeout_ms <= period / 4 (5 ms at 50 Hz, the default)
+        timeout_hi_ms = 1e3 * float(period_s) / 4.0
         return {
             "voltage_limit": float(vlim),
-            "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0) * 1e-3,
+            "timeout_s": opts.number("timeout_ms", 5.0, gt=0.0, le=timeout_hi_ms) * 1e-3,
             "max_bad": opts.integer("max_bad", 8, lo=1, hi=max_bad_hi),
             "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
             "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
@@ -759,7 +762,7 @@ class Qflex2Driver(AeroDriver):
             "yaw_sign": opts.sign("yaw_sign"),
             "theta0": math.radians(opts.number("theta0_deg", theta0_deg)),
             "hello": opts.flag("hello", True),
-            "open_timeout_s": opts.number("open_timeout_ms", 2500.0, gt=0.0) * 1e-3,
+            "open_timeout_s": opts.number("open_timeout_ms", 2500.0, gt=0.0, le=60000.0) * 1e-3,
             "url": parsed.raw,
             "_opts": opts,
         }

@@ -33,8 +33,9 @@ class URLOptions:
         return DriverError(f"driver URL {self.parsed.raw!r}: option {key}: expected {expected}, "
                            f"got {got!r}")
 
-    def number(self, key: str, default: float, gt: float | None = None) -> float:
-        """A finite float (``> gt`` when given)."""
+    def number(self, key: str, default: float, gt: float | None = None,
+               le: float | None = None) -> float:
+        """A finite float (``> gt`` and ``<= le`` when given)."""
         text = self.parsed.options.get(key)
         if text is None:
             return default
@@ -42,8 +43,12 @@ class URLOptions:
             v = float(text)
         except ValueError:
             v = math.nan
-        if not math.isfinite(v) or (gt is not None and not v > gt):
-            raise self._bad(key, "a number" + (f" > {gt:g}" if gt is not None else ""), text)
+        if not math.isfinite(v) or (gt is not None and not v > gt) or (
+                le is not None and not v <= le):
+            parts = [f"> {gt:g}"] if gt is not None else []
+            parts += [f"<= {le:g}"] if le is not None else []
+            expected = " ".join(["a number", " and ".join(parts)]).strip()
+            raise self._bad(key, expected, text)
         return v
 
     def integer(self, key: str, default: int, lo: int, hi: int | None = None) -> int:

@@ -118,3 +118,23 @@ def test_profile_yaw_is_bounded_like_a_control_request(tmp_path: Path) -> None:
         CsvProfile(bad)
     with pytest.raises(RequestError, match=r"in \[-3600, 3600\]"):
         validate_request({"cmd": "reference", "mode": "set", "psi_deg": 3600.5})
+
+
+@pytest.mark.parametrize(("period_s", "most_ms"), [(0.02, 5.0), (0.01, 2.5)])
+def test_qflex2_reply_budget_fits_a_tick_in_one_period(period_s: float, most_ms: float) -> None:
+    # two transactions a tick, each a write and a reply wait of up to timeout_ms
+    ok = open_driver(f"qflex2-serial:///dev/null?timeout_ms={most_ms}", period_s=period_s)
+    assert ok.timeout_s == pytest.approx(most_ms * 1e-3)  # type: ignore[attr-defined]
+    with pytest.raises(DriverError, match=rf"option timeout_ms: expected a number > 0 and <= "
+                       rf"{most_ms:g}, got '{most_ms * 1.2:g}'"):
+        open_driver(f"qflex2-serial:///dev/null?timeout_ms={most_ms * 1.2:g}", period_s=period_s)
+    with pytest.raises(DriverError, match=r"open_timeout_ms: expected a number > 0 and <= 60000"):
+        open_driver("qflex2-serial:///dev/null?open_timeout_ms=1e9", period_s=period_s)
+
+
+def test_soft_limit_must_be_below_the_simulated_stops_too() -> None:
+    with pytest.raises(ConfigError, match=r"'safety.pitch_soft_limit_deg': expected a limit below "
+                       r"the simulated end stops, sim.pitch_limit_deg = 50 deg .*got 58"):
+        parse_config("[sim]\npitch_limit_deg = 50\n")
+    cfg = parse_config("[sim]\npitch_limit_deg = 50\n[safety]\npitch_soft_limit_deg = 48\n")
+    assert cfg.safety.pitch_soft_limit_deg == 48.0
