@@ -180,6 +180,8 @@ _MAX_IN_FRAME = 4096
 _MAX_READ = 4096
 #: A connection that has not finished its handshake after this long is closed, s.
 _HANDSHAKE_S = 5.0
+#: Subscriptions one subscriber may hold (a SUB sends one per topic it asked for).
+_MAX_SUBS = 64
 #: Connections accepted per publish at most.
 _MAX_ACCEPT = 8
 #: Messages handed to the kernel in one sendmsg call at most.
@@ -319,8 +321,8 @@ class Publisher:
         Messages published while no subscriber was subscribed (nobody to lose them).
     refused_connections, bad_peers : int
         Connections closed because :attr:`max_subscribers` were connected, and because
-        they did not follow the protocol (not a SUB, no handshake within 5 s, oversized
-        frames).
+        they did not follow the protocol (not a SUB, no handshake within 5 s, frames over
+        4 KiB, more than 64 subscriptions).
 
     Notes
     -----
@@ -595,6 +597,8 @@ class Publisher:
             elif not peer.live:
                 return False  # a message before READY
             elif body[:1] == b"\x01":
+                if len(peer.subs) >= _MAX_SUBS:
+                    return False
                 peer.subs.append(body[1:])
             elif body[:1] == b"\x00" and body[1:] in peer.subs:
                 peer.subs.remove(body[1:])
@@ -612,6 +616,8 @@ class Publisher:
                 return False
             peer.live = True
         elif name == b"SUBSCRIBE":  # ZMTP 3.1 form
+            if len(peer.subs) >= _MAX_SUBS:
+                return False
             peer.subs.append(rest)
         elif name == b"CANCEL":
             if rest in peer.subs:

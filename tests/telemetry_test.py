@@ -311,3 +311,28 @@ def test_peers_that_are_not_subscribers_are_closed_and_counted() -> None:
         junk.close()
         push.close()
         sub.close()
+
+
+def test_a_subscriber_with_too_many_subscriptions_is_closed() -> None:
+    """Subscriptions are held per subscriber, so their number is bounded (64): a SUB with
+    65 is a bad peer, closed; one with 64 is served."""
+    with Publisher("tcp://127.0.0.1:0") as pub:
+        many = zmq.Context.instance().socket(zmq.SUB)
+        many.setsockopt(zmq.LINGER, 0)
+        many.setsockopt(zmq.RECONNECT_IVL, 10_000)  # no quick reconnect after the close
+        for i in range(65):
+            many.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
+        many.connect(pub.last_endpoint)
+        fine = zmq.Context.instance().socket(zmq.SUB)
+        fine.setsockopt(zmq.LINGER, 0)
+        for i in range(64):
+            fine.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
+        fine.connect(pub.last_endpoint)
+        _join(pub, fine)
+        deadline = time.monotonic() + 5.0
+        while pub.bad_peers < 1 and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert pub.bad_peers == 1 and pub.subscribers == 1
+        many.close()
+        fine.close()
