@@ -11,9 +11,10 @@ Ctrl-Z freezes a viewer): its I/O thread stops reading, so the buffers on its wa
 They are made small so that this takes seconds, not minutes: its queue at the publisher
 holds 10 messages (``sndhwm``), the publisher's kernel send buffer is its default 64 KiB,
 and the subscriber's kernel receive buffer is a fixed 4 KiB (left to autotuning, the
-kernel kept growing it and absorbed the whole minute, 1 MB). Then its queue stays full for
-the rest of the minute: the condition that starved everyone, held for over 30 s at the
-loop's rate.
+kernel kept growing it and absorbed the whole minute, 1 MB). Measured: the first drop at
+tick 329 (6.6 s); the original XPUB publisher with the same buffers refused every send from
+tick 310 on, for both subscribers. Then the queue stays full for the rest of the minute:
+the condition that starved everyone, held for over 30 s at the loop's rate.
 """
 
 from __future__ import annotations
