@@ -274,6 +274,11 @@ def test_run_pub_off_loopback_is_one_line_exit_2(capsys: pytest.CaptureFixture[s
 
 
 def test_publisher_on_ipv6_loopback_serves_a_zeromq_subscriber() -> None:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:  # pragma: no cover - a host without IPv6 loopback
+        pytest.skip("no IPv6 loopback on this host")
     with Publisher("tcp://[::1]:0") as pub:
         assert pub.last_endpoint.startswith("tcp://[::1]:")
         sub = zmq.Context.instance().socket(zmq.SUB)
