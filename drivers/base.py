@@ -42,6 +42,7 @@ __all__ = [
     "MAX_DISTURBANCE_DURATION_S",
     "MAX_DISTURBANCE_TORQUE_NM",
     "MAX_KICK_RAD_S",
+    "MAX_WATCHDOG_S",
     "AeroDriver",
     "Disturbance",
     "DriverState",
@@ -78,6 +79,13 @@ class Measurement:
     d_pitch: float = 0.0  #: external pitch torque the simulator applied, N m (0 on hardware)
     status: int = 0  #: backend-specific status bits (0 = no error)
 
+
+#: Longest time a device-side watchdog or a tolerated wire outage may last, s, whatever
+#: the period: the loop's own watchdogs' bound (``aero_rt.config.MAX_WATCHDOG_S``, where the
+#: reason is written down: at 24 V the pitch crosses its travel in about 0.45 s; a test
+#: keeps the two equal). The qflex2 driver's ``max_bad`` and the Quanser board's
+#: ``watchdog_s`` are held to it.
+MAX_WATCHDOG_S = 0.5
 
 #: Bounds of a disturbance asked for by a user, the one place every input path checks
 #: them (``--disturb`` and the control socket, through :func:`check_disturbance`): a torque

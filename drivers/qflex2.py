@@ -54,7 +54,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
-from drivers.base import AeroDriver, DriverState, Measurement
+from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverState, Measurement
 from drivers.bridge import (
     HELLO,
     HELLO_REPLY,
@@ -93,10 +93,9 @@ __all__ = [
 ]
 
 #: Longest wire outage tolerated, s, whatever the period: ``max_bad`` consecutive failed
-#: transactions (two a tick) must fit in it. The same bound as the loop's own watchdogs
-#: (``aero_rt.config.MAX_WATCHDOG_S``, where the reason is written down; a test keeps the
-#: two equal): at 50 Hz, ``max_bad`` <= 50.
-MAX_WIRE_OUTAGE_S = 0.5
+#: transactions (two a tick) must fit in it (:data:`drivers.base.MAX_WATCHDOG_S`): at
+#: 50 Hz, ``max_bad`` <= 50.
+MAX_WIRE_OUTAGE_S = MAX_WATCHDOG_S
 
 log = logging.getLogger(__name__)
 

@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import AeroDriver, DriverState, Measurement
+from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverState, Measurement
 from drivers.encoders import EncoderChannel
 from drivers.errors import DeviceMissing, DriverError
 from drivers.registry import DriverURL
@@ -331,11 +331,16 @@ class QuanserHILDriver(AeroDriver):
         if vlim is None:
             vlim = config.bank.voltage_limit if config is not None else 24.0
         theta0_deg = config.sim.theta0_deg if config is not None else -60.0
+        period_s = context.get("period_s")
+        if period_s is None:
+            period_s = config.loop.period_s if config is not None else 0.02
+        # reloaded once a tick: it must outlast a period, and act within MAX_WATCHDOG_S
+        watchdog_s = opts.number("watchdog_s", 0.1, gt=float(period_s), le=MAX_WATCHDOG_S)
         return cls(
             parsed.target or "0",
             opts.choice("board", "quanser_aero_usb", BOARDS),
             voltage_limit=float(vlim),
-            watchdog_s=opts.number("watchdog_s", 0.1, gt=0.0),
+            watchdog_s=watchdog_s,
             pitch_cpr=opts.integer("pitch_cpr", 2048, lo=1),
             yaw_cpr=opts.integer("yaw_cpr", 4096, lo=1),
             pitch_sign=opts.sign("pitch_sign"),

@@ -138,3 +138,22 @@ def test_soft_limit_must_be_below_the_simulated_stops_too() -> None:
         parse_config("[sim]\npitch_limit_deg = 50\n")
     cfg = parse_config("[sim]\npitch_limit_deg = 50\n[safety]\npitch_soft_limit_deg = 48\n")
     assert cfg.safety.pitch_soft_limit_deg == 48.0
+
+
+def test_device_watchdog_bound_is_the_loops() -> None:
+    from drivers.base import MAX_WATCHDOG_S as DEVICE_MAX
+
+    assert DEVICE_MAX == MAX_WATCHDOG_S
+
+
+@pytest.mark.parametrize(("period_s", "bad", "good"), [(0.02, 0.6, 0.5), (0.02, 0.02, 0.03),
+                                                      (0.1, 0.1, 0.2)])
+def test_quanser_board_watchdog_outlasts_a_period_and_acts_within_half_a_second(
+    period_s: float, bad: float, good: float
+) -> None:
+    # the board's watchdog is reloaded once a tick
+    assert open_driver(f"quanser-hil://0?watchdog_s={good}",
+                       period_s=period_s).watchdog_s == good  # type: ignore[attr-defined]
+    with pytest.raises(DriverError, match=rf"option watchdog_s: expected a number > "
+                       rf"{period_s:g} and <= 0.5, got '{bad:g}'"):
+        open_driver(f"quanser-hil://0?watchdog_s={bad}", period_s=period_s)
