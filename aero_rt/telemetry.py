@@ -414,6 +414,20 @@ class Publisher:
         """Subscribers connected and subscribed to :attr:`topic` now."""
         return sum(1 for p in self._peers.values() if self._wants(p))
 
+    def per_subscriber(self) -> list[dict[str, Any]]:
+        """Each connection now: its address, whether it is subscribed, its queue length
+        and the messages dropped for it at a full queue."""
+        out = []
+        for p in self._peers.values():
+            try:
+                host, port = p.sock.getpeername()[:2]
+                address = f"{host}:{port}"
+            except OSError:
+                address = "?"
+            out.append({"address": address, "subscribed": self._wants(p),
+                        "queued": len(p.queue), "dropped": p.dropped})
+        return out
+
     def counts(self) -> dict[str, int]:
         """Every counter by name, for the run summary."""
         return {

@@ -112,6 +112,7 @@ def test_healthy_subscriber_gets_every_tick_while_another_is_stalled_for_60_s() 
                 if not healthy.poll(300):
                     break
                 got.append(_tick(healthy))
+            each = sorted(d["dropped"] for d in pub.per_subscriber())
             healthy.close()
             before_close = pub.dropped_slow
             pub.close()  # the stalled subscriber's queue is discarded here, and counted
@@ -130,6 +131,7 @@ def test_healthy_subscriber_gets_every_tick_while_another_is_stalled_for_60_s() 
     assert first_drop is not None and first_drop < TICKS // 2  # full for more than 30 s
     # every message from the first drop on was dropped, for the stalled subscriber only
     assert before_close == pub.dropped_slow == TICKS - first_drop
+    assert each == [0, TICKS - first_drop]  # per subscriber: the healthy one lost none
     assert pub.dropped_at_close == 10 and pub.dropped_gone == 0
     assert pub.drops == pub.dropped_slow + pub.dropped_at_close
     assert pub.no_subscriber == 0
