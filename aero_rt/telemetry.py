@@ -296,6 +296,9 @@ class Publisher:
         what a stalled subscriber holds beyond its queue: with the default 64 KiB, some 300
         messages (left to the kernel's autotuning it grew to 4 MB, 10 000 messages, 3 min
         at 50 Hz before the first drop). 0 leaves it to the kernel.
+    handshake_s : float
+        A connection that has not finished the ZeroMQ handshake within this long is
+        closed (counted in :attr:`bad_peers`): idle connections cannot hold descriptors.
     context : zmq.Context, optional
         Unused (the stream needs no ZeroMQ context); accepted for compatibility.
 
@@ -341,6 +344,7 @@ class Publisher:
         *,
         max_subscribers: int = 32,
         sndbuf_bytes: int = 65536,
+        handshake_s: float = _HANDSHAKE_S,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         if isinstance(sndhwm, bool) or not isinstance(sndhwm, int) or not 1 <= sndhwm <= 100_000:
@@ -354,6 +358,7 @@ class Publisher:
         self.sndhwm = int(sndhwm)
         self.max_subscribers = int(max_subscribers)
         self.sndbuf_bytes = int(sndbuf_bytes)
+        self.handshake_s = float(handshake_s)
         self.sent = 0
         self.dropped_slow = 0
         self.dropped_gone = 0
@@ -530,7 +535,7 @@ class Publisher:
             if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
                 self._read(peer)
         for peer in [p for p in self._peers.values()
-                     if not p.live and now - p.since > _HANDSHAKE_S]:
+                     if not p.live and now - p.since > self.handshake_s]:
             self.bad_peers += 1
             self._drop_peer(peer)
 

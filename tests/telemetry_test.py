@@ -341,3 +341,28 @@ def test_a_subscriber_with_too_many_subscriptions_is_closed() -> None:
         assert pub.bad_peers == 1 and pub.subscribers == 1
         many.close()
         fine.close()
+
+
+def test_idle_connections_are_capped_and_closed_after_the_handshake_time() -> None:
+    """Raw TCP connections that never speak: at most max_subscribers are held, the rest
+    closed at once; those held are closed once the handshake time has passed, so idle
+    connections cannot exhaust the loop's file descriptors."""
+    with Publisher("tcp://127.0.0.1:0", max_subscribers=4, handshake_s=0.3) as pub:
+        port = int(pub.last_endpoint.rsplit(":", 1)[1])
+        t0 = time.monotonic()  # before any of them was accepted
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(10)]
+        deadline = time.monotonic() + 5.0
+        while pub.connections + pub.refused_connections < 10 and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert (pub.connections, pub.refused_connections) == (4, 6)
+        while pub.connections and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert pub.connections == 0 and pub.bad_peers == 4
+        assert time.monotonic() - t0 >= 0.3  # held until the handshake time had passed
+        sub = _raw_sub(pub.last_endpoint)  # and a real subscriber is served afterwards
+        _join(pub, sub)
+        sub.close()
+        for s in idle:
+            s.close()
