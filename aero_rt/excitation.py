@@ -1,0 +1,405 @@
+"""The identification experiment: the current bank in closed loop, plus an excitation.
+
+What is flown (``aero-rt identify --fly RECORD.csv``):
+
+* **references** (:class:`IdentProfile`): the pitch visits levels spread across the pitch
+  range (default -40 ... +40 deg, well inside the 58 deg soft limit), on slewed ramps
+  (30 deg/s) so that no step overshoots, and holds each for a few seconds; the yaw sweeps
+  back and forth (+-120 deg at 60 deg/s) so that the yaw rate, the theta-dependent yaw
+  inertia ``J_y + m l^2 cos^2 theta`` and the pitch centrifugal term of eq. (14) all
+  appear in the data. The seed shuffles the order of the pitch levels.
+* **excitation** (:class:`PrbsExcitation`): a maximum-length binary sequence
+  (``scipy.signal.max_len_seq``) on each motor voltage, the yaw channel the same
+  sequence shifted by half its length (the two are then uncorrelated to ``1/N``), held
+  for ``clock_s`` (default 0.1 s: a flat spectrum up to about 4 Hz, past the AERO's
+  fastest open-loop pole near 11 rad/s = 1.8 Hz), amplitudes +-2 V (pitch) and +-3 V (yaw).
+  The seed picks the sequence's starting phase.
+* **where it is added** (:class:`ExcitedBank`): after the controller, to the bank's
+  output, and re-saturated at the voltage limit. The bank conditions its anti-windup on
+  its own saturated output and does not see the excitation; that is fine for
+  identification, because the record's ``v_pitch``/``v_yaw`` hold what the driver
+  actually applied (after its clamp), which is what the fit uses.
+
+The supervisor stays armed throughout (soft pitch limit, stale and overrun watchdogs),
+and the record is the loop's usual CSV at the loop's rate. Beside it, a sidecar
+``RECORD.csv.json`` (:func:`sidecar_path`) says which excitation was applied: the kind,
+the seed, amplitudes, clock, reference levels, the driver URL and the bank.
+
+:class:`VoltageReplay` is the open-loop mode for experts: the voltages come from a CSV
+file ``t_s,v_pitch,v_yaw`` (held between rows), still through the loop and its
+supervisor (a pitch beyond the soft limit trips the run).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+
+__all__ = [
+    "EXCITATION_FORMAT",
+    "ExcitedBank",
+    "ExcitationError",
+    "IdentProfile",
+    "PrbsExcitation",
+    "VoltageReplay",
+    "describe_all",
+    "fly_experiment",
+    "read_sidecar",
+    "sidecar_path",
+    "write_sidecar",
+]
+
+#: ``format`` of the sidecar JSON written next to an experiment's record
+EXCITATION_FORMAT = "aero-rt-excitation"
+
+
+class ExcitationError(AeroRtError):
+    """An excitation or replay file that cannot be used."""
+
+
+@dataclass(frozen=True)
+class PrbsExcitation:
+    """Maximum-length binary sequence on both motor voltages, held per clock period.
+
+    Parameters
+    ----------
+    amplitude_v : (float, float)
+        Pitch and yaw amplitudes, V (the signal is ``+-amplitude``).
+    clock_s : float
+        Hold time of one sequence bit, s.
+    nbits : int
+        Register length of ``scipy.signal.max_len_seq``: period ``2**nbits - 1`` bits.
+    seed : int
+        Picks the sequence's starting phase (any integer >= 0).
+    start_s : float
+        No excitation before this time (the lift-off from the end stop).
+    """
+
+    amplitude_v: tuple[float, float] = (2.0, 3.0)
+    clock_s: float = 0.1
+    nbits: int = 8
+    seed: int = 0
+    start_s: float = 3.0
+    kind: str = field(default="prbs", init=False)
+
+    def __post_init__(self) -> None:
+        from scipy.signal import max_len_seq
+
+        if not (self.clock_s > 0.0 and math.isfinite(self.clock_s)):
+            raise ExcitationError(f"excitation clock {self.clock_s!r}: expected a time > 0 s")
+        if any(not (math.isfinite(a) and a >= 0.0) for a in self.amplitude_v):
+            raise ExcitationError(f"excitation amplitude {self.amplitude_v}: expected >= 0 V")
+        seq = max_len_seq(int(self.nbits))[0].astype(float) * 2.0 - 1.0
+        n = len(seq)
+        shift = (int(self.seed) * 7919) % n
+        seq = np.roll(seq, -shift)
+        object.__setattr__(self, "_seq", seq)
+        object.__setattr__(self, "_half", n // 2)
+
+    @property
+    def length(self) -> int:
+        """Bits per sequence period, ``2**nbits - 1``."""
+        return len(self._seq)  # type: ignore[attr-defined, no-any-return]
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """Excitation ``(dV_mp, dV_my)`` at time ``t_s``, V."""
+        if t_s < self.start_s:
+            return 0.0, 0.0
+        seq = self._seq  # type: ignore[attr-defined]
+        n = len(seq)
+        k = int((t_s - self.start_s) / self.clock_s + 1e-9) % n
+        return (self.amplitude_v[0] * float(seq[k]),
+                self.amplitude_v[1] * float(seq[(k + self._half) % n]))  # type: ignore[attr-defined]
+
+    def describe(self) -> dict[str, Any]:
+        """What the sidecar and the summary say about this excitation."""
+        return {"kind": self.kind, "amplitude_v": list(self.amplitude_v),
+                "clock_s": self.clock_s, "nbits": self.nbits, "period_bits": self.length,
+                "seed": self.seed, "start_s": self.start_s,
+                "added": "after the controller, re-saturated at the voltage limit"}
+
+
+@dataclass(frozen=True)
+class IdentProfile:
+    """References of the identification experiment (rad), see the module docstring.
+
+    Parameters
+    ----------
+    levels_deg : sequence of float
+        Pitch levels visited, deg (shuffled by ``seed``, the first kept first).
+    hold_s : float
+        Time held at each level, s (after its ramp).
+    pitch_rate_deg_s : float
+        Slew rate of the pitch ramps between levels, deg/s.
+    yaw_amp_deg, yaw_rate_deg_s : float
+        Yaw triangle sweep: +-amplitude at the given rate.
+    seed : int
+        Shuffles the order of the levels after the first.
+    """
+
+    levels_deg: tuple[float, ...] = (-40.0, -10.0, 30.0, -30.0, 40.0, 0.0, -20.0, 20.0)
+    hold_s: float = 4.0
+    pitch_rate_deg_s: float = 30.0
+    yaw_amp_deg: float = 120.0
+    yaw_rate_deg_s: float = 60.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        levels = list(self.levels_deg)
+        if not levels:
+            raise ExcitationError("ident profile: expected at least one pitch level")
+        rng = np.random.default_rng(self.seed)
+        rest = [levels[i] for i in rng.permutation(len(levels) - 1) + 1] if self.seed else \
+            levels[1:]
+        order = [levels[0], *rest]
+        # knots of the piecewise-linear pitch reference: ramp, then hold
+        t, knots_t, knots_v = 0.0, [0.0], [math.radians(order[0])]
+        t = self.hold_s
+        knots_t.append(t)
+        knots_v.append(math.radians(order[0]))
+        for a, b in zip(order[:-1], order[1:], strict=True):
+            t += abs(b - a) / self.pitch_rate_deg_s
+            knots_t.append(t)
+            knots_v.append(math.radians(b))
+            t += self.hold_s
+            knots_t.append(t)
+            knots_v.append(math.radians(b))
+        # back to the first level, so that the repeat is a ramp too, never a step
+        t += abs(order[-1] - order[0]) / self.pitch_rate_deg_s
+        knots_t.append(t)
+        knots_v.append(math.radians(order[0]))
+        object.__setattr__(self, "_kt", np.array(knots_t))
+        object.__setattr__(self, "_kv", np.array(knots_v))
+        object.__setattr__(self, "order_deg", tuple(order))
+
+    @property
+    def cycle_s(self) -> float:
+        """Length of one pass over the levels, s (the profile then repeats)."""
+        return float(self._kt[-1])  # type: ignore[attr-defined]
+
+    @property
+    def max_abs_theta(self) -> float:
+        return math.radians(max(abs(v) for v in self.levels_deg))
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """``(theta_ref, psi_ref)`` at ``t_s``, rad."""
+        kt, kv = self._kt, self._kv  # type: ignore[attr-defined]
+        th = float(np.interp(t_s % kt[-1], kt, kv))
+        amp = math.radians(self.yaw_amp_deg)
+        if amp == 0.0 or self.yaw_rate_deg_s <= 0.0:
+            return th, 0.0
+        quarter = self.yaw_amp_deg / self.yaw_rate_deg_s  # 0 -> amp
+        ph = (t_s / quarter) % 4.0
+        tri = ph if ph < 1.0 else (2.0 - ph if ph < 3.0 else ph - 4.0)
+        return th, amp * tri
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "ident", "levels_deg": list(self.order_deg),  # type: ignore[attr-defined]
+                "hold_s": self.hold_s, "pitch_rate_deg_s": self.pitch_rate_deg_s,
+                "yaw_amp_deg": self.yaw_amp_deg, "yaw_rate_deg_s": self.yaw_rate_deg_s,
+                "seed": self.seed, "cycle_s": self.cycle_s}
+
+
+class ExcitedBank:
+    """A bank with an excitation added to its output (same ``reset``/``step`` interface).
+
+    ``step`` returns ``sat(bank.step(t, y, r) + excitation.at(t))``, saturated at
+    ``voltage_limit``; ``i_s``, ``fault`` and ``switch_count`` are the wrapped bank's.
+    The loop never knows: it sees a bank.
+
+    Parameters
+    ----------
+    bank : SwitchedBank-like
+        ``reset(y, r)``, ``step(t_s, y, r)``, ``i_s``, ``fault``.
+    excitation : object with ``at(t_s) -> (dV_mp, dV_my)``
+        Volts added after the controller.
+    voltage_limit : float
+        Saturation after the sum, V.
+    """
+
+    def __init__(self, bank: Any, excitation: Any, voltage_limit: float) -> None:
+        self.bank = bank
+        self.excitation = excitation
+        self.voltage_limit = float(voltage_limit)
+        self._out = np.zeros(2)
+
+    @property
+    def i_s(self) -> int:
+        return int(self.bank.i_s)
+
+    @property
+    def fault(self) -> int:
+        return int(self.bank.fault)
+
+    @property
+    def switch_count(self) -> int:
+        return int(getattr(self.bank, "switch_count", 0))
+
+    def reset(self, y: np.ndarray, r: np.ndarray) -> None:
+        self.bank.reset(y, r)
+
+    def step(self, t_s: float, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        u = self.bank.step(t_s, y, r)
+        dp, dy = self.excitation.at(t_s)
+        lim = self.voltage_limit
+        out = self._out
+        out[0] = min(lim, max(-lim, float(u[0]) + dp))
+        out[1] = min(lim, max(-lim, float(u[1]) + dy))
+        return out
+
+
+class VoltageReplay:
+    """Open-loop voltages from a CSV file ``t_s,v_pitch,v_yaw`` (held between rows).
+
+    A bank-like object for the loop (``reset``/``step``, ``i_s = 0``, ``fault = 0``): the
+    loop's supervisor stays armed. Before the first row's time the voltages are 0; after
+    the last row its voltages hold.
+    """
+
+    i_s = 0
+    fault = 0
+    switch_count = 0
+
+    def __init__(self, path: str | Path, voltage_limit: float) -> None:
+        p = Path(path)
+        where = f"--voltages {p}"
+        try:
+            with open(p, encoding="utf-8", newline="") as f:
+                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+        except OSError as exc:
+            raise ExcitationError(f"{where}: cannot be read ({exc.strerror})") from None
+        header = [h.strip() for h in rows[0]] if rows else []
+        if header != ["t_s", "v_pitch", "v_yaw"]:
+            raise ExcitationError(f"{where}: expected the header t_s,v_pitch,v_yaw, got {header}")
+        try:
+            data = np.array([[float(v) for v in r] for r in rows[1:]], dtype=float)
+        except ValueError:
+            raise ExcitationError(f"{where}: expected numbers in every row") from None
+        if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] != 3:
+            raise ExcitationError(f"{where}: expected at least one row of 3 numbers")
+        if not np.all(np.isfinite(data)):
+            raise ExcitationError(f"{where}: expected finite numbers (found nan or inf)")
+        if data[0, 0] < 0.0 or np.any(np.diff(data[:, 0]) <= 0.0):
+            raise ExcitationError(f"{where}: expected t_s >= 0 and strictly increasing")
+        lim = float(voltage_limit)
+        if np.any(np.abs(data[:, 1:]) > lim):
+            raise ExcitationError(f"{where}: voltages beyond +-{lim:g} V (bank.voltage_limit)")
+        self.path = p
+        self.t = data[:, 0]
+        self.v = data[:, 1:]
+        self._out = np.zeros(2)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1])
+
+    def reset(self, y: np.ndarray, r: np.ndarray) -> None:
+        self._out[:] = 0.0
+
+    def step(self, t_s: float, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        j = int(np.searchsorted(self.t, t_s + 1e-9, side="right")) - 1
+        if j < 0:
+            self._out[:] = 0.0
+        else:
+            self._out[:] = self.v[j]
+        return self._out
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "open-loop voltages", "file": str(self.path), "rows": len(self.t),
+                "duration_s": self.duration_s}
+
+
+def sidecar_path(record: str | Path) -> Path:
+    """The excitation sidecar of a record: ``RECORD.csv`` -> ``RECORD.csv.json``."""
+    p = Path(record)
+    return p.with_name(p.name + ".json")
+
+
+def write_sidecar(record: str | Path, info: dict[str, Any]) -> Path:
+    """Write the sidecar JSON describing the experiment behind ``record``."""
+    path = sidecar_path(record)
+    data = {"format": EXCITATION_FORMAT, "version": 1, "record": Path(record).name, **info}
+    try:
+        path.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise ExcitationError(f"{path}: cannot be written ({exc.strerror})") from None
+    return path
+
+
+def read_sidecar(record: str | Path) -> dict[str, Any] | None:
+    """The sidecar of ``record``, or None when there is none (e.g. a plain ``aero-rt run``)."""
+    path = sidecar_path(record)
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ExcitationError(f"{path}: not a readable excitation sidecar ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != EXCITATION_FORMAT:
+        raise ExcitationError(f"{path}: expected format {EXCITATION_FORMAT!r}")
+    return data
+
+
+def asdict_plain(obj: Any) -> dict[str, Any]:
+    """A dataclass as a JSON-friendly dict (tuples as lists)."""
+    return json.loads(json.dumps(asdict(obj)))
+
+
+def describe_all(profile: IdentProfile, excitation: PrbsExcitation | None,
+                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The sidecar's body: the profile, the excitation and anything else to say."""
+    out: dict[str, Any] = {"profile": profile.describe(),
+                           "excitation": excitation.describe() if excitation else None}
+    out.update(extra or {})
+    return out
+
+
+def levels_within(levels_deg: Sequence[float], limit_deg: float, margin_deg: float) -> bool:
+    """Whether every pitch level keeps ``margin_deg`` inside ``+-limit_deg``."""
+    return all(abs(v) <= limit_deg - margin_deg for v in levels_deg)
+
+
+def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: float, *,
+                   recorder: Any = None, status: Any = None, clock: Any = None,
+                   rt_policy: str = "none") -> Any:
+    """Fly the experiment once: the real loop, its supervisor, the (wrapped) bank.
+
+    Parameters
+    ----------
+    driver : drivers.base.AeroDriver
+        A closed driver (opened and closed here).
+    bank : bank-like
+        :class:`ExcitedBank` (closed loop) or :class:`VoltageReplay` (open loop).
+    profile : object with ``at(t_s)``
+        References, rad (the :class:`IdentProfile`).
+    cfg : aero_rt.config.Config
+        Loop period, safety limits.
+    duration_s : float
+        Length, s (the loop's ramp-down follows).
+    recorder, status, clock, rt_policy
+        As :class:`aero_rt.loop.ControlLoop` takes them.
+
+    Returns
+    -------
+    aero_rt.loop.LoopResult
+    """
+    from aero_rt.loop import ControlLoop
+    from aero_rt.safety import Supervisor
+
+    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
+    with driver:
+        loop = ControlLoop(driver, bank, profile, supervisor, period_s=cfg.loop.period_s,
+                           duration_s=duration_s, recorder=recorder, status=status,
+                           rt_policy=rt_policy, freeze_gc=not getattr(driver, "lockstep", False))
+        if clock is not None:
+            loop.clock = clock
+        return loop.run()

@@ -1,0 +1,767 @@
+"""Output-error identification of eq. (14) from recorded voltages and angles.
+
+What the data can determine
+---------------------------
+Eq. (14) (signs as in :mod:`aero_rt.model`) is unchanged when all the torques and the
+inertia of one axis are scaled together, so only ratios are identifiable. With
+``J_tp = J_p + m l^2`` (pitch inertia) and ``J_y0 = J_y + m l^2`` (yaw inertia at
+``theta = 0``)::
+
+    theta'' = a1 V_mp + a2 V_my - a3 cos(theta) - a4 theta' - a5 sin(theta) cos(theta) psi'^2
+    psi''   = (b1 V_mp + b2 V_my - b3 psi' + 2 b4 sin(theta) cos(theta) psi' theta')
+              / (1 - b4 sin^2(theta))
+
+    a1 = K_pp/J_tp   a2 = K_py/J_tp   a3 = m g l/J_tp   a4 = B_p/J_tp   a5 = m l^2/J_tp
+    b1 = K_yp/J_y0   b2 = K_yy/J_y0   b3 = B_y/J_y0     b4 = m l^2/J_y0
+
+(``J_y + m l^2 cos^2 theta = J_y0 (1 - b4 sin^2 theta)``: the theta dependence of the yaw
+inertia is what determines ``b4``; ``a5`` is seen only through the pitch centrifugal
+term, so it is the weakest.) These nine are :data:`COMBINATIONS`. Since ``m l^2`` is
+shared by both axes, one scale is left for the whole model: it is fixed by a stated
+assumption, a known ``J_p`` (default: the config's, i.e. Table 1's), ``J_y`` or ``m``
+(:func:`physical_plant`). The design does not depend on that choice: eqs. (19) and (22)
+depend only on the combinations (``a5`` not at all).
+
+How
+---
+The record is cut into windows (default 3 s) of clean, consecutive ticks (no fault, no
+failed wire transaction, pitch off the end stops). In each window eq. (14) is integrated
+by :func:`aero_rt.model.derivatives` with classical RK4 at ``period / substeps`` from the
+recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp)
+and a fitted initial state ``(theta, psi, theta', psi')``. The residuals (measured minus
+simulated angles, in encoder counts) of all windows are minimised together over the nine
+combinations and the initial states by ``scipy.optimize.least_squares`` (trust region,
+finite-difference Jacobian with the windows' block sparsity). A first pass weighs both
+channels in counts; a second pass weighs each by its residual RMS, after which the
+covariance ``s^2 (J^T J)^-1`` at the optimum gives the standard errors (``s^2``: the
+weighted residual variance). The start is an equation-error least-squares fit on
+Savitzky-Golay derivatives (linear in the combinations), or the config's plant when that
+fails.
+
+Validation on a held-out record refits only the windows' initial states, the nine
+combinations held, and reports the residual RMS in counts.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+from aero_rt.model import PlantParams, derivatives
+
+__all__ = [
+    "COMBINATIONS",
+    "REQUIRED_COLUMNS",
+    "FitResult",
+    "IdentError",
+    "IdentRecord",
+    "Window",
+    "combinations_of",
+    "fit",
+    "load_record",
+    "make_windows",
+    "physical_plant",
+    "plant_from_combinations",
+    "plant_toml",
+    "validate",
+]
+
+#: the identifiable combinations of eq. (14), in the order of the parameter vector
+COMBINATIONS: tuple[str, ...] = (
+    "Kpp/Jtp", "Kpy/Jtp", "mgl/Jtp", "Bp/Jtp", "ml2/Jtp",
+    "Kyp/Jy0", "Kyy/Jy0", "By/Jy0", "ml2/Jy0",
+)
+
+#: columns a record must have (any backend's ``aero-rt run`` record has them)
+REQUIRED_COLUMNS: tuple[str, ...] = ("t_s", "theta", "psi", "v_pitch", "v_yaw")
+
+#: a channel whose voltage varies less than this (standard deviation, V) is not excited
+_MIN_EXCITATION_V = 0.05
+#: rows with the pitch within this of the end stops are not used (contact is not modelled)
+_STOP_MARGIN_RAD = math.radians(2.0)
+
+
+class IdentError(AeroRtError):
+    """A record or request the identification cannot use (one-line message)."""
+
+
+@dataclass
+class IdentRecord:
+    """The columns of one record the fit uses (SI), and where they came from."""
+
+    path: str
+    t: np.ndarray
+    tick: np.ndarray
+    theta: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray  # (n, 2)
+    ok: np.ndarray  # bool, rows fit to use
+    counts_per_rev: tuple[int, int]
+    counts_source: str
+    period_s: float
+    sidecar: dict[str, Any] | None = None
+
+    @property
+    def quanta(self) -> tuple[float, float]:
+        """Encoder resolution per channel, rad."""
+        return (2.0 * math.pi / self.counts_per_rev[0], 2.0 * math.pi / self.counts_per_rev[1])
+
+
+@dataclass(frozen=True)
+class Window:
+    """Rows ``start .. start + n - 1`` of a record, consecutive ticks, all usable."""
+
+    record: int
+    start: int
+    n: int
+
+
+def _detect_counts(x: np.ndarray) -> int | None:
+    """Counts per revolution if every angle is a whole number of one quantum, else None."""
+    d = np.abs(np.diff(x))
+    d = d[d > 1e-9]
+    if len(d) < 10:
+        return None
+    q = float(np.min(d))
+    cpr = round(2.0 * math.pi / q)
+    if cpr < 64 or cpr > 1 << 24:
+        return None
+    qq = 2.0 * math.pi / cpr
+    if np.max(np.abs(x / qq - np.round(x / qq))) < 1e-3:
+        return int(cpr)
+    return None
+
+
+def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] | None = None,
+                window_s: float = 3.0) -> IdentRecord:
+    """Read and check a record for identification.
+
+    Any backend's CSV record (``aero-rt run --record``, ``aero-rt identify --fly``) works;
+    only :data:`REQUIRED_COLUMNS` are needed (``tick``, ``fault``, ``wire_errors`` are
+    used when present). The encoder resolution is detected from the angles (every value a
+    whole number of counts), else taken from ``counts_per_rev``, else from the config's
+    ``[sim]`` counts.
+
+    Raises
+    ------
+    IdentError
+        one line naming what is missing: the file, a column, usable data (too short),
+        excitation, or unsaturated voltages.
+    """
+    from aero_rt.excitation import read_sidecar
+
+    p = Path(path)
+    where = f"record {p}"
+    try:
+        with open(p, encoding="utf-8", newline="") as f:
+            reader = csv.reader(f)
+            header = [h.strip() for h in next(reader, [])]
+            rows = [r for r in reader if r]
+    except FileNotFoundError:
+        raise IdentError(f"{where}: not found; expected a CSV record from `aero-rt run "
+                         "--record` or `aero-rt identify --fly`") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise IdentError(f"{where}: cannot be read ({exc})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise IdentError(f"{where}: missing column(s) {', '.join(missing)}; expected a tick "
+                         f"record with {', '.join(REQUIRED_COLUMNS)}")
+    col = {name: j for j, name in enumerate(header)}
+    try:
+        data = np.array([[float(r[col[c]]) for c in header] for r in rows], dtype=float)
+    except (ValueError, IndexError):
+        raise IdentError(f"{where}: expected numbers in every row of every column") from None
+    if data.ndim != 2 or len(data) == 0:
+        raise IdentError(f"{where}: no data rows; expected a tick record")
+
+    def c(name: str) -> np.ndarray:
+        return data[:, col[name]]
+
+    period = float(cfg.loop.period_s)
+    t = c("t_s")
+    tick = c("tick").astype(np.int64) if "tick" in col else np.round(t / period).astype(np.int64)
+    theta, psi = c("theta"), c("psi")
+    v = np.column_stack([c("v_pitch"), c("v_yaw")])
+    ok = np.all(np.isfinite(data[:, [col[n] for n in REQUIRED_COLUMNS]]), axis=1)
+    if "fault" in col:
+        ok &= c("fault") == 0
+    if "wire_errors" in col:  # a failed transaction: the measurement may be stale
+        we = c("wire_errors")
+        ok &= np.concatenate([[True], np.diff(we) == 0])
+    stop = math.radians(cfg.sim.pitch_limit_deg)
+    ok &= np.abs(theta) < stop - _STOP_MARGIN_RAD
+    # counts per revolution
+    if counts_per_rev is not None:
+        cpr, source = counts_per_rev, "given"
+    else:
+        dp, dy = _detect_counts(theta[ok]), _detect_counts(psi[ok])
+        if dp and dy:
+            cpr, source = (dp, dy), "detected from the record"
+        else:
+            cpr = (int(cfg.sim.pitch_counts_per_rev), int(cfg.sim.yaw_counts_per_rev))
+            source = "config [sim] (not detectable from the record)"
+    rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, read_sidecar(p))
+    _check_usable(rec, cfg, window_s)
+    return rec
+
+
+def _check_usable(rec: IdentRecord, cfg: Any, window_s: float) -> None:
+    where = f"record {rec.path}"
+    n_win = max(2, round(window_s / rec.period_s))
+    usable = rec.ok
+    if len(make_windows([rec], window_s)) == 0:
+        longest = _longest_run(rec)
+        raise IdentError(
+            f"{where}: too short: {longest * rec.period_s:.2f} s of consecutive usable ticks "
+            f"(no fault or wire error, pitch off the end stops); expected at least one "
+            f"{n_win * rec.period_s:g} s window (--window-s)")
+    lim = float(cfg.bank.voltage_limit)
+    v = rec.v[usable]
+    sat = np.abs(v) >= lim - 1e-6
+    if np.all(sat[:, 0]) or np.all(sat[:, 1]):
+        which = "v_pitch" if np.all(sat[:, 0]) else "v_yaw"
+        raise IdentError(f"{where}: {which} saturated throughout (at +-{lim:g} V); expected "
+                         "voltages inside the limits")
+    std = np.std(v, axis=0)
+    for j, name in enumerate(("v_pitch", "v_yaw")):
+        if std[j] < _MIN_EXCITATION_V:
+            raise IdentError(
+                f"{where}: no excitation: {name} varies by {std[j]:.3f} V (standard "
+                f"deviation); expected >= {_MIN_EXCITATION_V:g} V (fly `aero-rt identify --fly`)")
+    moving = (np.ptp(rec.theta[usable]), np.ptp(rec.psi[usable]))
+    for j, name in enumerate(("theta", "psi")):
+        if moving[j] < 2.0 * rec.quanta[j]:
+            raise IdentError(f"{where}: no excitation: {name} never moves; expected motion on "
+                             "both axes")
+
+
+def _longest_run(rec: IdentRecord) -> int:
+    best = run = 0
+    prev = None
+    for i in range(len(rec.t)):
+        if rec.ok[i] and (prev is not None and rec.tick[i] - rec.tick[prev] == 1 and
+                          rec.ok[prev]):
+            run += 1
+        else:
+            run = 1 if rec.ok[i] else 0
+        best = max(best, run)
+        prev = i
+    return best
+
+
+def make_windows(records: Sequence[IdentRecord], window_s: float,
+                 max_windows: int | None = None) -> list[Window]:
+    """Tile each record's runs of consecutive usable ticks into windows of ``window_s``.
+
+    With ``max_windows``, that many windows spread evenly over all of them.
+    """
+    out: list[Window] = []
+    for k, rec in enumerate(records):
+        n = max(2, round(window_s / rec.period_s))
+        good = rec.ok & np.concatenate([[True], np.diff(rec.tick) == 1])
+        i, N = 0, len(rec.t)
+        while i < N:
+            if not rec.ok[i]:
+                i += 1
+                continue
+            j = i + 1
+            while j < N and good[j]:
+                j += 1
+            for s in range(i, j - n + 1, n):
+                out.append(Window(k, s, n))
+            i = j
+    if max_windows is not None and len(out) > max_windows:
+        pick = np.unique(np.round(np.linspace(0, len(out) - 1, max_windows)).astype(int))
+        out = [out[i] for i in pick]
+    return out
+
+
+# --------------------------------------------------------------------------- the model
+
+
+def plant_from_combinations(c: np.ndarray, g: float = 9.81, scale: float = 1.0) -> PlantParams:
+    """A :class:`PlantParams` whose eq. (14) has exactly the combinations ``c``.
+
+    ``scale`` is ``J_tp = J_p + m l^2`` (kg m^2); everything else follows:
+    ``m l^2 = a5 J_tp``, ``J_p = J_tp - m l^2``, ``m l = a3 J_tp / g``, ``l = m l^2 / m l``,
+    ``J_y0 = m l^2 / b4``, ``J_y = J_y0 - m l^2``, and each torque coefficient is its
+    combination times its axis's inertia.
+    """
+    a1, a2, a3, a4, a5, b1, b2, b3, b4 = (float(x) for x in c)
+    Jtp = float(scale)
+    ml2 = a5 * Jtp
+    ml = a3 * Jtp / g
+    length = ml2 / ml
+    Jy0 = ml2 / b4
+    return PlantParams(
+        Jp=Jtp - ml2, Jy=Jy0 - ml2, Bp=a4 * Jtp, By=b3 * Jy0, Kpp=a1 * Jtp, Kyy=b2 * Jy0,
+        Kpy=a2 * Jtp, Kyp=b1 * Jy0, m=ml / length, l=length, g=g,
+    )
+
+
+def combinations_of(p: PlantParams) -> np.ndarray:
+    """The nine identifiable combinations (:data:`COMBINATIONS`) of a plant."""
+    ml2 = p.m * p.l * p.l
+    Jtp = p.Jp + ml2
+    Jy0 = p.Jy + ml2
+    return np.array([p.Kpp / Jtp, p.Kpy / Jtp, p.m * p.g * p.l / Jtp, p.Bp / Jtp, ml2 / Jtp,
+                     p.Kyp / Jy0, p.Kyy / Jy0, p.By / Jy0, ml2 / Jy0])
+
+
+def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
+              substeps: int) -> np.ndarray:
+    """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.derivatives`).
+
+    ``v`` holds the voltages of rows ``0 .. n-2`` (each held over its period); returns
+    ``(n, 2)`` ``(theta, psi)``, row 0 the initial state's.
+    """
+    n = len(v) + 1
+    out = np.empty((n, 2))
+    th, psi, thd, psd = (float(x) for x in x0)
+    h = T / substeps
+    hh, h6 = 0.5 * h, h / 6.0
+    f = derivatives
+    out[0, 0], out[0, 1] = th, psi
+    vl = v.tolist()
+    for i in range(n - 1):
+        vp, vy = vl[i]
+        for _ in range(substeps):
+            a1, b1 = f(th, thd, psd, vp, vy, p)
+            thd2 = thd + hh * a1
+            psd2 = psd + hh * b1
+            a2, b2 = f(th + hh * thd, thd2, psd2, vp, vy, p)
+            thd3 = thd + hh * a2
+            psd3 = psd + hh * b2
+            a3, b3 = f(th + hh * thd2, thd3, psd3, vp, vy, p)
+            thd4 = thd + h * a3
+            psd4 = psd + h * b3
+            a4, b4 = f(th + h * thd3, thd4, psd4, vp, vy, p)
+            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+            if not (abs(th) < 10.0 and abs(thd) < 1e3 and abs(psd) < 1e3):
+                out[i + 1:] = 1e3  # diverged: a large, finite residual
+                return out
+        out[i + 1, 0], out[i + 1, 1] = th, psi
+    return out
+
+
+def _savgol(x: np.ndarray, T: float, deriv: int) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    w = min(len(x) - (1 - len(x) % 2), 11)
+    if w < 5:
+        return np.gradient(x, T) if deriv == 1 else np.gradient(np.gradient(x, T), T)
+    return savgol_filter(x, w, 3, deriv=deriv, delta=T)  # type: ignore[no-any-return]
+
+
+def _initial_state(rec: IdentRecord, w: Window) -> np.ndarray:
+    sl = slice(w.start, w.start + w.n)
+    T = rec.period_s
+    thd = _savgol(rec.theta[sl], T, 1)
+    psd = _savgol(rec.psi[sl], T, 1)
+    return np.array([rec.theta[w.start], rec.psi[w.start], thd[0], psd[0]])
+
+
+def _equation_error(records: Sequence[IdentRecord], windows: Sequence[Window]) -> np.ndarray | None:
+    """Linear least squares of eq. (14) on smoothed derivatives (the fit's start), or None."""
+    Ap, yp, Ay, yy = [], [], [], []
+    for w in windows:
+        rec = records[w.record]
+        sl = slice(w.start, w.start + w.n)
+        T = rec.period_s
+        th = rec.theta[sl]
+        thd, thdd = _savgol(th, T, 1), _savgol(th, T, 2)
+        psd, psdd = _savgol(rec.psi[sl], T, 1), _savgol(rec.psi[sl], T, 2)
+        # the voltage of row i acts over [t_i, t_i+1]: at sample i the mean of rows i-1, i
+        v = rec.v[sl].copy()
+        v[1:] = 0.5 * (v[1:] + v[:-1])
+        s, c = np.sin(th), np.cos(th)
+        e = slice(3, -3)  # the filter's edges are poor
+        Ap.append(np.column_stack([v[:, 0], v[:, 1], -c, -thd, -s * c * psd**2])[e])
+        yp.append(thdd[e])
+        Ay.append(np.column_stack([v[:, 0], v[:, 1], -psd,
+                                   s * s * psdd + 2.0 * s * c * psd * thd])[e])
+        yy.append(psdd[e])
+    try:
+        a = np.linalg.lstsq(np.vstack(Ap), np.concatenate(yp), rcond=None)[0]
+        b = np.linalg.lstsq(np.vstack(Ay), np.concatenate(yy), rcond=None)[0]
+    except np.linalg.LinAlgError:
+        return None
+    x = np.concatenate([a, b])
+    lo, hi = _bounds()
+    if not (np.all(np.isfinite(x)) and np.all(x > lo) and np.all(x < hi)):
+        return None
+    return x
+
+
+def _bounds() -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([1e-6, 1e-9, 1e-6, 1e-6, 1e-4, 1e-9, 1e-6, 1e-6, 1e-4])
+    hi = np.array([np.inf, np.inf, np.inf, np.inf, 0.999, np.inf, np.inf, np.inf, 0.999])
+    return lo, hi
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+@dataclass
+class WindowResidual:
+    """Residual RMS of one window, encoder counts."""
+
+    record: str
+    t0_s: float
+    t1_s: float
+    pitch_counts: float
+    yaw_counts: float
+
+
+@dataclass
+class FitResult:
+    """What the fit determined (see the module docstring)."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    stderr: np.ndarray
+    cov: np.ndarray
+    windows: list[WindowResidual]
+    records: list[str]
+    start: str
+    sigma_counts: tuple[float, float]
+    nfev: int
+    seconds: float
+    excitations: list[dict[str, Any] | None] = field(default_factory=list)
+    counts: list[tuple[tuple[int, int], str]] = field(default_factory=list)
+
+    @property
+    def rel_stderr(self) -> np.ndarray:
+        return self.stderr / np.abs(self.values)
+
+    def rms_counts(self) -> tuple[float, float]:
+        """Overall residual RMS per channel (counts), over all windows."""
+        p = np.sqrt(np.mean([w.pitch_counts**2 for w in self.windows]))
+        y = np.sqrt(np.mean([w.yaw_counts**2 for w in self.windows]))
+        return float(p), float(y)
+
+
+class _Problem:
+    """Residuals of all windows for a parameter vector ``[combinations, x0 per window]``."""
+
+    def __init__(self, records: Sequence[IdentRecord], windows: Sequence[Window], g: float,
+                 substeps: int, fixed: np.ndarray | None = None) -> None:
+        self.records = records
+        self.windows = windows
+        self.g = g
+        self.substeps = substeps
+        self.fixed = fixed  # combinations held (validation) or None (fitted)
+        self.weights = np.ones(2)
+        self.np = 0 if fixed is not None else len(COMBINATIONS)
+        offs = [0]
+        for w in windows:
+            offs.append(offs[-1] + 2 * w.n)
+        self.offsets = offs
+        self.m = offs[-1]
+        self.nfev = 0
+
+    def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.fixed if self.fixed is not None else x[: self.np]
+        return c, x[self.np:].reshape(-1, 4)
+
+    def sim(self, x: np.ndarray) -> list[np.ndarray]:
+        c, x0 = self.split(x)
+        p = plant_from_combinations(c, self.g)
+        out = []
+        for w, s in zip(self.windows, x0, strict=True):
+            rec = self.records[w.record]
+            v = rec.v[w.start: w.start + w.n - 1]
+            out.append(_simulate(p, s, v, rec.period_s, self.substeps))
+        return out
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """Measured minus simulated angles, counts, weighted per channel."""
+        self.nfev += 1
+        r = np.empty(self.m)
+        for k, (w, y) in enumerate(zip(self.windows, self.sim(x), strict=True)):
+            rec = self.records[w.record]
+            qp, qy = rec.quanta
+            sl = slice(w.start, w.start + w.n)
+            o = self.offsets[k]
+            r[o: o + w.n] = (rec.theta[sl] - y[:, 0]) / (qp * self.weights[0])
+            r[o + w.n: o + 2 * w.n] = (rec.psi[sl] - y[:, 1]) / (qy * self.weights[1])
+        return r
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Forward-difference Jacobian, dense; a window's initial state touches only its own
+        rows, so the four state components of all windows are perturbed together."""
+        r0 = self.residuals(x)
+        n = len(x)
+        J = np.zeros((self.m, n))
+        for j in range(self.np):
+            h = 1e-7 * max(abs(x[j]), 1e-6)
+            xx = x.copy()
+            xx[j] += h
+            J[:, j] = (self.residuals(xx) - r0) / h
+        nw = len(self.windows)
+        for c in range(4):
+            cols = self.np + 4 * np.arange(nw) + c
+            h = 1e-7 * np.maximum(np.abs(x[cols]), 1e-2)
+            xx = x.copy()
+            xx[cols] += h
+            d = self.residuals(xx) - r0
+            for k in range(nw):
+                sl = slice(self.offsets[k], self.offsets[k + 1])
+                J[sl, cols[k]] = d[sl] / h[k]
+        return J
+
+    def sparsity(self) -> Any:
+        from scipy.sparse import lil_matrix
+
+        S = lil_matrix((self.m, self.np + 4 * len(self.windows)), dtype=int)
+        if self.np:
+            S[:, : self.np] = 1
+        for k, _ in enumerate(self.windows):
+            S[self.offsets[k]: self.offsets[k + 1], self.np + 4 * k: self.np + 4 * k + 4] = 1
+        return S
+
+    def per_window(self, x: np.ndarray) -> list[WindowResidual]:
+        out = []
+        for w, y in zip(self.windows, self.sim(x), strict=True):
+            rec = self.records[w.record]
+            qp, qy = rec.quanta
+            sl = slice(w.start, w.start + w.n)
+            out.append(WindowResidual(
+                rec.path, float(rec.t[w.start]), float(rec.t[w.start + w.n - 1]),
+                float(np.sqrt(np.mean(((rec.theta[sl] - y[:, 0]) / qp) ** 2))),
+                float(np.sqrt(np.mean(((rec.psi[sl] - y[:, 1]) / qy) ** 2)))))
+        return out
+
+
+def _solve(prob: _Problem, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+           progress: Callable[[str], None] | None, label: str) -> Any:
+    from scipy.optimize import least_squares
+
+    t0 = time.monotonic()
+    last = [t0]
+    best = [math.inf]
+    fun = prob.residuals
+
+    def watched(z: np.ndarray) -> np.ndarray:
+        r = fun(z)
+        cost = 0.5 * float(r @ r)
+        best[0] = min(best[0], cost)
+        now = time.monotonic()
+        if progress is not None and now - last[0] > 2.0:
+            last[0] = now
+            progress(f"{label}: {prob.nfev} simulations, cost {best[0]:.6g}, "
+                     f"{now - t0:.0f} s")
+        return r
+
+    x = np.clip(x, lo, hi)
+    return least_squares(watched, x, jac=prob.jacobian, bounds=(lo, hi), x_scale="jac",
+                         method="trf", tr_solver="exact", xtol=1e-8, ftol=1e-9,
+                         gtol=1e-9, max_nfev=100)
+
+
+def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
+        max_windows: int | None = None, substeps: int = 2,
+        progress: Callable[[str], None] | None = None) -> FitResult:
+    """Fit the nine combinations of eq. (14) to ``records`` (see the module docstring).
+
+    Parameters
+    ----------
+    records : sequence of IdentRecord
+        From :func:`load_record`.
+    cfg : aero_rt.config.Config
+        ``plant.g`` and the fallback start (``[plant]``).
+    window_s : float
+        Window length, s.
+    max_windows : int, optional
+        Use at most this many windows, spread evenly (faster, less precise).
+    substeps : int
+        RK4 steps per loop period.
+    progress : callable, optional
+        Receives one line at a time (per window and while the optimiser runs).
+
+    Raises
+    ------
+    IdentError
+        when no window is usable or the data do not determine the combinations.
+    """
+    t_start = time.monotonic()
+    windows = make_windows(records, window_s, max_windows)
+    if not windows:
+        raise IdentError("no usable window in the records; expected runs of consecutive "
+                         f"clean ticks of at least {window_s:g} s")
+    say = progress or (lambda _s: None)
+    say(f"{len(windows)} windows of {window_s:g} s from {len(records)} record(s)")
+    g = float(cfg.plant.g)
+    states = [_initial_state(records[w.record], w) for w in windows]
+    prob = _Problem(records, windows, g, substeps)
+    # the start: the config's plant, or the equation-error fit when that simulates closer
+    starts = [(combinations_of(cfg.plant), "the config's [plant]")]
+    ee = _equation_error(records, windows)
+    if ee is not None:
+        starts.append((ee, "equation-error least squares"))
+    costs = [float(np.sum(prob.residuals(np.concatenate([c, *states])) ** 2)) for c, _ in starts]
+    start, how = starts[int(np.argmin(costs))]
+    say(f"start: {how}")
+    x0 = np.concatenate([start, *states])
+    lo_c, hi_c = _bounds()
+    nw = len(windows)
+    lo = np.concatenate([lo_c, np.tile([-np.inf] * 4, nw)])
+    hi = np.concatenate([hi_c, np.tile([np.inf] * 4, nw)])
+    sol = _solve(prob, x0, lo, hi, progress, "pass 1 (counts)")
+    # pass 2: weigh each channel by its residual RMS (counts), then the covariance
+    r = sol.fun
+    off = prob.offsets
+    rp = np.concatenate([r[off[k]: off[k] + w.n] for k, w in enumerate(windows)])
+    ry = np.concatenate([r[off[k] + w.n: off[k + 1]] for k, w in enumerate(windows)])
+    floor = 1.0 / math.sqrt(12.0)  # quantisation alone
+    prob.weights = np.array([max(float(np.sqrt(np.mean(rp**2))), floor),
+                             max(float(np.sqrt(np.mean(ry**2))), floor)])
+    say(f"pass 1: {sol.nfev} iterations, residual RMS pitch {prob.weights[0]:.2f}, yaw "
+        f"{prob.weights[1]:.2f} counts")
+    sol = _solve(prob, sol.x, lo, hi, progress, "pass 2 (weighted)")
+    say(f"pass 2: {sol.nfev} iterations")
+    J = np.asarray(sol.jac)
+    dof = max(prob.m - len(sol.x), 1)
+    s2 = 2.0 * float(sol.cost) / dof
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    if sv[-1] <= sv[0] * 1e-12:
+        raise IdentError("the data do not determine eq. (14)'s combinations (singular "
+                         "Jacobian); expected excitation on both motors and pitch motion "
+                         "across the range")
+    cov_full = (Vt.T / sv**2) @ Vt * s2
+    npar = len(COMBINATIONS)
+    cov = cov_full[:npar, :npar]
+    values = sol.x[:npar].copy()
+    stderr = np.sqrt(np.diag(cov))
+    res_w = prob.per_window(sol.x)
+    for k, w in enumerate(res_w):
+        say(f"window {k + 1}/{len(res_w)} {Path(w.record).name} {w.t0_s:6.2f}-{w.t1_s:6.2f} s: "
+            f"residual RMS pitch {w.pitch_counts:.2f}, yaw {w.yaw_counts:.2f} counts")
+    return FitResult(
+        COMBINATIONS, values, stderr, cov, res_w, [r.path for r in records], how,
+        (float(prob.weights[0]), float(prob.weights[1])), prob.nfev,
+        time.monotonic() - t_start,
+        excitations=[r.sidecar for r in records],
+        counts=[(r.counts_per_rev, r.counts_source) for r in records],
+    )
+
+
+def validate(record: IdentRecord, combos: np.ndarray, cfg: Any, *, window_s: float = 3.0,
+             max_windows: int | None = None, substeps: int = 2,
+             progress: Callable[[str], None] | None = None) -> list[WindowResidual]:
+    """Residuals of a held-out record: the combinations held, each window's initial state
+    fitted (output error per window, as in :func:`fit`)."""
+    from scipy.optimize import least_squares
+
+    windows = make_windows([record], window_s, max_windows)
+    prob = _Problem([record], windows, float(cfg.plant.g), substeps, fixed=np.asarray(combos))
+    x0 = np.concatenate([_initial_state(record, w) for w in windows])
+    sol = least_squares(prob.residuals, x0, jac=prob.jacobian, method="trf",
+                        tr_solver="exact", x_scale="jac", xtol=1e-8, ftol=1e-9, max_nfev=100)
+    out = prob.per_window(sol.x)
+    say = progress or (lambda _s: None)
+    for k, w in enumerate(out):
+        say(f"validation window {k + 1}/{len(out)} {Path(w.record).name} "
+            f"{w.t0_s:6.2f}-{w.t1_s:6.2f} s: residual RMS pitch {w.pitch_counts:.2f}, yaw "
+            f"{w.yaw_counts:.2f} counts")
+    return out
+
+
+# --------------------------------------------------------------------------- the scale
+
+
+#: parameters whose known value fixes the model's one free scale
+SCALE_PARAMETERS = ("Jp", "Jy", "m")
+
+
+def physical_plant(result: FitResult, cfg: Any, known: tuple[str, float] | None = None,
+                   ) -> tuple[PlantParams, str, np.ndarray]:
+    """Table 1's parameters from the combinations and one known value.
+
+    Parameters
+    ----------
+    known : (name, value), optional
+        ``("Jp", kg m^2)``, ``("Jy", kg m^2)`` or ``("m", kg)``; default the config's
+        ``plant.Jp`` (Table 1's unless the config says otherwise).
+
+    Returns
+    -------
+    plant, assumption, stderr
+        The plant, a sentence stating the assumption, and the standard error of each
+        plant field (delta method through the combinations' covariance; 0 for the known
+        value and ``g``).
+    """
+    g = float(cfg.plant.g)
+    name, value = known if known is not None else ("Jp", float(cfg.plant.Jp))
+    if name not in SCALE_PARAMETERS:
+        raise IdentError(f"--known {name}: expected one of {', '.join(SCALE_PARAMETERS)}")
+    if not (math.isfinite(value) and value > 0.0):
+        raise IdentError(f"--known {name}={value}: expected a value > 0")
+
+    def scale_of(c: np.ndarray) -> float:
+        a3, a5, b4 = c[2], c[4], c[8]
+        if name == "Jp":
+            return value / (1.0 - a5)
+        if name == "Jy":
+            return value / (a5 * (1.0 / b4 - 1.0))
+        return value * g * g * a5 / (a3 * a3)  # m: J_tp = m g l / a3, l = g a5 / a3
+
+    def vec(c: np.ndarray) -> np.ndarray:
+        p = plant_from_combinations(c, g, scale_of(c))
+        return np.array([getattr(p, f) for f in _PLANT_FIELDS])
+
+    c = result.values
+    plant = plant_from_combinations(c, g, scale_of(c))
+    D = np.empty((len(_PLANT_FIELDS), len(c)))
+    base = vec(c)
+    for j in range(len(c)):
+        h = 1e-6 * abs(c[j])
+        cc = c.copy()
+        cc[j] += h
+        D[:, j] = (vec(cc) - base) / h
+    se = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", D, result.cov, D), 0.0))
+    source = "given" if known is not None else "the config's [plant] (Table 1)"
+    assumption = f"{name} = {value:g} ({source}) and g = {g:g} m/s^2 fix the one free scale"
+    return plant, assumption, se
+
+
+_PLANT_FIELDS = ("Jp", "Jy", "Bp", "By", "Kpp", "Kyy", "Kpy", "Kyp", "m", "l", "g")
+
+
+def plant_toml(plant: PlantParams, result: FitResult, assumption: str,
+               plant_se: np.ndarray, validation: Sequence[WindowResidual] = ()) -> str:
+    """The ``[plant]`` table for ``aero-rt design --config``, with the fit as comments."""
+    lines = [
+        "# aero-rt identify: eq. (14) fitted by output error to",
+        *(f"#   {Path(r).name}" for r in result.records),
+        "# identifiable combinations (Jtp = Jp + m l^2, Jy0 = Jy + m l^2), value +- 1 sigma:",
+        *(f"#   {n:8s} = {v:.6g} +- {s:.2g} ({100 * s / abs(v):.2f} %)"
+          for n, v, s in zip(result.names, result.values, result.stderr, strict=True)),
+        f"# scale: {assumption}",
+        "# residual RMS (encoder counts), pitch / yaw: fit {:.2f} / {:.2f}".format(
+            *result.rms_counts()),
+    ]
+    if validation:
+        vp = math.sqrt(float(np.mean([w.pitch_counts**2 for w in validation])))
+        vy = math.sqrt(float(np.mean([w.yaw_counts**2 for w in validation])))
+        lines.append(f"# validation ({Path(validation[0].record).name}): {vp:.2f} / {vy:.2f}")
+    lines += ["", "[plant]"]
+    units = {"Jp": "kg m^2", "Jy": "kg m^2", "Bp": "N m s/rad", "By": "N m s/rad",
+             "Kpp": "N m/V", "Kyy": "N m/V", "Kpy": "N m/V", "Kyp": "N m/V", "m": "kg",
+             "l": "m", "g": "m/s^2"}
+    for f, se in zip(_PLANT_FIELDS, plant_se, strict=True):
+        v = getattr(plant, f)
+        note = f"  # {units[f]}" + (f", +- {se:.2g}" if se > 0 else "")
+        lines.append(f"{f} = {v!r}{note}")
+    return "\n".join(lines) + "\n"
