@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "inject": "inject",
     "keys": "keys",
     "emulate": "emulate",
+    "identify": "identify",
 }
 
 

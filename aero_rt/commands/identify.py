@@ -1,0 +1,321 @@
+"""``aero-rt identify``: fly an identification experiment, or fit eq. (14) to records.
+
+Two modes:
+
+``aero-rt identify --fly RECORD.csv [--driver URL] [--seed N] [--duration S]``
+    Flies the experiment of :mod:`aero_rt.excitation` (the current bank in closed loop,
+    PRBS on both motor voltages after the controller, pitch levels across the range, yaw
+    sweeps; or, with ``--voltages FILE.csv``, open-loop voltages from a file), with the
+    supervisor armed, records every tick to ``RECORD.csv`` and writes the sidecar
+    ``RECORD.csv.json`` saying which excitation was applied.
+``aero-rt identify RECORD.csv [RECORD2.csv ...] --out plant.toml [--validate REC.csv]``
+    Fits eq. (14) by output error (:mod:`aero_rt.identify`), prints per-window progress,
+    the identifiable combinations with their standard errors, the residual RMS in encoder
+    counts (fit and held-out records), and writes a ``[plant]`` table that
+    ``aero-rt design --config plant.toml`` takes.
+
+Exit code 0 on success, 1 when the experiment tripped, 2 for a bad record or option (one
+line naming what is missing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = ("identify the AERO: fly an excitation experiment (--fly) or fit eq. (14) to records "
+        "and write a [plant] table")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``aero-rt identify``."""
+    p.add_argument("records", nargs="*", metavar="RECORD.csv",
+                   help="records to fit (any backend's `aero-rt run --record` or --fly record)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    f = p.add_argument_group("fitting")
+    f.add_argument("--out", metavar="FILE.toml", help="write the identified [plant] table here")
+    f.add_argument("--validate", action="append", default=[], metavar="RECORD.csv",
+                   help="held-out record: residuals with the fitted model (repeatable)")
+    f.add_argument("--window-s", type=float, default=3.0, metavar="S",
+                   help="window length, s (default 3)")
+    f.add_argument("--max-windows", type=int, metavar="N",
+                   help="use at most N windows, spread evenly (default: all)")
+    f.add_argument("--substeps", type=int, default=2, metavar="N",
+                   help="RK4 steps per loop period in the fit (default 2)")
+    f.add_argument("--known", metavar="NAME=VALUE",
+                   help="the value that fixes the scale: Jp, Jy (kg m^2) or m (kg) "
+                   "(default: the config's Jp, Table 1's)")
+    f.add_argument("--counts-per-rev", metavar="PITCH,YAW",
+                   help="encoder resolution (default: detected from the record, else [sim])")
+    f.add_argument("--json", action="store_true", help="print the result as JSON")
+    e = p.add_argument_group("flying the experiment")
+    e.add_argument("--fly", metavar="RECORD.csv", help="fly the experiment, record it here")
+    e.add_argument("--driver", default="sim://", metavar="URL", help="device URL (default sim://)")
+    e.add_argument("--bank", metavar="FILE", help="bank file holding the loop (default: the "
+                   "config's, designed and cached when missing)")
+    e.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="experiment length, s (default 60)")
+    e.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="excitation seed (the PRBS phase, the order of the pitch levels) and "
+                   "simulator seed (default 0)")
+    e.add_argument("--pitch-v", type=float, default=2.0, metavar="V",
+                   help="PRBS amplitude on the pitch motor, V (default 2)")
+    e.add_argument("--yaw-v", type=float, default=3.0, metavar="V",
+                   help="PRBS amplitude on the yaw motor, V (default 3)")
+    e.add_argument("--clock-s", type=float, default=0.1, metavar="S",
+                   help="PRBS bit time, s (default 0.1)")
+    e.add_argument("--voltages", metavar="FILE.csv",
+                   help="open loop (experts): voltages t_s,v_pitch,v_yaw from a file instead "
+                   "of the bank; the supervisor stays armed")
+    e.add_argument("--lockstep", action="store_true",
+                   help="simulated device only: one period per tick, as fast as possible")
+    e.add_argument("--rt", choices=("auto", "fifo", "deadline", "none"),
+                   help="real-time policy (default: loop.rt)")
+    e.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def run(args: argparse.Namespace) -> int:
+    from aero_rt.config import load_config
+
+    cfg = load_config(args.config)
+    if args.fly:
+        if args.records:
+            raise AeroRtError("--fly: expected no RECORD arguments (fly first, then fit)")
+        return _fly(args, cfg)
+    if not args.records:
+        raise AeroRtError("expected RECORD.csv arguments to fit, or --fly RECORD.csv")
+    return _fit(args, cfg)
+
+
+# --------------------------------------------------------------------------- fly
+
+
+def _fly(args: argparse.Namespace, cfg: Any) -> int:
+    from aero_rt.commands.run import _Status
+    from aero_rt.excitation import (
+        ExcitedBank,
+        IdentProfile,
+        PrbsExcitation,
+        VoltageReplay,
+        describe_all,
+        fly_experiment,
+        write_sidecar,
+    )
+    from aero_rt.loop import MonotonicClock
+    from aero_rt.recorder import CsvRecorder
+    from aero_rt.rtpolicy import apply_loop_policy, restore
+    from drivers.registry import open_driver, parse_url
+
+    out = sys.stdout
+    for opt, v in (("--duration", args.duration), ("--clock-s", args.clock_s)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise AeroRtError(f"{opt} {v:g}: expected a number > 0")
+    lim = cfg.bank.voltage_limit
+    for opt, v in (("--pitch-v", args.pitch_v), ("--yaw-v", args.yaw_v)):
+        if not (math.isfinite(v) and 0.0 <= v <= lim / 2):
+            raise AeroRtError(f"{opt} {v:g}: expected 0 to {lim / 2:g} V (half the limit)")
+    if args.seed < 0:
+        raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
+    url = args.driver
+    parsed = parse_url(url)
+    if args.lockstep:
+        if parsed.scheme != "sim":
+            raise AeroRtError(f"--lockstep: expected the sim:// driver, got {url!r}")
+        if "realtime" not in parsed.options:
+            url += ("&" if "?" in url else "?") + "realtime=0"
+    profile = IdentProfile(seed=args.seed)
+    soft = cfg.safety.pitch_soft_limit_deg
+    if math.degrees(profile.max_abs_theta) >= soft - 10.0:
+        raise AeroRtError(f"ident profile: pitch levels reach "
+                          f"{math.degrees(profile.max_abs_theta):.0f} deg; expected 10 deg "
+                          f"inside the soft limit {soft:g} deg")
+    excitation = None
+    bank_src = ""
+    if args.voltages:
+        bank: Any = VoltageReplay(args.voltages, lim)
+        what = bank.describe()
+    else:
+        from aero_rt.commands.run import _bank
+
+        inner, bank_src = _bank(cfg, args.bank, cfg.loop.period_s)
+        excitation = PrbsExcitation((args.pitch_v, args.yaw_v), args.clock_s, seed=args.seed)
+        bank = ExcitedBank(inner, excitation, lim)
+        what = excitation.describe()
+    driver = open_driver(url, config=cfg, period_s=cfg.loop.period_s, seed=args.seed,
+                         voltage_limit=lim)
+    recorder = CsvRecorder(args.fly)
+    info = describe_all(profile, excitation, {
+        "driver": url, "bank": bank_src or None, "duration_s": args.duration,
+        "period_s": cfg.loop.period_s,
+        "open_loop": what if args.voltages else None,
+    })
+    side = write_sidecar(args.fly, info)
+    kind = what["kind"]
+    print(f"identify: flying {driver.describe()}, {kind} "
+          + (f"+-{args.pitch_v:g} V / +-{args.yaw_v:g} V, bit {args.clock_s:g} s, seed "
+             f"{args.seed}" if excitation else f"from {args.voltages}")
+          + f", ident profile (levels {', '.join(f'{v:g}' for v in profile.order_deg)} deg, "
+          f"yaw +-{profile.yaw_amp_deg:g} deg), {args.duration:g} s", file=out)
+    print(f"identify: excitation described in {side}", file=out, flush=True)
+    rt_restore = False
+    try:
+        if driver.lockstep:
+            clock, policy = None, "lockstep"
+        else:
+            rt, spin = apply_loop_policy(cfg.loop, args.rt or cfg.loop.rt)
+            rt_restore = True
+            clock, policy = MonotonicClock(spin), rt.policy
+            print(f"identify: scheduling: {rt.describe()}", file=out, flush=True)
+        status = None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr)
+        result = fly_experiment(driver, bank, profile, cfg, args.duration, recorder=recorder,
+                                status=status, clock=clock, rt_policy=policy)
+    finally:
+        if rt_restore:
+            restore()
+        recorder.close()
+    if status is not None:
+        print(file=sys.stderr)
+    rec = result.records[: result.run_ticks]
+    import numpy as np
+
+    sat = [float(np.mean(np.abs(rec[c]) >= lim - 1e-9)) if len(rec) else 0.0
+           for c in ("v_pitch", "v_yaw")]
+    if result.clean:
+        print(f"identify: experiment ended cleanly ({result.reason}), {result.ticks} ticks",
+              file=out)
+    else:
+        from aero_rt.safety import describe_fault
+
+        print(f"identify: experiment TRIPPED: {result.reason} "
+              f"[fault: {describe_fault(result.fault)}]", file=out)
+    if len(rec):
+        print(f"identify: pitch {np.degrees(rec['theta'].min()):.1f} to "
+              f"{np.degrees(rec['theta'].max()):.1f} deg, yaw {np.degrees(rec['psi'].min()):.0f}"
+              f" to {np.degrees(rec['psi'].max()):.0f} deg; saturated {100 * sat[0]:.1f} % "
+              f"(pitch), {100 * sat[1]:.1f} % (yaw) of ticks", file=out)
+    print(f"identify: record {args.fly} ({result.ticks} rows); next: aero-rt identify "
+          f"{args.fly} --out plant.toml", file=out)
+    return result.exit_code
+
+
+# --------------------------------------------------------------------------- fit
+
+
+def _counts(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        p, y = (int(v) for v in text.split(","))
+    except ValueError:
+        raise AeroRtError(f"--counts-per-rev {text!r}: expected PITCH,YAW integers, e.g. "
+                          "4096,8192") from None
+    if p <= 0 or y <= 0:
+        raise AeroRtError(f"--counts-per-rev {text!r}: expected counts > 0")
+    return p, y
+
+
+def _known(text: str | None) -> tuple[str, float] | None:
+    if text is None:
+        return None
+    name, _, value = text.partition("=")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise AeroRtError(f"--known {text!r}: expected NAME=VALUE, e.g. Jp=0.0384") from None
+
+
+def _fit(args: argparse.Namespace, cfg: Any) -> int:
+    import numpy as np
+
+    from aero_rt import identify as ident
+    from aero_rt.model import PlantParams
+
+    if not (math.isfinite(args.window_s) and args.window_s >= 4 * cfg.loop.period_s):
+        raise AeroRtError(f"--window-s {args.window_s:g}: expected at least 4 periods")
+    if args.max_windows is not None and args.max_windows < 1:
+        raise AeroRtError(f"--max-windows {args.max_windows}: expected an integer >= 1")
+    if not 1 <= args.substeps <= 100:
+        raise AeroRtError(f"--substeps {args.substeps}: expected 1 to 100")
+    counts = _counts(args.counts_per_rev)
+    known = _known(args.known)
+    err = sys.stderr
+
+    def say(line: str) -> None:
+        print(f"identify: {line}", file=err, flush=True)
+
+    recs = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s)
+            for p in args.records]
+    vals = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s)
+            for p in args.validate]
+    for r in [*recs, *vals]:
+        ex = r.sidecar.get("excitation") if r.sidecar else None
+        what = (f"{ex['kind']} seed {ex['seed']}, +-{ex['amplitude_v'][0]:g}/"
+                f"+-{ex['amplitude_v'][1]:g} V" if ex else
+                ("open-loop voltages" if r.sidecar else "no sidecar: excitation unknown"))
+        say(f"{r.path}: {len(r.t)} rows, {r.t[-1] - r.t[0]:.1f} s, {int(r.ok.sum())} usable; "
+            f"encoder {r.counts_per_rev[0]}/{r.counts_per_rev[1]} counts/rev "
+            f"({r.counts_source}); {what}")
+    res = ident.fit(recs, cfg, window_s=args.window_s, max_windows=args.max_windows,
+                    substeps=args.substeps, progress=say)
+    validation = []
+    for v in vals:
+        validation.extend(ident.validate(v, res.values, cfg, window_s=args.window_s,
+                                         max_windows=args.max_windows,
+                                         substeps=args.substeps, progress=say))
+    plant, assumption, plant_se = ident.physical_plant(res, cfg, known)
+    fp, fy = res.rms_counts()
+    vp = vy = math.nan
+    if validation:
+        vp = math.sqrt(float(np.mean([w.pitch_counts**2 for w in validation])))
+        vy = math.sqrt(float(np.mean([w.yaw_counts**2 for w in validation])))
+    if args.out:
+        text = ident.plant_toml(plant, res, assumption, plant_se, validation)
+        try:
+            Path(args.out).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise AeroRtError(f"--out {args.out}: cannot be written ({exc.strerror})") from None
+    nominal = ident.combinations_of(cfg.plant)
+    if args.json:
+        doc = {
+            "records": res.records, "validate": [v.path for v in vals],
+            "combinations": {n: {"value": float(v), "stderr": float(s),
+                                 "config": float(c)}
+                             for n, v, s, c in zip(res.names, res.values, res.stderr,
+                                                   nominal, strict=True)},
+            "covariance": res.cov.tolist(),
+            "plant": {f: float(getattr(plant, f)) for f in PlantParams.__dataclass_fields__},
+            "plant_stderr": dict(zip(PlantParams.__dataclass_fields__, map(float, plant_se),
+                                     strict=True)),
+            "assumption": assumption,
+            "residual_counts": {"fit": [fp, fy],
+                                "validation": [vp, vy] if validation else None},
+            "windows": [w.__dict__ for w in res.windows],
+            "validation_windows": [w.__dict__ for w in validation],
+            "out": args.out,
+        }
+        json.dump(doc, sys.stdout, indent=1)
+        print()
+        return 0
+    out = sys.stdout
+    print(f"identify: eq. (14) fitted to {len(res.windows)} windows in {res.seconds:.1f} s "
+          f"({res.nfev} simulations; start: {res.start})", file=out)
+    print("  combination    value        1 sigma    (rel.)    config [plant]", file=out)
+    for n, v, s, c in zip(res.names, res.values, res.stderr, nominal, strict=True):
+        print(f"  {n:10s} {v:12.6g} {s:12.3g} {100 * s / abs(v):8.3f} %  {c:12.6g}", file=out)
+    print(f"  scale: {assumption}", file=out)
+    print("  plant: " + ", ".join(f"{f} {getattr(plant, f):.5g}"
+                                  for f in PlantParams.__dataclass_fields__), file=out)
+    print(f"  residual RMS, encoder counts (pitch / yaw): fit {fp:.2f} / {fy:.2f}"
+          + (f", validation {vp:.2f} / {vy:.2f}" if validation else ""), file=out)
+    if args.out:
+        print(f"identify: wrote {args.out}; next: aero-rt design --config {args.out} --out "
+              "bank.json, then aero-rt run --bank bank.json", file=out)
+    return 0
