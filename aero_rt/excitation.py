@@ -33,6 +33,7 @@ supervisor (a pitch beyond the soft limit trips the run).
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -46,8 +47,8 @@ from aero_rt.errors import AeroRtError
 
 __all__ = [
     "EXCITATION_FORMAT",
-    "ExcitedBank",
     "ExcitationError",
+    "ExcitedBank",
     "IdentProfile",
     "PrbsExcitation",
     "VoltageReplay",
@@ -90,6 +91,8 @@ class PrbsExcitation:
     seed: int = 0
     start_s: float = 3.0
     kind: str = field(default="prbs", init=False)
+    _seq: np.ndarray = field(init=False, repr=False, compare=False)
+    _half: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         from scipy.signal import max_len_seq
@@ -108,17 +111,17 @@ class PrbsExcitation:
     @property
     def length(self) -> int:
         """Bits per sequence period, ``2**nbits - 1``."""
-        return len(self._seq)  # type: ignore[attr-defined, no-any-return]
+        return len(self._seq)
 
     def at(self, t_s: float) -> tuple[float, float]:
         """Excitation ``(dV_mp, dV_my)`` at time ``t_s``, V."""
         if t_s < self.start_s:
             return 0.0, 0.0
-        seq = self._seq  # type: ignore[attr-defined]
+        seq = self._seq
         n = len(seq)
         k = int((t_s - self.start_s) / self.clock_s + 1e-9) % n
         return (self.amplitude_v[0] * float(seq[k]),
-                self.amplitude_v[1] * float(seq[(k + self._half) % n]))  # type: ignore[attr-defined]
+                self.amplitude_v[1] * float(seq[(k + self._half) % n]))
 
     def describe(self) -> dict[str, Any]:
         """What the sidecar and the summary say about this excitation."""
@@ -152,6 +155,9 @@ class IdentProfile:
     yaw_amp_deg: float = 120.0
     yaw_rate_deg_s: float = 60.0
     seed: int = 0
+    order_deg: tuple[float, ...] = field(init=False)
+    _kt: np.ndarray = field(init=False, repr=False, compare=False)
+    _kv: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         levels = list(self.levels_deg)
@@ -166,7 +172,7 @@ class IdentProfile:
         t = self.hold_s
         knots_t.append(t)
         knots_v.append(math.radians(order[0]))
-        for a, b in zip(order[:-1], order[1:], strict=True):
+        for a, b in itertools.pairwise(order):
             t += abs(b - a) / self.pitch_rate_deg_s
             knots_t.append(t)
             knots_v.append(math.radians(b))
@@ -184,7 +190,7 @@ class IdentProfile:
     @property
     def cycle_s(self) -> float:
         """Length of one pass over the levels, s (the profile then repeats)."""
-        return float(self._kt[-1])  # type: ignore[attr-defined]
+        return float(self._kt[-1])
 
     @property
     def max_abs_theta(self) -> float:
@@ -192,7 +198,7 @@ class IdentProfile:
 
     def at(self, t_s: float) -> tuple[float, float]:
         """``(theta_ref, psi_ref)`` at ``t_s``, rad."""
-        kt, kv = self._kt, self._kv  # type: ignore[attr-defined]
+        kt, kv = self._kt, self._kv
         th = float(np.interp(t_s % kt[-1], kt, kv))
         amp = math.radians(self.yaw_amp_deg)
         if amp == 0.0 or self.yaw_rate_deg_s <= 0.0:
@@ -203,7 +209,7 @@ class IdentProfile:
         return th, amp * tri
 
     def describe(self) -> dict[str, Any]:
-        return {"name": "ident", "levels_deg": list(self.order_deg),  # type: ignore[attr-defined]
+        return {"name": "ident", "levels_deg": list(self.order_deg),
                 "hold_s": self.hold_s, "pitch_rate_deg_s": self.pitch_rate_deg_s,
                 "yaw_amp_deg": self.yaw_amp_deg, "yaw_rate_deg_s": self.yaw_rate_deg_s,
                 "seed": self.seed, "cycle_s": self.cycle_s}

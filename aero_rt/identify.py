@@ -361,7 +361,7 @@ def _savgol(x: np.ndarray, T: float, deriv: int) -> np.ndarray:
     w = min(len(x) - (1 - len(x) % 2), 11)
     if w < 5:
         return np.gradient(x, T) if deriv == 1 else np.gradient(np.gradient(x, T), T)
-    return savgol_filter(x, w, 3, deriv=deriv, delta=T)  # type: ignore[no-any-return]
+    return np.asarray(savgol_filter(x, w, 3, deriv=deriv, delta=T))
 
 
 def _initial_state(rec: IdentRecord, w: Window) -> np.ndarray:
@@ -634,7 +634,7 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     J = np.asarray(sol.jac)
     dof = max(prob.m - len(sol.x), 1)
     s2 = 2.0 * float(sol.cost) / dof
-    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    _U, sv, Vt = np.linalg.svd(J, full_matrices=False)
     if sv[-1] <= sv[0] * 1e-12:
         raise IdentError("the data do not determine eq. (14)'s combinations (singular "
                          "Jacobian); expected excitation on both motors and pitch motion "
