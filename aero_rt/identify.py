@@ -565,9 +565,16 @@ def _solve(prob: _Problem, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         return r
 
     x = np.clip(x, lo, hi)
-    return least_squares(watched, x, jac=prob.jacobian, bounds=(lo, hi), x_scale="jac",
-                         method="trf", tr_solver="exact", xtol=1e-8, ftol=1e-9,
-                         gtol=1e-9, max_nfev=100)
+    # Levenberg-Marquardt converges in a few iterations from a start this close; should it
+    # leave the physical region (0 < m l^2 / J < 1, positive gains), the bounded trust
+    # region method takes over from where it ended
+    sol = least_squares(watched, x, jac=prob.jacobian, x_scale="jac", method="lm",
+                        xtol=1e-8, ftol=1e-9, gtol=1e-9, max_nfev=100)
+    if np.all(np.isfinite(sol.x)) and np.all(sol.x >= lo) and np.all(sol.x <= hi):
+        return sol
+    return least_squares(watched, np.clip(sol.x, lo, hi), jac=prob.jacobian, bounds=(lo, hi),
+                         x_scale="jac", method="trf", tr_solver="exact", xtol=1e-8,
+                         ftol=1e-9, gtol=1e-9, max_nfev=100)
 
 
 def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
@@ -613,7 +620,15 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     costs = [float(np.sum(prob.residuals(np.concatenate([c, *states])) ** 2)) for c, _ in starts]
     start, how = starts[int(np.argmin(costs))]
     say(f"start: {how}")
-    x0 = np.concatenate([start, *states])
+    # the windows' initial states first, the combinations held (4 simulations a step)
+    pre = _Problem(records, windows, g, substeps, fixed=start)
+    from scipy.optimize import least_squares
+
+    sol0 = least_squares(pre.residuals, np.concatenate(states), jac=pre.jacobian,
+                         method="trf", tr_solver="exact", x_scale="jac", xtol=1e-6,
+                         ftol=1e-6, max_nfev=30)
+    say(f"initial states: {sol0.nfev} evaluations")
+    x0 = np.concatenate([start, sol0.x])
     lo_c, hi_c = _bounds()
     nw = len(windows)
     lo = np.concatenate([lo_c, np.tile([-np.inf] * 4, nw)])
@@ -627,10 +642,10 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     floor = 1.0 / math.sqrt(12.0)  # quantisation alone
     prob.weights = np.array([max(float(np.sqrt(np.mean(rp**2))), floor),
                              max(float(np.sqrt(np.mean(ry**2))), floor)])
-    say(f"pass 1: {sol.nfev} iterations, residual RMS pitch {prob.weights[0]:.2f}, yaw "
+    say(f"pass 1: {sol.nfev} evaluations, residual RMS pitch {prob.weights[0]:.2f}, yaw "
         f"{prob.weights[1]:.2f} counts")
     sol = _solve(prob, sol.x, lo, hi, progress, "pass 2 (weighted)")
-    say(f"pass 2: {sol.nfev} iterations")
+    say(f"pass 2: {sol.nfev} evaluations")
     J = np.asarray(sol.jac)
     dof = max(prob.m - len(sol.x), 1)
     s2 = 2.0 * float(sol.cost) / dof

@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-deg", type=float, metavar="X", help="sensor noise std, deg")
     p.add_argument("--theta0-deg", type=float, metavar="X",
                    help="pitch the emulated AERO rests at, deg (default: [sim] theta0_deg)")
+    p.add_argument("--scale", action="append", default=[], metavar="PARAM=FACTOR",
+                   help="perturb the emulated plant: a factor on a Table 1 parameter, e.g. "
+                   "Kpp=0.85 (repeatable; as sim://'s scale_<param>)")
     p.add_argument("--pitch-cpr", type=int, default=2048, metavar="N",
                    help="pitch encoder counts/rev (default 2048, AERO gen 1)")
     p.add_argument("--yaw-cpr", type=int, default=4096, metavar="N",
@@ -92,6 +95,23 @@ def _faults(args: argparse.Namespace) -> Any:
     )
 
 
+def _scales(specs: list[str]) -> dict[str, float]:
+    from drivers.sim import PLANT_PARAMETER_NAMES
+
+    out: dict[str, float] = {}
+    for spec in specs:
+        name, _, text = spec.partition("=")
+        try:
+            factor = float(text)
+        except ValueError:
+            factor = math.nan
+        if name not in PLANT_PARAMETER_NAMES or not (math.isfinite(factor) and factor > 0.0):
+            raise AeroRtError(f"--scale {spec!r}: expected PARAM=FACTOR with PARAM one of "
+                              f"{' '.join(PLANT_PARAMETER_NAMES)} and a factor > 0")
+        out[name] = factor
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
     from aero_rt.config import load_config
@@ -104,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     sim = SimDriver(
         cfg, realtime=True, seed=args.seed, noise_std_deg=args.noise_deg,
         theta0=None if args.theta0_deg is None else math.radians(args.theta0_deg),
+        scales=_scales(args.scale),
     )
     nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr)
     emu = PtyEmulator(BridgeEmulator(nodes, faults, seed=args.seed))

@@ -1,0 +1,351 @@
+"""``aero-rt identify``: the experiment, the output-error fit of eq. (14), the chain to a design.
+
+Golden values are the simulator's known truth: a ``sim://`` plant perturbed by factors the
+identifier is not told (:meth:`PlantParams.scaled`), whose identifiable combinations are
+:func:`aero_rt.identify.combinations_of` of the perturbed parameters.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from aero_rt import identify as ident
+from aero_rt.cli import main
+from aero_rt.config import load_config
+from aero_rt.excitation import (
+    ExcitedBank,
+    IdentProfile,
+    PrbsExcitation,
+    VoltageReplay,
+    fly_experiment,
+    read_sidecar,
+)
+from aero_rt.model import PlantParams
+from aero_rt.recorder import CsvRecorder
+from controllers.bank import SwitchedBank
+from controllers.bankfile import ensure_bank, load_bank
+from drivers.sim import SimDriver
+
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def nominal_bank() -> Any:
+    return load_bank(ensure_bank(CFG), expected_period_s=CFG.loop.period_s)
+
+
+def fly(path: Path, bank_data: Any, scales: dict[str, float], seed: int, duration_s: float,
+        noise_deg: float = 0.0, cfg: Any = CFG) -> Any:
+    """The experiment on the lockstep sim, recorded to ``path``; returns the loop result."""
+    bank = SwitchedBank.from_data(bank_data, cfg.bank, cfg.loop.period_s)
+    drv = SimDriver(cfg, realtime=False, seed=seed, scales=scales, noise_std_deg=noise_deg)
+    exc = ExcitedBank(bank, PrbsExcitation(seed=seed), cfg.bank.voltage_limit)
+    with CsvRecorder(path) as rec:
+        return fly_experiment(drv, exc, IdentProfile(seed=seed), cfg, duration_s, recorder=rec)
+
+
+def truth(scales: dict[str, float]) -> np.ndarray:
+    return ident.combinations_of(CFG.plant.scaled(**scales))
+
+
+# --------------------------------------------------------------------------- the model map
+
+
+def test_combinations_round_trip_and_eq14_unchanged_by_the_scale() -> None:
+    p = CFG.plant.scaled(Kpp=0.9, m=1.1, Jy=0.85)
+    c = ident.combinations_of(p)
+    for scale in (0.05, p.Jp + p.m * p.l**2, 1.0):
+        q = ident.plant_from_combinations(c, p.g, scale)
+        np.testing.assert_allclose(ident.combinations_of(q), c, rtol=1e-12)
+        # eq. (14) itself is unchanged: the same accelerations at any state and input
+        from aero_rt.model import derivatives
+
+        for th, thd, psd, vp, vy in ((0.3, 0.5, -1.2, 7.0, -2.0), (-0.9, -0.2, 2.0, 3.0, 5.0)):
+            np.testing.assert_allclose(derivatives(th, thd, psd, vp, vy, q),
+                                       derivatives(th, thd, psd, vp, vy, p), rtol=1e-12)
+    # at the true J_tp, every parameter comes back
+    q = ident.plant_from_combinations(c, p.g, p.Jp + p.m * p.l**2)
+    for f in dataclasses.fields(PlantParams):
+        assert getattr(q, f.name) == pytest.approx(getattr(p, f.name), rel=1e-12), f.name
+
+
+# --------------------------------------------------------------------------- the experiment
+
+
+def test_excited_bank_adds_after_the_controller_and_resaturates() -> None:
+    class Fixed:
+        i_s, fault, switch_count = 2, 0, 5
+
+        def reset(self, y: Any, r: Any) -> None:
+            self.was_reset = True
+
+        def step(self, t: float, y: Any, r: Any) -> np.ndarray:
+            return np.array([23.0, -1.0])
+
+    exc = PrbsExcitation((2.0, 3.0), 0.1, seed=4, start_s=0.0)
+    wb = ExcitedBank(Fixed(), exc, 24.0)
+    seen = set()
+    for k in range(300):
+        t = 0.02 * k
+        dp, dy = exc.at(t)
+        assert (abs(dp), abs(dy)) == (2.0, 3.0)
+        seen.add((dp, dy))
+        u = wb.step(t, np.zeros(2), np.zeros(2))
+        assert u[0] == min(24.0, 23.0 + dp) and u[1] == -1.0 + dy
+    assert len(seen) == 4  # both channels switch, independently
+    assert (wb.i_s, wb.fault, wb.switch_count) == (2, 0, 5)
+
+
+def test_prbs_is_a_maximum_length_sequence_held_per_bit() -> None:
+    exc = PrbsExcitation((1.0, 1.0), 0.1, nbits=8, seed=0, start_s=0.0)
+    bits = np.array([exc.at(0.1 * k + 0.05) for k in range(exc.length)])
+    assert exc.length == 255
+    assert abs(bits[:, 0].sum()) == 1.0  # one more +1 than -1 over a period
+    # flat spectrum: the circular autocorrelation is -1/N off zero lag, and the two
+    # channels are a half-period shift of each other, uncorrelated to 1/N
+    ac = [float(np.dot(bits[:, 0], np.roll(bits[:, 0], s))) for s in range(1, 20)]
+    assert np.allclose(ac, -1.0)
+    assert abs(float(np.dot(bits[:, 0], bits[:, 1]))) == 1.0
+    assert exc.at(0.0)[0] == exc.at(0.099)[0]  # held for the bit time
+    other = PrbsExcitation((1.0, 1.0), 0.1, nbits=8, seed=1, start_s=0.0)
+    assert any(other.at(0.1 * k)[0] != exc.at(0.1 * k)[0] for k in range(20))
+    assert PrbsExcitation(start_s=3.0).at(2.99) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("scales", [
+    {},
+    {"Kpp": 0.8, "m": 1.2, "l": 1.2},     # weak pitch motor, heavy long arm: the worst case
+    {"Kpp": 0.8, "m": 1.2, "Bp": 0.8, "Jp": 1.2},
+    {"Kpp": 1.2, "m": 0.8, "Bp": 0.8},
+    {"Kyy": 0.8, "By": 0.8, "Jy": 1.2, "Kyp": 1.2},
+])
+def test_experiment_never_trips_on_the_default_config(nominal_bank: Any, tmp_path: Path,
+                                                        scales: dict[str, float]) -> None:
+    for seed in (0, 1, 2):
+        res = fly(tmp_path / "x.csv", nominal_bank, scales, seed, 60.0)
+        run = res.records[: res.run_ticks]
+        assert res.clean, res.reason
+        lifted = run[run["t_s"] > 3.0]
+        margin = CFG.safety.pitch_soft_limit_deg - np.degrees(np.max(np.abs(lifted["theta"])))
+        assert margin > 8.0, (scales, seed, margin)  # at least 8 deg inside the soft limit
+
+
+def test_fly_command_records_and_names_the_excitation(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    rec = tmp_path / "ident.csv"
+    code = main(["identify", "--fly", str(rec), "--lockstep", "--duration", "8", "--seed", "3",
+                 "--driver", "sim://?scale_Kpp=0.9", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "prbs +-2 V / +-3 V, bit 0.1 s, seed 3" in out and "ended cleanly" in out
+    side = read_sidecar(rec)
+    assert side is not None
+    assert side["excitation"]["kind"] == "prbs" and side["excitation"]["seed"] == 3
+    assert side["profile"]["name"] == "ident" and side["driver"].startswith("sim://?scale_Kpp")
+    r = ident.load_record(rec, CFG, window_s=2.0)
+    assert r.counts_per_rev == (4096, 8192) and r.counts_source == "detected from the record"
+    assert len(r.t) == 8 * 50 + 26  # every tick at the loop's rate, ramp-down included
+
+
+def test_open_loop_voltages_keep_the_supervisor_armed(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    volts = tmp_path / "v.csv"
+    volts.write_text("t_s,v_pitch,v_yaw\n0,0,0\n0.5,14,0\n", encoding="utf-8")
+    rec = tmp_path / "ol.csv"
+    code = main(["identify", "--fly", str(rec), "--voltages", str(volts), "--lockstep",
+                 "--duration", "10", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 1 and "TRIPPED: pitch" in out and "soft limit" in out  # 14 V lifts too far
+    side = read_sidecar(rec)
+    assert side is not None and side["open_loop"]["kind"] == "open-loop voltages"
+    replay = VoltageReplay(volts, 24.0)
+    assert list(replay.step(0.49, np.zeros(2), np.zeros(2))) == [0.0, 0.0]
+    assert list(replay.step(0.5, np.zeros(2), np.zeros(2))) == [14.0, 0.0]
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+CASES = [  # (seed, perturbation), each within +-20 % and unknown to the identifier
+    (1, {"Kpp": 0.85, "m": 1.15, "Bp": 1.2, "Jy": 0.8}),
+    (2, {"Kpp": 1.18, "Kyy": 0.83, "By": 1.2, "l": 0.85, "Kpy": 1.2}),
+    (3, {"Jp": 1.2, "Jy": 1.15, "Kyp": 0.8, "Bp": 0.82, "m": 0.9, "Kpp": 0.95}),
+]
+
+
+@pytest.mark.parametrize("seed, scales", CASES)
+def test_perturbed_sim_combinations_within_3_percent_validation_under_2_counts(
+        nominal_bank: Any, tmp_path: Path, seed: int, scales: dict[str, float]) -> None:
+    fly(tmp_path / "fit.csv", nominal_bank, scales, seed, 30.0)
+    fly(tmp_path / "val.csv", nominal_bank, scales, seed + 100, 15.0)
+    fit_rec = ident.load_record(tmp_path / "fit.csv", CFG)
+    val_rec = ident.load_record(tmp_path / "val.csv", CFG)
+    res = ident.fit([fit_rec], CFG, max_windows=6)
+    err = res.values / truth(scales) - 1.0
+    print("relative errors %:", dict(zip(res.names, np.round(100 * err, 3), strict=True)))
+    assert np.all(np.abs(err) < 0.03), dict(zip(res.names, err, strict=True))
+    val = ident.validate(val_rec, res.values, CFG, max_windows=4)
+    rms = [math.sqrt(np.mean([getattr(w, f"{c}_counts") ** 2 for w in val]))
+           for c in ("pitch", "yaw")]
+    print("validation RMS counts:", rms)
+    assert max(rms) <= 2.0
+    # the model fits to the quantisation floor (1/sqrt(12) = 0.29 counts)
+    assert max(res.rms_counts()) < 0.35
+
+
+def test_noise_and_quantisation_two_sigma_intervals_cover_the_truth(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """Over seeds, with 0.05 deg sensor noise and encoder quantisation: how often the
+    reported 2-sigma interval contains the true combination.
+
+    Measured when written: 36 of 36 (seeds 11-14, 9 combinations each), |z| <= 1.9. The
+    noise is white and the plant is eq. (14) itself, so the least-squares covariance is
+    the right one; an unmodelled effect (motor lag, friction, cable torque on hardware)
+    would make it optimistic.
+    """
+    scales = {"Kpp": 0.88, "m": 1.1, "By": 1.15, "Jy": 0.9}
+    z_all = []
+    for seed in (11, 12, 13, 14):
+        fly(tmp_path / "n.csv", nominal_bank, scales, seed, 30.0, noise_deg=0.05)
+        res = ident.fit([ident.load_record(tmp_path / "n.csv", CFG)], CFG, max_windows=6)
+        z = (res.values - truth(scales)) / res.stderr
+        z_all.append(z)
+        assert np.all(np.abs(res.values / truth(scales) - 1.0) < 0.03)
+    z_all = np.array(z_all)
+    covered = float(np.mean(np.abs(z_all) <= 2.0))
+    print(f"2-sigma coverage {covered:.3f} of {z_all.size}; max |z| {np.abs(z_all).max():.2f}")
+    assert covered >= 0.9  # nominal 95 %; with 36 draws, 90 % still passes by chance
+    # and the errors are not so small that the intervals are uselessly wide
+    assert np.std(z_all) > 0.4
+
+
+# --------------------------------------------------------------------------- bad records
+
+
+def _write(path: Path, header: list[str], rows: list[list[float]]) -> Path:
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    return path
+
+
+@pytest.fixture(scope="module")
+def good_record(tmp_path_factory: pytest.TempPathFactory, nominal_bank: Any) -> Path:
+    path = tmp_path_factory.mktemp("ident") / "good.csv"
+    fly(path, nominal_bank, {}, 0, 12.0)
+    return path
+
+
+def _columns(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+@pytest.mark.parametrize("case, expected", [
+    ("missing", "missing column(s) v_yaw"),
+    ("short", "too short: 2.00 s of consecutive usable ticks"),
+    ("flat", "no excitation: v_pitch varies by 0.000 V"),
+    ("saturated", "v_pitch saturated throughout (at +-24 V)"),
+    ("nofile", "not found; expected a CSV record"),
+])
+def test_bad_records_one_line_naming_what_is_missing(
+        good_record: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        case: str, expected: str) -> None:
+    header, rows = _columns(good_record)
+    path = tmp_path / f"{case}.csv"
+    iv = header.index("v_pitch")
+    if case == "missing":
+        j = header.index("v_yaw")
+        _write(path, header[:j] + header[j + 1:], [r[:j] + r[j + 1:] for r in rows])
+    elif case == "short":
+        _write(path, header, rows[200:300])
+    elif case == "flat":
+        _write(path, header, [[*r[:iv], "6.5", *r[iv + 1:]] for r in rows])
+    elif case == "saturated":
+        _write(path, header, [[*r[:iv], "24", *r[iv + 1:]] for r in rows])
+    code = main(["identify", str(path), "--out", str(tmp_path / "p.toml")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.count("\n") == 0 and err.startswith("aero-rt identify: error: record ")
+    assert expected in err, err
+    assert not (tmp_path / "p.toml").exists()
+
+
+# --------------------------------------------------------------------------- the chain
+
+
+def test_cli_fit_writes_a_plant_table_design_takes(
+        nominal_bank: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scales = {"Kpp": 0.85, "m": 1.15, "Jy": 0.8}
+    fly(tmp_path / "fit.csv", nominal_bank, scales, 5, 24.0)
+    fly(tmp_path / "val.csv", nominal_bank, scales, 6, 12.0)
+    out = tmp_path / "plant.toml"
+    code = main(["identify", str(tmp_path / "fit.csv"), "--validate", str(tmp_path / "val.csv"),
+                 "--out", str(out), "--max-windows", "6"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    assert "window 6/6" in cap.err and "validation window" in cap.err  # progress per window
+    assert "Kpp/Jtp" in cap.out and "residual RMS" in cap.out
+    cfg = load_config(out)  # the config loader takes the file as it is
+    true = CFG.plant.scaled(**scales)
+    # J_p is the stated assumption (Table 1's, unperturbed here), so every parameter is back
+    for f in ("Jp", "Jy", "Bp", "By", "Kpp", "Kyy", "Kpy", "Kyp", "m", "l"):
+        assert getattr(cfg.plant, f) == pytest.approx(getattr(true, f), rel=0.03), f
+    np.testing.assert_allclose(ident.combinations_of(cfg.plant), truth(scales), rtol=0.03)
+    assert "# scale: Jp = 0.0384 (the config's [plant] (Table 1))" in out.read_text()
+    # a known mass instead fixes the same plant
+    code = main(["identify", str(tmp_path / "fit.csv"), "--out", str(tmp_path / "m.toml"),
+                 "--max-windows", "6", "--known", f"m={true.m}"])
+    assert code == 0
+    assert load_config(tmp_path / "m.toml").plant.Jp == pytest.approx(true.Jp, rel=0.03)
+
+
+@pytest.mark.slow
+def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """Identify -> design -> fly on the perturbed sim (the paper scenario with its push).
+
+    The identified bank must track exactly as well as the bank designed from the true
+    (perturbed) parameters: within 1 % pitch IAE. Whether that beats the nominal bank on
+    the same plant is a property of the fixed loop-shaping weights, not of the
+    identification (README, "Identifying your AERO"): measured when written, 195.2 against
+    172.5 deg s (the nominal bank is better on this plant).
+    """
+    from aero_rt import metrics
+    from aero_rt.commands.report import simulate
+    from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+    from controllers.bankfile import check_bank_data
+    from controllers.design import design_bank
+
+    scales = {"Kpp": 0.85, "m": 1.15, "Bp": 1.2, "Jy": 0.8}
+    fly(tmp_path / "fit.csv", nominal_bank, scales, 1, 30.0)
+    res = ident.fit([ident.load_record(tmp_path / "fit.csv", CFG)], CFG, max_windows=6)
+    plant, _, _ = ident.physical_plant(res, CFG)
+
+    def bank_for(p: PlantParams) -> Any:
+        return check_bank_data(design_bank(dataclasses.replace(CFG, plant=p)),
+                               CFG.loop.period_s)
+
+    dist = parse_disturbances([DEFAULT_DISTURBANCE]) or []
+
+    def pitch_iae(bank: Any) -> float:
+        r = simulate(CFG, bank, paper_profile(), 30.0, disturbances=dist, scales=scales)
+        assert r.clean, r.reason
+        rec = r.records[r.records["t_s"] < 30.0 - 1e-9]
+        return math.degrees(metrics.summarize(rec, duration_s=30.0)["pitch"].iae)
+
+    identified = pitch_iae(bank_for(plant))
+    designed_for_truth = pitch_iae(bank_for(CFG.plant.scaled(**scales)))
+    nominal = pitch_iae(nominal_bank)
+    print(f"pitch IAE deg s: identified {identified:.1f}, true plant {designed_for_truth:.1f}, "
+          f"nominal {nominal:.1f}")
+    assert identified == pytest.approx(designed_for_truth, rel=0.01)
