@@ -316,42 +316,77 @@ def combinations_of(p: PlantParams) -> np.ndarray:
                      p.Kyp / Jy0, p.Kyy / Jy0, p.By / Jy0, ml2 / Jy0])
 
 
-def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
-              substeps: int) -> np.ndarray:
-    """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.derivatives`).
+def _rk4(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n: int) -> bool:
+    """``n`` classical RK4 steps of ``h`` on eq. (14) (:func:`aero_rt.model.derivatives`),
+    voltages held; updates ``state`` in place; False when the solution diverged."""
+    try:
+        _steps(p, state, vp, vy, h, n)
+    except (ValueError, OverflowError):  # a wild trial step: sin(inf)
+        return False
+    th, thd, psd = state[0], state[2], state[3]
+    return abs(th) < 10.0 and abs(thd) < 1e3 and abs(psd) < 1e3
 
-    ``v`` holds the voltages of rows ``0 .. n-2`` (each held over its period); returns
-    ``(n, 2)`` ``(theta, psi)``, row 0 the initial state's.
-    """
-    n = len(v) + 1
-    out = np.empty((n, 2))
-    th, psi, thd, psd = (float(x) for x in x0)
-    h = T / substeps
+
+def _steps(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n: int) -> None:
+    """The RK4 steps of :func:`_rk4` (eq. 14), stopping early once the pitch runs away."""
+    th, psi, thd, psd = state
     hh, h6 = 0.5 * h, h / 6.0
     f = derivatives
-    out[0, 0], out[0, 1] = th, psi
+    for _ in range(n):
+        a1, b1 = f(th, thd, psd, vp, vy, p)
+        thd2 = thd + hh * a1
+        psd2 = psd + hh * b1
+        a2, b2 = f(th + hh * thd, thd2, psd2, vp, vy, p)
+        thd3 = thd + hh * a2
+        psd3 = psd + hh * b2
+        a3, b3 = f(th + hh * thd2, thd3, psd3, vp, vy, p)
+        thd4 = thd + h * a3
+        psd4 = psd + h * b3
+        a4, b4 = f(th + h * thd3, thd4, psd4, vp, vy, p)
+        th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+        psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+        thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        if not abs(th) < 10.0:
+            break
+    state[:] = th, psi, thd, psd
+
+
+def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
+              substeps: int, delay: float = 0.0) -> np.ndarray:
+    """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.derivatives`).
+
+    ``v`` holds the voltages of rows ``-1 .. n-1`` (``n + 1`` rows: the row before the
+    window and the window's own). Row ``i``'s voltage acts from ``t_i + delay`` to
+    ``t_i+1 + delay`` (``|delay| < T``; 0: from the row's sample on, the zero-order hold of
+    the loop). Each part of a period is integrated in ``substeps`` steps (one for a part
+    shorter than a step). Returns ``(n, 2)`` ``(theta, psi)``, row 0 the initial state's.
+    """
+    n = len(v) - 1
+    out = np.empty((n, 2))
+    state = [float(x) for x in x0]
+    out[0, 0], out[0, 1] = state[0], state[1]
     vl = v.tolist()
+    h = T / substeps
+    # within period i: [0, a) under voltage row i + k0, [a, T) under row i + k0 + 1
+    if delay >= 0.0:
+        a, k0 = delay, 0
+    else:
+        a, k0 = T + delay, 1
+    n1 = max(1, round(a / h)) if a > 1e-12 else 0
+    n2 = max(1, round((T - a) / h)) if T - a > 1e-12 else 0
     for i in range(n - 1):
-        vp, vy = vl[i]
-        for _ in range(substeps):
-            a1, b1 = f(th, thd, psd, vp, vy, p)
-            thd2 = thd + hh * a1
-            psd2 = psd + hh * b1
-            a2, b2 = f(th + hh * thd, thd2, psd2, vp, vy, p)
-            thd3 = thd + hh * a2
-            psd3 = psd + hh * b2
-            a3, b3 = f(th + hh * thd2, thd3, psd3, vp, vy, p)
-            thd4 = thd + h * a3
-            psd4 = psd + h * b3
-            a4, b4 = f(th + h * thd3, thd4, psd4, vp, vy, p)
-            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
-            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
-            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-            if not (abs(th) < 10.0 and abs(thd) < 1e3 and abs(psd) < 1e3):
-                out[i + 1:] = 1e3  # diverged: a large, finite residual
-                return out
-        out[i + 1, 0], out[i + 1, 1] = th, psi
+        ok = True
+        if n1:
+            vp, vy = vl[i + k0]
+            ok = _rk4(p, state, vp, vy, a / n1, n1)
+        if n2 and ok:
+            vp, vy = vl[i + k0 + 1]
+            ok = _rk4(p, state, vp, vy, (T - a) / n2, n2)
+        if not ok:
+            out[i + 1:] = 1e3  # diverged: a large, finite residual
+            return out
+        out[i + 1, 0], out[i + 1, 1] = state[0], state[1]
     return out
 
 
@@ -440,6 +475,10 @@ class FitResult:
     seconds: float
     excitations: list[dict[str, Any] | None] = field(default_factory=list)
     counts: list[tuple[tuple[int, int], str]] = field(default_factory=list)
+    delay_s: float = 0.0
+    delay_stderr_s: float = 0.0
+    pitch_offset: float = 0.0
+    pitch_offset_stderr: float = 0.0
 
     @property
     def rel_stderr(self) -> np.ndarray:
@@ -456,14 +495,17 @@ class _Problem:
     """Residuals of all windows for a parameter vector ``[combinations, x0 per window]``."""
 
     def __init__(self, records: Sequence[IdentRecord], windows: Sequence[Window], g: float,
-                 substeps: int, fixed: np.ndarray | None = None) -> None:
+                 substeps: int, glob0: np.ndarray, free: np.ndarray) -> None:
         self.records = records
         self.windows = windows
         self.g = g
         self.substeps = substeps
-        self.fixed = fixed  # combinations held (validation) or None (fitted)
+        # the global parameters [combinations, delay, pitch offset]: the values of those
+        # held (glob0) and which are fitted (free), ahead of the windows' initial states
+        self.glob0 = np.asarray(glob0, dtype=float)
+        self.free = np.asarray(free, dtype=bool)
         self.weights = np.ones(2)
-        self.np = 0 if fixed is not None else len(COMBINATIONS)
+        self.np = int(self.free.sum())
         offs = [0]
         for w in windows:
             offs.append(offs[-1] + 2 * w.n)
@@ -472,29 +514,38 @@ class _Problem:
         self.nfev = 0
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = self.fixed if self.fixed is not None else x[: self.np]
-        return c, x[self.np:].reshape(-1, 4)
+        """Global parameters ``[9 combinations, delay_s, pitch_offset]`` and the states."""
+        glob = self.glob0.copy()
+        glob[self.free] = x[: self.np]
+        return glob, x[self.np:].reshape(-1, 4)
 
     def sim(self, x: np.ndarray) -> list[np.ndarray]:
-        c, x0 = self.split(x)
-        p = plant_from_combinations(c, self.g)
+        glob, x0 = self.split(x)
+        p = plant_from_combinations(glob[:9], self.g)
+        delay = float(glob[9])
         out = []
         for w, s in zip(self.windows, x0, strict=True):
             rec = self.records[w.record]
-            v = rec.v[w.start: w.start + w.n - 1]
-            out.append(_simulate(p, s, v, rec.period_s, self.substeps))
+            lo, hi = w.start - 1, w.start + w.n
+            v = rec.v[max(lo, 0): min(hi, len(rec.v))]
+            if lo < 0:
+                v = np.vstack([v[:1], v])
+            if hi > len(rec.v):
+                v = np.vstack([v, v[-1:]])
+            out.append(_simulate(p, s, v, rec.period_s, self.substeps, delay))
         return out
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """Measured minus simulated angles, counts, weighted per channel."""
         self.nfev += 1
         r = np.empty(self.m)
+        off = float(self.split(x)[0][10])
         for k, (w, y) in enumerate(zip(self.windows, self.sim(x), strict=True)):
             rec = self.records[w.record]
             qp, qy = rec.quanta
             sl = slice(w.start, w.start + w.n)
             o = self.offsets[k]
-            r[o: o + w.n] = (rec.theta[sl] - y[:, 0]) / (qp * self.weights[0])
+            r[o: o + w.n] = (rec.theta[sl] - off - y[:, 0]) / (qp * self.weights[0])
             r[o + w.n: o + 2 * w.n] = (rec.psi[sl] - y[:, 1]) / (qy * self.weights[1])
         return r
 
@@ -505,7 +556,7 @@ class _Problem:
         n = len(x)
         J = np.zeros((self.m, n))
         for j in range(self.np):
-            h = 1e-7 * max(abs(x[j]), 1e-6)
+            h = 1e-7 * max(abs(x[j]), 1e-6) if j < 9 else 1e-6
             xx = x.copy()
             xx[j] += h
             J[:, j] = (self.residuals(xx) - r0) / h
@@ -533,13 +584,14 @@ class _Problem:
 
     def per_window(self, x: np.ndarray) -> list[WindowResidual]:
         out = []
+        off = float(self.split(x)[0][10])
         for w, y in zip(self.windows, self.sim(x), strict=True):
             rec = self.records[w.record]
             qp, qy = rec.quanta
             sl = slice(w.start, w.start + w.n)
             out.append(WindowResidual(
                 rec.path, float(rec.t[w.start]), float(rec.t[w.start + w.n - 1]),
-                float(np.sqrt(np.mean(((rec.theta[sl] - y[:, 0]) / qp) ** 2))),
+                float(np.sqrt(np.mean(((rec.theta[sl] - off - y[:, 0]) / qp) ** 2))),
                 float(np.sqrt(np.mean(((rec.psi[sl] - y[:, 1]) / qy) ** 2)))))
         return out
 
@@ -578,8 +630,8 @@ def _solve(prob: _Problem, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
 
 def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
-        max_windows: int | None = None, substeps: int = 2,
-        progress: Callable[[str], None] | None = None) -> FitResult:
+        max_windows: int | None = None, substeps: int = 2, fit_delay: bool = True,
+        fit_offset: bool = True, progress: Callable[[str], None] | None = None) -> FitResult:
     """Fit the nine combinations of eq. (14) to ``records`` (see the module docstring).
 
     Parameters
@@ -594,6 +646,15 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
         Use at most this many windows, spread evenly (faster, less precise).
     substeps : int
         RK4 steps per loop period.
+    fit_delay : bool
+        Also fit an input delay ``delay_s`` (``|delay| < T / 2``): the time from a row's
+        sample to its voltage acting (a wire round trip, an amplifier). 0 on the lockstep
+        sim; about 0.1 ms through the emulator's pseudo-terminal.
+    fit_offset : bool
+        Also fit a constant pitch encoder offset ``pitch_offset`` (measured minus true
+        pitch, rad): the encoder is zeroed at the rest angle, which on a rig is known only
+        to within the stop's tolerance (the emulator's preset rounds it to a count), and
+        gravity, ``m g l cos(theta)``, sees the absolute pitch.
     progress : callable, optional
         Receives one line at a time (per window and while the optimiser runs).
 
@@ -611,25 +672,34 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     say(f"{len(windows)} windows of {window_s:g} s from {len(records)} record(s)")
     g = float(cfg.plant.g)
     states = [_initial_state(records[w.record], w) for w in windows]
-    prob = _Problem(records, windows, g, substeps)
+    free = np.array([True] * 9 + [fit_delay, fit_offset])
+    prob = _Problem(records, windows, g, substeps, np.zeros(11), free)
+    extra0 = [0.0] * int(fit_delay) + [0.0] * int(fit_offset)
     # the start: the config's plant, or the equation-error fit when that simulates closer
     starts = [(combinations_of(cfg.plant), "the config's [plant]")]
     ee = _equation_error(records, windows)
     if ee is not None:
         starts.append((ee, "equation-error least squares"))
-    costs = [float(np.sum(prob.residuals(np.concatenate([c, *states])) ** 2)) for c, _ in starts]
+    costs = [float(np.sum(prob.residuals(np.concatenate([c, extra0, *states])) ** 2))
+             for c, _ in starts]
     start, how = starts[int(np.argmin(costs))]
     say(f"start: {how}")
     # the windows' initial states first, the combinations held (4 simulations a step)
-    pre = _Problem(records, windows, g, substeps, fixed=start)
+    pre = _Problem(records, windows, g, substeps, np.concatenate([start, [0.0, 0.0]]),
+                   np.zeros(11, dtype=bool))
     from scipy.optimize import least_squares
 
     sol0 = least_squares(pre.residuals, np.concatenate(states), jac=pre.jacobian,
                          method="trf", tr_solver="exact", x_scale="jac", xtol=1e-6,
                          ftol=1e-6, max_nfev=30)
     say(f"initial states: {sol0.nfev} evaluations")
-    x0 = np.concatenate([start, sol0.x])
+    x0 = np.concatenate([start, extra0, sol0.x])
     lo_c, hi_c = _bounds()
+    T = records[0].period_s
+    if fit_delay:
+        lo_c, hi_c = np.append(lo_c, -0.5 * T), np.append(hi_c, 0.5 * T)
+    if fit_offset:
+        lo_c, hi_c = np.append(lo_c, -0.2), np.append(hi_c, 0.2)
     nw = len(windows)
     lo = np.concatenate([lo_c, np.tile([-np.inf] * 4, nw)])
     hi = np.concatenate([hi_c, np.tile([np.inf] * 4, nw)])
@@ -659,6 +729,15 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     cov = cov_full[:npar, :npar]
     values = sol.x[:npar].copy()
     stderr = np.sqrt(np.diag(cov))
+    glob = prob.split(sol.x)[0]
+    se_extra = np.zeros(2)
+    se_extra[free[9:]] = np.sqrt(np.diag(cov_full))[npar: npar + int(free[9:].sum())]
+    delay, offset = float(glob[9]), float(glob[10])
+    if fit_delay:
+        say(f"input delay {1e3 * delay:.3f} +- {1e3 * se_extra[0]:.3f} ms")
+    if fit_offset:
+        say(f"pitch encoder offset {math.degrees(offset):.4f} +- "
+            f"{math.degrees(se_extra[1]):.4f} deg")
     res_w = prob.per_window(sol.x)
     for k, w in enumerate(res_w):
         say(f"window {k + 1}/{len(res_w)} {Path(w.record).name} {w.t0_s:6.2f}-{w.t1_s:6.2f} s: "
@@ -669,18 +748,22 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
         time.monotonic() - t_start,
         excitations=[r.sidecar for r in records],
         counts=[(r.counts_per_rev, r.counts_source) for r in records],
+        delay_s=delay, delay_stderr_s=float(se_extra[0]),
+        pitch_offset=offset, pitch_offset_stderr=float(se_extra[1]),
     )
 
 
 def validate(record: IdentRecord, combos: np.ndarray, cfg: Any, *, window_s: float = 3.0,
-             max_windows: int | None = None, substeps: int = 2,
-             progress: Callable[[str], None] | None = None) -> list[WindowResidual]:
-    """Residuals of a held-out record: the combinations held, each window's initial state
-    fitted (output error per window, as in :func:`fit`)."""
+             max_windows: int | None = None, substeps: int = 2, delay_s: float = 0.0,
+             pitch_offset: float = 0.0, progress: Callable[[str], None] | None = None) -> list[WindowResidual]:
+    """Residuals of a held-out record: the combinations (and the input delay) held, each
+    window's initial state fitted (output error per window, as in :func:`fit`)."""
     from scipy.optimize import least_squares
 
     windows = make_windows([record], window_s, max_windows)
-    prob = _Problem([record], windows, float(cfg.plant.g), substeps, fixed=np.asarray(combos))
+    prob = _Problem([record], windows, float(cfg.plant.g), substeps,
+                    np.concatenate([np.asarray(combos, dtype=float), [delay_s, pitch_offset]]),
+                    np.zeros(11, dtype=bool))
     x0 = np.concatenate([_initial_state(record, w) for w in windows])
     sol = least_squares(prob.residuals, x0, jac=prob.jacobian, method="trf",
                         tr_solver="exact", x_scale="jac", xtol=1e-8, ftol=1e-9, max_nfev=100)

@@ -50,6 +50,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="use at most N windows, spread evenly (default: all)")
     f.add_argument("--substeps", type=int, default=2, metavar="N",
                    help="RK4 steps per loop period in the fit (default 2)")
+    f.add_argument("--no-delay", action="store_true",
+                   help="do not fit an input delay (sample to voltage), hold it at 0")
+    f.add_argument("--no-offset", action="store_true",
+                   help="do not fit a constant pitch encoder offset, hold it at 0")
     f.add_argument("--known", metavar="NAME=VALUE",
                    help="the value that fixes the scale: Jp, Jy (kg m^2) or m (kg) "
                    "(default: the config's Jp, Table 1's)")
@@ -264,12 +268,14 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
             f"encoder {r.counts_per_rev[0]}/{r.counts_per_rev[1]} counts/rev "
             f"({r.counts_source}); {what}")
     res = ident.fit(recs, cfg, window_s=args.window_s, max_windows=args.max_windows,
-                    substeps=args.substeps, progress=say)
+                    substeps=args.substeps, fit_delay=not args.no_delay,
+                    fit_offset=not args.no_offset, progress=say)
     validation = []
     for v in vals:
         validation.extend(ident.validate(v, res.values, cfg, window_s=args.window_s,
                                          max_windows=args.max_windows,
-                                         substeps=args.substeps, progress=say))
+                                         substeps=args.substeps, delay_s=res.delay_s,
+                                         pitch_offset=res.pitch_offset, progress=say))
     plant, assumption, plant_se = ident.physical_plant(res, cfg, known)
     fp, fy = res.rms_counts()
     vp = vy = math.nan
@@ -295,6 +301,8 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
             "plant_stderr": dict(zip(PlantParams.__dataclass_fields__, map(float, plant_se),
                                      strict=True)),
             "assumption": assumption,
+            "delay_s": {"value": res.delay_s, "stderr": res.delay_stderr_s},
+            "pitch_offset_rad": {"value": res.pitch_offset, "stderr": res.pitch_offset_stderr},
             "residual_counts": {"fit": [fp, fy],
                                 "validation": [vp, vy] if validation else None},
             "windows": [w.__dict__ for w in res.windows],
@@ -310,6 +318,13 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     print("  combination    value        1 sigma    (rel.)    config [plant]", file=out)
     for n, v, s, c in zip(res.names, res.values, res.stderr, nominal, strict=True):
         print(f"  {n:10s} {v:12.6g} {s:12.3g} {100 * s / abs(v):8.3f} %  {c:12.6g}", file=out)
+    if not args.no_delay:
+        print(f"  input delay  {1e3 * res.delay_s:.4g} ms +- {1e3 * res.delay_stderr_s:.2g} ms "
+              "(sample to voltage; not part of eq. 14, not in the [plant] table)", file=out)
+    if not args.no_offset:
+        print(f"  pitch offset {math.degrees(res.pitch_offset):.4g} deg +- "
+              f"{math.degrees(res.pitch_offset_stderr):.2g} deg (measured minus true pitch: "
+              "check the encoder's zero)", file=out)
     print(f"  scale: {assumption}", file=out)
     print("  plant: " + ", ".join(f"{f} {getattr(plant, f):.5g}"
                                   for f in PlantParams.__dataclass_fields__), file=out)
