@@ -755,8 +755,9 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
 
 def validate(record: IdentRecord, combos: np.ndarray, cfg: Any, *, window_s: float = 3.0,
              max_windows: int | None = None, substeps: int = 2, delay_s: float = 0.0,
-             pitch_offset: float = 0.0, progress: Callable[[str], None] | None = None) -> list[WindowResidual]:
-    """Residuals of a held-out record: the combinations (and the input delay) held, each
+             pitch_offset: float = 0.0, progress: Callable[[str], None] | None = None,
+             ) -> list[WindowResidual]:
+    """Residuals of a held-out record: the combinations, delay and offset held, each
     window's initial state fitted (output error per window, as in :func:`fit`)."""
     from scipy.optimize import least_squares
 
