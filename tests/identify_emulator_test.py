@@ -1,0 +1,104 @@
+"""``aero-rt identify`` end to end over ``qflex2-serial://`` and the emulated AERO.
+
+Real time, real pseudo-terminals, subprocesses: two ``aero-rt emulate`` with the same
+perturbed plant (``--scale``, not known to the identifier), a fit experiment and a
+validation experiment flown side by side with ``aero-rt identify --fly``, then
+``aero-rt identify`` on the two records. About 35 s of wall time.
+
+Measured when written (SCHED_FIFO, a loaded 2-vCPU machine), two runs: every combination
+within 0.6 % and 0.2 % of the truth, |z| <= 1.64 (9 of 9 inside their 2-sigma intervals in
+the second); residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096
+counts per revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder
+offset 0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from timing_bounds import SHARED_MACHINE_CONFIG
+
+from aero_rt import identify as ident
+from aero_rt.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+SCALES = {"Kpp": 0.85, "m": 1.15, "Jy": 0.8, "By": 1.1}
+
+
+def _emulate(seed: int) -> tuple[subprocess.Popen[str], str]:
+    args = [a for k, v in SCALES.items() for a in ("--scale", f"{k}={v}")]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "emulate", "--seed", str(seed), *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line.startswith("aero-rt emulate: emulated AERO on /dev/"), line
+    return proc, line.split(" on ", 1)[1].split(" ", 1)[0]
+
+
+def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "identify", "--fly", str(record), "--driver",
+         f"qflex2-serial://{pty}?max_bad=50", "--duration", str(seconds), "--seed", str(seed),
+         "--config", SHARED_MACHINE_CONFIG, "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+
+
+def _finish(proc: subprocess.Popen[str], timeout: float = 90) -> tuple[str, str]:
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
+    emus = [_emulate(1), _emulate(2)]
+    fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
+    try:
+        flights = [_fly(emus[0][1], fit_csv, 30.0, 0), _fly(emus[1][1], val_csv, 15.0, 2)]
+        outs = [_finish(p) for p in flights]
+    finally:
+        for proc, _ in emus:
+            proc.send_signal(2)
+            _finish(proc, 10)
+    for p, (o, e) in zip(flights, outs, strict=True):
+        assert p.returncode == 0, o[-800:] + e[-400:]
+        assert "experiment ended cleanly" in o, o  # never tripped
+    side = json.loads((tmp_path / "fit.csv.json").read_text())
+    assert side["driver"].startswith("qflex2-serial:///dev/") and side["excitation"]["seed"] == 0
+
+    out = tmp_path / "plant.toml"
+    r = subprocess.run(
+        [sys.executable, "-m", "aero_rt", "identify", str(fit_csv), "--validate", str(val_csv),
+         "--out", str(out), "--json", "--max-windows", "8"],
+        capture_output=True, text=True, cwd=REPO, timeout=180,
+    )
+    assert r.returncode == 0, r.stderr[-1500:]
+    assert "2048/4096 counts/rev (detected from the record)" in r.stderr
+    doc: dict[str, Any] = json.loads(r.stdout)
+    cfg = load_config()
+    truth = ident.combinations_of(cfg.plant.scaled(**SCALES))
+    got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
+    se = np.array([doc["combinations"][n]["stderr"] for n in ident.COMBINATIONS])
+    err = got / truth - 1.0
+    print("relative errors %:", dict(zip(ident.COMBINATIONS, np.round(100 * err, 3),
+                                         strict=True)))
+    print("z:", np.round((got - truth) / se, 2))
+    print("residual counts:", doc["residual_counts"], "delay", doc["delay_s"],
+          "offset", doc["pitch_offset_rad"])
+    assert np.all(np.abs(err) < 0.03)
+    assert max(doc["residual_counts"]["validation"]) <= 2.0
+    assert max(doc["residual_counts"]["fit"]) <= 2.0
+    assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"], rel=0.03)
