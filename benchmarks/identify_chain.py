@@ -1,0 +1,87 @@
+"""Identify -> design -> fly on perturbed simulated AEROs: ``python -m benchmarks.identify_chain``.
+
+For each plant (Table 1 perturbed within +-20 %, the factors unknown to the identifier):
+fly the identification experiment (40 s, seed 1, lockstep), fit eq. (14)
+(:func:`aero_rt.identify.fit`, 8 windows), fix the scale with Table 1's ``J_p``, design a
+bank for the identified plant (``aero-rt design`` on it), and fly the paper scenario
+(``paper`` profile, 30 s, the default push at 17 s) on the perturbed plant with three
+banks: the nominal one (Table 1), the identified one, and one designed from the true
+perturbed parameters. Prints a Markdown table of the pitch (and yaw) IAE, deg s, and the
+largest error of the identified combinations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: the plants flown: factors on Table 1's parameters
+PLANTS: tuple[dict[str, float], ...] = (
+    {"Kpp": 0.85, "m": 1.15, "Bp": 1.2, "Jy": 0.8},
+    {"Kpp": 0.8, "m": 1.2},
+    {"Kpp": 1.2, "m": 0.8},
+    {"Kpp": 0.9, "Bp": 0.8},
+    {"Jp": 1.2, "Bp": 1.2, "By": 0.8, "Kyy": 0.85},
+)
+
+
+def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
+    from aero_rt import metrics
+    from aero_rt.commands.report import simulate
+    from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+
+    dist = parse_disturbances([DEFAULT_DISTURBANCE]) or []
+    res = simulate(cfg, bank, paper_profile(), 30.0, disturbances=dist, scales=scales)
+    rec = res.records[res.records["t_s"] < 30.0 - 1e-9]
+    s = metrics.summarize(rec, duration_s=30.0)
+    return math.degrees(s["pitch"].iae), math.degrees(s["yaw"].iae)
+
+
+def main() -> None:
+    from aero_rt import identify as ident
+    from aero_rt.config import load_config
+    from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
+    from aero_rt.recorder import CsvRecorder
+    from controllers.bank import SwitchedBank
+    from controllers.bankfile import check_bank_data, ensure_bank, load_bank
+    from controllers.design import design_bank
+    from drivers.sim import SimDriver
+
+    cfg = load_config()
+    T = cfg.loop.period_s
+    nominal = load_bank(ensure_bank(cfg), expected_period_s=T)
+
+    def bank_for(plant: Any) -> Any:
+        return check_bank_data(design_bank(dataclasses.replace(cfg, plant=plant)), T)
+
+    print("| plant (factors on Table 1) | max combination error | pitch IAE: nominal bank | "
+          "identified bank | bank for the true plant | yaw IAE: nominal / identified |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ident.csv"
+        for scales in PLANTS:
+            drv = SimDriver(cfg, realtime=False, seed=1, scales=scales)
+            bank = SwitchedBank.from_data(nominal, cfg.bank, T)
+            with CsvRecorder(path) as rec:
+                fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=1),
+                                                cfg.bank.voltage_limit),
+                               IdentProfile(seed=1), cfg, 40.0, recorder=rec)
+            fit = ident.fit([ident.load_record(path, cfg)], cfg, max_windows=8)
+            truth = ident.combinations_of(cfg.plant.scaled(**scales))
+            err = float(np.max(np.abs(fit.values / truth - 1.0)))
+            plant, _, _ = ident.physical_plant(fit, cfg)
+            n_p, n_y = _iae(cfg, nominal, scales)
+            i_p, i_y = _iae(cfg, bank_for(plant), scales)
+            t_p, _ = _iae(cfg, bank_for(cfg.plant.scaled(**scales)), scales)
+            label = ", ".join(f"{k} x{v:g}" for k, v in scales.items())
+            print(f"| {label} | {100 * err:.2f} % | {n_p:.1f} | {i_p:.1f} | {t_p:.1f} | "
+                  f"{n_y:.1f} / {i_y:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
