@@ -205,7 +205,7 @@ def test_noise_and_quantisation_two_sigma_intervals_cover_the_truth(
     """Over seeds, with 0.05 deg sensor noise and encoder quantisation: how often the
     reported 2-sigma interval contains the true combination.
 
-    Measured when written: 36 of 36 (seeds 11-14, 9 combinations each), |z| <= 1.9. The
+    Measured when written: 36 of 36 (seeds 11-14, 9 combinations each), |z| <= 1.67. The
     noise is white and the plant is eq. (14) itself, so the least-squares covariance is
     the right one; an unmodelled effect (motor lag, friction, cable torque on hardware)
     would make it optimistic.
