@@ -36,8 +36,7 @@ import csv
 import itertools
 import json
 import math
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -355,11 +354,6 @@ def read_sidecar(record: str | Path) -> dict[str, Any] | None:
     return data
 
 
-def asdict_plain(obj: Any) -> dict[str, Any]:
-    """A dataclass as a JSON-friendly dict (tuples as lists)."""
-    return json.loads(json.dumps(asdict(obj)))
-
-
 def describe_all(profile: IdentProfile, excitation: PrbsExcitation | None,
                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The sidecar's body: the profile, the excitation and anything else to say."""
@@ -367,11 +361,6 @@ def describe_all(profile: IdentProfile, excitation: PrbsExcitation | None,
                            "excitation": excitation.describe() if excitation else None}
     out.update(extra or {})
     return out
-
-
-def levels_within(levels_deg: Sequence[float], limit_deg: float, margin_deg: float) -> bool:
-    """Whether every pitch level keeps ``margin_deg`` inside ``+-limit_deg``."""
-    return all(abs(v) <= limit_deg - margin_deg for v in levels_deg)
 
 
 def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: float, *,

@@ -28,18 +28,23 @@ The record is cut into windows (default 3 s) of clean, consecutive ticks (no fau
 failed wire transaction, pitch off the end stops). In each window eq. (14) is integrated
 by :func:`aero_rt.model.derivatives` with classical RK4 at ``period / substeps`` from the
 recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp)
-and a fitted initial state ``(theta, psi, theta', psi')``. The residuals (measured minus
-simulated angles, in encoder counts) of all windows are minimised together over the nine
-combinations and the initial states by ``scipy.optimize.least_squares`` (trust region,
-finite-difference Jacobian with the windows' block sparsity). A first pass weighs both
-channels in counts; a second pass weighs each by its residual RMS, after which the
-covariance ``s^2 (J^T J)^-1`` at the optimum gives the standard errors (``s^2``: the
-weighted residual variance). The start is an equation-error least-squares fit on
-Savitzky-Golay derivatives (linear in the combinations), or the config's plant when that
-fails.
+and a fitted initial state ``(theta, psi, theta', psi')``. Beside eq. (14), two global
+parameters: an input delay (sample to voltage) and a constant pitch encoder offset
+(measured minus true pitch; gravity sees the absolute pitch). The residuals (measured
+minus simulated angles, in encoder counts) of all windows are minimised together over the
+nine combinations, the delay, the offset and the initial states by
+``scipy.optimize.least_squares`` (Levenberg-Marquardt, the bounded trust-region method as
+a fallback; a forward-difference Jacobian that perturbs the same state component of all
+windows at once, since a window's state touches only its own rows). The start is the
+config's plant or an equation-error least-squares fit on Savitzky-Golay derivatives
+(linear in the combinations), whichever simulates closer, with the initial states fitted
+first. A first pass weighs both channels in counts; a second pass weighs each by its
+residual RMS, after which the covariance ``s^2 (J^T J)^-1`` at the optimum gives the
+standard errors (``s^2``: the weighted residual variance; the nuisance parameters are
+included in the inverse).
 
-Validation on a held-out record refits only the windows' initial states, the nine
-combinations held, and reports the residual RMS in counts.
+Validation on a held-out record refits only the windows' initial states, everything else
+held, and reports the residual RMS in counts.
 """
 
 from __future__ import annotations
@@ -571,16 +576,6 @@ class _Problem:
                 sl = slice(self.offsets[k], self.offsets[k + 1])
                 J[sl, cols[k]] = d[sl] / h[k]
         return J
-
-    def sparsity(self) -> Any:
-        from scipy.sparse import lil_matrix
-
-        S = lil_matrix((self.m, self.np + 4 * len(self.windows)), dtype=int)
-        if self.np:
-            S[:, : self.np] = 1
-        for k, _ in enumerate(self.windows):
-            S[self.offsets[k]: self.offsets[k + 1], self.np + 4 * k: self.np + 4 * k + 4] = 1
-        return S
 
     def per_window(self, x: np.ndarray) -> list[WindowResidual]:
         out = []
