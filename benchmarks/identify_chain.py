@@ -8,11 +8,19 @@ bank for the identified plant (``aero-rt design`` on it), and fly the paper scen
 banks: the nominal one (Table 1), the identified one, and one designed from the true
 perturbed parameters. Prints a Markdown table of the pitch (and yaw) IAE, deg s, and the
 largest error of the identified combinations.
+
+One more column is an experiment, not something the tools offer: the nominal bank's
+controllers with the identified plant's feedforward (``u_eq`` of eq. 19 at the reference
+and the static decoupler, which the bank computes from its file's ``config.plant``): the
+nominal bank file with its ``config.plant`` replaced by the identified one and its hash
+recomputed.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import json
 import math
 import tempfile
 from pathlib import Path
@@ -44,24 +52,34 @@ def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
 
 def main() -> None:
     from aero_rt import identify as ident
-    from aero_rt.config import load_config
+    from aero_rt.config import config_to_dict, load_config
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
     from aero_rt.recorder import CsvRecorder
     from controllers.bank import SwitchedBank
     from controllers.bankfile import check_bank_data, ensure_bank, load_bank
-    from controllers.design import design_bank
+    from controllers.design import content_hash, design_bank
     from drivers.sim import SimDriver
 
     cfg = load_config()
     T = cfg.loop.period_s
-    nominal = load_bank(ensure_bank(cfg), expected_period_s=T)
+    nominal_path = ensure_bank(cfg)
+    nominal = load_bank(nominal_path, expected_period_s=T)
+    nominal_raw = json.loads(Path(nominal_path).read_text(encoding="utf-8"))
+
+    def nominal_with_feedforward_of(plant: Any) -> Any:
+        d = copy.deepcopy(nominal_raw)
+        d["config"]["plant"] = config_to_dict(plant)
+        d.pop("content_hash", None)
+        d["content_hash"] = content_hash(d)
+        return check_bank_data(d, T)
 
     def bank_for(plant: Any) -> Any:
         return check_bank_data(design_bank(dataclasses.replace(cfg, plant=plant)), T)
 
     print("| plant (factors on Table 1) | max combination error | pitch IAE: nominal bank | "
-          "identified bank | bank for the true plant | yaw IAE: nominal / identified |")
-    print("|---|---|---|---|---|---|")
+          "identified bank | bank for the true plant | nominal controllers, identified "
+          "feedforward | yaw IAE: nominal / identified |")
+    print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ident.csv"
         for scales in PLANTS:
@@ -78,9 +96,10 @@ def main() -> None:
             n_p, n_y = _iae(cfg, nominal, scales)
             i_p, i_y = _iae(cfg, bank_for(plant), scales)
             t_p, _ = _iae(cfg, bank_for(cfg.plant.scaled(**scales)), scales)
+            f_p, _ = _iae(cfg, nominal_with_feedforward_of(plant), scales)
             label = ", ".join(f"{k} x{v:g}" for k, v in scales.items())
             print(f"| {label} | {100 * err:.2f} % | {n_p:.1f} | {i_p:.1f} | {t_p:.1f} | "
-                  f"{n_y:.1f} / {i_y:.1f} |", flush=True)
+                  f"{f_p:.1f} | {n_y:.1f} / {i_y:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
