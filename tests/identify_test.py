@@ -349,3 +349,52 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     print(f"pitch IAE deg s: identified {identified:.1f}, true plant {designed_for_truth:.1f}, "
           f"nominal {nominal:.1f}")
     assert identified == pytest.approx(designed_for_truth, rel=0.01)
+
+
+# --------------------------------------------------------------------------- delay, offset
+
+
+class _DelayedOffsetSim(SimDriver):
+    """A lockstep sim whose voltages act ``delay_s`` after each read (a wire, an amplifier)
+    and whose pitch encoder reads ``offset_rad`` high (zeroed at a rest angle that is off)."""
+
+    def __init__(self, *args: Any, delay_s: float, offset_rad: float, **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.delay_s, self.offset_rad = delay_s, offset_rad
+        self._next_v: tuple[float, float] | None = None
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        self._next_v = (float(v_pitch), float(v_yaw))
+
+    def _read(self) -> Any:
+        if self._next_v is not None and not self._fresh:
+            self._advance(self._t + self.delay_s)  # the old voltage, for the delay
+            self._vc_p, self._vc_y = self._next_v
+            self._apply_command()
+            self._next_v = None
+        m = super()._read()
+        return dataclasses.replace(m, theta=m.theta + self.offset_rad)
+
+
+def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path: Path) -> None:
+    scales = {"Kpp": 0.9, "m": 1.1}
+    delay, offset = 0.004, math.radians(0.3)
+    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
+    drv = _DelayedOffsetSim(CFG, realtime=False, seed=7, scales=scales, delay_s=delay,
+                            offset_rad=offset)
+    path = tmp_path / "d.csv"
+    with CsvRecorder(path) as rec:
+        res = fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=7), 24.0),
+                             IdentProfile(seed=7), CFG, 30.0, recorder=rec)
+    assert res.clean
+    record = ident.load_record(path, CFG, counts_per_rev=(4096, 8192))
+    fit = ident.fit([record], CFG, max_windows=6)
+    print(f"delay {fit.delay_s * 1e3:.3f} +- {fit.delay_stderr_s * 1e3:.3f} ms, offset "
+          f"{math.degrees(fit.pitch_offset):.4f} +- {math.degrees(fit.pitch_offset_stderr):.4f}"
+          " deg")
+    assert abs(fit.delay_s - delay) < 3 * fit.delay_stderr_s + 1e-5
+    assert abs(fit.pitch_offset - offset) < 3 * fit.pitch_offset_stderr + 1e-5
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    # without them in the model the residual shows the mismatch
+    plain = ident.fit([record], CFG, max_windows=6, fit_delay=False, fit_offset=False)
+    assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
