@@ -14,6 +14,8 @@ What is flown (``aero-rt identify --fly RECORD.csv``):
   for ``clock_s`` (default 0.1 s: a flat spectrum up to about 4 Hz, past the AERO's
   fastest open-loop pole near 11 rad/s = 1.8 Hz), amplitudes +-2 V (pitch) and +-3 V (yaw).
   The seed picks the sequence's starting phase.
+  Or (``--excitation multisine``, :class:`MultisineExcitation`) a Schroeder-phased
+  multisine, 0.1-4 Hz, the pitch and yaw channels on interleaved harmonics.
 * **where it is added** (:class:`ExcitedBank`): after the controller, to the bank's
   output, and re-saturated at the voltage limit. The bank conditions its anti-windup on
   its own saturated output and does not see the excitation; that is fine for
@@ -49,6 +51,7 @@ __all__ = [
     "ExcitationError",
     "ExcitedBank",
     "IdentProfile",
+    "MultisineExcitation",
     "PrbsExcitation",
     "VoltageReplay",
     "describe_all",
@@ -127,6 +130,102 @@ class PrbsExcitation:
         return {"kind": self.kind, "amplitude_v": list(self.amplitude_v),
                 "clock_s": self.clock_s, "nbits": self.nbits, "period_bits": self.length,
                 "seed": self.seed, "start_s": self.start_s,
+                "added": "after the controller, re-saturated at the voltage limit"}
+
+
+@dataclass(frozen=True)
+class MultisineExcitation:
+    """Schroeder-phased multisine on both motor voltages (an alternative to the PRBS).
+
+    ``n_freq`` harmonics of ``1 / period_s`` spread logarithmically from ``f_min_hz`` to
+    ``f_max_hz``; the pitch channel takes the even-numbered ones, the yaw channel the odd
+    ones, so the two are orthogonal over a period. Schroeder phases keep the crest factor
+    low (refined by clipping iterations); each channel is scaled so that its peak is
+    ``amplitude_v``.
+
+    Parameters
+    ----------
+    amplitude_v : (float, float)
+        Peak pitch and yaw voltages, V.
+    period_s : float
+        Period of the signal, s (its frequency resolution).
+    f_min_hz, f_max_hz : float
+        Band, Hz.
+    n_freq : int
+        Harmonics in the band (both channels together).
+    seed : int
+        Perturbs the starting phases (a different signal with the same spectrum).
+    start_s : float
+        No excitation before this time.
+    """
+
+    amplitude_v: tuple[float, float] = (2.0, 3.0)
+    period_s: float = 25.6
+    f_min_hz: float = 0.1
+    f_max_hz: float = 4.0
+    n_freq: int = 40
+    seed: int = 0
+    start_s: float = 3.0
+    kind: str = field(default="multisine", init=False)
+    _h: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False)
+    _ph: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False)
+    _gain: tuple[float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.f_min_hz < self.f_max_hz and self.period_s > 0.0):
+            raise ExcitationError("multisine: expected 0 < f_min_hz < f_max_hz and a period > 0")
+        k = np.unique(np.round(np.geomspace(self.f_min_hz * self.period_s,
+                                            self.f_max_hz * self.period_s,
+                                            int(self.n_freq))).astype(int))
+        k = k[k >= 1]
+        hs = (k[0::2], k[1::2])
+        phs = []
+        gains = []
+        rng = np.random.default_rng(self.seed)
+        N = 4096
+        for h in hs:
+            n = len(h)
+            # Schroeder's phases (seed-rotated), then clipping iterations that lower the
+            # crest factor (clip the time signal, keep the phases of its harmonics)
+            ph = -np.pi * np.arange(n) * (np.arange(n) + 1) / n + rng.uniform(-0.3, 0.3, n)
+            for _ in range(60):
+                X = np.zeros(N // 2 + 1, dtype=complex)
+                X[h] = np.exp(1j * ph)
+                x = np.fft.irfft(X, N)
+                c = 0.85 * float(np.max(np.abs(x)))
+                ph = np.angle(np.fft.rfft(np.clip(x, -c, c))[h])
+            phs.append(ph)
+            t = np.arange(0.0, self.period_s, 0.002)
+            x = np.sum(np.cos(2 * np.pi * np.outer(t, h) / self.period_s + ph), axis=1)
+            gains.append(1.0 / float(np.max(np.abs(x))))
+        object.__setattr__(self, "_h", hs)
+        object.__setattr__(self, "_ph", tuple(phs))
+        object.__setattr__(self, "_gain", tuple(gains))
+
+    @property
+    def frequencies_hz(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pitch and yaw channels' frequencies, Hz."""
+        return self._h[0] / self.period_s, self._h[1] / self.period_s
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """Excitation ``(dV_mp, dV_my)`` at time ``t_s``, V."""
+        if t_s < self.start_s:
+            return 0.0, 0.0
+        w = 2.0 * math.pi * (t_s - self.start_s) / self.period_s
+        out = []
+        for j in range(2):
+            x = float(np.sum(np.cos(w * self._h[j] + self._ph[j])))
+            out.append(self.amplitude_v[j] * self._gain[j] * x)
+        return out[0], out[1]
+
+    def describe(self) -> dict[str, Any]:
+        """What the sidecar and the summary say about this excitation."""
+        fp, fy = self.frequencies_hz
+        return {"kind": self.kind, "amplitude_v": list(self.amplitude_v),
+                "period_s": self.period_s, "band_hz": [self.f_min_hz, self.f_max_hz],
+                "pitch_hz": [round(float(f), 6) for f in fp],
+                "yaw_hz": [round(float(f), 6) for f in fy], "seed": self.seed,
+                "start_s": self.start_s, "phases": "Schroeder",
                 "added": "after the controller, re-saturated at the voltage limit"}
 
 
@@ -354,7 +453,7 @@ def read_sidecar(record: str | Path) -> dict[str, Any] | None:
     return data
 
 
-def describe_all(profile: IdentProfile, excitation: PrbsExcitation | None,
+def describe_all(profile: IdentProfile, excitation: PrbsExcitation | MultisineExcitation | None,
                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The sidecar's body: the profile, the excitation and anything else to say."""
     out: dict[str, Any] = {"profile": profile.describe(),

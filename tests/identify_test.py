@@ -22,6 +22,7 @@ from aero_rt.config import load_config
 from aero_rt.excitation import (
     ExcitedBank,
     IdentProfile,
+    MultisineExcitation,
     PrbsExcitation,
     VoltageReplay,
     fly_experiment,
@@ -117,6 +118,25 @@ def test_prbs_is_a_maximum_length_sequence_held_per_bit() -> None:
     other = PrbsExcitation((1.0, 1.0), 0.1, nbits=8, seed=1, start_s=0.0)
     assert any(other.at(0.1 * k)[0] != exc.at(0.1 * k)[0] for k in range(20))
     assert PrbsExcitation(start_s=3.0).at(2.99) == (0.0, 0.0)
+
+
+def test_multisine_puts_its_power_on_its_own_harmonics_only() -> None:
+    ms = MultisineExcitation((2.0, 3.0), period_s=25.6, seed=2, start_s=0.0)
+    fp, fy = ms.frequencies_hz
+    assert set(np.round(fp * 25.6)).isdisjoint(np.round(fy * 25.6))  # orthogonal channels
+    assert min(fp.min(), fy.min()) > 0.09 and max(fp.max(), fy.max()) < 4.1
+    T = 0.02
+    x = np.array([ms.at(k * T) for k in range(round(25.6 / T))])
+    assert np.max(np.abs(x[:, 0])) == pytest.approx(2.0, rel=0.02)  # peak = amplitude
+    assert np.max(np.abs(x[:, 1])) == pytest.approx(3.0, rel=0.02)
+    for j, f in enumerate((fp, fy)):
+        spec = np.abs(np.fft.rfft(x[:, j])) ** 2
+        bins = np.round(f * 25.6).astype(int)
+        assert spec[bins].sum() / spec.sum() > 0.999999
+    # Schroeder phases refined by clipping: a crest factor under 3 (measured 2.6-2.8 for
+    # seeds 0-2), against sqrt(2 n) = 6.3 for 20 tones in phase
+    rms = np.sqrt(np.mean(x**2, axis=0))
+    assert np.all(np.array([2.0, 3.0]) / rms < 3.0)
 
 
 @pytest.mark.parametrize("scales", [

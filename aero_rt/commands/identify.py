@@ -70,10 +70,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     e.add_argument("--seed", type=int, default=0, metavar="N",
                    help="excitation seed (the PRBS phase, the order of the pitch levels) and "
                    "simulator seed (default 0)")
+    e.add_argument("--excitation", choices=("prbs", "multisine"), default="prbs",
+                   help="signal added to the motor voltages (default prbs)")
     e.add_argument("--pitch-v", type=float, default=2.0, metavar="V",
-                   help="PRBS amplitude on the pitch motor, V (default 2)")
+                   help="excitation amplitude (peak) on the pitch motor, V (default 2)")
     e.add_argument("--yaw-v", type=float, default=3.0, metavar="V",
-                   help="PRBS amplitude on the yaw motor, V (default 3)")
+                   help="excitation amplitude (peak) on the yaw motor, V (default 3)")
     e.add_argument("--clock-s", type=float, default=0.1, metavar="S",
                    help="PRBS bit time, s (default 0.1)")
     e.add_argument("--voltages", metavar="FILE.csv",
@@ -107,6 +109,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
     from aero_rt.excitation import (
         ExcitedBank,
         IdentProfile,
+        MultisineExcitation,
         PrbsExcitation,
         VoltageReplay,
         describe_all,
@@ -150,7 +153,10 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         from aero_rt.commands.run import _bank
 
         inner, bank_src = _bank(cfg, args.bank, cfg.loop.period_s)
-        excitation = PrbsExcitation((args.pitch_v, args.yaw_v), args.clock_s, seed=args.seed)
+        excitation = (
+            PrbsExcitation((args.pitch_v, args.yaw_v), args.clock_s, seed=args.seed)
+            if args.excitation == "prbs" else
+            MultisineExcitation((args.pitch_v, args.yaw_v), seed=args.seed))
         bank = ExcitedBank(inner, excitation, lim)
         what = excitation.describe()
     driver = open_driver(url, config=cfg, period_s=cfg.loop.period_s, seed=args.seed,
@@ -164,8 +170,9 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
     side = write_sidecar(args.fly, info)
     kind = what["kind"]
     print(f"identify: flying {driver.describe()}, {kind} "
-          + (f"+-{args.pitch_v:g} V / +-{args.yaw_v:g} V, bit {args.clock_s:g} s, seed "
-             f"{args.seed}" if excitation else f"from {args.voltages}")
+          + (f"+-{args.pitch_v:g} V / +-{args.yaw_v:g} V, "
+             + (f"bit {args.clock_s:g} s, " if args.excitation == "prbs" else "0.1-4 Hz, ")
+             + f"seed {args.seed}" if excitation else f"from {args.voltages}")
           + f", ident profile (levels {', '.join(f'{v:g}' for v in profile.order_deg)} deg, "
           f"yaw +-{profile.yaw_amp_deg:g} deg), {args.duration:g} s", file=out)
     print(f"identify: excitation described in {side}", file=out, flush=True)
