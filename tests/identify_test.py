@@ -418,3 +418,10 @@ def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path
     # without them in the model the residual shows the mismatch
     plain = ident.fit([record], CFG, max_windows=6, fit_delay=False, fit_offset=False)
     assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
+
+
+@pytest.mark.parametrize("spec", ["Q=2", "Kpp=-1", "Kpp=x", "Kpp"])
+def test_emulate_scale_option_one_line(spec: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["emulate", "--scale", spec]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and f"--scale '{spec}': expected PARAM=FACTOR" in err
