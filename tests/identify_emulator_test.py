@@ -5,11 +5,17 @@ perturbed plant (``--scale``, not known to the identifier), a fit experiment and
 validation experiment flown side by side with ``aero-rt identify --fly``, then
 ``aero-rt identify`` on the two records. About 35 s of wall time.
 
-Measured when written (SCHED_FIFO, a loaded 2-vCPU machine), two runs: every combination
-within 0.6 % and 0.2 % of the truth, |z| <= 1.64 (9 of 9 inside their 2-sigma intervals in
-the second); residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096
-counts per revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder
-offset 0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts).
+Measured when written (SCHED_FIFO, a loaded 2-vCPU machine). Without sensor noise, two
+runs: every combination within 0.6 % and 0.2 % of the truth, |z| <= 1.64 in the second;
+residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096 counts per
+revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder offset
+0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts). With
+0.05 deg sensor noise (as now): within 1.24 %, residuals 0.50 / 0.88 (fit) and 0.50 / 0.68
+(validation), but only 6 of 9 combinations inside their 2-sigma intervals (|z| up to 3.7,
+``Bp/Jtp``): on the real-time path the standard errors are optimistic, because of effects
+the fit does not model (most likely the jitter of each sample's time against the deadline
+grid the record keeps, and the 0.024 V resolution of the motor duty). So the coverage is
+asserted on the lockstep sim only (``identify_test.py``).
 """
 
 from __future__ import annotations
@@ -29,12 +35,14 @@ from aero_rt.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 SCALES = {"Kpp": 0.85, "m": 1.15, "Jy": 0.8, "By": 1.1}
+NOISE_DEG = 0.05  # sensor noise of the emulated plant, before the panel's encoder counts
 
 
 def _emulate(seed: int) -> tuple[subprocess.Popen[str], str]:
     args = [a for k, v in SCALES.items() for a in ("--scale", f"{k}={v}")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "aero_rt", "emulate", "--seed", str(seed), *args],
+        [sys.executable, "-m", "aero_rt", "emulate", "--seed", str(seed), "--noise-deg",
+         str(NOISE_DEG), *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
     )
     assert proc.stdout is not None
@@ -99,6 +107,8 @@ def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> Non
     print("residual counts:", doc["residual_counts"], "delay", doc["delay_s"],
           "offset", doc["pitch_offset_rad"])
     assert np.all(np.abs(err) < 0.03)
+    # not asserted: the 2-sigma coverage, which the real-time path makes optimistic
+    # (module docstring)
     assert max(doc["residual_counts"]["validation"]) <= 2.0
     assert max(doc["residual_counts"]["fit"]) <= 2.0
     assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"], rel=0.03)
