@@ -13,9 +13,10 @@ revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder off
 0.05 deg sensor noise (as now): within 1.24 %, residuals 0.50 / 0.88 (fit) and 0.50 / 0.68
 (validation), but only 6 of 9 combinations inside their 2-sigma intervals (|z| up to 3.7,
 ``Bp/Jtp``): on the real-time path the standard errors are optimistic, because of effects
-the fit does not model (most likely the jitter of each sample's time against the deadline
-grid the record keeps, and the 0.024 V resolution of the motor duty). So the coverage is
-asserted on the lockstep sim only (``identify_test.py``).
+the fit does not model (not yet pinned down; candidates: a sample-to-voltage delay that
+varies from tick to tick, where the fit has one constant delay, and the 0.024 V
+resolution of the motor duty). So the coverage is asserted on the lockstep sim only
+(``identify_test.py``).
 """
 
 from __future__ import annotations
