@@ -425,3 +425,22 @@ def test_emulate_scale_option_one_line(spec: str, capsys: pytest.CaptureFixture[
     assert main(["emulate", "--scale", spec]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and f"--scale '{spec}': expected PARAM=FACTOR" in err
+
+
+def test_the_fit_uses_the_applied_voltages_through_heavy_saturation(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """+-12 V of PRBS saturates the motors on a third of the ticks: the bank's request and
+    the applied voltage differ there, and the record holds the applied one."""
+    scales = {"Kpp": 0.85, "m": 1.15}
+    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
+    drv = SimDriver(CFG, realtime=False, seed=3, scales=scales)
+    exc = ExcitedBank(bank, PrbsExcitation((12.0, 12.0), seed=3), CFG.bank.voltage_limit)
+    with CsvRecorder(tmp_path / "s.csv") as rec:
+        res = fly_experiment(drv, exc, IdentProfile(seed=3), CFG, 30.0, recorder=rec)
+    assert res.clean
+    r = res.records[: res.run_ticks]
+    saturated = float(np.mean(np.abs(r["v_pitch"]) >= CFG.bank.voltage_limit - 1e-9))
+    assert saturated > 0.25
+    fit = ident.fit([ident.load_record(tmp_path / "s.csv", CFG)], CFG, max_windows=6)
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    assert max(fit.rms_counts()) < 0.35
