@@ -324,7 +324,7 @@ def test_cli_fit_writes_a_plant_table_design_takes(
     assert "# scale: Jp = 0.0384 (the config's [plant] (Table 1))" in out.read_text()
     # a known mass instead fixes the same plant
     code = main(["identify", str(tmp_path / "fit.csv"), "--out", str(tmp_path / "m.toml"),
-                 "--max-windows", "6", "--known", f"m={true.m}"])
+                 "--max-windows", "4", "--known", f"m={true.m}"])
     assert code == 0
     assert load_config(tmp_path / "m.toml").plant.Jp == pytest.approx(true.Jp, rel=0.03)
 
@@ -408,7 +408,7 @@ def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path
                              IdentProfile(seed=7), CFG, 30.0, recorder=rec)
     assert res.clean
     record = ident.load_record(path, CFG, counts_per_rev=(4096, 8192))
-    fit = ident.fit([record], CFG, max_windows=6)
+    fit = ident.fit([record], CFG, max_windows=4)
     print(f"delay {fit.delay_s * 1e3:.3f} +- {fit.delay_stderr_s * 1e3:.3f} ms, offset "
           f"{math.degrees(fit.pitch_offset):.4f} +- {math.degrees(fit.pitch_offset_stderr):.4f}"
           " deg")
@@ -416,7 +416,7 @@ def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path
     assert abs(fit.pitch_offset - offset) < 3 * fit.pitch_offset_stderr + 1e-5
     assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
     # without them in the model the residual shows the mismatch
-    plain = ident.fit([record], CFG, max_windows=6, fit_delay=False, fit_offset=False)
+    plain = ident.fit([record], CFG, max_windows=4, fit_delay=False, fit_offset=False)
     assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
 
 
@@ -441,6 +441,6 @@ def test_the_fit_uses_the_applied_voltages_through_heavy_saturation(
     r = res.records[: res.run_ticks]
     saturated = float(np.mean(np.abs(r["v_pitch"]) >= CFG.bank.voltage_limit - 1e-9))
     assert saturated > 0.25
-    fit = ident.fit([ident.load_record(tmp_path / "s.csv", CFG)], CFG, max_windows=6)
+    fit = ident.fit([ident.load_record(tmp_path / "s.csv", CFG)], CFG, max_windows=4)
     assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
     assert max(fit.rms_counts()) < 0.35
