@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "keys": "keys",
     "emulate": "emulate",
     "export": "export",
+    "identify": "identify",
 }
 
 
