@@ -486,14 +486,10 @@ def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: f
     -------
     aero_rt.loop.LoopResult
     """
-    from aero_rt.loop import ControlLoop
-    from aero_rt.safety import Supervisor
+    from aero_rt.loop import build_loop
 
-    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
     with driver:
-        loop = ControlLoop(driver, bank, profile, supervisor, period_s=cfg.loop.period_s,
-                           duration_s=duration_s, recorder=recorder, status=status,
-                           rt_policy=rt_policy, freeze_gc=not getattr(driver, "lockstep", False))
-        if clock is not None:
-            loop.clock = clock
-        return loop.run()
+        loop = build_loop(cfg, driver, bank, profile, duration_s=duration_s, recorder=recorder,
+                          status=status, rt_policy=rt_policy,
+                          freeze_gc=not getattr(driver, "lockstep", False))
+        return loop.run(clock=clock)

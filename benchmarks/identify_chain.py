@@ -40,8 +40,8 @@ PLANTS: tuple[dict[str, float], ...] = (
 
 def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
     from aero_rt import metrics
-    from aero_rt.commands.report import simulate
     from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+    from aero_rt.scenario import simulate
 
     dist = parse_disturbances([DEFAULT_DISTURBANCE]) or []
     res = simulate(cfg, bank, paper_profile(), 30.0, disturbances=dist, scales=scales)
@@ -56,7 +56,8 @@ def main() -> None:
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
     from aero_rt.recorder import CsvRecorder
     from controllers.bank import SwitchedBank
-    from controllers.bankfile import check_bank_data, ensure_bank, load_bank
+    from controllers.bankcache import ensure_bank
+    from controllers.bankfile import check_bank_data, load_bank
     from controllers.design import content_hash, design_bank
     from drivers.sim import SimDriver
 

@@ -31,7 +31,8 @@ from aero_rt.excitation import (
 from aero_rt.model import PlantParams
 from aero_rt.recorder import CsvRecorder
 from controllers.bank import SwitchedBank
-from controllers.bankfile import ensure_bank, load_bank
+from controllers.bankcache import ensure_bank
+from controllers.bankfile import load_bank
 from drivers.sim import SimDriver
 
 CFG = load_config()
@@ -141,7 +142,6 @@ def test_multisine_puts_its_power_on_its_own_harmonics_only() -> None:
 
 @pytest.mark.parametrize("scales", [
     {},
-    {"Kpp": 0.8, "m": 1.2, "l": 1.2},     # weak pitch motor, heavy long arm: the worst case
     {"Kpp": 0.8, "m": 1.2, "Bp": 0.8, "Jp": 1.2},
     {"Kpp": 1.2, "m": 0.8, "Bp": 0.8},
     {"Kyy": 0.8, "By": 0.8, "Jy": 1.2, "Kyp": 1.2},
@@ -155,6 +155,18 @@ def test_experiment_never_trips_on_the_default_config(nominal_bank: Any, tmp_pat
         lifted = run[run["t_s"] > 3.0]
         margin = CFG.safety.pitch_soft_limit_deg - np.degrees(np.max(np.abs(lifted["theta"])))
         assert margin > 8.0, (scales, seed, margin)  # at least 8 deg inside the soft limit
+
+
+def test_a_plant_that_cannot_climb_at_24_v_stops_the_experiment(nominal_bank: Any,
+                                                                tmp_path: Path) -> None:
+    """The corner of the +-20 % box with a weak pitch motor and a heavy long arm (Kpp x 0.8,
+    m x 1.2, l x 1.2: 1.8 times the nominal gravity torque per volt, 22.5 V to hover level)
+    barely climbs at 24 V: the supervisor's motion rule (a saturated motor that does not
+    move its axis 1 deg in 0.8 s) stops the experiment, at 0 V, with that reason. The
+    experiment's pitch levels do not adapt to a plant's authority (a known limit)."""
+    res = fly(tmp_path / "x.csv", nominal_bank, {"Kpp": 0.8, "m": 1.2, "l": 1.2}, 0, 60.0)
+    assert not res.clean and "its way in 0.80 s with the pitch motor at +24.0 V" in res.reason
+    assert res.records["v_pitch"][-1] == 0.0
 
 
 def test_fly_command_records_and_names_the_excitation(tmp_path: Path,
@@ -341,8 +353,8 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     172.5 deg s (the nominal bank is better on this plant).
     """
     from aero_rt import metrics
-    from aero_rt.commands.report import simulate
     from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
+    from aero_rt.scenario import simulate
     from controllers.bankfile import check_bank_data
     from controllers.design import design_bank
 
