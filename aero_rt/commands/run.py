@@ -298,7 +298,9 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     twin_driver = open_driver(plan["url"], config=cfg, period_s=plan["period_s"],
                               seed=args.seed, voltage_limit=cfg.bank.voltage_limit)
     bank = load_bank(bank_src, expected_period_s=plan["period_s"])
-    res = simulate(cfg, bank, plan["profile"], plan["duration_s"], driver=twin_driver)
+    # as long as the run flew under control (an operator's stop may have ended it early)
+    flown = min(plan["duration_s"], float(rec["t_s"][-1]) + plan["period_s"])
+    res = simulate(cfg, bank, plan["profile"], flown, driver=twin_driver)
     tw = res.records[: res.run_ticks]
     n = min(len(tw), len(rec))
     for field in ("theta_ref", "psi_ref"):
