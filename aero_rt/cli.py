@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "run": "run",
     "bench": "bench",
     "report": "report",
+    "campaign": "campaign",
     "view": "view",
     "inject": "inject",
     "keys": "keys",

@@ -31,6 +31,7 @@ __all__ = [
     "ConfigError",
     "DesignConfig",
     "LoopConfig",
+    "PlantScale",
     "SafetyConfig",
     "SimConfig",
     "TelemetryConfig",
@@ -115,8 +116,37 @@ class DesignConfig:
 
 
 @dataclass(frozen=True)
+class PlantScale:
+    """``[sim.scale]``: factors on the ``[plant]`` parameters that the simulated AERO flies.
+
+    ``[plant]`` is the plant the controllers are designed for; the simulator flies it with
+    each parameter multiplied by its factor here and by the driver URL's
+    ``scale_<param>``. The bank's design hash covers ``[plant]`` and ``[design]`` only, so
+    a factor here never redesigns the bank. One field per :class:`~aero_rt.model.PlantParams`
+    field (Table 1).
+    """
+
+    Jp: float = spec(1.0, gt=0.0)
+    Jy: float = spec(1.0, gt=0.0)
+    Bp: float = spec(1.0, gt=0.0)
+    By: float = spec(1.0, gt=0.0)
+    Kpp: float = spec(1.0, gt=0.0)
+    Kyy: float = spec(1.0, gt=0.0)
+    Kpy: float = spec(1.0, gt=0.0)
+    Kyp: float = spec(1.0, gt=0.0)
+    m: float = spec(1.0, gt=0.0)
+    l: float = spec(1.0, gt=0.0)
+    g: float = spec(1.0, gt=0.0)
+
+    def factors(self) -> dict[str, float]:
+        """The factors that differ from 1, by parameter name."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) != 1.0}
+
+
+@dataclass(frozen=True)
 class SimConfig:
-    """``[sim]``: the simulated AERO device."""
+    """``[sim]``: the simulated AERO device (``[sim.scale]``: the flown plant's factors)."""
 
     pitch_counts_per_rev: int = spec(4096, gt=0, doc="pitch encoder counts per revolution")
     yaw_counts_per_rev: int = spec(8192, gt=0, doc="yaw encoder counts per revolution")
@@ -127,6 +157,8 @@ class SimConfig:
     substeps: int = spec(4, ge=1, le=1000, doc="RK4 integration steps per loop period")
     stop_restitution: float = spec(0.0, ge=0.0, le=1.0, doc="end-stop bounce (0: velocity killed)")
     seed: int = spec(0, ge=0)
+    scale: PlantScale = spec(default_factory=PlantScale,
+                             doc="factors on [plant] that the simulator flies (not designed for)")
 
 
 @dataclass(frozen=True)

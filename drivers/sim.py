@@ -59,7 +59,9 @@ URL
 Options: ``seed`` (integer >= 0), ``realtime`` (1/0), ``noise_deg`` (sensor noise standard
 deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pitch),
 ``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1) and
-``scale_<param>`` for any Table 1 parameter (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``).
+``scale_<param>`` for any Table 1 parameter (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``),
+multiplied with the config's ``[sim.scale]`` factor of the same parameter (the flown
+plant is ``[plant]`` times both; the bank is designed for ``[plant]`` alone).
 Unset options come from the ``[sim]`` config section. A bad option raises a one-line
 :class:`~drivers.errors.DriverError` naming the URL, the option and what it expects.
 """
@@ -127,7 +129,8 @@ class SimDriver(AeroDriver):
     theta_dot0, psi0, psi_dot0 : float
         Rest of the initial state (rad, rad/s).
     scales : mapping, optional
-        Factors on Table 1 parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`).
+        Factors on Table 1 parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`),
+        multiplied with the config's ``[sim.scale]`` factors.
     substeps : int, optional
         RK4 steps per period.
     stop_restitution : float, optional
@@ -167,7 +170,12 @@ class SimDriver(AeroDriver):
         sim: SimConfig = cfg.sim
         super().__init__(cfg.bank.voltage_limit if voltage_limit is None else voltage_limit)
         self.config = cfg
-        self.params: PlantParams = cfg.plant.scaled(**dict(scales or {}))
+        factors = sim.scale.factors()  # [sim.scale], times the URL's / caller's scales
+        for name, k in dict(scales or {}).items():
+            factors[name] = factors.get(name, 1.0) * float(k)
+        #: the factors on ``[plant]`` that this device flies (empty: the design plant)
+        self.scales: dict[str, float] = factors
+        self.params: PlantParams = cfg.plant.scaled(**factors)
         self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime

@@ -17,7 +17,8 @@ from typing import Any
 
 from aero_rt.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "run"]
+__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
+           "run"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -112,6 +113,38 @@ def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
 
     cached = ensure_bank(cfg)
     return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
+
+
+def flown_plant_note(driver: Any, bank_src: str) -> str:
+    """How the plant a device flies differs from the plant its bank was designed for.
+
+    Compares a simulated device's ``params`` (``[plant]`` times ``[sim.scale]`` times the
+    URL's ``scale_<param>``) with the ``[plant]`` recorded in the bank file. Returns ``""``
+    when they agree, or when either is unknown (a hardware device, a bank file without its
+    config).
+    """
+    import json
+
+    from aero_rt.model import PlantParams
+
+    params = getattr(driver, "params", None)
+    if not isinstance(params, PlantParams):
+        return ""
+    try:
+        design = json.loads(Path(bank_src).read_text(encoding="utf-8"))["config"]["plant"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    diffs = []
+    for f in dataclasses.fields(PlantParams):
+        flown, designed = getattr(params, f.name), design.get(f.name)
+        if not isinstance(designed, int | float) or designed == 0:
+            return ""
+        if not math.isclose(flown, designed, rel_tol=1e-12, abs_tol=0.0):
+            diffs.append(f"{f.name} x{flown / designed:.6g}")
+    if not diffs:
+        return ""
+    return ("the flown plant differs from the bank's design plant: " + ", ".join(diffs)
+            + " (the bank is not redesigned for it)")
 
 
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
@@ -305,6 +338,9 @@ def run(args: argparse.Namespace) -> int:
                              for d in disturbances) or "none"
             print(f"run: {driver.describe()}, bank {bank_src} ({bank.n_points} points), "
                   f"profile {args.profile}, {plan['duration_s']:g} s", file=out)
+            note = flown_plant_note(driver, bank_src)
+            if note:
+                print(f"run: {note}", file=out)
             print(f"run: disturbances: {dist}", file=out)
             print(f"run: scheduling: {policy_text}", file=out)
             if publisher is not None and control is not None:

@@ -1,0 +1,993 @@
+"""Monte-Carlo robustness campaigns: many perturbed plants, each controller, one scenario.
+
+A campaign draws ``N`` plants around ``[plant]`` (per-parameter spreads, see
+:func:`parse_spreads`), designs the bank of each controller kind ONCE for the nominal
+``[plant]`` (never per sample), and flies every (sample, kind) pair in lockstep through
+:func:`aero_rt.commands.report.simulate`, the real :class:`~aero_rt.loop.ControlLoop` on
+the simulated AERO, the code path of ``aero-rt run``. The sample's plant is what the
+simulator flies (the ``scale_<param>`` factors, on top of ``[sim.scale]``); the bank is
+never redesigned for it.
+
+Determinism
+-----------
+Sample ``i`` of campaign seed ``s`` draws its factors and its simulator seed from
+``numpy.random.SeedSequence(s, spawn_key=(i,))`` (the ``i``-th child of
+``SeedSequence(s).spawn``), so a sample depends on ``(s, i)`` alone: not on ``N``, the
+number or kind of workers, or the order in which results come back. Results are sorted by
+sample index and controller before anything is written; the JSON file has sorted keys and
+no timings, so the same campaign writes the same bytes on a local process pool, one
+process or a Dask cluster (of identical software).
+
+Figures per run (:func:`run_figures`; SI inside, degrees only in the table and the CSV)
+--------------------------------------------------------------------------------------
+clean
+    The run ended as planned (no trip).
+IAE, end error, recovery
+    :func:`aero_rt.metrics.summarize` over ``t < duration`` (the one tracking definition
+    of ``aero-rt run`` and ``aero-rt report``), the recovery against an undisturbed twin
+    run of the same sample.
+bounded
+    Clean, and at every level's end (the largest ``|r - y|`` over its last 0.2 s, a last
+    level cut short by the run's end left out) pitch within :data:`BOUNDED_PITCH_DEG` and
+    yaw within :data:`BOUNDED_YAW_DEG`.
+end-stop contact
+    After lift-off (from the first tick within the soft pitch limit, as the supervisor
+    arms), a measured pitch at or beyond the ``[sim] pitch_limit_deg`` stops (within half
+    an encoder count), or a trip for the pitch soft limit.
+max ``|pitch|``
+    The largest measured ``|theta|`` after lift-off.
+
+Aggregates (:func:`summarize_kind`) are nearest-rank quantiles (always an observed
+value) over every sample; a tripped run ranks worst (``inf``) in IAE and recovery.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import hashlib
+import inspect
+import io
+import json
+import math
+import multiprocessing
+import os
+import shlex
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from aero_rt.errors import AeroRtError
+from aero_rt.model import PlantParams
+
+__all__ = [
+    "BOUNDED_PITCH_DEG",
+    "BOUNDED_YAW_DEG",
+    "CAMPAIGN_FORMAT",
+    "CAMPAIGN_VERSION",
+    "DEFAULT_SPREAD",
+    "KINDS",
+    "PLANT_NAMES",
+    "SPREAD_NAMES",
+    "Campaign",
+    "CampaignContext",
+    "Spread",
+    "Task",
+    "design_kind",
+    "draw_sample",
+    "kind_available",
+    "nearest_rank",
+    "parse_spreads",
+    "run_campaign",
+    "run_figures",
+    "run_task",
+    "summarize_kind",
+]
+
+CAMPAIGN_FORMAT = "aero-rt-campaign"
+CAMPAIGN_VERSION = 1
+
+#: controller kinds a campaign can fly (``controllers.design.design_bank(cfg, method=...)``)
+KINDS: tuple[str, ...] = ("dnrc", "lqri", "pid")
+
+#: Table 1's parameters, in the order samples draw them
+PLANT_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(PlantParams))
+#: the parameters spread by default: all of Table 1 but g
+SPREAD_NAMES: tuple[str, ...] = tuple(n for n in PLANT_NAMES if n != "g")
+
+#: "bounded": pitch within this at every level's end, deg
+BOUNDED_PITCH_DEG = 5.0
+#: "bounded": yaw within this at every level's end, deg
+BOUNDED_YAW_DEG = 10.0
+
+#: a normal spread's draws are truncated at this many standard deviations (redrawn)
+NORMAL_TRUNCATION = 3.0
+
+BOUNDED_TEXT = (f"bounded: a clean run with pitch within {BOUNDED_PITCH_DEG:g} deg and yaw "
+                f"within {BOUNDED_YAW_DEG:g} deg of the reference at every level's end (the "
+                "largest |r - y| over its last 0.2 s; a last level cut short by the run's end "
+                "left out)")
+CONTACT_TEXT = ("end-stop contact: after lift-off, the measured pitch at the +-{stop:g} deg "
+                "stops at any tick, or a trip for the pitch soft limit (+-{soft:g} deg)")
+QUANTILE_TEXT = ("median / p90: nearest rank over all samples (an observed value); a tripped "
+                 "run ranks worst (\"trip\"); recovery: the pitch back within the 2 % band of "
+                 "an undisturbed twin run after the push")
+TUNING_TEXT = ("the LQR-I and PID baselines were tuned on the nominal scenario; the DNRC is "
+               "the paper's design, untuned")
+DNRC_TEXT = "the DNRC is the paper's design, untuned"
+
+
+# --------------------------------------------------------------------------- spreads
+
+
+@dataclass(frozen=True)
+class Spread:
+    """How one parameter's factor is drawn.
+
+    ``uniform``: the factor is uniform on ``[1 - width, 1 + width]`` (``0 < width < 1``).
+    ``normal``: the factor is ``1 + width z``, ``z`` standard normal truncated to
+    ``|z| <= 3`` (redrawn beyond), ``0 < width < 1/3`` so that every factor is > 0.
+    """
+
+    dist: str
+    width: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        """One factor from ``rng``."""
+        if self.dist == "uniform":
+            return float(1.0 + self.width * (2.0 * rng.random() - 1.0))
+        while True:
+            z = float(rng.standard_normal())
+            if abs(z) <= NORMAL_TRUNCATION:
+                return 1.0 + self.width * z
+
+    def describe(self) -> str:
+        """``x U(0.8, 1.2)`` or ``x N(1, 0.05) truncated at 3 sd``."""
+        if self.dist == "uniform":
+            return f"x U({1 - self.width:g}, {1 + self.width:g})"
+        return f"x N(1, {self.width:g}) truncated at {NORMAL_TRUNCATION:g} sd"
+
+
+#: the default spread of every parameter in :data:`SPREAD_NAMES`: +-20 % uniform
+DEFAULT_SPREAD = Spread("uniform", 0.2)
+
+_SPREAD_FORM = ("PARAM=uniform:W (0 < W < 1), PARAM=normal:SD (0 < SD < 1/3) or PARAM=fixed, "
+                "PARAM one of " + ", ".join(PLANT_NAMES) + " or all (every one but g)")
+
+
+def parse_spreads(specs: Sequence[str] | None) -> dict[str, Spread]:
+    """The per-parameter spreads of ``--spread`` options, applied in order.
+
+    Parameters
+    ----------
+    specs : sequence of str, optional
+        Each ``PARAM=uniform:W``, ``PARAM=normal:SD`` or ``PARAM=fixed``; ``PARAM`` a
+        Table 1 name or ``all`` (every parameter but g). They change the default
+        (:data:`DEFAULT_SPREAD` on :data:`SPREAD_NAMES`) one after another.
+
+    Returns
+    -------
+    dict
+        Parameter name -> :class:`Spread`, in Table 1's order; fixed parameters are absent.
+
+    Raises
+    ------
+    AeroRtError
+        One line naming the bad spec and the expected form.
+    """
+    spreads: dict[str, Spread | None] = {n: DEFAULT_SPREAD for n in SPREAD_NAMES}
+    for spec in specs or ():
+        name, eq, rule = spec.partition("=")
+        name = name.strip()
+        names = SPREAD_NAMES if name == "all" else (name,)
+        if not eq or (name != "all" and name not in PLANT_NAMES):
+            raise AeroRtError(f"--spread {spec!r}: expected {_SPREAD_FORM}")
+        rule = rule.strip()
+        if rule == "fixed":
+            for n in names:
+                spreads[n] = None
+            continue
+        dist, colon, width_text = rule.partition(":")
+        try:
+            width = float(width_text)
+        except ValueError:
+            width = math.nan
+        limit = 1.0 if dist == "uniform" else 1.0 / NORMAL_TRUNCATION
+        if dist not in ("uniform", "normal") or not colon or not (0.0 < width < limit):
+            raise AeroRtError(f"--spread {spec!r}: expected {_SPREAD_FORM}")
+        for n in names:
+            spreads[n] = Spread(dist, width)
+    return {n: s for n in PLANT_NAMES if (s := spreads.get(n)) is not None}
+
+
+def describe_spreads(spreads: Mapping[str, Spread]) -> str:
+    """One phrase, e.g. ``Jp, Jy, ... x U(0.8, 1.2); g fixed``."""
+    groups: dict[str, list[str]] = {}
+    for name, s in spreads.items():
+        groups.setdefault(s.describe(), []).append(name)
+    fixed = [n for n in PLANT_NAMES if n not in spreads]
+    parts = [f"{', '.join(names)} each {d}" for d, names in groups.items()]
+    if fixed:
+        parts.append(f"{', '.join(fixed)} fixed")
+    return "; ".join(parts) or "no parameter spread"
+
+
+def draw_sample(seed: int, index: int,
+                spreads: Mapping[str, Spread]) -> tuple[int, dict[str, float]]:
+    """Sample ``index``'s simulator seed and plant factors (see the module docstring).
+
+    Returns
+    -------
+    (int, dict)
+        The simulator's seed (``sim://?seed=``) and the factor of each spread parameter.
+    """
+    ss = np.random.SeedSequence(seed, spawn_key=(index,))
+    params_ss, sim_ss = ss.spawn(2)
+    rng = np.random.default_rng(params_ss)
+    factors = {name: spreads[name].draw(rng) for name in PLANT_NAMES if name in spreads}
+    sim_seed = int(sim_ss.generate_state(1, np.uint32)[0])
+    return sim_seed, factors
+
+
+# --------------------------------------------------------------------------- kinds
+
+
+def kind_available(kind: str) -> bool:
+    """Whether this build's ``design_bank`` can design ``kind``."""
+    from controllers.design import design_bank
+
+    return kind == "dnrc" or "method" in inspect.signature(design_bank).parameters
+
+
+def _design(cfg: Any, kind: str) -> dict[str, Any]:
+    """The bank dict of ``kind`` for ``cfg``'s ``[plant]`` (``design_bank(cfg, method=kind)``).
+
+    Raises
+    ------
+    AeroRtError
+        For a kind outside :data:`KINDS`, or one this build cannot design yet.
+    """
+    from controllers.design import design_bank
+
+    if kind not in KINDS:
+        raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
+                          f"{', '.join(KINDS)}")
+    if "method" in inspect.signature(design_bank).parameters:
+        return design_bank(cfg, method=kind)  # type: ignore[call-arg,unused-ignore]
+    if kind == "dnrc":
+        return design_bank(cfg)
+    raise AeroRtError(f"controller kind {kind!r} is not available in this build")
+
+
+def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Path]:
+    """Design (or take from the cache) the bank of ``kind`` for the nominal ``[plant]``.
+
+    The DNRC comes from :func:`controllers.bankfile.ensure_bank`'s cache; every bank is
+    written to ``out_dir/banks/KIND.json`` (rewritten only when its content changed), the
+    file the replay commands point at.
+
+    Returns
+    -------
+    (dict, Path)
+        The checked bank dict and its file.
+    """
+    from controllers.bankfile import ensure_bank, load_bank, save_bank
+
+    period_s = cfg.loop.period_s
+    if kind == "dnrc":  # the default bank: ensure_bank's cache, keyed on the design hash
+        data = dict(load_bank(ensure_bank(cfg), expected_period_s=period_s).data)
+    else:
+        data = _design(cfg, kind)
+    path = out_dir / "banks" / f"{kind}.json"
+    old = None
+    if path.is_file():
+        with contextlib.suppress(Exception):
+            old = load_bank(path, expected_period_s=period_s).data.get("content_hash")
+    if old is None or old != data.get("content_hash"):
+        save_bank(path, data)
+    return dict(load_bank(path, expected_period_s=period_s).data), path
+
+
+# --------------------------------------------------------------------------- one run
+
+
+@dataclass(frozen=True)
+class Task:
+    """One (sample, controller) run: what a worker needs beyond the campaign context."""
+
+    index: int
+    kind: str
+    sim_seed: int
+    factors: tuple[tuple[str, float], ...]
+
+
+@dataclass(frozen=True)
+class CampaignContext:
+    """What every worker holds once: config, banks by kind, the scenario."""
+
+    cfg: Any
+    banks: Mapping[str, Mapping[str, Any]]
+    profile: Any
+    disturbances: tuple[Any, ...]
+    duration_s: float
+
+
+class _InterruptedError(Exception):
+    """A run stopped by SIGINT/SIGTERM: not a result (never journaled)."""
+
+
+def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration_s: float,
+                *, clean: bool, fault: int) -> dict[str, Any]:
+    """The figures of one run (see the module docstring), SI.
+
+    Parameters
+    ----------
+    records : numpy.ndarray
+        The run's tick records (ramp-down included; cut at ``duration_s`` here).
+    twin : numpy.ndarray, optional
+        The undisturbed twin's records (the recovery baseline).
+    cfg : aero_rt.config.Config
+        The run's config (``[sim]`` stops and encoder, ``[safety]`` soft limit).
+    duration_s : float
+        The scenario's length, s.
+    clean, fault : bool, int
+        How the run ended (:class:`aero_rt.loop.LoopResult`).
+    """
+    from aero_rt import metrics
+    from aero_rt.safety import FAULT_PITCH_LIMIT
+
+    rec = records[records["t_s"] < duration_s - 1e-9]
+    summary = metrics.summarize(rec, duration_s=duration_s, undisturbed=twin)
+    theta = np.abs(rec["theta"])
+    soft = math.radians(cfg.safety.pitch_soft_limit_deg)
+    inside = np.flatnonzero(theta <= soft)
+    flying = theta[int(inside[0]):] if inside.size else theta[:0]
+    stop = math.radians(cfg.sim.pitch_limit_deg)
+    half_count = math.pi / cfg.sim.pitch_counts_per_rev
+    contact = bool(np.any(flying >= stop - half_count)) or bool(fault & FAULT_PITCH_LIMIT)
+    p, y = summary["pitch"], summary["yaw"]
+    bounded = (clean and p.end_error <= math.radians(BOUNDED_PITCH_DEG)
+               and y.end_error <= math.radians(BOUNDED_YAW_DEG))
+    return {
+        "clean": bool(clean),
+        "bounded": bool(bounded),
+        "contact": contact,
+        "pitch_iae_rad_s": p.iae,
+        "yaw_iae_rad_s": y.iae,
+        "pitch_end_error_rad": p.end_error,
+        "yaw_end_error_rad": y.end_error,
+        "pitch_recovery_s": p.recovery_s,
+        "yaw_recovery_s": y.recovery_s,
+        "max_abs_pitch_rad": float(flying.max()) if flying.size else math.nan,
+    }
+
+
+def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
+    """Fly one (sample, kind): the run and, when it has a push and ended cleanly, its
+    undisturbed twin; returns the journal row (figures SI, see :func:`run_figures`)."""
+    from aero_rt.commands.report import simulate
+    from aero_rt.safety import FAULT_SIGNAL
+
+    cfg = ctx.cfg
+    bank = ctx.banks[task.kind]
+    scales = dict(task.factors)
+    kw = {"seed": task.sim_seed, "noise_deg": cfg.sim.noise_std_deg, "scales": scales}
+    res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances, **kw)
+    if res.fault & FAULT_SIGNAL:
+        raise _InterruptedError("interrupted")
+    twin = None
+    if ctx.disturbances and res.clean:
+        tw = simulate(cfg, bank, ctx.profile, ctx.duration_s, **kw)
+        if tw.fault & FAULT_SIGNAL:
+            raise _InterruptedError("interrupted")
+        twin = tw.records
+    row: dict[str, Any] = {"index": task.index, "controller": task.kind,
+                           "bank_hash": bank.get("content_hash"), "sim_seed": task.sim_seed,
+                           "factors": dict(task.factors), "reason": res.reason}
+    row.update(run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
+                           fault=res.fault))
+    return row
+
+
+# --------------------------------------------------------------------------- executors
+
+_WORKER_CTX: CampaignContext | None = None
+
+
+def _init_worker(ctx: CampaignContext) -> None:
+    import signal
+
+    from threadpoolctl import threadpool_limits
+
+    global _WORKER_CTX
+    _WORKER_CTX = ctx
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    threadpool_limits(1)  # one BLAS thread per worker: the workers are the parallelism
+
+
+def _pool_task(task: Task) -> dict[str, Any]:
+    assert _WORKER_CTX is not None
+    return run_task(_WORKER_CTX, task)
+
+
+def _serial(ctx: CampaignContext, tasks: Sequence[Task]) -> Iterator[dict[str, Any]]:
+    for t in tasks:
+        try:
+            yield run_task(ctx, t)
+        except _InterruptedError:
+            raise KeyboardInterrupt from None
+
+
+def _pool(ctx: CampaignContext, tasks: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
+    mp = multiprocessing.get_context("forkserver")
+    mp.set_forkserver_preload(["aero_rt.campaign", "aero_rt.commands.report", "aero_rt.loop",
+                               "controllers.bank", "drivers.sim"])
+    ex = ProcessPoolExecutor(workers, mp_context=mp, initializer=_init_worker, initargs=(ctx,))
+    pending: set[Future[dict[str, Any]]] = set()
+    todo = iter(tasks)
+    try:
+        # a bounded queue: an interrupt leaves little to cancel
+        for t in todo:
+            pending.add(ex.submit(_pool_task, t))
+            if len(pending) >= 4 * workers:
+                break
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                for t in todo:
+                    pending.add(ex.submit(_pool_task, t))
+                    break
+                try:
+                    yield f.result()
+                except _InterruptedError:
+                    raise KeyboardInterrupt from None
+    finally:
+        for f in pending:
+            f.cancel()
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _scheduler_address(address: str) -> str:
+    scheme, sep, rest = address.partition("://")
+    host, colon, port = rest.rpartition(":")
+    if scheme not in ("tcp", "tls") or not sep or not colon or not host or not port.isdigit():
+        raise AeroRtError(f"--scheduler {address!r}: expected tcp://HOST:PORT (or tls://), the "
+                          "address of a running Dask scheduler")
+    return address
+
+
+def _dask(ctx: CampaignContext, tasks: Sequence[Task], address: str,
+          timeout_s: float) -> Iterator[dict[str, Any]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise AeroRtError(f"--scheduler {address}: needs the dask and distributed packages; "
+                          "install aero-rt with the campaign extra (pip install "
+                          "'aero-rt[campaign]')") from None
+    try:
+        client = Client(address, timeout=timeout_s, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise AeroRtError(f"--scheduler {address}: cannot reach a Dask scheduler within "
+                          f"{timeout_s:g} s ({text}); expected a running `dask scheduler` "
+                          "with workers that have aero-rt installed") from None
+    futures: list[Any] = []
+    try:
+        ctx_future = client.scatter(ctx, broadcast=True, hash=False)
+        futures = client.map(run_task, [ctx_future] * len(tasks), list(tasks), pure=False)
+        for fut in as_completed(futures):
+            try:
+                yield fut.result()
+            except _InterruptedError:
+                raise KeyboardInterrupt from None
+    finally:
+        with contextlib.suppress(Exception):
+            client.cancel(futures)
+        client.close()
+
+
+# --------------------------------------------------------------------------- campaign
+
+
+@dataclass
+class Campaign:
+    """One campaign's settings (validated by the CLI) and where it writes.
+
+    Parameters
+    ----------
+    cfg : aero_rt.config.Config
+        The nominal config: ``[plant]`` is what every kind is designed for.
+    samples : int
+        Number of perturbed plants.
+    seed : int
+        The campaign seed.
+    kinds : sequence of str
+        Controller kinds, in table order.
+    spreads : mapping
+        :func:`parse_spreads`'s result.
+    profile_name : str
+        ``--profile`` as given (a name or a CSV file).
+    disturb : sequence of str
+        The disturbance specs flown (``()``: none).
+    duration_s : float
+        Scenario length, s.
+    out_dir : Path
+        Output directory (journal, JSON, CSV, picture, banks).
+    config_path : str, optional
+        ``--config`` as given (for the replay commands).
+    """
+
+    cfg: Any
+    samples: int
+    seed: int
+    kinds: tuple[str, ...]
+    spreads: Mapping[str, Spread]
+    profile_name: str
+    disturb: tuple[str, ...]
+    duration_s: float
+    out_dir: Path
+    config_path: str | None = None
+    bank_files: dict[str, Path] = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ identity
+    def manifest(self) -> dict[str, Any]:
+        """What a journal's rows depend on (not ``samples`` nor ``kinds``: those extend)."""
+        from aero_rt.config import config_to_dict
+        from controllers.design import canonical_json
+
+        cfg_hash = hashlib.sha256(canonical_json(config_to_dict(self.cfg)).encode()).hexdigest()
+        return {
+            "format": CAMPAIGN_FORMAT,
+            "version": CAMPAIGN_VERSION,
+            "seed": self.seed,
+            "spreads": {n: dataclasses.asdict(s) for n, s in self.spreads.items()},
+            "scenario": {"profile": self.profile_name, "disturb": list(self.disturb),
+                         "duration_s": self.duration_s},
+            "config_sha256": cfg_hash,
+        }
+
+    def tasks(self) -> list[Task]:
+        """Every (sample, kind) run, in sample order."""
+        out: list[Task] = []
+        for i in range(self.samples):
+            sim_seed, factors = draw_sample(self.seed, i, self.spreads)
+            out.extend(Task(i, k, sim_seed, tuple(factors.items())) for k in self.kinds)
+        return out
+
+    # ------------------------------------------------------------------ replay
+    def driver_url(self, row: Mapping[str, Any]) -> str:
+        """The ``sim://`` URL that flies a row's plant (factors as exact reprs)."""
+        opts = [f"seed={row['sim_seed']}", "realtime=0"]
+        opts += [f"scale_{n}={float(v)!r}" for n, v in row["factors"].items()]
+        return "sim://?" + "&".join(opts)
+
+    def replay_args(self, url: str, bank: str) -> list[str]:
+        """``aero-rt run`` arguments that fly driver ``url`` with the bank file ``bank`` in
+        this campaign's scenario."""
+        args = ["run", "--lockstep", "--no-telemetry"]
+        if self.config_path is not None:
+            args += ["--config", self.config_path]
+        args += ["--driver", url, "--bank", bank,
+                 "--duration", repr(float(self.duration_s)), "--profile", self.profile_name]
+        for d in self.disturb or ("none",):
+            args += ["--disturb", d]
+        return args
+
+    def replay_command(self, row: Mapping[str, Any]) -> str:
+        """The shell command line that replays a row, its bank file as written here."""
+        bank = str(self.bank_files.get(row["controller"],
+                                       self.out_dir / "banks" / f"{row['controller']}.json"))
+        return shlex.join(["aero-rt", *self.replay_args(self.driver_url(row), bank)])
+
+    # ------------------------------------------------------------------ files
+    @property
+    def journal_path(self) -> Path:
+        return self.out_dir / "samples.jsonl"
+
+    def read_journal(self, bank_hashes: Mapping[str, Any]) -> dict[tuple[int, str], dict[str, Any]]:
+        """Finished rows of an earlier run with the same manifest (resume).
+
+        Rows of another bank (the kind's design changed) are dropped; a torn last line is
+        ignored.
+
+        Raises
+        ------
+        AeroRtError
+            When the directory holds a campaign with other settings.
+        """
+        path = self.journal_path
+        if not path.is_file():
+            return {}
+        rows: dict[tuple[int, str], dict[str, Any]] = {}
+        with open(path, encoding="utf-8") as fh:
+            lines = fh.read().splitlines()
+        if not lines:
+            return {}
+        try:
+            head = json.loads(lines[0])
+        except json.JSONDecodeError:
+            head = None
+        mine = self.manifest()
+        if head != mine:
+            keys = sorted(k for k in mine if not isinstance(head, dict) or head.get(k) != mine[k])
+            raise AeroRtError(
+                f"--out {self.out_dir}: holds a campaign with other settings (differs in "
+                f"{', '.join(keys) or 'format'}); use another --out, or --fresh to discard it")
+        for line in lines[1:]:
+            try:
+                row = json.loads(line, parse_constant=_constant)
+            except json.JSONDecodeError:
+                continue  # a line torn by an interrupt
+            if not isinstance(row, dict):
+                continue
+            kind = str(row.get("controller"))
+            if kind in bank_hashes and row.get("bank_hash") == bank_hashes[kind]:
+                rows[(int(row["index"]), kind)] = row
+        return rows
+
+    def start_journal(self, fresh: bool) -> None:
+        """Write the manifest line when the journal is new (or ``fresh``)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if fresh or not self.journal_path.is_file() or self.journal_path.stat().st_size == 0:
+            with open(self.journal_path, "w", encoding="utf-8") as fh:
+                fh.write(json.dumps(self.manifest(), sort_keys=True) + "\n")
+
+
+def _constant(name: str) -> float:
+    return {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}[name]
+
+
+class Progress:
+    """A progress bar on ``stream`` (a carriage-return line on a terminal; otherwise a line
+    per tenth)."""
+
+    def __init__(self, total: int, done: int, stream: TextIO = sys.stderr) -> None:
+        self.total, self.done, self.stream = total, done, stream
+        self.start = time.monotonic()
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._fresh = 0
+        self._last_tenth = -1
+
+    def step(self) -> None:
+        """One more run finished."""
+        self.done += 1
+        self._fresh += 1
+        frac = self.done / self.total if self.total else 1.0
+        tenth = int(frac * 10)
+        if not self.tty and tenth == self._last_tenth and self.done != self.total:
+            return
+        self._last_tenth = tenth
+        elapsed = time.monotonic() - self.start
+        rate = self._fresh / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else math.inf
+        bar = "#" * int(frac * 30)
+        text = (f"campaign: [{bar:<30}] {self.done}/{self.total} runs, {elapsed:.1f} s"
+                + (f", {eta:.0f} s left" if math.isfinite(eta) and self.done < self.total else ""))
+        self.stream.write(("\r" + text + "   ") if self.tty else text + "\n")
+        if self.tty and self.done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def run_campaign(camp: Campaign, *, workers: int = 1, scheduler: str | None = None,
+                 connect_timeout_s: float = 10.0, fresh: bool = False,
+                 progress: TextIO | None = sys.stderr,
+                 on_row: Callable[[dict[str, Any]], None] | None = None,
+                 ) -> list[dict[str, Any]]:
+    """Run (or resume) a campaign; returns every row, sorted by sample index and kind.
+
+    Parameters
+    ----------
+    camp : Campaign
+        Settings and output directory.
+    workers : int
+        Local processes (1: in this process); ignored with ``scheduler``.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a Dask scheduler to run the tasks on.
+    connect_timeout_s : float
+        How long to try to reach ``scheduler``, s.
+    fresh : bool
+        Discard an earlier journal in the output directory instead of resuming it.
+    progress : text stream, optional
+        Where the progress bar goes (``None``: nowhere).
+    on_row : callable, optional
+        Called with each new row after it is journaled (tests use it to interrupt).
+
+    Raises
+    ------
+    KeyboardInterrupt
+        On Ctrl-C; every row finished before it is in the journal.
+    """
+    if scheduler is not None:
+        _scheduler_address(scheduler)
+    camp.out_dir.mkdir(parents=True, exist_ok=True)
+    banks: dict[str, dict[str, Any]] = {}
+    for kind in camp.kinds:
+        banks[kind], camp.bank_files[kind] = design_kind(camp.cfg, kind, camp.out_dir)
+    hashes = {k: b.get("content_hash") for k, b in banks.items()}
+    if fresh:
+        camp.journal_path.unlink(missing_ok=True)
+    done = camp.read_journal(hashes)
+    camp.start_journal(fresh=False)
+    tasks = camp.tasks()
+    todo = [t for t in tasks if (t.index, t.kind) not in done]
+    ctx = CampaignContext(camp.cfg, banks, _profile(camp.profile_name),
+                          tuple(_disturbances(camp.disturb)), camp.duration_s)
+    bar = Progress(len(tasks), len(tasks) - len(todo), progress) if progress else None
+    if todo:
+        if scheduler is not None:
+            results: Iterable[dict[str, Any]] = _dask(ctx, todo, scheduler, connect_timeout_s)
+        elif workers <= 1 or len(todo) == 1:
+            results = _serial(ctx, todo)
+        else:
+            results = _pool(ctx, todo, min(workers, len(todo)))
+        with open(camp.journal_path, "a", encoding="utf-8") as journal:
+            for row in results:
+                journal.write(json.dumps(row, sort_keys=True) + "\n")
+                journal.flush()
+                done[(row["index"], row["controller"])] = row
+                if bar:
+                    bar.step()
+                if on_row is not None:
+                    on_row(row)
+    order = {k: i for i, k in enumerate(camp.kinds)}
+    return sorted((done[(t.index, t.kind)] for t in tasks),
+                  key=lambda r: (r["index"], order[r["controller"]]))
+
+
+def _profile(name: str) -> Any:
+    from aero_rt.profiles import make_profile
+
+    return make_profile(name)
+
+
+def _disturbances(specs: Sequence[str]) -> list[Any]:
+    from aero_rt.profiles import parse_disturbances
+
+    return list(parse_disturbances(list(specs)) or []) if specs else []
+
+
+# --------------------------------------------------------------------------- aggregates
+
+
+def nearest_rank(values: Sequence[float], pct: float) -> float:
+    """The ``pct`` percentile by nearest rank: the ``ceil(pct/100 n)``-th smallest value
+    (``inf`` sorts last; ``nan`` when there is no value)."""
+    xs = sorted(values)
+    if not xs:
+        return math.nan
+    k = max(1, math.ceil(pct / 100.0 * len(xs)))
+    return float(xs[k - 1])
+
+
+def _correlation(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[str, float] | None:
+    """The spread parameter whose factor correlates most with ``key`` over clean runs."""
+    clean = [r for r in rows if r["clean"] and math.isfinite(r[key])]
+    if len(clean) < 3:
+        return None
+    y = np.array([r[key] for r in clean])
+    if np.std(y) == 0.0:
+        return None
+    best: tuple[str, float] | None = None
+    for name in clean[0]["factors"]:
+        x = np.array([r["factors"][name] for r in clean])
+        if np.std(x) == 0.0:
+            continue
+        r_xy = float(np.corrcoef(x, y)[0, 1])
+        if best is None or abs(r_xy) > abs(best[1]):
+            best = (name, r_xy)
+    return best
+
+
+def summarize_kind(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Aggregates of one kind's rows (SI; see the module docstring)."""
+    n = len(rows)
+
+    def pct(key: str) -> float:
+        return 100.0 * sum(bool(r[key]) for r in rows) / n if n else math.nan
+
+    def worst(key: str) -> list[float]:  # a tripped run ranks worst
+        return [float(r[key]) if r["clean"] else math.inf for r in rows]
+
+    out: dict[str, Any] = {"samples": n, "clean_pct": pct("clean"), "bounded_pct": pct("bounded"),
+                           "contact_pct": pct("contact")}
+    for axis in ("pitch", "yaw"):
+        iae = worst(f"{axis}_iae_rad_s")
+        out[f"{axis}_iae_rad_s"] = {"median": nearest_rank(iae, 50), "p90": nearest_rank(iae, 90),
+                                    "max": max(iae) if iae else math.nan}
+        rec = [v for v in worst(f"{axis}_recovery_s") if not math.isnan(v)]
+        out[f"{axis}_recovery_s"] = {"median": nearest_rank(rec, 50), "p90": nearest_rank(rec, 90)}
+        corr = _correlation(rows, f"{axis}_iae_rad_s")
+        out[f"{axis}_iae_correlation"] = (None if corr is None
+                                          else {"parameter": corr[0], "r": corr[1]})
+    flying = [float(r["max_abs_pitch_rad"]) for r in rows
+              if not math.isnan(float(r["max_abs_pitch_rad"]))]
+    out["max_abs_pitch_rad"] = max(flying) if flying else math.nan
+    return out
+
+
+def _deg(v: float, digits: int = 1) -> str:
+    if math.isnan(v):
+        return "-"
+    if math.isinf(v):
+        return "trip"
+    return f"{math.degrees(v):.{digits}f}"
+
+
+def _sec(v: float) -> str:
+    if math.isnan(v):
+        return "-"
+    if math.isinf(v):
+        return "not back"
+    return f"{v:.2f}"
+
+
+def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """The side-by-side table (Markdown) with its header and definitions; degrees here."""
+    cfg = camp.cfg
+    dist = ", ".join(camp.disturb) or "none"
+    lines = [
+        f"campaign: {camp.samples} plants ({describe_spreads(camp.spreads)}; seed {camp.seed}), "
+        f"flown with the banks designed for the nominal [plant]; scenario: {camp.profile_name} "
+        f"profile, disturbance {dist}, {camp.duration_s:g} s, lockstep sim",
+        "",
+        "| controller | samples | clean (%) | bounded (%) | end-stop contact (%) | pitch IAE "
+        "median / p90 / max (deg s) | yaw IAE median / p90 / max (deg s) | pitch recovery "
+        "median / p90 (s) | max abs pitch (deg) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for kind, s in summary.items():
+        pi, yi, pr = s["pitch_iae_rad_s"], s["yaw_iae_rad_s"], s["pitch_recovery_s"]
+        lines.append(
+            f"| {kind} | {s['samples']} | {s['clean_pct']:.1f} | {s['bounded_pct']:.1f} | "
+            f"{s['contact_pct']:.1f} | {_deg(pi['median'])} / {_deg(pi['p90'])} / "
+            f"{_deg(pi['max'])} | {_deg(yi['median'])} / {_deg(yi['p90'])} / {_deg(yi['max'])} "
+            f"| {_sec(pr['median'])} / {_sec(pr['p90'])} | {_deg(s['max_abs_pitch_rad'])} |")
+    lines += ["", BOUNDED_TEXT,
+              CONTACT_TEXT.format(stop=cfg.sim.pitch_limit_deg,
+                                  soft=cfg.safety.pitch_soft_limit_deg),
+              QUANTILE_TEXT]
+    corr = []
+    for kind, s in summary.items():
+        for axis in ("pitch", "yaw"):
+            c = s[f"{axis}_iae_correlation"]
+            if c is not None:
+                corr.append(f"{kind} {axis} {c['parameter']} (r = {c['r']:+.2f})")
+    if corr:
+        lines.append("IAE's most correlated parameter over the clean runs: " + "; ".join(corr))
+    lines.append(TUNING_TEXT if any(k != "dnrc" for k in summary) else DNRC_TEXT)
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def plain(obj: Any) -> Any:
+    """JSON-safe: ``nan`` as null, ``inf`` as ``"inf"``, numpy scalars as Python numbers."""
+    if isinstance(obj, Mapping):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        f = float(obj)
+        return None if math.isnan(f) else ("inf" if f == math.inf else
+                                           "-inf" if f == -math.inf else f)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def campaign_json(camp: Campaign, rows: Sequence[Mapping[str, Any]],
+                  summary: Mapping[str, Any], banks: Mapping[str, Any]) -> str:
+    """The JSON file's text: sorted keys, no timings, no output-directory paths."""
+    rel = {k: f"banks/{k}.json" for k in camp.kinds}
+    replay = shlex.join(["aero-rt", *camp.replay_args("URL", "banks/KIND.json")])
+    body = {
+        "campaign": {**camp.manifest(), "samples": camp.samples, "controllers": list(camp.kinds),
+                     "banks": {k: {"file": rel[k], "content_hash": banks[k]} for k in camp.kinds},
+                     "replay": replay + " (from the output directory; URL: a sample's "
+                     "driver, KIND: its controller)",
+                     "definitions": {"bounded": BOUNDED_TEXT, "quantiles": QUANTILE_TEXT,
+                                     "end_stop_contact": CONTACT_TEXT.format(
+                                         stop=camp.cfg.sim.pitch_limit_deg,
+                                         soft=camp.cfg.safety.pitch_soft_limit_deg),
+                                     "note": TUNING_TEXT if any(k != "dnrc" for k in camp.kinds)
+                                     else DNRC_TEXT}},
+        "summary": summary,
+        "samples": [{**{k: v for k, v in r.items() if k != "bank_hash"},
+                     "driver": camp.driver_url(r)} for r in rows],
+    }
+    return json.dumps(plain(body), sort_keys=True, indent=1, allow_nan=False) + "\n"
+
+
+CSV_FIGURES: tuple[tuple[str, str, float], ...] = (
+    # (csv column, row key, factor to the CSV's unit)
+    ("pitch_iae_deg_s", "pitch_iae_rad_s", 180.0 / math.pi),
+    ("yaw_iae_deg_s", "yaw_iae_rad_s", 180.0 / math.pi),
+    ("pitch_end_error_deg", "pitch_end_error_rad", 180.0 / math.pi),
+    ("yaw_end_error_deg", "yaw_end_error_rad", 180.0 / math.pi),
+    ("pitch_recovery_s", "pitch_recovery_s", 1.0),
+    ("yaw_recovery_s", "yaw_recovery_s", 1.0),
+    ("max_abs_pitch_deg", "max_abs_pitch_rad", 180.0 / math.pi),
+)
+
+
+def samples_csv(camp: Campaign, rows: Sequence[Mapping[str, Any]]) -> str:
+    """The per-sample CSV: parameters (factors on ``[plant]``), figures (degrees, s) and the
+    ``aero-rt run`` command that replays the row."""
+    names = [n for n in PLANT_NAMES if n in camp.spreads]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["index", "controller", "sim_seed", *[f"scale_{n}" for n in names], "clean",
+                "bounded", "contact", *[c for c, _, _ in CSV_FIGURES], "reason", "command"])
+    for r in rows:
+        w.writerow([r["index"], r["controller"], r["sim_seed"],
+                    *[repr(float(r["factors"][n])) for n in names],
+                    int(r["clean"]), int(r["bounded"]), int(r["contact"]),
+                    *[repr(float(r[key]) * k) for _, key, k in CSV_FIGURES],
+                    r["reason"], camp.replay_command(r)])
+    return buf.getvalue()
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file (never half-written)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
+    """A PNG of the pitch and yaw IAE distributions per controller (box plot and every
+    clean sample); False when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    rng = np.random.default_rng(0)
+    for ax, axis in zip(axes, ("pitch", "yaw"), strict=True):
+        data, labels = [], []
+        for kind in camp.kinds:
+            mine = [r for r in rows if r["controller"] == kind]
+            vals = [math.degrees(r[f"{axis}_iae_rad_s"]) for r in mine if r["clean"]]
+            trips = len(mine) - len(vals)
+            data.append(vals)
+            labels.append(kind + (f"\n({trips} tripped)" if trips else ""))
+        ax.boxplot(data, whis=(10, 90), showfliers=False)
+        ax.set_xticks(range(1, len(labels) + 1), labels)
+        for i, vals in enumerate(data, start=1):
+            ax.plot(i + 0.08 * rng.standard_normal(len(vals)), vals, ".", alpha=0.35, ms=4)
+        ax.set_title(f"{axis} IAE over {camp.samples} perturbed plants")
+        ax.set_ylabel("IAE (deg s)")
+        ax.grid(True, axis="y", alpha=0.3)
+    fig.suptitle(f"{camp.profile_name} profile, {camp.duration_s:g} s; box: median, "
+                 "quartiles, whiskers p10-p90", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def write_outputs(camp: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Write ``campaign.json``, ``samples.csv``, ``table.md`` and ``iae.png``; returns the
+    summary by kind."""
+    from controllers.bankfile import load_bank
+
+    summary = {k: summarize_kind([r for r in rows if r["controller"] == k]) for k in camp.kinds}
+    banks = {k: load_bank(camp.bank_files[k]).data.get("content_hash") for k in camp.kinds}
+    out = camp.out_dir
+    write_atomic(out / "campaign.json", campaign_json(camp, rows, summary, banks))
+    write_atomic(out / "samples.csv", samples_csv(camp, rows))
+    write_atomic(out / "table.md", format_table(camp, summary) + "\n")
+    plot_iae(camp, rows, out / "iae.png")
+    return summary

@@ -1,0 +1,154 @@
+"""``aero-rt campaign``: Monte-Carlo robustness of the controller kinds on perturbed plants.
+
+Draws ``--samples`` plants around ``[plant]`` (``--spread``; default every Table 1
+parameter but g uniform within +-20 %), designs each kind of ``--controllers`` once for the
+nominal ``[plant]``, flies every (plant, controller) pair in lockstep through the loop of
+``aero-rt run`` in the scenario (``--profile``, ``--disturb``, ``--duration``) and prints
+the side-by-side table. Writes to ``--out``: ``campaign.json``, ``samples.csv`` (one row
+per run with the ``aero-rt run`` command that replays it), ``table.md``, ``iae.png``,
+``banks/KIND.json`` and the journal ``samples.jsonl``, appended as runs finish: re-running
+the same command resumes where an interrupted one stopped. ``--workers N`` runs a local
+process pool; ``--scheduler tcp://HOST:PORT`` an existing Dask cluster. Definitions:
+:mod:`aero_rt.campaign`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+from aero_rt.errors import AeroRtError
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = ("robustness campaign: perturbed plants x controller kinds x a scenario, in lockstep "
+        "on a process pool or a Dask cluster; table, JSON, CSV, picture")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--samples", default="200", metavar="N",
+                   help="number of perturbed plants (default 200)")
+    p.add_argument("--seed", default="0", metavar="N", help="campaign seed (default 0)")
+    p.add_argument("--controllers", default="dnrc", metavar="KIND[,KIND...]",
+                   help="controller kinds, comma-separated: dnrc, lqri, pid (default dnrc)")
+    p.add_argument("--spread", action="append", metavar="SPEC",
+                   help="PARAM=uniform:W, PARAM=normal:SD or PARAM=fixed, PARAM a Table 1 "
+                   "name or 'all' (every one but g); repeatable, applied in order (default: "
+                   "all=uniform:0.2, g fixed)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's); its "
+                   "[plant] is the design plant")
+    p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
+                   help="reference profile (default paper)")
+    p.add_argument("--disturb", action="append", metavar="SPEC",
+                   help="time,kind,amplitude,duration as for `aero-rt run`; repeatable; 'none' "
+                   "for no disturbance (default: the pitch push at 17 s)")
+    p.add_argument("--duration", default="60", metavar="S", help="scenario length, s (default 60)")
+    p.add_argument("--out", default="runs/campaign", metavar="DIR",
+                   help="output directory (default runs/campaign); re-running with the same "
+                   "DIR resumes")
+    p.add_argument("--fresh", action="store_true",
+                   help="discard the runs already in --out instead of resuming them")
+    p.add_argument("--workers", metavar="N",
+                   help=f"local worker processes (default: the CPU count, {os.cpu_count()})")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on an existing Dask distributed cluster instead of local processes")
+    p.add_argument("--connect-timeout", default="10", metavar="S",
+                   help="how long to try to reach --scheduler, s (default 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _integer(option: str, text: str, lo: int) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = lo - 1
+    if v < lo:
+        raise AeroRtError(f"{option} {text!r}: expected an integer >= {lo}")
+    return v
+
+
+def _seconds(option: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0.0):
+        raise AeroRtError(f"{option} {text!r}: expected a number of seconds > 0")
+    return v
+
+
+def _kinds(text: str) -> tuple[str, ...]:
+    from aero_rt.campaign import KINDS, kind_available
+
+    kinds = tuple(k.strip() for k in text.split(","))
+    for k in kinds:
+        if k not in KINDS:
+            raise AeroRtError(f"--controllers {text!r}: unknown controller kind {k!r}; expected "
+                              f"one of {', '.join(KINDS)}")
+        if not kind_available(k):
+            raise AeroRtError(f"--controllers {text!r}: controller kind {k!r} is not available "
+                              "in this build")
+    if len(set(kinds)) != len(kinds):
+        raise AeroRtError(f"--controllers {text!r}: expected each kind once")
+    return kinds
+
+
+def _disturb(specs: list[str] | None, duration_s: float) -> tuple[str, ...]:
+    """The disturbance specs flown: validated; the default push when it falls in the run."""
+    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+
+    ds = parse_disturbances(specs)  # validates, one-line errors
+    if ds is None:
+        d0 = parse_disturbances([DEFAULT_DISTURBANCE]) or []
+        return (DEFAULT_DISTURBANCE,) if d0 and (d0[0].t_s or 0.0) < duration_s else ()
+    return tuple(s for s in (specs or []) if s.strip().lower() != "none")
+
+
+def run(args: argparse.Namespace) -> int:
+    from aero_rt import campaign as cp
+    from aero_rt.config import load_config
+    from aero_rt.profiles import make_profile
+
+    samples = _integer("--samples", args.samples, 1)
+    seed = _integer("--seed", args.seed, 0)
+    duration = _seconds("--duration", args.duration)
+    timeout = _seconds("--connect-timeout", args.connect_timeout)
+    if args.workers is not None and args.scheduler is not None:
+        raise AeroRtError("--workers: not with --scheduler (the cluster's workers run the "
+                          "campaign)")
+    workers = (_integer("--workers", args.workers, 1) if args.workers is not None
+               else os.cpu_count() or 1)
+    kinds = _kinds(args.controllers)
+    spreads = cp.parse_spreads(args.spread)
+    cfg = load_config(args.config)
+    profile = make_profile(args.profile)
+    lim = cfg.safety.pitch_soft_limit_deg
+    if math.degrees(profile.max_abs_theta) >= lim:
+        raise AeroRtError(f"--profile {args.profile}: pitch reference reaches "
+                          f"{math.degrees(profile.max_abs_theta):.1f} deg; expected within "
+                          f"+-{lim:g} deg (safety.pitch_soft_limit_deg)")
+    disturb = _disturb(args.disturb, duration)
+    camp = cp.Campaign(cfg=cfg, samples=samples, seed=seed, kinds=kinds, spreads=spreads,
+                       profile_name=args.profile, disturb=disturb, duration_s=duration,
+                       out_dir=Path(args.out), config_path=args.config)
+    where = (f"Dask scheduler {args.scheduler}" if args.scheduler
+             else f"{workers} local process{'es' if workers > 1 else ''}")
+    print(f"campaign: {samples} plants x {', '.join(kinds)} on {where}; output {camp.out_dir}",
+          file=sys.stderr, flush=True)
+    try:
+        rows = cp.run_campaign(camp, workers=workers, scheduler=args.scheduler,
+                               connect_timeout_s=timeout, fresh=args.fresh,
+                               progress=None if args.quiet else sys.stderr)
+    except KeyboardInterrupt:
+        print(f"\naero-rt campaign: interrupted; the finished runs are in {camp.journal_path}: "
+              "re-run the same command to resume", file=sys.stderr)
+        return 130
+    summary = cp.write_outputs(camp, rows)
+    print(cp.format_table(camp, summary))
+    print(f"\nwritten: {camp.out_dir / 'campaign.json'}, {camp.out_dir / 'samples.csv'} (each "
+          f"row's replay command), {camp.out_dir / 'iae.png'}, {camp.out_dir / 'table.md'}, "
+          f"banks in {camp.out_dir / 'banks'}")
+    return 0
