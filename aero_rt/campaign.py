@@ -28,8 +28,8 @@ IAE, end error, recovery
     run of the same sample.
 bounded
     Clean, and at every level's end (the largest ``|r - y|`` over its last 0.2 s, a last
-    level cut short by the run's end left out) pitch within :data:`BOUNDED_PITCH_DEG` and
-    yaw within :data:`BOUNDED_YAW_DEG`.
+    level cut short by the run's end left out unless it is the axis's only level) pitch
+    within :data:`BOUNDED_PITCH_DEG` and yaw within :data:`BOUNDED_YAW_DEG`.
 end-stop contact
     After lift-off (from the first tick within the soft pitch limit, as the supervisor
     arms), a measured pitch at or beyond the ``[sim] pitch_limit_deg`` stops (within half
@@ -80,6 +80,7 @@ __all__ = [
     "CampaignContext",
     "Spread",
     "Task",
+    "connect",
     "design_kind",
     "draw_sample",
     "kind_available",
@@ -107,13 +108,15 @@ BOUNDED_PITCH_DEG = 5.0
 #: "bounded": yaw within this at every level's end, deg
 BOUNDED_YAW_DEG = 10.0
 
+#: the IAE-parameter correlation is reported over at least this many clean runs
+CORRELATION_MIN_RUNS = 10
 #: a normal spread's draws are truncated at this many standard deviations (redrawn)
 NORMAL_TRUNCATION = 3.0
 
 BOUNDED_TEXT = (f"bounded: a clean run with pitch within {BOUNDED_PITCH_DEG:g} deg and yaw "
                 f"within {BOUNDED_YAW_DEG:g} deg of the reference at every level's end (the "
                 "largest |r - y| over its last 0.2 s; a last level cut short by the run's end "
-                "left out)")
+                "left out, unless it is the axis's only level)")
 CONTACT_TEXT = ("end-stop contact: after lift-off, the measured pitch at the +-{stop:g} deg "
                 "stops at any tick, or a trip for the pitch soft limit (+-{soft:g} deg)")
 QUANTILE_TEXT = ("median / p90: nearest rank over all samples (an observed value); a tripped "
@@ -353,20 +356,29 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
     half_count = math.pi / cfg.sim.pitch_counts_per_rev
     contact = bool(np.any(flying >= stop - half_count)) or bool(fault & FAULT_PITCH_LIMIT)
     p, y = summary["pitch"], summary["yaw"]
-    bounded = (clean and p.end_error <= math.radians(BOUNDED_PITCH_DEG)
-               and y.end_error <= math.radians(BOUNDED_YAW_DEG))
+    p_end, y_end = _end_error(p), _end_error(y)
+    bounded = (clean and p_end <= math.radians(BOUNDED_PITCH_DEG)
+               and y_end <= math.radians(BOUNDED_YAW_DEG))
     return {
         "clean": bool(clean),
         "bounded": bool(bounded),
         "contact": contact,
         "pitch_iae_rad_s": p.iae,
         "yaw_iae_rad_s": y.iae,
-        "pitch_end_error_rad": p.end_error,
-        "yaw_end_error_rad": y.end_error,
+        "pitch_end_error_rad": p_end,
+        "yaw_end_error_rad": y_end,
         "pitch_recovery_s": p.recovery_s,
         "yaw_recovery_s": y.recovery_s,
         "max_abs_pitch_rad": float(flying.max()) if flying.size else math.nan,
     }
+
+
+def _end_error(m: Any) -> float:
+    """The axis's end error; when its every level is cut short (one level held for the
+    whole run), the error over the run's last 0.2 s."""
+    if math.isnan(m.end_error) and m.levels:
+        return float(m.levels[-1].end_error)
+    return float(m.end_error)
 
 
 def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
@@ -463,26 +475,38 @@ def _scheduler_address(address: str) -> str:
     return address
 
 
-def _dask(ctx: CampaignContext, tasks: Sequence[Task], address: str,
-          timeout_s: float) -> Iterator[dict[str, Any]]:
+def connect(address: str, timeout_s: float) -> Any:
+    """A :class:`distributed.Client` of the Dask scheduler at ``address``.
+
+    Raises
+    ------
+    AeroRtError
+        One line: a malformed address, dask/distributed missing, or no scheduler there.
+    """
+    _scheduler_address(address)
     try:
-        from distributed import Client, as_completed
+        from distributed import Client
     except ImportError:
         raise AeroRtError(f"--scheduler {address}: needs the dask and distributed packages; "
                           "install aero-rt with the campaign extra (pip install "
                           "'aero-rt[campaign]')") from None
     try:
-        client = Client(address, timeout=timeout_s, set_as_default=False)
+        return Client(address, timeout=timeout_s, set_as_default=False)
     except (OSError, TimeoutError) as exc:
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise AeroRtError(f"--scheduler {address}: cannot reach a Dask scheduler within "
                           f"{timeout_s:g} s ({text}); expected a running `dask scheduler` "
                           "with workers that have aero-rt installed") from None
+
+
+def _dask(client: Any, ctx: CampaignContext, tasks: Sequence[Task]) -> Iterator[dict[str, Any]]:
+    from distributed import as_completed
+
     futures: list[Any] = []
     try:
         ctx_future = client.scatter(ctx, broadcast=True, hash=False)
         futures = client.map(run_task, [ctx_future] * len(tasks), list(tasks), pure=False)
-        for fut in as_completed(futures):
+        for fut in as_completed(futures, loop=client.loop):
             try:
                 yield fut.result()
             except _InterruptedError:
@@ -490,7 +514,6 @@ def _dask(ctx: CampaignContext, tasks: Sequence[Task], address: str,
     finally:
         with contextlib.suppress(Exception):
             client.cancel(futures)
-        client.close()
 
 
 # --------------------------------------------------------------------------- campaign
@@ -565,7 +588,8 @@ class Campaign:
     def driver_url(self, row: Mapping[str, Any]) -> str:
         """The ``sim://`` URL that flies a row's plant (factors as exact reprs)."""
         opts = [f"seed={row['sim_seed']}", "realtime=0"]
-        opts += [f"scale_{n}={float(v)!r}" for n, v in row["factors"].items()]
+        factors = row["factors"]
+        opts += [f"scale_{n}={float(factors[n])!r}" for n in PLANT_NAMES if n in factors]
         return "sim://?" + "&".join(opts)
 
     def replay_args(self, url: str, bank: str) -> list[str]:
@@ -679,6 +703,7 @@ class Progress:
 def run_campaign(camp: Campaign, *, workers: int = 1, scheduler: str | None = None,
                  connect_timeout_s: float = 10.0, fresh: bool = False,
                  progress: TextIO | None = sys.stderr,
+                 on_start: Callable[[int, int], None] | None = None,
                  on_row: Callable[[dict[str, Any]], None] | None = None,
                  ) -> list[dict[str, Any]]:
     """Run (or resume) a campaign; returns every row, sorted by sample index and kind.
@@ -697,6 +722,9 @@ def run_campaign(camp: Campaign, *, workers: int = 1, scheduler: str | None = No
         Discard an earlier journal in the output directory instead of resuming it.
     progress : text stream, optional
         Where the progress bar goes (``None``: nowhere).
+    on_start : callable, optional
+        Called with (runs in all, runs already done) once the banks are designed and the
+        scheduler reached, before the first run.
     on_row : callable, optional
         Called with each new row after it is journaled (tests use it to interrupt).
 
@@ -705,8 +733,17 @@ def run_campaign(camp: Campaign, *, workers: int = 1, scheduler: str | None = No
     KeyboardInterrupt
         On Ctrl-C; every row finished before it is in the journal.
     """
-    if scheduler is not None:
-        _scheduler_address(scheduler)
+    client = connect(scheduler, connect_timeout_s) if scheduler is not None else None
+    try:
+        return _run(camp, client, workers, fresh, progress, on_start, on_row)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run(camp: Campaign, client: Any, workers: int, fresh: bool, progress: TextIO | None,
+         on_start: Callable[[int, int], None] | None,
+         on_row: Callable[[dict[str, Any]], None] | None) -> list[dict[str, Any]]:
     camp.out_dir.mkdir(parents=True, exist_ok=True)
     banks: dict[str, dict[str, Any]] = {}
     for kind in camp.kinds:
@@ -720,10 +757,12 @@ def run_campaign(camp: Campaign, *, workers: int = 1, scheduler: str | None = No
     todo = [t for t in tasks if (t.index, t.kind) not in done]
     ctx = CampaignContext(camp.cfg, banks, _profile(camp.profile_name),
                           tuple(_disturbances(camp.disturb)), camp.duration_s)
+    if on_start is not None:
+        on_start(len(tasks), len(tasks) - len(todo))
     bar = Progress(len(tasks), len(tasks) - len(todo), progress) if progress else None
     if todo:
-        if scheduler is not None:
-            results: Iterable[dict[str, Any]] = _dask(ctx, todo, scheduler, connect_timeout_s)
+        if client is not None:
+            results: Iterable[dict[str, Any]] = _dask(client, ctx, todo)
         elif workers <= 1 or len(todo) == 1:
             results = _serial(ctx, todo)
         else:
@@ -770,7 +809,7 @@ def nearest_rank(values: Sequence[float], pct: float) -> float:
 def _correlation(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[str, float] | None:
     """The spread parameter whose factor correlates most with ``key`` over clean runs."""
     clean = [r for r in rows if r["clean"] and math.isfinite(r[key])]
-    if len(clean) < 3:
+    if len(clean) < CORRELATION_MIN_RUNS:
         return None
     y = np.array([r[key] for r in clean])
     if np.std(y) == 0.0:
@@ -786,8 +825,12 @@ def _correlation(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[str, floa
     return best
 
 
-def summarize_kind(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Aggregates of one kind's rows (SI; see the module docstring)."""
+def summarize_kind(rows: Sequence[Mapping[str, Any]], disturbed: bool = True) -> dict[str, Any]:
+    """Aggregates of one kind's rows (SI; see the module docstring).
+
+    ``disturbed``: the scenario has a push, so a recovery is measured (a tripped run's
+    recovery then ranks worst; without a push there is none to rank).
+    """
     n = len(rows)
 
     def pct(key: str) -> float:
@@ -802,7 +845,7 @@ def summarize_kind(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         iae = worst(f"{axis}_iae_rad_s")
         out[f"{axis}_iae_rad_s"] = {"median": nearest_rank(iae, 50), "p90": nearest_rank(iae, 90),
                                     "max": max(iae) if iae else math.nan}
-        rec = [v for v in worst(f"{axis}_recovery_s") if not math.isnan(v)]
+        rec = [v for v in worst(f"{axis}_recovery_s") if disturbed and not math.isnan(v)]
         out[f"{axis}_recovery_s"] = {"median": nearest_rank(rec, 50), "p90": nearest_rank(rec, 90)}
         corr = _correlation(rows, f"{axis}_iae_rad_s")
         out[f"{axis}_iae_correlation"] = (None if corr is None
@@ -983,7 +1026,8 @@ def write_outputs(camp: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
     summary by kind."""
     from controllers.bankfile import load_bank
 
-    summary = {k: summarize_kind([r for r in rows if r["controller"] == k]) for k in camp.kinds}
+    summary = {k: summarize_kind([r for r in rows if r["controller"] == k], bool(camp.disturb))
+               for k in camp.kinds}
     banks = {k: load_bank(camp.bank_files[k]).data.get("content_hash") for k in camp.kinds}
     out = camp.out_dir
     write_atomic(out / "campaign.json", campaign_json(camp, rows, summary, banks))

@@ -136,12 +136,16 @@ def run(args: argparse.Namespace) -> int:
                        out_dir=Path(args.out), config_path=args.config)
     where = (f"Dask scheduler {args.scheduler}" if args.scheduler
              else f"{workers} local process{'es' if workers > 1 else ''}")
-    print(f"campaign: {samples} plants x {', '.join(kinds)} on {where}; output {camp.out_dir}",
-          file=sys.stderr, flush=True)
+
+    def started(total: int, done: int) -> None:
+        resumed = f", {done} already in the journal (resuming)" if done else ""
+        print(f"campaign: {samples} plants x {', '.join(kinds)} = {total} runs on {where}"
+              f"{resumed}; output {camp.out_dir}", file=sys.stderr, flush=True)
+
     try:
         rows = cp.run_campaign(camp, workers=workers, scheduler=args.scheduler,
                                connect_timeout_s=timeout, fresh=args.fresh,
-                               progress=None if args.quiet else sys.stderr)
+                               progress=None if args.quiet else sys.stderr, on_start=started)
     except KeyboardInterrupt:
         print(f"\naero-rt campaign: interrupted; the finished runs are in {camp.journal_path}: "
               "re-run the same command to resume", file=sys.stderr)

@@ -276,6 +276,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.model import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
     from aero_rt.safety import Supervisor
@@ -341,6 +342,10 @@ def run(args: argparse.Namespace) -> int:
             note = flown_plant_note(driver, bank_src)
             if note:
                 print(f"run: {note}", file=out)
+            if args.bank is None and cfg.plant != PlantParams():
+                print("run: the bank is designed for this config's [plant], not Table 1's; to "
+                      "fly a perturbed plant with the nominal bank use [sim.scale] or "
+                      "sim://?scale_<param>=", file=out)
             print(f"run: disturbances: {dist}", file=out)
             print(f"run: scheduling: {policy_text}", file=out)
             if publisher is not None and control is not None:

@@ -1,0 +1,395 @@
+"""Design plant versus flown plant ([sim.scale]) and ``aero-rt campaign``: spreads, seeds,
+figures, resume, replay of a CSV row, and the same JSON on one process, a process pool and
+a Dask cluster."""
+
+from __future__ import annotations
+
+import csv
+import math
+import shlex
+import socket
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import controllers.design as design_module
+from aero_rt import campaign as cp
+from aero_rt.cli import main
+from aero_rt.config import ConfigError, PlantScale, load_config, parse_config
+from aero_rt.errors import AeroRtError
+from aero_rt.model import PlantParams
+from aero_rt.record import RECORD_DTYPE
+from aero_rt.recorder import read_record
+from aero_rt.safety import FAULT_PITCH_LIMIT
+from controllers.bankfile import ensure_bank
+from drivers.registry import open_driver
+
+CFG = load_config()
+#: a short scenario that still holds the default push (17 s) and its recovery
+DURATION = "20"
+
+
+# --------------------------------------------------------------------------- [sim.scale]
+
+
+def test_plant_scale_has_one_factor_per_table1_parameter() -> None:
+    assert [f for f in PlantScale.__dataclass_fields__] == [
+        f for f in PlantParams.__dataclass_fields__]
+    assert CFG.sim.scale.factors() == {}
+    cfg = parse_config("[sim.scale]\nm = 1.1\nKpp = 0.9\n")
+    assert cfg.sim.scale.factors() == {"Kpp": 0.9, "m": 1.1}
+    assert cfg.plant == CFG.plant  # the design plant is untouched
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[sim.scale]\nm = -1.0\n", "config key 'sim.scale.m': expected a number > 0, got -1.0"),
+    ("[sim.scale]\nmass = 1.1\n", "config key 'sim.scale.mass': unknown key in [sim.scale]"),
+    ("[sim.scale]\nJp = 'x'\n", "config key 'sim.scale.Jp': expected a number, got 'x'"),
+])
+def test_plant_scale_refused_in_one_line(text: str, message: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(text)
+    assert str(exc.value).startswith(message)
+    assert "\n" not in str(exc.value)
+
+
+def test_sim_flies_config_scale_times_url_scale() -> None:
+    cfg = parse_config("[sim.scale]\nm = 1.1\nJp = 0.8\n")
+    d = open_driver("sim://?realtime=0&scale_m=1.5&scale_Bp=0.5", config=cfg)
+    p = d.params  # type: ignore[attr-defined]
+    nominal = CFG.plant
+    assert p.m == pytest.approx(nominal.m * 1.1 * 1.5, rel=1e-15)
+    assert p.Jp == pytest.approx(nominal.Jp * 0.8, rel=1e-15)
+    assert p.Bp == pytest.approx(nominal.Bp * 0.5, rel=1e-15)
+    assert p.Kpp == nominal.Kpp
+    assert open_driver("sim://?realtime=0").params == nominal  # type: ignore[attr-defined]
+
+
+def test_sim_perturbation_reuses_the_bank_plant_change_redesigns(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    calls: list[Any] = []
+    real = design_module.design_bank
+
+    def counting(cfg: Any, *a: Any, **kw: Any) -> dict[str, Any]:
+        calls.append(cfg.plant)
+        return real(cfg, *a, **kw)
+
+    monkeypatch.setattr(design_module, "design_bank", counting)
+    nominal = ensure_bank(CFG)
+    assert len(calls) == 1
+    flown = parse_config("[sim]\nnoise_std_deg = 0.1\n[sim.scale]\nm = 1.2\nKpp = 0.8\n")
+    assert design_module.design_hash(flown) == design_module.design_hash(CFG)
+    assert ensure_bank(flown) == nominal and len(calls) == 1  # cached bank, no redesign
+    changed = parse_config("[plant]\nm = 1.5\n")
+    other = ensure_bank(changed)
+    assert other != nominal and len(calls) == 2 and calls[-1].m == 1.5
+
+
+def _run_lines(capsys: pytest.CaptureFixture[str], *argv: str) -> list[str]:
+    rc = main(["run", "--lockstep", "--no-telemetry", "--quiet", "--duration", "0.2",
+               "--disturb", "none", *argv])
+    assert rc == 0
+    return capsys.readouterr().out.splitlines()
+
+
+def test_run_says_when_the_flown_plant_differs(capsys: pytest.CaptureFixture[str],
+                                               tmp_path: Path) -> None:
+    note = "run: the flown plant differs from the bank's design plant"
+    assert not [ln for ln in _run_lines(capsys) if note in ln]
+    lines = [ln for ln in _run_lines(capsys, "--driver", "sim://?scale_Kpp=0.9") if note in ln]
+    assert lines == [f"{note}: Kpp x0.9 (the bank is not redesigned for it)"]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[sim.scale]\nm = 1.2\n")
+    lines = [ln for ln in _run_lines(capsys, "--config", str(cfg), "--driver",
+                                     "sim://?scale_m=0.5") if note in ln]
+    assert lines == [f"{note}: m x0.6 (the bank is not redesigned for it)"]
+    redesign = "run: the bank is designed for this config's [plant], not Table 1's"
+    assert not [ln for ln in _run_lines(capsys, "--config", str(cfg)) if redesign in ln]
+    cfg.write_text("[plant]\nm = 1.4\n")
+    lines = _run_lines(capsys, "--config", str(cfg))
+    assert [ln for ln in lines if redesign in ln] and not [ln for ln in lines if note in ln]
+
+
+# --------------------------------------------------------------------------- spreads, seeds
+
+
+def test_default_spread_is_20_percent_uniform_on_all_but_g() -> None:
+    spreads = cp.parse_spreads(None)
+    assert list(spreads) == [n for n in cp.PLANT_NAMES if n != "g"]
+    assert set(spreads.values()) == {cp.Spread("uniform", 0.2)}
+    s = cp.parse_spreads(["all=normal:0.05", "Kpp=uniform:0.3", "l=fixed", "g=uniform:0.01"])
+    assert s["Kpp"] == cp.Spread("uniform", 0.3) and s["m"] == cp.Spread("normal", 0.05)
+    assert "l" not in s and s["g"] == cp.Spread("uniform", 0.01)
+
+
+@pytest.mark.parametrize("spec", ["m", "m=", "mass=uniform:0.1", "m=uniform:1.0",
+                                  "m=uniform:0", "m=normal:0.4", "m=uniform", "m=lognormal:0.1",
+                                  "m=uniform:x"])
+def test_bad_spread_is_one_line_naming_it(spec: str) -> None:
+    with pytest.raises(AeroRtError) as exc:
+        cp.parse_spreads([spec])
+    assert str(exc.value).startswith(f"--spread {spec!r}: expected PARAM=uniform:W")
+    assert "\n" not in str(exc.value)
+
+
+def test_draws_follow_their_distribution() -> None:
+    rng = np.random.default_rng(1)
+    u = np.array([cp.Spread("uniform", 0.2).draw(rng) for _ in range(4000)])
+    assert u.min() >= 0.8 and u.max() <= 1.2
+    assert u.min() < 0.81 and u.max() > 1.19 and abs(u.mean() - 1.0) < 0.01
+    assert abs(u.std() - 0.4 / math.sqrt(12)) < 0.005
+    n = np.array([cp.Spread("normal", 0.1).draw(rng) for _ in range(4000)])
+    assert n.min() >= 0.7 and n.max() <= 1.3
+    assert abs(n.mean() - 1.0) < 0.01 and abs(n.std() - 0.1) < 0.005
+
+
+def test_a_sample_depends_on_the_seed_and_its_index_only() -> None:
+    spreads = cp.parse_spreads(None)
+    a = [cp.draw_sample(7, i, spreads) for i in range(5)]
+    assert [cp.draw_sample(7, i, spreads) for i in range(3)] == a[:3]
+    assert len({seed for seed, _ in a}) == 5
+    assert cp.draw_sample(8, 0, spreads) != a[0]
+    # the i-th child of SeedSequence(seed).spawn: the same stream, whatever N
+    child = np.random.SeedSequence(7).spawn(5)[3]
+    assert child.spawn_key == np.random.SeedSequence(7, spawn_key=(3,)).spawn_key
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def test_nearest_rank_quantiles_rank_a_trip_worst() -> None:
+    xs = [3.0, 1.0, 2.0, math.inf]
+    assert cp.nearest_rank(xs, 50) == 2.0
+    assert cp.nearest_rank(xs, 90) == math.inf
+    assert cp.nearest_rank([5.0], 90) == 5.0
+    assert math.isnan(cp.nearest_rank([], 50))
+
+
+def _records(theta_deg: np.ndarray) -> np.ndarray:
+    """10 s of records: pitch reference -25 deg, then -20 deg from 5 s (two levels, so the
+    last is not cut short); yaw reference and yaw 0."""
+    rec = np.zeros(len(theta_deg), dtype=RECORD_DTYPE)
+    rec["t_s"] = np.arange(len(theta_deg)) * 0.02
+    rec["theta"] = np.radians(theta_deg)
+    rec["theta_ref"] = np.radians(np.where(rec["t_s"] < 5.0 - 1e-9, -25.0, -20.0))
+    return rec
+
+
+def _tracking() -> np.ndarray:
+    return np.concatenate([np.full(250, -25.0), np.full(250, -20.0)])
+
+
+def test_contact_and_max_pitch_count_after_lift_off_only() -> None:
+    q = 360.0 / CFG.sim.pitch_counts_per_rev
+    theta = _tracking()
+    theta[:50] = round(-60.0 / q) * q  # resting on the lower stop, as the sim reads it
+    f = cp.run_figures(_records(theta), None, CFG, 10.0, clean=True, fault=0)
+    assert not f["contact"] and f["bounded"] and f["clean"]
+    assert math.degrees(f["max_abs_pitch_rad"]) == pytest.approx(25.0)
+    hit = theta.copy()
+    hit[300] = round(60.0 / q) * q
+    f = cp.run_figures(_records(hit), None, CFG, 10.0, clean=True, fault=0)
+    assert f["contact"] and math.degrees(f["max_abs_pitch_rad"]) == pytest.approx(60.0, abs=q)
+    near = theta.copy()
+    near[300] = 59.0  # close, not at the stop
+    assert not cp.run_figures(_records(near), None, CFG, 10.0, clean=True, fault=0)["contact"]
+    tripped = cp.run_figures(_records(theta), None, CFG, 10.0, clean=False,
+                             fault=FAULT_PITCH_LIMIT)
+    assert tripped["contact"] and not tripped["bounded"]
+
+
+def test_bounded_is_5_deg_pitch_and_10_deg_yaw_at_level_ends() -> None:
+    def bounded(rec: np.ndarray) -> bool:
+        return bool(cp.run_figures(rec, None, CFG, 10.0, clean=True, fault=0)["bounded"])
+
+    theta = _tracking()
+    assert bounded(_records(theta))
+    theta[240:250] = -25.0 + 4.9  # the first level's last 0.2 s
+    assert bounded(_records(theta))
+    theta[245] = -25.0 + 5.1
+    assert not bounded(_records(theta))
+    rec = _records(_tracking())
+    rec["psi_ref"] = math.radians(9.5)  # yaw 9.5 deg off at every level's end
+    assert bounded(rec)
+    rec["psi_ref"] = math.radians(10.5)
+    assert not bounded(rec)
+    assert not cp.run_figures(_records(_tracking()), None, CFG, 10.0, clean=False,
+                              fault=0)["bounded"]
+    # yaw held for the whole run (one level, cut short): its error at the run's end counts
+    rec = _records(_tracking())
+    rec["psi"][-5:] = math.radians(11.0)
+    f = cp.run_figures(rec, None, CFG, 10.0, clean=True, fault=0)
+    assert not f["bounded"] and math.degrees(f["yaw_end_error_rad"]) == pytest.approx(11.0)
+
+
+def test_summary_counts_a_tripped_run_as_worst() -> None:
+    row = {"clean": True, "bounded": True, "contact": False, "pitch_iae_rad_s": 1.0,
+           "yaw_iae_rad_s": 2.0, "pitch_recovery_s": 1.0, "yaw_recovery_s": math.nan,
+           "max_abs_pitch_rad": 0.5, "factors": {"m": 1.0}}
+    trip = {**row, "clean": False, "bounded": False, "contact": True, "pitch_iae_rad_s": 0.1}
+    s = cp.summarize_kind([row, row, trip])
+    assert s["clean_pct"] == pytest.approx(200 / 3) and s["contact_pct"] == pytest.approx(100 / 3)
+    assert s["pitch_iae_rad_s"] == {"median": 1.0, "p90": math.inf, "max": math.inf}
+    assert s["pitch_recovery_s"] == {"median": 1.0, "p90": math.inf}
+    quiet = cp.summarize_kind([row, row, trip], disturbed=False)  # no push: no recovery
+    assert math.isnan(quiet["pitch_recovery_s"]["median"])
+    assert math.isnan(quiet["pitch_recovery_s"]["p90"])
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+def _csv_rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "samples.csv", encoding="utf-8", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--samples", "0"], "--samples '0': expected an integer >= 1"),
+    (["--samples", "many"], "--samples 'many': expected an integer >= 1"),
+    (["--workers", "0"], "--workers '0': expected an integer >= 1"),
+    (["--duration", "-1"], "--duration '-1': expected a number of seconds > 0"),
+    (["--controllers", "dnrc,mpc"], "--controllers 'dnrc,mpc': unknown controller kind 'mpc'"),
+    (["--spread", "m=wide"], "--spread 'm=wide': expected PARAM=uniform:W"),
+    (["--scheduler", "localhost:8786"], "--scheduler 'localhost:8786': expected tcp://HOST:PORT"),
+    (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], "--workers: not with --scheduler"),
+])
+def test_campaign_usage_errors_are_one_line_exit_2(argv: list[str], message: str,
+                                                    capsys: pytest.CaptureFixture[str],
+                                                    tmp_path: Path) -> None:
+    assert main(["campaign", "--out", str(tmp_path / "out"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aero-rt campaign: error: {message}")
+    assert err.count("\n") == 1
+
+
+def test_unreachable_scheduler_is_one_line_exit_2(capsys: pytest.CaptureFixture[str],
+                                                  tmp_path: Path) -> None:
+    addr = f"tcp://127.0.0.1:{_free_port()}"
+    assert main(["campaign", "--samples", "1", "--duration", "1", "--out", str(tmp_path),
+                 "--scheduler", addr, "--connect-timeout", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aero-rt campaign: error: --scheduler {addr}: cannot reach a Dask "
+                          "scheduler within 1 s")
+    assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize("kind", cp.KINDS)
+def test_every_available_kind_flies_a_campaign(kind: str, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    if not cp.kind_available(kind):
+        assert main(["campaign", "--controllers", kind, "--out", str(tmp_path)]) == 2
+        assert (f"controller kind {kind!r} is not available in this build"
+                in capsys.readouterr().err)
+        pytest.skip(f"controller kind {kind!r} is not in this build yet")
+    assert main(["campaign", "--samples", "1", "--duration", "6", "--controllers", kind,
+                 "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 0
+    table = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(f"| {kind} |")]
+    assert len(table) == 1 and table[0].split(" | ")[1] == "1"
+    assert (tmp_path / "banks" / f"{kind}.json").is_file()
+
+
+CAMPAIGN = ["campaign", "--samples", "3", "--duration", DURATION, "--seed", "5", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small campaign on one process (the reference the other executors must match)."""
+    out = tmp_path_factory.mktemp("serial")
+    assert main([*CAMPAIGN, "--workers", "1", "--out", str(out)]) == 0
+    return out
+
+
+def test_campaign_writes_its_files(serial: Path) -> None:
+    assert (serial / "iae.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = _csv_rows(serial)
+    assert [(r["index"], r["controller"]) for r in rows] == [("0", "dnrc"), ("1", "dnrc"),
+                                                             ("2", "dnrc")]
+    assert all(r["clean"] == "1" for r in rows)
+    assert "| dnrc | 3 |" in (serial / "table.md").read_text()
+    text = (serial / "campaign.json").read_text()
+    assert str(serial) not in text  # no output-directory path: identical wherever written
+    assert "timing" not in text and "elapsed" not in text
+
+
+def test_pool_and_dask_cluster_write_the_same_json(serial: Path, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    reference = (serial / "campaign.json").read_bytes()
+    pool = tmp_path / "pool"
+    assert main([*CAMPAIGN, "--workers", "2", "--out", str(pool)]) == 0
+    assert (pool / "campaign.json").read_bytes() == reference
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  protocol="tcp", host="127.0.0.1", dashboard_address=None
+                                  ) as cluster:
+        dask_out = tmp_path / "dask"
+        assert main([*CAMPAIGN, "--scheduler", cluster.scheduler_address, "--out",
+                     str(dask_out)]) == 0
+    assert (dask_out / "campaign.json").read_bytes() == reference
+
+
+def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(serial: Path,
+                                                               tmp_path: Path) -> None:
+    rows = _csv_rows(serial)
+    row = rows[1]
+    argv = shlex.split(row["command"])
+    assert argv[:2] == ["aero-rt", "run"]
+    rec_path, twin_path = tmp_path / "run.csv", tmp_path / "twin.csv"
+    assert main([*argv[1:], "--quiet", "--record", str(rec_path)]) == (0 if row["clean"] == "1"
+                                                                      else 1)
+    i = argv.index("--disturb")
+    twin_argv = [*argv[1:i], "--disturb", "none", *argv[i + 2:]]
+    assert main([*twin_argv, "--quiet", "--record", str(twin_path)]) == 0
+    rec = read_record(rec_path)
+    fault = int(np.bitwise_or.reduce(rec["fault"]))
+    f = cp.run_figures(rec, read_record(twin_path), CFG, float(DURATION),
+                       clean=row["clean"] == "1", fault=fault)
+    for key in ("bounded", "contact"):
+        assert int(f[key]) == int(row[key]), key
+    # the record CSV keeps 10 significant digits: equal to that precision
+    for column, key, k in cp.CSV_FIGURES:
+        assert float(row[column]) == pytest.approx(f[key] * k, rel=1e-8, abs=1e-9), column
+    assert float(row["pitch_recovery_s"]) > 0  # the push did move it: a real comparison
+
+
+def test_interrupted_campaign_resumes_to_the_same_json(serial: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resume"
+    seen: list[int] = []
+
+    def interrupt(row: dict[str, Any]) -> None:
+        seen.append(row["index"])
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    camp = _campaign(out)
+    with pytest.raises(KeyboardInterrupt):
+        cp.run_campaign(camp, progress=None, on_row=interrupt)
+    lines = (out / "samples.jsonl").read_text().splitlines()
+    assert len(lines) == 3  # the manifest and two finished runs
+    with open(out / "samples.jsonl", "a", encoding="utf-8") as fh:
+        fh.write('{"index": 2, "controller": "dn')  # torn by the interrupt
+    seen.clear()
+    camp = _campaign(out)
+    rows = cp.run_campaign(camp, progress=None, on_row=interrupt)
+    assert seen == [2]  # only the unfinished sample ran
+    cp.write_outputs(camp, rows)
+    assert (out / "campaign.json").read_bytes() == (serial / "campaign.json").read_bytes()
+    other = _campaign(out, seed=6)
+    with pytest.raises(AeroRtError, match=r"holds a campaign with other settings \(differs in "
+                                          r"seed\); use another --out, or --fresh"):
+        cp.run_campaign(other, progress=None)
+
+
+def _campaign(out: Path, seed: int = 5) -> cp.Campaign:
+    return cp.Campaign(cfg=CFG, samples=3, seed=seed, kinds=("dnrc",),
+                       spreads=cp.parse_spreads(None), profile_name="paper",
+                       disturb=("17,pitch_torque,-3,0.5",), duration_s=float(DURATION),
+                       out_dir=out)
