@@ -35,7 +35,9 @@ end-stop contact
     arms), a measured pitch at or beyond the ``[sim] pitch_limit_deg`` stops (within half
     an encoder count), or a trip for the pitch soft limit.
 max ``|pitch|``
-    The largest measured ``|theta|`` after lift-off.
+    The largest measured ``|theta|`` from the first tick at which the pitch reaches its
+    reference (``theta - theta_ref`` changes sign: the climb from the rest on the stop is
+    left out); ``nan`` when it never does.
 
 Aggregates (:func:`summarize_kind`) are nearest-rank quantiles (always an observed
 value) over every sample; a tripped run ranks worst (``inf``) in IAE and recovery.
@@ -356,6 +358,12 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
     stop = math.radians(cfg.sim.pitch_limit_deg)
     half_count = math.pi / cfg.sim.pitch_counts_per_rev
     contact = bool(np.any(flying >= stop - half_count)) or bool(fault & FAULT_PITCH_LIMIT)
+    # max |pitch| once the pitch has first reached its reference (the climb from the rest
+    # on the stop left out): the first sign change of theta - theta_ref
+    err = rec["theta"] - rec["theta_ref"]
+    reached = np.flatnonzero(np.sign(err) != np.sign(err[0])) if len(err) else err[:0]
+    start = 0 if len(err) and err[0] == 0.0 else (int(reached[0]) if reached.size else len(err))
+    tracking = theta[start:]
     p, y = summary["pitch"], summary["yaw"]
     p_end, y_end = _end_error(p), _end_error(y)
     bounded = (clean and p_end <= math.radians(BOUNDED_PITCH_DEG)
@@ -370,7 +378,7 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
         "yaw_end_error_rad": y_end,
         "pitch_recovery_s": p.recovery_s,
         "yaw_recovery_s": y.recovery_s,
-        "max_abs_pitch_rad": float(flying.max()) if flying.size else math.nan,
+        "max_abs_pitch_rad": float(tracking.max()) if tracking.size else math.nan,
     }
 
 

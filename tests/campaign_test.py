@@ -186,9 +186,14 @@ def test_contact_and_max_pitch_count_after_lift_off_only() -> None:
     q = 360.0 / CFG.sim.pitch_counts_per_rev
     theta = _tracking()
     theta[:50] = round(-60.0 / q) * q  # resting on the lower stop, as the sim reads it
+    theta[50:100] = np.linspace(-59.0, -25.5, 50)  # the climb to the first reference
     f = cp.run_figures(_records(theta), None, CFG, 10.0, clean=True, fault=0)
     assert not f["contact"] and f["bounded"] and f["clean"]
-    assert math.degrees(f["max_abs_pitch_rad"]) == pytest.approx(25.0)
+    assert math.degrees(f["max_abs_pitch_rad"]) == pytest.approx(25.0)  # the climb left out
+    over = theta.copy()
+    over[150] = -31.0  # overshoot below the reference, once it was reached
+    f = cp.run_figures(_records(over), None, CFG, 10.0, clean=True, fault=0)
+    assert math.degrees(f["max_abs_pitch_rad"]) == pytest.approx(31.0)
     hit = theta.copy()
     hit[300] = round(60.0 / q) * q
     f = cp.run_figures(_records(hit), None, CFG, 10.0, clean=True, fault=0)
