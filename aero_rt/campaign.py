@@ -287,10 +287,19 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     from controllers.bankfile import ensure_bank, load_bank, save_bank
 
     period_s = cfg.loop.period_s
-    if kind == "dnrc":  # the default bank: ensure_bank's cache, keyed on the design hash
+    if kind not in KINDS:
+        raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
+                          f"{', '.join(KINDS)}")
+    if hasattr(cfg.design, "method"):  # the kind is a design setting: ensure_bank caches it
+        kcfg = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, method=kind))
+        data = dict(load_bank(ensure_bank(kcfg), expected_period_s=period_s).data)
+    elif kind == "dnrc":  # the default bank: ensure_bank's cache, keyed on the design hash
         data = dict(load_bank(ensure_bank(cfg), expected_period_s=period_s).data)
     else:
         data = _design(cfg, kind)
+    if data.get("kind", "dnrc") != kind:
+        raise AeroRtError(f"controller kind {kind!r}: the design gave a bank of kind "
+                          f"{data.get('kind')!r}")
     path = out_dir / "banks" / f"{kind}.json"
     old = None
     if path.is_file():
@@ -572,7 +581,7 @@ class Campaign:
     def manifest(self) -> dict[str, Any]:
         """What a journal's rows depend on (not ``samples`` nor ``kinds``: those extend)."""
         from aero_rt.config import config_to_dict
-        from controllers.design import canonical_json
+        from controllers.bankfile import canonical_json
 
         cfg_hash = hashlib.sha256(canonical_json(config_to_dict(self.cfg)).encode()).hexdigest()
         return {

@@ -88,11 +88,23 @@ class AeroNodes:
         Counting direction (``1`` or ``-1``).
     base_id, core_id : int
         Module IDs to answer with (772, 775; change them to test the ID check).
+    stuck_pitch_after_s : float, optional
+        A stuck pitch encoder: its counter stops this long after the first transfer
+        (presets still apply).
     """
 
     def __init__(self, sim: SimDriver, pitch_cpr: int = 2048, yaw_cpr: int = 4096,
                  pitch_sign: int = 1, yaw_sign: int = 1, base_id: int = BASE_MODULE_ID,
-                 core_id: int = CORE_MODULE_ID) -> None:
+                 core_id: int = CORE_MODULE_ID, stuck_pitch_after_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if stuck_pitch_after_s is not None and not (math.isfinite(stuck_pitch_after_s)
+                                                    and stuck_pitch_after_s >= 0.0):
+            raise ValueError(f"stuck_pitch_after_s {stuck_pitch_after_s!r}: expected a time "
+                             ">= 0 s")
+        self.stuck_pitch_after_s = stuck_pitch_after_s
+        self._clock = clock
+        self._t_first: float | None = None
+        self._stuck: int | None = None
         self.sim = sim
         self.cpr = (pitch_cpr, yaw_cpr)
         self.signs = (pitch_sign, yaw_sign)
@@ -115,6 +127,12 @@ class AeroNodes:
         self.frames += 1
         m = self.sim.read()
         pitch, yaw = self._true_counts(m)
+        if self.stuck_pitch_after_s is not None:
+            now = self._clock()
+            self._t_first = now if self._t_first is None else self._t_first
+            if now - self._t_first >= self.stuck_pitch_after_s:
+                self._stuck = pitch if self._stuck is None else self._stuck
+                pitch = self._stuck
         true = (0, 0, pitch, yaw)
         for ch, count in cmd.encoder_preset.items():
             self._offset[ch] = count - true[ch]
@@ -142,6 +160,11 @@ class AeroNodes:
             sim.write(v_pitch, v_yaw)
         else:
             sim.deactivate()
+
+    def power_on(self) -> None:
+        """The panel restarts: every encoder counter reads 0 again (presets lost)."""
+        pitch, yaw = self._true_counts(self.sim.read())
+        self._offset = [0, 0, -pitch, -yaw]
 
     def advance(self) -> None:
         """Let the simulated plant catch up with the clock (no frame exchanged)."""
@@ -247,6 +270,13 @@ class BridgeEmulator:
     def served_s(self) -> float | None:
         """Time since the first valid host message, s (``None`` before it)."""
         return None if self._t_first is None else self._clock() - self._t_first
+
+    def reset(self) -> None:
+        """The bridge reboots (a brown-out, its reset button): its microsecond clock starts
+        again at 0 and the panel's encoder counters at 0, the host's presets lost."""
+        self._t0 = self._clock()
+        self._t_us_start = 0
+        self.nodes.power_on()
 
     def stall(self) -> None:
         """Stop answering from now on (the port stays open)."""

@@ -44,7 +44,8 @@ def test_plant_scale_has_one_factor_per_table1_parameter() -> None:
 
 
 @pytest.mark.parametrize(("text", "message"), [
-    ("[sim.scale]\nm = -1.0\n", "config key 'sim.scale.m': expected a number > 0, got -1.0"),
+    ("[sim.scale]\nm = -1.0\n",
+     "config key 'sim.scale.m': expected a number > 0 and <= 1000, got -1.0"),
     ("[sim.scale]\nmass = 1.1\n", "config key 'sim.scale.mass': unknown key in [sim.scale]"),
     ("[sim.scale]\nJp = 'x'\n", "config key 'sim.scale.Jp': expected a number, got 'x'"),
 ])

@@ -9,6 +9,9 @@ import argparse
 import contextlib
 import functools
 import math
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,6 +28,7 @@ from aero_rt import cli
 from aero_rt.commands import inject
 from aero_rt.control import (
     COMMANDS,
+    HANDSHAKE_IVL_MS,
     MAX_REQUEST_BYTES,
     ControlError,
     ControlServer,
@@ -127,7 +131,7 @@ BAD = [
      r"'duration_s' expected a number in \(0, 5\]"),
     ({"cmd": "disturb", "kind": "yaw_torque", "amplitude": 1, "duration_s": 6},
      r"'duration_s' expected a number in \(0, 5\]"),
-    ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 9}, r"in \[-5, 5\]"),
+    ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 60}, r"in \[-50, 50\]"),
     ({"cmd": "disturb", "kind": "pitch_kick", "amplitude": 1, "duration_s": 0.3},
      "expected 0 or absent for a pitch_kick"),
     ({"cmd": "reference", "mode": "set"}, "got neither"),
@@ -524,3 +528,110 @@ def test_fuzz_multi_frame_requests_get_an_error_reply_and_change_nothing(
 ) -> None:
     assume(frames[0] != b"" or len(frames) > 2)  # [b"", payload] is a valid REQ envelope
     _assert_refused(frames)
+
+
+def test_a_junk_file_in_authorized_clients_is_skipped_with_a_warning_and_good_keys_kept(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    good = generate_keys(tmp_path / "keys")
+    auth = good["authorized"]
+    (auth / "junk.key").write_bytes(bytes(range(256)))
+    (auth / "truncated.key").write_text(
+        (auth / "client.key").read_text(encoding="utf-8")[:60], encoding="utf-8")
+    (auth / "notes.txt").write_text("not a key file: ignored", encoding="utf-8")
+    handler = Handler()
+    with caplog.at_level("WARNING", logger="aero_rt.control"), \
+            ControlServer("tcp://0.0.0.0:0", handler, curve_dir=tmp_path / "keys") as server:
+        assert sorted(p.name for p, _why in server.skipped_keys) == ["junk.key", "truncated.key"]
+        port = server.last_endpoint.rsplit(":", 1)[1]
+        pub, sec = zmq.auth.load_certificate(good["client_secret"])
+        srv, _ = zmq.auth.load_certificate(good["server_public"])
+        client = _dealer(f"tcp://127.0.0.1:{port}", curve_publickey=pub, curve_secretkey=sec,
+                         curve_serverkey=srv)
+        assert _exchange(server, client, [msgpack.packb({"cmd": "status"})],
+                         timeout_s=2.0) == {"ok": True, "cmd": "status"}
+        client.close()
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 2
+    assert any(str(auth / "junk.key") in w for w in warned)
+    assert any(str(auth / "truncated.key") in w for w in warned)
+
+
+def test_authorized_clients_with_no_good_key_is_one_clear_line(tmp_path: Path) -> None:
+    keys = generate_keys(tmp_path / "keys")
+    (keys["authorized"] / "client.key").write_bytes(b"\x00junk")
+    with pytest.raises(ControlError, match=r"no valid client public key .*1 skipped, e\.g\. "
+                                           r"client\.key") as info:
+        ControlServer("tcp://0.0.0.0:0", Handler(), curve_dir=tmp_path / "keys")
+    assert "\n" not in str(info.value)
+
+
+def test_a_reply_to_a_client_that_left_is_counted_not_lost_silently() -> None:
+    """ROUTER_MANDATORY: the reply to a client that disconnected between its request and
+    the loop's poll raises EHOSTUNREACH instead of vanishing, and is counted."""
+    handler = Handler()
+    with ControlServer("tcp://127.0.0.1:0", handler) as server:
+        client = _dealer(server.last_endpoint)
+        assert _exchange(server, client, [msgpack.packb({"cmd": "status"})]) == {
+            "ok": True, "cmd": "status"}
+        client.send(msgpack.packb({"cmd": "status"}))
+        sock = server._sock
+        assert sock is not None
+        assert sock.poll(2000, zmq.POLLIN)  # the request is queued in the server
+        client.close()
+        time.sleep(0.2)  # the disconnect reaches the server's I/O thread
+        assert server.poll() == 1
+        assert handler.calls == [{"cmd": "status"}] * 2
+        assert server.reply_drops == 1
+        assert server.reply_drops_by_cause == {"client gone": 1, "queue full": 0}
+
+
+_IDLE_SERVER = """
+import resource, sys, time
+resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]), int(sys.argv[2])))
+from aero_rt.control import ControlServer
+srv = ControlServer("tcp://127.0.0.1:0", lambda c: {"ok": True, "cmd": c["cmd"]})
+print(srv.last_endpoint, srv.open_file_limit, flush=True)
+end = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < end:  # the loop's call, at 50 Hz
+    srv.poll()
+    time.sleep(0.02)
+srv.close()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("soft", "hard", "limit_after", "wait_s"), [
+    # the soft limit is raised to the hard one: served at once
+    (256, 4096, 4096, 2.0),
+    # no room to raise it: idle connections are closed after the handshake interval
+    (256, 256, 256, 2.0 * HANDSHAKE_IVL_MS / 1000.0),
+])
+def test_idle_connections_past_the_open_file_limit_do_not_block_status(
+    soft: int, hard: int, limit_after: int, wait_s: float
+) -> None:
+    """300 real idle TCP connections (connected, never a byte sent) against a server whose
+    soft open-file limit is 256, held while a status request is sent. Before, ZeroMQ could
+    not accept anything more (EMFILE) and the request got no reply for as long as they
+    were held (30 s at least: ZeroMQ's default handshake interval)."""
+    server = subprocess.Popen(
+        [sys.executable, "-c", _IDLE_SERVER, str(soft), str(hard), "20"],
+        stdout=subprocess.PIPE, text=True)
+    idle: list[socket.socket] = []
+    try:
+        assert server.stdout is not None
+        endpoint, limit = server.stdout.readline().split()
+        assert int(limit) == limit_after
+        port = int(endpoint.rsplit(":", 1)[1])
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(300)]
+        t0 = time.monotonic()
+        reply = send_request(endpoint, {"cmd": "status"}, timeout_s=wait_s)
+        assert reply == {"ok": True, "cmd": "status"}
+        assert time.monotonic() - t0 <= wait_s
+        # the idle connections are still open on this side: they were held throughout
+        assert all(s.fileno() >= 0 for s in idle)
+    finally:
+        for s in idle:
+            s.close()
+        server.kill()
+        server.wait()

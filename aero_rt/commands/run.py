@@ -3,7 +3,9 @@
 With no arguments: the sim device in real time, the paper's bank (designed and cached on
 first use), the paper-like profile, a manual-push-like pitch disturbance part-way through,
 30 s; a live one-line status, then the tracking and timing summary. Exit code 0 when the
-run ended cleanly, 1 when it tripped (the reason is printed), 2 for usage/config errors.
+run ended cleanly (its duration, or an operator's orderly stop: Ctrl-C, SIGTERM, any stop
+signal, ``aero-rt inject stop``), 1 when it tripped (the reason is printed), 2 for
+usage/config errors.
 """
 
 from __future__ import annotations
@@ -149,13 +151,14 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
 
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
     """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
+    from aero_rt.config import check_duration
     from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = _config(args)
     period_s = cfg.loop.period_s  # the config loader checks it equals design.period_s
-    duration = args.duration if args.duration is not None else cfg.loop.duration_s
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise AeroRtError(f"--duration {duration}: expected a number of seconds > 0")
+    duration = cfg.loop.duration_s
+    if args.duration is not None:
+        duration = check_duration(args.duration, period_s, f"--duration {args.duration}")
     profile = make_profile(args.profile)
     lim = cfg.safety.pitch_soft_limit_deg
     if math.degrees(profile.max_abs_theta) >= lim:
@@ -181,6 +184,50 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+class _Output:
+    """stdout that cannot end the run: once its reader is gone (a closed pipe: EPIPE, the
+    interpreter ignores SIGPIPE; a terminal hung up: EIO) the output is dropped, and
+    stdout is pointed at /dev/null so the interpreter's own flush at exit cannot fail."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return int(self.stream.write(text))
+            except OSError:
+                self._drop()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except OSError:
+                self._drop()
+
+    def _drop(self) -> None:
+        import os
+
+        self.broken = True
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self.stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):  # not a real file: nothing to flush
+            pass
+
+
+def _record_rows(recorder: Any, result: Any) -> str:
+    """The rows the record file holds, and why any are missing (a full disk)."""
+    if recorder.error:
+        return (f"{recorder.rows} rows; {recorder.error}, the last "
+                f"{result.ticks - recorder.rows} rows are not in it")
+    return f"{recorder.rows} rows"
+
+
 class _Status:
     """The live one-line status (carriage return), called a few times a second."""
 
@@ -204,7 +251,10 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any,
 
     rec = result.records
     print(file=out)
-    if result.clean:
+    if result.clean and result.operator_stop:
+        print(f"run: stopped (orderly ramp-down): {result.reason}, {result.ticks} ticks",
+              file=out)
+    elif result.clean:
         print(f"run: ended cleanly ({result.reason}), {result.ticks} ticks", file=out)
     else:
         print(f"run: TRIPPED: {result.reason} [fault: {describe_fault(result.fault)}]", file=out)
@@ -282,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
-    out = sys.stdout
+    out = _Output(sys.stdout)
     plan = build_run(args)
     cfg = plan["cfg"]
     driver = open_driver(
@@ -300,7 +350,13 @@ def run(args: argparse.Namespace) -> int:
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
     supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
-    recorder = CsvRecorder(args.record) if args.record else None
+    try:
+        recorder = CsvRecorder(args.record) if args.record else None
+    except OSError as exc:  # e.g. the header's flush on a disk that is already full
+        raise AeroRtError(
+            f"--record {args.record}: cannot be written ({exc.strerror}); expected a writable "
+            "file on a disk with free space"
+        ) from None
     publisher = control = None
     resources: list[Any] = [r for r in (recorder,) if r is not None]
     rt_restore = False
@@ -324,6 +380,8 @@ def run(args: argparse.Namespace) -> int:
                                         curve_dir=cfg.telemetry.curve_dir or None)
                 resources.append(control)
                 loop.publisher, loop.control = publisher, control
+            if recorder is not None:  # created only now: a failed start left the last record
+                recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
@@ -337,8 +395,9 @@ def run(args: argparse.Namespace) -> int:
             loop.clock = MonotonicClock(spin)
             dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
                              for d in disturbances) or "none"
-            print(f"run: {driver.describe()}, bank {bank_src} ({bank.n_points} points), "
-                  f"profile {args.profile}, {plan['duration_s']:g} s", file=out)
+            print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
+                  f"{bank.n_points} points), profile {args.profile}, "
+                  f"{plan['duration_s']:g} s", file=out)
             note = flown_plant_note(driver, bank_src)
             if note:
                 print(f"run: {note}", file=out)
@@ -360,10 +419,20 @@ def run(args: argparse.Namespace) -> int:
             r.close()
     _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
     if publisher is not None:
-        print(f"run: telemetry: {publisher.sent} messages sent, {publisher.drops} dropped "
-              "(queue full: a slow subscriber)", file=out)
+        c = publisher.counts()
+        print(f"run: telemetry: {c['sent']} messages published, {publisher.drops} dropped for a "
+              f"subscriber ({c['dropped_slow']} at a full queue: a slow subscriber, "
+              f"{c['dropped_gone']} queued for one that left, {c['dropped_at_close']} discarded "
+              f"at close; {c['in_kernel_at_close']} more were still in the kernel at close), "
+              f"{c['no_subscriber']} with no subscriber", file=out)
+    if control is not None:
+        print(f"run: control: {control.served} requests served, {control.rejected} refused, "
+              f"{control.reply_drops} replies dropped", file=out)
     if args.record:
-        print(f"run: record {args.record} ({result.ticks} rows)", file=out)
+        print(f"run: record {args.record} ({_record_rows(recorder, result)})", file=out)
+    if result.ref_clamped:
+        print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
+              file=out)
     if result.exception is not None and getattr(args, "debug", False):
         raise result.exception
     return result.exit_code
