@@ -275,9 +275,11 @@ def _design(cfg: Any, kind: str) -> dict[str, Any]:
 def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Path]:
     """Design (or take from the cache) the bank of ``kind`` for the nominal ``[plant]``.
 
-    The DNRC comes from :func:`controllers.bankfile.ensure_bank`'s cache; every bank is
-    written to ``out_dir/banks/KIND.json`` (rewritten only when its content changed), the
-    file the replay commands point at.
+    Every kind comes from :func:`controllers.bankfile.ensure_bank`'s cache with ``[design]
+    method`` set to the kind (a build without kinds: the DNRC from the cache, the others
+    from :func:`_design`, which refuses them). Every bank is written to
+    ``out_dir/banks/KIND.json`` (rewritten only when its content changed), the file the
+    replay commands point at.
 
     Returns
     -------

@@ -64,19 +64,22 @@ def main(argv: list[str] | None = None) -> None:
         banks = {k: cp.design_kind(camp.cfg, k, camp.out_dir)[0] for k in kinds}
         ctx = cp.CampaignContext(camp.cfg, banks, cp._profile("paper"),
                                  tuple(cp._disturbances(camp.disturb)), DURATION_S)
-        cpu, wall = [], []
+        cpu: dict[str, list[float]] = {k: [] for k in kinds}
+        wall: dict[str, list[float]] = {k: [] for k in kinds}
         for task in camp.tasks():
             c0, w0 = time.process_time(), time.perf_counter()
             cp.run_task(ctx, task)
-            cpu.append(time.process_time() - c0)
-            wall.append(time.perf_counter() - w0)
-        per_cpu, per_wall = statistics.median(cpu), statistics.median(wall)
-        print(f"one run (a 60 s flight and its undisturbed twin), one process, median of "
-              f"{len(cpu)}: {per_cpu * 1e3:.0f} ms CPU, {per_wall * 1e3:.0f} ms wall "
-              f"(min {min(wall) * 1e3:.0f}, max {max(wall) * 1e3:.0f} ms wall)")
+            cpu[task.kind].append(time.process_time() - c0)
+            wall[task.kind].append(time.perf_counter() - w0)
+        for k in kinds:
+            c, w = statistics.median(cpu[k]), statistics.median(wall[k])
+            print(f"one {k} run (a 60 s flight and its undisturbed twin), one process, median "
+                  f"of {len(cpu[k])}: {c * 1e3:.0f} ms CPU, {w * 1e3:.0f} ms wall (min "
+                  f"{min(wall[k]) * 1e3:.0f}, max {max(wall[k]) * 1e3:.0f} ms wall)")
+        per_cpu = statistics.mean(statistics.median(cpu[k]) for k in kinds)
         ideal = args.samples * TARGET_KINDS * per_cpu / workers
-        print(f"ideal for {args.samples} x {TARGET_KINDS} kinds on {workers} workers (CPU per "
-              f"run x runs / workers): {ideal:.1f} s")
+        print(f"ideal for {args.samples} x {TARGET_KINDS} kinds on {workers} workers (mean CPU "
+              f"per run x runs / workers): {ideal:.1f} s")
         # the whole campaign on the process pool
         camp = _campaign(Path(tmp) / "pool", args.samples, kinds)
         w0 = time.perf_counter()

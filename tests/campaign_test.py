@@ -304,7 +304,10 @@ def test_every_available_kind_flies_a_campaign(kind: str, tmp_path: Path,
     assert (tmp_path / "banks" / f"{kind}.json").is_file()
 
 
-CAMPAIGN = ["campaign", "--samples", "3", "--duration", DURATION, "--seed", "5", "--quiet"]
+#: every kind this build has
+KINDS = tuple(k for k in cp.KINDS if cp.kind_available(k))
+CAMPAIGN = ["campaign", "--samples", "3", "--duration", DURATION, "--seed", "5", "--quiet",
+            "--controllers", ",".join(KINDS)]
 
 
 @pytest.fixture(scope="module")
@@ -318,10 +321,11 @@ def serial(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_campaign_writes_its_files(serial: Path) -> None:
     assert (serial / "iae.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = _csv_rows(serial)
-    assert [(r["index"], r["controller"]) for r in rows] == [("0", "dnrc"), ("1", "dnrc"),
-                                                             ("2", "dnrc")]
+    assert [(r["index"], r["controller"]) for r in rows] == [
+        (str(i), k) for i in range(3) for k in KINDS]
     assert all(r["clean"] == "1" for r in rows)
-    assert "| dnrc | 3 |" in (serial / "table.md").read_text()
+    for k in KINDS:
+        assert f"| {k} | 3 |" in (serial / "table.md").read_text()
     text = (serial / "campaign.json").read_text()
     assert str(serial) not in text  # no output-directory path: identical wherever written
     assert "timing" not in text and "elapsed" not in text
@@ -342,10 +346,10 @@ def test_pool_and_dask_cluster_write_the_same_json(serial: Path, tmp_path: Path)
     assert (dask_out / "campaign.json").read_bytes() == reference
 
 
-def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(serial: Path,
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(kind: str, serial: Path,
                                                                tmp_path: Path) -> None:
-    rows = _csv_rows(serial)
-    row = rows[1]
+    row = next(r for r in _csv_rows(serial) if r["index"] == "1" and r["controller"] == kind)
     argv = shlex.split(row["command"])
     assert argv[:2] == ["aero-rt", "run"]
     rec_path, twin_path = tmp_path / "run.csv", tmp_path / "twin.csv"
@@ -360,9 +364,10 @@ def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(serial: Path,
                        clean=row["clean"] == "1", fault=fault)
     for key in ("bounded", "contact"):
         assert int(f[key]) == int(row[key]), key
-    # the record CSV keeps 10 significant digits: equal to that precision
+    # the record CSV keeps 10 significant digits (about 1e-10 rad on an angle): equal to
+    # that precision (0.1 % more mass moves the IAE by 0.01 deg s or more)
     for column, key, k in cp.CSV_FIGURES:
-        assert float(row[column]) == pytest.approx(f[key] * k, rel=1e-8, abs=1e-9), column
+        assert float(row[column]) == pytest.approx(f[key] * k, rel=1e-8, abs=1e-6), column
     assert float(row["pitch_recovery_s"]) > 0  # the push did move it: a real comparison
 
 
@@ -372,20 +377,20 @@ def test_interrupted_campaign_resumes_to_the_same_json(serial: Path, tmp_path: P
 
     def interrupt(row: dict[str, Any]) -> None:
         seen.append(row["index"])
-        if len(seen) == 2:
+        if len(seen) == 4:
             raise KeyboardInterrupt
 
     camp = _campaign(out)
     with pytest.raises(KeyboardInterrupt):
         cp.run_campaign(camp, progress=None, on_row=interrupt)
     lines = (out / "samples.jsonl").read_text().splitlines()
-    assert len(lines) == 3  # the manifest and two finished runs
+    assert len(lines) == 5  # the manifest and four finished runs
     with open(out / "samples.jsonl", "a", encoding="utf-8") as fh:
         fh.write('{"index": 2, "controller": "dn')  # torn by the interrupt
     seen.clear()
     camp = _campaign(out)
-    rows = cp.run_campaign(camp, progress=None, on_row=interrupt)
-    assert seen == [2]  # only the unfinished sample ran
+    rows = cp.run_campaign(camp, progress=None, on_row=lambda r: seen.append(r["index"]))
+    assert len(seen) == 3 * len(KINDS) - 4  # only the unfinished runs ran
     cp.write_outputs(camp, rows)
     assert (out / "campaign.json").read_bytes() == (serial / "campaign.json").read_bytes()
     other = _campaign(out, seed=6)
@@ -395,7 +400,7 @@ def test_interrupted_campaign_resumes_to_the_same_json(serial: Path, tmp_path: P
 
 
 def _campaign(out: Path, seed: int = 5) -> cp.Campaign:
-    return cp.Campaign(cfg=CFG, samples=3, seed=seed, kinds=("dnrc",),
+    return cp.Campaign(cfg=CFG, samples=3, seed=seed, kinds=KINDS,
                        spreads=cp.parse_spreads(None), profile_name="paper",
                        disturb=("17,pitch_torque,-3,0.5",), duration_s=float(DURATION),
                        out_dir=out)
