@@ -17,9 +17,9 @@ Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period p
 the loop never sleeps and takes its time from the device.
 
 Orderly stops (end of the duration, a ``stop`` command, a stop signal: SIGINT, SIGTERM,
-SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) ramp the voltages linearly to 0 over
-``safety.rampdown_s`` and then switch the amplifiers off; so does a record that can no
-longer be written (a trip). Other faults go to 0 V at once.
+SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) fade the controller out, its output
+scaled linearly to 0 over ``safety.rampdown_s``, and then switch the amplifiers off; so
+does a record that can no longer be written (a trip). Other faults go to 0 V at once.
 
 The pitch reference that reaches the controller is clamped, on every tick, to the soft
 limit ``+-safety.pitch_soft_limit_deg`` whatever composed it (profile, offset, step);
@@ -539,7 +539,6 @@ class ControlLoop:
         t_last = -self.period_s
         mode = _RUN
         ramp_left = 0
-        ramp_v0 = (0.0, 0.0)
         streak = 0
         sig_seen = 0
         prev_wake = 0
@@ -552,7 +551,7 @@ class ControlLoop:
                 sup.stopping(f"completed {n_grid * T * 1e-9:g} s")
                 if not self._can_ramp(last_applied):
                     break
-                mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                mode, ramp_left = _RAMP, self.ramp_ticks
                 self.n_run = i
             # ---- wait for deadline k (skip whole periods that already passed)
             deadline = t0 + k * T
@@ -631,27 +630,29 @@ class ControlLoop:
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError
-                        mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        mode, ramp_left = _RAMP, self.ramp_ticks
                         self.n_run = i
                 elif self._record_error and not sup.fault & FAULT_RECORD:
                     sup.trip(FAULT_RECORD, self._record_error)
                     if mode == _RUN:
                         if not self._can_ramp(last_applied):
                             raise _StopError
-                        mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                        mode, ramp_left = _RAMP, self.ramp_ticks
                         self.n_run = i
                 elif self._stop_requested and mode == _RUN:
                     stop_bits |= STOP_COMMAND
                     sup.operator(self._stop_requested, STOP_COMMAND)
                     if not self._can_ramp(last_applied):
                         raise _StopError
-                    mode, ramp_left, ramp_v0 = _RAMP, self.ramp_ticks, last_applied
+                    mode, ramp_left = _RAMP, self.ramp_ticks
                     self.n_run = i
                 # ---- guard on the measurement, on motion and on timing
                 fault = sup.check_measurement(theta, m.psi, m.t_s, limits=mode == _RUN,
                                               v_pitch=last_applied[0])
                 if not fault:
                     fault = sup.check_motion(t_s, theta, m.psi, last_applied[0], last_applied[1])
+                if not fault and mode == _RAMP and sup.settled:
+                    raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
                 if not fault and streak >= max_streak:
                     fault = sup.trip(
                         FAULT_OVERRUN, f"{streak} consecutive deadlines missed (limit {max_streak})"
@@ -670,9 +671,14 @@ class ControlLoop:
                         fault = sup.trip(FAULT_COMMAND, "controller output not finite")
                         raise _TripError
                 else:
+                    # the controller fades out: its output scaled down to 0 V, so that a
+                    # stop during a saturated climb does not hold the climb's voltage
+                    # (a frozen 24 V carried the nose past the soft limit)
                     frac = ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
-                    vp, vy = ramp_v0[0] * frac, ramp_v0[1] * frac
-                    bank.step(t_s, y, r)  # keep its clock and state consistent; output unused
+                    u = bank.step(t_s, y, r)
+                    vp, vy = float(u[0]) * frac, float(u[1]) * frac
+                    if not (math.isfinite(vp) and math.isfinite(vy)):
+                        vp = vy = 0.0
                 # ---- write
                 try:
                     applied = drv.write(vp, vy)
