@@ -275,7 +275,7 @@ def _design(cfg: Any, kind: str) -> dict[str, Any]:
 def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Path]:
     """Design (or take from the cache) the bank of ``kind`` for the nominal ``[plant]``.
 
-    Every kind comes from :func:`controllers.bankfile.ensure_bank`'s cache with ``[design]
+    Every kind comes from :func:`controllers.bankcache.ensure_bank`'s cache with ``[design]
     method`` set to the kind (a build without kinds: the DNRC from the cache, the others
     from :func:`_design`, which refuses them). Every bank is written to
     ``out_dir/banks/KIND.json`` (rewritten only when its content changed), the file the
@@ -286,7 +286,8 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     (dict, Path)
         The checked bank dict and its file.
     """
-    from controllers.bankfile import ensure_bank, load_bank, save_bank
+    from controllers.bankcache import ensure_bank
+    from controllers.bankfile import load_bank, save_bank
 
     period_s = cfg.loop.period_s
     if kind not in KINDS:

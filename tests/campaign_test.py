@@ -23,7 +23,7 @@ from aero_rt.model import PlantParams
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.recorder import read_record
 from aero_rt.safety import FAULT_PITCH_LIMIT
-from controllers.bankfile import ensure_bank
+from controllers.bankcache import ensure_bank
 from drivers.registry import open_driver
 
 CFG = load_config()
