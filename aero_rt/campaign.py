@@ -122,9 +122,10 @@ BOUNDED_TEXT = (f"bounded: a clean run with pitch within {BOUNDED_PITCH_DEG:g} d
 CONTACT_TEXT = ("end-stop contact: after lift-off, the measured pitch at the +-{stop:g} deg "
                 "stops at any tick, or a trip for the pitch soft limit (+-{soft:g} deg)")
 QUANTILE_TEXT = ("median / p90: nearest rank over all samples (an observed value); a tripped "
-                 "run ranks worst (\"trip\"; in recovery with the runs \"not back\" by the "
-                 "run's end); recovery: the pitch back within the 2 % band of an undisturbed "
-                 "twin run after the push")
+                 "run ranks worst (\"trip\"; in recovery it ranks with the runs \"not "
+                 "back\"); recovery: the pitch back, for good, within the 2 % band of an "
+                 "undisturbed twin run after the push, up to the end of the level after the "
+                 "disturbed one (aero_rt.metrics)")
 TUNING_TEXT = ("the LQR-I and PID baselines were tuned on the nominal scenario; the DNRC is "
                "the paper's design, untuned")
 DNRC_TEXT = "the DNRC is the paper's design, untuned"
