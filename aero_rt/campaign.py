@@ -692,7 +692,17 @@ def _constant(name: str) -> float:
 
 class Progress:
     """A progress bar on ``stream`` (a carriage-return line on a terminal; otherwise a line
-    per tenth)."""
+    per tenth).
+
+    Parameters
+    ----------
+    total : int
+        Runs in the campaign.
+    done : int
+        Runs already finished (resumed from the journal).
+    stream : text stream
+        Where it is written (standard error by default).
+    """
 
     def __init__(self, total: int, done: int, stream: TextIO = sys.stderr) -> None:
         self.total, self.done, self.stream = total, done, stream
