@@ -3,7 +3,7 @@
 A campaign draws ``N`` plants around ``[plant]`` (per-parameter spreads, see
 :func:`parse_spreads`), designs the bank of each controller kind ONCE for the nominal
 ``[plant]`` (never per sample), and flies every (sample, kind) pair in lockstep through
-:func:`aero_rt.commands.report.simulate`, the real :class:`~aero_rt.loop.ControlLoop` on
+:func:`aero_rt.scenario.simulate`, the real :class:`~aero_rt.loop.ControlLoop` on
 the simulated AERO, the code path of ``aero-rt run``. The sample's plant is what the
 simulator flies (the ``scale_<param>`` factors, on top of ``[sim.scale]``); the bank is
 never redesigned for it.
@@ -403,24 +403,30 @@ def _end_error(m: Any) -> float:
     return float(m.end_error)
 
 
+def _check_not_interrupted(result: Any) -> None:
+    """A run cut short by a stop signal (Ctrl-C: an orderly operator stop, or a second
+    signal's trip) is no result: raise instead of journaling it."""
+    from aero_rt.safety import FAULT_SIGNAL
+
+    if getattr(result, "operator_stop", False) or result.fault & FAULT_SIGNAL:
+        raise _InterruptedError("interrupted")
+
+
 def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
     """Fly one (sample, kind): the run and, when it has a push and ended cleanly, its
     undisturbed twin; returns the journal row (figures SI, see :func:`run_figures`)."""
-    from aero_rt.commands.report import simulate
-    from aero_rt.safety import FAULT_SIGNAL
+    from aero_rt.scenario import simulate
 
     cfg = ctx.cfg
     bank = ctx.banks[task.kind]
     scales = dict(task.factors)
     kw = {"seed": task.sim_seed, "noise_deg": cfg.sim.noise_std_deg, "scales": scales}
     res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances, **kw)
-    if res.fault & FAULT_SIGNAL:
-        raise _InterruptedError("interrupted")
+    _check_not_interrupted(res)
     twin = None
     if ctx.disturbances and res.clean:
         tw = simulate(cfg, bank, ctx.profile, ctx.duration_s, **kw)
-        if tw.fault & FAULT_SIGNAL:
-            raise _InterruptedError("interrupted")
+        _check_not_interrupted(tw)
         twin = tw.records
     row: dict[str, Any] = {"index": task.index, "controller": task.kind,
                            "bank_hash": bank.get("content_hash"), "sim_seed": task.sim_seed,
@@ -461,7 +467,7 @@ def _serial(ctx: CampaignContext, tasks: Sequence[Task]) -> Iterator[dict[str, A
 
 def _pool(ctx: CampaignContext, tasks: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
     mp = multiprocessing.get_context("forkserver")
-    mp.set_forkserver_preload(["aero_rt.campaign", "aero_rt.commands.report", "aero_rt.loop",
+    mp.set_forkserver_preload(["aero_rt.campaign", "aero_rt.scenario", "aero_rt.loop",
                                "controllers.bank", "drivers.sim"])
     ex = ProcessPoolExecutor(workers, mp_context=mp, initializer=_init_worker, initargs=(ctx,))
     pending: set[Future[dict[str, Any]]] = set()

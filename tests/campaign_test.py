@@ -404,3 +404,15 @@ def _campaign(out: Path, seed: int = 5) -> cp.Campaign:
                        spreads=cp.parse_spreads(None), profile_name="paper",
                        disturb=("17,pitch_torque,-3,0.5",), duration_s=float(DURATION),
                        out_dir=out)
+
+
+def test_a_run_stopped_by_a_signal_is_not_a_result() -> None:
+    from types import SimpleNamespace
+
+    from aero_rt.safety import FAULT_SIGNAL
+
+    cp._check_not_interrupted(SimpleNamespace(operator_stop=False, fault=0))
+    for stopped in (SimpleNamespace(operator_stop=True, fault=0),  # Ctrl-C: an orderly stop
+                    SimpleNamespace(operator_stop=False, fault=FAULT_SIGNAL)):  # a second one
+        with pytest.raises(cp._InterruptedError):
+            cp._check_not_interrupted(stopped)

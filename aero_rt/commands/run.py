@@ -20,7 +20,7 @@ from typing import Any
 from aero_rt.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
-           "run"]
+           "load_run_config", "run"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -32,6 +32,9 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
                    "designed and cached when missing)")
     p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
                    help="reference profile (default paper: Figure 6-like)")
+    p.add_argument("--rate-hz", type=float, metavar="HZ",
+                   help="loop rate (default: 1 / loop.period_s, 50 Hz); the bank is designed "
+                        "(or loaded) for that period, every watchdog and budget follows it")
     p.add_argument("--disturb", action="append", metavar="SPEC",
                    help="time,kind,amplitude,duration (kind pitch_torque|pitch_kick|yaw_torque); "
                    "repeatable; 'none' for no disturbance (default: one pitch push at 17 s)")
@@ -59,10 +62,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
-def _config(args: argparse.Namespace) -> Any:
-    from aero_rt.config import load_config
+def load_run_config(args: argparse.Namespace) -> Any:
+    """The config of ``--config`` at the rate of ``--rate-hz`` (one period for the run)."""
+    from aero_rt.config import MIN_PERIOD_S, load_config, with_period
 
     cfg = load_config(args.config)
+    rate = getattr(args, "rate_hz", None)
+    if rate is not None:
+        if not (math.isfinite(rate) and 1.0 <= rate <= 1.0 / MIN_PERIOD_S):
+            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from 1 to "
+                              f"{1.0 / MIN_PERIOD_S:g} Hz")
+        cfg = with_period(cfg, 1.0 / rate)
+    return cfg
+
+
+def _config(args: argparse.Namespace) -> Any:
+    cfg = load_run_config(args)
     bank = cfg.bank
     changes: dict[str, Any] = {}
     if args.no_bumpless:
@@ -300,7 +315,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     import numpy as np
 
     from aero_rt import metrics
-    from aero_rt.commands.report import simulate
+    from aero_rt.scenario import simulate
     from controllers.bankfile import load_bank
     from drivers.registry import open_driver
 
@@ -325,11 +340,10 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.loop import ControlLoop, MonotonicClock
+    from aero_rt.loop import MonotonicClock, build_loop
     from aero_rt.model import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
-    from aero_rt.safety import Supervisor
     from drivers.registry import open_driver
 
     out = _Output(sys.stdout)
@@ -349,7 +363,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"run: {driver.describe()} cannot inject disturbances; none scheduled", file=out)
         disturbances = []
     bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
-    supervisor = Supervisor(cfg.safety, cfg.loop.max_consecutive_misses)
     try:
         recorder = CsvRecorder(args.record) if args.record else None
     except OSError as exc:  # e.g. the header's flush on a disk that is already full
@@ -362,37 +375,40 @@ def run(args: argparse.Namespace) -> int:
     rt_restore = False
     try:
         with driver:
-            loop = ControlLoop(
-                driver, bank, plan["profile"], supervisor,
-                period_s=plan["period_s"], duration_s=plan["duration_s"],
-                recorder=recorder, disturbances=disturbances,
-                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
-            )
+            serve = None
             if not args.no_telemetry and cfg.telemetry.enabled:
                 from aero_rt.control import ControlServer
                 from aero_rt.telemetry import Publisher
 
                 publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm)
                 resources.append(publisher)
-                control = ControlServer(args.control or cfg.telemetry.control_endpoint,
-                                        loop.handle_command,
-                                        max_per_poll=cfg.telemetry.max_requests_per_tick,
-                                        curve_dir=cfg.telemetry.curve_dir or None)
-                resources.append(control)
-                loop.publisher, loop.control = publisher, control
+
+                def serve(handler: Any) -> Any:
+                    server = ControlServer(args.control or cfg.telemetry.control_endpoint,
+                                           handler,
+                                           max_per_poll=cfg.telemetry.max_requests_per_tick,
+                                           curve_dir=cfg.telemetry.curve_dir or None)
+                    resources.append(server)
+                    return server
+
+            loop = build_loop(
+                cfg, driver, bank, plan["profile"], duration_s=plan["duration_s"],
+                recorder=recorder, disturbances=disturbances, publisher=publisher,
+                control=serve,
+                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
+            )
+            control = loop.control
             if recorder is not None:  # created only now: a failed start left the last record
                 recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
             if driver.lockstep:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
-                loop.rt_policy = "lockstep"
+                policy = "lockstep"
             else:
                 rt, spin = apply_loop_policy(cfg.loop, plan["rt"])
                 rt_restore = True
                 policy_text = rt.describe() + (f", spin {spin} us" if spin else "")
-                loop.rt_policy = rt.policy
-            loop.extra["rt_policy"] = loop.rt_policy
-            loop.clock = MonotonicClock(spin)
+                policy = rt.policy
             dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
                              for d in disturbances) or "none"
             print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
@@ -411,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"run: telemetry {publisher.last_endpoint}, control {control.last_endpoint}",
                       file=out)
             out.flush()
-            result = loop.run()
+            result = loop.run(clock=MonotonicClock(spin), rt_policy=policy)
     finally:
         if rt_restore:
             restore()
