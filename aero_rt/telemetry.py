@@ -180,6 +180,8 @@ _MAX_IN_FRAME = 4096
 _MAX_READ = 4096
 #: A connection that has not finished its handshake after this long is closed, s.
 _HANDSHAKE_S = 5.0
+#: Subscriptions one subscriber may hold (a SUB sends one per topic it asked for).
+_MAX_SUBS = 64
 #: Connections accepted per publish at most.
 _MAX_ACCEPT = 8
 #: Messages handed to the kernel in one sendmsg call at most.
@@ -294,6 +296,9 @@ class Publisher:
         what a stalled subscriber holds beyond its queue: with the default 64 KiB, some 300
         messages (left to the kernel's autotuning it grew to 4 MB, 10 000 messages, 3 min
         at 50 Hz before the first drop). 0 leaves it to the kernel.
+    handshake_s : float
+        A connection that has not finished the ZeroMQ handshake within this long is
+        closed (counted in :attr:`bad_peers`): idle connections cannot hold descriptors.
     context : zmq.Context, optional
         Unused (the stream needs no ZeroMQ context); accepted for compatibility.
 
@@ -319,8 +324,8 @@ class Publisher:
         Messages published while no subscriber was subscribed (nobody to lose them).
     refused_connections, bad_peers : int
         Connections closed because :attr:`max_subscribers` were connected, and because
-        they did not follow the protocol (not a SUB, no handshake within 5 s, oversized
-        frames).
+        they did not follow the protocol (not a SUB, no handshake within 5 s, frames over
+        4 KiB, more than 64 subscriptions).
 
     Notes
     -----
@@ -339,6 +344,7 @@ class Publisher:
         *,
         max_subscribers: int = 32,
         sndbuf_bytes: int = 65536,
+        handshake_s: float = _HANDSHAKE_S,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         if isinstance(sndhwm, bool) or not isinstance(sndhwm, int) or not 1 <= sndhwm <= 100_000:
@@ -352,6 +358,7 @@ class Publisher:
         self.sndhwm = int(sndhwm)
         self.max_subscribers = int(max_subscribers)
         self.sndbuf_bytes = int(sndbuf_bytes)
+        self.handshake_s = float(handshake_s)
         self.sent = 0
         self.dropped_slow = 0
         self.dropped_gone = 0
@@ -411,6 +418,20 @@ class Publisher:
     def subscribers(self) -> int:
         """Subscribers connected and subscribed to :attr:`topic` now."""
         return sum(1 for p in self._peers.values() if self._wants(p))
+
+    def per_subscriber(self) -> list[dict[str, Any]]:
+        """Each connection now: its address, whether it is subscribed, its queue length
+        and the messages dropped for it at a full queue."""
+        out = []
+        for p in self._peers.values():
+            try:
+                host, port = p.sock.getpeername()[:2]
+                address = f"{host}:{port}"
+            except OSError:
+                address = "?"
+            out.append({"address": address, "subscribed": self._wants(p),
+                        "queued": len(p.queue), "dropped": p.dropped})
+        return out
 
     def counts(self) -> dict[str, int]:
         """Every counter by name, for the run summary."""
@@ -514,7 +535,7 @@ class Publisher:
             if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
                 self._read(peer)
         for peer in [p for p in self._peers.values()
-                     if not p.live and now - p.since > _HANDSHAKE_S]:
+                     if not p.live and now - p.since > self.handshake_s]:
             self.bad_peers += 1
             self._drop_peer(peer)
 
@@ -595,6 +616,8 @@ class Publisher:
             elif not peer.live:
                 return False  # a message before READY
             elif body[:1] == b"\x01":
+                if len(peer.subs) >= _MAX_SUBS:
+                    return False
                 peer.subs.append(body[1:])
             elif body[:1] == b"\x00" and body[1:] in peer.subs:
                 peer.subs.remove(body[1:])
@@ -612,6 +635,8 @@ class Publisher:
                 return False
             peer.live = True
         elif name == b"SUBSCRIBE":  # ZMTP 3.1 form
+            if len(peer.subs) >= _MAX_SUBS:
+                return False
             peer.subs.append(rest)
         elif name == b"CANCEL":
             if rest in peer.subs:
