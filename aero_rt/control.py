@@ -345,7 +345,8 @@ def raise_open_file_limit() -> tuple[int, int]:
     process. At a soft limit of 1024 (the usual default), about 1000 idle loopback
     connections exhausted it: ZeroMQ could no longer accept, and status requests went
     unanswered while they were held. The hard limit is usually far higher (systemd gives
-    services 524288). An unlimited hard limit raises the soft one to 1 048 576.
+    services 524288). The soft limit is raised to at most 1 048 576, also when the hard
+    limit is higher or unlimited.
 
     Returns
     -------
@@ -355,7 +356,8 @@ def raise_open_file_limit() -> tuple[int, int]:
     import resource
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+    # at most 2^20: some code still loops over every possible descriptor
+    target = min(hard, 1 << 20) if hard != resource.RLIM_INFINITY else 1 << 20
     if soft != resource.RLIM_INFINITY and soft < target:
         try:
             resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
