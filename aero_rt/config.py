@@ -507,12 +507,6 @@ def _cross_checks(cfg: Config) -> Config:
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
         )
-    if cfg.safety.pitch_soft_limit_deg >= cfg.sim.pitch_limit_deg:
-        raise ConfigError(
-            f"config key 'safety.pitch_soft_limit_deg': expected a limit below the simulated "
-            f"end stops, sim.pitch_limit_deg = {cfg.sim.pitch_limit_deg:g} deg (the stops would "
-            f"hold the pitch short of it: no trip), got {cfg.safety.pitch_soft_limit_deg:g}"
-        )
     period = cfg.loop.period_s
     check_duration(cfg.loop.duration_s, period, "config key 'loop.duration_s'")
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):

@@ -139,12 +139,12 @@ def test_qflex2_reply_budget_fits_a_tick_in_one_period(period_s: float, most_ms:
         open_driver("qflex2-serial:///dev/null?open_timeout_ms=1e9", period_s=period_s)
 
 
-def test_soft_limit_must_be_below_the_simulated_stops_too() -> None:
-    with pytest.raises(ConfigError, match=r"'safety.pitch_soft_limit_deg': expected a limit below "
-                       r"the simulated end stops, sim.pitch_limit_deg = 50 deg .*got 58"):
-        parse_config("[sim]\npitch_limit_deg = 50\n")
-    cfg = parse_config("[sim]\npitch_limit_deg = 50\n[safety]\npitch_soft_limit_deg = 48\n")
-    assert cfg.safety.pitch_soft_limit_deg == 48.0
+def test_simulated_stops_inside_the_soft_limit_are_a_held_pitch_not_a_config_error() -> None:
+    """A simulated (or emulated) AERO with its stops inside the soft limit is a rig whose
+    pitch is held short of it: the supervisor's motion rule trips it (a saturated motor
+    that does not move its axis), tests/plausibility_test.py, so the config is accepted."""
+    cfg = parse_config("[sim]\npitch_limit_deg = 10\n")
+    assert cfg.safety.pitch_soft_limit_deg == 58.0 and cfg.sim.pitch_limit_deg == 10.0
 
 
 def test_device_watchdog_bound_is_the_loops() -> None:
