@@ -206,6 +206,20 @@ class AeroDriver(ABC):
         self._clamped = False
         self.last_applied = (0.0, 0.0)
 
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_url(cls, parsed: Any, **context: Any) -> AeroDriver:
+        """Build (not open) the backend for a parsed URL (:func:`drivers.registry.open_driver`).
+
+        ``parsed`` is a :class:`drivers.registry.DriverURL` (scheme, target, options);
+        ``context`` the service's keywords: ``config`` (the validated
+        :class:`aero_rt.config.Config`), ``period_s``, ``voltage_limit``, ``seed``. A
+        backend refuses an option it does not know, and a value out of range, with one
+        line naming the URL, the option and what it expects.
+        """
+        raise NotImplementedError(f"{cls.__name__}: no from_url(); a driver registered under "
+                                  "the aero_rt.drivers entry points must define one")
+
     # ------------------------------------------------------------------ hooks
     @abstractmethod
     def _open(self) -> None:

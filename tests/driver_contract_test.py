@@ -383,3 +383,17 @@ def test_wire_error_count_is_a_never_decreasing_integer(make: Callable[[], AeroD
         d.deactivate()
     assert all(isinstance(n, int) and n >= 0 for n in seen)
     assert seen == sorted(seen)
+
+
+def test_every_registered_driver_defines_from_url() -> None:
+    """The contract declares ``from_url`` on the base class; every backend registered
+    under the ``aero_rt.drivers`` entry points overrides it."""
+    from drivers.base import AeroDriver
+    from drivers.registry import known_drivers
+
+    eps = known_drivers()
+    assert {"sim", "quanser-hil", "qflex2-serial", "qflex2-hid"} <= set(eps)
+    for name, ep in eps.items():
+        cls = ep.load()
+        assert issubclass(cls, AeroDriver), name
+        assert cls.from_url.__func__ is not AeroDriver.from_url.__func__, name
