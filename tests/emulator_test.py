@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 from drivers.base import DriverState
@@ -417,19 +418,8 @@ def test_hid_crc_faults_counted(fake_hid: BridgeEmulator) -> None:
 # --------------------------------------------------------------------------- aero-rt emulate
 
 
-def _start_emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "aero_rt", "emulate", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line.startswith("aero-rt emulate: emulated AERO on /dev/"), line
-    return proc, line.split(" on ", 1)[1].split()[0]
-
-
 def test_emulate_command_serves_prints_path_and_stops_on_sigint() -> None:
-    proc, path = _start_emulate("--seed", "3")
+    proc, path = start_emulator("--seed", "3")
     try:
         with open_driver(f"qflex2-serial://{path}") as drv:
             drv.activate()
@@ -444,7 +434,7 @@ def test_emulate_command_serves_prints_path_and_stops_on_sigint() -> None:
 
 
 def test_emulate_command_vanish_after() -> None:
-    proc, path = _start_emulate("--vanish-after", "0.5")
+    proc, path = start_emulator("--vanish-after", "0.5")
     try:
         drv = open_driver(f"qflex2-serial://{path}")
         drv.open()
@@ -491,10 +481,6 @@ def _record(path: Path) -> Any:
     return np.genfromtxt(path, delimiter=",", names=True)
 
 
-def _emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
-    return _start_emulate(*args)
-
-
 def _run(driver: str, bank: Path, record: Path, duration: float,
          *config: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
@@ -503,15 +489,6 @@ def _run(driver: str, bank: Path, record: Path, duration: float,
          "--no-telemetry", "--quiet", "--rt", "auto", *config],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
     )
-
-
-def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
 
 
 def _aero_rt_processes_holding(path: str) -> list[int]:
@@ -539,7 +516,7 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     bank = tmp_path / "bank.json"
     subprocess.run([sys.executable, "-m", "aero_rt", "design", "--out", str(bank)],
                    check=True, capture_output=True, cwd=REPO, timeout=120)
-    emu_a, pty_a = _emulate("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",
+    emu_a, pty_a = start_emulator("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",
                             "--garbage-rate", "0.02")
     # A, B and C are about tracking, counting and a vanished port, not about the limits:
     # they run on the shared-machine config and A's wire tolerates 50 failed transactions,
@@ -550,17 +527,17 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
                   *shared),
         "B": _run("sim://", bank, tmp_path / "B.csv", 20.0, *shared),
     }
-    out = {k: _finish(p) for k, p in procs.items()}
+    out = {k: finish(p) for k, p in procs.items()}
     emu_a.send_signal(2)
-    out_a = _finish(emu_a, 10)
-    emu_c, pty_c = _emulate("--vanish-after", "3")
-    emu_d, pty_d = _emulate("--stall-after", "3")
+    out_a = finish(emu_a, 10)
+    emu_c, pty_c = start_emulator("--vanish-after", "3")
+    emu_d, pty_d = start_emulator("--stall-after", "3")
     procs["C"] = _run(f"qflex2-serial://{pty_c}", bank, tmp_path / "C.csv", 10.0, *shared)
     procs["D"] = _run(f"qflex2-serial://{pty_d}", bank, tmp_path / "D.csv", 10.0)
-    out.update({k: _finish(procs[k]) for k in "CD"})
-    out_c = _finish(emu_c, 10)  # exits by itself once its port vanished
+    out.update({k: finish(procs[k]) for k in "CD"})
+    out_c = finish(emu_c, 10)  # exits by itself once its port vanished
     emu_d.send_signal(2)
-    out_d = _finish(emu_d, 10)
+    out_d = finish(emu_d, 10)
 
     # A vs B: tracking like the in-process sim, frame errors counted
     why = {k: o[0][-900:] + o[1][-400:] for k, o in out.items()}

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt import identify as ident
@@ -41,15 +42,7 @@ NOISE_DEG = 0.05  # sensor noise of the emulated plant, before the panel's encod
 
 def _emulate(seed: int) -> tuple[subprocess.Popen[str], str]:
     args = [a for k, v in SCALES.items() for a in ("--scale", f"{k}={v}")]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "aero_rt", "emulate", "--seed", str(seed), "--noise-deg",
-         str(NOISE_DEG), *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line.startswith("aero-rt emulate: emulated AERO on /dev/"), line
-    return proc, line.split(" on ", 1)[1].split(" ", 1)[0]
+    return start_emulator("--seed", str(seed), "--noise-deg", str(NOISE_DEG), *args)
 
 
 def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[str]:
@@ -61,15 +54,6 @@ def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[
     )
 
 
-def _finish(proc: subprocess.Popen[str], timeout: float = 90) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-
-
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
@@ -77,11 +61,11 @@ def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> Non
     fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
     try:
         flights = [_fly(emus[0][1], fit_csv, 30.0, 0), _fly(emus[1][1], val_csv, 15.0, 2)]
-        outs = [_finish(p) for p in flights]
+        outs = [finish(p) for p in flights]
     finally:
         for proc, _ in emus:
             proc.send_signal(2)
-            _finish(proc, 10)
+            finish(proc, 10)
     for p, (o, e) in zip(flights, outs, strict=True):
         assert p.returncode == 0, o[-800:] + e[-400:]
         assert "experiment ended cleanly" in o, o  # never tripped

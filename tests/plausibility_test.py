@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt.config import SafetyConfig, load_config
@@ -353,24 +354,6 @@ def test_the_default_scenario_does_not_trip(bank_path: Path, url: str) -> None:
 # --------------------------------------------------------------------------- emulator
 
 
-def _emulate(*args: str) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen([sys.executable, "-m", "aero_rt", "emulate", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    assert line.startswith("aero-rt emulate: emulated AERO on /dev/"), line
-    return proc, line.split(" on ", 1)[1].split()[0]
-
-
-def _finish(proc: subprocess.Popen[str], timeout: float = 60) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-
-
 @pytest.mark.realtime
 def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulator(
         tmp_path: Path, bank_path: Path) -> None:
@@ -393,7 +376,7 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
         "held": {"emu": ("--config", str(stops)), "query": "?max_bad=50",
                  "config": ("--config", str(stops))},
     }
-    emus = {k: _emulate("--seed", "1", *c["emu"]) for k, c in cases.items()}
+    emus = {k: start_emulator("--seed", "1", *c["emu"]) for k, c in cases.items()}
     runs = {
         k: subprocess.Popen(
             [sys.executable, "-m", "aero_rt", "run", "--driver",
@@ -403,10 +386,10 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         for k, c in cases.items()
     }
-    out = {k: _finish(p) for k, p in runs.items()}
+    out = {k: finish(p) for k, p in runs.items()}
     for proc, _ in emus.values():
         proc.send_signal(signal.SIGINT)
-    emu_out = {k: _finish(p[0], 10) for k, p in emus.items()}
+    emu_out = {k: finish(p[0], 10) for k, p in emus.items()}
     for k in cases:
         why = out[k][0][-800:] + out[k][1][-400:]
         assert runs[k].returncode == 1, (k, why)
