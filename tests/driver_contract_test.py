@@ -1,10 +1,16 @@
 """The driver contract (:mod:`drivers.base`): lifecycle, clamping, the safe exit, errors.
 
-Every test runs against each backend in :data:`BACKENDS`:
+Every test runs against each backend in :data:`BACKENDS` (the spy, ``sim://``,
+``qflex2-serial://`` over the emulated AERO on a real pty, ``quanser-hil://`` against the
+fake HIL API, and hardware under the marker):
 
 * ``spy``: a fake backend that records every hook call (and can be told to fail), so the
   order of the safe exit (0 V first, then amplifiers off, then close) is checked exactly;
 * ``sim``: the simulated AERO, whose motor voltages and amplifier state are observable;
+* ``qflex2-emulator`` and ``hil-fake``: the hardware code paths against the emulated AERO
+  on a pseudo-terminal and the fake of Quanser's HIL API (their own test files check the
+  device side: tests/emulator_test.py, tests/quanser_hil_test.py); here the outputs are
+  checked through what the contract reports, as on hardware;
 * ``hardware``: the real device at ``$AERO_RT_DRIVER`` (default ``quanser-hil://0``), only
   under the ``hardware`` marker (``AERO_RT_HARDWARE=1``), with a 3 V limit so the AERO
   barely moves; there the outputs are checked through what the contract itself reports
@@ -91,16 +97,54 @@ def _hardware() -> AeroDriver:
     )
 
 
+def _qflex2_over_the_emulator(request: pytest.FixtureRequest) -> Callable[[], AeroDriver]:
+    """``qflex2-serial://`` on a real pseudo-terminal served by the emulated AERO."""
+    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+
+    emus: list[Any] = []
+
+    def make() -> AeroDriver:
+        emu = PtyEmulator(BridgeEmulator(AeroNodes(SimDriver(None, realtime=True, seed=1)),
+                                         None, seed=1)).start()
+        emus.append(emu)
+        return open_driver(f"qflex2-serial://{emu.path}")
+
+    request.addfinalizer(lambda: [e.stop() for e in emus])
+    return make
+
+
+def _hil_fake(request: pytest.FixtureRequest) -> Callable[[], AeroDriver]:
+    """``quanser-hil://`` against the fake of the documented HIL API (quanser_hil_test)."""
+    import sys
+    import types
+
+    from quanser_hil_test import FakeHIL, HILError
+
+    hardware = types.ModuleType("quanser.hardware")
+    hardware.HIL = FakeHIL  # type: ignore[attr-defined]
+    hardware.HILError = HILError  # type: ignore[attr-defined]
+    quanser = types.ModuleType("quanser")
+    quanser.hardware = hardware  # type: ignore[attr-defined]
+    mp = request.getfixturevalue("monkeypatch")
+    mp.setitem(sys.modules, "quanser", quanser)
+    mp.setitem(sys.modules, "quanser.hardware", hardware)
+    FakeHIL.instances, FakeHIL.locked, FakeHIL.fail = [], False, {}
+    return lambda: open_driver("quanser-hil://0")
+
+
 BACKENDS = [
-    pytest.param(_spy, id="spy"),
-    pytest.param(_sim, id="sim"),
-    pytest.param(_hardware, id="hardware", marks=pytest.mark.hardware),
+    pytest.param(lambda _request: _spy, id="spy"),
+    pytest.param(lambda _request: _sim, id="sim"),
+    pytest.param(_qflex2_over_the_emulator, id="qflex2-emulator"),
+    pytest.param(_hil_fake, id="hil-fake"),
+    pytest.param(lambda _request: _hardware, id="hardware", marks=pytest.mark.hardware),
 ]
 
 
 @pytest.fixture(params=BACKENDS)
 def make(request: pytest.FixtureRequest) -> Callable[[], AeroDriver]:
-    return request.param
+    """A factory of fresh drivers of one backend (its device, fake or emulator set up)."""
+    return request.param(request)
 
 
 def outputs(d: AeroDriver) -> tuple[tuple[float, float], bool]:
