@@ -45,6 +45,7 @@ __all__ = [
     "MAX_WATCHDOG_S",
     "AeroDriver",
     "Disturbance",
+    "DriverContext",
     "DriverState",
     "Measurement",
     "check_disturbance",
@@ -175,6 +176,58 @@ class Disturbance:
             )
 
 
+@dataclass(frozen=True)
+class DriverContext:
+    """What the service tells a backend it builds (:meth:`AeroDriver.from_url`), typed.
+
+    Attributes
+    ----------
+    config : aero_rt.config.Config or None
+        The validated config: the simulator flies its ``[plant]`` (times ``[sim.scale]``)
+        with its ``[sim]`` settings; the hardware backends take the rig's resting pitch
+        (``[sim] theta0_deg``) for their encoder preset. ``None``: the shipped defaults.
+    period_s : float or None
+        The loop period, s (default: the config's ``loop.period_s``): the simulator's step,
+        the qflex2 reply budget and outage bound follow it.
+    voltage_limit : float or None
+        Motor voltage limit, V (default: the config's ``bank.voltage_limit``).
+    seed : int or None
+        The simulator's seed (a URL's ``seed`` wins; default: the config's).
+    disturbances : tuple of Disturbance
+        Scheduled disturbances (simulated devices only).
+    """
+
+    config: Any = None
+    period_s: float | None = None
+    voltage_limit: float | None = None
+    seed: int | None = None
+    disturbances: tuple[Disturbance, ...] = ()
+
+    def _config(self) -> Any:
+        if self.config is not None:
+            return self.config
+        from aero_rt.config import load_config  # the shipped defaults, the one place
+
+        return load_config(None)
+
+    @property
+    def period(self) -> float:
+        """The loop period, s."""
+        return float(self.period_s if self.period_s is not None
+                     else self._config().loop.period_s)
+
+    @property
+    def limit(self) -> float:
+        """The motor voltage limit, V."""
+        return float(self.voltage_limit if self.voltage_limit is not None
+                     else self._config().bank.voltage_limit)
+
+    @property
+    def rest_pitch_deg(self) -> float:
+        """The pitch the rig rests at when a device is opened, deg."""
+        return float(self._config().sim.theta0_deg)
+
+
 class AeroDriver(ABC):
     """Base class of every AERO backend; see the module docstring for the lifecycle.
 
@@ -208,14 +261,13 @@ class AeroDriver(ABC):
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_url(cls, parsed: Any, **context: Any) -> AeroDriver:
+    def from_url(cls, parsed: Any, context: DriverContext) -> AeroDriver:
         """Build (not open) the backend for a parsed URL (:func:`drivers.registry.open_driver`).
 
         ``parsed`` is a :class:`drivers.registry.DriverURL` (scheme, target, options);
-        ``context`` the service's keywords: ``config`` (the validated
-        :class:`aero_rt.config.Config`), ``period_s``, ``voltage_limit``, ``seed``. A
-        backend refuses an option it does not know, and a value out of range, with one
-        line naming the URL, the option and what it expects.
+        ``context`` what the service tells it (:class:`DriverContext`). A backend refuses an
+        option it does not know, and a value out of range, with one line naming the URL,
+        the option and what it expects.
         """
         raise NotImplementedError(f"{cls.__name__}: no from_url(); a driver registered under "
                                   "the aero_rt.drivers entry points must define one")

@@ -55,7 +55,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
-from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverState, Measurement
+from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
 from drivers.bridge import (
     HELLO,
     HELLO_REPLY,
@@ -747,20 +747,14 @@ class Qflex2Driver(AeroDriver):
 
     # ------------------------------------------------------------------ URL
     @classmethod
-    def _common_options(cls, parsed: DriverURL, context: dict[str, Any],
+    def _common_options(cls, parsed: DriverURL, context: DriverContext,
                         extra: tuple[str, ...]) -> dict[str, Any]:
         opts = URLOptions(parsed, ("timeout_ms", "max_bad", "pitch_cpr", "yaw_cpr", "pitch_sign",
                                  "yaw_sign", "theta0_deg", "hello", "open_timeout_ms",
                                    *extra))
-        config = context.get("config")
-        theta0_deg = config.sim.theta0_deg if config is not None else -60.0
-        vlim = context.get("voltage_limit")
-        if vlim is None:
-            vlim = config.bank.voltage_limit if config is not None else 24.0
-        period_s = context.get("period_s")
-        if period_s is None:
-            period_s = config.loop.period_s if config is not None else 0.02
-        period_s = float(period_s)
+        theta0_deg = context.rest_pitch_deg
+        vlim = context.limit
+        period_s = context.period
         # max_bad failed transactions in a row at two a tick: at most MAX_WIRE_OUTAGE_S
         max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / period_s + 1e-9))
         # a tick's two transactions, each a write and a reply wait of up to timeout_ms,
@@ -790,7 +784,7 @@ class Qflex2SerialDriver(Qflex2Driver):
     scheme = "qflex2-serial"
 
     @classmethod
-    def from_url(cls, parsed: DriverURL, **context: Any) -> Qflex2SerialDriver:
+    def from_url(cls, parsed: DriverURL, context: DriverContext) -> Qflex2SerialDriver:
         """Build from ``qflex2-serial://PORT?baud=...`` (options in the module docstring)."""
         kw = cls._common_options(parsed, context, ("baud",))
         opts: URLOptions = kw.pop("_opts")
@@ -809,7 +803,7 @@ class Qflex2HidDriver(Qflex2Driver):
     scheme = "qflex2-hid"
 
     @classmethod
-    def from_url(cls, parsed: DriverURL, **context: Any) -> Qflex2HidDriver:
+    def from_url(cls, parsed: DriverURL, context: DriverContext) -> Qflex2HidDriver:
         """Build from ``qflex2-hid://VID:PID?serial=...`` (options in the module docstring)."""
         kw = cls._common_options(parsed, context, ("serial",))
         kw.pop("_opts")

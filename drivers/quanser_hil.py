@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverState, Measurement
+from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
 from drivers.encoders import EncoderChannel
 from drivers.errors import DeviceMissing, DriverError
 from drivers.registry import DriverURL
@@ -322,18 +322,11 @@ class QuanserHILDriver(AeroDriver):
 
     # ------------------------------------------------------------------ URL
     @classmethod
-    def from_url(cls, parsed: DriverURL, **context: Any) -> QuanserHILDriver:
+    def from_url(cls, parsed: DriverURL, context: DriverContext) -> QuanserHILDriver:
         """Build from ``quanser-hil://ID?board=...`` (options in the module docstring)."""
         opts = URLOptions(parsed, ("board", "watchdog_s", "pitch_cpr", "yaw_cpr", "pitch_sign",
                                    "yaw_sign", "theta0_deg"))
-        config = context.get("config")
-        vlim = context.get("voltage_limit")
-        if vlim is None:
-            vlim = config.bank.voltage_limit if config is not None else 24.0
-        theta0_deg = config.sim.theta0_deg if config is not None else -60.0
-        period_s = context.get("period_s")
-        if period_s is None:
-            period_s = config.loop.period_s if config is not None else 0.02
+        vlim, theta0_deg, period_s = context.limit, context.rest_pitch_deg, context.period
         # reloaded once a tick: it must outlast a period, and act within MAX_WATCHDOG_S
         watchdog_s = opts.number("watchdog_s", 0.1, gt=float(period_s), le=MAX_WATCHDOG_S)
         return cls(

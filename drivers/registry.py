@@ -3,8 +3,8 @@
 A URL is ``scheme://rest?key=value&...`` (``sim://``, ``sim://?seed=3&realtime=0``,
 ``quanser-hil://0``, ``qflex2-serial:///dev/ttyACM0``, ``qflex2-hid://VID:PID``). The scheme
 names an entry point whose object is an :class:`~drivers.base.AeroDriver` subclass with a
-classmethod ``from_url(url: DriverURL, **context) -> AeroDriver``. A lab adds a backend by
-declaring an entry point in its own package; the service needs no edit.
+classmethod ``from_url(url: DriverURL, context: DriverContext) -> AeroDriver``. A lab adds a
+backend by declaring an entry point in its own package; the service needs no edit.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from importlib.metadata import entry_points
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
-from drivers.base import AeroDriver
-from drivers.errors import UnknownDriver
+from drivers.base import AeroDriver, DriverContext
+from drivers.errors import DriverError, UnknownDriver
 
 __all__ = ["GROUP", "DriverURL", "known_drivers", "open_driver", "parse_url"]
 
@@ -52,17 +52,24 @@ def known_drivers() -> dict[str, Any]:
     return {ep.name: ep for ep in entry_points(group=GROUP)}
 
 
-def open_driver(url: str, **context: Any) -> AeroDriver:
+def open_driver(url: str, context: DriverContext | None = None, **fields: Any) -> AeroDriver:
     """Build (not yet open) the driver for ``url``.
 
-    ``context`` passes service objects the backend may use (``config``: the validated
-    :class:`~aero_rt.config.Config`, ``voltage_limit``...). Raises
-    :class:`~drivers.errors.UnknownDriver` listing the known schemes.
+    ``context`` (or its fields as keywords: ``config``, ``period_s``, ``voltage_limit``,
+    ``seed``, ``disturbances``) is what the service tells the backend
+    (:class:`~drivers.base.DriverContext`). Raises :class:`~drivers.errors.UnknownDriver`
+    listing the known schemes.
     """
+    if context is None:
+        try:
+            context = DriverContext(**fields)
+        except TypeError as exc:
+            raise DriverError(f"driver {url!r}: {exc}; expected the fields of DriverContext"
+                              ) from None
     parsed = parse_url(url)
     known = known_drivers()
     if parsed.scheme not in known:
         names = ", ".join(f"{n}://" for n in sorted(known)) or "none (is aero-rt installed?)"
         raise UnknownDriver(f"driver {url!r}: unknown scheme {parsed.scheme!r}; known: {names}")
     cls = known[parsed.scheme].load()
-    return cls.from_url(parsed, **context)
+    return cls.from_url(parsed, context)

@@ -89,7 +89,7 @@ from typing import Any
 
 from aero_rt.config import Config, ConfigError, SimConfig, load_config
 from aero_rt.model import PlantParams, derivatives_fn
-from drivers.base import AeroDriver, Disturbance, Measurement
+from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
 from drivers.url_options import URLOptions
@@ -262,20 +262,12 @@ class SimDriver(AeroDriver):
                 raise ConfigError(f"sim:// {name}: expected {expected}, got {value!r}")
 
     @classmethod
-    def from_url(
-        cls,
-        parsed: DriverURL,
-        config: Config | None = None,
-        period_s: float | None = None,
-        disturbances: Iterable[Disturbance] = (),
-        seed: int | None = None,
-        voltage_limit: float | None = None,
-        **_context: Any,
-    ) -> SimDriver:
+    def from_url(cls, parsed: DriverURL, context: DriverContext | None = None) -> SimDriver:
         """Build from a ``sim://?...`` URL (see the module docstring for the options).
 
-        ``seed`` in the URL wins over the ``seed`` context argument, which wins over the
-        config. Other context keys (meant for other backends) are ignored.
+        ``seed`` in the URL wins over the context's, which wins over the config's; the
+        context's ``config``, ``period_s``, ``voltage_limit`` and ``disturbances`` are the
+        device's (:class:`drivers.base.DriverContext`).
 
         Raises
         ------
@@ -284,6 +276,9 @@ class SimDriver(AeroDriver):
             one-line message names the URL, the option and what it expects (the same form
             as every backend's, :class:`drivers.url_options.URLOptions`).
         """
+        ctx = context if context is not None else DriverContext()
+        config, period_s, seed = ctx.config, ctx.period_s, ctx.seed
+        voltage_limit, disturbances = ctx.voltage_limit, ctx.disturbances
         where = f"driver URL {parsed.raw!r}"
         if parsed.target.strip("/"):
             raise DriverError(

@@ -21,7 +21,7 @@ from scipy.linalg import expm
 
 from aero_rt.config import parse_config
 from aero_rt.model import ModelError, PlantParams, derivatives, equilibrium, linearize
-from drivers.base import Disturbance
+from drivers.base import Disturbance, DriverContext
 from drivers.errors import DriverError
 from drivers.registry import open_driver, parse_url
 from drivers.sim import SimDriver
@@ -546,7 +546,7 @@ def test_url_options_reach_the_device() -> None:
             "sim://?seed=3&realtime=0&noise_deg=0.1&lag_s=0.01&theta0_deg=-30&substeps=8"
             "&restitution=0.3&scale_Kpp=0.9"
         ),
-        period_s=0.01,
+        DriverContext(period_s=0.01),
     )
     assert (d.seed, d.lockstep, d.substeps, d.period_s) == (3, True, 8, 0.01)
     assert d.noise_std == pytest.approx(math.radians(0.1))
@@ -561,12 +561,17 @@ def test_url_defaults_come_from_the_config_and_seed_from_the_context() -> None:
         "[sim]\nseed = 11\nnoise_std_deg = 0.3\nsubsteps = 2\n[loop]\nperiod_s = 0.01\n"
         "[design]\nperiod_s = 0.01"
     )
-    d = SimDriver.from_url(parse_url("sim://"), config=cfg)
+    d = SimDriver.from_url(parse_url("sim://"), DriverContext(config=cfg))
     assert (d.seed, d.substeps, d.period_s, d.realtime) == (11, 2, 0.01, True)
     assert d.noise_std == pytest.approx(math.radians(0.3))
-    assert SimDriver.from_url(parse_url("sim://"), config=cfg, seed=5).seed == 5
-    assert SimDriver.from_url(parse_url("sim://?seed=2"), config=cfg, seed=5).seed == 2
-    assert SimDriver.from_url(parse_url("sim://"), unrelated_context=1).seed == 0
+    assert SimDriver.from_url(parse_url("sim://"), DriverContext(config=cfg, seed=5)).seed == 5
+    assert SimDriver.from_url(parse_url("sim://?seed=2"),
+                              DriverContext(config=cfg, seed=5)).seed == 2
+    assert SimDriver.from_url(parse_url("sim://")).seed == 0  # the shipped defaults
+    # the context is typed: a key it does not have is refused in one line
+    with pytest.raises(DriverError, match=r"driver 'sim://': .*unrelated_context.*expected "
+                                          r"the fields of DriverContext"):
+        open_driver("sim://", unrelated_context=1)
 
 
 @pytest.mark.parametrize(
