@@ -39,6 +39,7 @@ __all__ = [
     "LqriConfig",
     "PidConfig",
     "PlantScale",
+    "RigConfig",
     "SafetyConfig",
     "SimConfig",
     "TelemetryConfig",
@@ -253,7 +254,6 @@ class SimConfig:
     pitch_counts_per_rev: int = spec(4096, gt=0, doc="pitch encoder counts per revolution")
     yaw_counts_per_rev: int = spec(8192, gt=0, doc="yaw encoder counts per revolution")
     pitch_limit_deg: float = spec(60.0, gt=0.0, le=90.0, doc="hard pitch end stops, deg")
-    theta0_deg: float = spec(-60.0, ge=-90.0, le=90.0, doc="initial pitch (resting), deg")
     noise_std_deg: float = spec(0.0, ge=0.0, doc="sensor noise standard deviation, deg")
     motor_tau_s: float = spec(0.0, ge=0.0, doc="first-order motor lag time constant, s (0: off)")
     substeps: int = spec(4, ge=1, le=1000, doc="RK4 integration steps per loop period")
@@ -343,11 +343,22 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True)
+class RigConfig:
+    """``[rig]``: facts of the helicopter in front of the service, whatever the backend."""
+
+    rest_pitch_deg: float = spec(
+        -60.0, ge=-90.0, le=90.0,
+        doc="pitch the AERO rests at when opened (on its lower stop), deg: the simulator's "
+            "initial pitch and the hardware backends' encoder preset")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration: one frozen value, every section validated."""
 
     plant: PlantParams = spec(default_factory=PlantParams)
     design: DesignConfig = spec(default_factory=DesignConfig)
+    rig: RigConfig = spec(default_factory=RigConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
     bank: BankConfig = spec(default_factory=BankConfig)
     loop: LoopConfig = spec(default_factory=LoopConfig)

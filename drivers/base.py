@@ -185,7 +185,7 @@ class DriverContext:
     config : aero_rt.config.Config or None
         The validated config: the simulator flies its ``[plant]`` (times ``[sim.scale]``)
         with its ``[sim]`` settings; the hardware backends take the rig's resting pitch
-        (``[sim] theta0_deg``) for their encoder preset. ``None``: the shipped defaults.
+        (``[rig] rest_pitch_deg``) for their encoder preset. ``None``: the shipped defaults.
     period_s : float or None
         The loop period, s (default: the config's ``loop.period_s``): the simulator's step,
         the qflex2 reply budget and outage bound follow it.
@@ -225,7 +225,7 @@ class DriverContext:
     @property
     def rest_pitch_deg(self) -> float:
         """The pitch the rig rests at when a device is opened, deg."""
-        return float(self._config().sim.theta0_deg)
+        return float(self._config().rig.rest_pitch_deg)
 
 
 class AeroDriver(ABC):

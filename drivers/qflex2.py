@@ -35,7 +35,7 @@ URL options (both schemes): ``timeout_ms`` (default a quarter of the loop period
 watchdog of five, so the driver's more specific reason is the one reported),
 ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution, default 2048 / 4096, the AERO first
 generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
-``theta0_deg`` (pitch the rig rests at when opened; default ``[sim] theta0_deg`` of the
+``theta0_deg`` (pitch the rig rests at when opened; default ``[rig] rest_pitch_deg`` of the
 config, -60), ``hello`` (1/0: ask the bridge's version on open), ``open_timeout_ms`` (how
 long ``open()`` keeps asking a bridge that does not answer yet, default 2500: an Arduino
 resets when its port opens). Serial only: ``baud``

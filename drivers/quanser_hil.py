@@ -40,7 +40,7 @@ no device clock).
 URL options: ``board`` (``quanser_aero_usb``, the default, or ``quanser_aero2_usb``),
 ``watchdog_s`` (default 0.1), ``pitch_cpr`` / ``yaw_cpr`` (default 2048 / 4096, the AERO
 first generation; check the AERO 2 manual for its encoders), ``pitch_sign`` / ``yaw_sign``,
-``theta0_deg`` (rest pitch; default ``[sim] theta0_deg``, -60). The board identifier is the
+``theta0_deg`` (rest pitch; default ``[rig] rest_pitch_deg``, -60). The board identifier is the
 URL's target: ``0``, or ``0@tcpip://localhost:18950`` for Quanser's virtual twin.
 """
 

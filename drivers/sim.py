@@ -140,7 +140,7 @@ class SimDriver(AeroDriver):
     motor_tau_s : float, optional
         First-order motor lag time constant, s (0: none).
     theta0 : float, optional
-        Initial pitch, rad (``[sim] theta0_deg``: resting on the lower stop).
+        Initial pitch, rad (``[rig] rest_pitch_deg``: resting on the lower stop).
     theta_dot0, psi0, psi_dot0 : float
         Rest of the initial state (rad, rad/s).
     scales : mapping, optional
@@ -228,7 +228,7 @@ class SimDriver(AeroDriver):
         self.stuck_pitch_s = stuck_pitch_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
-        th0 = math.radians(sim.theta0_deg) if theta0 is None else float(theta0)
+        th0 = math.radians(cfg.rig.rest_pitch_deg) if theta0 is None else float(theta0)
         self._check(th0, theta_dot0, psi0, psi_dot0)
         self._initial = (th0, float(psi0), float(theta_dot0), float(psi_dot0))
         self._schedule = tuple(disturbances)

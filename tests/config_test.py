@@ -22,8 +22,8 @@ BAD_CONFIGS = [
     (
         "unknown section",
         "[plnt]\nm = 1.0\n",
-        "config key 'plnt': unknown key in the top level; expected one of plant, design, sim, "
-        "bank, loop, safety, telemetry",
+        "config key 'plnt': unknown key in the top level; expected one of plant, design, rig, "
+        "sim, bank, loop, safety, telemetry",
     ),
     (
         "wrong type",

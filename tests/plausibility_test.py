@@ -367,7 +367,7 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
     # cannot trip them first (as the other end-to-end tests, tests/shared_machine.toml).
     stops = tmp_path / "stops.toml"  # and an emulated AERO whose stops are at +-10 deg
     stops.write_text(Path(SHARED_MACHINE_CONFIG).read_text()
-                     + "\n[sim]\npitch_limit_deg = 10.0\ntheta0_deg = -10.0\n")
+                     + "\n[sim]\npitch_limit_deg = 10.0\n[rig]\nrest_pitch_deg = -10.0\n")
     shared = ("--config", SHARED_MACHINE_CONFIG)
     cases: dict[str, dict[str, Any]] = {
         "sign": {"emu": (), "query": "?pitch_sign=-1&max_bad=50", "config": shared},

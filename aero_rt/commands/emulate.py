@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seed of the simulator's noise and of the fault draws (default 0)")
     p.add_argument("--noise-deg", type=float, metavar="X", help="sensor noise std, deg")
     p.add_argument("--theta0-deg", type=float, metavar="X",
-                   help="pitch the emulated AERO rests at, deg (default: [sim] theta0_deg)")
+                   help="pitch the emulated AERO rests at, deg (default: [rig] rest_pitch_deg)")
     p.add_argument("--scale", action="append", default=[], metavar="PARAM=FACTOR",
                    help="perturb the emulated plant: a factor on a Table 1 parameter, e.g. "
                    "Kpp=0.85 (repeatable; as sim://'s scale_<param>)")
