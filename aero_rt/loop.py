@@ -44,6 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from aero_rt.events import EventLog
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.safety import (
     FAULT_COMMAND,
@@ -318,6 +319,12 @@ class ControlLoop:
         self.ref_clamped = 0
         self.n_run = 0  # ticks before an orderly stop's ramp-down began
         self._flushed = 0
+        # -- event log (aero_rt.events): disturbances and accepted requests at their tick;
+        #    the recorder writes it beside the record, the publisher streams it
+        self.events = EventLog()
+        if recorder is not None and hasattr(recorder, "attach_events"):
+            recorder.attach_events(self.events)
+        self.extra["period_s"] = self.period_s  # the stream carries the period (the viewer)
 
     # ------------------------------------------------------------------ commands
     def handle_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
@@ -330,7 +337,11 @@ class ControlLoop:
         Never raises: a request that cannot be served gets ``{"ok": False, "error": ...}``.
         """
         try:
-            return self._handle(cmd)
+            reply = self._handle(cmd)
+            if reply.get("ok"):  # -- event log: an accepted request, at the last tick
+                self.events.note_request(int(self.buffer["tick"][max(self.n - 1, 0)]),
+                                         self.t_s, cmd)
+            return reply
         except Exception as exc:  # a bad request must never disturb the loop
             return {"ok": False, "error": f"{cmd.get('cmd', '?')}: {exc}"}
 
@@ -517,6 +528,7 @@ class ControlLoop:
         if self.publisher is not None and self.n:
             with contextlib.suppress(Exception):
                 self.publisher.publish(self.buffer[self.n - 1], ex)
+                self.events.publish(self.publisher)  # -- event log: the last ones
 
     def _loop(self) -> None:
         drv, bank, sup, clock = self.driver, self.bank, self.supervisor, self.clock
@@ -526,6 +538,7 @@ class ControlLoop:
         c_is, c_d, c_late, c_comp = buf["i_s"], buf["d_pitch"], buf["late_us"], buf["compute_us"]
         c_miss, c_fault, c_drops = buf["missed"], buf["fault"], buf["drops"]
         c_per, c_wire = buf["period_us"], buf["wire_errors"]
+        c_dy, c_kick = buf["d_yaw"], buf["kick"]
         y, r = self.y, self.r
         T = self.period_ns
         lockstep = bool(getattr(drv, "lockstep", False))
@@ -609,9 +622,12 @@ class ControlLoop:
                 theta = m.theta
                 y[0], y[1] = theta, m.psi
                 c_t[i], c_th[i], c_ps[i], c_d[i] = t_s, theta, m.psi, m.d_pitch
+                c_dy[i], c_kick[i] = m.d_yaw, m.kick
                 while pending and (pending[0].t_s or 0.0) <= t_s:
                     d = pending.pop(0)
                     drv.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
+                    self.events.note(k, t_s, d.kind, source="schedule",  # -- event log
+                                     amplitude=d.amplitude, duration_s=d.duration_s)
                 th_r, ps_r = self._reference(t_s, self._ref_fixed, self._ref_offset)
                 if not -lim <= th_r <= lim:  # whatever composed it: never past the limit
                     th_r = lim if th_r > 0.0 else -lim
@@ -714,6 +730,8 @@ class ControlLoop:
                 break
             if pub is not None:
                 pub.publish(buf[i - 1], extra)
+                if self.events.unpublished:  # -- event log: the new events, own topic
+                    self.events.publish(pub)
             if ctl is not None:
                 ctl.poll()
             # ---- slack-time chores, throttled

@@ -12,7 +12,7 @@ import numpy as np
 __all__ = ["FIELDS", "FIELD_NAMES", "RECORD_DTYPE", "SCHEMA_VERSION"]
 
 #: Bumped whenever a field is added, removed or changes meaning.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
@@ -27,6 +27,9 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
      "device did not acknowledge the write)"),
     ("i_s", "i4", "", "active controller index I_s (1-based, eq. 13/29)"),
     ("d_pitch", "f8", "N m", "external pitch torque applied by the simulator (0 on hardware)"),
+    ("d_yaw", "f8", "N m", "external yaw torque applied by the simulator (0 on hardware)"),
+    ("kick", "f8", "rad/s", "pitch-rate kick the simulator applied since the previous tick "
+     "(0 on other ticks and on hardware)"),
     ("late_us", "f8", "us", "wake-up lateness behind the tick's deadline"),
     ("compute_us", "f8", "us", "time from wake-up to the write returning"),
     ("missed", "i4", "", "periods skipped before this tick (overrun)"),

@@ -21,6 +21,13 @@ Durability:
   truncated) at :meth:`open` or at the first :meth:`write_rows`, whichever comes first.
   ``aero-rt run`` opens it only once the device is open and the ports are bound, so a
   start that fails leaves the previous record as it was.
+
+The event log (:mod:`aero_rt.events`), when the loop attaches one
+(:meth:`CsvRecorder.attach_events`), goes to ``RECORD.events.csv`` beside the record
+(:func:`aero_rt.events.events_path`): created with its header when the record is, its new
+rows appended at every :meth:`CsvRecorder.write_rows` and :meth:`CsvRecorder.flush`, from
+the same slack time. A failure there is kept in :attr:`CsvRecorder.events_error` and does
+not stop the run (the tick record is the one the safety rules need).
 """
 
 from __future__ import annotations
@@ -32,10 +39,14 @@ import os
 import threading
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 
 from aero_rt.errors import AeroRtError
+from aero_rt.events import HEADER as EVENTS_HEADER
+from aero_rt.events import events_path
+from aero_rt.events import format_rows as format_events
 from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
 
 __all__ = ["CsvRecorder", "RecordError", "read_record"]
@@ -79,7 +90,44 @@ class CsvRecorder:
         self._lock = threading.Lock()
         self._syncer: threading.Thread | None = None
         self._closed = False
+        self._events: Any = None
+        self._events_fd: int | None = None
+        self._events_written = 0
+        self.events_error = ""
         self._check()
+
+    def attach_events(self, log: Any) -> None:
+        """Write ``log`` (an :class:`aero_rt.events.EventLog`) to ``RECORD.events.csv``."""
+        self._events = log
+        if self._fd is not None:
+            self._open_events()
+
+    @property
+    def events_path(self) -> Path:
+        """Where the event log goes (``run.csv`` -> ``run.events.csv``)."""
+        return events_path(self.path)
+
+    def _open_events(self) -> None:
+        try:
+            self._events_fd = os.open(self.events_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC,
+                                      0o644)
+            os.write(self._events_fd, EVENTS_HEADER.encode())
+        except OSError as exc:
+            self.events_error = f"cannot be written ({exc.strerror})"
+
+    def _write_events(self) -> None:
+        log, fd = self._events, self._events_fd
+        if log is None or fd is None or self.events_error or log.n <= self._events_written:
+            return
+        data = format_events(log.view()[self._events_written:]).encode()
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        except OSError as exc:
+            self.events_error = f"write failed ({exc.strerror})"
+            return
+        self._events_written = log.n
 
     def _check(self) -> None:
         p = self.path
@@ -109,6 +157,8 @@ class CsvRecorder:
         self._append((",".join(FIELD_NAMES) + "\n").encode())
         if self.error:
             raise RecordError(f"--record {self.path}: {self.error}")
+        if self._events is not None:
+            self._open_events()
         if self._fsync_every > 0.0:
             self._syncer = threading.Thread(target=self._sync_loop, name="record-fsync",
                                             daemon=True)
@@ -147,6 +197,7 @@ class CsvRecorder:
         """
         if self._fd is None:
             self.open()
+        self._write_events()
         if len(rows) == 0 or self._fd is None or self.error:
             return
         fmt = self._fmt
@@ -156,7 +207,8 @@ class CsvRecorder:
         self.rows += len(rows)
 
     def flush(self) -> None:
-        """Nothing to do: every write already went to the operating system."""
+        """Write the event log's new rows (tick rows already went to the operating system)."""
+        self._write_events()
 
     def _sync_loop(self) -> None:
         while not self._closing.is_set():
@@ -182,11 +234,18 @@ class CsvRecorder:
         if self._syncer is not None and self._syncer is not threading.current_thread():
             self._syncer.join(timeout=5.0)
         if self._fd is not None:
+            self._write_events()
             self._fsync()
             with self._lock:
                 fd, self._fd = self._fd, None
                 with contextlib.suppress(OSError):
                     os.close(fd)
+        if self._events_fd is not None:
+            fd, self._events_fd = self._events_fd, None
+            with contextlib.suppress(OSError):
+                os.fsync(fd)
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     def __enter__(self) -> CsvRecorder:
         return self

@@ -3,7 +3,9 @@
 Wire format (written down field by field in ``docs/telemetry.md``): two frames
 ``[topic, msgpack(payload)]``; the payload is a map holding ``schema``
 (:data:`aero_rt.record.SCHEMA_VERSION`), a numeric ``timestamp`` in seconds (the tick's
-``t_s``, the field PlotJuggler's ZMQ subscriber can take its time from), every field of
+``t_s``, the field PlotJuggler's ZMQ subscriber can take its time from), ``t_mono`` (the
+publish time on the machine's monotonic clock, which never goes back when the loop
+restarts), every field of
 :data:`aero_rt.record.FIELDS` under its own name, and the loop's state
 ``rt_policy``, ``tripped`` and ``trip_reason`` (:data:`EXTRA_FIELDS`).
 
@@ -15,6 +17,11 @@ close), as are the messages published with nobody subscribed. It binds loopback 
 
 :class:`Subscriber` is the matching reader, used by the Rerun bridge
 (:mod:`aero_rt.viewer`) and the tests.
+
+Events (:mod:`aero_rt.events`: disturbances and accepted control requests) go on a topic
+of their own, :data:`EVENT_TOPIC`, one message each, right after the message of the tick
+that accepted them (:meth:`Publisher.publish_event`); a reader subscribed to the tick topic
+alone never sees them.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from aero_rt.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
 
 __all__ = [
     "DEFAULT_TOPIC",
+    "EVENT_TOPIC",
     "EXTRA_FIELDS",
     "HEADER_FIELDS",
     "STREAM_FIELDS",
@@ -54,11 +62,16 @@ __all__ = [
 ]
 
 DEFAULT_TOPIC = b"aero.tick"
+#: The topic of event messages (:func:`aero_rt.events.encode_event` payloads).
+EVENT_TOPIC = b"aero.event"
 
 #: Fields that precede the record fields in every message: (name, type, unit, description).
 HEADER_FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("schema", "int", "", "stream schema version (aero_rt.record.SCHEMA_VERSION)"),
-    ("timestamp", "float", "s", "the tick's t_s, for PlotJuggler's 'use timestamp field'"),
+    ("timestamp", "float", "s", "the tick's t_s (restarts at 0 with the loop)"),
+    ("t_mono", "float", "s", "publish time on the machine's monotonic clock (CLOCK_MONOTONIC, "
+     "s since boot): never goes back across loop restarts, for PlotJuggler's \"use field as "
+     "timestamp if available\""),
 )
 
 #: Loop state carried after the record fields: (name, type, unit, description).
@@ -66,6 +79,7 @@ EXTRA_FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("rt_policy", "str", "", "real-time policy in force: fifo, deadline, none or lockstep"),
     ("tripped", "bool", "", "true once the safety supervisor has tripped (0 V, amplifiers off)"),
     ("trip_reason", "str", "", "why it tripped; empty while not tripped"),
+    ("period_s", "float", "s", "the loop period T (0: not known)"),
 )
 
 #: Every key of a stream message, in order: (name, type, unit, description).
@@ -78,7 +92,8 @@ STREAM_FIELDS: tuple[tuple[str, str, str, str], ...] = (
     + EXTRA_FIELDS
 )
 
-_EXTRA_DEFAULTS: dict[str, Any] = {"rt_policy": "none", "tripped": False, "trip_reason": ""}
+_EXTRA_DEFAULTS: dict[str, Any] = {"rt_policy": "none", "tripped": False, "trip_reason": "",
+                                   "period_s": 0.0}
 _T_INDEX = FIELD_NAMES.index("t_s")
 
 
@@ -95,8 +110,8 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str
         One element of a :data:`aero_rt.record.RECORD_DTYPE` buffer, or a mapping with
         every name of :data:`aero_rt.record.FIELD_NAMES`.
     extra : Mapping, optional
-        ``rt_policy``, ``tripped``, ``trip_reason`` (missing ones get their defaults:
-        ``"none"``, false, ``""``). Other keys are carried too.
+        ``rt_policy``, ``tripped``, ``trip_reason``, ``period_s`` (missing ones get their
+        defaults: ``"none"``, false, ``""``, 0.0: not known). Other keys are carried too.
 
     Returns
     -------
@@ -105,10 +120,12 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str
     """
     if isinstance(row, np.void):
         values = row.item()
-        payload: dict[str, Any] = {"schema": SCHEMA_VERSION, "timestamp": float(values[_T_INDEX])}
+        payload: dict[str, Any] = {"schema": SCHEMA_VERSION, "timestamp": float(values[_T_INDEX]),
+                                   "t_mono": time.monotonic()}
         payload.update(zip(FIELD_NAMES, values, strict=True))
     else:
-        payload = {"schema": SCHEMA_VERSION, "timestamp": float(row["t_s"])}
+        payload = {"schema": SCHEMA_VERSION, "timestamp": float(row["t_s"]),
+                   "t_mono": time.monotonic()}
         for name in FIELD_NAMES:
             value = row[name]
             payload[name] = value.item() if isinstance(value, np.generic) else value
@@ -121,10 +138,14 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str
 def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[str, Any]:
     """Parse one ``[topic, msgpack payload]`` message; raise :class:`StreamError` if malformed.
 
-    Checks the topic, the schema version and that every record field is present.
+    Checks the topic, the schema version and that every record field is present. An
+    event message (topic :data:`EVENT_TOPIC`) is checked for its schema and its columns
+    (:data:`aero_rt.events.EVENT_FIELDS`) instead; its payload holds ``event`` (the kind).
     """
     if len(frames) != 2:
         raise StreamError(f"stream message: expected 2 frames [topic, payload], got {len(frames)}")
+    if frames[0] == EVENT_TOPIC:
+        return _decode_event(frames[1])
     if frames[0] != topic:
         raise StreamError(f"stream message: expected topic {topic!r}, got {frames[0]!r}")
     try:
@@ -141,6 +162,21 @@ def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[st
     missing = [name for name in FIELD_NAMES if name not in payload]
     if missing:
         raise StreamError(f"stream message: missing record field(s) {', '.join(missing)}")
+    return payload
+
+
+def _decode_event(data: bytes) -> dict[str, Any]:
+    from aero_rt.events import EVENT_NAMES
+
+    try:
+        payload = msgpack.unpackb(data, raw=False)
+    except (ValueError, msgpack.UnpackException) as exc:
+        raise StreamError(f"event message: payload is not msgpack ({exc})") from None
+    if not isinstance(payload, dict) or payload.get("schema") != SCHEMA_VERSION:
+        raise StreamError(f"event message: expected a map of schema {SCHEMA_VERSION}")
+    missing = [name for name in EVENT_NAMES if name not in payload]
+    if missing or "event" not in payload:
+        raise StreamError(f"event message: missing field(s) {', '.join(missing or ['event'])}")
     return payload
 
 
@@ -300,7 +336,10 @@ class Publisher:
     Attributes
     ----------
     sent : int
-        Messages published (every call of :meth:`publish` that encoded a message).
+        Tick messages published (every call of :meth:`publish` that encoded a message).
+    events_sent : int
+        Event messages published (:meth:`publish_event`); their drops are counted with the
+        ticks' below.
     drops : int
         Messages that did not reach a subscriber that was there, summed over subscribers:
         ``dropped_slow + dropped_gone + dropped_at_close``. The loop records it per tick.
@@ -362,6 +401,8 @@ class Publisher:
         self.bad_peers = 0
         self._peers: dict[int, _Peer] = {}
         self._topic_frame = _frame(self.topic, more=True)
+        self._event_frame = _frame(EVENT_TOPIC, more=True)
+        self.events_sent = 0
         self._packer = msgpack.Packer(use_bin_type=True)
         scheme = endpoint.partition("://")[0]
         if scheme != "tcp":
@@ -415,7 +456,8 @@ class Publisher:
     def counts(self) -> dict[str, int]:
         """Every counter by name, for the run summary."""
         return {
-            "sent": self.sent, "no_subscriber": self.no_subscriber,
+            "sent": self.sent, "events_sent": self.events_sent,
+            "no_subscriber": self.no_subscriber,
             "dropped_slow": self.dropped_slow, "dropped_gone": self.dropped_gone,
             "dropped_at_close": self.dropped_at_close,
             "in_kernel_at_close": self.in_kernel_at_close,
@@ -450,10 +492,38 @@ class Publisher:
             self._packer.reset()
             return False
         self.sent += 1
+        return self._queue(data, self.topic)
+
+    def publish_event(self, payload: Mapping[str, Any]) -> bool:
+        """Send one event (:func:`aero_rt.events.encode_event`) on :data:`EVENT_TOPIC`,
+        without blocking, to the subscribers of that topic; drops are counted as for ticks.
+
+        Parameters
+        ----------
+        payload : Mapping
+            The event's columns; ``schema`` and ``t_mono`` are added.
+
+        Returns
+        -------
+        bool
+            As :meth:`publish`.
+        """
+        if self._listener is None:
+            return False
+        body = {"schema": SCHEMA_VERSION, "t_mono": time.monotonic(), **payload}
+        try:
+            data = self._event_frame + _frame(self._packer.pack(body), False)
+        except (TypeError, ValueError, OverflowError):
+            self._packer.reset()
+            return False
+        self.events_sent += 1
+        return self._queue(data, EVENT_TOPIC)
+
+    def _queue(self, data: bytes, topic: bytes) -> bool:
         ok = True
         anyone = False
         for peer in self._peers.values():
-            if not self._wants(peer):
+            if not self._wants(peer, topic):
                 continue
             anyone = True
             if len(peer.queue) >= self.sndhwm:
@@ -462,7 +532,7 @@ class Publisher:
                 ok = False
             else:
                 peer.queue.append(data)
-        if not anyone:
+        if not anyone and topic == self.topic:
             self.no_subscriber += 1
         self._flush_all()
         return ok
@@ -496,8 +566,9 @@ class Publisher:
         self.close()
 
     # ------------------------------------------------------------------ internals
-    def _wants(self, peer: _Peer) -> bool:
-        return peer.live and any(self.topic.startswith(s) for s in peer.subs)
+    def _wants(self, peer: _Peer, topic: bytes | None = None) -> bool:
+        t = self.topic if topic is None else topic
+        return peer.live and any(t.startswith(s) for s in peer.subs)
 
     def _service(self) -> None:
         """Accept, read handshakes and subscriptions, close dead or stuck connections."""
@@ -702,6 +773,9 @@ class Subscriber(_SocketOwner):
         Subscription prefix.
     rcvhwm : int
         Receive high-water mark: bounds the memory held for a reader that falls behind.
+    events : bool
+        Subscribe to :data:`EVENT_TOPIC` too: event messages (with an ``event`` key) then
+        come in the same batches, in stream order.
     """
 
     def __init__(
@@ -710,6 +784,7 @@ class Subscriber(_SocketOwner):
         topic: bytes = DEFAULT_TOPIC,
         rcvhwm: int = 10000,
         *,
+        events: bool = False,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         self.endpoint = endpoint
@@ -724,6 +799,8 @@ class Subscriber(_SocketOwner):
         sock.setsockopt(zmq.RECONNECT_IVL, 10)
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
         sock.setsockopt(zmq.SUBSCRIBE, self.topic)
+        if events:
+            sock.setsockopt(zmq.SUBSCRIBE, EVENT_TOPIC)
         try:
             sock.connect(endpoint)
         except zmq.ZMQError as exc:

@@ -18,12 +18,25 @@ Entities (angles in degrees, the human edge; everything else as in the record):
 ``/counters/missed``        periods skipped; ``drops`` (publisher), ``fault`` bits,
                             ``wire_errors`` (driver transactions with no valid reply),
                             ``lost`` (ticks that never reached the bridge)
-``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m
+``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m; ``d_yaw``
+                            the yaw torque, N m; ``kick`` the pitch-rate kick, rad/s (on
+                            the tick it happened)
+``/events``                 ``rr.TextLog`` at its tick: every event of the stream's
+                            ``aero.event`` topic (disturbances, accepted control requests,
+                            :func:`aero_rt.events.describe_event`) and loop restarts
+``/timing/late_spike_us``   a point at the top of the Timing view's range for each tick
+                            later than it (the view's range is the period / 10, so one
+                            spike does not flatten it; the real value is in ``late_us``)
+``/histogram/late_us``      ``rr.BarChart`` of every tick's lateness since the viewer
+                            started, in bins of a quarter decade (x: log10 of the bin's
+                            lower edge in us), logged once a second
 ==========================  ===================================================
 
 Timelines: ``time`` (the tick's ``t_s`` in seconds, continued across a loop restart) and
-``tick``. I_s, the state and the counters are logged every tick (scalars logged only
-occasionally render badly in cursor-relative windows).
+``tick``. The period (the gap left on the time axis at a restart, the Timing view's range)
+is the stream's ``period_s``; the configured one until a message says. I_s, the state and
+the counters are logged every tick (scalars logged only occasionally render badly in
+cursor-relative windows).
 
 Memory is bounded on every side: the subscriber's receive queue (``RCVHWM``), the
 bridge's fixed column buffers, and the Rerun sinks (a file; a gRPC server on 127.0.0.1
@@ -34,8 +47,10 @@ buffers nothing).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -60,8 +75,10 @@ __all__ = [
     "make_recording",
     "pump",
     "read_rrd",
+    "read_rrd_text",
     "rerun_executable",
     "spawn_viewer",
+    "viewer_failure",
 ]
 
 _DEG = 180.0 / math.pi
@@ -81,11 +98,17 @@ SCALAR_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] =
     ("counters/fault", "fault", 1.0, "fault bits", (227, 119, 194)),
     ("counters/wire_errors", "wire_errors", 1.0, "wire errors (driver)", (188, 189, 34)),
     ("disturbance/d_pitch", "d_pitch", 1.0, "pitch disturbance (N m)", (127, 127, 127)),
+    ("disturbance/d_yaw", "d_yaw", 1.0, "yaw disturbance (N m)", (44, 160, 44)),
+    ("disturbance/kick", "kick", 1.0, "pitch-rate kick (rad/s)", (214, 39, 40)),
 )
 _OPTIONAL_ENTITIES: tuple[tuple[str, str, float, str, tuple[int, int, int]], ...] = (
     ("period/period_us", "period_us", 1.0, "period (us)", (23, 190, 207)),
 )
 _LIMIT_COLOUR = (200, 0, 0)
+#: Lateness histogram bin edges, us: quarter decades from 1 us to 100 ms (below and
+#: above go to the first and the last bin).
+HIST_EDGES_US = 10.0 ** np.arange(0.0, 5.01, 0.25)
+_HIST_EVERY_S = 1.0
 
 
 class ViewerError(AeroRtError):
@@ -111,25 +134,42 @@ def rerun_executable() -> str:
     return found
 
 
-def default_blueprint() -> Any:
-    """The layout a new user sees: pitch, yaw, voltages, I_s lanes, timing, counters."""
+def timing_range_us(period_s: float) -> float:
+    """Top of the Timing view's y range: a tenth of the period, us (the fair-timing bound
+    on the median lateness); later ticks are marked at it, not allowed to flatten it."""
+    return 0.1 * period_s * 1e6
+
+
+def default_blueprint(period_s: float = 0.02) -> Any:
+    """The layout a new user sees: pitch, yaw, voltages, events; I_s lanes, timing, the
+    lateness histogram, counters, disturbances, period.
+
+    The Timing view's y range is fixed to ``[0, period / 10]`` (:func:`timing_range_us`;
+    zoom is not locked); the others fit their data.
+    """
     import rerun.blueprint as rrb
 
+    top = timing_range_us(period_s)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/pitch", name="Pitch (deg)"),
                 rrb.TimeSeriesView(origin="/yaw", name="Yaw (deg)"),
                 rrb.TimeSeriesView(origin="/voltage", name="Motor voltages (V)"),
-                row_shares=[1.0, 1.0, 1.0],
+                rrb.TextLogView(origin="/events", name="Events"),
+                row_shares=[1.0, 1.0, 1.0, 0.6],
             ),
             rrb.Vertical(
                 rrb.StateTimelineView(origin="/controller", name="Active controller I_s, state"),
-                rrb.TimeSeriesView(origin="/timing", name="Timing (us)"),
+                rrb.TimeSeriesView(origin="/timing", name=f"Timing (us; above {top:g}: marked)",
+                                   axis_y=rrb.ScalarAxis(range=(0.0, top), zoom_lock=False)),
+                rrb.BarChartView(origin="/histogram",
+                                 name="Lateness histogram (ticks; x: log10 us)"),
                 rrb.TimeSeriesView(origin="/counters", name="Misses, drops, faults, lost"),
-                rrb.TimeSeriesView(origin="/disturbance", name="Disturbance (N m)"),
+                rrb.TimeSeriesView(origin="/disturbance",
+                                   name="Disturbance (N m; kick rad/s)"),
                 rrb.TimeSeriesView(origin="/period", name="Period (us)"),
-                row_shares=[0.6, 1.0, 1.0, 0.7, 0.7],
+                row_shares=[0.6, 1.0, 0.8, 0.8, 0.8, 0.6],
             ),
             column_shares=[1.4, 1.0],
         ),
@@ -144,6 +184,7 @@ def make_recording(
     serve_port: int | None = None,
     server_memory_limit: str = "1GiB",
     application_id: str = "aero-rt",
+    period_s: float = 0.02,
 ) -> Any:
     """A RecordingStream with the requested sinks and the default blueprint.
 
@@ -155,6 +196,9 @@ def make_recording(
         Host a gRPC server bound to 127.0.0.1 on this port (``rr.GrpcServerSink``) for a
         viewer (``rerun --connect rerun+http://127.0.0.1:PORT/proxy``). Its buffer is
         bounded by ``server_memory_limit`` (oldest data dropped first).
+    period_s : float
+        The configured loop period, for the default blueprint until the stream says
+        (:class:`Bridge` sends a new one if the stream's ``period_s`` differs).
     """
     import rerun as rr
 
@@ -173,7 +217,7 @@ def make_recording(
     if not sinks:
         raise ViewerError("no sink; expected --save FILE.rrd, --serve [PORT] or a viewer")
     rec = rr.RecordingStream(application_id)
-    rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+    rec.set_sinks(*sinks, default_blueprint=default_blueprint(period_s))
     return rec
 
 
@@ -193,18 +237,50 @@ def spawn_viewer(port: int, memory_limit: str = "1GiB") -> subprocess.Popen[byte
     """Start the native viewer as a client of the bridge's gRPC server on 127.0.0.1.
 
     Its own listener is bound to 127.0.0.1 as well (the viewer binds all interfaces unless
-    told), and its memory is capped with ``--memory-limit``.
+    told), and its memory is capped with ``--memory-limit``. Its output (renderer
+    chatter) goes to an unnamed temporary file, not the terminal; :func:`viewer_failure`
+    reads the reason from it when the viewer exits with an error.
     """
+    import tempfile
+
     cmd = [
         rerun_executable(), "--connect", f"rerun+http://127.0.0.1:{port}/proxy",
         "--bind", "127.0.0.1", "--port", "auto", "--memory-limit", memory_limit,
     ]
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (lives as long as the viewer)
     try:
-        # the viewer logs renderer chatter to the terminal; keep the bridge's output readable
-        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log)
     except OSError as exc:
+        log.close()
         raise ViewerError(f"cannot start the viewer {cmd[0]} ({exc.strerror})") from None
+    proc.aero_log = log  # type: ignore[attr-defined]
+    return proc
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def viewer_failure(proc: subprocess.Popen[bytes]) -> str | None:
+    """One line when a spawned viewer has exited with an error, else ``None``.
+
+    ``"the viewer window exited with code 1: Error: winit EventLoopError: ... neither
+    WAYLAND_DISPLAY nor WAYLAND_SOCKET nor DISPLAY is set."``: the exit code and the
+    viewer's last error line (or its last line).
+    """
+    code = proc.poll()
+    if code is None or code == 0:
+        return None
+    reason = ""
+    log = getattr(proc, "aero_log", None)
+    if log is not None:
+        with contextlib.suppress(OSError, ValueError):
+            log.seek(0)
+            lines = [_ANSI.sub("", ln).strip() for ln in
+                     log.read()[-65536:].decode("utf-8", "replace").splitlines()]
+            lines = [ln for ln in lines if ln]
+            errors = [ln for ln in lines if "error" in ln.lower()]
+            reason = (errors or lines or [""])[-1][:300]
+    return f"the viewer window exited with code {code}" + (f": {reason}" if reason else "")
 
 
 class BridgeStats:
@@ -235,7 +311,8 @@ class Bridge:
     capacity : int
         Rows buffered before a batch is sent regardless of time (memory bound).
     period_s : float
-        The loop period: the gap left on the time axis after a loop restart.
+        The configured loop period, until the stream's ``period_s`` says otherwise: the gap
+        left on the time axis after a loop restart, the Timing view's range.
     """
 
     def __init__(self, recording: Any, voltage_limit: float = 24.0, capacity: int = 512,
@@ -260,6 +337,10 @@ class Bridge:
         )
         self._t_offset = 0.0
         self._last_time = -math.inf
+        self.hist = np.zeros(len(HIST_EDGES_US) - 1, dtype=np.int64)
+        self._hist_logged = -math.inf  # monotonic time of the last histogram
+        self._period_seen = False
+        self.events = 0
         self._log_styles()
 
     def _log_styles(self) -> None:
@@ -271,16 +352,47 @@ class Bridge:
                          static=True)
         self.rec.log("counters/lost", rr.SeriesLines(names="lost on the way (bridge)",
                                                      colors=[(23, 190, 207)]), static=True)
+        self.rec.log("timing/late_spike_us", rr.SeriesPoints(
+            names=f"later than {timing_range_us(self.period_s):g} us (value in lateness)",
+            colors=[(214, 39, 40)], markers=["down"], marker_sizes=[6.0]), static=True)
+
+    def _at(self, t: float, tick: int) -> None:
+        self.rec.set_time("time", duration=t)
+        self.rec.set_time("tick", sequence=tick)
+
+    def _event(self, msg: dict[str, Any]) -> None:
+        """Log one event message as a TextLog at its tick (on the time axis of its run)."""
+        from aero_rt.events import describe_event
+
+        self.events += 1
+        self._at(float(msg["t_s"]) + self._t_offset, int(msg["tick"]))
+        self.rec.log("events", self._rr.TextLog(describe_event(msg), level="INFO"))
+
+    def _period(self, period_s: float) -> None:
+        """The stream's period: adopt it, and redraw the layout if it is not the one used."""
+        self._period_seen = True
+        if math.isfinite(period_s) and period_s > 0.0 and period_s != self.period_s:
+            self.period_s = period_s
+            self.rec.send_blueprint(default_blueprint(period_s), make_active=True,
+                                    make_default=True)
 
     def add(self, msg: dict[str, Any]) -> None:
-        """Buffer one decoded stream message (see :func:`aero_rt.telemetry.decode_message`)."""
+        """Buffer one decoded stream message (see :func:`aero_rt.telemetry.decode_message`);
+        an event message is logged at once."""
+        if "event" in msg:  # an aero.event message
+            self._event(msg)
+            return
         st = self.stats
         tick = int(msg["tick"])
         t_s = float(msg["t_s"])
+        if not self._period_seen:
+            self._period(float(msg.get("period_s") or 0.0))
         if st.last_tick is not None:
             if tick < st.last_tick:  # the loop restarted: continue the time axis after it
                 st.restarts += 1
                 self._t_offset = self._last_time + self.period_s - t_s
+                self._period(float(msg.get("period_s") or 0.0))
+                self._at(t_s + self._t_offset, tick)
                 self.rec.log("events", self._rr.TextLog(
                     f"loop restarted (tick {st.last_tick} -> {tick})", level="WARN"))
             elif tick > st.last_tick + 1:
@@ -321,13 +433,38 @@ class Bridge:
         send("controller/i_s", indexes=idx, columns=rr.StateChange.columns(state=self._i_s[:n]))
         send("controller/state", indexes=idx,
              columns=rr.StateChange.columns(state=self._state[:n]))
+        late = self._cols["late_us"][:n]
+        top = timing_range_us(self.period_s)
+        spikes = np.flatnonzero(late > top)
+        if spikes.size:
+            sidx = [rr.TimeColumn("time", duration=self._time[spikes]),
+                    rr.TimeColumn("tick", sequence=self._tick[spikes])]
+            send("timing/late_spike_us", indexes=sidx,
+                 columns=rr.Scalars.columns(scalars=np.full(spikes.size, top)))
+        bins = np.searchsorted(HIST_EDGES_US, late[np.isfinite(late)], side="right") - 1
+        self.hist += np.bincount(np.clip(bins, 0, len(self.hist) - 1),
+                                 minlength=len(self.hist))
+        now = time.monotonic()
+        if now - self._hist_logged >= _HIST_EVERY_S:
+            self._log_histogram(n - 1)
+            self._hist_logged = now
         self._n = 0
         self.stats.batches += 1
         return n
 
+    def _log_histogram(self, i: int) -> None:
+        """The lateness histogram so far, at the time of buffered row ``i``."""
+        self._at(float(self._time[i]), int(self._tick[i]))
+        self.rec.log("histogram/late_us", self._rr.BarChart(
+            self.hist.astype(np.float64), abscissa=np.log10(HIST_EDGES_US[:-1])))
+
     def close(self) -> None:
-        """Send what is buffered and flush the recording (the .rrd gets its footer)."""
-        self.flush()
+        """Send what is buffered, the final histogram, and flush the recording (the .rrd
+        gets its footer)."""
+        if self._n:
+            i = self._n - 1
+            self.flush()
+            self._log_histogram(i)  # the final counts
         self.rec.flush()
         self.rec.disconnect()
 
@@ -379,6 +516,28 @@ def pump(
             last_flush = now
     bridge.flush()
     return bridge.stats
+
+
+def read_rrd_text(path: str | Path, entity: str = "events") -> list[tuple[int, str]]:
+    """The ``rr.TextLog`` entries of one entity of a recording, as ``(tick, text)`` in
+    recording order, read with Rerun's own reader (``rr.chunk.RrdReader``)."""
+    import rerun as rr
+
+    p = Path(path)
+    if not p.is_file():
+        raise ViewerError(f"recording {p}: not found; expected an .rrd written by `aero-rt view`")
+    out: list[tuple[int, str]] = []
+    for chunk in rr.chunk.RrdReader(str(p)).stream():
+        if chunk.entity_path.lstrip("/") != entity:
+            continue
+        batch = chunk.to_record_batch()
+        if "tick" not in batch.schema.names or "TextLog:text" not in batch.schema.names:
+            continue
+        for tick, cell in zip(batch.column("tick").to_pylist(),
+                              batch.column("TextLog:text").to_pylist(), strict=True):
+            if cell and tick is not None:
+                out.append((int(tick), str(cell[0])))
+    return out
 
 
 def read_rrd(path: str | Path) -> dict[str, dict[int, Any]]:

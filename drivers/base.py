@@ -76,6 +76,8 @@ class Measurement:
     current_yaw: float = math.nan  #: yaw motor current, A
     clamped: bool = False  #: the last write() was clamped to the voltage limit
     d_pitch: float = 0.0  #: external pitch torque the simulator applied, N m (0 on hardware)
+    d_yaw: float = 0.0  #: external yaw torque the simulator applied, N m (0 on hardware)
+    kick: float = 0.0  #: pitch-rate kicks the simulator applied since the last read, rad/s
     status: int = 0  #: backend-specific status bits (0 = no error)
 
 

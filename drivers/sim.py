@@ -43,8 +43,9 @@ on a rig whose encoder is preset at rest), and ``stuck_pitch_s=T`` freezes the p
 counts from device time ``T`` on (a stuck encoder). ``stop_deg`` moves the end stops.
 ``Measurement.theta_dot``/``psi_dot`` are the model's rates without noise (where the
 hardware has tachometers); motor currents are ``nan`` (Table 1 has no armature
-resistance); ``d_pitch`` is the mean external pitch torque over the span since the last
-read (one period in lockstep).
+resistance); ``d_pitch`` and ``d_yaw`` are the mean external pitch and yaw torques over
+the span since the last read (one period in lockstep), and ``kick`` the sum of the
+pitch-rate kicks applied in that span, rad/s.
 
 End stops
 ---------
@@ -355,6 +356,8 @@ class SimDriver(AeroDriver):
             self._push(0.0 if d.t_s is None else float(d.t_s), d)
         self.disturbance_log = []
         self._imp_p = 0.0  # pitch impulse since the last read, N m s
+        self._imp_y = 0.0  # yaw impulse since the last read, N m s
+        self._kick = 0.0  # pitch-rate kicks since the last read, rad/s
         self._imp_t = 0.0  # time of the last read
         self._rng = random.Random(self.seed)
         self._counts = (0, 0)
@@ -425,7 +428,9 @@ class SimDriver(AeroDriver):
         t = self._t
         elapsed = t - self._imp_t
         d_pitch = self._imp_p / elapsed if elapsed > 0.0 else self._tau_p
-        self._imp_p = 0.0
+        d_yaw = self._imp_y / elapsed if elapsed > 0.0 else self._tau_y
+        kick = self._kick
+        self._imp_p = self._imp_y = self._kick = 0.0
         self._imp_t = t
         th, psi = self._th, self._psi
         if self.noise_std > 0.0:
@@ -434,7 +439,7 @@ class SimDriver(AeroDriver):
             psi += gauss(0.0, self.noise_std)
         if not (math.isfinite(th) and math.isfinite(psi)):  # the model blew up: say so
             return Measurement(theta=math.nan, psi=math.nan, t_s=t, theta_dot=self._thd,
-                               psi_dot=self._psd, d_pitch=d_pitch)
+                               psi_dot=self._psd, d_pitch=d_pitch, d_yaw=d_yaw, kick=kick)
         if self.signs != (1, 1):  # counted the wrong way round the (preset) initial state
             th0, psi0 = self._initial[0], self._initial[1]
             th = th0 + self.signs[0] * (th - th0)
@@ -453,6 +458,8 @@ class SimDriver(AeroDriver):
             theta_dot=self._thd,
             psi_dot=self._psd,
             d_pitch=d_pitch,
+            d_yaw=d_yaw,
+            kick=kick,
         )
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
@@ -506,6 +513,7 @@ class SimDriver(AeroDriver):
                 self.disturbance_log.append((start, d))
                 if d.kind == "pitch_kick":
                     self._thd += d.amplitude
+                    self._kick += d.amplitude
                 else:
                     self._active.append((start + d.duration_s, d))
                     changed = True
@@ -544,6 +552,7 @@ class SimDriver(AeroDriver):
         f = derivatives
         tau_p, tau_y = self._tau_p, self._tau_y
         self._imp_p += tau_p * span
+        self._imp_y += tau_y * span
         cp, cy = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
         if self.motor_tau_s > 0.0:
             a_half = math.exp(-hh / self.motor_tau_s)

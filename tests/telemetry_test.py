@@ -103,7 +103,9 @@ def test_message_is_topic_and_msgpack_with_schema_timestamp_every_field_and_loop
 def test_encode_payload_takes_a_mapping_row_and_defaults_the_loop_state() -> None:
     row = _row(3)
     as_dict = {name: row[name] for name in FIELD_NAMES}
-    assert encode_payload(as_dict) == encode_payload(row)
+    a, b = encode_payload(as_dict), encode_payload(row)
+    assert 0.0 <= b.pop("t_mono") - a.pop("t_mono") < 1.0  # the publish time: monotonic
+    assert a == b
     assert encode_payload(row)["rt_policy"] == "none"
     assert encode_payload(row)["tripped"] is False
 

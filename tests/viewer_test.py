@@ -88,7 +88,9 @@ def test_bridge_batches_and_the_rrd_holds_every_tick_with_equal_values(tmp_path:
     n_entities = len(SCALAR_ENTITIES) + 1 + 5  # + period, limits x2, lost, i_s, state
     assert bridge.stats.batches == 5
     assert rec.send_columns_calls == 5 * n_entities
-    assert rec.log_calls == styles  # nothing logged row by row
+    # nothing logged row by row: only the lateness histogram, at the first batch (once a
+    # second) and its final counts at close
+    assert rec.log_calls == styles + 2
 
     back = read_rrd(path)
     for entity, field, factor, _name, _c in SCALAR_ENTITIES:

@@ -4,7 +4,9 @@ Sinks, in any combination: a local viewer window (the default when a display is
 available), ``--save FILE.rrd``, ``--serve [PORT]`` (a gRPC server on 127.0.0.1 for
 ``rerun --connect rerun+http://127.0.0.1:PORT/proxy``). Start it before or after
 ``aero-rt run``; either side can restart without restarting the other. Stops on Ctrl-C,
-SIGTERM, ``--duration`` or ``--idle-exit``.
+SIGTERM, ``--duration`` or ``--idle-exit``. A spawned viewer that exits with an error is
+reported in one line on stderr (its exit code and its last error line) as soon as it is
+seen; the bridge goes on with its other sinks, and ``aero-rt view`` then exits 1.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         make_recording,
         pump,
         spawn_viewer,
+        viewer_failure,
     )
 
     for name in ("duration", "idle_exit", "batch"):
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     live = spawn or serve_port is not None
     batch_s = args.batch if args.batch is not None else (_LIVE_BATCH_S if live else _FILE_BATCH_S)
     rec = make_recording(save=args.save, serve_port=serve_port,
-                         server_memory_limit=args.memory_limit)
+                         server_memory_limit=args.memory_limit, period_s=cfg.loop.period_s)
     viewer: Any = None
     if spawn and serve_port is not None:
         viewer = spawn_viewer(serve_port, args.memory_limit)
@@ -86,17 +89,28 @@ def run(args: argparse.Namespace) -> int:
                          f"gRPC rerun+http://127.0.0.1:{serve_port}/proxy" if serve_port else "",
                          "viewer window" if viewer is not None else "") if s]
     stop = {"flag": False}
+    failed: list[str] = []
 
     def _on_signal(_signum: int, _frame: Any) -> None:
         stop["flag"] = True
 
+    def _should_stop() -> bool:
+        if viewer is not None and not failed:
+            why = viewer_failure(viewer)
+            if why is not None:  # said once; the other sinks carry on
+                failed.append(why)
+                rest = [x for x in sinks if x != "viewer window"]
+                print(f"view: {why}" + (f"; still writing to {', '.join(rest)}" if rest else ""),
+                      file=sys.stderr, flush=True)
+        return stop["flag"]
+
     old = signal.signal(signal.SIGTERM, _on_signal)
-    sub = Subscriber(endpoint)
+    sub = Subscriber(endpoint, events=True)
     bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.loop.period_s)
     print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
     try:
         pump(sub, bridge, duration_s=args.duration, idle_exit_s=args.idle_exit,
-             batch_s=batch_s, should_stop=lambda: stop["flag"])
+             batch_s=batch_s, should_stop=_should_stop)
     except KeyboardInterrupt:
         pass
     finally:
@@ -105,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
         bridge.close()
     s = bridge.stats
     span = f"ticks {s.first_tick}..{s.last_tick}" if s.received else "none yet"
-    print(f"view: {s.received} messages ({span}), lost {s.lost}, "
+    print(f"view: {s.received} messages ({span}), {bridge.events} events, lost {s.lost}, "
           f"loop restarts {s.restarts}, {s.batches} batches, malformed {sub.malformed}",
           file=sys.stdout)
-    return 0
+    _should_stop()  # a viewer that failed during the last batch
+    return 1 if failed else 0
