@@ -196,19 +196,23 @@ def _record_rows(recorder: Any, result: Any) -> str:
 
 
 class _Status:
-    """The live one-line status (carriage return), called a few times a second."""
+    """The live one-line status (carriage return), called a few times a second; cut to
+    the terminal's width (:mod:`aero_rt.status`), its legend printed once above it."""
 
     def __init__(self, stream: Any) -> None:
+        from aero_rt import status
+
         self.stream = stream
+        self.started = False
+        self._status = status
 
     def __call__(self, loop: Any) -> None:
-        s = loop.status_dict()
-        self.stream.write(
-            f"\r t {s['t_s']:6.2f} s  pitch {s['theta_deg']:+6.1f} "
-            f"(ref {s['theta_ref_deg']:+5.1f}) deg  yaw {s['psi_deg']:+7.1f} "
-            f"(ref {s['psi_ref_deg']:+6.1f}) deg  I_s {s['i_s']}  "
-            f"V {s['v_pitch']:+5.1f} {s['v_yaw']:+5.1f}  late ticks {s['late_ticks']}   "
-        )
+        st = self._status
+        width = st.terminal_width(self.stream)
+        if not self.started:
+            self.stream.write(st.LEGEND[: width - 1] + "\n")
+            self.started = True
+        self.stream.write("\r" + st.status_line(loop.status_dict(), width))
         self.stream.flush()
 
 

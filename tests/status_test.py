@@ -1,0 +1,81 @@
+"""The live status line fits the terminal: the formatter at its extremes, and `aero-rt run`
+in a real 80-column tmux pane (no wrapped line, no scrolled copies)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from timing_bounds import SHARED_MACHINE_CONFIG
+
+from aero_rt.status import LEGEND, status_fields, status_line
+
+EXTREME = {"t_s": 9999.99, "theta_deg": -65.9, "theta_ref_deg": -55.0, "psi_deg": -3599.9,
+           "psi_ref_deg": 3600.0, "i_s": 3, "v_pitch": -24.0, "v_yaw": 24.0,
+           "late_ticks": 99999}
+TYPICAL = {"t_s": 12.5, "theta_deg": -4.3, "theta_ref_deg": -5.0, "psi_deg": -35.9,
+           "psi_ref_deg": 30.0, "i_s": 2, "v_pitch": -4.0, "v_yaw": 2.0, "late_ticks": 0}
+
+
+def test_every_field_fits_80_columns_even_at_the_extremes_in_order_of_value() -> None:
+    for s in (EXTREME, TYPICAL):
+        line = status_line(s, 80)
+        assert len(line) == 79  # the last column stays free
+        labels = [f.split()[0] for f in status_fields(s)]
+        assert labels == ["t", "pitch", "yaw", "I_s", "V", "late"]
+        pos = [line.index(f) for f in status_fields(s)]  # all there, in order
+        assert pos == sorted(pos)
+    assert "  pitch" in status_line(TYPICAL, 80)  # two spaces apart when they fit
+
+
+def test_a_narrow_terminal_keeps_the_most_valuable_fields_whole() -> None:
+    line = status_line(TYPICAL, 50)
+    assert len(line) == 49
+    assert line.split() == ["t", "12.50s", "pitch", "-4.3/", "-5.0", "yaw", "-35.9/", "+30.0"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux (Debian package tmux)")
+def test_the_status_line_of_a_real_run_does_not_wrap_or_scroll_in_80_columns(
+        tmp_path: Path) -> None:
+    server = f"aero-status-{uuid.uuid4().hex[:8]}"  # a tmux server of this test's own
+    done = tmp_path / "done"
+    cmd = (f"{sys.executable} -m aero_rt run --duration 3 --no-telemetry --disturb none "
+           f"--config {SHARED_MACHINE_CONFIG}; echo $? > {done}; sleep 60")
+    tmux = ["tmux", "-L", server, "-f", os.devnull]
+    env = {**os.environ, "TERM": "xterm"}
+    subprocess.run([*tmux, "new-session", "-d", "-x", "80", "-y", "24", cmd], check=True,
+                   env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60.0
+        while not done.exists():
+            assert time.monotonic() < deadline, "the run did not finish in the pane"
+            time.sleep(0.2)
+        assert done.read_text().strip() == "0"
+        width = subprocess.run([*tmux, "display", "-p", "#{pane_width}"], check=True,
+                               capture_output=True, text=True).stdout.strip()
+        assert width == "80"
+        rows = subprocess.run([*tmux, "capture-pane", "-p", "-S", "-"], check=True,
+                              capture_output=True, text=True).stdout.splitlines()
+        joined = subprocess.run([*tmux, "capture-pane", "-p", "-J", "-S", "-"], check=True,
+                                capture_output=True, text=True).stdout.splitlines()
+    finally:
+        subprocess.run([*tmux, "kill-server"], capture_output=True)
+    status = [ln.rstrip() for ln in rows if ln.lstrip().startswith("t ") and " late " in ln]
+    print("\n" + "\n".join(rows))
+    assert len(status) == 1, rows  # updated in place, never scrolled
+    assert LEGEND in rows
+    # no wrap: the pane's rows joined where the terminal wrapped hold the same status line
+    assert [ln.rstrip() for ln in joined
+            if ln.lstrip().startswith("t ") and " late " in ln] == status
+    line = status[0]
+    assert len(line) <= 79
+    assert [w for w in line.split() if w.isalpha() or w == "I_s"] == [
+        "t", "pitch", "yaw", "I_s", "V", "late"]
+    assert float(line.split()[1].rstrip("s")) >= 2.5  # the last update, near the run's end
