@@ -57,6 +57,7 @@ __all__ = [
     "Subscriber",
     "decode_message",
     "encode_payload",
+    "format_counts",
     "is_loopback",
     "zmq_reason",
 ]
@@ -178,6 +179,35 @@ def _decode_event(data: bytes) -> dict[str, Any]:
     if missing or "event" not in payload:
         raise StreamError(f"event message: missing field(s) {', '.join(missing or ['event'])}")
     return payload
+
+
+def format_counts(c: Mapping[str, int]) -> str:
+    """The run summary's telemetry line from :meth:`Publisher.counts`: every cause of a
+    drop that happened, and only those.
+
+    ``"telemetry: 1500 messages published (3 events), none dropped for a subscriber; 12
+    with no subscriber"`` or ``"... 40 dropped for a subscriber: 30 at a full queue (a
+    slow subscriber), 10 still queued at close (discarded); 5 still in the kernel at close
+    (delivered if the subscriber reads on)"``.
+    """
+    dropped = c["dropped_slow"] + c["dropped_gone"] + c["dropped_at_close"]
+    events = c.get("events_sent", 0)
+    text = f"telemetry: {c['sent']} messages published" + (f" ({events} events)" if events
+                                                           else "")
+    if dropped:
+        causes = [f"{n} {what}" for n, what in (
+            (c["dropped_slow"], "at a full queue (a slow subscriber)"),
+            (c["dropped_gone"], "queued for a subscriber that left"),
+            (c["dropped_at_close"], "still queued at close (discarded)")) if n]
+        text += f", {dropped} dropped for a subscriber: {', '.join(causes)}"
+    else:
+        text += ", none dropped for a subscriber"
+    if c["in_kernel_at_close"]:
+        text += (f"; {c['in_kernel_at_close']} still in the kernel at close (delivered if the "
+                 "subscriber reads on)")
+    if c["no_subscriber"]:
+        text += f"; {c['no_subscriber']} with no subscriber"
+    return text
 
 
 def zmq_reason(exc: zmq.ZMQError) -> str:

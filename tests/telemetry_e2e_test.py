@@ -305,12 +305,18 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
     # published while it was subscribed was delivered, or dropped at its full queue, or
     # discarded at close: exactly, nothing uncounted (an XPUB socket discarded up to
     # sndhwm plus its 8 KiB output batch at close without counting them)
-    m = re.search(r"run: telemetry: (\d+) messages published, (\d+) dropped for a subscriber "
-                  r"\((\d+) at a full queue: a slow subscriber, (\d+) queued for one that left, "
-                  r"(\d+) discarded at close; (\d+) more were still in the kernel at close\), "
-                  r"(\d+) with no subscriber", run.stdout)
-    assert m, run.stdout
-    published, dropped, slow, gone, at_close, in_kernel, nobody = map(int, m.groups())
+    line = next(ln for ln in run.stdout.splitlines() if ln.startswith("run: telemetry:"))
+
+    def count(pattern: str) -> int:  # a cause that did not happen is not printed: 0
+        found = re.search(r"(\d+) " + pattern, line)
+        return int(found.group(1)) if found else 0
+
+    published, dropped = count("messages published"), count("dropped for a subscriber: ")
+    slow, gone = count(r"at a full queue \(a slow subscriber\)"), count("queued for a "
+                                                                         "subscriber that left")
+    at_close = count(r"still queued at close \(discarded\)")
+    in_kernel, nobody = count("still in the kernel at close"), count("with no subscriber")
+    assert "queued for a subscriber that left" not in line, line  # only causes that happened
     assert dropped == slow + gone + at_close and gone == 0
     assert published - nobody == len(got) + slow + at_close
     assert 0 < at_close <= 10  # sndhwm

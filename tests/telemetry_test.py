@@ -313,3 +313,22 @@ def test_peers_that_are_not_subscribers_are_closed_and_counted() -> None:
         junk.close()
         push.close()
         sub.close()
+
+
+def test_the_summary_line_names_only_the_causes_that_happened() -> None:
+    from aero_rt.telemetry import format_counts
+
+    zero = {"sent": 500, "events_sent": 0, "no_subscriber": 0, "dropped_slow": 0,
+            "dropped_gone": 0, "dropped_at_close": 0, "in_kernel_at_close": 0}
+    assert format_counts(zero) == ("telemetry: 500 messages published, none dropped for a "
+                                   "subscriber")
+    some = {**zero, "events_sent": 3, "dropped_slow": 30, "dropped_at_close": 10,
+            "in_kernel_at_close": 5, "no_subscriber": 12}
+    assert format_counts(some) == (
+        "telemetry: 500 messages published (3 events), 40 dropped for a subscriber: 30 at a "
+        "full queue (a slow subscriber), 10 still queued at close (discarded); 5 still in the "
+        "kernel at close (delivered if the subscriber reads on); 12 with no subscriber")
+    with Publisher("tcp://127.0.0.1:0") as pub:  # a real publisher's counters, no one there
+        pub.publish(_row(1))
+    assert format_counts(pub.counts()) == ("telemetry: 1 messages published, none dropped "
+                                           "for a subscriber; 1 with no subscriber")

@@ -382,12 +382,9 @@ def run(args: argparse.Namespace) -> int:
             r.close()
     _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
     if publisher is not None:
-        c = publisher.counts()
-        print(f"run: telemetry: {c['sent']} messages published, {publisher.drops} dropped for a "
-              f"subscriber ({c['dropped_slow']} at a full queue: a slow subscriber, "
-              f"{c['dropped_gone']} queued for one that left, {c['dropped_at_close']} discarded "
-              f"at close; {c['in_kernel_at_close']} more were still in the kernel at close), "
-              f"{c['no_subscriber']} with no subscriber", file=out)
+        from aero_rt.telemetry import format_counts
+
+        print(f"run: {format_counts(publisher.counts())}", file=out)
     if control is not None:
         print(f"run: control: {control.served} requests served, {control.rejected} refused, "
               f"{control.reply_drops} replies dropped", file=out)
