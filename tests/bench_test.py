@@ -63,7 +63,16 @@ def test_bench_runs_idle_and_loaded_and_writes_json(env: dict[str, str], tmp_pat
         assert r["late_median_us"] <= r["late_p99_us"] <= r["late_p999_us"] <= r["late_max_us"]
     if shutil.which("cyclictest"):
         assert [r["load"] for r in rows if r["source"] == "cyclictest"] == ["idle", "hog"]
-    assert "late med" in out.stdout and "compute med" in out.stdout
+    assert "late med (us)" in out.stdout and "compute med (us)" in out.stdout
+    assert "missed periods" in out.stdout and 'key: "late"' in out.stdout
+    # progress on stderr: a line per configuration as it starts, with elapsed/total
+    jobs = len(rows)
+    progress = [ln for ln in out.stderr.splitlines() if ln.startswith("bench: [")]
+    assert [ln.split("]")[0] for ln in progress] == [f"bench: [{i}/{jobs}" for i in
+                                                     range(1, jobs + 1)]
+    assert progress[0].startswith("bench: [1/") and "loop none idle: 0:00 elapsed of about" \
+        in progress[0]
+    assert f"bench: {jobs} configurations in " in out.stderr
     assert set(_hog_pids()) - before == set()  # the bench killed its own load
 
 

@@ -247,11 +247,18 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+#: Printed under the table.
+TABLE_KEY = ('key: "late" is the wake-up lateness behind each deadline, "compute" the time '
+             'from wake-up to the write, "med" the median; ticks are the samples taken; '
+             'missed periods are the deadlines skipped (cyclictest: samples later than one '
+             'period); "-": not measured (cyclictest has no compute time)')
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
     cols = ("source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
             "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses")
-    heads = ("source", "policy", "load", "spin us", "ticks", "late med", "p99", "p99.9", "max",
-             "compute med", "p99", "misses")
+    heads = ("source", "policy", "load", "spin (us)", "ticks", "late med (us)", "p99 (us)",
+             "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "missed periods")
     table = [heads] + [tuple(_fmt(r.get(c)) for c in cols) for r in rows]
     widths = [max(len(row[j]) for row in table) for j in range(len(heads))]
     lines = ["  ".join(cell.rjust(w) if j >= 4 else cell.ljust(w)
@@ -275,6 +282,35 @@ def _ratios(rows: list[dict[str, Any]]) -> list[str]:
                        f"p99 = {mine['late_p99_us']:.1f} / {ref[0]['late_p99_us']:.0f} us = "
                        f"{ratio:.3g} (target <= 2); loop misses {mine['misses']}")
     return out
+
+
+class _Progress:
+    """One line on stderr per configuration: which, how many done, time elapsed of the
+    estimated total (each configuration takes ``--duration`` plus its start-up)."""
+
+    def __init__(self, total: int, duration_s: float) -> None:
+        self.total = total
+        self.duration_s = duration_s
+        self.n = 0
+        self.t0 = time.monotonic()
+
+    def start(self, what: str) -> None:
+        elapsed = time.monotonic() - self.t0
+        # the estimate: the configurations done so far took what they took, the rest as long
+        per = elapsed / self.n if self.n else self.duration_s + 2.0
+        total = elapsed + per * (self.total - self.n)
+        self.n += 1
+        print(f"bench: [{self.n}/{self.total}] {what}: {_clock(elapsed)} elapsed of about "
+              f"{_clock(total)}", file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        print(f"bench: {self.total} configurations in {_clock(time.monotonic() - self.t0)}",
+              file=sys.stderr, flush=True)
+
+
+def _clock(s: float) -> str:
+    m, sec = divmod(round(s), 60)
+    return f"{m}:{sec:02d}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -317,6 +353,7 @@ def run(args: argparse.Namespace) -> int:
     for pol, reason in why.items():
         print(f"bench: {pol} not available: {reason}")
     rows: list[dict[str, Any]] = []
+    plan = []
     for load in loads:
         for pol in policies:
             spins = [-1]  # the config's spin (used only under a real-time policy)
@@ -325,23 +362,30 @@ def run(args: argparse.Namespace) -> int:
             jobs = [("loop", pol, sp) for sp in spins]
             if use_ct and pol != "deadline":  # cyclictest has no SCHED_DEADLINE mode
                 jobs.append(("cyclictest", pol, 0))
-            for kind, p, sp in jobs:
-                hogs = _start_hogs(args.hogs, args.duration + 30) if load == "hog" else []
-                try:
-                    time.sleep(0.2 if hogs else 0.0)
-                    if kind == "loop":
-                        row = _loop_row(p, args.duration, args.config, sp)
-                    else:
-                        row = cyclictest(p, args.duration, period_us, cfg.loop.rt_priority)
-                finally:
-                    _stop_hogs(hogs)
-                row["load"] = load
-                rows.append(row)
-                print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
-                      f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
-                      f"misses {row['misses']}", flush=True)
+            plan += [(load, job) for job in jobs]
+    progress = _Progress(len(plan), args.duration)
+    for load, (kind, p, sp) in plan:
+        spin = "" if kind != "loop" or p not in ("fifo", "deadline") else (
+            f" spin {cfg.loop.spin_us if sp < 0 else sp} us")
+        progress.start(f"{kind} {p} {load}{spin}")
+        hogs = _start_hogs(args.hogs, args.duration + 30) if load == "hog" else []
+        try:
+            time.sleep(0.2 if hogs else 0.0)
+            if kind == "loop":
+                row = _loop_row(p, args.duration, args.config, sp)
+            else:
+                row = cyclictest(p, args.duration, period_us, cfg.loop.rt_priority)
+        finally:
+            _stop_hogs(hogs)
+        row["load"] = load
+        rows.append(row)
+        print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
+              f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
+              f"misses {row['misses']}", flush=True)
+    progress.done()
     print()
     print(format_table(rows))
+    print(TABLE_KEY)
     for line in _ratios(rows):
         print(line)
     if args.json:
