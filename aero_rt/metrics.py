@@ -348,7 +348,8 @@ def format_summary(summary: Mapping[str, AxisMetrics], key: bool = True,
             rec += f" ({recovery_note})"
         lines.append(
             f"tracking {axis}: IAE {_fmt(math.degrees(m.iae), ' deg s', 1)}; {len(m.levels)} "
-            f"level{'' if len(m.levels) == 1 else 's'}: overshoot {_fmt(m.overshoot_pct, ' %', 1)}, 2 % settling "
+            f"level{'' if len(m.levels) == 1 else 's'}: overshoot "
+            f"{_fmt(m.overshoot_pct, ' %', 1)}, 2 % settling "
             f"{_settling(m, ' s')}, end error {_fmt(math.degrees(m.end_error), ' deg')}; "
             f"recovery from the push {rec if m.disturbed else '- (no disturbance)'}"
         )
