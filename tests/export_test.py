@@ -9,6 +9,7 @@ import pytest
 import scipy.io
 
 from aero_rt.cli import main
+from aero_rt.events import events_path, read_events
 from aero_rt.record import FIELD_NAMES, SCHEMA_VERSION
 from aero_rt.recorder import read_record
 
@@ -17,7 +18,8 @@ from aero_rt.recorder import read_record
 def record(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("export") / "run.csv"
     assert main(["run", "--lockstep", "--duration", "3", "--record", str(path), "--quiet",
-                 "--no-telemetry"]) == 0
+                 "--no-telemetry", "--disturb", "1,pitch_torque,0.5,0.2",
+                 "--disturb", "2,pitch_kick,1.5,0"]) == 0
     return path
 
 
@@ -25,7 +27,8 @@ def test_mat_file_reads_back_equal(record: Path, tmp_path: Path,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run.mat"
     assert main(["export", str(record), "--mat", "--out", str(out)]) == 0
-    assert f"-> {out}" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert f"-> {out}" in said and "2 events from run.events.csv" in said
     rec = read_record(record)
     mat = scipy.io.loadmat(out, squeeze_me=False)
     for name in FIELD_NAMES:
@@ -34,6 +37,14 @@ def test_mat_file_reads_back_equal(record: Path, tmp_path: Path,
     assert int(mat["schema_version"][0, 0]) == SCHEMA_VERSION
     units = mat["units"][0, 0]
     assert str(units["v_pitch"][0]) == "V" and str(units["theta"][0]) == "rad"
+    # the event log beside the record, as a struct of columns
+    events = read_events(events_path(record))
+    assert [e["kind"] for e in events] == ["pitch_torque", "pitch_kick"]
+    ev = mat["events"][0, 0]
+    assert [str(k[0]) for k in ev["kind"][:, 0]] == ["pitch_torque", "pitch_kick"]
+    assert [str(k[0]) for k in ev["source"][:, 0]] == ["schedule", "schedule"]
+    for name in ("tick", "t_s", "amplitude", "duration_s"):
+        np.testing.assert_array_equal(ev[name][:, 0], [e[name] for e in events])
 
 
 def test_default_output_name_and_bad_inputs(record: Path, tmp_path: Path,

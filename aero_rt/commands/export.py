@@ -3,10 +3,15 @@
 ``aero-rt export RECORD.csv --mat [--out FILE.mat]`` writes a MATLAB file (``scipy.io``,
 format 5, which MATLAB's ``load`` reads, as does Octave): one column vector per record field
 (:data:`aero_rt.record.FIELDS`, SI units as in the CSV), plus ``units`` and
-``descriptions`` (structs of strings keyed by field) and ``schema_version``. In MATLAB::
+``descriptions`` (structs of strings keyed by field) and ``schema_version``. When the
+record's event log is beside it (``RECORD.events.csv``, :mod:`aero_rt.events`), the file
+also holds ``events``: a struct of column vectors, one per event column
+(:data:`aero_rt.events.EVENT_FIELDS`; ``kind`` and ``source`` as cell arrays of strings).
+In MATLAB::
 
     r = load('run.mat');
     plot(r.t_s, rad2deg(r.theta), r.t_s, rad2deg(r.theta_ref))
+    xline(r.events.t_s, '-', r.events.kind)     % every disturbance and request
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["HELP", "add_arguments", "mat_dict", "run"]
+__all__ = ["HELP", "add_arguments", "events_dict", "mat_dict", "run"]
 
 HELP = "export a tick record (CSV from `aero-rt run --record`) to a MATLAB .mat file"
 
@@ -42,6 +47,23 @@ def mat_dict(records: object) -> dict[str, object]:
     return out
 
 
+def events_dict(events: list[dict[str, object]]) -> dict[str, object]:
+    """The ``events`` struct of the .mat file: one column per event column."""
+    import numpy as np
+
+    from aero_rt.events import EVENT_FIELDS
+
+    out: dict[str, object] = {}
+    for name, dt, _, _ in EVENT_FIELDS:
+        col = [e[name] for e in events]
+        if name in ("kind", "source"):
+            out[name] = np.array(col, dtype=object).reshape(-1, 1)  # a cell array
+        else:
+            out[name] = np.array(col, dtype=np.int64 if dt.startswith("i") else float
+                                 ).reshape(-1, 1)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     import scipy.io
 
@@ -56,9 +78,17 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix != ".mat":
         raise AeroRtError(f"--out {out}: expected a file name ending in .mat")
     variables = mat_dict(records)
+    from aero_rt.events import events_path, read_events
+
+    log = events_path(src)
+    events = read_events(log) if log.is_file() else None
+    if events is not None:
+        variables["events"] = events_dict(events)
     try:
         scipy.io.savemat(out, variables, format="5", do_compression=True, oned_as="column")
     except OSError as exc:
         raise AeroRtError(f"--out {out}: cannot be written ({exc.strerror})") from None
-    print(f"export: {len(records)} ticks, {len(variables) - 3} fields -> {out}")
+    n_fields = len(variables) - 3 - (events is not None)
+    with_events = f", {len(events)} events from {log.name}" if events is not None else ""
+    print(f"export: {len(records)} ticks, {n_fields} fields{with_events} -> {out}")
     return 0
