@@ -350,3 +350,68 @@ def test_with_a_display_view_spawns_a_viewer_that_connects_on_loopback(tmp_path:
         for pid in viewers or _pids_with(marker):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGTERM)
+
+
+def _histograms(path: Path) -> list[list[float]]:
+    out = []
+    for chunk in rr.chunk.RrdReader(str(path)).stream():
+        if chunk.entity_path == "/histogram/late_us":
+            for cell in chunk.to_record_batch().column("BarChart:values").to_pylist():
+                out.append(list(cell[0]["buffer"]))
+    return out
+
+
+def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
+        tmp_path: Path) -> None:
+    """The stream's period (10 ms here) sets the Timing view's range (1000 us); the one
+    tick later than it is marked at the top, and the histogram holds every tick."""
+    from aero_rt.viewer import HIST_EDGES_US, timing_range_us
+
+    path = tmp_path / "spike.rrd"
+    msgs = _messages(list(range(200)))
+    for m in msgs:
+        m["late_us"], m["period_s"] = 40.0 + m["tick"] % 7, 0.01
+    msgs[120]["late_us"] = 11_000.0
+    bridge = Bridge(make_recording(save=path), capacity=64)  # configured: 20 ms
+    for m in msgs:
+        bridge.add(m)
+    bridge.close()
+    assert bridge.period_s == 0.01 and timing_range_us(0.01) == 1000.0
+    back = read_rrd(path)
+    assert back["timing/late_spike_us"] == {120: 1000.0}  # the spike only, at the top
+    assert back["timing/late_us"][120] == 11_000.0  # the real value is kept
+    hist = _histograms(path)
+    assert hist and sum(hist[-1]) == 200  # the final histogram: every tick
+    spike_bin = int(np.searchsorted(HIST_EDGES_US, 11_000.0, side="right")) - 1
+    assert hist[-1][spike_bin] == 1
+    assert all(sum(a) <= sum(b) for a, b in zip(hist, hist[1:], strict=False))  # cumulative
+
+
+@pytest.mark.slow
+def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
+        tmp_path: Path) -> None:
+    """No display: the real `rerun` viewer exits 1 (winit finds no display). Its error
+    used to vanish into /dev/null; now `aero-rt view` prints it with the exit code, keeps
+    writing --save, and exits 1."""
+    endpoint, port = f"tcp://127.0.0.1:{_free_port()}", _free_port()
+    path = tmp_path / "f.rrd"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "view", "--pub", endpoint, "--spawn", "--serve",
+         str(port), "--save", str(path), "--duration", "3"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().startswith("view: subscribed to")
+        time.sleep(0.3)
+        _publish_ticks(endpoint, range(100))
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out + err
+    lines = [ln for ln in err.splitlines() if ln.startswith("view: the viewer window")]
+    assert len(lines) == 1, err
+    assert "exited with code 1: Error:" in lines[0] and "DISPLAY" in lines[0]
+    assert f"still writing to file {path}" in lines[0]
+    assert len(read_rrd(path)["pitch/theta"]) >= 90  # the other sinks carried on
