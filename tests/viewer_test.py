@@ -4,6 +4,7 @@ Rerun's own reader (rr.chunk.RrdReader), real ZeroMQ sockets, the real `rerun rr
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import shutil
@@ -384,7 +385,7 @@ def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
     assert hist and sum(hist[-1]) == 200  # the final histogram: every tick
     spike_bin = int(np.searchsorted(HIST_EDGES_US, 11_000.0, side="right")) - 1
     assert hist[-1][spike_bin] == 1
-    assert all(sum(a) <= sum(b) for a, b in zip(hist, hist[1:], strict=False))  # cumulative
+    assert all(sum(a) <= sum(b) for a, b in itertools.pairwise(hist))  # cumulative
 
 
 @pytest.mark.slow
