@@ -1,0 +1,107 @@
+"""The systemd unit and the lab-PC guide: the unit installed as deploy/lab-pc.md says, into a
+temporary root, passes the real `systemd-analyze verify`; its stop and exit semantics are
+the loop's (SIGTERM is an orderly stop, exit 0; a trip exits 1 and is not restarted); its
+ExecStart is a command line `aero-rt run` accepts."""
+
+from __future__ import annotations
+
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aero_rt.config import load_config
+from aero_rt.safety import STOP_SIGNALS
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+UNIT = DEPLOY / "aero-rt.service"
+GUIDE = DEPLOY / "lab-pc.md"
+
+
+def _unit() -> dict[str, str]:
+    """The unit's ``Key=value`` lines (continuations joined; the last value of a key)."""
+    text = UNIT.read_text(encoding="utf-8").replace("\\\n", " ")
+    out = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith(("#", "[")) and "=" in line:
+            key, _, value = line.partition("=")
+            out[key.strip()] = value.strip()
+    return out
+
+
+def test_stop_and_exit_semantics_are_the_loops() -> None:
+    unit = _unit()
+    # systemctl stop sends the unit's KillSignal: one of the loop's orderly-stop signals
+    assert signal.Signals[unit["KillSignal"]] in STOP_SIGNALS
+    # exit 0 (an orderly stop) is success by default; a trip (exit 1) must stay a failure
+    assert "1" not in unit.get("SuccessExitStatus", "").split()
+    assert unit["Restart"] == "no"
+    ramp = load_config(DEPLOY / "example.toml").safety.rampdown_s
+    assert float(unit["TimeoutStopSec"]) >= ramp + 2.0  # room for the ramp before SIGKILL
+    assert unit["CPUSchedulingPolicy"] == "fifo" and unit["Type"] == "simple"
+
+
+def test_execstart_is_a_run_command_line_that_aero_rt_accepts() -> None:
+    from aero_rt.cli import build_parser
+    from aero_rt.commands.run import build_run
+
+    argv = shlex.split(_unit()["ExecStart"])
+    assert argv[0] == "/opt/aero-rt/.venv/bin/aero-rt" and argv[1] == "run"
+    args = build_parser().parse_args(argv[1:])
+    assert args.config == "/etc/aero-rt/aero-rt.toml" and args.rt == "fifo"
+    args.config = str(DEPLOY / "example.toml")  # what the guide copies to /etc/aero-rt
+    plan = build_run(args)
+    assert plan["rt"] == "fifo" and plan["disturbances"] == []
+
+
+def test_the_guide_installs_what_the_unit_needs() -> None:
+    guide = GUIDE.read_text(encoding="utf-8")
+    for step in ("git clone REPOSITORY-URL /opt/aero-rt", "make setup", "mkdir -p /etc/aero-rt",
+                 "cp deploy/example.toml /etc/aero-rt/aero-rt.toml",
+                 "cp /opt/aero-rt/deploy/aero-rt.service /etc/systemd/system/",
+                 "systemd-analyze verify /etc/systemd/system/aero-rt.service",
+                 "ssh -N -L 9872:127.0.0.1:9872", "aero-rt view --serve",
+                 "rerun --connect rerun+http://127.0.0.1:9876/proxy"):
+        assert step in guide, step
+
+
+def _system_units() -> Path | None:
+    for d in (Path("/usr/lib/systemd/system"), Path("/lib/systemd/system")):
+        if (d / "sysinit.target").is_file():
+            return d
+    return None
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None or _system_units() is None,
+                    reason="needs systemd-analyze and the system's units (Debian systemd)")
+def test_systemd_analyze_verify_passes_on_the_installed_unit(tmp_path: Path) -> None:
+    """Steps 5 and 7 of deploy/lab-pc.md in a temporary root: the unit in
+    /etc/systemd/system, the config in /etc/aero-rt, and /opt/aero-rt/.venv/bin/aero-rt a
+    real aero-rt (this environment's). Without the latter, verify fails: ExecStart must
+    exist, which is what the guide's step 5 provides."""
+    root = tmp_path / "root"
+    shutil.copytree(_system_units(), root / "usr/lib/systemd/system", symlinks=True)
+    (root / "etc/systemd/system").mkdir(parents=True)
+    shutil.copy(UNIT, root / "etc/systemd/system/aero-rt.service")
+    (root / "etc/aero-rt").mkdir()
+    shutil.copy(DEPLOY / "example.toml", root / "etc/aero-rt/aero-rt.toml")
+    verify = ["systemd-analyze", "verify", f"--root={root}",
+              "/etc/systemd/system/aero-rt.service"]
+
+    missing = subprocess.run(verify, capture_output=True, text=True, timeout=60)
+    assert missing.returncode != 0  # before step 5: no ExecStart to run
+    assert "aero-rt is not executable" in missing.stderr, missing.stderr
+
+    venv_bin = root / "opt/aero-rt/.venv/bin"
+    venv_bin.mkdir(parents=True)
+    real = Path(sys.executable).with_name("aero-rt")
+    assert real.is_file()
+    shutil.copy(real, venv_bin / "aero-rt")  # a copy: a symlink would leave the root
+    ok = subprocess.run(verify, capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout == "" and ok.stderr == ""  # not even a warning
