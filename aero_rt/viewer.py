@@ -157,7 +157,7 @@ def default_blueprint(period_s: float = 0.02) -> Any:
                 rrb.TimeSeriesView(origin="/yaw", name="Yaw (deg)"),
                 rrb.TimeSeriesView(origin="/voltage", name="Motor voltages (V)"),
                 rrb.TextLogView(origin="/events", name="Events"),
-                row_shares=[1.0, 1.0, 1.0, 0.6],
+                row_shares=[1.0, 1.0, 1.0, 0.8],
             ),
             rrb.Vertical(
                 rrb.StateTimelineView(origin="/controller", name="Active controller I_s, state"),
@@ -455,8 +455,10 @@ class Bridge:
     def _log_histogram(self, i: int) -> None:
         """The lateness histogram so far, at the time of buffered row ``i``."""
         self._at(float(self._time[i]), int(self._tick[i]))
+        lower = np.log10(HIST_EDGES_US[:-1])
         self.rec.log("histogram/late_us", self._rr.BarChart(
-            self.hist.astype(np.float64), abscissa=np.log10(HIST_EDGES_US[:-1])))
+            self.hist.astype(np.float64), abscissa=lower,
+            widths=np.diff(np.log10(HIST_EDGES_US)), color=(214, 39, 40)))
 
     def close(self) -> None:
         """Send what is buffered, the final histogram, and flush the recording (the .rrd

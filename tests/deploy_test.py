@@ -61,7 +61,9 @@ def test_execstart_is_a_run_command_line_that_aero_rt_accepts() -> None:
 
 def test_the_guide_installs_what_the_unit_needs() -> None:
     guide = GUIDE.read_text(encoding="utf-8")
-    for step in ("git clone REPOSITORY-URL /opt/aero-rt", "make setup", "mkdir -p /etc/aero-rt",
+    for step in ("git clone REPOSITORY-URL /opt/aero-rt", "make setup PY=/usr/bin/python3",
+                 "runuser -u aero -- /opt/aero-rt/.venv/bin/aero-rt --help",
+                 "mkdir -p /etc/aero-rt",
                  "cp deploy/example.toml /etc/aero-rt/aero-rt.toml",
                  "cp /opt/aero-rt/deploy/aero-rt.service /etc/systemd/system/",
                  "systemd-analyze verify /etc/systemd/system/aero-rt.service",
