@@ -24,9 +24,11 @@ Entities (angles in degrees, the human edge; everything else as in the record):
 ``/events``                 ``rr.TextLog`` at its tick: every event of the stream's
                             ``aero.event`` topic (disturbances, accepted control requests,
                             :func:`aero_rt.events.describe_event`) and loop restarts
-``/timing/late_spike_us``   a point at the top of the Timing view's range for each tick
-                            later than it (the view's range is the period / 10, so one
-                            spike does not flatten it; the real value is in ``late_us``)
+``/timing/late_clipped_us`` the lateness clipped at a tenth of the period (2000 us at
+                            50 Hz), what the Timing view plots, so that one spike does not
+                            flatten it; the real value stays in ``late_us`` (not in that
+                            view); ``late_spike_us`` is a point at the clip for each tick
+                            later than it
 ``/histogram/late_us``      ``rr.BarChart`` of every tick's lateness since the viewer
                             started, in bins of a quarter decade (x: log10 of the bin's
                             lower edge in us), logged once a second
@@ -135,8 +137,9 @@ def rerun_executable() -> str:
 
 
 def timing_range_us(period_s: float) -> float:
-    """Top of the Timing view's y range: a tenth of the period, us (the fair-timing bound
-    on the median lateness); later ticks are marked at it, not allowed to flatten it."""
+    """Where the Timing view clips the lateness: a tenth of the period, us (the timing
+    tests' bound on the median lateness); later ticks are marked at it instead of
+    flattening the view."""
     return 0.1 * period_s * 1e6
 
 
@@ -144,8 +147,9 @@ def default_blueprint(period_s: float = 0.02) -> Any:
     """The layout a new user sees: pitch, yaw, voltages, events; I_s lanes, timing, the
     lateness histogram, counters, disturbances, period.
 
-    The Timing view's y range is fixed to ``[0, period / 10]`` (:func:`timing_range_us`;
-    zoom is not locked); the others fit their data.
+    The Timing view plots the lateness clipped at ``period / 10`` (:func:`timing_range_us`)
+    with a marker on each tick clipped, and the compute time; it fits its range to them,
+    as every view does.
     """
     import rerun.blueprint as rrb
 
@@ -161,8 +165,9 @@ def default_blueprint(period_s: float = 0.02) -> Any:
             ),
             rrb.Vertical(
                 rrb.StateTimelineView(origin="/controller", name="Active controller I_s, state"),
-                rrb.TimeSeriesView(origin="/timing", name=f"Timing (us; above {top:g}: marked)",
-                                   axis_y=rrb.ScalarAxis(range=(0.0, top), zoom_lock=False)),
+                rrb.TimeSeriesView(origin="/timing", name=f"Timing (us; lateness clipped at "
+                                   f"{top:g}, marked)",
+                                   contents=["+ $origin/**", "- $origin/late_us"]),
                 rrb.BarChartView(origin="/histogram",
                                  name="Lateness histogram (ticks; x: log10 us)"),
                 rrb.TimeSeriesView(origin="/counters", name="Misses, drops, faults, lost"),
@@ -352,8 +357,11 @@ class Bridge:
                          static=True)
         self.rec.log("counters/lost", rr.SeriesLines(names="lost on the way (bridge)",
                                                      colors=[(23, 190, 207)]), static=True)
+        top = timing_range_us(self.period_s)
+        self.rec.log("timing/late_clipped_us", rr.SeriesLines(
+            names=f"lateness, clipped at {top:g} (us)", colors=[(214, 39, 40)]), static=True)
         self.rec.log("timing/late_spike_us", rr.SeriesPoints(
-            names=f"later than {timing_range_us(self.period_s):g} us (value in lateness)",
+            names=f"later than {top:g} us (clipped)",
             colors=[(214, 39, 40)], markers=["down"], marker_sizes=[6.0]), static=True)
 
     def _at(self, t: float, tick: int) -> None:
@@ -435,6 +443,8 @@ class Bridge:
              columns=rr.StateChange.columns(state=self._state[:n]))
         late = self._cols["late_us"][:n]
         top = timing_range_us(self.period_s)
+        send("timing/late_clipped_us", indexes=idx,
+             columns=rr.Scalars.columns(scalars=np.minimum(late, top)))
         spikes = np.flatnonzero(late > top)
         if spikes.size:
             sidx = [rr.TimeColumn("time", duration=self._time[spikes]),

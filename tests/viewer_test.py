@@ -86,7 +86,8 @@ def test_bridge_batches_and_the_rrd_holds_every_tick_with_equal_values(tmp_path:
         bridge.add(m)
     bridge.close()
     # batches, not one call per scalar: ceil(300 / 64) = 5 batches, one call per entity each
-    n_entities = len(SCALAR_ENTITIES) + 1 + 5  # + period, limits x2, lost, i_s, state
+    # + period, limits x2, lost, i_s, state, clipped lateness
+    n_entities = len(SCALAR_ENTITIES) + 1 + 6
     assert bridge.stats.batches == 5
     assert rec.send_columns_calls == 5 * n_entities
     # nothing logged row by row: only the lateness histogram, at the first batch (once a
@@ -364,8 +365,9 @@ def _histograms(path: Path) -> list[list[float]]:
 
 def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
         tmp_path: Path) -> None:
-    """The stream's period (10 ms here) sets the Timing view's range (1000 us); the one
-    tick later than it is marked at the top, and the histogram holds every tick."""
+    """The stream's period (10 ms here) sets where the Timing view clips the lateness
+    (1000 us); the one tick later than it is clipped and marked, and the histogram holds
+    every tick."""
     from aero_rt.viewer import HIST_EDGES_US, timing_range_us
 
     path = tmp_path / "spike.rrd"
@@ -379,8 +381,11 @@ def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
     bridge.close()
     assert bridge.period_s == 0.01 and timing_range_us(0.01) == 1000.0
     back = read_rrd(path)
-    assert back["timing/late_spike_us"] == {120: 1000.0}  # the spike only, at the top
+    assert back["timing/late_spike_us"] == {120: 1000.0}  # the spike only, at the clip
     assert back["timing/late_us"][120] == 11_000.0  # the real value is kept
+    clipped = back["timing/late_clipped_us"]  # what the Timing view plots
+    assert clipped[120] == 1000.0 and max(clipped.values()) == 1000.0
+    assert all(clipped[m["tick"]] == m["late_us"] for m in msgs if m["tick"] != 120)
     hist = _histograms(path)
     assert hist and sum(hist[-1]) == 200  # the final histogram: every tick
     spike_bin = int(np.searchsorted(HIST_EDGES_US, 11_000.0, side="right")) - 1
