@@ -332,3 +332,30 @@ def test_the_summary_line_names_only_the_causes_that_happened() -> None:
         pub.publish(_row(1))
     assert format_counts(pub.counts()) == ("telemetry: 1 messages published, none dropped "
                                            "for a subscriber; 1 with no subscriber")
+
+
+def test_t_mono_keeps_going_when_the_loop_restarts_and_timestamp_does_not() -> None:
+    """Two publishers one after the other on the same port (a loop restarted), one
+    subscriber across both: `timestamp` starts again at 0, `t_mono` never goes back."""
+    got: list[dict[str, object]] = []
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    endpoint = f"tcp://127.0.0.1:{port}"
+    sub = _raw_sub(endpoint)
+    sub.setsockopt(zmq.RECONNECT_IVL, 10)
+    try:
+        for ticks in (range(50, 53), range(0, 3)):  # the second run starts at tick 0
+            with Publisher(endpoint) as pub:
+                _join(pub, sub)
+                for k in ticks:
+                    pub.publish(_row(k))
+                    assert sub.poll(2000)
+                    got.append(msgpack.unpackb(sub.recv_multipart()[1], raw=False))
+    finally:
+        sub.close()
+    stamps = [m["timestamp"] for m in got]
+    mono = [m["t_mono"] for m in got]
+    assert stamps[3] < stamps[2]  # the restart: timestamp went back
+    assert mono == sorted(mono) and len(set(mono)) == len(mono)  # t_mono did not
+    assert all(abs(m - time.monotonic()) < 60.0 for m in mono)  # this machine's clock
