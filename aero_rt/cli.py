@@ -22,11 +22,13 @@ COMMANDS: dict[str, str] = {
     "run": "run",
     "bench": "bench",
     "report": "report",
+    "campaign": "campaign",
     "view": "view",
     "inject": "inject",
     "keys": "keys",
     "emulate": "emulate",
     "export": "export",
+    "identify": "identify",
 }
 
 

@@ -43,13 +43,13 @@ yaw rate                    the measured yaw moves faster than                  
                             model's top speed at 24 V is 311 deg/s): a glitch
                             in the multi-turn count
 stale measurement           the driver timestamp has not advanced for            FAULT_STALE
-                            ``safety.stale_ticks`` ticks
+                            ``safety.stale_s`` (0.1 s)
 measurement not finite      NaN/inf pitch or yaw                                 FAULT_MEASUREMENT
 controller fault            the bank's ``fault`` bits are non-zero (kept in      FAULT_CONTROLLER
                             the low bits of the record's ``fault``)
 controller output           a non-finite voltage                                 FAULT_COMMAND
-overruns                    ``loop.max_consecutive_misses`` late or skipped      FAULT_OVERRUN
-                            deadlines in a row
+overruns                    late or skipped deadlines in a row for               FAULT_OVERRUN
+                            ``loop.max_miss_s`` (0.1 s)
 driver error / timeout      any :class:`drivers.errors.DriverError`              FAULT_DRIVER
 record write failed         the record cannot be written (a full disk): ramp     FAULT_RECORD
                             down, then stop
@@ -241,13 +241,16 @@ class Supervisor:
     ----------
     cfg : aero_rt.config.SafetyConfig
         Limits, windows (seconds) and the ramp-down time.
-    max_consecutive_misses : int
-        Late or skipped deadlines in a row that trip (``loop.max_consecutive_misses``).
+    max_miss_s : float
+        Late or skipped deadlines in a row for this long trip (``loop.max_miss_s``), s.
+
+    Every watchdog is stated in seconds; :meth:`bind` turns it into ticks of the run's
+    period (``max_consecutive_misses``, ``stale_ticks``: at least one).
     """
 
-    def __init__(self, cfg: SafetyConfig, max_consecutive_misses: int = 5) -> None:
+    def __init__(self, cfg: SafetyConfig, max_miss_s: float = 0.1) -> None:
         self.cfg = cfg
-        self.max_consecutive_misses = int(max_consecutive_misses)
+        self.max_miss_s = float(max_miss_s)
         self.pitch_limit_rad = math.radians(cfg.pitch_soft_limit_deg)
         self.travel_rad = math.radians(cfg.pitch_travel_deg)
         self.yaw_rate_limit = math.radians(cfg.yaw_rate_limit_deg_s)
@@ -279,6 +282,8 @@ class Supervisor:
         cfg = self.cfg
         self.period_s = float(period_s)
         self.voltage_limit = float(voltage_limit)
+        self.max_consecutive_misses = max(1, round(self.max_miss_s / period_s))
+        self.stale_ticks = max(1, round(cfg.stale_s / period_s))
         self.large_v = cfg.stall_fraction * self.voltage_limit
         self.stall_window = cfg.stall_window_s
         self.stall_progress = math.radians(cfg.stall_progress_deg)
@@ -347,17 +352,27 @@ class Supervisor:
             return self.trip(
                 FAULT_MEASUREMENT, f"measurement not finite (pitch {theta!r}, yaw {psi!r})"
             )
+        return (self._check_stale(t_dev) or self._check_pitch(theta, limits, v_pitch)
+                or self._check_yaw_rate(psi, t_dev))
+
+    def _check_stale(self, t_dev: float) -> int:
+        """The stale watchdog: the driver's timestamp must advance."""
         if t_dev > self._last_t:
             self._last_t = t_dev
             self._stale = 0
-        else:
-            self._stale += 1
-            if self._stale >= self.cfg.stale_ticks:
-                return self.trip(
-                    FAULT_STALE,
-                    f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
-                    f"{self._stale} ticks (limit {self.cfg.stale_ticks})",
-                )
+            return 0
+        self._stale += 1
+        if self._stale < self.stale_ticks:
+            return 0
+        return self.trip(
+            FAULT_STALE,
+            f"stale measurement: driver timestamp stuck at {t_dev:.6f} s for "
+            f"{self._stale} ticks (limit {self.stale_ticks}: "
+            f"safety.stale_s = {self.cfg.stale_s:g} s)",
+        )
+
+    def _check_pitch(self, theta: float, limits: bool, v_pitch: float) -> int:
+        """The pitch travel (always) and the soft limit (see :meth:`check_measurement`)."""
         if abs(theta) > self.travel_rad:
             return self.trip(
                 FAULT_TRAVEL,
@@ -365,21 +380,25 @@ class Supervisor:
                 f"+-{self.cfg.pitch_travel_deg:g} deg: pitch encoder sign, preset or counts "
                 "per revolution wrong",
             )
-        lim = self.pitch_limit_rad
-        if abs(theta) <= lim:
+        if abs(theta) <= self.pitch_limit_rad:
             self.armed = True
-        else:
-            resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
-            if not limits and theta < 0.0 and not resting:
-                # a ramp-down that drives the AERO onto its resting stop: it is down, so the
-                # ramp ends here (0 V, amplifiers off), an orderly end, not a trip
-                self.settled = True
-            elif (limits and self.armed) or not resting:
-                return self.trip(
-                    FAULT_PITCH_LIMIT,
-                    f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
-                    f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
-                )
+            return 0
+        resting = theta < 0.0 and v_pitch >= 0.0  # settling onto the nose-down stop
+        if not limits and theta < 0.0 and not resting:
+            # a ramp-down that drives the AERO onto its resting stop: it is down, so the
+            # ramp ends here (0 V, amplifiers off), an orderly end, not a trip
+            self.settled = True
+            return 0
+        if (limits and self.armed) or not resting:
+            return self.trip(
+                FAULT_PITCH_LIMIT,
+                f"pitch {math.degrees(theta):.1f} deg beyond the soft limit "
+                f"+-{self.cfg.pitch_soft_limit_deg:g} deg",
+            )
+        return 0
+
+    def _check_yaw_rate(self, psi: float, t_dev: float) -> int:
+        """The yaw rate between readings: a multi-turn count that jumps is a glitch."""
         t_r = self._rate_t
         if t_dev > t_r:
             rate = abs(psi - self._rate_psi) / (t_dev - t_r)

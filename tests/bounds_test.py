@@ -36,20 +36,27 @@ def test_soft_limit_at_or_past_the_end_stop_is_refused_in_one_line() -> None:
     assert Supervisor(cfg.safety).pitch_limit_rad == pytest.approx(math.radians(59.5))
 
 
-@pytest.mark.parametrize("key", ["safety.stale_ticks", "loop.max_consecutive_misses"])
-@pytest.mark.parametrize("period_s", [0.02, 0.01, 0.1])
+@pytest.mark.parametrize("key", ["safety.stale_s", "loop.max_miss_s"])
+@pytest.mark.parametrize("period_s", [0.02, 0.002, 0.1])
 def test_watchdogs_are_bounded_in_seconds_whatever_the_period(key: str, period_s: float) -> None:
+    """Stated in seconds, at most MAX_WATCHDOG_S whatever the period; the supervisor counts
+    them in ticks of the run's period (at least one)."""
     section, name = key.split(".")
-    most = round(MAX_WATCHDOG_S / period_s)  # 25 at 50 Hz, 50 at 100 Hz, 5 at 10 Hz
     base = _period(period_s)
-    ok = parse_config(base.replace(f"[{section}]\n", f"[{section}]\n{name} = {most}\n")
-                      if section == "loop" else base + f"[safety]\n{name} = {most}\n")
-    assert getattr(getattr(ok, section), name) == most
-    text = (base.replace("[loop]\n", f"[loop]\n{name} = {most + 1}\n") if section == "loop"
-            else base + f"[safety]\n{name} = {most + 1}\n")
-    with pytest.raises(ConfigError, match=rf"'{key}': expected at most 0.5 s of ticks \({most} at"
+
+    def with_key(value: float) -> str:
+        return (base.replace("[loop]\n", f"[loop]\n{name} = {value}\n") if section == "loop"
+                else base + f"[safety]\n{name} = {value}\n")
+
+    ok = parse_config(with_key(MAX_WATCHDOG_S))
+    assert getattr(getattr(ok, section), name) == MAX_WATCHDOG_S
+    sup = Supervisor(ok.safety, ok.loop.max_miss_s)
+    sup.bind(period_s, 24.0)
+    ticks = sup.stale_ticks if section == "safety" else sup.max_consecutive_misses
+    assert ticks == max(1, round(MAX_WATCHDOG_S / period_s))  # 25 at 50 Hz, 250 at 500 Hz
+    with pytest.raises(ConfigError, match=rf"'{key}': expected a number > 0 and <= 0.5, got"
                        ) as info:
-        parse_config(text)
+        parse_config(with_key(MAX_WATCHDOG_S + 0.1))
     assert "\n" not in str(info.value)
 
 
@@ -118,3 +125,42 @@ def test_profile_yaw_is_bounded_like_a_control_request(tmp_path: Path) -> None:
         CsvProfile(bad)
     with pytest.raises(RequestError, match=r"in \[-3600, 3600\]"):
         validate_request({"cmd": "reference", "mode": "set", "psi_deg": 3600.5})
+
+
+@pytest.mark.parametrize(("period_s", "most_ms"), [(0.02, 5.0), (0.01, 2.5)])
+def test_qflex2_reply_budget_fits_a_tick_in_one_period(period_s: float, most_ms: float) -> None:
+    # two transactions a tick, each a write and a reply wait of up to timeout_ms
+    ok = open_driver(f"qflex2-serial:///dev/null?timeout_ms={most_ms}", period_s=period_s)
+    assert ok.timeout_s == pytest.approx(most_ms * 1e-3)  # type: ignore[attr-defined]
+    with pytest.raises(DriverError, match=rf"option timeout_ms: expected a number > 0 and <= "
+                       rf"{most_ms:g}, got '{most_ms * 1.2:g}'"):
+        open_driver(f"qflex2-serial:///dev/null?timeout_ms={most_ms * 1.2:g}", period_s=period_s)
+    with pytest.raises(DriverError, match=r"open_timeout_ms: expected a number > 0 and <= 60000"):
+        open_driver("qflex2-serial:///dev/null?open_timeout_ms=1e9", period_s=period_s)
+
+
+def test_soft_limit_must_be_below_the_simulated_stops_too() -> None:
+    with pytest.raises(ConfigError, match=r"'safety.pitch_soft_limit_deg': expected a limit below "
+                       r"the simulated end stops, sim.pitch_limit_deg = 50 deg .*got 58"):
+        parse_config("[sim]\npitch_limit_deg = 50\n")
+    cfg = parse_config("[sim]\npitch_limit_deg = 50\n[safety]\npitch_soft_limit_deg = 48\n")
+    assert cfg.safety.pitch_soft_limit_deg == 48.0
+
+
+def test_device_watchdog_bound_is_the_loops() -> None:
+    from drivers.base import MAX_WATCHDOG_S as DEVICE_MAX
+
+    assert DEVICE_MAX == MAX_WATCHDOG_S
+
+
+@pytest.mark.parametrize(("period_s", "bad", "good"), [(0.02, 0.6, 0.5), (0.02, 0.02, 0.03),
+                                                      (0.1, 0.1, 0.2)])
+def test_quanser_board_watchdog_outlasts_a_period_and_acts_within_half_a_second(
+    period_s: float, bad: float, good: float
+) -> None:
+    # the board's watchdog is reloaded once a tick
+    assert open_driver(f"quanser-hil://0?watchdog_s={good}",
+                       period_s=period_s).watchdog_s == good  # type: ignore[attr-defined]
+    with pytest.raises(DriverError, match=rf"option watchdog_s: expected a number > "
+                       rf"{period_s:g} and <= 0.5, got '{bad:g}'"):
+        open_driver(f"quanser-hil://0?watchdog_s={bad}", period_s=period_s)

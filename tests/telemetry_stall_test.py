@@ -11,9 +11,10 @@ Ctrl-Z freezes a viewer): its I/O thread stops reading, so the buffers on its wa
 They are made small so that this takes seconds, not minutes: its queue at the publisher
 holds 10 messages (``sndhwm``), the publisher's kernel send buffer is its default 64 KiB,
 and the subscriber's kernel receive buffer is a fixed 4 KiB (left to autotuning, the
-kernel kept growing it and absorbed the whole minute, 1 MB). Then its queue stays full for
-the rest of the minute: the condition that starved everyone, held for over 30 s at the
-loop's rate.
+kernel kept growing it and absorbed the whole minute, 1 MB). Measured: the first drop at
+tick 329 (6.6 s); the original XPUB publisher with the same buffers refused every send from
+tick 310 on, for both subscribers. Then the queue stays full for the rest of the minute:
+the condition that starved everyone, held for over 30 s at the loop's rate.
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ def test_healthy_subscriber_gets_every_tick_while_another_is_stalled_for_60_s() 
                 if not healthy.poll(300):
                     break
                 got.append(_tick(healthy))
+            each = sorted(d["dropped"] for d in pub.per_subscriber())
             healthy.close()
             before_close = pub.dropped_slow
             pub.close()  # the stalled subscriber's queue is discarded here, and counted
@@ -129,6 +131,7 @@ def test_healthy_subscriber_gets_every_tick_while_another_is_stalled_for_60_s() 
     assert first_drop is not None and first_drop < TICKS // 2  # full for more than 30 s
     # every message from the first drop on was dropped, for the stalled subscriber only
     assert before_close == pub.dropped_slow == TICKS - first_drop
+    assert each == [0, TICKS - first_drop]  # per subscriber: the healthy one lost none
     assert pub.dropped_at_close == 10 and pub.dropped_gone == 0
     assert pub.drops == pub.dropped_slow + pub.dropped_at_close
     assert pub.no_subscriber == 0

@@ -276,6 +276,11 @@ def test_run_pub_off_loopback_is_one_line_exit_2(capsys: pytest.CaptureFixture[s
 
 
 def test_publisher_on_ipv6_loopback_serves_a_zeromq_subscriber() -> None:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:  # pragma: no cover - a host without IPv6 loopback
+        pytest.skip("no IPv6 loopback on this host")
     with Publisher("tcp://[::1]:0") as pub:
         assert pub.last_endpoint.startswith("tcp://[::1]:")
         sub = zmq.Context.instance().socket(zmq.SUB)
@@ -359,3 +364,53 @@ def test_t_mono_keeps_going_when_the_loop_restarts_and_timestamp_does_not() -> N
     assert stamps[3] < stamps[2]  # the restart: timestamp went back
     assert mono == sorted(mono) and len(set(mono)) == len(mono)  # t_mono did not
     assert all(abs(m - time.monotonic()) < 60.0 for m in mono)  # this machine's clock
+
+
+def test_a_subscriber_with_too_many_subscriptions_is_closed() -> None:
+    """Subscriptions are held per subscriber, so their number is bounded (64): a SUB with
+    65 is a bad peer, closed; one with 64 is served."""
+    with Publisher("tcp://127.0.0.1:0") as pub:
+        many = zmq.Context.instance().socket(zmq.SUB)
+        many.setsockopt(zmq.LINGER, 0)
+        many.setsockopt(zmq.RECONNECT_IVL, 10_000)  # no quick reconnect after the close
+        for i in range(65):
+            many.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
+        many.connect(pub.last_endpoint)
+        fine = zmq.Context.instance().socket(zmq.SUB)
+        fine.setsockopt(zmq.LINGER, 0)
+        for i in range(64):
+            fine.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
+        fine.connect(pub.last_endpoint)
+        _join(pub, fine)
+        deadline = time.monotonic() + 5.0
+        while pub.bad_peers < 1 and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert pub.bad_peers == 1 and pub.subscribers == 1
+        many.close()
+        fine.close()
+
+
+def test_idle_connections_are_capped_and_closed_after_the_handshake_time() -> None:
+    """Raw TCP connections that never speak: at most max_subscribers are held, the rest
+    closed at once; those held are closed once the handshake time has passed, so idle
+    connections cannot exhaust the loop's file descriptors."""
+    with Publisher("tcp://127.0.0.1:0", max_subscribers=4, handshake_s=0.3) as pub:
+        port = int(pub.last_endpoint.rsplit(":", 1)[1])
+        t0 = time.monotonic()  # before any of them was accepted
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(10)]
+        deadline = time.monotonic() + 5.0
+        while pub.connections + pub.refused_connections < 10 and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert (pub.connections, pub.refused_connections) == (4, 6)
+        while pub.connections and time.monotonic() < deadline:
+            pub.flush()
+            time.sleep(0.01)
+        assert pub.connections == 0 and pub.bad_peers == 4
+        assert time.monotonic() - t0 >= 0.3  # held until the handshake time had passed
+        sub = _raw_sub(pub.last_endpoint)  # and a real subscriber is served afterwards
+        _join(pub, sub)
+        sub.close()
+        for s in idle:
+            s.close()
