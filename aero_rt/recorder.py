@@ -102,6 +102,18 @@ class CsvRecorder:
         if self._fd is not None:
             self._open_events()
 
+    def describe_events(self) -> str:
+        """``"5 events in run.events.csv"`` (and why some are missing), for the summary;
+        ``""`` when there were none (the file then holds its header only)."""
+        if self._events is None or not (self._events.n or self.events_error):
+            return ""
+        text = f"{self._events_written} events in {self.events_path.name}"
+        if self.events_error:
+            text += f" ({self.events_error})"
+        if self._events.overflow:
+            text += f"; {self._events.overflow} more not stored (the event log was full)"
+        return text
+
     @property
     def events_path(self) -> Path:
         """Where the event log goes (``run.csv`` -> ``run.events.csv``)."""

@@ -161,6 +161,7 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
         (e["tick"], text) for e, (_, _, text) in zip(events[1:], REQUESTS, strict=True)]
     assert logged == want
     assert f"{len(events)} events" in view_out
+    assert f"({len(rec)} rows; {len(events)} events in run.events.csv)" in run_out
     print(f"\nevents at t = {events[0]['t_s']:.2f} .. {events[-1]['t_s']:.2f} s (device time)")
 
 

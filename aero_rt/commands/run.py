@@ -237,10 +237,12 @@ class _Output:
 
 def _record_rows(recorder: Any, result: Any) -> str:
     """The rows the record file holds, and why any are missing (a full disk)."""
+    events = recorder.describe_events()  # the event log beside it (aero_rt.events)
+    events = f"; {events}" if events else ""
     if recorder.error:
         return (f"{recorder.rows} rows; {recorder.error}, the last "
-                f"{result.ticks - recorder.rows} rows are not in it")
-    return f"{recorder.rows} rows"
+                f"{result.ticks - recorder.rows} rows are not in it{events}")
+    return f"{recorder.rows} rows{events}"
 
 
 class _Status:
