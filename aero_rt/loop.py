@@ -44,6 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from aero_rt.events import EventLog
 from aero_rt.operator import Operator, Profile, Reference
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.safety import (
@@ -334,6 +335,11 @@ class ControlLoop:
         self._last_applied = (0.0, 0.0)
         self._t0 = 0
         self._t_dev0 = 0.0
+        # -- event log (aero_rt.events): disturbances and accepted requests at their tick;
+        #    the recorder writes it beside the record, the publisher streams it
+        self.events = EventLog()
+        if recorder is not None and hasattr(recorder, "attach_events"):
+            recorder.attach_events(self.events)
 
     @property
     def paused(self) -> bool:
@@ -347,8 +353,13 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ requests
     def handle_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        """Serve one control request (:class:`aero_rt.operator.Operator`); never raises."""
-        return self.operator.handle(cmd)
+        """Serve one control request (:class:`aero_rt.operator.Operator`); never raises.
+        An accepted one goes to the event log at the last recorded tick."""
+        reply = self.operator.handle(cmd)
+        if reply.get("ok"):  # -- event log: an accepted request, at the last tick
+            self.events.note_request(int(self.buffer["tick"][max(self.n - 1, 0)]), self.t_s,
+                                     cmd)
+        return reply
 
     def status_dict(self) -> dict[str, Any]:
         """The live state, SI plus degrees for humans."""
@@ -452,6 +463,7 @@ class ControlLoop:
         if self.publisher is not None and self.n:
             with contextlib.suppress(Exception):
                 self.publisher.publish(self.buffer[self.n - 1], ex)
+                self.events.publish(self.publisher)  # -- event log: the last ones
 
     def _loop(self) -> None:
         """Ticks until one ends the run: the paragraph of the class docstring."""
@@ -561,6 +573,7 @@ class ControlLoop:
         self.t_s = self.operator.t_s = self._t_last = t_s
         self.y[0], self.y[1] = m.theta, m.psi
         c["t_s"][i], c["theta"][i], c["psi"][i], c["d_pitch"][i] = t_s, m.theta, m.psi, m.d_pitch
+        c["d_yaw"][i], c["kick"][i] = m.d_yaw, m.kick
         return m
 
     # ---- orders: scheduled disturbances, the reference, signals and stop requests
@@ -572,6 +585,8 @@ class ControlLoop:
         while pending and (pending[0].t_s or 0.0) <= t_s:
             d = pending.pop(0)
             self.driver.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
+            self.events.note(int(self._cols["tick"][i]), t_s, d.kind,  # -- event log
+                             source="schedule", amplitude=d.amplitude, duration_s=d.duration_s)
         th_r, ps_r = self.reference.at(t_s)
         self.r[0], self.r[1] = th_r, ps_r
         self._cols["theta_ref"][i], self._cols["psi_ref"][i] = th_r, ps_r
@@ -667,6 +682,8 @@ class ControlLoop:
         pub, ctl, rec = self.publisher, self.control, self.recorder
         if pub is not None:
             pub.publish(self.buffer[n - 1], self.extra)
+            if self.events.unpublished:  # -- event log: the new events, own topic
+                self.events.publish(pub)
         if ctl is not None:
             ctl.poll()
         if rec is not None and n - self._flushed >= self.flush_every:

@@ -103,7 +103,9 @@ def test_message_is_topic_and_msgpack_with_schema_timestamp_every_field_and_loop
 def test_encode_payload_takes_a_mapping_row_and_defaults_the_loop_state() -> None:
     row = _row(3)
     as_dict = {name: row[name] for name in FIELD_NAMES}
-    assert encode_payload(as_dict) == encode_payload(row)
+    a, b = encode_payload(as_dict), encode_payload(row)
+    assert 0.0 <= b.pop("t_mono") - a.pop("t_mono") < 1.0  # the publish time: monotonic
+    assert a == b
     assert encode_payload(row)["rt_policy"] == "none"
     assert encode_payload(row)["tripped"] is False
 
@@ -316,6 +318,52 @@ def test_peers_that_are_not_subscribers_are_closed_and_counted() -> None:
         junk.close()
         push.close()
         sub.close()
+
+
+def test_the_summary_line_names_only_the_causes_that_happened() -> None:
+    from aero_rt.telemetry import format_counts
+
+    zero = {"sent": 500, "events_sent": 0, "no_subscriber": 0, "dropped_slow": 0,
+            "dropped_gone": 0, "dropped_at_close": 0, "in_kernel_at_close": 0}
+    assert format_counts(zero) == ("telemetry: 500 messages published, none dropped for a "
+                                   "subscriber")
+    some = {**zero, "events_sent": 3, "dropped_slow": 30, "dropped_at_close": 10,
+            "in_kernel_at_close": 5, "no_subscriber": 12}
+    assert format_counts(some) == (
+        "telemetry: 500 messages published (3 events), 40 dropped for a subscriber: 30 at a "
+        "full queue (a slow subscriber), 10 still queued at close (discarded); 5 still in the "
+        "kernel at close (delivered if the subscriber reads on); 12 with no subscriber")
+    with Publisher("tcp://127.0.0.1:0") as pub:  # a real publisher's counters, no one there
+        pub.publish(_row(1))
+    assert format_counts(pub.counts()) == ("telemetry: 1 messages published, none dropped "
+                                           "for a subscriber; 1 with no subscriber")
+
+
+def test_t_mono_keeps_going_when_the_loop_restarts_and_timestamp_does_not() -> None:
+    """Two publishers one after the other on the same port (a loop restarted), one
+    subscriber across both: `timestamp` starts again at 0, `t_mono` never goes back."""
+    got: list[dict[str, object]] = []
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    endpoint = f"tcp://127.0.0.1:{port}"
+    sub = _raw_sub(endpoint)
+    sub.setsockopt(zmq.RECONNECT_IVL, 10)
+    try:
+        for ticks in (range(50, 53), range(0, 3)):  # the second run starts at tick 0
+            with Publisher(endpoint) as pub:
+                _join(pub, sub)
+                for k in ticks:
+                    pub.publish(_row(k))
+                    assert sub.poll(2000)
+                    got.append(msgpack.unpackb(sub.recv_multipart()[1], raw=False))
+    finally:
+        sub.close()
+    stamps = [m["timestamp"] for m in got]
+    mono = [m["t_mono"] for m in got]
+    assert stamps[3] < stamps[2]  # the restart: timestamp went back
+    assert mono == sorted(mono) and len(set(mono)) == len(mono)  # t_mono did not
+    assert all(abs(m - time.monotonic()) < 60.0 for m in mono)  # this machine's clock
 
 
 def test_a_subscriber_with_too_many_subscriptions_is_closed() -> None:

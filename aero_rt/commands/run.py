@@ -237,26 +237,32 @@ class _Output:
 
 def _record_rows(recorder: Any, result: Any) -> str:
     """The rows the record file holds, and why any are missing (a full disk)."""
+    events = recorder.describe_events()  # the event log beside it (aero_rt.events)
+    events = f"; {events}" if events else ""
     if recorder.error:
         return (f"{recorder.rows} rows; {recorder.error}, the last "
-                f"{result.ticks - recorder.rows} rows are not in it")
-    return f"{recorder.rows} rows"
+                f"{result.ticks - recorder.rows} rows are not in it{events}")
+    return f"{recorder.rows} rows{events}"
 
 
 class _Status:
-    """The live one-line status (carriage return), called a few times a second."""
+    """The live one-line status (carriage return), called a few times a second; cut to
+    the terminal's width (:mod:`aero_rt.status`), its legend printed once above it."""
 
     def __init__(self, stream: Any) -> None:
+        from aero_rt import status
+
         self.stream = stream
+        self.started = False
+        self._status = status
 
     def __call__(self, loop: Any) -> None:
-        s = loop.status_dict()
-        self.stream.write(
-            f"\r t {s['t_s']:6.2f} s  pitch {s['theta_deg']:+6.1f} "
-            f"(ref {s['theta_ref_deg']:+5.1f}) deg  yaw {s['psi_deg']:+7.1f} "
-            f"(ref {s['psi_ref_deg']:+6.1f}) deg  I_s {s['i_s']}  "
-            f"V {s['v_pitch']:+5.1f} {s['v_yaw']:+5.1f}  late ticks {s['late_ticks']}   "
-        )
+        st = self._status
+        width = st.terminal_width(self.stream)
+        if not self.started:
+            self.stream.write(st.LEGEND[: width - 1] + "\n")
+            self.started = True
+        self.stream.write("\r" + st.status_line(loop.status_dict(), width))
         self.stream.flush()
 
 
@@ -437,12 +443,9 @@ def run(args: argparse.Namespace) -> int:
             r.close()
     _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
     if publisher is not None:
-        c = publisher.counts()
-        print(f"run: telemetry: {c['sent']} messages published, {publisher.drops} dropped for a "
-              f"subscriber ({c['dropped_slow']} at a full queue: a slow subscriber, "
-              f"{c['dropped_gone']} queued for one that left, {c['dropped_at_close']} discarded "
-              f"at close; {c['in_kernel_at_close']} more were still in the kernel at close), "
-              f"{c['no_subscriber']} with no subscriber", file=out)
+        from aero_rt.telemetry import format_counts
+
+        print(f"run: {format_counts(publisher.counts())}", file=out)
     if control is not None:
         print(f"run: control: {control.served} requests served, {control.rejected} refused, "
               f"{control.reply_drops} replies dropped", file=out)
