@@ -226,10 +226,10 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
 
     Raises
     ------
-    aero_rt.recorder.RecordError
+    aero_rt.errors.RecordError
         One line, for a file that is missing or whose header is not :data:`EVENT_FIELDS`.
     """
-    from aero_rt.recorder import RecordError
+    from aero_rt.errors import RecordError
 
     p = Path(path)
     try:

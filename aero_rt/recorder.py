@@ -43,17 +43,13 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.errors import AeroRtError
+from aero_rt.errors import RecordError
 from aero_rt.events import HEADER as EVENTS_HEADER
 from aero_rt.events import events_path
 from aero_rt.events import format_rows as format_events
 from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
 
 __all__ = ["CsvRecorder", "RecordError", "read_record"]
-
-
-class RecordError(AeroRtError):
-    """A record file that cannot be written or read back."""
 
 
 def _row_format() -> str:
