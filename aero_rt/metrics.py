@@ -19,7 +19,8 @@ Error at the level's end, per level
     from its reference the axis is when the reference moves on.
 Cut short
     The last level of a run ends with the run, not with a reference step. When it is
-    shorter than the level before it on the same axis, the run's end cut it short: it is
+    shorter than the level before it on the same axis (an axis's only level never is), the
+    run's end cut it short: it is
     labelled so ("cut short", not "not settled"), and it is left out of the run's settling
     and end-error figures.
 Recovery time
@@ -197,7 +198,7 @@ def levels(t: np.ndarray, y: np.ndarray, r: np.ndarray,
             over = overshoot_pct(y[a:b], r0, r1)
             settle = settling_time(t[a:b], y[a:b], r1, BAND * abs(r1 - r0))
         prev = out[-1].t_end_s - out[-1].t_start_s if out else math.inf
-        cut = last and (t_end - float(t[a])) < prev - 0.5 * dt_last
+        cut = last and bool(out) and (t_end - float(t[a])) < prev - 0.5 * dt_last
         out.append(LevelMetrics(float(t[a]), t_end, r0, r1, over, settle, end_error, cut,
                                 disturbed, last))
     return tuple(out)

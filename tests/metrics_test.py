@@ -185,3 +185,14 @@ def test_a_last_level_as_long_as_the_one_before_is_complete() -> None:
     m = axis_metrics(t, r.copy(), r)
     assert not m.levels[-1].cut_short and m.levels[-1].ends_run
     assert m.end_error == 0.0
+
+
+def test_an_axis_with_one_level_is_not_cut_short() -> None:
+    """A run that never steps its reference has one level, which no earlier level makes
+    look short: its end error is measured."""
+    t = np.arange(0.0, 5.0, DT)
+    r = np.full_like(t, 0.2)
+    y = r - 0.01
+    m = axis_metrics(t, y, r)
+    assert len(m.levels) == 1 and not m.levels[0].cut_short and m.levels[0].ends_run
+    assert m.end_error == pytest.approx(0.01)
