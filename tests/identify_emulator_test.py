@@ -57,15 +57,18 @@ def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
-    emus = [_emulate(1), _emulate(2)]
     fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
-    try:
-        flights = [_fly(emus[0][1], fit_csv, 30.0, 0), _fly(emus[1][1], val_csv, 15.0, 2)]
-        outs = [finish(p) for p in flights]
-    finally:
-        for proc, _ in emus:
-            proc.send_signal(2)
-            finish(proc, 10)
+    flights, outs = [], []
+    # one flight at a time: two real-time flights and two emulators on two cores at once
+    # put jitter into the records that the fit does not model (a singular fit, seen)
+    for seed, record, seconds, fly_seed in ((1, fit_csv, 30.0, 0), (2, val_csv, 15.0, 2)):
+        emu, pty = _emulate(seed)
+        try:
+            flights.append(_fly(pty, record, seconds, fly_seed))
+            outs.append(finish(flights[-1]))
+        finally:
+            emu.send_signal(2)
+            finish(emu, 10)
     for p, (o, e) in zip(flights, outs, strict=True):
         assert p.returncode == 0, o[-800:] + e[-400:]
         assert "experiment ended cleanly" in o, o  # never tripped
