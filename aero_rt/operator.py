@@ -65,13 +65,7 @@ class Reference:
 
     def at(self, t_s: float) -> tuple[float, float]:
         """This tick's reference: composed, the pitch clamped to the soft limit (counted)."""
-        fixed = self.fixed
-        if self.paused or fixed[0] == fixed[0] or fixed[1] == fixed[1]:
-            th, ps = self.compose(t_s)
-        else:  # the common case, as compose() does it: the profile plus the offsets
-            th, ps = self.profile.at(t_s - self._paused_total)
-            th += self.offset[0]
-            ps += self.offset[1]
+        th, ps = self.compose(t_s)
         lim = self.limit
         if not -lim <= th <= lim:  # whatever composed it: never past the limit
             th = lim if th > 0.0 else -lim

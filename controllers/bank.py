@@ -449,6 +449,7 @@ class SwitchedBank:
                  weight_gains: Sequence[np.ndarray] | None = None,
                  integrators: Sequence[Sequence[tuple[int, int]]] | None = None,
                  filters: Sequence[Sequence[tuple[int, int]]] | None = None,
+                 kind: str = "dnrc",
                  plant: PlantParams | None = None) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
@@ -457,7 +458,7 @@ class SwitchedBank:
             )
         self.realisations = tuple(realisations)
         #: the controller kind of the bank file (`dnrc`, `lqri`, `pid`)
-        self.kind = "dnrc"
+        self.kind = str(kind)
         self.n_points = len(self.realisations)
         self.theta_eq = np.asarray(theta_eq, dtype=float)
         self.u_eq = np.array(u_eq, dtype=float).reshape(self.n_points, 2)
@@ -602,12 +603,10 @@ class SwitchedBank:
         if any(len(u) != 2 for u in u_eq):
             raise BankFileError("bank: expected u_eq with 2 voltages per point; "
                                 "regenerate with `aero-rt design --out FILE`")
-        bank = cls(reals, np.asarray(u_eq), theta, bank_cfg,
+        return cls(reals, np.asarray(u_eq), theta, bank_cfg,
                    weight_gains=gains if own else None, plant=_design_plant(data),
                    integrators=integ if (kind != "dnrc" and own) else None,
-                   filters=filt if kind != "dnrc" else None)
-        bank.kind = str(kind)
-        return bank
+                   filters=filt if kind != "dnrc" else None, kind=str(kind))
 
     @classmethod
     def from_file(cls, path: str | Path, bank_cfg: BankConfig, period_s: float) -> SwitchedBank:
