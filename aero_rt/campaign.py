@@ -67,7 +67,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from aero_rt.errors import AeroRtError
-from aero_rt.model import PlantParams
+from aero_rt.model.plant import PlantParams
 
 __all__ = [
     "BOUNDED_PITCH_DEG",
@@ -352,7 +352,7 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
         The run's tick records (ramp-down included; cut at ``duration_s`` here).
     twin : numpy.ndarray, optional
         The undisturbed twin's records (the recovery baseline).
-    cfg : aero_rt.config.Config
+    cfg : aero_rt.model.config.Config
         The run's config (``[sim]`` stops and encoder, ``[safety]`` soft limit).
     duration_s : float
         The scenario's length, s.
@@ -553,7 +553,7 @@ class Campaign:
 
     Parameters
     ----------
-    cfg : aero_rt.config.Config
+    cfg : aero_rt.model.config.Config
         The nominal config: ``[plant]`` is what every kind is designed for.
     samples : int
         Number of perturbed plants.
@@ -590,7 +590,7 @@ class Campaign:
     # ------------------------------------------------------------------ identity
     def manifest(self) -> dict[str, Any]:
         """What a journal's rows depend on (not ``samples`` nor ``kinds``: those extend)."""
-        from aero_rt.config import config_to_dict
+        from aero_rt.model.config import config_to_dict
         from controllers.bankfile import canonical_json
 
         cfg_hash = hashlib.sha256(canonical_json(config_to_dict(self.cfg)).encode()).hexdigest()

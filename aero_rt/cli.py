@@ -33,9 +33,9 @@ COMMANDS: dict[str, str] = {
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from aero_rt.config import ConfigError
     from aero_rt.errors import AeroRtError
-    from aero_rt.model import ModelError
+    from aero_rt.model.config import ConfigError
+    from aero_rt.model.plant import ModelError
     from drivers.errors import DriverError
 
     families: list[type[BaseException]] = [AeroRtError, ConfigError, ModelError, DriverError]

@@ -475,7 +475,7 @@ def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: f
         :class:`ExcitedBank` (closed loop) or :class:`VoltageReplay` (open loop).
     profile : object with ``at(t_s)``
         References, rad (the :class:`IdentProfile`).
-    cfg : aero_rt.config.Config
+    cfg : aero_rt.model.config.Config
         Loop period, safety limits.
     duration_s : float
         Length, s (the loop's ramp-down follows).

@@ -2,7 +2,7 @@
 
 What the data can determine
 ---------------------------
-Eq. (14) (signs as in :mod:`aero_rt.model`) is unchanged when all the torques and the
+Eq. (14) (signs as in :mod:`aero_rt.model.plant`) is unchanged when all the torques and the
 inertia of one axis are scaled together, so only ratios are identifiable. With
 ``J_tp = J_p + m l^2`` (pitch inertia) and ``J_y0 = J_y + m l^2`` (yaw inertia at
 ``theta = 0``)::
@@ -26,7 +26,7 @@ How
 ---
 The record is cut into windows (default 3 s) of clean, consecutive ticks (no fault, no
 failed wire transaction, pitch off the end stops). In each window eq. (14) is integrated
-by :func:`aero_rt.model.derivatives` with classical RK4 at ``period / substeps`` from the
+by :func:`aero_rt.model.plant.derivatives` with classical RK4 at ``period / substeps`` from the
 recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp)
 and a fitted initial state ``(theta, psi, theta', psi')``. Beside eq. (14), two global
 parameters: an input delay (sample to voltage) and a constant pitch encoder offset
@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from aero_rt.errors import AeroRtError
-from aero_rt.model import PlantParams, derivatives
+from aero_rt.model.plant import PlantParams, derivatives
 
 __all__ = [
     "COMBINATIONS",
@@ -322,7 +322,7 @@ def combinations_of(p: PlantParams) -> np.ndarray:
 
 
 def _rk4(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n: int) -> bool:
-    """``n`` classical RK4 steps of ``h`` on eq. (14) (:func:`aero_rt.model.derivatives`),
+    """``n`` classical RK4 steps of ``h`` on eq. (14) (:func:`aero_rt.model.plant.derivatives`),
     voltages held; updates ``state`` in place; False when the solution diverged."""
     try:
         _steps(p, state, vp, vy, h, n)
@@ -359,7 +359,7 @@ def _steps(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n
 
 def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
               substeps: int, delay: float = 0.0) -> np.ndarray:
-    """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.derivatives`).
+    """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.plant.derivatives`).
 
     ``v`` holds the voltages of rows ``-1 .. n-1`` (``n + 1`` rows: the row before the
     window and the window's own). Row ``i``'s voltage acts from ``t_i + delay`` to
@@ -633,7 +633,7 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     ----------
     records : sequence of IdentRecord
         From :func:`load_record`.
-    cfg : aero_rt.config.Config
+    cfg : aero_rt.model.config.Config
         ``plant.g`` and the fallback start (``[plant]``).
     window_s : float
         Window length, s.

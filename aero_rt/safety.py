@@ -78,7 +78,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from aero_rt.config import SafetyConfig
+from aero_rt.model.config import SafetyConfig
 
 __all__ = [
     "FAULT_CHATTER",
@@ -239,7 +239,7 @@ class Supervisor:
 
     Parameters
     ----------
-    cfg : aero_rt.config.SafetyConfig
+    cfg : aero_rt.model.config.SafetyConfig
         Limits, windows (seconds) and the ramp-down time.
     max_miss_s : float
         Late or skipped deadlines in a row for this long trip (``loop.max_miss_s``), s.

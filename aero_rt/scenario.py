@@ -20,7 +20,7 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
 
     Parameters
     ----------
-    cfg : aero_rt.config.Config
+    cfg : aero_rt.model.config.Config
         Plant, sim, bank, loop and safety settings (``cfg.bank`` configures the bank).
     bank_data : mapping
         A bank (the bank file's dict, e.g. :func:`controllers.bankfile.load_bank`).

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from aero_rt import campaign as cp
-from aero_rt.config import load_config
+from aero_rt.model.config import load_config
 from aero_rt.profiles import DEFAULT_DISTURBANCE
 
 __all__ = ["main"]

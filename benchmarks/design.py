@@ -78,7 +78,7 @@ def _unlimited(cfg: Any) -> object:
 
 def main() -> None:
     """Print the timings."""
-    from aero_rt.config import load_config, parse_config
+    from aero_rt.model.config import load_config, parse_config
     from controllers.design import design_bank
 
     paper = load_config()

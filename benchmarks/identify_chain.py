@@ -52,8 +52,8 @@ def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
 
 def main() -> None:
     from aero_rt import identify as ident
-    from aero_rt.config import config_to_dict, load_config
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
+    from aero_rt.model.config import config_to_dict, load_config
     from aero_rt.recorder import CsvRecorder
     from controllers.bank import SwitchedBank
     from controllers.bankcache import ensure_bank

@@ -15,7 +15,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from aero_rt.model import PlantParams, derivatives, equilibrium
+from aero_rt.model.plant import PlantParams, derivatives, equilibrium
 from drivers.base import Disturbance
 from drivers.registry import open_driver
 from drivers.sim import SimDriver

@@ -85,12 +85,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.linalg
 
-from aero_rt.model import PlantParams, equilibrium
+from aero_rt.model.plant import PlantParams, equilibrium
 from controllers.errors import BankFileError
 from controllers.scheduling import Scheduler
 
 if TYPE_CHECKING:
-    from aero_rt.config import BankConfig
+    from aero_rt.model.config import BankConfig
 
 __all__ = [
     "FAULT_MEASUREMENT",

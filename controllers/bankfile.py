@@ -95,7 +95,7 @@ def design_hash(cfg: Any, method: str | None = None) -> str:
     The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
     so that tuning one kind does not redesign another's cached bank.
     """
-    from aero_rt.config import config_to_dict
+    from aero_rt.model.config import config_to_dict
 
     kind = method or cfg.design.method
     full = config_to_dict(cfg)

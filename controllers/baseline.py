@@ -93,7 +93,7 @@ def bank_points(cfg: Any, kind: str,
     as the sampled loop with its own point's linear model (ZOH at the period) and with
     every other point's; a controller that does not stabilise its own point is refused.
     """
-    from aero_rt.model import linearize
+    from aero_rt.model.plant import linearize
 
     T = cfg.design.period_s
     thetas = sorted(math.radians(t) for t in cfg.design.theta_eq_deg)

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
-from aero_rt.config import Config, DesignConfig, WeightSpec, config_to_dict
-from aero_rt.model import LinearModel, PlantParams, linearize
+from aero_rt.model.config import Config, DesignConfig, WeightSpec, config_to_dict
+from aero_rt.model.plant import LinearModel, PlantParams, linearize
 from controllers.bankfile import (
     BANK_FORMAT,
     BANK_VERSION,
@@ -380,6 +380,6 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
 
 
 def _created_by() -> str:
-    from aero_rt import __version__
+    from importlib.metadata import version
 
-    return f"aero-rt {__version__}"
+    return f"aero-rt {version('aero-rt')}"

@@ -44,7 +44,7 @@ KIND = "lqri"
 
 def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     """The LQR-I controller at one equilibrium pitch (rad), eq. (19) and (22)."""
-    from aero_rt.model import linearize
+    from aero_rt.model.plant import linearize
 
     lq = cfg.design.lqri
     T = cfg.design.period_s

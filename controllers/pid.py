@@ -45,7 +45,7 @@ def placement(b: float, a1: float, a0: float, w: float) -> tuple[float, float, f
 
 def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     """The PID pair at one equilibrium pitch (rad), eq. (19) and (22)."""
-    from aero_rt.model import linearize
+    from aero_rt.model.plant import linearize
 
     pc = cfg.design.pid
     T = cfg.design.period_s

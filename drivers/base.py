@@ -84,7 +84,7 @@ class Measurement:
 
 
 #: Longest time a device-side watchdog or a tolerated wire outage may last, s, whatever
-#: the period: the loop's own watchdogs' bound (``aero_rt.config.MAX_WATCHDOG_S``, where the
+#: the period: the loop's own watchdogs' bound (``aero_rt.model.config.MAX_WATCHDOG_S``, where the
 #: reason is written down: at 24 V the pitch crosses its travel in about 0.45 s; a test
 #: keeps the two equal). The qflex2 driver's ``max_bad`` and the Quanser board's
 #: ``watchdog_s`` are held to it.
@@ -184,7 +184,7 @@ class DriverContext:
 
     Attributes
     ----------
-    config : aero_rt.config.Config or None
+    config : aero_rt.model.config.Config or None
         The validated config: the simulator flies its ``[plant]`` (times ``[sim.scale]``)
         with its ``[sim]`` settings; the hardware backends take the rig's resting pitch
         (``[rig] rest_pitch_deg``) for their encoder preset. ``None``: the shipped defaults.
@@ -208,7 +208,7 @@ class DriverContext:
     def _config(self) -> Any:
         if self.config is not None:
             return self.config
-        from aero_rt.config import load_config  # the shipped defaults, the one place
+        from aero_rt.model.config import load_config  # the shipped defaults, the one place
 
         return load_config(None)
 

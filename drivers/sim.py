@@ -11,7 +11,7 @@ robustness studies; and a lockstep clock.
 Integration
 -----------
 Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
-with :func:`aero_rt.model.derivatives_fn` (eq. 14, scalar floats, constants bound once, no
+with :func:`aero_rt.model.plant.derivatives_fn` (eq. 14, scalar floats, constants bound once, no
 arrays in the inner loop).
 The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
 The input is held constant between writes (zero-order hold, as the amplifier does). Steps
@@ -88,8 +88,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
 from typing import Any
 
-from aero_rt.config import Config, ConfigError, SimConfig, load_config
-from aero_rt.model import PlantParams, derivatives_fn
+from aero_rt.model.config import Config, ConfigError, SimConfig, load_config
+from aero_rt.model.plant import PlantParams, derivatives_fn
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL

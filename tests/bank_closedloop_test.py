@@ -19,8 +19,8 @@ from scipy.integrate import solve_ivp
 
 from aero_rt import metrics
 from aero_rt.commands.report import antiwindup_profile
-from aero_rt.config import Config, load_config
-from aero_rt.model import derivatives
+from aero_rt.model.config import Config, load_config
+from aero_rt.model.plant import derivatives
 from aero_rt.profiles import PiecewiseProfile, paper_profile
 from aero_rt.scenario import simulate
 from controllers.bank import assemble_blocks

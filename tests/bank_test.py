@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aero_rt.config import BankConfig
+from aero_rt.model.config import BankConfig
 from controllers.bank import (
     FAULT_MEASUREMENT,
     FAULT_STATE,
@@ -458,7 +458,7 @@ def test_from_data_refuses_a_malformed_point(data: dict[str, Any]) -> None:
 
 
 def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: Any) -> None:
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from controllers.bankfile import save_bank
     from controllers.design import design_bank
 
@@ -483,7 +483,7 @@ def test_a_tick_allocates_less_than_one_state_vector() -> None:
     (what is left is a few Python and numpy scalars)."""
     import sys
 
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from controllers.design import design_bank
 
     cfg = load_config(None)
@@ -659,7 +659,7 @@ def test_conditioning_none_runs_every_controller_free(data: dict[str, Any]) -> N
 
 @pytest.fixture(scope="module")
 def designed() -> dict[str, Any]:
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from controllers.design import design_bank
 
     return design_bank(load_config(None))
@@ -670,8 +670,8 @@ def test_feedforward_is_eq_19_at_the_reference_or_the_measurement(
     designed: dict[str, Any], mode: str,
 ) -> None:
     """From reset (zero states) the first tick's volts differ from the design-point bank's
-    by exactly ``u_eq(theta) - u_eq^i`` of eq. (19) (``aero_rt.model.equilibrium``)."""
-    from aero_rt.model import PlantParams, equilibrium
+    by exactly ``u_eq(theta) - u_eq^i`` of eq. (19) (``aero_rt.model.plant.equilibrium``)."""
+    from aero_rt.model.plant import PlantParams, equilibrium
 
     y, r = np.array([0.30, 0.0]), np.array([0.31, 0.02])  # small errors: no saturation
     base = SwitchedBank.from_data(designed, BankConfig(u_eq="design", decouple="none"), T)
@@ -688,7 +688,7 @@ def test_feedforward_is_eq_19_at_the_reference_or_the_measurement(
 
 def test_static_decoupler_cancels_the_pitch_motors_yaw_torque(designed: dict[str, Any]) -> None:
     """``K_yp dV_mp + K_yy dV_my = 0`` for the decoupler's share (eq. 14's yaw torque)."""
-    from aero_rt.model import PlantParams
+    from aero_rt.model.plant import PlantParams
 
     p = PlantParams()
     y, r = np.array([0.30, 0.0]), np.array([0.36, 0.05])

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import controllers.design as design_module
-from aero_rt.config import load_config, parse_config
+from aero_rt.model.config import load_config, parse_config
 from controllers.bankcache import cache_dir, default_bank_path, ensure_bank
 from controllers.bankfile import (
     BankData,

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from aero_rt.config import MAX_WATCHDOG_S, PITCH_END_STOP_DEG, ConfigError, parse_config
 from aero_rt.control import RequestError, validate_request
+from aero_rt.model.config import MAX_WATCHDOG_S, PITCH_END_STOP_DEG, ConfigError, parse_config
 from aero_rt.profiles import MAX_PSI_REF_DEG, CsvProfile, ProfileError, parse_disturbance
 from aero_rt.safety import Supervisor
 from drivers.base import MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S, Disturbance

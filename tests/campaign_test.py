@@ -17,9 +17,9 @@ import pytest
 import controllers.design as design_module
 from aero_rt import campaign as cp
 from aero_rt.cli import main
-from aero_rt.config import ConfigError, PlantScale, load_config, parse_config
 from aero_rt.errors import AeroRtError
-from aero_rt.model import PlantParams
+from aero_rt.model.config import ConfigError, PlantScale, load_config, parse_config
+from aero_rt.model.plant import PlantParams
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.recorder import read_record
 from aero_rt.safety import FAULT_PITCH_LIMIT

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aero_rt.config import load_config
+from aero_rt.model.config import load_config
 from controllers.checks import (
     NU_GAP_OMEGA,
     chordal_distance,

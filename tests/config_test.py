@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from aero_rt.config import ConfigError, load_config, parse_config
+from aero_rt.model.config import ConfigError, load_config, parse_config
 
 BAD_CONFIGS = [
     (

@@ -20,8 +20,8 @@ import scipy.linalg as sla
 from scipy.signal import cont2discrete
 
 from aero_rt.cli import main
-from aero_rt.config import load_config, parse_config
-from aero_rt.model import derivatives, linearize
+from aero_rt.model.config import load_config, parse_config
+from aero_rt.model.plant import derivatives, linearize
 from controllers.bankfile import load_bank
 from controllers.design import content_hash, design, design_bank, reduce
 from controllers.statespace import StateSpace, balanced, minreal, tustin, zoh

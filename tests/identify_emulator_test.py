@@ -33,7 +33,7 @@ from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt import identify as ident
-from aero_rt.config import load_config
+from aero_rt.model.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 SCALES = {"Kpp": 0.85, "m": 1.15, "Jy": 0.8, "By": 1.1}

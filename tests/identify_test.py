@@ -18,7 +18,6 @@ import pytest
 
 from aero_rt import identify as ident
 from aero_rt.cli import main
-from aero_rt.config import load_config
 from aero_rt.excitation import (
     ExcitedBank,
     IdentProfile,
@@ -28,7 +27,8 @@ from aero_rt.excitation import (
     fly_experiment,
     read_sidecar,
 )
-from aero_rt.model import PlantParams
+from aero_rt.model.config import load_config
+from aero_rt.model.plant import PlantParams
 from aero_rt.recorder import CsvRecorder
 from controllers.bank import SwitchedBank
 from controllers.bankcache import ensure_bank
@@ -67,7 +67,7 @@ def test_combinations_round_trip_and_eq14_unchanged_by_the_scale() -> None:
         q = ident.plant_from_combinations(c, p.g, scale)
         np.testing.assert_allclose(ident.combinations_of(q), c, rtol=1e-12)
         # eq. (14) itself is unchanged: the same accelerations at any state and input
-        from aero_rt.model import derivatives
+        from aero_rt.model.plant import derivatives
 
         for th, thd, psd, vp, vy in ((0.3, 0.5, -1.2, 7.0, -2.0), (-0.9, -0.2, 2.0, 3.0, 5.0)):
             np.testing.assert_allclose(derivatives(th, thd, psd, vp, vy, q),

@@ -22,8 +22,8 @@ import pytest
 
 from aero_rt import metrics
 from aero_rt.commands.report import antiwindup_profile
-from aero_rt.config import BankConfig, Config, load_config
-from aero_rt.model import linearize
+from aero_rt.model.config import BankConfig, Config, load_config
+from aero_rt.model.plant import linearize
 from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
 from aero_rt.scenario import simulate
 from controllers import lqri, pid

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 
-from aero_rt.config import SafetyConfig
 from aero_rt.loop import ControlLoop, timing_stats
+from aero_rt.model.config import SafetyConfig
 from aero_rt.record import FIELD_NAMES
 from aero_rt.safety import FAULT_OVERRUN, Supervisor
 from drivers.base import Disturbance, DriverState
@@ -259,7 +259,7 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
     import gc
     import tracemalloc
 
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from aero_rt.profiles import paper_profile
     from controllers.bank import SwitchedBank
     from controllers.bankcache import ensure_bank

@@ -19,8 +19,8 @@ import scipy.linalg as sla
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from aero_rt.config import load_config
-from aero_rt.model import linearize
+from aero_rt.model.config import load_config
+from aero_rt.model.plant import linearize
 from controllers.design import plant_system, weighting
 from controllers.errors import DesignError, RiccatiError
 from controllers.lsdp import lsdp, riccati_residual

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aero_rt.model import (
+from aero_rt.model.plant import (
     PITCH_RANGE_RAD,
     ModelError,
     PlantParams,

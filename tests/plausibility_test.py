@@ -22,8 +22,8 @@ import pytest
 from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
-from aero_rt.config import SafetyConfig, load_config
 from aero_rt.loop import ControlLoop, LoopResult
+from aero_rt.model.config import SafetyConfig, load_config
 from aero_rt.profiles import make_profile
 from aero_rt.safety import (
     FAULT_CHATTER,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from aero_rt.config import load_config
+from aero_rt.model.config import load_config
 from drivers.errors import UnknownDriver
 from drivers.registry import GROUP, DriverURL, known_drivers, open_driver, parse_url
 from drivers.sim import SimDriver

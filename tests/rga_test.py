@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from aero_rt.model import PlantParams, linearize
+from aero_rt.model.plant import PlantParams, linearize
 from controllers.errors import DesignError, PairingError
 from controllers.rga import (
     laurent_coefficients,

@@ -199,7 +199,7 @@ def test_cpu_latency_request_is_held_and_withdrawn() -> None:
 def test_deadline_runtime_follows_the_period() -> None:
     """The runtime budget is a fraction of the run's period, so 2 ms (500 Hz) is accepted:
     0.4 x 2 ms = 0.8 ms, where the former 5 ms floor refused it."""
-    from aero_rt.config import parse_config
+    from aero_rt.model.config import parse_config
 
     cfg = parse_config("[loop]\nperiod_s = 0.002\n")
     assert cfg.design.period_s == 0.002  # the design follows the loop's one period

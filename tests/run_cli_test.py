@@ -298,7 +298,7 @@ def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path)
 
 
 def test_deploy_example_config_is_valid() -> None:
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
 
     cfg = load_config(Path(__file__).resolve().parent.parent / "deploy" / "example.toml")
     assert cfg.loop.rt == "fifo" and cfg.bank.voltage_limit == 18.0
@@ -310,7 +310,7 @@ def test_shared_machine_config_is_the_default_but_for_two_limits() -> None:
     stale-timestamp limits, so those runs fly exactly the default controller."""
     import dataclasses
 
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
 
     default, shared = load_config(), load_config(SHARED_MACHINE_CONFIG)
     assert shared.loop.max_miss_s == 0.5 and shared.safety.stale_s == 0.5

@@ -26,8 +26,8 @@ from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 import aero_rt.recorder as recorder_mod
 from aero_rt.cli import main
-from aero_rt.config import SafetyConfig
 from aero_rt.loop import ControlLoop
+from aero_rt.model.config import SafetyConfig
 from aero_rt.profiles import make_profile
 from aero_rt.record import RECORD_DTYPE
 from aero_rt.recorder import CsvRecorder, read_record
@@ -300,7 +300,7 @@ def test_a_disk_full_at_start_is_a_one_line_error(tmp_path: Path) -> None:
 
 
 def test_the_soft_limit_cannot_be_configured_past_the_physical_travel() -> None:
-    from aero_rt.config import ConfigError, parse_config
+    from aero_rt.model.config import ConfigError, parse_config
 
     # past the end stops: the key's own bound
     with pytest.raises(ConfigError, match=r"config key 'safety.pitch_soft_limit_deg': expected "
@@ -371,8 +371,8 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
     fades the controller out (its output scaled to 0 V over the ramp) instead of holding
     the climb's voltage, which carried the nose past the 58 deg soft limit (59.2 deg,
     measured with a stop 10.2 s into ``aero-rt run --lockstep``)."""
-    from aero_rt.config import load_config
     from aero_rt.loop import build_loop
+    from aero_rt.model.config import load_config
     from aero_rt.profiles import paper_profile
     from controllers.bank import SwitchedBank
     from controllers.design import design_bank

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 
-from aero_rt.config import SafetyConfig
 from aero_rt.loop import ControlLoop
+from aero_rt.model.config import SafetyConfig
 from aero_rt.recorder import CsvRecorder, read_record
 from aero_rt.safety import (
     FAULT_CONTROLLER,

@@ -1,6 +1,6 @@
 """The simulated AERO (``sim://``): physics, sensors, disturbances, clocks, URL options.
 
-Golden values come from the model itself (:mod:`aero_rt.model`: Table 1, eqs. 19 and 22),
+Golden values come from the model itself (:mod:`aero_rt.model.plant`: Table 1, eqs. 19 and 22),
 from ``scipy`` (``solve_ivp`` with ``rtol=1e-10``, ``expm``) or from elementary mechanics
 (impulse over inertia, free flight, energy). Nothing here needs the wall clock except the
 one ``realtime``-marked test.
@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from aero_rt.config import parse_config
-from aero_rt.model import ModelError, PlantParams, derivatives, equilibrium, linearize
+from aero_rt.model.config import parse_config
+from aero_rt.model.plant import ModelError, PlantParams, derivatives, equilibrium, linearize
 from drivers.base import Disturbance, DriverContext
 from drivers.errors import DriverError
 from drivers.registry import open_driver, parse_url

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from timing_bounds import assert_fair_timing, assert_grid_exact
 
-from aero_rt.config import Config, SafetyConfig, load_config
 from aero_rt.loop import ControlLoop, MonotonicClock
+from aero_rt.model.config import Config, SafetyConfig, load_config
 from aero_rt.profiles import paper_profile
 from aero_rt.safety import Supervisor
 from controllers.bank import SwitchedBank

@@ -109,7 +109,7 @@ def _disturb(specs: list[str] | None, duration_s: float) -> tuple[str, ...]:
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt import campaign as cp
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from aero_rt.profiles import make_profile
 
     samples = _integer("--samples", args.samples, 1)

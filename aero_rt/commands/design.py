@@ -44,7 +44,7 @@ def extra_checks(cfg: Any, bank: dict[str, Any], angles_deg: list[float]) -> lis
     """
     import math
 
-    from aero_rt.model import ModelError, linearize
+    from aero_rt.model.plant import ModelError, linearize
     from controllers.checks import cross_matrix
     from controllers.design import assemble, plant_system
     from controllers.errors import DesignError
@@ -180,7 +180,7 @@ def baseline_checks(cfg: Any, bank: dict[str, Any],
     """Each baseline controller as the sampled loop with the linear model at each angle."""
     import math
 
-    from aero_rt.model import linearize
+    from aero_rt.model.plant import linearize
     from controllers.baseline import closed_loop_radius
     from controllers.statespace import StateSpace
 
@@ -217,7 +217,7 @@ def baseline_text(bank: dict[str, Any], path: str | None = None) -> str:
 def _check_angles(angles_deg: list[float]) -> None:
     import math
 
-    from aero_rt.model import PITCH_RANGE_RAD
+    from aero_rt.model.plant import PITCH_RANGE_RAD
     from controllers.errors import DesignError
 
     limit = round(math.degrees(PITCH_RANGE_RAD), 9)
@@ -230,7 +230,7 @@ def _check_angles(angles_deg: list[float]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Design, write the bank, print the report; 0 on success (2 on a user error)."""
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from controllers.bankcache import default_bank_path
     from controllers.bankfile import save_bank
     from controllers.design import design_bank

@@ -118,7 +118,7 @@ def _scales(specs: list[str]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from aero_rt.rtpolicy import apply_policy
     from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
     from drivers.sim import SimDriver

@@ -89,7 +89,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
 
     cfg = load_config(args.config)
     if args.fly:
@@ -247,7 +247,7 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     import numpy as np
 
     from aero_rt import identify as ident
-    from aero_rt.model import PlantParams
+    from aero_rt.model.plant import PlantParams
 
     if not (math.isfinite(args.window_s) and args.window_s >= 4 * cfg.loop.period_s):
         raise AeroRtError(f"--window-s {args.window_s:g}: expected at least 4 periods")

@@ -102,8 +102,8 @@ def format_reply(reply: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Send the request, print the reply; 0 accepted, 1 refused."""
-    from aero_rt.config import load_config
     from aero_rt.control import send_request
+    from aero_rt.model.config import load_config
 
     request = build_request(args)
     if not (0.0 < args.timeout <= MAX_TIMEOUT_S):  # false for nan; inf is refused too

@@ -64,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_run_config(args: argparse.Namespace) -> Any:
     """The config of ``--config`` at the rate of ``--rate-hz`` (one period for the run)."""
-    from aero_rt.config import MIN_PERIOD_S, load_config, with_period
+    from aero_rt.model.config import MIN_PERIOD_S, load_config, with_period
 
     cfg = load_config(args.config)
     rate = getattr(args, "rate_hz", None)
@@ -142,7 +142,7 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
     """
     import json
 
-    from aero_rt.model import PlantParams
+    from aero_rt.model.plant import PlantParams
 
     params = getattr(driver, "params", None)
     if not isinstance(params, PlantParams):
@@ -166,7 +166,7 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
 
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
     """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
-    from aero_rt.config import check_duration
+    from aero_rt.model.config import check_duration
     from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = _config(args)
@@ -349,7 +349,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt.loop import MonotonicClock, build_loop
-    from aero_rt.model import PlantParams
+    from aero_rt.model.plant import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
     from drivers.registry import open_driver

@@ -57,7 +57,7 @@ def _positive(name: str, value: float | None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Subscribe, bridge to Rerun until stopped, print the counters."""
-    from aero_rt.config import load_config
+    from aero_rt.model.config import load_config
     from aero_rt.telemetry import Subscriber
     from aero_rt.viewer import (
         Bridge,

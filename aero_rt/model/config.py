@@ -9,7 +9,7 @@ expected. Degrees appear only in keys that end in ``_deg``; everything else is S
 Sections owned by other parts of the system (``[sim]``, ``[bank]``, ``[loop]``,
 ``[safety]``, ``[telemetry]``) are declared here too, so that one file configures a run
 and one validator checks it. This module imports the standard library and
-:mod:`aero_rt.model` only.
+:mod:`aero_rt.model.plant` only.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from aero_rt.model import PlantParams
+from aero_rt.model.plant import PlantParams
 
 __all__ = [
     "MAX_RUN_S",
@@ -225,7 +225,7 @@ class PlantScale:
     ``[plant]`` is the plant the controllers are designed for; the simulator flies it with
     each parameter multiplied by its factor here and by the driver URL's
     ``scale_<param>``. The bank's design hash covers ``[plant]`` and ``[design]`` only, so
-    a factor here never redesigns the bank. One field per :class:`~aero_rt.model.PlantParams`
+    a factor here never redesigns the bank. One field per :class:`~aero_rt.model.plant.PlantParams`
     field (Table 1).
     """
 
@@ -590,8 +590,8 @@ def load_config(path: str | Path | None = None) -> Config:
 
 
 def default_config_text() -> str:
-    """The shipped default config (``aero_rt/default.toml``), reproducing the paper."""
-    return resources.files("aero_rt").joinpath("default.toml").read_text(encoding="utf-8")
+    """The shipped default config (``aero_rt/model/default.toml``), reproducing the paper."""
+    return resources.files("aero_rt.model").joinpath("default.toml").read_text(encoding="utf-8")
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
