@@ -180,6 +180,57 @@ def test_bumpless_transfer_on_a_pitch_square_wave(cfg: Config, bank: dict[str, A
     assert 10.0 * on.at_switch_v <= off.at_switch_v
 
 
+class HeldYawSquare(SlewedSquare):
+    """:class:`SlewedSquare` with the yaw reference held at 0."""
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        return super().at(t_s)[0], 0.0
+
+
+def test_bumpless_with_yaw_held_is_bounded_by_the_encoder(
+    cfg: Config, bank: dict[str, Any],
+) -> None:
+    """+-30 deg square wave, edges slewed at 60 deg/s, yaw held at 0.
+
+    The hand-over itself: with encoders made fine (2^24 counts/rev, as in the equivalence
+    test) the switching-tick step is the smooth loop's own, and bumpless off makes it at
+    least 10 times larger (measured: 0.010 V against 2.595 V, 252 times). With the AERO's
+    own encoders (4096 counts/rev on pitch) every tick's voltage moves by a pitch count
+    through the controllers' direct feedthrough ``D_pp`` (201.5 and 245.0 V/rad: 0.31 and
+    0.38 V a count), so the switching-tick step with bumpless on is that quantisation step
+    (measured 0.421 V, as on the ticks beside it) and no transfer can bring it under: the
+    ratio there is 7.0 (printed, not asserted); what is asserted is that a switch adds
+    nothing beyond two counts' worth of feedthrough.
+    """
+    profile = HeldYawSquare(30.0, 60.0)
+    fine = dataclasses.replace(cfg, sim=dataclasses.replace(
+        cfg.sim, pitch_counts_per_rev=1 << 24, yaw_counts_per_rev=1 << 24))
+    on = _steps(fine, bank, profile, 40.0)
+    off = _steps(fine, bank, profile, 40.0, bumpless=False)
+    q_on = _steps(cfg, bank, profile, 40.0)
+    q_off = _steps(cfg, bank, profile, 40.0, bumpless=False)
+    d_pp = _largest_pitch_feedthrough(cfg, bank)
+    count_v = d_pp * 2.0 * math.pi / cfg.sim.pitch_counts_per_rev
+    print(f"yaw held, fine encoders: bumpless on {on.at_switch_v:.3f} V at a switch "
+          f"({on.elsewhere_v:.3f} V elsewhere), off {off.at_switch_v:.3f} V "
+          f"({off.at_switch_v / on.at_switch_v:.0f}x); AERO encoders: on "
+          f"{q_on.at_switch_v:.3f} V, off {q_off.at_switch_v:.3f} V "
+          f"({q_off.at_switch_v / q_on.at_switch_v:.1f}x), one pitch count through D_pp "
+          f"{count_v:.3f} V")
+    assert on.switches >= 7 and off.switches >= 7 and q_on.switches >= 7
+    assert 10.0 * on.at_switch_v <= off.at_switch_v
+    assert on.at_switch_v <= 1.5 * on.elsewhere_v
+    assert q_on.at_switch_v <= 2.0 * count_v
+
+
+def _largest_pitch_feedthrough(cfg: Config, bank: dict[str, Any]) -> float:
+    """Largest ``|D_pp|`` of the run-time controllers, V/rad."""
+    from controllers.bank import SwitchedBank
+
+    sb = SwitchedBank.from_data(bank, cfg.bank, cfg.loop.period_s)
+    return max(abs(float(rl.D[0, 0])) for rl in sb.realisations)
+
+
 def test_bumpless_on_the_paper_profile(cfg: Config, bank: dict[str, Any]) -> None:
     """The run's ``paper`` profile: unslewed +-25 deg pitch steps with 45 deg yaw moves.
 
