@@ -62,7 +62,8 @@ summary() {
     printf '  %s\n' "${RESULTS[@]}"
     if [ $FAILED = 0 ]; then echo "RESULT: PASS"; else echo "RESULT: FAIL"; fi
 }
-die() { record FAIL "$1" "$2"; cleanup; summary; exit 1; }
+die() { record FAIL "$1" "$2"; stop_here; }
+stop_here() { cleanup; summary; exit 1; }
 
 cleanup() {
     if [ -n "$NSPAWN_PID" ] && kill -0 "$NSPAWN_PID" 2>/dev/null; then
@@ -125,12 +126,13 @@ if [ -z "${MIRROR:-}" ]; then  # the host's Debian mirror, if its apt sources na
 fi
 if [ $FRESH = 1 ] || [ ! -s "$PRISTINE" ]; then
     rm -rf "$WORKDIR/pristine" && mkdir -p "$WORKDIR/pristine"
-    # A lab PC's starting point: a minimal Debian with systemd; the guide installs the rest.
+    # A lab PC's starting point: a minimal Debian with systemd and udev (which a bootable
+    # system has: /etc/udev/rules.d is udev's); the guide installs the rest.
     if debootstrap --variant=minbase \
-            --include=systemd,systemd-sysv,dbus,ca-certificates,procps,sudo \
+            --include=systemd,systemd-sysv,udev,dbus,ca-certificates,procps,sudo \
             "$SUITE" "$WORKDIR/pristine" ${MIRROR:+"$MIRROR"} > "$LOGS/debootstrap.log" 2>&1 \
         && tar -C "$WORKDIR/pristine" -cf "$PRISTINE.part" . && mv "$PRISTINE.part" "$PRISTINE"; then
-        record PASS debootstrap "Debian $SUITE minbase + systemd, dbus"
+        record PASS debootstrap "Debian $SUITE minbase + systemd, udev, dbus"
     else
         die debootstrap "see $LOGS/debootstrap.log"
     fi
@@ -216,10 +218,9 @@ while read -r n action name reason; do
     [ "$action" = skip ] && record SKIP "step:$name" "$reason"
 done < "$LOGS/blocks/list"
 
-for name in user latency-rule install design bench; do
-    run_block "$name" || die "step:$name" "the guide's block failed; the rest depends on it"
+for name in user latency-rule install design bench start; do
+    run_block "$name" || stop_here   # the rest depends on it
 done
-run_block start || die step:start "the service did not start"
 
 # --- the running service -------------------------------------------------------------
 VERIFY=$(inside <<< 'systemd-analyze verify /etc/systemd/system/aero-rt.service' 2>&1); VRC=$?
