@@ -25,7 +25,9 @@
 #
 # Environment: WORKDIR (default /var/tmp/check-lab-pc: the pristine root's tarball, kept
 # between runs, and the run's root), MIRROR (Debian mirror for debootstrap; default: the
-# host's apt sources' Debian URI, else debootstrap's own default), BENCH_S (2).
+# host's apt sources' Debian URI, else debootstrap's own default), BENCH_S (2), CLIENT
+# (an aero-rt on the host to watch the service with, as from another PC; default the
+# repository's .venv/bin/aero-rt, else the container's own is used).
 set -u -o pipefail
 
 KEEP=0 FRESH=0
@@ -246,7 +248,7 @@ done
 
 # Watching (step 8): the stream and the control socket on the loopback, which the
 # container shares with the host; from the host's aero-rt when the repository has one.
-HOST_AERO=$REPO/.venv/bin/aero-rt
+HOST_AERO=${CLIENT:-$REPO/.venv/bin/aero-rt}
 if [ -x "$HOST_AERO" ]; then WHERE=host; else WHERE=container; fi
 watch() {  # watch SECONDS ARGS...: aero-rt ARGS as a client on the loopback
     local s=$1; shift

@@ -107,3 +107,60 @@ def test_systemd_analyze_verify_passes_on_the_installed_unit(tmp_path: Path) -> 
     ok = subprocess.run(verify, capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
     assert ok.stdout == "" and ok.stderr == ""  # not even a warning
+
+
+def _guide_blocks() -> list[tuple[str, str]]:
+    """The guide's ```sh blocks as (marker, text): the marker is the
+    ``<!-- check-lab-pc: ... -->`` line right before the fence ('' when there is none)."""
+    lines = GUIDE.read_text(encoding="utf-8").splitlines()
+    blocks, marker, i = [], "", 0
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("<!-- check-lab-pc: "):
+            marker = line.removeprefix("<!-- check-lab-pc: ").removesuffix("-->").strip()
+        elif line.strip() == "```sh":
+            end = lines.index("```", i + 1)
+            blocks.append((marker, "\n".join(lines[i + 1:end])))
+            marker, i = "", end
+        elif line and not line.startswith("<"):
+            marker = ""
+        i += 1
+    return blocks
+
+
+def test_every_shell_block_of_the_guide_is_marked_for_the_checker() -> None:
+    """deploy/check-lab-pc.sh runs the blocks marked ``run`` and reports the ``skip`` ones
+    with their reason; an unmarked block would be neither."""
+    blocks = _guide_blocks()
+    assert blocks
+    names = []
+    for marker, text in blocks:
+        action, _, rest = marker.partition(" ")
+        assert action in ("run", "skip"), (marker, text)
+        name = rest.split()[0].rstrip(":")
+        if action == "skip":
+            assert rest.split(":", 1)[1].strip(), f"skip {name} without a reason"
+        names.append(name)
+    assert len(set(names)) == len(names)  # the checker finds a block by its name
+    # the blocks the checker runs, in its order
+    ran = [n for (m, _), n in zip(blocks, names, strict=True) if m.startswith("run")]
+    assert ran == ["user", "latency-rule", "install", "design", "bench", "start", "stop"]
+    script = (DEPLOY / "check-lab-pc.sh").read_text(encoding="utf-8")
+    assert "for name in user latency-rule install design bench start; do" in script
+    assert "run_block stop" in script
+
+
+def test_the_guides_sim_first_check_edits_only_the_execstart_driver() -> None:
+    """Step 7's ``sed`` (the simulated AERO first) matches the unit's ExecStart --driver
+    and nothing else, and the edited ExecStart flies sim://."""
+    from aero_rt.cli import build_parser
+
+    start = {m.split()[1].rstrip(":"): t for m, t in _guide_blocks()}["start"]
+    sed = next(line for line in start.splitlines() if line.startswith("sed -i "))
+    old, new = shlex.split(sed)[2].split("|")[1:3]
+    text = UNIT.read_text(encoding="utf-8")
+    assert text.count(old) == 1
+    edited = text.replace(old, new).replace("\\\n", " ")
+    execstart = next(line for line in edited.splitlines() if line.startswith("ExecStart="))
+    args = build_parser().parse_args(shlex.split(execstart.removeprefix("ExecStart="))[1:])
+    assert args.driver == "sim://" and args.rt == "fifo"
