@@ -11,8 +11,8 @@ robustness studies; and a lockstep clock.
 Integration
 -----------
 Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
-with :func:`aero_rt.model.plant.derivatives_fn` (eq. 14, scalar floats, constants bound once, no
-arrays in the inner loop).
+through :func:`aero_rt.model.plant.rk4_fn` (eq. 14 in the four stages of one scalar function,
+constants bound once, no arrays and no calls in the inner loop).
 The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
 The input is held constant between writes (zero-order hold, as the amplifier does). Steps
 are cut at every disturbance start and end, so a torque pulse delivers exactly
@@ -89,7 +89,7 @@ from dataclasses import fields
 from typing import Any
 
 from aero_rt.model.config import Config, ConfigError, SimConfig, load_config
-from aero_rt.model.plant import PlantParams, derivatives_fn
+from aero_rt.model.plant import PlantParams, rk4_fn
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
@@ -203,7 +203,7 @@ class SimDriver(AeroDriver):
         #: the factors on ``[plant]`` that this device flies (empty: the design plant)
         self.scales: dict[str, float] = factors
         self.params: PlantParams = cfg.plant.scaled(**factors)
-        self._f = derivatives_fn(self.params)  # eq. (14) with the constants bound
+        self._rk4 = rk4_fn(self.params)  # eq. (14) in RK4, the constants bound
         self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
@@ -231,6 +231,7 @@ class SimDriver(AeroDriver):
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
         th0 = math.radians(cfg.rig.rest_pitch_deg) if theta0 is None else float(theta0)
         self._check(th0, theta_dot0, psi0, psi_dot0)
+        self._h_max = self.period_s / self.substeps  # the longest RK4 step, s
         self._initial = (th0, float(psi0), float(theta_dot0), float(psi_dot0))
         self._schedule = tuple(disturbances)
         for d in self._schedule:
@@ -541,63 +542,29 @@ class SimDriver(AeroDriver):
         self._t = t_end
 
     def _integrate(self, span: float) -> None:
-        """RK4 over ``span`` seconds in steps of at most ``T / substeps``, eq. (14).
+        """RK4 over ``span`` seconds in steps of at most ``T / substeps``, eq. (14)
+        (:func:`aero_rt.model.plant.rk4_fn`).
 
         Inputs (motor voltages, external torques) are held over the span; end stops are
         enforced after every step.
         """
         if span <= 0.0:
             return
-        h_max = self.period_s / self.substeps
-        n = max(1, math.ceil(span / h_max - 1e-9))
-        h = span / n
-        hh = 0.5 * h
-        h6 = h / 6.0
-        f = self._f
+        n = max(1, math.ceil(span / self._h_max - 1e-9))
         tau_p, tau_y = self._tau_p, self._tau_y
         self._imp_p += tau_p * span
         self._imp_y += tau_y * span
         cp, cy = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
+        h = span / n
         if self.motor_tau_s > 0.0:
-            a_half = math.exp(-hh / self.motor_tau_s)
+            a_half = math.exp(-0.5 * h / self.motor_tau_s)
             a_full = a_half * a_half
         else:
             a_half = a_full = 0.0
             self._ve_p, self._ve_y = cp, cy
-        vp, vy = self._ve_p, self._ve_y
-        lim = self.pitch_limit
-        rest = self.restitution
-        th, psi, thd, psd = self._th, self._psi, self._thd, self._psd
         try:
-            for _ in range(n):
-                vp_m = cp + (vp - cp) * a_half
-                vy_m = cy + (vy - cy) * a_half
-                vp_1 = cp + (vp - cp) * a_full
-                vy_1 = cy + (vy - cy) * a_full
-                a1, b1 = f(th, thd, psd, vp, vy, tau_p, tau_y)
-                thd2 = thd + hh * a1
-                psd2 = psd + hh * b1
-                a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, tau_p, tau_y)
-                thd3 = thd + hh * a2
-                psd3 = psd + hh * b2
-                a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, tau_p, tau_y)
-                thd4 = thd + h * a3
-                psd4 = psd + h * b3
-                a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, tau_p, tau_y)
-                th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
-                psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
-                thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-                psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-                vp, vy = vp_1, vy_1
-                if th > lim:
-                    th = lim
-                    if thd > 0.0:
-                        thd = -rest * thd
-                elif th < -lim:
-                    th = -lim
-                    if thd < 0.0:
-                        thd = -rest * thd
+            (self._th, self._psi, self._thd, self._psd, self._ve_p, self._ve_y) = self._rk4(
+                self._th, self._psi, self._thd, self._psd, n, h, cp, cy, self._ve_p,
+                self._ve_y, a_half, a_full, tau_p, tau_y, self.pitch_limit, self.restitution)
         except (ValueError, OverflowError):  # the state overflowed: it reads as NaN
-            th = psi = thd = psd = math.nan
-        self._th, self._psi, self._thd, self._psd = th, psi, thd, psd
-        self._ve_p, self._ve_y = vp, vy
+            self._th = self._psi = self._thd = self._psd = math.nan

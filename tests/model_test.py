@@ -19,10 +19,12 @@ from aero_rt.model.plant import (
     ModelError,
     PlantParams,
     derivatives,
+    derivatives_fn,
     dynamics,
     equilibrium,
     jacobian,
     linearize,
+    rk4_fn,
 )
 
 P = PlantParams()
@@ -173,3 +175,51 @@ def test_scaled_params_and_unknown_name() -> None:
     assert P.scaled(m=1.1).m == pytest.approx(1.3872 * 1.1)
     with pytest.raises(ModelError, match="unknown plant parameter"):
         P.scaled(mass=2.0)
+
+
+def _rk4_reference(p: PlantParams, x: list[float], n: int, h: float, c: tuple[float, float],
+                   v: tuple[float, float], a: tuple[float, float], tau: tuple[float, float],
+                   lim: float, rest: float) -> tuple[float, ...]:
+    """Textbook RK4 over :func:`derivatives_fn` with the lag's exact voltages and the stops."""
+    f = derivatives_fn(p)
+    th, psi, thd, psd = x
+    (cp, cy), (vp, vy), (a_half, a_full) = c, v, a
+    hh, h6 = 0.5 * h, h / 6.0
+    for _ in range(n):
+        vm = (cp + (vp - cp) * a_half, cy + (vy - cy) * a_half)
+        v1 = (cp + (vp - cp) * a_full, cy + (vy - cy) * a_full)
+        k1 = f(th, thd, psd, vp, vy, *tau)
+        k2 = f(th + hh * thd, thd + hh * k1[0], psd + hh * k1[1], *vm, *tau)
+        k3 = f(th + hh * (thd + hh * k1[0]), thd + hh * k2[0], psd + hh * k2[1], *vm, *tau)
+        k4 = f(th + h * (thd + hh * k2[0]), thd + h * k3[0], psd + h * k3[1], *v1, *tau)
+        rates = [thd, thd + hh * k1[0], thd + hh * k2[0], thd + h * k3[0]]
+        yaw_rates = [psd, psd + hh * k1[1], psd + hh * k2[1], psd + h * k3[1]]
+        th += h6 * (rates[0] + 2.0 * (rates[1] + rates[2]) + rates[3])
+        psi += h6 * (yaw_rates[0] + 2.0 * (yaw_rates[1] + yaw_rates[2]) + yaw_rates[3])
+        thd += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+        psd += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+        vp, vy = v1
+        if abs(th) > lim:
+            th = math.copysign(lim, th)
+            if thd * th > 0.0:
+                thd = -rest * thd
+    return th, psi, thd, psd, vp, vy
+
+
+@pytest.mark.parametrize("lag", [False, True])
+def test_fused_rk4_is_rk4_over_eq14_bit_for_bit(lag: bool) -> None:
+    """:func:`rk4_fn` inlines eq. (14) in its stages: the same floats as RK4 over
+    :func:`derivatives_fn`, with and without the motor lag, torques and an end stop."""
+    p = P.scaled(m=1.1, By=0.9)
+    integrate = rk4_fn(p)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        x = [float(rng.uniform(-1.0, 1.0)), float(rng.uniform(-5, 5)),
+             float(rng.uniform(-3, 3)), float(rng.uniform(-3, 3))]
+        c = (float(rng.uniform(-24, 24)), float(rng.uniform(-24, 24)))
+        v = (float(rng.uniform(-24, 24)), float(rng.uniform(-24, 24))) if lag else c
+        a_half = math.exp(-0.0025 / 0.05) if lag else 0.0
+        a = (a_half, a_half * a_half)
+        tau = (float(rng.uniform(-3, 3)), float(rng.uniform(-1, 1)))
+        got = integrate(*x, 4, 0.005, *c, *v, *a, *tau, 1.0, 0.3)
+        assert got == _rk4_reference(p, x, 4, 0.005, c, v, a, tau, 1.0, 0.3)

@@ -36,6 +36,7 @@ __all__ = [
     "equilibrium",
     "jacobian",
     "linearize",
+    "rk4_fn",
 ]
 
 #: Mechanical pitch range of the paper's rig, eq. (20): -60 deg <= theta_eq <= 60 deg.
@@ -140,6 +141,103 @@ def derivatives_fn(p: PlantParams) -> Callable[..., tuple[float, float]]:
         return theta_ddot, psi_ddot
 
     return f
+
+
+#: What :func:`rk4_fn`'s integrator returns: ``(theta, psi, theta_dot, psi_dot, v_pitch,
+#: v_yaw)`` after the steps (rad, rad/s, the motor voltages V).
+RK4Result = tuple[float, float, float, float, float, float]
+
+
+def rk4_fn(p: PlantParams) -> Callable[..., RK4Result]:
+    """Classical RK4 on eq. (14) for the plant ``p``, fused into one scalar function.
+
+    ``integrate(th, psi, thd, psd, n, h, cp, cy, vp, vy, a_half, a_full, tau_p, tau_y,
+    lim, rest)`` takes ``n`` steps of ``h`` seconds from the state ``(th, psi, thd, psd)``
+    and returns :data:`RK4Result`. The inputs are held over the steps: the commanded
+    voltages ``(cp, cy)`` reach the motors through a first-order lag whose exact solution,
+    ``v(t) = c + (v0 - c) exp(-t / tau)``, is evaluated at each stage time (``a_half =
+    exp(-h / 2 tau)``, ``a_full = a_half**2``; without a lag ``vp = cp``, ``vy = cy``);
+    ``tau_p``, ``tau_y`` are external torques, N m. After every step a pitch
+    beyond ``+-lim`` is put back on the end stop and a velocity into it reversed and scaled
+    by ``rest``.
+
+    Each stage evaluates eq. (14) exactly as :func:`derivatives_fn` does, operation for
+    operation (the voltage terms ``K_pp V_mp + K_py V_my`` and ``K_yp V_mp + K_yy V_my``,
+    the leftmost terms of both sums, are computed once per voltage instead of once per
+    stage), so a step gives the same floats as RK4 over :func:`derivatives_fn`
+    (tests/model_test.py checks it bit for bit). Fused, because this is the simulated
+    device's inner loop (16 stages a period): no call, no tuple per stage. A state that
+    overflows raises ``OverflowError`` or ``ValueError`` (from ``math.cos``).
+    """
+    kpp, kpy, kyp, kyy = p.Kpp, p.Kpy, p.Kyp, p.Kyy
+    bp, by, jy = p.Bp, p.By, p.Jy
+    ml2 = p.m * p.l * p.l
+    mgl = p.m * p.g * p.l
+    jtp = p.Jp + ml2
+    sin, cos = math.sin, math.cos
+
+    def integrate(th: float, psi: float, thd: float, psd: float, n: int, h: float,
+                  cp: float, cy: float, vp: float, vy: float, a_half: float, a_full: float,
+                  tau_p: float, tau_y: float, lim: float, rest: float) -> RK4Result:
+        hh = 0.5 * h
+        h6 = h / 6.0
+        lag = vp != cp or vy != cy  # else the motor voltages are the commanded ones throughout
+        # the voltage terms of eq. (14) at the stage times (all the same without a lag)
+        up1 = up2 = up4 = kpp * vp + kpy * vy
+        uy1 = uy2 = uy4 = kyp * vp + kyy * vy
+        for _ in range(n):
+            if lag:
+                vp_m = cp + (vp - cp) * a_half
+                vy_m = cy + (vy - cy) * a_half
+                vp = cp + (vp - cp) * a_full
+                vy = cy + (vy - cy) * a_full
+                up2, uy2 = kpp * vp_m + kpy * vy_m, kyp * vp_m + kyy * vy_m
+                up4, uy4 = kpp * vp + kpy * vy, kyp * vp + kyy * vy
+            # stage 1 at (th, thd, psd)
+            c = cos(th)
+            msc = ml2 * sin(th) * c
+            a1 = (up1 - mgl * c - bp * thd - msc * psd * psd + tau_p) / jtp
+            b1 = (uy1 - by * psd + 2.0 * msc * psd * thd + tau_y) / (jy + ml2 * c * c)
+            thd2 = thd + hh * a1
+            psd2 = psd + hh * b1
+            # stage 2 at half a step along stage 1
+            x = th + hh * thd
+            c = cos(x)
+            msc = ml2 * sin(x) * c
+            a2 = (up2 - mgl * c - bp * thd2 - msc * psd2 * psd2 + tau_p) / jtp
+            b2 = (uy2 - by * psd2 + 2.0 * msc * psd2 * thd2 + tau_y) / (jy + ml2 * c * c)
+            thd3 = thd + hh * a2
+            psd3 = psd + hh * b2
+            # stage 3 at half a step along stage 2
+            x = th + hh * thd2
+            c = cos(x)
+            msc = ml2 * sin(x) * c
+            a3 = (up2 - mgl * c - bp * thd3 - msc * psd3 * psd3 + tau_p) / jtp
+            b3 = (uy2 - by * psd3 + 2.0 * msc * psd3 * thd3 + tau_y) / (jy + ml2 * c * c)
+            thd4 = thd + h * a3
+            psd4 = psd + h * b3
+            # stage 4 at a whole step along stage 3
+            x = th + h * thd3
+            c = cos(x)
+            msc = ml2 * sin(x) * c
+            a4 = (up4 - mgl * c - bp * thd4 - msc * psd4 * psd4 + tau_p) / jtp
+            b4 = (uy4 - by * psd4 + 2.0 * msc * psd4 * thd4 + tau_y) / (jy + ml2 * c * c)
+            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+            up1, uy1 = up4, uy4
+            if th > lim:
+                th = lim
+                if thd > 0.0:
+                    thd = -rest * thd
+            elif th < -lim:
+                th = -lim
+                if thd < 0.0:
+                    thd = -rest * thd
+        return th, psi, thd, psd, vp, vy
+
+    return integrate
 
 
 def dynamics(
