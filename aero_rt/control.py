@@ -55,6 +55,9 @@ __all__ = [
 MAX_REQUEST_BYTES = 1024
 #: Frames above this size make ZeroMQ drop the connection (memory guard, no reply).
 _MAX_FRAME_BYTES = 65536
+#: ``ZMQ_EVENTS`` and ``ZMQ_POLLIN`` as plain ints: :meth:`ControlServer.poll` runs every
+#: tick, and the enum's arithmetic costs a microsecond a call
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)
 
 COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop")
 DISTURBANCE_KINDS: tuple[str, ...] = ("pitch_torque", "pitch_kick", "yaw_torque")
@@ -509,7 +512,7 @@ class ControlServer:
         if sock is None:
             return 0
         n = 0
-        while n < self.max_per_poll and int(sock.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+        while n < self.max_per_poll and int(sock.getsockopt(_EVENTS)) & _POLLIN:
             try:
                 frames = sock.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:

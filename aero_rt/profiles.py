@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,10 +98,9 @@ class PiecewiseProfile:
     def at(self, t_s: float) -> tuple[float, float]:
         if self.cycle_s != math.inf:
             t_s = t_s % self.cycle_s
-        j = 0
-        times = self.times_s
-        while j + 1 < len(times) and times[j + 1] <= t_s:
-            j += 1
+        j = bisect_right(self.times_s, t_s) - 1  # the last level begun by t_s
+        if j < 0:
+            j = 0
         return self.theta_rad[j], self.psi_rad[j]
 
     @property

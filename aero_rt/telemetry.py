@@ -537,6 +537,12 @@ class Publisher:
         if self._listener is None:
             return False
         self._service()
+        hwm = self.sndhwm
+        if all(len(p.queue) >= hwm for p in self._peers.values() if self._wants(p)):
+            # nobody to take it (no subscriber, or every queue full): counted as sent and as
+            # dropped (or unheard) by _queue, but not encoded, a lockstep run's main cost
+            self.sent += 1
+            return self._queue(b"", self.topic)
         try:
             data = self._topic_frame + _frame(self._packer.pack(encode_payload(row, extra)), False)
         except (TypeError, ValueError, OverflowError):

@@ -226,6 +226,7 @@ class SimDriver(AeroDriver):
         if not (math.isfinite(self.pitch_limit) and 0.0 < self.pitch_limit <= math.pi / 2):
             raise ConfigError(f"sim:// end stops {self.pitch_limit!r} rad: expected 1 to 90 deg")
         self.signs = (int(pitch_sign), int(yaw_sign))
+        self._reversed = self.signs != (1, 1)
         self.stuck_pitch_s = stuck_pitch_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
@@ -446,7 +447,7 @@ class SimDriver(AeroDriver):
         if not (math.isfinite(th) and math.isfinite(psi)):  # the model blew up: say so
             return Measurement(theta=math.nan, psi=math.nan, t_s=t, theta_dot=self._thd,
                                psi_dot=self._psd, d_pitch=d_pitch, d_yaw=d_yaw, kick=kick)
-        if self.signs != (1, 1):  # counted the wrong way round the (preset) initial state
+        if self._reversed:  # counted the wrong way round the (preset) initial state
             th0, psi0 = self._initial[0], self._initial[1]
             th = th0 + self.signs[0] * (th - th0)
             psi = psi0 + self.signs[1] * (psi - psi0)
@@ -457,16 +458,10 @@ class SimDriver(AeroDriver):
                 self._frozen_pitch = cp
             cp = self._frozen_pitch
         self._counts = (cp, cy)
-        return Measurement(
-            theta=cp * self.pitch_quantum,
-            psi=cy * self.yaw_quantum,
-            t_s=t,
-            theta_dot=self._thd,
-            psi_dot=self._psd,
-            d_pitch=d_pitch,
-            d_yaw=d_yaw,
-            kick=kick,
-        )
+        # (theta, psi, t_s, theta_dot, psi_dot) by position: keywords cost 0.6 us a read
+        m = Measurement(cp * self.pitch_quantum, cy * self.yaw_quantum, t, self._thd, self._psd)
+        m.d_pitch, m.d_yaw, m.kick = d_pitch, d_yaw, kick
+        return m
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         if self.realtime:
