@@ -59,7 +59,7 @@ from aero_rt.safety import (
     STOP_SIGNAL,
     Supervisor,
 )
-from drivers.base import Disturbance
+from drivers.base import Disturbance, DriverContext
 from drivers.errors import DriverError
 
 __all__ = [
@@ -70,6 +70,7 @@ __all__ = [
     "Profile",
     "TimingStats",
     "build_loop",
+    "driver_context",
     "timing_stats",
 ]
 
@@ -704,19 +705,35 @@ class ControlLoop:
         return True
 
 
+def driver_context(cfg: Any, *, seed: int | None = None,
+                   disturbances: Sequence[Disturbance] = ()) -> DriverContext:
+    """What a device of a run of ``cfg`` is told (:class:`drivers.base.DriverContext`): the
+    one place a config becomes a driver's settings.
+
+    The run's period (:attr:`aero_rt.model.config.Config.period_s`), the voltage limit the
+    bank saturates at (``[bank] voltage_limit``: the contract's clamp is the same number),
+    the rig's resting pitch (``[rig]``), and for a simulated device its plant (``[plant]``)
+    and settings (``[sim]``); ``seed`` (``None``: ``sim.seed``) and the scheduled
+    ``disturbances`` are the run's.
+    """
+    return DriverContext(period_s=cfg.period_s, voltage_limit=cfg.bank.voltage_limit,
+                         rest_pitch_deg=cfg.rig.rest_pitch_deg, seed=seed,
+                         disturbances=tuple(disturbances), plant=cfg.plant, sim=cfg.sim)
+
+
 def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_s: float,
                supervisor: Supervisor | None = None, **options: Any) -> ControlLoop:
     """The loop of a run of ``cfg``: the one assembly every command that flies uses.
 
     ``aero-rt run``, ``report`` (:func:`aero_rt.scenario.simulate`), ``bench`` and the
-    campaign build their loop here: the period is the config's (``loop.period_s``, which the
-    bank was designed for), the supervisor the config's ``[safety]`` with the loop's
+    campaign build their loop here: the period is the config's (``cfg.period_s``, which
+    the bank was designed for), the supervisor the config's ``[safety]`` with the loop's
     overrun watchdog unless ``supervisor`` is given; ``options`` are the keywords of
     :class:`ControlLoop` (publisher, control, recorder, disturbances, status, clock, ...).
     """
     if supervisor is None:
         supervisor = Supervisor(cfg.safety, cfg.loop.max_miss_s)
-    return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.loop.period_s,
+    return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.period_s,
                        duration_s=duration_s, **options)
 
 

@@ -44,15 +44,14 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
         ``records`` holds every tick, ramp-down included; cut at ``duration_s`` for
         metrics (:func:`aero_rt.metrics.summarize` ``duration_s``).
     """
-    from aero_rt.loop import build_loop
+    from aero_rt.loop import build_loop, driver_context
     from controllers.bank import SwitchedBank
     from drivers.sim import SimDriver
 
-    period_s = cfg.loop.period_s
-    bank = SwitchedBank.from_data(bank_data, cfg.bank, period_s)
+    bank = SwitchedBank.from_data(bank_data, cfg.bank, cfg.period_s)
     if driver is None:
-        driver = SimDriver(cfg, period_s=period_s, realtime=False, seed=seed,
-                           noise_std_deg=noise_deg, **sim_options)
+        driver = SimDriver.from_context(driver_context(cfg, seed=seed), realtime=False,
+                                        noise_std_deg=noise_deg, **sim_options)
     with driver:
         loop = build_loop(cfg, driver, bank, profile, duration_s=duration_s,
                           disturbances=list(disturbances), freeze_gc=False)

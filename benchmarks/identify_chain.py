@@ -53,6 +53,7 @@ def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
 def main() -> None:
     from aero_rt import identify as ident
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
+    from aero_rt.loop import driver_context
     from aero_rt.model.config import config_to_dict, load_config
     from aero_rt.recorder import CsvRecorder
     from controllers.bank import SwitchedBank
@@ -84,7 +85,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ident.csv"
         for scales in PLANTS:
-            drv = SimDriver(cfg, realtime=False, seed=1, scales=scales)
+            drv = SimDriver.from_context(driver_context(cfg, seed=1), realtime=False,
+                                         scales=scales)
             bank = SwitchedBank.from_data(nominal, cfg.bank, T)
             with CsvRecorder(path) as rec:
                 fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=1),

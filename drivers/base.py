@@ -33,9 +33,14 @@ from __future__ import annotations
 import enum
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+# MAX_WATCHDOG_S: the longest time a device-side watchdog or a tolerated wire outage may
+# last, s, whatever the period (the loop's own watchdogs' bound, reasoned in the config
+# module); the qflex2 driver's max_bad and the Quanser board's watchdog_s are held to it.
+from aero_rt.model.config import MAX_WATCHDOG_S, BankConfig, LoopConfig, RigConfig, SimConfig
+from aero_rt.model.plant import PlantParams
 from drivers.errors import DriverNotActive, DriverNotSupported
 
 __all__ = [
@@ -83,12 +88,6 @@ class Measurement:
     status: int = 0  #: backend-specific status bits (0 = no error)
 
 
-#: Longest time a device-side watchdog or a tolerated wire outage may last, s, whatever
-#: the period: the loop's own watchdogs' bound (``aero_rt.model.config.MAX_WATCHDOG_S``, where the
-#: reason is written down: at 24 V the pitch crosses its travel in about 0.45 s; a test
-#: keeps the two equal). The qflex2 driver's ``max_bad`` and the Quanser board's
-#: ``watchdog_s`` are held to it.
-MAX_WATCHDOG_S = 0.5
 
 #: Bounds of a disturbance asked for by a user, the one place every input path checks
 #: them (``--disturb`` and the control socket, through :func:`check_disturbance`): a torque
@@ -182,52 +181,37 @@ class Disturbance:
 class DriverContext:
     """What the service tells a backend it builds (:meth:`AeroDriver.from_url`), typed.
 
+    The service builds it from its config in one place (:func:`aero_rt.loop.driver_context`);
+    every default is the shipped config's (the dataclass defaults of
+    :mod:`aero_rt.model.config`, which ``default.toml`` reproduces).
+
     Attributes
     ----------
-    config : aero_rt.model.config.Config or None
-        The validated config: the simulator flies its ``[plant]`` (times ``[sim.scale]``)
-        with its ``[sim]`` settings; the hardware backends take the rig's resting pitch
-        (``[rig] rest_pitch_deg``) for their encoder preset. ``None``: the shipped defaults.
-    period_s : float or None
-        The loop period, s (default: the config's ``loop.period_s``): the simulator's step,
-        the qflex2 reply budget and outage bound follow it.
-    voltage_limit : float or None
-        Motor voltage limit, V (default: the config's ``bank.voltage_limit``).
+    period_s : float
+        The loop period, s (``[loop] period_s``): the simulator's step, the qflex2 reply
+        budget and outage bound and the Quanser board's watchdog follow it.
+    voltage_limit : float
+        Motor voltage limit, V (``[bank] voltage_limit``): the contract's clamp.
+    rest_pitch_deg : float
+        The pitch the rig rests at when a device is opened, deg (``[rig] rest_pitch_deg``):
+        the hardware backends' encoder preset and the simulator's initial pitch.
     seed : int or None
-        The simulator's seed (a URL's ``seed`` wins; default: the config's).
+        The simulator's seed (a URL's ``seed`` wins; ``None``: ``sim.seed``).
     disturbances : tuple of Disturbance
         Scheduled disturbances (simulated devices only).
+    plant : aero_rt.model.plant.PlantParams
+        The plant a simulated device flies (``[plant]``; ``sim.scale`` multiplies it).
+    sim : aero_rt.model.config.SimConfig
+        The simulated device's settings (``[sim]``).
     """
 
-    config: Any = None
-    period_s: float | None = None
-    voltage_limit: float | None = None
+    period_s: float = LoopConfig.period_s
+    voltage_limit: float = BankConfig.voltage_limit
+    rest_pitch_deg: float = RigConfig.rest_pitch_deg
     seed: int | None = None
     disturbances: tuple[Disturbance, ...] = ()
-
-    def _config(self) -> Any:
-        if self.config is not None:
-            return self.config
-        from aero_rt.model.config import load_config  # the shipped defaults, the one place
-
-        return load_config(None)
-
-    @property
-    def period(self) -> float:
-        """The loop period, s."""
-        return float(self.period_s if self.period_s is not None
-                     else self._config().loop.period_s)
-
-    @property
-    def limit(self) -> float:
-        """The motor voltage limit, V."""
-        return float(self.voltage_limit if self.voltage_limit is not None
-                     else self._config().bank.voltage_limit)
-
-    @property
-    def rest_pitch_deg(self) -> float:
-        """The pitch the rig rests at when a device is opened, deg."""
-        return float(self._config().rig.rest_pitch_deg)
+    plant: PlantParams = field(default_factory=PlantParams)
+    sim: SimConfig = field(default_factory=SimConfig)
 
 
 class AeroDriver(ABC):

@@ -753,8 +753,8 @@ class Qflex2Driver(AeroDriver):
                                  "yaw_sign", "theta0_deg", "hello", "open_timeout_ms",
                                    *extra))
         theta0_deg = context.rest_pitch_deg
-        vlim = context.limit
-        period_s = context.period
+        vlim = context.voltage_limit
+        period_s = context.period_s
         # max_bad failed transactions in a row at two a tick: at most MAX_WIRE_OUTAGE_S
         max_bad_hi = max(1, math.floor(2 * MAX_WIRE_OUTAGE_S / period_s + 1e-9))
         # a tick's two transactions, each a write and a reply wait of up to timeout_ms,

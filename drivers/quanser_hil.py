@@ -326,7 +326,7 @@ class QuanserHILDriver(AeroDriver):
         """Build from ``quanser-hil://ID?board=...`` (options in the module docstring)."""
         opts = URLOptions(parsed, ("board", "watchdog_s", "pitch_cpr", "yaw_cpr", "pitch_sign",
                                    "yaw_sign", "theta0_deg"))
-        vlim, theta0_deg, period_s = context.limit, context.rest_pitch_deg, context.period
+        vlim, theta0_deg, period_s = context.voltage_limit, context.rest_pitch_deg, context.period_s
         # reloaded once a tick: it must outlast a period, and act within MAX_WATCHDOG_S
         watchdog_s = opts.number("watchdog_s", 0.1, gt=float(period_s), le=MAX_WATCHDOG_S)
         return cls(

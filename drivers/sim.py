@@ -74,8 +74,9 @@ deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pit
 (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``), multiplied with the config's ``[sim.scale]``
 factor of the same parameter (the flown plant is ``[plant]`` times both; the bank is
 designed for ``[plant]`` alone).
-Unset options come from the ``[sim]`` config section. A bad option raises a one-line
-:class:`~drivers.errors.DriverError` naming the URL, the option and what it expects.
+Unset options come from the context's ``[sim]`` settings (:class:`drivers.base.DriverContext`).
+A bad option raises a one-line :class:`~drivers.errors.DriverError` naming the URL, the
+option and what it expects.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
 from typing import Any
 
-from aero_rt.model.config import Config, ConfigError, SimConfig, load_config
+from aero_rt.model.config import BankConfig, ConfigError, LoopConfig, RigConfig, SimConfig
 from aero_rt.model.plant import PlantParams, rk4_fn
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
@@ -126,12 +127,14 @@ class SimDriver(AeroDriver):
 
     Parameters
     ----------
-    config : Config, optional
-        Plant parameters (``[plant]``) and device settings (``[sim]``); default config when
-        ``None``. Keyword arguments left at ``None`` take their value from it.
-    period_s : float, optional
+    plant : PlantParams, optional
+        The plant flown (``[plant]``, before ``sim.scale``); Table 1 when ``None``.
+    sim : SimConfig, optional
+        Device settings (``[sim]``); the shipped ones when ``None``. Keyword arguments
+        left at ``None`` take their value from it.
+    period_s : float
         Loop period ``T`` (s): one lockstep read advances this much; RK4 steps are
-        ``T / substeps``. Default ``config.loop.period_s``.
+        ``T / substeps``. Default the shipped ``[loop] period_s``.
     realtime : bool
         True: the plant follows the monotonic clock; False: lockstep.
     seed : int, optional
@@ -141,20 +144,21 @@ class SimDriver(AeroDriver):
     motor_tau_s : float, optional
         First-order motor lag time constant, s (0: none).
     theta0 : float, optional
-        Initial pitch, rad (``[rig] rest_pitch_deg``: resting on the lower stop).
+        Initial pitch, rad (default the shipped ``[rig] rest_pitch_deg``: resting on the
+        lower stop).
     theta_dot0, psi0, psi_dot0 : float
         Rest of the initial state (rad, rad/s).
     scales : mapping, optional
-        Factors on Table 1 parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`),
-        multiplied with the config's ``[sim.scale]`` factors.
+        Factors on the plant's parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`),
+        multiplied with ``sim.scale``'s factors.
     substeps : int, optional
         RK4 steps per period.
     stop_restitution : float, optional
         End-stop coefficient of restitution, 0 (velocity killed) to 1.
     disturbances : iterable of Disturbance
         Scheduled in advance; a ``t_s`` of ``None`` means ``t = 0``.
-    voltage_limit : float, optional
-        Clamp of the contract, V (``[bank] voltage_limit``).
+    voltage_limit : float
+        Clamp of the contract, V (default the shipped ``[bank] voltage_limit``).
     clock_ns : callable
         Monotonic clock in integer nanoseconds for real-time mode.
     pitch_limit : float, optional
@@ -171,9 +175,10 @@ class SimDriver(AeroDriver):
 
     def __init__(
         self,
-        config: Config | None = None,
+        plant: PlantParams | None = None,
+        sim: SimConfig | None = None,
         *,
-        period_s: float | None = None,
+        period_s: float = LoopConfig.period_s,
         realtime: bool = True,
         seed: int | None = None,
         noise_std_deg: float | None = None,
@@ -186,25 +191,23 @@ class SimDriver(AeroDriver):
         substeps: int | None = None,
         stop_restitution: float | None = None,
         disturbances: Iterable[Disturbance] = (),
-        voltage_limit: float | None = None,
+        voltage_limit: float = BankConfig.voltage_limit,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         pitch_limit: float | None = None,
         pitch_sign: int = 1,
         yaw_sign: int = 1,
         stuck_pitch_s: float | None = None,
     ) -> None:
-        cfg = config if config is not None else load_config(None)
-        sim: SimConfig = cfg.sim
-        super().__init__(cfg.bank.voltage_limit if voltage_limit is None else voltage_limit)
-        self.config = cfg
+        sim = sim if sim is not None else SimConfig()
+        super().__init__(voltage_limit)
         factors = sim.scale.factors()  # [sim.scale], times the URL's / caller's scales
         for name, k in dict(scales or {}).items():
             factors[name] = factors.get(name, 1.0) * float(k)
         #: the factors on ``[plant]`` that this device flies (empty: the design plant)
         self.scales: dict[str, float] = factors
-        self.params: PlantParams = cfg.plant.scaled(**factors)
+        self.params: PlantParams = (plant if plant is not None else PlantParams()).scaled(**factors)
         self._rk4 = rk4_fn(self.params)  # eq. (14) in RK4, the constants bound
-        self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
+        self.period_s = float(period_s)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
         self.seed = int(sim.seed if seed is None else seed)
@@ -230,7 +233,7 @@ class SimDriver(AeroDriver):
         self.stuck_pitch_s = stuck_pitch_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
-        th0 = math.radians(cfg.rig.rest_pitch_deg) if theta0 is None else float(theta0)
+        th0 = math.radians(RigConfig.rest_pitch_deg) if theta0 is None else float(theta0)
         self._check(th0, theta_dot0, psi0, psi_dot0)
         self._h_max = self.period_s / self.substeps  # the longest RK4 step, s
         self._initial = (th0, float(psi0), float(theta_dot0), float(psi_dot0))
@@ -268,9 +271,8 @@ class SimDriver(AeroDriver):
     def from_url(cls, parsed: DriverURL, context: DriverContext | None = None) -> SimDriver:
         """Build from a ``sim://?...`` URL (see the module docstring for the options).
 
-        ``seed`` in the URL wins over the context's, which wins over the config's; the
-        context's ``config``, ``period_s``, ``voltage_limit`` and ``disturbances`` are the
-        device's (:class:`drivers.base.DriverContext`).
+        ``seed`` in the URL wins over the context's, which wins over ``sim.seed``; the
+        rest of the device comes from the context (:meth:`from_context`).
 
         Raises
         ------
@@ -279,9 +281,6 @@ class SimDriver(AeroDriver):
             one-line message names the URL, the option and what it expects (the same form
             as every backend's, :class:`drivers.url_options.URLOptions`).
         """
-        ctx = context if context is not None else DriverContext()
-        config, period_s, seed = ctx.config, ctx.period_s, ctx.seed
-        voltage_limit, disturbances = ctx.voltage_limit, ctx.disturbances
         where = f"driver URL {parsed.raw!r}"
         if parsed.target.strip("/"):
             raise DriverError(
@@ -335,15 +334,32 @@ class SimDriver(AeroDriver):
                   if key in given}
         if "theta0_deg" in kwargs:
             kwargs["theta0"] = math.radians(kwargs.pop("theta0_deg"))
-        if "seed" not in kwargs and seed is not None:
-            kwargs["seed"] = int(seed)
         try:
-            return cls(
-                config, period_s=period_s, disturbances=disturbances,
-                voltage_limit=voltage_limit, scales=scales, **kwargs,
-            )
+            return cls.from_context(context if context is not None else DriverContext(),
+                                    scales=scales, **kwargs)
         except ConfigError as exc:
             raise DriverError(f"{where}: {exc}") from None
+
+    @classmethod
+    def from_context(cls, context: DriverContext, **kwargs: Any) -> SimDriver:
+        """The simulated device a context describes: its plant and ``[sim]`` settings, period,
+        voltage limit, rest pitch (the initial pitch), seed (when set) and disturbances;
+        ``kwargs`` (the constructor's keywords) win over them.
+
+        Raises
+        ------
+        ConfigError
+            for a setting out of range (one line naming it).
+        """
+        settings: dict[str, Any] = {
+            "period_s": context.period_s, "voltage_limit": context.voltage_limit,
+            "theta0": math.radians(context.rest_pitch_deg),
+            "disturbances": context.disturbances,
+        }
+        if context.seed is not None:
+            settings["seed"] = int(context.seed)
+        settings.update(kwargs)
+        return cls(context.plant, context.sim, **settings)
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:

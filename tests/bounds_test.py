@@ -150,7 +150,7 @@ def test_simulated_stops_inside_the_soft_limit_are_a_held_pitch_not_a_config_err
 def test_device_watchdog_bound_is_the_loops() -> None:
     from drivers.base import MAX_WATCHDOG_S as DEVICE_MAX
 
-    assert DEVICE_MAX == MAX_WATCHDOG_S
+    assert DEVICE_MAX is MAX_WATCHDOG_S  # one constant: the drivers import the config's
 
 
 @pytest.mark.parametrize(("period_s", "bad", "good"), [(0.02, 0.6, 0.5), (0.02, 0.02, 0.03),

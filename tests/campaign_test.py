@@ -18,6 +18,7 @@ import controllers.design as design_module
 from aero_rt import campaign as cp
 from aero_rt.cli import main
 from aero_rt.errors import AeroRtError
+from aero_rt.loop import driver_context
 from aero_rt.model.config import ConfigError, PlantScale, load_config, parse_config
 from aero_rt.model.plant import PlantParams
 from aero_rt.record import RECORD_DTYPE
@@ -58,7 +59,7 @@ def test_plant_scale_refused_in_one_line(text: str, message: str) -> None:
 
 def test_sim_flies_config_scale_times_url_scale() -> None:
     cfg = parse_config("[sim.scale]\nm = 1.1\nJp = 0.8\n")
-    d = open_driver("sim://?realtime=0&scale_m=1.5&scale_Bp=0.5", config=cfg)
+    d = open_driver("sim://?realtime=0&scale_m=1.5&scale_Bp=0.5", driver_context(cfg))
     p = d.params  # type: ignore[attr-defined]
     nominal = CFG.plant
     assert p.m == pytest.approx(nominal.m * 1.1 * 1.5, rel=1e-15)

@@ -27,6 +27,7 @@ from aero_rt.excitation import (
     fly_experiment,
     read_sidecar,
 )
+from aero_rt.loop import driver_context
 from aero_rt.model.config import load_config
 from aero_rt.model.plant import PlantParams
 from aero_rt.recorder import CsvRecorder
@@ -47,7 +48,8 @@ def fly(path: Path, bank_data: Any, scales: dict[str, float], seed: int, duratio
         noise_deg: float = 0.0, cfg: Any = CFG) -> Any:
     """The experiment on the lockstep sim, recorded to ``path``; returns the loop result."""
     bank = SwitchedBank.from_data(bank_data, cfg.bank, cfg.loop.period_s)
-    drv = SimDriver(cfg, realtime=False, seed=seed, scales=scales, noise_std_deg=noise_deg)
+    drv = SimDriver.from_context(driver_context(cfg, seed=seed), realtime=False, scales=scales,
+                                 noise_std_deg=noise_deg)
     exc = ExcitedBank(bank, PrbsExcitation(seed=seed), cfg.bank.voltage_limit)
     with CsvRecorder(path) as rec:
         return fly_experiment(drv, exc, IdentProfile(seed=seed), cfg, duration_s, recorder=rec)
@@ -445,7 +447,7 @@ def test_the_fit_uses_the_applied_voltages_through_heavy_saturation(
     the applied voltage differ there, and the record holds the applied one."""
     scales = {"Kpp": 0.85, "m": 1.15}
     bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
-    drv = SimDriver(CFG, realtime=False, seed=3, scales=scales)
+    drv = SimDriver.from_context(driver_context(CFG, seed=3), realtime=False, scales=scales)
     exc = ExcitedBank(bank, PrbsExcitation((12.0, 12.0), seed=3), CFG.bank.voltage_limit)
     with CsvRecorder(tmp_path / "s.csv") as rec:
         res = fly_experiment(drv, exc, IdentProfile(seed=3), CFG, 30.0, recorder=rec)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 
-from aero_rt.loop import ControlLoop, timing_stats
+from aero_rt.loop import ControlLoop, driver_context, timing_stats
 from aero_rt.model.config import SafetyConfig
 from aero_rt.record import FIELD_NAMES
 from aero_rt.safety import FAULT_OVERRUN, Supervisor
@@ -267,7 +267,7 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
 
     cfg = load_config()
     bank = SwitchedBank.from_file(ensure_bank(cfg, tmp_path / "bank.json"), cfg.bank, 0.02)
-    drv = open_driver("sim://?realtime=0", config=cfg, period_s=0.02).open()
+    drv = open_driver("sim://?realtime=0", driver_context(cfg)).open()
     counts = np.zeros(24, dtype=np.int64)
     heap = np.zeros(24, dtype=np.int64)
     j = np.zeros(1, dtype=np.int64)

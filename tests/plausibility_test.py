@@ -22,7 +22,7 @@ import pytest
 from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
-from aero_rt.loop import ControlLoop, LoopResult
+from aero_rt.loop import ControlLoop, LoopResult, driver_context
 from aero_rt.model.config import SafetyConfig, load_config
 from aero_rt.profiles import make_profile
 from aero_rt.safety import (
@@ -277,7 +277,7 @@ def fly(bank_path: Path, url: str, duration_s: float = 20.0,
 
     cfg = load_config()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, 0.02)
-    drv = open_driver(url, config=cfg, period_s=0.02).open()
+    drv = open_driver(url, driver_context(cfg)).open()
     sup = Supervisor(cfg.safety, cfg.loop.max_miss_s)
     loop = ControlLoop(drv, bank, make_profile("paper"), sup, period_s=0.02, duration_s=duration_s,
                        disturbances=disturbances, freeze_gc=False)

@@ -69,10 +69,11 @@ def test_an_unknown_scheme_lists_the_known_ones() -> None:
 
 def test_open_driver_builds_a_closed_sim_with_the_context() -> None:
     cfg = load_config(None)
-    d = open_driver("sim://?seed=3&realtime=0", config=cfg, period_s=0.01, voltage_limit=12.0)
+    d = open_driver("sim://?seed=3&realtime=0", plant=cfg.plant.scaled(m=1.2), sim=cfg.sim,
+                    period_s=0.01, voltage_limit=12.0)
     assert isinstance(d, SimDriver)
     assert (d.seed, d.lockstep, d.period_s, d.voltage_limit) == (3, True, 0.01, 12.0)
-    assert d.config is cfg
+    assert d.params.m == cfg.plant.m * 1.2
     assert d.state.value == "closed"  # built, not yet opened
 
 

@@ -26,7 +26,7 @@ from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 import aero_rt.recorder as recorder_mod
 from aero_rt.cli import main
-from aero_rt.loop import ControlLoop
+from aero_rt.loop import ControlLoop, driver_context
 from aero_rt.model.config import SafetyConfig
 from aero_rt.profiles import make_profile
 from aero_rt.record import RECORD_DTYPE
@@ -392,7 +392,7 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
             return 0
 
     for stop_tick in range(250, 290, 4):  # across the 5 s climb from -25 to +25 deg
-        with SimDriver(cfg, period_s=0.02, realtime=False) as drv:
+        with SimDriver.from_context(driver_context(cfg), realtime=False) as drv:
             loop = build_loop(cfg, drv, SwitchedBank.from_data(data, cfg.bank, 0.02),
                               paper_profile(), duration_s=20.0, freeze_gc=False,
                               control=lambda handler, at=stop_tick: Stop(handler, at))

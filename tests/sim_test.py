@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
+from aero_rt.loop import driver_context
 from aero_rt.model.config import parse_config
 from aero_rt.model.plant import ModelError, PlantParams, derivatives, equilibrium, linearize
 from drivers.base import Disturbance, DriverContext
@@ -328,7 +329,7 @@ def test_quantisation_steps_are_two_pi_over_counts(pitch_counts: int, yaw_counts
     qp, qy = 2 * math.pi / pitch_counts, 2 * math.pi / yaw_counts
     # a slow sweep (less than a quantum per tick): pitch follows u_eq of a slowly rising
     # angle, -0.9 to -0.1 rad in 30 s, while the yaw turns slowly
-    d = lockstep(config=cfg, theta0=-0.9)
+    d = lockstep(sim=cfg.sim, theta0=-0.9)
 
     def sweep(k: int) -> tuple[float, float]:
         u = equilibrium(-0.9 + 0.8 * k / 1500, P)[1]
@@ -524,7 +525,7 @@ def test_amplifiers_off_means_no_motor_torque() -> None:
 
 def test_scale_factors_perturb_the_plant() -> None:
     """scale_m = 1.1: the nominal u_eq no longer holds the nose up; the scaled one does."""
-    d = open_driver("sim://?realtime=0&scale_m=1.1&theta0_deg=-30", config=None)
+    d = open_driver("sim://?realtime=0&scale_m=1.1&theta0_deg=-30")
     assert isinstance(d, SimDriver)
     assert d.params.m == pytest.approx(1.1 * P.m)
     assert d.params.l == P.l
@@ -561,12 +562,11 @@ def test_url_defaults_come_from_the_config_and_seed_from_the_context() -> None:
         "[sim]\nseed = 11\nnoise_std_deg = 0.3\nsubsteps = 2\n[loop]\nperiod_s = 0.01\n"
         "[design]\nperiod_s = 0.01"
     )
-    d = SimDriver.from_url(parse_url("sim://"), DriverContext(config=cfg))
+    d = SimDriver.from_url(parse_url("sim://"), driver_context(cfg))
     assert (d.seed, d.substeps, d.period_s, d.realtime) == (11, 2, 0.01, True)
     assert d.noise_std == pytest.approx(math.radians(0.3))
-    assert SimDriver.from_url(parse_url("sim://"), DriverContext(config=cfg, seed=5)).seed == 5
-    assert SimDriver.from_url(parse_url("sim://?seed=2"),
-                              DriverContext(config=cfg, seed=5)).seed == 2
+    assert SimDriver.from_url(parse_url("sim://"), driver_context(cfg, seed=5)).seed == 5
+    assert SimDriver.from_url(parse_url("sim://?seed=2"), driver_context(cfg, seed=5)).seed == 2
     assert SimDriver.from_url(parse_url("sim://")).seed == 0  # the shipped defaults
     # the context is typed: a key it does not have is refused in one line
     with pytest.raises(DriverError, match=r"driver 'sim://': .*unrelated_context.*expected "

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from timing_bounds import assert_fair_timing, assert_grid_exact
 
-from aero_rt.loop import ControlLoop, MonotonicClock
+from aero_rt.loop import ControlLoop, MonotonicClock, driver_context
 from aero_rt.model.config import Config, SafetyConfig, load_config
 from aero_rt.profiles import paper_profile
 from aero_rt.safety import Supervisor
@@ -48,7 +48,7 @@ def bank_path(cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def real_loop(cfg: Config, bank_path: Path, duration_s: float, **kw: Any) -> ControlLoop:
-    driver = open_driver("sim://?realtime=1", config=cfg, period_s=T_S).open()
+    driver = open_driver("sim://?realtime=1", driver_context(cfg)).open()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, T_S)
     sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_miss_s=0.1)
     return ControlLoop(driver, bank, paper_profile(), sup, period_s=T_S, duration_s=duration_s,
@@ -112,7 +112,7 @@ def test_deadline_loop_drifts_at_least_10x_less_than_a_naive_sleep_loop(
 ) -> None:
     n = 100
     # the same per-tick work for both: one real sim read and one real bank step
-    drv = open_driver("sim://?realtime=1", config=cfg, period_s=T_S).open()
+    drv = open_driver("sim://?realtime=1", driver_context(cfg)).open()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, T_S)
     y = np.zeros(2)
     r = np.zeros(2)

@@ -116,7 +116,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     """One configuration, in this (child) process; returns the row."""
     from aero_rt.commands.run import load_run_config
     from aero_rt.control import ControlServer
-    from aero_rt.loop import MonotonicClock, build_loop
+    from aero_rt.loop import MonotonicClock, build_loop, driver_context
     from aero_rt.profiles import paper_profile
     from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
     from aero_rt.safety import Supervisor
@@ -126,9 +126,9 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     from drivers.registry import open_driver
 
     cfg = load_run_config(args)
-    T = cfg.loop.period_s
+    T = cfg.period_s
     bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, T)
-    driver = open_driver("sim://?realtime=1", config=cfg, period_s=T)
+    driver = open_driver("sim://?realtime=1", driver_context(cfg))
     sup = Supervisor(
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
         max_miss_s=1e9,  # measure, never trip, under load

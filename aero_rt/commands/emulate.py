@@ -118,6 +118,7 @@ def _scales(specs: list[str]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
+    from aero_rt.loop import driver_context
     from aero_rt.model.config import load_config
     from aero_rt.rtpolicy import apply_policy
     from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
@@ -125,11 +126,10 @@ def run(args: argparse.Namespace) -> int:
 
     faults = _faults(args)
     cfg = load_config(args.config)
-    sim = SimDriver(
-        cfg, realtime=True, seed=args.seed, noise_std_deg=args.noise_deg,
-        theta0=None if args.theta0_deg is None else math.radians(args.theta0_deg),
-        scales=_scales(args.scale),
-    )
+    initial = {} if args.theta0_deg is None else {"theta0": math.radians(args.theta0_deg)}
+    sim = SimDriver.from_context(driver_context(cfg, seed=args.seed), realtime=True,
+                                 noise_std_deg=args.noise_deg, scales=_scales(args.scale),
+                                 **initial)
     nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr,
                       stuck_pitch_after_s=args.stuck_pitch_after)
     emu = PtyEmulator(BridgeEmulator(nodes, faults, seed=args.seed))

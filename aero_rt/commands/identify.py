@@ -116,7 +116,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         fly_experiment,
         write_sidecar,
     )
-    from aero_rt.loop import MonotonicClock
+    from aero_rt.loop import MonotonicClock, driver_context
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
     from drivers.registry import open_driver, parse_url
@@ -159,8 +159,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
             MultisineExcitation((args.pitch_v, args.yaw_v), seed=args.seed))
         bank = ExcitedBank(inner, excitation, lim)
         what = excitation.describe()
-    driver = open_driver(url, config=cfg, period_s=cfg.loop.period_s, seed=args.seed,
-                         voltage_limit=lim)
+    driver = open_driver(url, driver_context(cfg, seed=args.seed))
     recorder = CsvRecorder(args.fly)
     info = describe_all(profile, excitation, {
         "driver": url, "bank": bank_src or None, "duration_s": args.duration,

@@ -170,7 +170,7 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = _config(args)
-    period_s = cfg.loop.period_s  # the config loader checks it equals design.period_s
+    period_s = cfg.period_s  # the config loader checks it equals design.period_s
     duration = cfg.loop.duration_s
     if args.duration is not None:
         duration = check_duration(args.duration, period_s, f"--duration {args.duration}")
@@ -321,6 +321,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     import numpy as np
 
     from aero_rt import metrics
+    from aero_rt.loop import driver_context
     from aero_rt.scenario import simulate
     from controllers.bankfile import load_bank
     from drivers.registry import open_driver
@@ -333,8 +334,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     if not result.clean:
         return "the run did not end cleanly"
     cfg = plan["cfg"]
-    twin_driver = open_driver(plan["url"], config=cfg, period_s=plan["period_s"],
-                              seed=args.seed, voltage_limit=cfg.bank.voltage_limit)
+    twin_driver = open_driver(plan["url"], driver_context(cfg, seed=args.seed))
     bank = load_bank(bank_src, expected_period_s=plan["period_s"])
     # as long as the run flew under control (an operator's stop may have ended it early)
     flown = min(plan["duration_s"], float(rec["t_s"][-1]) + plan["period_s"])
@@ -348,7 +348,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.loop import MonotonicClock, build_loop
+    from aero_rt.loop import MonotonicClock, build_loop, driver_context
     from aero_rt.model.plant import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
@@ -357,10 +357,7 @@ def run(args: argparse.Namespace) -> int:
     out = _Output(sys.stdout)
     plan = build_run(args)
     cfg = plan["cfg"]
-    driver = open_driver(
-        plan["url"], config=cfg, period_s=plan["period_s"], seed=args.seed,
-        voltage_limit=cfg.bank.voltage_limit,
-    )
+    driver = open_driver(plan["url"], driver_context(cfg, seed=args.seed))
     disturbances = plan["disturbances"]
     if disturbances and not driver.supports_disturbances:
         if plan["explicit_disturbances"]:

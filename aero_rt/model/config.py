@@ -365,6 +365,17 @@ class Config:
     safety: SafetyConfig = spec(default_factory=SafetyConfig)
     telemetry: TelemetryConfig = spec(default_factory=TelemetryConfig)
 
+    @property
+    def period_s(self) -> float:
+        """The run's one period, s: ``[loop] period_s``, the one place it is read.
+
+        Every command, the loop (:func:`aero_rt.loop.build_loop`), the drivers' context,
+        the real-time policy and the viewer take it from here; the bank's discretisation
+        (``design.period_s``) is checked equal to it when the config is loaded, and
+        :func:`with_period` moves both.
+        """
+        return self.loop.period_s
+
 
 # Plant parameters must be positive (Table 1); PlantParams lives in the model, which has
 # no validation metadata, so its range is stated here.
