@@ -347,17 +347,19 @@ def restore() -> None:
         _latency_fd = None
 
 
-def apply_loop_policy(loop_cfg: Any, requested: str | None = None) -> tuple[RtResult, int]:
-    """Apply the policy of a ``[loop]`` config section; returns it and the spin to use, us.
+def apply_loop_policy(cfg: Any, requested: str | None = None) -> tuple[RtResult, int]:
+    """Apply the policy of a config's ``[loop]`` section at its period (``cfg.period_s``);
+    returns it and the spin to use, us.
 
-    ``requested`` overrides ``loop_cfg.rt``. The spin (``loop.spin_us``) is used only under
+    ``requested`` overrides ``loop.rt``. The spin (``loop.spin_us``) is used only under
     a real-time policy: under the normal scheduler it makes misses worse.
     """
+    loop_cfg, period_s = cfg.loop, cfg.period_s
     res = apply_policy(
         requested or loop_cfg.rt,
         priority=loop_cfg.rt_priority,
-        period_ns=round(loop_cfg.period_s * 1e9),
-        runtime_ns=round(loop_cfg.deadline_runtime_fraction * loop_cfg.period_s * 1e9),
+        period_ns=round(period_s * 1e9),
+        runtime_ns=round(loop_cfg.deadline_runtime_fraction * period_s * 1e9),
         memory_lock=loop_cfg.lock_memory,
         cpu_latency=loop_cfg.hold_cpu_latency,
     )

@@ -149,7 +149,7 @@ def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
     limit_us = float(os.environ["AERO_RT_TUNED_P99_US"])
     loop = real_loop(cfg, bank_path, 10.0)
     try:
-        _, spin = apply_loop_policy(cfg.loop, "fifo")
+        _, spin = apply_loop_policy(cfg, "fifo")
         res = loop.run(clock=MonotonicClock(spin))
     finally:
         restore()

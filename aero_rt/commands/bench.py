@@ -145,7 +145,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
                 if cfg.loop.hold_cpu_latency:  # as --rt auto does when it gets nice
                     rt.cpu_latency_held, rt.cpu_latency_note = hold_cpu_latency()
             else:
-                rt, spin = apply_loop_policy(cfg.loop, _policy_request(policy))
+                rt, spin = apply_loop_policy(cfg, _policy_request(policy))
                 if spin_us >= 0 and rt.realtime:
                     spin = spin_us
             res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
@@ -350,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
     from controllers.bankcache import ensure_bank
 
     ensure_bank(cfg)  # designed once here, not inside a timed child
-    period_us = round(cfg.loop.period_s * 1e6)
+    period_us = round(cfg.period_s * 1e6)
     use_ct = not args.no_cyclictest and shutil.which("cyclictest") is not None
     print(f"bench: {args.duration:g} s per configuration; policies {', '.join(policies)}; "
           f"loads {', '.join(loads)} ({args.hogs} hog process(es)); cyclictest "

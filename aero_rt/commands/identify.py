@@ -152,7 +152,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
     else:
         from aero_rt.commands.run import _bank
 
-        inner, bank_src = _bank(cfg, args.bank, cfg.loop.period_s)
+        inner, bank_src = _bank(cfg, args.bank, cfg.period_s)
         excitation = (
             PrbsExcitation((args.pitch_v, args.yaw_v), args.clock_s, seed=args.seed)
             if args.excitation == "prbs" else
@@ -163,7 +163,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
     recorder = CsvRecorder(args.fly)
     info = describe_all(profile, excitation, {
         "driver": url, "bank": bank_src or None, "duration_s": args.duration,
-        "period_s": cfg.loop.period_s,
+        "period_s": cfg.period_s,
         "open_loop": what if args.voltages else None,
     })
     side = write_sidecar(args.fly, info)
@@ -180,7 +180,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         if driver.lockstep:
             clock, policy = None, "lockstep"
         else:
-            rt, spin = apply_loop_policy(cfg.loop, args.rt or cfg.loop.rt)
+            rt, spin = apply_loop_policy(cfg, args.rt or cfg.loop.rt)
             rt_restore = True
             clock, policy = MonotonicClock(spin), rt.policy
             print(f"identify: scheduling: {rt.describe()}", file=out, flush=True)
@@ -248,7 +248,7 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     from aero_rt import identify as ident
     from aero_rt.model.plant import PlantParams
 
-    if not (math.isfinite(args.window_s) and args.window_s >= 4 * cfg.loop.period_s):
+    if not (math.isfinite(args.window_s) and args.window_s >= 4 * cfg.period_s):
         raise AeroRtError(f"--window-s {args.window_s:g}: expected at least 4 periods")
     if args.max_windows is not None and args.max_windows < 1:
         raise AeroRtError(f"--max-windows {args.max_windows}: expected an integer >= 1")

@@ -119,7 +119,7 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any]:
 
     cfg = load_run_config(args)
     path = args.bank if args.bank is not None else ensure_bank(cfg)
-    return cfg, load_bank(path, expected_period_s=cfg.loop.period_s)
+    return cfg, load_bank(path, expected_period_s=cfg.period_s)
 
 
 def _disturbances(args: argparse.Namespace) -> list[Any]:
@@ -203,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         sat = int(np.sum(np.abs(rec["v_yaw"]) >= lim - 1e-9))
         aw["on" if on else "off"] = {"overshoot_pct": m.overshoot_pct,
                                      "settling_s": m.settling_s,
-                                     "saturated_s": sat * cfg.loop.period_s}
+                                     "saturated_s": sat * cfg.period_s}
     figures["antiwindup"] = {"step_deg": ANTIWINDUP_STEP_DEG, **aw}
     if args.json:
         json.dump(_plain(figures), sys.stdout, indent=1, allow_nan=False)

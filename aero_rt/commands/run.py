@@ -410,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
                 policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
                 policy = "lockstep"
             else:
-                rt, spin = apply_loop_policy(cfg.loop, plan["rt"])
+                rt, spin = apply_loop_policy(cfg, plan["rt"])
                 rt_restore = True
                 policy_text = rt.describe() + (f", spin {spin} us" if spin else "")
                 policy = rt.policy

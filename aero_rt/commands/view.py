@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     live = spawn or serve_port is not None
     batch_s = args.batch if args.batch is not None else (_LIVE_BATCH_S if live else _FILE_BATCH_S)
     rec = make_recording(save=args.save, serve_port=serve_port,
-                         server_memory_limit=args.memory_limit, period_s=cfg.loop.period_s)
+                         server_memory_limit=args.memory_limit, period_s=cfg.period_s)
     viewer: Any = None
     if spawn and serve_port is not None:
         viewer = spawn_viewer(serve_port, args.memory_limit)
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     old = signal.signal(signal.SIGTERM, _on_signal)
     sub = Subscriber(endpoint, events=True)
-    bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.loop.period_s)
+    bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.period_s)
     print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
     try:
         pump(sub, bridge, duration_s=args.duration, idle_exit_s=args.idle_exit,

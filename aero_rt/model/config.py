@@ -529,7 +529,7 @@ def _cross_checks(cfg: Config) -> Config:
             f"config key 'loop.period_s': expected the period the bank is designed for, "
             f"design.period_s = {cfg.design.period_s!r} s, got {cfg.loop.period_s!r}"
         )
-    period = cfg.loop.period_s
+    period = cfg.period_s
     check_duration(cfg.loop.duration_s, period, "config key 'loop.duration_s'")
     if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
         raise ConfigError(
@@ -565,7 +565,7 @@ def parse_config(text: str, source: str = "<config>") -> Config:
     cfg = _build(Config, data, "")
     design = data.get("design") if isinstance(data, dict) else None
     if not (isinstance(design, dict) and "period_s" in design):
-        cfg = with_period(cfg, cfg.loop.period_s)  # one period: the design follows the loop
+        cfg = with_period(cfg, cfg.period_s)  # one period: the design follows the loop
     return _cross_checks(cfg)
 
 
