@@ -2,8 +2,9 @@
 
 Target (issue 3): at least 500x faster than real time, i.e. 60 s in under 0.12 s, with the
 integrator's default settings (RK4, 4 substeps per 20 ms period). The figure is reported,
-never asserted. Also printed: where a tick's time goes (the model's eq. 14 evaluations,
-the rest of the RK4 step, the driver's read/write), and the cost of the options.
+never asserted. Also printed: where a tick's time goes (the RK4 steps with eq. 14 in their
+stages, :func:`aero_rt.model.plant.rk4_fn`; the driver's read/write), and the cost of the
+options.
 
 Run: ``python -m benchmarks.sim``.
 """
@@ -15,7 +16,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from aero_rt.model.plant import PlantParams, derivatives, equilibrium
+from aero_rt.model.plant import equilibrium
 from drivers.base import Disturbance
 from drivers.registry import open_driver
 from drivers.sim import SimDriver
@@ -53,15 +54,6 @@ def _best_and_median(fn: Callable[[], float], repeats: int) -> tuple[float, floa
     return min(times), statistics.median(times)
 
 
-def _time_derivatives(calls: int) -> float:
-    p = PlantParams()
-    f = derivatives
-    t0 = time.perf_counter()
-    for _ in range(calls):
-        f(-1.0, 0.01, 0.2, 6.77, -2.06, p, 0.0, 0.0)
-    return time.perf_counter() - t0
-
-
 def _time_integrator(ticks: int) -> float:
     d = SimDriver(realtime=False, theta0=-1.0)
     d.open()
@@ -83,14 +75,10 @@ def main() -> None:
     print(f"  real-time x    {SIM_SECONDS / best:8.0f} / {SIM_SECONDS / median:.0f}  "
           f"(target >= {TARGET_FACTOR:g} on the median: {verdict})")
 
-    calls = 16 * ticks  # 4 RK4 stages x 4 substeps per tick
-    t_f, _ = _best_and_median(lambda: _time_derivatives(calls), repeats)
     t_i, _ = _best_and_median(lambda: _time_integrator(ticks), repeats)
     print("where a tick goes (best of each, per tick):")
-    print(f"  eq. (14) derivatives, 16 calls   {t_f / ticks * 1e6:6.1f} us "
-          f"({100 * t_f / best:.0f} %)")
-    print(f"  rest of the RK4 steps, stops     {(t_i - t_f) / ticks * 1e6:6.1f} us "
-          f"({100 * (t_i - t_f) / best:.0f} %)")
+    print(f"  RK4 on eq. (14), 4 steps, stops  {t_i / ticks * 1e6:6.1f} us "
+          f"({100 * t_i / best:.0f} %)")
     print(f"  read + write (contract, sensors) {(best - t_i) / ticks * 1e6:6.1f} us "
           f"({100 * (best - t_i) / best:.0f} %)")
 
