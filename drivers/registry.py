@@ -55,9 +55,10 @@ def known_drivers() -> dict[str, Any]:
 def open_driver(url: str, context: DriverContext | None = None, **fields: Any) -> AeroDriver:
     """Build (not yet open) the driver for ``url``.
 
-    ``context`` (or its fields as keywords: ``config``, ``period_s``, ``voltage_limit``,
-    ``seed``, ``disturbances``) is what the service tells the backend
-    (:class:`~drivers.base.DriverContext`). Raises :class:`~drivers.errors.UnknownDriver`
+    ``context`` (or its fields as keywords: ``period_s``, ``voltage_limit``,
+    ``rest_pitch_deg``, ``seed``, ``disturbances``, ``plant``, ``sim``) is what the service
+    tells the backend (:class:`~drivers.base.DriverContext`; the service builds it with
+    :func:`aero_rt.loop.driver_context`). Raises :class:`~drivers.errors.UnknownDriver`
     listing the known schemes.
     """
     if context is None:

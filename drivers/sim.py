@@ -87,7 +87,7 @@ import random
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
-from typing import Any
+from typing import Any, Self
 
 from aero_rt.model.config import BankConfig, ConfigError, LoopConfig, RigConfig, SimConfig
 from aero_rt.model.plant import PlantParams, rk4_fn
@@ -341,7 +341,7 @@ class SimDriver(AeroDriver):
             raise DriverError(f"{where}: {exc}") from None
 
     @classmethod
-    def from_context(cls, context: DriverContext, **kwargs: Any) -> SimDriver:
+    def from_context(cls, context: DriverContext, **kwargs: Any) -> Self:
         """The simulated device a context describes: its plant and ``[sim]`` settings, period,
         voltage limit, rest pitch (the initial pitch), seed (when set) and disturbances;
         ``kwargs`` (the constructor's keywords) win over them.

@@ -414,8 +414,8 @@ def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path
     scales = {"Kpp": 0.9, "m": 1.1}
     delay, offset = 0.004, math.radians(0.3)
     bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
-    drv = _DelayedOffsetSim(CFG, realtime=False, seed=7, scales=scales, delay_s=delay,
-                            offset_rad=offset)
+    drv = _DelayedOffsetSim.from_context(driver_context(CFG, seed=7), realtime=False,
+                                         scales=scales, delay_s=delay, offset_rad=offset)
     path = tmp_path / "d.csv"
     with CsvRecorder(path) as rec:
         res = fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=7), 24.0),

@@ -77,6 +77,15 @@ def test_open_driver_builds_a_closed_sim_with_the_context() -> None:
     assert d.state.value == "closed"  # built, not yet opened
 
 
+def test_the_context_defaults_are_the_shipped_configs() -> None:
+    """A driver opened with no context flies what one built from the default config says:
+    the context's defaults (the config dataclasses') and default.toml agree."""
+    from aero_rt.loop import driver_context
+    from drivers.base import DriverContext
+
+    assert DriverContext() == driver_context(load_config(None))
+
+
 LAB_MODULE = '''
 from drivers.sim import SimDriver
 

@@ -193,32 +193,28 @@ def rk4_fn(p: PlantParams) -> Callable[..., RK4Result]:
                 vy = cy + (vy - cy) * a_full
                 up2, uy2 = kpp * vp_m + kpy * vy_m, kyp * vp_m + kyy * vy_m
                 up4, uy4 = kpp * vp + kpy * vy, kyp * vp + kyy * vy
-            # stage 1 at (th, thd, psd)
-            c = cos(th)
+            c = cos(th)  # stage 1, at the step's start
             msc = ml2 * sin(th) * c
             a1 = (up1 - mgl * c - bp * thd - msc * psd * psd + tau_p) / jtp
             b1 = (uy1 - by * psd + 2.0 * msc * psd * thd + tau_y) / (jy + ml2 * c * c)
             thd2 = thd + hh * a1
             psd2 = psd + hh * b1
-            # stage 2 at half a step along stage 1
             x = th + hh * thd
-            c = cos(x)
+            c = cos(x)  # stage 2, half a step along stage 1
             msc = ml2 * sin(x) * c
             a2 = (up2 - mgl * c - bp * thd2 - msc * psd2 * psd2 + tau_p) / jtp
             b2 = (uy2 - by * psd2 + 2.0 * msc * psd2 * thd2 + tau_y) / (jy + ml2 * c * c)
             thd3 = thd + hh * a2
             psd3 = psd + hh * b2
-            # stage 3 at half a step along stage 2
             x = th + hh * thd2
-            c = cos(x)
+            c = cos(x)  # stage 3, half a step along stage 2
             msc = ml2 * sin(x) * c
             a3 = (up2 - mgl * c - bp * thd3 - msc * psd3 * psd3 + tau_p) / jtp
             b3 = (uy2 - by * psd3 + 2.0 * msc * psd3 * thd3 + tau_y) / (jy + ml2 * c * c)
             thd4 = thd + h * a3
             psd4 = psd + h * b3
-            # stage 4 at a whole step along stage 3
             x = th + h * thd3
-            c = cos(x)
+            c = cos(x)  # stage 4, a whole step along stage 3
             msc = ml2 * sin(x) * c
             a4 = (up4 - mgl * c - bp * thd4 - msc * psd4 * psd4 + tau_p) / jtp
             b4 = (uy4 - by * psd4 + 2.0 * msc * psd4 * thd4 + tau_y) / (jy + ml2 * c * c)
