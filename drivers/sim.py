@@ -11,8 +11,8 @@ robustness studies; and a lockstep clock.
 Integration
 -----------
 Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
-with :func:`aero_rt.model.plant.derivatives_fn` (eq. 14, scalar floats, constants bound once, no
-arrays in the inner loop).
+through :func:`aero_rt.model.plant.rk4_fn` (eq. 14 in the four stages of one scalar function,
+constants bound once, no arrays and no calls in the inner loop).
 The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
 The input is held constant between writes (zero-order hold, as the amplifier does). Steps
 are cut at every disturbance start and end, so a torque pulse delivers exactly
@@ -74,8 +74,9 @@ deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pit
 (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``), multiplied with the config's ``[sim.scale]``
 factor of the same parameter (the flown plant is ``[plant]`` times both; the bank is
 designed for ``[plant]`` alone).
-Unset options come from the ``[sim]`` config section. A bad option raises a one-line
-:class:`~drivers.errors.DriverError` naming the URL, the option and what it expects.
+Unset options come from the context's ``[sim]`` settings (:class:`drivers.base.DriverContext`).
+A bad option raises a one-line :class:`~drivers.errors.DriverError` naming the URL, the
+option and what it expects.
 """
 
 from __future__ import annotations
@@ -86,10 +87,10 @@ import random
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
-from typing import Any
+from typing import Any, Self
 
-from aero_rt.model.config import Config, ConfigError, SimConfig, load_config
-from aero_rt.model.plant import PlantParams, derivatives_fn
+from aero_rt.model.config import BankConfig, ConfigError, LoopConfig, RigConfig, SimConfig
+from aero_rt.model.plant import PlantParams, rk4_fn
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
@@ -126,12 +127,14 @@ class SimDriver(AeroDriver):
 
     Parameters
     ----------
-    config : Config, optional
-        Plant parameters (``[plant]``) and device settings (``[sim]``); default config when
-        ``None``. Keyword arguments left at ``None`` take their value from it.
-    period_s : float, optional
+    plant : PlantParams, optional
+        The plant flown (``[plant]``, before ``sim.scale``); Table 1 when ``None``.
+    sim : SimConfig, optional
+        Device settings (``[sim]``); the shipped ones when ``None``. Keyword arguments
+        left at ``None`` take their value from it.
+    period_s : float
         Loop period ``T`` (s): one lockstep read advances this much; RK4 steps are
-        ``T / substeps``. Default ``config.loop.period_s``.
+        ``T / substeps``. Default the shipped ``[loop] period_s``.
     realtime : bool
         True: the plant follows the monotonic clock; False: lockstep.
     seed : int, optional
@@ -141,20 +144,21 @@ class SimDriver(AeroDriver):
     motor_tau_s : float, optional
         First-order motor lag time constant, s (0: none).
     theta0 : float, optional
-        Initial pitch, rad (``[rig] rest_pitch_deg``: resting on the lower stop).
+        Initial pitch, rad (default the shipped ``[rig] rest_pitch_deg``: resting on the
+        lower stop).
     theta_dot0, psi0, psi_dot0 : float
         Rest of the initial state (rad, rad/s).
     scales : mapping, optional
-        Factors on Table 1 parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`),
-        multiplied with the config's ``[sim.scale]`` factors.
+        Factors on the plant's parameters, e.g. ``{"m": 1.1}`` (:meth:`PlantParams.scaled`),
+        multiplied with ``sim.scale``'s factors.
     substeps : int, optional
         RK4 steps per period.
     stop_restitution : float, optional
         End-stop coefficient of restitution, 0 (velocity killed) to 1.
     disturbances : iterable of Disturbance
         Scheduled in advance; a ``t_s`` of ``None`` means ``t = 0``.
-    voltage_limit : float, optional
-        Clamp of the contract, V (``[bank] voltage_limit``).
+    voltage_limit : float
+        Clamp of the contract, V (default the shipped ``[bank] voltage_limit``).
     clock_ns : callable
         Monotonic clock in integer nanoseconds for real-time mode.
     pitch_limit : float, optional
@@ -171,9 +175,10 @@ class SimDriver(AeroDriver):
 
     def __init__(
         self,
-        config: Config | None = None,
+        plant: PlantParams | None = None,
+        sim: SimConfig | None = None,
         *,
-        period_s: float | None = None,
+        period_s: float = LoopConfig.period_s,
         realtime: bool = True,
         seed: int | None = None,
         noise_std_deg: float | None = None,
@@ -186,25 +191,23 @@ class SimDriver(AeroDriver):
         substeps: int | None = None,
         stop_restitution: float | None = None,
         disturbances: Iterable[Disturbance] = (),
-        voltage_limit: float | None = None,
+        voltage_limit: float = BankConfig.voltage_limit,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         pitch_limit: float | None = None,
         pitch_sign: int = 1,
         yaw_sign: int = 1,
         stuck_pitch_s: float | None = None,
     ) -> None:
-        cfg = config if config is not None else load_config(None)
-        sim: SimConfig = cfg.sim
-        super().__init__(cfg.bank.voltage_limit if voltage_limit is None else voltage_limit)
-        self.config = cfg
+        sim = sim if sim is not None else SimConfig()
+        super().__init__(voltage_limit)
         factors = sim.scale.factors()  # [sim.scale], times the URL's / caller's scales
         for name, k in dict(scales or {}).items():
             factors[name] = factors.get(name, 1.0) * float(k)
         #: the factors on ``[plant]`` that this device flies (empty: the design plant)
         self.scales: dict[str, float] = factors
-        self.params: PlantParams = cfg.plant.scaled(**factors)
-        self._f = derivatives_fn(self.params)  # eq. (14) with the constants bound
-        self.period_s = float(cfg.loop.period_s if period_s is None else period_s)
+        self.params: PlantParams = (plant if plant is not None else PlantParams()).scaled(**factors)
+        self._rk4 = rk4_fn(self.params)  # eq. (14) in RK4, the constants bound
+        self.period_s = float(period_s)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
         self.seed = int(sim.seed if seed is None else seed)
@@ -226,11 +229,13 @@ class SimDriver(AeroDriver):
         if not (math.isfinite(self.pitch_limit) and 0.0 < self.pitch_limit <= math.pi / 2):
             raise ConfigError(f"sim:// end stops {self.pitch_limit!r} rad: expected 1 to 90 deg")
         self.signs = (int(pitch_sign), int(yaw_sign))
+        self._reversed = self.signs != (1, 1)
         self.stuck_pitch_s = stuck_pitch_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
-        th0 = math.radians(cfg.rig.rest_pitch_deg) if theta0 is None else float(theta0)
+        th0 = math.radians(RigConfig.rest_pitch_deg) if theta0 is None else float(theta0)
         self._check(th0, theta_dot0, psi0, psi_dot0)
+        self._h_max = self.period_s / self.substeps  # the longest RK4 step, s
         self._initial = (th0, float(psi0), float(theta_dot0), float(psi_dot0))
         self._schedule = tuple(disturbances)
         for d in self._schedule:
@@ -266,9 +271,8 @@ class SimDriver(AeroDriver):
     def from_url(cls, parsed: DriverURL, context: DriverContext | None = None) -> SimDriver:
         """Build from a ``sim://?...`` URL (see the module docstring for the options).
 
-        ``seed`` in the URL wins over the context's, which wins over the config's; the
-        context's ``config``, ``period_s``, ``voltage_limit`` and ``disturbances`` are the
-        device's (:class:`drivers.base.DriverContext`).
+        ``seed`` in the URL wins over the context's, which wins over ``sim.seed``; the
+        rest of the device comes from the context (:meth:`from_context`).
 
         Raises
         ------
@@ -277,9 +281,6 @@ class SimDriver(AeroDriver):
             one-line message names the URL, the option and what it expects (the same form
             as every backend's, :class:`drivers.url_options.URLOptions`).
         """
-        ctx = context if context is not None else DriverContext()
-        config, period_s, seed = ctx.config, ctx.period_s, ctx.seed
-        voltage_limit, disturbances = ctx.voltage_limit, ctx.disturbances
         where = f"driver URL {parsed.raw!r}"
         if parsed.target.strip("/"):
             raise DriverError(
@@ -333,15 +334,32 @@ class SimDriver(AeroDriver):
                   if key in given}
         if "theta0_deg" in kwargs:
             kwargs["theta0"] = math.radians(kwargs.pop("theta0_deg"))
-        if "seed" not in kwargs and seed is not None:
-            kwargs["seed"] = int(seed)
         try:
-            return cls(
-                config, period_s=period_s, disturbances=disturbances,
-                voltage_limit=voltage_limit, scales=scales, **kwargs,
-            )
+            return cls.from_context(context if context is not None else DriverContext(),
+                                    scales=scales, **kwargs)
         except ConfigError as exc:
             raise DriverError(f"{where}: {exc}") from None
+
+    @classmethod
+    def from_context(cls, context: DriverContext, **kwargs: Any) -> Self:
+        """The simulated device a context describes: its plant and ``[sim]`` settings, period,
+        voltage limit, rest pitch (the initial pitch), seed (when set) and disturbances;
+        ``kwargs`` (the constructor's keywords) win over them.
+
+        Raises
+        ------
+        ConfigError
+            for a setting out of range (one line naming it).
+        """
+        settings: dict[str, Any] = {
+            "period_s": context.period_s, "voltage_limit": context.voltage_limit,
+            "theta0": math.radians(context.rest_pitch_deg),
+            "disturbances": context.disturbances,
+        }
+        if context.seed is not None:
+            settings["seed"] = int(context.seed)
+        settings.update(kwargs)
+        return cls(context.plant, context.sim, **settings)
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
@@ -445,7 +463,7 @@ class SimDriver(AeroDriver):
         if not (math.isfinite(th) and math.isfinite(psi)):  # the model blew up: say so
             return Measurement(theta=math.nan, psi=math.nan, t_s=t, theta_dot=self._thd,
                                psi_dot=self._psd, d_pitch=d_pitch, d_yaw=d_yaw, kick=kick)
-        if self.signs != (1, 1):  # counted the wrong way round the (preset) initial state
+        if self._reversed:  # counted the wrong way round the (preset) initial state
             th0, psi0 = self._initial[0], self._initial[1]
             th = th0 + self.signs[0] * (th - th0)
             psi = psi0 + self.signs[1] * (psi - psi0)
@@ -456,16 +474,10 @@ class SimDriver(AeroDriver):
                 self._frozen_pitch = cp
             cp = self._frozen_pitch
         self._counts = (cp, cy)
-        return Measurement(
-            theta=cp * self.pitch_quantum,
-            psi=cy * self.yaw_quantum,
-            t_s=t,
-            theta_dot=self._thd,
-            psi_dot=self._psd,
-            d_pitch=d_pitch,
-            d_yaw=d_yaw,
-            kick=kick,
-        )
+        # (theta, psi, t_s, theta_dot, psi_dot) by position: keywords cost 0.6 us a read
+        m = Measurement(cp * self.pitch_quantum, cy * self.yaw_quantum, t, self._thd, self._psd)
+        m.d_pitch, m.d_yaw, m.kick = d_pitch, d_yaw, kick
+        return m
 
     def _write(self, v_pitch: float, v_yaw: float) -> None:
         if self.realtime:
@@ -541,63 +553,29 @@ class SimDriver(AeroDriver):
         self._t = t_end
 
     def _integrate(self, span: float) -> None:
-        """RK4 over ``span`` seconds in steps of at most ``T / substeps``, eq. (14).
+        """RK4 over ``span`` seconds in steps of at most ``T / substeps``, eq. (14)
+        (:func:`aero_rt.model.plant.rk4_fn`).
 
         Inputs (motor voltages, external torques) are held over the span; end stops are
         enforced after every step.
         """
         if span <= 0.0:
             return
-        h_max = self.period_s / self.substeps
-        n = max(1, math.ceil(span / h_max - 1e-9))
-        h = span / n
-        hh = 0.5 * h
-        h6 = h / 6.0
-        f = self._f
+        n = max(1, math.ceil(span / self._h_max - 1e-9))
         tau_p, tau_y = self._tau_p, self._tau_y
         self._imp_p += tau_p * span
         self._imp_y += tau_y * span
         cp, cy = (self._vc_p, self._vc_y) if self._amps else (0.0, 0.0)
+        h = span / n
         if self.motor_tau_s > 0.0:
-            a_half = math.exp(-hh / self.motor_tau_s)
+            a_half = math.exp(-0.5 * h / self.motor_tau_s)
             a_full = a_half * a_half
         else:
             a_half = a_full = 0.0
             self._ve_p, self._ve_y = cp, cy
-        vp, vy = self._ve_p, self._ve_y
-        lim = self.pitch_limit
-        rest = self.restitution
-        th, psi, thd, psd = self._th, self._psi, self._thd, self._psd
         try:
-            for _ in range(n):
-                vp_m = cp + (vp - cp) * a_half
-                vy_m = cy + (vy - cy) * a_half
-                vp_1 = cp + (vp - cp) * a_full
-                vy_1 = cy + (vy - cy) * a_full
-                a1, b1 = f(th, thd, psd, vp, vy, tau_p, tau_y)
-                thd2 = thd + hh * a1
-                psd2 = psd + hh * b1
-                a2, b2 = f(th + hh * thd, thd2, psd2, vp_m, vy_m, tau_p, tau_y)
-                thd3 = thd + hh * a2
-                psd3 = psd + hh * b2
-                a3, b3 = f(th + hh * thd2, thd3, psd3, vp_m, vy_m, tau_p, tau_y)
-                thd4 = thd + h * a3
-                psd4 = psd + h * b3
-                a4, b4 = f(th + h * thd3, thd4, psd4, vp_1, vy_1, tau_p, tau_y)
-                th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
-                psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
-                thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-                psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-                vp, vy = vp_1, vy_1
-                if th > lim:
-                    th = lim
-                    if thd > 0.0:
-                        thd = -rest * thd
-                elif th < -lim:
-                    th = -lim
-                    if thd < 0.0:
-                        thd = -rest * thd
+            (self._th, self._psi, self._thd, self._psd, self._ve_p, self._ve_y) = self._rk4(
+                self._th, self._psi, self._thd, self._psd, n, h, cp, cy, self._ve_p,
+                self._ve_y, a_half, a_full, tau_p, tau_y, self.pitch_limit, self.restitution)
         except (ValueError, OverflowError):  # the state overflowed: it reads as NaN
-            th = psi = thd = psd = math.nan
-        self._th, self._psi, self._thd, self._psd = th, psi, thd, psd
-        self._ve_p, self._ve_y = vp, vy
+            self._th = self._psi = self._thd = self._psd = math.nan
