@@ -414,8 +414,9 @@ def _check_not_interrupted(result: Any) -> None:
 
 def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
     """Fly one (sample, kind): the run and, when it has a push and ended cleanly, its
-    undisturbed twin; returns the journal row (figures SI, see :func:`run_figures`)."""
-    from aero_rt.scenario import simulate
+    undisturbed twin (as far as the recovery reads it, :func:`aero_rt.scenario.simulate_twin`);
+    returns the journal row (figures SI, see :func:`run_figures`)."""
+    from aero_rt.scenario import simulate, simulate_twin
 
     cfg = ctx.cfg
     bank = ctx.banks[task.kind]
@@ -425,9 +426,10 @@ def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
     _check_not_interrupted(res)
     twin = None
     if ctx.disturbances and res.clean:
-        tw = simulate(cfg, bank, ctx.profile, ctx.duration_s, **kw)
-        _check_not_interrupted(tw)
-        twin = tw.records
+        tw = simulate_twin(cfg, bank, ctx.profile, res.records, ctx.duration_s, **kw)
+        if tw is not None:
+            _check_not_interrupted(tw)
+            twin = tw.records
     row: dict[str, Any] = {"index": task.index, "controller": task.kind,
                            "bank_hash": bank.get("content_hash"), "sim_seed": task.sim_seed,
                            "factors": dict(task.factors), "reason": res.reason}

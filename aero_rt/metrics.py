@@ -34,7 +34,8 @@ Recovery time
     that starts one tick apart), not by the push (seen: 1.6-2.4 deg for one tick at later
     steps with the PID baseline's conditional integration). Without a twin the recovery is
     not measured (``nan``, printed "not measured"): comparing with the reference instead
-    would count the tracking of the next step.
+    would count the tracking of the next step. Nothing after that window is read from the
+    twin, so a twin need fly only that far (:func:`twin_ticks`, the later of the two axes).
 
 The run's figures are the largest over its levels; levels hit by a disturbance are left
 out of the overshoot and settling figures (the recovery time covers them) but not of the
@@ -67,11 +68,13 @@ __all__ = [
     "format_table",
     "levels",
     "overshoot_pct",
+    "recovery_end",
     "recovery_time",
     "settling_time",
     "step_changes",
     "summarize",
     "switch_voltage_steps",
+    "twin_ticks",
 ]
 
 #: axis name -> (measured field, reference field) in the tick record
@@ -166,6 +169,38 @@ def recovery_time(t: np.ndarray, err: np.ndarray, band: float) -> float:
     return settling_time(t, err, 0.0, band)
 
 
+def recovery_end(r: np.ndarray, onset: int) -> int:
+    """Where the recovery window of a disturbance at sample ``onset`` ends (exclusive): at
+    the end of the level that follows the disturbed one on the axis of reference ``r``, the
+    run's end when there is none (see the module docstring)."""
+    steps = step_changes(r)
+    after = steps[steps > onset]
+    return int(after[1]) if after.size > 1 else len(r)
+
+
+def twin_ticks(records: np.ndarray, duration_s: float | None = None) -> int:
+    """How many leading samples of the undisturbed twin :func:`summarize` reads for these
+    records: up to :func:`recovery_end` of the first disturbance, the later of the two
+    axes; 0 without a disturbance. A twin flown that far gives the recovery of a twin
+    flown for the whole run (the samples after it are never read).
+
+    ``records`` and ``duration_s`` are :func:`summarize`'s.
+    """
+    rec = _before(records, duration_s)
+    onsets = disturbance_onsets(rec["d_pitch"]) if len(rec) else np.zeros(0, dtype=int)
+    if not onsets.size:
+        return 0
+    k = int(onsets[0])
+    return max(recovery_end(rec[r], k) for _, r in AXES.values())
+
+
+def _before(records: np.ndarray, duration_s: float | None) -> np.ndarray:
+    """The records with ``t_s < duration_s`` (all of them without a duration)."""
+    if duration_s is None:
+        return records
+    return records[records["t_s"] < duration_s - 1e-9]
+
+
 def disturbance_onsets(d_pitch: np.ndarray) -> np.ndarray:
     """Indices where the external pitch torque becomes non-zero (a disturbance begins)."""
     on = np.asarray(d_pitch, dtype=float) != 0.0
@@ -244,8 +279,7 @@ def axis_metrics(t: np.ndarray, y: np.ndarray, r: np.ndarray,
         else:
             band = DEFAULT_RECOVERY_BAND
         base = np.asarray(y_undisturbed, dtype=float)[:n]
-        after = steps[steps > k]
-        end = min(len(base), int(after[1]) if after.size > 1 else n)
+        end = min(len(base), recovery_end(r, k))
         recovery = recovery_time(t[k:end], y[k:end] - base[k:end], band)
     return AxisMetrics(
         iae=iae,
@@ -271,19 +305,18 @@ def summarize(records: np.ndarray, duration_s: float | None = None,
         Only records with ``t_s < duration_s`` count: leaves out the ramp-down ticks that
         follow the run's duration.
     undisturbed : numpy.ndarray, optional
-        Records of the same run without the disturbance (recovery baseline).
+        Records of the same run without the disturbance (recovery baseline); only its
+        first :func:`twin_ticks` samples are read.
 
     Returns
     -------
     dict
         ``{"pitch": AxisMetrics, "yaw": AxisMetrics}``.
     """
-    rec = records
-    if duration_s is not None:
-        rec = rec[rec["t_s"] < duration_s - 1e-9]
+    rec = _before(records, duration_s)
     onsets = disturbance_onsets(rec["d_pitch"]).tolist() if len(rec) else []
-    if undisturbed is not None and duration_s is not None:
-        undisturbed = undisturbed[undisturbed["t_s"] < duration_s - 1e-9]
+    if undisturbed is not None:
+        undisturbed = _before(undisturbed, duration_s)
     return {axis: axis_metrics(rec["t_s"], rec[y], rec[r], onsets,
                                None if undisturbed is None else undisturbed[y])
             for axis, (y, r) in AXES.items()}

@@ -3,6 +3,11 @@
 :func:`simulate` flies a config's bank through :func:`aero_rt.loop.build_loop` (the same
 assembly as ``aero-rt run``) against the lockstep simulator. ``aero-rt report``, the
 run's undisturbed twin, the campaign and the closed-loop tests use it.
+
+:func:`simulate_twin` flies a run's undisturbed twin (the recovery baseline of
+:mod:`aero_rt.metrics`) only as far as the recovery reads it
+(:func:`aero_rt.metrics.twin_ticks`): for the default scenario (push at 17 s, yaw level
+after it ending at 27.5 s) 27.5 s of a 60 s run.
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["simulate"]
+__all__ = ["simulate", "simulate_twin"]
 
 
 def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
@@ -58,3 +63,34 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
         result = loop.run()
     result.extra["switch_count"] = bank.switch_count
     return result
+
+
+def simulate_twin(cfg: Any, bank_data: Mapping[str, Any], profile: Any, records: Any,
+                  duration_s: float | None = None, **options: Any) -> Any:
+    """The undisturbed twin of a run: the same flight with no disturbance, flown for the
+    first :func:`aero_rt.metrics.twin_ticks` periods only (what the recovery reads).
+
+    Parameters
+    ----------
+    cfg, bank_data, profile
+        As for :func:`simulate`, those of the run.
+    records : numpy.ndarray
+        The run's records (its references and its disturbance onsets set the length).
+    duration_s : float, optional
+        The run's duration, as given to :func:`aero_rt.metrics.summarize`.
+    **options
+        :func:`simulate`'s keywords but ``disturbances`` (``seed``, ``noise_deg``,
+        ``driver``, ``scales``, ...): the run's.
+
+    Returns
+    -------
+    aero_rt.loop.LoopResult or None
+        The twin's run (its first ``twin_ticks`` records are the baseline; a ramp-down
+        follows them), ``None`` when the run has no disturbance (nothing to recover from).
+    """
+    from aero_rt.metrics import twin_ticks
+
+    n = twin_ticks(records, duration_s)
+    if n == 0:
+        return None
+    return simulate(cfg, bank_data, profile, n * cfg.loop.period_s, **options)

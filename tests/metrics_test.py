@@ -23,6 +23,7 @@ from aero_rt.metrics import (
     settling_time,
     step_changes,
     summarize,
+    twin_ticks,
 )
 from aero_rt.record import RECORD_DTYPE
 
@@ -144,6 +145,31 @@ def test_recovery_against_an_undisturbed_twin() -> None:
     band = 0.02 * 0.5  # the last step before the push was 0.5 rad
     assert m.recovery_s == pytest.approx(tau * math.log(amp / band), abs=2 * DT)
     assert math.isnan(axis_metrics(t, y, r, onsets=[k]).recovery_s)  # no twin: not measured
+
+
+def test_the_twin_is_read_up_to_the_later_axis_end_of_the_level_after_the_push() -> None:
+    # pitch steps at 1, 3 and 5 s, yaw at 2, 6 and 8 s, a push at 2.5 s: the pitch window
+    # ends at 5 s (the level 3-5 s follows the disturbed one), the yaw window at 8 s
+    t = np.arange(0.0, 10.0, DT)
+    rec = np.zeros(len(t), dtype=RECORD_DTYPE)
+    rec["t_s"] = t
+    rec["theta_ref"] = 0.2 * ((t >= 1.0).astype(float) - (t >= 3.0) + (t >= 5.0))
+    rec["psi_ref"] = 0.5 * ((t >= 2.0).astype(float) + (t >= 6.0) - (t >= 8.0))
+    k = round(2.5 / DT)
+    rec["d_pitch"][k:k + 100] = -1.0
+    n = twin_ticks(rec)
+    assert t[n] == pytest.approx(8.0)
+    assert twin_ticks(rec, duration_s=7.0) == round(7.0 / DT)  # no yaw level after: the end
+    assert twin_ticks(rec, duration_s=2.0) == 0  # the push after the cut: no twin needed
+    # the yaw deviation from its twin decays and is inside its 2 % band (0.01 rad) only on
+    # the window's last sample: the recovery reads the twin up to there, and no further
+    twin = rec.copy()
+    rec["psi"] = twin["psi"] + np.where((t >= t[k]) & (t < t[n - 1]), 0.05, 0.0)
+    full = summarize(rec, undisturbed=twin)["yaw"].recovery_s
+    assert full == pytest.approx(t[n - 1] - t[k])
+    assert summarize(rec, undisturbed=twin[:n])["yaw"].recovery_s == full
+    assert math.isinf(summarize(rec, undisturbed=twin[:n - 1])["yaw"].recovery_s)
+    assert twin_ticks(rec[rec["d_pitch"] == 0.0]) == 0  # no disturbance: no twin
 
 
 def test_levels_end_error_and_cut_short() -> None:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.scenario import simulate
+from aero_rt.scenario import simulate, simulate_twin
 
 __all__ = [
     "ANTIWINDUP_STEP_DEG",
@@ -174,8 +174,9 @@ def run(args: argparse.Namespace) -> int:
         rec = res.records[res.records["t_s"] < args.duration - 1e-9]
         twin = None
         if dist:  # the recovery baseline: the same run without the push
-            twin = simulate(c, bank, profile, args.duration, seed=args.seed,
-                            noise_deg=args.noise_deg).records
+            tw = simulate_twin(c, bank, profile, res.records, args.duration, seed=args.seed,
+                               noise_deg=args.noise_deg)
+            twin = None if tw is None else tw.records
         summary = metrics.summarize(rec, duration_s=args.duration, undisturbed=twin)
         if not levels_text:
             levels_text = metrics.format_levels(summary)

@@ -313,16 +313,18 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
           bank_src: str) -> Any:
     """The undisturbed twin of a lockstep run (its records), or why there is none.
 
-    The twin flies the same device URL, seed, bank, profile and duration with no
-    disturbance; a lockstep simulation is deterministic, so it differs from the run only by
-    the push. Where the run's references differ from the twin's (a reference changed
-    through the control socket), the twin is no baseline and recovery is not measured.
+    The twin flies the same device URL, seed, bank and profile with no disturbance, as
+    far as the recovery reads it (:func:`aero_rt.scenario.simulate_twin`, never past what
+    the run flew under control); a lockstep simulation is deterministic, so it differs
+    from the run only by the push. Where the run's references differ from the twin's (a
+    reference changed through the control socket), the twin is no baseline and recovery is
+    not measured.
     """
     import numpy as np
 
     from aero_rt import metrics
     from aero_rt.loop import driver_context
-    from aero_rt.scenario import simulate
+    from aero_rt.scenario import simulate_twin
     from controllers.bankfile import load_bank
     from drivers.registry import open_driver
 
@@ -336,9 +338,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     cfg = plan["cfg"]
     twin_driver = open_driver(plan["url"], driver_context(cfg, seed=args.seed))
     bank = load_bank(bank_src, expected_period_s=plan["period_s"])
-    # as long as the run flew under control (an operator's stop may have ended it early)
-    flown = min(plan["duration_s"], float(rec["t_s"][-1]) + plan["period_s"])
-    res = simulate(cfg, bank, plan["profile"], flown, driver=twin_driver)
+    res = simulate_twin(cfg, bank, plan["profile"], rec, driver=twin_driver)
     tw = res.records[: res.run_ticks]
     n = min(len(tw), len(rec))
     for field in ("theta_ref", "psi_ref"):
