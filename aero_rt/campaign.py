@@ -413,23 +413,23 @@ def _check_not_interrupted(result: Any) -> None:
 
 
 def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
-    """Fly one (sample, kind): the run and, when it has a push and ended cleanly, its
-    undisturbed twin (as far as the recovery reads it, :func:`aero_rt.scenario.simulate_twin`);
-    returns the journal row (figures SI, see :func:`run_figures`)."""
-    from aero_rt.scenario import simulate, simulate_twin
+    """Fly one (sample, kind): the run and its undisturbed twin (forked from it before the
+    push and flown as far as the recovery reads it, ``aero_rt.scenario.simulate(...,
+    twin=True)``), the twin a baseline only when the run ended cleanly; returns the journal
+    row (figures SI, see :func:`run_figures`)."""
+    from aero_rt.scenario import simulate
 
     cfg = ctx.cfg
     bank = ctx.banks[task.kind]
-    scales = dict(task.factors)
-    kw = {"seed": task.sim_seed, "noise_deg": cfg.sim.noise_std_deg, "scales": scales}
-    res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances, **kw)
+    res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances,
+                   seed=task.sim_seed, noise_deg=cfg.sim.noise_std_deg,
+                   scales=dict(task.factors), twin=True)
     _check_not_interrupted(res)
     twin = None
-    if ctx.disturbances and res.clean:
-        tw = simulate_twin(cfg, bank, ctx.profile, res.records, ctx.duration_s, **kw)
-        if tw is not None:
-            _check_not_interrupted(tw)
-            twin = tw.records
+    tw = res.extra["twin"]
+    if tw is not None and res.clean:
+        _check_not_interrupted(tw)
+        twin = tw.records
     row: dict[str, Any] = {"index": task.index, "controller": task.kind,
                            "bank_hash": bank.get("content_hash"), "sim_seed": task.sim_seed,
                            "factors": dict(task.factors), "reason": res.reason}

@@ -30,11 +30,20 @@ Garbage collection is frozen after start-up and disabled during the loop.
 
 The clock is injectable (:class:`Clock`: ``now_ns()``, ``sleep_until_ns()``), so the
 scheduling logic is tested deterministically against a fake clock.
+
+Undisturbed fork (lockstep only): a loop built with ``fork_undisturbed=True`` copies
+itself (``copy.deepcopy``: device, bank, supervisor, reference and record buffer, the
+simulator's noise generator included) at the top of a tick shortly before its first
+scheduled disturbance, into :attr:`ControlLoop.undisturbed` with no disturbance left to
+inject; :meth:`ControlLoop.resume` flies that copy on. A lockstep flight is deterministic,
+so the copy continues the flight the loop would have flown without its disturbances,
+without flying the shared part again (the recovery baseline of :mod:`aero_rt.metrics`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import gc
 import math
 import time
@@ -259,6 +268,10 @@ class ControlLoop:
         (after the write), e.g. the CLI's one-line live status.
     rt_policy : str
         The policy the process runs under (reported in the stream and the result).
+    fork_undisturbed : bool
+        Copy the loop before its first disturbance into :attr:`undisturbed` (see the
+        module docstring); lockstep only, and not with a publisher, a recorder, a control
+        server or a status line (no copy of a socket or a file).
     """
 
     def __init__(
@@ -280,6 +293,7 @@ class ControlLoop:
         flush_every_s: float = 1.0,
         rt_policy: str = "none",
         freeze_gc: bool = True,
+        fork_undisturbed: bool = False,
     ) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ValueError(f"period_s {period_s!r}: expected a number > 0")
@@ -308,6 +322,17 @@ class ControlLoop:
         self._pending = sorted(
             (d for d in disturbances), key=lambda d: (d.t_s if d.t_s is not None else 0.0)
         )
+        if fork_undisturbed and not (self.lockstep and publisher is None and recorder is None
+                                     and control is None and status is None):
+            raise ValueError("fork_undisturbed: expected a lockstep driver and no publisher, "
+                             "recorder, control server or status line")
+        # -- the undisturbed fork: taken at the top of the tick after the one that passes
+        #    _fork_at_s (None: no fork); a fork resumes at _resume_at = (grid k, row i)
+        self._fork_at_s: float | None = None
+        if fork_undisturbed and self._pending:
+            self._fork_at_s = (self._pending[0].t_s or 0.0) - 2.0 * self.period_s
+        self.undisturbed: ControlLoop | None = None
+        self._resume_at: tuple[int, int] | None = None
         # preallocated state (the tick allocates nothing that lives beyond it)
         self.buffer = np.zeros(self.n_grid + self.ramp_ticks + 2, dtype=RECORD_DTYPE)
         self._cols = {name: self.buffer[name] for name in RECORD_DTYPE.names or ()}
@@ -395,13 +420,55 @@ class ControlLoop:
             self.clock = clock
         if rt_policy is not None:
             self.rt_policy = self.extra["rt_policy"] = rt_policy
+        return self._fly()
+
+    def resume(self, duration_s: float) -> LoopResult:
+        """Fly the undisturbed fork (:attr:`undisturbed` of the loop it was taken from) on
+        from the tick it was taken at, to the end of a run of ``duration_s`` (from the
+        fork's time to the loop's own duration), a stop or a trip; always ends in the safe state. Its records begin
+        with the rows the loop recorded before the fork. The caller closes its driver."""
+        if self._resume_at is None:
+            raise ValueError("resume: this loop is no undisturbed fork (see ControlLoop."
+                             "undisturbed)")
+        n_grid = max(1, round(duration_s / self.period_s)) if math.isfinite(duration_s) else -1
+        lo, hi = self._resume_at[0], len(self.buffer) - self.ramp_ticks - 2
+        if not lo <= n_grid <= hi:
+            raise ValueError(f"resume: duration_s {duration_s!r}: expected from the fork's "
+                             f"{lo * self.period_s:g} s to the run's {hi * self.period_s:g} s")
+        self.n_grid = n_grid
+        return self._fly()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy (the undisturbed fork) rebuilds its column views on its own buffer
+        state = self.__dict__.copy()
+        del state["_cols"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cols = {name: self.buffer[name] for name in RECORD_DTYPE.names or ()}
+
+    def _fork(self, k: int, i: int) -> None:
+        """The undisturbed fork, at the top of row ``i`` (grid deadline ``k``)."""
+        self._fork_at_s = None
+        twin = copy.deepcopy(self)
+        twin._pending = []
+        twin._resume_at = (k, i)
+        self.undisturbed = twin
+
+    def _fly(self) -> LoopResult:
+        """:meth:`run`'s and :meth:`resume`'s flight, from the start or from the fork."""
         sup = self.supervisor
         gc_was_enabled = gc.isenabled()
         exc_seen: BaseException | None = None
         with sup.signals():
             try:
-                self._start()
-                self._loop()
+                if self._resume_at is None:
+                    self._start()
+                    self._loop(0, 0)
+                else:
+                    self._gc_off()
+                    self._loop(*self._resume_at)
             except DriverError as exc:
                 exc_seen = exc
                 sup.trip(FAULT_DRIVER, f"driver: {exc}")
@@ -442,6 +509,10 @@ class ControlLoop:
         self.bank.reset(self.y, self.r)
         self._t_dev0 = m.t_s  # lockstep: replaced by the first tick's device time
         drv.activate()
+        self._gc_off()
+        self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
+
+    def _gc_off(self) -> None:
         if self.freeze_gc:
             gc.collect()
             gc.freeze()
@@ -466,11 +537,12 @@ class ControlLoop:
                 self.publisher.publish(self.buffer[self.n - 1], ex)
                 self.events.publish(self.publisher)  # -- event log: the last ones
 
-    def _loop(self) -> None:
-        """Ticks until one ends the run: the paragraph of the class docstring."""
-        self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
-        k = i = 0
+    def _loop(self, k: int, i: int) -> None:
+        """Ticks from row ``i`` (grid deadline ``k``) until one ends the run: the paragraph
+        of the class docstring."""
         while True:
+            if self._fork_at_s is not None and self._t_last >= self._fork_at_s:
+                self._fork(k, i)  # before this tick's read: no disturbance injected yet
             if self._mode == _RUN and k >= self.n_grid:
                 self.supervisor.stopping(f"completed {self.n_grid * self.period_s:g} s")
                 if not self._begin_ramp(i):

@@ -4,10 +4,13 @@
 assembly as ``aero-rt run``) against the lockstep simulator. ``aero-rt report``, the
 run's undisturbed twin, the campaign and the closed-loop tests use it.
 
-:func:`simulate_twin` flies a run's undisturbed twin (the recovery baseline of
-:mod:`aero_rt.metrics`) only as far as the recovery reads it
-(:func:`aero_rt.metrics.twin_ticks`): for the default scenario (push at 17 s, yaw level
-after it ending at 27.5 s) 27.5 s of a 60 s run.
+A run's undisturbed twin (the recovery baseline of :mod:`aero_rt.metrics`) is flown only
+as far as the recovery reads it (:func:`aero_rt.metrics.twin_ticks`; for the default
+scenario, the push at 17 s and the yaw level after it ending at 27.5 s, 27.5 s of a 60 s
+run). ``simulate(..., twin=True)`` forks it from the run just before the first disturbance
+(:class:`aero_rt.loop.ControlLoop` ``fork_undisturbed``), so that the flight the two share
+is flown once (10.5 s of twin instead of 27.5 s by default); :func:`simulate_twin` flies
+it from the start, for a run flown elsewhere (``aero-rt run``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ __all__ = ["simulate", "simulate_twin"]
 
 def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: float, *,
              disturbances: Sequence[Any] = (), seed: int = 0, noise_deg: float = 0.0,
-             driver: Any = None, **sim_options: Any) -> Any:
+             driver: Any = None, twin: bool = False, **sim_options: Any) -> Any:
     """One lockstep run of the real loop on the simulated AERO.
 
     Parameters
@@ -40,6 +43,11 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
     driver : drivers.base.Driver, optional
         A lockstep device to fly instead of the one built from ``cfg`` (``seed``,
         ``noise_deg`` and ``sim_options`` then do not apply); it is opened and closed here.
+    twin : bool
+        Also fly the run's undisturbed twin, forked from the run before the first
+        disturbance (the module docstring), into ``result.extra["twin"]``: its
+        :class:`~aero_rt.loop.LoopResult`, or ``None`` when the run recorded no
+        disturbance (no recovery to measure).
     **sim_options
         Further :class:`drivers.sim.SimDriver` keywords (e.g. ``theta0``, ``scales``).
 
@@ -59,9 +67,32 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
                                         noise_std_deg=noise_deg, **sim_options)
     with driver:
         loop = build_loop(cfg, driver, bank, profile, duration_s=duration_s,
-                          disturbances=list(disturbances), freeze_gc=False)
+                          disturbances=list(disturbances), freeze_gc=False,
+                          fork_undisturbed=twin)
         result = loop.run()
     result.extra["switch_count"] = bank.switch_count
+    if twin:
+        result.extra["twin"] = _resume_twin(loop.undisturbed, result.records, duration_s)
+    return result
+
+
+def _resume_twin(fork: Any, records: Any, duration_s: float) -> Any:
+    """The undisturbed fork flown on to :func:`aero_rt.metrics.twin_ticks` (``None`` when
+    the records hold no disturbance: nothing to recover from)."""
+    from aero_rt.metrics import twin_ticks
+
+    n = twin_ticks(records, duration_s)
+    if n == 0:
+        return None
+    if fork is None:  # the loop forks before the first of ITS disturbances
+        raise ValueError("simulate(twin=True): the run recorded a disturbance the loop did "
+                         "not inject (the device's own); expected every disturbance in "
+                         "`disturbances`")
+    try:
+        result = fork.resume(n * fork.period_s)
+    finally:
+        fork.driver.close()
+    result.extra["switch_count"] = fork.bank.switch_count
     return result
 
 

@@ -684,8 +684,7 @@ class SwitchedBank:
         # ping-pong buffers: one tick's product is written into the other buffer
         self._va = np.zeros(k + N_SLOTS)
         self._vb = np.zeros(k + N_SLOTS)
-        # the product's target in each buffer ([x+; C x+]), as views made once
-        self._head = {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
+        self._head = self._heads()
         self._out = np.zeros(2)
         self._in = np.zeros(4)  # [e; y] of this tick
         # the maps of :func:`bumpless_transfer` per (old, new) pair, off the tick path; a
@@ -697,6 +696,22 @@ class SwitchedBank:
                                   np.zeros(2) if common else self.u_eq[j],
                                   TRANSFER_HORIZON_TICKS)
             for i in range(L) for j in range(L) if i != j}
+
+    def _heads(self) -> dict[int, np.ndarray]:
+        """The product's target in each ping-pong buffer ([x+; C x+]), as views made once,
+        by the buffer's id."""
+        k = self._n + 2 * self.n_points
+        return {id(self._va): self._va[:k], id(self._vb): self._vb[:k]}
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy (copy.deepcopy, pickle) makes its views on its own buffers
+        state = self.__dict__.copy()
+        del state["_head"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._head = self._heads()
 
     def feedforward(self, theta_ref: float, theta: float) -> tuple[float, float]:
         """The feedforward voltages ``u_eq`` of this tick (eq. 19), per ``[bank] u_eq``.

@@ -381,7 +381,7 @@ WALL_CLOCK = ("late_us", "compute_us", "period_us")
 def test_the_twin_flies_only_as_far_as_the_recovery_reads(kind: str, tmp_path: Path) -> None:
     from aero_rt.metrics import twin_ticks
     from aero_rt.profiles import DEFAULT_DISTURBANCE
-    from aero_rt.scenario import simulate
+    from aero_rt.scenario import simulate, simulate_twin
 
     # sample 0 in the default scenario: the paper profile, the push at 17 s, 60 s
     camp = cp.Campaign(cfg=CFG, samples=1, seed=5, kinds=(kind,), spreads=cp.parse_spreads(None),
@@ -394,28 +394,22 @@ def test_the_twin_flies_only_as_far_as_the_recovery_reads(kind: str, tmp_path: P
     row = cp.run_task(ctx, task)
     kw: dict[str, Any] = {"seed": task.sim_seed, "noise_deg": CFG.sim.noise_std_deg,
                           "scales": dict(task.factors)}
-    res = simulate(CFG, bank, ctx.profile, 60.0, disturbances=ctx.disturbances, **kw)
-    full = simulate(CFG, bank, ctx.profile, 60.0, **kw)  # the twin flown for the whole run
+    res = simulate(CFG, bank, ctx.profile, 60.0, disturbances=ctx.disturbances, twin=True,
+                   **kw)
+    full = simulate(CFG, bank, ctx.profile, 60.0, **kw)  # the twin of old: 60 s from t = 0
     n = twin_ticks(res.records, 60.0)
     assert n == round(27.5 / CFG.loop.period_s)  # the end of the yaw level after the push's
-    short = _short_twin(ctx, bank, res.records, kw)
-    assert len(short) < len(full.records) / 2
-    for name in RECORD_DTYPE.names or ():  # the same flight, bit for bit, as far as it goes
-        if name not in WALL_CLOCK:
-            assert short[name][:n].tobytes() == full.records[name][:n].tobytes(), name
+    forked = res.extra["twin"].records  # forked from the run before the push (the campaign's)
+    short = simulate_twin(CFG, bank, ctx.profile, res.records, 60.0, **kw).records  # from 0
+    for twin in (forked, short):
+        assert len(twin) < len(full.records) / 2
+        for name in RECORD_DTYPE.names or ():  # the same flight, bit for bit, as far as it goes
+            if name not in WALL_CLOCK:
+                assert twin[name][:n].tobytes() == full.records[name][:n].tobytes(), name
     figures = cp.run_figures(res.records, full.records, CFG, 60.0, clean=res.clean,
                              fault=res.fault)
     assert json.dumps({k: row[k] for k in figures}) == json.dumps(figures)
     assert row["pitch_recovery_s"] > 0 and row["yaw_recovery_s"] > 0  # a real comparison
-
-
-def _short_twin(ctx: cp.CampaignContext, bank: Any, records: np.ndarray,
-                kw: dict[str, Any]) -> np.ndarray:
-    from aero_rt.scenario import simulate_twin
-
-    tw = simulate_twin(ctx.cfg, bank, ctx.profile, records, ctx.duration_s, **kw)
-    assert tw is not None
-    return tw.records
 
 
 def test_interrupted_campaign_resumes_to_the_same_json(serial: Path, tmp_path: Path) -> None:

@@ -308,3 +308,44 @@ def test_the_drivers_wire_error_count_is_recorded_on_every_tick() -> None:
     assert list(rec["wire_errors"]) == [(k + 2) // 3 for k in range(len(rec))]
     plain, _, _ = make_loop(FakeDriver(), duration_s=0.2)
     assert not np.any(plain.run().records["wire_errors"])  # the contract's default: 0
+
+
+@pytest.mark.parametrize("t_push", [0.0, 0.01, 0.5, 0.5 + 1e-12, 0.98])
+def test_the_undisturbed_fork_is_taken_before_the_first_disturbance(t_push: float) -> None:
+    d = Disturbance("pitch_torque", -1.0, 0.1, t_s=t_push)
+    loop, _, _ = make_loop(FakeDriver(lockstep=True), duration_s=1.0, rampdown_s=0.1,
+                           disturbances=[Disturbance("pitch_kick", 1.0, 0.0, t_s=0.99), d],
+                           fork_undisturbed=True)
+    res = loop.run()
+    (reads, _), _ = loop.driver.injected
+    pushed_row = reads - 2  # the start-up read, then one read per row
+    assert pushed_row == int(np.flatnonzero(res.records["t_s"] >= t_push)[0])
+    fork = loop.undisturbed
+    assert fork is not None and fork.driver.injected == []  # nothing injected before it
+    assert pushed_row - 2 <= fork.n <= pushed_row  # at most two rows flown again
+    twin = fork.resume(1.0)
+    assert fork.driver.injected == [] and twin.clean and twin.run_ticks == 50
+    # the flight of a loop built without disturbances, ramp-down included
+    plain, _, _ = make_loop(FakeDriver(lockstep=True), duration_s=1.0, rampdown_s=0.1)
+    expected = plain.run().records
+    assert len(twin.records) == len(expected) > 50
+    for name in FIELD_NAMES:
+        if name not in ("late_us", "compute_us", "period_us"):  # the host's clock
+            assert np.array_equal(twin.records[name], expected[name]), name
+
+
+def test_the_undisturbed_fork_is_refused_where_it_cannot_be_copied() -> None:
+    with pytest.raises(ValueError, match="fork_undisturbed: expected a lockstep driver"):
+        make_loop(FakeDriver(), fork_undisturbed=True)
+    with pytest.raises(ValueError, match="fork_undisturbed: expected a lockstep driver"):
+        make_loop(FakeDriver(lockstep=True), fork_undisturbed=True, status=lambda loop: None)
+    loop, _, _ = make_loop(FakeDriver(lockstep=True), fork_undisturbed=True,
+                           disturbances=[Disturbance("pitch_kick", 1.0, 0.0, t_s=0.5)])
+    with pytest.raises(ValueError, match="resume: this loop is no undisturbed fork"):
+        loop.resume(1.0)
+    loop.run()
+    assert loop.undisturbed is not None
+    for duration_s in (2.0, 0.4, math.nan):  # past the run's end, before the fork
+        with pytest.raises(ValueError, match=r"resume: duration_s .*: expected from the "
+                                             r"fork's 0\.5 s to the run's 1 s"):
+            loop.undisturbed.resume(duration_s)

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.scenario import simulate, simulate_twin
+from aero_rt.scenario import simulate
 
 __all__ = [
     "ANTIWINDUP_STEP_DEG",
@@ -169,14 +169,11 @@ def run(args: argparse.Namespace) -> int:
     for done, (name, bank_cfg) in enumerate(names.items()):
         print(f"report: {done + 1}/{len(names)} {name}", file=sys.stderr, flush=True)
         c = dataclasses.replace(cfg, bank=bank_cfg)
+        # the recovery baseline: the same run without the push, forked from it before the push
         res = simulate(c, bank, profile, args.duration, disturbances=dist, seed=args.seed,
-                       noise_deg=args.noise_deg)
+                       noise_deg=args.noise_deg, twin=True)
         rec = res.records[res.records["t_s"] < args.duration - 1e-9]
-        twin = None
-        if dist:  # the recovery baseline: the same run without the push
-            tw = simulate_twin(c, bank, profile, res.records, args.duration, seed=args.seed,
-                               noise_deg=args.noise_deg)
-            twin = None if tw is None else tw.records
+        twin = None if res.extra["twin"] is None else res.extra["twin"].records
         summary = metrics.summarize(rec, duration_s=args.duration, undisturbed=twin)
         if not levels_text:
             levels_text = metrics.format_levels(summary)
