@@ -425,8 +425,9 @@ class ControlLoop:
     def resume(self, duration_s: float) -> LoopResult:
         """Fly the undisturbed fork (:attr:`undisturbed` of the loop it was taken from) on
         from the tick it was taken at, to the end of a run of ``duration_s`` (from the
-        fork's time to the loop's own duration), a stop or a trip; always ends in the safe state. Its records begin
-        with the rows the loop recorded before the fork. The caller closes its driver."""
+        fork's time to the loop's own duration), a stop or a trip; always ends in the safe
+        state. Its records begin with the rows the loop recorded before the fork. The
+        caller closes its driver."""
         if self._resume_at is None:
             raise ValueError("resume: this loop is no undisturbed fork (see ControlLoop."
                              "undisturbed)")
