@@ -2,8 +2,9 @@
 scenario with the default push, on a local process pool of one worker per CPU.
 
 Target (issue 13): 200 samples x 3 controllers x 60 s in <= 60 s wall on a 2-core machine.
-Printed, never asserted: the cost of one (sample, kind) run (the run and its undisturbed
-twin: two 60 s lockstep flights) on one process, in CPU and wall time; the campaign's
+Printed, never asserted: the cost of one (sample, kind) run (the 60 s lockstep flight and
+its undisturbed twin, forked from it just before the push at 17 s and flown on to 27.5 s,
+where the recovery stops reading it) on one process, in CPU and wall time; the campaign's
 wall time with the kinds this build has; and the projection to three kinds. The load
 average before and after is printed beside them: on a shared machine the figures move
 with whatever else runs.
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
             wall[task.kind].append(time.perf_counter() - w0)
         for k in kinds:
             c, w = statistics.median(cpu[k]), statistics.median(wall[k])
-            print(f"one {k} run (a 60 s flight and its undisturbed twin), one process, median "
+            print(f"one {k} run (a 60 s flight and its forked twin), one process, median "
                   f"of {len(cpu[k])}: {c * 1e3:.0f} ms CPU, {w * 1e3:.0f} ms wall (min "
                   f"{min(wall[k]) * 1e3:.0f}, max {max(wall[k]) * 1e3:.0f} ms wall)")
         per_cpu = statistics.mean(statistics.median(cpu[k]) for k in kinds)
@@ -89,8 +90,8 @@ def main(argv: list[str] | None = None) -> None:
     runs = len(rows)
     projected = total * TARGET_KINDS / len(kinds)
     print(f"campaign: {runs} runs in {total:.1f} s wall ({total / runs * 1e3:.0f} ms per run, "
-          f"{runs * DURATION_S * 2 / total:.0f}x real time over {workers} workers), outputs "
-          "written")
+          f"{runs * DURATION_S / total:.0f}x real time in 60 s flights, their twins on top, over "
+          f"{workers} workers), outputs written")
     verdict = "met" if projected <= TARGET_S else "NOT met"
     if len(kinds) != TARGET_KINDS:
         verdict += f"; a projection from the {len(kinds)} kind(s) of this build"
