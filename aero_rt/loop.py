@@ -326,8 +326,9 @@ class ControlLoop:
                                      and control is None and status is None):
             raise ValueError("fork_undisturbed: expected a lockstep driver and no publisher, "
                              "recorder, control server or status line")
-        # -- the undisturbed fork: taken at the top of the tick after the one that passes
-        #    _fork_at_s (None: no fork); a fork resumes at _resume_at = (grid k, row i)
+        # -- the undisturbed fork: taken at the top of the first tick whose previous tick's
+        #    time is at or past _fork_at_s (None: no fork), at most two ticks before the
+        #    disturbance is injected; a fork resumes at _resume_at = (grid k, row i)
         self._fork_at_s: float | None = None
         if fork_undisturbed and self._pending:
             self._fork_at_s = (self._pending[0].t_s or 0.0) - 2.0 * self.period_s
