@@ -124,4 +124,4 @@ def simulate_twin(cfg: Any, bank_data: Mapping[str, Any], profile: Any, records:
     n = twin_ticks(records, duration_s)
     if n == 0:
         return None
-    return simulate(cfg, bank_data, profile, n * cfg.loop.period_s, **options)
+    return simulate(cfg, bank_data, profile, n * cfg.period_s, **options)

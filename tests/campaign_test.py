@@ -398,7 +398,7 @@ def test_the_twin_flies_only_as_far_as_the_recovery_reads(kind: str, tmp_path: P
                    **kw)
     full = simulate(CFG, bank, ctx.profile, 60.0, **kw)  # the twin of old: 60 s from t = 0
     n = twin_ticks(res.records, 60.0)
-    assert n == round(27.5 / CFG.loop.period_s)  # the end of the yaw level after the push's
+    assert n == round(27.5 / CFG.period_s)  # the end of the yaw level after the push's
     forked = res.extra["twin"].records  # forked from the run before the push (the campaign's)
     short = simulate_twin(CFG, bank, ctx.profile, res.records, 60.0, **kw).records  # from 0
     for twin in (forked, short):
