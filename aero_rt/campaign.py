@@ -290,7 +290,7 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     from controllers.bankcache import ensure_bank
     from controllers.bankfile import load_bank, save_bank
 
-    period_s = cfg.loop.period_s
+    period_s = cfg.period_s
     if kind not in KINDS:
         raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
                           f"{', '.join(KINDS)}")

@@ -32,8 +32,8 @@ def measure(n: int = 50_000) -> dict[str, tuple[float, float]]:
     from controllers.design import design_bank
 
     cfg = load_config(None)
-    bank = SwitchedBank.from_data(design_bank(cfg), cfg.bank, cfg.loop.period_s)
-    t = np.arange(n) * cfg.loop.period_s
+    bank = SwitchedBank.from_data(design_bank(cfg), cfg.bank, cfg.period_s)
+    t = np.arange(n) * cfg.period_s
     ys = np.column_stack([0.3 * np.sin(2 * math.pi * t / 4.0), 0.5 * np.sin(t / 3.0)])
     r = np.array([0.1, 0.2])
     times = np.empty(n, dtype=np.int64)
