@@ -233,8 +233,10 @@ def test_idle_poll_returns_zero_without_waiting() -> None:
     with ControlServer("tcp://127.0.0.1:0", Handler()) as server:
         t0 = time.perf_counter()
         assert all(server.poll() == 0 for _ in range(1000))
-        # 1000 idle polls: far below one 20 ms period (a blocking receive never returns)
-        assert time.perf_counter() - t0 < 0.02
+        # structure, not a speed figure: a poll that waited even 1 ms (the shortest zmq
+        # timeout) for a request would make 1000 idle polls take >= 1 s, and a blocking
+        # receive would never return; 1000 non-blocking polls take ~5-40 ms here, loaded
+        assert time.perf_counter() - t0 < 0.5
 
 
 def test_a_failing_handler_becomes_an_error_reply_and_the_server_keeps_serving() -> None:
