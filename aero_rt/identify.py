@@ -266,15 +266,24 @@ def make_windows(records: Sequence[IdentRecord], window_s: float,
                  max_windows: int | None = None) -> list[Window]:
     """Tile each record's runs of consecutive usable ticks into windows of ``window_s``.
 
+    A window also needs the voltage acting just before its first sample: with an input
+    delay ``d > 0`` the previous row's voltage acts for the first ``d`` seconds
+    (:func:`_simulate`). So a window starts only after a row at the previous tick whose
+    voltages are known: not at a record's first row, after a gap in the ticks, or after a
+    write the device did not acknowledge (``nan`` voltages, a failed wire transaction).
+
     With ``max_windows``, that many windows spread evenly over all of them.
     """
     out: list[Window] = []
     for k, rec in enumerate(records):
         n = max(2, round(window_s / rec.period_s))
-        good = rec.ok & np.concatenate([[True], np.diff(rec.tick) == 1])
+        step = np.concatenate([[False], np.diff(rec.tick) == 1])
+        good = rec.ok & step
+        # the row before is at the previous tick and its voltages are known
+        known_before = step & np.concatenate([[False], np.all(np.isfinite(rec.v[:-1]), axis=1)])
         i, N = 0, len(rec.t)
         while i < N:
-            if not rec.ok[i]:
+            if not (rec.ok[i] and known_before[i]):
                 i += 1
                 continue
             j = i + 1
@@ -531,12 +540,7 @@ class _Problem:
         out = []
         for w, s in zip(self.windows, x0, strict=True):
             rec = self.records[w.record]
-            lo, hi = w.start - 1, w.start + w.n
-            v = rec.v[max(lo, 0): min(hi, len(rec.v))]
-            if lo < 0:
-                v = np.vstack([v[:1], v])
-            if hi > len(rec.v):
-                v = np.vstack([v, v[-1:]])
+            v = rec.v[w.start - 1: w.start + w.n]  # known before the window (make_windows)
             out.append(_simulate(p, s, v, rec.period_s, self.substeps, delay))
         return out
 

@@ -458,3 +458,44 @@ def test_the_fit_uses_the_applied_voltages_through_heavy_saturation(
     fit = ident.fit([ident.load_record(tmp_path / "s.csv", CFG)], CFG, max_windows=4)
     assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
     assert max(fit.rms_counts()) < 0.35
+
+
+def test_a_window_never_starts_after_a_write_the_device_did_not_acknowledge(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """A failed wire transaction records ``nan`` voltages (what the device applied is not
+    known) and counts a wire error. With an input delay ``d > 0`` that row's voltage acts
+    for the first ``d`` of the next period, so a window may not start right after it:
+    one that did simulated from ``nan`` (a diverged window), which made the fit's
+    delay column enormous (a "singular" Jacobian) and a validation residual of 3e5
+    counts over the emulator."""
+    scales = {"Kpp": 0.9, "m": 1.1}
+    delay = 0.0004  # the pseudo-terminal's order of magnitude
+    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
+    drv = _DelayedOffsetSim(CFG, realtime=False, seed=3, scales=scales, delay_s=delay,
+                            offset_rad=0.0)
+    path = tmp_path / "w.csv"
+    with CsvRecorder(path) as rec:
+        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=3), 24.0),
+                              IdentProfile(seed=3), CFG, 20.0, recorder=rec).clean
+    header, rows = _columns(path)
+    col = {h: j for j, h in enumerate(header)}
+    failed = set(range(200, len(rows), 200))  # every run of clean ticks begins after one
+    errors = 0
+    for i, r in enumerate(rows):
+        if i in failed:
+            errors += 1
+            r[col["v_pitch"]] = r[col["v_yaw"]] = "nan"
+        r[col["wire_errors"]] = str(errors)
+    bad = _write(tmp_path / "bad.csv", header, [[float(x) for x in r] for r in rows])
+    record = ident.load_record(bad, CFG, counts_per_rev=(4096, 8192))
+    windows = ident.make_windows([record], 3.0)
+    assert windows and all(np.all(np.isfinite(record.v[w.start - 1])) for w in windows)
+    fit = ident.fit([record], CFG, max_windows=4)
+    print(f"delay {fit.delay_s * 1e3:.3f} +- {fit.delay_stderr_s * 1e3:.3f} ms, residual "
+          f"{fit.rms_counts()}")
+    assert abs(fit.delay_s - delay) < 3 * fit.delay_stderr_s + 1e-5
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    assert max(fit.rms_counts()) < 0.35
+    val = ident.validate(record, fit.values, CFG, delay_s=fit.delay_s,
+                         pitch_offset=fit.pitch_offset)
+    assert max(max(w.pitch_counts, w.yaw_counts) for w in val) < 0.35
