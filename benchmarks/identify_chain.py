@@ -3,24 +3,19 @@
 For each plant (Table 1 perturbed within +-20 %, the factors unknown to the identifier):
 fly the identification experiment (40 s, seed 1, lockstep), fit eq. (14)
 (:func:`aero_rt.identify.fit`, 8 windows), fix the scale with Table 1's ``J_p``, design a
-bank for the identified plant (``aero-rt design`` on it), and fly the paper scenario
-(``paper`` profile, 30 s, the default push at 17 s) on the perturbed plant with three
-banks: the nominal one (Table 1), the identified one, and one designed from the true
-perturbed parameters. Prints a Markdown table of the pitch (and yaw) IAE, deg s, and the
-largest error of the identified combinations.
-
-One more column is an experiment, not something the tools offer: the nominal bank's
-controllers with the identified plant's feedforward (``u_eq`` of eq. 19 at the reference
-and the static decoupler, which the bank computes from its file's ``config.plant``): the
-nominal bank file with its ``config.plant`` replaced by the identified one and its hash
-recomputed.
+bank for the identified plant as ``aero-rt design --config plant.toml`` does (``[design]
+controller_plant`` at its default, ``auto``), and fly the paper scenario (``paper``
+profile, 30 s, the default push at 17 s) on the perturbed plant with the nominal bank
+(Table 1), the identified bank, and the identified plant's bank with ``controller_plant =
+"plant"`` (the paper's Algorithm 1 run at the identified plant). Prints a Markdown table of
+the pitch (and yaw) IAE, deg s, the largest error of the identified combinations, and per
+point the nu-gap between Table 1's and the identified shaped plants against Table 1's
+margin ``b`` (what ``auto`` decides on).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import json
 import math
 import tempfile
 from pathlib import Path
@@ -54,33 +49,26 @@ def main() -> None:
     from aero_rt import identify as ident
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
     from aero_rt.loop import driver_context
-    from aero_rt.model.config import config_to_dict, load_config
+    from aero_rt.model.config import load_config
     from aero_rt.recorder import CsvRecorder
     from controllers.bank import SwitchedBank
     from controllers.bankcache import ensure_bank
     from controllers.bankfile import check_bank_data, load_bank
-    from controllers.design import content_hash, design_bank
+    from controllers.design import design_bank
     from drivers.sim import SimDriver
 
     cfg = load_config()
     T = cfg.loop.period_s
-    nominal_path = ensure_bank(cfg)
-    nominal = load_bank(nominal_path, expected_period_s=T)
-    nominal_raw = json.loads(Path(nominal_path).read_text(encoding="utf-8"))
+    nominal = load_bank(ensure_bank(cfg), expected_period_s=T)
 
-    def nominal_with_feedforward_of(plant: Any) -> Any:
-        d = copy.deepcopy(nominal_raw)
-        d["config"]["plant"] = config_to_dict(plant)
-        d.pop("content_hash", None)
-        d["content_hash"] = content_hash(d)
-        return check_bank_data(d, T)
+    def bank_for(plant: Any, controller_plant: str) -> Any:
+        design = dataclasses.replace(cfg.design, controller_plant=controller_plant)
+        return check_bank_data(design_bank(dataclasses.replace(cfg, plant=plant,
+                                                               design=design)), T)
 
-    def bank_for(plant: Any) -> Any:
-        return check_bank_data(design_bank(dataclasses.replace(cfg, plant=plant)), T)
-
-    print("| plant (factors on Table 1) | max combination error | pitch IAE: nominal bank | "
-          "identified bank | bank for the true plant | nominal controllers, identified "
-          "feedforward | yaw IAE: nominal / identified |")
+    print("| plant (factors on Table 1) | max combination error | nu-gap / b per point | "
+          "pitch IAE: nominal bank | identified bank (controllers at) | identified, "
+          "controller_plant = plant | yaw IAE: nominal / identified |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ident.csv"
@@ -96,13 +84,16 @@ def main() -> None:
             truth = ident.combinations_of(cfg.plant.scaled(**scales))
             err = float(np.max(np.abs(fit.values / truth - 1.0)))
             plant, _, _ = ident.physical_plant(fit, cfg)
+            identified = bank_for(plant, cfg.design.controller_plant)
+            where = identified["controller_plant"]
+            gaps = ", ".join(f"{g:.3f} / {b:.3f}" for g, b in zip(
+                where["nu_gap"], where["margins"], strict=True))
             n_p, n_y = _iae(cfg, nominal, scales)
-            i_p, i_y = _iae(cfg, bank_for(plant), scales)
-            t_p, _ = _iae(cfg, bank_for(cfg.plant.scaled(**scales)), scales)
-            f_p, _ = _iae(cfg, nominal_with_feedforward_of(plant), scales)
+            i_p, i_y = _iae(cfg, identified, scales)
+            a_p, _ = _iae(cfg, bank_for(plant, "plant"), scales)
             label = ", ".join(f"{k} x{v:g}" for k, v in scales.items())
-            print(f"| {label} | {100 * err:.2f} % | {n_p:.1f} | {i_p:.1f} | {t_p:.1f} | "
-                  f"{f_p:.1f} | {n_y:.1f} / {i_y:.1f} |", flush=True)
+            print(f"| {label} | {100 * err:.2f} % | {gaps} | {n_p:.2f} | {i_p:.2f} "
+                  f"({where['used']}) | {a_p:.2f} | {n_y:.1f} / {i_y:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

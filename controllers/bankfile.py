@@ -1,9 +1,10 @@
 """The controller bank file: a versioned, hashed JSON file written by ``aero-rt design``.
 
-Layout (version 1)::
+Layout (version 3)::
 
-    { "format": "aero-rt-bank", "version": 1, "content_hash": "sha256:<hex>",
+    { "format": "aero-rt-bank", "version": 3, "content_hash": "sha256:<hex>",
       "created_by": "aero-rt <version>", "config": {...}, "design_hash": "<hex>",
+      "controller_plant": {"setting", "used", "plant", "nu_gap", "margins"},
       "period_s": 0.02, "discretisation": "tustin",
       "inputs": ["V_mp", "V_my"], "outputs": ["theta", "psi"],
       "rga": [[...]], "pairing": [[input, output], ...], "selection": [[...]],
@@ -22,7 +23,12 @@ discrete factors of both (eq. 9): per pairing entry ``(k, j)`` the weight ``W_j`
 (``weights``) and ``-K_inf,jj`` (``inf_simplified``), and the whole ``-K_inf``
 (``inf_full``), so that ``simplified[e] = weights[e] inf_simplified[e]`` and ``full =
 K_d inf_full`` (the run-time bank conditions the weight factor). Points are sorted by
-``theta_eq`` ascending.
+``theta_eq`` ascending. ``controller_plant`` records the plant the controllers were
+designed at (``used``: ``plant`` = ``config.plant``, or ``table1``; ``plant``: its
+parameters; ``setting``: ``[design] controller_plant``; per point the nu-gap between
+Table 1's and ``config.plant``'s shaped plants and Table 1's margin ``b``, when computed);
+``u_eq`` and the run-time feedforward are ``config.plant``'s (version 3; version 2 had no
+such record, its controllers were always designed at ``config.plant``).
 
 :func:`load_bank` checks format, version, hash, period and every dimension, and that the
 factors' products equal the stored controllers (frequency responses within
@@ -65,7 +71,7 @@ __all__ = [
 ]
 
 BANK_FORMAT = "aero-rt-bank"
-BANK_VERSION = 2
+BANK_VERSION = 3
 
 #: controller kinds: name -> the module that designs it (a baseline kind's module has
 #: ``design_points(cfg)``; ``dnrc`` is Algorithm 1, here). A new kind is one module plus
@@ -304,6 +310,7 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
     kind = data.get("kind")
     if kind not in KINDS:
         raise _fail(where, f"kind is {kind!r}, expected one of {', '.join(KINDS)}")
+    _controller_plant(data, where)
     pts_raw = data.get("points")
     if not isinstance(pts_raw, list) or not pts_raw:
         raise _fail(where, "points is empty, expected at least one equilibrium point")
@@ -334,6 +341,30 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
         data, None if where == "<data>" else Path(where), float(period), thetas, tuple(points),
         tuple(pairs), selection, str(kind),
     )
+
+
+def _controller_plant(data: dict[str, Any], where: str) -> None:
+    """The record of the plant the controllers were designed at, checked."""
+    rec = data.get("controller_plant")
+    if not isinstance(rec, dict) or rec.get("used") not in ("plant", "table1"):
+        raise _fail(where, "controller_plant is not a record whose 'used' is 'plant' or "
+                           "'table1'")
+    plant, own = rec.get("plant"), (data.get("config") or {}).get("plant")
+    if (not isinstance(plant, dict) or not isinstance(own, dict) or set(plant) != set(own)
+            or not all(isinstance(v, int | float) and math.isfinite(v) and v > 0
+                       for v in plant.values())):
+        raise _fail(where, "controller_plant.plant is not a table of config.plant's "
+                           "parameters (positive numbers)")
+    if rec["used"] == "plant" and plant != own:
+        raise _fail(where, "controller_plant.used is 'plant' but its parameters differ from "
+                           "config.plant")
+    n_pts = len(data.get("points") or [])
+    for key in ("nu_gap", "margins"):
+        vals = rec.get(key)
+        if not isinstance(vals, list) or len(vals) not in (0, n_pts) or not all(
+                isinstance(v, int | float) and math.isfinite(v) for v in vals):
+            raise _fail(where, f"controller_plant.{key} is not a list of numbers, one per "
+                               f"point (or empty)")
 
 
 def _pairing(data: dict[str, Any], where: str,

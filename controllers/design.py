@@ -36,7 +36,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from aero_rt.model.config import Config, DesignConfig, WeightSpec, config_to_dict
-from aero_rt.model.plant import LinearModel, PlantParams, linearize
+from aero_rt.model.plant import LinearModel, PlantParams, equilibrium, linearize
 from controllers.bankfile import (
     BANK_FORMAT,
     BANK_VERSION,
@@ -47,7 +47,7 @@ from controllers.bankfile import (
     content_hash,
     design_hash,
 )
-from controllers.checks import CheckReport, check_bank
+from controllers.checks import CheckReport, check_bank, nu_gap, stability_margin
 from controllers.errors import DesignError
 from controllers.lsdp import LsdpResult, lsdp
 from controllers.rga import pairing, rga, selection_matrix
@@ -69,7 +69,9 @@ __all__ = [
     "INPUT_NAMES",
     "KINDS",
     "OUTPUT_NAMES",
+    "TABLE1",
     "BankDesign",
+    "ControllerPlant",
     "Factors",
     "PointDesign",
     "assemble",
@@ -88,6 +90,9 @@ __all__ = [
 
 #: rank tolerance of the minimal realisations (SLICOT TB01PD, scaled system)
 MINREAL_TOL = 1e-9
+
+#: Table 1: the plant the paper's weights (eq. 25) were chosen for
+TABLE1 = PlantParams()
 
 
 @dataclass(frozen=True)
@@ -129,8 +134,36 @@ class Factors:
 
 
 @dataclass(frozen=True)
+class ControllerPlant:
+    """The plant the controllers ``K_d``, ``K_inf`` were designed at (``[design]
+    controller_plant``); ``u_eq`` (eq. 19) and the decoupler always come from ``[plant]``.
+
+    ``used`` is ``"plant"`` (``[plant]``, Algorithm 1 as the paper runs it) or ``"table1"``
+    (:data:`TABLE1`, whose loop shape the paper's weights were chosen for). ``nu_gap[i]``
+    is Vinnicombe's nu-gap between Table 1's and ``[plant]``'s shaped plants ``G K_d`` at
+    point ``i``, ``margins[i]`` the stability margin ``b`` of Table 1's simplified loop
+    there (in shaped coordinates); both empty when not computed (``[plant]`` is Table 1,
+    or the setting is ``plant``).
+    """
+
+    setting: str
+    used: str
+    params: PlantParams
+    nu_gap: tuple[float, ...] = ()
+    margins: tuple[float, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"setting": self.setting, "used": self.used,
+                "plant": config_to_dict(self.params), "nu_gap": list(self.nu_gap),
+                "margins": list(self.margins)}
+
+
+@dataclass(frozen=True)
 class BankDesign:
-    """The whole bank: points sorted by ``theta_eq``, pairing, selection and checks."""
+    """The whole bank: points sorted by ``theta_eq``, pairing, selection and checks.
+
+    The checks are of the controllers on ``[plant]``'s models, the plant flown.
+    """
 
     points: tuple[PointDesign, ...]
     rga: np.ndarray
@@ -139,6 +172,7 @@ class BankDesign:
     period_s: float
     discretisation: str
     checks: CheckReport
+    controller_plant: ControllerPlant
 
 
 def plant_system(model: LinearModel) -> StateSpace:
@@ -254,14 +288,15 @@ def design(cfg: Config, blas_threads: int | None = 1) -> BankDesign:
         return _design(cfg)
 
 
-def _design(cfg: Config) -> BankDesign:
-    dcfg = cfg.design
-    thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
-    first = rga(plant_system(linearize(thetas[0], cfg.plant)))
+def _points(thetas: list[float], params: PlantParams, dcfg: DesignConfig,
+            ) -> tuple[np.ndarray, tuple[tuple[int, int], ...], list[PointDesign]]:
+    """Algorithm 1 at every point for one plant: the first point's RGA, the pairing, the
+    points (a point whose own RGA would pair differently is refused)."""
+    first = rga(plant_system(linearize(thetas[0], params)))
     pairs = tuple(pairing(first))
     points = []
     for th in thetas:
-        pt = design_point(th, cfg.plant, dcfg, pairs)
+        pt = design_point(th, params, dcfg, pairs)
         own = tuple(pairing(pt.rga))
         if own != pairs:
             raise DesignError(
@@ -269,20 +304,49 @@ def _design(cfg: Config) -> BankDesign:
                 f"the first point {list(pairs)}; expected one pairing across the bank"
             )
         points.append(pt)
+    return first, pairs, points
+
+
+def _design(cfg: Config) -> BankDesign:
+    dcfg = cfg.design
+    thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
+    weights = (dcfg.weights.pitch, dcfg.weights.yaw)
+    setting = dcfg.controller_plant
+    if setting == "plant" or cfg.plant == TABLE1:
+        first, pairs, points = _points(thetas, cfg.plant, dcfg)
+        where = ControllerPlant(setting, "plant", cfg.plant)
+    else:  # Table 1's loop shape, kept while its guarantee covers [plant] (auto)
+        first, pairs, points = _points(thetas, TABLE1, dcfg)
+        Kd = weighting(weights, pairs)
+        shaped = [series(Kd, plant_system(linearize(th, cfg.plant))) for th in thetas]
+        gaps = tuple(nu_gap(p.shaped, g) for p, g in zip(points, shaped, strict=True))
+        margins = tuple(stability_margin(p.shaped, p.shaped_simplified) for p in points)
+        covered = all(g < b for g, b in zip(gaps, margins, strict=True))
+        if setting == "table1" or covered:
+            where = ControllerPlant(setting, "table1", TABLE1, gaps, margins)
+        else:
+            first, pairs, points = _points(thetas, cfg.plant, dcfg)
+            where = ControllerPlant(setting, "plant", cfg.plant, gaps, margins)
     n = len(OUTPUT_NAMES)
+    # the controllers on [plant]'s models, the plant flown (the design models when
+    # the controllers were designed at [plant])
+    flown = [p.plant if where.used == "plant" else
+             plant_system(linearize(p.theta_eq, cfg.plant)) for p in points]
+    Kd = weighting(weights, pairs)
     checks = check_bank(
-        [p.plant for p in points],
+        flown,
         [assemble(p.simplified_continuous, n, n) for p in points],
         [assemble(p.simplified, n, n) for p in points],
         [p.full_continuous for p in points],
         [p.full for p in points],
         dcfg.period_s,
-        shaped=[p.shaped for p in points],
+        shaped=[p.shaped if where.used == "plant" else series(Kd, g)
+                for p, g in zip(points, flown, strict=True)],
         shaped_simplified=[p.shaped_simplified for p in points],
     )
     return BankDesign(
         tuple(points), first, pairs, selection_matrix(list(pairs), n), dcfg.period_s,
-        dcfg.discretisation, checks,
+        dcfg.discretisation, checks, where,
     )
 
 
@@ -295,11 +359,12 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     checks = bank.checks
     pts = []
     for i, p in enumerate(bank.points):
+        x_eq, u_eq = equilibrium(p.theta_eq, cfg.plant)  # eq. (19) of [plant], the plant flown
         pts.append({
             "theta_eq": p.theta_eq,
             "theta_eq_deg": math.degrees(p.theta_eq),
-            "u_eq": p.model.u_eq.tolist(),
-            "x_eq": p.model.x_eq.tolist(),
+            "u_eq": u_eq.tolist(),
+            "x_eq": x_eq.tolist(),
             "eps_max": p.lsdp.eps_max,
             "gamma": p.lsdp.gamma,
             "gamma_min": p.lsdp.gamma_min,
@@ -329,6 +394,7 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
         "created_by": _created_by(),
         "config": config_to_dict(cfg),
         "design_hash": design_hash(cfg, "dnrc"),
+        "controller_plant": bank.controller_plant.to_dict(),
         "period_s": bank.period_s,
         "discretisation": bank.discretisation,
         "inputs": list(INPUT_NAMES),
@@ -368,6 +434,8 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
         "created_by": _created_by(),
         "config": config_to_dict(cfg),
         "design_hash": design_hash(cfg, kind),
+        "controller_plant": ControllerPlant(cfg.design.controller_plant, "plant",
+                                            cfg.plant).to_dict(),
         "period_s": cfg.design.period_s,
         "discretisation": "zoh",
         "inputs": list(INPUT_NAMES),

@@ -122,18 +122,42 @@ def _edit(key: str) -> Any:
     def cross_length(d: dict[str, Any]) -> None:
         d["points"][0]["cross_stable"] = [True]
 
+    def no_controller_plant(d: dict[str, Any]) -> None:
+        del d["controller_plant"]
+
+    def controller_plant_differs(d: dict[str, Any]) -> None:  # 'plant' must be config.plant
+        d["controller_plant"]["plant"]["Kpp"] *= 0.9
+
+    def controller_plant_key(d: dict[str, Any]) -> None:
+        del d["controller_plant"]["plant"]["Kpp"]
+
+    def controller_plant_gaps(d: dict[str, Any]) -> None:
+        d["controller_plant"]["nu_gap"] = [0.1]
+
     return {
         "format": set_format, "version": set_version, "dims_B": bad_b, "dims_D": bad_full_d,
         "unsorted": unsorted, "pairing": not_permutation, "unpaired": unpaired_element,
         "u_eq": short_u_eq, "no_points": no_points, "missing": missing_continuous,
         "cross": cross_length, "no_factors": no_factors, "tampered_weight": tampered_weight,
         "tampered_inf": tampered_inf, "proper_weight": proper_weight,
+        "no_controller_plant": no_controller_plant,
+        "controller_plant_differs": controller_plant_differs,
+        "controller_plant_key": controller_plant_key,
+        "controller_plant_gaps": controller_plant_gaps,
     }[key]
 
 
 REFUSALS = [
     ("format", "format is 'other-bank', expected 'aero-rt-bank'"),
-    ("version", "version is 1, this aero-rt reads version 2"),
+    ("version", "version is 1, this aero-rt reads version 3"),
+    ("no_controller_plant", "controller_plant is not a record whose 'used' is 'plant' or "
+                            "'table1'"),
+    ("controller_plant_differs", "controller_plant.used is 'plant' but its parameters differ "
+                                 "from config.plant"),
+    ("controller_plant_key", "controller_plant.plant is not a table of config.plant's "
+                             "parameters (positive numbers)"),
+    ("controller_plant_gaps", "controller_plant.nu_gap is not a list of numbers, one per point "
+                              "(or empty)"),
     ("no_factors", "points[1].factors is missing (a bank of an older aero-rt)"),
     ("tampered_weight", "points[0].simplified[1] differs from the product of its factors "
                         "(relative {rel}, expected <= 1e-06)"),

@@ -178,7 +178,7 @@ def test_cross_stability_matches_independent_computation(bank) -> None:  # type:
 
 def test_bank_dict_has_the_interface_layout() -> None:
     data = design_bank(CFG)
-    assert data["format"] == "aero-rt-bank" and data["version"] == 2
+    assert data["format"] == "aero-rt-bank" and data["version"] == 3
     assert data["content_hash"] == content_hash(data)
     assert data["period_s"] == 0.02 and data["discretisation"] == "tustin"
     assert data["inputs"] == ["V_mp", "V_my"] and data["outputs"] == ["theta", "psi"]
@@ -308,6 +308,50 @@ def test_cli_text_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert "1.0102" in text and "0.4669" in text and "0.4103" in text
     assert "(6.7726, -2.0600)" in text
     assert f"bank written to {tmp_path / 'b.json'}" in text
+
+
+IDENTIFIED = {"Kpp": 0.85, "m": 1.15, "Bp": 1.2, "Jy": 0.8}  # inside Table 1's nu-gap ball
+FAR = {"Kpp": 0.5, "Bp": 1.5}  # nu-gap 0.43 / 0.41 against b 0.25 / 0.27: outside
+
+
+@pytest.mark.parametrize(("setting", "scales", "used"), [
+    ("auto", {}, "plant"),  # [plant] is Table 1: the paper's Algorithm 1, nothing to decide
+    ("auto", IDENTIFIED, "table1"),
+    ("auto", FAR, "plant"),
+    ("plant", IDENTIFIED, "plant"),
+    ("table1", FAR, "table1"),
+])
+def test_controller_plant_is_recorded_and_u_eq_is_the_plants(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], setting: str,
+        scales: dict[str, float], used: str) -> None:
+    """``[design] controller_plant``: the controllers at Table 1 or at ``[plant]``, ``u_eq``
+    (eq. 19) always ``[plant]``'s, the choice in the bank file and the report."""
+    from aero_rt.model.plant import equilibrium
+
+    plant = CFG.plant.scaled(**scales)
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text("[plant]\n" + "".join(f"{k} = {v!r}\n" for k, v in vars(plant).items())
+                        + f'[design]\ncontroller_plant = "{setting}"\n', encoding="utf-8")
+    out = tmp_path / "b.json"
+    assert main(["design", "--config", str(cfg_file), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    at = "Table 1" if used == "table1" else "[plant]"
+    assert (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = {setting}"
+            in text)
+    bank = load_bank(out, expected_period_s=0.02)
+    rec = bank["controller_plant"]
+    assert rec["setting"] == setting and rec["used"] == used
+    assert rec["plant"] == (vars(CFG.plant) if used == "table1" else vars(plant))
+    for p in bank["points"]:
+        assert p["u_eq"] == pytest.approx(equilibrium(p["theta_eq"], plant)[1].tolist(),
+                                          rel=1e-12)
+    table1 = design_bank(CFG)
+    same = [p["simplified"] == q["simplified"] for p, q in zip(
+        bank["points"], table1["points"], strict=True)]
+    assert all(same) == (used == "table1" or not scales)
+    if setting == "auto" and scales:  # decided on the nu-gap against Table 1's margin b
+        inside = all(g < b for g, b in zip(rec["nu_gap"], rec["margins"], strict=True))
+        assert len(rec["nu_gap"]) == 2 and inside == (used == "table1")
 
 
 def test_cli_unwritable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

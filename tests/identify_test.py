@@ -348,11 +348,13 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
         nominal_bank: Any, tmp_path: Path) -> None:
     """Identify -> design -> fly on the perturbed sim (the paper scenario with its push).
 
-    The identified bank must track exactly as well as the bank designed from the true
-    (perturbed) parameters: within 1 % pitch IAE. Whether that beats the nominal bank on
-    the same plant is a property of the fixed loop-shaping weights, not of the
-    identification (README, "Identifying your AERO"): measured when written, 195.2 against
-    172.5 deg s (the nominal bank is better on this plant).
+    The identified bank (``aero-rt design`` on the identified plant, ``[design]
+    controller_plant = "auto"``: Table 1's controllers, whose nu-gap ball holds this plant,
+    with the identified ``u_eq``) must track as well as the bank designed from the true
+    (perturbed) parameters, within 1 % pitch IAE, and at least as well as the nominal
+    bank. Measured when written: 163.5 against 172.5 deg s (nominal); the paper's
+    Algorithm 1 at the identified plant (``controller_plant = "plant"``) gave 195.2
+    (``python -m benchmarks.identify_chain``: five plants).
     """
     from aero_rt import metrics
     from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
@@ -383,6 +385,7 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     print(f"pitch IAE deg s: identified {identified:.1f}, true plant {designed_for_truth:.1f}, "
           f"nominal {nominal:.1f}")
     assert identified == pytest.approx(designed_for_truth, rel=0.01)
+    assert identified <= nominal
 
 
 # --------------------------------------------------------------------------- delay, offset

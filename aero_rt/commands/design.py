@@ -114,6 +114,7 @@ def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]
         "pairing": bank["pairing"],
         "selection": bank["selection"],
         "nu_gap": bank["nu_gap"],
+        "controller_plant": bank["controller_plant"],
         "warnings": bank["warnings"],
         "points": points,
         "extra_checks": bank.get("extra_checks", []),
@@ -122,6 +123,21 @@ def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]
 
 def _yes(v: bool) -> str:
     return "yes" if v else "NO"
+
+
+def controller_plant_text(rec: dict[str, Any]) -> str:
+    """One line: the plant the controllers were designed at, and why (``[design]
+    controller_plant``)."""
+    at = "Table 1" if rec["used"] == "table1" else "[plant]"
+    why = ""
+    if rec["nu_gap"]:
+        gaps = ", ".join(f"{g:.3f}" for g in rec["nu_gap"])
+        bs = ", ".join(f"{b:.3f}" for b in rec["margins"])
+        inside = all(g < b for g, b in zip(rec["nu_gap"], rec["margins"], strict=True))
+        why = (f": nu-gap Table 1 to [plant] {gaps} {'<' if inside else 'not all <'} "
+               f"Table 1's margin b {bs}")
+    return (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
+            f"{rec['setting']}{why}); u_eq (eq. 19) and the decoupler from [plant]")
 
 
 def report_text(bank: dict[str, Any], path: str | None = None) -> str:
@@ -137,7 +153,7 @@ def report_text(bank: dict[str, Any], path: str | None = None) -> str:
     for row in bank["rga"]:
         lines.append("  " + "  ".join(f"{v:9.4f}" for v in row))
     pairs = ", ".join(f"{ins[k]} -> {outs[j]}" for k, j in bank["pairing"])
-    lines += [f"pairing (eq. 2): {pairs}", ""]
+    lines += [f"pairing (eq. 2): {pairs}", controller_plant_text(bank["controller_plant"]), ""]
     head = (f"{'pt':>3} {'theta_eq':>9} {'u_eq [V]':>18} {'eps_max':>8} {'gamma':>7} "
             f"{'orders':>7} {'stable':>6}  cross-stable (simplified | full K_f) with models")
     lines += [head, f"{'':>3} {'[deg]':>9}"]

@@ -212,6 +212,13 @@ class DesignConfig:
     discretisation: str = spec("tustin", choices=("tustin", "tustin-prewarp", "zoh"))
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
     weights: Weights = spec(default_factory=Weights)
+    controller_plant: str = spec(
+        "auto", choices=("auto", "table1", "plant"),
+        doc="the plant K_d and K_inf are designed at (u_eq, eq. 19, and the decoupler are "
+            "always [plant]'s): plant = [plant] (the paper's Algorithm 1); table1 = Table 1, "
+            "the plant the weights were chosen for; auto = table1 while Table 1's loop "
+            "covers [plant] (nu-gap below its margin b at every point), else plant",
+    )
     method: str = spec("dnrc", choices=("dnrc", "lqri", "pid"),
                        doc="controller kind: the paper's DNRC, or the LQR-I / PID baselines")
     lqri: LqriConfig = spec(default_factory=LqriConfig)
