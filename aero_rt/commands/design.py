@@ -126,18 +126,17 @@ def _yes(v: bool) -> str:
 
 
 def controller_plant_text(rec: dict[str, Any]) -> str:
-    """One line: the plant the controllers were designed at, and why (``[design]
-    controller_plant``)."""
+    """Where the controllers were designed, and why (``[design] controller_plant``)."""
     at = "Table 1" if rec["used"] == "table1" else "[plant]"
-    why = ""
-    if rec["nu_gap"]:
-        gaps = ", ".join(f"{g:.3f}" for g in rec["nu_gap"])
-        bs = ", ".join(f"{b:.3f}" for b in rec["margins"])
-        inside = all(g < b for g, b in zip(rec["nu_gap"], rec["margins"], strict=True))
-        why = (f": nu-gap Table 1 to [plant] {gaps} {'<' if inside else 'not all <'} "
-               f"Table 1's margin b {bs}")
-    return (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
-            f"{rec['setting']}{why}); u_eq (eq. 19) and the decoupler from [plant]")
+    line = (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
+            f"{rec['setting']}); u_eq (eq. 19) and the decoupler from [plant]")
+    if not rec["nu_gap"]:
+        return line
+    gaps = ", ".join(f"{g:.3f}" for g in rec["nu_gap"])
+    bs = ", ".join(f"{b:.3f}" for b in rec["margins"])
+    inside = all(g < b for g, b in zip(rec["nu_gap"], rec["margins"], strict=True))
+    return (f"{line}\n  nu-gap Table 1 to [plant] per point {gaps}, Table 1's margin b {bs}: "
+            f"{'covered at every point' if inside else 'not covered at every point'}")
 
 
 def report_text(bank: dict[str, Any], path: str | None = None) -> str:
