@@ -25,7 +25,8 @@ depend only on the combinations (``a5`` not at all).
 How
 ---
 The record is cut into windows (default 3 s) of clean, consecutive ticks (no fault, no
-failed wire transaction, pitch off the end stops). In each window eq. (14) is integrated
+failed wire transaction, pitch off the end stops), each after a row whose voltages are
+known (they act for the input delay into the window). In each window eq. (14) is integrated
 by :func:`aero_rt.model.plant.derivatives` with classical RK4 at ``period / substeps`` from the
 recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp)
 and a fitted initial state ``(theta, psi, theta', psi')``. Beside eq. (14), two global

@@ -60,7 +60,9 @@ def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> Non
     fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
     flights, outs = [], []
     # one flight at a time: two real-time flights and two emulators on two cores at once
-    # put jitter into the records that the fit does not model (a singular fit, seen)
+    # put jitter and failed wire transactions into the records (a failed write records nan
+    # voltages: a window right after one made the fit singular before make_windows kept
+    # windows off them)
     for seed, record, seconds, fly_seed in ((1, fit_csv, 30.0, 0), (2, val_csv, 15.0, 2)):
         emu, pty = _emulate(seed)
         try:
