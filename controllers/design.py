@@ -9,6 +9,14 @@ forms ``K_f = K_d K_inf`` (step 6, eq. 9) and the simplified controller
 ``K~_f = P (.) K_f`` (step 7, eqs. 8 and 10) as one minimal, balanced SISO realisation
 per kept element, and discretises everything for the loop period.
 
+The plant the controllers are designed at (``[design] controller_plant``, see
+:class:`ControllerPlant`): ``[plant]`` (``plant``, the paper's Algorithm 1), Table 1
+(``table1``: the plant the weights of eq. 25 were chosen for), or ``auto``: Table 1 while
+Vinnicombe's nu-gap between Table 1's and ``[plant]``'s shaped plants is below the
+stability margin ``b`` of Table 1's simplified loop at every point (then Table 1's
+controllers stabilise ``[plant]``), else ``[plant]``. The equilibrium ``u_eq`` (eq. 19)
+stored per point, the checks and the run-time feedforward are always ``[plant]``'s.
+
 Sign convention: every controller stored or returned here is in NEGATIVE-FEEDBACK ERROR
 FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``), i.e.
 ``K = -K_d K_inf`` since ``K_inf`` is the LSDP's positive-feedback controller.
@@ -312,36 +320,30 @@ def _design(cfg: Config) -> BankDesign:
     thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
     weights = (dcfg.weights.pitch, dcfg.weights.yaw)
     setting = dcfg.controller_plant
+    flown = [plant_system(linearize(th, cfg.plant)) for th in thetas]  # [plant]'s, eq. (22)
     if setting == "plant" or cfg.plant == TABLE1:
         first, pairs, points = _points(thetas, cfg.plant, dcfg)
         where = ControllerPlant(setting, "plant", cfg.plant)
     else:  # Table 1's loop shape, kept while its guarantee covers [plant] (auto)
         first, pairs, points = _points(thetas, TABLE1, dcfg)
         Kd = weighting(weights, pairs)
-        shaped = [series(Kd, plant_system(linearize(th, cfg.plant))) for th in thetas]
-        gaps = tuple(nu_gap(p.shaped, g) for p, g in zip(points, shaped, strict=True))
+        gaps = tuple(nu_gap(p.shaped, series(Kd, g)) for p, g in zip(points, flown, strict=True))
         margins = tuple(stability_margin(p.shaped, p.shaped_simplified) for p in points)
-        covered = all(g < b for g, b in zip(gaps, margins, strict=True))
-        if setting == "table1" or covered:
+        if setting == "table1" or all(g < b for g, b in zip(gaps, margins, strict=True)):
             where = ControllerPlant(setting, "table1", TABLE1, gaps, margins)
         else:
             first, pairs, points = _points(thetas, cfg.plant, dcfg)
             where = ControllerPlant(setting, "plant", cfg.plant, gaps, margins)
     n = len(OUTPUT_NAMES)
-    # the controllers on [plant]'s models, the plant flown (the design models when
-    # the controllers were designed at [plant])
-    flown = [p.plant if where.used == "plant" else
-             plant_system(linearize(p.theta_eq, cfg.plant)) for p in points]
     Kd = weighting(weights, pairs)
-    checks = check_bank(
+    checks = check_bank(  # the controllers on [plant]'s models, the plant flown
         flown,
         [assemble(p.simplified_continuous, n, n) for p in points],
         [assemble(p.simplified, n, n) for p in points],
         [p.full_continuous for p in points],
         [p.full for p in points],
         dcfg.period_s,
-        shaped=[p.shaped if where.used == "plant" else series(Kd, g)
-                for p, g in zip(points, flown, strict=True)],
+        shaped=[series(Kd, g) for g in flown],
         shaped_simplified=[p.shaped_simplified for p in points],
     )
     return BankDesign(
