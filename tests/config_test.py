@@ -17,7 +17,8 @@ BAD_CONFIGS = [
         "unknown key",
         "[design]\nfoo = 1\n",
         "config key 'design.foo': unknown key in [design]; expected one of theta_eq_deg, "
-        "gamma_factor, period_s, discretisation, prewarp_rad_s, weights, method, lqri, pid",
+        "gamma_factor, period_s, discretisation, prewarp_rad_s, weights, controller_plant, "
+        "method, lqri, pid",
     ),
     (
         "unknown section",
