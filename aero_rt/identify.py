@@ -93,6 +93,11 @@ REQUIRED_COLUMNS: tuple[str, ...] = ("t_s", "theta", "psi", "v_pitch", "v_yaw")
 _MIN_EXCITATION_V = 0.05
 #: rows with the pitch within this of the end stops are not used (contact is not modelled)
 _STOP_MARGIN_RAD = math.radians(2.0)
+#: a write's timing is taken from the record within +-this fraction of the period (with
+#: the input delay's half period at most, every voltage still takes effect inside its own
+#: period, after its predecessor); a row further off has a voltage whose timing is not
+#: known, like a failed write
+_MAX_JITTER = 0.45
 
 
 class IdentError(AeroRtError):
@@ -114,6 +119,14 @@ class IdentRecord:
     counts_source: str
     period_s: float
     sidecar: dict[str, Any] | None = None
+    #: per row, when its write returned after the tick's deadline minus the record's
+    #: median (s): how much later (or earlier) than usual its voltage took effect; zero
+    #: when the ticks are not paced by the clock (lockstep) or the columns are missing
+    write_jitter: np.ndarray | None = None
+    #: per row, whether its voltages and when they took effect are known: not a write the
+    #: device did not acknowledge (``nan``), nor one more than a quarter period off the
+    #: record's usual timing
+    v_known: np.ndarray | None = None
 
     @property
     def quanta(self) -> tuple[float, float]:
@@ -204,6 +217,17 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
         ok &= np.concatenate([[True], np.diff(we) == 0])
     stop = math.radians(cfg.sim.pitch_limit_deg)
     ok &= np.abs(theta) < stop - _STOP_MARGIN_RAD
+    jitter = np.zeros(len(t))
+    known = np.all(np.isfinite(v), axis=1)
+    if "late_us" in col and "compute_us" in col and "period_us" in col:
+        per = c("period_us")[1:]
+        if len(per) and abs(float(np.median(per)) * 1e-6 - period) < 0.1 * period:
+            # paced by the clock: the write returned late_us + compute_us after the deadline
+            w = (c("late_us") + c("compute_us")) * 1e-6
+            jitter = w - float(np.median(w[np.isfinite(w)])) if np.any(np.isfinite(w)) else w
+            known &= np.abs(jitter) <= _MAX_JITTER * period  # nan: not known either
+            jitter = np.where(known, jitter, 0.0)
+    ok &= known
     # counts per revolution
     if counts_per_rev is not None:
         cpr, source = counts_per_rev, "given"
@@ -214,7 +238,8 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
         else:
             cpr = (int(cfg.sim.pitch_counts_per_rev), int(cfg.sim.yaw_counts_per_rev))
             source = "config [sim] (not detectable from the record)"
-    rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, read_sidecar(p))
+    rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, read_sidecar(p),
+                      jitter, known)
     _check_usable(rec, cfg, window_s)
     return rec
 
@@ -227,8 +252,8 @@ def _check_usable(rec: IdentRecord, cfg: Any, window_s: float) -> None:
         longest = _longest_run(rec)
         raise IdentError(
             f"{where}: too short: {longest * rec.period_s:.2f} s of consecutive usable ticks "
-            f"(no fault or wire error, pitch off the end stops); expected at least one "
-            f"{n_win * rec.period_s:g} s window (--window-s)")
+            f"(no fault or wire error, voltages known and on time, pitch off the end stops); "
+            f"expected at least one {n_win * rec.period_s:g} s window (--window-s)")
     lim = float(cfg.bank.voltage_limit)
     v = rec.v[usable]
     sat = np.abs(v) >= lim - 1e-6
@@ -270,8 +295,9 @@ def make_windows(records: Sequence[IdentRecord], window_s: float,
     A window also needs the voltage acting just before its first sample: with an input
     delay ``d > 0`` the previous row's voltage acts for the first ``d`` seconds
     (:func:`_simulate`). So a window starts only after a row at the previous tick whose
-    voltages are known: not at a record's first row, after a gap in the ticks, or after a
-    write the device did not acknowledge (``nan`` voltages, a failed wire transaction).
+    voltages are known (:attr:`IdentRecord.v_known`): not at a record's first row, after a
+    gap in the ticks, after a write the device did not acknowledge (``nan`` voltages, a
+    failed wire transaction) or one far off the record's usual timing.
 
     With ``max_windows``, that many windows spread evenly over all of them.
     """
@@ -281,7 +307,8 @@ def make_windows(records: Sequence[IdentRecord], window_s: float,
         step = np.concatenate([[False], np.diff(rec.tick) == 1])
         good = rec.ok & step
         # the row before is at the previous tick and its voltages are known
-        known_before = step & np.concatenate([[False], np.all(np.isfinite(rec.v[:-1]), axis=1)])
+        known = rec.v_known if rec.v_known is not None else np.all(np.isfinite(rec.v), axis=1)
+        known_before = step & np.concatenate([[False], known[:-1]])
         i, N = 0, len(rec.t)
         while i < N:
             if not (rec.ok[i] and known_before[i]):
@@ -368,13 +395,15 @@ def _steps(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n
 
 
 def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
-              substeps: int, delay: float = 0.0) -> np.ndarray:
+              substeps: int, delay: float | np.ndarray = 0.0) -> np.ndarray:
     """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.plant.derivatives`).
 
     ``v`` holds the voltages of rows ``-1 .. n-1`` (``n + 1`` rows: the row before the
-    window and the window's own). Row ``i``'s voltage acts from ``t_i + delay`` to
-    ``t_i+1 + delay`` (``|delay| < T``; 0: from the row's sample on, the zero-order hold of
-    the loop). Each part of a period is integrated in ``substeps`` steps (one for a part
+    window and the window's own). Row ``j``'s voltage acts from ``t_j + delay_j`` to
+    ``t_j+1 + delay_j+1``: ``delay`` is one number (``|delay| < T/2``; 0: from the row's
+    sample on, the zero-order hold of the loop) or one per row of ``v`` (``|delay_j| <
+    3 T/4``, the input delay plus the row's write timing, :attr:`IdentRecord.write_jitter`).
+    Each part of a period is integrated in ``substeps`` steps per period (one for a part
     shorter than a step). Returns ``(n, 2)`` ``(theta, psi)``, row 0 the initial state's.
     """
     n = len(v) - 1
@@ -382,22 +411,28 @@ def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
     state = [float(x) for x in x0]
     out[0, 0], out[0, 1] = state[0], state[1]
     vl = v.tolist()
+    d = (np.broadcast_to(np.asarray(delay, dtype=float), (n + 1,))).tolist()
     h = T / substeps
-    # within period i: [0, a) under voltage row i + k0, [a, T) under row i + k0 + 1
-    if delay >= 0.0:
-        a, k0 = delay, 0
-    else:
-        a, k0 = T + delay, 1
-    n1 = max(1, round(a / h)) if a > 1e-12 else 0
-    n2 = max(1, round((T - a) / h)) if T - a > 1e-12 else 0
     for i in range(n - 1):
+        # period i, from sample i (row i, index i + 1 of v) to sample i + 1: row i's voltage
+        # starts at d[i + 1] (after the sample if positive), row i + 1's at T + d[i + 2]
+        # when that is negative
+        a, b = d[i + 1], T + d[i + 2]
+        parts = []
+        if a > 0.0:
+            parts.append((a, i))
+        parts.append(((b if b < T else T) - (a if a > 0.0 else 0.0), i + 1))
+        if b < T:
+            parts.append((T - b, i + 2))
         ok = True
-        if n1:
-            vp, vy = vl[i + k0]
-            ok = _rk4(p, state, vp, vy, a / n1, n1)
-        if n2 and ok:
-            vp, vy = vl[i + k0 + 1]
-            ok = _rk4(p, state, vp, vy, (T - a) / n2, n2)
+        for length, k in parts:
+            if length <= 1e-12:
+                continue
+            m = max(1, round(length / h))
+            vp, vy = vl[k]
+            ok = _rk4(p, state, vp, vy, length / m, m)
+            if not ok:
+                break
         if not ok:
             out[i + 1:] = 1e3  # diverged: a large, finite residual
             return out
@@ -542,7 +577,10 @@ class _Problem:
         for w, s in zip(self.windows, x0, strict=True):
             rec = self.records[w.record]
             v = rec.v[w.start - 1: w.start + w.n]  # known before the window (make_windows)
-            out.append(_simulate(p, s, v, rec.period_s, self.substeps, delay))
+            dj: float | np.ndarray = delay
+            if rec.write_jitter is not None:
+                dj = delay + rec.write_jitter[w.start - 1: w.start + w.n]
+            out.append(_simulate(p, s, v, rec.period_s, self.substeps, dj))
         return out
 
     def residuals(self, x: np.ndarray) -> np.ndarray:

@@ -502,3 +502,59 @@ def test_a_window_never_starts_after_a_write_the_device_did_not_acknowledge(
     val = ident.validate(record, fit.values, CFG, delay_s=fit.delay_s,
                          pitch_offset=fit.pitch_offset)
     assert max(max(w.pitch_counts, w.yaw_counts) for w in val) < 0.35
+
+
+class _JitteredSim(_DelayedOffsetSim):
+    """A lockstep sim whose voltages take effect a different time after each read: row
+    ``i``'s write ``delays_s[i]`` after its sample (the loop writes once before row 0)."""
+
+    def __init__(self, *args: Any, delays_s: np.ndarray, **kw: Any) -> None:
+        super().__init__(*args, delay_s=0.0, offset_rad=0.0, **kw)
+        self.delays_s, self.row = delays_s, -1
+
+    def _read(self) -> Any:
+        if self._next_v is not None and not self._fresh:  # a write takes effect now
+            self.delay_s = float(self.delays_s[max(self.row, 0)])
+            self.row += 1
+        return super()._read()
+
+
+def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """A clock-paced record says when each write returned (``late_us + compute_us`` after
+    the deadline); a write late by milliseconds at a voltage step moves the yaw by counts
+    (measured over the emulator on a loaded machine: ``ml2/Jy0`` 8 % off, residuals
+    doubled). Here the sim applies each write 0.5-6 ms after its read and the record's
+    columns say so, as a real-time loop's would; the fit uses them."""
+    scales = {"Kpp": 0.9, "m": 1.1}
+    rng = np.random.default_rng(5)
+    delays = 0.0005 + rng.choice([0.0, 0.0055], size=2000, p=[0.9, 0.1])  # 10 % slow writes
+    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
+    drv = _JitteredSim(CFG, realtime=False, seed=5, scales=scales, delays_s=delays)
+    path = tmp_path / "j.csv"
+    with CsvRecorder(path) as rec:
+        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=5), 24.0),
+                              IdentProfile(seed=5), CFG, 20.0, recorder=rec).clean
+    header, rows = _columns(path)
+    col = {h: j for j, h in enumerate(header)}
+    paced = []
+    for i, r in enumerate(rows):  # the columns a clock-paced loop writes
+        r[col["late_us"]] = "5.0"
+        r[col["compute_us"]] = str(1e6 * delays[i] - 5.0)
+        r[col["period_us"]] = "0" if i == 0 else "20000"
+        paced.append([float(x) for x in r])
+    record = ident.load_record(_write(tmp_path / "paced.csv", header, paced), CFG,
+                               counts_per_rev=(4096, 8192))
+    assert record.write_jitter is not None
+    assert np.allclose(record.write_jitter[: len(paced)], delays[: len(paced)] - 0.0005)
+    fit = ident.fit([record], CFG, max_windows=4)
+    print(f"delay {fit.delay_s * 1e3:.3f} ms, residual {fit.rms_counts()}")
+    assert abs(fit.delay_s - 0.0005) < 3 * fit.delay_stderr_s + 1e-5
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    assert max(fit.rms_counts()) < 0.35  # the quantisation floor: the timing is modelled
+    # the same record without its timing (a lockstep record's host times): the slow
+    # writes are not modelled and the residual shows them
+    grid = ident.load_record(path, CFG, counts_per_rev=(4096, 8192))
+    assert grid.write_jitter is not None and not np.any(grid.write_jitter)
+    plain = ident.fit([grid], CFG, max_windows=4)
+    assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
