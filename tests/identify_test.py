@@ -474,8 +474,8 @@ def test_a_window_never_starts_after_a_write_the_device_did_not_acknowledge(
     scales = {"Kpp": 0.9, "m": 1.1}
     delay = 0.0004  # the pseudo-terminal's order of magnitude
     bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
-    drv = _DelayedOffsetSim(CFG, realtime=False, seed=3, scales=scales, delay_s=delay,
-                            offset_rad=0.0)
+    drv = _DelayedOffsetSim.from_context(driver_context(CFG, seed=3), realtime=False,
+                                         scales=scales, delay_s=delay, offset_rad=0.0)
     path = tmp_path / "w.csv"
     with CsvRecorder(path) as rec:
         assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=3), 24.0),
@@ -530,7 +530,8 @@ def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
     rng = np.random.default_rng(5)
     delays = 0.0005 + rng.choice([0.0, 0.0055], size=2000, p=[0.9, 0.1])  # 10 % slow writes
     bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
-    drv = _JitteredSim(CFG, realtime=False, seed=5, scales=scales, delays_s=delays)
+    drv = _JitteredSim.from_context(driver_context(CFG, seed=5), realtime=False, scales=scales,
+                                    delays_s=delays)
     path = tmp_path / "j.csv"
     with CsvRecorder(path) as rec:
         assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=5), 24.0),
