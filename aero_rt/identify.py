@@ -204,7 +204,7 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     def c(name: str) -> np.ndarray:
         return data[:, col[name]]
 
-    period = float(cfg.loop.period_s)
+    period = float(cfg.period_s)
     t = c("t_s")
     tick = c("tick").astype(np.int64) if "tick" in col else np.round(t / period).astype(np.int64)
     theta, psi = c("theta"), c("psi")

@@ -58,7 +58,7 @@ def main() -> None:
     from drivers.sim import SimDriver
 
     cfg = load_config()
-    T = cfg.loop.period_s
+    T = cfg.period_s
     nominal = load_bank(ensure_bank(cfg), expected_period_s=T)
 
     def bank_for(plant: Any, controller_plant: str) -> Any:
