@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -401,6 +402,10 @@ class ControlServer:
     curve_dir : str or Path, optional
         A directory made by ``aero-rt keys``: enables CURVE; only clients whose public key
         is in ``curve_dir/authorized_clients`` may connect. Required off loopback.
+    serve_every_s : float
+        Wall time between two polls that look at the socket; 0: every :meth:`poll`. A
+        lockstep run, whose ticks come tens of microseconds apart, looks every millisecond
+        (:data:`aero_rt.loop.LOCKSTEP_SERVE_S`).
     context : zmq.Context, optional
         Defaults to the process-wide instance.
 
@@ -428,8 +433,13 @@ class ControlServer:
         max_per_poll: int = 8,
         *,
         curve_dir: str | Path | None = None,
+        serve_every_s: float = 0.0,
         context: zmq.Context[Any] | None = None,
     ) -> None:
+        if not (math.isfinite(serve_every_s) and 0.0 <= serve_every_s <= 1.0):
+            raise ControlError(f"control serve_every_s: expected 0 to 1 s, got {serve_every_s!r}")
+        self._serve_ns = int(serve_every_s * 1e9)
+        self._next_serve_ns = 0
         if max_per_poll < 1:
             raise ControlError(
                 f"control max_per_poll: expected an integer >= 1, got {max_per_poll}"
@@ -511,6 +521,11 @@ class ControlServer:
         sock = self._sock
         if sock is None:
             return 0
+        if self._serve_ns:
+            now = time.monotonic_ns()
+            if now < self._next_serve_ns:
+                return 0
+            self._next_serve_ns = now + self._serve_ns
         n = 0
         while n < self.max_per_poll and int(sock.getsockopt(_EVENTS)) & _POLLIN:
             try:

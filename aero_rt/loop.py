@@ -72,6 +72,7 @@ from drivers.base import Disturbance, DriverContext
 from drivers.errors import DriverError
 
 __all__ = [
+    "LOCKSTEP_SERVE_S",
     "Clock",
     "ControlLoop",
     "LoopResult",
@@ -82,6 +83,13 @@ __all__ = [
     "driver_context",
     "timing_stats",
 ]
+
+
+#: Wall time between two services of the telemetry and control sockets in a lockstep run
+#: (:class:`aero_rt.telemetry.Publisher`'s and :class:`aero_rt.control.ControlServer`'s
+#: ``serve_every_s``): its ticks come some 20 us apart, and serving the sockets on every
+#: one cost about a sixth of the tick. Every tick is still queued for every subscriber.
+LOCKSTEP_SERVE_S = 0.001
 
 
 class Clock(Protocol):

@@ -365,6 +365,12 @@ class Publisher:
     handshake_s : float
         A connection that has not finished the ZeroMQ handshake within this long is
         closed (counted in :attr:`bad_peers`): idle connections cannot hold descriptors.
+    serve_every_s : float
+        Wall time between two services of the sockets (accepting connections, reading
+        subscriptions, handing queued messages to the kernel); 0: on every
+        :meth:`publish`. A lockstep run, whose ticks come tens of microseconds apart, serves
+        every millisecond (:data:`aero_rt.loop.LOCKSTEP_SERVE_S`): every tick is still
+        queued, in order, for every subscriber, and the queues move in bursts.
     context : zmq.Context, optional
         Unused (the stream needs no ZeroMQ context); accepted for compatibility.
 
@@ -400,9 +406,11 @@ class Publisher:
     -----
     Real-time safe in the ros2_control sense: :meth:`publish` does a bounded amount of
     non-blocking socket work (one ``poll``, at most 8 accepts, one read per readable
-    subscriber, one ``sendmsg`` per subscriber with something queued) and returns ``False``
-    instead of waiting. Queued messages move to the kernel on each call, so the loop's
-    tick drives the stream; :meth:`flush` does the same between ticks.
+    subscriber, per subscriber with something queued one ``sendmsg`` of up to 64 messages,
+    repeated while the kernel takes them all: at most ``sndhwm / 64``) and returns
+    ``False`` instead of waiting. Queued messages move to the kernel on each call (each
+    ``serve_every_s``), so the loop's tick drives the stream; :meth:`flush` does the same
+    between ticks.
     """
 
     def __init__(
@@ -414,8 +422,13 @@ class Publisher:
         max_subscribers: int = 32,
         sndbuf_bytes: int = 65536,
         handshake_s: float = _HANDSHAKE_S,
+        serve_every_s: float = 0.0,
         context: zmq.Context[Any] | None = None,
     ) -> None:
+        if not (math.isfinite(serve_every_s) and 0.0 <= serve_every_s <= 1.0):
+            raise StreamError(f"telemetry serve_every_s: expected 0 to 1 s, got {serve_every_s!r}")
+        self._serve_ns = int(serve_every_s * 1e9)
+        self._next_serve_ns = 0
         if isinstance(sndhwm, bool) or not isinstance(sndhwm, int) or not 1 <= sndhwm <= 100_000:
             raise StreamError(
                 f"telemetry sndhwm: expected an integer >= 1 and <= 100000, got {sndhwm!r}"
@@ -536,20 +549,32 @@ class Publisher:
         """
         if self._listener is None:
             return False
-        self._service()
+        serve = self._due()
+        if serve:
+            self._service()
         hwm = self.sndhwm
         if all(len(p.queue) >= hwm for p in self._peers.values() if self._wants(p)):
             # nobody to take it (no subscriber, or every queue full): counted as sent and as
             # dropped (or unheard) by _queue, but not encoded, a lockstep run's main cost
             self.sent += 1
-            return self._queue(b"", self.topic)
+            return self._queue(b"", self.topic, serve)
         try:
             data = self._topic_frame + _frame(self._packer.pack(encode_payload(row, extra)), False)
         except (TypeError, ValueError, OverflowError):
             self._packer.reset()
             return False
         self.sent += 1
-        return self._queue(data, self.topic)
+        return self._queue(data, self.topic, serve)
+
+    def _due(self) -> bool:
+        """Whether the sockets are to be served now (:attr:`serve_every_s`)."""
+        if not self._serve_ns:
+            return True
+        now = time.monotonic_ns()
+        if now < self._next_serve_ns:
+            return False
+        self._next_serve_ns = now + self._serve_ns
+        return True
 
     def publish_event(self, payload: Mapping[str, Any]) -> bool:
         """Send one event (:func:`aero_rt.events.encode_event`) on :data:`EVENT_TOPIC`,
@@ -576,7 +601,7 @@ class Publisher:
         self.events_sent += 1
         return self._queue(data, EVENT_TOPIC)
 
-    def _queue(self, data: bytes, topic: bytes) -> bool:
+    def _queue(self, data: bytes, topic: bytes, flush: bool = True) -> bool:
         ok = True
         anyone = False
         for peer in self._peers.values():
@@ -591,7 +616,8 @@ class Publisher:
                 peer.queue.append(data)
         if not anyone and topic == self.topic:
             self.no_subscriber += 1
-        self._flush_all()
+        if flush:
+            self._flush_all()
         return ok
 
     def flush(self) -> None:
@@ -758,10 +784,12 @@ class Publisher:
 
     def _flush_all(self) -> None:
         for peer in list(self._peers.values()):
-            if peer.queue:
-                self._flush(peer)
+            while peer.queue and self._flush(peer):
+                pass
 
-    def _flush(self, peer: _Peer) -> None:
+    def _flush(self, peer: _Peer) -> bool:
+        """One ``sendmsg`` of up to :data:`_MAX_IOV` queued messages; True when the kernel
+        took all of them (more may follow at once: at most ``sndhwm / _MAX_IOV`` calls)."""
         q = peer.queue
         bufs = [memoryview(q[0])[peer.head_sent :]]
         for i in range(1, min(len(q), _MAX_IOV)):
@@ -769,10 +797,11 @@ class Publisher:
         try:
             n = peer.sock.sendmsg(bufs)
         except (BlockingIOError, InterruptedError):
-            return
+            return False
         except OSError:
             self._gone(peer)
-            return
+            return False
+        whole = n == sum(len(b) for b in bufs)
         peer.out_bytes += n
         n += peer.head_sent
         while q and n >= len(q[0]):
@@ -780,6 +809,7 @@ class Publisher:
             q.popleft()
             peer.ends.append(peer.out_bytes - n)
         peer.head_sent = n
+        return whole
 
     def _unacked(self, peer: _Peer) -> int:
         """Messages in the kernel the subscriber's side has not acknowledged yet."""

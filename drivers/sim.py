@@ -12,7 +12,11 @@ Integration
 -----------
 Fixed-step classical Runge-Kutta (RK4) on the state ``(theta, psi, theta_dot, psi_dot)``
 through :func:`aero_rt.model.plant.rk4_fn` (eq. 14 in the four stages of one scalar function,
-constants bound once, no arrays and no calls in the inner loop).
+constants bound once, no arrays and no calls in the inner loop). ``[sim] kernel`` picks
+the code: numba's compilation of that function (``compiled``: the same floats, about a sixth
+of the time), the Python function itself, or ``auto``: compiled in lockstep when numba is
+installed (the ``fast`` extra), Python in real time (the clock sets the pace there, and the
+compiled kernel adds about 0.5 s of start-up). :meth:`describe` says which flies.
 The loop period ``T`` is split into ``substeps`` equal steps (default 4: 5 ms at 50 Hz).
 The input is held constant between writes (zero-order hold, as the amplifier does). Steps
 are cut at every disturbance start and end, so a torque pulse delivers exactly
@@ -90,7 +94,7 @@ from dataclasses import fields
 from typing import Any, Self
 
 from aero_rt.model.config import BankConfig, ConfigError, LoopConfig, RigConfig, SimConfig
-from aero_rt.model.plant import PlantParams, rk4_fn
+from aero_rt.model.plant import ModelError, PlantParams, rk4_fn, rk4_kernel
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
@@ -206,9 +210,17 @@ class SimDriver(AeroDriver):
         #: the factors on ``[plant]`` that this device flies (empty: the design plant)
         self.scales: dict[str, float] = factors
         self.params: PlantParams = (plant if plant is not None else PlantParams()).scaled(**factors)
-        self._rk4 = rk4_fn(self.params)  # eq. (14) in RK4, the constants bound
         self.period_s = float(period_s)
         self.realtime = bool(realtime)
+        # auto: compiled in lockstep, where the simulator sets the pace; in real time the
+        # clock does, and the Python kernel spares the compiler's start-up (about 0.5 s)
+        kernel = "python" if sim.kernel == "auto" and self.realtime else sim.kernel
+        try:  # eq. (14) in RK4, the constants bound
+            self._rk4 = rk4_fn(self.params, kernel)
+        except ModelError as exc:
+            raise ConfigError(f"sim.kernel: {exc}") from None
+        #: the RK4 kernel flying: "compiled" (numba) or "python"
+        self.kernel = rk4_kernel(kernel)[1]
         self.lockstep = not self.realtime
         self.seed = int(sim.seed if seed is None else seed)
         self.noise_std = math.radians(sim.noise_std_deg if noise_std_deg is None else noise_std_deg)
@@ -429,7 +441,8 @@ class SimDriver(AeroDriver):
         clock = "real time" if self.realtime else "lockstep"
         return (
             f"sim://?seed={self.seed}&realtime={int(self.realtime)} ({clock}, RK4 "
-            f"{self.substeps} x {1e3 * self.period_s / self.substeps:g} ms per period)"
+            f"{self.substeps} x {1e3 * self.period_s / self.substeps:g} ms per period, "
+            f"{self.kernel})"
         )
 
     # ------------------------------------------------------------------ hooks
@@ -579,3 +592,6 @@ class SimDriver(AeroDriver):
                 self._ve_y, a_half, a_full, tau_p, tau_y, self.pitch_limit, self.restitution)
         except (ValueError, OverflowError):  # the state overflowed: it reads as NaN
             self._th = self._psi = self._thd = self._psd = math.nan
+        else:  # the compiled kernel does not raise: the same NaN state
+            if not math.isfinite(self._th + self._psi + self._thd + self._psd):
+                self._th = self._psi = self._thd = self._psd = math.nan

@@ -229,6 +229,30 @@ def test_poll_serves_at_most_max_per_poll_and_the_rest_on_later_polls() -> None:
     assert server.poll() == 0
 
 
+def test_serve_every_s_looks_at_the_socket_only_when_due() -> None:
+    """A lockstep run's cadence: polls between two services return 0 at once, the request
+    waits (not lost) and the first poll after the interval serves it."""
+    handler = Handler()
+    with ControlServer("tcp://127.0.0.1:0", handler, serve_every_s=0.2) as server:
+        client = _dealer(server.last_endpoint)
+        assert server.poll() == 0  # the first poll is due: nothing there yet
+        t0 = time.monotonic()
+        client.send(msgpack.packb({"cmd": "status"}))
+        time.sleep(0.05)  # the request has arrived, but the next service is not due
+        polls = 0
+        while time.monotonic() - t0 < 0.15:
+            polls += 1
+            assert server.poll() == 0
+        assert handler.calls == [] and polls > 10
+        while time.monotonic() - t0 < 0.25:
+            time.sleep(0.01)
+        assert server.poll() == 1 and handler.calls == [{"cmd": "status"}]
+        assert client.poll(1000) and msgpack.unpackb(client.recv())["ok"] is True
+        client.close()
+    with pytest.raises(ControlError, match=r"serve_every_s: expected 0 to 1 s, got -1"):
+        ControlServer("tcp://127.0.0.1:0", handler, serve_every_s=-1)
+
+
 def test_idle_poll_returns_zero_without_waiting() -> None:
     with ControlServer("tcp://127.0.0.1:0", Handler()) as server:
         t0 = time.perf_counter()

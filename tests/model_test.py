@@ -25,6 +25,8 @@ from aero_rt.model.plant import (
     jacobian,
     linearize,
     rk4_fn,
+    rk4_kernel,
+    rk4_steps,
 )
 
 P = PlantParams()
@@ -206,12 +208,17 @@ def _rk4_reference(p: PlantParams, x: list[float], n: int, h: float, c: tuple[fl
     return th, psi, thd, psd, vp, vy
 
 
+@pytest.mark.parametrize("kernel", ["python", "compiled"])
 @pytest.mark.parametrize("lag", [False, True])
-def test_fused_rk4_is_rk4_over_eq14_bit_for_bit(lag: bool) -> None:
+def test_fused_rk4_is_rk4_over_eq14_bit_for_bit(lag: bool, kernel: str) -> None:
     """:func:`rk4_fn` inlines eq. (14) in its stages: the same floats as RK4 over
-    :func:`derivatives_fn`, with and without the motor lag, torques and an end stop."""
+    :func:`derivatives_fn`, with and without the motor lag, torques and an end stop; the
+    Python kernel and numba's compilation of it alike."""
+    if kernel == "compiled":
+        pytest.importorskip("numba")
     p = P.scaled(m=1.1, By=0.9)
-    integrate = rk4_fn(p)
+    integrate = rk4_fn(p, kernel)
+    assert rk4_kernel(kernel)[1] == kernel
     rng = np.random.default_rng(7)
     for _ in range(200):
         x = [float(rng.uniform(-1.0, 1.0)), float(rng.uniform(-5, 5)),
@@ -223,3 +230,22 @@ def test_fused_rk4_is_rk4_over_eq14_bit_for_bit(lag: bool) -> None:
         tau = (float(rng.uniform(-3, 3)), float(rng.uniform(-1, 1)))
         got = integrate(*x, 4, 0.005, *c, *v, *a, *tau, 1.0, 0.3)
         assert got == _rk4_reference(p, x, 4, 0.005, c, v, a, tau, 1.0, 0.3)
+
+
+def test_rk4_kernel_choice_is_checked_in_one_line() -> None:
+    with pytest.raises(ModelError, match=r"RK4 kernel 'numba': expected one of auto, python, "
+                                         r"compiled"):
+        rk4_kernel("numba")
+    assert rk4_kernel("python") == (rk4_steps, "python")
+
+
+def test_compiled_kernel_without_numba_is_refused_in_one_line(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where numba is missing, ``auto`` falls back to Python and ``compiled`` says why."""
+    import aero_rt.model.plant as plant
+
+    monkeypatch.setattr(plant, "_COMPILED", [(None, "numba is not installed")])
+    assert rk4_kernel("auto") == (rk4_steps, "python")
+    with pytest.raises(ModelError, match=r"^RK4 kernel 'compiled': numba is not installed; "
+                                         r"expected numba installed"):
+        rk4_kernel("compiled")

@@ -164,6 +164,36 @@ def test_publish_does_not_block_on_a_full_queue_timed_side_by_side() -> None:
     assert max(t_full) < 0.05 * PERIOD_S * 1e9
 
 
+def test_serve_every_s_queues_every_tick_and_hands_them_over_in_bursts() -> None:
+    """A lockstep run's cadence: between two services each tick is queued, in order, and
+    nothing moves to the kernel; the first publish after the interval hands over all."""
+    with Publisher("tcp://127.0.0.1:0", serve_every_s=0.3) as pub:
+        sub = _raw_sub(pub.last_endpoint)
+        deadline = time.monotonic() + 5.0
+        while pub.subscribers == 0 and time.monotonic() < deadline:
+            pub.publish(_row(-1))  # due after each interval: the handshake arrives at one
+            time.sleep(0.01)
+        while sub.poll(50):
+            sub.recv_multipart()
+        time.sleep(0.35)
+        assert pub.publish(_row(0))  # due: served and flushed
+        t0 = time.monotonic()
+        for k in range(1, 100):
+            assert pub.publish(_row(k))
+        assert time.monotonic() - t0 < 0.2  # (else the check below proves nothing)
+        got = [msgpack.unpackb(sub.recv_multipart()[1])["tick"] for _ in range(1)
+               if sub.poll(100)]
+        assert got == [0] and not sub.poll(50)  # 1-99 queued, not yet handed over
+        time.sleep(0.3)
+        pub.publish(_row(100))
+        while sub.poll(200):
+            got.append(msgpack.unpackb(sub.recv_multipart()[1])["tick"])
+        sub.close()
+    assert got == list(range(101)) and pub.drops == 0
+    with pytest.raises(StreamError, match=r"serve_every_s: expected 0 to 1 s, got 2"):
+        Publisher("tcp://127.0.0.1:0", serve_every_s=2)
+
+
 def test_a_subscriber_that_vanishes_changes_nothing_for_the_publisher() -> None:
     with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
         sub = _raw_sub(pub.last_endpoint)

@@ -348,7 +348,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.loop import MonotonicClock, build_loop, driver_context
+    from aero_rt.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
     from aero_rt.model.plant import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
@@ -385,14 +385,17 @@ def run(args: argparse.Namespace) -> int:
                 from aero_rt.control import ControlServer
                 from aero_rt.telemetry import Publisher
 
-                publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm)
+                every = LOCKSTEP_SERVE_S if driver.lockstep else 0.0  # real time: every tick
+                publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm,
+                                      serve_every_s=every)
                 resources.append(publisher)
 
                 def serve(handler: Any) -> Any:
                     server = ControlServer(args.control or cfg.telemetry.control_endpoint,
                                            handler,
                                            max_per_poll=cfg.telemetry.max_requests_per_tick,
-                                           curve_dir=cfg.telemetry.curve_dir or None)
+                                           curve_dir=cfg.telemetry.curve_dir or None,
+                                           serve_every_s=every)
                     resources.append(server)
                     return server
 

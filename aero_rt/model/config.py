@@ -264,6 +264,9 @@ class SimConfig:
     noise_std_deg: float = spec(0.0, ge=0.0, doc="sensor noise standard deviation, deg")
     motor_tau_s: float = spec(0.0, ge=0.0, doc="first-order motor lag time constant, s (0: off)")
     substeps: int = spec(4, ge=1, le=1000, doc="RK4 integration steps per loop period")
+    kernel: str = spec("auto", choices=("auto", "python", "compiled"),
+                       doc="the RK4 code: compiled by numba when it is installed (auto), "
+                           "Python, or compiled (an error without numba); the same floats")
     stop_restitution: float = spec(0.0, ge=0.0, le=1.0, doc="end-stop bounce (0: velocity killed)")
     seed: int = spec(0, ge=0)
     scale: PlantScale = spec(default_factory=PlantScale,

@@ -14,11 +14,13 @@ The paper's eq. (14) is used with two sign corrections, both derived from the La
   (``dT/dtheta`` moved to the right-hand side), as in Quanser's own 2-DOF helicopter model.
   It vanishes at every equilibrium, so eqs. (19), (22) and Table 2 are unaffected.
 
-This module imports numpy only.
+This module imports numpy only (and numba, if installed, when a compiled RK4 kernel is
+asked for: :func:`rk4_kernel`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -27,6 +29,7 @@ import numpy as np
 
 __all__ = [
     "PITCH_RANGE_RAD",
+    "RK4_KERNELS",
     "LinearModel",
     "ModelError",
     "PlantParams",
@@ -37,6 +40,8 @@ __all__ = [
     "jacobian",
     "linearize",
     "rk4_fn",
+    "rk4_kernel",
+    "rk4_steps",
 ]
 
 #: Mechanical pitch range of the paper's rig, eq. (20): -60 deg <= theta_eq <= 60 deg.
@@ -148,12 +153,90 @@ def derivatives_fn(p: PlantParams) -> Callable[..., tuple[float, float]]:
 RK4Result = tuple[float, float, float, float, float, float]
 
 
-def rk4_fn(p: PlantParams) -> Callable[..., RK4Result]:
-    """Classical RK4 on eq. (14) for the plant ``p``, fused into one scalar function.
+def rk4_fn(p: PlantParams, kernel: str = "auto") -> Callable[..., RK4Result]:
+    """Classical RK4 on eq. (14) for the plant ``p``: :func:`rk4_steps` with the plant's
+    constants bound.
 
     ``integrate(th, psi, thd, psd, n, h, cp, cy, vp, vy, a_half, a_full, tau_p, tau_y,
     lim, rest)`` takes ``n`` steps of ``h`` seconds from the state ``(th, psi, thd, psd)``
-    and returns :data:`RK4Result`. The inputs are held over the steps: the commanded
+    and returns :data:`RK4Result` (the arguments as in :func:`rk4_steps`). ``kernel``
+    picks the implementation (:func:`rk4_kernel`): the same floats either way.
+    """
+    kpp, kpy, kyp, kyy = p.Kpp, p.Kpy, p.Kyp, p.Kyy
+    ml2 = p.m * p.l * p.l
+    return functools.partial(rk4_kernel(kernel)[0], kpp, kpy, kyp, kyy, p.Bp, p.By, p.Jy,
+                             ml2, p.m * p.g * p.l, p.Jp + ml2)
+
+
+#: :func:`rk4_kernel`'s choices: ``auto`` (compiled when numba is installed and compiles
+#: here, else Python), ``python``, ``compiled`` (an error without numba).
+RK4_KERNELS = ("auto", "python", "compiled")
+
+
+def rk4_kernel(kernel: str = "auto") -> tuple[Callable[..., RK4Result], str]:
+    """The implementation of :func:`rk4_steps` for ``kernel`` (:data:`RK4_KERNELS`), and
+    what it is: ``"compiled"`` (numba's ``njit`` of the same source, compiled once per
+    machine and cached on disk) or ``"python"``.
+
+    The compiled kernel gives the same floats as the Python one (no fast-math: every
+    operation in the source's order, the same libm ``sin``/``cos``; tests/model_test.py
+    checks it bit for bit) and takes about a sixth of its time.
+
+    Raises
+    ------
+    ModelError
+        ``kernel`` is not one of :data:`RK4_KERNELS`, or is ``"compiled"`` and numba is
+        not installed or cannot compile here.
+    """
+    if kernel not in RK4_KERNELS:
+        raise ModelError(f"RK4 kernel {kernel!r}: expected one of {', '.join(RK4_KERNELS)}")
+    if kernel != "python":
+        compiled, why = _compiled_rk4()
+        if compiled is not None:
+            return compiled, "compiled"
+        if kernel == "compiled":
+            raise ModelError(f"RK4 kernel 'compiled': {why}; expected numba installed "
+                             "(pip install 'aero-rt[fast]') or kernel 'auto' / 'python'")
+    return rk4_steps, "python"
+
+
+_COMPILED: list[tuple[Callable[..., RK4Result] | None, str]] = []
+
+
+def _compiled_rk4() -> tuple[Callable[..., RK4Result] | None, str]:
+    """numba's compilation of :func:`rk4_steps` (once per process), or ``None`` and why."""
+    if not _COMPILED:
+        try:
+            import numba
+        except ImportError:
+            _COMPILED.append((None, "numba is not installed"))
+            return _COMPILED[0]
+        args = (1.0,) * 14 + (1,) + (0.0,) * 11  # one call compiles (or loads the cache)
+        for cache in (True, False):  # no writable cache directory: compile every process
+            try:
+                fn = numba.njit(cache=cache)(rk4_steps)
+                fn(*args)
+            except Exception as exc:  # numba's errors have no common base
+                why = f"numba cannot compile it ({type(exc).__name__}: {exc})"
+                continue
+            _COMPILED.append((fn, "compiled"))
+            break
+        else:
+            _COMPILED.append((None, why))
+    return _COMPILED[0]
+
+
+def rk4_steps(kpp: float, kpy: float, kyp: float, kyy: float, bp: float, by: float,
+              jy: float, ml2: float, mgl: float, jtp: float, th: float, psi: float,
+              thd: float, psd: float, n: int, h: float, cp: float, cy: float, vp: float,
+              vy: float, a_half: float, a_full: float, tau_p: float, tau_y: float,
+              lim: float, rest: float) -> RK4Result:
+    """Classical RK4 on eq. (14), fused into one scalar function.
+
+    The plant's constants come first (``K_pp, K_py, K_yp, K_yy, B_p, B_y, J_y``, ``m l^2``,
+    ``m g l``, ``J_p + m l^2``); :func:`rk4_fn` binds them. Then ``n`` steps of ``h``
+    seconds from the state ``(th, psi, thd, psd)``; the result is :data:`RK4Result`. The
+    inputs are held over the steps: the commanded
     voltages ``(cp, cy)`` reach the motors through a first-order lag whose exact solution,
     ``v(t) = c + (v0 - c) exp(-t / tau)``, is evaluated at each stage time (``a_half =
     exp(-h / 2 tau)``, ``a_full = a_half**2``; without a lag ``vp = cp``, ``vy = cy``);
@@ -167,73 +250,63 @@ def rk4_fn(p: PlantParams) -> Callable[..., RK4Result]:
     stage), so a step gives the same floats as RK4 over :func:`derivatives_fn`
     (tests/model_test.py checks it bit for bit). Fused, because this is the simulated
     device's inner loop (16 stages a period): no call, no tuple per stage. A state that
-    overflows raises ``OverflowError`` or ``ValueError`` (from ``math.cos``).
+    overflows raises ``OverflowError`` or ``ValueError`` (from ``math.cos``) in Python;
+    compiled, it gives NaN or infinity, which the simulator reads the same way.
     """
-    kpp, kpy, kyp, kyy = p.Kpp, p.Kpy, p.Kyp, p.Kyy
-    bp, by, jy = p.Bp, p.By, p.Jy
-    ml2 = p.m * p.l * p.l
-    mgl = p.m * p.g * p.l
-    jtp = p.Jp + ml2
     sin, cos = math.sin, math.cos
-
-    def integrate(th: float, psi: float, thd: float, psd: float, n: int, h: float,
-                  cp: float, cy: float, vp: float, vy: float, a_half: float, a_full: float,
-                  tau_p: float, tau_y: float, lim: float, rest: float) -> RK4Result:
-        hh = 0.5 * h
-        h6 = h / 6.0
-        lag = vp != cp or vy != cy  # else the motor voltages are the commanded ones throughout
-        # the voltage terms of eq. (14) at the stage times (all the same without a lag)
-        up1 = up2 = up4 = kpp * vp + kpy * vy
-        uy1 = uy2 = uy4 = kyp * vp + kyy * vy
-        for _ in range(n):
-            if lag:
-                vp_m = cp + (vp - cp) * a_half
-                vy_m = cy + (vy - cy) * a_half
-                vp = cp + (vp - cp) * a_full
-                vy = cy + (vy - cy) * a_full
-                up2, uy2 = kpp * vp_m + kpy * vy_m, kyp * vp_m + kyy * vy_m
-                up4, uy4 = kpp * vp + kpy * vy, kyp * vp + kyy * vy
-            c = cos(th)  # stage 1, at the step's start
-            msc = ml2 * sin(th) * c
-            a1 = (up1 - mgl * c - bp * thd - msc * psd * psd + tau_p) / jtp
-            b1 = (uy1 - by * psd + 2.0 * msc * psd * thd + tau_y) / (jy + ml2 * c * c)
-            thd2 = thd + hh * a1
-            psd2 = psd + hh * b1
-            x = th + hh * thd
-            c = cos(x)  # stage 2, half a step along stage 1
-            msc = ml2 * sin(x) * c
-            a2 = (up2 - mgl * c - bp * thd2 - msc * psd2 * psd2 + tau_p) / jtp
-            b2 = (uy2 - by * psd2 + 2.0 * msc * psd2 * thd2 + tau_y) / (jy + ml2 * c * c)
-            thd3 = thd + hh * a2
-            psd3 = psd + hh * b2
-            x = th + hh * thd2
-            c = cos(x)  # stage 3, half a step along stage 2
-            msc = ml2 * sin(x) * c
-            a3 = (up2 - mgl * c - bp * thd3 - msc * psd3 * psd3 + tau_p) / jtp
-            b3 = (uy2 - by * psd3 + 2.0 * msc * psd3 * thd3 + tau_y) / (jy + ml2 * c * c)
-            thd4 = thd + h * a3
-            psd4 = psd + h * b3
-            x = th + h * thd3
-            c = cos(x)  # stage 4, a whole step along stage 3
-            msc = ml2 * sin(x) * c
-            a4 = (up4 - mgl * c - bp * thd4 - msc * psd4 * psd4 + tau_p) / jtp
-            b4 = (uy4 - by * psd4 + 2.0 * msc * psd4 * thd4 + tau_y) / (jy + ml2 * c * c)
-            th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
-            psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
-            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-            psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-            up1, uy1 = up4, uy4
-            if th > lim:
-                th = lim
-                if thd > 0.0:
-                    thd = -rest * thd
-            elif th < -lim:
-                th = -lim
-                if thd < 0.0:
-                    thd = -rest * thd
-        return th, psi, thd, psd, vp, vy
-
-    return integrate
+    hh = 0.5 * h
+    h6 = h / 6.0
+    lag = vp != cp or vy != cy  # else the motor voltages are the commanded ones throughout
+    # the voltage terms of eq. (14) at the stage times (all the same without a lag)
+    up1 = up2 = up4 = kpp * vp + kpy * vy
+    uy1 = uy2 = uy4 = kyp * vp + kyy * vy
+    for _ in range(n):
+        if lag:
+            vp_m = cp + (vp - cp) * a_half
+            vy_m = cy + (vy - cy) * a_half
+            vp = cp + (vp - cp) * a_full
+            vy = cy + (vy - cy) * a_full
+            up2, uy2 = kpp * vp_m + kpy * vy_m, kyp * vp_m + kyy * vy_m
+            up4, uy4 = kpp * vp + kpy * vy, kyp * vp + kyy * vy
+        c = cos(th)  # stage 1, at the step's start
+        msc = ml2 * sin(th) * c
+        a1 = (up1 - mgl * c - bp * thd - msc * psd * psd + tau_p) / jtp
+        b1 = (uy1 - by * psd + 2.0 * msc * psd * thd + tau_y) / (jy + ml2 * c * c)
+        thd2 = thd + hh * a1
+        psd2 = psd + hh * b1
+        x = th + hh * thd
+        c = cos(x)  # stage 2, half a step along stage 1
+        msc = ml2 * sin(x) * c
+        a2 = (up2 - mgl * c - bp * thd2 - msc * psd2 * psd2 + tau_p) / jtp
+        b2 = (uy2 - by * psd2 + 2.0 * msc * psd2 * thd2 + tau_y) / (jy + ml2 * c * c)
+        thd3 = thd + hh * a2
+        psd3 = psd + hh * b2
+        x = th + hh * thd2
+        c = cos(x)  # stage 3, half a step along stage 2
+        msc = ml2 * sin(x) * c
+        a3 = (up2 - mgl * c - bp * thd3 - msc * psd3 * psd3 + tau_p) / jtp
+        b3 = (uy2 - by * psd3 + 2.0 * msc * psd3 * thd3 + tau_y) / (jy + ml2 * c * c)
+        thd4 = thd + h * a3
+        psd4 = psd + h * b3
+        x = th + h * thd3
+        c = cos(x)  # stage 4, a whole step along stage 3
+        msc = ml2 * sin(x) * c
+        a4 = (up4 - mgl * c - bp * thd4 - msc * psd4 * psd4 + tau_p) / jtp
+        b4 = (uy4 - by * psd4 + 2.0 * msc * psd4 * thd4 + tau_y) / (jy + ml2 * c * c)
+        th += h6 * (thd + 2.0 * (thd2 + thd3) + thd4)
+        psi += h6 * (psd + 2.0 * (psd2 + psd3) + psd4)
+        thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        psd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        up1, uy1 = up4, uy4
+        if th > lim:
+            th = lim
+            if thd > 0.0:
+                thd = -rest * thd
+        elif th < -lim:
+            th = -lim
+            if thd < 0.0:
+                thd = -rest * thd
+    return th, psi, thd, psd, vp, vy
 
 
 def dynamics(
