@@ -598,32 +598,35 @@ class ControlLoop:
     def _wait(self, i: int, k: int) -> tuple[int, int, int]:
         """Wait for deadline ``k`` (skipping whole periods that already passed): ``(k,
         deadline, wake)`` in monotonic ns; lateness and skips go into row ``i``."""
-        T, clock = self.period_ns, self.clock
+        T, clock, c = self.period_ns, self.clock, self._cols
+        if self.lockstep:  # no grid: the device sets the pace, never late (0 in the row)
+            wake = clock.now_ns()
+            c["tick"][i] = k
+            c["period_us"][i] = (wake - self._prev_wake) * 1e-3 if i else 0.0
+            self._prev_wake = wake
+            self._streak = 0
+            return k, wake, wake
         deadline = self._t0 + k * T
         missed = 0
         late_tick = False
-        if self.lockstep:
-            wake = deadline = clock.now_ns()  # no grid: the device sets the pace
+        now = clock.now_ns()
+        if now > deadline:
+            late_tick = True  # the previous tick ran into this period
         else:
+            clock.sleep_until_ns(deadline)
             now = clock.now_ns()
-            if now > deadline:
-                late_tick = True  # the previous tick ran into this period
-            else:
-                clock.sleep_until_ns(deadline)
-                now = clock.now_ns()
-            if now - deadline >= T:
-                missed = (now - deadline) // T
-                k += missed
-                deadline += missed * T
-                late_tick = True
-            wake = now
+        if now - deadline >= T:
+            missed = (now - deadline) // T
+            k += missed
+            deadline += missed * T
+            late_tick = True
+        wake = now
         if late_tick:
             self.late_ticks += 1
             self.missed += missed
             self._streak += missed + 1
         else:
             self._streak = 0
-        c = self._cols
         c["tick"][i] = k
         c["late_us"][i] = (wake - deadline) * 1e-3
         c["period_us"][i] = (wake - self._prev_wake) * 1e-3 if i else 0.0

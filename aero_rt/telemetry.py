@@ -552,6 +552,10 @@ class Publisher:
         serve = self._due()
         if serve:
             self._service()
+        elif not self._peers:  # between services, nobody connected: counted, not encoded
+            self.sent += 1
+            self.no_subscriber += 1
+            return True
         hwm = self.sndhwm
         if all(len(p.queue) >= hwm for p in self._peers.values() if self._wants(p)):
             # nobody to take it (no subscriber, or every queue full): counted as sent and as

@@ -795,12 +795,12 @@ class SwitchedBank:
         self.fault = 0
         y1 = float(y[1])
         v, w, n = self._v, self._w, self._n
-        w_in = self._in
-        w_in[0] = e0
-        w_in[1] = e1
-        w_in[2] = y0
-        w_in[3] = y1
         if self.scheduler.update(t_s, y0):
+            w_in = self._in  # [e; y] of this tick, for the transfer
+            w_in[0] = e0
+            w_in[1] = e1
+            w_in[2] = y0
+            w_in[3] = y1
             self._switch(self.i_s, self.scheduler.i_s)
         a = self.i_s - 1
         h = n + 2 * a                      # C x of the active controller, from the last product
@@ -824,9 +824,9 @@ class SwitchedBank:
         v[k + 6] = 1.0
         head = self._head[id(w)]
         sat = (u0 == lim or u0 == -lim) + 2 * (u1 == lim or u1 == -lim)
-        np.dot(self._M[a][sat], v, out=head)
+        self._M[a][sat].dot(v, out=head)  # the method: np.dot's dispatch costs 0.2 us
         self._v, self._w = w, v
-        size = float(np.dot(head, head))
+        size = float(head.dot(head))
         if not (math.isfinite(size) and size < STATE_LIMIT_V * STATE_LIMIT_V):
             self.fault = FAULT_STATE
             out[:] = 0.0

@@ -154,6 +154,12 @@ class Scheduler:
         self.boundaries = region_boundaries(theta_eq)
         self.hysteresis = float(hysteresis)
         self.dwell_s = float(dwell_s)
+        # each region widened by the hysteresis on its inner sides, as plain floats: the
+        # band select_index keeps the active controller in (the tick's common case)
+        b = [float(x) for x in self.boundaries]
+        self._bands = [(b[i - 2] - self.hysteresis if i >= 2 else -math.inf,
+                        b[i - 1] + self.hysteresis if i <= len(b) else math.inf)
+                       for i in range(1, len(b) + 2)]
         self.i_s = 1
         self.switch_count = 0
         self._t_switch = -math.inf
@@ -170,7 +176,8 @@ class Scheduler:
 
         A non-finite ``theta`` keeps the active controller.
         """
-        if not math.isfinite(theta):
+        lo, hi = self._bands[self.i_s - 1]
+        if lo < theta <= hi or not math.isfinite(theta):  # select_index keeps I_s
             return False
         new = select_index(self.i_s, theta, self.boundaries, self.hysteresis)
         if new == self.i_s or t_s - self._t_switch < self.dwell_s:
