@@ -360,8 +360,9 @@ class AeroDriver(ABC):
         lim = self.voltage_limit
         vp = v_pitch if math.isfinite(v_pitch) else 0.0
         vy = v_yaw if math.isfinite(v_yaw) else 0.0
-        cp = min(max(vp, -lim), lim)
-        cy = min(max(vy, -lim), lim)
+        # min(max(v, -lim), lim), by comparisons (the builtins cost 0.4 us a tick)
+        cp = vp if -lim <= vp <= lim else (lim if vp > lim else -lim)
+        cy = vy if -lim <= vy <= lim else (lim if vy > lim else -lim)
         self._clamped = cp != v_pitch or cy != v_yaw
         instead = self._write(cp, cy)
         if instead is not None:  # not acknowledged: report what the device holds

@@ -574,7 +574,9 @@ class SimDriver(AeroDriver):
         """
         if span <= 0.0:
             return
-        n = max(1, math.ceil(span / self._h_max - 1e-9))
+        n = math.ceil(span / self._h_max - 1e-9)
+        if n < 1:
+            n = 1
         tau_p, tau_y = self._tau_p, self._tau_y
         self._imp_p += tau_p * span
         self._imp_y += tau_y * span

@@ -8,6 +8,7 @@ under a second; the whole file runs in a few seconds.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 import math
@@ -221,6 +222,57 @@ def test_bumpless_with_yaw_held_is_bounded_by_the_encoder(
     assert 10.0 * on.at_switch_v <= off.at_switch_v
     assert on.at_switch_v <= 1.5 * on.elsewhere_v
     assert q_on.at_switch_v <= 2.0 * count_v
+
+
+def _switch_bumps(cfg: Config, bank: dict[str, Any], profile: Any, duration: float,
+                  monkeypatch: pytest.MonkeyPatch, **opts: Any) -> list[float]:
+    """The voltage each switch itself adds: at every switching tick, the larger of the
+    two motors' ``|u(k) - u_stay(k)|``, where ``u_stay(k)`` is what the bank would have
+    commanded at that tick, from the same state and measurement, had it kept the outgoing
+    controller (a copy of the bank taken just before the tick, its switching held off)."""
+    from controllers.bank import SwitchedBank
+
+    bumps: list[float] = []
+    step = SwitchedBank.step
+
+    def watched(self: SwitchedBank, t_s: float, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        before = copy.deepcopy(self)
+        u = step(self, t_s, y, r)
+        if self.switched:
+            before.scheduler.update = lambda t_s, theta: False  # the outgoing controller
+            u_stay = step(before, t_s, y, r)
+            assert not before.switched
+            bumps.append(float(np.max(np.abs(u - u_stay))))
+        return u
+
+    with monkeypatch.context() as m:
+        m.setattr(SwitchedBank, "step", watched)
+        _cut(simulate(_with_bank(cfg, **opts), bank, profile, duration, seed=1,
+                      theta0=math.radians(-30.0)), duration)
+    return bumps
+
+
+def test_the_switch_itself_adds_ten_times_less_with_bumpless_on_the_aero_encoders(
+    cfg: Config, bank: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The yaw-held square wave of the test above, on the AERO's own encoders: the part
+    of the switching tick's voltage that the switch adds (against the outgoing controller
+    kept for that tick, same state, same measurement), with bumpless transfer on and off.
+
+    This is the hand-over's own contribution: the switching-tick step of the test above
+    is this plus the outgoing controller's own tick-to-tick step, which on these encoders
+    is a pitch count through ``D_pp`` (0.31-0.38 V) whatever the hand-over does.
+    Measured when written: bumpless on, at most 1e-14 V over 8 switches (the transfer
+    matches the outgoing controller's output at the switching tick, to rounding); off,
+    up to 2.611 V.
+    """
+    profile = HeldYawSquare(30.0, 60.0)
+    on = _switch_bumps(cfg, bank, profile, 40.0, monkeypatch)
+    off = _switch_bumps(cfg, bank, profile, 40.0, monkeypatch, bumpless=False)
+    print(f"yaw held, AERO encoders: the switch adds at most {max(on):.2e} V with bumpless "
+          f"on ({len(on)} switches), {max(off):.3f} V off ({len(off)} switches)")
+    assert len(on) >= 7 and len(off) >= 7
+    assert 10.0 * max(on) <= max(off)
 
 
 def _largest_pitch_feedthrough(cfg: Config, bank: dict[str, Any]) -> float:
