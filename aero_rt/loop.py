@@ -146,7 +146,10 @@ class Bank(Protocol):
 
     def reset(self, y: np.ndarray, r: np.ndarray) -> None: ...
 
-    def step(self, t_s: float, y: np.ndarray, r: np.ndarray) -> np.ndarray: ...
+    def step(self, t_s: float, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """The volts ``(V_mp, V_my)`` as a ``(2,)`` float array; ``y``, ``r`` are ``(2,)``
+        float arrays (rad)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -727,8 +730,7 @@ class ControlLoop:
         """The bank's volts; in a ramp-down the controller fades out (its output scaled
         linearly to 0 V), so that a stop during a saturated climb does not hold the
         climb's voltage (a frozen 24 V carried the nose past the soft limit)."""
-        u = self.bank.step(self.t_s, self.y, self.r)
-        vp, vy = float(u[0]), float(u[1])
+        vp, vy = self.bank.step(self.t_s, self.y, self.r).tolist()  # plain floats
         if self._mode == _RAMP:
             frac = self._ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
             vp, vy = vp * frac, vy * frac

@@ -784,16 +784,15 @@ class SwitchedBank:
         if self.fault & FAULT_STATE:
             out[:] = 0.0
             return out
-        y0 = float(y[0])
-        r0 = float(r[0])
+        y0, y1 = y.tolist()  # plain floats, in one call
+        r0, r1 = r.tolist()
         e0 = r0 - y0
-        e1 = float(r[1]) - float(y[1])
+        e1 = r1 - y1
         if not (math.isfinite(e0) and math.isfinite(e1)):
             self.fault = FAULT_MEASUREMENT
             out[:] = 0.0
             return out
         self.fault = 0
-        y1 = float(y[1])
         v, w, n = self._v, self._w, self._n
         if self.scheduler.update(t_s, y0):
             w_in = self._in  # [e; y] of this tick, for the transfer
