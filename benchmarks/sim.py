@@ -3,8 +3,8 @@
 Target (issue 3): at least 500x faster than real time, i.e. 60 s in under 0.12 s, with the
 integrator's default settings (RK4, 4 substeps per 20 ms period). The figure is reported,
 never asserted. Also printed: where a tick's time goes (the RK4 steps with eq. 14 in their
-stages, :func:`aero_rt.model.plant.rk4_fn`; the driver's read/write), and the cost of the
-options.
+stages, :func:`aero_rt.model.plant.rk4_fn`, compiled by numba when it is installed; the
+driver's read/write), and the cost of the options (the Python kernel among them).
 
 Run: ``python -m benchmarks.sim``.
 """
@@ -16,7 +16,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from aero_rt.model.plant import equilibrium
+from aero_rt.model.plant import equilibrium, rk4_fn, rk4_kernel
 from drivers.base import Disturbance
 from drivers.registry import open_driver
 from drivers.sim import SimDriver
@@ -29,11 +29,15 @@ TARGET_FACTOR = 500.0
 URL = "sim://?realtime=0&theta0_deg=-57.29577951308232"
 
 
-def run_lockstep(options: str = "", **context: object) -> tuple[float, int]:
+def run_lockstep(options: str = "", kernel: str | None = None,
+                 **context: object) -> tuple[float, int]:
     """Fly ``SIM_SECONDS`` lockstep from the paper's point 1 (-1 rad) under its u_eq plus
-    a 1 Hz wiggle; extra URL ``options`` (``&key=value...``). Returns (seconds, ticks)."""
+    a 1 Hz wiggle; extra URL ``options`` (``&key=value...``); ``kernel`` replaces the RK4
+    kernel ``[sim] kernel`` chose. Returns (seconds, ticks)."""
     d = open_driver(f"{URL}{options}", **context)
     assert isinstance(d, SimDriver)
+    if kernel is not None:
+        d._rk4 = rk4_fn(d.params, kernel)
     n = round(SIM_SECONDS / d.period_s)
     u_eq = equilibrium(-1.0, d.params)[1]
     vp0, vy0 = float(u_eq[0]), float(u_eq[1])
@@ -68,7 +72,7 @@ def main() -> None:
     best, median = _best_and_median(lambda: run_lockstep()[0], repeats)
     _, ticks = run_lockstep()
     print(f"lockstep {URL}, {SIM_SECONDS:g} s simulated at 50 Hz ({ticks} ticks), "
-          f"RK4 4 substeps, best/median of {repeats}:")
+          f"RK4 4 substeps, {rk4_kernel()[1]} kernel, best/median of {repeats}:")
     print(f"  wall time      {best * 1e3:8.1f} ms / {median * 1e3:.1f} ms")
     print(f"  per tick       {best / ticks * 1e6:8.1f} us / {median / ticks * 1e6:.1f} us")
     verdict = "met" if SIM_SECONDS / median >= TARGET_FACTOR else "NOT met"
@@ -84,6 +88,7 @@ def main() -> None:
 
     print("options (median of 5, real-time x):")
     variants: list[tuple[str, str, dict[str, object]]] = [
+        ("the Python RK4 kernel", "", {"kernel": "python"}),
         ("noise_deg=0.05", "&noise_deg=0.05", {}),
         ("lag_s=0.01", "&lag_s=0.01", {}),
         ("substeps=8", "&substeps=8", {}),
@@ -93,7 +98,7 @@ def main() -> None:
     for name, opts, ctx in variants:
 
         def one(o: str = opts, c: dict[str, object] = ctx) -> float:
-            return run_lockstep(o, **c)[0]
+            return run_lockstep(o, **c)[0]  # type: ignore[arg-type]
 
         _, med = _best_and_median(one, 5)
         print(f"  {name:30s} {SIM_SECONDS / med:6.0f}x  ({med / ticks * 1e6:.1f} us/tick)")
