@@ -18,7 +18,8 @@ import pytest
 from aero_rt.commands.bench import cyclictest, format_table
 
 KEYS = {"source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
-        "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses"}
+        "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses",
+        "late_ticks", "skipped"}
 
 
 def _hog_pids() -> list[int]:
@@ -60,11 +61,14 @@ def test_bench_runs_idle_and_loaded_and_writes_json(env: dict[str, str], tmp_pat
     for r in loops:
         # 0.6 s is 30 deadlines: each ran (a sample) or was skipped (a loaded machine may)
         assert r["samples"] + r["skipped"] == 30 and r["clean"] is True
+        # a miss (a wake-up a period or more late) skips at least one period and is late
+        assert r["misses"] <= r["skipped"] and r["misses"] <= r["late_ticks"]
+        assert (r["misses"] > 0) == (r["skipped"] > 0)
         assert r["late_median_us"] <= r["late_p99_us"] <= r["late_p999_us"] <= r["late_max_us"]
     if shutil.which("cyclictest"):
         assert [r["load"] for r in rows if r["source"] == "cyclictest"] == ["idle", "hog"]
     assert "late med (us)" in out.stdout and "compute med (us)" in out.stdout
-    assert "missed periods" in out.stdout and 'key: "late"' in out.stdout
+    assert "misses" in out.stdout and "late ticks" in out.stdout and 'key: "late"' in out.stdout
     # progress on stderr: a line per configuration as it starts, with elapsed/total
     jobs = len(rows)
     progress = [ln for ln in out.stderr.splitlines() if ln.startswith("bench: [")]
@@ -111,4 +115,4 @@ def test_table_has_one_line_per_row_and_aligned_columns() -> None:
     lines = format_table(rows).splitlines()
     assert len(lines) == 4
     assert len({len(line) for line in lines}) == 1
-    assert "1.5" in lines[2] and lines[3].split()[-2] == "-"
+    assert "1.5" in lines[2] and lines[3].split()[-4] == "-"  # cyclictest: no compute

@@ -9,8 +9,9 @@ bench itself at normal priority, bounded: each hog ends by itself after the
 configuration's duration plus 5 s and is killed by PID when the configuration ends.
 
 Figures (microseconds): wake-up lateness behind the deadline (median, p99, p99.9,
-max), compute time from wake-up to the write returning (median, p99), and misses (late
-ticks and skipped periods; for cyclictest, samples later than one period). The target
+max), compute time from wake-up to the write returning (median, p99), and misses: wake-ups
+at least one period behind their deadline, the same rule for the loop and for cyclictest
+(beside them the loop's late ticks and skipped periods). The target
 for this machine kind: under SCHED_FIFO the loop's p99 lateness within 2x of
 cyclictest's p99, and no missed deadline over 10 minutes with a two-core CPU hog.
 """
@@ -162,7 +163,9 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         "late_max_us": st.late_max_us,
         "compute_median_us": st.compute_median_us,
         "compute_p99_us": st.compute_p99_us,
-        "misses": st.late_ticks,
+        # cyclictest's rule: a wake-up at least one period behind its deadline
+        "misses": int(np.count_nonzero(res.records["missed"] > 0)),
+        "late_ticks": st.late_ticks,
         "skipped": st.missed,
         "clean": res.clean,
         "reason": res.reason,
@@ -237,6 +240,7 @@ def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) ->
         "compute_median_us": None,
         "compute_p99_us": None,
         "misses": int(counts[period_us:].sum()) + overflows,
+        "late_ticks": None,
         "skipped": None,
     }
 
@@ -255,15 +259,21 @@ def _fmt(v: Any) -> str:
 #: Printed under the table.
 TABLE_KEY = ('key: "late" is the wake-up lateness behind each deadline, "compute" the time '
              'from wake-up to the write, "med" the median; ticks are the samples taken; '
-             'missed periods are the deadlines skipped (cyclictest: samples later than one '
-             'period); "-": not measured (cyclictest has no compute time)')
+             'misses are the wake-ups at least one period behind their deadline, the same '
+             'rule for the loop and for cyclictest (one VM stall is one miss for each); the '
+             "loop's late ticks are those whose deadline had passed before it came to wait "
+             '(a miss, or a tick that ran into the next period by any amount), skipped the '
+             'periods it left out (a 20 ms stall at 1 kHz skips 19); "-": not measured '
+             '(cyclictest has no compute time nor grid)')
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     cols = ("source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
-            "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses")
+            "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses",
+            "late_ticks", "skipped")
     heads = ("source", "policy", "load", "spin (us)", "ticks", "late med (us)", "p99 (us)",
-             "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "missed periods")
+             "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "misses",
+             "late ticks", "skipped")
     table = [heads] + [tuple(_fmt(r.get(c)) for c in cols) for r in rows]
     widths = [max(len(row[j]) for row in table) for j in range(len(heads))]
     lines = ["  ".join(cell.rjust(w) if j >= 4 else cell.ljust(w)
@@ -285,7 +295,9 @@ def _ratios(rows: list[dict[str, Any]]) -> list[str]:
             ratio = mine["late_p99_us"] / ref[0]["late_p99_us"]
             out.append(f"SCHED_FIFO, {load}, spin {mine['spin_us']} us: loop p99 / cyclictest "
                        f"p99 = {mine['late_p99_us']:.1f} / {ref[0]['late_p99_us']:.0f} us = "
-                       f"{ratio:.3g} (target <= 2); loop misses {mine['misses']}")
+                       f"{ratio:.3g} (target <= 2); misses {mine['misses']} against "
+                       f"cyclictest's {ref[0]['misses']} (late ticks {mine['late_ticks']}, "
+                       f"skipped periods {mine['skipped']})")
     return out
 
 
