@@ -72,6 +72,8 @@ from drivers.base import Disturbance, DriverContext
 from drivers.errors import DriverError
 
 __all__ = [
+    "FLUSH_S",
+    "LOCKSTEP_FLUSH_S",
     "LOCKSTEP_SERVE_S",
     "Clock",
     "ControlLoop",
@@ -90,6 +92,13 @@ __all__ = [
 #: ``serve_every_s``): its ticks come some 20 us apart, and serving the sockets on every
 #: one cost about a sixth of the tick. Every tick is still queued for every subscriber.
 LOCKSTEP_SERVE_S = 0.001
+
+
+#: Run time between two hand-overs of the new record rows to the recorder in real time
+#: (at 1 kHz 20 rows, some 80 us of formatting: a second's rows at once, about 4 ms, made
+#: the loop skip 3-5 periods every second), and in lockstep (no deadline to keep).
+FLUSH_S = 0.02
+LOCKSTEP_FLUSH_S = 1.0
 
 
 class Clock(Protocol):
@@ -301,7 +310,7 @@ class ControlLoop:
         disturbances: Sequence[Disturbance] = (),
         status: Callable[[ControlLoop], None] | None = None,
         status_every_s: float = 0.25,
-        flush_every_s: float = 1.0,
+        flush_every_s: float | None = None,
         rt_policy: str = "none",
         freeze_gc: bool = True,
         fork_undisturbed: bool = False,
@@ -326,10 +335,12 @@ class ControlLoop:
         self.recorder = recorder
         self.status = status
         self.status_every = max(1, round(status_every_s / period_s))
-        self.flush_every = max(1, round(flush_every_s / period_s))
         self.rt_policy = rt_policy
         self.freeze_gc = freeze_gc
         self.lockstep = bool(getattr(driver, "lockstep", False))
+        if flush_every_s is None:
+            flush_every_s = LOCKSTEP_FLUSH_S if self.lockstep else FLUSH_S
+        self.flush_every = max(1, round(flush_every_s / period_s))
         self._pending = sorted(
             (d for d in disturbances), key=lambda d: (d.t_s if d.t_s is not None else 0.0)
         )

@@ -80,6 +80,26 @@ def test_bench_runs_idle_and_loaded_and_writes_json(env: dict[str, str], tmp_pat
     assert set(_hog_pids()) - before == set()  # the bench killed its own load
 
 
+@pytest.mark.realtime
+@pytest.mark.skipif(shutil.which("cyclictest") is None, reason="cyclictest (rt-tests) missing")
+def test_together_runs_cyclictest_over_the_loops_own_window(env: dict[str, str],
+                                                            tmp_path: Path) -> None:
+    """``--together``: one configuration, two rows, cyclictest timed beside the loop (it
+    starts when the child says its loop starts, so that its window is the loop's)."""
+    out_json = tmp_path / "bench.json"
+    out = subprocess.run(
+        [sys.executable, "-m", "aero_rt", "bench", "--duration", "1", "--policies", "none",
+         "--loads", "idle", "--together", "--json", str(out_json)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out_json.read_text())["rows"]
+    assert [r["source"] for r in rows] == ["aero-rt loop", "cyclictest"]
+    assert all(r["together"] for r in rows) and rows[1]["samples"] == 50
+    assert rows[0]["samples"] + rows[0]["skipped"] == 50
+    assert "bench: 1 configurations in " in out.stderr
+
+
 def test_bad_options_are_one_line_errors(env: dict[str, str]) -> None:
     for args, msg in (
         (["--loads", "idle,storm"], "--loads 'idle,storm': expected"),

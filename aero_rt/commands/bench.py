@@ -19,6 +19,7 @@ cyclictest's p99, and no missed deadline over 10 minutes with a two-core CPU hog
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -27,6 +28,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -58,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin", choices=("both", "config", "off"), default="both",
                    help="under fifo/deadline, run the loop with loop.spin_us, without, or both "
                    "(default both: cyclictest never spins)")
+    p.add_argument("--together", action="store_true",
+                   help="run cyclictest at the same time as each loop configuration, so that "
+                        "one VM stall hits both (default: one after the other)")
     p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
 
@@ -149,6 +154,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
                 rt, spin = apply_loop_policy(cfg, _policy_request(policy))
                 if spin_us >= 0 and rt.realtime:
                     spin = spin_us
+            print(_STARTING, file=sys.stderr, flush=True)  # for --together's cyclictest
             res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
     st = res.timing()
     return {
@@ -172,20 +178,64 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     }
 
 
-def _loop_row(policy: str, duration_s: float, args: argparse.Namespace,
-              spin_us: int) -> dict[str, Any]:
+#: What a loop child prints on stderr as its timed loop starts.
+_STARTING = "bench: child: loop starting"
+
+
+def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us: int,
+              on_start: Callable[[], None] | None = None) -> dict[str, Any]:
+    """The loop's row, from a child process; ``on_start`` is called as its timed loop
+    starts (after its imports, the bank and the policy)."""
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
            str(duration_s), "--child-spin", str(spin_us)]
     if args.config:
         cmd += ["--config", args.config]
     if args.rate_hz is not None:
         cmd += ["--rate-hz", repr(args.rate_hz)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 120)
-    if out.returncode != 0:
-        lines = (out.stderr or out.stdout).strip().splitlines()
-        raise AeroRtError(f"bench {policy}: child failed: {lines[-1] if lines else out.returncode}")
-    row: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as child:
+        assert child.stderr is not None and child.stdout is not None
+        err = []
+        for line in child.stderr:  # until the loop starts (or the child ends)
+            if line.strip() == _STARTING:
+                if on_start is not None:
+                    on_start()
+                break
+            err.append(line)
+        try:
+            stdout, rest = child.communicate(timeout=duration_s + 120)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            raise AeroRtError(f"bench {policy}: child did not finish within "
+                              f"{duration_s + 120:g} s") from None
+        if child.returncode != 0:
+            lines = ("".join(err) + rest or stdout).strip().splitlines()
+            raise AeroRtError(f"bench {policy}: child failed: "
+                              f"{lines[-1] if lines else child.returncode}")
+    row: dict[str, Any] = json.loads(stdout.strip().splitlines()[-1])
     return row
+
+
+def _run_job(kind: str, policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
+             priority: int) -> list[dict[str, Any]]:
+    """One configuration's rows: the loop, cyclictest, or (``loop+cyclictest``) both at
+    once, cyclictest in a thread beside the loop's child (its row marked ``together``)."""
+    if kind == "loop":
+        return [_loop_row(policy, args.duration, args, spin_us)]
+    if kind == "cyclictest":
+        return [cyclictest(policy, args.duration, period_us, priority)]
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        started: list[concurrent.futures.Future[dict[str, Any]]] = []
+
+        def start() -> None:  # cyclictest over the loop's own timed window
+            started.append(pool.submit(cyclictest, policy, args.duration, period_us, priority))
+
+        mine = _loop_row(policy, args.duration, args, spin_us, on_start=start)
+        if not started:
+            raise AeroRtError(f"bench {policy}: the loop child never said it started")
+        ref = started[0].result()
+    mine["together"] = ref["together"] = True
+    return [mine, ref]
 
 
 # --------------------------------------------------------------------------- cyclictest
@@ -284,20 +334,29 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 def _ratios(rows: list[dict[str, Any]]) -> list[str]:
+    """The SCHED_FIFO loop rows against cyclictest: the row run beside each (``--together``),
+    else the load's cyclictest row."""
     out = []
-    for load in ("idle", "hog"):
-        ref = [r for r in rows if r["source"] == "cyclictest" and r["policy"] == "fifo"
-               and r["load"] == load]
-        for mine in rows:
-            if not (mine["source"] == "aero-rt loop" and mine["policy"] == "fifo"
-                    and mine["load"] == load and ref and ref[0]["late_p99_us"]):
+    for i, mine in enumerate(rows):
+        if not (mine["source"] == "aero-rt loop" and mine["policy"] == "fifo"):
+            continue
+        load = mine["load"]
+        if mine.get("together"):
+            ref, when = rows[i + 1], "at the same time"
+        else:
+            refs = [r for r in rows if r["source"] == "cyclictest" and r["policy"] == "fifo"
+                    and r["load"] == load]
+            if not refs:
                 continue
-            ratio = mine["late_p99_us"] / ref[0]["late_p99_us"]
-            out.append(f"SCHED_FIFO, {load}, spin {mine['spin_us']} us: loop p99 / cyclictest "
-                       f"p99 = {mine['late_p99_us']:.1f} / {ref[0]['late_p99_us']:.0f} us = "
-                       f"{ratio:.3g} (target <= 2); misses {mine['misses']} against "
-                       f"cyclictest's {ref[0]['misses']} (late ticks {mine['late_ticks']}, "
-                       f"skipped periods {mine['skipped']})")
+            ref, when = refs[0], "one after the other"
+        if not ref["late_p99_us"]:
+            continue
+        ratio = mine["late_p99_us"] / ref["late_p99_us"]
+        out.append(f"SCHED_FIFO, {load}, spin {mine['spin_us']} us ({when}): loop p99 / "
+                   f"cyclictest p99 = {mine['late_p99_us']:.1f} / {ref['late_p99_us']:.0f} us "
+                   f"= {ratio:.3g} (target <= 2); misses {mine['misses']} against "
+                   f"cyclictest's {ref['misses']} (late ticks {mine['late_ticks']}, skipped "
+                   f"periods {mine['skipped']})")
     return out
 
 
@@ -376,9 +435,10 @@ def run(args: argparse.Namespace) -> int:
             spins = [-1]  # the config's spin (used only under a real-time policy)
             if pol in ("fifo", "deadline") and cfg.loop.spin_us:
                 spins = {"both": [-1, 0], "config": [-1], "off": [0]}[args.spin]
-            jobs = [("loop", pol, sp) for sp in spins]
-            if use_ct and pol != "deadline":  # cyclictest has no SCHED_DEADLINE mode
-                jobs.append(("cyclictest", pol, 0))
+            beside = use_ct and args.together and pol != "deadline"
+            jobs = [("loop+cyclictest" if beside else "loop", pol, sp) for sp in spins]
+            if use_ct and not args.together and pol != "deadline":
+                jobs.append(("cyclictest", pol, 0))  # (cyclictest has no SCHED_DEADLINE mode)
             plan += [(load, job) for job in jobs]
     progress = _Progress(len(plan), args.duration)
     for load, (kind, p, sp) in plan:
@@ -388,17 +448,15 @@ def run(args: argparse.Namespace) -> int:
         hogs = _start_hogs(args.hogs, args.duration + 30) if load == "hog" else []
         try:
             time.sleep(0.2 if hogs else 0.0)
-            if kind == "loop":
-                row = _loop_row(p, args.duration, args, sp)
-            else:
-                row = cyclictest(p, args.duration, period_us, cfg.loop.rt_priority)
+            done = _run_job(kind, p, sp, args, period_us, cfg.loop.rt_priority)
         finally:
             _stop_hogs(hogs)
-        row["load"] = load
-        rows.append(row)
-        print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
-              f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
-              f"misses {row['misses']}", flush=True)
+        for row in done:
+            row["load"] = load
+            rows.append(row)
+            print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
+                  f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
+                  f"misses {row['misses']}", flush=True)
     progress.done()
     print()
     print(format_table(rows))
