@@ -100,6 +100,23 @@ def test_together_runs_cyclictest_over_the_loops_own_window(env: dict[str, str],
     assert "bench: 1 configurations in " in out.stderr
 
 
+def test_halves_merge_by_their_histograms() -> None:
+    """``--together``'s two halves (the CPUs swapped) make one row: counts summed, the
+    quantiles those of the summed histogram (not an average of the halves')."""
+    from aero_rt.commands.bench import _merge
+
+    a = {"source": "cyclictest", "samples": 100, "late_max_us": 50.0, "misses": 1,
+         "late_ticks": None, "skipped": None, "compute_median_us": None,
+         "compute_p99_us": None, "hist": {"10": 99}, "overflows": 1, "cpu": 0}
+    b = {**a, "late_max_us": 30.0, "misses": 0, "hist": {"20": 100}, "overflows": 0,
+         "cpu": 1}
+    m = _merge([a, b], 1000)
+    assert m["samples"] == 200 and m["misses"] == 1 and m["late_max_us"] == 50.0
+    assert m["late_median_us"] == 20.0  # 99 of 200 at 10 us: the 100th is at 20
+    assert m["late_p99_us"] == 20.0 and m["late_p999_us"] == 100_000.0  # the overflow
+    assert m["hist"] == {"10": 99, "20": 100} and m["cpu"] == "0+1"
+
+
 def test_bad_options_are_one_line_errors(env: dict[str, str]) -> None:
     for args, msg in (
         (["--loads", "idle,storm"], "--loads 'idle,storm': expected"),

@@ -65,6 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "one VM stall hits both (default: one after the other)")
     p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
+    p.add_argument("--child-cpu", type=int, default=-1, help=argparse.SUPPRESS)
 
 
 # --------------------------------------------------------------------------- policies
@@ -120,6 +121,8 @@ def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
 def _child(policy: str, duration_s: float, args: argparse.Namespace,
            spin_us: int) -> dict[str, Any]:
     """One configuration, in this (child) process; returns the row."""
+    if args.child_cpu >= 0:  # --together: the loop on one CPU, cyclictest on another
+        os.sched_setaffinity(0, {args.child_cpu})
     from aero_rt.commands.run import load_run_config
     from aero_rt.control import ControlServer
     from aero_rt.loop import MonotonicClock, build_loop, driver_context
@@ -157,7 +160,10 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
             print(_STARTING, file=sys.stderr, flush=True)  # for --together's cyclictest
             res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
     st = res.timing()
+    hist, overflows = _histogram(res.records["late_us"])
     return {
+        "hist": hist,
+        "overflows": overflows,
         "source": "aero-rt loop",
         "policy": policy,
         "spin_us": spin,
@@ -183,11 +189,11 @@ _STARTING = "bench: child: loop starting"
 
 
 def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us: int,
-              on_start: Callable[[], None] | None = None) -> dict[str, Any]:
-    """The loop's row, from a child process; ``on_start`` is called as its timed loop
-    starts (after its imports, the bank and the policy)."""
+              on_start: Callable[[], None] | None = None, cpu: int = -1) -> dict[str, Any]:
+    """The loop's row, from a child process (on CPU ``cpu`` alone when >= 0); ``on_start``
+    is called as its timed loop starts (after its imports, the bank and the policy)."""
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
-           str(duration_s), "--child-spin", str(spin_us)]
+           str(duration_s), "--child-spin", str(spin_us), "--child-cpu", str(cpu)]
     if args.config:
         cmd += ["--config", args.config]
     if args.rate_hz is not None:
@@ -219,37 +225,116 @@ def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us:
 def _run_job(kind: str, policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
              priority: int) -> list[dict[str, Any]]:
     """One configuration's rows: the loop, cyclictest, or (``loop+cyclictest``) both at
-    once, cyclictest in a thread beside the loop's child (its row marked ``together``)."""
+    once (:func:`_side_by_side`)."""
     if kind == "loop":
         return [_loop_row(policy, args.duration, args, spin_us)]
     if kind == "cyclictest":
         return [cyclictest(policy, args.duration, period_us, priority)]
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:  # one CPU: side by side on it
+        return _side_by_side(policy, spin_us, args, period_us, priority, args.duration)
+    # Two halves with the CPUs swapped: the CPUs of a VM are not alike (measured here:
+    # whichever of the two ran on CPU 0 missed more, 53 against 43 and 76 against 46), so
+    # each gets the same share of each
+    a, b = cpus[0], cpus[1]
+    half = args.duration / 2.0
+    first = _side_by_side(policy, spin_us, args, period_us, priority, half, a, b)
+    second = _side_by_side(policy, spin_us, args, period_us, priority, half, b, a)
+    return [_merge([first[0], second[0]], period_us), _merge([first[1], second[1]], period_us)]
+
+
+def _side_by_side(policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
+                  priority: int, duration_s: float, loop_cpu: int = -1,
+                  ct_cpu: int = -1) -> list[dict[str, Any]]:
+    """The loop and cyclictest at the same time (cyclictest in a thread, started when the
+    loop's child says its timed loop starts), each on its CPU when given: rows marked
+    ``together`` with their ``cpu``."""
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         started: list[concurrent.futures.Future[dict[str, Any]]] = []
 
         def start() -> None:  # cyclictest over the loop's own timed window
-            started.append(pool.submit(cyclictest, policy, args.duration, period_us, priority))
+            started.append(pool.submit(cyclictest, policy, duration_s, period_us, priority,
+                                       ct_cpu))
 
-        mine = _loop_row(policy, args.duration, args, spin_us, on_start=start)
+        mine = _loop_row(policy, duration_s, args, spin_us, on_start=start, cpu=loop_cpu)
         if not started:
             raise AeroRtError(f"bench {policy}: the loop child never said it started")
         ref = started[0].result()
     mine["together"] = ref["together"] = True
+    if loop_cpu >= 0:
+        mine["cpu"], ref["cpu"] = loop_cpu, ct_cpu
     return [mine, ref]
+
+
+#: Latency histogram bins, 1 us each (cyclictest's ``-h 100000``): 0-100 ms, beyond that
+#: an overflow.
+_HIST_BINS = 100_000
+
+
+def _percentile(counts: np.ndarray, samples: int, q: float) -> float:
+    """The ``q`` quantile, in whole microseconds, of a 1 us latency histogram of
+    ``samples`` samples (overflows beyond the last bin count in ``samples``)."""
+    idx = int(np.searchsorted(np.cumsum(counts), q * samples, side="left"))
+    return float(min(idx, _HIST_BINS))
+
+
+def _histogram(late_us: np.ndarray) -> tuple[dict[str, int], int]:
+    """A 1 us histogram of lateness as ``{bin: count}`` (nonzero bins), and the overflows."""
+    b = np.floor(np.asarray(late_us, dtype=float)).astype(np.int64)
+    inside = b[(b >= 0) & (b < _HIST_BINS)]
+    vals, cnt = np.unique(inside, return_counts=True)
+    return ({str(int(v)): int(c) for v, c in zip(vals, cnt, strict=True)},
+            int(np.count_nonzero(b >= _HIST_BINS)))
+
+
+def _merge(rows: list[dict[str, Any]], period_us: int) -> dict[str, Any]:
+    """One row from the rows of the same source over parts of a configuration: counts
+    summed, lateness quantiles from the summed histograms, the largest maximum; compute
+    quantiles, which have no histogram, the larger of the parts'."""
+    counts = np.zeros(_HIST_BINS, dtype=np.int64)
+    overflows = 0
+    for r in rows:
+        for b, c in r["hist"].items():
+            counts[int(b)] += c
+        overflows += r["overflows"]
+    samples = int(counts.sum()) + overflows
+    out = dict(rows[0])
+    out.update({
+        "samples": sum(r["samples"] for r in rows),
+        "late_median_us": _percentile(counts, samples, 0.5),
+        "late_p99_us": _percentile(counts, samples, 0.99),
+        "late_p999_us": _percentile(counts, samples, 0.999),
+        "late_max_us": max(r["late_max_us"] for r in rows),
+        "misses": sum(r["misses"] for r in rows),
+        "hist": {str(b): int(counts[b]) for b in np.flatnonzero(counts)},
+        "overflows": overflows,
+        "cpu": "+".join(str(r.get("cpu", "?")) for r in rows),
+    })
+    for key in ("late_ticks", "skipped"):
+        if out.get(key) is not None:
+            out[key] = sum(r[key] for r in rows)
+    for key in ("compute_median_us", "compute_p99_us"):
+        if out.get(key) is not None:
+            out[key] = max(r[key] for r in rows)
+    return out
 
 
 # --------------------------------------------------------------------------- cyclictest
 
 
-def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) -> dict[str, Any]:
-    """Run ``cyclictest`` (one thread, mlockall, interval = the loop period) and summarise
-    its latency histogram (1 us buckets up to 100 ms). Like the loop, it holds
-    ``/dev/cpu_dma_latency`` at 0 except under the ``none`` policy (``--laptop``)."""
+def cyclictest(policy: str, duration_s: float, period_us: int, priority: int,
+               cpu: int = -1) -> dict[str, Any]:
+    """Run ``cyclictest`` (one thread, mlockall, interval = the loop period; on CPU ``cpu``
+    alone when >= 0) and summarise its latency histogram (1 us buckets up to 100 ms).
+    Like the loop, it holds ``/dev/cpu_dma_latency`` at 0 except under the ``none`` policy
+    (``--laptop``)."""
     exe = shutil.which("cyclictest")
     if exe is None:
         raise AeroRtError("cyclictest: not installed (Debian package rt-tests)")
     loops = max(1, round(duration_s * 1e6 / period_us))
     cmd = [exe, "-m", "-q", "-t", "1", "-i", str(period_us), "-l", str(loops), "-h", "100000"]
+    if cpu >= 0:
+        cmd += ["-a", str(cpu)]
     if policy == "fifo":
         cmd += ["-p", str(priority)]
     elif policy == "nice":
@@ -259,7 +344,7 @@ def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) ->
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
     if out.returncode != 0:
         raise AeroRtError(f"cyclictest: failed ({out.stderr.strip()[:200]})")
-    counts = np.zeros(100_000, dtype=np.int64)
+    counts = np.zeros(_HIST_BINS, dtype=np.int64)
     overflows = 0
     max_us = 0.0
     for line in out.stdout.splitlines():
@@ -273,9 +358,7 @@ def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) ->
     samples = int(counts.sum()) + overflows
 
     def pct(q: float) -> float:
-        target = q * samples
-        idx = int(np.searchsorted(np.cumsum(counts), target, side="left"))
-        return float(min(idx, 100_000))
+        return _percentile(counts, samples, q)
 
     return {
         "source": "cyclictest",
@@ -292,6 +375,8 @@ def cyclictest(policy: str, duration_s: float, period_us: int, priority: int) ->
         "misses": int(counts[period_us:].sum()) + overflows,
         "late_ticks": None,
         "skipped": None,
+        "hist": {str(b): int(counts[b]) for b in np.flatnonzero(counts)},
+        "overflows": overflows,
     }
 
 
@@ -313,16 +398,18 @@ TABLE_KEY = ('key: "late" is the wake-up lateness behind each deadline, "compute
              'rule for the loop and for cyclictest (one VM stall is one miss for each); the '
              "loop's late ticks are those whose deadline had passed before it came to wait "
              '(a miss, or a tick that ran into the next period by any amount), skipped the '
-             'periods it left out (a 20 ms stall at 1 kHz skips 19); "-": not measured '
-             '(cyclictest has no compute time nor grid)')
+             'periods it left out (a 20 ms stall at 1 kHz skips 19); cpu: the CPUs it was '
+             'pinned to (--together: each configuration in two halves with the CPUs swapped, '
+             'summed; compute quantiles the larger half\'s); "-": not measured (cyclictest '
+             'has no compute time nor grid)')
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    cols = ("source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
-            "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses",
-            "late_ticks", "skipped")
-    heads = ("source", "policy", "load", "spin (us)", "ticks", "late med (us)", "p99 (us)",
-             "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "misses",
+    cols = ("source", "policy", "load", "spin_us", "cpu", "samples", "late_median_us",
+            "late_p99_us", "late_p999_us", "late_max_us", "compute_median_us",
+            "compute_p99_us", "misses", "late_ticks", "skipped")
+    heads = ("source", "policy", "load", "spin (us)", "cpu", "ticks", "late med (us)",
+             "p99 (us)", "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "misses",
              "late ticks", "skipped")
     table = [heads] + [tuple(_fmt(r.get(c)) for c in cols) for r in rows]
     widths = [max(len(row[j]) for row in table) for j in range(len(heads))]
@@ -342,7 +429,10 @@ def _ratios(rows: list[dict[str, Any]]) -> list[str]:
             continue
         load = mine["load"]
         if mine.get("together"):
-            ref, when = rows[i + 1], "at the same time"
+            ref = rows[i + 1]
+            when = "at the same time" + (
+                f", loop on CPUs {mine['cpu']}, cyclictest on CPUs {ref['cpu']}"
+                if "cpu" in mine else "")
         else:
             refs = [r for r in rows if r["source"] == "cyclictest" and r["policy"] == "fifo"
                     and r["load"] == load]
