@@ -268,6 +268,7 @@ class Supervisor:
         self._stale = 0
         self._rate_t = math.nan
         self._rate_psi = math.nan
+        self._rate_dt_min = 0.0  # the shortest time a yaw rate is taken over (bind: T)
         self.bind(0.02, 24.0)
 
     def bind(self, period_s: float, voltage_limit: float) -> None:
@@ -294,6 +295,7 @@ class Supervisor:
         self.chatter_limit_v = cfg.chatter_v_per_s * nc * period_s
         self._prev_t = math.nan
         self._prev_y = [math.nan, math.nan]
+        self._rate_dt_min = self.period_s
 
     @property
     def reason(self) -> str:
@@ -398,10 +400,18 @@ class Supervisor:
         return 0
 
     def _check_yaw_rate(self, psi: float, t_dev: float) -> int:
-        """The yaw rate between readings: a multi-turn count that jumps is a glitch."""
+        """The yaw rate between readings: a multi-turn count that jumps is a glitch.
+
+        Taken over at least one period: a reading that follows a late one can come a few
+        microseconds after it, and one encoder count over that read as a glitch (at 1 kHz
+        one count in 71 us is 618 deg/s, a trip of a healthy run); a glitch, a jump of
+        many counts, still reads as thousands of deg/s over a period.
+        """
         t_r = self._rate_t
         if t_dev > t_r:
-            rate = abs(psi - self._rate_psi) / (t_dev - t_r)
+            dt = t_dev - t_r
+            rate = abs(psi - self._rate_psi) / (dt if dt > self._rate_dt_min
+                                                else self._rate_dt_min)
             self._rate_t, self._rate_psi = t_dev, psi
             if rate > self.yaw_rate_limit:
                 return self.trip(

@@ -186,6 +186,18 @@ def test_a_jump_in_the_yaw_count_trips_the_yaw_rate_limit() -> None:
     assert "yaw rate 700 deg/s beyond 600 deg/s" in sup.reason
 
 
+def test_the_yaw_rate_is_taken_over_at_least_one_period() -> None:
+    """At 1 kHz a reading can follow a late one by microseconds: one yaw count (8192 a
+    revolution) 71 us later is not a 618 deg/s glitch; a jump of 20 deg still is."""
+    count = 2.0 * math.pi / 8192
+    sup = Supervisor(SafetyConfig())
+    sup.bind(0.001, 24.0)
+    assert sup.check_measurement(0.0, 0.0, 1.0) == 0
+    assert sup.check_measurement(0.0, count, 1.000071) == 0  # 44 deg/s over the period
+    assert sup.check_measurement(0.0, count + 20.0 * DEG, 1.001071) == FAULT_YAW_RATE
+    assert "yaw rate 20000 deg/s beyond 600 deg/s" in sup.reason
+
+
 def test_an_ignored_signal_stays_ignored() -> None:
     old = signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # as nohup leaves SIGHUP
     try:

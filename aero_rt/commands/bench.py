@@ -313,6 +313,9 @@ def _merge(rows: list[dict[str, Any]], period_us: int) -> dict[str, Any]:
     for key in ("late_ticks", "skipped"):
         if out.get(key) is not None:
             out[key] = sum(r[key] for r in rows)
+    if "clean" in out:  # a loop row: clean only if every part was, each part's reason
+        out["clean"] = all(r["clean"] for r in rows)
+        out["reason"] = "; ".join(dict.fromkeys(r["reason"] for r in rows))
     for key in ("compute_median_us", "compute_p99_us"):
         if out.get(key) is not None:
             out[key] = max(r[key] for r in rows)
@@ -553,6 +556,10 @@ def run(args: argparse.Namespace) -> int:
     print(TABLE_KEY)
     for line in _ratios(rows):
         print(line)
+    for r in rows:
+        if r.get("clean") is False:  # its figures cover the ticks it flew
+            print(f"bench: the loop {r['policy']} {r['load']} did not fly its whole time: "
+                  f"{r['reason']}")
     if args.json:
         doc = {"period_us": period_us, "duration_s": args.duration, "hogs": args.hogs,
                "cpus": os.cpu_count(), "kernel": os.uname().release, "unavailable": why,
