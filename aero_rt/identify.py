@@ -78,6 +78,7 @@ __all__ = [
     "plant_from_combinations",
     "plant_toml",
     "validate",
+    "voltage_step",
 ]
 
 #: the identifiable combinations of eq. (14), in the order of the parameter vector
@@ -127,6 +128,10 @@ class IdentRecord:
     #: device did not acknowledge (``nan``), nor one more than a quarter period off the
     #: record's usual timing
     v_known: np.ndarray | None = None
+    #: the device's motor-voltage resolution, V (0: continuous): :attr:`v` holds the
+    #: recorded command rounded to it, the voltage the device applied (:func:`voltage_step`)
+    v_step: float = 0.0
+    v_step_source: str = "as recorded"
 
     @property
     def quanta(self) -> tuple[float, float]:
@@ -159,15 +164,39 @@ def _detect_counts(x: np.ndarray) -> int | None:
     return None
 
 
+def voltage_step(driver_url: str | None) -> float:
+    """The motor-voltage resolution (V) of the backend a driver URL names; 0 when continuous
+    or not known.
+
+    The ``qflex2`` backends (``qflex2-serial://``, ``qflex2-hid://``: the AERO's own
+    board, and the emulator behind them) send the PWM duty ``round(V * 625 / 15)``
+    (:func:`drivers.qflex2_frame.volts_to_duty`), so the amplifier applies the command
+    rounded to 15/625 = 0.024 V, while the record holds the command itself (after the
+    clamp). Measured over the emulator: that rounding alone, an input error of up to
+    +-0.012 V a tick, put the 9-combination chi-square of the fit at 16 on average instead
+    of 9 (``tests/identify_emulator_test.py``).
+    """
+    if driver_url is None:
+        return 0.0
+    scheme = driver_url.split("://", 1)[0]
+    if scheme.startswith("qflex2"):
+        from drivers.qflex2_frame import DUTY_PER_VOLT
+
+        return 1.0 / DUTY_PER_VOLT
+    return 0.0
+
+
 def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] | None = None,
-                window_s: float = 3.0) -> IdentRecord:
+                window_s: float = 3.0, v_step: float | None = None) -> IdentRecord:
     """Read and check a record for identification.
 
     Any backend's CSV record (``aero-rt run --record``, ``aero-rt identify --fly``) works;
     only :data:`REQUIRED_COLUMNS` are needed (``tick``, ``fault``, ``wire_errors`` are
     used when present). The encoder resolution is detected from the angles (every value a
     whole number of counts), else taken from ``counts_per_rev``, else from the config's
-    ``[sim]`` counts.
+    ``[sim]`` counts. The voltages are rounded to the device's resolution ``v_step`` (V;
+    default: :func:`voltage_step` of the sidecar's driver URL, 0 without a sidecar), the
+    voltage it applied.
 
     Raises
     ------
@@ -238,8 +267,21 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
         else:
             cpr = (int(cfg.sim.pitch_counts_per_rev), int(cfg.sim.yaw_counts_per_rev))
             source = "config [sim] (not detectable from the record)"
-    rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, read_sidecar(p),
-                      jitter, known)
+    sidecar = read_sidecar(p)
+    if v_step is not None:
+        step, step_source = float(v_step), "given"
+    else:
+        got = sidecar.get("driver") if sidecar else None
+        url = got if isinstance(got, str) else None
+        step = voltage_step(url)
+        step_source = (f"the resolution of {url.split('://', 1)[0]}:// (the sidecar's driver)"
+                       if url and step else "as recorded")
+    if not (math.isfinite(step) and step >= 0.0):
+        raise IdentError(f"{where}: voltage step {step!r}: expected a number >= 0 V")
+    if step > 0.0:
+        v = np.round(v / step) * step  # half to even, as volts_to_duty's round()
+    rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, sidecar,
+                      jitter, known, step, step_source)
     _check_usable(rec, cfg, window_s)
     return rec
 

@@ -59,6 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the config's Jp, Table 1's)")
     f.add_argument("--counts-per-rev", metavar="PITCH,YAW",
                    help="encoder resolution (default: detected from the record, else [sim])")
+    f.add_argument("--voltage-step", type=float, metavar="V",
+                   help="the device's motor-voltage resolution: the fit rounds the recorded "
+                   "voltages to it, as the device does (default: from the sidecar's driver, "
+                   "0.024 V for qflex2-*, else 0: as recorded)")
     f.add_argument("--json", action="store_true", help="print the result as JSON")
     e = p.add_argument_group("flying the experiment")
     e.add_argument("--fly", metavar="RECORD.csv", help="fly the experiment, record it here")
@@ -261,10 +265,13 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     def say(line: str) -> None:
         print(f"identify: {line}", file=err, flush=True)
 
-    recs = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s)
-            for p in args.records]
-    vals = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s)
-            for p in args.validate]
+    if args.voltage_step is not None and not (math.isfinite(args.voltage_step)
+                                              and args.voltage_step >= 0.0):
+        raise AeroRtError(f"--voltage-step {args.voltage_step:g}: expected a number >= 0 V")
+    recs = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s,
+                              v_step=args.voltage_step) for p in args.records]
+    vals = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s,
+                              v_step=args.voltage_step) for p in args.validate]
     for r in [*recs, *vals]:
         ex = r.sidecar.get("excitation") if r.sidecar else None
         what = (f"{ex['kind']} seed {ex['seed']}, +-{ex['amplitude_v'][0]:g}/"
@@ -272,7 +279,9 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
                 ("open-loop voltages" if r.sidecar else "no sidecar: excitation unknown"))
         say(f"{r.path}: {len(r.t)} rows, {r.t[-1] - r.t[0]:.1f} s, {int(r.ok.sum())} usable; "
             f"encoder {r.counts_per_rev[0]}/{r.counts_per_rev[1]} counts/rev "
-            f"({r.counts_source}); {what}")
+            f"({r.counts_source}); voltages "
+            + (f"rounded to {1e3 * r.v_step:.4g} mV ({r.v_step_source})" if r.v_step else
+               r.v_step_source) + f"; {what}")
     res = ident.fit(recs, cfg, window_s=args.window_s, max_windows=args.max_windows,
                     substeps=args.substeps, fit_delay=not args.no_delay,
                     fit_offset=not args.no_offset, progress=say)
