@@ -54,51 +54,76 @@ def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[
     )
 
 
-@pytest.mark.slow
-@pytest.mark.realtime
-def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
-    fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
-    flights, outs = [], []
-    # one flight at a time: two real-time flights and two emulators on two cores at once
-    # put jitter and failed wire transactions into the records (a failed write records nan
-    # voltages: a window right after one made the fit singular before make_windows kept
-    # windows off them)
-    for seed, record, seconds, fly_seed in ((1, fit_csv, 30.0, 0), (2, val_csv, 15.0, 2)):
-        emu, pty = _emulate(seed)
-        try:
-            flights.append(_fly(pty, record, seconds, fly_seed))
-            outs.append(finish(flights[-1]))
-        finally:
-            emu.send_signal(2)
-            finish(emu, 10)
-    for p, (o, e) in zip(flights, outs, strict=True):
-        assert p.returncode == 0, o[-800:] + e[-400:]
-        assert "experiment ended cleanly" in o, o  # never tripped
-    side = json.loads((tmp_path / "fit.csv.json").read_text())
-    assert side["driver"].startswith("qflex2-serial:///dev/") and side["excitation"]["seed"] == 0
+#: (emulator seed, excitation seed) of each 30 s experiment, flown one at a time
+FLIGHTS = ((1, 0), (2, 1), (3, 2))
+SECONDS = 30.0
 
-    out = tmp_path / "plant.toml"
+
+def _flight(tmp_path: Path, emu_seed: int, fly_seed: int) -> Path:
+    """One experiment through a fresh emulator; the record's path."""
+    record = tmp_path / f"e{emu_seed}.csv"
+    emu, pty = _emulate(emu_seed)
+    try:
+        p = _fly(pty, record, SECONDS, fly_seed)
+        o, e = finish(p)
+    finally:
+        emu.send_signal(2)
+        finish(emu, 10)
+    assert p.returncode == 0, o[-800:] + e[-400:]
+    assert "experiment ended cleanly" in o, o  # never tripped
+    return record
+
+
+def _identify(record: Path, validate: Path, out: Path) -> tuple[dict[str, Any], str]:
     r = subprocess.run(
-        [sys.executable, "-m", "aero_rt", "identify", str(fit_csv), "--validate", str(val_csv),
+        [sys.executable, "-m", "aero_rt", "identify", str(record), "--validate", str(validate),
          "--out", str(out), "--json", "--max-windows", "8"],
         capture_output=True, text=True, cwd=REPO, timeout=180,
     )
     assert r.returncode == 0, r.stderr[-1500:]
-    assert "2048/4096 counts/rev (detected from the record)" in r.stderr
-    doc: dict[str, Any] = json.loads(r.stdout)
+    return json.loads(r.stdout), r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
+    # one flight at a time: two real-time flights and two emulators on two cores at once
+    # put jitter and failed wire transactions into the records (a failed write records nan
+    # voltages: a window right after one made the fit singular before make_windows kept
+    # windows off them)
+    records = [_flight(tmp_path, emu_seed, fly_seed) for emu_seed, fly_seed in FLIGHTS]
+    side = json.loads(records[0].with_suffix(".csv.json").read_text())
+    assert side["driver"].startswith("qflex2-serial:///dev/") and side["excitation"]["seed"] == 0
+
     cfg = load_config()
     truth = ident.combinations_of(cfg.plant.scaled(**SCALES))
-    got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
-    se = np.array([doc["combinations"][n]["stderr"] for n in ident.COMBINATIONS])
-    err = got / truth - 1.0
-    print("relative errors %:", dict(zip(ident.COMBINATIONS, np.round(100 * err, 3),
-                                         strict=True)))
-    print("z:", np.round((got - truth) / se, 2))
-    print("residual counts:", doc["residual_counts"], "delay", doc["delay_s"],
-          "offset", doc["pitch_offset_rad"])
-    assert np.all(np.abs(err) < 0.03)
-    # not asserted: the 2-sigma coverage, which the real-time path makes optimistic
-    # (module docstring)
-    assert max(doc["residual_counts"]["validation"]) <= 2.0
-    assert max(doc["residual_counts"]["fit"]) <= 2.0
-    assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"], rel=0.03)
+    z_all = []
+    for k, record in enumerate(records):
+        # each record fitted, the next one held out for validation
+        out = tmp_path / f"plant{k}.toml"
+        doc, log = _identify(record, records[(k + 1) % len(records)], out)
+        assert "2048/4096 counts/rev (detected from the record)" in log
+        assert "voltages rounded to 24 mV (the resolution of qflex2-serial://" in log
+        got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
+        se = np.array([doc["combinations"][n]["stderr"] for n in ident.COMBINATIONS])
+        err = got / truth - 1.0
+        z = (got - truth) / se
+        z_all.append(z)
+        print(f"{record.name}: relative errors %", np.round(100 * err, 3).tolist())
+        print(f"{record.name}: z", np.round(z, 2).tolist(), f"max |z| {np.abs(z).max():.2f}")
+        print(f"{record.name}: residual counts", doc["residual_counts"], "delay",
+              doc["delay_s"], "offset", doc["pitch_offset_rad"])
+        assert np.all(np.abs(err) < 0.03)
+        assert max(doc["residual_counts"]["validation"]) <= 2.0
+        assert max(doc["residual_counts"]["fit"]) <= 2.0
+        assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"],
+                                                           rel=0.03)
+    # the standard errors cover the truth: the reported 2-sigma intervals of all nine
+    # combinations over the seeds, the lockstep test's criterion (identify_test.py)
+    z_all_a = np.array(z_all)
+    covered = float(np.mean(np.abs(z_all_a) <= 2.0))
+    print(f"2-sigma coverage {covered:.3f} of {z_all_a.size}; max |z| "
+          f"{np.abs(z_all_a).max():.2f}")
+    assert covered >= 0.9  # nominal 95 %
+    # and the errors are not so small that the intervals are uselessly wide
+    assert np.std(z_all_a) > 0.4
