@@ -28,7 +28,9 @@ The record is cut into windows (default 3 s) of clean, consecutive ticks (no fau
 failed wire transaction, pitch off the end stops), each after a row whose voltages are
 known (they act for the input delay into the window). In each window eq. (14) is integrated
 by :func:`aero_rt.model.plant.derivatives` with classical RK4 at ``period / substeps`` from the
-recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp)
+recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp,
+rounded to the device's motor-voltage resolution, :func:`voltage_step`: 0.024 V on the
+qflex2 backends, whose record holds the command before the PWM duty's rounding)
 and a fitted initial state ``(theta, psi, theta', psi')``. Beside eq. (14), two global
 parameters: an input delay (sample to voltage) and a constant pitch encoder offset
 (measured minus true pitch; gravity sees the absolute pitch). The residuals (measured
@@ -42,7 +44,13 @@ config's plant or an equation-error least-squares fit on Savitzky-Golay derivati
 first. A first pass weighs both channels in counts; a second pass weighs each by its
 residual RMS, after which the covariance ``s^2 (J^T J)^-1`` at the optimum gives the
 standard errors (``s^2``: the weighted residual variance; the nuisance parameters are
-included in the inverse).
+included in the inverse). That is the right covariance for white residuals, which they
+are: over the emulator, autocorrelation under 0.09 at lags 1-20 (measured on nine
+records, ``tests/identify_emulator_test.py``), so no sandwich or HAC estimator. What
+made it optimistic there was an input error, the duty rounding, now modelled. Not
+modelled: each sample's own timing (the angles are put on the tick grid; only the
+writes' timing is taken from the record), which under a CPU hog still left one yaw group
+outside its 2-sigma interval.
 
 Validation on a held-out record refits only the windows' initial states, everything else
 held, and reports the residual RMS in counts.

@@ -1,22 +1,41 @@
 """``aero-rt identify`` end to end over ``qflex2-serial://`` and the emulated AERO.
 
-Real time, real pseudo-terminals, subprocesses: two ``aero-rt emulate`` with the same
-perturbed plant (``--scale``, not known to the identifier), a fit experiment and a
-validation experiment flown side by side with ``aero-rt identify --fly``, then
-``aero-rt identify`` on the two records. About 35 s of wall time.
+Real time, real pseudo-terminals, subprocesses: three experiments (``aero-rt identify
+--fly``, 30 s each, one at a time), each through a fresh ``aero-rt emulate`` (seeds 1-3)
+with the same perturbed plant (``--scale``, not known to the identifier) and 0.05 deg
+sensor noise; then ``aero-rt identify`` on each record, validated on the next. About
+2.5 min of wall time.
 
-Measured when written (SCHED_FIFO, a loaded 2-vCPU machine). Without sensor noise, two
-runs: every combination within 0.6 % and 0.2 % of the truth, |z| <= 1.64 in the second;
-residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096 counts per
-revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder offset
-0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts). With
-0.05 deg sensor noise (as now): within 1.24 %, residuals 0.50 / 0.88 (fit) and 0.50 / 0.68
-(validation), but only 6 of 9 combinations inside their 2-sigma intervals (|z| up to 3.7,
-``Bp/Jtp``): on the real-time path the standard errors are optimistic, because of effects
-the fit does not model (not yet pinned down; candidates: a sample-to-voltage delay that
-varies from tick to tick, where the fit has one constant delay, and the 0.024 V
-resolution of the motor duty). So the coverage is asserted on the lockstep sim only
-(``identify_test.py``).
+Measured when written (``pytest -s tests/identify_emulator_test.py``, the 2-vCPU machine),
+z = (estimate - truth) / stderr per combination (order of ``ident.COMBINATIONS``):
+
+* quiet (a fit running beside for part of it): e1 -1.21 -0.70 -1.20 -1.26 1.50 0.52 0.52
+  0.44 -0.73; e2 -0.04 -0.46 -0.02 0.09 2.62 1.10 0.99 1.20 0.91; e3 -0.11 -0.18 -0.11
+  -0.09 1.35 0.93 0.87 0.80 -1.49: 26 of 27 inside 2 sigma, max |z| 2.62;
+* quiet: e1 -0.71 -0.92 -0.70 -0.78 0.02 0.60 0.63 0.69 -0.61; e2 -0.06 -0.66 -0.05 -0.12
+  -0.57 1.66 1.52 1.58 1.93; e3 -1.30 0.20 -1.32 -1.44 -0.59 -0.83 -0.83 -0.78 -2.61:
+  26 of 27, max |z| 2.61;
+* a CPU hog beside (``python3 -c 'while 1: pass'``): e1 0.85 1.97 0.81 0.78 0.19 -0.87
+  -0.92 -0.91 0.25; e2 1.30 0.37 1.31 1.41 1.11 -0.71 -0.79 -0.89 1.37; e3 0.91 1.24 0.93
+  0.84 -0.23 2.39 2.32 2.31 -2.44: 23 of 27, **the test failed**. The four misses are one
+  event, the yaw group of e3 (its chi-square 17.3 on 9), the record with the worst timing
+  (a wake-up 14.8 ms late, a tick 60 ms long): each sample is taken when the tick's read
+  reaches the device, which the fit puts on the tick grid (only the writes' timing is
+  modelled), so under load the coverage is not yet shown.
+
+Every combination within 1.6 % of the truth, residuals 0.46-0.48 (pitch) and 0.66-0.83
+(yaw) counts, validation <= 0.85, at 2048 / 4096 counts per revolution (detected).
+
+Why the voltages are rounded (``ident.voltage_step``): before, 6 of 9 inside 2 sigma (|z|
+up to 3.7). Lockstep flights with the emulator's effects switched on one at a time (10
+seeds each, 2048 / 4096 counts, 0.05 deg noise, 8 windows) gave a mean chi-square of the
+nine (expected 9) of 10.0 with none, 9.9 with the emulator's double rounding of the
+angles (the simulator's 4096 / 8192 counts rounded again to the panel's), 10.9 with the
+write and sample timing logged from an emulator flight, and 16.2 with the qflex2 duty's
+0.024 V rounding of the voltages (84 of 90 covered), 8.8 once the fit rounds them too
+(7.6-9.9 with the timing of three flights beside). On nine emulator records the rounding
+took the chi-square from 13-51 to 7.5-53 (five of nine under 12); the residuals are white
+(autocorrelation under 0.09 at lags 1-20), so ``s^2 (J^T J)^-1`` is kept.
 """
 
 from __future__ import annotations
