@@ -284,6 +284,28 @@ def _columns(path: Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
+def test_qflex2_records_are_fitted_with_the_voltages_the_duty_applies(
+        good_record: Path, tmp_path: Path) -> None:
+    """A qflex2 device applies the command rounded to its PWM duty (0.024 V); the record
+    holds the command. The fit takes the device's rounding from the sidecar's driver."""
+    from aero_rt.excitation import write_sidecar
+    from drivers.qflex2_frame import duty_to_volts, volts_to_duty
+
+    path = tmp_path / "q.csv"
+    path.write_bytes(good_record.read_bytes())
+    plain = ident.load_record(path, CFG)  # no sidecar: as recorded
+    assert plain.v_step == 0.0
+    write_sidecar(path, {"driver": "qflex2-serial:///dev/ttyACM0"})
+    rec = ident.load_record(path, CFG)
+    device = np.vectorize(lambda v: duty_to_volts(volts_to_duty(v)))(plain.v)
+    assert rec.v_step == pytest.approx(0.024)
+    assert np.allclose(rec.v, device, rtol=0.0, atol=1e-12)  # the device's own rounding
+    assert np.max(np.abs(rec.v - plain.v)) > 1e-3  # and it did change the voltages
+    assert np.array_equal(ident.load_record(path, CFG, v_step=0.0).v, plain.v)
+    write_sidecar(path, {"driver": "sim://?seed=1"})
+    assert ident.load_record(path, CFG).v_step == 0.0
+
+
 @pytest.mark.parametrize("case, expected", [
     ("missing", "missing column(s) v_yaw"),
     ("short", "too short: 2.00 s of consecutive usable ticks"),
