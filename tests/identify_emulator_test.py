@@ -21,7 +21,13 @@ z = (estimate - truth) / stderr per combination (order of ``ident.COMBINATIONS``
   event, the yaw group of e3 (its chi-square 17.3 on 9), the record with the worst timing
   (a wake-up 14.8 ms late, a tick 60 ms long): each sample is taken when the tick's read
   reaches the device, which the fit puts on the tick grid (only the writes' timing is
-  modelled), so under load the coverage is not yet shown.
+  modelled), so under load the coverage is not yet shown;
+* in a full ``make test`` (8 min): e1 -0.95 -1.41 -0.96 -0.83 1.38 -0.76 -0.89 -0.91
+  -0.93; e2 -0.62 -0.24 -0.63 -0.73 1.02 -2.53 -2.45 -2.51 0.85; e3 -0.41 -0.08 -0.45
+  -0.29 -0.28 -1.09 -1.01 -0.99 -1.23: 24 of 27, **failed** again on a yaw group
+  (``Kyp/Jy0``, ``Kyy/Jy0``, ``By/Jy0`` move together). Over the four runs that group
+  was outside 2 sigma in 2 of 12 records, where 5 % is nominal: its standard errors are
+  still somewhat optimistic over the real-time path.
 
 Every combination within 1.6 % of the truth, residuals 0.46-0.48 (pitch) and 0.66-0.83
 (yaw) counts, validation <= 0.85, at 2048 / 4096 counts per revolution (detected).
