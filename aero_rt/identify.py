@@ -31,7 +31,18 @@ by :func:`aero_rt.model.plant.derivatives` with classical RK4 at ``period / subs
 recorded, held voltages (``v_pitch``/``v_yaw``: what the driver applied, after its clamp,
 rounded to the device's motor-voltage resolution, :func:`voltage_step`: 0.024 V on the
 qflex2 backends, whose record holds the command before the PWM duty's rounding)
-and a fitted initial state ``(theta, psi, theta', psi')``. Beside eq. (14), two global
+and a fitted initial state ``(theta, psi, theta', psi')``, each sample and each write at
+its own instant. On a record paced by the clock (any real-time backend) row ``i`` at grid
+time ``t_i`` is sampled at ``t_i + s_i`` and its voltage acts from ``t_i + d + j_i``:
+``s_i`` is the tick's wake-up lateness ``late_us`` (the loop reads the device as soon as
+it wakes), ``j_i`` when its write returned, ``late_us + compute_us``, each less the
+record's median, and ``d`` the input delay below; the simulation takes the model's
+angles at each sample, switches the voltage at each write, whatever their order
+(:func:`_simulate`). What the record does not hold, and the model takes as constant: the
+read transaction's own time from the wake-up to the device's sample, and the write's
+from its arrival to its return (the qflex2 bridge stamps each sample with its own clock,
+but the loop records the grid time). Lockstep records keep the grid (``s_i = j_i = 0``:
+their ticks are not paced by the clock). Beside eq. (14), two global
 parameters: an input delay (sample to voltage) and a constant pitch encoder offset
 (measured minus true pitch; gravity sees the absolute pitch). The residuals (measured
 minus simulated angles, in encoder counts) of all windows are minimised together over the
@@ -47,10 +58,7 @@ standard errors (``s^2``: the weighted residual variance; the nuisance parameter
 included in the inverse). That is the right covariance for white residuals, which they
 are: over the emulator, autocorrelation under 0.09 at lags 1-20 (measured on nine
 records, ``tests/identify_emulator_test.py``), so no sandwich or HAC estimator. What
-made it optimistic there was an input error, the duty rounding, now modelled. Not
-modelled: each sample's own timing (the angles are put on the tick grid; only the
-writes' timing is taken from the record), which under a CPU hog still left one yaw group
-outside its 2-sigma interval.
+made it optimistic there was an input error, the duty rounding, now modelled.
 
 Validation on a held-out record refits only the windows' initial states, everything else
 held, and reports the residual RMS in counts.
@@ -102,10 +110,9 @@ REQUIRED_COLUMNS: tuple[str, ...] = ("t_s", "theta", "psi", "v_pitch", "v_yaw")
 _MIN_EXCITATION_V = 0.05
 #: rows with the pitch within this of the end stops are not used (contact is not modelled)
 _STOP_MARGIN_RAD = math.radians(2.0)
-#: a write's timing is taken from the record within +-this fraction of the period (with
-#: the input delay's half period at most, every voltage still takes effect inside its own
-#: period, after its predecessor); a row further off has a voltage whose timing is not
-#: known, like a failed write
+#: a write's timing is taken from the record within +-this fraction of the period (so
+#: every voltage takes effect at least 0.1 period after its predecessor, in order); a row
+#: further off has a voltage whose timing is not known, like a failed write
 _MAX_JITTER = 0.45
 
 
@@ -140,6 +147,12 @@ class IdentRecord:
     #: recorded command rounded to it, the voltage the device applied (:func:`voltage_step`)
     v_step: float = 0.0
     v_step_source: str = "as recorded"
+    #: per row, when its sample was taken after its grid time ``t``, less the record's
+    #: median (s): the tick's wake-up lateness ``late_us`` (it reads the device at once on
+    #: waking), so that each sample is simulated at its own instant; zero on lockstep
+    #: records (their ticks are not paced by the clock) or when the columns are missing.
+    #: The read transaction's own time is taken as constant (the record does not hold it)
+    sample_jitter: np.ndarray | None = None
 
     @property
     def quanta(self) -> tuple[float, float]:
@@ -255,15 +268,22 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     stop = math.radians(cfg.sim.pitch_limit_deg)
     ok &= np.abs(theta) < stop - _STOP_MARGIN_RAD
     jitter = np.zeros(len(t))
+    sample = np.zeros(len(t))
     known = np.all(np.isfinite(v), axis=1)
     if "late_us" in col and "compute_us" in col and "period_us" in col:
         per = c("period_us")[1:]
         if len(per) and abs(float(np.median(per)) * 1e-6 - period) < 0.1 * period:
-            # paced by the clock: the write returned late_us + compute_us after the deadline
+            # paced by the clock: the tick woke late_us after its deadline and read the
+            # device then (its sample), and its write returned late_us + compute_us after it
             w = (c("late_us") + c("compute_us")) * 1e-6
             jitter = w - float(np.median(w[np.isfinite(w)])) if np.any(np.isfinite(w)) else w
             known &= np.abs(jitter) <= _MAX_JITTER * period  # nan: not known either
             jitter = np.where(known, jitter, 0.0)
+            # (a nan lateness is a nan write time: that row is not known, not used)
+            s = c("late_us") * 1e-6
+            fin = np.isfinite(s)
+            if np.any(fin):
+                sample = np.where(fin & known, s - float(np.median(s[fin])), 0.0)
     ok &= known
     # counts per revolution
     if counts_per_rev is not None:
@@ -289,7 +309,7 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     if step > 0.0:
         v = np.round(v / step) * step  # half to even, as volts_to_duty's round()
     rec = IdentRecord(str(p), t, tick, theta, psi, v, ok, cpr, source, period, sidecar,
-                      jitter, known, step, step_source)
+                      jitter, known, step, step_source, sample)
     _check_usable(rec, cfg, window_s)
     return rec
 
@@ -445,16 +465,22 @@ def _steps(p: PlantParams, state: list[float], vp: float, vy: float, h: float, n
 
 
 def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
-              substeps: int, delay: float | np.ndarray = 0.0) -> np.ndarray:
+              substeps: int, delay: float | np.ndarray = 0.0,
+              sample: np.ndarray | None = None) -> np.ndarray:
     """Angles at every row of a window: RK4 on eq. (14) (:func:`aero_rt.model.plant.derivatives`).
 
     ``v`` holds the voltages of rows ``-1 .. n-1`` (``n + 1`` rows: the row before the
-    window and the window's own). Row ``j``'s voltage acts from ``t_j + delay_j`` to
-    ``t_j+1 + delay_j+1``: ``delay`` is one number (``|delay| < T/2``; 0: from the row's
-    sample on, the zero-order hold of the loop) or one per row of ``v`` (``|delay_j| <
-    3 T/4``, the input delay plus the row's write timing, :attr:`IdentRecord.write_jitter`).
-    Each part of a period is integrated in ``substeps`` steps per period (one for a part
-    shorter than a step). Returns ``(n, 2)`` ``(theta, psi)``, row 0 the initial state's.
+    window and the window's own). Row ``j`` is sampled at ``t_j + sample_j`` (``sample``:
+    one offset per row of the window, :attr:`IdentRecord.sample_jitter`; None: on the
+    grid, ``t_j = j T``), and its voltage acts from ``t_j + delay_j`` to ``t_j+1 +
+    delay_j+1``: ``delay`` is one number (``|delay| < T/2``; 0: from the row's grid time
+    on, the zero-order hold of the loop) or one per row of ``v`` (``|delay_j| < 0.95 T``,
+    the input delay plus the row's write timing, :attr:`IdentRecord.write_jitter`), so
+    that the writes come in order; row ``-1``'s voltage acts before row 0's. From each
+    sample to the next the voltage switches wherever a write takes effect in between;
+    each part is integrated in ``substeps`` steps per period (one for a part shorter
+    than a step). Returns ``(n, 2)`` ``(theta, psi)`` at the samples, row 0 the initial
+    state's (the state at row 0's sample).
     """
     n = len(v) - 1
     out = np.empty((n, 2))
@@ -462,24 +488,33 @@ def _simulate(p: PlantParams, x0: Sequence[float], v: np.ndarray, T: float,
     out[0, 0], out[0, 1] = state[0], state[1]
     vl = v.tolist()
     d = (np.broadcast_to(np.asarray(delay, dtype=float), (n + 1,))).tolist()
+    s = [0.0] * n if sample is None else np.asarray(sample, dtype=float).tolist()
     h = T / substeps
+    k = 0  # the row of v whose voltage acts at the current sample
     for i in range(n - 1):
-        # period i, from sample i (row i, index i + 1 of v) to sample i + 1: row i's voltage
-        # starts at d[i + 1] (after the sample if positive), row i + 1's at T + d[i + 2]
-        # when that is negative
-        a, b = d[i + 1], T + d[i + 2]
+        # period i, from sample i (row i, index i + 1 of v) to sample i + 1, in time since
+        # sample i: index j of v (row j - 1) takes effect at (j - 1 - i) T + d[j] - s[i].
+        # (On the grid, s = 0: row i's voltage from d[i + 1], after the sample if positive,
+        # row i + 1's from T + d[i + 2] when that is before the next sample.)
+        si = s[i]
+        end = T + s[i + 1] - si
+        while k < n and (k - i) * T + d[k + 1] - si <= 0.0:
+            k += 1
         parts = []
-        if a > 0.0:
-            parts.append((a, i))
-        parts.append(((b if b < T else T) - (a if a > 0.0 else 0.0), i + 1))
-        if b < T:
-            parts.append((T - b, i + 2))
+        t = 0.0
+        while k < n:
+            b = (k - i) * T + d[k + 1] - si
+            if not b < end:
+                break
+            parts.append((b - t, k))
+            t, k = b, k + 1
+        parts.append((end - t, k))
         ok = True
-        for length, k in parts:
+        for length, j in parts:
             if length <= 1e-12:
                 continue
             m = max(1, round(length / h))
-            vp, vy = vl[k]
+            vp, vy = vl[j]
             ok = _rk4(p, state, vp, vy, length / m, m)
             if not ok:
                 break
@@ -630,7 +665,10 @@ class _Problem:
             dj: float | np.ndarray = delay
             if rec.write_jitter is not None:
                 dj = delay + rec.write_jitter[w.start - 1: w.start + w.n]
-            out.append(_simulate(p, s, v, rec.period_s, self.substeps, dj))
+            sj = None
+            if rec.sample_jitter is not None:
+                sj = rec.sample_jitter[w.start: w.start + w.n]
+            out.append(_simulate(p, s, v, rec.period_s, self.substeps, dj, sj))
         return out
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
