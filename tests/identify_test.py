@@ -581,3 +581,92 @@ def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
     assert grid.write_jitter is not None and not np.any(grid.write_jitter)
     plain = ident.fit([grid], CFG, max_windows=4)
     assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
+
+
+class _LateSampleSim(SimDriver):
+    """A lockstep sim that takes row ``i``'s sample ``late_s[i]`` after its grid time
+    ``i T`` (a tick that woke late reads the device late) and applies each write
+    ``delay_s`` after its sample."""
+
+    def __init__(self, *args: Any, late_s: np.ndarray, delay_s: float, **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.late_s, self.delay_s = late_s, delay_s
+        self._next_v: tuple[float, float] | None = None
+        self.row = -1
+
+    def _write(self, v_pitch: float, v_yaw: float) -> None:
+        self._next_v = (float(v_pitch), float(v_yaw))
+
+    def _read(self) -> Any:
+        if self._next_v is not None:  # the last write takes effect delay_s after its sample
+            if self.row >= 0:
+                self._advance(self._t + self.delay_s)
+            self._vc_p, self._vc_y = self._next_v
+            self._apply_command()
+            self._next_v = None
+        self.row += 1
+        t = self.row * self.period_s + float(self.late_s[self.row])
+        if t > self._t:
+            self._advance(t)
+        self._fresh = True  # the base class then samples here, without advancing
+        return super()._read()
+
+
+def test_each_sample_is_simulated_at_its_own_instant_on_a_real_time_record(
+        nominal_bank: Any, tmp_path: Path) -> None:
+    """A clock-paced tick that wakes ``late_us`` after its deadline reads the device then:
+    its angles are the plant's at that instant, not at the grid time (over the emulator
+    under a CPU hog, wake-ups up to 15 ms late left a yaw group outside its 2-sigma
+    interval while only the writes' timing was modelled). Here 15 % of the samples are
+    taken 6 ms late and each write acts 0.5 ms after its sample; the record's columns
+    say so, as a real-time loop's would, and the fit uses them."""
+    scales = {"Kpp": 0.9, "m": 1.1}
+    rng = np.random.default_rng(6)
+    late = 0.0002 + rng.choice([0.0, 0.006], size=2000, p=[0.85, 0.15])
+    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
+    drv = _LateSampleSim.from_context(driver_context(CFG, seed=6), realtime=False,
+                                      scales=scales, late_s=late, delay_s=0.0005)
+    path = tmp_path / "s.csv"
+    with CsvRecorder(path) as rec:
+        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=6), 24.0),
+                              IdentProfile(seed=6), CFG, 20.0, recorder=rec).clean
+    header, rows = _columns(path)
+    col = {h: j for j, h in enumerate(header)}
+    T = CFG.loop.period_s
+    n = len(rows)
+    # the record's rows are the sim's samples after the first (the loop reads once before
+    # row 0): device times (k + 1) T + late_k+1, less row 0's
+    t_dev = np.array([float(r[col["t_s"]]) for r in rows])
+    tick = np.array([int(r[col["tick"]]) for r in rows])
+    late = late[1:]
+    assert np.allclose(t_dev - tick * T, late[:n] - late[0], atol=1e-9)
+
+    def paced(late_us: np.ndarray, name: str) -> Any:
+        out = []
+        for i, r in enumerate(rows):  # the columns a clock-paced loop writes
+            r = list(r)
+            r[col["t_s"]] = repr(float(tick[i] * T))
+            r[col["late_us"]] = str(late_us[i])
+            r[col["compute_us"]] = str(1e6 * (late[i] + 0.0005) - late_us[i])  # write returned
+            r[col["period_us"]] = "0" if i == 0 else "20000"
+            out.append([float(x) for x in r])
+        return ident.load_record(_write(tmp_path / name, header, out), CFG,
+                                 counts_per_rev=(4096, 8192))
+
+    record = paced(1e6 * late[:n], "paced.csv")
+    assert record.sample_jitter is not None and record.write_jitter is not None
+    assert np.allclose(record.sample_jitter, late[:n] - 0.0002)
+    assert np.allclose(record.write_jitter, late[:n] - 0.0002)
+    fit = ident.fit([record], CFG, max_windows=4)
+    print(f"delay {fit.delay_s * 1e3:.3f} ms, residual {fit.rms_counts()}")
+    assert abs(fit.delay_s - 0.0005) < 3 * fit.delay_stderr_s + 1e-5
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    assert max(fit.rms_counts()) < 0.35  # the quantisation floor: the timing is modelled
+    # the same writes, but the lateness not in late_us (samples put on the grid, only
+    # the writes' timing known, as before): the residual shows the late samples
+    grid = paced(np.full(n, 200.0), "writes_only.csv")
+    assert grid.sample_jitter is not None and not np.any(grid.sample_jitter)
+    assert np.allclose(grid.write_jitter, record.write_jitter)
+    plain = ident.fit([grid], CFG, max_windows=4)
+    print(f"samples on the grid: residual {plain.rms_counts()}")
+    assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
