@@ -6,28 +6,40 @@ with the same perturbed plant (``--scale``, not known to the identifier) and 0.0
 sensor noise; then ``aero-rt identify`` on each record, validated on the next. About
 2.5 min of wall time.
 
-Measured when written (``pytest -s tests/identify_emulator_test.py``, the 2-vCPU machine),
+Measured with each sample simulated at its own instant (``ident.IdentRecord.sample_jitter``,
+from ``late_us``; ``pytest -s tests/identify_emulator_test.py``, the 2-vCPU machine),
 z = (estimate - truth) / stderr per combination (order of ``ident.COMBINATIONS``):
 
-* quiet (a fit running beside for part of it): e1 -1.21 -0.70 -1.20 -1.26 1.50 0.52 0.52
-  0.44 -0.73; e2 -0.04 -0.46 -0.02 0.09 2.62 1.10 0.99 1.20 0.91; e3 -0.11 -0.18 -0.11
-  -0.09 1.35 0.93 0.87 0.80 -1.49: 26 of 27 inside 2 sigma, max |z| 2.62;
-* quiet: e1 -0.71 -0.92 -0.70 -0.78 0.02 0.60 0.63 0.69 -0.61; e2 -0.06 -0.66 -0.05 -0.12
-  -0.57 1.66 1.52 1.58 1.93; e3 -1.30 0.20 -1.32 -1.44 -0.59 -0.83 -0.83 -0.78 -2.61:
-  26 of 27, max |z| 2.61;
-* a CPU hog beside (``python3 -c 'while 1: pass'``): e1 0.85 1.97 0.81 0.78 0.19 -0.87
-  -0.92 -0.91 0.25; e2 1.30 0.37 1.31 1.41 1.11 -0.71 -0.79 -0.89 1.37; e3 0.91 1.24 0.93
-  0.84 -0.23 2.39 2.32 2.31 -2.44: 23 of 27, **the test failed**. The four misses are one
-  event, the yaw group of e3 (its chi-square 17.3 on 9), the record with the worst timing
-  (a wake-up 14.8 ms late, a tick 60 ms long): each sample is taken when the tick's read
-  reaches the device, which the fit puts on the tick grid (only the writes' timing is
-  modelled), so under load the coverage is not yet shown;
-* in a full ``make test`` (8 min): e1 -0.95 -1.41 -0.96 -0.83 1.38 -0.76 -0.89 -0.91
-  -0.93; e2 -0.62 -0.24 -0.63 -0.73 1.02 -2.53 -2.45 -2.51 0.85; e3 -0.41 -0.08 -0.45
-  -0.29 -0.28 -1.09 -1.01 -0.99 -1.23: 24 of 27, **failed** again on a yaw group
-  (``Kyp/Jy0``, ``Kyy/Jy0``, ``By/Jy0`` move together). Over the four runs that group
-  was outside 2 sigma in 2 of 12 records, where 5 % is nominal: its standard errors are
-  still somewhat optimistic over the real-time path.
+* quiet (124 s): e1 0.53 -0.47 0.55 0.55 1.13 0.96 0.96 1.00 -1.61; e2 0.73 -0.16 0.76
+  0.78 1.17 -0.23 -0.31 -0.23 -0.29; e3 0.37 0.89 0.37 0.40 -0.79 1.40 1.41 1.57 -3.49:
+  26 of 27 inside 2 sigma, passed;
+* a CPU hog beside (``python3 -c 'while 1: pass'``, 175 s): e1 1.29 1.51 1.29 1.25 3.01
+  0.48 0.50 0.54 -0.68; e2 0.55 -0.47 0.57 1.14 0.17 -0.33 -0.31 -0.35 0.86; e3 0.69 1.23
+  0.65 0.86 0.54 2.22 2.28 2.61 -0.93: 23 of 27, **failed** (the yaw group of e3 again);
+* quiet again (a 20 s fit beside at its start, 152 s): e1 -0.10 0.33 -0.10 -0.36 0.19
+  -1.12 -1.15 -1.13 0.44; e2 -2.07 0.17 -2.11 -1.76 0.36 -0.23 -0.06 0.18 -0.15; e3 0.78
+  -0.51 0.82 0.83 -0.05 0.74 0.77 0.89 -3.80: 24 of 27, **failed**.
+
+So the test does not pass reliably, quiet or loaded. Before the sample timing (samples on
+the grid) four runs gave 26, 26 (quiet), 23 (a hog) and 24 (a full ``make test``) of 27.
+Why, measured on six more flights with the emulator logging the instant of every SPI
+transfer (three quiet, three with a hog; a diagnostic, not part of the test):
+
+* the loop wakes on time on nearly every row (``late_us`` less its median: p99 0.01-0.2
+  ms, at most 4.9-8.8 ms), so modelling it moved the z by under 0.5; the true sample
+  instants differ from the model by 0.06-0.35 ms (standard deviation; p99 up to 1.2 ms,
+  at most 4.3 ms): the emulator's own latency in taking each read request, which the
+  record does not hold (the bridge stamps each sample with its clock, ``Measurement.t_s``,
+  but the loop records the grid time);
+* fitted with the true instants of every sample and every write, the coverage is no
+  better: 24 of 27 quiet (e1's yaw group at 2.62, 2.73, 2.65) and 25 of 27 with the hog;
+  the chi-square of the nine per record was 15.0, 7.7, 15.3, 10.8, 7.8, 17.0 (mean 12.3,
+  9 expected): the standard errors are about 1.2x optimistic over the emulator even with
+  exact timing. ``--substeps 4`` gives the same z (not the integration);
+* e3 (emulator seed 3, excitation seed 2) has ``ml2/Jy0`` low in all 7 test runs (z
+  -1.49, -2.61, -2.44, -1.23, -3.49, -0.93, -3.80; up to -0.7 %); in the two diagnostic
+  flights -1.36 and +1.71, and -1.01 and -0.83 with the true timing. A bias of that
+  experiment that the timing only partly explains; not yet explained.
 
 Every combination within 1.6 % of the truth, residuals 0.46-0.48 (pitch) and 0.66-0.83
 (yaw) counts, validation <= 0.85, at 2048 / 4096 counts per revolution (detected).
