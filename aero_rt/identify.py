@@ -58,7 +58,10 @@ standard errors (``s^2``: the weighted residual variance; the nuisance parameter
 included in the inverse). That is the right covariance for white residuals, which they
 are: over the emulator, autocorrelation under 0.09 at lags 1-20 (measured on nine
 records, ``tests/identify_emulator_test.py``), so no sandwich or HAC estimator. What
-made it optimistic there was an input error, the duty rounding, now modelled.
+made it optimistic there was an input error, the duty rounding, now modelled. Still
+about 1.2x optimistic over the emulator, with or without the true timing of each sample
+and write, and on the lockstep sim at the emulated panel's 2048 / 4096 counts with
+0.05 deg noise (48 of 54 intervals covered): not the timing; not explained yet.
 
 Validation on a held-out record refits only the windows' initial states, everything else
 held, and reports the residual RMS in counts.

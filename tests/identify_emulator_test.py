@@ -38,8 +38,27 @@ transfer (three quiet, three with a hog; a diagnostic, not part of the test):
   exact timing. ``--substeps 4`` gives the same z (not the integration);
 * e3 (emulator seed 3, excitation seed 2) has ``ml2/Jy0`` low in all 7 test runs (z
   -1.49, -2.61, -2.44, -1.23, -3.49, -0.93, -3.80; up to -0.7 %); in the two diagnostic
-  flights -1.36 and +1.71, and -1.01 and -0.83 with the true timing. A bias of that
-  experiment that the timing only partly explains; not yet explained.
+  flights -1.36 and +1.71, and -1.01 and -0.83 with the true timing. The emulator's
+  noise is one fixed sequence per seed (two draws a tick, one per SPI transfer), so the
+  three records repeat nearly the same noise every run: the runs are not independent
+  draws. On the lockstep sim (no real time at all; the same plant, 0.05 deg noise,
+  30 s, 8 windows) sim seed 3 gives ``ml2/Jy0`` low with every excitation seed tried
+  (0, 1, 2: z -2.98, -2.01, -2.35 at 4096 / 8192 counts): one noise realisation can
+  hold a combination 2-3 sigma off whatever the flight, and e3's fixed realisation over
+  the emulator (another subsequence of the same seed's draws) behaves like that, so its
+  miss need not be the real-time path's. The same six lockstep flights (excitation seed 2
+  with sim seeds 3-6, excitation seeds 0, 1 with sim seed 3) covered 51 of 54 at 4096 /
+  8192 counts and 48 of 54 at the emulated panel's 2048 / 4096: the coarse panel's
+  quantisation (the 0.05 deg noise is 0.28 pitch counts, a weak dither) makes the
+  intervals somewhat optimistic without any real time;
+* the criterion itself: the combinations come in groups correlated at 0.99 and more
+  (``Kyp/Jy0``, ``Kyy/Jy0``, ``By/Jy0``; ``Kpp/Jtp`` with ``mgl/Jtp``), so they miss
+  together. Drawn from the fits' own covariances (the three records of the quiet run,
+  200000 draws), a fit whose standard errors are exactly right still covers fewer than
+  90 % of the 27 intervals in 22 % of the runs, and in 27 % once e3's ``ml2/Jy0`` is a
+  miss (as its noise makes it). So this test, as specified, fails now and then even
+  with correct standard errors; more flights (not a looser criterion) would make it
+  decisive.
 
 Every combination within 1.6 % of the truth, residuals 0.46-0.48 (pitch) and 0.66-0.83
 (yaw) counts, validation <= 0.85, at 2048 / 4096 counts per revolution (detected).
