@@ -39,18 +39,19 @@ transfer (three quiet, three with a hog; a diagnostic, not part of the test):
 * e3 (emulator seed 3, excitation seed 2) has ``ml2/Jy0`` low in all 7 test runs (z
   -1.49, -2.61, -2.44, -1.23, -3.49, -0.93, -3.80; up to -0.7 %); in the two diagnostic
   flights -1.36 and +1.71, and -1.01 and -0.83 with the true timing. The emulator's
-  noise is one fixed sequence per seed (two draws a tick, one per SPI transfer), so the
-  three records repeat nearly the same noise every run: the runs are not independent
-  draws. On the lockstep sim (no real time at all; the same plant, 0.05 deg noise,
-  30 s, 8 windows) sim seed 3 gives ``ml2/Jy0`` low with every excitation seed tried
-  (0, 1, 2: z -2.98, -2.01, -2.35 at 4096 / 8192 counts): one noise realisation can
-  hold a combination 2-3 sigma off whatever the flight, and e3's fixed realisation over
-  the emulator (another subsequence of the same seed's draws) behaves like that, so its
-  miss need not be the real-time path's. The same six lockstep flights (excitation seed 2
-  with sim seeds 3-6, excitation seeds 0, 1 with sim seed 3) covered 51 of 54 at 4096 /
-  8192 counts and 48 of 54 at the emulated panel's 2048 / 4096: the coarse panel's
-  quantisation (the 0.05 deg noise is 0.28 pitch counts, a weak dither) makes the
-  intervals somewhat optimistic without any real time;
+  noise is one fixed sequence per seed (two draws a tick, one per SPI transfer, the same
+  draws every run), though the closed-loop trajectories of two runs drift apart (up to
+  28 pitch and 91 yaw counts between two e3 records), so how far the runs are
+  independent draws is not measured. On the lockstep sim (no real time at all; the same
+  plant, 0.05 deg noise, 30 s, 8 windows) sim seed 3 gives ``ml2/Jy0`` low with every
+  excitation seed tried (0, 1, 2: z -2.98, -2.01, -2.35 at 4096 / 8192 counts): one
+  noise realisation can hold a combination 2-3 sigma off whatever the flight, and e3's
+  fixed realisation over the emulator (another subsequence of the same seed's draws)
+  behaves like that, so its miss need not be the real-time path's. The same six lockstep
+  flights (excitation seed 2 with sim seeds 3-6, excitation seeds 0, 1 with sim seed 3)
+  covered 51 of 54 at 4096 / 8192 counts and 48 of 54 at the emulated panel's 2048 /
+  4096: the coarse panel's quantisation (the 0.05 deg noise is 0.28 pitch counts, a weak
+  dither) makes the intervals somewhat optimistic without any real time;
 * the criterion itself: the combinations come in groups correlated at 0.99 and more
   (``Kyp/Jy0``, ``Kyy/Jy0``, ``By/Jy0``; ``Kpp/Jtp`` with ``mgl/Jtp``), so they miss
   together. Drawn from the fits' own covariances (the three records of the quiet run,
