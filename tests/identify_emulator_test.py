@@ -11,11 +11,12 @@ residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096 coun
 revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder offset
 0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts). With
 0.05 deg sensor noise (as now): within 1.24 %, residuals 0.50 / 0.88 (fit) and 0.50 / 0.68
-(validation), but only 6 of 9 combinations inside their 2-sigma intervals (|z| up to 3.7,
-``Bp/Jtp``): on the real-time path the standard errors are optimistic, because of effects
-the fit does not model (not yet pinned down; candidates: a sample-to-voltage delay that
-varies from tick to tick, where the fit has one constant delay, and the 0.024 V
-resolution of the motor duty). So the coverage is asserted on the lockstep sim only
+(validation). Whether the standard errors cover the truth on this path is not asserted
+here: since the fit rounds the voltages to the qflex2 duty's 0.024 V and places each sample
+and write at its own instant, a three-seed version of this test covered 26, 23 and 24 of 27
+(quiet, a CPU hog beside, quiet) against the 90 % asked on the lockstep sim, so it is left
+out of the suite until that holds (docs/identify.md; `git show
+b6309b1:tests/identify_emulator_test.py`). The coverage is asserted on the lockstep sim
 (``identify_test.py``).
 """
 
