@@ -805,15 +805,16 @@ class Publisher:
         except OSError:
             self._gone(peer)
             return False
-        whole = n == sum(len(b) for b in bufs)
         peer.out_bytes += n
         n += peer.head_sent
+        sent = 0
         while q and n >= len(q[0]):
             n -= len(q[0])
             q.popleft()
             peer.ends.append(peer.out_bytes - n)
+            sent += 1
         peer.head_sent = n
-        return whole
+        return sent == len(bufs)
 
     def _unacked(self, peer: _Peer) -> int:
         """Messages in the kernel the subscriber's side has not acknowledged yet."""

@@ -47,10 +47,17 @@ def nominal_bank() -> Any:
 def fly(path: Path, bank_data: Any, scales: dict[str, float], seed: int, duration_s: float,
         noise_deg: float = 0.0, cfg: Any = CFG) -> Any:
     """The experiment on the lockstep sim, recorded to ``path``; returns the loop result."""
-    bank = SwitchedBank.from_data(bank_data, cfg.bank, cfg.loop.period_s)
     drv = SimDriver.from_context(driver_context(cfg, seed=seed), realtime=False, scales=scales,
                                  noise_std_deg=noise_deg)
-    exc = ExcitedBank(bank, PrbsExcitation(seed=seed), cfg.bank.voltage_limit)
+    return fly_device(path, drv, bank_data, seed, duration_s, cfg=cfg)
+
+
+def fly_device(path: Path, drv: Any, bank_data: Any, seed: int, duration_s: float,
+               excitation: PrbsExcitation | None = None, cfg: Any = CFG) -> Any:
+    """The experiment (PRBS of ``seed`` unless ``excitation``) on the lockstep device
+    ``drv`` with the bank ``bank_data``, recorded to ``path``; returns the loop result."""
+    bank = SwitchedBank.from_data(bank_data, cfg.bank, cfg.loop.period_s)
+    exc = ExcitedBank(bank, excitation or PrbsExcitation(seed=seed), cfg.bank.voltage_limit)
     with CsvRecorder(path) as rec:
         return fly_experiment(drv, exc, IdentProfile(seed=seed), cfg, duration_s, recorder=rec)
 
@@ -438,14 +445,10 @@ class _DelayedOffsetSim(SimDriver):
 def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path: Path) -> None:
     scales = {"Kpp": 0.9, "m": 1.1}
     delay, offset = 0.004, math.radians(0.3)
-    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
     drv = _DelayedOffsetSim.from_context(driver_context(CFG, seed=7), realtime=False,
                                          scales=scales, delay_s=delay, offset_rad=offset)
     path = tmp_path / "d.csv"
-    with CsvRecorder(path) as rec:
-        res = fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=7), 24.0),
-                             IdentProfile(seed=7), CFG, 30.0, recorder=rec)
-    assert res.clean
+    assert fly_device(path, drv, nominal_bank, 7, 30.0).clean
     record = ident.load_record(path, CFG, counts_per_rev=(4096, 8192))
     fit = ident.fit([record], CFG, max_windows=4)
     print(f"delay {fit.delay_s * 1e3:.3f} +- {fit.delay_stderr_s * 1e3:.3f} ms, offset "
@@ -471,11 +474,9 @@ def test_the_fit_uses_the_applied_voltages_through_heavy_saturation(
     """+-12 V of PRBS saturates the motors on a third of the ticks: the bank's request and
     the applied voltage differ there, and the record holds the applied one."""
     scales = {"Kpp": 0.85, "m": 1.15}
-    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
     drv = SimDriver.from_context(driver_context(CFG, seed=3), realtime=False, scales=scales)
-    exc = ExcitedBank(bank, PrbsExcitation((12.0, 12.0), seed=3), CFG.bank.voltage_limit)
-    with CsvRecorder(tmp_path / "s.csv") as rec:
-        res = fly_experiment(drv, exc, IdentProfile(seed=3), CFG, 30.0, recorder=rec)
+    res = fly_device(tmp_path / "s.csv", drv, nominal_bank, 3, 30.0,
+                     excitation=PrbsExcitation((12.0, 12.0), seed=3))
     assert res.clean
     r = res.records[: res.run_ticks]
     saturated = float(np.mean(np.abs(r["v_pitch"]) >= CFG.bank.voltage_limit - 1e-9))
@@ -495,13 +496,10 @@ def test_a_window_never_starts_after_a_write_the_device_did_not_acknowledge(
     counts over the emulator."""
     scales = {"Kpp": 0.9, "m": 1.1}
     delay = 0.0004  # the pseudo-terminal's order of magnitude
-    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
     drv = _DelayedOffsetSim.from_context(driver_context(CFG, seed=3), realtime=False,
                                          scales=scales, delay_s=delay, offset_rad=0.0)
     path = tmp_path / "w.csv"
-    with CsvRecorder(path) as rec:
-        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=3), 24.0),
-                              IdentProfile(seed=3), CFG, 20.0, recorder=rec).clean
+    assert fly_device(path, drv, nominal_bank, 3, 20.0).clean
     header, rows = _columns(path)
     col = {h: j for j, h in enumerate(header)}
     failed = set(range(200, len(rows), 200))  # every run of clean ticks begins after one
@@ -551,13 +549,10 @@ def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
     scales = {"Kpp": 0.9, "m": 1.1}
     rng = np.random.default_rng(5)
     delays = 0.0005 + rng.choice([0.0, 0.0055], size=2000, p=[0.9, 0.1])  # 10 % slow writes
-    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
     drv = _JitteredSim.from_context(driver_context(CFG, seed=5), realtime=False, scales=scales,
                                     delays_s=delays)
     path = tmp_path / "j.csv"
-    with CsvRecorder(path) as rec:
-        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=5), 24.0),
-                              IdentProfile(seed=5), CFG, 20.0, recorder=rec).clean
+    assert fly_device(path, drv, nominal_bank, 5, 20.0).clean
     header, rows = _columns(path)
     col = {h: j for j, h in enumerate(header)}
     paced = []
@@ -623,13 +618,10 @@ def test_each_sample_is_simulated_at_its_own_instant_on_a_real_time_record(
     scales = {"Kpp": 0.9, "m": 1.1}
     rng = np.random.default_rng(6)
     late = 0.0002 + rng.choice([0.0, 0.006], size=2000, p=[0.85, 0.15])
-    bank = SwitchedBank.from_data(nominal_bank, CFG.bank, CFG.loop.period_s)
     drv = _LateSampleSim.from_context(driver_context(CFG, seed=6), realtime=False,
                                       scales=scales, late_s=late, delay_s=0.0005)
     path = tmp_path / "s.csv"
-    with CsvRecorder(path) as rec:
-        assert fly_experiment(drv, ExcitedBank(bank, PrbsExcitation(seed=6), 24.0),
-                              IdentProfile(seed=6), CFG, 20.0, recorder=rec).clean
+    assert fly_device(path, drv, nominal_bank, 6, 20.0).clean
     header, rows = _columns(path)
     col = {h: j for j, h in enumerate(header)}
     T = CFG.loop.period_s
