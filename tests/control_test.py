@@ -233,18 +233,19 @@ def test_serve_every_s_looks_at_the_socket_only_when_due() -> None:
     """A lockstep run's cadence: polls between two services return 0 at once, the request
     waits (not lost) and the first poll after the interval serves it."""
     handler = Handler()
-    with ControlServer("tcp://127.0.0.1:0", handler, serve_every_s=0.2) as server:
+    # a 1 s interval: a host stall of up to half a second cannot reach the due time early
+    with ControlServer("tcp://127.0.0.1:0", handler, serve_every_s=1.0) as server:
         client = _dealer(server.last_endpoint)
         assert server.poll() == 0  # the first poll is due: nothing there yet
         t0 = time.monotonic()
         client.send(msgpack.packb({"cmd": "status"}))
         time.sleep(0.05)  # the request has arrived, but the next service is not due
         polls = 0
-        while time.monotonic() - t0 < 0.15:
+        while time.monotonic() - t0 < 0.5:
             polls += 1
             assert server.poll() == 0
         assert handler.calls == [] and polls > 10
-        while time.monotonic() - t0 < 0.25:
+        while time.monotonic() - t0 < 1.05:
             time.sleep(0.01)
         assert server.poll() == 1 and handler.calls == [{"cmd": "status"}]
         assert client.poll(1000) and msgpack.unpackb(client.recv())["ok"] is True

@@ -167,24 +167,25 @@ def test_publish_does_not_block_on_a_full_queue_timed_side_by_side() -> None:
 def test_serve_every_s_queues_every_tick_and_hands_them_over_in_bursts() -> None:
     """A lockstep run's cadence: between two services each tick is queued, in order, and
     nothing moves to the kernel; the first publish after the interval hands over all."""
-    with Publisher("tcp://127.0.0.1:0", serve_every_s=0.3) as pub:
+    # a 1 s interval: a host stall of up to half a second cannot reach the due time early
+    with Publisher("tcp://127.0.0.1:0", serve_every_s=1.0) as pub:
         sub = _raw_sub(pub.last_endpoint)
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 10.0
         while pub.subscribers == 0 and time.monotonic() < deadline:
             pub.publish(_row(-1))  # due after each interval: the handshake arrives at one
             time.sleep(0.01)
         while sub.poll(50):
             sub.recv_multipart()
-        time.sleep(0.35)
+        time.sleep(1.05)
         assert pub.publish(_row(0))  # due: served and flushed
         t0 = time.monotonic()
         for k in range(1, 100):
             assert pub.publish(_row(k))
-        assert time.monotonic() - t0 < 0.2  # (else the check below proves nothing)
         got = [msgpack.unpackb(sub.recv_multipart()[1])["tick"] for _ in range(1)
                if sub.poll(100)]
         assert got == [0] and not sub.poll(50)  # 1-99 queued, not yet handed over
-        time.sleep(0.3)
+        assert time.monotonic() - t0 < 0.9  # (else the check above proved nothing)
+        time.sleep(1.05)
         pub.publish(_row(100))
         while sub.poll(200):
             got.append(msgpack.unpackb(sub.recv_multipart()[1])["tick"])
