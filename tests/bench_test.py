@@ -153,3 +153,47 @@ def test_table_has_one_line_per_row_and_aligned_columns() -> None:
     assert len(lines) == 4
     assert len({len(line) for line in lines}) == 1
     assert "1.5" in lines[2] and lines[3].split()[-4] == "-"  # cyclictest: no compute
+
+
+def test_miss_ratio_interval_is_the_exact_binomial_one() -> None:
+    """Golden: the Clopper-Pearson 95 % interval of 50 successes in 100 is 0.3983-0.6017
+    (R's ``binom.test(50, 100)``), so equal counts give a rate ratio of 1 within
+    0.662-1.511; the interval is symmetric in the logarithm when the counts swap."""
+    from aero_rt.commands.bench import describe_misses, miss_ratio
+
+    ratio, lo, hi = miss_ratio(50, 50)
+    assert ratio == 1.0
+    assert lo == pytest.approx(0.3983 / 0.6017, abs=1e-3)
+    assert hi == pytest.approx(0.6017 / 0.3983, abs=1e-3)
+    r2, lo2, hi2 = miss_ratio(43, 53)
+    assert r2 == pytest.approx(43 / 53)
+    _, lo1, hi1 = miss_ratio(53, 43)
+    assert lo2 == pytest.approx(1.0 / hi1) and hi2 == pytest.approx(1.0 / lo1)
+    # one count above the other is no evidence; 100 against 40 is
+    assert "within the counts' noise" in describe_misses(53, 43)
+    assert "more than cyclictest's" in describe_misses(100, 40)
+    assert "fewer than cyclictest's" in describe_misses(40, 100)
+    assert describe_misses(0, 0) == "no misses on either"
+    with pytest.raises(ValueError, match="expected integers >= 0"):
+        miss_ratio(-1, 3)
+
+
+def test_ratios_pool_the_configurations_run_beside_cyclictest() -> None:
+    """Each ``--together`` configuration says its miss ratio and interval; with two or more,
+    one line pools their counts (the test that has the power to tell)."""
+    from aero_rt.commands.bench import _ratios
+
+    def pair(load: str, mine: int, ref: int) -> list[dict[str, object]]:
+        loop = {"source": "aero-rt loop", "policy": "fifo", "load": load, "spin_us": 300,
+                "late_p99_us": 10.0, "misses": mine, "late_ticks": mine, "skipped": mine,
+                "together": True, "cpu": "0+1"}
+        return [loop, {"source": "cyclictest", "policy": "fifo", "load": load,
+                       "late_p99_us": 50.0, "misses": ref, "together": True, "cpu": "1+0"}]
+
+    lines = _ratios(pair("idle", 32, 25) + pair("hog", 24, 18))
+    assert len(lines) == 3
+    assert "misses 32 against cyclictest's 25" in lines[0] and "miss ratio 1.28" in lines[0]
+    assert lines[2].startswith("SCHED_FIFO, all 2 configurations beside cyclictest: misses "
+                               "56 against 43; miss ratio 1.3")
+    assert "within the counts' noise" in lines[2]
+    assert len(_ratios(pair("idle", 1, 1))) == 1  # one configuration: nothing to pool

@@ -11,7 +11,11 @@ configuration's duration plus 5 s and is killed by PID when the configuration en
 Figures (microseconds): wake-up lateness behind the deadline (median, p99, p99.9,
 max), compute time from wake-up to the write returning (median, p99), and misses: wake-ups
 at least one period behind their deadline, the same rule for the loop and for cyclictest
-(beside them the loop's late ticks and skipped periods). The target
+(beside them the loop's late ticks and skipped periods). Run beside cyclictest
+(``--together``), each configuration also gives the ratio of the two miss counts with its
+exact 95 % interval (:func:`miss_ratio`), and the configurations pooled: host stalls make
+misses on both, so equal rates give either count the larger in about half the runs, and
+only an interval that excludes 1 says one misses more. The target
 for this machine kind: under SCHED_FIFO the loop's p99 lateness within 2x of
 cyclictest's p99, and no missed deadline over 10 minutes with a two-core CPU hog.
 """
@@ -22,6 +26,7 @@ import argparse
 import concurrent.futures
 import dataclasses
 import json
+import math
 import os
 import shutil
 import signal
@@ -427,6 +432,7 @@ def _ratios(rows: list[dict[str, Any]]) -> list[str]:
     """The SCHED_FIFO loop rows against cyclictest: the row run beside each (``--together``),
     else the load's cyclictest row."""
     out = []
+    pooled = [0, 0, 0]  # loop misses, cyclictest misses, configurations (--together)
     for i, mine in enumerate(rows):
         if not (mine["source"] == "aero-rt loop" and mine["policy"] == "fifo"):
             continue
@@ -449,8 +455,51 @@ def _ratios(rows: list[dict[str, Any]]) -> list[str]:
                    f"cyclictest p99 = {mine['late_p99_us']:.1f} / {ref['late_p99_us']:.0f} us "
                    f"= {ratio:.3g} (target <= 2); misses {mine['misses']} against "
                    f"cyclictest's {ref['misses']} (late ticks {mine['late_ticks']}, skipped "
-                   f"periods {mine['skipped']})")
+                   f"periods {mine['skipped']})"
+                   + (f"; {describe_misses(mine['misses'], ref['misses'])}"
+                      if mine.get("together") else ""))
+        if mine.get("together"):
+            pooled[0] += mine["misses"]
+            pooled[1] += ref["misses"]
+            pooled[2] += 1
+    if pooled[2] > 1:
+        out.append(f"SCHED_FIFO, all {pooled[2]} configurations beside cyclictest: misses "
+                   f"{pooled[0]} against {pooled[1]}; "
+                   f"{describe_misses(pooled[0], pooled[1])}")
     return out
+
+
+def miss_ratio(mine: int, ref: int, confidence: float = 0.95) -> tuple[float, float, float]:
+    """The ratio of two miss counts taken over the same window, and its exact
+    ``confidence`` interval: ``(ratio, low, high)``.
+
+    Misses as the arrivals of two Poisson processes over one exposure: given their sum
+    ``n``, ``mine`` is binomial with ``p = rate_mine / (rate_mine + rate_ref)``, so the
+    Clopper-Pearson interval of ``p`` maps to the rate ratio ``p / (1 - p)``. (Misses
+    that come in bursts make the true interval somewhat wider.) Two equal rates give
+    ``mine > ref`` in about half of all runs: one count above the other is no evidence.
+    """
+    if mine < 0 or ref < 0 or mine + ref == 0:
+        raise ValueError(f"miss counts: expected integers >= 0, not both 0; got {mine}, {ref}")
+    from scipy.stats import binomtest
+
+    ci = binomtest(mine, mine + ref).proportion_ci(confidence, method="exact")
+
+    def rate_ratio(p: float) -> float:
+        return p / (1.0 - p) if p < 1.0 else math.inf
+
+    return (mine / ref if ref else math.inf), rate_ratio(ci.low), rate_ratio(ci.high)
+
+
+def describe_misses(mine: int, ref: int) -> str:
+    """``"miss ratio 1.23 (95 % interval 0.82-1.86): as many as cyclictest's within the
+    counts' noise"`` (or ``more`` / ``fewer`` when the interval excludes 1)."""
+    if mine + ref == 0:
+        return "no misses on either"
+    ratio, lo, hi = miss_ratio(mine, ref)
+    verdict = ("more than cyclictest's" if lo > 1.0 else "fewer than cyclictest's" if hi < 1.0
+               else "as many as cyclictest's within the counts' noise")
+    return f"miss ratio {ratio:.3g} (95 % interval {lo:.2f}-{hi:.3g}): {verdict}"
 
 
 class _Progress:
