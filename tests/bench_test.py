@@ -197,3 +197,26 @@ def test_ratios_pool_the_configurations_run_beside_cyclictest() -> None:
                                "56 against 43; miss ratio 1.3")
     assert "within the counts' noise" in lines[2]
     assert len(_ratios(pair("idle", 1, 1))) == 1  # one configuration: nothing to pool
+
+
+@pytest.mark.parametrize("variant", ["bare", "nosockets"])
+def test_the_lighter_child_loops_keep_the_grid_and_the_rule(env: dict[str, str],
+                                                           variant: str) -> None:
+    """The children ``benchmarks/miss_sources.py`` flies beside cyclictest: the bare wait
+    and the loop without its sockets cover the same grid (ticks + skipped periods = the
+    deadlines of the window) and count a miss by the same rule (a tick after skipped
+    periods) as the loop."""
+    out = subprocess.run(
+        [sys.executable, "-m", "aero_rt", "bench", "--child", "none", "--duration", "1",
+         "--child-variant", variant],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    assert KEYS - {"load"} <= set(row)  # (the parent adds the load)
+    assert row["samples"] + row["skipped"] == 50
+    assert row["misses"] <= row["late_ticks"]
+    assert (row["misses"] > 0) == (row["skipped"] > 0)
+    assert 0.0 <= row["late_median_us"] <= row["late_max_us"] < 20_000.0  # behind the
+    # deadline it kept (a skipped period moves the deadline on)
+    assert row["source"] == ("bare loop" if variant == "bare" else "aero-rt loop")

@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -71,6 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
     p.add_argument("--child-cpu", type=int, default=-1, help=argparse.SUPPRESS)
+    p.add_argument("--child-variant", choices=VARIANTS, default="loop", help=argparse.SUPPRESS)
 
 
 # --------------------------------------------------------------------------- policies
@@ -125,9 +128,13 @@ def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
 
 def _child(policy: str, duration_s: float, args: argparse.Namespace,
            spin_us: int) -> dict[str, Any]:
-    """One configuration, in this (child) process; returns the row."""
+    """One configuration, in this (child) process; returns the row. ``args.child_variant``
+    (:data:`VARIANTS`) says which loop flies."""
     if args.child_cpu >= 0:  # --together: the loop on one CPU, cyclictest on another
         os.sched_setaffinity(0, {args.child_cpu})
+    if args.child_variant == "bare":
+        return _bare_child(policy, duration_s, args, spin_us)
+    sockets = args.child_variant == "loop"
     from aero_rt.commands.run import load_run_config
     from aero_rt.control import ControlServer
     from aero_rt.loop import MonotonicClock, build_loop, driver_context
@@ -147,11 +154,13 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
         max_miss_s=1e9,  # measure, never trip, under load
     )
-    with driver, Publisher("tcp://127.0.0.1:*") as pub:
+    publisher = Publisher("tcp://127.0.0.1:*") if sockets else contextlib.nullcontext()
+    with driver, publisher as pub:
+        control = ((lambda handler: ControlServer("tcp://127.0.0.1:*", handler)) if sockets
+                   else None)
         loop = build_loop(cfg, driver, bank, paper_profile(), duration_s=duration_s,
-                          supervisor=sup, publisher=pub,
-                          control=lambda handler: ControlServer("tcp://127.0.0.1:*", handler))
-        with loop.control:
+                          supervisor=sup, publisher=pub, control=control)
+        with loop.control or contextlib.nullcontext():
             if policy == "nice":
                 rt = apply_policy("none", memory_lock=cfg.loop.lock_memory)
                 os.setpriority(os.PRIO_PROCESS, 0, -20)
@@ -192,13 +201,69 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
 #: What a loop child prints on stderr as its timed loop starts.
 _STARTING = "bench: child: loop starting"
 
+#: The loops a child can fly: ``loop``, the run's loop as ``aero-rt run`` flies it (both
+#: sockets bound, nobody connected); ``nosockets``, the same without the telemetry
+#: publisher and the control server; ``bare``, a Python loop that only waits for each
+#: deadline on the loop's clock (sleep, then spin) and skips whole periods as the loop
+#: does (``benchmarks/miss_sources.py`` runs all three beside cyclictest).
+VARIANTS = ("loop", "nosockets", "bare")
+
+
+def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
+                spin_us: int) -> dict[str, Any]:
+    """The ``bare`` loop's row: the run's policy and clock, the loop's skipping rule, no
+    work at all between the deadlines."""
+    from aero_rt.commands.run import load_run_config
+    from aero_rt.loop import MonotonicClock
+    from aero_rt.rtpolicy import apply_loop_policy
+
+    cfg = load_run_config(args)
+    T = round(cfg.period_s * 1e9)
+    n = max(1, round(duration_s / cfg.period_s))
+    late = np.zeros(n)
+    skipped = np.zeros(n, dtype=np.int64)
+    rt, spin = apply_loop_policy(cfg, _policy_request(policy))
+    if spin_us >= 0 and rt.realtime:
+        spin = spin_us
+    clock = MonotonicClock(spin)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    print(_STARTING, file=sys.stderr, flush=True)
+    t0 = clock.now_ns() + T
+    k = i = 0
+    while k < n:
+        deadline = t0 + k * T
+        if clock.now_ns() < deadline:
+            clock.sleep_until_ns(deadline)
+        behind = clock.now_ns() - deadline
+        skip = behind // T
+        late[i], skipped[i] = behind * 1e-3 - skip * T * 1e-3, skip
+        i += 1
+        k += skip + 1
+    gc.enable()
+    late, skipped = late[:i], skipped[:i]
+    hist, overflows = _histogram(late)
+    return {
+        "hist": hist, "overflows": overflows, "source": "bare loop", "policy": policy,
+        "spin_us": spin, "detail": rt.describe() + (f", spin {spin} us" if spin else ""),
+        "samples": i, "late_median_us": float(np.median(late)),
+        "late_p99_us": float(np.percentile(late, 99)),
+        "late_p999_us": float(np.percentile(late, 99.9)), "late_max_us": float(late.max()),
+        "compute_median_us": None, "compute_p99_us": None,
+        "misses": int(np.count_nonzero(skipped > 0)),
+        "late_ticks": int(np.count_nonzero(skipped > 0)), "skipped": int(skipped.sum()),
+        "clean": True, "reason": f"completed {duration_s:g} s",
+    }
+
 
 def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us: int,
               on_start: Callable[[], None] | None = None, cpu: int = -1) -> dict[str, Any]:
     """The loop's row, from a child process (on CPU ``cpu`` alone when >= 0); ``on_start``
     is called as its timed loop starts (after its imports, the bank and the policy)."""
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
-           str(duration_s), "--child-spin", str(spin_us), "--child-cpu", str(cpu)]
+           str(duration_s), "--child-spin", str(spin_us), "--child-cpu", str(cpu),
+           "--child-variant", getattr(args, "child_variant", "loop")]
     if args.config:
         cmd += ["--config", args.config]
     if args.rate_hz is not None:

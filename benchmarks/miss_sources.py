@@ -1,0 +1,110 @@
+"""Where the loop's missed periods come from: three loops of growing weight, each beside
+cyclictest at the same interval and at the same time.
+
+Issue 12 asks that the loop, under SCHED_FIFO at 500 Hz and 1 kHz, miss no more periods
+than cyclictest in the same invocation. This benchmark tells the misses the host makes
+(its stalls, which cyclictest meets too) from the ones the loop's own work would add, by
+flying, beside cyclictest:
+
+1. ``bare``: a Python loop that only waits for each deadline on the loop's clock (sleep,
+   then spin ``loop.spin_us``) and skips whole periods as the loop does, under the loop's
+   policy (SCHED_FIFO, mlockall, ``cpu_dma_latency``, the collector frozen);
+2. ``nosockets``: the real loop (the simulated AERO in real time, the paper's bank, the
+   supervisor) without the telemetry publisher and the control server;
+3. ``loop``: the real loop as ``aero-rt bench`` flies it (both sockets bound, nobody
+   connected).
+
+Each variant runs as ``aero-rt bench --together`` runs a configuration: two halves, the
+loop pinned to one CPU and cyclictest to the other, then swapped, the same rule for a miss
+(a wake-up at least one period behind its deadline). Printed per variant: the misses of
+both and the ratio with its exact 95 % interval (``aero_rt.commands.bench.miss_ratio``);
+``--repeats`` runs the three in turn again, so that a change in the machine hits all of
+them. The figures are reported, never asserted. Needs root (SCHED_FIFO) and cyclictest.
+
+Run: ``python -m benchmarks.miss_sources [--rate-hz 1000] [--duration 60] [--load hog]
+[--repeats 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+
+__all__ = ["main"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    from aero_rt.commands import bench
+    from aero_rt.commands.run import load_run_config
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.miss_sources")
+    ap.add_argument("--rate-hz", type=float, default=1000.0, help="loop rate (default 1000)")
+    ap.add_argument("--duration", type=float, default=60.0,
+                    help="seconds per variant and repeat (two halves; default 60)")
+    ap.add_argument("--load", choices=("idle", "hog"), default="hog",
+                    help="hog: one busy process per CPU beside (default)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of the three (default 1)")
+    ap.add_argument("--variants", default=",".join(bench.VARIANTS),
+                    help=f"comma-separated from {', '.join(bench.VARIANTS)}")
+    args = ap.parse_args(argv)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not variants or any(v not in bench.VARIANTS for v in variants):
+        ap.error(f"--variants {args.variants!r}: expected a comma-separated list of "
+                 f"{', '.join(bench.VARIANTS)}")
+    if not (args.duration > 0 and args.repeats >= 1):
+        ap.error("--duration: expected seconds > 0; --repeats: expected an integer >= 1")
+    cpus = sorted(os.sched_getaffinity(0))
+    ok, why = bench.available_policies()
+    missing = ("cyclictest is not installed (Debian package rt-tests)"
+               if shutil.which("cyclictest") is None
+               else "it needs two CPUs (the loop on one, cyclictest on the other)"
+               if len(cpus) < 2 else f"SCHED_FIFO: {why.get('fifo')}" if "fifo" not in ok
+               else "")
+    if missing:  # a machine that cannot measure this: said, not failed
+        print(f"miss sources: not measured here: {missing}")
+        return 0
+    ns = argparse.Namespace(config=None, rate_hz=args.rate_hz, child_variant="loop")
+    cfg = load_run_config(ns)
+    from controllers.bankcache import ensure_bank
+
+    ensure_bank(cfg)  # designed once here, not inside a timed child
+    period_us = round(cfg.period_s * 1e6)
+    prio = cfg.loop.rt_priority
+    totals = {v: [0, 0] for v in variants}
+    t0 = time.monotonic()
+    print(f"miss sources: {args.rate_hz:g} Hz, SCHED_FIFO {prio}, spin {cfg.loop.spin_us} us, "
+          f"{args.load}, {args.duration:g} s per variant in two halves (CPUs {cpus[0]} and "
+          f"{cpus[1]} swapped), {args.repeats} repeat(s)", flush=True)
+    for rep in range(args.repeats):
+        for v in variants:
+            ns.child_variant = v
+            hogs = bench._start_hogs(len(cpus), args.duration + 30) if args.load == "hog" else []
+            try:
+                time.sleep(0.2 if hogs else 0.0)
+                half = args.duration / 2.0
+                rows = (bench._side_by_side("fifo", -1, ns, period_us, prio, half, cpus[0],
+                                            cpus[1])
+                        + bench._side_by_side("fifo", -1, ns, period_us, prio, half, cpus[1],
+                                              cpus[0]))
+            finally:
+                bench._stop_hogs(hogs)
+            mine = sum(r["misses"] for r in rows[0::2])
+            ref = sum(r["misses"] for r in rows[1::2])
+            totals[v][0] += mine
+            totals[v][1] += ref
+            p99 = max(r["late_p99_us"] for r in rows[0::2])
+            print(f"  [{rep + 1}/{args.repeats}] {v:9s}: misses {mine:4d} against cyclictest's "
+                  f"{ref:4d}; {bench.describe_misses(mine, ref)} (the larger half's loop p99 "
+                  f"{p99:.0f} us; {time.monotonic() - t0:.0f} s elapsed)", flush=True)
+    print("all repeats:")
+    for v, (mine, ref) in totals.items():
+        print(f"  {v:9s}: misses {mine:4d} against cyclictest's {ref:4d}; "
+              f"{bench.describe_misses(mine, ref)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
