@@ -267,6 +267,45 @@ def test_noise_and_quantisation_two_sigma_intervals_cover_the_truth(
     assert np.std(z_all) > 0.4
 
 
+def test_panel_counts_two_sigma_intervals_cover_the_truth(nominal_bank: Any,
+                                                          tmp_path: Path) -> None:
+    """The same at the emulated panel's encoder, 2048 / 4096 counts per revolution
+    (:class:`drivers.emulator.AeroNodes`, AERO gen 1), where the 0.05 deg noise is a weak
+    dither (0.28 pitch counts): eight seeds; the coverage of the 72 intervals, and the
+    chi-square ``z' C^-1 z`` of the nine combinations per record (``C`` the reported
+    covariance), whose sum over the records must lie in the central 90 % of chi-square with
+    72 degrees of freedom (above: optimistic standard errors; below: uselessly wide ones).
+
+    Measured when written: 67 of 72 covered, max |z| 2.22, chi-square sum 73.5 (4.0-13.1
+    per record). The same flights with the standard errors 1.17x smaller (the optimism
+    once suspected at these counts) give 100.6, and fail. A Newey-West (Bartlett) sandwich
+    from the fitted residuals on these flights gives 90.0 with a 10-sample bandwidth and 161
+    with 50: narrower intervals, not wider, so the fit keeps ``s^2 (J^T J)^-1``
+    (docs/identify.md, "Standard errors", has the measurements over 48 more flights).
+    """
+    panel = dataclasses.replace(CFG, sim=dataclasses.replace(CFG.sim, pitch_counts_per_rev=2048,
+                                                             yaw_counts_per_rev=4096))
+    from scipy.stats import chi2
+
+    scales = {"Kpp": 0.88, "m": 1.1, "By": 1.15, "Jy": 0.9}
+    z_all, chi = [], []
+    for seed in range(21, 29):
+        fly(tmp_path / "p.csv", nominal_bank, scales, seed, 30.0, noise_deg=0.05, cfg=panel)
+        rec = ident.load_record(tmp_path / "p.csv", panel)
+        assert rec.counts_per_rev == (2048, 4096)
+        res = ident.fit([rec], panel, max_windows=6)
+        d = res.values - truth(scales)
+        z_all.append(d / res.stderr)
+        chi.append(float(d @ np.linalg.solve(res.cov, d)))
+    z_all = np.array(z_all)
+    covered = float(np.mean(np.abs(z_all) <= 2.0))
+    dof = z_all.size
+    print(f"2-sigma coverage {covered:.3f} of {dof}; max |z| {np.abs(z_all).max():.2f}; "
+          f"chi-square per record {np.round(chi, 2).tolist()}, sum {sum(chi):.1f} on {dof}")
+    assert covered >= 0.9  # as at the sim's default counts
+    assert chi2.ppf(0.05, dof) < sum(chi) < chi2.ppf(0.95, dof)
+
+
 # --------------------------------------------------------------------------- bad records
 
 
