@@ -55,14 +55,19 @@ config's plant or an equation-error least-squares fit on Savitzky-Golay derivati
 first. A first pass weighs both channels in counts; a second pass weighs each by its
 residual RMS, after which the covariance ``s^2 (J^T J)^-1`` at the optimum gives the
 standard errors (``s^2``: the weighted residual variance; the nuisance parameters are
-included in the inverse). That is the right covariance for white residuals, which they
-are: over the emulator, autocorrelation under 0.09 at lags 1-20 (measured on nine
-records of the three-seed emulator experiment, docs/identify.md), so no sandwich or HAC
-estimator. What
-made it optimistic there was an input error, the duty rounding, now modelled. Still
-about 1.2x optimistic over the emulator, with or without the true timing of each sample
-and write, and on the lockstep sim at the emulated panel's 2048 / 4096 counts with
-0.05 deg noise (48 of 54 intervals covered): not the timing; not explained yet.
+included in the inverse). That is the covariance for white measurement errors, and on the
+lockstep sim it is calibrated at the emulated panel's 2048 / 4096 counts as at 4096 / 8192
+(0.05 deg noise, 24 flights each: mean chi-square of the nine 9.35 and 9.08, 9 expected);
+the true errors (measured minus true angle) are white at both (autocorrelation within
++-0.013 at lags 1-10): the coarse encoder's weak dither does not correlate them. No
+sandwich: a Newey-West (HAC) covariance, measured on the same flights, narrowed the
+intervals (mean chi-square 11.6 with a 10-sample bandwidth, 18.2 with 50), because it sees
+the fitted residuals, which each window's fitted initial state leaves negatively
+autocorrelated (-0.008 on average over lags 1-50). What made the standard errors
+optimistic over the emulator was an input error, the duty rounding, now modelled; they
+are still somewhat so there (mean chi-square 12.3 and 11.6 on two sets of six records),
+with or without the true timing of each sample and write, and the HAC covariance no
+better: not the timing, not the encoder's counts; not explained yet (docs/identify.md).
 
 Validation on a held-out record refits only the windows' initial states, everything else
 held, and reports the residual RMS in counts.
