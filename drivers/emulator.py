@@ -107,6 +107,11 @@ class AeroNodes:
         self._stuck: int | None = None
         self.sim = sim
         self.cpr = (pitch_cpr, yaw_cpr)
+        # the panel's encoders do the counting: the plant's angles (with their noise) are
+        # rounded once, at the panel's resolution (rounding [sim]'s counts again, to half
+        # as many, put every other angle on a half count that round() sends to the even
+        # neighbour: 0.38 counts RMS of error against a single rounding's 0.29)
+        sim.use_encoder(pitch_cpr, yaw_cpr)
         self.signs = (pitch_sign, yaw_sign)
         self.base_id, self.core_id = base_id, core_id
         self.led = (0, 0, 0)

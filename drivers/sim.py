@@ -403,6 +403,18 @@ class SimDriver(AeroDriver):
         heapq.heappush(self._pending, (start, self._seq, d))
         self._seq += 1
 
+    def use_encoder(self, pitch_counts_per_rev: int, yaw_counts_per_rev: int) -> None:
+        """Quantise the angles at these encoder resolutions from now on (counts per
+        revolution): for a device that does its own counting (the emulated QFLEX 2 panel),
+        so that each angle is rounded once, at the device's resolution, not first at
+        ``[sim]``'s and then again at the device's."""
+        for name, n in (("pitch", pitch_counts_per_rev), ("yaw", yaw_counts_per_rev)):
+            if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
+                raise ConfigError(f"sim:// {name} encoder: expected counts per revolution as "
+                                  f"an integer > 0, got {n!r}")
+        self.pitch_quantum = TWO_PI / pitch_counts_per_rev
+        self.yaw_quantum = TWO_PI / yaw_counts_per_rev
+
     @property
     def time_s(self) -> float:
         """Device time, s (simulated time in lockstep)."""

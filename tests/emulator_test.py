@@ -89,6 +89,37 @@ def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> bool:
 # --------------------------------------------------------------------------- clean wire
 
 
+def test_the_panel_rounds_each_angle_once_at_its_own_resolution() -> None:
+    """The emulated panel counts the plant's angles itself: each rounded once, at its 2048 /
+    4096 counts per revolution, whatever ``[sim]``'s resolution (4096 / 8192 by default).
+    Rounded first at ``[sim]``'s and then again at the panel's, every other angle lands on
+    a half count that ``round`` sends to the even neighbour: errors up to 0.75 count, 0.38
+    RMS (measured on noise-free emulator flights: residuals 0.39 counts, against 0.29 on
+    the lockstep sim at the same counts, a single rounding's 1/sqrt(12))."""
+    from drivers.qflex2_frame import Command, decode_sensors, encode_command
+
+    sim = SimDriver(None, realtime=False, seed=1)  # lockstep: one period a transfer
+    nodes = AeroNodes(sim)
+    q = (2.0 * math.pi / 2048, 2.0 * math.pi / 4096)
+    rest = sim.true_state
+    c0 = (round(rest[0] / q[0]), round(rest[1] / q[1]))  # the counters read 0 at power-on
+    hits = [0, 0]
+    for k in range(250):
+        volts = (18.0, 4.0) if k < 150 else (6.0, -4.0)  # a climb, then a fall, yaw both ways
+        reply = nodes.transfer(encode_command(Command(*volts, enable=True)))
+        enc = decode_sensors(reply).encoders
+        th, psi = sim.true_state[:2]  # the state the transfer sampled
+        for ch, angle in ((0, th), (1, psi)):
+            count = enc[2 + ch] - (1 << 24 if enc[2 + ch] >= 1 << 23 else 0)
+            assert count == round(angle / q[ch]) - c0[ch], (k, ch)
+            hits[ch] += count != 0
+    assert min(hits) > 200  # the angles moved: most samples away from the power-on count
+    with pytest.raises(ValueError, match=r"sim:// pitch encoder: expected counts per "
+                                         r"revolution as an integer > 0, got 0"):
+        sim.use_encoder(0, 4096)
+    nodes.close()
+
+
 def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     emu = emulator()
     drv = open_driver(f"qflex2-serial://{emu.path}")
