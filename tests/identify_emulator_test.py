@@ -15,8 +15,9 @@ revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder off
 here: since the fit rounds the voltages to the qflex2 duty's 0.024 V and places each sample
 and write at its own instant, a three-seed version of this test covered 26, 23 and 24 of 27
 (quiet, a CPU hog beside, quiet) against the 90 % asked on the lockstep sim; since the
-emulator's panel rounds each angle once (it rounded them twice), six runs of seven passed
-(27 of 27 in five, 25 in one), one failed: it is left out of the suite until that holds (docs/identify.md; `git show
+emulator's panel rounds each angle once (it rounded them twice), eight runs of nine passed
+(27 of 27 in five, 26 in two, 25 in one), one failed: it is left out of the suite until
+that holds (docs/identify.md; `git show
 b6309b1:tests/identify_emulator_test.py`). The coverage is asserted on the lockstep sim
 (``identify_test.py``).
 """
