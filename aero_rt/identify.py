@@ -65,9 +65,11 @@ intervals (mean chi-square 11.6 with a 10-sample bandwidth, 18.2 with 50), becau
 the fitted residuals, which each window's fitted initial state leaves negatively
 autocorrelated (-0.008 on average over lags 1-50). What made the standard errors
 optimistic over the emulator was an input error, the duty rounding, now modelled; they
-are still somewhat so there (mean chi-square 12.3 and 11.6 on two sets of six records),
+were still somewhat so there (mean chi-square 12.3 and 11.6 on two sets of six records),
 with or without the true timing of each sample and write, and the HAC covariance no
-better: not the timing, not the encoder's counts; not explained yet (docs/identify.md).
+better. Much of that was the emulator's panel rounding every angle twice (at ``[sim]``'s
+counts, then at its own), since fixed: three records flown after it give 6.0, 8.6 and
+11.7 (docs/identify.md).
 
 Validation on a held-out record refits only the windows' initial states, everything else
 held, and reports the residual RMS in counts.

@@ -263,7 +263,7 @@ def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us:
     is called as its timed loop starts (after its imports, the bank and the policy)."""
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
            str(duration_s), "--child-spin", str(spin_us), "--child-cpu", str(cpu),
-           "--child-variant", getattr(args, "child_variant", "loop")]
+           "--child-variant", args.child_variant]
     if args.config:
         cmd += ["--config", args.config]
     if args.rate_hz is not None:
