@@ -1,25 +1,39 @@
 """``aero-rt identify`` end to end over ``qflex2-serial://`` and the emulated AERO.
 
-Real time, real pseudo-terminals, subprocesses: two ``aero-rt emulate`` with the same
-perturbed plant (``--scale``, not known to the identifier), a fit experiment and a
-validation experiment flown side by side with ``aero-rt identify --fly``, then
-``aero-rt identify`` on the two records. About 35 s of wall time.
+Real time, real pseudo-terminals, subprocesses: three experiments (``aero-rt identify
+--fly``, 30 s each, one at a time), each through a fresh ``aero-rt emulate`` (seeds 1-3)
+with the same perturbed plant (``--scale``, not known to the identifier) and 0.05 deg
+sensor noise before the panel's 2048 / 4096 counts; then ``aero-rt identify`` on each
+record, validated on the next. About 2.5-3 min of wall time.
 
-Measured when written (SCHED_FIFO, a loaded 2-vCPU machine). Without sensor noise, two
-runs: every combination within 0.6 % and 0.2 % of the truth, |z| <= 1.64 in the second;
-residuals 0.39-0.68 counts (fit) and 0.40-0.47 (validation), at 2048 / 4096 counts per
-revolution (detected from the record); input delay 0.1-0.5 ms; pitch encoder offset
-0.165-0.17 deg (the emulator's encoder preset at the rest angle, rounded to counts). With
-0.05 deg sensor noise (as now): within 1.24 %, residuals 0.50 / 0.88 (fit) and 0.50 / 0.68
-(validation). Whether the standard errors cover the truth on this path is not asserted
-here: since the fit rounds the voltages to the qflex2 duty's 0.024 V and places each sample
-and write at its own instant, a three-seed version of this test covered 26, 23 and 24 of 27
-(quiet, a CPU hog beside, quiet) against the 90 % asked on the lockstep sim; since the
-emulator's panel rounds each angle once (it rounded them twice), eight runs of nine passed
-(27 of 27 in five, 26 in two, 25 in one), one failed: it is left out of the suite until
-that holds (docs/identify.md; `git show
-b6309b1:tests/identify_emulator_test.py`). The coverage is asserted on the lockstep sim
-(``identify_test.py``).
+Per record: every combination within 3 % of the truth, residuals <= 2 counts on the fit
+and on the held-out record, the experiment never tripped, the sidecar names the driver
+and the excitation.
+
+Over the three records, that the standard errors cover the truth, by two statistics
+whose distribution under correct standard errors is known, each failing a correct fit
+with probability 0.001 (real time makes the flights differ run to run, so the bound is a
+false-failure rate, not a measured value):
+
+* the 2-sigma intervals of the 27 (combination, record) pairs: the number that hold the
+  truth must not fall below its 0.1 % quantile for correct standard errors, drawn in the
+  test from the fits' own correlations (:func:`coverage_quantile`). Not "90 % of the 27",
+  the lockstep test's criterion over 72 (``identify_test.py``): the combinations come in
+  groups correlated at 0.99 (the yaw group ``Kyp/Jy0``, ``Kyy/Jy0``, ``By/Jy0``; ``Kpp/Jtp``
+  with ``mgl/Jtp``) that miss together, so correct standard errors cover fewer than 90 %
+  of the 27 in 22 % of the runs (drawn from the covariances of three records of this
+  test), and the old three-seed test's failures (one run in nine since the emulator's
+  double rounding was fixed) were of that kind;
+* the chi-square ``d' C^-1 d`` of the nine per record (``d`` the error, ``C`` the reported
+  covariance), summed: chi-square with 27 degrees of freedom for correct errors; it must
+  stay under its 99.9 % point (55.5).
+
+Drawn from the covariances of three records of this test (200000 sets): correct standard
+errors fail one bound or the other 0.23 % of the time; standard errors 1.2x too small
+7.6 %, 1.5x 60 %, 2x 98 % (the chi-square does nearly all of it: the coverage bound alone
+1.0 %, 7 %, 31 %). So it guards against a gross error (an input left unmodelled, as the
+qflex2 duty's rounding was: chi-square 16 a record, 1.33x), not a fine calibration; that
+is measured over many runs (docs/identify.md).
 """
 
 from __future__ import annotations
@@ -33,6 +47,7 @@ from typing import Any
 import numpy as np
 import pytest
 from emulated import finish, start_emulator
+from scipy.stats import chi2
 from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt import identify as ident
@@ -41,6 +56,40 @@ from aero_rt.model.config import load_config
 REPO = Path(__file__).resolve().parents[1]
 SCALES = {"Kpp": 0.85, "m": 1.15, "Jy": 0.8, "By": 1.1}
 NOISE_DEG = 0.05  # sensor noise of the emulated plant, before the panel's encoder counts
+#: (emulator seed, excitation seed) of each 30 s experiment, flown one at a time
+FLIGHTS = ((1, 0), (2, 1), (3, 2))
+SECONDS = 30.0
+#: probability that each coverage statistic fails a fit whose standard errors are right
+FALSE_FAILURE = 0.001
+
+
+def coverage_quantile(covs: list[np.ndarray], q: float, draws: int = 200_000,
+                      seed: int = 0) -> int:
+    """The ``q`` quantile of the number of 2-sigma intervals holding the truth, over
+    records with these covariances, when the errors are drawn from them (correct standard
+    errors): a Monte Carlo of ``draws`` sets, one multivariate normal per record."""
+    rng = np.random.default_rng(seed)
+    covered = np.zeros(draws, dtype=np.int64)
+    for c in covs:
+        s = np.sqrt(np.diag(c))
+        z = rng.multivariate_normal(np.zeros(len(s)), c / np.outer(s, s), size=draws)
+        covered += np.count_nonzero(np.abs(z) <= 2.0, axis=1)
+    return int(np.quantile(covered, q, method="lower"))
+
+
+def test_coverage_quantile_matches_independent_intervals() -> None:
+    """Golden values for uncorrelated intervals: the count is binomial(n, 0.9545), whose
+    1 % and 50 % points for n = 27 are 23 and 26 (scipy.stats.binom.ppf); the nine
+    intervals of a record correlated fully miss all together, so the count is 9 times
+    binomial(3, 0.9545), whose 1 % point is 2 (18)."""
+    from scipy.stats import binom, norm
+
+    p = 2.0 * norm.cdf(2.0) - 1.0
+    eye = [np.diag([4.0, 1.0, 0.25] * 3)] * 3  # the scale of each combination is irrelevant
+    assert coverage_quantile(eye, 0.01) == int(binom.ppf(0.01, 27, p)) == 23
+    assert coverage_quantile(eye, 0.5) == int(binom.ppf(0.5, 27, p)) == 26
+    assert coverage_quantile([np.ones((9, 9))] * 3, 0.01) == 9 * int(binom.ppf(0.01, 3, p))
+    assert 9 * int(binom.ppf(0.01, 3, p)) == 18
 
 
 def _emulate(seed: int) -> tuple[subprocess.Popen[str], str]:
@@ -48,60 +97,83 @@ def _emulate(seed: int) -> tuple[subprocess.Popen[str], str]:
     return start_emulator("--seed", str(seed), "--noise-deg", str(NOISE_DEG), *args)
 
 
-def _fly(pty: str, record: Path, seconds: float, seed: int) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "aero_rt", "identify", "--fly", str(record), "--driver",
-         f"qflex2-serial://{pty}?max_bad=50", "--duration", str(seconds), "--seed", str(seed),
-         "--config", SHARED_MACHINE_CONFIG, "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+def _flight(tmp_path: Path, emu_seed: int, fly_seed: int) -> Path:
+    """One experiment through a fresh emulator; the record's path."""
+    record = tmp_path / f"e{emu_seed}.csv"
+    emu, pty = _emulate(emu_seed)
+    try:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "aero_rt", "identify", "--fly", str(record), "--driver",
+             f"qflex2-serial://{pty}?max_bad=50", "--duration", str(SECONDS), "--seed",
+             str(fly_seed), "--config", SHARED_MACHINE_CONFIG, "--quiet"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        )
+        o, e = finish(p)
+    finally:
+        emu.send_signal(2)
+        finish(emu, 10)
+    assert p.returncode == 0, o[-800:] + e[-400:]
+    assert "experiment ended cleanly" in o, o  # never tripped
+    return record
+
+
+def _identify(record: Path, validate: Path, out: Path) -> tuple[dict[str, Any], str]:
+    r = subprocess.run(
+        [sys.executable, "-m", "aero_rt", "identify", str(record), "--validate", str(validate),
+         "--out", str(out), "--json", "--max-windows", "8"],
+        capture_output=True, text=True, cwd=REPO, timeout=180,
     )
+    assert r.returncode == 0, r.stderr[-1500:]
+    return json.loads(r.stdout), r.stderr
 
 
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
-    fit_csv, val_csv = tmp_path / "fit.csv", tmp_path / "val.csv"
-    flights, outs = [], []
     # one flight at a time: two real-time flights and two emulators on two cores at once
     # put jitter and failed wire transactions into the records (a failed write records nan
     # voltages: a window right after one made the fit singular before make_windows kept
     # windows off them)
-    for seed, record, seconds, fly_seed in ((1, fit_csv, 30.0, 0), (2, val_csv, 15.0, 2)):
-        emu, pty = _emulate(seed)
-        try:
-            flights.append(_fly(pty, record, seconds, fly_seed))
-            outs.append(finish(flights[-1]))
-        finally:
-            emu.send_signal(2)
-            finish(emu, 10)
-    for p, (o, e) in zip(flights, outs, strict=True):
-        assert p.returncode == 0, o[-800:] + e[-400:]
-        assert "experiment ended cleanly" in o, o  # never tripped
-    side = json.loads((tmp_path / "fit.csv.json").read_text())
-    assert side["driver"].startswith("qflex2-serial:///dev/") and side["excitation"]["seed"] == 0
+    records = [_flight(tmp_path, emu_seed, fly_seed) for emu_seed, fly_seed in FLIGHTS]
+    for record, (_, fly_seed) in zip(records, FLIGHTS, strict=True):
+        side = json.loads(record.with_suffix(".csv.json").read_text())
+        assert side["driver"].startswith("qflex2-serial:///dev/")
+        assert side["excitation"]["seed"] == fly_seed
 
-    out = tmp_path / "plant.toml"
-    r = subprocess.run(
-        [sys.executable, "-m", "aero_rt", "identify", str(fit_csv), "--validate", str(val_csv),
-         "--out", str(out), "--json", "--max-windows", "8"],
-        capture_output=True, text=True, cwd=REPO, timeout=180,
-    )
-    assert r.returncode == 0, r.stderr[-1500:]
-    assert "2048/4096 counts/rev (detected from the record)" in r.stderr
-    doc: dict[str, Any] = json.loads(r.stdout)
     cfg = load_config()
     truth = ident.combinations_of(cfg.plant.scaled(**SCALES))
-    got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
-    se = np.array([doc["combinations"][n]["stderr"] for n in ident.COMBINATIONS])
-    err = got / truth - 1.0
-    print("relative errors %:", dict(zip(ident.COMBINATIONS, np.round(100 * err, 3),
-                                         strict=True)))
-    print("z:", np.round((got - truth) / se, 2))
-    print("residual counts:", doc["residual_counts"], "delay", doc["delay_s"],
-          "offset", doc["pitch_offset_rad"])
-    assert np.all(np.abs(err) < 0.03)
-    # not asserted: the 2-sigma coverage, which the real-time path makes optimistic
-    # (module docstring)
-    assert max(doc["residual_counts"]["validation"]) <= 2.0
-    assert max(doc["residual_counts"]["fit"]) <= 2.0
-    assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"], rel=0.03)
+    z_all, chi, covs = [], [], []
+    for k, record in enumerate(records):
+        # each record fitted, the next one held out for validation
+        out = tmp_path / f"plant{k}.toml"
+        doc, log = _identify(record, records[(k + 1) % len(records)], out)
+        assert "2048/4096 counts/rev (detected from the record)" in log
+        assert "voltages rounded to 24 mV (the resolution of qflex2-serial://" in log
+        got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
+        se = np.array([doc["combinations"][n]["stderr"] for n in ident.COMBINATIONS])
+        cov = np.array(doc["covariance"])
+        np.testing.assert_allclose(np.sqrt(np.diag(cov)), se, rtol=1e-12)
+        err, z = got / truth - 1.0, (got - truth) / se
+        z_all.append(z)
+        covs.append(cov)
+        chi.append(float((got - truth) @ np.linalg.solve(cov, got - truth)))
+        print(f"{record.name}: relative errors %", np.round(100 * err, 3).tolist())
+        print(f"{record.name}: z", np.round(z, 2).tolist(), f"chi-square {chi[-1]:.2f}")
+        print(f"{record.name}: residual counts", doc["residual_counts"], "delay",
+              doc["delay_s"], "offset", doc["pitch_offset_rad"])
+        assert np.all(np.abs(err) < 0.03)
+        assert max(doc["residual_counts"]["validation"]) <= 2.0
+        assert max(doc["residual_counts"]["fit"]) <= 2.0
+        assert load_config(out).plant.Kpp == pytest.approx(cfg.plant.Kpp * SCALES["Kpp"],
+                                                           rel=0.03)
+    # the standard errors cover the truth (module docstring)
+    z_a = np.array(z_all)
+    covered = int(np.count_nonzero(np.abs(z_a) <= 2.0))
+    floor = coverage_quantile(covs, FALSE_FAILURE)
+    dof = z_a.size
+    ceiling = float(chi2.ppf(1.0 - FALSE_FAILURE, dof))
+    print(f"2-sigma intervals holding the truth: {covered} of {dof} (at least {floor} "
+          f"for correct standard errors, 99.9 % of the time); max |z| "
+          f"{np.abs(z_a).max():.2f}; chi-square {sum(chi):.1f} on {dof} (under {ceiling:.1f})")
+    assert covered >= floor
+    assert sum(chi) < ceiling
