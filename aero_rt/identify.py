@@ -42,9 +42,12 @@ angles at each sample, switches the voltage at each write, whatever their order
 read transaction's own time from the wake-up to the device's sample, and the write's
 from its arrival to its return (the qflex2 bridge stamps each sample with its own clock,
 but the loop records the grid time). Lockstep records keep the grid (``s_i = j_i = 0``:
-their ticks are not paced by the clock). Beside eq. (14), two global
-parameters: an input delay (sample to voltage) and a constant pitch encoder offset
-(measured minus true pitch; gravity sees the absolute pitch). The residuals (measured
+their ticks are not paced by the clock). Beside eq. (14): an input delay (sample to
+voltage), shared by the records, and a constant pitch encoder offset per record (measured
+minus true pitch; gravity sees the absolute pitch): the encoder is zeroed at the rest
+angle each time the device is opened, so each record has its own zero (over the
+emulator, with 0.05 deg of noise on the reading it is zeroed on, one flight in three is
+a count off the others). The residuals (measured
 minus simulated angles, in encoder counts) of all windows are minimised together over the
 nine combinations, the delay, the offset and the initial states by
 ``scipy.optimize.least_squares`` (Levenberg-Marquardt, the bounded trust-region method as
@@ -71,8 +74,9 @@ better. Much of that was the emulator's panel rounding every angle twice (at ``[
 counts, then at its own), since fixed: three records flown after it give 6.0, 8.6 and
 11.7 (docs/identify.md).
 
-Validation on a held-out record refits only the windows' initial states, everything else
-held, and reports the residual RMS in counts.
+Validation on a held-out record refits only the windows' initial states and the record's
+pitch encoder offset (its own zero), the combinations and the delay held, and reports the
+residual RMS in counts.
 """
 
 from __future__ import annotations
@@ -623,8 +627,9 @@ class FitResult:
     counts: list[tuple[tuple[int, int], str]] = field(default_factory=list)
     delay_s: float = 0.0
     delay_stderr_s: float = 0.0
-    pitch_offset: float = 0.0
-    pitch_offset_stderr: float = 0.0
+    #: the pitch encoder offset of each record (rad, measured minus true pitch), in order
+    pitch_offsets: tuple[float, ...] = ()
+    pitch_offset_stderrs: tuple[float, ...] = ()
 
     @property
     def rel_stderr(self) -> np.ndarray:
@@ -646,8 +651,9 @@ class _Problem:
         self.windows = windows
         self.g = g
         self.substeps = substeps
-        # the global parameters [combinations, delay, pitch offset]: the values of those
-        # held (glob0) and which are fitted (free), ahead of the windows' initial states
+        # the global parameters [combinations, delay, a pitch offset per record]: the
+        # values of those held (glob0) and which are fitted (free), ahead of the windows'
+        # initial states
         self.glob0 = np.asarray(glob0, dtype=float)
         self.free = np.asarray(free, dtype=bool)
         self.weights = np.ones(2)
@@ -660,7 +666,8 @@ class _Problem:
         self.nfev = 0
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Global parameters ``[9 combinations, delay_s, pitch_offset]`` and the states."""
+        """Global parameters ``[9 combinations, delay_s, pitch offset of each record]`` and
+        the states."""
         glob = self.glob0.copy()
         glob[self.free] = x[: self.np]
         return glob, x[self.np:].reshape(-1, 4)
@@ -686,13 +693,13 @@ class _Problem:
         """Measured minus simulated angles, counts, weighted per channel."""
         self.nfev += 1
         r = np.empty(self.m)
-        off = float(self.split(x)[0][10])
+        off = self.split(x)[0][10:]
         for k, (w, y) in enumerate(zip(self.windows, self.sim(x), strict=True)):
             rec = self.records[w.record]
             qp, qy = rec.quanta
             sl = slice(w.start, w.start + w.n)
             o = self.offsets[k]
-            r[o: o + w.n] = (rec.theta[sl] - off - y[:, 0]) / (qp * self.weights[0])
+            r[o: o + w.n] = (rec.theta[sl] - off[w.record] - y[:, 0]) / (qp * self.weights[0])
             r[o + w.n: o + 2 * w.n] = (rec.psi[sl] - y[:, 1]) / (qy * self.weights[1])
         return r
 
@@ -721,14 +728,15 @@ class _Problem:
 
     def per_window(self, x: np.ndarray) -> list[WindowResidual]:
         out = []
-        off = float(self.split(x)[0][10])
+        off = self.split(x)[0][10:]
         for w, y in zip(self.windows, self.sim(x), strict=True):
             rec = self.records[w.record]
             qp, qy = rec.quanta
             sl = slice(w.start, w.start + w.n)
             out.append(WindowResidual(
                 rec.path, float(rec.t[w.start]), float(rec.t[w.start + w.n - 1]),
-                float(np.sqrt(np.mean(((rec.theta[sl] - off - y[:, 0]) / qp) ** 2))),
+                float(np.sqrt(np.mean(((rec.theta[sl] - off[w.record] - y[:, 0]) / qp)
+                                      ** 2))),
                 float(np.sqrt(np.mean(((rec.psi[sl] - y[:, 1]) / qy) ** 2)))))
         return out
 
@@ -788,10 +796,11 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
         sample to its voltage acting (a wire round trip, an amplifier). 0 on the lockstep
         sim; about 0.1 ms through the emulator's pseudo-terminal.
     fit_offset : bool
-        Also fit a constant pitch encoder offset ``pitch_offset`` (measured minus true
-        pitch, rad): the encoder is zeroed at the rest angle, which on a rig is known only
-        to within the stop's tolerance (the emulator's preset rounds it to a count), and
-        gravity, ``m g l cos(theta)``, sees the absolute pitch.
+        Also fit a constant pitch encoder offset per record, ``pitch_offsets`` (measured
+        minus true pitch, rad): the encoder is zeroed at the rest angle each time the
+        device is opened, which on a rig is known only to within the stop's tolerance and
+        the reading's noise (the emulator's preset rounds it to a count), and gravity,
+        ``m g l cos(theta)``, sees the absolute pitch.
     progress : callable, optional
         Receives one line at a time (per window and while the optimiser runs).
 
@@ -809,9 +818,13 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     say(f"{len(windows)} windows of {window_s:g} s from {len(records)} record(s)")
     g = float(cfg.plant.g)
     states = [_initial_state(records[w.record], w) for w in windows]
-    free = np.array([True] * 9 + [fit_delay, fit_offset])
-    prob = _Problem(records, windows, g, substeps, np.zeros(11), free)
-    extra0 = [0.0] * int(fit_delay) + [0.0] * int(fit_offset)
+    # a record's offset is fitted where it has a window (max_windows may leave one out)
+    seen = {w.record for w in windows}
+    offsets_free = [fit_offset and r in seen for r in range(len(records))]
+    free = np.array([True] * 9 + [fit_delay, *offsets_free])
+    nglob = len(free)
+    prob = _Problem(records, windows, g, substeps, np.zeros(nglob), free)
+    extra0 = [0.0] * int(free[9:].sum())
     # the start: the config's plant, or the equation-error fit when that simulates closer
     starts = [(combinations_of(cfg.plant), "the config's [plant]")]
     ee = _equation_error(records, windows)
@@ -822,8 +835,8 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     start, how = starts[int(np.argmin(costs))]
     say(f"start: {how}")
     # the windows' initial states first, the combinations held (4 simulations a step)
-    pre = _Problem(records, windows, g, substeps, np.concatenate([start, [0.0, 0.0]]),
-                   np.zeros(11, dtype=bool))
+    pre = _Problem(records, windows, g, substeps,
+                   np.concatenate([start, np.zeros(nglob - 9)]), np.zeros(nglob, dtype=bool))
     from scipy.optimize import least_squares
 
     sol0 = least_squares(pre.residuals, np.concatenate(states), jac=pre.jacobian,
@@ -835,8 +848,8 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     T = records[0].period_s
     if fit_delay:
         lo_c, hi_c = np.append(lo_c, -0.5 * T), np.append(hi_c, 0.5 * T)
-    if fit_offset:
-        lo_c, hi_c = np.append(lo_c, -0.2), np.append(hi_c, 0.2)
+    n_off = sum(offsets_free)
+    lo_c, hi_c = np.append(lo_c, [-0.2] * n_off), np.append(hi_c, [0.2] * n_off)
     nw = len(windows)
     lo = np.concatenate([lo_c, np.tile([-np.inf] * 4, nw)])
     hi = np.concatenate([hi_c, np.tile([np.inf] * 4, nw)])
@@ -867,14 +880,20 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
     values = sol.x[:npar].copy()
     stderr = np.sqrt(np.diag(cov))
     glob = prob.split(sol.x)[0]
-    se_extra = np.zeros(2)
+    se_extra = np.zeros(nglob - 9)
     se_extra[free[9:]] = np.sqrt(np.diag(cov_full))[npar: npar + int(free[9:].sum())]
-    delay, offset = float(glob[9]), float(glob[10])
+    delay = float(glob[9])
+    # a record without a window has no offset to report
+    offsets = tuple(float(o) if f else math.nan for o, f in zip(glob[10:], offsets_free,
+                                                                 strict=True))
+    offset_se = tuple(float(e) if f else math.nan for e, f in zip(se_extra[1:], offsets_free,
+                                                                   strict=True))
     if fit_delay:
         say(f"input delay {1e3 * delay:.3f} +- {1e3 * se_extra[0]:.3f} ms")
     if fit_offset:
-        say(f"pitch encoder offset {math.degrees(offset):.4f} +- "
-            f"{math.degrees(se_extra[1]):.4f} deg")
+        for rec, o, e in zip(records, offsets, offset_se, strict=True):
+            say(f"pitch encoder offset of {Path(rec.path).name} {math.degrees(o):.4f} +- "
+                f"{math.degrees(e):.4f} deg")
     res_w = prob.per_window(sol.x)
     for k, w in enumerate(res_w):
         say(f"window {k + 1}/{len(res_w)} {Path(w.record).name} {w.t0_s:6.2f}-{w.t1_s:6.2f} s: "
@@ -886,27 +905,40 @@ def fit(records: Sequence[IdentRecord], cfg: Any, *, window_s: float = 3.0,
         excitations=[r.sidecar for r in records],
         counts=[(r.counts_per_rev, r.counts_source) for r in records],
         delay_s=delay, delay_stderr_s=float(se_extra[0]),
-        pitch_offset=offset, pitch_offset_stderr=float(se_extra[1]),
+        pitch_offsets=offsets, pitch_offset_stderrs=offset_se,
     )
 
 
 def validate(record: IdentRecord, combos: np.ndarray, cfg: Any, *, window_s: float = 3.0,
              max_windows: int | None = None, substeps: int = 2, delay_s: float = 0.0,
-             pitch_offset: float = 0.0, progress: Callable[[str], None] | None = None,
+             fit_offset: bool = True, progress: Callable[[str], None] | None = None,
              ) -> list[WindowResidual]:
-    """Residuals of a held-out record: the combinations, delay and offset held, each
-    window's initial state fitted (output error per window, as in :func:`fit`)."""
+    """Residuals of a held-out record: the combinations and the delay held; each window's
+    initial state fitted (output error per window, as in :func:`fit`), and the record's
+    own pitch encoder offset (``fit_offset``: its zero, set when the device was opened for
+    it, is the record's, not the model's)."""
     from scipy.optimize import least_squares
 
     windows = make_windows([record], window_s, max_windows)
+    if not windows:
+        raise IdentError(f"{record.path}: no usable window to validate on; expected runs of "
+                         f"consecutive clean ticks of at least {window_s:g} s")
     prob = _Problem([record], windows, float(cfg.plant.g), substeps,
-                    np.concatenate([np.asarray(combos, dtype=float), [delay_s, pitch_offset]]),
-                    np.zeros(11, dtype=bool))
-    x0 = np.concatenate([_initial_state(record, w) for w in windows])
-    sol = least_squares(prob.residuals, x0, jac=prob.jacobian, method="trf",
+                    np.concatenate([np.asarray(combos, dtype=float), [delay_s, 0.0]]),
+                    np.array([False] * 10 + [fit_offset]))
+    x0 = np.concatenate([[0.0] * int(fit_offset)]
+                        + [_initial_state(record, w) for w in windows])
+    lo = np.full(len(x0), -np.inf)
+    hi = np.full(len(x0), np.inf)
+    if fit_offset:
+        lo[0], hi[0] = -0.2, 0.2
+    sol = least_squares(prob.residuals, x0, jac=prob.jacobian, bounds=(lo, hi), method="trf",
                         tr_solver="exact", x_scale="jac", xtol=1e-8, ftol=1e-9, max_nfev=100)
     out = prob.per_window(sol.x)
     say = progress or (lambda _s: None)
+    if fit_offset:
+        say(f"validation: pitch encoder offset of {Path(record.path).name} "
+            f"{math.degrees(float(sol.x[0])):.4f} deg")
     for k, w in enumerate(out):
         say(f"validation window {k + 1}/{len(out)} {Path(w.record).name} "
             f"{w.t0_s:6.2f}-{w.t1_s:6.2f} s: residual RMS pitch {w.pitch_counts:.2f}, yaw "

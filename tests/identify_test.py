@@ -491,14 +491,49 @@ def test_input_delay_and_pitch_offset_are_identified(nominal_bank: Any, tmp_path
     record = ident.load_record(path, CFG, counts_per_rev=(4096, 8192))
     fit = ident.fit([record], CFG, max_windows=4)
     print(f"delay {fit.delay_s * 1e3:.3f} +- {fit.delay_stderr_s * 1e3:.3f} ms, offset "
-          f"{math.degrees(fit.pitch_offset):.4f} +- {math.degrees(fit.pitch_offset_stderr):.4f}"
+          f"{math.degrees(fit.pitch_offsets[0]):.4f} +- "
+          f"{math.degrees(fit.pitch_offset_stderrs[0]):.4f}"
           " deg")
     assert abs(fit.delay_s - delay) < 3 * fit.delay_stderr_s + 1e-5
-    assert abs(fit.pitch_offset - offset) < 3 * fit.pitch_offset_stderr + 1e-5
+    assert abs(fit.pitch_offsets[0] - offset) < 3 * fit.pitch_offset_stderrs[0] + 1e-5
     assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
     # without them in the model the residual shows the mismatch
     plain = ident.fit([record], CFG, max_windows=4, fit_delay=False, fit_offset=False)
     assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
+
+
+def test_each_record_has_its_own_encoder_zero(nominal_bank: Any, tmp_path: Path) -> None:
+    """The encoder is zeroed each time the device is opened, so two records of one plant
+    can read pitch a count apart: the fit gives each record its own offset, and the
+    validation refits the held-out record's (over the emulator, a record zeroed a count
+    off doubled the validation residual, 0.41 -> 0.81 pitch counts, when the fit's offset
+    was held)."""
+    scales = {"Kpp": 0.9, "m": 1.1}
+    offsets = (0.0, math.radians(360.0 / 4096))  # one count of [sim]'s pitch encoder
+    records = []
+    for k, (seed, off) in enumerate(((4, offsets[0]), (5, offsets[1]))):
+        drv = _DelayedOffsetSim.from_context(driver_context(CFG, seed=seed), realtime=False,
+                                             scales=scales, delay_s=0.0, offset_rad=off)
+        path = tmp_path / f"z{k}.csv"
+        assert fly_device(path, drv, nominal_bank, seed, 20.0).clean
+        records.append(ident.load_record(path, CFG, counts_per_rev=(4096, 8192)))
+    fit = ident.fit(records, CFG, max_windows=6, fit_delay=False)
+    print("offsets deg", [math.degrees(o) for o in fit.pitch_offsets], "+-",
+          [math.degrees(e) for e in fit.pitch_offset_stderrs], "residual", fit.rms_counts())
+    for got, se, want in zip(fit.pitch_offsets, fit.pitch_offset_stderrs, offsets,
+                             strict=True):
+        assert abs(got - want) < 3 * se + 1e-5
+    assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
+    assert max(fit.rms_counts()) < 0.35
+    # validated on the other record: its own zero fitted, the residual as on the fit;
+    # held at the fit record's zero, the count between them shows
+    one = ident.fit([records[0]], CFG, max_windows=4, fit_delay=False)
+    own = ident.validate(records[1], one.values, CFG, max_windows=4)
+    held = ident.validate(records[1], one.values, CFG, max_windows=4, fit_offset=False)
+    print("validation pitch counts: own zero", [w.pitch_counts for w in own], "held",
+          [w.pitch_counts for w in held])
+    assert max(w.pitch_counts for w in own) < 0.35
+    assert min(w.pitch_counts for w in held) > 0.5
 
 
 @pytest.mark.parametrize("spec", ["Q=2", "Kpp=-1", "Kpp=x", "Kpp"])
@@ -558,8 +593,7 @@ def test_a_window_never_starts_after_a_write_the_device_did_not_acknowledge(
     assert abs(fit.delay_s - delay) < 3 * fit.delay_stderr_s + 1e-5
     assert np.all(np.abs(fit.values / truth(scales) - 1.0) < 0.03)
     assert max(fit.rms_counts()) < 0.35
-    val = ident.validate(record, fit.values, CFG, delay_s=fit.delay_s,
-                         pitch_offset=fit.pitch_offset)
+    val = ident.validate(record, fit.values, CFG, delay_s=fit.delay_s)
     assert max(max(w.pitch_counts, w.yaw_counts) for w in val) < 0.35
 
 

@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--no-delay", action="store_true",
                    help="do not fit an input delay (sample to voltage), hold it at 0")
     f.add_argument("--no-offset", action="store_true",
-                   help="do not fit a constant pitch encoder offset, hold it at 0")
+                   help="do not fit a pitch encoder offset per record, hold them at 0")
     f.add_argument("--known", metavar="NAME=VALUE",
                    help="the value that fixes the scale: Jp, Jy (kg m^2) or m (kg) "
                    "(default: the config's Jp, Table 1's)")
@@ -290,7 +290,7 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
         validation.extend(ident.validate(v, res.values, cfg, window_s=args.window_s,
                                          max_windows=args.max_windows,
                                          substeps=args.substeps, delay_s=res.delay_s,
-                                         pitch_offset=res.pitch_offset, progress=say))
+                                         fit_offset=not args.no_offset, progress=say))
     plant, assumption, plant_se = ident.physical_plant(res, cfg, known)
     fp, fy = res.rms_counts()
     vp = vy = math.nan
@@ -317,7 +317,9 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
                                      strict=True)),
             "assumption": assumption,
             "delay_s": {"value": res.delay_s, "stderr": res.delay_stderr_s},
-            "pitch_offset_rad": {"value": res.pitch_offset, "stderr": res.pitch_offset_stderr},
+            "pitch_offset_rad": [{"record": r, "value": o, "stderr": e} for r, o, e in
+                                 zip(res.records, res.pitch_offsets, res.pitch_offset_stderrs,
+                                     strict=True)],
             "residual_counts": {"fit": [fp, fy],
                                 "validation": [vp, vy] if validation else None},
             "windows": [w.__dict__ for w in res.windows],
@@ -337,9 +339,11 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
         print(f"  input delay  {1e3 * res.delay_s:.4g} ms +- {1e3 * res.delay_stderr_s:.2g} ms "
               "(sample to voltage; not part of eq. 14, not in the [plant] table)", file=out)
     if not args.no_offset:
-        print(f"  pitch offset {math.degrees(res.pitch_offset):.4g} deg +- "
-              f"{math.degrees(res.pitch_offset_stderr):.2g} deg (measured minus true pitch: "
-              "check the encoder's zero)", file=out)
+        for path, o, e in zip(res.records, res.pitch_offsets, res.pitch_offset_stderrs,
+                              strict=True):
+            print(f"  pitch offset {math.degrees(o):.4g} deg +- {math.degrees(e):.2g} deg in "
+                  f"{Path(path).name} (measured minus true pitch: the encoder's zero for that "
+                  "record)", file=out)
     print(f"  scale: {assumption}", file=out)
     print("  plant: " + ", ".join(f"{f} {getattr(plant, f):.5g}"
                                   for f in PlantParams.__dataclass_fields__), file=out)
