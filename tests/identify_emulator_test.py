@@ -117,14 +117,12 @@ def _flight(tmp_path: Path, emu_seed: int, fly_seed: int) -> Path:
     return record
 
 
-def _identify(record: Path, validate: Path, out: Path) -> tuple[dict[str, Any], str]:
-    r = subprocess.run(
+def _identify(record: Path, validate: Path, out: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
         [sys.executable, "-m", "aero_rt", "identify", str(record), "--validate", str(validate),
          "--out", str(out), "--json", "--max-windows", "8"],
-        capture_output=True, text=True, cwd=REPO, timeout=180,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
     )
-    assert r.returncode == 0, r.stderr[-1500:]
-    return json.loads(r.stdout), r.stderr
 
 
 @pytest.mark.slow
@@ -143,10 +141,15 @@ def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> Non
     cfg = load_config()
     truth = ident.combinations_of(cfg.plant.scaled(**SCALES))
     z_all, chi, covs = [], [], []
-    for k, record in enumerate(records):
-        # each record fitted, the next one held out for validation
-        out = tmp_path / f"plant{k}.toml"
-        doc, log = _identify(record, records[(k + 1) % len(records)], out)
+    # each record fitted, the next one held out for validation; the fits side by side (the
+    # flights are over: nothing real-time left to disturb)
+    outs = [tmp_path / f"plant{k}.toml" for k in range(len(records))]
+    fits = [_identify(r, records[(k + 1) % len(records)], out)
+            for k, (r, out) in enumerate(zip(records, outs, strict=True))]
+    for record, out, proc in zip(records, outs, fits, strict=True):
+        stdout, log = finish(proc, 240)
+        assert proc.returncode == 0, log[-1500:]
+        doc: dict[str, Any] = json.loads(stdout)
         assert "2048/4096 counts/rev (detected from the record)" in log
         assert "voltages rounded to 24 mV (the resolution of qflex2-serial://" in log
         got = np.array([doc["combinations"][n]["value"] for n in ident.COMBINATIONS])
