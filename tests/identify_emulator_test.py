@@ -28,14 +28,16 @@ together, so correct standard errors cover fewer than 90 % of the 27 in 22 % of 
 and the earlier three-seed test failed one run in nine that way. Drawn from the
 covariances of three records of this test (400000 sets), correct standard errors fail
 either bound 0.11 % of the time; standard errors 1.2x too small 1.6 %, 1.5x 13 %, 2x 52 %.
-A guard against a gross error, then: the calibration is measured over many runs
-(docs/identify.md: 95.5 % of 243 intervals over nine runs).
+A guard against a gross error, then: the calibration is measured over many flights
+(docs/identify.md; eleven runs of this test: 284 of 297 intervals, 95.6 %).
 
 The joint chi-square ``d' C^-1 d`` of the nine (``d`` the error, ``C`` the reported
-covariance) is printed, not asserted: over those nine runs it averaged 11.6 a record
+covariance) is printed, not asserted: over those eleven runs it averaged 11.4 a record
 against 9 (the lockstep sim: 9.35), and one run's sum, 56.1, was over chi-square(27)'s
-99.9 % point; the covariance is somewhat optimistic in its thinnest directions over the
-real-time path while the intervals of the combinations are not (docs/identify.md).
+99.9 % point (a first version of this test asserted it). Runs of the same three seeds
+repeat much of their error (the emulator's noise is one sequence per seed), so that
+average is not over independent draws; ``python -m benchmarks.identify_coverage`` flies
+distinct seeds (docs/identify.md).
 """
 
 from __future__ import annotations
