@@ -35,13 +35,18 @@ and a fitted initial state ``(theta, psi, theta', psi')``, each sample and each 
 its own instant. On a record paced by the clock (any real-time backend) row ``i`` at grid
 time ``t_i`` is sampled at ``t_i + s_i`` and its voltage acts from ``t_i + d + j_i``:
 ``s_i`` is the tick's wake-up lateness ``late_us`` (the loop reads the device as soon as
-it wakes), ``j_i`` when its write returned, ``late_us + compute_us``, each less the
+it wakes), ``j_i`` when its write was issued, ``late_us + write_us``, each less the
 record's median, and ``d`` the input delay below; the simulation takes the model's
 angles at each sample, switches the voltage at each write, whatever their order
 (:func:`_simulate`). What the record does not hold, and the model takes as constant: the
 read transaction's own time from the wake-up to the device's sample, and the write's
-from its arrival to its return (the qflex2 bridge stamps each sample with its own clock,
-but the loop records the grid time). Lockstep records keep the grid (``s_i = j_i = 0``:
+from its issue to the device latching it (the qflex2 bridge stamps each sample with its
+own clock, but the loop records the grid time). Not the write's return (``late_us +
+compute_us``, what records before schema 5 offer, and what the fit then uses): a reply
+held up on the way back says nothing of when the device latched the command, and over
+the emulator one write that returned 1.6 ms late at a PRBS step (4.6 V pitch, 6.0 V yaw),
+moved by the fit to its return, put that record's chi-square of the nine at 67 (9.3 with
+that row's write at its usual time). Lockstep records keep the grid (``s_i = j_i = 0``:
 their ticks are not paced by the clock). Beside eq. (14): an input delay (sample to
 voltage), shared by the records, and a constant pitch encoder offset per record (measured
 minus true pitch; gravity sees the absolute pitch): the encoder is zeroed at the rest
@@ -150,9 +155,11 @@ class IdentRecord:
     counts_source: str
     period_s: float
     sidecar: dict[str, Any] | None = None
-    #: per row, when its write returned after the tick's deadline minus the record's
-    #: median (s): how much later (or earlier) than usual its voltage took effect; zero
-    #: when the ticks are not paced by the clock (lockstep) or the columns are missing
+    #: per row, when its write was issued after the tick's deadline (``late_us +
+    #: write_us``; before schema 5 its return, ``late_us + compute_us``) minus the
+    #: record's median (s): how much later (or earlier) than usual its voltage took
+    #: effect; zero when the ticks are not paced by the clock (lockstep) or the columns
+    #: are missing
     write_jitter: np.ndarray | None = None
     #: per row, whether its voltages and when they took effect are known: not a write the
     #: device did not acknowledge (``nan``), nor one more than a quarter period off the
@@ -289,8 +296,9 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
         per = c("period_us")[1:]
         if len(per) and abs(float(np.median(per)) * 1e-6 - period) < 0.1 * period:
             # paced by the clock: the tick woke late_us after its deadline and read the
-            # device then (its sample), and its write returned late_us + compute_us after it
-            w = (c("late_us") + c("compute_us")) * 1e-6
+            # device then (its sample), and issued its write late_us + write_us after it
+            # (records before schema 5: the write's return, late_us + compute_us)
+            w = (c("late_us") + c("write_us" if "write_us" in col else "compute_us")) * 1e-6
             jitter = w - float(np.median(w[np.isfinite(w)])) if np.any(np.isfinite(w)) else w
             known &= np.abs(jitter) <= _MAX_JITTER * period  # nan: not known either
             jitter = np.where(known, jitter, 0.0)

@@ -382,6 +382,7 @@ class ControlLoop:
         self._t_last = -self.period_s
         self._prev_wake = 0
         self._last_applied = (0.0, 0.0)
+        self._write_ns = -1  # when this tick's write was issued, monotonic ns (-1: none)
         self._t0 = 0
         self._t_dev0 = 0.0
         # -- event log (aero_rt.events): disturbances and accepted requests at their tick;
@@ -588,6 +589,7 @@ class ControlLoop:
         deactivates the driver before anything else).
         """
         drv, sup = self.driver, self.supervisor
+        self._write_ns = -1  # no write issued yet this tick
         try:
             m = self._read(i, deadline)
             self._orders(i)
@@ -755,6 +757,7 @@ class ControlLoop:
 
     # ---- write
     def _write(self, vp: float, vy: float) -> tuple[float, float]:
+        self._write_ns = self.clock.now_ns()  # issued: the device acts on it from about now
         try:
             applied = self.driver.write(vp, vy)
         except DriverError as exc:
@@ -772,6 +775,8 @@ class ControlLoop:
         c["fault"][i] = fault | bank.fault | self._stop_bits
         c["wire_errors"][i] = self.driver.wire_errors
         c["compute_us"][i] = (self.clock.now_ns() - wake) * 1e-3
+        issued = self._write_ns
+        c["write_us"][i] = (issued - wake) * 1e-3 if issued >= 0 else math.nan
         if self.publisher is not None:
             c["drops"][i] = self.publisher.drops  # dropped before this tick's message
 

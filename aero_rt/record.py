@@ -12,7 +12,7 @@ import numpy as np
 __all__ = ["FIELDS", "FIELD_NAMES", "RECORD_DTYPE", "SCHEMA_VERSION"]
 
 #: Bumped whenever a field is added, removed or changes meaning.
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
@@ -32,6 +32,8 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
      "(0 on other ticks and on hardware)"),
     ("late_us", "f8", "us", "wake-up lateness behind the tick's deadline"),
     ("compute_us", "f8", "us", "time from wake-up to the write returning"),
+    ("write_us", "f8", "us", "time from wake-up to the write being issued to the driver "
+     "(NaN on a tick that wrote nothing)"),
     ("missed", "i4", "", "periods skipped before this tick (overrun)"),
     ("fault", "i4", "", "controller/safety fault bits (0 = none), and the operator-stop "
      "status bits on the rows of an orderly stop (aero_rt.safety)"),

@@ -374,7 +374,7 @@ def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(kind: str, serial
 
 
 #: record columns the lockstep loop takes from the host's clock, not from the flight
-WALL_CLOCK = ("late_us", "compute_us", "period_us")
+WALL_CLOCK = ("late_us", "compute_us", "write_us", "period_us")
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -614,11 +614,14 @@ class _JitteredSim(_DelayedOffsetSim):
 
 def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
         nominal_bank: Any, tmp_path: Path) -> None:
-    """A clock-paced record says when each write returned (``late_us + compute_us`` after
+    """A clock-paced record says when each write was issued (``late_us + write_us`` after
     the deadline); a write late by milliseconds at a voltage step moves the yaw by counts
     (measured over the emulator on a loaded machine: ``ml2/Jy0`` 8 % off, residuals
     doubled). Here the sim applies each write 0.5-6 ms after its read and the record's
-    columns say so, as a real-time loop's would; the fit uses them."""
+    columns say so, as a real-time loop's would; the fit uses them, not the write's return
+    (``compute_us``), which a reply held up on the way back makes late without the write
+    being late (over the emulator, one such row put a record's chi-square at 67). A
+    record without ``write_us`` (before schema 5) falls back to the return."""
     scales = {"Kpp": 0.9, "m": 1.1}
     rng = np.random.default_rng(5)
     delays = 0.0005 + rng.choice([0.0, 0.0055], size=2000, p=[0.9, 0.1])  # 10 % slow writes
@@ -628,10 +631,12 @@ def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
     assert fly_device(path, drv, nominal_bank, 5, 20.0).clean
     header, rows = _columns(path)
     col = {h: j for j, h in enumerate(header)}
+    held_up = rng.random(2000) < 0.1  # replies 5 ms late on their way back
     paced = []
     for i, r in enumerate(rows):  # the columns a clock-paced loop writes
         r[col["late_us"]] = "5.0"
-        r[col["compute_us"]] = str(1e6 * delays[i] - 5.0)
+        r[col["write_us"]] = str(1e6 * delays[i] - 5.0)
+        r[col["compute_us"]] = str(1e6 * delays[i] - 5.0 + 300.0 + 5000.0 * held_up[i])
         r[col["period_us"]] = "0" if i == 0 else "20000"
         paced.append([float(x) for x in r])
     record = ident.load_record(_write(tmp_path / "paced.csv", header, paced), CFG,
@@ -649,6 +654,19 @@ def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
     assert grid.write_jitter is not None and not np.any(grid.write_jitter)
     plain = ident.fit([grid], CFG, max_windows=4)
     assert max(plain.rms_counts()) > 1.5 * max(fit.rms_counts())
+    # an older record, without write_us: the return it has is late where a reply was
+    # held up, and the fit, taking it for the write, shows the error
+    keep = [j for j, h in enumerate(header) if h != "write_us"]
+    old = ident.load_record(_write(tmp_path / "old.csv", [header[j] for j in keep],
+                                   [[r[j] for j in keep] for r in paced]), CFG,
+                            counts_per_rev=(4096, 8192))
+    assert old.write_jitter is not None and old.v_known is not None
+    on_time = old.v_known[: len(paced)] & ~held_up[: len(paced)]
+    assert np.allclose(old.write_jitter[: len(paced)][on_time],
+                       delays[: len(paced)][on_time] - 0.0005)
+    returned = ident.fit([old], CFG, max_windows=4)
+    print(f"from the returns: residual {returned.rms_counts()}")
+    assert max(returned.rms_counts()) > 1.5 * max(fit.rms_counts())
 
 
 class _LateSampleSim(SimDriver):
@@ -712,7 +730,8 @@ def test_each_sample_is_simulated_at_its_own_instant_on_a_real_time_record(
             r = list(r)
             r[col["t_s"]] = repr(float(tick[i] * T))
             r[col["late_us"]] = str(late_us[i])
-            r[col["compute_us"]] = str(1e6 * (late[i] + 0.0005) - late_us[i])  # write returned
+            r[col["write_us"]] = str(1e6 * (late[i] + 0.0005) - late_us[i])  # write issued
+            r[col["compute_us"]] = str(1e6 * (late[i] + 0.0005) - late_us[i] + 100.0)
             r[col["period_us"]] = "0" if i == 0 else "20000"
             out.append([float(x) for x in r])
         return ident.load_record(_write(tmp_path / name, header, out), CFG,

@@ -310,6 +310,24 @@ def test_the_drivers_wire_error_count_is_recorded_on_every_tick() -> None:
     assert not np.any(plain.run().records["wire_errors"])  # the contract's default: 0
 
 
+def test_each_row_says_when_its_write_was_issued() -> None:
+    """``write_us`` (wake-up to the write handed to the driver) comes after the read and
+    before the write returns (``compute_us``) on every row that wrote; NaN on a tick that
+    tripped before writing."""
+    loop, _, _ = make_loop(FakeDriver(), duration_s=0.4)
+    rec = loop.run().records
+    assert len(rec) >= 20
+    assert np.all(np.isfinite(rec["write_us"]))
+    assert np.all((rec["write_us"] >= 0.0) & (rec["write_us"] <= rec["compute_us"]))
+    # a pitch past the trip limit on read 5: the guard trips that tick before it writes
+    tripped, _, _ = make_loop(FakeDriver(theta_fn=lambda n: 0.0 if n < 5 else 1.5),
+                              duration_s=0.4)
+    res = tripped.run()
+    rec = res.records
+    assert not res.clean and res.fault and len(rec) == 5, (res.reason, len(rec))
+    assert np.isnan(rec["write_us"][-1]) and np.all(np.isfinite(rec["write_us"][:-1]))
+
+
 @pytest.mark.parametrize("t_push", [0.0, 0.01, 0.5, 0.5 + 1e-12, 0.98])
 def test_the_undisturbed_fork_is_taken_before_the_first_disturbance(t_push: float) -> None:
     d = Disturbance("pitch_torque", -1.0, 0.1, t_s=t_push)
@@ -330,7 +348,7 @@ def test_the_undisturbed_fork_is_taken_before_the_first_disturbance(t_push: floa
     expected = plain.run().records
     assert len(twin.records) == len(expected) > 50
     for name in FIELD_NAMES:
-        if name not in ("late_us", "compute_us", "period_us"):  # the host's clock
+        if name not in ("late_us", "compute_us", "write_us", "period_us"):  # host clock
             assert np.array_equal(twin.records[name], expected[name]), name
 
 

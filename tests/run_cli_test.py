@@ -26,7 +26,7 @@ from aero_rt.record import FIELD_NAMES
 from aero_rt.recorder import read_record
 from aero_rt.safety import FAULT_PITCH_LIMIT, STOP_SIGNAL
 
-TIMING = ("late_us", "compute_us", "period_us")
+TIMING = ("late_us", "compute_us", "write_us", "period_us")
 
 
 @pytest.fixture(scope="module")
