@@ -71,13 +71,13 @@ the true errors (measured minus true angle) are white at both (autocorrelation w
 sandwich: a Newey-West (HAC) covariance, measured on the same flights, narrowed the
 intervals (mean chi-square 11.6 with a 10-sample bandwidth, 18.2 with 50), because it sees
 the fitted residuals, which each window's fitted initial state leaves negatively
-autocorrelated (-0.008 on average over lags 1-50). What made the standard errors
-optimistic over the emulator was an input error, the duty rounding, now modelled; they
-were still somewhat so there (mean chi-square 12.3 and 11.6 on two sets of six records),
-with or without the true timing of each sample and write, and the HAC covariance no
-better. Much of that was the emulator's panel rounding every angle twice (at ``[sim]``'s
-counts, then at its own), since fixed: three records flown after it give 6.0, 8.6 and
-11.7 (docs/identify.md).
+autocorrelated (-0.008 on average over lags 1-50). Over the emulator three faults made
+them optimistic, all mended: the duty rounding (an input error, now modelled), the
+emulator's panel rounding every angle twice (at ``[sim]``'s counts, then at its own), and
+each write placed at its return (``compute_us``) rather than its issue (``write_us``).
+Since, twelve emulator flights with distinct seeds give a mean chi-square of 8.96 and
+100 of 108 intervals holding the truth (``python -m benchmarks.identify_coverage``;
+docs/identify.md).
 
 Validation on a held-out record refits only the windows' initial states and the record's
 pitch encoder offset (its own zero), the combinations and the delay held, and reports the
