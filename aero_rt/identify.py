@@ -75,8 +75,8 @@ autocorrelated (-0.008 on average over lags 1-50). Over the emulator three fault
 them optimistic, all mended: the duty rounding (an input error, now modelled), the
 emulator's panel rounding every angle twice (at ``[sim]``'s counts, then at its own), and
 each write placed at its return (``compute_us``) rather than its issue (``write_us``).
-Since, 24 emulator flights with distinct seeds give a mean chi-square of 9.61 and 201
-of 216 intervals holding the truth (``python -m benchmarks.identify_coverage``;
+Since, 36 emulator flights with distinct seeds give a mean chi-square of 9.71 and 300
+of 324 intervals holding the truth (``python -m benchmarks.identify_coverage``;
 docs/identify.md).
 
 Validation on a held-out record refits only the windows' initial states and the record's

@@ -37,8 +37,8 @@ against 9 (the lockstep sim: 9.35), and one run's sum, 56.1, was over chi-square
 99.9 % point (a first version of this test asserted it). Runs of the same three seeds
 repeat much of their error (the emulator's noise is one sequence per seed), so that
 average is not over independent draws; ``python -m benchmarks.identify_coverage`` flies
-distinct seeds: 24 of them, since the fit takes each write at its issue (``write_us``),
-201 of 216 intervals, mean chi-square 9.61 (docs/identify.md). These three seeds'
+distinct seeds: 36 of them, since the fit takes each write at its issue (``write_us``),
+300 of 324 intervals, mean chi-square 9.71 (docs/identify.md). These three seeds'
 realisations sit high on it (two runs since: 43.3 and 46.0 on 27).
 """
 
