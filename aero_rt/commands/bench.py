@@ -60,7 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="busy processes for the 'hog' load (default: one per CPU)")
     p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest rows")
     p.add_argument("--json", metavar="FILE", help="also write the table as JSON ('-': stdout)")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     p.add_argument("--rate-hz", type=float, metavar="HZ",
                    help="loop rate (default: 1 / loop.period_s, 50 Hz); cyclictest runs at "
                         "the same interval")

@@ -38,8 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="PARAM=uniform:W, PARAM=normal:SD or PARAM=fixed, PARAM a Table 1 "
                    "name or 'all' (every one but g); repeatable, applied in order (default: "
                    "all=uniform:0.2, g fixed)")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's); its "
-                   "[plant] is the design plant")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME",
+                   help=config_help() + "; its [plant] is the design plant")
     p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",
                    help="reference profile (default paper)")
     p.add_argument("--disturb", action="append", metavar="SPEC",

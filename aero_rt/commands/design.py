@@ -19,7 +19,9 @@ HELP = "design the controller bank (Algorithm 1) from a config and print the rep
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt design``."""
-    parser.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    parser.add_argument("--config", metavar="FILE|NAME", help=config_help())
     parser.add_argument(
         "--out", metavar="FILE",
         help="bank file to write (default: the cache path that `aero-rt run` loads, "

@@ -29,7 +29,9 @@ _RATES = ("crc_error_rate", "drop_rate", "delay_rate", "garbage_rate")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt emulate``."""
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     p.add_argument("--seed", type=int, default=0, metavar="N",
                    help="seed of the simulator's noise and of the fault draws (default 0)")
     p.add_argument("--noise-deg", type=float, metavar="X", help="sensor noise std, deg")

@@ -39,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt identify``."""
     p.add_argument("records", nargs="*", metavar="RECORD.csv",
                    help="records to fit (any backend's `aero-rt run --record` or --fly record)")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     f = p.add_argument_group("fitting")
     f.add_argument("--out", metavar="FILE.toml", help="write the identified [plant] table here")
     f.add_argument("--validate", action="append", default=[], metavar="RECORD.csv",

@@ -44,7 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the loop's control endpoint (default: [telemetry] control_endpoint)")
     p.add_argument("--keys", metavar="DIR", help="CURVE key directory from `aero-rt keys` "
                    "(default: [telemetry] curve_dir; needed off loopback)")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     p.add_argument("--timeout", type=float, default=2.0, metavar="S",
                    help="seconds to wait for the reply (default 2)")
     p.add_argument("--json", action="store_true", help="print the reply as JSON")

@@ -27,7 +27,9 @@ HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's ban
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """Options that pick a scenario, shared by ``aero-rt run`` and ``aero-rt report``."""
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     p.add_argument("--bank", metavar="FILE", help="controller bank file (default: the paper's, "
                    "designed and cached when missing)")
     p.add_argument("--profile", default="paper", metavar="paper|steps|sine|FILE.csv",

@@ -47,7 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=float, metavar="S",
                    help="send to Rerun every S seconds (default 0.1 with a viewer or --serve, "
                         "2 with --save alone: fewer, larger chunks make a file ~6x smaller)")
-    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's)")
+    from aero_rt.model.config import config_help
+
+    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
 
 
 def _positive(name: str, value: float | None) -> None:

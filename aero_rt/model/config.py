@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -45,9 +46,12 @@ __all__ = [
     "TelemetryConfig",
     "WeightSpec",
     "check_duration",
+    "config_help",
     "default_config_text",
     "load_config",
     "parse_config",
+    "shipped_config_text",
+    "shipped_configs",
     "spec",
     "with_period",
 ]
@@ -592,10 +596,54 @@ def with_period(cfg: Config, period_s: float) -> Config:
         design=dataclasses.replace(cfg.design, period_s=float(period_s)))
 
 
+#: a bare configuration name: no directory, no suffix (``tuned``, not ``./tuned.toml``)
+_BARE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def shipped_configs() -> tuple[str, ...]:
+    """Names of the configurations shipped with the package (``aero_rt/model/NAME.toml``):
+    ``default`` (the paper's) and the others beside it, sorted."""
+    root = resources.files("aero_rt.model")
+    return tuple(sorted(e.name[:-len(".toml")] for e in root.iterdir()
+                        if e.name.endswith(".toml") and e.is_file()))
+
+
+def config_help() -> str:
+    """The ``--config`` help text: a file or a shipped name (:func:`shipped_configs`)."""
+    return (f"TOML config: a file, or the name of a shipped one ({', '.join(shipped_configs())}"
+            "); default: the paper's")
+
+
+def shipped_config_text(name: str) -> str:
+    """The text of the shipped configuration ``name`` (one of :func:`shipped_configs`).
+
+    Raises
+    ------
+    ConfigError
+        If no configuration of that name is shipped (the message lists the shipped names).
+    """
+    names = shipped_configs()
+    if name not in names:
+        raise ConfigError(f"config {name!r}: no such file and no shipped configuration of "
+                          f"that name; expected a TOML file or one of {', '.join(names)}")
+    return resources.files("aero_rt.model").joinpath(f"{name}.toml").read_text(
+        encoding="utf-8")
+
+
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a config file; ``None`` gives the default (the paper's) config."""
+    """Load and validate a config: a file, or a shipped configuration by name.
+
+    ``None`` gives the default (the paper's) config. A bare name (letters, digits, ``_``
+    and ``-``: no directory, no suffix) names a configuration shipped with the package
+    (:func:`shipped_configs`, e.g. ``tuned``); a bare name that is not shipped is read as
+    a file when one exists (``./NAME`` always means the file). Anything else is a path.
+    Every command's ``--config`` comes here.
+    """
     if path is None:
         return parse_config(default_config_text(), "default.toml")
+    if (isinstance(path, str) and _BARE_NAME.fullmatch(path)
+            and (path in shipped_configs() or not Path(path).is_file())):
+        return parse_config(shipped_config_text(path), f"{path}.toml")
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
