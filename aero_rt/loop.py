@@ -727,6 +727,8 @@ class ControlLoop:
         fault = sup.check_measurement(m.theta, m.psi, m.t_s, limits=self._mode == _RUN,
                                       v_pitch=last[0])
         if not fault:
+            fault = sup.check_rate(m.t_s, m.theta, m.psi, last[0], last[1])
+        if not fault:
             fault = sup.check_motion(self.t_s, m.theta, m.psi, last[0], last[1])
         if not fault and self._mode == _RAMP and sup.settled:
             raise _StopError  # the ramp drove the AERO onto its resting stop: 0 V now
@@ -835,7 +837,7 @@ def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_
     :class:`ControlLoop` (publisher, control, recorder, disturbances, status, clock, ...).
     """
     if supervisor is None:
-        supervisor = Supervisor(cfg.safety, cfg.loop.max_miss_s)
+        supervisor = Supervisor(cfg.safety, cfg.loop.max_miss_s, cfg.plant)
     return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.period_s,
                        duration_s=duration_s, **options)
 

@@ -42,6 +42,23 @@ yaw rate                    the measured yaw moves faster than                  
                             ``safety.yaw_rate_limit_deg_s`` (600 deg/s; the
                             model's top speed at 24 V is 311 deg/s): a glitch
                             in the multi-turn count
+pitch rate                  the measured pitch rate, taken over                  FAULT_PITCH_RATE
+                            ``safety.rate_span_s`` (0.02 s, at least a period),
+                            beyond ``safety.pitch_rate_limit_deg_s`` (700
+                            deg/s; the model's top speed at 24 V is 544 deg/s,
+                            nose-down with gravity): a jump of the count
+motion the voltages cannot  the measured pitch rate, nose-up or nose-down,       FAULT_IMPLAUSIBLE
+make                        beyond ``safety.motion_margin`` (1.25) times the
+                            model's speed envelope that way: the top speed the
+                            applied voltages, gravity at the measured pitch,
+                            the centrifugal torque of the measured yaw rate and
+                            an external torque of ``safety.motion_torque_nm``
+                            (5 N m: pushes and model error) can reach, the
+                            envelope following the voltages with the pitch's
+                            own time constant ``(J_p + m l^2) / B_p`` (eq. 14).
+                            A reading that jumps, a panel that restarts (the
+                            counters back at 0) or a count too small read
+                            this way within a tick or two
 stale measurement           the driver timestamp has not advanced for            FAULT_STALE
                             ``safety.stale_s`` (0.1 s)
 measurement not finite      NaN/inf pitch or yaw                                 FAULT_MEASUREMENT
@@ -57,6 +74,11 @@ second signal               a stop signal during the ramp-down of the first:    
                             0 V at once
 any other exception         0 V at once, the exception is the reason             FAULT_EXCEPTION
 ==========================  ===================================================  ===============
+
+Both rate rules skip a reading that follows the first one by less than the span: the
+first comparison is with the reading one span before. A pitch counts per revolution set
+too high (the reading moves slower than the AERO) is not distinguishable from a slower
+plant by the motion: the motor-against-its-axis rule catches the AERO held on its stop.
 
 The yaw has no travel limit: it turns freely through a slip ring (multi-turn counts by
 design); a runaway is caught by the motor-against-its-axis rule and the yaw-rate limit.
@@ -79,6 +101,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from aero_rt.model.config import SafetyConfig
+from aero_rt.model.plant import PlantParams
 
 __all__ = [
     "FAULT_CHATTER",
@@ -86,10 +109,12 @@ __all__ = [
     "FAULT_CONTROLLER",
     "FAULT_DRIVER",
     "FAULT_EXCEPTION",
+    "FAULT_IMPLAUSIBLE",
     "FAULT_MEASUREMENT",
     "FAULT_MOTION",
     "FAULT_OVERRUN",
     "FAULT_PITCH_LIMIT",
+    "FAULT_PITCH_RATE",
     "FAULT_RECORD",
     "FAULT_SIGNAL",
     "FAULT_STALE",
@@ -117,6 +142,8 @@ FAULT_MOTION = 1 << 18
 FAULT_CHATTER = 1 << 19
 FAULT_YAW_RATE = 1 << 20
 FAULT_RECORD = 1 << 21
+FAULT_PITCH_RATE = 1 << 22
+FAULT_IMPLAUSIBLE = 1 << 23
 #: Status bits (not trips): the rows of an operator's orderly stop, by signal or command.
 STOP_SIGNAL = 1 << 24
 STOP_COMMAND = 1 << 25
@@ -138,6 +165,8 @@ _NAMES = {
     FAULT_CHATTER: "command chatter",
     FAULT_YAW_RATE: "yaw rate",
     FAULT_RECORD: "record",
+    FAULT_PITCH_RATE: "pitch rate",
+    FAULT_IMPLAUSIBLE: "motion the voltages cannot make",
     STOP_SIGNAL: "operator stop (signal)",
     STOP_COMMAND: "operator stop (command)",
 }
@@ -243,13 +272,19 @@ class Supervisor:
         Limits, windows (seconds) and the ramp-down time.
     max_miss_s : float
         Late or skipped deadlines in a row for this long trip (``loop.max_miss_s``), s.
+    plant : PlantParams, optional
+        The model whose speed envelope the pitch motion is checked against (``[plant]``;
+        Table 1 when ``None``).
 
     Every watchdog is stated in seconds; :meth:`bind` turns it into ticks of the run's
     period (``max_consecutive_misses``, ``stale_ticks``: at least one).
     """
 
-    def __init__(self, cfg: SafetyConfig, max_miss_s: float = 0.1) -> None:
+    def __init__(self, cfg: SafetyConfig, max_miss_s: float = 0.1,
+                 plant: PlantParams | None = None) -> None:
         self.cfg = cfg
+        self.plant = plant if plant is not None else PlantParams()
+        self.pitch_rate_limit = math.radians(cfg.pitch_rate_limit_deg_s)
         self.max_miss_s = float(max_miss_s)
         self.pitch_limit_rad = math.radians(cfg.pitch_soft_limit_deg)
         self.travel_rad = math.radians(cfg.pitch_travel_deg)
@@ -296,6 +331,17 @@ class Supervisor:
         self._prev_t = math.nan
         self._prev_y = [math.nan, math.nan]
         self._rate_dt_min = self.period_s
+        # the pitch rate over the span: a ring of (t, theta, psi, envelope up, down)
+        self.rate_span = max(cfg.rate_span_s, self.period_s)
+        nr = math.ceil(self.rate_span / period_s - 1e-9) + 1
+        self._ring = [[0.0] * 5 for _ in range(nr)]
+        self._ring_i = 0
+        self._ring_n = 0
+        p = self.plant
+        self._jt = p.pitch_inertia
+        top = ((abs(p.Kpp) + abs(p.Kpy)) * self.voltage_limit + p.m * p.g * p.l
+               + cfg.motion_torque_nm) / p.Bp
+        self._env = [top, top]  # nose-up, nose-down bounds, rad/s (start: the widest)
 
     @property
     def reason(self) -> str:
@@ -421,6 +467,78 @@ class Supervisor:
                 )
         elif t_r != t_r:  # the first reading
             self._rate_t, self._rate_psi = t_dev, psi
+        return 0
+
+    # ------------------------------------------------------------------ pitch rate
+    def check_rate(self, t_dev: float, theta: float, psi: float, v_pitch: float,
+                   v_yaw: float) -> int:
+        """The pitch-rate limit and the motion envelope of the voltages; trip bits or 0.
+
+        The envelope is eq. (14)'s pitch equation bounded: ``(J_p + m l^2) theta'' = K_pp
+        V_mp + K_py V_my - B_p theta' - m g l cos(theta) - m l^2 sin(theta) cos(theta)
+        psi'^2 + tau`` with ``|tau| <= safety.motion_torque_nm``; the largest speed either
+        way follows its target ``(+-(K_pp V_mp + K_py V_my - m g l cos theta) + |centrifugal|
+        + tau_max) / B_p`` with the time constant ``(J_p + m l^2) / B_p``.
+
+        Parameters
+        ----------
+        t_dev : float
+            The driver's timestamp of the reading, s.
+        theta, psi : float
+            The (finite) measurement, rad.
+        v_pitch, v_yaw : float
+            The voltages applied since the previous reading, V.
+        """
+        ring, n = self._ring, len(self._ring)
+        i = self._ring_i
+        if self._ring_n and t_dev <= ring[(i - 1) % n][0]:
+            return 0  # no new reading (the stale watchdog's business)
+        p, cfg = self.plant, self.cfg
+        # the envelope, advanced over the time since the previous reading
+        dt = t_dev - ring[(i - 1) % n][0] if self._ring_n else 0.0
+        psi_rate = 0.0
+        if self._ring_n:
+            prev = ring[(i - 1) % n]
+            psi_rate = (psi - prev[2]) / max(dt, self.period_s)
+        drive = p.Kpp * v_pitch + p.Kpy * v_yaw - p.m * p.g * p.l * math.cos(theta)
+        spare = (abs(p.m * p.l * p.l * math.sin(theta) * math.cos(theta)) * psi_rate * psi_rate
+                 + cfg.motion_torque_nm)
+        decay = math.exp(-dt * p.Bp / self._jt)
+        env = self._env
+        for d, target in ((0, (drive + spare) / p.Bp), (1, (spare - drive) / p.Bp)):
+            env[d] = target + (env[d] - target) * decay
+        slot = ring[i]
+        slot[0], slot[1], slot[2], slot[3], slot[4] = t_dev, theta, psi, env[0], env[1]
+        self._ring_i = (i + 1) % n
+        had = self._ring_n
+        self._ring_n = min(had + 1, n)
+        if had < n - 1:
+            return 0  # not yet a span of readings
+        old = ring[self._ring_i] if had >= n else ring[0]
+        span = t_dev - old[0]
+        if span < self.rate_span - 1e-9:
+            return 0
+        rate = (theta - old[1]) / span
+        if abs(rate) > self.pitch_rate_limit:
+            return self.trip(
+                FAULT_PITCH_RATE,
+                f"pitch rate {math.degrees(rate):+.0f} deg/s over {span * 1e3:.0f} ms beyond "
+                f"{cfg.pitch_rate_limit_deg_s:g} deg/s: a jump of the pitch count (encoder, "
+                "panel restart)",
+            )
+        d = 0 if rate > 0.0 else 1
+        bound = cfg.motion_margin * max(env[d], old[3 + d], 0.0)
+        if abs(rate) > bound:
+            way = ("nose-up", "nose-down")[d]
+            return self.trip(
+                FAULT_IMPLAUSIBLE,
+                f"pitch moved {math.degrees(rate):+.0f} deg/s {way} over {span * 1e3:.0f} ms "
+                f"with the motors at {v_pitch:+.1f} / {v_yaw:+.1f} V, beyond the "
+                f"{math.degrees(bound):.0f} deg/s they can make (safety.motion_margin "
+                f"{cfg.motion_margin:g}, motion_torque_nm {cfg.motion_torque_nm:g}): the "
+                "pitch reading jumped (encoder glitch, panel restart) or its counts per "
+                "revolution are too small",
+            )
         return 0
 
     # ------------------------------------------------------------------ motion

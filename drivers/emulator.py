@@ -91,17 +91,32 @@ class AeroNodes:
     stuck_pitch_after_s : float, optional
         A stuck pitch encoder: its counter stops this long after the first transfer
         (presets still apply).
+    pitch_jump_deg, jump_after_s : float, optional
+        A pitch counter that jumps: ``pitch_jump_deg`` (in counts of ``pitch_cpr``) added to
+        it from ``jump_after_s`` after the first transfer on; the helicopter does not move.
+    panel_reset_after_s : float, optional
+        The panel restarts this long after the first transfer: every counter reads 0 again
+        there, the presets lost (:meth:`power_on`); the bridge's clock keeps running.
     """
 
     def __init__(self, sim: SimDriver, pitch_cpr: int = 2048, yaw_cpr: int = 4096,
                  pitch_sign: int = 1, yaw_sign: int = 1, base_id: int = BASE_MODULE_ID,
                  core_id: int = CORE_MODULE_ID, stuck_pitch_after_s: float | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        if stuck_pitch_after_s is not None and not (math.isfinite(stuck_pitch_after_s)
-                                                    and stuck_pitch_after_s >= 0.0):
-            raise ValueError(f"stuck_pitch_after_s {stuck_pitch_after_s!r}: expected a time "
-                             ">= 0 s")
+                 clock: Callable[[], float] = time.monotonic, pitch_jump_deg: float = 0.0,
+                 jump_after_s: float | None = None,
+                 panel_reset_after_s: float | None = None) -> None:
+        for name, t in (("stuck_pitch_after_s", stuck_pitch_after_s),
+                        ("jump_after_s", jump_after_s),
+                        ("panel_reset_after_s", panel_reset_after_s)):
+            if t is not None and not (math.isfinite(t) and t >= 0.0):
+                raise ValueError(f"{name} {t!r}: expected a time >= 0 s")
+        if not (math.isfinite(pitch_jump_deg) and abs(pitch_jump_deg) <= 360.0):
+            raise ValueError(f"pitch_jump_deg {pitch_jump_deg!r}: expected -360 to 360 deg")
         self.stuck_pitch_after_s = stuck_pitch_after_s
+        self.jump_after_s = jump_after_s
+        self.jump_counts = round(pitch_jump_deg / 360.0 * pitch_cpr)
+        self.panel_reset_after_s = panel_reset_after_s
+        self._reset_done = False
         self._clock = clock
         self._t_first: float | None = None
         self._stuck: int | None = None
@@ -132,12 +147,18 @@ class AeroNodes:
         self.frames += 1
         m = self.sim.read()
         pitch, yaw = self._true_counts(m)
-        if self.stuck_pitch_after_s is not None:
-            now = self._clock()
-            self._t_first = now if self._t_first is None else self._t_first
-            if now - self._t_first >= self.stuck_pitch_after_s:
-                self._stuck = pitch if self._stuck is None else self._stuck
-                pitch = self._stuck
+        now = self._clock()
+        self._t_first = now if self._t_first is None else self._t_first
+        since = now - self._t_first
+        if self.stuck_pitch_after_s is not None and since >= self.stuck_pitch_after_s:
+            self._stuck = pitch if self._stuck is None else self._stuck
+            pitch = self._stuck
+        if self.jump_after_s is not None and since >= self.jump_after_s:
+            pitch += self.jump_counts
+        if (self.panel_reset_after_s is not None and not self._reset_done
+                and since >= self.panel_reset_after_s):
+            self._reset_done = True
+            self._offset = [0, 0, -pitch, -yaw]  # the panel restarted: counters at 0
         true = (0, 0, pitch, yaw)
         for ch, count in cmd.encoder_preset.items():
             self._offset[ch] = count - true[ch]

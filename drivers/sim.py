@@ -44,8 +44,15 @@ supervisor to trip on ("measurement not finite").
 Sensor faults, for the supervisor's plausibility rules (``aero_rt.safety``):
 ``pitch_sign=-1`` / ``yaw_sign=-1`` count the encoder the wrong way round its preset (the
 reading at the initial state is right, every movement reads reversed: a reversed encoder
-on a rig whose encoder is preset at rest), and ``stuck_pitch_s=T`` freezes the pitch
-counts from device time ``T`` on (a stuck encoder). ``stop_deg`` moves the end stops.
+on a rig whose encoder is preset at rest), ``pitch_scale=k`` reads every pitch movement
+about the preset ``k`` times as large (a host that assumes the wrong counts per
+revolution: host 4096, panel 2048 is ``k = 0.5``), and ``stuck_pitch_s=T`` freezes the pitch
+counts from device time ``T`` on (a stuck encoder). ``pitch_jump_deg=D`` with
+``jump_at_s=T`` adds ``D`` to the pitch reading from device time ``T`` on while the
+helicopter itself does not move (an encoder that jumps, a counter glitch), and
+``panel_reset_at_s=T`` restarts both counters at 0 at device time ``T`` (a panel that
+restarts mid-run: the reading drops by the angle flown, the presets are lost; the
+device's clock keeps running). ``stop_deg`` moves the end stops.
 ``Measurement.theta_dot``/``psi_dot`` are the model's rates without noise (where the
 hardware has tachometers); motor currents are ``nan`` (Table 1 has no armature
 resistance); ``d_pitch`` and ``d_yaw`` are the mean external pitch and yaw torques over
@@ -73,8 +80,11 @@ URL
 Options: ``seed`` (integer >= 0), ``realtime`` (1/0), ``noise_deg`` (sensor noise standard
 deviation, deg), ``lag_s`` (motor time constant, s), ``theta0_deg`` (initial pitch),
 ``substeps`` (RK4 steps per period), ``restitution`` (end-stop bounce, 0..1),
-``stop_deg`` (end stops, deg), ``pitch_sign`` / ``yaw_sign`` (1 or -1), ``stuck_pitch_s``
-(time the pitch encoder sticks, s) and ``scale_<param>`` for any Table 1 parameter
+``stop_deg`` (end stops, deg), ``pitch_sign`` / ``yaw_sign`` (1 or -1), ``pitch_scale``
+(pitch counts per revolution assumed over true, > 0), ``stuck_pitch_s``
+(time the pitch encoder sticks, s), ``pitch_jump_deg`` and ``jump_at_s`` (a jump of the
+pitch reading, deg, and its device time, s), ``panel_reset_at_s`` (time the counters
+restart at 0, s) and ``scale_<param>`` for any Table 1 parameter
 (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``), multiplied with the config's ``[sim.scale]``
 factor of the same parameter (the flown plant is ``[plant]`` times both; the bank is
 designed for ``[plant]`` alone).
@@ -93,7 +103,16 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
 from typing import Any, Self
 
-from aero_rt.model.config import BankConfig, ConfigError, LoopConfig, RigConfig, SimConfig
+from aero_rt.model.config import (
+    MAX_MOTOR_TAU_S,
+    MAX_NOISE_DEG,
+    PLANT_SCALE_MAX,
+    BankConfig,
+    ConfigError,
+    LoopConfig,
+    RigConfig,
+    SimConfig,
+)
 from aero_rt.model.plant import ModelError, PlantParams, rk4_fn, rk4_kernel
 from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
 from drivers.errors import DriverError
@@ -111,15 +130,19 @@ PLANT_PARAMETER_NAMES: tuple[str, ...] = tuple(f.name for f in fields(PlantParam
 URL_OPTIONS: dict[str, str] = {
     "seed": "an integer >= 0",
     "realtime": "1 or 0",
-    "noise_deg": "a number >= 0",
-    "lag_s": "a number >= 0",
+    "noise_deg": f"a number >= 0 and <= {MAX_NOISE_DEG:g}",
+    "lag_s": f"a number >= 0 and <= {MAX_MOTOR_TAU_S:g}",
     "theta0_deg": "a number within the pitch limits",
     "substeps": "an integer from 1 to 1000",
     "restitution": "a number from 0 to 1",
     "stop_deg": "a number of degrees from 1 to 90",
     "pitch_sign": "1 or -1",
     "yaw_sign": "1 or -1",
+    "pitch_scale": "a factor from 0.1 to 10",
     "stuck_pitch_s": "a time >= 0 s",
+    "pitch_jump_deg": "a number of degrees from -360 to 360 (with jump_at_s)",
+    "jump_at_s": "a time >= 0 s (with pitch_jump_deg)",
+    "panel_reset_at_s": "a time >= 0 s",
 }
 
 #: Two event times closer than this (s) are the same instant.
@@ -172,6 +195,14 @@ class SimDriver(AeroDriver):
         reversed (a wrong encoder sign).
     stuck_pitch_s : float, optional
         Device time from which the pitch counts stay frozen (a stuck encoder).
+    pitch_scale : float
+        Pitch movements about the initial state read this many times as large (wrong
+        counts per revolution).
+    pitch_jump : tuple of float, optional
+        ``(jump_rad, t_s)``: the pitch reading is off by ``jump_rad`` from device time
+        ``t_s`` on (the helicopter does not move).
+    panel_reset_s : float, optional
+        Device time at which both counters restart at 0 (a panel restart).
     """
 
     scheme = "sim"
@@ -201,6 +232,9 @@ class SimDriver(AeroDriver):
         pitch_sign: int = 1,
         yaw_sign: int = 1,
         stuck_pitch_s: float | None = None,
+        pitch_scale: float = 1.0,
+        pitch_jump: tuple[float, float] | None = None,
+        panel_reset_s: float | None = None,
     ) -> None:
         sim = sim if sim is not None else SimConfig()
         super().__init__(voltage_limit)
@@ -240,9 +274,23 @@ class SimDriver(AeroDriver):
                               f"{stuck_pitch_s!r}")
         if not (math.isfinite(self.pitch_limit) and 0.0 < self.pitch_limit <= math.pi / 2):
             raise ConfigError(f"sim:// end stops {self.pitch_limit!r} rad: expected 1 to 90 deg")
+        if not (math.isfinite(pitch_scale) and 0.1 <= pitch_scale <= 10.0):
+            raise ConfigError(f"sim:// pitch_scale: expected a factor from 0.1 to 10, got "
+                              f"{pitch_scale!r}")
         self.signs = (int(pitch_sign), int(yaw_sign))
-        self._reversed = self.signs != (1, 1)
+        self._pitch_gain = self.signs[0] * float(pitch_scale)
+        self._reversed = self.signs != (1, 1) or pitch_scale != 1.0
         self.stuck_pitch_s = stuck_pitch_s
+        for what, t in (("jump_at_s", None if pitch_jump is None else pitch_jump[1]),
+                        ("panel_reset_at_s", panel_reset_s)):
+            if t is not None and not (math.isfinite(t) and t >= 0.0):
+                raise ConfigError(f"sim:// {what}: expected a time >= 0 s, got {t!r}")
+        if pitch_jump is not None and not (math.isfinite(pitch_jump[0])
+                                           and abs(pitch_jump[0]) <= TWO_PI):
+            raise ConfigError(f"sim:// pitch_jump_deg: expected -360 to 360 deg, got "
+                              f"{math.degrees(pitch_jump[0])!r}")
+        self.pitch_jump = pitch_jump
+        self.panel_reset_s = panel_reset_s
         self.pitch_quantum = TWO_PI / sim.pitch_counts_per_rev
         self.yaw_quantum = TWO_PI / sim.yaw_counts_per_rev
         th0 = math.radians(RigConfig.rest_pitch_deg) if theta0 is None else float(theta0)
@@ -322,10 +370,28 @@ class SimDriver(AeroDriver):
         for key in ("pitch_sign", "yaw_sign"):
             if key in given:
                 kwargs[key] = opts.sign(key)
+        if "pitch_scale" in given:
+            kwargs["pitch_scale"] = opts.number("pitch_scale", 1.0)
+            if not 0.1 <= kwargs["pitch_scale"] <= 10.0:
+                raise refuse("pitch_scale")
         if "stuck_pitch_s" in given:
             kwargs["stuck_pitch_s"] = opts.number("stuck_pitch_s", 0.0)
             if kwargs["stuck_pitch_s"] < 0.0:
                 raise refuse("stuck_pitch_s")
+        if ("pitch_jump_deg" in given) != ("jump_at_s" in given):
+            raise refuse("pitch_jump_deg" if "pitch_jump_deg" in given else "jump_at_s")
+        if "pitch_jump_deg" in given:
+            jump = opts.number("pitch_jump_deg", 0.0)
+            at = opts.number("jump_at_s", 0.0)
+            if not -360.0 <= jump <= 360.0:
+                raise refuse("pitch_jump_deg")
+            if at < 0.0:
+                raise refuse("jump_at_s")
+            kwargs["pitch_jump"] = (math.radians(jump), at)
+        if "panel_reset_at_s" in given:
+            kwargs["panel_reset_s"] = opts.number("panel_reset_at_s", 0.0)
+            if kwargs["panel_reset_s"] < 0.0:
+                raise refuse("panel_reset_at_s")
         if "stop_deg" in given:
             stop = opts.number("stop_deg", 60.0)
             if not 1.0 <= stop <= 90.0:
@@ -334,16 +400,16 @@ class SimDriver(AeroDriver):
         bad = (
             kwargs.get("seed", 0) < 0,
             not 1 <= kwargs.get("substeps", 1) <= 1000,
-            kwargs.get("noise_std_deg", 0.0) < 0.0,
-            kwargs.get("motor_tau_s", 0.0) < 0.0,
+            not 0.0 <= kwargs.get("noise_std_deg", 0.0) <= MAX_NOISE_DEG,
+            not 0.0 <= kwargs.get("motor_tau_s", 0.0) <= MAX_MOTOR_TAU_S,
             not 0.0 <= kwargs.get("stop_restitution", 0.0) <= 1.0,
         )
         for key, wrong in zip(("seed", "substeps", "noise_deg", "lag_s", "restitution"), bad,
                               strict=True):
             if wrong:
                 raise refuse(key)
-        scales = {name: opts.number(key, 1.0, gt=0.0) for key, name in scale_keys.items()
-                  if key in given}
+        scales = {name: opts.number(key, 1.0, gt=0.0, le=PLANT_SCALE_MAX)
+                  for key, name in scale_keys.items() if key in given}
         if "theta0_deg" in kwargs:
             kwargs["theta0"] = math.radians(kwargs.pop("theta0_deg"))
         try:
@@ -397,6 +463,7 @@ class SimDriver(AeroDriver):
         self._rng = random.Random(self.seed)
         self._counts = (0, 0)
         self._frozen_pitch: int | None = None
+        self._reset_counts: tuple[int, int] | None = None  # counts at a panel restart
         self._t0_ns = self._clock_ns()
 
     def _push(self, start: float, d: Disturbance) -> None:
@@ -490,7 +557,7 @@ class SimDriver(AeroDriver):
                                psi_dot=self._psd, d_pitch=d_pitch, d_yaw=d_yaw, kick=kick)
         if self._reversed:  # counted the wrong way round the (preset) initial state
             th0, psi0 = self._initial[0], self._initial[1]
-            th = th0 + self.signs[0] * (th - th0)
+            th = th0 + self._pitch_gain * (th - th0)
             psi = psi0 + self.signs[1] * (psi - psi0)
         cp = round(th / self.pitch_quantum)
         cy = round(psi / self.yaw_quantum)
@@ -498,6 +565,12 @@ class SimDriver(AeroDriver):
             if self._frozen_pitch is None:
                 self._frozen_pitch = cp
             cp = self._frozen_pitch
+        if self.pitch_jump is not None and t >= self.pitch_jump[1] - _TIME_EPS:
+            cp += round(self.pitch_jump[0] / self.pitch_quantum)
+        if self.panel_reset_s is not None and t >= self.panel_reset_s - _TIME_EPS:
+            if self._reset_counts is None:  # the counters read 0 here from now on
+                self._reset_counts = (cp, cy)
+            cp, cy = cp - self._reset_counts[0], cy - self._reset_counts[1]
         self._counts = (cp, cy)
         # (theta, psi, t_s, theta_dot, psi_dot) by position: keywords cost 0.6 us a read
         m = Measurement(cp * self.pitch_quantum, cy * self.yaw_quantum, t, self._thd, self._psd)

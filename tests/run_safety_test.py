@@ -405,9 +405,10 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
 def test_a_ramp_down_that_drives_the_aero_onto_its_resting_stop_ends_there() -> None:
     # the stop comes while the controller pushes nose-down at -20 V (a step down); the ramp
     # from -20 V drives the AERO past -58 deg onto its stop at tick 14: 0 V at once, an
-    # orderly end (not a trip), the rest of the ramp skipped
+    # orderly end (not a trip), the rest of the ramp skipped; it falls 10 deg a tick, a
+    # speed the AERO can reach
     def theta(n: int) -> float:
-        return -60.0 * DEG if n >= 15 else -40.0 * DEG
+        return -60.0 * DEG if n >= 15 else (-50.0 if n == 14 else -40.0) * DEG
 
     loop, _ = make_loop(FakeDriver(theta_fn=theta), duration_s=0.2, rampdown_s=0.5,
                         bank=FakeBank((-20.0, 0.0)))

@@ -53,6 +53,12 @@ def run_loop(
     return loop.run()
 
 
+#: The rate rules widened out of the way, for fakes whose pitch moves a tick at a time
+#: faster than the AERO can (tests of the other rules).
+TELEPORT = SafetyConfig(rampdown_s=0.0, pitch_rate_limit_deg_s=10000.0, motion_torque_nm=50.0,
+                        motion_margin=5.0)
+
+
 def assert_safe(driver: FakeDriver) -> None:
     assert driver.state is DriverState.CLOSED or driver.state is DriverState.INACTIVE
     assert driver.amps[-1] is False
@@ -123,7 +129,7 @@ def test_pitch_beyond_soft_limit_trips_with_zero_volts_and_complete_record() -> 
         return math.radians(-60.0) if n < 3 else math.radians(0.0 if n < 21 else 59.0)
 
     driver = FakeDriver(theta_fn=theta)
-    res = run_loop(driver)
+    res = run_loop(driver, cfg=TELEPORT)
     assert not res.clean and res.exit_code == 1
     assert res.fault & FAULT_PITCH_LIMIT
     assert len(res.records) == 21  # ticks 0..20, the tripping tick recorded

@@ -59,6 +59,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--stuck-pitch-after", type=float, metavar="S",
                    help="a stuck pitch encoder: its counter stops S seconds after the first "
                    "transfer")
+    f.add_argument("--pitch-jump-deg", type=float, metavar="D",
+                   help="the pitch counter jumps by D deg at --jump-at (the helicopter does not "
+                   "move)")
+    f.add_argument("--jump-at", type=float, metavar="S",
+                   help="when the pitch counter jumps, S seconds after the first transfer")
+    f.add_argument("--panel-reset-at", type=float, metavar="S",
+                   help="the panel restarts S seconds after the first transfer: its counters "
+                   "read 0 again (the bridge's clock keeps running)")
     f.add_argument("--vanish-after", type=float, metavar="S",
                    help="close the port S seconds after the first host message, as a pulled "
                    "cable would")
@@ -83,9 +91,15 @@ def _faults(args: argparse.Namespace) -> Any:
                               "from 0 to 1")
     for opt, v in (("--delay-ms", args.delay_ms), ("--stall-after", args.stall_after),
                    ("--vanish-after", args.vanish_after), ("--duration", args.duration),
-                   ("--stuck-pitch-after", args.stuck_pitch_after)):
+                   ("--stuck-pitch-after", args.stuck_pitch_after),
+                   ("--jump-at", args.jump_at), ("--panel-reset-at", args.panel_reset_at)):
         if v is not None and not (math.isfinite(v) and v >= 0.0):
             raise AeroRtError(f"{opt} {v:g}: expected a number >= 0")
+    if (args.pitch_jump_deg is None) != (args.jump_at is None):
+        raise AeroRtError("--pitch-jump-deg and --jump-at: expected both or neither")
+    if args.pitch_jump_deg is not None and not (math.isfinite(args.pitch_jump_deg)
+                                                and abs(args.pitch_jump_deg) <= 360.0):
+        raise AeroRtError(f"--pitch-jump-deg {args.pitch_jump_deg:g}: expected -360 to 360 deg")
     for opt, n in (("--pitch-cpr", args.pitch_cpr), ("--yaw-cpr", args.yaw_cpr)):
         if n <= 0:
             raise AeroRtError(f"{opt} {n}: expected an integer > 0")
@@ -133,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
                                  noise_std_deg=args.noise_deg, scales=_scales(args.scale),
                                  **initial)
     nodes = AeroNodes(sim, pitch_cpr=args.pitch_cpr, yaw_cpr=args.yaw_cpr,
-                      stuck_pitch_after_s=args.stuck_pitch_after)
+                      stuck_pitch_after_s=args.stuck_pitch_after,
+                      pitch_jump_deg=args.pitch_jump_deg or 0.0, jump_after_s=args.jump_at,
+                      panel_reset_after_s=args.panel_reset_at)
     emu = PtyEmulator(BridgeEmulator(nodes, faults, seed=args.seed))
     out = sys.stdout
     if args.link:
@@ -157,6 +173,10 @@ def run(args: argparse.Namespace) -> int:
         active.append(f"vanish after {faults.vanish_after_s:g} s")
     if args.stuck_pitch_after is not None:
         active.append(f"pitch encoder stuck after {args.stuck_pitch_after:g} s")
+    if args.jump_at is not None:
+        active.append(f"pitch counter jumps {args.pitch_jump_deg:+g} deg at {args.jump_at:g} s")
+    if args.panel_reset_at is not None:
+        active.append(f"panel restarts at {args.panel_reset_at:g} s")
     print(f"aero-rt emulate: faults: {', '.join(active) or 'none'}", file=out, flush=True)
     rt = apply_policy(args.rt, priority=args.rt_priority, memory_lock=True)
     print(f"aero-rt emulate: scheduling: {rt.describe()}", file=out, flush=True)

@@ -27,11 +27,21 @@ from typing import Any
 from aero_rt.model.plant import PlantParams
 
 __all__ = [
+    "BASELINE_THETA_EQ_DEG",
+    "DECOUPLERS",
+    "FEEDFORWARD_MODES",
+    "MAX_COUNTS_PER_REV",
+    "MAX_MOTOR_TAU_S",
+    "MAX_NOISE_DEG",
     "MAX_RUN_S",
     "MAX_RUN_TICKS",
+    "MAX_SPIN_FRACTION",
     "MAX_WATCHDOG_S",
+    "MIN_COUNTS_PER_REV",
     "MIN_PERIOD_S",
+    "PLANT_SCALE_MAX",
     "PITCH_END_STOP_DEG",
+    "PLANT_BOUNDS",
     "BankConfig",
     "Config",
     "ConfigError",
@@ -107,9 +117,32 @@ MIN_PERIOD_S = 0.001
 MAX_RUN_S = 86400.0
 MAX_RUN_TICKS = 4_320_000
 
-#: Upper bound of every ``[plant]`` parameter: guards the design's arithmetic (a value of
-#: 1e200 overflowed), far above any laboratory helicopter (Table 1 is below 10).
-_PLANT_MAX = 1e6
+#: Bounds of every ``[plant]`` parameter: they guard the design's arithmetic (1e200
+#: overflowed, ``l = 1e6`` failed the LSDP Riccati residual check, 1e-300 is no helicopter)
+#: and lie far outside any laboratory helicopter (Table 1's values are from 0.007 to 10);
+#: the paper's design succeeds with any one parameter at either bound.
+_PLANT_MIN = 1e-6
+_PLANT_MAX = 1e3
+PLANT_BOUNDS = (_PLANT_MIN, _PLANT_MAX)
+
+#: Largest factor of ``[sim.scale]`` and of the simulator URL's ``scale_<param>``.
+PLANT_SCALE_MAX = 1000.0
+
+#: Encoder counts per revolution accepted anywhere (``[sim]``, driver URLs, ``aero-rt
+#: identify --counts-per-rev``): a quantum of 5.6 deg at the low end, a 24-bit counter at
+#: the high end.
+MIN_COUNTS_PER_REV = 64
+MAX_COUNTS_PER_REV = 1 << 24
+
+#: Largest simulated sensor noise (``[sim] noise_std_deg``, ``sim://?noise_deg``), deg,
+#: and motor lag (``[sim] motor_tau_s``, ``sim://?lag_s``), s: beyond them no controller
+#: flies the rig (the lag is 50 periods at 50 Hz).
+MAX_NOISE_DEG = 10.0
+MAX_MOTOR_TAU_S = 1.0
+
+#: The loop's spin before a deadline (``[loop] spin_us``) takes at most this share of the
+#: period: it busy-waits a CPU at real-time priority.
+MAX_SPIN_FRACTION = 0.5
 
 #: Largest ``telemetry.sndhwm``: messages queued per subscriber (about 0.5 kB each, so
 #: 100 000 is about 50 MB per subscriber).
@@ -177,10 +210,33 @@ class Weights:
     yaw: WeightSpec = spec(default_factory=_paper_yaw_weight)
 
 
+#: the baseline kinds' design points, deg: where the shipped profiles fly (the ``paper``
+#: profile's pitch levels are +-25 deg, ``steps`` and ``sine`` stay within +-20 deg)
+BASELINE_THETA_EQ_DEG = (-25.0, 25.0)
+#: choices of a kind's feedforward (eq. 19 at the point, the reference or the measurement)
+FEEDFORWARD_MODES = ("design", "reference", "measured")
+#: choices of a kind's pitch-to-yaw decoupler
+DECOUPLERS = ("none", "static")
+
+
+def _points_spec() -> Any:
+    return spec(BASELINE_THETA_EQ_DEG, ge=-60.0, le=60.0, min_len=1,
+                doc="this kind's equilibrium pitch angles, deg (where the profiles fly)")
+
+
 @dataclass(frozen=True)
 class LqriConfig:
-    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`)."""
+    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`): its tuning, its own
+    design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
+    DNRC's)."""
 
+    theta_eq_deg: tuple[float, ...] = _points_spec()
+    u_eq: str = spec("measured", choices=FEEDFORWARD_MODES,
+                     doc="feedforward of eq. (19): at the active point, the pitch reference "
+                         "or the measured pitch")
+    decouple: str = spec("none", choices=DECOUPLERS,
+                         doc="static pitch-to-yaw decoupler (the multivariable LQR-I has its "
+                             "own cross terms)")
     q: tuple[float, ...] = spec((3e4, 3e4, 1.0, 1.0, 9e3, 3e3), ge=0.0, min_len=6,
                                 doc="state weights: theta, psi, rates, error integrals")
     r: tuple[float, ...] = spec((1.0, 1.0), gt=0.0, min_len=2, doc="input weights, 1/V^2")
@@ -190,11 +246,20 @@ class LqriConfig:
 
 @dataclass(frozen=True)
 class PidConfig:
-    """``[design.pid]``: the PID baseline (:mod:`controllers.pid`)."""
+    """``[design.pid]``: the PID baseline (:mod:`controllers.pid`): its tuning, its own
+    design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
+    DNRC's)."""
 
-    pitch_rad_s: float = spec(10.0, gt=0.0, le=100.0, doc="pitch poles at (s + w)^3")
-    yaw_rad_s: float = spec(6.0, gt=0.0, le=100.0, doc="yaw poles at (s + w)^3")
-    setpoint_weight: float = spec(0.7, ge=0.0, le=1.0, doc="beta of K_p (beta r - y)")
+    theta_eq_deg: tuple[float, ...] = _points_spec()
+    u_eq: str = spec("measured", choices=FEEDFORWARD_MODES,
+                     doc="feedforward of eq. (19): at the active point, the pitch reference "
+                         "or the measured pitch")
+    decouple: str = spec("static", choices=DECOUPLERS,
+                         doc="static pitch-to-yaw decoupler (the decentralised PID leaves the "
+                             "cross-coupling to it)")
+    pitch_rad_s: float = spec(12.0, gt=0.0, le=100.0, doc="pitch poles at (s + w)^3")
+    yaw_rad_s: float = spec(10.0, gt=0.0, le=100.0, doc="yaw poles at (s + w)^3")
+    setpoint_weight: float = spec(0.9, ge=0.0, le=1.0, doc="beta of K_p (beta r - y)")
     derivative_filter_rad_s: float = spec(50.0, gt=0.0, le=1000.0,
                                           doc="bandwidth of the derivative on the measurement")
 
@@ -217,14 +282,24 @@ class DesignConfig:
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
     weights: Weights = spec(default_factory=Weights)
     controller_plant: str = spec(
-        "auto", choices=("auto", "table1", "plant"),
+        "table1", choices=("table1", "plant", "shape"),
         doc="the plant K_d and K_inf are designed at (u_eq, eq. 19, and the decoupler are "
-            "always [plant]'s): plant = [plant] (the paper's Algorithm 1); table1 = Table 1, "
-            "the plant the weights were chosen for; auto = table1 while Table 1's loop "
-            "covers [plant] (nu-gap below its margin b at every point), else plant",
+            "always [plant]'s): table1 = Table 1, the plant the weights were chosen for; "
+            "plant = [plant] (the paper's Algorithm 1); shape = [plant], each weight scaled "
+            "to keep Table 1's shaped gain at its crossover",
     )
     method: str = spec("dnrc", choices=("dnrc", "lqri", "pid"),
                        doc="controller kind: the paper's DNRC, or the LQR-I / PID baselines")
+    certificate_range_deg: tuple[float, ...] = spec(
+        (-50.0, 50.0), ge=-60.0, le=60.0, min_len=2,
+        doc="pitch range [low, high] over which the certificate evaluates b of the loop "
+            "flown, deg (controllers.certificate)",
+    )
+    certificate_step_deg: float = spec(1.0, gt=0.0, le=30.0,
+                                       doc="grid step of the certificate's pitch range, deg")
+    b_floor: float = spec(0.3, ge=0.0, lt=1.0,
+                          doc="floor on the certificate's b_min: a design below it is reported "
+                              "as such, and `aero-rt design --strict` refuses it")
     lqri: LqriConfig = spec(default_factory=LqriConfig)
     pid: PidConfig = spec(default_factory=PidConfig)
 
@@ -240,17 +315,17 @@ class PlantScale:
     field (Table 1).
     """
 
-    Jp: float = spec(1.0, gt=0.0, le=1000.0)
-    Jy: float = spec(1.0, gt=0.0, le=1000.0)
-    Bp: float = spec(1.0, gt=0.0, le=1000.0)
-    By: float = spec(1.0, gt=0.0, le=1000.0)
-    Kpp: float = spec(1.0, gt=0.0, le=1000.0)
-    Kyy: float = spec(1.0, gt=0.0, le=1000.0)
-    Kpy: float = spec(1.0, gt=0.0, le=1000.0)
-    Kyp: float = spec(1.0, gt=0.0, le=1000.0)
-    m: float = spec(1.0, gt=0.0, le=1000.0)
-    l: float = spec(1.0, gt=0.0, le=1000.0)
-    g: float = spec(1.0, gt=0.0, le=1000.0)
+    Jp: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Jy: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Bp: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    By: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Kpp: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Kyy: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Kpy: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    Kyp: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    m: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    l: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
+    g: float = spec(1.0, gt=0.0, le=PLANT_SCALE_MAX)
 
     def factors(self) -> dict[str, float]:
         """The factors that differ from 1, by parameter name."""
@@ -262,11 +337,15 @@ class PlantScale:
 class SimConfig:
     """``[sim]``: the simulated AERO device (``[sim.scale]``: the flown plant's factors)."""
 
-    pitch_counts_per_rev: int = spec(4096, gt=0, doc="pitch encoder counts per revolution")
-    yaw_counts_per_rev: int = spec(8192, gt=0, doc="yaw encoder counts per revolution")
+    pitch_counts_per_rev: int = spec(4096, ge=MIN_COUNTS_PER_REV, le=MAX_COUNTS_PER_REV,
+                                     doc="pitch encoder counts per revolution")
+    yaw_counts_per_rev: int = spec(8192, ge=MIN_COUNTS_PER_REV, le=MAX_COUNTS_PER_REV,
+                                   doc="yaw encoder counts per revolution")
     pitch_limit_deg: float = spec(60.0, gt=0.0, le=90.0, doc="hard pitch end stops, deg")
-    noise_std_deg: float = spec(0.0, ge=0.0, doc="sensor noise standard deviation, deg")
-    motor_tau_s: float = spec(0.0, ge=0.0, doc="first-order motor lag time constant, s (0: off)")
+    noise_std_deg: float = spec(0.0, ge=0.0, le=MAX_NOISE_DEG,
+                                doc="sensor noise standard deviation, deg")
+    motor_tau_s: float = spec(0.0, ge=0.0, le=MAX_MOTOR_TAU_S,
+                              doc="first-order motor lag time constant, s (0: off)")
     substeps: int = spec(4, ge=1, le=1000, doc="RK4 integration steps per loop period")
     kernel: str = spec("auto", choices=("auto", "python", "compiled"),
                        doc="the RK4 code: compiled by numba when it is installed (auto), "
@@ -290,11 +369,13 @@ class BankConfig:
     conditioning: str = spec("weight", choices=("weight", "observer", "none"),
                              doc="anti-windup and bumpless tracking: Hanus on the weight "
                                  "factor, the observer on the whole controller, or none")
-    u_eq: str = spec("reference", choices=("design", "reference", "measured"),
-                     doc="feedforward of eq. (19) at the active point's theta_eq, at the "
-                         "pitch reference, or at the measured pitch")
-    decouple: str = spec("static", choices=("none", "static"),
-                         doc="static pitch-to-yaw decoupler: V_my -= (K_yp/K_yy) dV_mp")
+    u_eq: str = spec("reference", choices=FEEDFORWARD_MODES,
+                     doc="the DNRC's feedforward of eq. (19) at the active point's theta_eq, "
+                         "at the pitch reference, or at the measured pitch (a baseline bank "
+                         "flies its own, [design.lqri] / [design.pid] u_eq)")
+    decouple: str = spec("static", choices=DECOUPLERS,
+                         doc="the DNRC's static pitch-to-yaw decoupler: V_my -= (K_yp/K_yy) "
+                             "dV_mp (a baseline bank flies its own)")
 
 
 @dataclass(frozen=True)
@@ -304,7 +385,8 @@ class LoopConfig:
     period_s: float = spec(0.02, ge=MIN_PERIOD_S, le=1.0)
     rt: str = spec("auto", choices=("auto", "fifo", "deadline", "none"))
     rt_priority: int = spec(80, ge=1, le=99)
-    spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), us")
+    spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), "
+                        "us; at most MAX_SPIN_FRACTION of the period")
     max_miss_s: float = spec(
         0.1, gt=0.0, le=MAX_WATCHDOG_S,
         doc="late or skipped deadlines in a row for this long trip, s (5 ticks at 50 Hz)",
@@ -342,6 +424,15 @@ class SafetyConfig:
                                   "voltage over the window that trips, V per s")
     yaw_rate_limit_deg_s: float = spec(600.0, gt=0.0, le=2000.0, doc="measured yaw rate that "
                                        "trips, deg/s (the model's top speed at 24 V: 311)")
+    pitch_rate_limit_deg_s: float = spec(700.0, gt=0.0, le=10000.0, doc="measured pitch rate "
+                                         "that trips, deg/s (the model's top speed at 24 V: "
+                                         "544, nose-down with gravity)")
+    rate_span_s: float = spec(0.02, ge=0.002, le=0.2, doc="the measured rates are taken over "
+                              "at least this time (and one period), s")
+    motion_torque_nm: float = spec(5.0, ge=0.0, le=50.0, doc="external pitch torque (pushes "
+                                   "and model error) the motion envelope allows, N m")
+    motion_margin: float = spec(1.25, ge=1.0, le=5.0, doc="factor on the motion envelope: the "
+                                "pitch rate the applied voltages can make")
 
 
 @dataclass(frozen=True)
@@ -393,7 +484,7 @@ class Config:
 
 # Plant parameters must be positive (Table 1); PlantParams lives in the model, which has
 # no validation metadata, so its range is stated here.
-_POSITIVE_PLANT = {"gt": 0.0, "le": _PLANT_MAX}
+_POSITIVE_PLANT = {"ge": _PLANT_MIN, "le": _PLANT_MAX}
 
 
 # --------------------------------------------------------------------------- loader
@@ -545,15 +636,33 @@ def _cross_checks(cfg: Config) -> Config:
         )
     period = cfg.period_s
     check_duration(cfg.loop.duration_s, period, "config key 'loop.duration_s'")
-    if len(set(cfg.design.theta_eq_deg)) != len(cfg.design.theta_eq_deg):
+    _check_period_bounds(cfg)
+    for key, pts in (("design.theta_eq_deg", cfg.design.theta_eq_deg),
+                     ("design.lqri.theta_eq_deg", cfg.design.lqri.theta_eq_deg),
+                     ("design.pid.theta_eq_deg", cfg.design.pid.theta_eq_deg)):
+        if len(set(pts)) != len(pts):
+            raise ConfigError(f"config key '{key}': expected distinct angles, got {list(pts)}")
+        if list(pts) != sorted(pts):
+            raise ConfigError(
+                f"config key '{key}': expected angles in increasing order, got {list(pts)}")
+    rng = cfg.design.certificate_range_deg
+    if len(rng) != 2 or not rng[0] < rng[1]:
         raise ConfigError(
-            f"config key 'design.theta_eq_deg': expected distinct angles, got "
-            f"{list(cfg.design.theta_eq_deg)}"
+            f"config key 'design.certificate_range_deg': expected [low, high] with low < high, "
+            f"got {list(rng)}"
         )
-    if list(cfg.design.theta_eq_deg) != sorted(cfg.design.theta_eq_deg):
+    return cfg
+
+
+def _check_period_bounds(cfg: Config) -> Config:
+    """The keys whose bound is a share of the period (checked again by :func:`with_period`)."""
+    period = cfg.period_s
+    spin_max = MAX_SPIN_FRACTION * period * 1e6
+    if cfg.loop.spin_us > spin_max:
         raise ConfigError(
-            f"config key 'design.theta_eq_deg': expected angles in increasing order, got "
-            f"{list(cfg.design.theta_eq_deg)}"
+            f"config key 'loop.spin_us': expected at most {spin_max:g} us at a period of "
+            f"{period:g} s ({MAX_SPIN_FRACTION:g} of it: the spin busy-waits a CPU at "
+            f"real-time priority), got {cfg.loop.spin_us}"
         )
     return cfg
 
@@ -589,11 +698,16 @@ def with_period(cfg: Config, period_s: float) -> Config:
     ``loop.period_s`` is the period of a run; the bank's discretisation
     (``design.period_s``) follows it, and so do the deadline runtime, the drivers' reply
     budgets and the watchdogs, which are stated in seconds. ``aero-rt run --rate-hz``
-    comes here.
+    comes here. The keys bounded by a share of the period are checked at the new one.
+
+    Raises
+    ------
+    ConfigError
+        A key bounded by the period (``loop.spin_us``) beyond its bound at ``period_s``.
     """
-    return dataclasses.replace(
+    return _check_period_bounds(dataclasses.replace(
         cfg, loop=dataclasses.replace(cfg.loop, period_s=float(period_s)),
-        design=dataclasses.replace(cfg.design, period_s=float(period_s)))
+        design=dataclasses.replace(cfg.design, period_s=float(period_s))))
 
 
 #: a bare configuration name: no directory, no suffix (``tuned``, not ``./tuned.toml``)
