@@ -18,67 +18,131 @@ The certificate evaluates Vinnicombe's generalised stability margin ``b(G, K)``
 the designed loop, :func:`controllers.checks.stability_margin`) on exactly that loop.
 """
 
+
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from aero_rt.model.config import Config
-from aero_rt.model.plant import PlantParams, linearize
-from controllers.rga import pairing, rga
-from controllers.statespace import StateSpace, series
+from aero_rt.model.plant import PlantParams, equilibrium, linearize
+from controllers.scheduling import region_boundaries, region_of
+from controllers.statespace import StateSpace, assemble, series, zoh
+
+if TYPE_CHECKING:
+    from aero_rt.model.config import Config
+    from controllers.design import BankDesign
 
 __all__ = [
-    "decoupler",
+    "CHANNELS",
+    "CONTINUOUS_OMEGA",
+    "MARGINS_DEFINITION",
+    "broken_loop",
+    "certify",
+    "certify_baseline",
+    "decoupler_matrix",
+    "flown_model",
     "flown_shaped_plant",
+    "loop_margins",
+    "pitch_grid",
+    "point_weights",
+    "scheduled",
     "shaping_weight",
 ]
 
+#: the loops of the margins, in the plant's input order (``V_mp`` drives pitch, ``V_my`` yaw)
+CHANNELS = ("pitch", "yaw")
 
-def decoupler(cfg: Config) -> StateSpace:
+#: how :func:`loop_margins` breaks the loops (the certificate's ``margins_definition``)
+MARGINS_DEFINITION = ("loop broken at one controller output (u_mp: pitch, u_my: yaw; before "
+                      "the decoupler) with the other loop closed; sampled: ZOH plant at the "
+                      "period with")
+
+#: frequencies of the continuous loops' margins, rad/s (the sampled loops' grid ends
+#: just below the Nyquist frequency pi / T)
+CONTINUOUS_OMEGA = np.logspace(-3, 3, 401)
+
+
+def decoupler_matrix(design_plant: PlantParams, decouple: str) -> np.ndarray:
     """The static decoupler ``Dec`` in the plant's input coordinates (``V_mp``, ``V_my``).
 
-    ``[[1, 0], [g, 1]]`` with ``g = -K_yp / K_yy`` of the design plant ``cfg.plant`` (the
-    gain :class:`controllers.bank.SwitchedBank` applies) when ``[bank] decouple =
-    "static"``; the identity when it is ``"none"``.
+    ``[[1, 0], [g, 1]]`` with ``g = -K_yp / K_yy`` of the design plant (the gain
+    :class:`controllers.bank.SwitchedBank` applies) for ``decouple = "static"``; the
+    identity for ``"none"``.
     """
-    g = -cfg.plant.Kyp / cfg.plant.Kyy if cfg.bank.decouple == "static" else 0.0
-    return StateSpace(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((2, 0)),
-                      np.array([[1.0, 0.0], [g, 1.0]]))
+    g = -design_plant.Kyp / design_plant.Kyy if decouple == "static" else 0.0
+    return np.array([[1.0, 0.0], [g, 1.0]])
 
 
-def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...]) -> StateSpace:
-    """``K_d`` of eqs. (2), (24) from ``[design.weights]`` on the pairing ``pairs``."""
+def flown_model(theta: float, params: PlantParams, design_plant: PlantParams, u_eq: str,
+                decouple: str) -> StateSpace:
+    """The linear model (eq. 22) at pitch ``theta`` as the bank's feedback sees it.
+
+    The run-time bank applies ``v = u_ff + Dec u`` (``u`` the controller's deviation volts,
+    :func:`decoupler_matrix` of the design plant), so the input matrix is ``B Dec``; with
+    the feedforward at the measured pitch (``u_eq = "measured"``: ``u_ff = cos(theta)
+    u_1``, ``u_1`` the design plant's equilibrium voltages of eq. 19 at 0 deg) the
+    feedforward moves with the state and adds ``-sin(theta) B u_1`` to ``A``'s pitch
+    column. With ``design`` or ``reference`` it is a signal, and ``A`` is eq. (22)'s.
+    ``params`` is the plant flown, ``design_plant`` the bank's (``config.plant``).
+    """
+    m = linearize(theta, params)
+    A = np.array(m.A, dtype=float)
+    if u_eq == "measured":
+        _, u1 = equilibrium(0.0, design_plant)
+        A[:, 0] -= math.sin(theta) * (m.B @ u1)
+    return StateSpace(A, m.B @ decoupler_matrix(design_plant, decouple), m.C, m.D)
+
+
+def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
+                   scales: tuple[float, ...] | None = None) -> StateSpace:
+    """``K_d`` of eqs. (2), (24) from ``[design.weights]`` on the pairing ``pairs``.
+
+    ``scales``: a factor per output's weight (a design whose points scale the weights,
+    ``ControllerPlant.weight_scales``); default none.
+    """
+    from aero_rt.model.config import WeightSpec
     from controllers.design import weighting
 
-    return weighting((cfg.design.weights.pitch, cfg.design.weights.yaw), pairs)
+    ws = (cfg.design.weights.pitch, cfg.design.weights.yaw)
+    if scales is not None:
+        ws = tuple(WeightSpec(num=tuple(c * f for f in w.num), den=w.den)
+                   for w, c in zip(ws, scales, strict=True))
+    return weighting(ws, pairs)
 
 
 def _default_pairs(cfg: Config) -> tuple[tuple[int, int], ...]:
     """The bank's pairing: the RGA (eq. 1-2) of the first design point of ``cfg.plant``."""
     from controllers.design import plant_system
+    from controllers.rga import pairing, rga
 
     first = min(cfg.design.theta_eq_deg)
     return tuple(pairing(rga(plant_system(linearize(math.radians(first), cfg.plant)))))
 
 
 def flown_shaped_plant(params: PlantParams, theta: float, cfg: Config,
-                       pairs: tuple[tuple[int, int], ...] | None = None) -> StateSpace:
+                       pairs: tuple[tuple[int, int], ...] | None = None,
+                       weight: StateSpace | None = None) -> StateSpace:
     """The shaped plant of the loop that flies: ``G(theta) Dec K_d`` (eq. 7 with the decoupler).
 
     Parameters
     ----------
     params : PlantParams
         The plant flown (``cfg.plant`` for the nominal certificate, a perturbed plant for
-        a campaign); linearised at ``theta`` (eq. 22).
+        a campaign); linearised at ``theta`` (eq. 22) as the feedback sees it
+        (:func:`flown_model`).
     theta : float
         Pitch, rad.
     cfg : Config
-        Gives the weights ``K_d`` (``[design.weights]``) and the decoupler
-        (``[bank] decouple``; its gain is ``cfg.plant``'s, as the run-time bank's).
+        Gives the weights ``K_d`` (``[design.weights]``), the decoupler and the
+        feedforward (``[bank] decouple``, ``u_eq``; their gains are ``cfg.plant``'s, as
+        the run-time bank's).
     pairs : tuple of (input, output), optional
         The bank's pairing; default: from the RGA of ``cfg.plant`` at the first point.
+    weight : StateSpace, optional
+        ``K_d`` itself, when a point's weights differ from ``[design.weights]``
+        (:func:`point_weights`); ``pairs`` is then unused.
 
     Returns
     -------
@@ -87,10 +151,285 @@ def flown_shaped_plant(params: PlantParams, theta: float, cfg: Config,
         Its loop with the scheduled point's ``diag(-K_inf,jj)`` (error form) is the loop
         flown; :func:`controllers.checks.stability_margin` of the two is ``b``.
     """
-    from controllers.design import plant_system
+    if weight is None:
+        weight = shaping_weight(cfg, pairs if pairs is not None else _default_pairs(cfg))
+    G = flown_model(theta, params, cfg.plant, cfg.bank.u_eq, cfg.bank.decouple)
+    return series(weight, G)
 
-    if pairs is None:
-        pairs = _default_pairs(cfg)
-    G = plant_system(linearize(theta, params))
-    return series(shaping_weight(cfg, pairs), series(decoupler(cfg), G))
 
+def point_weights(bank: BankDesign, cfg: Config) -> list[StateSpace]:
+    """``K_d`` of each point of a designed bank (the config's, scaled where the design
+    scaled them per point)."""
+    scales = getattr(bank.controller_plant, "weight_scales", ()) or ()
+    if scales:
+        return [shaping_weight(cfg, bank.pairing, tuple(s)) for s in scales]
+    kd = shaping_weight(cfg, bank.pairing)
+    return [kd] * len(bank.points)
+
+
+def scheduled(theta: float, theta_eq: np.ndarray, hysteresis: float) -> tuple[int, ...]:
+    """0-based indices of the controllers the scheduler may have active at pitch ``theta``.
+
+    The region's own (eqs. 13, 29: nearest equilibrium, a boundary belonging to the lower
+    region) and, within ``hysteresis`` (rad) of a boundary, the neighbour kept by the
+    hysteresis band (:func:`controllers.scheduling.select_index`). The dwell time, which
+    may keep a controller a little longer during a fast crossing, is not modelled.
+    """
+    bounds = region_boundaries(theta_eq)
+    found = {region_of(theta + d, bounds) - 1 for d in (-hysteresis, 0.0, hysteresis)}
+    return tuple(sorted(found))
+
+
+def pitch_grid(cfg: Config) -> np.ndarray:
+    """The certificate's pitch grid, rad: ``[design] certificate_range_deg`` in steps of
+    ``certificate_step_deg`` (both ends included), plus the design points inside it."""
+    lo, hi = cfg.design.certificate_range_deg
+    step = cfg.design.certificate_step_deg
+    n = math.floor((hi - lo) / step + 1e-9)
+    deg = [lo + k * step for k in range(n + 1)]
+    if deg[-1] < hi - 1e-9:
+        deg.append(hi)
+    deg += [t for t in cfg.design.theta_eq_deg if lo <= t <= hi]
+    return np.radians(np.unique(np.round(deg, 9)))
+
+
+def broken_loop(L: Any, k: int) -> Any:
+    """The loop seen at input ``k`` of ``G`` with the other loop closed, from the loop
+    ``L = K G`` broken at ``G``'s inputs (a 2x2 python-control system, negative feedback):
+    ``L_k = L_kk - L_ko L_ok / (1 + L_oo)``."""
+    import control as ct
+
+    o = 1 - k
+    return L[k, k] - L[k, o] * ct.feedback(1, L[o, o]) * L[o, k]
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no infinity: an infinite (or undefined) margin is ``None``."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _db(x: float | None) -> float | None:
+    return None if x is None or x <= 0 else 20.0 * math.log10(x)
+
+
+def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
+    """Gain, phase and disk margins per channel of the loop ``u = -K y``, ``y = G u``.
+
+    ``G`` and ``K`` are both continuous or both discrete (same period). ``G`` is the
+    plant as the feedback sees it (:func:`flown_model`: the decoupler in its input
+    matrix), so each channel's loop is broken at that controller output (``u_mp`` for
+    pitch, ``u_my`` for yaw, before the decoupler shares it out) with the other loop
+    closed (:func:`broken_loop`): the loop-at-a-time margins of each channel's actuator
+    command. Per channel: the upper and lower gain margins (factors; ``None`` where no
+    gain increase, or no gain reduction, destabilises), the phase margin, their crossover
+    frequencies (python-control ``stability_margins`` on the frequency response) and the
+    symmetric disk margin ``alpha`` with its gain (dB) and phase (deg) bounds
+    (``disk_margins``, skew 0). ``simultaneous``: the disk margin of both commands
+    perturbed at once (the MIMO ``disk_margins``, a structured singular value bound).
+    Frequencies: log-spaced from 1e-3 to 1e3 rad/s, or to just below Nyquist ``pi / T``
+    for a sampled loop. They are the margins of a stable closed loop only when it is
+    stable (the certificate's ``stable`` flags).
+    """
+    import control as ct
+
+    L = series(G, K)  # at the controller's output: u -> K G u
+    dt = G.dt
+    omega = (np.logspace(-3, math.log10(0.999 * math.pi / dt), 401) if dt
+             else CONTINUOUS_OMEGA)
+    Lc = ct.ss(L.A, L.B, L.C, L.D, dt or 0)
+    channels = []
+    for k, name in enumerate(CHANNELS):
+        lk = broken_loop(Lc, k)
+        gms, pms, _, wpcs, wgcs, _ = ct.stability_margins(ct.frd(lk, omega), returnall=True)
+        gms, pms = np.atleast_1d(gms), np.atleast_1d(pms)
+        up = [(g, w) for g, w in zip(gms, np.atleast_1d(wpcs), strict=True) if g >= 1.0]
+        low = [(g, w) for g, w in zip(gms, np.atleast_1d(wpcs), strict=True) if 0 < g < 1.0]
+        i_pm = int(np.argmin(np.abs(pms))) if pms.size else -1
+        dm, dgm, dpm = ct.disk_margins(lk, omega)
+        g_up = min(up) if up else (math.inf, math.nan)
+        g_low = max(low) if low else (math.nan, math.nan)
+        channels.append({
+            "channel": name,
+            "gain_margin": _finite(g_up[0]),
+            "gain_margin_db": _db(_finite(g_up[0])),
+            "phase_crossover_rad_s": _finite(g_up[1]),
+            "gain_margin_lower": _finite(g_low[0]),
+            "gain_margin_lower_db": _db(_finite(g_low[0])),
+            "phase_margin_deg": _finite(float(pms[i_pm])) if i_pm >= 0 else None,
+            "gain_crossover_rad_s": (_finite(float(np.atleast_1d(wgcs)[i_pm]))
+                                     if i_pm >= 0 else None),
+            "disk_margin": _finite(float(dm)),
+            "disk_gain_margin_db": _finite(float(dgm)),
+            "disk_phase_margin_deg": _finite(float(dpm)),
+        })
+    dm, dgm, dpm = ct.disk_margins(Lc, omega)
+    return {"channels": channels,
+            "simultaneous": {"disk_margin": _finite(float(dm)),
+                             "disk_gain_margin_db": _finite(float(dgm)),
+                             "disk_phase_margin_deg": _finite(float(dpm))}}
+
+
+def _closed_loop_stable(G: StateSpace, K: StateSpace) -> bool:
+    from controllers.checks import is_stable
+
+    return is_stable(G, K)
+
+
+def certify(bank: BankDesign, cfg: Config) -> dict[str, Any]:
+    """The certificate of a DNRC bank on ``cfg.plant``, the plant flown (JSON-friendly).
+
+    Keys: ``b`` on ``grid_deg`` (:func:`pitch_grid`): Vinnicombe's ``b`` of the flown
+    shaped loop (:func:`flown_shaped_plant` with the scheduled point's ``diag(-K_inf,jj)``,
+    the smallest over the controllers :func:`scheduled` may have active there; 0 where the
+    loop is unstable), ``b_min`` and ``b_min_at_deg``; ``b_points``: ``b`` of each
+    point's loop at its own equilibrium; ``nu_gaps``: per neighbouring pair ``(i, j)``
+    Vinnicombe's ``delta_nu`` between the two points' flown shaped plants (in point
+    ``i``'s and point ``j``'s weights) against ``b_i``, ``b_j`` (``covered``:
+    ``delta_nu < b``, the sufficient condition under which each point's controller
+    stabilises the neighbour's model, the guarantee of Theorems 1-2 carried across the
+    switch); ``stable`` / ``stable_continuous``: each point's sampled / continuous closed
+    loop with its own model; ``stable_on_grid``: the sampled closed loop at every grid
+    pitch with every controller scheduled there; ``margins``: per point and channel
+    (:func:`loop_margins`) of the continuous loop and of the sampled loop (ZOH plant at
+    the period, the discrete simplified controllers, the decoupler included);
+    ``shaped``: per point the continuous ``K_d`` and ``diag(-K_inf,jj)`` the ``b`` are
+    computed with (the bank loader recomputes ``b_points`` from them, after checking that
+    they discretise to the factors flown); ``b_floor``, ``below_floor`` and ``warnings``.
+    """
+    from controllers.checks import nu_gap, stability_margin
+
+    n = 2
+    T = bank.period_s
+    plant = cfg.plant
+    thetas = np.array([p.theta_eq for p in bank.points])
+    kds = point_weights(bank, cfg)
+    same_kd = all(k is kds[0] for k in kds)
+    k_c = [assemble(p.simplified_continuous, n, n) for p in bank.points]
+    k_d = [assemble(p.simplified, n, n) for p in bank.points]
+
+    def model(th: float) -> StateSpace:
+        return flown_model(th, plant, plant, cfg.bank.u_eq, cfg.bank.decouple)
+    hyst = math.radians(cfg.bank.hysteresis_deg)
+    grid = pitch_grid(cfg)
+    b_grid, active, stable_grid = [], [], True
+    for th in grid:
+        idx = scheduled(float(th), thetas, hyst)
+        shaped = {}
+        vals = []
+        for i in idx:
+            key = 0 if same_kd else i
+            if key not in shaped:
+                shaped[key] = flown_shaped_plant(plant, float(th), cfg, weight=kds[i])
+            vals.append(stability_margin(shaped[key], bank.points[i].shaped_simplified))
+        Gd = zoh(model(float(th)), T)
+        stable_grid = stable_grid and all(_closed_loop_stable(Gd, k_d[i]) for i in idx)
+        b_grid.append(min(vals))
+        active.append([i + 1 for i in idx])
+    flown_pts = [flown_shaped_plant(plant, p.theta_eq, cfg, weight=kds[i])
+                 for i, p in enumerate(bank.points)]
+    b_pts = [stability_margin(g, p.shaped_simplified)
+             for g, p in zip(flown_pts, bank.points, strict=True)]
+    gaps = []
+    for i in range(len(bank.points) - 1):
+        j = i + 1
+        d_i = nu_gap(flown_pts[i], flown_shaped_plant(plant, thetas[j], cfg, weight=kds[i]))
+        d_j = d_i if same_kd else nu_gap(
+            flown_shaped_plant(plant, thetas[i], cfg, weight=kds[j]), flown_pts[j])
+        gaps.append({"points": [i + 1, j + 1], "nu_gap": [d_i, d_j], "b": [b_pts[i], b_pts[j]],
+                     "covered": [bool(d_i < b_pts[i]), bool(d_j < b_pts[j])]})
+    stable, stable_c, margins = [], [], []
+    for i, p in enumerate(bank.points):
+        G = model(p.theta_eq)
+        Gd = zoh(G, T)
+        stable_c.append(_closed_loop_stable(G, k_c[i]))
+        stable.append(_closed_loop_stable(Gd, k_d[i]))
+        margins.append({"point": i + 1, "theta_eq_deg": math.degrees(p.theta_eq),
+                        "continuous": loop_margins(G, k_c[i]),
+                        "sampled": loop_margins(Gd, k_d[i])})
+    k_min = int(np.argmin(b_grid))
+    b_min = float(b_grid[k_min])
+    floor = cfg.design.b_floor
+    warnings = []
+    at = math.degrees(float(grid[k_min]))
+    if b_min < floor:
+        warnings.append(f"certificate: b_min = {b_min:.3f} at {at:.1f} deg of the flown loop "
+                        f"is below the floor b_floor = {floor:g} ([design] b_floor)")
+    for g in gaps:
+        i, j = g["points"]
+        for a, c, d, b, ok in ((i, j, g["nu_gap"][0], g["b"][0], g["covered"][0]),
+                               (j, i, g["nu_gap"][1], g["b"][1], g["covered"][1])):
+            if not ok:
+                warnings.append(f"certificate: the nu-gap {d:.3f} from point {a} to point {c} "
+                                f"is not below b = {b:.3f} of point {a}'s flown loop: "
+                                f"Theorems 1-2 do not cover the switch")
+    for i, (s, sc) in enumerate(zip(stable, stable_c, strict=True)):
+        if not (s and sc):
+            warnings.append(f"certificate: point {i + 1}'s flown loop is unstable "
+                            f"({'continuous' if not sc else 'sampled'})")
+    if not stable_grid:
+        warnings.append("certificate: the sampled flown loop is unstable at some grid pitch")
+    lo, hi = cfg.design.certificate_range_deg
+    return {
+        "kind": "dnrc",
+        "loop": ("the simplified controllers (eqs. 8, 10) of the point the scheduler selects "
+                 "(eqs. 13, 29)" + (", with the static decoupler" if cfg.bank.decouple ==
+                                    "static" else ", no decoupler")),
+        "coordinates": "shaped: plant G(theta) Dec K_d, controller diag(-K_inf,jj) "
+                       "(Glover-McFarlane, eq. 7)",
+        "decouple": cfg.bank.decouple,
+        "u_eq": cfg.bank.u_eq,
+        "hysteresis_deg": cfg.bank.hysteresis_deg,
+        "range_deg": [lo, hi],
+        "step_deg": cfg.design.certificate_step_deg,
+        "grid_deg": [math.degrees(float(t)) for t in grid],
+        "b": [float(v) for v in b_grid],
+        "controllers": active,
+        "b_min": b_min,
+        "b_min_at_deg": at,
+        "b_points": [float(v) for v in b_pts],
+        "b_floor": floor,
+        "below_floor": bool(b_min < floor),
+        "nu_gaps": gaps,
+        "stable": [bool(v) for v in stable],
+        "stable_continuous": [bool(v) for v in stable_c],
+        "stable_on_grid": bool(stable_grid),
+        "shaped": [{"weight": kd.to_dict(), "controller": p.shaped_simplified.to_dict()}
+                   for kd, p in zip(kds, bank.points, strict=True)],
+        "margins": margins,
+        "margins_definition": f"{MARGINS_DEFINITION} the discrete controllers",
+        "warnings": warnings,
+    }
+
+
+def certify_baseline(cfg: Config, kind: str, points: list[dict[str, Any]]) -> dict[str, Any]:
+    """The certificate of a baseline bank (``lqri``, ``pid``): per point the sampled closed
+    loop's stability and margins (:func:`loop_margins`: ZOH model at the period with the
+    kind's feedforward and decoupler in it, ``controllers.baseline.loop_model``, and the
+    discrete controller in error form). No ``b``: Vinnicombe's ``b`` in shaped coordinates
+    is the DNRC's (a Glover-McFarlane loop shaped by ``K_d``); a baseline has no shaping.
+    """
+    from controllers.baseline import error_form
+
+    own = getattr(cfg.design, kind)
+    T = cfg.design.period_s
+    stable, margins = [], []
+    for i, p in enumerate(points):
+        Gd = zoh(flown_model(p["theta_eq"], cfg.plant, cfg.plant, own.u_eq, own.decouple), T)
+        K = error_form(StateSpace.from_dict(p["controller"], T))
+        stable.append(_closed_loop_stable(Gd, K))
+        margins.append({"point": i + 1, "theta_eq_deg": math.degrees(p["theta_eq"]),
+                        "sampled": loop_margins(Gd, K)})
+    warnings = [f"certificate: point {i + 1}'s sampled closed loop is unstable"
+                for i, s in enumerate(stable) if not s]
+    return {
+        "kind": kind,
+        "b_min": None,
+        "b_note": "b in shaped coordinates is specific to the DNRC (Glover-McFarlane loop "
+                  "shaping by K_d); a baseline has no shaped plant",
+        "decouple": own.decouple,
+        "u_eq": own.u_eq,
+        "stable": [bool(v) for v in stable],
+        "margins": margins,
+        "margins_definition": f"{MARGINS_DEFINITION} the discrete controller",
+        "warnings": warnings,
+    }

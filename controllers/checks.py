@@ -259,7 +259,8 @@ def check_bank(
         for a, b, ok in ((i, i + 1, r.covered_by_i), (i + 1, i, r.covered_by_j)):
             if not ok:
                 warnings.append(
-                    f"point {b + 1} is not covered by controller {a + 1}: nu-gap "
+                    f"designed loop (no decoupler): point {b + 1} is not covered by controller "
+                    f"{a + 1}: nu-gap "
                     f"{r.nu_gap:.3f} >= margin b = {(r.margin_i if a == i else r.margin_j):.3f}"
                     f" (cross-stability {'holds' if cross[a][b] else 'FAILS'})"
                 )

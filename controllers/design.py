@@ -10,12 +10,13 @@ forms ``K_f = K_d K_inf`` (step 6, eq. 9) and the simplified controller
 per kept element, and discretises everything for the loop period.
 
 The plant the controllers are designed at (``[design] controller_plant``, see
-:class:`ControllerPlant`): ``[plant]`` (``plant``, the paper's Algorithm 1), Table 1
-(``table1``: the plant the weights of eq. 25 were chosen for), or ``auto``: Table 1 while
-Vinnicombe's nu-gap between Table 1's and ``[plant]``'s shaped plants is below the
-stability margin ``b`` of Table 1's simplified loop at every point (then Table 1's
-controllers stabilise ``[plant]``), else ``[plant]``. The equilibrium ``u_eq`` (eq. 19)
-stored per point, the checks and the run-time feedforward are always ``[plant]``'s.
+:class:`ControllerPlant`): Table 1 (``table1``, the default: the plant the weights of
+eq. 25 were chosen for, whatever ``[plant]`` holds), ``[plant]`` (``plant``, the paper's
+Algorithm 1), or ``[plant]`` with each weight scaled to keep Table 1's shaped gain at its
+crossover (``shape``, :func:`loop_shape_scales`). With ``[plant]`` = Table 1 all three
+are the paper's design. The equilibrium ``u_eq`` (eq. 19) stored per point, the checks
+and the run-time feedforward and decoupler are always ``[plant]``'s. Why ``table1`` is
+the default: docs/campaign.md ("Which plant the controllers are designed at").
 
 Sign convention: every controller stored or returned here is in NEGATIVE-FEEDBACK ERROR
 FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``), i.e.
@@ -37,13 +38,13 @@ the balanced realisations used here keep the controllers well conditioned.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
 
-from aero_rt.model.config import Config, DesignConfig, WeightSpec, config_to_dict
+from aero_rt.model.config import Config, DesignConfig, Weights, WeightSpec, config_to_dict
 from aero_rt.model.plant import LinearModel, PlantParams, equilibrium, linearize
 from controllers.bankfile import (
     BANK_FORMAT,
@@ -86,11 +87,13 @@ __all__ = [
     "bank_dict",
     "canonical_json",
     "content_hash",
+    "crossover",
     "design",
     "design_bank",
     "design_hash",
     "design_point",
     "discretise",
+    "loop_shape_scales",
     "plant_system",
     "reduce",
     "weighting",
@@ -146,12 +149,14 @@ class ControllerPlant:
     """The plant the controllers ``K_d``, ``K_inf`` were designed at (``[design]
     controller_plant``); ``u_eq`` (eq. 19) and the decoupler always come from ``[plant]``.
 
-    ``used`` is ``"plant"`` (``[plant]``, Algorithm 1 as the paper runs it) or ``"table1"``
-    (:data:`TABLE1`, whose loop shape the paper's weights were chosen for). ``nu_gap[i]``
-    is Vinnicombe's nu-gap between Table 1's and ``[plant]``'s shaped plants ``G K_d`` at
-    point ``i``, ``margins[i]`` the stability margin ``b`` of Table 1's simplified loop
-    there (in shaped coordinates); both empty when not computed (``[plant]`` is Table 1,
-    or the setting is ``plant``).
+    ``used`` is ``"plant"`` (``[plant]``: Algorithm 1 as the paper runs it, or with the
+    weights rescaled, ``shape``) or ``"table1"`` (:data:`TABLE1`, whose loop shape the
+    paper's weights were chosen for). With ``table1``, ``nu_gap[i]`` is Vinnicombe's
+    nu-gap between Table 1's and ``[plant]``'s shaped plants ``G K_d`` at point ``i`` and
+    ``margins[i]`` the stability margin ``b`` of Table 1's simplified loop there (in shaped
+    coordinates): when every gap is below its ``b``, Table 1's controllers are certified
+    for ``[plant]``; both empty otherwise. With ``shape``, ``weight_scales[i]`` holds the
+    factor on each weight ``W_j`` at point ``i`` (:func:`loop_shape_scales`).
     """
 
     setting: str
@@ -159,11 +164,15 @@ class ControllerPlant:
     params: PlantParams
     nu_gap: tuple[float, ...] = ()
     margins: tuple[float, ...] = ()
+    weight_scales: tuple[tuple[float, ...], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return {"setting": self.setting, "used": self.used,
-                "plant": config_to_dict(self.params), "nu_gap": list(self.nu_gap),
-                "margins": list(self.margins)}
+        out = {"setting": self.setting, "used": self.used,
+               "plant": config_to_dict(self.params), "nu_gap": list(self.nu_gap),
+               "margins": list(self.margins)}
+        if self.weight_scales:
+            out["weight_scales"] = [list(s) for s in self.weight_scales]
+        return out
 
 
 @dataclass(frozen=True)
@@ -315,27 +324,86 @@ def _points(thetas: list[float], params: PlantParams, dcfg: DesignConfig,
     return first, pairs, points
 
 
+#: frequencies searched for a shaped loop's crossover, rad/s
+CROSSOVER_OMEGA = np.logspace(-3, 4, 1401)
+
+
+def crossover(sys: StateSpace, omega: np.ndarray = CROSSOVER_OMEGA) -> float:
+    """The highest frequency (rad/s) at which the SISO ``|sys(jw)|`` falls through 1.
+
+    Log-linear interpolation between the grid's points on either side; ``nan`` when the
+    gain never falls through 1 on ``omega``.
+    """
+    mag = np.log(np.abs(sys.freqresp(omega)[:, 0, 0]))
+    down = np.flatnonzero((mag[:-1] >= 0.0) & (mag[1:] < 0.0))
+    if not down.size:
+        return math.nan
+    k = int(down[-1])
+    lw = np.log(omega[k:k + 2])
+    return float(np.exp(lw[0] + (lw[1] - lw[0]) * mag[k] / (mag[k] - mag[k + 1])))
+
+
+def loop_shape_scales(theta_eq: float, params: PlantParams, weights: tuple[WeightSpec, ...],
+                      pairs: tuple[tuple[int, int], ...],
+                      reference: PlantParams = TABLE1) -> tuple[float, ...]:
+    """The factor on each weight ``W_j`` that keeps the loop shape the weights were chosen
+    for (``[design] controller_plant = "shape"``).
+
+    Per paired output ``j`` (input ``k``): the crossover ``w_j`` of the reference plant's
+    shaped element ``G_ref,jk W_j`` (eq. 7) at ``theta_eq``, and the factor
+    ``|G_ref,jk(j w_j)| / |G_jk(j w_j)|`` that gives ``params``' shaped element the
+    reference's gain there. 1 for a channel whose reference gain never crosses 1.
+    """
+    ref = plant_system(linearize(theta_eq, reference))
+    own = plant_system(linearize(theta_eq, params))
+    out = []
+    for k, j in sorted(pairs, key=lambda kj: kj[1]):
+        w = weights[j]
+        shaped = series(tf_to_ss(w.num, w.den), ref.element(j, k))
+        wc = crossover(shaped)
+        if not math.isfinite(wc):
+            out.append(1.0)
+            continue
+        g_ref = abs(ref.element(j, k).freqresp(np.array([wc]))[0, 0, 0])
+        g_own = abs(own.element(j, k).freqresp(np.array([wc]))[0, 0, 0])
+        out.append(float(g_ref / g_own))
+    return tuple(out)
+
+
+def _scaled(w: WeightSpec, factor: float) -> WeightSpec:
+    return WeightSpec(num=tuple(factor * c for c in w.num), den=w.den)
+
+
 def _design(cfg: Config) -> BankDesign:
     dcfg = cfg.design
     thetas = sorted(math.radians(t) for t in dcfg.theta_eq_deg)
     weights = (dcfg.weights.pitch, dcfg.weights.yaw)
     setting = dcfg.controller_plant
     flown = [plant_system(linearize(th, cfg.plant)) for th in thetas]  # [plant]'s, eq. (22)
+    kds: list[StateSpace] | None = None  # per point K_d, when it differs from the config's
     if setting == "plant" or cfg.plant == TABLE1:
         first, pairs, points = _points(thetas, cfg.plant, dcfg)
         where = ControllerPlant(setting, "plant", cfg.plant)
-    else:  # Table 1's loop shape, kept while its guarantee covers [plant] (auto)
+    elif setting == "shape":  # Algorithm 1 at [plant], each weight keeping Table 1's shape
+        first = rga(plant_system(linearize(thetas[0], cfg.plant)))
+        pairs = tuple(pairing(first))
+        scales = tuple(loop_shape_scales(th, cfg.plant, weights, pairs) for th in thetas)
+        points = []
+        for th, sc in zip(thetas, scales, strict=True):
+            w_i = Weights(pitch=_scaled(weights[0], sc[0]), yaw=_scaled(weights[1], sc[1]))
+            points.append(design_point(th, cfg.plant, replace(dcfg, weights=w_i), pairs))
+        kds = [weighting(tuple(_scaled(w, c) for w, c in zip(weights, sc, strict=True)), pairs)
+               for sc in scales]
+        where = ControllerPlant(setting, "plant", cfg.plant, weight_scales=scales)
+    else:  # table1: Table 1's loop, the one the weights were chosen for, at any [plant]
         first, pairs, points = _points(thetas, TABLE1, dcfg)
         Kd = weighting(weights, pairs)
         gaps = tuple(nu_gap(p.shaped, series(Kd, g)) for p, g in zip(points, flown, strict=True))
         margins = tuple(stability_margin(p.shaped, p.shaped_simplified) for p in points)
-        if setting == "table1" or all(g < b for g, b in zip(gaps, margins, strict=True)):
-            where = ControllerPlant(setting, "table1", TABLE1, gaps, margins)
-        else:
-            first, pairs, points = _points(thetas, cfg.plant, dcfg)
-            where = ControllerPlant(setting, "plant", cfg.plant, gaps, margins)
+        where = ControllerPlant(setting, "table1", TABLE1, gaps, margins)
     n = len(OUTPUT_NAMES)
-    Kd = weighting(weights, pairs)
+    if kds is None:
+        kds = [weighting(weights, pairs)] * len(thetas)
     checks = check_bank(  # the controllers on [plant]'s models, the plant flown
         flown,
         [assemble(p.simplified_continuous, n, n) for p in points],
@@ -343,7 +411,7 @@ def _design(cfg: Config) -> BankDesign:
         [p.full_continuous for p in points],
         [p.full for p in points],
         dcfg.period_s,
-        shaped=[series(Kd, g) for g in flown],
+        shaped=[series(kd, g) for kd, g in zip(kds, flown, strict=True)],
         shaped_simplified=[p.shaped_simplified for p in points],
     )
     return BankDesign(
@@ -357,8 +425,12 @@ def _siso(elements: tuple[tuple[int, int, StateSpace], ...]) -> list[dict[str, A
 
 
 def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
-    """The bank file's content (see :mod:`controllers.bankfile`), hash included."""
+    """The bank file's content (see :mod:`controllers.bankfile`), hash included, with the
+    certificate of the loop that flies (:func:`controllers.certificate.certify`)."""
+    from controllers.certificate import certify
+
     checks = bank.checks
+    cert = certify(bank, cfg)
     pts = []
     for i, p in enumerate(bank.points):
         x_eq, u_eq = equilibrium(p.theta_eq, cfg.plant)  # eq. (19) of [plant], the plant flown
@@ -405,7 +477,8 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
         "pairing": [[k, j] for k, j in bank.pairing],
         "selection": bank.selection.astype(int).tolist(),
         "nu_gap": checks.nu_gap_dict(),
-        "warnings": list(checks.warnings),
+        "warnings": list(checks.warnings) + cert["warnings"],
+        "certificate": cert,
         "points": pts,
     }
     data["content_hash"] = content_hash(data)
@@ -418,15 +491,22 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
 
     ``method`` (default ``cfg.design.method``) names the kind in :data:`KINDS`: ``dnrc``
     runs Algorithm 1 (``blas_threads`` as in :func:`design`); a baseline kind designs its
-    points with its module's ``design_points(cfg)`` (:mod:`controllers.baseline`).
+    points with its module's ``design_points(cfg)`` and records its own feedforward and
+    decoupler (``[design.KIND] u_eq``, ``decouple``; :mod:`controllers.baseline`).
     """
     kind = method or cfg.design.method
     if kind not in KINDS:
         raise DesignError(f"design: controller kind {kind!r}: expected one of "
                           f"{', '.join(KINDS)}")
+    from threadpoolctl import threadpool_limits
+
     if kind == "dnrc":
-        return bank_dict(design(cfg, blas_threads), cfg)
+        bank = design(cfg, blas_threads)
+        with threadpool_limits(limits=blas_threads, user_api="blas"):
+            return bank_dict(bank, cfg)
     import importlib
+
+    from controllers.baseline import feedforward_record
 
     module = importlib.import_module(KINDS[kind])
     data: dict[str, Any] = {
@@ -443,8 +523,14 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
         "inputs": list(INPUT_NAMES),
         "outputs": list(OUTPUT_NAMES),
         "warnings": [],
+        "feedforward": feedforward_record(getattr(cfg.design, kind)),
         "points": module.design_points(cfg),
     }
+    from controllers.certificate import certify_baseline
+
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        data["certificate"] = certify_baseline(cfg, kind, data["points"])
+    data["warnings"] = list(data["certificate"]["warnings"])
     data["content_hash"] = content_hash(data)
     return data
 

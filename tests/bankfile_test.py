@@ -149,7 +149,7 @@ def _edit(key: str) -> Any:
 
 REFUSALS = [
     ("format", "format is 'other-bank', expected 'aero-rt-bank'"),
-    ("version", "version is 1, this aero-rt reads version 3"),
+    ("version", "version is 1, this aero-rt reads version 4"),
     ("no_controller_plant", "controller_plant is not a record whose 'used' is 'plant' or "
                             "'table1'"),
     ("controller_plant_differs", "controller_plant.used is 'plant' but its parameters differ "

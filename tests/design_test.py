@@ -23,7 +23,8 @@ from aero_rt.cli import main
 from aero_rt.model.config import load_config, parse_config
 from aero_rt.model.plant import derivatives, linearize
 from controllers.bankfile import load_bank
-from controllers.design import content_hash, design, design_bank, reduce
+from controllers.design import content_hash, design, design_bank, loop_shape_scales, reduce
+from controllers.errors import BankFileError
 from controllers.statespace import StateSpace, balanced, minreal, tustin, zoh
 
 CFG = load_config()
@@ -178,7 +179,7 @@ def test_cross_stability_matches_independent_computation(bank) -> None:  # type:
 
 def test_bank_dict_has_the_interface_layout() -> None:
     data = design_bank(CFG)
-    assert data["format"] == "aero-rt-bank" and data["version"] == 3
+    assert data["format"] == "aero-rt-bank" and data["version"] == 4
     assert data["content_hash"] == content_hash(data)
     assert data["period_s"] == 0.02 and data["discretisation"] == "tustin"
     assert data["inputs"] == ["V_mp", "V_my"] and data["outputs"] == ["theta", "psi"]
@@ -315,9 +316,9 @@ FAR = {"Kpp": 0.5, "Bp": 1.5}  # nu-gap 0.43 / 0.41 against b 0.25 / 0.27: outsi
 
 
 @pytest.mark.parametrize(("setting", "scales", "used"), [
-    ("auto", {}, "plant"),  # [plant] is Table 1: the paper's Algorithm 1, nothing to decide
-    ("auto", IDENTIFIED, "table1"),
-    ("auto", FAR, "plant"),
+    ("table1", {}, "plant"),  # [plant] is Table 1: the paper's Algorithm 1, nothing to decide
+    ("table1", IDENTIFIED, "table1"),
+    ("shape", FAR, "plant"),
     ("plant", IDENTIFIED, "plant"),
     ("table1", FAR, "table1"),
 ])
@@ -349,9 +350,14 @@ def test_controller_plant_is_recorded_and_u_eq_is_the_plants(
     same = [p["simplified"] == q["simplified"] for p, q in zip(
         bank["points"], table1["points"], strict=True)]
     assert all(same) == (used == "table1" or not scales)
-    if setting == "auto" and scales:  # decided on the nu-gap against Table 1's margin b
+    if setting == "table1" and scales:  # Table 1's guarantee, against [plant]
         inside = all(g < b for g, b in zip(rec["nu_gap"], rec["margins"], strict=True))
-        assert len(rec["nu_gap"]) == 2 and inside == (used == "table1")
+        assert len(rec["nu_gap"]) == 2 and inside == (scales == IDENTIFIED)
+    if setting == "shape":  # each weight scaled to Table 1's shaped gain at its crossover
+        assert rec["weight_scales"] == [
+            list(loop_shape_scales(p["theta_eq"], plant, (CFG.design.weights.pitch,
+                                                          CFG.design.weights.yaw),
+                                   ((0, 0), (1, 1)))) for p in bank["points"]]
 
 
 def test_cli_unwritable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -410,10 +416,13 @@ def test_unstable_simplification_is_reported(tmp_path: Path,
     rep = json.loads(capsys.readouterr().out)
     (pt,) = rep["points"]
     assert pt["stable"] is False and pt["full_cross_stable"] == [True]
-    assert rep["warnings"] == [
+    assert rep["warnings"][0] == (
         "point 1: the simplified controller does not stabilise its own model"
-    ]
-    assert load_bank(out)["points"][0]["stable"] is False  # written, for inspection
+    )
+    assert "certificate: point 1's flown loop is unstable" in " ".join(rep["warnings"])
+    assert json.loads(out.read_text())["points"][0]["stable"] is False  # written, for inspection
+    with pytest.raises(BankFileError, match=r"points\[0\].*unstable"):
+        load_bank(out)  # but it does not fly
 
 
 @pytest.mark.parametrize("module", ["controllers.rga", "controllers.lsdp", "controllers.checks"])

@@ -11,8 +11,9 @@ import json
 import sys
 from typing import Any
 
-__all__ = ["HELP", "add_arguments", "baseline_checks", "baseline_text", "extra_checks",
-           "report_dict", "report_text", "run"]
+__all__ = ["HELP", "add_arguments", "baseline_checks", "baseline_text", "certificate_fails",
+           "certificate_text", "extra_checks", "margins_text", "report_dict", "report_text",
+           "run"]
 
 HELP = "design the controller bank (Algorithm 1) from a config and print the report"
 
@@ -31,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="controller kind (default: design.method, dnrc: the paper's "
                              "DNRC; lqri and pid: the baselines)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--strict", action="store_true",
+        help="refuse a design whose certificate fails: b_min below [design] b_floor, or a "
+             "flown loop unstable (exit 2, no bank written)",
+    )
     parser.add_argument(
         "--check-deg", metavar="DEG", type=float, action="append", default=[],
         help="also check every controller on the linear model at this pitch, deg "
@@ -118,6 +124,7 @@ def report_dict(bank: dict[str, Any], path: str | None = None) -> dict[str, Any]
         "nu_gap": bank["nu_gap"],
         "controller_plant": bank["controller_plant"],
         "warnings": bank["warnings"],
+        "certificate": bank["certificate"],
         "points": points,
         "extra_checks": bank.get("extra_checks", []),
     }
@@ -180,6 +187,7 @@ def report_text(bank: dict[str, Any], path: str | None = None) -> str:
                 f"  {i + 1}-{j + 1}: nu-gap {g['nu_gap']:.4f}, b = {g['margins'][0]:.4f} / "
                 f"{g['margins'][1]:.4f}; {cov}"
             )
+    lines += certificate_text(bank["certificate"])
     for x in bank.get("extra_checks", []):
         simp = " ".join(f"{i + 1}:{_yes(v)}" for i, v in enumerate(x["simplified"]))
         full = " ".join(f"{i + 1}:{_yes(v)}" for i, v in enumerate(x["full"]))
@@ -192,19 +200,79 @@ def report_text(bank: dict[str, Any], path: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def _num(v: float | None, fmt: str) -> str:
+    return "inf" if v is None else format(v, fmt)
+
+
+def margins_text(margins: list[dict[str, Any]]) -> list[str]:
+    """The margins table of a certificate (continuous | sampled where both are given)."""
+    both = "continuous" in margins[0]
+    kinds = ("continuous", "sampled") if both else ("sampled",)
+    lines = [f"  {'pt':>3} {'channel':<7} {'GM [dB]':>15} {'PM [deg]':>15} "
+             f"{'disk alpha':>15} {'disk PM [deg]':>15}"
+             + ("   (continuous | sampled)" if both else "   (sampled)")]
+    for m in margins:
+        rows = [m[k]["channels"] for k in kinds]
+        for c, chans in enumerate(zip(*rows, strict=True)):
+            def cell(key: str, fmt: str, chans: tuple[dict[str, Any], ...] = chans) -> str:
+                return " | ".join(_num(ch[key], fmt) for ch in chans)
+            lines.append(f"  {m['point'] if c == 0 else '':>3} {chans[0]['channel']:<7} "
+                         f"{cell('gain_margin_db', '.1f'):>15} "
+                         f"{cell('phase_margin_deg', '.1f'):>15} "
+                         f"{cell('disk_margin', '.3f'):>15} "
+                         f"{cell('disk_phase_margin_deg', '.1f'):>15}")
+    return lines
+
+
+def certificate_text(cert: dict[str, Any]) -> list[str]:
+    """The certificate's lines of the report (``controllers.certificate``)."""
+    if cert["kind"] != "dnrc":
+        return ["", f"certificate: sampled closed loop stable at each point: "
+                    f"{' '.join(f'{i + 1}:{_yes(v)}' for i, v in enumerate(cert['stable']))}"
+                    f"; b: {cert['b_note']}", *margins_text(cert["margins"])]
+    lo, hi = cert["range_deg"]
+    floor = ("BELOW THE FLOOR" if cert["below_floor"] else "above the floor")
+    lines = ["", f"certificate of the loop that flies: {cert['loop']}; {cert['coordinates']}",
+             f"  b over [{lo:g}, {hi:g}] deg (step {cert['step_deg']:g} deg): min "
+             f"{cert['b_min']:.3f} at {cert['b_min_at_deg']:.1f} deg, {floor} b_floor = "
+             f"{cert['b_floor']:g}; at the points "
+             + ", ".join(f"{b:.3f}" for b in cert["b_points"])
+             + f"; sampled loop stable at every grid pitch: {_yes(cert['stable_on_grid'])}"]
+    for g in cert["nu_gaps"]:
+        i, j = g["points"]
+        lines.append(f"  nu-gap {i}-{j} (flown shaped plants) {g['nu_gap'][0]:.3f}"
+                     + ("" if g["nu_gap"][1] == g["nu_gap"][0] else f" / {g['nu_gap'][1]:.3f}")
+                     + f" against b {g['b'][0]:.3f} / {g['b'][1]:.3f}: {i} covers {j}: "
+                     f"{_yes(g['covered'][0])}, {j} covers {i}: {_yes(g['covered'][1])}")
+    lines.append(f"  margins per channel: {cert['margins_definition']}")
+    return lines + margins_text(cert["margins"])
+
+
+def certificate_fails(cert: dict[str, Any]) -> str | None:
+    """Why ``--strict`` refuses a certificate (one line), or ``None``."""
+    if not all(cert["stable"]) or not all(cert.get("stable_continuous", [True])):
+        return "a point's flown closed loop is unstable"
+    if cert["kind"] == "dnrc" and cert["below_floor"]:
+        return (f"b_min = {cert['b_min']:.3f} at {cert['b_min_at_deg']:.1f} deg is below "
+                f"[design] b_floor = {cert['b_floor']:g}")
+    return None
+
+
 def baseline_checks(cfg: Any, bank: dict[str, Any],
                     angles_deg: list[float]) -> list[dict[str, Any]]:
-    """Each baseline controller as the sampled loop with the linear model at each angle."""
+    """Each baseline controller as the sampled loop with the linear model at each angle (its
+    feedforward and decoupler in the loop, :func:`controllers.baseline.loop_model`)."""
     import math
 
-    from aero_rt.model.plant import linearize
-    from controllers.baseline import closed_loop_radius
+    from controllers.baseline import closed_loop_radius, loop_model
     from controllers.statespace import StateSpace
 
     T = bank["period_s"]
     ctrls = [StateSpace.from_dict(p["controller"], T) for p in bank["points"]]
+    ff = bank["feedforward"]
     return [{"theta_deg": deg,
-             "radius": [closed_loop_radius(linearize(math.radians(deg), cfg.plant), c, T)
+             "radius": [closed_loop_radius(loop_model(math.radians(deg), cfg.plant, ff["u_eq"],
+                                                      ff["decouple"]), c, T)
                         for c in ctrls]}
             for deg in angles_deg]
 
@@ -215,6 +283,12 @@ def baseline_text(bank: dict[str, Any], path: str | None = None) -> str:
     lines = [f"aero-rt design --method {bank['kind']}: {len(pts)} equilibrium point(s), period "
              f"{bank['period_s']:g} s; the baseline was tuned on the nominal scenario, the "
              f"DNRC is the paper's design, untuned", ""]
+    ff = bank.get("feedforward") or {}
+    where = ", ".join(f"{p['theta_eq_deg']:g}" for p in pts)
+    lines += [f"points {where} deg ([design."
+              f"{bank['kind']}] theta_eq_deg); feedforward: u_eq {ff.get('u_eq')} (eq. 19), "
+              f"decoupler {ff.get('decouple')} ([design.{bank['kind']}] u_eq, decouple; "
+              f"designed with them in the loop)", ""]
     for i, p in enumerate(pts):
         u = ", ".join(f"{v:.4f}" for v in p["u_eq"])
         rad = ", ".join(f"{r:.4f}" for r in p["closed_loop_radius"])
@@ -226,6 +300,7 @@ def baseline_text(bank: dict[str, Any], path: str | None = None) -> str:
     for x in bank.get("extra_checks", []):
         rad = ", ".join(f"{i + 1}:{_yes(r < 1.0)} ({r:.4f})" for i, r in enumerate(x["radius"]))
         lines.append(f"model at {x['theta_deg']:g} deg stabilised by controller: {rad}")
+    lines += certificate_text(bank["certificate"])
     if path:
         lines += ["", f"bank written to {path} ({bank['content_hash'][:19]}...)"]
     return "\n".join(lines)
@@ -260,6 +335,11 @@ def run(args: argparse.Namespace) -> int:
                                                                   method=args.method))
     _check_angles(args.check_deg)
     bank = design_bank(cfg)
+    why = certificate_fails(bank["certificate"])
+    if args.strict and why is not None:
+        from controllers.errors import DesignError
+
+        raise DesignError(f"design --strict: refused, {why}; no bank written")
     out = args.out if args.out else str(default_bank_path(cfg))
     try:
         save_bank(out, bank)
