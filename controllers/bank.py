@@ -67,6 +67,13 @@ One matrix product per tick
     is a few scalar operations, the saturation and one ``np.dot(M, v, out=...)`` on
     preallocated ping-pong buffers; no array is created on a tick without a switch.
 
+Feedforward and decoupler
+    The applied voltage is ``u_ff + Dec u`` before saturation: ``u_ff`` the feedforward of
+    eq. (19) (:meth:`SwitchedBank.feedforward`) and ``Dec`` the optional static
+    pitch-to-yaw decoupler. A DNRC bank flies ``[bank] u_eq`` and ``decouple``; a baseline
+    bank (``lqri``, ``pid``) flies the bank file's own ``feedforward`` record, the one its
+    controllers were designed for (:mod:`controllers.baseline`), whatever ``[bank]`` says.
+
 Faults
     :meth:`SwitchedBank.step` never raises. A non-finite measurement or reference returns
     0 V and sets :data:`FAULT_MEASUREMENT` for that tick (the states are not advanced); a
@@ -85,6 +92,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.linalg
 
+from aero_rt.model.config import DECOUPLERS, FEEDFORWARD_MODES
 from aero_rt.model.plant import PlantParams, equilibrium
 from controllers.errors import BankFileError
 from controllers.scheduling import Scheduler
@@ -100,6 +108,7 @@ __all__ = [
     "Realisation",
     "SwitchedBank",
     "assemble_blocks",
+    "baseline_feedforward",
     "bumpless_transfer",
     "conditioned_update",
     "tracking_gain",
@@ -450,7 +459,8 @@ class SwitchedBank:
                  integrators: Sequence[Sequence[tuple[int, int]]] | None = None,
                  filters: Sequence[Sequence[tuple[int, int]]] | None = None,
                  kind: str = "dnrc",
-                 plant: PlantParams | None = None) -> None:
+                 plant: PlantParams | None = None,
+                 feedforward: tuple[str, str] | None = None) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
                 f"bank: expected one controller per equilibrium point, got "
@@ -472,13 +482,15 @@ class SwitchedBank:
         self.bumpless = bool(bank_cfg.bumpless)
         self.antiwindup = bool(bank_cfg.antiwindup)
         self.conditioning = str(bank_cfg.conditioning)
-        self.u_eq_mode = str(bank_cfg.u_eq)
-        self.decouple = str(bank_cfg.decouple)
+        #: the feedforward mode and the decoupler flown: ``feedforward`` when given (a
+        #: baseline bank's own record), else ``[bank] u_eq`` and ``decouple``
+        self.u_eq_mode, self.decouple = (str(v) for v in (
+            feedforward or (bank_cfg.u_eq, bank_cfg.decouple)))
         needs_plant = self.u_eq_mode != "design" or self.decouple != "none"
         if needs_plant and plant is None:
             raise BankFileError(
-                f"bank: [bank] u_eq = {self.u_eq_mode!r}, decouple = {self.decouple!r} need "
-                f"the design plant (the bank's config.plant), the bank has none; "
+                f"bank: feedforward u_eq = {self.u_eq_mode!r}, decouple = {self.decouple!r} "
+                f"need the design plant (the bank's config.plant), the bank has none; "
                 f"regenerate with `aero-rt design --out FILE`"
             )
         #: eq. (19): u_eq(theta) = cos(theta) * ueq_per_cos; static decoupler gain, V/V
@@ -551,7 +563,9 @@ class SwitchedBank:
         stored minimal realisation. A baseline bank (``lqri``, ``pid``,
         :mod:`controllers.baseline`): its one controller per point, inputs ``[e; y]``;
         ``conditioning = "weight"`` then means the design's own conditioning gain (its
-        integrators), ``observer`` and ``none`` as for the DNRC.
+        integrators), ``observer`` and ``none`` as for the DNRC; its feedforward and
+        decoupler are the bank file's ``feedforward`` record (:func:`baseline_feedforward`),
+        not ``bank_cfg``'s.
 
         Raises
         ------
@@ -569,6 +583,7 @@ class SwitchedBank:
             raise BankFileError("bank: expected at least one point, got none; "
                                 "regenerate with `aero-rt design --out FILE`")
         kind = data.get("kind", "dnrc")
+        ff = None if kind == "dnrc" else baseline_feedforward(data, str(kind))
         own = bank_cfg.conditioning == "weight"
         reals, u_eq, theta, gains = [], [], [], []
         integ: list[list[tuple[int, int]]] = []
@@ -606,7 +621,8 @@ class SwitchedBank:
         return cls(reals, np.asarray(u_eq), theta, bank_cfg,
                    weight_gains=gains if own else None, plant=_design_plant(data),
                    integrators=integ if (kind != "dnrc" and own) else None,
-                   filters=filt if kind != "dnrc" else None, kind=str(kind))
+                   filters=filt if kind != "dnrc" else None, kind=str(kind),
+                   feedforward=ff)
 
     @classmethod
     def from_file(cls, path: str | Path, bank_cfg: BankConfig, period_s: float) -> SwitchedBank:
@@ -853,6 +869,29 @@ class SwitchedBank:
             self._v[sj] = x
             h = self._n + 2 * j
             self._v[h:h + 2] = new_rl.C @ x
+
+
+def baseline_feedforward(data: Mapping[str, Any], kind: str) -> tuple[str, str]:
+    """``(u_eq, decouple)`` of a baseline bank's ``feedforward`` record, checked.
+
+    Raises
+    ------
+    controllers.errors.BankFileError
+        If the record is missing (a bank written before each kind owned its feedforward
+        and decoupler, which flew ``[bank]``'s) or names an unknown mode.
+    """
+    rec = data.get("feedforward")
+    got = (rec.get("u_eq"), rec.get("decouple")) if isinstance(rec, Mapping) else None
+    regen = f"regenerate with `aero-rt design --method {kind} --out FILE`"
+    if rec is None:
+        raise BankFileError(f"bank: this {kind} bank has no feedforward record (written before "
+                            f"each kind owned its feedforward and decoupler); {regen}")
+    if got is None or got[0] not in FEEDFORWARD_MODES or got[1] not in DECOUPLERS:
+        raise BankFileError(
+            f"bank: feedforward record {rec!r}: expected {{\"u_eq\": "
+            f"{' | '.join(FEEDFORWARD_MODES)}, \"decouple\": {' | '.join(DECOUPLERS)}}}; "
+            f"{regen}")
+    return str(got[0]), str(got[1])
 
 
 def _with_measurements(rl: Realisation) -> Realisation:

@@ -1,9 +1,13 @@
 """What the baseline controller kinds share: their bank points, checks and file layout.
 
 A baseline kind (:mod:`controllers.lqri`, :mod:`controllers.pid`) designs, at every
-equilibrium point of ``[design] theta_eq_deg`` (eq. 19), one discrete controller from the
-same linear model as the DNRC (eq. 22), scheduled the same way on ``I_s`` (eq. 13, 29) by
-the run-time bank. Its realisation takes the errors AND the measurements,
+equilibrium point of its own ``[design.KIND] theta_eq_deg`` (eq. 19; by default +-25 deg,
+where the shipped profiles fly), one discrete controller from the linear model of eq. (22)
+with the kind's own feedforward and decoupler in the loop (:func:`loop_model`), scheduled
+on ``I_s`` (eq. 13, 29) by the run-time bank. Each kind owns its feedforward and
+decoupler (``[design.KIND] u_eq`` and ``decouple``, written into the bank file's
+``feedforward`` record and flown from there); ``[bank] u_eq`` and ``decouple`` are the
+DNRC's. Its realisation takes the errors AND the measurements,
 ``w = [e_theta, e_psi, theta, psi]`` (``e = r - y``), so that rates and derivatives act on
 the measurement (no derivative kick at a reference step), and it carries its own
 conditioning gain ``L`` (the run-time bank's (*) of :mod:`controllers.bank`): the gain that
@@ -16,7 +20,9 @@ absorb the whole proportional excess of a saturated step, ~100 V at a 50 deg pit
 and then unwind it at the integral rate: measured on the default scenario, LQR-I pitch IAE
 882.8 deg s against 224.6 with no anti-windup at all.)
 
-Bank-file point (besides ``theta_eq``, ``theta_eq_deg``, ``u_eq``, ``x_eq``)::
+Bank-file record of a baseline bank: ``"feedforward": {"u_eq": "design" | "reference" |
+"measured", "decouple": "none" | "static"}``. Bank-file point (besides ``theta_eq``,
+``theta_eq_deg``, ``u_eq``, ``x_eq``)::
 
     "controller": {"A", "B", "C", "D"}    discrete, inputs w (4), outputs (V_mp, V_my)
     "conditioning_gain": [[...]]          n x 2
@@ -25,13 +31,14 @@ Bank-file point (besides ``theta_eq``, ``theta_eq_deg``, ``u_eq``, ``x_eq``)::
     "gains": {...}                        the kind's design figures, for the report
     "stable", "cross_stable", "stability_margin"
 
-This module imports numpy, scipy and :mod:`controllers.statespace` only.
+This module imports numpy, scipy and :mod:`controllers.statespace`; its functions import the
+model (:mod:`aero_rt.model.plant`) when called.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +53,11 @@ __all__ = [
     "bank_points",
     "closed_loop_radius",
     "error_form",
+    "feedforward_record",
+    "loop_model",
+    "poles_rad_s",
+    "rate_filter",
+    "with_feedforward",
 ]
 
 #: the inputs of a baseline controller: errors then measurements
@@ -64,6 +76,64 @@ class BaselinePoint:
     integrators: tuple[tuple[int, int], ...]
     #: ``(state, measurement)``: filter states that start at the measurement
     filters: tuple[tuple[int, int], ...]
+
+
+def feedforward_record(kind_cfg: Any) -> dict[str, str]:
+    """The bank file's ``feedforward`` record of a kind's section (``[design.KIND]``)."""
+    return {"u_eq": str(kind_cfg.u_eq), "decouple": str(kind_cfg.decouple)}
+
+
+def with_feedforward(data: Mapping[str, Any], u_eq: str, decouple: str) -> dict[str, Any]:
+    """A copy of a baseline bank's dict that flies another feedforward and decoupler (the
+    variants of ``aero-rt report``); the controllers are those designed for the record's
+    own."""
+    return {**dict(data), "feedforward": {"u_eq": u_eq, "decouple": decouple}}
+
+
+def loop_model(theta_eq: float, params: Any, u_eq: str, decouple: str) -> Any:
+    """The linear model of eq. (22) at ``theta_eq`` as the kind's feedback sees it: with its
+    feedforward and decoupler in the loop.
+
+    The run-time bank applies ``v = u_ff + Dec u`` (:mod:`controllers.bank`): ``u_ff`` the
+    feedforward of eq. (19), ``u`` the controller's deviation volts, ``Dec = [[1, 0], [g,
+    1]]`` with ``g = -K_yp / K_yy`` for the static decoupler (``I`` without). So the input
+    matrix is ``B Dec``; and with the feedforward at the measured pitch, ``u_ff =
+    cos(theta) u_1`` (``u_1`` the equilibrium voltages of eq. 19 at 0 deg) moves with the
+    state, which adds ``B du_ff/dtheta = -sin(theta_eq) B u_1`` to ``A``'s pitch column:
+    the gravity stiffness ``m g l sin(theta_eq) / (J_p + m l^2)`` cancels (the loop flies
+    without it). At the point's ``u_eq`` or the reference's, ``A`` is eq. (22)'s.
+    """
+    from aero_rt.model.plant import LinearModel, equilibrium, linearize
+
+    m = linearize(theta_eq, params)
+    A, B = m.A.copy(), m.B.copy()
+    if u_eq == "measured":
+        _, u1 = equilibrium(0.0, params)
+        A[:, 0] -= math.sin(theta_eq) * (m.B @ u1)
+    if decouple == "static":
+        B = B @ np.array([[1.0, 0.0], [-params.Kyp / params.Kyy, 1.0]])
+    return LinearModel(m.theta_eq, m.x_eq, m.u_eq, A, B, m.C, m.D)
+
+
+def poles_rad_s(A_cl: np.ndarray, period_s: float) -> list[list[float]]:
+    """The poles of a sampled closed loop as continuous-time equivalents ``ln(z) / T``,
+    ``[re, im]`` rad/s, slowest first (for the bank file's ``gains``)."""
+    s = np.log(np.linalg.eigvals(A_cl).astype(complex)) / period_s
+    return [[float(p.real), float(p.imag)] for p in sorted(s, key=lambda p: (-p.real, p.imag))]
+
+
+def rate_filter(bandwidth_rad_s: float, period_s: float) -> tuple[float, float]:
+    """``(phi, g)`` of the discrete rate estimate of a measured angle ``y``.
+
+    ``x_f+ = phi x_f + (1 - phi) y`` with ``phi = exp(-a T)`` (the first-order filter
+    ``a / (s + a)``, exact at the period for ``y`` held) and ``y'_hat = g (y - x_f)`` with
+    ``g = (1 - phi) / T``: on a ramp ``y = v t`` the filter lags by ``v T / (1 - phi)``, so
+    the estimate is exactly ``v`` (the continuous gain ``g = a`` would read ``a T / (1 -
+    phi) v``, 1.58 ``v`` at ``a T = 1``). ``g`` tends to ``a`` as ``a T -> 0`` and the
+    estimate to the backward difference ``(y_k - y_(k-1)) / T`` as ``a -> infinity``.
+    """
+    phi = math.exp(-bandwidth_rad_s * period_s)
+    return phi, (1.0 - phi) / period_s
 
 
 def error_form(controller: StateSpace) -> StateSpace:
@@ -89,15 +159,16 @@ def bank_points(cfg: Any, kind: str,
                 ) -> list[dict[str, Any]]:
     """The bank file's points of a baseline kind, checked (stability, cross-stability).
 
-    ``design_point(theta_eq, params, cfg)`` designs one point. Every controller is checked
-    as the sampled loop with its own point's linear model (ZOH at the period) and with
-    every other point's; a controller that does not stabilise its own point is refused.
+    The points are the kind's own ``[design.KIND] theta_eq_deg``; ``design_point(theta_eq,
+    params, cfg)`` designs one. Every controller is checked as the sampled loop (ZOH at
+    the period) with its own point's :func:`loop_model` (the kind's feedforward and
+    decoupler in the loop) and with every other point's; a controller that does not
+    stabilise its own point is refused.
     """
-    from aero_rt.model.plant import linearize
-
     T = cfg.design.period_s
-    thetas = sorted(math.radians(t) for t in cfg.design.theta_eq_deg)
-    models = [linearize(th, cfg.plant) for th in thetas]
+    own = getattr(cfg.design, kind)
+    thetas = sorted(math.radians(t) for t in own.theta_eq_deg)
+    models = [loop_model(th, cfg.plant, own.u_eq, own.decouple) for th in thetas]
     designed = [design_point(th, cfg.plant, cfg) for th in thetas]
     out = []
     for i, (th, model, pt) in enumerate(zip(thetas, models, designed, strict=True)):

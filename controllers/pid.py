@@ -1,23 +1,29 @@
 """The PID baseline: one PID per pairing of the RGA (eq. 2), by pole placement on eq. (22).
 
-At every equilibrium point (the same points as the DNRC, scheduled on ``I_s``) each
-channel of the linear model of eq. (22) is read as ``y'' = b u - a_1 y' - a_0 y`` (the
-diagonal of the B block and the channel's own row of the A block: pitch ``b = K_pp / (J_p +
-m l^2)`` = 2.361, ``a_0 = +-24.65``, ``a_1 = 9.26``; yaw ``b = 1.259``, ``a_0 = 0``, ``a_1 =
-5.558``), and the PID ``u = K_p (beta r - y) + K_i int e - K_d y'`` puts the closed-loop
-poles at ``(s + w)^3``: ``K_d = (3 w - a_1) / b``, ``K_p = (3 w^2 - a_0) / b``, ``K_i = w^3 /
-b``. The derivative acts on the measurement through a first-order filter (``y'_hat = N (y
-- x_d)``, ``x_d' = N (y - x_d)``, exact at the period) and ``beta`` is the set-point weight.
-The cross-coupling (``K_py``, ``K_yp``) is left to the loops, as in the DNRC's
-decentralised simplification.
+At every equilibrium point of ``[design.pid] theta_eq_deg`` (+-25 deg by default, where
+the profiles fly; scheduled on ``I_s``) each channel of the linear model of eq. (22), with
+the kind's feedforward and decoupler in the loop (:func:`controllers.baseline.loop_model`),
+is read as ``y'' = b u - a_1 y' - a_0 y`` (the diagonal of the B block and the channel's
+own row of the A block: with the defaults, the feedforward at the measured pitch and the
+static decoupler, pitch ``b = (K_pp - K_py K_yp / K_yy) / (J_p + m l^2)`` = 2.337, ``a_0
+= 0`` (gravity cancelled), ``a_1 = 9.26``; yaw ``b = K_yy / (J_y + m l^2 cos^2 theta)`` =
+0.871 at +-25 deg, ``a_0 = 0``, ``a_1 = 3.85``), and the PID ``u = K_p (beta r - y) + K_i
+int e - K_d y'`` puts the closed-loop poles at ``(s + w)^3``: ``K_d = (3 w - a_1) / b``,
+``K_p = (3 w^2 - a_0) / b``, ``K_i = w^3 / b``. The derivative acts on the measurement
+through a first-order filter (``N`` = ``derivative_filter_rad_s``,
+:func:`controllers.baseline.rate_filter`: exact on ramps) and ``beta`` is the set-point
+weight. The cross-coupling ``K_py`` is left to the loops, as in the DNRC's decentralised
+simplification, and ``K_yp`` to the decoupler.
 
 Conditioning: inactive, each integrator absorbs the difference between the applied and the
 commanded voltage (bumpless tracking), ``L = 1 / K_i`` on its row; ``A - L C`` has the
 filter poles and zeros: stable. Active, the anti-windup is conditional integration: each
 integrator holds while its motor is saturated.
 
-Defaults: ``w = 10 rad/s`` (pitch), ``6 rad/s`` (yaw), ``beta = 0.7``, ``N = 50 rad/s``,
-tuned on the nominal scenario; the DNRC is the paper's design, untuned.
+Defaults: ``w = 12 rad/s`` (pitch), ``10 rad/s`` (yaw), ``beta = 0.9``, ``N = 50 rad/s``,
+feedforward at the measured pitch and the static decoupler: the best of a grid (``w``,
+``beta``, feedforward, decoupler) on the nominal scenario (README, "Baselines"). The bank
+file's ``gains`` hold every channel's gains, ``b``, ``a_1``, ``a_0`` and poles.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from controllers.baseline import BaselinePoint, bank_points
+from controllers.baseline import BaselinePoint, bank_points, loop_model, rate_filter
 from controllers.errors import DesignError
 from controllers.statespace import StateSpace
 
@@ -44,21 +50,19 @@ def placement(b: float, a1: float, a0: float, w: float) -> tuple[float, float, f
 
 
 def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
-    """The PID pair at one equilibrium pitch (rad), eq. (19) and (22)."""
-    from aero_rt.model.plant import linearize
-
+    """The PID pair at one equilibrium pitch (rad), eq. (19) and (22), for the loop with its
+    own feedforward and decoupler (:func:`controllers.baseline.loop_model`)."""
     pc = cfg.design.pid
     T = cfg.design.period_s
-    m = linearize(theta_eq, params)
-    N = pc.derivative_filter_rad_s
-    phi = math.exp(-N * T)
+    m = loop_model(theta_eq, params, pc.u_eq, pc.decouple)
+    phi, N = rate_filter(pc.derivative_filter_rad_s, T)
     beta = pc.setpoint_weight
     A = np.zeros((4, 4))
     B = np.zeros((4, 4))
     C = np.zeros((2, 4))
     D = np.zeros((2, 4))
     L = np.zeros((4, 2))
-    gains = {}
+    gains: dict[str, Any] = {}
     for ch, (name, w) in enumerate((("pitch", pc.pitch_rad_s), ("yaw", pc.yaw_rad_s))):
         b = float(m.B[2 + ch, ch])
         a1 = -float(m.A[2 + ch, 2 + ch])
@@ -75,7 +79,10 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
         D[ch, ch] = Kp * beta
         D[ch, 2 + ch] = Kp * (beta - 1.0) - Kd * N
         L[z, ch] = 1.0 / Ki
-        gains[name] = {"Kp": Kp, "Ki": Ki, "Kd": Kd, "b": b, "a1": a1, "a0": a0, "w": w}
+        gains[name] = {"Kp": Kp, "Ki": Ki, "Kd": Kd, "b": b, "a1": a1, "a0": a0, "w": w,
+                       "poles_rad_s": [-w, -w, -w]}
+    gains["setpoint_weight"] = beta
+    gains["derivative_filter_rad_s"] = pc.derivative_filter_rad_s
     return BaselinePoint(theta_eq, StateSpace(A, B, C, D, T), L, gains, ((1, 0), (3, 1)),
                          ((0, 0), (2, 1)))
 

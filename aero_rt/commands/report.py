@@ -7,12 +7,15 @@ configured ``[bank]`` first, then each conditioning (``weight``, ``observer``, `
 feedforward (``u_eq`` at the design point, the reference or the measurement) and decoupler
 setting changed one at a time (``--all``: every combination), the full ``K_f`` of eq. (9)
 (DNRC banks), and hard switching (no bumpless transfer, hysteresis or dwell: eq. 29 as
-printed). It prints per axis IAE, overshoot, 2 % settling, error at the levels' ends and
-recovery after the push (:mod:`aero_rt.metrics`; the recovery is measured against a twin
-run without the push), with the switch count and the largest voltage steps at and away
-from switching ticks; ``--levels`` adds every level of the configured bank's run. It
-then prints the anti-windup comparison: a saturating reference step (a two-turn yaw move,
-which holds the yaw motor at its limit for over a second) with anti-windup on and off.
+printed); a baseline bank (``lqri``, ``pid``) starts from its own feedforward and
+decoupler (the bank file's ``feedforward`` record) and its variants change that record,
+flying the controllers designed for the record's setting. It prints per axis IAE,
+overshoot, 2 % settling, error at the levels' ends and recovery after the push
+(:mod:`aero_rt.metrics`; the recovery is measured against a twin run without the push),
+with the switch count and the largest voltage steps at and away from switching ticks;
+``--levels`` adds every level of the configured bank's run. It then prints the anti-windup
+comparison: a saturating reference step (a two-turn yaw move, which holds the yaw motor at
+its limit for over a second) with anti-windup on and off.
 
 :func:`aero_rt.scenario.simulate` is the one lockstep scenario runner; the closed-loop tests
 use it too.
@@ -74,7 +77,9 @@ def variants(bank_cfg: Any, every: bool = False, kind: str = "dnrc") -> dict[str
     decoupler`` is this project's earlier bank, ``weight, u_eq design, no decoupler`` the
     paper's structure with the weight conditioning. With ``every``, the whole product
     conditioning x u_eq x decoupler instead of the one-at-a-time changes. A baseline bank
-    (``kind`` ``lqri`` or ``pid``) has one controller per point: no full ``K_f``.
+    (``kind`` ``lqri`` or ``pid``) has one controller per point: no full ``K_f``; its
+    ``bank_cfg`` carries the bank's own feedforward and decoupler (:func:`run` flies each
+    variant's ``u_eq`` and ``decouple`` as the bank's ``feedforward`` record).
     """
     rep = dataclasses.replace
 
@@ -150,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt import metrics
     from aero_rt.errors import AeroRtError
     from aero_rt.profiles import make_profile
+    from controllers.bank import baseline_feedforward
+    from controllers.baseline import with_feedforward
 
     if not (math.isfinite(args.duration) and args.duration > 0.0):
         raise AeroRtError(f"--duration {args.duration}: expected a number of seconds > 0")
@@ -165,12 +172,18 @@ def run(args: argparse.Namespace) -> int:
                                             "seed": args.seed, "noise_deg": args.noise_deg},
                                "variants": {}}
     levels_text = ""
-    names = variants(cfg.bank, every=args.all, kind=bank.kind)
+    seed_cfg = cfg.bank
+    if bank.kind != "dnrc":  # a baseline flies its own feedforward and decoupler
+        u_eq, dec = baseline_feedforward(bank, bank.kind)
+        seed_cfg = dataclasses.replace(cfg.bank, u_eq=u_eq, decouple=dec)
+    names = variants(seed_cfg, every=args.all, kind=bank.kind)
     for done, (name, bank_cfg) in enumerate(names.items()):
         print(f"report: {done + 1}/{len(names)} {name}", file=sys.stderr, flush=True)
         c = dataclasses.replace(cfg, bank=bank_cfg)
+        data = bank if bank.kind == "dnrc" else with_feedforward(bank, bank_cfg.u_eq,
+                                                                 bank_cfg.decouple)
         # the recovery baseline: the same run without the push, forked from it before the push
-        res = simulate(c, bank, profile, args.duration, disturbances=dist, seed=args.seed,
+        res = simulate(c, data, profile, args.duration, disturbances=dist, seed=args.seed,
                        noise_deg=args.noise_deg, twin=True)
         rec = res.records[res.records["t_s"] < args.duration - 1e-9]
         twin = None if res.extra["twin"] is None else res.extra["twin"].records
