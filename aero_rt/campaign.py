@@ -67,6 +67,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from aero_rt.errors import AeroRtError
+from aero_rt.metrics import nearest_rank
 from aero_rt.model.plant import PlantParams
 
 __all__ = [
@@ -95,7 +96,7 @@ __all__ = [
 ]
 
 CAMPAIGN_FORMAT = "aero-rt-campaign"
-CAMPAIGN_VERSION = 1
+CAMPAIGN_VERSION = 2
 
 #: controller kinds a campaign can fly (``controllers.design.design_bank(cfg, method=...)``)
 KINDS: tuple[str, ...] = ("dnrc", "lqri", "pid")
@@ -121,11 +122,24 @@ BOUNDED_TEXT = (f"bounded: a clean run with pitch within {BOUNDED_PITCH_DEG:g} d
                 "left out, unless it is the axis's only level)")
 CONTACT_TEXT = ("end-stop contact: after lift-off, the measured pitch at the +-{stop:g} deg "
                 "stops at any tick, or a trip for the pitch soft limit (+-{soft:g} deg)")
-QUANTILE_TEXT = ("median / p90: nearest rank over all samples (an observed value); a tripped "
+QUANTILE_TEXT = ("median / p90 / p95: nearest rank over all samples (an observed value); a tripped "
                  "run ranks worst (\"trip\"; in recovery it ranks with the runs \"not "
                  "back\"); recovery: the pitch back, for good, within the 2 % band of an "
                  "undisturbed twin run after the push, up to the end of the level after the "
                  "disturbed one (aero_rt.metrics)")
+TRANSIENT_TEXT = ("worst overshoot / settling: per run the largest over the levels that "
+                  "follow a step (levels hit by the push left out; a level not settled "
+                  "ranks as \"not settled\", and so does a trip); end error: per run the largest "
+                  "|r - y| over a level's last 0.2 s (aero_rt.metrics)")
+NU_GAP_TEXT = ("nu-gap: per plant the largest over the DNRC's design points of Vinnicombe's "
+               "nu-gap between the loop-that-flies shaped plants G(theta) Dec K_d of the "
+               "design plant and of the perturbed plant; b: the certificate's stability "
+               "margin of that loop at the point (the smallest over the plants); inside b: "
+               "the gap below b at every point, so the point controllers are certified for "
+               "the plant")
+IDENTIFY_TEXT = ("no worse: the identified design's IAE at most the nominal design's on the "
+                 "plant (a trip is worse than any clean run); gain: 1 - identified / nominal "
+                 "IAE, median and worst over the plants where both runs are clean")
 TUNING_TEXT = ("the LQR-I and PID baselines were tuned on the nominal scenario; the DNRC is "
                "the paper's design, untuned")
 DNRC_TEXT = "the DNRC is the paper's design, untuned"
@@ -329,13 +343,94 @@ class Task:
 
 @dataclass(frozen=True)
 class CampaignContext:
-    """What every worker holds once: config, banks by kind, the scenario."""
+    """What every worker holds once: config, banks by kind, the scenario; the DNRC's
+    certificate at its points (:func:`point_margins`); whether to identify."""
 
     cfg: Any
     banks: Mapping[str, Mapping[str, Any]]
     profile: Any
     disturbances: tuple[Any, ...]
     duration_s: float
+    margins: tuple[tuple[float, float], ...] = ()
+    identify: bool = False
+
+
+#: the identification experiment a ``--identify`` campaign flies on each plant, s
+IDENT_DURATION_S = 40.0
+#: windows the fit of a ``--identify`` campaign uses (spread evenly over the record)
+IDENT_MAX_WINDOWS = 8
+
+
+def flown_params(cfg: Any, factors: Mapping[str, float]) -> PlantParams:
+    """The plant a sample's simulator flies: ``[plant]`` times ``[sim.scale]`` times the
+    sample's factors (as :class:`drivers.sim.SimDriver` multiplies them)."""
+    scales = dict(cfg.sim.scale.factors())
+    for name, k in factors.items():
+        scales[name] = scales.get(name, 1.0) * float(k)
+    return cfg.plant.scaled(**scales)
+
+
+def _point_cfg(cfg: Any, bank: Mapping[str, Any], i: int) -> Any:
+    """``cfg`` with point ``i``'s weights (those of ``[design.weights]``, scaled by the
+    bank's ``controller_plant.weight_scales`` when it has them)."""
+    scales = (bank.get("controller_plant") or {}).get("weight_scales") or []
+    if not scales:
+        return cfg
+    from aero_rt.model.config import Weights, WeightSpec
+
+    w = cfg.design.weights
+    kp, ky = scales[i]
+    weights = Weights(pitch=WeightSpec(tuple(kp * c for c in w.pitch.num), w.pitch.den),
+                      yaw=WeightSpec(tuple(ky * c for c in w.yaw.num), w.yaw.den))
+    return dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, weights=weights))
+
+
+def _pairs(bank: Mapping[str, Any]) -> tuple[tuple[int, int], ...]:
+    return tuple((int(k), int(j)) for k, j in bank["pairing"])
+
+
+def point_margins(cfg: Any, bank: Mapping[str, Any]) -> tuple[tuple[float, float], ...]:
+    """The DNRC bank's certificate at its design points: ``(theta_eq, b)`` per point, ``b``
+    Vinnicombe's stability margin of the loop that flies on the design plant ``[plant]``
+    (the shaped plant ``G(theta_eq) Dec K_d`` of
+    :func:`controllers.certificate.flown_shaped_plant` with the point's simplified
+    ``diag(-K_inf,jj)``, :func:`controllers.checks.stability_margin`)."""
+    from controllers.certificate import flown_shaped_plant
+    from controllers.checks import stability_margin
+    from controllers.design import design
+
+    points = design(cfg).points
+    pairs = _pairs(bank)
+    out = []
+    for i, pt in enumerate(points):
+        shaped = flown_shaped_plant(cfg.plant, pt.theta_eq, _point_cfg(cfg, bank, i), pairs)
+        out.append((float(pt.theta_eq), float(stability_margin(shaped, pt.shaped_simplified))))
+    return tuple(out)
+
+
+def plant_nu_gap(cfg: Any, bank: Mapping[str, Any], margins: Sequence[tuple[float, float]],
+                 params: PlantParams) -> dict[str, Any]:
+    """A plant's distance to the design plant against the certificate.
+
+    At each design point ``theta_eq``: Vinnicombe's nu-gap between the flown shaped plants
+    (:func:`controllers.certificate.flown_shaped_plant`) of ``[plant]`` and of ``params``
+    (:func:`controllers.checks.nu_gap`). Returns the largest gap (``nu_gap``), the
+    certificate's ``b`` at that point (``nu_gap_b``) and whether every point's gap is
+    below its ``b`` (``covered``: the point controllers are then certified for the plant,
+    Theorem 1 with Vinnicombe's gap).
+    """
+    from controllers.certificate import flown_shaped_plant
+    from controllers.checks import nu_gap
+
+    pairs = _pairs(bank)
+    gaps = []
+    for i, (theta, _) in enumerate(margins):
+        pcfg = _point_cfg(cfg, bank, i)
+        gaps.append(float(nu_gap(flown_shaped_plant(cfg.plant, theta, pcfg, pairs),
+                                 flown_shaped_plant(params, theta, pcfg, pairs))))
+    k = int(np.argmax(gaps))
+    return {"nu_gap": gaps[k], "nu_gap_b": margins[k][1],
+            "covered": all(g < b for g, (_, b) in zip(gaps, margins, strict=True))}
 
 
 class _InterruptedError(Exception):
@@ -391,6 +486,10 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
         "yaw_end_error_rad": y_end,
         "pitch_recovery_s": p.recovery_s,
         "yaw_recovery_s": y.recovery_s,
+        "pitch_overshoot_pct": p.overshoot_pct,
+        "yaw_overshoot_pct": y.overshoot_pct,
+        "pitch_settling_s": p.settling_s,
+        "yaw_settling_s": y.settling_s,
         "max_abs_pitch_rad": float(tracking.max()) if tracking.size else math.nan,
     }
 
@@ -435,7 +534,71 @@ def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
                            "factors": dict(task.factors), "reason": res.reason}
     row.update(run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
                            fault=res.fault))
+    if task.kind == "dnrc" and ctx.margins:
+        row.update(plant_nu_gap(cfg, bank, ctx.margins,
+                                flown_params(cfg, dict(task.factors))))
+    else:  # a baseline has no certificate to measure against
+        row.update({"nu_gap": math.nan, "nu_gap_b": math.nan, "covered": None})
+    if ctx.identify:
+        row["identified"] = _identified(ctx, task)
     return row
+
+
+def _identified(ctx: CampaignContext, task: Task) -> dict[str, Any]:
+    """``--identify``: fly the identification experiment (:mod:`aero_rt.excitation`, the
+    kind's nominal bank in closed loop, PRBS of the sample's simulator seed,
+    :data:`IDENT_DURATION_S`) on the sample's plant, fit eq. (14)
+    (:func:`aero_rt.identify.fit`, :data:`IDENT_MAX_WINDOWS` windows; the scale fixed by
+    the config's ``J_p``), design the kind at the fitted plant (``[design]`` as
+    configured, ``controller_plant`` included) and fly the scenario with that bank on
+    the same plant, seed and twin as the nominal run. Returns the identified run's figures
+    (:func:`run_figures`), the fitted plant, the largest relative error of the fitted
+    combinations, and the bank's hash."""
+    import tempfile
+
+    from aero_rt import identify as ident
+    from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
+    from aero_rt.loop import driver_context
+    from aero_rt.model.config import config_to_dict
+    from aero_rt.recorder import CsvRecorder
+    from aero_rt.scenario import simulate
+    from controllers.bank import SwitchedBank
+    from controllers.bankfile import check_bank_data
+    from drivers.sim import SimDriver
+
+    cfg = ctx.cfg
+    factors = dict(task.factors)
+    drv = SimDriver.from_context(driver_context(cfg, seed=task.sim_seed), realtime=False,
+                                 scales=factors, noise_std_deg=cfg.sim.noise_std_deg)
+    bank = SwitchedBank.from_data(ctx.banks[task.kind], cfg.bank, cfg.period_s)
+    excited = ExcitedBank(bank, PrbsExcitation(seed=task.sim_seed), cfg.bank.voltage_limit)
+    with tempfile.TemporaryDirectory(prefix="aero-rt-ident-") as tmp:
+        path = Path(tmp) / "ident.csv"
+        with CsvRecorder(path) as rec:
+            flight = fly_experiment(drv, excited, IdentProfile(seed=task.sim_seed), cfg,
+                                    IDENT_DURATION_S, recorder=rec)
+        _check_not_interrupted(flight)
+        fit = ident.fit([ident.load_record(path, cfg)], cfg, max_windows=IDENT_MAX_WINDOWS)
+    plant, _, _ = ident.physical_plant(fit, cfg)
+    truth = ident.combinations_of(flown_params(cfg, factors))
+    data = check_bank_data(_design(dataclasses.replace(cfg, plant=plant), task.kind),
+                           cfg.period_s).data
+    res = simulate(cfg, data, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances,
+                   seed=task.sim_seed, noise_deg=cfg.sim.noise_std_deg, scales=factors,
+                   twin=True)
+    _check_not_interrupted(res)
+    twin = None
+    tw = res.extra["twin"]
+    if tw is not None and res.clean:
+        _check_not_interrupted(tw)
+        twin = tw.records
+    out = run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
+                      fault=res.fault)
+    out.update({"bank_hash": data.get("content_hash"), "reason": res.reason,
+                "plant": config_to_dict(plant),
+                "controller_plant": (data.get("controller_plant") or {}).get("used"),
+                "fit_error": float(np.max(np.abs(fit.values / truth - 1.0)))})
+    return out
 
 
 # --------------------------------------------------------------------------- executors
@@ -575,6 +738,9 @@ class Campaign:
         Output directory (journal, JSON, CSV, picture, banks).
     config_path : str, optional
         ``--config`` as given (for the replay commands).
+    identify : bool
+        Also identify each plant and fly the kind designed at the fitted plant
+        (``--identify``, :func:`run_task`).
     """
 
     cfg: Any
@@ -587,6 +753,7 @@ class Campaign:
     duration_s: float
     out_dir: Path
     config_path: str | None = None
+    identify: bool = False
     bank_files: dict[str, Path] = field(default_factory=dict)
 
     # ------------------------------------------------------------------ identity
@@ -596,7 +763,7 @@ class Campaign:
         from controllers.bankfile import canonical_json
 
         cfg_hash = hashlib.sha256(canonical_json(config_to_dict(self.cfg)).encode()).hexdigest()
-        return {
+        out: dict[str, Any] = {
             "format": CAMPAIGN_FORMAT,
             "version": CAMPAIGN_VERSION,
             "seed": self.seed,
@@ -605,6 +772,10 @@ class Campaign:
                          "duration_s": self.duration_s},
             "config_sha256": cfg_hash,
         }
+        if self.identify:
+            out["identify"] = {"experiment_s": IDENT_DURATION_S,
+                               "max_windows": IDENT_MAX_WINDOWS}
+        return out
 
     def tasks(self) -> list[Task]:
         """Every (sample, kind) run, in sample order."""
@@ -795,8 +966,10 @@ def _run(camp: Campaign, client: Any, workers: int, fresh: bool, progress: TextI
     camp.start_journal(fresh=False)
     tasks = camp.tasks()
     todo = [t for t in tasks if (t.index, t.kind) not in done]
+    margins = point_margins(camp.cfg, banks["dnrc"]) if "dnrc" in banks else ()
     ctx = CampaignContext(camp.cfg, banks, _profile(camp.profile_name),
-                          tuple(_disturbances(camp.disturb)), camp.duration_s)
+                          tuple(_disturbances(camp.disturb)), camp.duration_s, margins,
+                          camp.identify)
     if on_start is not None:
         on_start(len(tasks), len(tasks) - len(todo))
     bar = Progress(len(tasks), len(tasks) - len(todo), progress) if progress else None
@@ -836,16 +1009,6 @@ def _disturbances(specs: Sequence[str]) -> list[Any]:
 # --------------------------------------------------------------------------- aggregates
 
 
-def nearest_rank(values: Sequence[float], pct: float) -> float:
-    """The ``pct`` percentile by nearest rank: the ``ceil(pct/100 n)``-th smallest value
-    (``inf`` sorts last; ``nan`` when there is no value)."""
-    xs = sorted(values)
-    if not xs:
-        return math.nan
-    k = max(1, math.ceil(pct / 100.0 * len(xs)))
-    return float(xs[k - 1])
-
-
 def _correlation(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[str, float] | None:
     """The spread parameter whose factor correlates most with ``key`` over clean runs."""
     clean = [r for r in rows if r["clean"] and math.isfinite(r[key])]
@@ -865,6 +1028,13 @@ def _correlation(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[str, floa
     return best
 
 
+def _spread(values: Iterable[float]) -> dict[str, float]:
+    """median / p90 / p95 / max by nearest rank (``nan`` without values)."""
+    vals = list(values)
+    return {"median": nearest_rank(vals, 50), "p90": nearest_rank(vals, 90),
+            "p95": nearest_rank(vals, 95), "max": max(vals) if vals else math.nan}
+
+
 def summarize_kind(rows: Sequence[Mapping[str, Any]], disturbed: bool = True) -> dict[str, Any]:
     """Aggregates of one kind's rows (SI; see the module docstring).
 
@@ -882,17 +1052,57 @@ def summarize_kind(rows: Sequence[Mapping[str, Any]], disturbed: bool = True) ->
     out: dict[str, Any] = {"samples": n, "clean_pct": pct("clean"), "bounded_pct": pct("bounded"),
                            "contact_pct": pct("contact")}
     for axis in ("pitch", "yaw"):
-        iae = worst(f"{axis}_iae_rad_s")
-        out[f"{axis}_iae_rad_s"] = {"median": nearest_rank(iae, 50), "p90": nearest_rank(iae, 90),
-                                    "max": max(iae) if iae else math.nan}
+        out[f"{axis}_iae_rad_s"] = _spread(worst(f"{axis}_iae_rad_s"))
         rec = [v for v in worst(f"{axis}_recovery_s") if disturbed and not math.isnan(v)]
         out[f"{axis}_recovery_s"] = {"median": nearest_rank(rec, 50), "p90": nearest_rank(rec, 90)}
+        for key in (f"{axis}_overshoot_pct", f"{axis}_settling_s", f"{axis}_end_error_rad"):
+            out[key] = _spread(v for v in worst(key) if not math.isnan(v))
         corr = _correlation(rows, f"{axis}_iae_rad_s")
         out[f"{axis}_iae_correlation"] = (None if corr is None
                                           else {"parameter": corr[0], "r": corr[1]})
     flying = [float(r["max_abs_pitch_rad"]) for r in rows
               if not math.isnan(float(r["max_abs_pitch_rad"]))]
     out["max_abs_pitch_rad"] = max(flying) if flying else math.nan
+    gaps = [r for r in rows if not math.isnan(float(r["nu_gap"]))]
+    out["nu_gap"] = None if not gaps else {
+        **_spread(float(r["nu_gap"]) for r in gaps),
+        "b_min": min(float(r["nu_gap_b"]) for r in gaps),
+        "covered_pct": 100.0 * sum(bool(r["covered"]) for r in gaps) / len(gaps)}
+    if rows and "identified" in rows[0]:
+        out["identified"] = summarize_identified(rows)
+    return out
+
+
+def summarize_identified(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """``--identify``: how often and by how much the design at the identified plant beats
+    the nominal design, over one kind's rows.
+
+    A plant is a win when the identified design's IAE is no worse than the nominal's on
+    both axes (a tripped run is worse than any clean one; two trips tie). The gain on an
+    axis is ``1 - identified / nominal`` (a fraction of the nominal IAE; its median over
+    the plants where both runs are clean).
+    """
+    n = len(rows)
+
+    def iae(r: Mapping[str, Any], axis: str) -> float:
+        return float(r[f"{axis}_iae_rad_s"]) if r["clean"] else math.inf
+
+    out: dict[str, Any] = {"samples": n}
+    both = [True] * n
+    for axis in ("pitch", "yaw"):
+        no_worse = [iae(r["identified"], axis) <= iae(r, axis) for r in rows]
+        both = [a and b for a, b in zip(both, no_worse, strict=True)]
+        gains = [1.0 - iae(r["identified"], axis) / iae(r, axis) for r in rows
+                 if r["clean"] and r["identified"]["clean"] and iae(r, axis) > 0.0]
+        out[axis] = {"wins": sum(no_worse), "median_gain": nearest_rank(gains, 50),
+                     "worst_gain": min(gains) if gains else math.nan,
+                     "iae_rad_s": _spread(iae(r["identified"], axis) for r in rows)}
+    out["wins_both"] = sum(both)
+    out["wins_both_pct"] = 100.0 * sum(both) / n if n else math.nan
+    out["clean_pct"] = 100.0 * sum(bool(r["identified"]["clean"]) for r in rows) / n if n \
+        else math.nan
+    errs = [float(r["identified"]["fit_error"]) for r in rows]
+    out["fit_error_max"] = max(errs) if errs else math.nan
     return out
 
 
@@ -912,8 +1122,23 @@ def _sec(v: float) -> str:
     return f"{v:.2f}"
 
 
+def _settle(v: float) -> str:
+    return "not settled" if math.isinf(v) else _sec(v)
+
+
+def _pct(v: float) -> str:
+    if math.isnan(v):
+        return "-"
+    return "trip" if math.isinf(v) else f"{v:.1f}"
+
+
+def _three(d: Mapping[str, float], fmt: Callable[[float], str],
+           keys: tuple[str, ...] = ("median", "p95", "max")) -> str:
+    return " / ".join(fmt(d[k]) for k in keys)
+
+
 def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> str:
-    """The side-by-side table (Markdown) with its header and definitions; degrees here."""
+    """The side-by-side tables (Markdown) with their header and definitions; degrees here."""
     cfg = camp.cfg
     dist = ", ".join(camp.disturb) or "none"
     lines = [
@@ -922,21 +1147,64 @@ def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> st
         f"profile, disturbance {dist}, {camp.duration_s:g} s, lockstep sim",
         "",
         "| controller | samples | clean (%) | bounded (%) | end-stop contact (%) | pitch IAE "
-        "median / p90 / max (deg s) | yaw IAE median / p90 / max (deg s) | pitch recovery "
-        "median / p90 (s) | max abs pitch (deg) |",
+        "median / p90 / p95 / max (deg s) | yaw IAE median / p90 / p95 / max (deg s) | pitch "
+        "recovery median / p90 (s) | max abs pitch (deg) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    all4 = ("median", "p90", "p95", "max")
     for kind, s in summary.items():
         pi, yi, pr = s["pitch_iae_rad_s"], s["yaw_iae_rad_s"], s["pitch_recovery_s"]
         lines.append(
             f"| {kind} | {s['samples']} | {s['clean_pct']:.1f} | {s['bounded_pct']:.1f} | "
-            f"{s['contact_pct']:.1f} | {_deg(pi['median'])} / {_deg(pi['p90'])} / "
-            f"{_deg(pi['max'])} | {_deg(yi['median'])} / {_deg(yi['p90'])} / {_deg(yi['max'])} "
+            f"{s['contact_pct']:.1f} | {_three(pi, _deg, all4)} | {_three(yi, _deg, all4)} "
             f"| {_sec(pr['median'])} / {_sec(pr['p90'])} | {_deg(s['max_abs_pitch_rad'])} |")
+    lines += [
+        "",
+        "| controller | pitch / yaw worst overshoot, median / p95 / max (%) | pitch / yaw "
+        "worst 2 % settling, median / p95 / max (s) | pitch / yaw end error, median / p95 / "
+        "max (deg) | nu-gap to the design plant, median / p95 / max, against b | plants "
+        "inside b (%) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for kind, s in summary.items():
+        gap = s["nu_gap"]
+        gap_text = ("- (a baseline: no certificate)" if gap is None else
+                    f"{_three(gap, lambda v: f'{v:.3f}')} against b >= {gap['b_min']:.3f}")
+        inside = "-" if gap is None else f"{gap['covered_pct']:.1f}"
+        lines.append(
+            f"| {kind} | {_three(s['pitch_overshoot_pct'], _pct)}; "
+            f"{_three(s['yaw_overshoot_pct'], _pct)} | {_three(s['pitch_settling_s'], _settle)}; "
+            f"{_three(s['yaw_settling_s'], _settle)} | "
+            f"{_three(s['pitch_end_error_rad'], lambda v: _deg(v, 2))}; "
+            f"{_three(s['yaw_end_error_rad'], lambda v: _deg(v, 2))} | {gap_text} | {inside} |")
+    ident = {k: s["identified"] for k, s in summary.items() if "identified" in s}
+    if ident:
+        lines += [
+            "",
+            "identified: per plant, the identification experiment flown on it "
+            f"({IDENT_DURATION_S:g} s, lockstep), eq. (14) fitted ({IDENT_MAX_WINDOWS} "
+            "windows), the controller designed at the fitted plant ([design] "
+            f"controller_plant = {cfg.design.controller_plant}), flown in the same scenario",
+            "",
+            "| controller | no worse on both axes (plants, %) | no worse on pitch / yaw | "
+            "median gain pitch / yaw (%) | worst gain pitch / yaw (%) | identified pitch IAE "
+            "median / p95 / max (deg s) | identified yaw IAE median / p95 / max (deg s) | "
+            "largest fit error (%) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for kind, d in ident.items():
+            p, y = d["pitch"], d["yaw"]
+            lines.append(
+                f"| {kind} | {d['wins_both']} of {d['samples']} ({d['wins_both_pct']:.1f}) | "
+                f"{p['wins']} / {y['wins']} | {100 * p['median_gain']:+.1f} / "
+                f"{100 * y['median_gain']:+.1f} | {100 * p['worst_gain']:+.1f} / "
+                f"{100 * y['worst_gain']:+.1f} | {_three(p['iae_rad_s'], _deg)} | "
+                f"{_three(y['iae_rad_s'], _deg)} | {100 * d['fit_error_max']:.2f} |")
+        lines.append(IDENTIFY_TEXT)
     lines += ["", BOUNDED_TEXT,
               CONTACT_TEXT.format(stop=cfg.sim.pitch_limit_deg,
                                   soft=cfg.safety.pitch_soft_limit_deg),
-              QUANTILE_TEXT]
+              QUANTILE_TEXT, TRANSIENT_TEXT, NU_GAP_TEXT]
     corr = []
     for kind, s in summary.items():
         for axis in ("pitch", "yaw"):
@@ -998,7 +1266,27 @@ CSV_FIGURES: tuple[tuple[str, str, float], ...] = (
     ("yaw_end_error_deg", "yaw_end_error_rad", 180.0 / math.pi),
     ("pitch_recovery_s", "pitch_recovery_s", 1.0),
     ("yaw_recovery_s", "yaw_recovery_s", 1.0),
+    ("pitch_overshoot_pct", "pitch_overshoot_pct", 1.0),
+    ("yaw_overshoot_pct", "yaw_overshoot_pct", 1.0),
+    ("pitch_settling_s", "pitch_settling_s", 1.0),
+    ("yaw_settling_s", "yaw_settling_s", 1.0),
     ("max_abs_pitch_deg", "max_abs_pitch_rad", 180.0 / math.pi),
+    ("nu_gap", "nu_gap", 1.0),
+    ("nu_gap_b", "nu_gap_b", 1.0),
+)
+
+#: the row keys of :data:`CSV_FIGURES` that are the plant's (:func:`plant_nu_gap`), not the
+#: run's (:func:`run_figures`)
+PLANT_FIGURES: tuple[str, ...] = ("nu_gap", "nu_gap_b")
+
+#: ``--identify``'s CSV columns: (column, figure of the row / of its identified run, factor)
+CSV_IDENTIFY: tuple[tuple[str, str, str, float], ...] = (
+    ("iae_pitch_nominal", "nominal", "pitch_iae_rad_s", 180.0 / math.pi),
+    ("iae_pitch_identified", "identified", "pitch_iae_rad_s", 180.0 / math.pi),
+    ("iae_yaw_nominal", "nominal", "yaw_iae_rad_s", 180.0 / math.pi),
+    ("iae_yaw_identified", "identified", "yaw_iae_rad_s", 180.0 / math.pi),
+    ("clean_identified", "identified", "clean", 1.0),
+    ("fit_error_pct", "identified", "fit_error", 100.0),
 )
 
 
@@ -1006,15 +1294,19 @@ def samples_csv(camp: Campaign, rows: Sequence[Mapping[str, Any]]) -> str:
     """The per-sample CSV: parameters (factors on ``[plant]``), figures (degrees, s) and the
     ``aero-rt run`` command that replays the row."""
     names = [n for n in PLANT_NAMES if n in camp.spreads]
+    ident = CSV_IDENTIFY if camp.identify else ()
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["index", "controller", "sim_seed", *[f"scale_{n}" for n in names], "clean",
-                "bounded", "contact", *[c for c, _, _ in CSV_FIGURES], "reason", "command"])
+                "bounded", "contact", *[c for c, _, _ in CSV_FIGURES],
+                *[c for c, _, _, _ in ident], "reason", "command"])
     for r in rows:
         w.writerow([r["index"], r["controller"], r["sim_seed"],
                     *[repr(float(r["factors"][n])) for n in names],
                     int(r["clean"]), int(r["bounded"]), int(r["contact"]),
                     *[repr(float(r[key]) * k) for _, key, k in CSV_FIGURES],
+                    *[repr(float((r if run == "nominal" else r[run])[key]) * k)
+                      for _, run, key, k in ident],
                     r["reason"], camp.replay_command(r)])
     return buf.getvalue()
 
@@ -1027,8 +1319,9 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
-    """A PNG of the pitch and yaw IAE distributions per controller (box plot and every
-    clean sample); False when matplotlib is missing."""
+    """A PNG of both axes per controller: the pitch and yaw IAE distributions (box plot and
+    every clean sample, each box labelled with its median and p5-p95 spread) and the
+    pitch against the yaw IAE of every clean sample; False when matplotlib is missing."""
     try:
         import matplotlib
 
@@ -1036,25 +1329,39 @@ def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> b
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     rng = np.random.default_rng(0)
-    for ax, axis in zip(axes, ("pitch", "yaw"), strict=True):
+    clean = {k: [r for r in rows if r["controller"] == k and r["clean"]] for k in camp.kinds}
+    for ax, axis in zip(axes[:2], ("pitch", "yaw"), strict=True):
         data, labels = [], []
         for kind in camp.kinds:
             mine = [r for r in rows if r["controller"] == kind]
-            vals = [math.degrees(r[f"{axis}_iae_rad_s"]) for r in mine if r["clean"]]
+            vals = [math.degrees(r[f"{axis}_iae_rad_s"]) for r in clean[kind]]
             trips = len(mine) - len(vals)
             data.append(vals)
-            labels.append(kind + (f"\n({trips} tripped)" if trips else ""))
-        ax.boxplot(data, whis=(10, 90), showfliers=False)
-        ax.set_xticks(range(1, len(labels) + 1), labels)
+            spread = (f"\nmedian {nearest_rank(vals, 50):.0f}, p5-p95 "
+                      f"{nearest_rank(vals, 5):.0f}-{nearest_rank(vals, 95):.0f}"
+                      if vals else "")
+            labels.append(kind + spread + (f"\n({trips} tripped)" if trips else ""))
+        ax.boxplot(data, whis=(5, 95), showfliers=False)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
         for i, vals in enumerate(data, start=1):
             ax.plot(i + 0.08 * rng.standard_normal(len(vals)), vals, ".", alpha=0.35, ms=4)
         ax.set_title(f"{axis} IAE over {camp.samples} perturbed plants")
         ax.set_ylabel("IAE (deg s)")
         ax.grid(True, axis="y", alpha=0.3)
+    ax = axes[2]
+    for kind in camp.kinds:
+        px = [math.degrees(r["pitch_iae_rad_s"]) for r in clean[kind]]
+        yy = [math.degrees(r["yaw_iae_rad_s"]) for r in clean[kind]]
+        ax.plot(px, yy, ".", alpha=0.5, ms=5, label=kind)
+    ax.set_xlabel("pitch IAE (deg s)")
+    ax.set_ylabel("yaw IAE (deg s)")
+    ax.set_title("both axes, every clean sample")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
     fig.suptitle(f"{camp.profile_name} profile, {camp.duration_s:g} s; box: median, "
-                 "quartiles, whiskers p10-p90", fontsize=9)
+                 "quartiles, whiskers p5-p95", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

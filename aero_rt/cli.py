@@ -3,7 +3,8 @@
 Each subcommand lives in :mod:`aero_rt.commands` as a module with ``HELP`` (one line),
 ``add_arguments(parser)`` and ``run(args) -> int``; modules import their heavy
 dependencies inside ``run`` so that ``aero-rt design`` never loads zmq or rerun.
-Errors of the project's families print one line naming the input and what was expected,
+Errors of the project's families, and argparse's own (an option's value refused by its
+``type=``, :mod:`aero_rt.arguments`), print one line naming the input and what was expected,
 exit code 2, no traceback unless ``--debug``.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import typing
 from collections.abc import Sequence
 
 __all__ = ["COMMANDS", "main"]
@@ -48,8 +50,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(families)
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line (``aero-rt run: error: ...``),
+    exit code 2; ``--help`` still prints the usage."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="aero-rt",
         description="DNRC controller service for the Quanser AERO (design, run, view, inject).",
     )
@@ -72,7 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already printed in one line
+        return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
@@ -81,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except _user_errors() as exc:
         if getattr(args, "debug", False):
             raise
-        print(f"aero-rt {args.command}: error: {exc}", file=sys.stderr)
+        print(f"aero-rt {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"aero-rt {args.command}: interrupted", file=sys.stderr)

@@ -227,30 +227,18 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
     Raises
     ------
     aero_rt.errors.RecordError
-        One line, for a file that is missing or whose header is not :data:`EVENT_FIELDS`.
+        One line, for a file that is missing, whose header is not :data:`EVENT_FIELDS` or
+        whose rows are not complete rows of its columns (:mod:`aero_rt.csvfiles`).
     """
+    from aero_rt.csvfiles import read_rows, typed_columns
     from aero_rt.errors import RecordError
 
     p = Path(path)
-    try:
-        lines = p.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise RecordError(f"event log {p}: cannot be read ({exc.strerror})") from None
-    if not lines or lines[0] != HEADER.strip():
+    header, rows = read_rows(p, "event log")
+    if tuple(header) != EVENT_NAMES:
+        shown = ",".join(header)
         raise RecordError(f"event log {p}: expected the header {HEADER.strip()}, got "
-                          f"{(lines[0] if lines else '')!r}")
-    out = []
-    for line in lines[1:]:
-        if not line:
-            continue
-        cells = line.split(",")
-        ev: dict[str, Any] = {}
-        for name, cell in zip(EVENT_NAMES, cells, strict=True):
-            if name in ("seq", "tick"):
-                ev[name] = int(cell)
-            elif name in ("kind", "source"):
-                ev[name] = cell
-            else:
-                ev[name] = float(cell)
-        out.append(ev)
-    return out
+                          f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}")
+    kinds = ["s" if name in ("kind", "source") else dt[0] for name, dt, _, _ in EVENT_FIELDS]
+    cols = typed_columns(rows, EVENT_NAMES, kinds, f"event log {p}")
+    return [dict(zip(EVENT_NAMES, values, strict=True)) for values in zip(*cols, strict=True)]

@@ -440,16 +440,35 @@ def write_sidecar(record: str | Path, info: dict[str, Any]) -> Path:
 
 
 def read_sidecar(record: str | Path) -> dict[str, Any] | None:
-    """The sidecar of ``record``, or None when there is none (e.g. a plain ``aero-rt run``)."""
+    """The sidecar of ``record``, or None when there is none (e.g. a plain ``aero-rt run``).
+
+    Raises
+    ------
+    ExcitationError
+        A sidecar that is not JSON of :data:`EXCITATION_FORMAT`, or whose ``excitation``
+        or ``driver`` is not of the form :func:`write_sidecar` writes.
+    """
     path = sidecar_path(record)
     if not path.is_file():
         return None
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ExcitationError(f"{path}: not a readable excitation sidecar ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:
+        reason = " ".join(str(exc).split())[:80] or type(exc).__name__
+        raise ExcitationError(f"{path}: not a readable excitation sidecar ({reason})") from None
     if not isinstance(data, dict) or data.get("format") != EXCITATION_FORMAT:
         raise ExcitationError(f"{path}: expected format {EXCITATION_FORMAT!r}")
+    ex = data.get("excitation")
+    amp = ex.get("amplitude_v") if isinstance(ex, dict) else None
+    if ex is not None and not (
+            isinstance(ex, dict) and isinstance(ex.get("kind"), str)
+            and isinstance(ex.get("seed"), int) and isinstance(amp, list) and len(amp) == 2
+            and all(isinstance(a, int | float) and not isinstance(a, bool) for a in amp)):
+        raise ExcitationError(f"{path}: 'excitation': expected null or a table with kind (a "
+                              "string), seed (an integer) and amplitude_v (two numbers), got "
+                              f"{str(ex)[:40]!r}")
+    if not isinstance(data.get("driver", ""), str | None):
+        raise ExcitationError(f"{path}: 'driver': expected a driver URL (a string)")
     return data
 
 

@@ -86,7 +86,6 @@ residual RMS in counts.
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -97,6 +96,7 @@ from typing import Any
 import numpy as np
 
 from aero_rt.errors import AeroRtError
+from aero_rt.model.config import MAX_COUNTS_PER_REV, MAX_RUN_S, MIN_COUNTS_PER_REV
 from aero_rt.model.plant import PlantParams, derivatives
 
 __all__ = [
@@ -199,7 +199,7 @@ def _detect_counts(x: np.ndarray) -> int | None:
         return None
     q = float(np.min(d))
     cpr = round(2.0 * math.pi / q)
-    if cpr < 64 or cpr > 1 << 24:
+    if not MIN_COUNTS_PER_REV <= cpr <= MAX_COUNTS_PER_REV:
         return None
     qq = 2.0 * math.pi / cpr
     if np.max(np.abs(x / qq - np.round(x / qq))) < 1e-3:
@@ -246,21 +246,19 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     IdentError
         one line naming what is missing: the file, a column, usable data (too short),
         excitation, or unsaturated voltages.
+    aero_rt.errors.RecordError
+        a file that is not UTF-8 CSV (:func:`aero_rt.csvfiles.read_rows`).
     """
+    from aero_rt.csvfiles import read_rows
     from aero_rt.excitation import read_sidecar
 
     p = Path(path)
     where = f"record {p}"
-    try:
-        with open(p, encoding="utf-8", newline="") as f:
-            reader = csv.reader(f)
-            header = [h.strip() for h in next(reader, [])]
-            rows = [r for r in reader if r]
-    except FileNotFoundError:
+    if not p.exists():
         raise IdentError(f"{where}: not found; expected a CSV record from `aero-rt run "
-                         "--record` or `aero-rt identify --fly`") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IdentError(f"{where}: cannot be read ({exc})") from None
+                         "--record` or `aero-rt identify --fly`")
+    header, rows = read_rows(p, "record")
+    header = [h.strip() for h in header]
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         raise IdentError(f"{where}: missing column(s) {', '.join(missing)}; expected a tick "
@@ -276,6 +274,12 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     def c(name: str) -> np.ndarray:
         return data[:, col[name]]
 
+    for name, top in (("t_s", 2.0 * MAX_RUN_S), ("tick", 2.0**53)):
+        x = c(name) if name in col else np.zeros(1)
+        bad = np.flatnonzero(~((x >= 0.0) & (x <= top)))  # nan too
+        if bad.size:
+            raise IdentError(f"{where}: line {bad[0] + 2}, column {name}: expected a number "
+                             f"from 0 to {top:g} in every row, got {float(x[bad[0]])!r}")
     period = float(cfg.period_s)
     t = c("t_s")
     tick = c("tick").astype(np.int64) if "tick" in col else np.round(t / period).astype(np.int64)

@@ -37,9 +37,10 @@ Recovery time
     would count the tracking of the next step. Nothing after that window is read from the
     twin, so a twin need fly only that far (:func:`twin_ticks`, the later of the two axes).
 
-The run's figures are the largest over its levels; levels hit by a disturbance are left
-out of the overshoot and settling figures (the recovery time covers them) but not of the
-error at the level's end. Radians and seconds inside; degrees only in
+Quantiles over runs (a campaign's median, p90, p95) are by nearest rank
+(:func:`nearest_rank`). The run's figures are the largest over its levels; levels hit by
+a disturbance are left out of the overshoot and settling figures (the recovery time covers
+them) but not of the error at the level's end. Radians and seconds inside; degrees only in
 :func:`format_summary`, :func:`format_table` and :func:`format_levels`.
 
 This module imports numpy only.
@@ -67,6 +68,7 @@ __all__ = [
     "format_summary",
     "format_table",
     "levels",
+    "nearest_rank",
     "overshoot_pct",
     "recovery_end",
     "recovery_time",
@@ -132,6 +134,25 @@ class AxisMetrics:
     def as_dict(self) -> dict[str, object]:
         """A plain dict (JSON-friendly)."""
         return asdict(self)
+
+
+def nearest_rank(values: Sequence[float], pct: float) -> float:
+    """The ``pct`` percentile by nearest rank: the ``ceil(pct/100 n)``-th smallest value,
+    always an observed one (numpy's ``percentile(..., method="inverted_cdf")``; ``inf``
+    sorts last; ``nan`` when there is no value).
+
+    Raises
+    ------
+    ValueError
+        For ``pct`` outside ``[0, 100]``.
+    """
+    if not 0.0 <= pct <= 100.0:
+        raise ValueError(f"nearest_rank: pct {pct!r}: expected 0 to 100")
+    xs = sorted(float(v) for v in values)
+    if not xs:
+        return math.nan
+    k = max(1, math.ceil(pct / 100.0 * len(xs) - 1e-9))
+    return xs[k - 1]
 
 
 def step_changes(r: np.ndarray) -> np.ndarray:

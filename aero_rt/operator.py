@@ -10,7 +10,8 @@ whatever composed it (clamped ticks are counted).
 ``resume`` freeze and continue the profile's clock (the controller keeps flying: the
 reference holds); ``disturb`` injects into a simulated device now; ``reference`` ``set``
 fixes a channel (deg), ``step`` adds to it, and a request that would take the pitch
-reference to the soft limit, now or at any time of the profile, is refused. A request that
+reference within :data:`~aero_rt.model.config.REFERENCE_MARGIN_DEG` of the soft limit (the
+room for the overshoot), now or at any time of the profile, is refused. A request that
 cannot be served gets ``{"ok": False, "error": ...}``; serving never raises.
 """
 
@@ -20,6 +21,7 @@ import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from aero_rt.model.config import REFERENCE_MARGIN_DEG
 from drivers.base import Disturbance
 
 __all__ = ["Operator", "Profile", "Reference"]
@@ -97,7 +99,7 @@ class Reference:
         mode = cmd.get("mode")
         if mode not in ("set", "step"):
             return {"ok": False, "error": f"reference: mode {mode!r}: expected set or step"}
-        lim = self.limit
+        lim = self.limit - math.radians(REFERENCE_MARGIN_DEG)  # room for the overshoot
         fixed, offset = list(self.fixed), list(self.offset)
         for ch, key in ((0, "theta_deg"), (1, "psi_deg")):
             v = cmd.get(key)
@@ -116,15 +118,16 @@ class Reference:
         if abs(theta_now) >= lim:
             return {"ok": False,
                     "error": f"reference: pitch {math.degrees(theta_now):.1f} deg: expected "
-                             f"within +-{math.degrees(lim):.1f} deg (the pitch soft limit)"}
+                             f"within +-{math.degrees(lim):.1f} deg (the pitch soft limit less "
+                             f"{REFERENCE_MARGIN_DEG:g} deg for the overshoot)"}
         reach = self.reach(fixed, offset)
         if reach >= lim:
             return {"ok": False,
                     "error": f"reference: the profile plus an offset of "
                              f"{math.degrees(offset[0]):+.1f} deg reaches "
                              f"{math.degrees(reach):.1f} deg: expected within "
-                             f"+-{math.degrees(lim):.1f} deg (the pitch soft limit) at every "
-                             f"time"}
+                             f"+-{math.degrees(lim):.1f} deg (the pitch soft limit less "
+                             f"{REFERENCE_MARGIN_DEG:g} deg for the overshoot) at every time"}
         self.fixed, self.offset = fixed, offset
         th, ps = self.compose(t_s)
         return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}

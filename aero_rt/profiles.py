@@ -51,10 +51,12 @@ __all__ = [
     "PiecewiseProfile",
     "ProfileError",
     "SineProfile",
+    "check_reach",
     "make_profile",
     "paper_profile",
     "parse_disturbance",
     "parse_disturbances",
+    "reference_limit_deg",
     "steps_profile",
 ]
 
@@ -70,6 +72,31 @@ MAX_PSI_REF_DEG = 3600.0
 #: the +25 deg pitch level, a firm nose-down push of -3 N m for 0.5 s that takes the pitch
 #: across 0, so that I_s switches as in the paper's Figure 11
 DEFAULT_DISTURBANCE = "17,pitch_torque,-3,0.5"
+
+
+def reference_limit_deg(soft_limit_deg: float) -> float:
+    """The largest |pitch reference| a run takes, deg: the soft limit less
+    :data:`~aero_rt.model.config.REFERENCE_MARGIN_DEG` (room for the overshoot)."""
+    from aero_rt.model.config import REFERENCE_MARGIN_DEG
+
+    return soft_limit_deg - REFERENCE_MARGIN_DEG
+
+
+def check_reach(profile: object, soft_limit_deg: float, what: str) -> None:
+    """Refuse a profile whose pitch reference reaches :func:`reference_limit_deg`.
+
+    Raises
+    ------
+    ProfileError
+        ``"{what}: pitch reference reaches 59.0 deg; expected within +-56 deg ..."``.
+    """
+    top = math.degrees(float(getattr(profile, "max_abs_theta", 0.0)))
+    lim = reference_limit_deg(soft_limit_deg)
+    if top >= lim:
+        raise ProfileError(
+            f"{what}: pitch reference reaches {top:.1f} deg; expected within +-{lim:g} deg "
+            f"(safety.pitch_soft_limit_deg {soft_limit_deg:g} less "
+            f"{soft_limit_deg - lim:g} deg for the overshoot)")
 
 
 class ProfileError(AeroRtError):

@@ -33,8 +33,6 @@ not stop the run (the tick record is the one the safety rules need).
 from __future__ import annotations
 
 import contextlib
-import csv
-import math
 import os
 import threading
 from pathlib import Path
@@ -43,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from aero_rt.csvfiles import read_rows, typed_columns
 from aero_rt.errors import RecordError
 from aero_rt.events import HEADER as EVENTS_HEADER
 from aero_rt.events import events_path
@@ -267,26 +266,28 @@ class CsvRecorder:
 def read_record(path: str | Path) -> np.ndarray:
     """Read a CSV record back into a :data:`~aero_rt.record.RECORD_DTYPE` array.
 
-    Refuses, with one line, a file whose header is not :data:`FIELD_NAMES`.
+    Refuses, with one line (:class:`RecordError`), a file whose header is not
+    :data:`FIELD_NAMES` or whose rows are not complete rows of numbers
+    (:func:`aero_rt.csvfiles.typed_columns`).
     """
     p = Path(path)
-    try:
-        with open(p, encoding="utf-8", newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            if header is None or tuple(header) != FIELD_NAMES:
-                raise RecordError(
-                    f"record {p}: expected the header {','.join(FIELD_NAMES)}, got "
-                    f"{','.join(header or [])!r}"
-                )
-            rows = [tuple(r) for r in reader if r]
-    except OSError as exc:
-        raise RecordError(f"record {p}: cannot be read ({exc.strerror})") from None
+    header, rows = read_rows(p, "record")
+    if tuple(header) != FIELD_NAMES:
+        shown = ",".join(header)
+        raise RecordError(
+            f"record {p}: expected the header {','.join(FIELD_NAMES)}, got "
+            f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
+        )
+    kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in FIELD_NAMES]
+    cols = typed_columns(rows, FIELD_NAMES, kinds, f"record {p}")
     out = np.zeros(len(rows), dtype=RECORD_DTYPE)
-    for j, name in enumerate(FIELD_NAMES):
-        col = [r[j] for r in rows]
-        if RECORD_DTYPE[name].kind in "iu":
-            out[name] = [int(v) for v in col]
-        else:
-            out[name] = [float(v) if v.lower() != "nan" else math.nan for v in col]
+    for name, col in zip(FIELD_NAMES, cols, strict=True):
+        dt = RECORD_DTYPE[name]
+        if dt.kind in "iu":
+            info = np.iinfo(dt)
+            bad = next((v for v in col if not info.min <= v <= info.max), None)  # type: ignore[operator]
+            if bad is not None:
+                raise RecordError(f"record {p}: column {name}: expected an integer from "
+                                  f"{info.min} to {info.max}, got {bad}")
+        out[name] = col
     return out

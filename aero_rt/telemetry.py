@@ -44,6 +44,7 @@ import numpy as np
 import zmq
 
 from aero_rt.errors import AeroRtError
+from aero_rt.model.config import MAX_RUN_S
 from aero_rt.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
 
 __all__ = [
@@ -163,7 +164,29 @@ def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[st
     missing = [name for name in FIELD_NAMES if name not in payload]
     if missing:
         raise StreamError(f"stream message: missing record field(s) {', '.join(missing)}")
+    for name in FIELD_NAMES:
+        v = payload[name]
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise StreamError(f"stream message: field {name}: expected a number, got "
+                              f"{str(v)[:20]!r}")
+    _check_clock("stream message", payload)
     return payload
+
+
+#: Latest ``t_s`` and ``tick`` a message may carry (a run is at most a day; the viewer's
+#: time axis is in int64 nanoseconds).
+_MAX_T_S = 2 * MAX_RUN_S
+_MAX_TICK = 2**53
+
+
+def _check_clock(what: str, payload: Mapping[str, Any]) -> None:
+    """``t_s`` a finite time from 0 to :data:`_MAX_T_S`, ``tick`` an integer from 0."""
+    t, tick = payload["t_s"], payload["tick"]
+    if isinstance(t, bool) or not isinstance(t, int | float) or not 0.0 <= t <= _MAX_T_S:
+        raise StreamError(f"{what}: t_s: expected a time from 0 to {_MAX_T_S:g} s, got "
+                          f"{str(t)[:20]!r}")
+    if isinstance(tick, bool) or not isinstance(tick, int) or not 0 <= tick <= _MAX_TICK:
+        raise StreamError(f"{what}: tick: expected an integer from 0, got {str(tick)[:20]!r}")
 
 
 def _decode_event(data: bytes) -> dict[str, Any]:
@@ -178,6 +201,7 @@ def _decode_event(data: bytes) -> dict[str, Any]:
     missing = [name for name in EVENT_NAMES if name not in payload]
     if missing or "event" not in payload:
         raise StreamError(f"event message: missing field(s) {', '.join(missing or ['event'])}")
+    _check_clock("event message", payload)
     return payload
 
 

@@ -222,7 +222,11 @@ def make_recording(
     if not sinks:
         raise ViewerError("no sink; expected --save FILE.rrd, --serve [PORT] or a viewer")
     rec = rr.RecordingStream(application_id)
-    rec.set_sinks(*sinks, default_blueprint=default_blueprint(period_s))
+    try:
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint(period_s))
+    except RuntimeError as exc:  # Rerun's own refusal: a file it cannot create, a bad limit
+        what = f"--save {save}" if save is not None else f"--serve {serve_port}"
+        raise ViewerError(f"{what}: {' '.join(str(exc).split())}") from None
     return rec
 
 

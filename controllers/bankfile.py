@@ -617,6 +617,9 @@ def load_bank(path: str | Path, expected_period_s: float | None = None) -> BankD
         raise _fail(str(p), f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
         raise _fail(str(p), "JSON nested too deeply for a bank file") from None
+    except ValueError as exc:  # an integer of more than sys.get_int_max_str_digits() digits
+        raise _fail(str(p), f"a number with too many digits for a bank file "
+                            f"({' '.join(str(exc).split())[:70]})") from None
     return _check(data, str(p), expected_period_s)
 
 

@@ -34,13 +34,13 @@ URL options (both schemes): ``timeout_ms`` (default a quarter of the loop period
 8: four ticks of two transactions at any rate, one tick inside the loop's stale-timestamp
 watchdog of five, so the driver's more specific reason is the one reported),
 ``pitch_cpr`` / ``yaw_cpr`` (counts per revolution, default 2048 / 4096, the AERO first
-generation), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
-``theta0_deg`` (pitch the rig rests at when opened; default ``[rig] rest_pitch_deg`` of the
-config, -60), ``hello`` (1/0: ask the bridge's version on open), ``open_timeout_ms`` (how
-long ``open()`` keeps asking a bridge that does not answer yet, default 2500: an Arduino
-resets when its port opens). Serial only: ``baud``
-(default 1000000; a pseudo-terminal ignores it). HID only: ``serial`` (the USB serial
-number when several bridges are plugged in).
+generation; 64 to 2^24), ``pitch_sign`` / ``yaw_sign`` (1 or -1),
+``theta0_deg`` (pitch the rig rests at when opened, -90 to 90; default ``[rig]
+rest_pitch_deg`` of the config, -60), ``hello`` (1/0: ask the bridge's version on open),
+``open_timeout_ms`` (how long ``open()`` keeps asking a bridge that does not answer yet,
+default 2500: an Arduino resets when its port opens). Serial only: ``baud`` (default
+1000000, at most 4000000; a pseudo-terminal ignores it). HID only: ``serial`` (the USB
+serial number when several bridges are plugged in).
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
+from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV
 from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
 from drivers.bridge import (
     HELLO,
@@ -102,6 +103,12 @@ MAX_WIRE_OUTAGE_S = MAX_WATCHDOG_S
 REPLY_BUDGET_PERIODS = 0.25
 #: Default wire outage tolerated, in ticks of two transactions (``max_bad`` = 8)
 OUTAGE_TICKS = 4
+
+#: Fastest ``baud`` accepted, bit/s (the bridge's default is 1 000 000).
+MAX_BAUD = 4_000_000
+#: ``theta0_deg`` (the rest pitch, the encoder preset) within +-this, deg (as ``[rig]
+#: rest_pitch_deg``).
+_MAX_REST_DEG = 90.0
 
 log = logging.getLogger(__name__)
 
@@ -766,11 +773,14 @@ class Qflex2Driver(AeroDriver):
             "voltage_limit": float(vlim),
             "timeout_s": opts.number("timeout_ms", timeout_ms, gt=0.0, le=timeout_ms) * 1e-3,
             "max_bad": opts.integer("max_bad", 2 * OUTAGE_TICKS, lo=1, hi=max_bad_hi),
-            "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=1),
-            "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=1),
+            "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=MIN_COUNTS_PER_REV,
+                                      hi=MAX_COUNTS_PER_REV),
+            "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=MIN_COUNTS_PER_REV,
+                                    hi=MAX_COUNTS_PER_REV),
             "pitch_sign": opts.sign("pitch_sign"),
             "yaw_sign": opts.sign("yaw_sign"),
-            "theta0": math.radians(opts.number("theta0_deg", theta0_deg)),
+            "theta0": math.radians(opts.number("theta0_deg", theta0_deg, ge=-_MAX_REST_DEG,
+                                               le=_MAX_REST_DEG)),
             "hello": opts.flag("hello", True),
             "open_timeout_s": opts.number("open_timeout_ms", 2500.0, gt=0.0, le=60000.0) * 1e-3,
             "url": parsed.raw,
@@ -793,7 +803,7 @@ class Qflex2SerialDriver(Qflex2Driver):
                 f"driver URL {parsed.raw!r}: expected a serial port, e.g. "
                 "qflex2-serial:///dev/ttyACM0"
             )
-        baud = opts.integer("baud", 1_000_000, lo=1)
+        baud = opts.integer("baud", 1_000_000, lo=1, hi=MAX_BAUD)
         return cls(SerialTransport(parsed.target, baud, write_timeout_s=kw["timeout_s"]), **kw)
 
 

@@ -34,8 +34,8 @@ class URLOptions:
                            f"got {got!r}")
 
     def number(self, key: str, default: float, gt: float | None = None,
-               le: float | None = None) -> float:
-        """A finite float (``> gt`` and ``<= le`` when given)."""
+               le: float | None = None, ge: float | None = None) -> float:
+        """A finite float (``> gt``, ``>= ge`` and ``<= le`` when given)."""
         text = self.parsed.options.get(key)
         if text is None:
             return default
@@ -44,8 +44,9 @@ class URLOptions:
         except ValueError:
             v = math.nan
         if not math.isfinite(v) or (gt is not None and not v > gt) or (
-                le is not None and not v <= le):
+                le is not None and not v <= le) or (ge is not None and not v >= ge):
             parts = [f"> {gt:g}"] if gt is not None else []
+            parts += [f">= {ge:g}"] if ge is not None else []
             parts += [f"<= {le:g}"] if le is not None else []
             expected = " ".join(["a number", " and ".join(parts)]).strip()
             raise self._bad(key, expected, text)
@@ -56,10 +57,8 @@ class URLOptions:
         text = self.parsed.options.get(key)
         if text is None:
             return default
-        try:
-            v = int(text)
-        except ValueError:
-            v = lo - 1
+        digits = text.strip().lstrip("+-")
+        v = int(text) if digits.isdigit() and len(digits) <= 30 else lo - 1
         if v < lo or (hi is not None and v > hi):
             expected = f"an integer >= {lo}" + ("" if hi is None else f" and <= {hi}")
             raise self._bad(key, expected, text)

@@ -1,14 +1,16 @@
 """Bad inputs to the CLI: each one is a one-line error naming the input and what was
 expected, exit code 2, never a traceback (exit 1 would read as a trip).
 
-Every case here ended in a traceback and exit 1 before (overflows, a 173 GiB record
+:data:`CASES` ended in a traceback and exit 1 before (overflows, a 173 GiB record
 allocation, decoding errors, recursion in the JSON parser, an infinite poll timeout, a
-full disk at the record's header).
+full disk at the record's header); :data:`ACCEPTED` were flown or written as if they were
+fine; :data:`UNCLEAR` gave an error that did not name the input.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import shutil
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -27,6 +29,48 @@ def _write(path: Path, data: str | bytes) -> Path:
 
 
 RUN = ("run", "--lockstep", "--no-telemetry", "--quiet", "--disturb", "none")
+RUN_HW = ("run", "--no-telemetry", "--quiet", "--disturb", "none")  # a device's URL follows
+NO_HOST = "/proc/aero-rt-none"  # a path no one, not even root, can create
+
+#: a record flown once for the module (``identify --fly``: record, events and sidecar)
+_GOOD: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _good_record(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    d = tmp_path_factory.mktemp("good")
+    rec = d / "fly.csv"
+    assert main(["identify", "--fly", str(rec), "--lockstep", "--duration", "4",
+                 "--quiet"]) == 0
+    _GOOD["record"] = rec
+    yield
+    _GOOD.clear()
+
+
+def _record(d: Path, edit: Callable[[list[str]], list[str]] | None = None,
+            events: str | bytes | None = None, sidecar: str | None = None) -> str:
+    """A copy of the good record in ``d``, its lines edited, its event log and sidecar
+    replaced when given (the copy's own ones otherwise)."""
+    src = _GOOD["record"]
+    dst = d / "rec.csv"
+    lines = src.read_text(encoding="utf-8").splitlines(keepends=True)
+    dst.write_text("".join(edit(lines) if edit else lines), encoding="utf-8")
+    ev = dst.with_name("rec.events.csv")
+    _write(ev, events) if events is not None else shutil.copy(
+        src.with_name("fly.events.csv"), ev)
+    side = dst.with_name("rec.csv.json")
+    _write(side, sidecar) if sidecar is not None else shutil.copy(
+        src.with_name("fly.csv.json"), side)
+    return str(dst)
+
+
+def _cell(lines: list[str], line: int, column: int, value: str) -> list[str]:
+    cells = lines[line].rstrip("\n").split(",")
+    cells[column] = value
+    return [*lines[:line], ",".join(cells) + "\n", *lines[line + 1:]]
+
+
+BIG_LINE = "9" * (20 << 20)  # a 20 MB cell
 
 # (id, argv builder given a tmp dir, the input named in the message, what the message says)
 CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
@@ -35,7 +79,7 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
      "telemetry.sndhwm", "expected an integer >= 1 and <= 100000"),
     ("plant-l-1e200",
      lambda d: [*RUN, "--config", str(_write(d / "c.toml", "[plant]\nl = 1e200\n"))],
-     "plant.l", "expected a number > 0 and <= 1e+06"),
+     "plant.l", "expected a number >= 1e-06 and <= 1000"),
     ("period-1e-9",
      lambda d: [*RUN, "--config", str(_write(
          d / "c.toml", "[loop]\nperiod_s = 1e-9\n[design]\nperiod_s = 1e-9\n"))],
@@ -83,11 +127,136 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
     ("profile-yaw-1e9",
      lambda d: [*RUN, "--profile", str(_write(d / "p.csv", "t_s,theta_deg,psi_deg\n0,0,1e9\n"))],
      "p.csv", "psi_deg"),
+    # export of damaged records (issue 23, item 8)
+    ("export-truncated",
+     lambda d: ["export", "--mat", _record(d, lambda ls: ["".join(ls)[:len("".join(ls)) // 2]])],
+     "rec.csv: line", "expected 20 values"),
+    ("export-short-row", lambda d: ["export", "--mat", _record(d, lambda ls: [
+        *ls[:5], "0,1,2,3,4\n", *ls[5:]])], "rec.csv: line 6", "expected 20 values, got 5"),
+    ("export-binary", lambda d: ["export", "--mat", str(_write(d / "r.csv", BINARY))],
+     "r.csv", "not UTF-8 text"),
+    ("export-text-in-float", lambda d: ["export", "--mat", _record(
+        d, lambda ls: _cell(ls, 3, 2, "ten"))], "rec.csv: line 4, column theta",
+     "expected a number, got 'ten'"),
+    ("export-nan-in-integer", lambda d: ["export", "--mat", _record(
+        d, lambda ls: _cell(ls, 3, 1, "nan"))], "rec.csv: line 4, column tick",
+     "expected an integer, got 'nan'"),
+    ("export-int32-overflow", lambda d: ["export", "--mat", _record(
+        d, lambda ls: _cell(ls, 3, 8, str(2**40)))], "rec.csv: column i_s",
+     "expected an integer from -2147483648 to 2147483647"),
+    ("export-20MB-line", lambda d: ["export", "--mat", _record(
+        d, lambda ls: _cell(ls, 3, 2, BIG_LINE))], "rec.csv: line 4", "field larger than"),
+    ("export-binary-events", lambda d: ["export", "--mat", _record(d, events=BINARY)],
+     "event log", "not UTF-8 text"),
+    ("export-out-unwritable", lambda d: ["export", "--mat", _record(d), "--out",
+                                         f"{NO_HOST}/r.mat"], "--out", "cannot be written"),
+    # identify of damaged inputs
+    ("identify-sidecar-excitation-string", lambda d: ["identify", _record(
+        d, sidecar='{"format": "aero-rt-excitation", "excitation": "prbs"}')],
+     "rec.csv.json", "excitation"),
+    ("identify-20MB-line", lambda d: ["identify", _record(
+        d, lambda ls: _cell(ls, 3, 2, BIG_LINE))], "rec.csv: line 4", "field larger than"),
+    # a bank file with a number of 100 000 digits
+    ("bank-100000-digits", lambda d: [*RUN, "--bank", str(_write(
+        d / "b.json", '{"format": ' + "9" * 100000 + "}"))], "b.json", "digits"),
+    # durations beyond a day: a 6.7 TiB record allocation
+    ("report-duration-1e9", lambda d: ["report", "--duration", "1e9"], "--duration",
+     "expected a number of seconds > 0 and <= 86400"),
+    ("campaign-duration-1e9", lambda d: ["campaign", "--duration", "1e9", "--samples", "1",
+                                         "--out", str(d / "c")], "--duration", "<= 86400"),
+    ("identify-fly-duration-1e9", lambda d: ["identify", "--fly", str(d / "f.csv"),
+                                             "--lockstep", "--duration", "1e9"],
+     "--duration", "expected a number of seconds > 0 and <= 86400"),
+    # outputs that cannot be written, found before the work
+    ("campaign-out-proc", lambda d: ["campaign", "--samples", "1", "--duration", "1", "--out",
+                                     f"{NO_HOST}/x"], "--out", "cannot be written"),
+    ("bench-json-proc", lambda d: ["bench", "--duration", "0.1", "--json",
+                                   f"{NO_HOST}/y.json"], "--json", "cannot be written"),
+    ("view-save-proc", lambda d: ["view", "--no-spawn", "--save", f"{NO_HOST}.rrd",
+                                  "--duration", "0.1"], "--save", "cannot be written"),
+    ("view-save-directory", lambda d: ["view", "--no-spawn", "--save", str(d), "--duration",
+                                       "0.1"], "--save", "it is a directory"),
+    ("view-batch-1e9", lambda d: ["view", "--no-spawn", "--save", str(d / "v.rrd"),
+                                  "--batch", "1e9"], "--batch", "expected a number of seconds"),
+    ("view-memory-limit-abc-serve", lambda d: ["view", "--no-spawn", "--duration", "0.5",
+                                               "--memory-limit", "abc", "--serve"],
+     "--memory-limit", "expected a size > 0 with a unit"),
+    # qflex2 URL options out of range
+    ("qflex2-theta0-1e30", lambda d: [*RUN_HW, "--driver",
+                                      "qflex2-serial:///dev/null?theta0_deg=1e30"],
+     "theta0_deg", "expected a number >= -90 and <= 90"),
+    ("qflex2-pitch-cpr-1e20", lambda d: [*RUN_HW, "--driver",
+                                         "qflex2-serial:///dev/null?pitch_cpr=" + "1" + "0" * 20],
+     "pitch_cpr", "expected an integer >= 64 and <= 16777216"),
+    ("qflex2-baud-1e11", lambda d: [*RUN_HW, "--driver",
+                                    "qflex2-serial:///dev/null?baud=100000000000"],
+     "baud", "expected an integer >= 1 and <= 4000000"),
+]
+
+#: inputs flown or written as if they were fine (issue 23, item 9)
+ACCEPTED: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
+    *[(f"sim-{key}-1e300", lambda d, key=key: [*RUN, "--duration", "0.1", "--driver",
+                                                f"sim://?{key}=1e300"], key, expected)
+      for key, expected in (("scale_m", "<= 1000"), ("scale_Kpp", "<= 1000"),
+                            ("scale_g", "<= 1000"), ("lag_s", "<= 1"))],
+    ("sim-noise-1e307", lambda d: [*RUN, "--duration", "0.1", "--driver",
+                                   "sim://?noise_deg=1e307"], "noise_deg", "<= 10"),
+    ("qflex2-yaw-cpr-1", lambda d: [*RUN_HW, "--driver", "qflex2-serial:///dev/null?yaw_cpr=1"],
+     "yaw_cpr", "expected an integer >= 64"),
+    ("plant-Kpp-1e-300",
+     lambda d: [*RUN, "--config", str(_write(d / "c.toml", "[plant]\nKpp = 1e-300\n"))],
+     "plant.Kpp", "expected a number >= 1e-06 and <= 1000"),
+    ("spin-5000us-at-1kHz",
+     lambda d: [*RUN, "--rate-hz", "1000", "--config", str(_write(
+         d / "c.toml", "[loop]\nspin_us = 5000\n"))], "loop.spin_us",
+     "expected at most 500 us at a period of 0.001 s"),
+    ("identify-known-Jp-1e300", lambda d: ["identify", _record(d), "--known", "Jp=1e300"],
+     "--known", "expected a number >= 1e-06 and <= 1000"),
+    ("identify-fly-lockstep-realtime", lambda d: [
+        "identify", "--fly", str(d / "f.csv"), "--lockstep", "--duration", "1", "--driver",
+        "sim://?realtime=1"], "--lockstep", "realtime=1"),
+    ("report-seed-minus-1", lambda d: ["report", "--seed", "-1"], "--seed",
+     "expected an integer >= 0"),
+    ("report-profile-59deg", lambda d: ["report", "--profile", str(_write(
+        d / "p.csv", "t_s,theta_deg,psi_deg\n0,0,0\n5,59,0\n"))], "p.csv",
+     "expected within"),
+    ("campaign-workers-100000", lambda d: ["campaign", "--workers", "100000", "--samples", "1",
+                                           "--out", str(d / "c")], "--workers", "expected"),
+    ("view-memory-limit-abc-save", lambda d: ["view", "--no-spawn", "--save", str(d / "v.rrd"),
+                                              "--memory-limit", "abc", "--duration", "0.5"], "--memory-limit",
+     "expected a size"),
+    ("view-memory-limit-negative-save", lambda d: ["view", "--no-spawn", "--save",
+                                                   str(d / "v.rrd"), "--memory-limit=-1", "--duration", "0.5"],
+     "--memory-limit", "expected a size"),
+    ("bench-hogs-1000000", lambda d: ["bench", "--hogs", "1000000"], "--hogs",
+     "expected an integer >= 1 and <="),
+]
+
+#: errors that did not name their input, or came after RuntimeWarning lines (item 10)
+UNCLEAR: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
+    ("weights-1e300", lambda d: ["design", "--out", str(d / "b.json"), "--config", str(_write(
+        d / "c.toml", "[design.weights.pitch]\nnum = [1e300, 1.0]\nden = [1.0, 0.0]\n"))],
+     "design.weights.pitch.num", "expected"),
+    ("lqri-q-1e300", lambda d: ["design", "--out", str(d / "b.json"), "--config", str(_write(
+        d / "c.toml", "[design]\nmethod = 'lqri'\n[design.lqri]\nq = [1e300, 1, 1, 1, 1, 1]\n"
+    ))], "design.lqri.q", "expected"),
+    ("identify-all-nan", lambda d: ["identify", _record(d, lambda ls: [ls[0], *[
+        ",".join(["nan"] * 20) + "\n" for _ in ls[1:]]])], "rec.csv", "expected"),
+    ("plant-l-1e6",
+     lambda d: [*RUN, "--config", str(_write(d / "c.toml", "[plant]\nl = 1e6\n"))],
+     "plant.l", "expected a number >= 1e-06 and <= 1000"),
+    ("identify-counts-per-rev-1", lambda d: ["identify", _record(d), "--counts-per-rev", "1,1"],
+     "--counts-per-rev", "expected"),
+    ("identify-voltage-step-1e300", lambda d: ["identify", _record(d), "--voltage-step",
+                                               "1e300"], "--voltage-step", "expected"),
 ]
 
 
-@pytest.mark.parametrize(("argv", "name", "expected"), [c[1:] for c in CASES],
-                         ids=[c[0] for c in CASES])
+ALL = CASES + ACCEPTED + UNCLEAR
+
+
+@pytest.mark.parametrize(("argv", "name", "expected"), [c[1:] for c in ALL],
+                         ids=[c[0] for c in ALL])
 def test_bad_input_is_one_line_naming_it_and_exit_2(
     argv: Callable[[Path], list[str]], name: str, expected: str, tmp_path: Path,
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
@@ -101,4 +270,4 @@ def test_bad_input_is_one_line_naming_it_and_exit_2(
     assert len(lines) == 1, err
     assert lines[0].startswith(f"aero-rt {args[0]}: error: "), err
     assert name in lines[0] and expected in lines[0], err
-    assert "Traceback" not in err
+    assert "Traceback" not in err and "Warning" not in err

@@ -121,7 +121,7 @@ def test_bad_options_are_one_line_errors(env: dict[str, str]) -> None:
     for args, msg in (
         (["--loads", "idle,storm"], "--loads 'idle,storm': expected"),
         (["--policies", "rr"], "--policies 'rr': expected a comma-separated list"),
-        (["--duration", "0"], "--duration 0.0: expected seconds > 0"),
+        (["--duration", "0"], "argument --duration: expected a number of seconds > 0"),
     ):
         out = subprocess.run([sys.executable, "-m", "aero_rt", "bench", *args],
                              capture_output=True, text=True, env=env, timeout=60)

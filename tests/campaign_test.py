@@ -209,6 +209,18 @@ def test_contact_and_max_pitch_count_after_lift_off_only() -> None:
     assert tripped["contact"] and not tripped["bounded"]
 
 
+def test_run_figures_hold_the_worst_level_overshoot_and_settling() -> None:
+    """A synthetic pitch step from -25 to -20 deg at 5 s: 1 deg past the new level (20 % of
+    the 5 deg step), back inside the 2 % band (0.1 deg) from 6.0 s on: 1.0 s settling."""
+    theta = _tracking()
+    theta[250:275] = -19.0  # 0.5 s, 1 deg beyond -20
+    theta[275:300] = -20.2  # outside the 0.1 deg band until 6.0 s
+    f = cp.run_figures(_records(theta), None, CFG, 10.0, clean=True, fault=0)
+    assert f["pitch_overshoot_pct"] == pytest.approx(20.0)
+    assert f["pitch_settling_s"] == pytest.approx(1.0)
+    assert math.isnan(f["yaw_overshoot_pct"]) and math.isnan(f["yaw_settling_s"])  # no step
+
+
 def test_bounded_is_5_deg_pitch_and_10_deg_yaw_at_level_ends() -> None:
     def bounded(rec: np.ndarray) -> bool:
         return bool(cp.run_figures(rec, None, CFG, 10.0, clean=True, fault=0)["bounded"])
@@ -233,15 +245,30 @@ def test_bounded_is_5_deg_pitch_and_10_deg_yaw_at_level_ends() -> None:
     assert not f["bounded"] and math.degrees(f["yaw_end_error_rad"]) == pytest.approx(11.0)
 
 
+ROW: dict[str, Any] = {
+    "clean": True, "bounded": True, "contact": False, "pitch_iae_rad_s": 1.0,
+    "yaw_iae_rad_s": 2.0, "pitch_recovery_s": 1.0, "yaw_recovery_s": math.nan,
+    "pitch_end_error_rad": 0.01, "yaw_end_error_rad": 0.02, "pitch_overshoot_pct": 5.0,
+    "yaw_overshoot_pct": math.nan, "pitch_settling_s": 2.0, "yaw_settling_s": math.nan,
+    "max_abs_pitch_rad": 0.5, "nu_gap": 0.1, "nu_gap_b": 0.3, "covered": True,
+    "factors": {"m": 1.0}}
+
+
 def test_summary_counts_a_tripped_run_as_worst() -> None:
-    row = {"clean": True, "bounded": True, "contact": False, "pitch_iae_rad_s": 1.0,
-           "yaw_iae_rad_s": 2.0, "pitch_recovery_s": 1.0, "yaw_recovery_s": math.nan,
-           "max_abs_pitch_rad": 0.5, "factors": {"m": 1.0}}
+    row = ROW
     trip = {**row, "clean": False, "bounded": False, "contact": True, "pitch_iae_rad_s": 0.1}
     s = cp.summarize_kind([row, row, trip])
     assert s["clean_pct"] == pytest.approx(200 / 3) and s["contact_pct"] == pytest.approx(100 / 3)
-    assert s["pitch_iae_rad_s"] == {"median": 1.0, "p90": math.inf, "max": math.inf}
+    assert s["pitch_iae_rad_s"] == {"median": 1.0, "p90": math.inf, "p95": math.inf,
+                                    "max": math.inf}
     assert s["pitch_recovery_s"] == {"median": 1.0, "p90": math.inf}
+    assert s["pitch_overshoot_pct"] == {"median": 5.0, "p90": math.inf, "p95": math.inf,
+                                        "max": math.inf}
+    assert s["yaw_overshoot_pct"]["max"] == math.inf  # no yaw step, but the trip ranks
+    assert s["nu_gap"] == {"median": 0.1, "p90": 0.1, "p95": 0.1, "max": 0.1, "b_min": 0.3,
+                           "covered_pct": 100.0}
+    baseline = {**row, "nu_gap": math.nan, "nu_gap_b": math.nan, "covered": None}
+    assert cp.summarize_kind([baseline])["nu_gap"] is None  # no certificate to measure
     quiet = cp.summarize_kind([row, row, trip], disturbed=False)  # no push: no recovery
     assert math.isnan(quiet["pitch_recovery_s"]["median"])
     assert math.isnan(quiet["pitch_recovery_s"]["p90"])
@@ -302,7 +329,8 @@ def test_every_available_kind_flies_a_campaign(kind: str, tmp_path: Path,
     assert main(["campaign", "--samples", "1", "--duration", "6", "--controllers", kind,
                  "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 0
     table = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(f"| {kind} |")]
-    assert len(table) == 1 and table[0].split(" | ")[1] == "1"
+    assert len(table) == 2 and table[0].split(" | ")[1] == "1"  # tracking, then transients
+    assert ("a baseline: no certificate" in table[1]) == (kind != "dnrc")
     assert (tmp_path / "banks" / f"{kind}.json").is_file()
 
 
@@ -369,7 +397,10 @@ def test_a_csv_row_replayed_with_aero_rt_run_gives_its_metrics(kind: str, serial
     # the record CSV keeps 10 significant digits (about 1e-10 rad on an angle): equal to
     # that precision (0.1 % more mass moves the IAE by 0.01 deg s or more)
     for column, key, k in cp.CSV_FIGURES:
-        assert float(row[column]) == pytest.approx(f[key] * k, rel=1e-8, abs=1e-6), column
+        if key in cp.PLANT_FIGURES:  # of the plant, not of the record
+            continue
+        assert float(row[column]) == pytest.approx(f[key] * k, rel=1e-8, abs=1e-6,
+                                                   nan_ok=True), column
     assert float(row["pitch_recovery_s"]) > 0  # the push did move it: a real comparison
 
 
@@ -457,3 +488,51 @@ def test_a_run_stopped_by_a_signal_is_not_a_result() -> None:
                     SimpleNamespace(operator_stop=False, fault=FAULT_SIGNAL)):  # a second one
         with pytest.raises(cp._InterruptedError):
             cp._check_not_interrupted(stopped)
+
+
+# --------------------------------------------------------------------------- --identify
+
+
+def test_identified_summary_counts_wins_on_both_axes() -> None:
+    """A plant is a win when the identified design is no worse on both axes; the gain is
+    1 - identified / nominal, its median over the plants with two clean runs."""
+    def row(p: float, y: float, ip: float, iy: float, clean: bool = True) -> dict[str, Any]:
+        ident = {**ROW, "pitch_iae_rad_s": ip, "yaw_iae_rad_s": iy, "clean": clean,
+                 "fit_error": 0.01}
+        return {**ROW, "pitch_iae_rad_s": p, "yaw_iae_rad_s": y, "identified": ident}
+
+    rows = [row(1.0, 2.0, 0.9, 1.8),  # wins: 10 % on both
+            row(1.0, 2.0, 1.0, 2.0),  # a tie is no worse: wins, 0 %
+            row(1.0, 2.0, 0.8, 2.2),  # better pitch, worse yaw: no win
+            row(1.0, 2.0, 0.5, 1.0, clean=False)]  # a trip: worse than any clean run
+    s = cp.summarize_kind(rows)["identified"]
+    assert s["wins_both"] == 2 and s["wins_both_pct"] == 50.0 and s["samples"] == 4
+    assert s["pitch"]["wins"] == 3 and s["yaw"]["wins"] == 2
+    assert s["pitch"]["median_gain"] == pytest.approx(0.1)  # of 0.1, 0.0, 0.2
+    assert s["yaw"]["median_gain"] == pytest.approx(0.0)  # of 0.1, 0.0, -0.1
+    assert s["yaw"]["worst_gain"] == pytest.approx(-0.1)
+    assert s["clean_pct"] == 75.0
+
+
+def test_identify_campaign_writes_both_designs(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """``--identify`` on two plants: the CSV has the nominal and identified IAE columns, the
+    table the win count that the CSV's figures give, and the fit is close to the truth."""
+    assert main(["campaign", "--identify", "--samples", "2", "--duration", "8", "--quiet",
+                 "--workers", "1", "--disturb", "none", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rows = _csv_rows(tmp_path)
+    assert len(rows) == 2
+    for r in rows:
+        for col in ("iae_pitch_nominal", "iae_pitch_identified", "iae_yaw_nominal",
+                    "iae_yaw_identified", "nu_gap", "nu_gap_b", "pitch_overshoot_pct",
+                    "yaw_settling_s"):
+            assert math.isfinite(float(r[col])) or col.endswith("settling_s"), col
+        assert float(r["iae_pitch_nominal"]) == float(r["pitch_iae_deg_s"])
+        assert float(r["fit_error_pct"]) < 3.0
+    wins = sum(float(r["iae_pitch_identified"]) <= float(r["iae_pitch_nominal"])
+               and float(r["iae_yaw_identified"]) <= float(r["iae_yaw_nominal"]) for r in rows)
+    line = next(ln for ln in out.splitlines() if ln.startswith("| dnrc | ") and " of 2 " in ln)
+    assert line.split(" | ")[1].startswith(f"{wins} of 2 ")
+    journal = json.loads((tmp_path / "samples.jsonl").read_text().splitlines()[0])
+    assert journal["identify"]["experiment_s"] == cp.IDENT_DURATION_S

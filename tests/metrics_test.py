@@ -19,6 +19,7 @@ from aero_rt.metrics import (
     format_levels,
     format_summary,
     format_table,
+    nearest_rank,
     overshoot_pct,
     settling_time,
     step_changes,
@@ -222,3 +223,16 @@ def test_an_axis_with_one_level_is_not_cut_short() -> None:
     m = axis_metrics(t, y, r)
     assert len(m.levels) == 1 and not m.levels[0].cut_short and m.levels[0].ends_run
     assert m.end_error == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 20, 24, 100, 200, 201])
+def test_nearest_rank_is_numpys_inverted_cdf(n: int) -> None:
+    """p95 (and the median, p90) by nearest rank: numpy's ``inverted_cdf`` percentile, an
+    observed value, the ``ceil(q n)``-th smallest."""
+    x = np.random.default_rng(n).standard_normal(n)
+    for q in (50, 90, 95, 100):
+        assert nearest_rank(x, q) == float(np.percentile(x, q, method="inverted_cdf"))
+        assert nearest_rank(x, q) in x
+    assert nearest_rank(list(range(1, 21)), 95) == 19  # ceil(0.95 * 20) = 19: not the max
+    with pytest.raises(ValueError, match="expected 0 to 100"):
+        nearest_rank(x, 101)

@@ -57,7 +57,7 @@ def test_a_step_that_the_profile_would_carry_past_the_limit_is_refused() -> None
     rep = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": 50.0,
                                "psi_deg": None})
     assert rep["ok"] is False
-    assert "reaches 75.0 deg: expected within +-58.0 deg" in rep["error"]
+    assert "reaches 75.0 deg: expected within +-56.0 deg" in rep["error"]
     ok = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": 20.0,
                               "psi_deg": None})
     assert ok["ok"] is True and ok["theta_ref_deg"] == pytest.approx(-5.0)

@@ -226,8 +226,11 @@ def test_serve_binds_the_grpc_server_to_loopback_only() -> None:
     ("argv", "match"),
     [
         (["view", "--no-spawn"], "no sink: no display"),
-        (["view", "--save", "/nonexistent-dir/x.rrd", "--no-spawn"], "does not exist"),
-        (["view", "--save", "x.rrd", "--idle-exit", "0"], "--idle-exit 0.0: expected"),
+        (["view", "--save", "/nonexistent-dir/x.rrd", "--no-spawn"],
+         "argument --save: '/nonexistent-dir/x.rrd' cannot be written (no directory "
+         "/nonexistent-dir)"),
+        (["view", "--save", "x.rrd", "--idle-exit", "0"],
+         "argument --idle-exit: expected a number of seconds > 0"),
     ],
 )
 def test_view_cli_refuses_with_one_line(argv: list[str], match: str, capsys, monkeypatch) -> None:

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from aero_rt.arguments import integer, output_file, seconds
 from aero_rt.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "available_policies", "cyclictest", "run"]
@@ -48,18 +49,25 @@ HELP = "measure the loop's timing per real-time policy, idle and under CPU load,
 
 _ALL = ("none", "nice", "fifo", "deadline")
 
+#: Most busy processes of the 'hog' load, per CPU: one per CPU saturates them; more only
+#: forks.
+_HOGS_PER_CPU = 4
+_MAX_HOGS = _HOGS_PER_CPU * (os.cpu_count() or 1)
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+    p.add_argument("--duration", type=seconds(), default=10.0, metavar="S",
                    help="seconds per configuration (default 10)")
     p.add_argument("--policies", default="available", metavar="LIST",
                    help="comma-separated from none,nice,fifo,deadline (default: all available)")
     p.add_argument("--loads", default="idle,hog", metavar="LIST",
                    help="comma-separated from idle,hog (default both)")
-    p.add_argument("--hogs", type=int, default=os.cpu_count() or 1, metavar="N",
-                   help="busy processes for the 'hog' load (default: one per CPU)")
+    p.add_argument("--hogs", type=integer(ge=1, le=_MAX_HOGS), default=os.cpu_count() or 1,
+                   metavar="N", help=f"busy processes for the 'hog' load (default: one per "
+                   f"CPU; at most {_HOGS_PER_CPU} per CPU, {_MAX_HOGS})")
     p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest rows")
-    p.add_argument("--json", metavar="FILE", help="also write the table as JSON ('-': stdout)")
+    p.add_argument("--json", metavar="FILE", type=output_file(stdout=True),
+                   help="also write the table as JSON ('-': stdout)")
     from aero_rt.model.config import config_help
 
     p.add_argument("--config", metavar="FILE|NAME", help=config_help())
@@ -604,14 +612,10 @@ def run(args: argparse.Namespace) -> int:
             raise AeroRtError(f"--child {args.child!r}: expected one of {', '.join(_ALL)}")
         print(json.dumps(_child(args.child, args.duration, args, args.child_spin)))
         return 0
-    if not (args.duration > 0):
-        raise AeroRtError(f"--duration {args.duration}: expected seconds > 0")
     loads = [s.strip() for s in args.loads.split(",") if s.strip()]
     bad = [s for s in loads if s not in ("idle", "hog")]
     if bad or not loads:
         raise AeroRtError(f"--loads {args.loads!r}: expected a comma-separated list of idle, hog")
-    if args.hogs < 1:
-        raise AeroRtError(f"--hogs {args.hogs}: expected an integer >= 1")
     ok, why = available_policies()
     if args.policies == "available":
         policies = ok
@@ -684,6 +688,10 @@ def run(args: argparse.Namespace) -> int:
         if args.json == "-":
             print(text)
         else:
-            with open(args.json, "w", encoding="utf-8") as f:
-                f.write(text + "\n")
+            try:
+                with open(args.json, "w", encoding="utf-8") as f:
+                    f.write(text + "\n")
+            except OSError as exc:
+                raise AeroRtError(f"--json {args.json}: cannot be written ({exc.strerror})") \
+                    from None
     return 0

@@ -1,15 +1,16 @@
 """``aero-rt campaign``: Monte-Carlo robustness of the controller kinds on perturbed plants.
 
-Draws ``--samples`` plants around ``[plant]`` (``--spread``; default every Table 1
-parameter but g uniform within +-20 %), designs each kind of ``--controllers`` once for the
-nominal ``[plant]``, flies every (plant, controller) pair in lockstep through the loop of
-``aero-rt run`` in the scenario (``--profile``, ``--disturb``, ``--duration``) and prints
-the side-by-side table. Writes to ``--out``: ``campaign.json``, ``samples.csv`` (one row
-per run with the ``aero-rt run`` command that replays it), ``table.md``, ``iae.png``,
-``banks/KIND.json`` and the journal ``samples.jsonl``, appended as runs finish: re-running
-the same command resumes where an interrupted one stopped. ``--workers N`` runs a local
-process pool; ``--scheduler tcp://HOST:PORT`` an existing Dask cluster. Definitions:
-:mod:`aero_rt.campaign`.
+Draws ``--samples`` plants around ``[plant]`` (``--spread``; default every Table 1 parameter
+but g uniform within +-20 %), designs each kind of ``--controllers`` once for the nominal
+``[plant]``, flies every (plant, controller) pair in lockstep through the loop of ``aero-rt
+run`` in the scenario (``--profile``, ``--disturb``, ``--duration``) and prints the
+side-by-side table. ``--identify`` also identifies each plant, designs each kind at the
+fitted plant and flies it beside the nominal design. Writes to ``--out``: ``campaign.json``,
+``samples.csv`` (one row per run with the ``aero-rt run`` command that replays it),
+``table.md``, ``iae.png``, ``banks/KIND.json`` and the journal ``samples.jsonl``, appended
+as runs finish: re-running the same command resumes where an interrupted one stopped.
+``--workers N`` runs a local process pool; ``--scheduler tcp://HOST:PORT`` an existing Dask
+cluster. Definitions: :mod:`aero_rt.campaign`.
 """
 
 from __future__ import annotations
@@ -59,16 +60,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run on an existing Dask distributed cluster instead of local processes")
     p.add_argument("--connect-timeout", default="10", metavar="S",
                    help="how long to try to reach --scheduler, s (default 10)")
+    p.add_argument("--identify", action="store_true",
+                   help="also identify each plant (the identification experiment flown on "
+                   "it, eq. (14) fitted), design each kind at the fitted plant and fly it "
+                   "beside the nominal design; the table says how often and by how much "
+                   "the identified design wins")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _integer(option: str, text: str, lo: int) -> int:
+#: Most local worker processes: each is a busy process of its own, so more than two per
+#: CPU only adds memory (about 160 MB a worker).
+_MAX_WORKERS = 2 * (os.cpu_count() or 1)
+
+
+def _integer(option: str, text: str, lo: int, hi: int | None = None) -> int:
     try:
         v = int(text)
     except ValueError:
         v = lo - 1
-    if v < lo:
-        raise AeroRtError(f"{option} {text!r}: expected an integer >= {lo}")
+    if v < lo or (hi is not None and v > hi):
+        raise AeroRtError(f"{option} {text!r}: expected an integer >= {lo}"
+                          + ("" if hi is None else f" and <= {hi}"))
     return v
 
 
@@ -111,8 +123,9 @@ def _disturb(specs: list[str] | None, duration_s: float) -> tuple[str, ...]:
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt import campaign as cp
-    from aero_rt.model.config import load_config
-    from aero_rt.profiles import make_profile
+    from aero_rt.arguments import check_writable
+    from aero_rt.model.config import check_duration, load_config
+    from aero_rt.profiles import check_reach, make_profile
 
     samples = _integer("--samples", args.samples, 1)
     seed = _integer("--seed", args.seed, 0)
@@ -121,21 +134,20 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is not None:
         raise AeroRtError("--workers: not with --scheduler (the cluster's workers run the "
                           "campaign)")
-    workers = (_integer("--workers", args.workers, 1) if args.workers is not None
+    workers = (_integer("--workers", args.workers, 1, _MAX_WORKERS) if args.workers is not None
                else os.cpu_count() or 1)
     kinds = _kinds(args.controllers)
     spreads = cp.parse_spreads(args.spread)
     cfg = load_config(args.config)
+    check_duration(duration, cfg.period_s, "--duration")
+    check_writable(args.out, "--out", directory=True)
     profile = make_profile(args.profile)
-    lim = cfg.safety.pitch_soft_limit_deg
-    if math.degrees(profile.max_abs_theta) >= lim:
-        raise AeroRtError(f"--profile {args.profile}: pitch reference reaches "
-                          f"{math.degrees(profile.max_abs_theta):.1f} deg; expected within "
-                          f"+-{lim:g} deg (safety.pitch_soft_limit_deg)")
+    check_reach(profile, cfg.safety.pitch_soft_limit_deg, f"--profile {args.profile}")
     disturb = _disturb(args.disturb, duration)
     camp = cp.Campaign(cfg=cfg, samples=samples, seed=seed, kinds=kinds, spreads=spreads,
                        profile_name=args.profile, disturb=disturb, duration_s=duration,
-                       out_dir=Path(args.out), config_path=args.config)
+                       out_dir=Path(args.out), config_path=args.config,
+                       identify=args.identify)
     where = (f"Dask scheduler {args.scheduler}" if args.scheduler
              else f"{workers} local process{'es' if workers > 1 else ''}")
 

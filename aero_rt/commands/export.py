@@ -67,6 +67,7 @@ def events_dict(events: list[dict[str, object]]) -> dict[str, object]:
 def run(args: argparse.Namespace) -> int:
     import scipy.io
 
+    from aero_rt.arguments import check_writable
     from aero_rt.errors import AeroRtError
     from aero_rt.recorder import read_record
 
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else src.with_suffix(".mat")
     if out.suffix != ".mat":
         raise AeroRtError(f"--out {out}: expected a file name ending in .mat")
+    check_writable(out, "--out")
     variables = mat_dict(records)
     from aero_rt.events import events_path, read_events
 

@@ -27,9 +27,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from aero_rt.arguments import integer, number, output_file, seconds
 from aero_rt.errors import AeroRtError
+from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV, PLANT_BOUNDS
 
 __all__ = ["HELP", "add_arguments", "run"]
+
+#: Coarsest motor-voltage resolution ``--voltage-step`` takes, V (the qflex2 board's is
+#: 0.024 V): a step near the excitation's amplitude rounds it away.
+MAX_VOLTAGE_STEP_V = 1.0
 
 HELP = ("identify the AERO: fly an excitation experiment (--fly) or fit eq. (14) to records "
         "and write a [plant] table")
@@ -43,14 +49,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--config", metavar="FILE|NAME", help=config_help())
     f = p.add_argument_group("fitting")
-    f.add_argument("--out", metavar="FILE.toml", help="write the identified [plant] table here")
+    f.add_argument("--out", metavar="FILE.toml", type=output_file(),
+                   help="write the identified [plant] table here")
     f.add_argument("--validate", action="append", default=[], metavar="RECORD.csv",
                    help="held-out record: residuals with the fitted model (repeatable)")
-    f.add_argument("--window-s", type=float, default=3.0, metavar="S",
+    f.add_argument("--window-s", type=seconds(), default=3.0, metavar="S",
                    help="window length, s (default 3)")
-    f.add_argument("--max-windows", type=int, metavar="N",
+    f.add_argument("--max-windows", type=integer(ge=1), metavar="N",
                    help="use at most N windows, spread evenly (default: all)")
-    f.add_argument("--substeps", type=int, default=2, metavar="N",
+    f.add_argument("--substeps", type=integer(ge=1, le=100), default=2, metavar="N",
                    help="RK4 steps per loop period in the fit (default 2)")
     f.add_argument("--no-delay", action="store_true",
                    help="do not fit an input delay (sample to voltage), hold it at 0")
@@ -61,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the config's Jp, Table 1's)")
     f.add_argument("--counts-per-rev", metavar="PITCH,YAW",
                    help="encoder resolution (default: detected from the record, else [sim])")
-    f.add_argument("--voltage-step", type=float, metavar="V",
+    f.add_argument("--voltage-step", type=number(ge=0.0, le=MAX_VOLTAGE_STEP_V), metavar="V",
                    help="the device's motor-voltage resolution: the fit rounds the recorded "
                    "voltages to it, as the device does (default: from the sidecar's driver, "
                    "0.024 V for qflex2-*, else 0: as recorded)")
@@ -71,18 +78,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     e.add_argument("--driver", default="sim://", metavar="URL", help="device URL (default sim://)")
     e.add_argument("--bank", metavar="FILE", help="bank file holding the loop (default: the "
                    "config's, designed and cached when missing)")
-    e.add_argument("--duration", type=float, default=60.0, metavar="S",
+    e.add_argument("--duration", type=seconds(), default=60.0, metavar="S",
                    help="experiment length, s (default 60)")
-    e.add_argument("--seed", type=int, default=0, metavar="N",
+    e.add_argument("--seed", type=integer(ge=0), default=0, metavar="N",
                    help="excitation seed (the PRBS phase, the order of the pitch levels) and "
                    "simulator seed (default 0)")
     e.add_argument("--excitation", choices=("prbs", "multisine"), default="prbs",
                    help="signal added to the motor voltages (default prbs)")
-    e.add_argument("--pitch-v", type=float, default=2.0, metavar="V",
+    e.add_argument("--pitch-v", type=number(ge=0.0), default=2.0, metavar="V",
                    help="excitation amplitude (peak) on the pitch motor, V (default 2)")
-    e.add_argument("--yaw-v", type=float, default=3.0, metavar="V",
+    e.add_argument("--yaw-v", type=number(ge=0.0), default=3.0, metavar="V",
                    help="excitation amplitude (peak) on the yaw motor, V (default 3)")
-    e.add_argument("--clock-s", type=float, default=0.1, metavar="S",
+    e.add_argument("--clock-s", type=seconds(), default=0.1, metavar="S",
                    help="PRBS bit time, s (default 0.1)")
     e.add_argument("--voltages", metavar="FILE.csv",
                    help="open loop (experts): voltages t_s,v_pitch,v_yaw from a file instead "
@@ -111,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fly(args: argparse.Namespace, cfg: Any) -> int:
-    from aero_rt.commands.run import _Status
+    from aero_rt.commands.run import _driver_url, _Status
     from aero_rt.excitation import (
         ExcitedBank,
         IdentProfile,
@@ -123,27 +130,18 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         write_sidecar,
     )
     from aero_rt.loop import MonotonicClock, driver_context
+    from aero_rt.model.config import check_duration
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
-    from drivers.registry import open_driver, parse_url
+    from drivers.registry import open_driver
 
     out = sys.stdout
-    for opt, v in (("--duration", args.duration), ("--clock-s", args.clock_s)):
-        if not (math.isfinite(v) and v > 0.0):
-            raise AeroRtError(f"{opt} {v:g}: expected a number > 0")
+    check_duration(args.duration, cfg.period_s, "--duration")
     lim = cfg.bank.voltage_limit
     for opt, v in (("--pitch-v", args.pitch_v), ("--yaw-v", args.yaw_v)):
         if not (math.isfinite(v) and 0.0 <= v <= lim / 2):
             raise AeroRtError(f"{opt} {v:g}: expected 0 to {lim / 2:g} V (half the limit)")
-    if args.seed < 0:
-        raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
-    url = args.driver
-    parsed = parse_url(url)
-    if args.lockstep:
-        if parsed.scheme != "sim":
-            raise AeroRtError(f"--lockstep: expected the sim:// driver, got {url!r}")
-        if "realtime" not in parsed.options:
-            url += ("&" if "?" in url else "?") + "realtime=0"
+    url = _driver_url(args)
     profile = IdentProfile(seed=args.seed)
     soft = cfg.safety.pitch_soft_limit_deg
     if math.degrees(profile.max_abs_theta) >= soft - 10.0:
@@ -233,8 +231,10 @@ def _counts(text: str | None) -> tuple[int, int] | None:
     except ValueError:
         raise AeroRtError(f"--counts-per-rev {text!r}: expected PITCH,YAW integers, e.g. "
                           "4096,8192") from None
-    if p <= 0 or y <= 0:
-        raise AeroRtError(f"--counts-per-rev {text!r}: expected counts > 0")
+    if not (MIN_COUNTS_PER_REV <= p <= MAX_COUNTS_PER_REV
+            and MIN_COUNTS_PER_REV <= y <= MAX_COUNTS_PER_REV):
+        raise AeroRtError(f"--counts-per-rev {text!r}: expected counts from "
+                          f"{MIN_COUNTS_PER_REV} to {MAX_COUNTS_PER_REV}")
     return p, y
 
 
@@ -243,9 +243,14 @@ def _known(text: str | None) -> tuple[str, float] | None:
         return None
     name, _, value = text.partition("=")
     try:
-        return name.strip(), float(value)
+        v = float(value)
     except ValueError:
         raise AeroRtError(f"--known {text!r}: expected NAME=VALUE, e.g. Jp=0.0384") from None
+    lo, hi = PLANT_BOUNDS
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise AeroRtError(f"--known {text!r}: expected a number >= {lo:g} and <= {hi:g} (the "
+                          "bounds of a [plant] parameter)")
+    return name.strip(), v
 
 
 def _fit(args: argparse.Namespace, cfg: Any) -> int:
@@ -254,12 +259,8 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     from aero_rt import identify as ident
     from aero_rt.model.plant import PlantParams
 
-    if not (math.isfinite(args.window_s) and args.window_s >= 4 * cfg.period_s):
+    if args.window_s < 4 * cfg.period_s:
         raise AeroRtError(f"--window-s {args.window_s:g}: expected at least 4 periods")
-    if args.max_windows is not None and args.max_windows < 1:
-        raise AeroRtError(f"--max-windows {args.max_windows}: expected an integer >= 1")
-    if not 1 <= args.substeps <= 100:
-        raise AeroRtError(f"--substeps {args.substeps}: expected 1 to 100")
     counts = _counts(args.counts_per_rev)
     known = _known(args.known)
     err = sys.stderr
@@ -267,9 +268,6 @@ def _fit(args: argparse.Namespace, cfg: Any) -> int:
     def say(line: str) -> None:
         print(f"identify: {line}", file=err, flush=True)
 
-    if args.voltage_step is not None and not (math.isfinite(args.voltage_step)
-                                              and args.voltage_step >= 0.0):
-        raise AeroRtError(f"--voltage-step {args.voltage_step:g}: expected a number >= 0 V")
     recs = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s,
                               v_step=args.voltage_step) for p in args.records]
     vals = [ident.load_record(p, cfg, counts_per_rev=counts, window_s=args.window_s,

@@ -56,10 +56,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from aero_rt.commands.run import add_scenario_arguments
 
     add_scenario_arguments(p)
-    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+    from aero_rt.arguments import integer, number, seconds
+    from aero_rt.model.config import MAX_NOISE_DEG
+
+    p.add_argument("--duration", type=seconds(), default=30.0, metavar="S",
                    help="length of the paper scenario, s (default 30: one profile cycle)")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="simulator seed (default 0)")
-    p.add_argument("--noise-deg", type=float, default=0.0, metavar="X",
+    p.add_argument("--seed", type=integer(ge=0), default=0, metavar="N",
+                   help="simulator seed (default 0)")
+    p.add_argument("--noise-deg", type=number(ge=0.0, le=MAX_NOISE_DEG), default=0.0,
+                   metavar="X",
                    help="sensor noise standard deviation, deg (default 0)")
     p.add_argument("--all", action="store_true", help="every conditioning x u_eq x decoupler "
                    "combination (default: the configured bank and one change at a time)")
@@ -153,17 +158,15 @@ def _plain(obj: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt import metrics
-    from aero_rt.errors import AeroRtError
-    from aero_rt.profiles import make_profile
+    from aero_rt.model.config import check_duration
+    from aero_rt.profiles import check_reach, make_profile
     from controllers.bank import baseline_feedforward
     from controllers.baseline import with_feedforward
 
-    if not (math.isfinite(args.duration) and args.duration > 0.0):
-        raise AeroRtError(f"--duration {args.duration}: expected a number of seconds > 0")
-    if not (math.isfinite(args.noise_deg) and args.noise_deg >= 0.0):
-        raise AeroRtError(f"--noise-deg {args.noise_deg}: expected a number >= 0")
     cfg, bank = _load(args)
+    check_duration(args.duration, cfg.period_s, "--duration")
     profile = make_profile(args.profile)
+    check_reach(profile, cfg.safety.pitch_soft_limit_deg, f"--profile {args.profile}")
     dist = _disturbances(args)
     rows: dict[str, Any] = {}
     extra: dict[str, dict[str, str]] = {}

@@ -169,7 +169,12 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
     """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
     from aero_rt.model.config import check_duration
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
+    from aero_rt.profiles import (
+        DEFAULT_DISTURBANCE,
+        check_reach,
+        make_profile,
+        parse_disturbances,
+    )
 
     cfg = _config(args)
     period_s = cfg.period_s  # the config loader checks it equals design.period_s
@@ -177,13 +182,7 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
     if args.duration is not None:
         duration = check_duration(args.duration, period_s, f"--duration {args.duration}")
     profile = make_profile(args.profile)
-    lim = cfg.safety.pitch_soft_limit_deg
-    if math.degrees(profile.max_abs_theta) >= lim:
-        raise AeroRtError(
-            f"--profile {args.profile}: pitch reference reaches "
-            f"{math.degrees(profile.max_abs_theta):.1f} deg; expected within +-{lim:g} deg "
-            "(safety.pitch_soft_limit_deg)"
-        )
+    check_reach(profile, cfg.safety.pitch_soft_limit_deg, f"--profile {args.profile}")
     disturbances = parse_disturbances(args.disturb)
     explicit = disturbances is not None
     if disturbances is None:  # the default run's push, if it falls inside the run

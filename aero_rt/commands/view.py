@@ -16,7 +16,7 @@ import signal
 import sys
 from typing import Any
 
-from aero_rt.errors import AeroRtError
+from aero_rt.arguments import integer, output_file, seconds, size
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -25,36 +25,35 @@ HELP = "watch the live telemetry stream in Rerun (viewer window, --save FILE.rrd
 _DEFAULT_GRPC_PORT = 9876
 _LIVE_BATCH_S = 0.1  # someone is watching: a tenth of a second behind the loop
 _FILE_BATCH_S = 2.0  # --save alone: latency does not matter, chunk overhead does
+_MAX_BATCH_S = 60.0  # a batch is held in memory until it is sent
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt view``."""
     p.add_argument("--pub", metavar="ENDPOINT",
                    help="the loop's telemetry endpoint (default: [telemetry] pub_endpoint)")
-    p.add_argument("--save", metavar="FILE.rrd", help="write the recording to an .rrd file")
-    p.add_argument("--serve", nargs="?", type=int, const=_DEFAULT_GRPC_PORT, metavar="PORT",
+    p.add_argument("--save", metavar="FILE.rrd", type=output_file(),
+                   help="write the recording to an .rrd file")
+    p.add_argument("--serve", nargs="?", type=integer(ge=1, le=65535),
+                   const=_DEFAULT_GRPC_PORT, metavar="PORT",
                    help=f"host a gRPC server on 127.0.0.1 (default port {_DEFAULT_GRPC_PORT})")
     spawn = p.add_mutually_exclusive_group()
     spawn.add_argument("--spawn", dest="spawn", action="store_true", default=None,
                        help="open a viewer window (default: when a display is available)")
     spawn.add_argument("--no-spawn", dest="spawn", action="store_false",
                        help="no viewer window")
-    p.add_argument("--memory-limit", default="1GiB", metavar="SIZE",
+    p.add_argument("--memory-limit", default="1GiB", metavar="SIZE", type=size,
                    help="memory cap of the viewer and of the gRPC server (default 1GiB)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--idle-exit", type=float, metavar="S",
+    p.add_argument("--duration", type=seconds(), metavar="S", help="stop after S seconds")
+    p.add_argument("--idle-exit", type=seconds(), metavar="S",
                    help="stop S seconds after the stream goes quiet (once data has arrived)")
-    p.add_argument("--batch", type=float, metavar="S",
-                   help="send to Rerun every S seconds (default 0.1 with a viewer or --serve, "
-                        "2 with --save alone: fewer, larger chunks make a file ~6x smaller)")
+    p.add_argument("--batch", type=seconds(le=_MAX_BATCH_S), metavar="S",
+                   help="send to Rerun every S seconds, at most 60 (default 0.1 with a viewer "
+                        "or --serve, 2 with --save alone: fewer, larger chunks make a file ~6x "
+                        "smaller)")
     from aero_rt.model.config import config_help
 
     p.add_argument("--config", metavar="FILE|NAME", help=config_help())
-
-
-def _positive(name: str, value: float | None) -> None:
-    if value is not None and not value > 0.0:
-        raise AeroRtError(f"--{name} {value}: expected a number of seconds > 0")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,8 +70,6 @@ def run(args: argparse.Namespace) -> int:
         viewer_failure,
     )
 
-    for name in ("duration", "idle_exit", "batch"):
-        _positive(name.replace("_", "-"), getattr(args, name))
     cfg = load_config(args.config)
     endpoint = args.pub or cfg.telemetry.pub_endpoint
     spawn = display_available() if args.spawn is None else args.spawn

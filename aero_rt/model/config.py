@@ -38,10 +38,12 @@ __all__ = [
     "MAX_SPIN_FRACTION",
     "MAX_WATCHDOG_S",
     "MIN_COUNTS_PER_REV",
+    "MAX_PERIOD_S",
     "MIN_PERIOD_S",
     "PLANT_SCALE_MAX",
     "PITCH_END_STOP_DEG",
     "PLANT_BOUNDS",
+    "REFERENCE_MARGIN_DEG",
     "BankConfig",
     "Config",
     "ConfigError",
@@ -98,6 +100,13 @@ def spec(
 #: them, so ``safety.pitch_soft_limit_deg`` must be below this.
 PITCH_END_STOP_DEG = 60.0
 
+#: A pitch reference (a profile's, or one a control request composes) stays this far
+#: inside ``safety.pitch_soft_limit_deg``, deg, so that the overshoot of the step to it
+#: does not trip the soft limit. The paper's bank overshoots a step by at most 0.8 deg in
+#: the simulator (steps of 50 and 95 deg to 50 deg, nominal plant, Kpp or Jp off by 20 %,
+#: 0.1 deg noise with a 20 ms motor lag); 2 deg is 2.5 times that.
+REFERENCE_MARGIN_DEG = 2.0
+
 #: Longest time any watchdog may let pass before it trips, s, whatever the period:
 #: ``safety.stale_s``, ``loop.max_miss_s`` and the qflex2 driver's ``max_bad`` (two
 #: transactions per tick). At 24 V the pitch motor
@@ -110,6 +119,10 @@ MAX_WATCHDOG_S = 0.5
 #: Shortest loop period, s (1 kHz): below it the deadline runtime, the drivers' reply
 #: budgets and the watchdogs (which follow the period) stop making sense.
 MIN_PERIOD_S = 0.001
+
+#: Longest loop period, s (10 Hz): the watchdogs (stale 0.1 s, overruns 0.1 s) are bounded
+#: in time and need ticks within them; a tick of 1 s flew the AERO stop to stop at 24 V.
+MAX_PERIOD_S = 0.1
 
 #: Longest run, s (a day), and most ticks in one run: the loop preallocates its record
 #: (124 bytes a tick, locked in memory with ``lock_memory``), so 4 320 000 ticks (a day at
@@ -143,6 +156,12 @@ MAX_MOTOR_TAU_S = 1.0
 #: The loop's spin before a deadline (``[loop] spin_us``) takes at most this share of the
 #: period: it busy-waits a CPU at real-time priority.
 MAX_SPIN_FRACTION = 0.5
+
+#: Largest magnitude of a ``[design.weights]`` coefficient (the paper's largest is 15 040)
+#: and of an LQR-I weight (``[design.lqri]`` q, and r from its inverse; the defaults are
+#: at most 3e4): guards the design's arithmetic (1e300 overflowed into NaN).
+_MAX_WEIGHT_COEFF = 1e6
+_MAX_LQR_WEIGHT = 1e9
 
 #: Largest ``telemetry.sndhwm``: messages queued per subscriber (about 0.5 kB each, so
 #: 100 000 is about 50 MB per subscriber).
@@ -190,8 +209,10 @@ class WeightSpec:
     Coefficients in descending powers of s.
     """
 
-    num: tuple[float, ...] = spec(min_len=1, doc="numerator coefficients, descending powers")
-    den: tuple[float, ...] = spec(min_len=1, doc="denominator coefficients, descending powers")
+    num: tuple[float, ...] = spec(min_len=1, ge=-_MAX_WEIGHT_COEFF, le=_MAX_WEIGHT_COEFF,
+                                  doc="numerator coefficients, descending powers")
+    den: tuple[float, ...] = spec(min_len=1, ge=-_MAX_WEIGHT_COEFF, le=_MAX_WEIGHT_COEFF,
+                                  doc="denominator coefficients, descending powers")
 
 
 def _paper_pitch_weight() -> WeightSpec:
@@ -237,9 +258,11 @@ class LqriConfig:
     decouple: str = spec("none", choices=DECOUPLERS,
                          doc="static pitch-to-yaw decoupler (the multivariable LQR-I has its "
                              "own cross terms)")
-    q: tuple[float, ...] = spec((3e4, 3e4, 1.0, 1.0, 9e3, 3e3), ge=0.0, min_len=6,
+    q: tuple[float, ...] = spec((3e4, 3e4, 1.0, 1.0, 9e3, 3e3), ge=0.0, le=_MAX_LQR_WEIGHT,
+                                min_len=6,
                                 doc="state weights: theta, psi, rates, error integrals")
-    r: tuple[float, ...] = spec((1.0, 1.0), gt=0.0, min_len=2, doc="input weights, 1/V^2")
+    r: tuple[float, ...] = spec((1.0, 1.0), ge=1.0 / _MAX_LQR_WEIGHT, le=_MAX_LQR_WEIGHT,
+                                min_len=2, doc="input weights, 1/V^2")
     rate_filter_rad_s: float = spec(50.0, gt=0.0, le=1000.0,
                                     doc="bandwidth of the rate estimate from the angles")
 
@@ -382,7 +405,7 @@ class BankConfig:
 class LoopConfig:
     """``[loop]``: the deadline-scheduled loop."""
 
-    period_s: float = spec(0.02, ge=MIN_PERIOD_S, le=1.0)
+    period_s: float = spec(0.02, ge=MIN_PERIOD_S, le=MAX_PERIOD_S)
     rt: str = spec("auto", choices=("auto", "fifo", "deadline", "none"))
     rt_priority: int = spec(80, ge=1, le=99)
     spin_us: int = spec(300, ge=0, le=5000, doc="spin before the deadline (RT policy only), "

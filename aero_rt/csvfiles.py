@@ -1,0 +1,87 @@
+"""Reading the service's CSV files back (tick records, event logs), with one-line errors.
+
+:func:`read_rows` reads a file's header and rows; :func:`typed_columns` turns the rows into
+one typed column per name. A file that is not UTF-8, holds a line longer than
+:data:`MAX_FIELD_BYTES`, a row of the wrong length or a cell that is not of its column's
+type raises :class:`~aero_rt.errors.RecordError` naming the file, the line and the column.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+from aero_rt.errors import RecordError
+
+__all__ = ["MAX_FIELD_BYTES", "read_rows", "typed_columns"]
+
+#: Longest cell read, bytes: :mod:`csv`'s own limit (a record's cells are below 30).
+MAX_FIELD_BYTES = csv.field_size_limit()
+
+
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def read_rows(path: str | Path, what: str) -> tuple[list[str], list[list[str]]]:
+    """The header and the non-empty rows of the CSV file ``path`` (``what``: ``record``,
+    ``event log``, for the message).
+
+    Raises
+    ------
+    RecordError
+        The file cannot be read, is not UTF-8 text or has a cell longer than
+        :data:`MAX_FIELD_BYTES`.
+    """
+    p = Path(path)
+    where = f"{what} {p}"
+    line = 1
+    try:
+        with open(p, encoding="utf-8", newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, [])
+            rows = []
+            for r in reader:
+                line = reader.line_num
+                if r:
+                    rows.append(r)
+    except OSError as exc:
+        raise RecordError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise RecordError(f"{where}: not UTF-8 text (byte {exc.start} of a block); expected a "
+                          "CSV file") from None
+    except csv.Error as exc:
+        raise RecordError(f"{where}: line {line + 1}: {exc} ({MAX_FIELD_BYTES} bytes); "
+                          "expected a CSV file") from None
+    return header, rows
+
+
+def typed_columns(rows: Sequence[Sequence[str]], names: Sequence[str], kinds: Sequence[str],
+                  where: str, first_line: int = 2) -> list[list[object]]:
+    """One column per name from ``rows``: ``kinds`` ``"i"`` (a 64-bit integer), ``"f"`` (a
+    number, ``nan`` allowed) or ``"s"`` (text).
+
+    Raises
+    ------
+    RecordError
+        ``"{where}: line N: expected 20 values, got 5"`` or ``"... line N, column tick:
+        expected an integer, got 'nan'"``.
+    """
+    n = len(names)
+    cols: list[list[object]] = [[] for _ in names]
+    expected = {"i": "an integer", "f": "a number", "s": "text"}
+    for k, row in enumerate(rows):
+        if len(row) != n:
+            raise RecordError(f"{where}: line {first_line + k}: expected {n} values, got "
+                              f"{len(row)} (a cut or damaged row)")
+        for j, (cell, kind) in enumerate(zip(row, kinds, strict=True)):
+            try:
+                v: object = int(cell) if kind == "i" else float(cell) if kind == "f" else cell
+            except ValueError:
+                v = None
+            if v is None or (kind == "i" and not _INT64[0] <= v <= _INT64[1]):  # type: ignore[operator]
+                shown = cell if len(cell) <= 20 else cell[:17] + "..."
+                raise RecordError(f"{where}: line {first_line + k}, column {names[j]}: "
+                                  f"expected {expected[kind]}, got {shown!r}")
+            cols[j].append(v)
+    return cols
