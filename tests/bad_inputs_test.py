@@ -222,12 +222,12 @@ ACCEPTED: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
      "expected within"),
     ("campaign-workers-100000", lambda d: ["campaign", "--workers", "100000", "--samples", "1",
                                            "--out", str(d / "c")], "--workers", "expected"),
-    ("view-memory-limit-abc-save", lambda d: ["view", "--no-spawn", "--save", str(d / "v.rrd"),
-                                              "--memory-limit", "abc", "--duration", "0.5"], "--memory-limit",
-     "expected a size"),
-    ("view-memory-limit-negative-save", lambda d: ["view", "--no-spawn", "--save",
-                                                   str(d / "v.rrd"), "--memory-limit=-1", "--duration", "0.5"],
-     "--memory-limit", "expected a size"),
+    ("view-memory-limit-abc-save", lambda d: [
+        "view", "--no-spawn", "--save", str(d / "v.rrd"), "--memory-limit", "abc",
+        "--duration", "0.5"], "--memory-limit", "expected a size"),
+    ("view-memory-limit-negative-save", lambda d: [
+        "view", "--no-spawn", "--save", str(d / "v.rrd"), "--memory-limit=-1", "--duration",
+        "0.5"], "--memory-limit", "expected a size"),
     ("bench-hogs-1000000", lambda d: ["bench", "--hogs", "1000000"], "--hogs",
      "expected an integer >= 1 and <="),
 ]

@@ -257,6 +257,23 @@ def test_the_lqri_tracks_yaw_better_without_the_decoupler(cfg: Config,
     assert ends["none"].iae < ends["static"].iae
 
 
+def test_report_varies_the_baselines_own_feedforward(tmp_path: Path, banks: dict[str, Any],
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """``aero-rt report --bank lqri.json`` starts from the bank's own record (measured
+    feedforward, no decoupler), not ``[bank]``'s (reference, decoupler), and its decoupler
+    variant flies the decoupler: the yaw differs from the configured run."""
+    from aero_rt.cli import main
+
+    path = save_bank(tmp_path / "lqri.json", dict(banks["lqri"].data))
+    assert main(["report", "--bank", str(path), "--duration", "10", "--json"]) == 0
+    fig = json.loads(capsys.readouterr().out)["variants"]
+    names = list(fig)
+    assert names[0] == "weight, u_eq measured, no decoupler (configured)"
+    assert "weight, u_eq reference, no decoupler" in names
+    dec = fig["weight, u_eq measured, decoupler"]["axes"]["yaw"]["iae"]
+    assert dec != pytest.approx(fig[names[0]]["axes"]["yaw"]["iae"], rel=1e-3)
+
+
 # ---------------------------------------------------------------------- the bank
 
 
