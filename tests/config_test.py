@@ -39,7 +39,7 @@ BAD_CONFIGS = [
     (
         "non-positive parameter",
         "[plant]\nJp = -0.1\n",
-        "config key 'plant.Jp': expected a number > 0 and <= 1e+06, got -0.1",
+        "config key 'plant.Jp': expected a number >= 1e-06 and <= 1000, got -0.1",
     ),
     ("not finite", "[plant]\ng = nan\n", "config key 'plant.g': expected a finite number, got nan"),
     (
