@@ -370,42 +370,17 @@ def flown_params(cfg: Any, factors: Mapping[str, float]) -> PlantParams:
     return cfg.plant.scaled(**scales)
 
 
-def _point_cfg(cfg: Any, bank: Mapping[str, Any], i: int) -> Any:
-    """``cfg`` with point ``i``'s weights (those of ``[design.weights]``, scaled by the
-    bank's ``controller_plant.weight_scales`` when it has them)."""
-    scales = (bank.get("controller_plant") or {}).get("weight_scales") or []
-    if not scales:
-        return cfg
-    from aero_rt.model.config import Weights, WeightSpec
-
-    w = cfg.design.weights
-    kp, ky = scales[i]
-    weights = Weights(pitch=WeightSpec(tuple(kp * c for c in w.pitch.num), w.pitch.den),
-                      yaw=WeightSpec(tuple(ky * c for c in w.yaw.num), w.yaw.den))
-    return dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, weights=weights))
-
-
-def _pairs(bank: Mapping[str, Any]) -> tuple[tuple[int, int], ...]:
-    return tuple((int(k), int(j)) for k, j in bank["pairing"])
-
-
-def point_margins(cfg: Any, bank: Mapping[str, Any]) -> tuple[tuple[float, float], ...]:
+def point_margins(bank: Mapping[str, Any]) -> tuple[tuple[float, float], ...]:
     """The DNRC bank's certificate at its design points: ``(theta_eq, b)`` per point, ``b``
-    Vinnicombe's stability margin of the loop that flies on the design plant ``[plant]``
-    (the shaped plant ``G(theta_eq) Dec K_d`` of
-    :func:`controllers.certificate.flown_shaped_plant` with the point's simplified
-    ``diag(-K_inf,jj)``, :func:`controllers.checks.stability_margin`)."""
-    from controllers.certificate import flown_shaped_plant
-    from controllers.checks import stability_margin
-    from controllers.design import design
-
-    points = design(cfg).points
-    pairs = _pairs(bank)
-    out = []
-    for i, pt in enumerate(points):
-        shaped = flown_shaped_plant(cfg.plant, pt.theta_eq, _point_cfg(cfg, bank, i), pairs)
-        out.append((float(pt.theta_eq), float(stability_margin(shaped, pt.shaped_simplified))))
-    return tuple(out)
+    Vinnicombe's stability margin of the loop that flies at the point on the design plant
+    (the bank's ``certificate.b_points``, :func:`controllers.certificate.certify`); empty
+    for a bank without a certificate."""
+    cert = bank.get("certificate") or {}
+    b_points = cert.get("b_points") or []
+    thetas = [float(p["theta_eq"]) for p in bank.get("points") or []]
+    if len(b_points) != len(thetas):
+        return ()
+    return tuple(zip(thetas, (float(b) for b in b_points), strict=True))
 
 
 def plant_nu_gap(cfg: Any, bank: Mapping[str, Any], margins: Sequence[tuple[float, float]],
@@ -413,21 +388,21 @@ def plant_nu_gap(cfg: Any, bank: Mapping[str, Any], margins: Sequence[tuple[floa
     """A plant's distance to the design plant against the certificate.
 
     At each design point ``theta_eq``: Vinnicombe's nu-gap between the flown shaped plants
-    (:func:`controllers.certificate.flown_shaped_plant`) of ``[plant]`` and of ``params``
+    (:func:`controllers.certificate.flown_shaped_plant`, in the point's weights ``K_d``
+    as the certificate holds them) of ``[plant]`` and of ``params``
     (:func:`controllers.checks.nu_gap`). Returns the largest gap (``nu_gap``), the
     certificate's ``b`` at that point (``nu_gap_b``) and whether every point's gap is
-    below its ``b`` (``covered``: the point controllers are then certified for the plant,
-    Theorem 1 with Vinnicombe's gap).
+    below its ``b`` (``covered``: each point's controller is then certified for the plant
+    at that point, Vinnicombe's robust stability theorem).
     """
     from controllers.certificate import flown_shaped_plant
     from controllers.checks import nu_gap
+    from controllers.statespace import StateSpace
 
-    pairs = _pairs(bank)
-    gaps = []
-    for i, (theta, _) in enumerate(margins):
-        pcfg = _point_cfg(cfg, bank, i)
-        gaps.append(float(nu_gap(flown_shaped_plant(cfg.plant, theta, pcfg, pairs),
-                                 flown_shaped_plant(params, theta, pcfg, pairs))))
+    weights = [StateSpace.from_dict(s["weight"]) for s in bank["certificate"]["shaped"]]
+    gaps = [float(nu_gap(flown_shaped_plant(cfg.plant, theta, cfg, weight=kd),
+                         flown_shaped_plant(params, theta, cfg, weight=kd)))
+            for (theta, _), kd in zip(margins, weights, strict=True)]
     k = int(np.argmax(gaps))
     return {"nu_gap": gaps[k], "nu_gap_b": margins[k][1],
             "covered": all(g < b for g, (_, b) in zip(gaps, margins, strict=True))}
@@ -966,7 +941,7 @@ def _run(camp: Campaign, client: Any, workers: int, fresh: bool, progress: TextI
     camp.start_journal(fresh=False)
     tasks = camp.tasks()
     todo = [t for t in tasks if (t.index, t.kind) not in done]
-    margins = point_margins(camp.cfg, banks["dnrc"]) if "dnrc" in banks else ()
+    margins = point_margins(banks["dnrc"]) if "dnrc" in banks else ()
     ctx = CampaignContext(camp.cfg, banks, _profile(camp.profile_name),
                           tuple(_disturbances(camp.disturb)), camp.duration_s, margins,
                           camp.identify)

@@ -221,6 +221,24 @@ def test_run_figures_hold_the_worst_level_overshoot_and_settling() -> None:
     assert math.isnan(f["yaw_overshoot_pct"]) and math.isnan(f["yaw_settling_s"])  # no step
 
 
+def test_nu_gap_to_the_design_plant_against_the_certificates_b() -> None:
+    """Per plant: the largest nu-gap over the points between the flown shaped plants of the
+    design plant and of the plant, beside the bank's certificate ``b`` at that point."""
+    from controllers.bankfile import load_bank
+
+    bank = dict(load_bank(ensure_bank(CFG)).data)
+    margins = cp.point_margins(bank)
+    assert [b for _, b in margins] == bank["certificate"]["b_points"]
+    same = cp.plant_nu_gap(CFG, bank, margins, CFG.plant)
+    assert same["nu_gap"] == pytest.approx(0.0, abs=1e-9) and same["covered"]
+    near = cp.plant_nu_gap(CFG, bank, margins, cp.flown_params(CFG, {"Kpp": 1.1}))
+    far = cp.plant_nu_gap(CFG, bank, margins, cp.flown_params(CFG, {"Kpp": 0.5, "Bp": 1.5}))
+    assert 0.0 < near["nu_gap"] < near["nu_gap_b"] and near["covered"]
+    assert far["nu_gap"] > far["nu_gap_b"] and not far["covered"]  # outside the ball
+    assert far["nu_gap_b"] in [b for _, b in margins]
+    assert cp.point_margins({"points": bank["points"]}) == ()  # no certificate, no gap
+
+
 def test_bounded_is_5_deg_pitch_and_10_deg_yaw_at_level_ends() -> None:
     def bounded(rec: np.ndarray) -> bool:
         return bool(cp.run_figures(rec, None, CFG, 10.0, clean=True, fault=0)["bounded"])
