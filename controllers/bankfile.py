@@ -1,6 +1,6 @@
 """The controller bank file: a versioned, hashed JSON file written by ``aero-rt design``.
 
-Layout (version 3)::
+Layout (version 4)::
 
     { "format": "aero-rt-bank", "version": 3, "content_hash": "sha256:<hex>",
       "created_by": "aero-rt <version>", "config": {...}, "design_hash": "<hex>",
@@ -8,7 +8,7 @@ Layout (version 3)::
       "period_s": 0.02, "discretisation": "tustin",
       "inputs": ["V_mp", "V_my"], "outputs": ["theta", "psi"],
       "rga": [[...]], "pairing": [[input, output], ...], "selection": [[...]],
-      "nu_gap": [...], "warnings": [...],
+      "nu_gap": [...], "warnings": [...], "certificate": {...},
       "points": [ { "theta_eq", "theta_eq_deg", "u_eq", "x_eq", "eps_max", "gamma",
                     "stable", "cross_stable", "simplified", "simplified_continuous",
                     "full", "full_continuous",
@@ -28,12 +28,19 @@ designed at (``used``: ``plant`` = ``config.plant``, or ``table1``; ``plant``: i
 parameters; ``setting``: ``[design] controller_plant``; per point the nu-gap between
 Table 1's and ``config.plant``'s shaped plants and Table 1's margin ``b``, when computed);
 ``u_eq`` and the run-time feedforward are ``config.plant``'s (version 3; version 2 had no
-such record, its controllers were always designed at ``config.plant``).
+such record, its controllers were always designed at ``config.plant``). ``certificate``
+(version 4) is the robustness certificate of the loop that flies
+(:mod:`controllers.certificate`).
 
 :func:`load_bank` checks format, version, hash, period and every dimension, and that the
 factors' products equal the stored controllers (frequency responses within
 :data:`FACTOR_RTOL`); it refuses a mismatch with one line saying which and how to
-regenerate. Loading a bank imports no synthesis code; :mod:`controllers.bankcache`
+regenerate. Then it checks what the bank claims before it flies (:func:`_check_stability`):
+every discrete controller's poles inside or on the unit circle (:data:`POLE_TOL`), each
+point's ``stable`` claims, each point's sampled closed loop with its model of
+``config.plant`` (the certificate's feedforward and decoupler in the loop), and for a
+DNRC bank ``b`` at the points recomputed from the certificate (:data:`B_RTOL`). Loading a
+bank imports no synthesis code; :mod:`controllers.bankcache`
 designs and caches the bank of a config when it is missing.
 """
 
@@ -96,7 +103,9 @@ def content_hash(data: dict[str, Any]) -> str:
 
 
 def design_hash(cfg: Any, method: str | None = None) -> str:
-    """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind).
+    """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind;
+    for a DNRC bank also ``[bank] decouple``, ``u_eq`` and ``hysteresis_deg``, the loop its
+    certificate is of, :mod:`controllers.certificate`).
 
     The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
     so that tuning one kind does not redesign another's cached bank.
@@ -109,6 +118,8 @@ def design_hash(cfg: Any, method: str | None = None) -> str:
               if k not in KINDS or k == kind} | {"method": kind}
     body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
             "design": design}
+    if kind == "dnrc":
+        body["bank"] = {k: full["bank"][k] for k in ("decouple", "u_eq", "hysteresis_deg")}
     return hashlib.sha256(canonical_json(body).encode()).hexdigest()
 
 
