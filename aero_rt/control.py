@@ -399,6 +399,11 @@ class ControlServer:
     max_per_poll : int
         At most this many requests are served per :meth:`poll`; the rest wait for the
         next tick (so a flood of requests cannot stretch a tick).
+    budget_s : float
+        Wall time one :meth:`poll` may spend serving, s (0: no bound but ``max_per_poll``):
+        once it is spent the rest wait for the next tick, whatever each request costs
+        (the loop passes :data:`~aero_rt.model.config.CONTROL_BUDGET_FRACTION` of its
+        period). The request being served is finished, so at least one is served.
     curve_dir : str or Path, optional
         A directory made by ``aero-rt keys``: enables CURVE; only clients whose public key
         is in ``curve_dir/authorized_clients`` may connect. Required off loopback.
@@ -432,12 +437,16 @@ class ControlServer:
         handler: Callable[[dict[str, Any]], dict[str, Any]],
         max_per_poll: int = 8,
         *,
+        budget_s: float = 0.0,
         curve_dir: str | Path | None = None,
         serve_every_s: float = 0.0,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         if not (math.isfinite(serve_every_s) and 0.0 <= serve_every_s <= 1.0):
             raise ControlError(f"control serve_every_s: expected 0 to 1 s, got {serve_every_s!r}")
+        if not (math.isfinite(budget_s) and 0.0 <= budget_s <= 1.0):
+            raise ControlError(f"control budget_s: expected 0 to 1 s, got {budget_s!r}")
+        self._budget_ns = int(budget_s * 1e9)
         self._serve_ns = int(serve_every_s * 1e9)
         self._next_serve_ns = 0
         if max_per_poll < 1:
@@ -511,7 +520,8 @@ class ControlServer:
         self._packer = msgpack.Packer(use_bin_type=True)
 
     def poll(self) -> int:
-        """Serve up to ``max_per_poll`` pending requests without blocking.
+        """Serve up to ``max_per_poll`` pending requests, for at most ``budget_s``, without
+        blocking.
 
         Returns
         -------
@@ -527,6 +537,7 @@ class ControlServer:
                 return 0
             self._next_serve_ns = now + self._serve_ns
         n = 0
+        end_ns = time.monotonic_ns() + self._budget_ns if self._budget_ns else 0
         while n < self.max_per_poll and int(sock.getsockopt(_EVENTS)) & _POLLIN:
             try:
                 frames = sock.recv_multipart(zmq.NOBLOCK)
@@ -534,6 +545,8 @@ class ControlServer:
                 break
             n += 1
             self._serve(sock, frames)
+            if end_ns and time.monotonic_ns() >= end_ns:
+                break  # the tick's share is spent: the rest on the next tick
         return n
 
     def _serve(self, sock: zmq.Socket[Any], frames: list[bytes]) -> None:

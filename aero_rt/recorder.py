@@ -17,6 +17,9 @@ Durability:
   (``ftruncate``), so the file never ends in a partial line; the recorder then stops
   writing, :attr:`CsvRecorder.rows` is the number of rows the file holds and
   :attr:`CsvRecorder.error` says why the rest is missing;
+* a file deleted or replaced during the run (another process removed it) is found at
+  :meth:`CsvRecorder.close`: :attr:`CsvRecorder.error` says so and
+  :attr:`CsvRecorder.rows` is 0, so a run never reports as written rows that are nowhere;
 * the constructor only checks that the path can be written; the file is created (or
   truncated) at :meth:`open` or at the first :meth:`write_rows`, whichever comes first.
   ``aero-rt run`` opens it only once the device is open and the ports are bound, so a
@@ -41,8 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from aero_rt.arguments import check_writable
 from aero_rt.csvfiles import read_rows, typed_columns
-from aero_rt.errors import RecordError
+from aero_rt.errors import AeroRtError, RecordError
 from aero_rt.events import HEADER as EVENTS_HEADER
 from aero_rt.events import events_path
 from aero_rt.events import format_rows as format_events
@@ -137,15 +141,10 @@ class CsvRecorder:
         self._events_written = log.n
 
     def _check(self) -> None:
-        p = self.path
-        parent = p.parent if str(p.parent) else Path(".")
-        if p.is_dir():
-            raise RecordError(f"--record {p}: cannot be written (it is a directory)")
-        if not parent.is_dir():
-            raise RecordError(f"--record {p}: cannot be written (no directory {parent})")
-        target = p if p.exists() else parent
-        if not os.access(target, os.W_OK):
-            raise RecordError(f"--record {p}: cannot be written (permission denied)")
+        try:
+            check_writable(self.path, "--record")
+        except AeroRtError as exc:
+            raise RecordError(str(exc)) from None
 
     @property
     def is_open(self) -> bool:
@@ -243,6 +242,7 @@ class CsvRecorder:
         if self._fd is not None:
             self._write_events()
             self._fsync()
+            self._check_still_there()
             with self._lock:
                 fd, self._fd = self._fd, None
                 with contextlib.suppress(OSError):
@@ -253,6 +253,25 @@ class CsvRecorder:
                 os.fsync(fd)
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+    def _check_still_there(self) -> None:
+        """A file deleted or replaced while it was written holds none of the rows written:
+        say so (:attr:`error`) and count them as missing (:attr:`rows` = 0)."""
+        fd = self._fd
+        if fd is None:
+            return
+        try:
+            mine = os.fstat(fd)
+            now = os.stat(self.path)
+            gone = "" if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino) else "replaced"
+        except FileNotFoundError:
+            gone = "deleted"
+        except OSError:
+            return
+        if gone:
+            self.error = (f"the file was {gone} during the run, so the {self.rows} rows written "
+                          "went to a file no longer there")
+            self.rows = 0
 
     def __enter__(self) -> CsvRecorder:
         return self

@@ -271,3 +271,146 @@ def test_bad_input_is_one_line_naming_it_and_exit_2(
     assert lines[0].startswith(f"aero-rt {args[0]}: error: "), err
     assert name in lines[0] and expected in lines[0], err
     assert "Traceback" not in err and "Warning" not in err
+
+
+# --------------------------------------------------------------------------- the stream
+
+def _frames(**change: object) -> list[bytes]:
+    import msgpack
+    import numpy as np
+
+    from aero_rt.record import RECORD_DTYPE
+    from aero_rt.telemetry import DEFAULT_TOPIC, encode_payload
+
+    payload = encode_payload(np.zeros(1, dtype=RECORD_DTYPE)[0])
+    payload.update(change)
+    return [DEFAULT_TOPIC, msgpack.packb(payload)]
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    ({"theta": "ten"}, "field theta: expected a number, got 'ten'"),
+    ({"t_s": 1e300}, "t_s: expected a time from 0 to 172800 s"),
+    ({"t_s": float("nan")}, "t_s: expected a time"),
+    ({"tick": -1}, "tick: expected an integer from 0"),
+    ({"i_s": True}, "field i_s: expected a number"),
+])
+def test_a_stream_message_the_viewer_cannot_draw_is_malformed(change: dict[str, object],
+                                                              match: str) -> None:
+    """The viewer fed ``"theta": "ten"`` or ``t_s = 1e300`` raised in the bridge (a
+    ValueError, an int64 overflow of Rerun's time axis); the decoder now refuses such a
+    message, which the subscriber skips and counts (``malformed``)."""
+    from aero_rt.telemetry import StreamError, decode_message
+
+    assert decode_message(_frames())["theta"] == 0.0  # the message unchanged is fine
+    with pytest.raises(StreamError, match=match):
+        decode_message(_frames(**change))
+
+
+# --------------------------------------------------------------------------- item 11
+
+def test_a_reference_within_the_margin_of_the_soft_limit_is_refused() -> None:
+    """``inject ref --theta-deg 57.9`` (0.1 deg inside the 58 deg soft limit) was accepted
+    and the overshoot then tripped the run: a request is refused within
+    REFERENCE_MARGIN_DEG of the limit, now and at any time of the profile."""
+    import math
+
+    from aero_rt.model.config import REFERENCE_MARGIN_DEG
+    from aero_rt.operator import Reference
+    from aero_rt.profiles import make_profile
+
+    ref = Reference(make_profile("paper"), math.radians(58.0))
+    top = 58.0 - REFERENCE_MARGIN_DEG
+    rep = ref.request({"mode": "set", "theta_deg": 57.9}, 1.0)
+    assert rep["ok"] is False and f"expected within +-{top:.1f} deg" in rep["error"]
+    assert "overshoot" in rep["error"]
+    assert ref.request({"mode": "set", "theta_deg": top - 0.1}, 1.0)["ok"] is True
+    # the paper profile reaches +25 deg: a step of 31 deg would carry it past 56 deg
+    ref = Reference(make_profile("paper"), math.radians(58.0))
+    assert ref.request({"mode": "step", "theta_deg": 31.5}, 1.0)["ok"] is False
+    assert ref.request({"mode": "step", "theta_deg": 30.5}, 1.0)["ok"] is True
+
+
+def test_a_profile_within_the_margin_is_refused_by_run_too(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    prof = _write(tmp_path / "p.csv", "t_s,theta_deg,psi_deg\n0,0,0\n5,57,0\n")
+    assert main([*RUN, "--profile", str(prof)]) == 2
+    err = capsys.readouterr().err
+    assert "pitch reference reaches 57.0 deg; expected within +-56 deg" in err, err
+
+
+@pytest.mark.parametrize("how", ["deleted", "replaced"])
+def test_a_record_deleted_during_the_run_is_not_reported_as_written(
+        how: str, tmp_path: Path) -> None:
+    """A record another process deleted mid-run was still reported as "N rows": the rows
+    went to a file no longer there. The recorder finds it at close; the summary says so."""
+    import os
+    import types
+
+    import numpy as np
+
+    from aero_rt.commands.run import _record_rows
+    from aero_rt.record import RECORD_DTYPE
+    from aero_rt.recorder import CsvRecorder
+
+    path = tmp_path / "r.csv"
+    rec = CsvRecorder(path, fsync_every_s=0.0)
+    rec.open()
+    rec.write_rows(np.zeros(5, dtype=RECORD_DTYPE))
+    os.unlink(path)
+    if how == "replaced":
+        path.write_text("someone else's file\n", encoding="utf-8")
+    rec.write_rows(np.zeros(3, dtype=RECORD_DTYPE))
+    rec.close()
+    assert rec.rows == 0
+    assert f"the file was {how} during the run, so the 8 rows written" in rec.error
+    line = _record_rows(rec, types.SimpleNamespace(ticks=8))
+    assert line.startswith(f"0 rows; the file was {how}"), line
+    assert "the last 8 rows are not in it" in line
+
+
+def test_a_record_left_alone_keeps_its_rows(tmp_path: Path) -> None:
+    import numpy as np
+
+    from aero_rt.record import RECORD_DTYPE
+    from aero_rt.recorder import CsvRecorder, read_record
+
+    path = tmp_path / "r.csv"
+    with CsvRecorder(path, fsync_every_s=0.0) as rec:
+        rec.write_rows(np.zeros(4, dtype=RECORD_DTYPE))
+    assert rec.rows == 4 and rec.error == ""
+    assert len(read_record(path)) == 4
+
+
+def test_the_requests_served_in_a_tick_are_bounded_in_time() -> None:
+    """``[telemetry] max_requests_per_tick = 1000`` at 500 Hz overran the period: the count
+    is no bound on time. A poll stops serving once its budget is spent (here requests of
+    at least 2 ms each against a 5 ms budget: at most 3 a poll, never 20), and the rest
+    are served on later polls."""
+    import time
+
+    import msgpack
+    import zmq
+
+    from aero_rt.control import ControlServer
+
+    def slow(cmd: dict[str, object]) -> dict[str, object]:
+        time.sleep(0.002)
+        return {"ok": True}
+
+    with ControlServer("tcp://127.0.0.1:0", slow, max_per_poll=1000,
+                       budget_s=0.005) as server:
+        client = zmq.Context.instance().socket(zmq.DEALER)
+        client.setsockopt(zmq.LINGER, 0)
+        client.connect(server.last_endpoint)
+        for _ in range(20):
+            client.send(msgpack.packb({"cmd": "status"}))
+        counts: list[int] = []
+        deadline = time.monotonic() + 5.0
+        while sum(counts) < 20 and time.monotonic() < deadline:
+            n = server.poll()
+            if n:
+                counts.append(n)
+            else:
+                time.sleep(0.001)
+        client.close()
+    assert sum(counts) == 20 and max(counts) <= 3 and len(counts) >= 7, counts

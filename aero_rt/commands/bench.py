@@ -148,6 +148,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     from aero_rt.commands.run import load_run_config
     from aero_rt.control import ControlServer
     from aero_rt.loop import MonotonicClock, build_loop, driver_context
+    from aero_rt.model.config import CONTROL_BUDGET_FRACTION
     from aero_rt.profiles import paper_profile
     from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
     from aero_rt.safety import Supervisor
@@ -166,8 +167,9 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     )
     publisher = Publisher("tcp://127.0.0.1:*") if sockets else contextlib.nullcontext()
     with driver, publisher as pub:
-        control = ((lambda handler: ControlServer("tcp://127.0.0.1:*", handler)) if sockets
-                   else None)
+        budget = CONTROL_BUDGET_FRACTION * T
+        control = ((lambda handler: ControlServer("tcp://127.0.0.1:*", handler, budget_s=budget))
+                   if sockets else None)
         loop = build_loop(cfg, driver, bank, paper_profile(), duration_s=duration_s,
                           supervisor=sup, publisher=pub, control=control)
         with loop.control or contextlib.nullcontext():

@@ -384,6 +384,7 @@ def run(args: argparse.Namespace) -> int:
             serve = None
             if not args.no_telemetry and cfg.telemetry.enabled:
                 from aero_rt.control import ControlServer
+                from aero_rt.model.config import CONTROL_BUDGET_FRACTION
                 from aero_rt.telemetry import Publisher
 
                 every = LOCKSTEP_SERVE_S if driver.lockstep else 0.0  # real time: every tick
@@ -395,6 +396,7 @@ def run(args: argparse.Namespace) -> int:
                     server = ControlServer(args.control or cfg.telemetry.control_endpoint,
                                            handler,
                                            max_per_poll=cfg.telemetry.max_requests_per_tick,
+                                           budget_s=CONTROL_BUDGET_FRACTION * cfg.period_s,
                                            curve_dir=cfg.telemetry.curve_dir or None,
                                            serve_every_s=every)
                     resources.append(server)

@@ -28,21 +28,22 @@ from aero_rt.model.plant import PlantParams
 
 __all__ = [
     "BASELINE_THETA_EQ_DEG",
+    "CONTROL_BUDGET_FRACTION",
     "DECOUPLERS",
     "FEEDFORWARD_MODES",
     "MAX_COUNTS_PER_REV",
     "MAX_MOTOR_TAU_S",
     "MAX_NOISE_DEG",
+    "MAX_PERIOD_S",
     "MAX_RUN_S",
     "MAX_RUN_TICKS",
     "MAX_SPIN_FRACTION",
     "MAX_WATCHDOG_S",
     "MIN_COUNTS_PER_REV",
-    "MAX_PERIOD_S",
     "MIN_PERIOD_S",
-    "PLANT_SCALE_MAX",
     "PITCH_END_STOP_DEG",
     "PLANT_BOUNDS",
+    "PLANT_SCALE_MAX",
     "REFERENCE_MARGIN_DEG",
     "BankConfig",
     "Config",
@@ -162,6 +163,11 @@ MAX_SPIN_FRACTION = 0.5
 #: at most 3e4): guards the design's arithmetic (1e300 overflowed into NaN).
 _MAX_WEIGHT_COEFF = 1e6
 _MAX_LQR_WEIGHT = 1e9
+
+#: Share of the loop period the control socket may spend serving requests in one tick
+#: (``[telemetry] max_requests_per_tick`` is the count; this bounds their time whatever
+#: they cost: 1000 requests a tick at 500 Hz overran the period and tripped).
+CONTROL_BUDGET_FRACTION = 0.1
 
 #: Largest ``telemetry.sndhwm``: messages queued per subscriber (about 0.5 kB each, so
 #: 100 000 is about 50 MB per subscriber).
@@ -467,7 +473,8 @@ class TelemetryConfig:
     sndhwm: int = spec(1000, ge=1, le=_MAX_SNDHWM)
     enabled: bool = spec(True)
     curve_dir: str = spec("", doc="CURVE keys from `aero-rt keys DIR`; required off loopback")
-    max_requests_per_tick: int = spec(8, ge=1, le=1000, doc="control requests served per tick")
+    max_requests_per_tick: int = spec(8, ge=1, le=1000, doc="control requests served per tick, "
+                                      "within CONTROL_BUDGET_FRACTION of the period")
 
 
 @dataclass(frozen=True)
