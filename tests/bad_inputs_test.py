@@ -188,6 +188,9 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
     ("qflex2-pitch-cpr-1e20", lambda d: [*RUN_HW, "--driver",
                                          "qflex2-serial:///dev/null?pitch_cpr=" + "1" + "0" * 20],
      "pitch_cpr", "expected an integer >= 64 and <= 16777216"),
+    # rates at which the watchdogs cannot act (the summary crashed on a zero-size array)
+    *[(f"rate-hz-{hz}", lambda d, hz=hz: [*RUN, "--rate-hz", hz], "--rate-hz",
+       "expected a rate from 10 to 1000 Hz") for hz in ("1", "2")],
     ("qflex2-baud-1e11", lambda d: [*RUN_HW, "--driver",
                                     "qflex2-serial:///dev/null?baud=100000000000"],
      "baud", "expected an integer >= 1 and <= 4000000"),
