@@ -76,6 +76,8 @@ __all__ = [
     "CAMPAIGN_FORMAT",
     "CAMPAIGN_VERSION",
     "DEFAULT_SPREAD",
+    "IDENT_DURATION_S",
+    "IDENT_MAX_WINDOWS",
     "KINDS",
     "PLANT_NAMES",
     "SPREAD_NAMES",
@@ -86,12 +88,19 @@ __all__ = [
     "connect",
     "design_kind",
     "draw_sample",
+    "flown_params",
+    "fly_scenario",
+    "identified_run",
+    "identify_plant",
     "kind_available",
     "nearest_rank",
     "parse_spreads",
+    "plant_nu_gap",
+    "point_margins",
     "run_campaign",
     "run_figures",
     "run_task",
+    "summarize_identified",
     "summarize_kind",
 ]
 
@@ -486,15 +495,15 @@ def _check_not_interrupted(result: Any) -> None:
         raise _InterruptedError("interrupted")
 
 
-def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
-    """Fly one (sample, kind): the run and its undisturbed twin (forked from it before the
-    push and flown as far as the recovery reads it, ``aero_rt.scenario.simulate(...,
-    twin=True)``), the twin a baseline only when the run ended cleanly; returns the journal
-    row (figures SI, see :func:`run_figures`)."""
+def fly_scenario(ctx: CampaignContext, bank: Mapping[str, Any],
+                 task: Task) -> tuple[Any, dict[str, Any]]:
+    """Fly ``bank`` on a task's plant in the scenario: the run and its undisturbed twin
+    (forked from it before the push and flown as far as the recovery reads it,
+    ``aero_rt.scenario.simulate(..., twin=True)``), the twin a baseline only when the run
+    ended cleanly. Returns the loop's result and :func:`run_figures` (SI)."""
     from aero_rt.scenario import simulate
 
     cfg = ctx.cfg
-    bank = ctx.banks[task.kind]
     res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances,
                    seed=task.sim_seed, noise_deg=cfg.sim.noise_std_deg,
                    scales=dict(task.factors), twin=True)
@@ -504,49 +513,58 @@ def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
     if tw is not None and res.clean:
         _check_not_interrupted(tw)
         twin = tw.records
+    return res, run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
+                            fault=res.fault)
+
+
+def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
+    """Fly one (sample, kind) with the kind's nominal bank (:func:`fly_scenario`), the
+    plant's nu-gap to the design plant (DNRC, :func:`plant_nu_gap`) and, with
+    ``ctx.identify``, the design at the identified plant (:func:`identified_run`);
+    returns the journal row (figures SI, see :func:`run_figures`)."""
+    cfg = ctx.cfg
+    bank = ctx.banks[task.kind]
+    res, figures = fly_scenario(ctx, bank, task)
     row: dict[str, Any] = {"index": task.index, "controller": task.kind,
                            "bank_hash": bank.get("content_hash"), "sim_seed": task.sim_seed,
-                           "factors": dict(task.factors), "reason": res.reason}
-    row.update(run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
-                           fault=res.fault))
+                           "factors": dict(task.factors), "reason": res.reason, **figures}
     if task.kind == "dnrc" and ctx.margins:
         row.update(plant_nu_gap(cfg, bank, ctx.margins,
                                 flown_params(cfg, dict(task.factors))))
     else:  # a baseline has no certificate to measure against
         row.update({"nu_gap": math.nan, "nu_gap_b": math.nan, "covered": None})
     if ctx.identify:
-        row["identified"] = _identified(ctx, task)
+        row["identified"] = identified_run(ctx, task)
     return row
 
 
-def _identified(ctx: CampaignContext, task: Task) -> dict[str, Any]:
-    """``--identify``: fly the identification experiment (:mod:`aero_rt.excitation`, the
-    kind's nominal bank in closed loop, PRBS of the sample's simulator seed,
-    :data:`IDENT_DURATION_S`) on the sample's plant, fit eq. (14)
-    (:func:`aero_rt.identify.fit`, :data:`IDENT_MAX_WINDOWS` windows; the scale fixed by
-    the config's ``J_p``), design the kind at the fitted plant (``[design]`` as
-    configured, ``controller_plant`` included) and fly the scenario with that bank on
-    the same plant, seed and twin as the nominal run. Returns the identified run's figures
-    (:func:`run_figures`), the fitted plant, the largest relative error of the fitted
-    combinations, and the bank's hash."""
+def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[PlantParams, float]:
+    """Identify a task's plant as ``aero-rt identify`` would on it: fly the identification
+    experiment (:mod:`aero_rt.excitation`: ``bank`` in closed loop, PRBS and level order of
+    the sample's simulator seed, :data:`IDENT_DURATION_S`, lockstep, the config's sensor
+    noise), fit eq. (14) (:func:`aero_rt.identify.fit`, :data:`IDENT_MAX_WINDOWS` windows)
+    and fix the scale with the config's ``J_p`` (:func:`aero_rt.identify.physical_plant`).
+
+    Returns
+    -------
+    (PlantParams, float)
+        The fitted plant, and the largest relative error of its identifiable combinations
+        against the plant flown.
+    """
     import tempfile
 
     from aero_rt import identify as ident
     from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
     from aero_rt.loop import driver_context
-    from aero_rt.model.config import config_to_dict
     from aero_rt.recorder import CsvRecorder
-    from aero_rt.scenario import simulate
     from controllers.bank import SwitchedBank
-    from controllers.bankfile import check_bank_data
     from drivers.sim import SimDriver
 
-    cfg = ctx.cfg
     factors = dict(task.factors)
     drv = SimDriver.from_context(driver_context(cfg, seed=task.sim_seed), realtime=False,
                                  scales=factors, noise_std_deg=cfg.sim.noise_std_deg)
-    bank = SwitchedBank.from_data(ctx.banks[task.kind], cfg.bank, cfg.period_s)
-    excited = ExcitedBank(bank, PrbsExcitation(seed=task.sim_seed), cfg.bank.voltage_limit)
+    loop_bank = SwitchedBank.from_data(bank, cfg.bank, cfg.period_s)
+    excited = ExcitedBank(loop_bank, PrbsExcitation(seed=task.sim_seed), cfg.bank.voltage_limit)
     with tempfile.TemporaryDirectory(prefix="aero-rt-ident-") as tmp:
         path = Path(tmp) / "ident.csv"
         with CsvRecorder(path) as rec:
@@ -556,23 +574,32 @@ def _identified(ctx: CampaignContext, task: Task) -> dict[str, Any]:
         fit = ident.fit([ident.load_record(path, cfg)], cfg, max_windows=IDENT_MAX_WINDOWS)
     plant, _, _ = ident.physical_plant(fit, cfg)
     truth = ident.combinations_of(flown_params(cfg, factors))
+    return plant, float(np.max(np.abs(fit.values / truth - 1.0)))
+
+
+def identified_run(ctx: CampaignContext, task: Task,
+                   plant: PlantParams | None = None) -> dict[str, Any]:
+    """``--identify``: the kind designed at the task's identified plant
+    (:func:`identify_plant` with the kind's nominal bank, unless ``plant`` is given;
+    ``[design]`` as configured, ``controller_plant`` included) and flown like the nominal
+    bank (:func:`fly_scenario`: the same plant, seed, scenario and twin). Returns the
+    identified run's figures, the fitted plant, the largest relative error of the fitted
+    combinations (``nan`` with a given ``plant``), the plant the controllers were designed
+    at (``controller_plant``) and the bank's hash."""
+    from aero_rt.model.config import config_to_dict
+    from controllers.bankfile import check_bank_data
+
+    cfg = ctx.cfg
+    fit_error = math.nan
+    if plant is None:
+        plant, fit_error = identify_plant(cfg, ctx.banks[task.kind], task)
     data = check_bank_data(_design(dataclasses.replace(cfg, plant=plant), task.kind),
                            cfg.period_s).data
-    res = simulate(cfg, data, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances,
-                   seed=task.sim_seed, noise_deg=cfg.sim.noise_std_deg, scales=factors,
-                   twin=True)
-    _check_not_interrupted(res)
-    twin = None
-    tw = res.extra["twin"]
-    if tw is not None and res.clean:
-        _check_not_interrupted(tw)
-        twin = tw.records
-    out = run_figures(res.records, twin, cfg, ctx.duration_s, clean=res.clean,
-                      fault=res.fault)
+    res, out = fly_scenario(ctx, data, task)
     out.update({"bank_hash": data.get("content_hash"), "reason": res.reason,
                 "plant": config_to_dict(plant),
                 "controller_plant": (data.get("controller_plant") or {}).get("used"),
-                "fit_error": float(np.max(np.abs(fit.values / truth - 1.0)))})
+                "fit_error": fit_error})
     return out
 
 
