@@ -692,6 +692,8 @@ class ControlLoop:
         th_r, ps_r = self.reference.at(t_s)
         self.r[0], self.r[1] = th_r, ps_r
         self._cols["theta_ref"][i], self._cols["psi_ref"][i] = th_r, ps_r
+        if sup.poll_signals():
+            raise _TripError(FAULT_SIGNAL)
         if sup.signal_count > self._sig_seen:
             sig = sup.signal_name
             if self._sig_seen:

@@ -3,7 +3,9 @@
 :class:`Reference` composes the pitch and yaw references of a tick: the profile's, at the
 profile's own clock (which a ``pause`` freezes), with a value fixed or an offset added
 through the control socket, and the pitch clamped to the soft limit on every tick
-whatever composed it (clamped ticks are counted).
+whatever composed it (clamped ticks are counted); the yaw reference is bounded like a
+single request: a request that would compose it (or its offset) beyond
++-:data:`~aero_rt.profiles.MAX_PSI_REF_DEG` is refused, and every tick clamps it there.
 
 :class:`Operator` serves the control requests (:mod:`aero_rt.control` validates them):
 ``status`` reports the loop's live state; ``stop`` asks for an orderly stop; ``pause`` and
@@ -22,6 +24,7 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from aero_rt.model.config import REFERENCE_MARGIN_DEG
+from aero_rt.profiles import MAX_PSI_REF_DEG
 from drivers.base import Disturbance
 
 __all__ = ["Operator", "Profile", "Reference"]
@@ -54,6 +57,7 @@ class Reference:
         self._paused_total = 0.0
         #: ticks whose composed pitch reference was clamped to the soft limit
         self.clamped = 0
+        self.psi_limit = math.radians(MAX_PSI_REF_DEG)
 
     def compose(self, t_s: float, fixed: list[float] | None = None,
                 offset: list[float] | None = None) -> tuple[float, float]:
@@ -72,6 +76,9 @@ class Reference:
         if not -lim <= th <= lim:  # whatever composed it: never past the limit
             th = lim if th > 0.0 else -lim
             self.clamped += 1
+        plim = self.psi_limit
+        if not -plim <= ps <= plim:
+            ps = plim if ps > 0.0 else -plim
         return th, ps
 
     def reach(self, fixed: list[float], offset: list[float]) -> float:
@@ -128,6 +135,15 @@ class Reference:
                              f"{math.degrees(reach):.1f} deg: expected within "
                              f"+-{math.degrees(lim):.1f} deg (the pitch soft limit less "
                              f"{REFERENCE_MARGIN_DEG:g} deg for the overshoot) at every time"}
+        psi_now = self.compose(t_s, fixed, offset)[1]
+        plim = self.psi_limit
+        psi_set = fixed[1] if not math.isnan(fixed[1]) else offset[1]
+        if abs(psi_now) > plim or abs(psi_set) > plim:
+            what = "set to" if not math.isnan(fixed[1]) else "offset by"
+            return {"ok": False,
+                    "error": f"reference: yaw {what} {math.degrees(psi_set):+.1f} deg, "
+                             f"reference now {math.degrees(psi_now):+.1f} deg: expected within "
+                             f"+-{MAX_PSI_REF_DEG:g} deg (the bound of a single request)"}
         self.fixed, self.offset = fixed, offset
         th, ps = self.compose(t_s)
         return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}

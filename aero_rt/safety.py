@@ -72,6 +72,8 @@ record write failed         the record cannot be written (a full disk): ramp    
                             down, then stop
 second signal               a stop signal during the ramp-down of the first:     FAULT_SIGNAL
                             0 V at once
+fault signal                one of :data:`FAULT_SIGNALS` that the kernel raised  FAULT_SIGNAL
+                            for this process and that did not end it
 any other exception         0 V at once, the exception is the reason             FAULT_EXCEPTION
 ==========================  ===================================================  ===============
 
@@ -84,16 +86,19 @@ The yaw has no travel limit: it turns freely through a slip ring (multi-turn cou
 design); a runaway is caught by the motor-against-its-axis rule and the yaw-rate limit.
 
 Orderly stops are not trips. The end of the duration ramps down and ends *cleanly*; an
-operator's stop, a ``stop`` command or any of :data:`STOP_SIGNALS` (SIGINT, SIGTERM,
-SIGHUP, SIGQUIT, SIGUSR1, ...), ramps the voltages to 0 over ``safety.rampdown_s``, ends
-cleanly too (exit code 0) and marks the ramp-down's rows in the record's ``fault`` with
-:data:`STOP_SIGNAL` or :data:`STOP_COMMAND` (status bits, not trips). Every trip makes
-the run not clean (exit code 1). Bits 0-7 of the record's ``fault`` are the controller's
-own (``controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
+operator's stop, a ``stop`` command, any of :data:`STOP_SIGNALS` (SIGINT, SIGTERM,
+SIGHUP, SIGQUIT, SIGUSR1, ...) or any of :data:`FAULT_SIGNALS` (SIGABRT, SIGSEGV, ...)
+that another process sent (``kill``; systemd's watchdog sends SIGABRT), ramps the
+voltages to 0 over ``safety.rampdown_s``, ends cleanly too (exit code 0) and marks the
+ramp-down's rows in the record's ``fault`` with :data:`STOP_SIGNAL` or
+:data:`STOP_COMMAND` (status bits, not trips). Every trip makes the run not clean (exit
+code 1). Bits 0-7 of the record's ``fault`` are the controller's own
+(``controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 from collections.abc import Iterator
@@ -117,6 +122,7 @@ __all__ = [
     "FAULT_PITCH_RATE",
     "FAULT_RECORD",
     "FAULT_SIGNAL",
+    "FAULT_SIGNALS",
     "FAULT_STALE",
     "FAULT_TRAVEL",
     "FAULT_YAW_RATE",
@@ -125,6 +131,7 @@ __all__ = [
     "STOP_SIGNALS",
     "Supervisor",
     "describe_fault",
+    "hold_fault_signals",
     "signal_name",
 ]
 
@@ -184,12 +191,50 @@ def _stop_signals() -> tuple[int, ...]:
 
 #: Signals whose default action ends the process and that can arrive from outside at any
 #: time; during a run each one is an operator's stop (ramp-down, exit code 0), like SIGINT.
-#: Left alone: SIGKILL and SIGSTOP (cannot be caught), SIGSEGV, SIGBUS, SIGILL, SIGFPE,
-#: SIGABRT, SIGTRAP and SIGSYS (raised by a fault in the process itself, where a Python
-#: handler never runs), SIGPIPE and SIGXFSZ (the interpreter ignores them: the failed write
+#: Not here: SIGKILL and SIGSTOP (cannot be caught), SIGSEGV, SIGBUS, SIGILL, SIGFPE,
+#: SIGABRT, SIGTRAP and SIGSYS (held and told apart by their sender instead:
+#: :data:`FAULT_SIGNALS`), SIGPIPE and SIGXFSZ (the interpreter ignores them: the failed write
 #: raises instead), and any signal whose disposition is not the default when the run
 #: starts (``nohup`` ignores SIGHUP on purpose; a profiler owns SIGPROF).
 STOP_SIGNALS: tuple[int, ...] = _stop_signals()
+
+
+def _fault_signals() -> tuple[int, ...]:
+    names = ("SIGABRT", "SIGTRAP", "SIGSYS", "SIGBUS", "SIGFPE", "SIGILL", "SIGSEGV")
+    return tuple(int(getattr(signal, n)) for n in names if hasattr(signal, n))
+
+
+#: Signals the kernel raises for a fault in the process itself and that another process can
+#: send too. During a run they are *held* (blocked, :func:`hold_fault_signals`) and taken
+#: at each tick with ``sigtimedwait``, whose ``si_code`` says who raised them: one sent by
+#: a process (``si_code <= 0``: ``kill``, ``sigqueue``, ``tgkill``) is an operator's stop
+#: like SIGINT. A real fault (a SIGSEGV of a bad memory access) cannot wait: the kernel
+#: delivers a held synchronous fault with its default action at once, the process ends
+#: (no Python code runs in a faulted process), its device is closed by the kernel and the
+#: board's or the bridge's watchdog leaves 0 V and the amplifiers off.
+FAULT_SIGNALS: tuple[int, ...] = _fault_signals()
+
+
+@contextmanager
+def hold_fault_signals() -> Iterator[tuple[int, ...]]:
+    """Block :data:`FAULT_SIGNALS` in the calling thread for the duration (see there).
+
+    Threads started inside inherit the block, so a process-directed signal stays pending
+    for the loop to take; the caller holds them from before its first thread. On exit the
+    ones still pending (sent after the loop's last tick) are taken and dropped, and the
+    previous mask comes back. Yields the held signals (empty where the platform has no
+    ``pthread_sigmask``).
+    """
+    sigs = FAULT_SIGNALS if hasattr(signal, "pthread_sigmask") else ()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs) if sigs else set()
+    try:
+        yield sigs
+    finally:
+        if sigs:
+            drop = [s for s in sigs if s not in old]
+            while drop and signal.sigtimedwait(drop, 0) is not None:
+                pass
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def signal_name(signum: int) -> str:
@@ -297,6 +342,7 @@ class Supervisor:
         self.stop_bits = 0
         self.signal_name = ""
         self.signal_count = 0
+        self._held: tuple[int, ...] = ()  # FAULT_SIGNALS held during signals()
         self.armed = False
         self.settled = False
         self._last_t = -math.inf
@@ -523,8 +569,8 @@ class Supervisor:
             return self.trip(
                 FAULT_PITCH_RATE,
                 f"pitch rate {math.degrees(rate):+.0f} deg/s over {span * 1e3:.0f} ms beyond "
-                f"{cfg.pitch_rate_limit_deg_s:g} deg/s: a jump of the pitch count (encoder, "
-                "panel restart)",
+                f"{cfg.pitch_rate_limit_deg_s:g} deg/s, faster than the AERO flies: a jump of "
+                "the pitch count (encoder, panel restart) or a blow",
             )
         d = 0 if rate > 0.0 else 1
         bound = cfg.motion_margin * max(env[d], old[3 + d], 0.0)
@@ -625,25 +671,58 @@ class Supervisor:
         self.signal_name = signal_name(signum)
         self.signal_count += 1
 
+    def poll_signals(self) -> int:
+        """Take the held :data:`FAULT_SIGNALS` that are pending (one tick's look, no wait).
+
+        One that a process sent counts as a stop signal (:attr:`signal_name` names it and
+        the sender's pid; the loop ramps down); one the kernel raised for this process
+        trips at once. Returns the trip bits, or 0.
+        """
+        held = self._held
+        if not held:
+            return 0
+        info = signal.sigtimedwait(held, 0)
+        while info is not None:
+            name = signal_name(info.si_signo)
+            if info.si_code > 0:  # raised by the kernel: a fault of this process
+                return self.trip(FAULT_SIGNAL, f"{name} raised by a fault in this process "
+                                               f"(si_code {info.si_code}): stopped at once")
+            self.signal_name = f"{name} from pid {info.si_pid}"
+            self.signal_count += 1
+            info = signal.sigtimedwait(held, 0)
+        return 0
+
     @contextmanager
     def signals(self) -> Iterator[None]:
-        """Catch :data:`STOP_SIGNALS` for the duration (main thread only; elsewhere a no-op).
+        """Catch :data:`STOP_SIGNALS` and hold :data:`FAULT_SIGNALS` for the duration (main
+        thread only; elsewhere a no-op).
 
         Only signals whose disposition is the default (or Python's SIGINT handler) are
         taken over: one that is ignored stays ignored. The handler only sets
         :attr:`signal_name`; the loop turns it into a ramp-down at its next tick (a sleep
-        interrupted by the signal resumes to its deadline).
+        interrupted by the signal resumes to its deadline). The held fault signals are
+        taken by :meth:`poll_signals`, once a tick; the handler serves them too, for a
+        process-directed one that the kernel gives to a thread that was started before
+        they were held (a BLAS worker's): it is another process's or that thread's (the
+        main thread's own real faults end the process, see :data:`FAULT_SIGNALS`).
         """
         old: dict[int, Any] = {}
+        main = True
         try:
-            for sig in STOP_SIGNALS:
+            for sig in STOP_SIGNALS + FAULT_SIGNALS:
                 current = signal.getsignal(sig)
                 if current is signal.SIG_DFL or current is signal.default_int_handler:
                     old[sig] = signal.signal(sig, self._on_signal)
         except ValueError:  # not the main thread
-            pass
+            main = False
+        held = hold_fault_signals() if main else contextlib.nullcontext(())
         try:
-            yield
+            with held as sigs:
+                self._held = sigs
+                try:
+                    yield
+                finally:
+                    self._held = ()
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)

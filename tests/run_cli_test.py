@@ -24,7 +24,7 @@ from aero_rt.cli import build_parser
 from aero_rt.commands.run import build_run
 from aero_rt.record import FIELD_NAMES
 from aero_rt.recorder import read_record
-from aero_rt.safety import FAULT_PITCH_LIMIT, STOP_SIGNAL
+from aero_rt.safety import FAULT_PITCH_RATE, STOP_SIGNAL
 
 TIMING = ("late_us", "compute_us", "write_us", "period_us")
 
@@ -100,20 +100,19 @@ def test_lockstep_runs_are_reproducible(env: dict[str, str], tmp_path: Path) -> 
 
 
 def test_trip_leaves_zero_volts_and_every_row(env: dict[str, str], tmp_path: Path) -> None:
-    # an upward pitch kick of 50 rad/s throws the AERO onto its +60 deg end stop, past the
-    # +58 deg soft limit (20 rad/s is not enough: the pitch damping takes it)
+    # an upward pitch kick of 50 rad/s (2865 deg/s) would throw the AERO onto its +60 deg
+    # end stop, past the +58 deg soft limit; the pitch-rate rule trips on the kick's tick
     path = tmp_path / "trip.csv"
     out = aero(env, "run", "--lockstep", "--no-telemetry", "--duration", "10", "--record",
                str(path), "--disturb", "3,pitch_kick,50,0")
     assert out.returncode == 1, out.stdout + out.stderr
-    assert "TRIPPED: pitch" in out.stdout and "beyond the soft limit" in out.stdout
+    assert "TRIPPED: pitch rate" in out.stdout
     rec = read_record(path)
     assert 150 < len(rec) < 200  # up to the trip, a little after 3 s
     assert np.array_equal(rec["tick"], np.arange(len(rec)))
     last = rec[-1]
-    assert last["fault"] & FAULT_PITCH_LIMIT
+    assert last["fault"] & FAULT_PITCH_RATE
     assert last["v_pitch"] == 0.0 and last["v_yaw"] == 0.0
-    assert math.degrees(last["theta"]) > 58.0
 
 
 @pytest.mark.parametrize(

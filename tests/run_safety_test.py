@@ -70,6 +70,33 @@ class _RunawayProfile:
         return (70.0 * DEG if t_s >= 0.2 else 10.0 * DEG), 0.0
 
 
+def test_the_composed_yaw_reference_is_bounded_like_a_single_request() -> None:
+    # twelve steps of 3600 deg, each one a valid request: the first is accepted (the yaw
+    # reference 3600 deg, ten turns), every further one refused with the reason
+    loop, _ = make_loop(FakeDriver(), profile=ConstantProfile())
+    replies = [loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": None,
+                                    "psi_deg": 3600.0}) for _ in range(12)]
+    assert replies[0]["ok"] is True and replies[0]["psi_ref_deg"] == pytest.approx(3600.0)
+    assert [r["ok"] for r in replies[1:]] == [False] * 11
+    assert "yaw offset by +7200.0 deg" in replies[1]["error"]
+    assert "expected within +-3600 deg" in replies[1]["error"]
+    assert loop.reference.at(1.0)[1] == pytest.approx(math.radians(3600.0))
+    # a set beyond it is refused too; a step back is accepted
+    rep = loop.handle_command({"cmd": "reference", "mode": "set", "theta_deg": None,
+                               "psi_deg": -3601.0})
+    assert rep["ok"] is False and "yaw set to -3601.0 deg" in rep["error"]
+    rep = loop.handle_command({"cmd": "reference", "mode": "step", "theta_deg": None,
+                               "psi_deg": -3600.0})
+    assert rep["ok"] is True and rep["psi_ref_deg"] == pytest.approx(0.0)
+
+
+def test_rates_below_10_hz_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    for rate in ("5", "9.99", "1"):
+        assert main(["run", "--lockstep", "--rate-hz", rate]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--rate-hz {rate}: expected a rate from 10 to 1000 Hz" in err[0]
+
+
 def test_the_reference_reaching_the_controller_is_clamped_on_every_tick() -> None:
     loop, bank = make_loop(FakeDriver(), profile=_RunawayProfile())
     res = loop.run()
@@ -119,6 +146,30 @@ def test_an_unacknowledged_write_is_recorded_as_unknown_not_as_applied() -> None
     assert np.isnan(v[4]) and np.isnan(v[5]) and np.isnan(res.records["v_yaw"][4])
     assert np.all(v[:4] == 12.0) and np.all(v[6:10] == 12.0)
     assert np.allclose(v[10:], [12.0, 8.0, 4.0, 0.0])  # the ramp starts from what was sent
+
+
+class _FailedTransactions(FakeDriver):
+    """A device that counted five failed transactions (a lossy wire's)."""
+
+    @property
+    def wire_errors(self) -> int:
+        return 5
+
+
+def test_a_run_with_unknown_voltages_or_failed_transactions_says_so_last() -> None:
+    from aero_rt.commands.run import wire_warning
+
+    driver = _LossyWrites()
+    loop, _ = make_loop(driver, duration_s=0.2, rampdown_s=0.06, bank=FakeBank((12.0, -3.0)))
+    res = loop.run()
+    assert res.clean
+    assert wire_warning(driver, res) == ("2 of 14 voltages unknown (writes the device did not "
+                                         "confirm)")
+    wire = _FailedTransactions()
+    assert wire_warning(wire, res).startswith("5 failed transactions, 2 of 14 voltages")
+    clean_driver = FakeDriver()
+    loop, _ = make_loop(clean_driver, duration_s=0.2)
+    assert wire_warning(clean_driver, loop.run()) == ""
 
 
 def test_qflex2_write_without_a_reply_is_unconfirmed() -> None:

@@ -10,7 +10,10 @@ from __future__ import annotations
 import math
 import os
 import signal
+import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +27,11 @@ from aero_rt.safety import (
     FAULT_CONTROLLER,
     FAULT_DRIVER,
     FAULT_EXCEPTION,
+    FAULT_IMPLAUSIBLE,
     FAULT_MEASUREMENT,
+    FAULT_MOTION,
     FAULT_PITCH_LIMIT,
+    FAULT_PITCH_RATE,
     FAULT_SIGNAL,
     FAULT_STALE,
     STOP_SIGNAL,
@@ -285,3 +291,142 @@ def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
     assert 0.0 < v[-2] < 12.0  # part-way down the 1 s ramp when the second signal came
     assert v[-1] == 0.0 and len(res.records) < 0.3 / 0.02 + 50
     assert_safe(driver)
+
+
+# ---------------------------------------------------------------------- motion plausibility
+
+
+@pytest.fixture(scope="module")
+def paper() -> tuple[object, dict]:
+    """The shipped config and its bank (designed and cached on first use)."""
+    from aero_rt.model.config import load_config
+    from controllers.bankcache import ensure_bank
+    from controllers.bankfile import load_bank
+
+    cfg = load_config(None)
+    return cfg, load_bank(ensure_bank(cfg), expected_period_s=cfg.period_s)
+
+
+def _fly(paper: tuple[object, dict], duration_s: float, **sim_options: object):
+    from aero_rt.profiles import make_profile
+    from aero_rt.scenario import simulate
+
+    cfg, bank = paper
+    return simulate(cfg, bank, make_profile("paper"), duration_s, **sim_options)
+
+
+def _trip_time(res) -> float:
+    """Device time of the tripping tick (the loop's time starts a period after the
+    device's: its first tick reads the device at one period)."""
+    return float(res.records["t_s"][-1]) + 0.02
+
+
+@pytest.mark.parametrize("fault, options", [
+    ("a -35 deg jump of the reading at 6 s", {"pitch_jump": (math.radians(-35.0), 6.0)}),
+    ("a panel restart at 6 s", {"panel_reset_s": 6.0}),
+])
+def test_a_reading_that_jumps_trips_within_a_second(paper, fault: str, options) -> None:
+    res = _fly(paper, 9.0, **options)
+    assert not res.clean, f"{fault}: not caught ({res.reason})"
+    assert res.fault & (FAULT_PITCH_RATE | FAULT_IMPLAUSIBLE), res.reason
+    assert 6.0 - 1e-9 <= _trip_time(res) <= 7.0, (fault, _trip_time(res), res.reason)
+    assert res.records["v_pitch"][-1] == 0.0 and res.records["v_yaw"][-1] == 0.0
+
+
+def test_the_undisturbed_flight_does_not_trip_the_rate_rules(paper) -> None:
+    res = _fly(paper, 9.0)
+    assert res.clean, res.reason
+
+
+def test_counts_per_rev_twice_too_high_trip_once_the_aero_is_on_its_stop(paper) -> None:
+    # host 4096 counts/rev over a 2048 panel: every movement reads half; the AERO reaches
+    # its +60 deg stop while the reading says 0 deg (the step to +25 deg at 5 s); the
+    # motor-against-its-axis rule trips there (window 0.8 s)
+    from aero_rt.loop import driver_context
+    from drivers.sim import SimDriver
+
+    cfg, _ = paper
+    drv = SimDriver.from_context(driver_context(cfg), realtime=False, pitch_scale=0.5)
+    res = _fly(paper, 9.0, driver=drv)
+    assert not res.clean and res.fault & FAULT_MOTION, res.reason
+    assert "unchanged at 0.0 deg" in res.reason
+    assert _trip_time(res) < 7.0
+
+
+def test_the_envelope_follows_the_voltage() -> None:
+    # at rest (0 V) the AERO can rise at most (5 N m - m g l / 2) / B_p: 267 deg/s, 333 with
+    # the margin; at 24 V it can rise much faster: the same reading is then plausible
+    def rise(volts: float, deg_per_tick: float) -> int:
+        sup = Supervisor(SafetyConfig())
+        sup.bind(0.02, 24.0)
+        bits = 0
+        for k in range(60):  # 0.6 s at rest, then the reading moves
+            theta = math.radians(-60.0 + max(0, k - 30) * deg_per_tick)
+            bits |= sup.check_rate(0.02 * k, theta, 0.0, volts, 0.0)
+        return bits
+
+    assert rise(0.0, 8.0) == FAULT_IMPLAUSIBLE  # 400 deg/s with no voltage
+    assert rise(24.0, 8.0) == 0
+    assert rise(24.0, 15.0) == FAULT_PITCH_RATE  # 750 deg/s: beyond any voltage
+
+
+# ---------------------------------------------------------------------- signals from outside
+
+
+@pytest.mark.realtime
+def test_sigabrt_sent_by_another_process_ramps_to_0_v_and_exits_0(tmp_path: Path) -> None:
+    rec = tmp_path / "r.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--duration", "3", "--no-telemetry",
+         "--quiet", "--disturb", "none", "--rt", "none", "--record", str(rec)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=Path(__file__).resolve().parents[1])
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.startswith("run: scheduling:"):
+            break
+    time.sleep(0.5)  # flying
+    os.kill(proc.pid, signal.SIGABRT)  # as systemd's watchdog does
+    out = proc.stdout.read()
+    assert proc.wait(timeout=30) == 0, out
+    assert "run: stopped (orderly ramp-down): SIGABRT" in out, out
+    rows = read_record(rec)
+    assert rows["v_pitch"][-1] == 0.0 and rows["v_yaw"][-1] == 0.0
+    assert np.any(rows["fault"] & STOP_SIGNAL) and not np.any(rows["fault"] & FAULT_SIGNAL)
+
+
+_SEGFAULTING_RUN = """
+import ctypes, numpy as np
+from aero_rt.loop import ControlLoop
+from aero_rt.model.config import SafetyConfig
+from aero_rt.safety import Supervisor
+from drivers.sim import SimDriver
+
+class Bank:
+    i_s = fault = n = 0
+    def reset(self, y, r): pass
+    def step(self, t, y, r):
+        self.n += 1
+        if self.n == 20:
+            print("faulting", flush=True)
+            ctypes.string_at(0)  # a real SIGSEGV, in the loop's own thread
+        return np.array([12.0, 0.0])
+
+class Profile:
+    def at(self, t): return (0.0, 0.0)
+
+loop = ControlLoop(SimDriver(realtime=False).open(), Bank(), Profile(),
+                   Supervisor(SafetyConfig()), period_s=0.02, duration_s=2.0, freeze_gc=False)
+print("survived:", loop.run().reason)
+"""
+
+
+def test_a_real_fault_of_the_loop_ends_the_process_at_once() -> None:
+    # held SIGSEGV is no stop signal for a fault of the process itself: the kernel ends it
+    # (the device is closed with it, the board's watchdog leaves 0 V); no Python code runs
+    # on in a faulted process, and the run does not report an orderly stop
+    proc = subprocess.run([sys.executable, "-c", _SEGFAULTING_RUN], capture_output=True,
+                          text=True, timeout=60, cwd=Path(__file__).resolve().parents[1],
+                          env={**os.environ, "PYTHONFAULTHANDLER": ""})
+    assert proc.stdout.splitlines() == ["faulting"], proc.stdout + proc.stderr
+    assert proc.returncode == -signal.SIGSEGV

@@ -20,7 +20,7 @@ from typing import Any
 from aero_rt.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
-           "load_run_config", "run"]
+           "load_run_config", "run", "wire_warning"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -66,14 +66,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_run_config(args: argparse.Namespace) -> Any:
     """The config of ``--config`` at the rate of ``--rate-hz`` (one period for the run)."""
-    from aero_rt.model.config import MIN_PERIOD_S, load_config, with_period
+    from aero_rt.model.config import MAX_PERIOD_S, MIN_PERIOD_S, load_config, with_period
 
     cfg = load_config(args.config)
     rate = getattr(args, "rate_hz", None)
     if rate is not None:
-        if not (math.isfinite(rate) and 1.0 <= rate <= 1.0 / MIN_PERIOD_S):
-            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from 1 to "
-                              f"{1.0 / MIN_PERIOD_S:g} Hz")
+        if not (math.isfinite(rate) and 1.0 / MAX_PERIOD_S <= rate <= 1.0 / MIN_PERIOD_S):
+            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from {1.0 / MAX_PERIOD_S:g} "
+                              f"to {1.0 / MIN_PERIOD_S:g} Hz (the watchdogs need ticks within "
+                              "their 0.1 s)")
         cfg = with_period(cfg, 1.0 / rate)
     return cfg
 
@@ -349,6 +350,16 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fly a run (see the module docstring), the fault signals held from before the first
+    thread starts (:func:`aero_rt.safety.hold_fault_signals`): one another process sends
+    during start-up stops the run at its first tick."""
+    from aero_rt.safety import hold_fault_signals
+
+    with hold_fault_signals():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from aero_rt.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
     from aero_rt.model.plant import PlantParams
     from aero_rt.recorder import CsvRecorder
@@ -457,6 +468,27 @@ def run(args: argparse.Namespace) -> int:
     if result.ref_clamped:
         print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
               file=out)
+    warning = wire_warning(driver, result)
+    if warning:  # the last line: a clean end over a lossy wire is not a clean flight
+        print(f"run: WARNING: {warning}", file=out)
     if result.exception is not None and getattr(args, "debug", False):
         raise result.exception
     return result.exit_code
+
+
+def wire_warning(driver: Any, result: Any) -> str:
+    """What the wire lost during a run, in one phrase (``""`` when nothing): the driver's
+    failed transactions (``wire_errors``) and the ticks whose write the device did not
+    confirm (their voltages recorded as unknown, NaN)."""
+    import numpy as np
+
+    failed = int(getattr(driver, "wire_errors", 0) or 0)
+    v = result.records["v_pitch"]
+    unknown = int(np.count_nonzero(np.isnan(v)))
+    parts = []
+    if failed:
+        parts.append(f"{failed} failed transactions")
+    if unknown:
+        parts.append(f"{unknown} of {len(v)} voltages unknown (writes the device did not "
+                     "confirm)")
+    return ", ".join(parts)
