@@ -42,6 +42,7 @@ __all__ = [
     "certify",
     "certify_baseline",
     "decoupler_matrix",
+    "disk_margin",
     "flown_model",
     "flown_shaped_plant",
     "loop_margins",
@@ -105,7 +106,7 @@ def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
     from aero_rt.model.config import WeightSpec
     from controllers.design import weighting
 
-    ws = (cfg.design.weights.pitch, cfg.design.weights.yaw)
+    ws: tuple[WeightSpec, ...] = (cfg.design.weights.pitch, cfg.design.weights.yaw)
     if scales is not None:
         ws = tuple(WeightSpec(num=tuple(c * f for f in w.num), den=w.den)
                    for w, c in zip(ws, scales, strict=True))
@@ -193,14 +194,12 @@ def pitch_grid(cfg: Config) -> np.ndarray:
     return np.radians(np.unique(np.round(deg, 9)))
 
 
-def broken_loop(L: Any, k: int) -> Any:
-    """The loop seen at input ``k`` of ``G`` with the other loop closed, from the loop
-    ``L = K G`` broken at ``G``'s inputs (a 2x2 python-control system, negative feedback):
-    ``L_k = L_kk - L_ko L_ok / (1 + L_oo)``."""
-    import control as ct
-
+def broken_loop(L: np.ndarray, k: int) -> np.ndarray:
+    """The loop seen at input ``k`` of ``G`` with the other loop closed, from the frequency
+    response ``L`` (shape ``(N, 2, 2)``) of the loop ``K G`` broken at ``G``'s inputs
+    (negative feedback): ``L_k = L_kk - L_ko L_ok / (1 + L_oo)``."""
     o = 1 - k
-    return L[k, k] - L[k, o] * ct.feedback(1, L[o, o]) * L[o, k]
+    return np.asarray(L[:, k, k] - L[:, k, o] * L[:, o, k] / (1.0 + L[:, o, o]))
 
 
 def _finite(x: float) -> float | None:
@@ -212,6 +211,25 @@ def _db(x: float | None) -> float | None:
     return None if x is None or x <= 0 else 20.0 * math.log10(x)
 
 
+def disk_margin(lk: np.ndarray) -> tuple[float, float, float]:
+    """The symmetric (skew 0) disk margin of a SISO loop from its frequency response.
+
+    ``alpha = 1 / max_w |S - 1/2|``, ``S = 1 / (1 + L)``, and the gain (dB) and phase (deg)
+    bounds of the disk: python-control ``disk_margins``' definition for a SISO loop
+    (which evaluates ``|S - 1/2|`` through SLICOT AB13MD frequency by frequency; for one
+    loop the structured singular value is the magnitude).
+    """
+    alpha = float(1.0 / np.max(np.abs(1.0 / (1.0 + lk) - 0.5)))
+    g_min = (1.0 - alpha / 2) / (1.0 + alpha / 2)
+    if alpha == 2.0:
+        return alpha, math.inf, 90.0
+    g_max = (1.0 + alpha / 2) / (1.0 - alpha / 2)
+    g = min(1.0 / g_min, g_max) if g_min != 0.0 else g_max
+    gain = 20.0 * math.log10(g) if g > 0 else math.inf  # the disk holds every gain
+    c = (1.0 + g_min * g_max) / (g_min + g_max)
+    return alpha, gain, math.degrees(math.acos(c)) if abs(c) < 1.0 else math.inf
+
+
 def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
     """Gain, phase and disk margins per channel of the loop ``u = -K y``, ``y = G u``.
 
@@ -221,31 +239,29 @@ def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
     pitch, ``u_my`` for yaw, before the decoupler shares it out) with the other loop
     closed (:func:`broken_loop`): the loop-at-a-time margins of each channel's actuator
     command. Per channel: the upper and lower gain margins (factors; ``None`` where no
-    gain increase, or no gain reduction, destabilises), the phase margin, their crossover
-    frequencies (python-control ``stability_margins`` on the frequency response) and the
-    symmetric disk margin ``alpha`` with its gain (dB) and phase (deg) bounds
-    (``disk_margins``, skew 0). ``simultaneous``: the disk margin of both commands
-    perturbed at once (the MIMO ``disk_margins``, a structured singular value bound).
-    Frequencies: log-spaced from 1e-3 to 1e3 rad/s, or to just below Nyquist ``pi / T``
-    for a sampled loop. They are the margins of a stable closed loop only when it is
-    stable (the certificate's ``stable`` flags).
+    gain increase, or no gain reduction, destabilises), the phase margin and their
+    crossover frequencies (python-control ``stability_margins`` on the frequency
+    response), and the symmetric disk margin ``alpha`` with its gain (dB) and phase (deg)
+    bounds (:func:`disk_margin`). Frequencies: log-spaced from 1e-3 to 1e3 rad/s, or to
+    just below Nyquist ``pi / T`` for a sampled loop. They are the margins of a stable
+    closed loop only when it is stable (the certificate's ``stable`` flags).
     """
     import control as ct
 
-    L = series(G, K)  # at the controller's output: u -> K G u
     dt = G.dt
     omega = (np.logspace(-3, math.log10(0.999 * math.pi / dt), 401) if dt
              else CONTINUOUS_OMEGA)
-    Lc = ct.ss(L.A, L.B, L.C, L.D, dt or 0)
+    resp = series(G, K).freqresp(omega)  # at the controller's output: u -> K G u
     channels = []
     for k, name in enumerate(CHANNELS):
-        lk = broken_loop(Lc, k)
-        gms, pms, _, wpcs, wgcs, _ = ct.stability_margins(ct.frd(lk, omega), returnall=True)
-        gms, pms = np.atleast_1d(gms), np.atleast_1d(pms)
-        up = [(g, w) for g, w in zip(gms, np.atleast_1d(wpcs), strict=True) if g >= 1.0]
-        low = [(g, w) for g, w in zip(gms, np.atleast_1d(wpcs), strict=True) if 0 < g < 1.0]
+        lk = broken_loop(resp, k)
+        gms, pms, _, wpcs, wgcs, _ = ct.stability_margins(ct.frd(lk, omega, dt=dt or 0),
+                                                           returnall=True)
+        gms, pms, wpcs = np.atleast_1d(gms), np.atleast_1d(pms), np.atleast_1d(wpcs)
+        up = [(g, w) for g, w in zip(gms, wpcs, strict=True) if g >= 1.0]
+        low = [(g, w) for g, w in zip(gms, wpcs, strict=True) if 0 < g < 1.0]
         i_pm = int(np.argmin(np.abs(pms))) if pms.size else -1
-        dm, dgm, dpm = ct.disk_margins(lk, omega)
+        dm, dgm, dpm = disk_margin(lk)
         g_up = min(up) if up else (math.inf, math.nan)
         g_low = max(low) if low else (math.nan, math.nan)
         channels.append({
@@ -258,15 +274,11 @@ def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
             "phase_margin_deg": _finite(float(pms[i_pm])) if i_pm >= 0 else None,
             "gain_crossover_rad_s": (_finite(float(np.atleast_1d(wgcs)[i_pm]))
                                      if i_pm >= 0 else None),
-            "disk_margin": _finite(float(dm)),
-            "disk_gain_margin_db": _finite(float(dgm)),
-            "disk_phase_margin_deg": _finite(float(dpm)),
+            "disk_margin": _finite(dm),
+            "disk_gain_margin_db": _finite(dgm),
+            "disk_phase_margin_deg": _finite(dpm),
         })
-    dm, dgm, dpm = ct.disk_margins(Lc, omega)
-    return {"channels": channels,
-            "simultaneous": {"disk_margin": _finite(float(dm)),
-                             "disk_gain_margin_db": _finite(float(dgm)),
-                             "disk_phase_margin_deg": _finite(float(dpm))}}
+    return {"channels": channels}
 
 
 def _closed_loop_stable(G: StateSpace, K: StateSpace) -> bool:
@@ -329,7 +341,7 @@ def certify(bank: BankDesign, cfg: Config) -> dict[str, Any]:
                  for i, p in enumerate(bank.points)]
     b_pts = [stability_margin(g, p.shaped_simplified)
              for g, p in zip(flown_pts, bank.points, strict=True)]
-    gaps = []
+    gaps: list[dict[str, Any]] = []
     for i in range(len(bank.points) - 1):
         j = i + 1
         d_i = nu_gap(flown_pts[i], flown_shaped_plant(plant, thetas[j], cfg, weight=kds[i]))

@@ -84,6 +84,16 @@ def test_sampled_phase_margin_is_below_the_continuous(bank: dict[str, Any]) -> N
     assert pitch2["sampled"]["channels"][0]["phase_margin_deg"] == pytest.approx(41.2, abs=0.5)
 
 
+def test_disk_margin_is_python_controls() -> None:
+    import control
+
+    from controllers.certificate import disk_margin
+
+    w = np.logspace(-2, 2, 400)
+    for L in (control.tf([2.0], [1.0, 1.0, 0.5]), control.tf([30.0, 3.0], [1.0, 4.0, 0.0])):
+        assert disk_margin(L(1j * w)) == pytest.approx(control.disk_margins(L, w), rel=1e-9)
+
+
 def test_json_report_has_the_certificate(tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "b.json"
