@@ -62,6 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control", metavar="ENDPOINT", help="control endpoint (default: config)")
     p.add_argument("--no-telemetry", action="store_true", help="no ZeroMQ stream or control socket")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    from aero_rt.commands.plot import add_plot_argument
+
+    add_plot_argument(p, "beside --record as RECORD.png, else flight.png")
 
 
 def load_run_config(args: argparse.Namespace) -> Any:
@@ -366,8 +369,11 @@ def _run(args: argparse.Namespace) -> int:
     from aero_rt.rtpolicy import apply_loop_policy, restore
     from drivers.registry import open_driver
 
+    from aero_rt.commands.plot import plot_destination
+
     out = _Output(sys.stdout)
     plan = build_run(args)
+    plot_path = plot_destination(getattr(args, "plot", None), args.record)
     cfg = plan["cfg"]
     driver = open_driver(plan["url"], driver_context(cfg, seed=args.seed))
     disturbances = plan["disturbances"]
@@ -468,6 +474,18 @@ def _run(args: argparse.Namespace) -> int:
     if result.ref_clamped:
         print(f"run: pitch reference clamped to the soft limit on {result.ref_clamped} ticks",
               file=out)
+    if plot_path is not None:  # the flight as flown, up to a trip
+        from aero_rt.commands.plot import write_flight_plot
+
+        ended = "ended cleanly" if result.clean else f"TRIPPED: {result.reason}"
+        try:
+            write_flight_plot(plot_path, result.records, loop.events.view(), cfg,
+                              title=f"aero-rt run: {bank.kind} bank, profile {args.profile}, "
+                                    f"{ended}", clean=result.clean, reason=result.reason,
+                              run_ticks=result.run_ticks)
+            print(f"run: plot {plot_path}", file=out)
+        except AeroRtError as exc:  # the flight's own exit code stands
+            print(f"run: plot: {exc}", file=out)
     warning = wire_warning(driver, result)
     if warning:  # the last line: a clean end over a lossy wire is not a clean flight
         print(f"run: WARNING: {warning}", file=out)
@@ -487,7 +505,7 @@ def wire_warning(driver: Any, result: Any) -> str:
     unknown = int(np.count_nonzero(np.isnan(v)))
     parts = []
     if failed:
-        parts.append(f"{failed} failed transactions")
+        parts.append(f"{failed} failed transaction{'' if failed == 1 else 's'}")
     if unknown:
         parts.append(f"{unknown} of {len(v)} voltages unknown (writes the device did not "
                      "confirm)")
