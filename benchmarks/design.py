@@ -1,10 +1,12 @@
 """Benchmark of ``aero-rt design``: the paper's config and a 25-point grid.
 
 Targets (reported, not asserted): under 1 s for the paper's bank and under 5 s for the
-25-point grid. Figures: the in-process ``design_bank`` (warm: imports done), the same
-without its one-thread BLAS limit, and the whole command as a fresh process (interpreter
-start and imports included: numpy, scipy.linalg, scipy.optimize and slycot take most of
-it), wall clock and CPU time. The load average is printed: the machine may be shared.
+25-point grid (the certificate of the loop that flies included). Also ``load_bank`` of
+both banks and its checks before flight. Figures: the in-process ``design_bank`` (warm:
+imports done), the same without its one-thread BLAS limit, and the whole command as a
+fresh process (interpreter start and imports included: numpy, scipy.linalg,
+scipy.optimize, slycot and python-control take most of it), wall clock and CPU time.
+The load average is printed: the machine may be shared.
 
 Run: ``python -m benchmarks.design``.
 """
@@ -76,6 +78,22 @@ def _unlimited(cfg: Any) -> object:
     return design_bank(cfg, blas_threads=None)
 
 
+def _load_times(*paths: Path) -> None:
+    """``load_bank`` of written banks, and the share of it that checks what the bank claims
+    before it flies (``controllers.bankfile._check_stability``: controller poles, sampled
+    closed loops, the certificate's b at the points)."""
+    import controllers.bankfile as bankfile
+
+    for path in paths:
+        bankfile.load_bank(path)  # warm-up
+        full = _times(partial(bankfile.load_bank, path), 20)
+        data = bankfile.load_bank(path)
+        checks = _times(partial(bankfile._check_stability, data.data, str(path), data.points,
+                                data.kind, data.period_s, 2), 20)
+        print(f"load_bank {path.stem}: {_fmt(full)}; of which the checks before flight "
+              f"{_fmt(checks)}")
+
+
 def main() -> None:
     """Print the timings."""
     from aero_rt.model.config import load_config, parse_config
@@ -103,6 +121,7 @@ def main() -> None:
                   f"{statistics.median(cpu) * 1e3:.0f} ms   target < {target:g} s")
         print(f"bank file sizes: paper {(d / 'paper.json').stat().st_size / 1024:.0f} KiB, "
               f"grid {(d / 'grid.json').stat().st_size / 1024:.0f} KiB")
+        _load_times(d / "paper.json", d / "grid.json")
     print(_load())
 
 
