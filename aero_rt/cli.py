@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "emulate": "emulate",
     "export": "export",
     "identify": "identify",
+    "plot": "plot",
 }
 
 

@@ -363,13 +363,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from aero_rt.commands.plot import plot_destination
     from aero_rt.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
     from aero_rt.model.plant import PlantParams
     from aero_rt.recorder import CsvRecorder
     from aero_rt.rtpolicy import apply_loop_policy, restore
     from drivers.registry import open_driver
-
-    from aero_rt.commands.plot import plot_destination
 
     out = _Output(sys.stdout)
     plan = build_run(args)
