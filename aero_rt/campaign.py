@@ -1345,7 +1345,10 @@ def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> b
                       f"{nearest_rank(vals, 5):.0f}-{nearest_rank(vals, 95):.0f}"
                       if vals else "")
             labels.append(kind + spread + (f"\n({trips} tripped)" if trips else ""))
-        ax.boxplot(data, whis=(5, 95), showfliers=False)
+        ax.bxp([{"med": nearest_rank(v, 50), "q1": nearest_rank(v, 25),
+                 "q3": nearest_rank(v, 75), "whislo": nearest_rank(v, 5),
+                 "whishi": nearest_rank(v, 95), "fliers": []} for v in data],
+               showfliers=False)  # nearest-rank quantiles, as in the table
         ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
         for i, vals in enumerate(data, start=1):
             ax.plot(i + 0.08 * rng.standard_normal(len(vals)), vals, ".", alpha=0.35, ms=4)
@@ -1363,7 +1366,7 @@ def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> b
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.suptitle(f"{camp.profile_name} profile, {camp.duration_s:g} s; box: median, "
-                 "quartiles, whiskers p5-p95", fontsize=9)
+                 "quartiles, whiskers p5-p95 (nearest rank)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
