@@ -100,7 +100,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 def _event_label(ev: Mapping[str, Any]) -> str:
     from aero_rt.events import describe_event
 
-    return describe_event(ev).replace(" (schedule)", "").replace(" (control)", "")
+    return describe_event(dict(ev)).replace(" (schedule)", "").replace(" (control)", "")
 
 
 def flight_figure(records: np.ndarray, events: Iterable[Mapping[str, Any]] = (), *,

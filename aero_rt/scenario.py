@@ -55,7 +55,8 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
     -------
     aero_rt.loop.LoopResult
         ``records`` holds every tick, ramp-down included; cut at ``duration_s`` for
-        metrics (:func:`aero_rt.metrics.summarize` ``duration_s``).
+        metrics (:func:`aero_rt.metrics.summarize` ``duration_s``); ``extra["events"]``
+        the run's event log (:data:`aero_rt.events.EVENT_DTYPE` rows).
     """
     from aero_rt.loop import build_loop, driver_context
     from controllers.bank import SwitchedBank
@@ -71,6 +72,7 @@ def simulate(cfg: Any, bank_data: Mapping[str, Any], profile: Any, duration_s: f
                           fork_undisturbed=twin)
         result = loop.run()
     result.extra["switch_count"] = bank.switch_count
+    result.extra["events"] = loop.events.view().copy()  # the event log (aero_rt.events)
     if twin:
         result.extra["twin"] = _resume_twin(loop.undisturbed, result.records, duration_s)
     return result

@@ -221,3 +221,22 @@ def test_run_plot_draws_the_flight_up_to_the_trip(tmp_path: Path,
     rec = read_record(rec_path)
     trip = find_trip(rec)
     assert trip is not None and math.isclose(trip.t_s, 3.0, abs_tol=0.1)
+
+
+def test_report_plot_draws_the_configured_banks_flight(tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "report.png"
+    assert main(["report", "--duration", "4", "--disturb", "2,pitch_torque,-3,0.5", "--plot",
+                 str(out)]) == 0
+    assert f"report: plot {out}" in capsys.readouterr().err
+    assert imread(out).shape[:2] == (720, 880)
+
+
+def test_a_plot_that_cannot_be_written_is_refused_before_the_flight(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = tmp_path / "r.csv"
+    code = main(["run", "--lockstep", "--no-telemetry", "--quiet", "--duration", "1",
+                 "--record", str(rec), "--plot", str(tmp_path / "nodir" / "p.png")])
+    io = capsys.readouterr()
+    assert code == 2 and "argument --plot:" in io.err and "cannot be written" in io.err
+    assert io.out == "" and not rec.exists()  # nothing flown, nothing recorded

@@ -71,6 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--levels", action="store_true",
                    help="also print every level of the configured bank's run")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    from aero_rt.commands.plot import add_plot_argument
+
+    add_plot_argument(p, "flight.png; the configured bank's flight")
 
 
 def variants(bank_cfg: Any, every: bool = False, kind: str = "dnrc") -> dict[str, Any]:
@@ -158,6 +161,7 @@ def _plain(obj: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from aero_rt import metrics
+    from aero_rt.commands.plot import plot_destination, write_flight_plot
     from aero_rt.model.config import check_duration
     from aero_rt.profiles import check_reach, make_profile
     from controllers.bank import baseline_feedforward
@@ -165,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg, bank = _load(args)
     check_duration(args.duration, cfg.period_s, "--duration")
+    plot_path = plot_destination(getattr(args, "plot", None))
     profile = make_profile(args.profile)
     check_reach(profile, cfg.safety.pitch_soft_limit_deg, f"--profile {args.profile}")
     dist = _disturbances(args)
@@ -180,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         u_eq, dec = baseline_feedforward(bank, bank.kind)
         seed_cfg = dataclasses.replace(cfg.bank, u_eq=u_eq, decouple=dec)
     names = variants(seed_cfg, every=args.all, kind=bank.kind)
+    plotted: tuple[str, Any, Any] | None = None
     for done, (name, bank_cfg) in enumerate(names.items()):
         print(f"report: {done + 1}/{len(names)} {name}", file=sys.stderr, flush=True)
         c = dataclasses.replace(cfg, bank=bank_cfg)
@@ -193,6 +199,8 @@ def run(args: argparse.Namespace) -> int:
         summary = metrics.summarize(rec, duration_s=args.duration, undisturbed=twin)
         if not levels_text:
             levels_text = metrics.format_levels(summary)
+        if done == 0:
+            plotted = (name, c, res)
         steps = metrics.switch_voltage_steps(rec)
         rows[name] = summary
         extra[name] = {"switches": str(steps.switches),
@@ -204,6 +212,13 @@ def run(args: argparse.Namespace) -> int:
             "switch_steps": dataclasses.asdict(steps), "clean": res.clean,
             "reason": res.reason,
         }
+    if plot_path is not None and plotted is not None:  # the configured bank's flight
+        name, c, res = plotted
+        write_flight_plot(plot_path, res.records, res.extra["events"], c,
+                          title=f"aero-rt report: {bank.kind} bank, {name}, profile "
+                                f"{args.profile}", clean=res.clean, reason=res.reason,
+                          run_ticks=res.run_ticks)
+        print(f"report: plot {plot_path}", file=sys.stderr, flush=True)
     aw_profile = antiwindup_profile()
     aw_duration = 20.0
     aw: dict[str, dict[str, float]] = {}
