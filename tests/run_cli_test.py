@@ -149,7 +149,7 @@ def test_bad_profile_csv_is_refused(env: dict[str, str], tmp_path: Path) -> None
     steep = tmp_path / "s.csv"
     steep.write_text("t_s,theta_deg,psi_deg\n0,0,0\n2,70,0\n")
     out = aero(env, "run", "--lockstep", "--no-telemetry", "--profile", str(steep))
-    assert out.returncode == 2 and "reaches 70.0 deg; expected within +-58 deg" in out.stderr
+    assert out.returncode == 2 and "reaches 70.0 deg; expected within +-56 deg" in out.stderr
 
 
 def test_csv_profile_is_followed(env: dict[str, str], tmp_path: Path) -> None:
