@@ -430,3 +430,50 @@ def test_a_real_fault_of_the_loop_ends_the_process_at_once() -> None:
                           env={**os.environ, "PYTHONFAULTHANDLER": ""})
     assert proc.stdout.splitlines() == ["faulting"], proc.stdout + proc.stderr
     assert proc.returncode == -signal.SIGSEGV
+
+
+@pytest.mark.parametrize("options, message", [
+    ("pitch_jump_deg=-35", "option pitch_jump_deg: expected a number of degrees from -360 to "
+                           "360 (with jump_at_s), got '-35'"),
+    ("jump_at_s=6", "option jump_at_s: expected a time >= 0 s (with pitch_jump_deg), got '6'"),
+    ("pitch_jump_deg=-400&jump_at_s=6", "option pitch_jump_deg: expected a number of degrees"),
+    ("pitch_jump_deg=-35&jump_at_s=-1", "option jump_at_s: expected a time >= 0 s"),
+    ("panel_reset_at_s=soon", "option panel_reset_at_s: expected"),
+    ("panel_reset_at_s=-1", "option panel_reset_at_s: expected a time >= 0 s, got '-1'"),
+    ("pitch_scale=0", "option pitch_scale: expected a factor from 0.1 to 10, got '0'"),
+])
+def test_the_sim_fault_options_refuse_bad_values(options: str, message: str) -> None:
+    from drivers.errors import DriverError
+    from drivers.registry import open_driver
+
+    with pytest.raises(DriverError) as err:
+        open_driver(f"sim://?{options}")
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_the_emulated_panel_jumps_and_restarts_when_told() -> None:
+    """``aero-rt emulate --pitch-jump-deg D --jump-at S`` and ``--panel-reset-at S``: the
+    panel's pitch counter jumps by D deg (in its 2048 counts) from S on, the helicopter
+    unmoved; a restart puts every counter back at 0 there, presets lost."""
+    from drivers.emulator import AeroNodes
+    from drivers.qflex2_frame import Command, decode_sensors, encode_command
+    from drivers.sim import SimDriver
+
+    def pitch_counts(**faults: float) -> list[int]:
+        now = [0.0]
+        nodes = AeroNodes(SimDriver(None, realtime=False, seed=1), clock=lambda: now[0],
+                          **faults)
+        out = []
+        for k in range(10):
+            now[0] = 0.1 * k
+            preset = {2: -341} if k == 0 else {}  # the host presets -60 deg at open
+            frame = encode_command(Command(0.0, 0.0, enable=False, encoder_preset=preset))
+            enc = decode_sensors(nodes.transfer(frame)).encoders[2]
+            out.append(enc - (1 << 24 if enc >= 1 << 23 else 0))
+        nodes.close()
+        return out
+
+    assert pitch_counts() == [-341] * 10  # at rest, 0 V: the preset holds
+    assert pitch_counts(pitch_jump_deg=-35.0, jump_after_s=0.5) == [-341] * 5 + [-540] * 5
+    assert pitch_counts(panel_reset_after_s=0.5) == [-341] * 5 + [0] * 5
