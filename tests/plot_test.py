@@ -183,6 +183,8 @@ def test_aero_rt_plot_writes_beside_the_record(flight: Path, tmp_path: Path,
     (lambda d: _write(d / "bad.csv", "t_s,tick\n1,2\n"), "record {p}: expected the header"),
     (lambda d: _write(d / "empty.csv", ",".join(FIELD_NAMES) + "\n"),
      "record {p}: no rows (the header only)"),
+    (lambda d: _write_bytes(d / "binary.csv", b"\x89PNG\r\n\x1a\n\xff\xfe"),
+     "record {p}: not UTF-8 text"),
 ])
 def test_a_bad_record_is_refused_in_one_line(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], make: Callable[[Path], Path],
@@ -206,6 +208,23 @@ def test_an_unwritable_out_is_refused_before_any_work(
 def _write(p: Path, text: str) -> Path:
     p.write_text(text)
     return p
+
+
+def _write_bytes(p: Path, data: bytes) -> Path:
+    p.write_bytes(data)
+    return p
+
+
+def test_a_damaged_event_log_is_refused_in_one_line(
+        flight: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = tmp_path / "r.csv"
+    rec.write_bytes(flight.read_bytes())
+    ev = events_path(rec)
+    ev.write_text(events_path(flight).read_text().splitlines()[0] + "\n0,75,1.5,push\n")
+    assert main(["plot", str(rec)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"aero-rt plot: error: event log {ev}: line 2: expected 9 values, got 4 "
+                   "(a cut or damaged row)"]
 
 
 def test_run_plot_draws_the_flight_up_to_the_trip(tmp_path: Path,
@@ -240,3 +259,24 @@ def test_a_plot_that_cannot_be_written_is_refused_before_the_flight(
     io = capsys.readouterr()
     assert code == 2 and "argument --plot:" in io.err and "cannot be written" in io.err
     assert io.out == "" and not rec.exists()  # nothing flown, nothing recorded
+
+
+def test_the_limit_drawn_is_the_configs(flight: Path, tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import aero_rt.plot
+
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text("[bank]\nvoltage_limit = 20.0\n")
+    drawn: list[Any] = []
+    real = aero_rt.plot.save_figure
+
+    def keep(fig: Any, out: Any, **kw: Any) -> Path:
+        drawn.append(fig)
+        return real(fig, out, **kw)
+
+    monkeypatch.setattr(aero_rt.plot, "save_figure", keep)
+    assert main(["plot", str(flight), "--config", str(cfg), "--out",
+                 str(tmp_path / "f.png")]) == 0
+    (fig,) = drawn
+    labels = [ln.get_label() for ln in fig.get_axes()[2].get_lines()]
+    assert "limit +-20 V" in labels
