@@ -83,9 +83,14 @@ def _load_times(*paths: Path) -> None:
     before it flies (``controllers.bankfile._check_stability``: controller poles, sampled
     closed loops, the certificate's b at the points)."""
     import controllers.bankfile as bankfile
+    from controllers.errors import BankFileError
 
     for path in paths:
-        bankfile.load_bank(path)  # warm-up
+        try:
+            bankfile.load_bank(path)  # warm-up
+        except BankFileError as exc:
+            print(f"load_bank {path.stem}: refused: {exc}")
+            continue
         full = _times(partial(bankfile.load_bank, path), 20)
         data = bankfile.load_bank(path)
         checks = _times(partial(bankfile._check_stability, data.data, str(path), data.points,
