@@ -198,6 +198,14 @@ def validate_request(request: Any) -> dict[str, Any]:
     return {"cmd": cmd}
 
 
+def _unique_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    keys = [k for k, _ in pairs]
+    if len(set(keys)) != len(keys):
+        twice = next(k for k in keys if keys.count(k) > 1)
+        raise RequestError(f"request: key {_show(twice)} given twice; expected each key once")
+    return dict(pairs)
+
+
 def parse_request(payload: bytes) -> dict[str, Any]:
     """Size check, msgpack decoding and :func:`validate_request` of one request frame."""
     if len(payload) > MAX_REQUEST_BYTES:
@@ -205,8 +213,12 @@ def parse_request(payload: bytes) -> dict[str, Any]:
             f"request: {len(payload)} bytes, expected at most {MAX_REQUEST_BYTES}"
         )
     try:
-        # unpackb bounds every container and string by the payload's own length
-        request = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        # unpackb bounds every container and string by the payload's own length; a map
+        # that names a key twice is refused (which of the two would be served?)
+        request = msgpack.unpackb(payload, raw=False, strict_map_key=True,
+                                  object_pairs_hook=_unique_keys)
+    except RequestError:
+        raise
     except Exception as exc:  # msgpack raises a zoo of types on garbage
         reason = " ".join(str(exc).split())[:60]
         raise RequestError(

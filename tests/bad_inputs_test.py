@@ -417,3 +417,16 @@ def test_the_requests_served_in_a_tick_are_bounded_in_time() -> None:
                 time.sleep(0.001)
         client.close()
     assert sum(counts) == 20 and max(counts) <= 3 and len(counts) >= 7, counts
+
+
+def test_a_control_request_naming_a_key_twice_is_refused() -> None:
+    """``{"cmd": "stop", "cmd": "status"}`` (msgpack keeps the last) was served as a status
+    request: which of the two was meant? Refused in one line, whatever the key."""
+    from aero_rt.control import RequestError, parse_request
+
+    twice = b"\x82\xa3cmd\xa4stop\xa3cmd\xa6status"  # a map of two entries, both "cmd"
+    with pytest.raises(RequestError, match=r"^request: key 'cmd' given twice; expected each "):
+        parse_request(twice)
+    once = (b"\x83\xa3cmd\xa9reference\xa4mode\xa3set"
+            b"\xa9theta_deg\x05")  # each key once: accepted
+    assert parse_request(once)["theta_deg"] == 5.0
