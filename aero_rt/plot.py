@@ -24,6 +24,7 @@ The figure is drawn on matplotlib's Agg canvas (no display, no pyplot state).
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -179,10 +180,13 @@ def flight_figure(records: np.ndarray, events: Iterable[Mapping[str, Any]] = (),
         for ax in axes:
             ax.axvline(trip.t_s, color=TRIP_COLOR, lw=1.6,
                        label="trip" if ax is ax_p else None)
-        ax_p.annotate(f"TRIP at {trip.t_s:.2f} s: {trip.reason}", xy=(trip.t_s, 1.0),
-                      xycoords=("data", "axes fraction"), xytext=(-4, -4),
-                      textcoords="offset points", ha="right", va="top", color=TRIP_COLOR,
-                      fontsize=9)
+        late = trip.t_s >= float(t[0]) + 0.5 * float(t[-1] - t[0])  # the text left of it
+        ax_p.annotate(textwrap.fill(f"TRIP at {trip.t_s:.2f} s: {trip.reason}", 60),
+                      xy=(trip.t_s, 1.0), xycoords=("data", "axes fraction"),
+                      xytext=(-4 if late else 4, -4), textcoords="offset points",
+                      ha="right" if late else "left", va="top", color=TRIP_COLOR, fontsize=9,
+                      bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8,
+                            "pad": 1.0})
     for ax, name in zip(axes, PANELS, strict=True):
         ax.set_title(name, loc="left", fontsize=10)
         ax.grid(True, lw=0.4, alpha=0.5)

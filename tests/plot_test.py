@@ -132,7 +132,7 @@ def test_the_plot_shows_the_four_panels_and_the_trip_in_red(flight: Path,
     assert trip is not None
     assert all(_red_at(ax, trip.t_s) for ax in axes)
     texts = [t.get_text() for t in axes[0].texts]
-    assert texts == [f"TRIP at {trip.t_s:.2f} s: {trip.reason}"]
+    assert [" ".join(t.split()) for t in texts] == [f"TRIP at {trip.t_s:.2f} s: {trip.reason}"]
     # nothing else is the trip's red
     red = mcolors.to_rgba(TRIP_COLOR)
     others = [ln for ax in axes for ln in ax.get_lines()

@@ -476,7 +476,7 @@ def _run(args: argparse.Namespace) -> int:
     if plot_path is not None:  # the flight as flown, up to a trip
         from aero_rt.commands.plot import write_flight_plot
 
-        ended = "ended cleanly" if result.clean else f"TRIPPED: {result.reason}"
+        ended = "ended cleanly" if result.clean else "TRIPPED"  # the reason: at the trip
         try:
             write_flight_plot(plot_path, result.records, loop.events.view(), cfg,
                               title=f"aero-rt run: {bank.kind} bank, profile {args.profile}, "
