@@ -4,13 +4,14 @@ For each plant (Table 1 perturbed within +-20 %, the factors unknown to the iden
 fly the identification experiment (40 s, seed 1, lockstep), fit eq. (14)
 (:func:`aero_rt.identify.fit`, 8 windows), fix the scale with Table 1's ``J_p``, design a
 bank for the identified plant as ``aero-rt design --config plant.toml`` does (``[design]
-controller_plant`` at its default, ``auto``), and fly the paper scenario (``paper``
+controller_plant`` at its default, ``table1``), and fly the paper scenario (``paper``
 profile, 30 s, the default push at 17 s) on the perturbed plant with the nominal bank
 (Table 1), the identified bank, and the identified plant's bank with ``controller_plant =
 "plant"`` (the paper's Algorithm 1 run at the identified plant). Prints a Markdown table of
 the pitch (and yaw) IAE, deg s, the largest error of the identified combinations, and per
 point the nu-gap between Table 1's and the identified shaped plants against Table 1's
-margin ``b`` (what ``auto`` decides on).
+margin ``b`` (whether Table 1's controllers are certified for it).
+``python -m benchmarks.controller_plant`` compares the settings on 24 campaign plants.
 """
 
 from __future__ import annotations

@@ -417,7 +417,7 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     """Identify -> design -> fly on the perturbed sim (the paper scenario with its push).
 
     The identified bank (``aero-rt design`` on the identified plant, ``[design]
-    controller_plant = "auto"``: Table 1's controllers, whose nu-gap ball holds this plant,
+    controller_plant = "table1"``: Table 1's controllers, whose nu-gap ball holds this plant,
     with the identified ``u_eq``) must track as well as the bank designed from the true
     (perturbed) parameters, within 1 % pitch IAE, and at least as well as the nominal
     bank. Measured when written: 163.5 against 172.5 deg s (nominal); the paper's
