@@ -1185,8 +1185,10 @@ def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> st
             "",
             "identified: per plant, the identification experiment flown on it "
             f"({IDENT_DURATION_S:g} s, lockstep), eq. (14) fitted ({IDENT_MAX_WINDOWS} "
-            "windows), the controller designed at the fitted plant ([design] "
-            f"controller_plant = {cfg.design.controller_plant}), flown in the same scenario",
+            "windows), each kind designed for the fitted plant (the DNRC with [design] "
+            f"controller_plant = {cfg.design.controller_plant}, its u_eq and decoupler "
+            "always the fitted plant's; a baseline at the fitted plant), flown in the same "
+            "scenario",
             "",
             "| controller | no worse on both axes (plants, %) | no worse on pitch / yaw | "
             "median gain pitch / yaw (%) | worst gain pitch / yaw (%) | identified pitch IAE "
