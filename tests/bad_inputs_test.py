@@ -231,6 +231,11 @@ ACCEPTED: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
     ("view-memory-limit-negative-save", lambda d: [
         "view", "--no-spawn", "--save", str(d / "v.rrd"), "--memory-limit=-1", "--duration",
         "0.5"], "--memory-limit", "expected a size"),
+    ("emulate-noise-1e300", lambda d: ["emulate", "--noise-deg", "1e300", "--duration", "0.2"],
+     "--noise-deg", "expected a number from 0 to 10 deg"),
+    ("emulate-pitch-cpr-1e20", lambda d: ["emulate", "--pitch-cpr", "1" + "0" * 20,
+                                          "--duration", "0.2"], "--pitch-cpr",
+     "expected an integer from 64 to 16777216"),
     ("bench-hogs-1000000", lambda d: ["bench", "--hogs", "1000000"], "--hogs",
      "expected an integer >= 1 and <="),
 ]

@@ -19,6 +19,7 @@ import time
 from typing import Any
 
 from aero_rt.errors import AeroRtError
+from aero_rt.model.config import MAX_COUNTS_PER_REV, MAX_NOISE_DEG, MIN_COUNTS_PER_REV
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -101,8 +102,13 @@ def _faults(args: argparse.Namespace) -> Any:
                                                 and abs(args.pitch_jump_deg) <= 360.0):
         raise AeroRtError(f"--pitch-jump-deg {args.pitch_jump_deg:g}: expected -360 to 360 deg")
     for opt, n in (("--pitch-cpr", args.pitch_cpr), ("--yaw-cpr", args.yaw_cpr)):
-        if n <= 0:
-            raise AeroRtError(f"{opt} {n}: expected an integer > 0")
+        if not MIN_COUNTS_PER_REV <= n <= MAX_COUNTS_PER_REV:
+            raise AeroRtError(f"{opt} {n}: expected an integer from {MIN_COUNTS_PER_REV} to "
+                              f"{MAX_COUNTS_PER_REV}")
+    if args.noise_deg is not None and not (math.isfinite(args.noise_deg)
+                                           and 0.0 <= args.noise_deg <= MAX_NOISE_DEG):
+        raise AeroRtError(f"--noise-deg {args.noise_deg:g}: expected a number from 0 to "
+                          f"{MAX_NOISE_DEG:g} deg")
     if args.seed < 0:
         raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
     if not 1 <= args.rt_priority <= 99:
