@@ -55,7 +55,6 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
-from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV
 from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
 from drivers.bridge import (
     HELLO,
@@ -106,9 +105,6 @@ OUTAGE_TICKS = 4
 
 #: Fastest ``baud`` accepted, bit/s (the bridge's default is 1 000 000).
 MAX_BAUD = 4_000_000
-#: ``theta0_deg`` (the rest pitch, the encoder preset) within +-this, deg (as ``[rig]
-#: rest_pitch_deg``).
-_MAX_REST_DEG = 90.0
 
 log = logging.getLogger(__name__)
 
@@ -773,14 +769,11 @@ class Qflex2Driver(AeroDriver):
             "voltage_limit": float(vlim),
             "timeout_s": opts.number("timeout_ms", timeout_ms, gt=0.0, le=timeout_ms) * 1e-3,
             "max_bad": opts.integer("max_bad", 2 * OUTAGE_TICKS, lo=1, hi=max_bad_hi),
-            "pitch_cpr": opts.integer("pitch_cpr", 2048, lo=MIN_COUNTS_PER_REV,
-                                      hi=MAX_COUNTS_PER_REV),
-            "yaw_cpr": opts.integer("yaw_cpr", 4096, lo=MIN_COUNTS_PER_REV,
-                                    hi=MAX_COUNTS_PER_REV),
+            "pitch_cpr": opts.counts_per_rev("pitch_cpr", 2048),
+            "yaw_cpr": opts.counts_per_rev("yaw_cpr", 4096),
             "pitch_sign": opts.sign("pitch_sign"),
             "yaw_sign": opts.sign("yaw_sign"),
-            "theta0": math.radians(opts.number("theta0_deg", theta0_deg, ge=-_MAX_REST_DEG,
-                                               le=_MAX_REST_DEG)),
+            "theta0": math.radians(opts.rest_pitch_deg("theta0_deg", theta0_deg)),
             "hello": opts.flag("hello", True),
             "open_timeout_s": opts.number("open_timeout_ms", 2500.0, gt=0.0, le=60000.0) * 1e-3,
             "url": parsed.raw,

@@ -39,9 +39,10 @@ no device clock).
 
 URL options: ``board`` (``quanser_aero_usb``, the default, or ``quanser_aero2_usb``),
 ``watchdog_s`` (default 0.1), ``pitch_cpr`` / ``yaw_cpr`` (default 2048 / 4096, the AERO
-first generation; check the AERO 2 manual for its encoders), ``pitch_sign`` / ``yaw_sign``,
-``theta0_deg`` (rest pitch; default ``[rig] rest_pitch_deg``, -60). The board identifier is the
-URL's target: ``0``, or ``0@tcpip://localhost:18950`` for Quanser's virtual twin.
+first generation, 64 to 2^24; check the AERO 2 manual for its encoders), ``pitch_sign`` /
+``yaw_sign``, ``theta0_deg`` (rest pitch, -90 to 90; default ``[rig] rest_pitch_deg``,
+-60). The board identifier is the URL's target: ``0``, or ``0@tcpip://localhost:18950`` for
+Quanser's virtual twin.
 """
 
 from __future__ import annotations
@@ -334,10 +335,10 @@ class QuanserHILDriver(AeroDriver):
             opts.choice("board", "quanser_aero_usb", BOARDS),
             voltage_limit=float(vlim),
             watchdog_s=watchdog_s,
-            pitch_cpr=opts.integer("pitch_cpr", 2048, lo=1),
-            yaw_cpr=opts.integer("yaw_cpr", 4096, lo=1),
+            pitch_cpr=opts.counts_per_rev("pitch_cpr", 2048),
+            yaw_cpr=opts.counts_per_rev("yaw_cpr", 4096),
             pitch_sign=opts.sign("pitch_sign"),
             yaw_sign=opts.sign("yaw_sign"),
-            theta0=math.radians(opts.number("theta0_deg", theta0_deg)),
+            theta0=math.radians(opts.rest_pitch_deg("theta0_deg", theta0_deg)),
             url=parsed.raw,
         )

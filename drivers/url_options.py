@@ -10,10 +10,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV
 from drivers.errors import DriverError
 from drivers.registry import DriverURL
 
-__all__ = ["URLOptions"]
+__all__ = ["MAX_REST_PITCH_DEG", "URLOptions"]
+
+#: Largest |rest pitch| a driver URL's ``theta0_deg`` takes, deg (``[rig]
+#: rest_pitch_deg``'s bound).
+MAX_REST_PITCH_DEG = 90.0
 
 
 class URLOptions:
@@ -63,6 +68,16 @@ class URLOptions:
             expected = f"an integer >= {lo}" + ("" if hi is None else f" and <= {hi}")
             raise self._bad(key, expected, text)
         return v
+
+    def counts_per_rev(self, key: str, default: int) -> int:
+        """An encoder's counts per revolution, within the bounds every backend takes
+        (:data:`~aero_rt.model.config.MIN_COUNTS_PER_REV` to ``MAX_COUNTS_PER_REV``)."""
+        return self.integer(key, default, lo=MIN_COUNTS_PER_REV, hi=MAX_COUNTS_PER_REV)
+
+    def rest_pitch_deg(self, key: str, default: float) -> float:
+        """The pitch the rig rests at when opened (the encoder preset), deg, within
+        +-:data:`MAX_REST_PITCH_DEG` (as ``[rig] rest_pitch_deg``)."""
+        return self.number(key, default, ge=-MAX_REST_PITCH_DEG, le=MAX_REST_PITCH_DEG)
 
     def sign(self, key: str) -> int:
         """``1`` or ``-1`` (default 1)."""

@@ -244,7 +244,7 @@ def test_board_selectable_and_target_is_board_id(sdk: type[FakeHIL]) -> None:
 @pytest.mark.parametrize("url, match", [
     ("quanser-hil://0?board=quanser_qube", r"option board: expected one of quanser_aero_usb"),
     ("quanser-hil://0?watchdog_s=0", r"option watchdog_s: expected a number > 0.02 and <= 0.5"),
-    ("quanser-hil://0?pitch_cpr=abc", r"option pitch_cpr: expected an integer >= 1"),
+    ("quanser-hil://0?pitch_cpr=abc", r"option pitch_cpr: expected an integer >= 64 and <= 1677"),
     ("quanser-hil://0?pitch_sign=2", r"option pitch_sign: expected 1 or -1"),
     ("quanser-hil://0?speed=3", r"unknown option 'speed'"),
 ])
