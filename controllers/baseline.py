@@ -91,28 +91,15 @@ def with_feedforward(data: Mapping[str, Any], u_eq: str, decouple: str) -> dict[
 
 
 def loop_model(theta_eq: float, params: Any, u_eq: str, decouple: str) -> Any:
-    """The linear model of eq. (22) at ``theta_eq`` as the kind's feedback sees it: with its
-    feedforward and decoupler in the loop.
-
-    The run-time bank applies ``v = u_ff + Dec u`` (:mod:`controllers.bank`): ``u_ff`` the
-    feedforward of eq. (19), ``u`` the controller's deviation volts, ``Dec = [[1, 0], [g,
-    1]]`` with ``g = -K_yp / K_yy`` for the static decoupler (``I`` without). So the input
-    matrix is ``B Dec``; and with the feedforward at the measured pitch, ``u_ff =
-    cos(theta) u_1`` (``u_1`` the equilibrium voltages of eq. 19 at 0 deg) moves with the
-    state, which adds ``B du_ff/dtheta = -sin(theta_eq) B u_1`` to ``A``'s pitch column:
-    the gravity stiffness ``m g l sin(theta_eq) / (J_p + m l^2)`` cancels (the loop flies
-    without it). At the point's ``u_eq`` or the reference's, ``A`` is eq. (22)'s.
-    """
-    from aero_rt.model.plant import LinearModel, equilibrium, linearize
+    """The linear model of eq. (22) at ``theta_eq`` as the kind's feedback sees it, with its
+    feedforward and decoupler in the loop: :func:`controllers.certificate.flown_model` of
+    the design plant, as a :class:`~aero_rt.model.plant.LinearModel`."""
+    from aero_rt.model.plant import LinearModel, linearize
+    from controllers.certificate import flown_model
 
     m = linearize(theta_eq, params)
-    A, B = m.A.copy(), m.B.copy()
-    if u_eq == "measured":
-        _, u1 = equilibrium(0.0, params)
-        A[:, 0] -= math.sin(theta_eq) * (m.B @ u1)
-    if decouple == "static":
-        B = B @ np.array([[1.0, 0.0], [-params.Kyp / params.Kyy, 1.0]])
-    return LinearModel(m.theta_eq, m.x_eq, m.u_eq, A, B, m.C, m.D)
+    G = flown_model(theta_eq, params, params, u_eq, decouple)
+    return LinearModel(m.theta_eq, m.x_eq, m.u_eq, G.A, G.B, G.C, G.D)
 
 
 def poles_rad_s(A_cl: np.ndarray, period_s: float) -> list[list[float]]:
