@@ -32,7 +32,7 @@ Bank-file record of a baseline bank: ``"feedforward": {"u_eq": "design" | "refer
     "stable", "cross_stable", "stability_margin"
 
 This module imports numpy, scipy and :mod:`controllers.statespace`; its functions import the
-model (:mod:`aero_rt.model.plant`) when called.
+model (:mod:`aero_rt.model.plant`) and :mod:`controllers.certificate` when called.
 """
 
 from __future__ import annotations
