@@ -23,9 +23,11 @@ MAX_FIELD_BYTES = csv.field_size_limit()
 _INT64 = (-(2**63), 2**63 - 1)
 
 
-def read_rows(path: str | Path, what: str) -> tuple[list[str], list[list[str]]]:
-    """The header and the non-empty rows of the CSV file ``path`` (``what``: ``record``,
-    ``event log``, for the message).
+def read_rows(path: str | Path, what: str,
+              comments: bool = False) -> tuple[list[str], list[list[str]], list[int]]:
+    """The header, the non-empty rows and their line numbers in the CSV file ``path``
+    (``what``: ``record``, ``event log``, for the message); with ``comments``, rows whose
+    first cell starts with ``#`` are left out too.
 
     Raises
     ------
@@ -39,12 +41,14 @@ def read_rows(path: str | Path, what: str) -> tuple[list[str], list[list[str]]]:
     try:
         with open(p, encoding="utf-8", newline="") as f:
             reader = csv.reader(f)
-            header = next(reader, [])
-            rows = []
+            rows, lines = [], []
             for r in reader:
                 line = reader.line_num
-                if r:
+                if r and not (comments and r[0].lstrip().startswith("#")):
                     rows.append(r)
+                    lines.append(line)
+            header = rows.pop(0) if rows else []
+            lines = lines[1:]
     except OSError as exc:
         raise RecordError(f"{where}: cannot be read ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
@@ -53,13 +57,14 @@ def read_rows(path: str | Path, what: str) -> tuple[list[str], list[list[str]]]:
     except csv.Error as exc:
         raise RecordError(f"{where}: line {line + 1}: {exc} ({MAX_FIELD_BYTES} bytes); "
                           "expected a CSV file") from None
-    return header, rows
+    return header, rows, lines
 
 
 def typed_columns(rows: Sequence[Sequence[str]], names: Sequence[str], kinds: Sequence[str],
-                  where: str, first_line: int = 2) -> list[list[object]]:
-    """One column per name from ``rows``: ``kinds`` ``"i"`` (a 64-bit integer), ``"f"`` (a
-    number, ``nan`` allowed) or ``"s"`` (text).
+                  where: str, lines: Sequence[int]) -> list[list[object]]:
+    """One column per name from ``rows`` (at ``lines`` of the file, for the messages):
+    ``kinds`` ``"i"`` (a 64-bit integer), ``"f"`` (a number, ``nan`` allowed) or ``"s"``
+    (text).
 
     Raises
     ------
@@ -72,7 +77,7 @@ def typed_columns(rows: Sequence[Sequence[str]], names: Sequence[str], kinds: Se
     expected = {"i": "an integer", "f": "a number", "s": "text"}
     for k, row in enumerate(rows):
         if len(row) != n:
-            raise RecordError(f"{where}: line {first_line + k}: expected {n} values, got "
+            raise RecordError(f"{where}: line {lines[k]}: expected {n} values, got "
                               f"{len(row)} (a cut or damaged row)")
         for j, (cell, kind) in enumerate(zip(row, kinds, strict=True)):
             try:
@@ -81,7 +86,7 @@ def typed_columns(rows: Sequence[Sequence[str]], names: Sequence[str], kinds: Se
                 v = None
             if v is None or (kind == "i" and not _INT64[0] <= v <= _INT64[1]):  # type: ignore[operator]
                 shown = cell if len(cell) <= 20 else cell[:17] + "..."
-                raise RecordError(f"{where}: line {first_line + k}, column {names[j]}: "
+                raise RecordError(f"{where}: line {lines[k]}, column {names[j]}: "
                                   f"expected {expected[kind]}, got {shown!r}")
             cols[j].append(v)
     return cols

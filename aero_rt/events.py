@@ -234,11 +234,11 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
     from aero_rt.errors import RecordError
 
     p = Path(path)
-    header, rows = read_rows(p, "event log")
+    header, rows, lines = read_rows(p, "event log")
     if tuple(header) != EVENT_NAMES:
         shown = ",".join(header)
         raise RecordError(f"event log {p}: expected the header {HEADER.strip()}, got "
                           f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}")
     kinds = ["s" if name in ("kind", "source") else dt[0] for name, dt, _, _ in EVENT_FIELDS]
-    cols = typed_columns(rows, EVENT_NAMES, kinds, f"event log {p}")
+    cols = typed_columns(rows, EVENT_NAMES, kinds, f"event log {p}", lines)
     return [dict(zip(EVENT_NAMES, values, strict=True)) for values in zip(*cols, strict=True)]

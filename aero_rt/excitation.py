@@ -34,7 +34,6 @@ supervisor (a pitch beyond the soft limit trips the run).
 
 from __future__ import annotations
 
-import csv
 import itertools
 import json
 import math
@@ -44,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from aero_rt.csvfiles import read_rows, typed_columns
 from aero_rt.errors import AeroRtError
 
 __all__ = [
@@ -376,18 +376,13 @@ class VoltageReplay:
     def __init__(self, path: str | Path, voltage_limit: float) -> None:
         p = Path(path)
         where = f"--voltages {p}"
-        try:
-            with open(p, encoding="utf-8", newline="") as f:
-                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
-        except OSError as exc:
-            raise ExcitationError(f"{where}: cannot be read ({exc.strerror})") from None
-        header = [h.strip() for h in rows[0]] if rows else []
+        header, body, lines = read_rows(p, "--voltages", comments=True)
+        header = [h.strip() for h in header]
         if header != ["t_s", "v_pitch", "v_yaw"]:
-            raise ExcitationError(f"{where}: expected the header t_s,v_pitch,v_yaw, got {header}")
-        try:
-            data = np.array([[float(v) for v in r] for r in rows[1:]], dtype=float)
-        except ValueError:
-            raise ExcitationError(f"{where}: expected numbers in every row") from None
+            raise ExcitationError(f"{where}: expected the header t_s,v_pitch,v_yaw, got "
+                                  f"{','.join(header)[:80]!r}")
+        cols = typed_columns(body, header, "fff", where, lines)
+        data = np.array(cols, dtype=float).T.reshape(-1, 3)
         if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] != 3:
             raise ExcitationError(f"{where}: expected at least one row of 3 numbers")
         if not np.all(np.isfinite(data)):

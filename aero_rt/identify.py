@@ -257,7 +257,7 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     if not p.exists():
         raise IdentError(f"{where}: not found; expected a CSV record from `aero-rt run "
                          "--record` or `aero-rt identify --fly`")
-    header, rows = read_rows(p, "record")
+    header, rows, _lines = read_rows(p, "record")
     header = [h.strip() for h in header]
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:

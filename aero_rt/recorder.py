@@ -290,7 +290,7 @@ def read_record(path: str | Path) -> np.ndarray:
     (:func:`aero_rt.csvfiles.typed_columns`).
     """
     p = Path(path)
-    header, rows = read_rows(p, "record")
+    header, rows, lines = read_rows(p, "record")
     if tuple(header) != FIELD_NAMES:
         shown = ",".join(header)
         raise RecordError(
@@ -298,7 +298,7 @@ def read_record(path: str | Path) -> np.ndarray:
             f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
         )
     kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in FIELD_NAMES]
-    cols = typed_columns(rows, FIELD_NAMES, kinds, f"record {p}")
+    cols = typed_columns(rows, FIELD_NAMES, kinds, f"record {p}", lines)
     out = np.zeros(len(rows), dtype=RECORD_DTYPE)
     for name, col in zip(FIELD_NAMES, cols, strict=True):
         dt = RECORD_DTYPE[name]

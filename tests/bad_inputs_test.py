@@ -156,6 +156,17 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
      "rec.csv.json", "excitation"),
     ("identify-20MB-line", lambda d: ["identify", _record(
         d, lambda ls: _cell(ls, 3, 2, BIG_LINE))], "rec.csv: line 4", "field larger than"),
+    ("identify-voltages-binary", lambda d: ["identify", "--fly", str(d / "f.csv"), "--lockstep",
+                                            "--voltages", str(_write(d / "v.csv", BINARY))],
+     "--voltages", "not UTF-8 text"),
+    ("identify-voltages-20MB-line", lambda d: [
+        "identify", "--fly", str(d / "f.csv"), "--lockstep", "--voltages",
+        str(_write(d / "v.csv", f"# open loop\nt_s,v_pitch,v_yaw\n0,1,1\n1,{BIG_LINE},0\n"))],
+     "--voltages", "line 4: field larger than"),
+    ("identify-voltages-short-row", lambda d: [
+        "identify", "--fly", str(d / "f.csv"), "--lockstep", "--voltages",
+        str(_write(d / "v.csv", "# open loop\nt_s,v_pitch,v_yaw\n0,1,1\n1,2\n"))],
+     "--voltages", "line 4: expected 3 values, got 2"),
     # a bank file with a number of 100 000 digits
     ("bank-100000-digits", lambda d: [*RUN, "--bank", str(_write(
         d / "b.json", '{"format": ' + "9" * 100000 + "}"))], "b.json", "digits"),
