@@ -55,12 +55,12 @@ def _record(d: Path, edit: Callable[[list[str]], list[str]] | None = None,
     dst = d / "rec.csv"
     lines = src.read_text(encoding="utf-8").splitlines(keepends=True)
     dst.write_text("".join(edit(lines) if edit else lines), encoding="utf-8")
-    ev = dst.with_name("rec.events.csv")
-    _write(ev, events) if events is not None else shutil.copy(
-        src.with_name("fly.events.csv"), ev)
-    side = dst.with_name("rec.csv.json")
-    _write(side, sidecar) if sidecar is not None else shutil.copy(
-        src.with_name("fly.csv.json"), side)
+    for name, own, given in (("rec.events.csv", "fly.events.csv", events),
+                             ("rec.csv.json", "fly.csv.json", sidecar)):
+        if given is None:
+            shutil.copy(src.with_name(own), dst.with_name(name))
+        else:
+            _write(dst.with_name(name), given)
     return str(dst)
 
 
