@@ -50,7 +50,7 @@ from aero_rt.errors import AeroRtError, RecordError
 from aero_rt.events import HEADER as EVENTS_HEADER
 from aero_rt.events import events_path
 from aero_rt.events import format_rows as format_events
-from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
+from aero_rt.record import FIELD_NAMES, OLDER_SCHEMAS, RECORD_DTYPE, older_schema_defaults
 
 __all__ = ["CsvRecorder", "RecordError", "read_record"]
 
@@ -73,10 +73,14 @@ class CsvRecorder:
         truncated only at :meth:`open` or the first :meth:`write_rows`.
     fsync_every_s : float
         Period of the background ``fsync`` while rows are written, s (0: only at close).
+    what : str
+        The option that named the file, for the messages (``--record``, ``--fly``).
     """
 
-    def __init__(self, path: str | Path, *, fsync_every_s: float = 5.0) -> None:
+    def __init__(self, path: str | Path, *, fsync_every_s: float = 5.0,
+                 what: str = "--record") -> None:
         self.path = Path(path)
+        self.what = what
         self.rows = 0
         self.error = ""
         self.fsyncs = 0
@@ -142,7 +146,7 @@ class CsvRecorder:
 
     def _check(self) -> None:
         try:
-            check_writable(self.path, "--record")
+            check_writable(self.path, self.what)
         except AeroRtError as exc:
             raise RecordError(str(exc)) from None
 
@@ -158,11 +162,11 @@ class CsvRecorder:
         try:
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as exc:
-            raise RecordError(f"--record {self.path}: cannot be written ({exc.strerror})") \
+            raise RecordError(f"{self.what} {self.path}: cannot be written ({exc.strerror})") \
                 from None
         self._append((",".join(FIELD_NAMES) + "\n").encode())
         if self.error:
-            raise RecordError(f"--record {self.path}: {self.error}")
+            raise RecordError(f"{self.what} {self.path}: {self.error}")
         if self._events is not None:
             self._open_events()
         if self._fsync_every > 0.0:
@@ -285,22 +289,32 @@ class CsvRecorder:
 def read_record(path: str | Path) -> np.ndarray:
     """Read a CSV record back into a :data:`~aero_rt.record.RECORD_DTYPE` array.
 
-    Refuses, with one line (:class:`RecordError`), a file whose header is not
-    :data:`FIELD_NAMES` or whose rows are not complete rows of numbers
-    (:func:`aero_rt.csvfiles.typed_columns`).
+    A record of an older schema (a header of :data:`~aero_rt.record.OLDER_SCHEMAS`) is
+    read too, the fields it lacks filled with
+    :func:`~aero_rt.record.older_schema_defaults`. Refuses, with one line
+    (:class:`RecordError`), a file whose header is none of these or whose rows are not
+    complete rows of numbers (:func:`aero_rt.csvfiles.typed_columns`).
     """
     p = Path(path)
     header, rows, lines = read_rows(p, "record")
-    if tuple(header) != FIELD_NAMES:
-        shown = ",".join(header)
-        raise RecordError(
-            f"record {p}: expected the header {','.join(FIELD_NAMES)}, got "
-            f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
-        )
-    kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in FIELD_NAMES]
-    cols = typed_columns(rows, FIELD_NAMES, kinds, f"record {p}", lines)
+    names = tuple(header)
+    fill: dict[str, int] = {}
+    if names != FIELD_NAMES:
+        older = [v for v, fields in OLDER_SCHEMAS.items() if fields == names]
+        if not older:
+            shown = ",".join(header)
+            raise RecordError(
+                f"record {p}: expected the header {','.join(FIELD_NAMES)} (or that of schema "
+                f"{', '.join(map(str, OLDER_SCHEMAS))}), got "
+                f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
+            )
+        fill = older_schema_defaults(older[0])
+    kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in names]
+    cols = typed_columns(rows, names, kinds, f"record {p}", lines)
     out = np.zeros(len(rows), dtype=RECORD_DTYPE)
-    for name, col in zip(FIELD_NAMES, cols, strict=True):
+    for name, value in fill.items():
+        out[name] = value
+    for name, col in zip(names, cols, strict=True):
         dt = RECORD_DTYPE[name]
         if dt.kind in "iu":
             info = np.iinfo(dt)

@@ -16,6 +16,9 @@ from pathlib import Path
 import pytest
 
 from aero_rt.cli import main
+from aero_rt.record import FIELD_NAMES
+
+N_FIELDS = len(FIELD_NAMES)  # the columns of a tick record
 
 BINARY = bytes(range(256)) * 4  # not UTF-8 from byte 0x80 on
 
@@ -130,9 +133,10 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
     # export of damaged records (issue 23, item 8)
     ("export-truncated",
      lambda d: ["export", "--mat", _record(d, lambda ls: ["".join(ls)[:len("".join(ls)) // 2]])],
-     "rec.csv: line", "expected 20 values"),
+     "rec.csv: line", f"expected {N_FIELDS} values"),
     ("export-short-row", lambda d: ["export", "--mat", _record(d, lambda ls: [
-        *ls[:5], "0,1,2,3,4\n", *ls[5:]])], "rec.csv: line 6", "expected 20 values, got 5"),
+        *ls[:5], "0,1,2,3,4\n", *ls[5:]])], "rec.csv: line 6",
+     f"expected {N_FIELDS} values, got 5"),
     ("export-binary", lambda d: ["export", "--mat", str(_write(d / "r.csv", BINARY))],
      "r.csv", "not UTF-8 text"),
     ("export-text-in-float", lambda d: ["export", "--mat", _record(
@@ -264,7 +268,7 @@ UNCLEAR: list[tuple[str, Callable[[Path], list[str]], str, str]] = [
         d / "c.toml", "[design]\nmethod = 'lqri'\n[design.lqri]\nq = [1e300, 1, 1, 1, 1, 1]\n"
     ))], "design.lqri.q", "expected"),
     ("identify-all-nan", lambda d: ["identify", _record(d, lambda ls: [ls[0], *[
-        ",".join(["nan"] * 20) + "\n" for _ in ls[1:]]])], "rec.csv", "expected"),
+        ",".join(["nan"] * N_FIELDS) + "\n" for _ in ls[1:]]])], "rec.csv", "expected"),
     ("plant-l-1e6",
      lambda d: [*RUN, "--config", str(_write(d / "c.toml", "[plant]\nl = 1e6\n"))],
      "plant.l", "expected a number >= 1e-06 and <= 1000"),

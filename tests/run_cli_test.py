@@ -129,7 +129,8 @@ def test_trip_leaves_zero_volts_and_every_row(env: dict[str, str], tmp_path: Pat
         (["--config", "/nonexistent/c.toml"], "config file /nonexistent/c.toml: not found"),
         (["--hysteresis-deg", "45"], "--hysteresis-deg 45.0: expected 0 to 30 deg"),
         (["--driver", "sim://?realtime=2"], "option realtime: expected 1 or 0"),
-        (["--record", "/nonexistent/dir/r.csv"], "--record /nonexistent/dir/r.csv: cannot be"),
+        (["--record", "/nonexistent/dir/r.csv"],
+         "argument --record: '/nonexistent/dir/r.csv' cannot be written"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(env: dict[str, str], args: list[str], message: str) -> None:

@@ -74,7 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "0.024 V for qflex2-*, else 0: as recorded)")
     f.add_argument("--json", action="store_true", help="print the result as JSON")
     e = p.add_argument_group("flying the experiment")
-    e.add_argument("--fly", metavar="RECORD.csv", help="fly the experiment, record it here")
+    e.add_argument("--fly", metavar="RECORD.csv", type=output_file(),
+                   help="fly the experiment, record it here")
     e.add_argument("--driver", default="sim://", metavar="URL", help="device URL (default sim://)")
     e.add_argument("--bank", metavar="FILE", help="bank file holding the loop (default: the "
                    "config's, designed and cached when missing)")
@@ -164,7 +165,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         bank = ExcitedBank(inner, excitation, lim)
         what = excitation.describe()
     driver = open_driver(url, driver_context(cfg, seed=args.seed))
-    recorder = CsvRecorder(args.fly)
+    recorder = CsvRecorder(args.fly, what="--fly")
     info = describe_all(profile, excitation, {
         "driver": url, "bank": bank_src or None, "duration_s": args.duration,
         "period_s": cfg.period_s,

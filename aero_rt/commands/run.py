@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from aero_rt.arguments import output_file
 from aero_rt.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
@@ -50,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "loop.duration_s, 30)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated device only: advance one period per tick, as fast as possible")
-    p.add_argument("--record", metavar="FILE.csv", help="write the tick record to a CSV file")
+    p.add_argument("--record", metavar="FILE.csv", type=output_file(),
+                   help="write the tick record to a CSV file")
     p.add_argument("--rt", choices=("auto", "fifo", "deadline", "none"),
                    help="real-time policy (default: loop.rt, auto)")
     p.add_argument("--seed", type=int, metavar="N", help="simulator seed")
