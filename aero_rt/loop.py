@@ -28,6 +28,13 @@ take the composed reference there at any time of the profile is refused.
 
 Garbage collection is frozen after start-up and disabled during the loop.
 
+Accounting (real time): after each tick's write the loop reads its own thread's counters
+(``getrusage(RUSAGE_THREAD)``, about 0.5 us) into the row: minor and major page faults,
+involuntary context switches (``preempts``), voluntary ones beyond the clock's own sleeps
+(``blocks``: a wait for a lock, the GIL among them, or for I/O) and the other Python
+threads alive (``py_threads``). :func:`late_causes` names from them what each late wake-up
+met (:meth:`LoopResult.late_causes`, the run's summary and the bench's table).
+
 The clock is injectable (:class:`Clock`: ``now_ns()``, ``sleep_until_ns()``), so the
 scheduling logic is tested deterministically against a fake clock.
 
@@ -46,6 +53,7 @@ import contextlib
 import copy
 import gc
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -56,6 +64,13 @@ import numpy as np
 from aero_rt.events import EventLog
 from aero_rt.operator import Operator, Profile, Reference
 from aero_rt.record import RECORD_DTYPE
+
+try:  # Linux: the calling thread's own counters
+    import resource
+
+    _RUSAGE_THREAD: int | None = resource.RUSAGE_THREAD
+except (ImportError, AttributeError):
+    _RUSAGE_THREAD = None
 from aero_rt.safety import (
     FAULT_COMMAND,
     FAULT_CONTROLLER,
@@ -73,16 +88,19 @@ from drivers.errors import DriverError
 
 __all__ = [
     "FLUSH_S",
+    "LATE_FRACTION",
     "LOCKSTEP_FLUSH_S",
     "LOCKSTEP_SERVE_S",
     "Clock",
     "ControlLoop",
+    "LateCauses",
     "LoopResult",
     "MonotonicClock",
     "Profile",
     "TimingStats",
     "build_loop",
     "driver_context",
+    "late_causes",
     "timing_stats",
 ]
 
@@ -131,6 +149,7 @@ class MonotonicClock:
 
     def __init__(self, spin_us: int = 0) -> None:
         self.spin_ns = int(spin_us) * 1000
+        self.sleep_calls = 0  # each one a voluntary context switch of the calling thread
 
     @staticmethod
     def now_ns() -> int:
@@ -140,6 +159,7 @@ class MonotonicClock:
         wake = deadline_ns - self.spin_ns
         now = time.monotonic_ns()
         if wake > now:
+            self.sleep_calls += 1
             time.sleep((wake - now) * 1e-9)
         if self.spin_ns:
             mono = time.monotonic_ns
@@ -204,6 +224,77 @@ def timing_stats(records: np.ndarray, late_ticks: int | None = None) -> TimingSt
     )
 
 
+#: A wake-up at least this fraction of the period behind its deadline (or after skipped
+#: periods) is a *late wake-up* for :func:`late_causes`.
+LATE_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class LateCauses:
+    """What the late wake-ups of a record met (:func:`late_causes`): their number and, of
+    them, how many had page faults, were preempted, blocked with another Python thread
+    alive (a wait for the GIL), blocked with none (a lock or I/O), and met none of these
+    (the host: a stall of the virtual CPU, an interrupt). A wake-up can count under several
+    causes. ``measured`` is false when the record holds no counters (lockstep, an older
+    record)."""
+
+    late: int
+    threshold_us: float
+    faults: int
+    preempted: int
+    gil: int
+    blocked: int
+    unexplained: int
+    measured: bool = True
+
+    def describe(self) -> str:
+        """``"late wake-ups 3 (>= 2000 us behind): 1 with page faults, ..."``."""
+        head = f"late wake-ups {self.late} (>= {self.threshold_us:.0f} us behind the deadline)"
+        if not self.measured:
+            return head + ": causes not measured"
+        if not self.late:
+            return head
+        return (f"{head}: {self.faults} with page faults, {self.preempted} preempted, "
+                f"{self.gil} waited with another Python thread alive (the GIL), "
+                f"{self.blocked} blocked otherwise, {self.unexplained} none of these (the host)")
+
+    def as_dict(self) -> dict[str, float | int | bool]:
+        return dict(self.__dict__)
+
+
+def late_causes(records: np.ndarray, period_s: float) -> LateCauses:
+    """Name what each late wake-up of ``records`` met.
+
+    A row is a late wake-up when it woke at least :data:`LATE_FRACTION` of the period
+    behind its deadline or after skipped periods. Its causes are read from its own
+    counters and the previous row's: together they span from the previous wake-up to this
+    one (the counters are read after each write), so a stall in the previous tick's work
+    that made this deadline pass is seen too.
+    """
+    thr = LATE_FRACTION * period_s * 1e6
+    n = len(records)
+    if n == 0:
+        return LateCauses(0, thr, 0, 0, 0, 0, 0)
+    late = (records["late_us"] >= thr) | (records["missed"] > 0)
+    nl = int(np.count_nonzero(late))
+    if np.all(records["minflt"] < 0):
+        return LateCauses(nl, thr, 0, 0, 0, 0, 0, measured=False)
+
+    def window(name: str) -> np.ndarray:
+        v = np.maximum(records[name].astype(np.int64), 0)
+        return v + np.concatenate(([0], v[:-1]))
+
+    faults = (window("minflt") + window("majflt")) > 0
+    preempted = window("preempts") > 0
+    blocked = window("blocks") > 0
+    threads = np.maximum(records["py_threads"], np.concatenate(([0], records["py_threads"][:-1])))
+    gil = blocked & (threads > 0)
+    other = blocked & ~gil
+    none = ~(faults | preempted | blocked)
+    return LateCauses(nl, thr, *(int(np.count_nonzero(late & m))
+                                 for m in (faults, preempted, gil, other, none)))
+
+
 @dataclass
 class LoopResult:
     """How a run ended and what it recorded.
@@ -214,7 +305,8 @@ class LoopResult:
     :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer, of which
     the first ``run_ticks`` are the controlled run (the rest is the final ramp-down, or
     the tripping row of a failed read, which has no measurement);
-    ``ref_clamped`` counts the ticks whose pitch reference was clamped to the soft limit.
+    ``ref_clamped`` counts the ticks whose pitch reference was clamped to the soft limit;
+    ``period_s`` is the loop's period.
     """
 
     clean: bool
@@ -230,6 +322,7 @@ class LoopResult:
     extra: dict[str, Any] = field(default_factory=dict)
     operator_stop: bool = False
     ref_clamped: int = 0
+    period_s: float = 0.02
 
     @property
     def exit_code(self) -> int:
@@ -242,6 +335,10 @@ class LoopResult:
 
     def timing(self) -> TimingStats:
         return timing_stats(self.records, self.late_ticks)
+
+    def late_causes(self) -> LateCauses:
+        """What the run's late wake-ups met (:func:`late_causes`)."""
+        return late_causes(self.records, self.period_s)
 
 
 _RUN, _RAMP = 0, 1
@@ -385,6 +482,10 @@ class ControlLoop:
         self._write_ns = -1  # when this tick's write was issued, monotonic ns (-1: none)
         self._t0 = 0
         self._t_dev0 = 0.0
+        # -- accounting: the thread's counters at the previous row (real time only)
+        self._account = _RUSAGE_THREAD is not None and not self.lockstep
+        self._ru_prev = (0, 0, 0, 0)
+        self._sleeps_prev = 0
         # -- event log (aero_rt.events): disturbances and accepted requests at their tick;
         #    the recorder writes it beside the record, the publisher streams it
         self.events = EventLog()
@@ -523,6 +624,7 @@ class ControlLoop:
             exception=exc_seen,
             operator_stop=sup.operator_stop and not sup.tripped,
             ref_clamped=self.ref_clamped,
+            period_s=self.period_s,
         )
 
     def _start(self) -> None:
@@ -535,6 +637,10 @@ class ControlLoop:
         self._t_dev0 = m.t_s  # lockstep: replaced by the first tick's device time
         drv.activate()
         self._gc_off()
+        if self._account:  # the first row counts from here
+            ru = resource.getrusage(_RUSAGE_THREAD)  # type: ignore[arg-type]
+            self._ru_prev = (ru.ru_minflt, ru.ru_majflt, ru.ru_nivcsw, ru.ru_nvcsw)
+            self._sleeps_prev = getattr(self.clock, "sleep_calls", 0)
         self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
 
     def _gc_off(self) -> None:
@@ -783,6 +889,26 @@ class ControlLoop:
         c["write_us"][i] = (issued - wake) * 1e-3 if issued >= 0 else math.nan
         if self.publisher is not None:
             c["drops"][i] = self.publisher.drops  # dropped before this tick's message
+        if self._account:
+            self._count(i)
+        else:
+            c["minflt"][i] = c["majflt"][i] = c["preempts"][i] = c["blocks"][i] = -1
+            c["py_threads"][i] = -1
+
+    def _count(self, i: int) -> None:
+        """Row ``i``'s share of the thread's counters (see the module docstring)."""
+        c = self._cols
+        ru = resource.getrusage(_RUSAGE_THREAD)  # type: ignore[arg-type]
+        now = (ru.ru_minflt, ru.ru_majflt, ru.ru_nivcsw, ru.ru_nvcsw)
+        prev = self._ru_prev
+        sleeps = getattr(self.clock, "sleep_calls", 0)
+        c["minflt"][i] = now[0] - prev[0]
+        c["majflt"][i] = now[1] - prev[1]
+        c["preempts"][i] = now[2] - prev[2]
+        c["blocks"][i] = max(0, now[3] - prev[3] - (sleeps - self._sleeps_prev))
+        c["py_threads"][i] = threading.active_count() - 1
+        self._ru_prev = now
+        self._sleeps_prev = sleeps
 
     # ---- chores: publish, serve, flush, status (slack time)
     def _chores(self, n: int) -> bool:

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FIELDS", "FIELD_NAMES", "RECORD_DTYPE", "SCHEMA_VERSION"]
+__all__ = ["FIELDS", "FIELD_NAMES", "OLDER_SCHEMAS", "RECORD_DTYPE", "SCHEMA_VERSION",
+           "older_schema_defaults"]
 
 #: Bumped whenever a field is added, removed or changes meaning.
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("t_s", "f8", "s", "time since the loop started (device time on the lockstep sim)"),
@@ -40,7 +41,35 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("drops", "i8", "", "telemetry messages dropped so far (never blocks the tick)"),
     ("period_us", "f8", "us", "wake-up to wake-up time since the previous tick (0 on the first)"),
     ("wire_errors", "i8", "", "driver transactions with no valid reply so far (0 with no wire)"),
+    # -- the loop thread's own counters since the previous row (getrusage RUSAGE_THREAD,
+    #    read after the write); -1: not measured (lockstep, or no RUSAGE_THREAD here)
+    ("minflt", "i4", "", "minor page faults of the loop's thread since the previous row"),
+    ("majflt", "i4", "", "major page faults (from disk) of the loop's thread since the "
+     "previous row"),
+    ("preempts", "i4", "", "involuntary context switches of the loop's thread since the "
+     "previous row (it was preempted)"),
+    ("blocks", "i4", "", "voluntary context switches of the loop's thread since the previous "
+     "row beyond its clock's own sleeps (it waited for a lock, the GIL among them, or I/O)"),
+    ("py_threads", "i4", "", "other Python threads alive at the row (any of them can hold "
+     "the GIL)"),
 )
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
 RECORD_DTYPE = np.dtype([(name, dt) for name, dt, _, _ in FIELDS])
+
+#: The fields of the schemas older records were written with, by schema version: a record
+#: reader takes these headers too and fills the newer fields from
+#: :func:`older_schema_defaults`.
+OLDER_SCHEMAS: dict[int, tuple[str, ...]] = {
+    5: FIELD_NAMES[: FIELD_NAMES.index("minflt")],
+}
+
+#: What a row of an older schema holds in a field it did not have (-1: not measured).
+_MISSING = {"minflt": -1, "majflt": -1, "preempts": -1, "blocks": -1, "py_threads": -1}
+
+
+def older_schema_defaults(version: int) -> dict[str, int]:
+    """The values of the fields a record of schema ``version`` (a key of
+    :data:`OLDER_SCHEMAS`) lacks."""
+    have = set(OLDER_SCHEMAS[version])
+    return {name: _MISSING[name] for name in FIELD_NAMES if name not in have}

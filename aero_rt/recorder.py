@@ -50,7 +50,7 @@ from aero_rt.errors import AeroRtError, RecordError
 from aero_rt.events import HEADER as EVENTS_HEADER
 from aero_rt.events import events_path
 from aero_rt.events import format_rows as format_events
-from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
+from aero_rt.record import FIELD_NAMES, OLDER_SCHEMAS, RECORD_DTYPE, older_schema_defaults
 
 __all__ = ["CsvRecorder", "RecordError", "read_record"]
 
@@ -289,22 +289,32 @@ class CsvRecorder:
 def read_record(path: str | Path) -> np.ndarray:
     """Read a CSV record back into a :data:`~aero_rt.record.RECORD_DTYPE` array.
 
-    Refuses, with one line (:class:`RecordError`), a file whose header is not
-    :data:`FIELD_NAMES` or whose rows are not complete rows of numbers
-    (:func:`aero_rt.csvfiles.typed_columns`).
+    A record of an older schema (a header of :data:`~aero_rt.record.OLDER_SCHEMAS`) is
+    read too, the fields it lacks filled with
+    :func:`~aero_rt.record.older_schema_defaults`. Refuses, with one line
+    (:class:`RecordError`), a file whose header is none of these or whose rows are not
+    complete rows of numbers (:func:`aero_rt.csvfiles.typed_columns`).
     """
     p = Path(path)
     header, rows, lines = read_rows(p, "record")
-    if tuple(header) != FIELD_NAMES:
-        shown = ",".join(header)
-        raise RecordError(
-            f"record {p}: expected the header {','.join(FIELD_NAMES)}, got "
-            f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
-        )
-    kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in FIELD_NAMES]
-    cols = typed_columns(rows, FIELD_NAMES, kinds, f"record {p}", lines)
+    names = tuple(header)
+    fill: dict[str, int] = {}
+    if names != FIELD_NAMES:
+        older = [v for v, fields in OLDER_SCHEMAS.items() if fields == names]
+        if not older:
+            shown = ",".join(header)
+            raise RecordError(
+                f"record {p}: expected the header {','.join(FIELD_NAMES)} (or that of schema "
+                f"{', '.join(map(str, OLDER_SCHEMAS))}), got "
+                f"{shown if len(shown) <= 300 else shown[:297] + '...'!r}"
+            )
+        fill = older_schema_defaults(older[0])
+    kinds = ["i" if RECORD_DTYPE[name].kind in "iu" else "f" for name in names]
+    cols = typed_columns(rows, names, kinds, f"record {p}", lines)
     out = np.zeros(len(rows), dtype=RECORD_DTYPE)
-    for name, col in zip(FIELD_NAMES, cols, strict=True):
+    for name, value in fill.items():
+        out[name] = value
+    for name, col in zip(names, cols, strict=True):
         dt = RECORD_DTYPE[name]
         if dt.kind in "iu":
             info = np.iinfo(dt)

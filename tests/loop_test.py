@@ -367,3 +367,22 @@ def test_the_undisturbed_fork_is_refused_where_it_cannot_be_copied() -> None:
         with pytest.raises(ValueError, match=r"resume: duration_s .*: expected from the "
                                              r"fork's 0\.5 s to the run's 1 s"):
             loop.undisturbed.resume(duration_s)
+
+
+def test_a_record_of_the_previous_schema_is_read_with_its_new_columns_not_measured(
+        tmp_path: Path) -> None:
+    """Schema 5 had no thread counters: its record reads back, those columns -1."""
+    from aero_rt.record import OLDER_SCHEMAS
+    from aero_rt.recorder import read_record
+
+    old = OLDER_SCHEMAS[5]
+    p = tmp_path / "old.csv"
+    row = ",".join("0.5" if name == "t_s" else "3" if name == "tick" else "0" for name in old)
+    p.write_text(",".join(old) + "\n" + row + "\n")
+    rec = read_record(p)
+    assert len(rec) == 1 and rec["t_s"][0] == 0.5 and rec["tick"][0] == 3
+    for name in ("minflt", "majflt", "preempts", "blocks", "py_threads"):
+        assert rec[name][0] == -1
+    from aero_rt.loop import late_causes
+
+    assert not late_causes(rec, 0.02).measured

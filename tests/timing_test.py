@@ -157,3 +157,91 @@ def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
     st = res.timing()
     assert st.late_ticks == 0 and st.missed == 0
     assert st.late_p99_us < limit_us, st
+
+
+# ---- the accounting of late wake-ups (aero_rt.loop.late_causes): causes, not timings
+
+
+def _fake_loop(duration_s: float, on_read: Any = None, period_s: float = 0.01) -> ControlLoop:
+    """The loop on the real clock with a fake device and bank (the subject here is the
+    accounting of the loop's own thread, not the device)."""
+    from loop_fakes import ConstantProfile, FakeBank, FakeDriver
+
+    drv = FakeDriver(on_read=on_read).open()
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_miss_s=10.0)
+    return ControlLoop(drv, FakeBank(), ConstantProfile(), sup,  # type: ignore[arg-type]
+                       period_s=period_s, duration_s=duration_s, clock=MonotonicClock(0))
+
+
+def test_a_page_fault_storm_in_a_tick_is_counted_and_names_the_late_wake_up() -> None:
+    """A test hook touches fresh pages of an anonymous mapping inside one tick's read until
+    2.5 periods have passed: the tick's row counts those faults, the wake-up it made late is
+    attributed to page faults."""
+    import mmap
+
+    period_ns = 10_000_000
+    area = mmap.mmap(-1, 512 << 20)
+    area.madvise(mmap.MADV_NOHUGEPAGE)  # one fault per 4 KiB page
+    touched = {"pages": 0}
+
+    def storm(n: int) -> None:
+        if n != 21:  # read 0 is the start-up read: read 21 is row 20
+            return
+        end = time.monotonic_ns() + int(2.5 * period_ns)
+        for j in range(0, len(area), 4096):
+            area[j] = 1
+            touched["pages"] += 1
+            if time.monotonic_ns() >= end:
+                break
+
+    loop = _fake_loop(0.5, storm)
+    res = loop.run()
+    area.close()
+    rec = res.records
+    assert res.clean, res.reason
+    row = 20
+    assert rec["minflt"][row] >= touched["pages"] > 100, (rec["minflt"][row], touched)
+    late = np.flatnonzero((rec["late_us"] >= 0.1 * period_ns / 1e3) | (rec["missed"] > 0))
+    assert row + 1 in late  # the stall ran 2.5 periods into the next deadlines
+    causes = res.late_causes()
+    assert causes.measured and causes.late == len(late)
+    assert causes.faults >= 1
+    # a wake-up with no faults in its window is not blamed on them
+    quiet = [j for j in late if rec["minflt"][j] + rec["minflt"][j - 1] == 0
+             and rec["majflt"][j] + rec["majflt"][j - 1] == 0]
+    assert causes.faults == len(late) - len(quiet)
+
+
+def test_a_competing_python_thread_is_counted_as_the_gil() -> None:
+    """A thread spinning pure Python beside the loop: the loop's thread blocks for the GIL
+    after its sleeps, and its rows say so (blocks beyond the sleeps, another Python thread
+    alive); a run without the thread has neither."""
+    import threading
+
+    alone = _fake_loop(0.5).run()
+    assert alone.clean, alone.reason
+    assert np.all(alone.records["py_threads"] == 0)
+    assert alone.late_causes().gil == 0
+
+    stop = threading.Event()
+    spins = {"n": 0}
+
+    def spinner() -> None:
+        while not stop.is_set():
+            spins["n"] += 1
+
+    th = threading.Thread(target=spinner, daemon=True)
+    th.start()
+    try:
+        res = _fake_loop(0.5).run()
+    finally:
+        stop.set()
+        th.join()
+    assert res.clean, res.reason
+    rec = res.records
+    assert spins["n"] > 0
+    assert np.all(rec["py_threads"] >= 1)
+    gil_rows = np.count_nonzero((rec["blocks"] > 0) & (rec["py_threads"] > 0))
+    assert gil_rows > 0.5 * len(rec), (gil_rows, len(rec))
+    causes = res.late_causes()
+    assert causes.late >= 1 and causes.gil > 0.5 * causes.late, causes

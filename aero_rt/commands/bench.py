@@ -187,7 +187,11 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
             res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
     st = res.timing()
     hist, overflows = _histogram(res.records["late_us"])
+    causes = res.late_causes()
     return {
+        **_cause_columns(causes.as_dict()),
+        "faults_total": int(np.maximum(res.records["minflt"], 0).sum()
+                            + np.maximum(res.records["majflt"], 0).sum()),
         "hist": hist,
         "overflows": overflows,
         "source": "aero-rt loop",
@@ -208,6 +212,14 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         "clean": res.clean,
         "reason": res.reason,
     }
+
+
+#: The late wake-up accounting's columns of a loop row (:func:`aero_rt.loop.late_causes`).
+_CAUSES = ("late", "faults", "preempted", "gil", "blocked", "unexplained")
+
+
+def _cause_columns(causes: dict[str, Any]) -> dict[str, Any]:
+    return {f"slow_{k}": causes[k] for k in _CAUSES}
 
 
 #: What a loop child prints on stderr as its timed loop starts.
@@ -392,7 +404,7 @@ def _merge(rows: list[dict[str, Any]], period_us: int) -> dict[str, Any]:
         "overflows": overflows,
         "cpu": "+".join(str(r.get("cpu", "?")) for r in rows),
     })
-    for key in ("late_ticks", "skipped"):
+    for key in ("late_ticks", "skipped", "faults_total", *(f"slow_{k}" for k in _CAUSES)):
         if out.get(key) is not None:
             out[key] = sum(r[key] for r in rows)
     if "clean" in out:  # a loop row: clean only if every part was, each part's reason
@@ -485,17 +497,23 @@ TABLE_KEY = ('key: "late" is the wake-up lateness behind each deadline, "compute
              '(a miss, or a tick that ran into the next period by any amount), skipped the '
              'periods it left out (a 20 ms stall at 1 kHz skips 19); cpu: the CPUs it was '
              'pinned to (--together: each configuration in two halves with the CPUs swapped, '
-             'summed; compute quantiles the larger half\'s); "-": not measured (cyclictest '
-             'has no compute time nor grid)')
+             'summed; compute quantiles the larger half\'s); "slow": the loop\'s late wake-ups '
+             '(>= 10 % of the period behind, or after skipped periods) and of them those that '
+             'met page faults of the loop thread, a preemption, a block with another Python '
+             'thread alive (the GIL), a block otherwise, or none of these ("host": a stall '
+             'outside the process); "faults (run)": the loop thread\'s page faults over the '
+             'timed loop; "-": not measured (cyclictest has no compute time, grid nor counters)')
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     cols = ("source", "policy", "load", "spin_us", "cpu", "samples", "late_median_us",
             "late_p99_us", "late_p999_us", "late_max_us", "compute_median_us",
-            "compute_p99_us", "misses", "late_ticks", "skipped")
+            "compute_p99_us", "misses", "late_ticks", "skipped",
+            *(f"slow_{k}" for k in _CAUSES), "faults_total")
     heads = ("source", "policy", "load", "spin (us)", "cpu", "ticks", "late med (us)",
              "p99 (us)", "p99.9 (us)", "max (us)", "compute med (us)", "p99 (us)", "misses",
-             "late ticks", "skipped")
+             "late ticks", "skipped", "slow", "faults", "preempt", "GIL", "blocked", "host",
+             "faults (run)")
     table = [heads] + [tuple(_fmt(r.get(c)) for c in cols) for r in rows]
     widths = [max(len(row[j]) for row in table) for j in range(len(heads))]
     lines = ["  ".join(cell.rjust(w) if j >= 4 else cell.ljust(w)

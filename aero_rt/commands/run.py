@@ -298,6 +298,9 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any,
         f"missed periods {st.missed}",
         file=out,
     )
+    causes = result.late_causes()  # -- what each late wake-up met (aero_rt.loop.late_causes)
+    if causes.measured:
+        print(f"timing: {causes.describe()}", file=out)
 
 
 def _tracking(rec: Any, twin: Any) -> str:
@@ -403,11 +406,13 @@ def _run(args: argparse.Namespace) -> int:
             if not args.no_telemetry and cfg.telemetry.enabled:
                 from aero_rt.control import ControlServer
                 from aero_rt.model.config import CONTROL_BUDGET_FRACTION
-                from aero_rt.telemetry import Publisher
+                from aero_rt.telemetry import Publisher, io_thread_cpus
 
                 every = LOCKSTEP_SERVE_S if driver.lockstep else 0.0  # real time: every tick
+                realtime = not driver.lockstep and plan["rt"] != "none"
                 publisher = Publisher(args.pub or cfg.telemetry.pub_endpoint, cfg.telemetry.sndhwm,
-                                      serve_every_s=every)
+                                      curve_dir=cfg.telemetry.curve_dir or None,
+                                      io_cpus=io_thread_cpus(realtime))
                 resources.append(publisher)
 
                 def serve(handler: Any) -> Any:
