@@ -43,6 +43,8 @@ __all__ = [
     "ControlError",
     "ControlServer",
     "RequestError",
+    "curve_client",
+    "curve_server",
     "generate_keys",
     "is_loopback",
     "load_authorized_keys",
@@ -394,6 +396,55 @@ class _KeySet:
         return key in self.keys
 
 
+def curve_server(sock: zmq.Socket[Any],
+                 curve_dir: str | Path) -> tuple[Any, list[tuple[Path, str]]]:
+    """Make ``sock`` (not yet bound) a CURVE server that admits only the client keys of
+    ``curve_dir/authorized_clients`` (the control socket's and the telemetry stream's).
+
+    Starts a ZAP authenticator on the socket's context (one per context: ZeroMQ routes every
+    handshake of a context to one ``inproc://zeromq.zap.01`` handler).
+
+    Returns
+    -------
+    authenticator : zmq.auth.thread.ThreadAuthenticator
+        Running; ``stop()`` it after closing the socket.
+    skipped : list of (Path, str)
+        Files of ``authorized_clients/`` that are not keys, and why
+        (:func:`load_authorized_keys`).
+
+    Raises
+    ------
+    ControlError
+        The server key or the authorised keys cannot be loaded (one line naming the file).
+    """
+    from zmq.auth.thread import ThreadAuthenticator
+
+    public, secret = _load_keys(curve_dir, _SERVER_SECRET)
+    authorized = Path(curve_dir) / _AUTHORIZED
+    if not authorized.is_dir():
+        raise ControlError(
+            f"CURVE directory {curve_dir}: no {_AUTHORIZED}/ folder; expected a "
+            "directory made by `aero-rt keys DIR`"
+        )
+    keys, skipped = load_authorized_keys(authorized)
+    auth = ThreadAuthenticator(sock.context)
+    auth.start()
+    auth.configure_curve_callback(domain="*", credentials_provider=_KeySet(keys))
+    sock.curve_secretkey = secret
+    sock.curve_publickey = public
+    sock.curve_server = True
+    return auth, skipped
+
+
+def curve_client(sock: zmq.Socket[Any], curve_dir: str | Path) -> None:
+    """Make ``sock`` (not yet connected) a CURVE client with the keys of ``aero-rt keys``:
+    ``client.key_secret`` and the server's ``server.key``."""
+    client_public, client_secret = _load_keys(curve_dir, _CLIENT_SECRET)
+    sock.curve_secretkey = client_secret
+    sock.curve_publickey = client_public
+    sock.curve_serverkey = _load_public(curve_dir, _SERVER_PUBLIC)
+
+
 # --------------------------------------------------------------------------- server
 
 
@@ -495,28 +546,11 @@ class ControlServer:
         sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
         sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)
         if curve_dir is not None:
-            from zmq.auth.thread import ThreadAuthenticator
-
-            _public, secret = _load_keys(curve_dir, _SERVER_SECRET)
-            authorized = Path(curve_dir) / _AUTHORIZED
-            if not authorized.is_dir():
-                sock.close(linger=0)
-                raise ControlError(
-                    f"CURVE directory {curve_dir}: no {_AUTHORIZED}/ folder; expected a "
-                    "directory made by `aero-rt keys DIR`"
-                )
             try:
-                keys, self.skipped_keys = load_authorized_keys(authorized)
+                self._auth, self.skipped_keys = curve_server(sock, curve_dir)
             except ControlError:
                 sock.close(linger=0)
                 raise
-            self._auth = ThreadAuthenticator(ctx)
-            self._auth.start()
-            self._auth.configure_curve_callback(domain="*",
-                                                credentials_provider=_KeySet(keys))
-            sock.curve_secretkey = secret
-            sock.curve_publickey = _public
-            sock.curve_server = True
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as exc:
@@ -660,11 +694,7 @@ def send_request(
     sock.setsockopt(zmq.LINGER, 0)
     try:
         if curve_dir is not None:
-            client_public, client_secret = _load_keys(curve_dir, _CLIENT_SECRET)
-            server_public = _load_public(curve_dir, _SERVER_PUBLIC)
-            sock.curve_secretkey = client_secret
-            sock.curve_publickey = client_public
-            sock.curve_serverkey = server_public
+            curve_client(sock, curve_dir)
         try:
             sock.connect(endpoint)
         except zmq.ZMQError as exc:

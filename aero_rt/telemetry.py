@@ -9,14 +9,16 @@ restarts), every field of
 :data:`aero_rt.record.FIELDS` under its own name, and the loop's state
 ``rt_policy``, ``tripped`` and ``trip_reason`` (:data:`EXTRA_FIELDS`).
 
-:class:`Publisher` serves the stream to every subscriber with a queue of its own (ZeroMQ's
-wire protocol on a plain non-blocking TCP listener, so any ZeroMQ SUB socket reads it): a
-stalled subscriber loses its own newest messages and nobody else's, and every message that
-does not reach a subscriber is counted by cause (full queue, subscriber gone, discarded at
-close), as are the messages published with nobody subscribed. It binds loopback only.
+Every message carries ``seq``, its number on its topic from 0, so that each reader counts
+the messages it lost (:class:`StreamGaps`). When the run ends the publisher sends one
+message on :data:`END_TOPIC`: ``sent`` and ``events_sent`` (the ``seq`` each topic
+reached), and the last tick's ``timestamp``.
+
+:class:`Publisher` is a ZeroMQ PUB socket (libzmq does the fan-out, one queue per
+subscriber, in its own I/O thread); it binds loopback unless CURVE keys are given.
 
 :class:`Subscriber` is the matching reader, used by the Rerun bridge
-(:mod:`aero_rt.viewer`) and the tests.
+(:mod:`aero_rt.viewer`), ``aero-rt view`` and the tests.
 
 Events (:mod:`aero_rt.events`: disturbances and accepted control requests) go on a topic
 of their own, :data:`EVENT_TOPIC`, one message each, right after the message of the tick
@@ -26,17 +28,14 @@ alone never sees them.
 
 from __future__ import annotations
 
-import collections
 import contextlib
-import fcntl
 import ipaddress
 import math
 import os
-import select
-import socket
-import struct
+import threading
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Self
 
 import msgpack
@@ -49,16 +48,19 @@ from aero_rt.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
 
 __all__ = [
     "DEFAULT_TOPIC",
+    "END_TOPIC",
     "EVENT_TOPIC",
     "EXTRA_FIELDS",
     "HEADER_FIELDS",
     "STREAM_FIELDS",
     "Publisher",
     "StreamError",
+    "StreamGaps",
     "Subscriber",
     "decode_message",
     "encode_payload",
     "format_counts",
+    "io_thread_cpus",
     "is_loopback",
     "zmq_reason",
 ]
@@ -66,10 +68,14 @@ __all__ = [
 DEFAULT_TOPIC = b"aero.tick"
 #: The topic of event messages (:func:`aero_rt.events.encode_event` payloads).
 EVENT_TOPIC = b"aero.event"
+#: The topic of the end-of-run message (:meth:`Publisher.end_payload`), sent at close.
+END_TOPIC = b"aero.end"
 
 #: Fields that precede the record fields in every message: (name, type, unit, description).
 HEADER_FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("schema", "int", "", "stream schema version (aero_rt.record.SCHEMA_VERSION)"),
+    ("seq", "int", "", "message number on the tick topic, from 0: a reader that sees it jump "
+     "lost the messages between"),
     ("timestamp", "float", "s", "the tick's t_s (restarts at 0 with the loop)"),
     ("t_mono", "float", "s", "publish time on the machine's monotonic clock (CLOCK_MONOTONIC, "
      "s since boot): never goes back across loop restarts, for PlotJuggler's \"use field as "
@@ -103,7 +109,8 @@ class StreamError(AeroRtError):
     """The telemetry stream cannot be set up, or a message does not follow the schema."""
 
 
-def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def encode_payload(row: Any, extra: Mapping[str, Any] | None = None,
+                   seq: int = 0) -> dict[str, Any]:
     """The payload map of one tick: header, every record field, then the loop state.
 
     Parameters
@@ -114,6 +121,8 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str
     extra : Mapping, optional
         ``rt_policy``, ``tripped``, ``trip_reason``, ``period_s`` (missing ones get their
         defaults: ``"none"``, false, ``""``, 0.0: not known). Other keys are carried too.
+    seq : int
+        The message's number on its topic (:attr:`Publisher.sent`).
 
     Returns
     -------
@@ -122,11 +131,12 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None) -> dict[str
     """
     if isinstance(row, np.void):
         values = row.item()
-        payload: dict[str, Any] = {"schema": SCHEMA_VERSION, "timestamp": float(values[_T_INDEX]),
+        payload: dict[str, Any] = {"schema": SCHEMA_VERSION, "seq": seq,
+                                   "timestamp": float(values[_T_INDEX]),
                                    "t_mono": time.monotonic()}
         payload.update(zip(FIELD_NAMES, values, strict=True))
     else:
-        payload = {"schema": SCHEMA_VERSION, "timestamp": float(row["t_s"]),
+        payload = {"schema": SCHEMA_VERSION, "seq": seq, "timestamp": float(row["t_s"]),
                    "t_mono": time.monotonic()}
         for name in FIELD_NAMES:
             value = row[name]
@@ -206,31 +216,24 @@ def _decode_event(data: bytes) -> dict[str, Any]:
 
 
 def format_counts(c: Mapping[str, int]) -> str:
-    """The run summary's telemetry line from :meth:`Publisher.counts`: every cause of a
-    drop that happened, and only those.
+    """The run summary's telemetry line from :meth:`Publisher.counts`.
 
-    ``"telemetry: 1500 messages published (3 events), none dropped for a subscriber; 12
-    with no subscriber"`` or ``"... 40 dropped for a subscriber: 30 at a full queue (a
-    slow subscriber), 10 still queued at close (discarded); 5 still in the kernel at close
-    (delivered if the subscriber reads on)"``.
+    ``"telemetry: 1500 messages published (seq 0..1499, 3 events); 2 connections, 2
+    subscriber handshakes, 1 refused, 2 disconnects; a subscriber's losses are counted by
+    the subscriber, from seq"``; ``N not sent`` when some could not be handed to libzmq.
     """
-    dropped = c["dropped_slow"] + c["dropped_gone"] + c["dropped_at_close"]
-    events = c.get("events_sent", 0)
-    text = f"telemetry: {c['sent']} messages published" + (f" ({events} events)" if events
-                                                           else "")
-    if dropped:
-        causes = [f"{n} {what}" for n, what in (
-            (c["dropped_slow"], "at a full queue (a slow subscriber)"),
-            (c["dropped_gone"], "queued for a subscriber that left"),
-            (c["dropped_at_close"], "still queued at close (discarded)")) if n]
-        text += f", {dropped} dropped for a subscriber: {', '.join(causes)}"
-    else:
-        text += ", none dropped for a subscriber"
-    if c["in_kernel_at_close"]:
-        text += (f"; {c['in_kernel_at_close']} still in the kernel at close (delivered if the "
-                 "subscriber reads on)")
-    if c["no_subscriber"]:
-        text += f"; {c['no_subscriber']} with no subscriber"
+    sent, events = c["sent"], c.get("events_sent", 0)
+    span = f"seq 0..{sent - 1}" if sent else "none"
+    text = f"telemetry: {sent} messages published ({span}" + (f", {events} events)" if events
+                                                               else ")")
+    if c.get("unsent"):
+        text += f", {c['unsent']} not sent"
+    text += (f"; {c['connects']} connection{'s' if c['connects'] != 1 else ''}, "
+             f"{c['handshakes']} subscriber handshake{'s' if c['handshakes'] != 1 else ''}")
+    if c.get("handshake_failures"):
+        text += f", {c['handshake_failures']} refused"
+    text += (f", {c['disconnects']} disconnect{'s' if c['disconnects'] != 1 else ''}; a "
+             "subscriber's losses are counted by the subscriber, from seq")
     return text
 
 
@@ -256,63 +259,6 @@ class _SocketOwner:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-#: ZMTP 3.0 greeting of a NULL-mechanism server (RFC 23): signature, version 3.0, "NULL",
-#: as-server 0, filler.
-_GREETING = b"\xff" + bytes(8) + b"\x7f" + bytes((3, 0)) + b"NULL".ljust(20, b"\0") + bytes(32)
-_READY_BODY = b"\x05READY" + bytes((11,)) + b"Socket-Type" + struct.pack(">I", 3) + b"PUB"
-_READY = bytes((0x04, len(_READY_BODY))) + _READY_BODY
-#: Peers allowed to talk to the stream: ZeroMQ SUB and XSUB sockets.
-_SUB_TYPES = (b"SUB", b"XSUB")
-#: Largest frame accepted from a subscriber (subscriptions are a topic long).
-_MAX_IN_FRAME = 4096
-#: Bytes read from one subscriber per publish at most (a chatty peer cannot stretch a tick).
-_MAX_READ = 4096
-#: A connection that has not finished its handshake after this long is closed, s.
-_HANDSHAKE_S = 5.0
-#: Subscriptions one subscriber may hold (a SUB sends one per topic it asked for).
-_MAX_SUBS = 64
-#: Connections accepted per publish at most.
-_MAX_ACCEPT = 8
-#: Messages handed to the kernel in one sendmsg call at most.
-_MAX_IOV = 64
-#: End offsets remembered per subscriber to count what the kernel still holds at close.
-_MAX_TRACKED = 1 << 16
-_SIOCOUTQ = 0x5411  # Linux: bytes in a socket's send queue not yet acknowledged by the peer
-
-
-def _frame(body: bytes, more: bool) -> bytes:
-    if len(body) <= 255:
-        return bytes((1 if more else 0, len(body))) + body
-    return bytes((3 if more else 2,)) + struct.pack(">Q", len(body)) + body
-
-
-def _tcp_address(endpoint: str) -> tuple[int, tuple[Any, ...]]:
-    """``tcp://HOST:PORT`` -> (address family, bind address); port ``0`` or ``*``: any."""
-    rest = endpoint.partition("://")[2]
-    host, sep, port_text = rest.rpartition(":")
-    if not sep or not host:
-        raise StreamError(
-            f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:9872"
-        )
-    host = host.split(";")[-1].strip("[]")
-    if host in ("lo", "localhost"):
-        host = "127.0.0.1"
-    try:
-        port = 0 if port_text == "*" else int(port_text)
-        if not 0 <= port <= 65535:
-            raise ValueError
-        addr = ipaddress.ip_address(host)
-    except ValueError:
-        raise StreamError(
-            f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT with a loopback address "
-            "and a port number, e.g. tcp://127.0.0.1:9872"
-        ) from None
-    if addr.version == 6:
-        return socket.AF_INET6, (str(addr), port, 0, 0)
-    return socket.AF_INET, (str(addr), port)
-
-
 def is_loopback(endpoint: str) -> bool:
     """True for ``tcp://`` on a loopback address or ``lo``, and for ``ipc://``/``inproc://``."""
     scheme, sep, rest = endpoint.partition("://")
@@ -333,108 +279,121 @@ def is_loopback(endpoint: str) -> bool:
         return False
 
 
-class _Peer:
-    """One subscriber connection: its handshake, subscriptions and its own bounded queue."""
 
-    __slots__ = ("dropped", "ends", "fd", "greeted", "head_sent", "live", "out_bytes", "queue",
-                 "rbuf", "since", "sock", "subs")
+def io_thread_cpus(realtime: bool) -> frozenset[int] | None:
+    """The CPUs for libzmq's I/O thread when the loop runs real-time and pinned: every CPU
+    the process is not pinned to (``taskset -c 1 aero-rt run ...``), if the kernel lets a
+    thread of this process run there; ``None`` otherwise (the I/O thread then inherits the
+    process's CPUs, and stays at the normal policy: the loop's real-time policy is applied
+    to the loop's own thread, after the sockets' threads exist).
 
-    def __init__(self, sock: socket.socket, now: float) -> None:
-        self.sock = sock
-        self.fd = sock.fileno()
-        self.rbuf = bytearray()
-        self.greeted = False  # its 64-byte ZMTP greeting received
-        self.live = False  # greeting and READY received, a SUB or XSUB
-        self.since = now
-        self.subs: list[bytes] = []
-        self.queue: collections.deque[bytes] = collections.deque()
-        self.head_sent = 0  # bytes of queue[0] already in the kernel
-        self.dropped = 0
-        self.out_bytes = 0  # bytes handed to the kernel so far
-        self.ends: collections.deque[int] = collections.deque(maxlen=_MAX_TRACKED)
+    Checked by a short-lived thread that moves itself there (a cpuset may forbid those
+    CPUs, and libzmq aborts on an affinity it cannot set).
+    """
+    if not realtime:
+        return None
+    n = os.cpu_count() or 1
+    mine = os.sched_getaffinity(0)
+    others = frozenset(range(n)) - mine
+    if not others:
+        return None
+    result: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setaffinity(0, others)
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    t = threading.Thread(target=probe, name="aero-rt-cpu-probe")
+    t.start()
+    t.join()
+    return others if result == [True] else None
+
+
+#: Socket-monitor events the publisher counts, by counter name.
+_MONITOR_EVENTS: dict[int, str] = {
+    int(zmq.EVENT_ACCEPTED): "connects",
+    int(zmq.EVENT_DISCONNECTED): "disconnects",
+    int(zmq.EVENT_HANDSHAKE_SUCCEEDED): "handshakes",
+    int(zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL): "handshake_failures",
+    int(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL): "handshake_failures",
+    int(zmq.EVENT_HANDSHAKE_FAILED_AUTH): "handshake_failures",
+}
+_MONITOR_MASK = 0
+for _ev in _MONITOR_EVENTS:
+    _MONITOR_MASK |= _ev
+#: The monitor is read between ticks at most this often, s, and at most
+#: :data:`_MONITOR_MAX_READ` events each time; fully at :meth:`Publisher.counts` and close.
+_MONITOR_EVERY_S = 0.25
+_MONITOR_MAX_READ = 16
+#: Largest frame accepted from a subscriber (subscriptions are a topic long): libzmq drops
+#: the connection of a peer that sends more.
+_MAX_IN_FRAME = 4096
+_NOBLOCK, _SNDMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE)
 
 
 class Publisher:
-    """Publishes one message per tick to every subscriber, each with its own queue; never
-    blocks, and counts every message that does not reach a subscriber, by cause.
+    """Publishes one message per tick on a ZeroMQ PUB socket; never blocks the tick.
 
-    The stream speaks ZeroMQ's wire protocol (ZMTP 3.0, NULL mechanism, a PUB socket) on a
-    plain non-blocking TCP listener, so any ZeroMQ SUB socket (PlotJuggler's, the viewer's,
-    :class:`Subscriber`) reads it unchanged. It does the fan-out itself instead of a ZeroMQ
-    XPUB socket because XPUB cannot do both things the loop needs: with ``XPUB_NODROP`` a
-    single stalled subscriber's full queue refuses the message for *every* subscriber (a
-    healthy viewer starved), and without it drops are silent, per subscriber. Here each
-    subscriber has a queue of at most ``sndhwm`` messages in front of its kernel socket
-    buffer; a full queue drops the new message for that subscriber only, and counts it.
+    libzmq does the fan-out in its own I/O thread, outside the GIL: one queue of
+    ``sndhwm`` messages per subscriber, in front of its kernel socket buffer; a full queue
+    drops the new message for that subscriber only, silently (a PUB socket never blocks
+    and never reports it). So every message carries a sequence number, ``seq``, per topic
+    from 0, and each reader counts its own gaps (:class:`Subscriber`, the Rerun bridge,
+    PlotJuggler's ``seq`` series). The publisher counts what libzmq can tell it: the
+    socket monitor's connects, disconnects, handshakes and failed handshakes. At
+    :meth:`close` it sends an end-of-run message on :data:`END_TOPIC` (the count of tick
+    and event messages sent), which tells a reader the run is over and what its tail gap is.
 
     Parameters
     ----------
     endpoint : str
-        ``tcp://HOST:PORT`` to bind on a loopback address (``127.0.0.1``, ``[::1]``,
-        ``localhost``); port ``0`` or ``*`` picks a free one (:attr:`last_endpoint`). The
-        stream has no authentication, so any other address is refused (an SSH tunnel
-        carries it off the machine).
+        ``tcp://HOST:PORT`` (or ``ipc://``) to bind; port ``0`` or ``*`` picks a free one
+        (:attr:`last_endpoint`). Off loopback only with ``curve_dir``: refused otherwise.
     sndhwm : int
-        Messages queued per subscriber, in front of the kernel's socket buffer.
+        Messages queued per subscriber (``ZMQ_SNDHWM``).
     topic : bytes
-        First frame of every message.
-    max_subscribers : int
-        Connections served at once; more are accepted and closed at once (counted in
-        :attr:`refused_connections`).
+        First frame of every tick message.
+    curve_dir : str or Path, optional
+        Keys of ``aero-rt keys DIR``: the stream becomes a CURVE server that admits only
+        the client keys of ``DIR/authorized_clients`` (as the control socket,
+        :func:`aero_rt.control.curve_server`).
+    io_cpus : frozenset of int, optional
+        CPUs for libzmq's I/O thread (:func:`io_thread_cpus`): set with
+        ``ZMQ_THREAD_AFFINITY_CPU_ADD`` and ``ZMQ_THREAD_SCHED_POLICY`` = ``SCHED_OTHER``
+        before the thread starts, so that connection traffic runs off the loop's CPU and
+        below its real-time priority. (No ``ZMQ_THREAD_PRIORITY``: under ``SCHED_OTHER``
+        libzmq turns it into a negative nice value, above the normal priority.)
     sndbuf_bytes : int
-        Kernel send buffer per subscriber (``SO_SNDBUF``; Linux doubles it), which bounds
-        what a stalled subscriber holds beyond its queue: with the default 64 KiB, some 300
-        messages (left to the kernel's autotuning it grew to 4 MB, 10 000 messages, 3 min
-        at 50 Hz before the first drop). 0 leaves it to the kernel.
-    handshake_s : float
-        A connection that has not finished the ZeroMQ handshake within this long is
-        closed (counted in :attr:`bad_peers`): idle connections cannot hold descriptors.
-    serve_every_s : float
-        Wall time between two services of the sockets (accepting connections, reading
-        subscriptions, handing queued messages to the kernel); 0: on every
-        :meth:`publish`. A lockstep run, whose ticks come tens of microseconds apart, serves
-        every millisecond (:data:`aero_rt.loop.LOCKSTEP_SERVE_S`): every tick is still
-        queued, in order, for every subscriber, and the queues move in bursts.
-    context : zmq.Context, optional
-        Unused (the stream needs no ZeroMQ context); accepted for compatibility.
+        Kernel send buffer per subscriber (``ZMQ_SNDBUF``; Linux doubles it): bounds what
+        a stalled subscriber holds beyond its queue. 0 leaves it to the kernel.
+    linger_s : float
+        How long :meth:`close` lets the last messages (the end-of-run one among them)
+        reach the subscribers.
 
     Attributes
     ----------
-    sent : int
-        Tick messages published (every call of :meth:`publish` that encoded a message).
-    events_sent : int
-        Event messages published (:meth:`publish_event`); their drops are counted with the
-        ticks' below.
-    drops : int
-        Messages that did not reach a subscriber that was there, summed over subscribers:
-        ``dropped_slow + dropped_gone + dropped_at_close``. The loop records it per tick.
-    dropped_slow : int
-        Dropped because that subscriber's queue was full (it reads slower than 50 Hz).
-    dropped_gone : int
-        Queued for a subscriber that disconnected before they were sent.
-    dropped_at_close : int
-        Still queued (not yet in the kernel) when the stream closed, after one last
-        non-blocking flush: discarded.
-    in_kernel_at_close : int
-        Messages fully handed to the kernel but not yet acknowledged by the subscriber's
-        side when the stream closed: the kernel still delivers them if the subscriber reads
-        on (counted apart: not lost unless it never reads).
-    no_subscriber : int
-        Messages published while no subscriber was subscribed (nobody to lose them).
-    refused_connections, bad_peers : int
-        Connections closed because :attr:`max_subscribers` were connected, and because
-        they did not follow the protocol (not a SUB, no handshake within 5 s, frames over
-        4 KiB, more than 64 subscriptions).
+    sent, events_sent : int
+        Tick and event messages handed to libzmq (the next ``seq`` of each topic).
+    unsent : int
+        Messages not handed to libzmq (not encodable, or the socket refused: never a full
+        queue, which a PUB socket drops silently). The loop records it per tick as
+        ``drops``.
+    connects, disconnects, handshakes, handshake_failures : int
+        The socket monitor's counts (read between ticks, see :meth:`counts`): TCP
+        connections accepted, connections gone, ZeroMQ handshakes completed, and refused
+        (a peer that is not ZeroMQ, a bad greeting, a CURVE key not allowed).
 
     Notes
     -----
-    Real-time safe in the ros2_control sense: :meth:`publish` does a bounded amount of
-    non-blocking socket work (one ``poll``, at most 8 accepts, one read per readable
-    subscriber, per subscriber with something queued one ``sendmsg`` of up to 64 messages,
-    repeated while the kernel takes them all: at most ``sndhwm / 64``) and returns
-    ``False`` instead of waiting. Queued messages move to the kernel on each call (each
-    ``serve_every_s``), so the loop's tick drives the stream; :meth:`flush` does the same
-    between ticks.
+    :meth:`publish` is one msgpack encoding and two non-blocking ``zmq_send`` calls of
+    copied frames (no ``copy=False``: pyzmq's zero-copy sends start a garbage-collection
+    thread in the process), plus, every :data:`_MONITOR_EVERY_S`, at most
+    :data:`_MONITOR_MAX_READ` non-blocking reads of the monitor; no connection traffic
+    reaches the calling thread. The monitor's queue is unbounded: libzmq's I/O thread
+    blocks on a full monitor queue, which would stop the stream.
     """
 
     def __init__(
@@ -443,170 +402,166 @@ class Publisher:
         sndhwm: int = 1000,
         topic: bytes = DEFAULT_TOPIC,
         *,
-        max_subscribers: int = 32,
+        curve_dir: str | Path | None = None,
+        io_cpus: frozenset[int] | None = None,
         sndbuf_bytes: int = 65536,
-        handshake_s: float = _HANDSHAKE_S,
-        serve_every_s: float = 0.0,
-        context: zmq.Context[Any] | None = None,
+        linger_s: float = 0.5,
     ) -> None:
-        if not (math.isfinite(serve_every_s) and 0.0 <= serve_every_s <= 1.0):
-            raise StreamError(f"telemetry serve_every_s: expected 0 to 1 s, got {serve_every_s!r}")
-        self._serve_ns = int(serve_every_s * 1e9)
-        self._next_serve_ns = 0
         if isinstance(sndhwm, bool) or not isinstance(sndhwm, int) or not 1 <= sndhwm <= 100_000:
             raise StreamError(
                 f"telemetry sndhwm: expected an integer >= 1 and <= 100000, got {sndhwm!r}"
             )
         if not 1 <= len(topic) <= 255:
             raise StreamError(f"telemetry topic {topic!r}: expected 1 to 255 bytes")
+        if not (math.isfinite(linger_s) and 0.0 <= linger_s <= 10.0):
+            raise StreamError(f"telemetry linger_s: expected 0 to 10 s, got {linger_s!r}")
+        scheme = endpoint.partition("://")[0]
+        if scheme not in ("tcp", "ipc"):
+            raise StreamError(
+                f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT, e.g. "
+                "tcp://127.0.0.1:9872"
+            )
+        if not is_loopback(endpoint) and curve_dir is None:
+            raise StreamError(
+                f"telemetry endpoint '{endpoint}': refusing to publish off loopback without "
+                "CURVE keys (anyone reaching it could read every tick); bind "
+                "tcp://127.0.0.1:PORT, or create keys with `aero-rt keys DIR` and set "
+                "[telemetry] curve_dir"
+            )
+        from aero_rt.control import HANDSHAKE_IVL_MS, curve_server, raise_open_file_limit
+
+        raise_open_file_limit()  # every connection holds a descriptor of this process
         self.endpoint = endpoint
         self.topic = bytes(topic)
         self.sndhwm = int(sndhwm)
-        self.max_subscribers = int(max_subscribers)
-        self.sndbuf_bytes = int(sndbuf_bytes)
-        self.handshake_s = float(handshake_s)
+        self.io_cpus = io_cpus
         self.sent = 0
-        self.dropped_slow = 0
-        self.dropped_gone = 0
-        self.dropped_at_close = 0
-        self.in_kernel_at_close = 0
-        self.no_subscriber = 0
-        self.refused_connections = 0
-        self.bad_peers = 0
-        self._peers: dict[int, _Peer] = {}
-        self._topic_frame = _frame(self.topic, more=True)
-        self._event_frame = _frame(EVENT_TOPIC, more=True)
         self.events_sent = 0
+        self.unsent = 0
+        self.connects = self.disconnects = self.handshakes = self.handshake_failures = 0
+        self.skipped_keys: list[tuple[Path, str]] = []
+        self._last_timestamp = 0.0
         self._packer = msgpack.Packer(use_bin_type=True)
-        scheme = endpoint.partition("://")[0]
-        if scheme != "tcp":
-            raise StreamError(
-                f"telemetry endpoint '{endpoint}': expected tcp://HOST:PORT on loopback, e.g. "
-                "tcp://127.0.0.1:9872"
-            )
-        if not is_loopback(endpoint):
-            raise StreamError(
-                f"telemetry endpoint '{endpoint}': refusing to publish off loopback (the stream "
-                "has no authentication: anyone reaching it could read every tick and load the "
-                "loop with connections); bind tcp://127.0.0.1:PORT and carry it with an SSH "
-                "tunnel (ssh -L 9872:127.0.0.1:9872 lab-pc)"
-            )
-        family, address = _tcp_address(endpoint)
-        listener = socket.socket(family, socket.SOCK_STREAM)
+        ctx: zmq.Context[Any] = zmq.Context(io_threads=1)
+        if io_cpus:  # before the first socket: the I/O thread starts with it
+            for cpu in sorted(io_cpus):
+                ctx.set(zmq.THREAD_AFFINITY_CPU_ADD, cpu)
+            ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_OTHER)
+        self._ctx: zmq.Context[Any] | None = ctx
+        self._auth: Any = None
+        sock: zmq.Socket[Any] = ctx.socket(zmq.PUB)
+        self._sock: zmq.Socket[Any] | None = sock
+        self._mon: zmq.Socket[Any] | None = None
         try:
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind(address)
-            listener.listen(64)
-            listener.setblocking(False)
-        except OSError as exc:
-            listener.close()
-            raise StreamError(
-                f"telemetry endpoint '{endpoint}': cannot bind ({exc.strerror}); expected a free "
-                "endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using it?)"
-            ) from None
-        self._listener: socket.socket | None = listener
-        host, port = listener.getsockname()[:2]
-        self.last_endpoint = f"tcp://[{host}]:{port}" if family == socket.AF_INET6 else (
-            f"tcp://{host}:{port}")
-        self._poller = select.poll()
-        self._poller.register(listener.fileno(), select.POLLIN)
+            sock.setsockopt(zmq.SNDHWM, self.sndhwm)
+            sock.setsockopt(zmq.LINGER, round(linger_s * 1000))
+            sock.setsockopt(zmq.MAXMSGSIZE, _MAX_IN_FRAME)
+            sock.setsockopt(zmq.HANDSHAKE_IVL, HANDSHAKE_IVL_MS)
+            if "[" in endpoint:  # an IPv6 address
+                sock.setsockopt(zmq.IPV6, 1)
+            if sndbuf_bytes > 0:
+                sock.setsockopt(zmq.SNDBUF, int(sndbuf_bytes))
+            if curve_dir is not None:
+                self._auth, self.skipped_keys = curve_server(sock, curve_dir)
+            address = f"inproc://aero-rt.telemetry.monitor.{id(self)}"
+            sock.monitor(address, _MONITOR_MASK)
+            mon: zmq.Socket[Any] = ctx.socket(zmq.PAIR)
+            mon.setsockopt(zmq.RCVHWM, 0)  # unbounded: a full monitor queue blocks libzmq
+            mon.setsockopt(zmq.LINGER, 0)
+            mon.connect(address)
+            self._mon = mon
+            try:
+                sock.bind(endpoint)
+            except zmq.ZMQError as exc:
+                raise StreamError(
+                    f"telemetry endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected "
+                    "a free endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using "
+                    "it?)"
+                ) from None
+        except BaseException:
+            self._teardown(0)
+            raise
+        self.last_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._next_monitor_ns = 0
+        self._monitor_ns = int(_MONITOR_EVERY_S * 1e9)
 
     # ------------------------------------------------------------------ counters
     @property
     def drops(self) -> int:
-        """Messages lost for subscribers that were there (see the class docstring)."""
-        return self.dropped_slow + self.dropped_gone + self.dropped_at_close
+        """Messages not handed to libzmq (:attr:`unsent`); losses at a subscriber's full
+        queue are counted by the subscriber, from ``seq``."""
+        return self.unsent
 
     @property
-    def connections(self) -> int:
-        """Connections open now (subscribed or not, handshake done or not)."""
-        return len(self._peers)
-
-    @property
-    def subscribers(self) -> int:
-        """Subscribers connected and subscribed to :attr:`topic` now."""
-        return sum(1 for p in self._peers.values() if self._wants(p))
-
-    def per_subscriber(self) -> list[dict[str, Any]]:
-        """Each connection now: its address, whether it is subscribed, its queue length
-        and the messages dropped for it at a full queue."""
-        out = []
-        for p in self._peers.values():
-            try:
-                host, port = p.sock.getpeername()[:2]
-                address = f"{host}:{port}"
-            except OSError:
-                address = "?"
-            out.append({"address": address, "subscribed": self._wants(p),
-                        "queued": len(p.queue), "dropped": p.dropped})
-        return out
+    def connected(self) -> int:
+        """Connections open now, from the monitor (reads it: not for the tick)."""
+        self._read_monitor(None)
+        return self.connects - self.disconnects
 
     def counts(self) -> dict[str, int]:
-        """Every counter by name, for the run summary."""
+        """Every counter by name, for the run summary (reads the whole monitor queue)."""
+        self._read_monitor(None)
         return {
-            "sent": self.sent, "events_sent": self.events_sent,
-            "no_subscriber": self.no_subscriber,
-            "dropped_slow": self.dropped_slow, "dropped_gone": self.dropped_gone,
-            "dropped_at_close": self.dropped_at_close,
-            "in_kernel_at_close": self.in_kernel_at_close,
-            "refused_connections": self.refused_connections, "bad_peers": self.bad_peers,
+            "sent": self.sent, "events_sent": self.events_sent, "unsent": self.unsent,
+            "connects": self.connects, "disconnects": self.disconnects,
+            "handshakes": self.handshakes, "handshake_failures": self.handshake_failures,
         }
+
+    def _read_monitor(self, limit: int | None) -> None:
+        mon = self._mon
+        if mon is None:
+            return
+        n = 0
+        while limit is None or n < limit:
+            try:
+                frames = mon.recv_multipart(_NOBLOCK)
+            except zmq.ZMQError:  # zmq.Again: nothing queued
+                return
+            n += 1
+            if len(frames[0]) >= 2:
+                name = _MONITOR_EVENTS.get(frames[0][0] | frames[0][1] << 8)
+                if name is not None:
+                    setattr(self, name, getattr(self, name) + 1)
 
     # ------------------------------------------------------------------ the tick's call
     def publish(self, row: Any, extra: Mapping[str, Any] | None = None) -> bool:
-        """Send one tick to every subscriber without blocking.
+        """Send one tick without blocking (``seq`` = :attr:`sent`).
 
         Parameters
         ----------
         row : numpy.void or Mapping
             The tick record (see :func:`encode_payload`).
         extra : Mapping, optional
-            ``rt_policy``, ``tripped``, ``trip_reason``.
+            ``rt_policy``, ``tripped``, ``trip_reason``, ``period_s``.
 
         Returns
         -------
         bool
-            ``True`` if every subscriber got it queued (or there was none), ``False`` if it
-            was dropped for at least one subscriber whose queue was full (counted in
-            :attr:`dropped_slow`, once per such subscriber), or could not be encoded or the
-            stream is closed.
+            ``True`` if libzmq took it (whether a subscriber's queue then had room is the
+            subscriber's to count), ``False`` if it could not be encoded or sent, or the
+            stream is closed (counted in :attr:`unsent`).
         """
-        if self._listener is None:
+        sock = self._sock
+        if sock is None:
             return False
-        serve = self._due()
-        if serve:
-            self._service()
-        elif not self._peers:  # between services, nobody connected: counted, not encoded
-            self.sent += 1
-            self.no_subscriber += 1
-            return True
-        hwm = self.sndhwm
-        if all(len(p.queue) >= hwm for p in self._peers.values() if self._wants(p)):
-            # nobody to take it (no subscriber, or every queue full): counted as sent and as
-            # dropped (or unheard) by _queue, but not encoded, a lockstep run's main cost
-            self.sent += 1
-            return self._queue(b"", self.topic, serve)
+        if self._mon is not None:
+            now = time.monotonic_ns()
+            if now >= self._next_monitor_ns:
+                self._next_monitor_ns = now + self._monitor_ns
+                self._read_monitor(_MONITOR_MAX_READ)
         try:
-            data = self._topic_frame + _frame(self._packer.pack(encode_payload(row, extra)), False)
-        except (TypeError, ValueError, OverflowError):
+            payload = encode_payload(row, extra, seq=self.sent)
+            data = self._packer.pack(payload)
+        except (TypeError, ValueError, OverflowError, KeyError):
             self._packer.reset()
+            self.unsent += 1
             return False
-        self.sent += 1
-        return self._queue(data, self.topic, serve)
-
-    def _due(self) -> bool:
-        """Whether the sockets are to be served now (:attr:`serve_every_s`)."""
-        if not self._serve_ns:
-            return True
-        now = time.monotonic_ns()
-        if now < self._next_serve_ns:
-            return False
-        self._next_serve_ns = now + self._serve_ns
-        return True
+        self._last_timestamp = payload["timestamp"]
+        return self._send(self.topic, data, tick=True)
 
     def publish_event(self, payload: Mapping[str, Any]) -> bool:
-        """Send one event (:func:`aero_rt.events.encode_event`) on :data:`EVENT_TOPIC`,
-        without blocking, to the subscribers of that topic; drops are counted as for ticks.
+        """Send one event (:func:`aero_rt.events.encode_event`: its ``seq`` is the event's
+        number in the run) on :data:`EVENT_TOPIC`, without blocking.
 
         Parameters
         ----------
@@ -618,57 +573,67 @@ class Publisher:
         bool
             As :meth:`publish`.
         """
-        if self._listener is None:
+        if self._sock is None:
             return False
         body = {"schema": SCHEMA_VERSION, "t_mono": time.monotonic(), **payload}
         try:
-            data = self._event_frame + _frame(self._packer.pack(body), False)
+            data = self._packer.pack(body)
         except (TypeError, ValueError, OverflowError):
             self._packer.reset()
+            self.unsent += 1
             return False
-        self.events_sent += 1
-        return self._queue(data, EVENT_TOPIC)
+        return self._send(EVENT_TOPIC, data, tick=False)
 
-    def _queue(self, data: bytes, topic: bytes, flush: bool = True) -> bool:
-        ok = True
-        anyone = False
-        for peer in self._peers.values():
-            if not self._wants(peer, topic):
-                continue
-            anyone = True
-            if len(peer.queue) >= self.sndhwm:
-                peer.dropped += 1
-                self.dropped_slow += 1
-                ok = False
-            else:
-                peer.queue.append(data)
-        if not anyone and topic == self.topic:
-            self.no_subscriber += 1
-        if flush:
-            self._flush_all()
-        return ok
+    def _send(self, topic: bytes, data: bytes, *, tick: bool) -> bool:
+        sock = self._sock
+        assert sock is not None
+        try:
+            sock.send(topic, _NOBLOCK | _SNDMORE)
+            sock.send(data, _NOBLOCK)
+        except zmq.ZMQError:
+            self.unsent += 1
+            return False
+        if tick:
+            self.sent += 1
+        else:
+            self.events_sent += 1
+        return True
 
-    def flush(self) -> None:
-        """Serve connections and hand queued messages to the kernel, without blocking (what
-        :meth:`publish` does before and after queueing; for use between ticks)."""
-        if self._listener is not None:
-            self._service()
-            self._flush_all()
+    def end_payload(self) -> dict[str, Any]:
+        """The end-of-run message's payload: ``timestamp`` (the last tick's), ``t_mono``,
+        ``sent`` and ``events_sent`` (so a reader knows the ``seq`` it should have reached
+        on each topic)."""
+        return {"schema": SCHEMA_VERSION, "timestamp": self._last_timestamp,
+                "t_mono": time.monotonic(), "end": True, "sent": self.sent,
+                "events_sent": self.events_sent}
 
     def close(self) -> None:
-        """One last non-blocking flush, then close; what is still queued is counted in
-        :attr:`dropped_at_close`, what the kernel holds unread in
-        :attr:`in_kernel_at_close`. Idempotent."""
-        if self._listener is None:
+        """Send the end-of-run message (:data:`END_TOPIC`), read the monitor, close; the
+        last messages get ``linger_s`` to reach the subscribers. Idempotent."""
+        sock = self._sock
+        if sock is None:
             return
-        self._flush_all()
-        for peer in list(self._peers.values()):
-            self.dropped_at_close += len(peer.queue)
-            self.in_kernel_at_close += self._unacked(peer)
-            peer.queue.clear()
-            self._drop_peer(peer)
-        self._listener.close()
-        self._listener = None
+        with contextlib.suppress(zmq.ZMQError, TypeError, ValueError):
+            sock.send(END_TOPIC, _NOBLOCK | _SNDMORE)
+            sock.send(self._packer.pack(self.end_payload()), _NOBLOCK)
+        self._read_monitor(None)
+        self._teardown(None)
+
+    def _teardown(self, linger_ms: int | None) -> None:
+        if self._sock is not None:
+            with contextlib.suppress(zmq.ZMQError):
+                self._sock.disable_monitor()
+            self._sock.close(linger=linger_ms)
+            self._sock = None
+        if self._mon is not None:
+            self._mon.close(linger=0)
+            self._mon = None
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        if self._ctx is not None:
+            self._ctx.term()  # waits for the linger of what is still queued
+            self._ctx = None
 
     def __enter__(self) -> Self:
         return self
@@ -676,213 +641,90 @@ class Publisher:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ internals
-    def _wants(self, peer: _Peer, topic: bytes | None = None) -> bool:
-        t = self.topic if topic is None else topic
-        return peer.live and any(t.startswith(s) for s in peer.subs)
 
-    def _service(self) -> None:
-        """Accept, read handshakes and subscriptions, close dead or stuck connections."""
-        assert self._listener is not None
-        now = time.monotonic()
-        events = self._poller.poll(0)
-        for fd, ev in events:
-            if fd == self._listener.fileno():
-                self._accept(now)
-                continue
-            peer = self._peers.get(fd)
-            if peer is None:
-                continue
-            if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
-                self._read(peer)
-        for peer in [p for p in self._peers.values()
-                     if not p.live and now - p.since > self.handshake_s]:
-            self.bad_peers += 1
-            self._drop_peer(peer)
+class StreamGaps:
+    """What a reader of the stream missed, from the sequence numbers (``seq``, per topic).
 
-    def _accept(self, now: float) -> None:
-        assert self._listener is not None
-        for _ in range(_MAX_ACCEPT):
-            try:
-                conn, _addr = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # e.g. EMFILE: leave it in the backlog for a later tick
-                return
-            if len(self._peers) >= self.max_subscribers:
-                self.refused_connections += 1
-                conn.close()
-                continue
-            conn.setblocking(False)
-            with contextlib.suppress(OSError):
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                if self.sndbuf_bytes > 0:
-                    conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.sndbuf_bytes)
-            peer = _Peer(conn, now)
-            try:
-                conn.send(_GREETING + _READY)  # 90 bytes into an empty buffer: all of it
-            except OSError:
-                conn.close()
-                continue
-            self._peers[peer.fd] = peer
-            self._poller.register(peer.fd, select.POLLIN)
+    Feed it every decoded message (:meth:`count`) and the end-of-run message
+    (:meth:`finish`). A reader counts from the first ``seq`` it gets: messages sent before
+    it joined are not losses.
 
-    def _read(self, peer: _Peer) -> None:
-        try:
-            data = peer.sock.recv(_MAX_READ)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            data = b""
-        if not data:  # the subscriber went away
-            self._gone(peer)
-            return
-        peer.rbuf += data
-        if not self._parse(peer):
-            self.bad_peers += 1
-            self._gone(peer)
+    Attributes
+    ----------
+    received : int
+        Tick messages received in this run.
+    lost : int
+        Tick messages of this run that never arrived: each jump of ``seq`` past the next
+        expected one, and, once the end-of-run message has come, the ticks sent after the
+        last one received.
+    lost_total : int
+        ``lost`` summed over every run seen.
+    runs : int
+        Runs seen (a new one: ``seq`` going back, or a message after an end-of-run one).
+    events_lost : int
+        Event messages that never arrived (from the events' ``seq``).
+    ended : bool
+        The end-of-run message of the current run has come (:attr:`end` holds it).
+    """
 
-    def _parse(self, peer: _Peer) -> bool:
-        """Consume the greeting, then complete frames of ``peer.rbuf``; False on a
-        protocol violation."""
-        buf = peer.rbuf
-        if not peer.greeted:
-            if len(buf) >= 10 and (buf[0] != 0xFF or not buf[9] & 1):
-                return False  # no ZMTP signature
-            if len(buf) < 64:
-                return True
-            if buf[10] < 3 or bytes(buf[12:32]).rstrip(b"\0") != b"NULL":
-                return False  # ZMTP < 3, or a security mechanism this stream does not offer
-            del buf[:64]
-            peer.greeted = True
-        pos = 0
-        while len(buf) - pos >= 2:
-            flags = buf[pos]
-            if flags & 0x02:
-                if len(buf) - pos < 9:
-                    break
-                size = struct.unpack_from(">Q", buf, pos + 1)[0]
-                head = 9
-            else:
-                size, head = buf[pos + 1], 2
-            if size > _MAX_IN_FRAME:
-                return False
-            if len(buf) - pos < head + size:
-                break
-            body = bytes(buf[pos + head : pos + head + size])
-            pos += head + size
-            if flags & 0x04:
-                if not self._command(peer, body):
-                    return False
-            elif not peer.live:
-                return False  # a message before READY
-            elif body[:1] == b"\x01":
-                if len(peer.subs) >= _MAX_SUBS:
-                    return False
-                peer.subs.append(body[1:])
-            elif body[:1] == b"\x00" and body[1:] in peer.subs:
-                peer.subs.remove(body[1:])
-        del buf[:pos]
-        return True
+    def __init__(self) -> None:
+        self.received = self.lost = self.lost_total = self.runs = self.events_lost = 0
+        self.ended = False
+        self.end: dict[str, Any] | None = None
+        self._next: int | None = None  # seq expected next on the tick topic (None: none yet)
+        self._next_event: int | None = None
 
-    def _command(self, peer: _Peer, body: bytes) -> bool:
-        if not body:
-            return False
-        name = body[1 : 1 + body[0]]
-        rest = body[1 + body[0] :]
-        if name == b"READY":
-            props = _properties(rest)
-            if props is None or props.get(b"socket-type") not in _SUB_TYPES:
-                return False
-            peer.live = True
-        elif name == b"SUBSCRIBE":  # ZMTP 3.1 form
-            if len(peer.subs) >= _MAX_SUBS:
-                return False
-            peer.subs.append(rest)
-        elif name == b"CANCEL":
-            if rest in peer.subs:
-                peer.subs.remove(rest)
-        elif name == b"PING":  # heartbeat: answer with its context, as ZMTP 3.1 says
-            pong = b"\x04PONG" + rest[2:]
-            # ahead of the queued messages, never inside one already half sent
-            peer.queue.insert(1 if peer.head_sent else 0, bytes((0x04, len(pong))) + pong)
-        elif name == b"ERROR":
-            return False
-        return True
+    def _new_run(self) -> None:
+        self.runs += 1
+        self.received = self.lost = 0
+        self.ended, self.end = False, None
+        self._next = self._next_event = None
 
-    def _flush_all(self) -> None:
-        for peer in list(self._peers.values()):
-            while peer.queue and self._flush(peer):
-                pass
-
-    def _flush(self, peer: _Peer) -> bool:
-        """One ``sendmsg`` of up to :data:`_MAX_IOV` queued messages; True when the kernel
-        took all of them (more may follow at once: at most ``sndhwm / _MAX_IOV`` calls)."""
-        q = peer.queue
-        bufs = [memoryview(q[0])[peer.head_sent :]]
-        for i in range(1, min(len(q), _MAX_IOV)):
-            bufs.append(memoryview(q[i]))
-        try:
-            n = peer.sock.sendmsg(bufs)
-        except (BlockingIOError, InterruptedError):
-            return False
-        except OSError:
-            self._gone(peer)
-            return False
-        peer.out_bytes += n
-        n += peer.head_sent
-        sent = 0
-        while q and n >= len(q[0]):
-            n -= len(q[0])
-            q.popleft()
-            peer.ends.append(peer.out_bytes - n)
-            sent += 1
-        peer.head_sent = n
-        return sent == len(bufs)
-
-    def _unacked(self, peer: _Peer) -> int:
-        """Messages in the kernel the subscriber's side has not acknowledged yet."""
-        try:
-            buf = fcntl.ioctl(peer.fd, _SIOCOUTQ, b"\0\0\0\0")
-        except OSError:
+    def count(self, msg: Mapping[str, Any]) -> int:
+        """Count one decoded message; returns the tick messages lost just before it."""
+        if self.ended or not self.runs:  # the first message, or one after the end: a run
+            self._new_run()
+        seq = msg.get("seq")
+        if not isinstance(seq, int) or isinstance(seq, bool):
             return 0
-        pending = struct.unpack("i", buf)[0]
-        acked = peer.out_bytes - pending
-        return sum(1 for end in peer.ends if end > acked)
+        if "event" in msg:
+            if self._next_event is not None and seq > self._next_event:
+                self.events_lost += seq - self._next_event
+            self._next_event = seq + 1
+            return 0
+        gap = 0
+        if self._next is not None:
+            if seq < self._next:  # seq went back: the publisher restarted
+                self._new_run()
+            else:
+                gap = seq - self._next
+        self.lost += gap
+        self.lost_total += gap
+        self._next = seq + 1
+        self.received += 1
+        return gap
 
-    def _gone(self, peer: _Peer) -> None:
-        self.dropped_gone += len(peer.queue)
-        peer.queue.clear()
-        self._drop_peer(peer)
-
-    def _drop_peer(self, peer: _Peer) -> None:
-        with contextlib.suppress(KeyError, ValueError):
-            self._poller.unregister(peer.fd)
-        self._peers.pop(peer.fd, None)
-        peer.sock.close()
-
-
-def _properties(data: bytes) -> dict[bytes, bytes] | None:
-    """ZMTP metadata: name-length, name, 4-byte value-length, value; names lower-cased."""
-    out: dict[bytes, bytes] = {}
-    pos = 0
-    while pos < len(data):
-        n = data[pos]
-        name = data[pos + 1 : pos + 1 + n]
-        pos += 1 + n
-        if pos + 4 > len(data):
-            return None
-        (size,) = struct.unpack_from(">I", data, pos)
-        pos += 4
-        if pos + size > len(data):
-            return None
-        out[name.lower()] = data[pos : pos + size]
-        pos += size
-    return out
+    def finish(self, payload: Mapping[str, Any]) -> int:
+        """The end-of-run message (:meth:`Publisher.end_payload`): count the tail gap (the
+        ticks sent after the last one received), then :attr:`ended`; returns the tail."""
+        if self.ended:  # a second end: a run of which nothing came
+            self._new_run()
+        tail = 0
+        sent = payload.get("sent")
+        if isinstance(sent, int) and not isinstance(sent, bool) and self._next is not None:
+            tail = max(0, sent - self._next)
+            self.lost += tail
+            self.lost_total += tail
+        events = payload.get("events_sent")
+        if isinstance(events, int) and self._next_event is not None:
+            self.events_lost += max(0, events - self._next_event)
+        self.ended, self.end = True, dict(payload)
+        return tail
 
 
 class Subscriber(_SocketOwner):
-    """Reads the stream: a SUB socket that connects (and reconnects) to a publisher.
+    """Reads the stream: a SUB socket that connects (and reconnects) to a publisher, and
+    counts the messages lost on the way from their sequence numbers.
 
     Parameters
     ----------
@@ -896,6 +738,16 @@ class Subscriber(_SocketOwner):
     events : bool
         Subscribe to :data:`EVENT_TOPIC` too: event messages (with an ``event`` key) then
         come in the same batches, in stream order.
+    curve_dir : str or Path, optional
+        Keys of ``aero-rt keys DIR`` (``client.key_secret``, ``server.key``): connect to a
+        publisher with CURVE (:func:`aero_rt.control.curve_client`).
+
+    Attributes
+    ----------
+    gaps : StreamGaps
+        Messages received and lost on the way, from the sequence numbers; the end of the run.
+    malformed : int
+        Messages skipped because they do not follow the schema.
     """
 
     def __init__(
@@ -905,23 +757,30 @@ class Subscriber(_SocketOwner):
         rcvhwm: int = 10000,
         *,
         events: bool = False,
+        curve_dir: str | Path | None = None,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         self.endpoint = endpoint
         self.topic = bytes(topic)
         self.malformed = 0
+        self.gaps = StreamGaps()
         ctx = context or zmq.Context.instance()
         sock: zmq.Socket[Any] = ctx.socket(zmq.SUB)
-        sock.setsockopt(zmq.RCVHWM, int(rcvhwm))
-        sock.setsockopt(zmq.LINGER, 0)
-        # retry every 10 ms without back-off, so a reader started before the loop joins
-        # within a tick of the publisher binding (messages before that are lost: slow joiner)
-        sock.setsockopt(zmq.RECONNECT_IVL, 10)
-        sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
-        sock.setsockopt(zmq.SUBSCRIBE, self.topic)
-        if events:
-            sock.setsockopt(zmq.SUBSCRIBE, EVENT_TOPIC)
         try:
+            sock.setsockopt(zmq.RCVHWM, int(rcvhwm))
+            sock.setsockopt(zmq.LINGER, 0)
+            # retry every 10 ms without back-off, so a reader started before the loop joins
+            # within a tick of the publisher binding (messages before that: slow joiner)
+            sock.setsockopt(zmq.RECONNECT_IVL, 10)
+            sock.setsockopt(zmq.RECONNECT_IVL_MAX, 0)
+            sock.setsockopt(zmq.SUBSCRIBE, self.topic)
+            sock.setsockopt(zmq.SUBSCRIBE, END_TOPIC)
+            if events:
+                sock.setsockopt(zmq.SUBSCRIBE, EVENT_TOPIC)
+            if curve_dir is not None:
+                from aero_rt.control import curve_client
+
+                curve_client(sock, curve_dir)
             sock.connect(endpoint)
         except zmq.ZMQError as exc:
             sock.close(linger=0)
@@ -929,10 +788,14 @@ class Subscriber(_SocketOwner):
                 f"telemetry endpoint '{endpoint}': cannot connect ({zmq_reason(exc)}); expected "
                 "an endpoint such as tcp://127.0.0.1:9872"
             ) from None
+        except BaseException:
+            sock.close(linger=0)
+            raise
         self._sock: zmq.Socket[Any] | None = sock
 
     def recv_batch(self, max_messages: int = 1000, timeout_s: float = 0.1) -> list[dict[str, Any]]:
-        """Wait up to ``timeout_s`` for the first message, then take what is queued.
+        """Wait up to ``timeout_s`` for the first message, then take what is queued; stops
+        early at an end-of-run message (``gaps.ended``; it is not returned).
 
         Malformed messages are skipped and counted in :attr:`malformed`.
         """
@@ -947,20 +810,43 @@ class Subscriber(_SocketOwner):
                 frames = sock.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 break
+            if len(frames) == 2 and frames[0] == END_TOPIC:
+                end = _decode_end(frames[1])
+                if end is None:
+                    self.malformed += 1
+                    continue
+                self.gaps.finish(end)
+                break
             try:
-                out.append(decode_message(frames, self.topic))
+                msg = decode_message(frames, self.topic)
             except StreamError:
                 self.malformed += 1
+                continue
+            self.gaps.count(msg)
+            out.append(msg)
         return out
 
     def recv_until(self, n: int, timeout_s: float) -> list[dict[str, Any]]:
-        """Collect messages until ``n`` have arrived or ``timeout_s`` has passed."""
+        """Collect messages until ``n`` have arrived, the run has ended or ``timeout_s`` has
+        passed."""
         deadline = time.monotonic() + timeout_s
         out: list[dict[str, Any]] = []
-        while len(out) < n:
+        while len(out) < n and not self.gaps.ended:
             left = deadline - time.monotonic()
             if left <= 0:
                 break
             out.extend(self.recv_batch(n - len(out), min(left, 0.1)))
         return out
 
+
+def _decode_end(data: bytes) -> dict[str, Any] | None:
+    """An end-of-run payload, or ``None`` if it is not one."""
+    try:
+        payload = msgpack.unpackb(data, raw=False)
+    except (ValueError, msgpack.UnpackException):
+        return None
+    if not isinstance(payload, dict) or payload.get("schema") != SCHEMA_VERSION:
+        return None
+    if not isinstance(payload.get("sent"), int):
+        return None
+    return payload

@@ -15,9 +15,10 @@ Entities (angles in degrees, the human edge; everything else as in the record):
 ``/controller/state``       ``"ok"`` or ``"tripped: <reason>"`` (``rr.StateChange``)
 ``/timing/late_us``         wake-up lateness, us; ``compute_us``
 ``/period/period_us``       wake-up to wake-up, us (own view: it would flatten the timing plot)
-``/counters/missed``        periods skipped; ``drops`` (publisher), ``fault`` bits,
-                            ``wire_errors`` (driver transactions with no valid reply),
-                            ``lost`` (ticks that never reached the bridge)
+``/counters/missed``        periods skipped; ``drops`` (not handed to libzmq by the
+                            publisher), ``fault`` bits, ``wire_errors`` (driver
+                            transactions with no valid reply), ``lost`` (messages that
+                            never reached the bridge, from the stream's ``seq``)
 ``/disturbance/d_pitch``    external pitch torque applied by the simulator, N m; ``d_yaw``
                             the yaw torque, N m; ``kick`` the pitch-rate kick, rad/s (on
                             the tick it happened)
@@ -293,12 +294,14 @@ def viewer_failure(proc: subprocess.Popen[bytes]) -> str | None:
 
 
 class BridgeStats:
-    """Counters of a bridge: messages in, ticks lost on the way, restarts seen, batches out."""
+    """Counters of a bridge: messages in, messages lost on the way (from ``seq``: what the
+    stream's queues dropped for this reader), restarts seen, batches out."""
 
     def __init__(self) -> None:
         self.received = 0
         self.lost = 0
         self.restarts = 0
+        self.runs_ended = 0
         self.batches = 0
         self.first_tick: int | None = None
         self.last_tick: int | None = None
@@ -350,6 +353,9 @@ class Bridge:
         self._hist_logged = -math.inf  # monotonic time of the last histogram
         self._period_seen = False
         self.events = 0
+        from aero_rt.telemetry import StreamGaps
+
+        self.gaps = StreamGaps()
         self._log_styles()
 
     def _log_styles(self) -> None:
@@ -392,9 +398,11 @@ class Bridge:
         """Buffer one decoded stream message (see :func:`aero_rt.telemetry.decode_message`);
         an event message is logged at once."""
         if "event" in msg:  # an aero.event message
+            self.gaps.count(msg)
             self._event(msg)
             return
         st = self.stats
+        st.lost += self.gaps.count(msg)
         tick = int(msg["tick"])
         t_s = float(msg["t_s"])
         if not self._period_seen:
@@ -407,8 +415,6 @@ class Bridge:
                 self._at(t_s + self._t_offset, tick)
                 self.rec.log("events", self._rr.TextLog(
                     f"loop restarted (tick {st.last_tick} -> {tick})", level="WARN"))
-            elif tick > st.last_tick + 1:
-                st.lost += tick - st.last_tick - 1
         else:
             st.first_tick = tick
         st.last_tick = tick
@@ -425,6 +431,21 @@ class Bridge:
         self._n = i + 1
         if self._n >= self.capacity:
             self.flush()
+
+    def end_run(self, payload: dict[str, Any]) -> None:
+        """The run's end-of-run message (:meth:`aero_rt.telemetry.Publisher.end_payload`):
+        the ticks sent after the last one received are lost; logged as an event."""
+        tail = self.gaps.finish(payload)
+        st = self.stats
+        st.lost += tail
+        st.runs_ended += 1
+        if self._n:
+            self._lost[self._n - 1] = st.lost
+        if st.last_tick is not None:
+            self._at(self._last_time, st.last_tick)
+            self.rec.log("events", self._rr.TextLog(
+                f"run ended: {payload.get('sent', '?')} ticks sent, {st.lost} lost on the way",
+                level="WARN" if st.lost else "INFO"))
 
     def flush(self) -> int:
         """Send the buffered rows, one ``send_columns`` per entity; returns the row count."""
@@ -493,8 +514,9 @@ def pump(
     idle_exit_s: float | None = None,
     batch_s: float = 0.1,
     should_stop: Callable[[], bool] | None = None,
+    follow: bool = False,
 ) -> BridgeStats:
-    """Move messages from the subscriber into the bridge until told to stop.
+    """Move messages from the subscriber into the bridge until the run ends or told to stop.
 
     Parameters
     ----------
@@ -509,9 +531,13 @@ def pump(
         Send to Rerun at least this often while data flows.
     should_stop : callable, optional
         Polled between batches (e.g. a signal flag).
+    follow : bool
+        At the end-of-run message (``subscriber.gaps.ended``) go on with the next run
+        instead of returning.
     """
     start = last_msg = last_flush = time.monotonic()
     got_any = False
+    ends_seen: Any = None
     while True:
         now = time.monotonic()
         if duration_s is not None and now - start >= duration_s:
@@ -527,6 +553,12 @@ def pump(
             last_msg = now
             for m in msgs:
                 bridge.add(m)
+        gaps = subscriber.gaps
+        if gaps.ended and gaps.end is not ends_seen:
+            ends_seen = gaps.end
+            bridge.end_run(gaps.end)
+            if not follow:
+                break
         if now - last_flush >= batch_s:
             bridge.flush()
             last_flush = now

@@ -1,7 +1,11 @@
-"""The telemetry stream: real ZeroMQ sockets on loopback (aero_rt.telemetry)."""
+"""The telemetry stream: real ZeroMQ sockets (aero_rt.telemetry): libzmq's PUB, the sequence
+numbers and what readers count from them, the end-of-run message, the socket monitor's
+counts, CURVE off loopback, libzmq's I/O thread off the loop's CPU."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
 import socket
 import time
@@ -116,85 +120,6 @@ def test_without_subscribers_every_publish_succeeds_and_nothing_is_dropped() -> 
     assert all(results) and pub.drops == 0 and pub.sent == 2000
 
 
-def test_stalled_subscriber_drops_are_counted_exactly_and_only_dropped_ticks_are_missing() -> None:
-    """A reader that does not read: the queue fills (SNDHWM), sends fail instead of
-    blocking, each failure is counted; once the reader drains, it holds exactly the
-    ticks whose publish returned True, in order (the oldest are kept). The publisher moves
-    its queue to the kernel on each call (the loop's tick), so the drain calls flush()."""
-    n = 20000
-    with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
-        sub = _raw_sub(pub.last_endpoint, rcvhwm=1)
-        _join(pub, sub)
-        ok = np.array([pub.publish(_row(k)) for k in range(n)])
-        got = []
-        while True:
-            pub.flush()
-            if not sub.poll(300):
-                break
-            got.append(msgpack.unpackb(sub.recv_multipart()[1])["tick"])
-        sub.close()
-    assert pub.drops > 0
-    assert pub.drops == np.count_nonzero(~ok)
-    assert got == [k for k in range(n) if ok[k]]
-
-
-def test_publish_does_not_block_on_a_full_queue_timed_side_by_side() -> None:
-    """Per-publish cost with a stalled reader (every send refused) against no reader at
-    all, measured alternately in the same run: same order of magnitude, and far below
-    the period (a blocking send would wait forever)."""
-    rows = [_row(k) for k in range(50)]
-    with Publisher("tcp://127.0.0.1:0", sndhwm=1) as free, \
-            Publisher("tcp://127.0.0.1:0", sndhwm=1) as full:
-        sub = _raw_sub(full.last_endpoint, rcvhwm=1)
-        _join(full, sub)
-        refused, deadline = 0, time.monotonic() + 10.0
-        while refused < 500 and time.monotonic() < deadline:  # fill every buffer on the way
-            refused = 0 if full.publish(rows[0]) else refused + 1
-        assert refused == 500
-        t_free, t_full = [], []
-        for _ in range(20):
-            for pub, acc in ((free, t_free), (full, t_full)):
-                t0 = time.perf_counter_ns()
-                for r in rows:
-                    pub.publish(r)
-                acc.append((time.perf_counter_ns() - t0) / len(rows))
-        sub.close()
-    assert full.drops > 1000
-    assert np.median(t_full) < 5.0 * np.median(t_free)
-    assert max(t_full) < 0.05 * PERIOD_S * 1e9
-
-
-def test_serve_every_s_queues_every_tick_and_hands_them_over_in_bursts() -> None:
-    """A lockstep run's cadence: between two services each tick is queued, in order, and
-    nothing moves to the kernel; the first publish after the interval hands over all."""
-    # a 1 s interval: a host stall of up to half a second cannot reach the due time early
-    with Publisher("tcp://127.0.0.1:0", serve_every_s=1.0) as pub:
-        sub = _raw_sub(pub.last_endpoint)
-        deadline = time.monotonic() + 10.0
-        while pub.subscribers == 0 and time.monotonic() < deadline:
-            pub.publish(_row(-1))  # due after each interval: the handshake arrives at one
-            time.sleep(0.01)
-        while sub.poll(50):
-            sub.recv_multipart()
-        time.sleep(1.05)
-        assert pub.publish(_row(0))  # due: served and flushed
-        t0 = time.monotonic()
-        for k in range(1, 100):
-            assert pub.publish(_row(k))
-        got = [msgpack.unpackb(sub.recv_multipart()[1])["tick"] for _ in range(1)
-               if sub.poll(100)]
-        assert got == [0] and not sub.poll(50)  # 1-99 queued, not yet handed over
-        assert time.monotonic() - t0 < 0.9  # (else the check above proved nothing)
-        time.sleep(1.05)
-        pub.publish(_row(100))
-        while sub.poll(200):
-            got.append(msgpack.unpackb(sub.recv_multipart()[1])["tick"])
-        sub.close()
-    assert got == list(range(101)) and pub.drops == 0
-    with pytest.raises(StreamError, match=r"serve_every_s: expected 0 to 1 s, got 2"):
-        Publisher("tcp://127.0.0.1:0", serve_every_s=2)
-
-
 def test_a_subscriber_that_vanishes_changes_nothing_for_the_publisher() -> None:
     with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
         sub = _raw_sub(pub.last_endpoint)
@@ -290,8 +215,10 @@ def test_the_docs_list_every_stream_field_with_its_unit() -> None:
 
 @pytest.mark.parametrize("endpoint", ["tcp://0.0.0.0:0", "tcp://*:0", "tcp://10.1.2.3:9872"])
 def test_the_stream_refuses_to_bind_off_loopback_saying_why(endpoint: str) -> None:
-    with pytest.raises(StreamError, match=r"refusing to publish off loopback \(the stream has no "
-                                          r"authentication.*SSH tunnel"):
+    with pytest.raises(StreamError, match=r"refusing to publish off loopback without CURVE keys "
+                                          r"\(anyone reaching it could read every tick\); bind "
+                                          r"tcp://127.0.0.1:PORT, or create keys with `aero-rt "
+                                          r"keys DIR`"):
         Publisher(endpoint)
 
 
@@ -326,50 +253,6 @@ def test_publisher_on_ipv6_loopback_serves_a_zeromq_subscriber() -> None:
         sub.close()
 
 
-def test_peers_that_are_not_subscribers_are_closed_and_counted() -> None:
-    """A raw TCP client that sends junk (closed and counted as a bad peer) and a ZeroMQ
-    PUSH socket (the wrong socket type: whichever side sees the mismatch first closes it):
-    both are gone, and a real subscriber is served meanwhile."""
-    with Publisher("tcp://127.0.0.1:0") as pub:
-        port = int(pub.last_endpoint.rsplit(":", 1)[1])
-        junk = socket.create_connection(("127.0.0.1", port))
-        junk.sendall(b"GET / HTTP/1.1\r\n\r\n")
-        push = zmq.Context.instance().socket(zmq.PUSH)
-        push.setsockopt(zmq.LINGER, 0)
-        push.connect(pub.last_endpoint)
-        sub = _raw_sub(pub.last_endpoint)
-        _join(pub, sub)
-        deadline = time.monotonic() + 5.0
-        while pub.connections > 1 and time.monotonic() < deadline:
-            pub.flush()
-            time.sleep(0.01)
-        assert pub.connections == 1 and pub.subscribers == 1 and pub.bad_peers >= 1
-        assert pub.publish(_row(4)) and sub.poll(2000)
-        assert decode_message(sub.recv_multipart())["tick"] == 4
-        junk.close()
-        push.close()
-        sub.close()
-
-
-def test_the_summary_line_names_only_the_causes_that_happened() -> None:
-    from aero_rt.telemetry import format_counts
-
-    zero = {"sent": 500, "events_sent": 0, "no_subscriber": 0, "dropped_slow": 0,
-            "dropped_gone": 0, "dropped_at_close": 0, "in_kernel_at_close": 0}
-    assert format_counts(zero) == ("telemetry: 500 messages published, none dropped for a "
-                                   "subscriber")
-    some = {**zero, "events_sent": 3, "dropped_slow": 30, "dropped_at_close": 10,
-            "in_kernel_at_close": 5, "no_subscriber": 12}
-    assert format_counts(some) == (
-        "telemetry: 500 messages published (3 events), 40 dropped for a subscriber: 30 at a "
-        "full queue (a slow subscriber), 10 still queued at close (discarded); 5 still in the "
-        "kernel at close (delivered if the subscriber reads on); 12 with no subscriber")
-    with Publisher("tcp://127.0.0.1:0") as pub:  # a real publisher's counters, no one there
-        pub.publish(_row(1))
-    assert format_counts(pub.counts()) == ("telemetry: 1 messages published, none dropped "
-                                           "for a subscriber; 1 with no subscriber")
-
-
 def test_t_mono_keeps_going_when_the_loop_restarts_and_timestamp_does_not() -> None:
     """Two publishers one after the other on the same port (a loop restarted), one
     subscriber across both: `timestamp` starts again at 0, `t_mono` never goes back."""
@@ -396,52 +279,251 @@ def test_t_mono_keeps_going_when_the_loop_restarts_and_timestamp_does_not() -> N
     assert mono == sorted(mono) and len(set(mono)) == len(mono)  # t_mono did not
     assert all(abs(m - time.monotonic()) < 60.0 for m in mono)  # this machine's clock
 
+def _ticks(sub: Subscriber, timeout_s: float = 5.0) -> list[int]:
+    """Every tick message until the end-of-run message (or the timeout), by seq."""
+    got: list[int] = []
+    deadline = time.monotonic() + timeout_s
+    while not sub.gaps.ended and time.monotonic() < deadline:
+        got += [m["seq"] for m in sub.recv_batch(timeout_s=0.05)]
+    return got
 
-def test_a_subscriber_with_too_many_subscriptions_is_closed() -> None:
-    """Subscriptions are held per subscriber, so their number is bounded (64): a SUB with
-    65 is a bad peer, closed; one with 64 is served."""
+
+def test_every_message_carries_its_seq_and_the_run_ends_with_the_count_sent() -> None:
+    with Publisher("tcp://127.0.0.1:0") as pub, Subscriber(pub.last_endpoint) as sub:
+        raw = _raw_sub(pub.last_endpoint)
+        _join(pub, raw)  # probes: seq 0..j-1
+        first = pub.sent
+        for k in range(100):
+            pub.publish(_row(k))
+        seqs = [msgpack.unpackb(raw.recv_multipart()[1])["seq"] for _ in range(100)]
+        raw.close()
+        pub.close()
+        got = _ticks(sub)
+    assert seqs == list(range(first, first + 100))
+    assert sub.gaps.ended and sub.gaps.end is not None and sub.gaps.end["sent"] == first + 100
+    assert sub.gaps.end["timestamp"] == pytest.approx(99 * PERIOD_S)
+    # the reader counts from the first seq it got; nothing lost after that
+    assert got[-1] == first + 99 and got == list(range(got[0], first + 100))
+    assert sub.gaps.lost == 0 and sub.gaps.received == len(got)
+
+
+def test_a_reader_that_stalls_counts_exactly_the_messages_it_lost_from_seq() -> None:
+    """A reader that does not read: libzmq's queue for it (SNDHWM 10) fills and the PUB
+    drops silently, never blocking; once it reads again, the gaps in seq plus the tail the
+    end-of-run message tells are exactly what it did not get."""
+    n = 20000
+    with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
+        sub = Subscriber(pub.last_endpoint, rcvhwm=1)
+        deadline = time.monotonic() + 5.0
+        while not sub.recv_batch(timeout_s=0.02) and time.monotonic() < deadline:
+            pub.publish(_row(0))  # until it has joined
+        start = pub.sent
+        ok = [pub.publish(_row(k)) for k in range(n)]  # nobody reads meanwhile
+        got = []
+        while True:
+            batch = sub.recv_batch(timeout_s=0.3)
+            if not batch:
+                break
+            got += [m["seq"] for m in batch]
+        pub.close()
+        _ticks(sub)
+        sub.close()
+    assert all(ok) and pub.drops == 0  # a PUB takes every message: the drops are the reader's
+    assert got == sorted(set(got)) and got[-1] < start + n
+    assert sub.gaps.ended
+    lost = sub.gaps.lost
+    assert lost > n // 2  # most of the burst was dropped for it
+    # received + lost covers every seq from its first message to the last one sent
+    first_seq = start - (sub.gaps.received - len(got))
+    assert sub.gaps.received + lost == start + n - first_seq
+
+
+def test_publish_never_blocks_with_a_stalled_reader_timed_side_by_side() -> None:
+    """Per-publish cost with a stalled reader (its queue full: every message dropped for
+    it) against no reader, alternately in the same run: the same order, far below the
+    period (a blocking send would wait forever)."""
+    rows = [_row(k) for k in range(50)]
+    with Publisher("tcp://127.0.0.1:0", sndhwm=1) as free, \
+            Publisher("tcp://127.0.0.1:0", sndhwm=1) as full:
+        sub = _raw_sub(full.last_endpoint, rcvhwm=1)
+        _join(full, sub)
+        for _ in range(5000):  # fill every buffer on the way
+            full.publish(rows[0])
+        t_free, t_full = [], []
+        for _ in range(20):
+            for pub, acc in ((free, t_free), (full, t_full)):
+                t0 = time.perf_counter_ns()
+                for r in rows:
+                    pub.publish(r)
+                acc.append((time.perf_counter_ns() - t0) / len(rows))
+        sub.close()
+    assert np.median(t_full) < 5.0 * np.median(t_free)
+    assert max(t_full) < 0.05 * PERIOD_S * 1e9
+
+
+def test_the_monitor_counts_connections_and_only_a_subscriber_completes_a_handshake() -> None:
+    """A raw TCP client sending junk and a ZeroMQ PUSH (the wrong socket type) are
+    disconnected by libzmq (the PUSH reconnects and is refused again); the monitor counts
+    the connections and their ends; only the real subscriber completes a handshake and is
+    served meanwhile."""
     with Publisher("tcp://127.0.0.1:0") as pub:
-        many = zmq.Context.instance().socket(zmq.SUB)
-        many.setsockopt(zmq.LINGER, 0)
-        many.setsockopt(zmq.RECONNECT_IVL, 10_000)  # no quick reconnect after the close
-        for i in range(65):
-            many.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
-        many.connect(pub.last_endpoint)
-        fine = zmq.Context.instance().socket(zmq.SUB)
-        fine.setsockopt(zmq.LINGER, 0)
-        for i in range(64):
-            fine.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]) if i else b"aero.tick")
-        fine.connect(pub.last_endpoint)
-        _join(pub, fine)
-        deadline = time.monotonic() + 5.0
-        while pub.bad_peers < 1 and time.monotonic() < deadline:
-            pub.flush()
-            time.sleep(0.01)
-        assert pub.bad_peers == 1 and pub.subscribers == 1
-        many.close()
-        fine.close()
-
-
-def test_idle_connections_are_capped_and_closed_after_the_handshake_time() -> None:
-    """Raw TCP connections that never speak: at most max_subscribers are held, the rest
-    closed at once; those held are closed once the handshake time has passed, so idle
-    connections cannot exhaust the loop's file descriptors."""
-    with Publisher("tcp://127.0.0.1:0", max_subscribers=4, handshake_s=0.3) as pub:
         port = int(pub.last_endpoint.rsplit(":", 1)[1])
-        t0 = time.monotonic()  # before any of them was accepted
-        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(10)]
+        junk = socket.create_connection(("127.0.0.1", port))
+        junk.sendall(b"GET / HTTP/1.1\r\n\r\n" + bytes(64))
+        push = zmq.Context.instance().socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 0)
+        push.connect(pub.last_endpoint)
+        sub = _raw_sub(pub.last_endpoint)
+        _join(pub, sub)
         deadline = time.monotonic() + 5.0
-        while pub.connections + pub.refused_connections < 10 and time.monotonic() < deadline:
-            pub.flush()
-            time.sleep(0.01)
-        assert (pub.connections, pub.refused_connections) == (4, 6)
-        while pub.connections and time.monotonic() < deadline:
-            pub.flush()
-            time.sleep(0.01)
-        assert pub.connections == 0 and pub.bad_peers == 4
-        assert time.monotonic() - t0 >= 0.3  # held until the handshake time had passed
-        sub = _raw_sub(pub.last_endpoint)  # and a real subscriber is served afterwards
+        while pub.counts()["disconnects"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        c = pub.counts()
+        assert c["connects"] >= 3 and c["disconnects"] >= 2 and c["handshakes"] == 1
+        assert pub.publish(_row(4)) and sub.poll(2000)
+        assert decode_message(sub.recv_multipart())["tick"] == 4
+        junk.close()
+        push.close()
+        sub.close()
+
+
+def test_a_connection_flood_is_served_by_libzmq_without_a_call_from_the_loop() -> None:
+    """300 connections with garbage greetings while the publishing thread makes no call at
+    all: libzmq's I/O thread accepts and refuses every one (the monitor says so), so no
+    connection traffic needs the loop's thread; a subscriber joining after it is served."""
+    with Publisher("tcp://127.0.0.1:0") as pub:
+        port = int(pub.last_endpoint.rsplit(":", 1)[1])
+        for _ in range(300):
+            with socket.create_connection(("127.0.0.1", port)) as c:
+                c.sendall(b"\xff" + bytes(8) + b"\x7f\x03\x00GARBAGE" + bytes(50))
+        deadline = time.monotonic() + 10.0
+        while pub.counts()["disconnects"] < 300 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        c = pub.counts()
+        assert c["connects"] >= 300 and c["disconnects"] >= 300 and c["handshakes"] == 0
+        assert pub.sent == 0  # the loop's side did nothing meanwhile
+        sub = _raw_sub(pub.last_endpoint)
         _join(pub, sub)
         sub.close()
-        for s in idle:
+
+
+def test_the_summary_line_says_what_was_sent_and_what_the_monitor_counted() -> None:
+    from aero_rt.telemetry import format_counts
+
+    c = {"sent": 500, "events_sent": 3, "unsent": 0, "connects": 2, "disconnects": 1,
+         "handshakes": 1, "handshake_failures": 1}
+    assert format_counts(c) == (
+        "telemetry: 500 messages published (seq 0..499, 3 events); 2 connections, 1 "
+        "subscriber handshake, 1 refused, 1 disconnect; a subscriber's losses are counted by "
+        "the subscriber, from seq")
+    with Publisher("tcp://127.0.0.1:0") as pub:  # a real publisher's counters, no one there
+        pub.publish(_row(1))
+    assert format_counts(pub.counts()) == (
+        "telemetry: 1 messages published (seq 0..0); 0 connections, 0 subscriber handshakes, "
+        "0 disconnects; a subscriber's losses are counted by the subscriber, from seq")
+
+
+def _loop_thread_cpu() -> tuple[int, frozenset[int]]:
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1], frozenset(cpus[:-1])
+
+
+def _zmq_io_threads() -> list[int]:
+    out = []
+    for tid in os.listdir("/proc/self/task"):
+        with contextlib.suppress(OSError):
+            if Path(f"/proc/self/task/{tid}/comm").read_text().startswith("ZMQbg/IO"):
+                out.append(int(tid))
+    return out
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to pin apart")
+def test_io_cpus_put_libzmqs_io_thread_on_other_cpus_under_the_normal_policy() -> None:
+    loop_cpu, others = _loop_thread_cpu()
+    before = set(_zmq_io_threads())
+    with Publisher("tcp://127.0.0.1:0", io_cpus=others) as pub:
+        deadline = time.monotonic() + 5.0
+        new: list[int] = []
+        while not new and time.monotonic() < deadline:  # a thread names itself once started
+            new = [t for t in _zmq_io_threads() if t not in before]
+            time.sleep(0.01)
+        assert len(new) == 1, new
+        assert os.sched_getaffinity(new[0]) == set(others) and loop_cpu not in others
+        assert os.sched_getscheduler(new[0]) == os.SCHED_OTHER
+        assert os.getpriority(os.PRIO_PROCESS, new[0]) >= 0  # not raised above normal
+        sub = _raw_sub(pub.last_endpoint)
+        _join(pub, sub)  # and the stream works
+        sub.close()
+
+
+def test_io_thread_cpus_is_set_only_for_a_real_time_pinned_loop() -> None:
+    from aero_rt.telemetry import io_thread_cpus
+
+    assert io_thread_cpus(False) is None
+    saved = os.sched_getaffinity(0)
+    try:
+        if len(saved) < 2:
+            assert io_thread_cpus(True) is None
+            return
+        assert io_thread_cpus(True) is None or len(saved) < (os.cpu_count() or 1)  # unpinned
+        loop_cpu, _ = _loop_thread_cpu()
+        os.sched_setaffinity(0, {loop_cpu})  # `taskset -c N aero-rt run`
+        assert io_thread_cpus(True) == frozenset(range(os.cpu_count() or 1)) - {loop_cpu}
+    finally:
+        os.sched_setaffinity(0, saved)
+
+
+def _host_address() -> str | None:
+    """A non-loopback IPv4 address of this host (the source of its default route)."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.connect(("192.0.2.123", 9))  # no packet is sent: a route lookup
+            addr = probe.getsockname()[0]
+    except OSError:
+        return None
+    return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
+
+
+_HOST = _host_address()
+
+
+@pytest.mark.skipif(_HOST is None, reason="the host has no non-loopback IPv4 address to bind")
+def test_curve_off_loopback_serves_the_allowed_key_and_nobody_else(tmp_path: Path) -> None:
+    """On the host's own non-loopback address: without keys the publisher refuses to bind;
+    with the keys of `aero-rt keys`, a subscriber holding the allowed client key gets every
+    tick; one without a key, and one with a key not listed (but the right server key), get
+    nothing, and the monitor counts their refused handshakes."""
+    import shutil
+
+    from aero_rt.control import generate_keys
+
+    allowed, other = tmp_path / "lab", tmp_path / "stranger"
+    generate_keys(allowed)
+    generate_keys(other)
+    shutil.copy(allowed / "server.key", other / "server.key")  # knows the server's public key
+    with pytest.raises(StreamError, match="refusing to publish off loopback without CURVE keys"):
+        Publisher(f"tcp://{_HOST}:0")
+    with Publisher(f"tcp://{_HOST}:0", curve_dir=allowed) as pub:
+        assert not pub.last_endpoint.startswith("tcp://127.")
+        good = Subscriber(pub.last_endpoint, curve_dir=allowed)
+        deadline = time.monotonic() + 10.0
+        while not good.recv_batch(timeout_s=0.02) and time.monotonic() < deadline:
+            pub.publish(_row(0))  # until the allowed one has joined
+        plain = Subscriber(pub.last_endpoint)
+        wrong = Subscriber(pub.last_endpoint, curve_dir=other)
+        deadline = time.monotonic() + 5.0
+        while pub.counts()["handshake_failures"] < 1 and time.monotonic() < deadline:
+            pub.publish(_row(0))
+            time.sleep(0.02)
+        first = pub.sent
+        for k in range(200):
+            pub.publish(_row(k))
+        pub.close()
+        got = _ticks(good)
+        others = [plain.recv_batch(timeout_s=0.2), wrong.recv_batch(timeout_s=0.2)]
+        for s in (good, plain, wrong):
             s.close()
+    assert got[-200:] == list(range(first, first + 200)) and good.gaps.lost == 0
+    assert good.gaps.ended
+    assert others == [[], []] and not plain.gaps.ended and not wrong.gaps.ended
+    assert pub.handshake_failures >= 1  # the unlisted key, refused by the authenticator

@@ -43,7 +43,8 @@ def _free_port() -> int:
 
 
 def _messages(ticks: list[int], t0: float = 0.0) -> list[dict[str, Any]]:
-    """Stream payloads with values that differ per field and per tick."""
+    """Stream payloads with values that differ per field and per tick; ``seq`` is the tick
+    (a publisher that sent every tick: a tick missing from ``ticks`` is lost on the way)."""
     buf = np.zeros(len(ticks), RECORD_DTYPE)
     k = np.asarray(ticks, dtype=float)
     for j, name in enumerate(FIELD_NAMES):
@@ -53,7 +54,7 @@ def _messages(ticks: list[int], t0: float = 0.0) -> list[dict[str, Any]]:
     buf["i_s"] = 1 + (np.asarray(ticks) // 50) % 2
     buf["missed"] = np.asarray(ticks) % 3
     buf["drops"] = np.asarray(ticks) // 10
-    return [encode_payload(row, {"rt_policy": "fifo"}) for row in buf]
+    return [encode_payload(row, {"rt_policy": "fifo"}, seq=int(row["tick"])) for row in buf]
 
 
 class _CountingRecording:
@@ -116,7 +117,7 @@ def test_bridge_batches_and_the_rrd_holds_every_tick_with_equal_values(tmp_path:
 def test_lost_ticks_trips_and_a_loop_restart_are_shown(tmp_path: Path) -> None:
     path = tmp_path / "r.rrd"
     first = _messages([0, 1, 2, 5, 6])  # 3, 4 lost on the way
-    tripped = dict(first[-1], tripped=True, trip_reason="pitch beyond the soft limit")
+    tripped = dict(first[-1], tripped=True, trip_reason="pitch beyond the soft limit", seq=7)
     second = _messages([0, 1, 2], t0=0.0)  # the loop restarted: ticks from 0 again
     bridge = Bridge(make_recording(save=path), capacity=4)
     for m in [*first, tripped, *second]:
@@ -185,11 +186,12 @@ def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path
     th = threading.Thread(target=two_runs)
     th.start()
     bridge = Bridge(make_recording(save=path))
-    stats = pump(sub, bridge, idle_exit_s=1.5, duration_s=20.0)
+    stats = pump(sub, bridge, idle_exit_s=1.5, duration_s=20.0, follow=True)
     th.join()
     sub.close()
     bridge.close()
     assert stats.restarts == 1
+    assert stats.runs_ended == 2  # --follow: on past the first run's end-of-run message
     assert stats.received >= 380  # only a slow-joiner tick or two at each start may be lost
     assert len(read_rrd(path)["pitch/theta"]) >= 190
 
@@ -255,31 +257,41 @@ def test_a_busy_serve_port_is_one_clear_line() -> None:
             make_recording(serve_port=port)
 
 
-def test_view_cli_saves_a_stream_and_stops_on_sigterm(tmp_path: Path) -> None:
+def test_view_cli_saves_a_run_and_exits_at_its_end_follow_waits_for_sigterm(
+        tmp_path: Path) -> None:
     endpoint = f"tcp://127.0.0.1:{_free_port()}"
-    path = tmp_path / "cli.rrd"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "aero_rt", "view", "--pub", endpoint, "--save", str(path)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    procs = []
+    for name, extra in (("once", []), ("follow", ["--follow"])):
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "aero_rt", "view", "--pub", endpoint, "--save",
+             str(tmp_path / f"{name}.rrd"), *extra],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+    once, follow = procs
     try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline()  # printed once subscribed: the bridge is listening
-        assert first.startswith("view: subscribed to"), first
+        for proc in procs:
+            assert proc.stdout is not None
+            first = proc.stdout.readline()  # printed once subscribed: the bridge is listening
+            assert first.startswith("view: subscribed to"), first
         time.sleep(0.2)
-        _publish_ticks(endpoint, range(300))
-        time.sleep(0.5)
-        proc.terminate()
-        out, err = proc.communicate(timeout=30)
+        _publish_ticks(endpoint, range(300))  # ends with the end-of-run message
+        out, err = once.communicate(timeout=30)  # exits by itself
+        time.sleep(1.0)
+        assert follow.poll() is None, "--follow waits for the next run"
+        follow.terminate()
+        out_f, err_f = follow.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
-    assert "lost 0" in out
-    ticks = sorted(read_rrd(path)["pitch/theta"])
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+    assert once.returncode == 0, err
+    assert follow.returncode == 0, err_f
+    assert "lost 0 (from seq)" in out and "the run ended" in out, out
+    assert "stopped before the run's end" not in out_f and "lost 0 (from seq)" in out_f, out_f
+    ticks = sorted(read_rrd(tmp_path / "once.rrd")["pitch/theta"])
     assert len(ticks) >= 290 and ticks == list(range(ticks[0], 300))
     # --save alone batches every 2 s: the ~0.7 s of data is one or two chunks per entity
-    chunks = [c for c in rr.chunk.RrdReader(str(path)).stream()
+    chunks = [c for c in rr.chunk.RrdReader(str(tmp_path / "once.rrd")).stream()
               if c.entity_path == "/pitch/theta" and not c.is_static]
     assert 1 <= len(chunks) <= 2
 

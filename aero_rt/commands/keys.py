@@ -1,7 +1,8 @@
-"""``aero-rt keys DIR``: create the ZeroMQ CURVE keys that authenticate the control socket.
+"""``aero-rt keys DIR``: create the ZeroMQ CURVE keys that authenticate the control socket
+and the telemetry stream.
 
-The control socket binds only on loopback unless ``[telemetry] curve_dir`` names such a
-directory; then only clients holding a key in ``DIR/authorized_clients`` may connect.
+Both bind only on loopback unless ``[telemetry] curve_dir`` names such a directory; then
+only clients holding a key in ``DIR/authorized_clients`` may connect.
 Give the operator ``client.key_secret`` and ``server.key``; keep ``server.key_secret``
 with the loop.
 """
@@ -30,5 +31,6 @@ def run(args: argparse.Namespace) -> int:
           f"{paths['client_secret']}")
     print(f"keys: authorised client public keys: {paths['authorized']}/")
     print(f"keys: set [telemetry] curve_dir = \"{args.directory}\" in the loop's config and pass "
-          f"--keys {args.directory} to `aero-rt inject`")
+          f"--keys {args.directory} to `aero-rt inject`, --curve {args.directory} to "
+          "`aero-rt view`")
     return 0

@@ -3,10 +3,14 @@
 Sinks, in any combination: a local viewer window (the default when a display is
 available), ``--save FILE.rrd``, ``--serve [PORT]`` (a gRPC server on 127.0.0.1 for
 ``rerun --connect rerun+http://127.0.0.1:PORT/proxy``). Start it before or after
-``aero-rt run``; either side can restart without restarting the other. Stops on Ctrl-C,
-SIGTERM, ``--duration`` or ``--idle-exit``. A spawned viewer that exits with an error is
-reported in one line on stderr (its exit code and its last error line) as soon as it is
-seen; the bridge goes on with its other sinks, and ``aero-rt view`` then exits 1.
+``aero-rt run``. Ends when the run's end-of-run message has come (``--follow``: goes on
+with the next run), or on Ctrl-C, SIGTERM, ``--duration`` or ``--idle-exit``. A stream on
+another host is read with CURVE: ``--pub tcp://HOST:PORT --curve DIR`` (the keys of
+``aero-rt keys DIR``; the loop's ``[telemetry] curve_dir`` must list this client's key).
+The last line counts the messages lost on the way, from the stream's sequence numbers. A
+spawned viewer that exits with an error is reported in one line on stderr (its exit code
+and its last error line) as soon as it is seen; the bridge goes on with its other sinks,
+and ``aero-rt view`` then exits 1.
 """
 
 from __future__ import annotations
@@ -32,6 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt view``."""
     p.add_argument("--pub", metavar="ENDPOINT",
                    help="the loop's telemetry endpoint (default: [telemetry] pub_endpoint)")
+    p.add_argument("--curve", metavar="DIR",
+                   help="CURVE keys of `aero-rt keys DIR` (client.key_secret, server.key): "
+                        "read a stream published off loopback (default: [telemetry] curve_dir "
+                        "when --pub is off loopback)")
+    p.add_argument("--follow", action="store_true",
+                   help="at the end of a run, wait for the next one instead of exiting")
     p.add_argument("--save", metavar="FILE.rrd", type=output_file(),
                    help="write the recording to an .rrd file")
     p.add_argument("--serve", nargs="?", type=integer(ge=1, le=65535),
@@ -59,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Subscribe, bridge to Rerun until stopped, print the counters."""
     from aero_rt.model.config import load_config
-    from aero_rt.telemetry import Subscriber
+    from aero_rt.telemetry import Subscriber, is_loopback
     from aero_rt.viewer import (
         Bridge,
         ViewerError,
@@ -104,12 +114,15 @@ def run(args: argparse.Namespace) -> int:
         return stop["flag"]
 
     old = signal.signal(signal.SIGTERM, _on_signal)
-    sub = Subscriber(endpoint, events=True)
+    curve = args.curve
+    if curve is None and cfg.telemetry.curve_dir and not is_loopback(endpoint):
+        curve = cfg.telemetry.curve_dir
+    sub = Subscriber(endpoint, events=True, curve_dir=curve)
     bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.period_s)
     print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
     try:
         pump(sub, bridge, duration_s=args.duration, idle_exit_s=args.idle_exit,
-             batch_s=batch_s, should_stop=_should_stop)
+             batch_s=batch_s, should_stop=_should_stop, follow=args.follow)
     except KeyboardInterrupt:
         pass
     finally:
@@ -118,8 +131,10 @@ def run(args: argparse.Namespace) -> int:
         bridge.close()
     s = bridge.stats
     span = f"ticks {s.first_tick}..{s.last_tick}" if s.received else "none yet"
-    print(f"view: {s.received} messages ({span}), {bridge.events} events, lost {s.lost}, "
-          f"loop restarts {s.restarts}, {s.batches} batches, malformed {sub.malformed}",
-          file=sys.stdout)
+    end = ("the run ended" if sub.gaps.ended else "stopped before the run's end") + (
+        f" ({s.runs_ended} runs)" if s.runs_ended > 1 else "")
+    print(f"view: {s.received} messages ({span}), {bridge.events} events, lost {s.lost} "
+          f"(from seq), {sub.gaps.events_lost} events lost, loop restarts {s.restarts}, "
+          f"{s.batches} batches, malformed {sub.malformed}; {end}", file=sys.stdout)
     _should_stop()  # a viewer that failed during the last batch
     return 1 if failed else 0
