@@ -74,6 +74,13 @@ Feedforward and decoupler
     bank (``lqri``, ``pid``) flies the bank file's own ``feedforward`` record, the one its
     controllers were designed for (:mod:`controllers.baseline`), whatever ``[bank]`` says.
 
+Reference prefilter
+    A DNRC bank may carry a first-order lag per axis on the reference (``prefilter_s``,
+    ``[design] prefilter_pitch_s`` and ``prefilter_yaw_s``): the bank then follows ``r_f``
+    instead of ``r``, in the error and in the feedforward, a two-degree-of-freedom
+    controller whose feedback loop (the design, its certificate) is unchanged. It starts
+    at the reference of :meth:`SwitchedBank.reset`.
+
 Faults
     :meth:`SwitchedBank.step` never raises. A non-finite measurement or reference returns
     0 V and sets :data:`FAULT_MEASUREMENT` for that tick (the states are not advanced); a
@@ -111,6 +118,7 @@ __all__ = [
     "baseline_feedforward",
     "bumpless_transfer",
     "conditioned_update",
+    "prefilter_gains",
     "tracking_gain",
     "transfer_maps",
     "weight_factored",
@@ -460,13 +468,18 @@ class SwitchedBank:
                  filters: Sequence[Sequence[tuple[int, int]]] | None = None,
                  kind: str = "dnrc",
                  plant: PlantParams | None = None,
-                 feedforward: tuple[str, str] | None = None) -> None:
+                 feedforward: tuple[str, str] | None = None,
+                 prefilter: tuple[float, float] = (1.0, 1.0)) -> None:
         if len(realisations) == 0 or len(realisations) != len(theta_eq):
             raise BankFileError(
                 f"bank: expected one controller per equilibrium point, got "
                 f"{len(realisations)} for {len(theta_eq)} points"
             )
         self.realisations = tuple(realisations)
+        #: gains ``a`` of the reference prefilter per axis, ``r_f+ = r_f + a (r - r_f)``
+        #: (:func:`prefilter_gains`; 1: no prefilter)
+        self.prefilter = (float(prefilter[0]), float(prefilter[1]))
+        self._rf0 = self._rf1 = 0.0
         #: the controller kind of the bank file (`dnrc`, `lqri`, `pid`)
         self.kind = str(kind)
         self.n_points = len(self.realisations)
@@ -619,6 +632,7 @@ class SwitchedBank:
             raise BankFileError("bank: expected u_eq with 2 voltages per point; "
                                 "regenerate with `aero-rt design --out FILE`")
         return cls(reals, np.asarray(u_eq), theta, bank_cfg,
+                   prefilter=prefilter_gains(data.get("prefilter_s"), period_s),
                    weight_gains=gains if own else None, plant=_design_plant(data),
                    integrators=integ if (kind != "dnrc" and own) else None,
                    filters=filt if kind != "dnrc" else None, kind=str(kind),
@@ -758,6 +772,7 @@ class SwitchedBank:
             self._va[k + 2 * i:k + 2 * i + 2] = rl.C @ self._va[sl]  # the stored C x
         self._v, self._w = self._va, self._vb
         self.i_s = self.scheduler.reset(float(y[0]))
+        self._rf0, self._rf1 = float(r[0]), float(r[1])  # the prefilter starts at rest
         self.switch_count = 0
         self.switched = False
         self.fault = 0
@@ -808,6 +823,12 @@ class SwitchedBank:
             self.fault = FAULT_MEASUREMENT
             out[:] = 0.0
             return out
+        a0, a1 = self.prefilter
+        if a0 != 1.0 or a1 != 1.0:  # the reference prefilter: the bank follows r_f
+            self._rf0 = r0 = self._rf0 + a0 * (r0 - self._rf0)
+            self._rf1 = r1 = self._rf1 + a1 * (r1 - self._rf1)
+            e0 = r0 - y0
+            e1 = r1 - y1
         self.fault = 0
         v, w, n = self._v, self._w, self._n
         if self.scheduler.update(t_s, y0):
@@ -913,6 +934,31 @@ def _design_plant(data: Mapping[str, Any]) -> PlantParams | None:
     except (TypeError, ValueError):
         raise BankFileError("bank: config.plant is not a table of Table 1's parameters; "
                             "regenerate with `aero-rt design --out FILE`") from None
+
+
+def prefilter_gains(time_constants: Any, period_s: float) -> tuple[float, float]:
+    """Gains of the reference prefilter of a bank file's ``prefilter_s`` (``[design]
+    prefilter_pitch_s``, ``prefilter_yaw_s``): per axis the first-order lag
+    ``1 / (tau s + 1)`` held over the period, ``r_f+ = r_f + a (r - r_f)`` with ``a = 1 -
+    exp(-T / tau)`` (exact for a reference held over each period); ``tau = 0`` or no
+    ``prefilter_s`` gives ``a = 1``, no prefilter.
+
+    Raises
+    ------
+    controllers.errors.BankFileError
+        If ``prefilter_s`` is not two time constants >= 0.
+    """
+    if time_constants is None:
+        return 1.0, 1.0
+    try:
+        taus = [float(v) for v in time_constants]
+    except (TypeError, ValueError):
+        taus = []
+    if len(taus) != 2 or not all(math.isfinite(t) and t >= 0.0 for t in taus):
+        raise BankFileError(f"bank: prefilter_s is {time_constants!r}, expected two time "
+                            f"constants >= 0 (s); regenerate with `aero-rt design --out FILE`")
+    a0, a1 = (1.0 if t == 0.0 else -math.expm1(-period_s / t) for t in taus)
+    return a0, a1
 
 
 def _bank_dict(bank: Any) -> Mapping[str, Any]:

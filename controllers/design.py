@@ -471,6 +471,7 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
         "controller_plant": bank.controller_plant.to_dict(),
         "period_s": bank.period_s,
         "discretisation": bank.discretisation,
+        "prefilter_s": [cfg.design.prefilter_pitch_s, cfg.design.prefilter_yaw_s],
         "inputs": list(INPUT_NAMES),
         "outputs": list(OUTPUT_NAMES),
         "rga": bank.rga.tolist(),

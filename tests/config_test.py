@@ -18,7 +18,8 @@ BAD_CONFIGS = [
         "[design]\nfoo = 1\n",
         "config key 'design.foo': unknown key in [design]; expected one of theta_eq_deg, "
         "gamma_factor, period_s, discretisation, prewarp_rad_s, weights, controller_plant, "
-        "method, certificate_range_deg, certificate_step_deg, b_floor, lqri, pid",
+        "method, certificate_range_deg, certificate_step_deg, b_floor, prefilter_pitch_s, "
+        "prefilter_yaw_s, lqri, pid",
     ),
     (
         "unknown section",

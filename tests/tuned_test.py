@@ -87,3 +87,47 @@ def test_tuned_yaw_step_overshoots_less_than_the_papers() -> None:
         overshoot[name] = metrics.summarize(res.records, duration_s=duration)["yaw"].overshoot_pct
     assert math.isfinite(overshoot["tuned"])
     assert overshoot["tuned"] < 0.5 * overshoot["default"]
+
+
+def test_prefilter_gains_from_the_bank_file() -> None:
+    from controllers.bank import prefilter_gains
+    from controllers.errors import BankFileError
+
+    assert prefilter_gains(None, 0.02) == (1.0, 1.0)
+    a0, a1 = prefilter_gains([0.12, 0.0], 0.02)
+    assert a0 == pytest.approx(1.0 - math.exp(-0.02 / 0.12), rel=1e-12) and a1 == 1.0
+    for bad in ([0.1], [-0.1, 0.0], ["x", 0.0], [math.nan, 0.0]):
+        with pytest.raises(BankFileError) as err:
+            prefilter_gains(bad, 0.02)
+        assert "\n" not in str(err.value) and "prefilter_s" in str(err.value)
+
+
+def test_tuned_bank_eases_a_pitch_step_in_and_survives_a_bad_reference() -> None:
+    """The tuned bank's prefilter (``[design] prefilter_pitch_s``): on the first tick of a
+    small pitch step (no saturation, zero states) the pitch voltage beyond the feedforward
+    is the prefilter's gain times the unfiltered bank's; a NaN reference is refused without
+    reaching the prefilter."""
+    import numpy as np
+
+    from controllers.bank import FAULT_MEASUREMENT, SwitchedBank, prefilter_gains
+    from controllers.design import design_bank
+
+    cfg = load_config("tuned")
+    data = design_bank(cfg)
+    assert data["prefilter_s"] == [cfg.design.prefilter_pitch_s, 0.0]
+    a0, _ = prefilter_gains(data["prefilter_s"], cfg.period_s)
+    assert a0 < 1.0
+    y, r0, r = np.array([0.0, 0.0]), np.zeros(2), np.array([0.01, 0.0])
+    beyond = {}
+    for name, d in (("on", data), ("off", dict(data, prefilter_s=[0.0, 0.0]))):
+        bank = SwitchedBank.from_data(d, cfg.bank, cfg.period_s)
+        bank.reset(y, r0)
+        u = bank.step(0.0, y, r).copy()
+        rf = a0 * r[0] if name == "on" else r[0]
+        beyond[name] = u[0] - bank.feedforward(rf, y[0])[0]
+        if name == "on":
+            assert bank.step(0.02, y, np.array([math.nan, 0.0]))[0] == 0.0
+            assert bank.fault == FAULT_MEASUREMENT
+            assert np.all(np.isfinite(bank.step(0.04, y, r)))
+    assert abs(beyond["off"]) > 1.0
+    assert beyond["on"] == pytest.approx(a0 * beyond["off"], rel=1e-9)

@@ -329,6 +329,13 @@ class DesignConfig:
     b_floor: float = spec(0.3, ge=0.0, lt=1.0,
                           doc="floor on the certificate's b_min: a design below it is reported "
                               "as such, and `aero-rt design --strict` refuses it")
+    prefilter_pitch_s: float = spec(
+        0.0, ge=0.0, le=10.0,
+        doc="time constant of the DNRC's reference prefilter on the pitch reference, s (a "
+            "first-order lag: a two-degree-of-freedom controller, the feedback loop "
+            "unchanged; 0: none, the paper's)")
+    prefilter_yaw_s: float = spec(0.0, ge=0.0, le=10.0,
+                                  doc="the same on the yaw reference, s (0: none)")
     lqri: LqriConfig = spec(default_factory=LqriConfig)
     pid: PidConfig = spec(default_factory=PidConfig)
 
