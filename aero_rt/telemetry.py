@@ -741,6 +741,9 @@ class Subscriber(_SocketOwner):
     curve_dir : str or Path, optional
         Keys of ``aero-rt keys DIR`` (``client.key_secret``, ``server.key``): connect to a
         publisher with CURVE (:func:`aero_rt.control.curve_client`).
+    rcvbuf_bytes : int
+        Kernel receive buffer (``ZMQ_RCVBUF``); 0 leaves it to the kernel, whose autotuning
+        lets it grow to megabytes (seconds of a 1 kHz stream in flight).
 
     Attributes
     ----------
@@ -758,6 +761,7 @@ class Subscriber(_SocketOwner):
         *,
         events: bool = False,
         curve_dir: str | Path | None = None,
+        rcvbuf_bytes: int = 0,
         context: zmq.Context[Any] | None = None,
     ) -> None:
         self.endpoint = endpoint
@@ -769,6 +773,8 @@ class Subscriber(_SocketOwner):
         try:
             sock.setsockopt(zmq.RCVHWM, int(rcvhwm))
             sock.setsockopt(zmq.LINGER, 0)
+            if rcvbuf_bytes > 0:
+                sock.setsockopt(zmq.RCVBUF, int(rcvbuf_bytes))
             # retry every 10 ms without back-off, so a reader started before the loop joins
             # within a tick of the publisher binding (messages before that: slow joiner)
             sock.setsockopt(zmq.RECONNECT_IVL, 10)

@@ -7,6 +7,7 @@ lockstep run takes about a second.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -273,12 +274,13 @@ def test_sleeping_reader_and_request_flood_leave_the_loop_timing_within_bounds(
     assert "run: telemetry:" in out
 
 
-def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
+def test_a_stalled_subscriber_sees_its_losses_from_seq_in_a_lockstep_run(
     tmp_path: Path, endpoints: tuple[str, str],
 ) -> None:
     """Lockstep (as fast as the sim goes): 30000 ticks (about 9 MB) in a few seconds
-    overflow a subscriber that never reads, whatever the kernel buffers on loopback (its
-    send buffer grows to tcp_wmem's 4 MB); every message is delivered or counted."""
+    overflow a subscriber that never reads, whatever the kernel buffers on loopback; the
+    publisher hands every message to libzmq (the record's drops stay 0) and the subscriber
+    finds exactly what it lost from the gaps in seq and the count the summary prints."""
     pub, control = endpoints
     cfg = tmp_path / "hwm.toml"
     cfg.write_text("[telemetry]\nsndhwm = 10\n", encoding="utf-8")
@@ -294,36 +296,54 @@ def test_drops_at_a_stalled_subscriber_are_counted_in_the_record(
         assert run.returncode == 0, run.stdout + run.stderr
         got = []
         while sock.poll(300):
-            got.append(msgpack.unpackb(sock.recv_multipart()[1])["tick"])
+            got.append(msgpack.unpackb(sock.recv_multipart()[1])["seq"])
     finally:
         sock.close()
     rec = read_record(csv)
-    drops = rec["drops"]
-    assert drops[-1] > 0 and np.all(np.diff(drops) >= 0)  # counted, visible in the record
-    assert got == sorted(got) and len(set(got)) == len(got)
-    # the summary counts every message by cause; with one subscriber, each message
-    # published while it was subscribed was delivered, or dropped at its full queue, or
-    # discarded at close: exactly, nothing uncounted (an XPUB socket discarded up to
-    # sndhwm plus its 8 KiB output batch at close without counting them)
+    assert np.all(rec["drops"] == 0)  # nothing the publisher could not hand over
     line = next(ln for ln in run.stdout.splitlines() if ln.startswith("run: telemetry:"))
+    found = re.search(r"(\d+) messages published \(seq 0\.\.(\d+)", line)
+    assert found is not None, line
+    published, last = int(found.group(1)), int(found.group(2))
+    assert last == published - 1 and published == len(rec)
+    assert got and got == sorted(set(got))  # in order, none twice
+    gaps = sum(b - a - 1 for a, b in itertools.pairwise(got)) + (last - got[-1])
+    assert gaps > published // 2  # most of the run was lost for it, and it can tell
+    assert len(got) + gaps == published - got[0]  # every seq from its first: got or a gap
+    print(f"\nlockstep: {published} published, the stalled reader joined at seq {got[0]}, "
+          f"got {len(got)}, lost {gaps} (from seq)")
 
-    def count(pattern: str) -> int:  # a cause that did not happen is not printed: 0
-        found = re.search(r"(\d+) " + pattern, line)
-        return int(found.group(1)) if found else 0
 
-    published, dropped = count("messages published"), count("dropped for a subscriber: ")
-    slow, gone = count(r"at a full queue \(a slow subscriber\)"), count("queued for a "
-                                                                         "subscriber that left")
-    at_close = count(r"still queued at close \(discarded\)")
-    in_kernel, nobody = count("still in the kernel at close"), count("with no subscriber")
-    assert "queued for a subscriber that left" not in line, line  # only causes that happened
-    assert dropped == slow + gone + at_close and gone == 0
-    assert published - nobody == len(got) + slow + at_close
-    assert 0 < at_close <= 10  # sndhwm
-    assert drops[-1] <= slow  # the record's last row: dropped before its own message
-    print(f"\nlockstep: {len(rec)} ticks, {published} published, {nobody} before the "
-          f"subscriber joined, delivered {len(got)}, dropped {slow} at the full queue, "
-          f"{at_close} discarded at close ({in_kernel} still in the kernel at close)")
+def test_view_beside_a_1khz_real_time_run_records_every_tick_and_exits_at_its_end(
+    tmp_path: Path, endpoints: tuple[str, str],
+) -> None:
+    """`aero-rt view --save` started first, a 2 s run at 1000 Hz (real time, not lockstep):
+    the view ends by itself at the run's end-of-run message, says it lost nothing, and the
+    .rrd read back with Rerun's reader holds every tick of the record."""
+    pub, control = endpoints
+    rrd, csv = tmp_path / "k.rrd", tmp_path / "k.csv"
+    view = subprocess.Popen(_cli("view", "--pub", pub, "--save", str(rrd), "--no-spawn"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env())
+    try:
+        assert view.stdout is not None
+        assert view.stdout.readline().startswith("view: subscribed to")
+        run = subprocess.run(
+            _cli("run", "--rate-hz", "1000", "--duration", "2", "--record", str(csv), "--pub",
+                 pub, "--control", control, "--disturb", "none", "--quiet", "--config",
+                 SHARED_MACHINE_CONFIG), capture_output=True, text=True, env=_env(), timeout=60)
+        assert run.returncode == 0, run.stdout + run.stderr
+        view_out, view_err = view.communicate(timeout=30)  # no --idle-exit: it ends itself
+    finally:
+        if view.poll() is None:
+            view.kill()
+    assert view.returncode == 0, view_err
+    assert "lost 0 (from seq)" in view_out and "the run ended" in view_out, view_out
+    rec = read_record(csv)
+    back = read_rrd(rrd)
+    assert len(rec) >= 2000
+    for entity in ("pitch/theta", "voltage/v_pitch", "timing/late_us", "controller/i_s"):
+        assert sorted(back[entity]) == sorted(int(t) for t in rec["tick"]), entity
 
 
 @pytest.mark.realtime

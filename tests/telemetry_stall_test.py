@@ -1,20 +1,14 @@
-"""One stalled subscriber for 60 s at 50 Hz, real sockets: the healthy subscriber beside it
-gets every tick, and every message the stalled one does not get is counted, by cause,
-including those discarded at close.
+"""A subscriber process frozen with SIGSTOP beside a healthy one, a real `aero-rt run` at
+1 kHz publishing: the healthy subscriber gets every tick of the record, the loop's timing
+stays within the fair bounds, and the frozen one, once resumed with SIGCONT, reports its
+gap from the sequence numbers.
 
-Before, the stream was an XPUB socket with XPUB_NODROP: once the stalled subscriber's queue
-was full, every send was refused for every subscriber (a healthy viewer got nothing after
-190 s of a 240 s run), and the messages discarded at close were not counted at all.
-
-The stalled subscriber is a real ZeroMQ SUB in another process, frozen with SIGSTOP (as
-Ctrl-Z freezes a viewer): its I/O thread stops reading, so the buffers on its way fill.
-They are made small so that this takes seconds, not minutes: its queue at the publisher
-holds 10 messages (``sndhwm``), the publisher's kernel send buffer is its default 64 KiB,
-and the subscriber's kernel receive buffer is a fixed 4 KiB (left to autotuning, the
-kernel kept growing it and absorbed the whole minute, 1 MB). Measured: the first drop at
-tick 329 (6.6 s); the original XPUB publisher with the same buffers refused every send from
-tick 310 on, for both subscribers. Then the queue stays full for the rest of the minute:
-the condition that starved everyone, held for over 30 s at the loop's rate.
+The frozen subscriber's whole process stops (its ZeroMQ I/O thread too, as Ctrl-Z freezes
+a viewer), so the buffers on its way fill: the publisher's queue for it (``sndhwm``, 1000
+by default: one second at 1 kHz), the publisher's 64 KiB kernel send buffer and its own
+kernel receive buffer, fixed at 4 KiB (left to autotuning, the kernel grows it to
+megabytes and absorbs seconds of the stream). Frozen for 5 s, it loses some 3.5 s of ticks
+and keeps the oldest; the run's end-of-run message tells it the tail.
 """
 
 from __future__ import annotations
@@ -22,121 +16,92 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
-import msgpack
-import numpy as np
 import pytest
-import zmq
+from timing_bounds import SHARED_MACHINE_CONFIG, assert_fair_timing
 
-from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
-from aero_rt.telemetry import DEFAULT_TOPIC, Publisher
+from aero_rt.recorder import read_record
 
-PERIOD_S = 0.02
-TICKS = 3000  # 60 s at 50 Hz
+T = 0.001  # 1 kHz
+DURATION = 8.0
+FREEZE_S = 5.0
 
-
-def _row(tick: int) -> np.void:
-    buf = np.zeros(1, RECORD_DTYPE)
-    for i, name in enumerate(FIELD_NAMES):
-        buf[name] = (i + 1) * 1.25 if RECORD_DTYPE[name].kind == "f" else i + 1
-    buf["tick"] = tick
-    buf["t_s"] = tick * PERIOD_S
-    return buf[0]
-
-
-def _sub(endpoint: str, rcvhwm: int) -> zmq.Socket:
-    sock = zmq.Context.instance().socket(zmq.SUB)
-    sock.setsockopt(zmq.RCVHWM, rcvhwm)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.setsockopt(zmq.SUBSCRIBE, DEFAULT_TOPIC)
-    sock.connect(endpoint)
-    return sock
-
-
-_STALLED = """
-import json, sys
-import msgpack, zmq
-s = zmq.Context().socket(zmq.SUB)
-s.setsockopt(zmq.RCVHWM, 1)
-s.setsockopt(zmq.RCVBUF, 4096)  # a fixed kernel receive buffer: no autotuning
-s.setsockopt(zmq.SUBSCRIBE, b"aero.tick")
-s.connect(sys.argv[1])
+_READER = """
+import json, sys, time
+from aero_rt.telemetry import Subscriber
+sub = Subscriber(sys.argv[1], rcvbuf_bytes=int(sys.argv[2]))
 print("ready", flush=True)
-sys.stdin.readline()  # frozen (SIGSTOP) meanwhile; a line after SIGCONT: read everything
-got = []
-while s.poll(1000):
-    got.append(msgpack.unpackb(s.recv_multipart()[1])["tick"])
-print(json.dumps(got), flush=True)
+ticks = []
+deadline = time.monotonic() + 120.0
+while not sub.gaps.ended and time.monotonic() < deadline:
+    ticks += [m["tick"] for m in sub.recv_batch(timeout_s=0.1)]
+g = sub.gaps
+print(json.dumps({"ticks": ticks, "received": g.received, "lost": g.lost, "ended": g.ended,
+                  "sent": g.end["sent"] if g.end else None}), flush=True)
 """
 
 
-def _tick(sock: zmq.Socket) -> int:
-    return int(msgpack.unpackb(sock.recv_multipart()[1])["tick"])
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _reader(endpoint: str, rcvbuf: int) -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", _READER, endpoint, str(rcvbuf)],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    return proc
 
 
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_healthy_subscriber_gets_every_tick_while_another_is_stalled_for_60_s() -> None:
-    rows = [_row(k) for k in range(TICKS)]
-    with Publisher("tcp://127.0.0.1:0", sndhwm=10) as pub:
-        stalled = subprocess.Popen([sys.executable, "-c", _STALLED, pub.last_endpoint],
-                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        try:
-            assert stalled.stdout is not None and stalled.stdin is not None
-            assert stalled.stdout.readline().strip() == "ready"
-            healthy = _sub(pub.last_endpoint, rcvhwm=1000)
-            deadline = time.monotonic() + 10.0
-            while pub.subscribers < 2 and time.monotonic() < deadline:
-                pub.flush()
-                time.sleep(0.005)
-            assert pub.subscribers == 2
-            os.kill(stalled.pid, signal.SIGSTOP)
-            got: list[int] = []
-            first_drop = None
-            t0 = time.monotonic()
-            for k in range(TICKS):
-                pause = t0 + k * PERIOD_S - time.monotonic()
-                if pause > 0:
-                    time.sleep(pause)
-                pub.publish(rows[k])
-                if first_drop is None and pub.dropped_slow:
-                    first_drop = k
-                while healthy.poll(0):
-                    got.append(_tick(healthy))
-            elapsed = time.monotonic() - t0
-            while True:  # what the healthy subscriber still has on the way
-                pub.flush()
-                if not healthy.poll(300):
-                    break
-                got.append(_tick(healthy))
-            each = sorted(d["dropped"] for d in pub.per_subscriber())
-            healthy.close()
-            before_close = pub.dropped_slow
-            pub.close()  # the stalled subscriber's queue is discarded here, and counted
-            os.kill(stalled.pid, signal.SIGCONT)
-            out, _ = stalled.communicate("go\n", timeout=60)
-        finally:
-            if stalled.poll() is None:
-                os.kill(stalled.pid, signal.SIGCONT)
-                stalled.kill()
-                stalled.wait()
-    received = json.loads(out)
-    print(f"first drop at tick {first_drop}; {pub.counts()}; stalled read {len(received)}")
-
-    assert elapsed >= (TICKS - 1) * PERIOD_S  # a real minute at the loop's rate
-    assert got == list(range(TICKS))  # every tick, in order, while the other one stalled
-    assert first_drop is not None and first_drop < TICKS // 2  # full for more than 30 s
-    # every message from the first drop on was dropped, for the stalled subscriber only
-    assert before_close == pub.dropped_slow == TICKS - first_drop
-    assert each == [0, TICKS - first_drop]  # per subscriber: the healthy one lost none
-    assert pub.dropped_at_close == 10 and pub.dropped_gone == 0
-    assert pub.drops == pub.dropped_slow + pub.dropped_at_close
-    assert pub.no_subscriber == 0
-    # what the stalled subscriber read once it woke is exactly what was not counted as
-    # dropped: the oldest ticks, up to the ten discarded at close (what the kernel still
-    # held was delivered after the close)
-    assert received == list(range(first_drop - 10))
-    assert 0 < pub.in_kernel_at_close <= len(received)
+def test_a_frozen_subscriber_reports_its_gap_and_the_healthy_one_gets_every_tick(
+    tmp_path: Path,
+) -> None:
+    pub = f"tcp://127.0.0.1:{_free_port()}"
+    control = f"tcp://127.0.0.1:{_free_port()}"
+    csv = tmp_path / "stall.csv"
+    healthy, frozen = _reader(pub, 0), _reader(pub, 4096)
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    run = subprocess.Popen(
+        [sys.executable, "-m", "aero_rt", "run", "--rate-hz", "1000", "--duration",
+         str(DURATION), "--record", str(csv), "--pub", pub, "--control", control,
+         "--disturb", "none", "--quiet", "--config", SHARED_MACHINE_CONFIG],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert run.stdout is not None
+        for line in run.stdout:  # the loop is about to fly once it prints its sockets
+            if line.startswith("run: telemetry tcp://"):
+                break
+        time.sleep(1.0)
+        os.kill(frozen.pid, signal.SIGSTOP)
+        time.sleep(FREEZE_S)
+        os.kill(frozen.pid, signal.SIGCONT)
+        out, err = run.communicate(timeout=60)
+        h = json.loads(healthy.communicate(timeout=60)[0])
+        f = json.loads(frozen.communicate(timeout=60)[0])
+    finally:
+        for proc in (run, healthy, frozen):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+                proc.kill()
+    assert run.returncode == 0, out + err
+    rec = read_record(csv)
+    ticks = [int(t) for t in rec["tick"]]
+    print(f"\nrecord {len(rec)} rows; healthy got {h['received']}, lost {h['lost']}; frozen "
+          f"got {f['received']}, lost {f['lost']} (from seq), ended {f['ended']}; missed "
+          f"periods {int(rec['missed'].sum())}, late_us max {rec['late_us'].max():.0f}")
+    assert_fair_timing(rec, T)  # the loop's timing: the bounds of tests/timing_test.py
+    # the healthy one: every tick of the record, in order, nothing lost
+    assert h["ended"] and h["lost"] == 0 and h["ticks"] == ticks
+    # the frozen one: resumed, it read on to the end and counted exactly what it missed
+    assert f["ended"] and f["sent"] == len(rec)
+    assert f["lost"] > 0.4 * FREEZE_S / T  # seconds of ticks dropped for it alone
+    assert f["received"] + f["lost"] == len(rec)  # it joined at the first tick, as healthy
+    assert f["ticks"] == sorted(set(f["ticks"])) and set(f["ticks"]) < set(ticks)
