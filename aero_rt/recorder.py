@@ -10,9 +10,13 @@ Durability:
 * every write goes to the operating system at once (``os.write`` on the file descriptor,
   short writes continued), so a later crash of the process loses at most the unwritten
   second, never a row already written;
-* a background thread calls ``fsync`` on the file every ``fsync_every_s`` (5 s) while
-  rows keep coming, and :meth:`CsvRecorder.close` calls it once more, so a power cut
-  loses at most those seconds; the loop's thread never waits for the disk;
+* a child process (:data:`SYNCER`, started at :meth:`CsvRecorder.open`, before the loop
+  takes its real-time policy) calls ``fsync`` on the file's descriptor, which it
+  inherits, every ``fsync_every_s`` (5 s), and :meth:`CsvRecorder.close` calls it once
+  more, so a power cut loses at most those seconds; the loop's thread never waits for the
+  disk, and the loop's process holds no Python thread for it (another Python thread can
+  hold the loop's thread off the GIL for the switch interval). A failed ``fsync`` is
+  reported by the child and found at the next :meth:`CsvRecorder.write_rows`;
 * a write that fails (a full disk: ``ENOSPC``) is cut back to the last complete row
   (``ftruncate``), so the file never ends in a partial line; the recorder then stops
   writing, :attr:`CsvRecorder.rows` is the number of rows the file holds and
@@ -37,7 +41,9 @@ from __future__ import annotations
 
 import contextlib
 import os
-import threading
+import select
+import subprocess
+import sys
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -52,7 +58,26 @@ from aero_rt.events import events_path
 from aero_rt.events import format_rows as format_events
 from aero_rt.record import FIELD_NAMES, OLDER_SCHEMAS, RECORD_DTYPE, older_schema_defaults
 
-__all__ = ["CsvRecorder", "RecordError", "read_record"]
+__all__ = ["SYNCER", "CsvRecorder", "RecordError", "read_record"]
+
+#: The fsync child: ``python -c SYNCER FD EVERY_S`` fsyncs ``FD`` every ``EVERY_S`` until its
+#: stdin ends (the recorder's close, or the recorder's process gone), then once more; it
+#: prints ``error MESSAGE`` at a failed fsync (and stops), ``ok N`` with its count at the end.
+SYNCER = """
+import os, select, sys
+fd, every, n = int(sys.argv[1]), float(sys.argv[2]), 0
+while True:
+    done = bool(select.select([0], [], [], every)[0]) and not os.read(0, 64)
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        print("error", exc.strerror or exc, flush=True)
+        break
+    n += 1
+    if done:
+        break
+print("ok", n, flush=True)
+"""
 
 
 def _row_format() -> str:
@@ -88,10 +113,7 @@ class CsvRecorder:
         self._good = 0  # bytes of the file that end in a complete row
         self._fmt = _row_format()
         self._fsync_every = float(fsync_every_s)
-        self._dirty = threading.Event()
-        self._closing = threading.Event()
-        self._lock = threading.Lock()
-        self._syncer: threading.Thread | None = None
+        self._syncer: subprocess.Popen[str] | None = None
         self._closed = False
         self._events: Any = None
         self._events_fd: int | None = None
@@ -170,10 +192,35 @@ class CsvRecorder:
         if self._events is not None:
             self._open_events()
         if self._fsync_every > 0.0:
-            self._syncer = threading.Thread(target=self._sync_loop, name="record-fsync",
-                                            daemon=True)
-            self._syncer.start()
+            self._start_syncer()
 
+    def _start_syncer(self) -> None:
+        """The fsync child (:data:`SYNCER`) on this file's descriptor."""
+        fd = self._fd
+        assert fd is not None
+        try:
+            self._syncer = subprocess.Popen(
+                [sys.executable, "-I", "-S", "-c", SYNCER, str(fd), repr(self._fsync_every)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, pass_fds=(fd,),
+                close_fds=True)
+        except OSError as exc:
+            raise RecordError(f"{self.what} {self.path}: the fsync process could not start "
+                              f"({exc.strerror or exc})") from None
+
+    def _syncer_said(self, wait: bool) -> None:
+        """Read what the fsync child said (``wait``: until it ends): its count, an error."""
+        child = self._syncer
+        if child is None or child.stdout is None:
+            return
+        if not wait and not select.select([child.stdout], [], [], 0.0)[0]:
+            return
+        line = child.stdout.readline().split(maxsplit=1)
+        if line and line[0] == "ok" and len(line) == 2 and line[1].strip().isdigit():
+            self.fsyncs += int(line[1])
+        elif line and line[0] == "error":
+            self.error = self.error or f"fsync failed ({line[1].strip() if len(line) > 1 else ''})"
+            self._syncer = None
+            child.wait()
     def _append(self, data: bytes) -> bool:
         """Write ``data`` whole or, on an error, cut the file back to its last whole row."""
         fd = self._fd
@@ -193,7 +240,6 @@ class CsvRecorder:
                 pass
             return False
         self._good += len(data)
-        self._dirty.set()
         return True
 
     def write_rows(self, rows: np.ndarray) -> None:
@@ -207,6 +253,8 @@ class CsvRecorder:
         """
         if self._fd is None:
             self.open()
+        if self._syncer is not None:
+            self._syncer_said(wait=False)  # a failed fsync: no row more
         self._write_events()
         if len(rows) == 0 or self._fd is None or self.error:
             return
@@ -220,37 +268,46 @@ class CsvRecorder:
         """Write the event log's new rows (tick rows already went to the operating system)."""
         self._write_events()
 
-    def _sync_loop(self) -> None:
-        while not self._closing.is_set():
-            if self._dirty.wait(0.5):
-                if self._closing.wait(self._fsync_every):
-                    return
-                self._dirty.clear()
-                self._fsync()
-
     def _fsync(self) -> None:
-        with self._lock:
-            if self._fd is not None:
-                try:
-                    os.fsync(self._fd)
-                    self.fsyncs += 1
-                except OSError as exc:
-                    self.error = self.error or f"fsync failed ({exc.strerror or exc})"
+        if self._fd is not None:
+            try:
+                os.fsync(self._fd)
+                self.fsyncs += 1
+            except OSError as exc:
+                self.error = self.error or f"fsync failed ({exc.strerror or exc})"
+
+    def _stop_syncer(self) -> None:
+        child, self._syncer = self._syncer, None
+        if child is None:
+            return
+        assert child.stdin is not None
+        with contextlib.suppress(OSError):
+            child.stdin.close()  # its last fsync, then its count
+        self._syncer = child
+        try:
+            self._syncer_said(wait=True)
+        finally:
+            self._syncer = None
+            try:
+                child.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+            if child.stdout is not None:
+                child.stdout.close()
 
     def close(self) -> None:
-        """Stop the fsync thread, fsync and close (never raises); no reopening after it."""
+        """Stop the fsync process, fsync and close (never raises); no reopening after it."""
         self._closed = True
-        self._closing.set()
-        if self._syncer is not None and self._syncer is not threading.current_thread():
-            self._syncer.join(timeout=5.0)
+        with contextlib.suppress(Exception):
+            self._stop_syncer()
         if self._fd is not None:
             self._write_events()
             self._fsync()
             self._check_still_there()
-            with self._lock:
-                fd, self._fd = self._fd, None
-                with contextlib.suppress(OSError):
-                    os.close(fd)
+            fd, self._fd = self._fd, None
+            with contextlib.suppress(OSError):
+                os.close(fd)
         if self._events_fd is not None:
             fd, self._events_fd = self._events_fd, None
             with contextlib.suppress(OSError):

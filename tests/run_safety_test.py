@@ -287,8 +287,10 @@ def test_the_run_summary_counts_the_rows_the_file_holds(
 # --------------------------------------------------------------------------- fsync
 
 
-def test_the_record_is_fsynced_off_the_loop_thread_and_at_close(
+def test_the_record_is_fsynced_by_a_child_process_and_at_close(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The periodic fsync runs in a child process: the writer's process calls fsync only at
+    close, and holds no Python thread for it (one could hold the loop off the GIL)."""
     synced: list[str] = []
     real = os.fsync
 
@@ -298,14 +300,17 @@ def test_the_record_is_fsynced_off_the_loop_thread_and_at_close(
 
     monkeypatch.setattr(recorder_mod.os, "fsync", fsync)
     rows = np.zeros(50, dtype=RECORD_DTYPE)
+    threads = threading.active_count()
     rec = CsvRecorder(tmp_path / "r.csv", fsync_every_s=0.05)
     for _ in range(4):
         rec.write_rows(rows)
-        assert "MainThread" not in synced  # the writer never waits for the disk
+        assert threading.active_count() == threads  # no thread of its own
         time.sleep(0.1)
-    assert synced.count("record-fsync") >= 2
+    assert synced == []  # the writer never waits for the disk
     rec.close()
-    assert synced[-1] == "MainThread"  # and once more at close
+    assert rec.fsyncs >= 3, rec.fsyncs  # the child's, every 50 ms over 0.4 s, and close's
+    assert synced == ["MainThread"]  # once more at close
+    assert rec.error == ""
     assert len(read_record(tmp_path / "r.csv")) == 200
 
 

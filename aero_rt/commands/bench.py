@@ -80,6 +80,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--together", action="store_true",
                    help="run cyclictest at the same time as each loop configuration, so that "
                         "one VM stall hits both (default: one after the other)")
+    p.add_argument("--record", action="store_true",
+                   help="fly the loop with the CSV recorder writing to a temporary file, as "
+                        "`aero-rt run --record` does (its fsync every 5 s)")
+    p.add_argument("--beside-thread", action="store_true",
+                   help="run a Python thread in the loop's process that wakes every 5 ms for "
+                        "100 us of Python work (a reporter's load): the loop against a "
+                        "competitor for the GIL")
     p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
     p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
     p.add_argument("--child-cpu", type=int, default=-1, help=argparse.SUPPRESS)
@@ -144,13 +151,9 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         os.sched_setaffinity(0, {args.child_cpu})
     if args.child_variant == "bare":
         return _bare_child(policy, duration_s, args, spin_us)
-    sockets = args.child_variant == "loop"
+    sockets = args.child_variant in ("loop", "record")
     from aero_rt.commands.run import load_run_config
-    from aero_rt.control import ControlServer
-    from aero_rt.loop import MonotonicClock, build_loop, driver_context
-    from aero_rt.model.config import CONTROL_BUDGET_FRACTION
-    from aero_rt.profiles import paper_profile
-    from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
+    from aero_rt.loop import driver_context
     from aero_rt.safety import Supervisor
     from aero_rt.telemetry import Publisher
     from controllers.bank import SwitchedBank
@@ -158,20 +161,70 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     from drivers.registry import open_driver
 
     cfg = load_run_config(args)
-    T = cfg.period_s
-    bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, T)
+    bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, cfg.period_s)
     driver = open_driver("sim://?realtime=1", driver_context(cfg))
     sup = Supervisor(
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
         max_miss_s=1e9,  # measure, never trip, under load
     )
     publisher = Publisher("tcp://127.0.0.1:*") if sockets else contextlib.nullcontext()
+    with contextlib.ExitStack() as stack:
+        recorder = None
+        if args.child_variant == "record":
+            import tempfile
+
+            from aero_rt.recorder import CsvRecorder
+
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="aero-rt-bench-"))
+            recorder = stack.enter_context(CsvRecorder(os.path.join(tmp, "record.csv")))
+        if getattr(args, "beside_thread", False):
+            stack.enter_context(_beside_thread())
+        res, rt, spin = _fly_child(policy, duration_s, spin_us, cfg, bank, driver, sup,
+                                   publisher, recorder, sockets)
+    return _child_row(policy, res, rt, spin)
+
+
+@contextlib.contextmanager
+def _beside_thread() -> Any:
+    """``--beside-thread``: a Python thread waking every 5 ms for 100 us of Python work,
+    started before the loop (and its policy), stopped after it."""
+    import threading
+
+    stop = threading.Event()
+
+    def chore() -> None:
+        while not stop.wait(0.005):
+            end = time.perf_counter_ns() + 100_000
+            while time.perf_counter_ns() < end:
+                pass
+
+    th = threading.Thread(target=chore, name="bench-beside", daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+
+
+def _fly_child(policy: str, duration_s: float, spin_us: int, cfg: Any, bank: Any, driver: Any,
+               sup: Any, publisher: Any, recorder: Any, sockets: bool) -> tuple[Any, Any, int]:
+    """The child's loop, flown under ``policy``: ``(result, RtResult, spin_us)``."""
+    from aero_rt.control import ControlServer
+    from aero_rt.loop import MonotonicClock, build_loop
+    from aero_rt.model.config import CONTROL_BUDGET_FRACTION
+    from aero_rt.profiles import paper_profile
+    from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
+
+    T = cfg.period_s
     with driver, publisher as pub:
         budget = CONTROL_BUDGET_FRACTION * T
         control = ((lambda handler: ControlServer("tcp://127.0.0.1:*", handler, budget_s=budget))
                    if sockets else None)
         loop = build_loop(cfg, driver, bank, paper_profile(), duration_s=duration_s,
-                          supervisor=sup, publisher=pub, control=control)
+                          supervisor=sup, publisher=pub, control=control, recorder=recorder)
+        if recorder is not None:
+            recorder.open()  # as `aero-rt run` does: before the policy
         with loop.control or contextlib.nullcontext():
             if policy == "nice":
                 rt = apply_policy("none", memory_lock=cfg.loop.lock_memory)
@@ -185,6 +238,11 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
                     spin = spin_us
             print(_STARTING, file=sys.stderr, flush=True)  # for --together's cyclictest
             res = loop.run(clock=MonotonicClock(spin), rt_policy=rt.policy)
+    return res, rt, spin
+
+
+def _child_row(policy: str, res: Any, rt: Any, spin: int) -> dict[str, Any]:
+    """A loop child's row of the table."""
     st = res.timing()
     hist, overflows = _histogram(res.records["late_us"])
     causes = res.late_causes()
@@ -229,8 +287,10 @@ _STARTING = "bench: child: loop starting"
 #: sockets bound, nobody connected); ``nosockets``, the same without the telemetry
 #: publisher and the control server; ``bare``, a Python loop that only waits for each
 #: deadline on the loop's clock (sleep, then spin) and skips whole periods as the loop
-#: does (``benchmarks/miss_sources.py`` runs all three beside cyclictest).
-VARIANTS = ("loop", "nosockets", "bare")
+#: does (``benchmarks/miss_sources.py`` runs them beside cyclictest); ``record``, the run's
+#: loop with the CSV recorder writing to a temporary file (``TMPDIR``), as ``aero-rt run
+#: --record`` flies it (``aero-rt bench --record``).
+VARIANTS = ("loop", "nosockets", "bare", "record")
 
 
 def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
@@ -288,6 +348,8 @@ def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us:
     cmd = [sys.executable, "-m", "aero_rt", "bench", "--child", policy, "--duration",
            str(duration_s), "--child-spin", str(spin_us), "--child-cpu", str(cpu),
            "--child-variant", args.child_variant]
+    if getattr(args, "beside_thread", False):
+        cmd.append("--beside-thread")
     if args.config:
         cmd += ["--config", args.config]
     if args.rate_hz is not None:
@@ -632,6 +694,8 @@ def run(args: argparse.Namespace) -> int:
             raise AeroRtError(f"--child {args.child!r}: expected one of {', '.join(_ALL)}")
         print(json.dumps(_child(args.child, args.duration, args, args.child_spin)))
         return 0
+    if getattr(args, "record", False):
+        args.child_variant = "record"  # the loop children write the CSV record
     loads = [s.strip() for s in args.loads.split(",") if s.strip()]
     bad = [s for s in loads if s not in ("idle", "hog")]
     if bad or not loads:
@@ -658,7 +722,8 @@ def run(args: argparse.Namespace) -> int:
     use_ct = not args.no_cyclictest and shutil.which("cyclictest") is not None
     print(f"bench: {args.duration:g} s per configuration; policies {', '.join(policies)}; "
           f"loads {', '.join(loads)} ({args.hogs} hog process(es)); cyclictest "
-          f"{'yes' if use_ct else 'no (not installed: apt-get install rt-tests)'}")
+          f"{'yes' if use_ct else 'no (not installed: apt-get install rt-tests)'}"
+          + ("; the loop writes the CSV record" if args.child_variant == "record" else ""))
     for pol, reason in why.items():
         print(f"bench: {pol} not available: {reason}")
     rows: list[dict[str, Any]] = []
