@@ -262,9 +262,10 @@ def assemble_blocks(blocks: Sequence[Mapping[str, Any]], n_in: int = 2,
 
 
 def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
-                    ) -> tuple[Realisation, np.ndarray]:
+                    track_inf: bool = False) -> tuple[Realisation, np.ndarray]:
     """A controller as the product of its factors, ``K = K_d (-K_inf)`` (eq. 9, 24), with
-    the Hanus self-conditioning gain of its weight factor.
+    the Hanus self-conditioning gain of its weight factor (and, with ``track_inf``, a
+    tracking gain of its ``K_inf`` factor too).
 
     The realisation is the series connection: the ``K_inf`` part (the kept elements
     ``-K_inf,jj`` of eq. 8 when ``simplified``, the whole ``-K_inf`` otherwise) runs on the
@@ -278,6 +279,13 @@ def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
     25 at 50 Hz): stable, so a conditioned controller converges. Unsaturated and active,
     ``v = u`` and the controller is the linear design.
 
+    With ``track_inf`` (``[bank] conditioning = "factors"``) the ``K_inf`` factor tracks
+    the realisable shaped input as well: its states are corrected by ``L_inf (z^r - z) =
+    L_inf D_w^-1 (v - u)``, ``L_inf`` the observer gain of :func:`tracking_gain` on
+    ``K_inf`` (error units), so ``L = [L_inf D_w^-1; B_w D_w^-1]`` and ``A - L C`` is
+    block triangular with ``A_inf - L_inf C_inf`` and the weight's zeros, both stable.
+    Then nothing of the controller winds up, but a saturated step loses its drive too.
+
     Parameters
     ----------
     factors : mapping
@@ -285,13 +293,16 @@ def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
         :mod:`controllers.bankfile`).
     simplified : bool
         ``K~_f`` (eq. 8) or the full ``K_f``.
+    track_inf : bool
+        Condition the ``K_inf`` factor as well.
 
     Returns
     -------
     realisation : Realisation
         States ``[x_inf; x_w]``.
     gain : numpy.ndarray
-        ``(n, 2)`` Hanus gain ``[0; B_w D_w^-1]``.
+        ``(n, 2)`` Hanus gain ``[0; B_w D_w^-1]`` (``[L_inf D_w^-1; B_w D_w^-1]`` with
+        ``track_inf``).
     """
     from controllers.statespace import StateSpace, assemble, series
 
@@ -305,7 +316,10 @@ def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
         inf = StateSpace.from_dict(factors["inf_full"])
     prod = series(inf, Kd)
     n1 = inf.n_states
-    L = np.vstack([np.zeros((n1, 2)), Kd.B @ np.linalg.inv(Kd.D)])
+    Dw_inv = np.linalg.inv(Kd.D)
+    L_inf = (tracking_gain(Realisation(inf.A, inf.B, inf.C, inf.D), r=_TRACK_R_ERROR,
+                           error_units=True) @ Dw_inv if track_inf else np.zeros((n1, 2)))
+    L = np.vstack([L_inf, Kd.B @ Dw_inv])
     return Realisation(prod.A, prod.B, prod.C, prod.D), L
 
 
@@ -539,7 +553,7 @@ class SwitchedBank:
     def _conditioning_gains(self, weight_gains: Sequence[np.ndarray] | None,
                             ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
         """Gains of (*) for the inactive (bumpless) and the active (anti-windup) role."""
-        if self.conditioning == "weight":
+        if self.conditioning in ("weight", "factors"):
             if weight_gains is None or len(weight_gains) != self.n_points:
                 raise BankFileError(
                     "bank: [bank] conditioning = 'weight' needs the controllers' factors "
@@ -571,14 +585,14 @@ class SwitchedBank:
         """From a bank dict (the bank file's layout); ``bank_cfg`` picks the controllers.
 
         A ``dnrc`` bank: ``bank_cfg.simplified`` picks ``K~_f`` (eq. 8-10) or the full
-        ``K_f`` (eq. 9); with ``bank_cfg.conditioning = "weight"`` each is run as the product
-        of its stored factors, ``K_d (-K_inf)`` (:func:`weight_factored`), otherwise as the
-        stored minimal realisation. A baseline bank (``lqri``, ``pid``,
+        ``K_f`` (eq. 9); with ``bank_cfg.conditioning = "weight"`` (or ``"factors"``) each is
+        run as the product of its stored factors, ``K_d (-K_inf)`` (:func:`weight_factored`),
+        otherwise as the stored minimal realisation. A baseline bank (``lqri``, ``pid``,
         :mod:`controllers.baseline`): its one controller per point, inputs ``[e; y]``;
-        ``conditioning = "weight"`` then means the design's own conditioning gain (its
-        integrators), ``observer`` and ``none`` as for the DNRC; its feedforward and
-        decoupler are the bank file's ``feedforward`` record (:func:`baseline_feedforward`),
-        not ``bank_cfg``'s.
+        ``conditioning = "weight"`` (or ``"factors"``) then means the design's own
+        conditioning gain (its integrators), ``observer`` and ``none`` as for the DNRC;
+        its feedforward and decoupler are the bank file's ``feedforward`` record
+        (:func:`baseline_feedforward`), not ``bank_cfg``'s.
 
         Raises
         ------
@@ -597,7 +611,7 @@ class SwitchedBank:
                                 "regenerate with `aero-rt design --out FILE`")
         kind = data.get("kind", "dnrc")
         ff = None if kind == "dnrc" else baseline_feedforward(data, str(kind))
-        own = bank_cfg.conditioning == "weight"
+        own = bank_cfg.conditioning in ("weight", "factors")
         reals, u_eq, theta, gains = [], [], [], []
         integ: list[list[tuple[int, int]]] = []
         filt: list[list[tuple[int, int]]] = []
@@ -614,7 +628,8 @@ class SwitchedBank:
                             f"bank point {i + 1}: no factors (K_d and K_inf apart), which "
                             f"[bank] conditioning = 'weight' needs; regenerate with "
                             f"`aero-rt design --out FILE`, or set conditioning = 'observer'")
-                    rl, L = weight_factored(pt["factors"], bank_cfg.simplified)
+                    rl, L = weight_factored(pt["factors"], bank_cfg.simplified,
+                                            bank_cfg.conditioning == "factors")
                     gains.append(L)
                 elif bank_cfg.simplified:
                     rl = assemble_blocks(pt["simplified"])

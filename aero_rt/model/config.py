@@ -402,9 +402,10 @@ class BankConfig:
     bumpless: bool = spec(True)
     antiwindup: bool = spec(True)
     simplified: bool = spec(True, doc="use K~_f = P (.) K_f; false: the full K_f")
-    conditioning: str = spec("weight", choices=("weight", "observer", "none"),
+    conditioning: str = spec("weight", choices=("weight", "factors", "observer", "none"),
                              doc="anti-windup and bumpless tracking: Hanus on the weight "
-                                 "factor, the observer on the whole controller, or none")
+                                 "factor; factors: the K_inf factor tracking too; the "
+                                 "observer on the whole controller; or none")
     u_eq: str = spec("reference", choices=FEEDFORWARD_MODES,
                      doc="the DNRC's feedforward of eq. (19) at the active point's theta_eq, "
                          "at the pitch reference, or at the measured pitch (a baseline bank "
