@@ -159,6 +159,8 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
     logged = read_rrd_text(rrd, "events")
     want = [(events[0]["tick"], "yaw_torque +0.3 N m for 0.2 s (schedule)")] + [
         (e["tick"], text) for e, (_, _, text) in zip(events[1:], REQUESTS, strict=True)]
+    # the viewer's own entry at the end-of-run message, at the last tick it got
+    want.append((int(rec["tick"][-1]), f"run ended: {len(rec)} ticks sent, 0 lost on the way"))
     assert logged == want
     assert f"{len(events)} events" in view_out
     assert f"({len(rec)} rows; {len(events)} events in run.events.csv)" in run_out
