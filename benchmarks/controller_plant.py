@@ -9,7 +9,9 @@ nominal bank, eq. (14) fitted, the scale fixed by the config's ``J_p``), then de
 DNRC at the fitted plant with each setting of ``controller_plant`` (``table1``: Table 1's
 controllers with the fitted plant's ``u_eq`` and decoupler; ``plant``: Algorithm 1 at the
 fitted plant; ``shape``: the same with each weight scaled to keep Table 1's shaped gain
-at its crossover) and fly each, and the nominal bank, in the default scenario (the paper
+at its crossover; ``select``: the one of the three whose bank flies best on the fitted
+model, :mod:`controllers.selection`) and fly each, and the nominal bank, in the default
+scenario (the paper
 profile, the push at 17 s, 60 s, lockstep) on the plant. Prints per setting how often the
 identified design is no worse than the nominal one on both axes, and the median gain
 (``1 - identified / nominal`` IAE) per axis; then each plant's figures.
@@ -25,7 +27,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-RULES = ("table1", "plant", "shape")
+RULES = ("table1", "plant", "shape", "select")
 
 
 def _context(config: str | None) -> Any:

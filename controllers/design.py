@@ -10,13 +10,15 @@ forms ``K_f = K_d K_inf`` (step 6, eq. 9) and the simplified controller
 per kept element, and discretises everything for the loop period.
 
 The plant the controllers are designed at (``[design] controller_plant``, see
-:class:`ControllerPlant`): Table 1 (``table1``, the default: the plant the weights of
-eq. 25 were chosen for, whatever ``[plant]`` holds), ``[plant]`` (``plant``, the paper's
-Algorithm 1), or ``[plant]`` with each weight scaled to keep Table 1's shaped gain at its
-crossover (``shape``, :func:`loop_shape_scales`). With ``[plant]`` = Table 1 all three
-are the paper's design. The equilibrium ``u_eq`` (eq. 19) stored per point, the checks
-and the run-time feedforward and decoupler are always ``[plant]``'s. Why ``table1`` is
-the default: docs/campaign.md ("Which plant the controllers are designed at").
+:class:`ControllerPlant`): Table 1 (``table1``: the plant the weights of eq. 25 were
+chosen for, whatever ``[plant]`` holds), ``[plant]`` (``plant``, the paper's Algorithm 1),
+``[plant]`` with each weight scaled to keep Table 1's shaped gain at its crossover
+(``shape``, :func:`loop_shape_scales`), or the one of these three whose bank flies best on
+``[plant]``'s model (``select``, the default: :mod:`controllers.selection`, through
+:func:`design_bank`). With ``[plant]`` = Table 1 all are the paper's design. The
+equilibrium ``u_eq`` (eq. 19) stored per point, the checks and the run-time feedforward
+and decoupler are always ``[plant]``'s. Why ``select`` is the default: docs/campaign.md
+("Which plant the controllers are designed at").
 
 Sign convention: every controller stored or returned here is in NEGATIVE-FEEDBACK ERROR
 FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``), i.e.
@@ -381,7 +383,11 @@ def _design(cfg: Config) -> BankDesign:
     setting = dcfg.controller_plant
     flown = [plant_system(linearize(th, cfg.plant)) for th in thetas]  # [plant]'s, eq. (22)
     kds: list[StateSpace] | None = None  # per point K_d, when it differs from the config's
-    if setting == "plant" or cfg.plant == TABLE1:
+    if setting == "select" and cfg.plant != TABLE1:
+        raise DesignError("design: [design] controller_plant = 'select' chooses among whole "
+                          "banks; expected controllers.design.design_bank (or a candidate "
+                          "setting: table1, plant, shape)")
+    if setting in ("plant", "select") or cfg.plant == TABLE1:
         first, pairs, points = _points(thetas, cfg.plant, dcfg)
         where = ControllerPlant(setting, "plant", cfg.plant)
     elif setting == "shape":  # Algorithm 1 at [plant], each weight keeping Table 1's shape
@@ -502,6 +508,10 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
     from threadpoolctl import threadpool_limits
 
     if kind == "dnrc":
+        if cfg.design.controller_plant == "select" and cfg.plant != TABLE1:
+            from controllers.selection import select_bank
+
+            return select_bank(cfg, blas_threads)  # each candidate back through here
         bank = design(cfg, blas_threads)
         with threadpool_limits(limits=blas_threads, user_api="blas"):
             return bank_dict(bank, cfg)

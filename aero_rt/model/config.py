@@ -311,11 +311,12 @@ class DesignConfig:
     prewarp_rad_s: float = spec(1.0, gt=0.0, doc="prewarp frequency for tustin-prewarp, rad/s")
     weights: Weights = spec(default_factory=Weights)
     controller_plant: str = spec(
-        "table1", choices=("table1", "plant", "shape"),
+        "select", choices=("select", "table1", "plant", "shape"),
         doc="the plant K_d and K_inf are designed at (u_eq, eq. 19, and the decoupler are "
             "always [plant]'s): table1 = Table 1, the plant the weights were chosen for; "
             "plant = [plant] (the paper's Algorithm 1); shape = [plant], each weight scaled "
-            "to keep Table 1's shaped gain at its crossover",
+            "to keep Table 1's shaped gain at its crossover; select = the one of the three "
+            "whose bank flies the paper scenario best on [plant]'s model",
     )
     method: str = spec("dnrc", choices=("dnrc", "lqri", "pid"),
                        doc="controller kind: the paper's DNRC, or the LQR-I / PID baselines")

@@ -1,0 +1,102 @@
+"""Where the DNRC's controllers are designed, chosen by flight (``[design] controller_plant =
+"select"``, the default).
+
+When ``[plant]`` is not Table 1 (an identified helicopter, say), three designs compete:
+
+``table1``
+    Table 1's controllers ``K_d``, ``K_inf`` (the loop the weights were chosen for) with
+    ``[plant]``'s ``u_eq`` (eq. 19) and decoupler;
+``plant``
+    Algorithm 1 at ``[plant]``;
+``shape``
+    Algorithm 1 at ``[plant]`` with each weight scaled to keep Table 1's shaped gain at
+    its crossover (:func:`controllers.design.loop_shape_scales`).
+
+Each candidate's bank flies the selection scenario (:data:`SCENARIO`: the paper profile
+with the default push, 60 s, lockstep, no sensor noise) on ``[plant]``'s model, with the
+config's ``[bank]``, ``[loop]`` and ``[safety]`` and the default ``[sim]`` (no
+``[sim.scale]``: the model, not a perturbed plant). The chosen one has the smallest
+``max(IAE_pitch / IAE_pitch(table1), IAE_yaw / IAE_yaw(table1))`` (a tripped flight
+scores ``inf``): ``table1`` unless another candidate flies better on both axes, the first
+in the order above on a tie. With ``[plant]`` = Table 1 the candidates are one design,
+the paper's, and nothing is flown.
+
+Why (docs/campaign.md, ``python -m benchmarks.controller_plant``): on 24 identified
+perturbed plants no single candidate is no worse than the nominal bank on both axes on
+nearly all of them under both shipped configurations, and which one wins depends on the
+weights and the plant; the flight on the identified model picks it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+__all__ = ["CANDIDATES", "SCENARIO", "select_bank", "selection_score"]
+
+#: the settings that compete, in tie-breaking order
+CANDIDATES: tuple[str, ...] = ("table1", "plant", "shape")
+
+#: the flight that chooses: (profile, disturbance spec, duration s)
+SCENARIO: tuple[str, str, float] = ("paper", "17,pitch_torque,-3,0.5", 60.0)
+
+
+def selection_score(iae: dict[str, tuple[float, float]], name: str) -> float:
+    """``max`` over the axes of candidate ``name``'s IAE relative to ``table1``'s."""
+    p, y = iae[name]
+    p1, y1 = iae["table1"]
+    return max(p / p1, y / y1)
+
+
+def _fly(cfg: Any, bank: dict[str, Any]) -> tuple[float, float]:
+    """Pitch and yaw IAE (rad s) of ``bank`` in :data:`SCENARIO` on ``cfg.plant``'s model;
+    ``inf`` for a flight that did not end cleanly."""
+    from aero_rt.metrics import summarize
+    from aero_rt.model.config import SimConfig
+    from aero_rt.profiles import make_profile, parse_disturbances
+    from aero_rt.scenario import simulate
+
+    profile, disturb, duration = SCENARIO
+    model = dataclasses.replace(cfg, sim=SimConfig())
+    res = simulate(model, bank, make_profile(profile), duration,
+                   disturbances=parse_disturbances([disturb]) or [])
+    if not res.clean:
+        return math.inf, math.inf
+    s = summarize(res.records, duration_s=duration)
+    return float(s["pitch"].iae), float(s["yaw"].iae)
+
+
+def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
+    """The bank file's content for ``controller_plant = "select"`` (see the module
+    docstring): the chosen candidate's bank, its ``controller_plant`` record holding
+    ``setting = "select"`` and ``selection`` (the scenario, each candidate's pitch and yaw
+    IAE in rad s, and the chosen one), its config and hashes those of ``cfg``."""
+    from aero_rt.model.config import config_to_dict
+    from controllers.bankfile import content_hash, design_hash
+    from controllers.design import TABLE1, design_bank
+
+    if cfg.design.controller_plant != "select" or cfg.plant == TABLE1:
+        return design_bank(cfg, blas_threads)
+    banks: dict[str, dict[str, Any]] = {}
+    iae: dict[str, tuple[float, float]] = {}
+    for name in CANDIDATES:
+        ccfg = dataclasses.replace(
+            cfg, design=dataclasses.replace(cfg.design, controller_plant=name))
+        banks[name] = design_bank(ccfg, blas_threads)
+        iae[name] = _fly(ccfg, banks[name])
+    chosen = min(CANDIDATES, key=lambda n: selection_score(iae, n))
+    data = dict(banks[chosen])
+    profile, disturb, duration = SCENARIO
+    data["controller_plant"] = {
+        **data["controller_plant"], "setting": "select",
+        "selection": {"scenario": {"profile": profile, "disturb": disturb,
+                                   "duration_s": duration},
+                      "iae_rad_s": {n: [x if math.isfinite(x) else None for x in v]
+                                    for n, v in iae.items()},
+                      "chosen": chosen}}
+    data["config"] = config_to_dict(cfg)
+    data["design_hash"] = design_hash(cfg, "dnrc")
+    data.pop("content_hash", None)
+    data["content_hash"] = content_hash(data)
+    return data
