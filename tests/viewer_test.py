@@ -436,3 +436,60 @@ def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
     assert "exited with code 1: Error:" in lines[0] and "DISPLAY" in lines[0]
     assert f"still writing to file {path}" in lines[0]
     assert len(read_rrd(path)["pitch/theta"]) >= 90  # the other sinks carried on
+
+
+def _host_address() -> str | None:
+    """A non-loopback IPv4 address of this host (the source of its default route)."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.connect(("192.0.2.123", 9))  # no packet is sent: a route lookup
+            addr = probe.getsockname()[0]
+    except OSError:
+        return None
+    return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
+
+
+@pytest.mark.skipif(_host_address() is None,
+                    reason="the host has no non-loopback IPv4 address to bind")
+def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Path) -> None:
+    """`aero-rt view --pub tcp://HOST:PORT --curve DIR`, the publisher on the host's own
+    non-loopback address with the keys of `aero-rt keys`: every tick in the .rrd, lost 0;
+    a key directory that does not hold the keys is one line, exit 2, and no file."""
+    from aero_rt.control import generate_keys
+
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    host = _host_address()
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    bad = subprocess.run([sys.executable, "-m", "aero_rt", "view", "--pub",
+                          f"tcp://{host}:9", "--curve", str(tmp_path), "--save",
+                          str(tmp_path / "no.rrd")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
+    assert "client.key_secret: cannot be loaded" in bad.stderr
+    assert not (tmp_path / "no.rrd").exists()
+    with Publisher(f"tcp://{host}:0", curve_dir=keys) as pub:
+        path = tmp_path / "curve.rrd"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "aero_rt", "view", "--pub", pub.last_endpoint, "--curve",
+             str(keys), "--save", str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True, env=env)
+        try:
+            assert proc.stdout is not None
+            assert proc.stdout.readline().startswith("view: subscribed to")
+            buf = np.zeros(1, RECORD_DTYPE)
+            deadline = time.monotonic() + 10.0
+            while pub.counts()["handshakes"] < 1 and time.monotonic() < deadline:
+                time.sleep(0.02)  # its CURVE handshake done: nothing sent before is lost
+            time.sleep(0.1)  # and its subscription has arrived
+            for k in range(300):
+                buf["tick"], buf["t_s"] = k, 0.02 * k
+                pub.publish(buf[0])
+                time.sleep(0.001)
+            pub.close()
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0, err
+    assert "lost 0 (from seq)" in out and "the run ended" in out, out
+    assert sorted(read_rrd(path)["pitch/theta"]) == list(range(300))

@@ -89,8 +89,17 @@ def run(args: argparse.Namespace) -> int:
     serve_port = args.serve if args.serve is not None else (_DEFAULT_GRPC_PORT if spawn else None)
     live = spawn or serve_port is not None
     batch_s = args.batch if args.batch is not None else (_LIVE_BATCH_S if live else _FILE_BATCH_S)
-    rec = make_recording(save=args.save, serve_port=serve_port,
-                         server_memory_limit=args.memory_limit, period_s=cfg.period_s)
+    curve = args.curve
+    if curve is None and cfg.telemetry.curve_dir and not is_loopback(endpoint):
+        curve = cfg.telemetry.curve_dir
+    # the keys first: a bad --curve is refused before any sink exists
+    sub = Subscriber(endpoint, events=True, curve_dir=curve)
+    try:
+        rec = make_recording(save=args.save, serve_port=serve_port,
+                             server_memory_limit=args.memory_limit, period_s=cfg.period_s)
+    except BaseException:
+        sub.close()
+        raise
     viewer: Any = None
     if spawn and serve_port is not None:
         viewer = spawn_viewer(serve_port, args.memory_limit)
@@ -114,10 +123,6 @@ def run(args: argparse.Namespace) -> int:
         return stop["flag"]
 
     old = signal.signal(signal.SIGTERM, _on_signal)
-    curve = args.curve
-    if curve is None and cfg.telemetry.curve_dir and not is_loopback(endpoint):
-        curve = cfg.telemetry.curve_dir
-    sub = Subscriber(endpoint, events=True, curve_dir=curve)
     bridge = Bridge(rec, voltage_limit=cfg.bank.voltage_limit, period_s=cfg.period_s)
     print(f"view: subscribed to {endpoint}; sinks: {', '.join(sinks)}", flush=True)
     try:
