@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any
 
@@ -139,6 +140,16 @@ def controller_plant_text(rec: dict[str, Any]) -> str:
     at = "Table 1" if rec["used"] == "table1" else "[plant]"
     line = (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
             f"{rec['setting']}); u_eq (eq. 19) and the decoupler from [plant]")
+    sel = rec.get("selection")
+    if sel:  # controllers.selection: each candidate flown on [plant]'s model
+        sc = sel["scenario"]
+        flights = ", ".join(
+            f"{n} " + " / ".join("trip" if v is None else f"{math.degrees(v):.1f}"
+                                 for v in iae)
+            for n, iae in sel["iae_rad_s"].items())
+        line += (f"\n  chosen by flight: {sel['chosen']} (pitch / yaw IAE, deg s, "
+                 f"{sc['profile']} profile, {sc['duration_s']:g} s on [plant]'s model: "
+                 f"{flights})")
     if not rec["nu_gap"]:
         return line
     gaps = ", ".join(f"{g:.3f}" for g in rec["nu_gap"])
