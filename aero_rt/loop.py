@@ -13,6 +13,13 @@ passed without a tick are *skipped* (``missed`` in the record), never caught up 
 and the grid resumes at the most recent deadline. Late-or-skipped deadlines in a row for
 ``loop.max_miss_s`` (in ticks of the period) trip the safe state.
 
+Device-clocked: a clock with ``paced_by_device`` true (``quanser-hil://...?clock=hardware``:
+:class:`drivers.quanser_hil.HILSampleClock`) wakes the loop on the device's samples
+instead of the host's timer: deadline ``k`` is its ``deadline_ns(k)`` (the device's grid
+on the host's clock), ``wait_sample(k)`` takes the samples up to it; lateness, late ticks,
+skipped periods and the consecutive-miss trip are counted as on the host's grid, and the
+driver's watchdog is reloaded by every read as before.
+
 Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period per read)
 the loop never sleeps and takes its time from the device.
 
@@ -26,7 +33,10 @@ limit ``+-safety.pitch_soft_limit_deg`` whatever composed it (profile, offset, s
 clamped ticks are counted (``LoopResult.ref_clamped``). A ``reference`` request that could
 take the composed reference there at any time of the profile is refused.
 
-Garbage collection is frozen after start-up and disabled during the loop.
+Garbage collection is frozen after start-up and disabled during the loop. In real time the
+interpreter's switch interval is :data:`SWITCH_INTERVAL_S` during the loop (restored
+after): a thread waiting for the GIL waits that long before it asks the holder to drop it
+(CPython's default, 5 ms, is a quarter of a 50 Hz period and longer than a 500 Hz one).
 
 Accounting (real time): after each tick's write the loop reads its own thread's counters
 (``getrusage(RUSAGE_THREAD)``, about 0.5 us) into the row: minor and major page faults,
@@ -53,6 +63,7 @@ import contextlib
 import copy
 import gc
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -91,6 +102,7 @@ __all__ = [
     "LATE_FRACTION",
     "LOCKSTEP_FLUSH_S",
     "LOCKSTEP_SERVE_S",
+    "SWITCH_INTERVAL_S",
     "Clock",
     "ControlLoop",
     "LateCauses",
@@ -110,6 +122,13 @@ __all__ = [
 #: ``serve_every_s``): its ticks come some 20 us apart, and serving the sockets on every
 #: one cost about a sixth of the tick. Every tick is still queued for every subscriber.
 LOCKSTEP_SERVE_S = 0.001
+
+
+#: The interpreter's switch interval during a real-time loop, s: how long the loop's thread,
+#: woken while another Python thread holds the GIL, waits before it asks for it (the
+#: lock ignores priorities). Measured beside a thread spinning pure Python (50 Hz, normal
+#: scheduler): median lateness 7.5 ms at CPython's 5 ms, 0.25 ms at 0.1 ms.
+SWITCH_INTERVAL_S = 1e-4
 
 
 #: Run time between two hand-overs of the new record rows to the recorder in real time
@@ -389,6 +408,9 @@ class ControlLoop:
         Copy the loop before its first disturbance into :attr:`undisturbed` (see the
         module docstring); lockstep only, and not with a publisher, a recorder, a control
         server or a status line (no copy of a socket or a file).
+    switch_interval_s : float or None
+        The interpreter's switch interval during a real-time loop (default
+        :data:`SWITCH_INTERVAL_S`; ``None``: left as it is; lockstep: always left).
     """
 
     def __init__(
@@ -411,6 +433,7 @@ class ControlLoop:
         rt_policy: str = "none",
         freeze_gc: bool = True,
         fork_undisturbed: bool = False,
+        switch_interval_s: float | None = SWITCH_INTERVAL_S,
     ) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ValueError(f"period_s {period_s!r}: expected a number > 0")
@@ -426,7 +449,7 @@ class ControlLoop:
         self.period_ns = round(period_s * 1e9)
         self.n_grid = max(1, round(duration_s / period_s))
         self.ramp_ticks = round(supervisor.cfg.rampdown_s / period_s)
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.clock: Any = clock if clock is not None else MonotonicClock()
         self.publisher = publisher
         self.control: Any = control(self.handle_command) if control is not None else None
         self.recorder = recorder
@@ -435,6 +458,8 @@ class ControlLoop:
         self.rt_policy = rt_policy
         self.freeze_gc = freeze_gc
         self.lockstep = bool(getattr(driver, "lockstep", False))
+        self.switch_interval_s = None if self.lockstep else switch_interval_s
+        self._paced = bool(getattr(self.clock, "paced_by_device", False)) and not self.lockstep
         if flush_every_s is None:
             flush_every_s = LOCKSTEP_FLUSH_S if self.lockstep else FLUSH_S
         self.flush_every = max(1, round(flush_every_s / period_s))
@@ -543,6 +568,7 @@ class ControlLoop:
         """
         if clock is not None:
             self.clock = clock
+            self._paced = bool(getattr(clock, "paced_by_device", False)) and not self.lockstep
         if rt_policy is not None:
             self.rt_policy = self.extra["rt_policy"] = rt_policy
         return self._fly()
@@ -587,6 +613,9 @@ class ControlLoop:
         sup = self.supervisor
         gc_was_enabled = gc.isenabled()
         exc_seen: BaseException | None = None
+        switch_was = sys.getswitchinterval()
+        if self.switch_interval_s is not None:
+            sys.setswitchinterval(self.switch_interval_s)
         with sup.signals():
             try:
                 if self._resume_at is None:
@@ -606,6 +635,7 @@ class ControlLoop:
                 raise
             finally:
                 self.driver.deactivate()  # 0 V, amplifiers off on every path
+                sys.setswitchinterval(switch_was)
                 if gc_was_enabled:
                     gc.enable()
                 if self.freeze_gc:
@@ -641,7 +671,10 @@ class ControlLoop:
             ru = resource.getrusage(_RUSAGE_THREAD)  # type: ignore[arg-type]
             self._ru_prev = (ru.ru_minflt, ru.ru_majflt, ru.ru_nivcsw, ru.ru_nvcsw)
             self._sleeps_prev = getattr(self.clock, "sleep_calls", 0)
-        self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
+        if self._paced:
+            self._t0 = self.clock.start()  # deadline 0: the device's next sample
+        else:
+            self._t0 = self.clock.now_ns() + (0 if self.lockstep else self.period_ns)
 
     def _gc_off(self) -> None:
         if self.freeze_gc:
@@ -721,6 +754,8 @@ class ControlLoop:
         """Wait for deadline ``k`` (skipping whole periods that already passed): ``(k,
         deadline, wake)`` in monotonic ns; lateness and skips go into row ``i``."""
         T, clock, c = self.period_ns, self.clock, self._cols
+        if self._paced:
+            return self._wait_device(i, k)
         if self.lockstep:  # no grid: the device sets the pace, never late (0 in the row)
             wake = clock.now_ns()
             c["tick"][i] = k
@@ -742,7 +777,28 @@ class ControlLoop:
             k += missed
             deadline += missed * T
             late_tick = True
-        wake = now
+        return self._note_wait(i, k, deadline, now, missed, late_tick)
+
+    def _wait_device(self, i: int, k: int) -> tuple[int, int, int]:
+        """:meth:`_wait` on a device-paced clock: wait for the device's sample ``k``; a
+        wake-up a whole period or more behind skips to the newest sample's deadline."""
+        T, clock = self.period_ns, self.clock
+        late_tick = clock.now_ns() > clock.deadline_ns(k)  # the previous tick ran into it
+        wake = clock.wait_sample(k)
+        deadline = clock.deadline_ns(k)
+        missed = 0
+        if wake - deadline >= T:
+            missed = (wake - deadline) // T
+            k += missed
+            wake = clock.wait_sample(k)  # the samples between are in: no wait
+            deadline = clock.deadline_ns(k)
+            late_tick = True
+        return self._note_wait(i, k, deadline, wake, missed, late_tick)
+
+    def _note_wait(self, i: int, k: int, deadline: int, wake: int, missed: int,
+                   late_tick: bool) -> tuple[int, int, int]:
+        """The wait's counts and row ``i``'s timing columns; ``(k, deadline, wake)``."""
+        c = self._cols
         if late_tick:
             self.late_ticks += 1
             self.missed += missed
@@ -776,6 +832,8 @@ class ControlLoop:
             if i == 0:
                 self._t_dev0 = m.t_s
             t_s = m.t_s - self._t_dev0
+        elif self._paced:  # the device's grid
+            t_s = float(c["tick"][i]) * self.period_s
         else:
             t_s = (deadline - self._t0) * 1e-9
         self.t_s = self.operator.t_s = self._t_last = t_s

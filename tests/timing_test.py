@@ -162,7 +162,8 @@ def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
 # ---- the accounting of late wake-ups (aero_rt.loop.late_causes): causes, not timings
 
 
-def _fake_loop(duration_s: float, on_read: Any = None, period_s: float = 0.01) -> ControlLoop:
+def _fake_loop(duration_s: float, on_read: Any = None, period_s: float = 0.01,
+               **kw: Any) -> ControlLoop:
     """The loop on the real clock with a fake device and bank (the subject here is the
     accounting of the loop's own thread, not the device)."""
     from loop_fakes import ConstantProfile, FakeBank, FakeDriver
@@ -170,7 +171,7 @@ def _fake_loop(duration_s: float, on_read: Any = None, period_s: float = 0.01) -
     drv = FakeDriver(on_read=on_read).open()
     sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_miss_s=10.0)
     return ControlLoop(drv, FakeBank(), ConstantProfile(), sup,  # type: ignore[arg-type]
-                       period_s=period_s, duration_s=duration_s, clock=MonotonicClock(0))
+                       period_s=period_s, duration_s=duration_s, clock=MonotonicClock(0), **kw)
 
 
 def test_a_page_fault_storm_in_a_tick_is_counted_and_names_the_late_wake_up() -> None:
@@ -215,7 +216,9 @@ def test_a_page_fault_storm_in_a_tick_is_counted_and_names_the_late_wake_up() ->
 def test_a_competing_python_thread_is_counted_as_the_gil() -> None:
     """A thread spinning pure Python beside the loop: the loop's thread blocks for the GIL
     after its sleeps, and its rows say so (blocks beyond the sleeps, another Python thread
-    alive); a run without the thread has neither."""
+    alive); a run without the thread has neither. The loop runs at CPython's default switch
+    interval (5 ms) here, so that each of those waits is long enough to make the wake-up
+    late."""
     import threading
 
     alone = _fake_loop(0.5).run()
@@ -233,7 +236,7 @@ def test_a_competing_python_thread_is_counted_as_the_gil() -> None:
     th = threading.Thread(target=spinner, daemon=True)
     th.start()
     try:
-        res = _fake_loop(0.5).run()
+        res = _fake_loop(0.5, switch_interval_s=0.005).run()
     finally:
         stop.set()
         th.join()
@@ -245,3 +248,39 @@ def test_a_competing_python_thread_is_counted_as_the_gil() -> None:
     assert gil_rows > 0.5 * len(rec), (gil_rows, len(rec))
     causes = res.late_causes()
     assert causes.late >= 1 and causes.gil > 0.5 * causes.late, causes
+
+
+def test_the_loop_shortens_the_switch_interval_and_so_the_wait_for_the_gil() -> None:
+    """During a real-time loop the switch interval is SWITCH_INTERVAL_S (restored after);
+    beside a thread spinning pure Python, the median wake-up is at least 2x closer to its
+    deadline than at CPython's 5 ms, the two flown in turn beside the same thread."""
+    import sys
+    import threading
+
+    from aero_rt.loop import SWITCH_INTERVAL_S
+
+    seen: list[float] = []
+    before = sys.getswitchinterval()
+    _fake_loop(0.1, lambda n: seen.append(sys.getswitchinterval())).run()
+    assert seen and all(v == pytest.approx(SWITCH_INTERVAL_S, rel=1e-3) for v in seen)
+    assert sys.getswitchinterval() == pytest.approx(before, rel=1e-3)  # restored
+
+    stop = threading.Event()
+
+    def spinner() -> None:
+        while not stop.is_set():
+            pass
+
+    th = threading.Thread(target=spinner, daemon=True)
+    th.start()
+    medians: dict[float, list[float]] = {0.005: [], SWITCH_INTERVAL_S: []}
+    try:
+        for _ in range(2):  # in turn, so that a change of the machine hits both
+            for si, out in medians.items():
+                res = _fake_loop(0.3, switch_interval_s=si).run()
+                out.append(float(np.median(res.records["late_us"])))
+    finally:
+        stop.set()
+        th.join()
+    short, default = min(medians[SWITCH_INTERVAL_S]), min(medians[0.005])
+    assert 2.0 * short < default, medians
