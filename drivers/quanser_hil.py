@@ -31,18 +31,33 @@ each ``write()``       ``write_analog``
 
 Each step of the safe path is attempted even when an earlier one failed; the first error
 is kept in ``last_error``. If the process dies without any of this, the board's watchdog
-expires within ``watchdog_s`` and applies 0 V, amplifiers off, LED blue by itself. I/O is
-immediate (no hardware-clocked reader task: the loop owns the clock), so there is no
-``task_*`` call. Encoder counts are unwrapped across the counter's 24-bit range and yaw is
-multi-turn. The time stamp is the host's monotonic clock at the read (immediate I/O has
-no device clock).
+expires within ``watchdog_s`` and applies 0 V, amplifiers off, LED blue by itself.
+Encoder counts are unwrapped across the counter's 24-bit range and yaw is multi-turn.
+
+Timebase (``clock``): with ``clock=host`` (the default) I/O is immediate, the loop's host
+timer owns the clock and the time stamp is the host's monotonic clock at the read. With
+``clock=hardware`` the board's clock paces the loop, as Quanser's own AERO 2 Python class
+does: ``open()`` also creates a hardware-timed encoder reader
+(``task_create_encoder_reader(ceil(0.1 s / T), [2, 3], 2)``), and the loop's start starts
+it on ``Clock.HARDWARE_CLOCK_0`` at the loop's rate (``task_start(task, clock, 1 / T,
+HIL.INFINITE)``; started then, so that no backlog fills its buffer while the run sets up).
+:meth:`QuanserHILDriver.sample_clock` is the loop's clock (:class:`HILSampleClock`): the
+loop wakes when ``task_read_encoder`` returns the next
+sample (it blocks until the board has taken it), not on the host's timer, and the same
+deadline and miss accounting is applied on the board's grid. Each ``read()`` then reloads
+the watchdog as before, takes the encoders from that sample and the currents and
+tachometers immediately; its time stamp is the board's, samples taken times T (a read that
+returns no new sample leaves it where it was, which the supervisor's stale watchdog
+trips). ``close()`` stops and deletes the task before closing the board. This mode is
+tested against a fake of the documented API with a simulated board clock
+(tests/quanser_hil_test.py), never on a real board.
 
 URL options: ``board`` (``quanser_aero_usb``, the default, or ``quanser_aero2_usb``),
 ``watchdog_s`` (default 0.1), ``pitch_cpr`` / ``yaw_cpr`` (default 2048 / 4096, the AERO
 first generation, 64 to 2^24; check the AERO 2 manual for its encoders), ``pitch_sign`` /
 ``yaw_sign``, ``theta0_deg`` (rest pitch, -90 to 90; default ``[rig] rest_pitch_deg``,
--60). The board identifier is the URL's target: ``0``, or ``0@tcpip://localhost:18950`` for
-Quanser's virtual twin.
+-60), ``clock`` (``host``, the default, or ``hardware``). The board identifier is the
+URL's target: ``0``, or ``0@tcpip://localhost:18950`` for Quanser's virtual twin.
 """
 
 from __future__ import annotations
@@ -60,9 +75,13 @@ from drivers.errors import DeviceMissing, DriverError
 from drivers.registry import DriverURL
 from drivers.url_options import URLOptions
 
-__all__ = ["BOARDS", "BOARD_LOCKED", "QuanserHILDriver"]
+__all__ = ["BOARDS", "BOARD_LOCKED", "CLOCKS", "HILSampleClock", "QuanserHILDriver"]
 
 BOARDS = ("quanser_aero_usb", "quanser_aero2_usb")
+#: The ``clock`` option: the host's timer, or the board's hardware clock 0.
+CLOCKS = ("host", "hardware")
+#: The hardware-timed reader's buffer, s of samples (as Quanser's own Python classes).
+TASK_BUFFER_S = 0.1
 #: HIL error code of "board already open" (left locked by a process that died uncleanly).
 BOARD_LOCKED = 1073
 
@@ -119,6 +138,11 @@ class QuanserHILDriver(AeroDriver):
         Pitch (rad) the rig rests at on open; the pitch encoder is preset to it.
     clock : callable
         Monotonic clock for the time stamps, s.
+    device_clock : bool
+        Pace the loop by the board's hardware clock (``clock=hardware``, see the module
+        docstring) at ``period_s``.
+    period_s : float
+        The loop's period, s (the hardware-timed reader's sample period).
     """
 
     scheme = "quanser-hil"
@@ -137,6 +161,8 @@ class QuanserHILDriver(AeroDriver):
         theta0: float = math.radians(-60.0),
         clock: Callable[[], float] = time.monotonic,
         url: str = "",
+        device_clock: bool = False,
+        period_s: float = 0.02,
     ) -> None:
         super().__init__(voltage_limit)
         self.url = url or f"quanser-hil://{board_id}?board={board_type}"
@@ -161,9 +187,33 @@ class QuanserHILDriver(AeroDriver):
         self._amps = np.zeros(2, dtype=np.int8)
         self._led = np.zeros(3, dtype=np.float64)
         self._t0 = 0.0
+        # -- clock=hardware: the reader task and the samples it has delivered
+        self.device_clock = bool(device_clock)
+        self.period_s = float(period_s)
+        self._task: Any = None
+        self._task_running = False
+        self._sample = np.zeros(2, dtype=np.int32)
+        self.samples = 0  # samples the task has delivered so far
 
     def describe(self) -> str:
-        return f"quanser-hil://{self.board_id}?board={self.board_type}"
+        text = f"quanser-hil://{self.board_id}?board={self.board_type}"
+        return text + ("&clock=hardware" if self.device_clock else "")
+
+    def sample_clock(self) -> HILSampleClock | None:
+        """The loop's clock when the board's clock paces it (``clock=hardware``), else
+        ``None`` (the host's timer)."""
+        return HILSampleClock(self) if self.device_clock else None
+
+    def next_sample(self) -> int:
+        """Block until the reader task delivers its next sample (``task_read_encoder``);
+        returns the samples delivered so far (unchanged when the read brought none)."""
+        if self._task is None:
+            raise DriverError(f"{self.url}: no hardware-timed reader (closed, or clock=host)")
+        n = self._call("task_read_encoder", self._card.task_read_encoder, self._task, 1,
+                       self._sample)
+        if n:
+            self.samples += 1
+        return self.samples
 
     # ------------------------------------------------------------------ SDK access
     def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
@@ -236,6 +286,29 @@ class QuanserHILDriver(AeroDriver):
         self.pitch.reset()
         self.yaw.reset()
         self._t0 = self._clock()
+        if self.device_clock:
+            self._task = self._call("task_create_encoder_reader",
+                                    card.task_create_encoder_reader, self.task_buffer, ENC_PY, 2)
+            self._task_running = False
+
+    @property
+    def task_buffer(self) -> int:
+        """The reader task's buffer, samples (:data:`TASK_BUFFER_S` of them, at least 2)."""
+        return max(2, math.ceil(TASK_BUFFER_S / self.period_s))
+
+    def start_task(self) -> None:
+        """Start the hardware-timed encoder reader at the loop's rate on HARDWARE_CLOCK_0
+        (once; :meth:`HILSampleClock.start` calls it)."""
+        if self._task is None:
+            raise DriverError(f"{self.url}: no hardware-timed reader (closed, or clock=host)")
+        if self._task_running:
+            return
+        from quanser.hardware import HIL, Clock
+
+        self.samples = 0
+        self._call("task_start", self._card.task_start, self._task, Clock.HARDWARE_CLOCK_0,
+                   1.0 / self.period_s, HIL.INFINITE)
+        self._task_running = True
 
     @staticmethod
     def _digital_low() -> int:
@@ -254,6 +327,12 @@ class QuanserHILDriver(AeroDriver):
         if self._watchdog_running:
             self._attempt(errors, card.watchdog_stop)
             self._watchdog_running = False
+        task, self._task = self._task, None
+        if task is not None:
+            if self._task_running:
+                self._attempt(errors, card.task_stop, task)
+            self._task_running = False
+            self._attempt(errors, card.task_delete, task)
         self._attempt(errors, card.close)
         if errors:
             raise DriverError(f"{self.url}: closing the board: {_message(errors[0])}")
@@ -275,10 +354,14 @@ class QuanserHILDriver(AeroDriver):
                     f"{self.watchdog_s:g} s): the board applied 0 V, amplifiers off, LED blue; "
                     "the loop stalled (check the loop's overruns)"
                 )
-        self._call("read_encoder", card.read_encoder, ENC_PY, 2, self._enc)
+        if self._task is not None and self.samples:  # the board's sample, the board's time
+            self._enc[:] = self._sample
+            t = self.samples * self.period_s
+        else:
+            self._call("read_encoder", card.read_encoder, ENC_PY, 2, self._enc)
+            t = self._clock() - self._t0
         self._call("read_analog", card.read_analog, AI_CURRENTS, 2, self._cur)
         self._call("read_other", card.read_other, OTHER_TACH, 2, self._tach)
-        t = self._clock() - self._t0
         theta = self.pitch.update(int(self._enc[0]))
         psi = self.yaw.update(int(self._enc[1]))
         p, y = self.pitch, self.yaw
@@ -326,7 +409,7 @@ class QuanserHILDriver(AeroDriver):
     def from_url(cls, parsed: DriverURL, context: DriverContext) -> QuanserHILDriver:
         """Build from ``quanser-hil://ID?board=...`` (options in the module docstring)."""
         opts = URLOptions(parsed, ("board", "watchdog_s", "pitch_cpr", "yaw_cpr", "pitch_sign",
-                                   "yaw_sign", "theta0_deg"))
+                                   "yaw_sign", "theta0_deg", "clock"))
         vlim, theta0_deg, period_s = context.voltage_limit, context.rest_pitch_deg, context.period_s
         # reloaded once a tick: it must outlast a period, and act within MAX_WATCHDOG_S
         watchdog_s = opts.number("watchdog_s", 0.1, gt=float(period_s), le=MAX_WATCHDOG_S)
@@ -341,4 +424,86 @@ class QuanserHILDriver(AeroDriver):
             yaw_sign=opts.sign("yaw_sign"),
             theta0=math.radians(opts.rest_pitch_deg("theta0_deg", theta0_deg)),
             url=parsed.raw,
+            device_clock=opts.choice("clock", "host", CLOCKS) == "hardware",
+            period_s=float(period_s),
         )
+
+
+class HILSampleClock:
+    """The loop's clock on the board's hardware-timed reader (``clock=hardware``).
+
+    Deadline ``k`` is the arrival of the ``k``-th sample after :meth:`start`. Its host time
+    is estimated as ``floor + k T``, the floor the least of ``arrival_j - j T`` over the
+    last :data:`FLOOR_WINDOW_S` of samples: a sample never arrives before it is taken, so
+    the least delayed arrivals mark the board's grid on the host's clock, and the window
+    follows the two crystals' drift (100 ppm moves the grid 25 us in the window). The
+    lateness of a wake-up is its arrival behind that estimate; a wake-up a whole period
+    or more behind skips the samples between, as the host timer's grid does.
+    """
+
+    #: The window of the floor, s.
+    FLOOR_WINDOW_S = 0.25
+    paced_by_device = True
+
+    def __init__(self, driver: QuanserHILDriver) -> None:
+        self.driver = driver
+        self.period_ns = round(driver.period_s * 1e9)
+        self._window = max(8, round(self.FLOOR_WINDOW_S / driver.period_s))
+        self._k = 0
+        self._base = 0
+        self._floor: list[tuple[int, int]] = []  # (k, arrival - k T), increasing values
+        self.sleep_calls = 0  # reads of a sample: the loop's accounting counts their waits
+
+    @staticmethod
+    def now_ns() -> int:
+        return time.monotonic_ns()
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        """The host's wait (the :class:`aero_rt.loop.Clock` protocol); the loop's ticks
+        wait in :meth:`wait_sample` instead."""
+        now = time.monotonic_ns()
+        if deadline_ns > now:
+            time.sleep((deadline_ns - now) * 1e-9)
+
+    def start(self) -> int:
+        """Drop the samples already waiting and wait for the next: it is deadline 0.
+        Returns its arrival, host monotonic ns."""
+        drv, half = self.driver, self.period_ns // 2
+        drv.start_task()
+        for _ in range(drv.task_buffer + 2):
+            before = time.monotonic_ns()
+            drv.next_sample()
+            if time.monotonic_ns() - before >= half:  # it was waited for: a fresh one
+                break
+        self._base = drv.samples
+        self._k = 0
+        now = time.monotonic_ns()
+        self._floor = [(0, now)]
+        return now
+
+    def wait_sample(self, k: int) -> int:
+        """Take the samples up to deadline ``k`` (the ones already in without a wait);
+        returns the host time the last came in."""
+        drv, T = self.driver, self.period_ns
+        now = time.monotonic_ns()
+        while self._k < k:
+            self.sleep_calls += 1
+            got = drv.next_sample() - self._base
+            now = time.monotonic_ns()
+            if got == self._k:  # a read with no new sample: the stale watchdog's business
+                break
+            self._k = got
+            self._note(got, now - got * T)
+        return now
+
+    def _note(self, k: int, offset: int) -> None:
+        fl = self._floor
+        while fl and fl[-1][1] >= offset:
+            fl.pop()
+        fl.append((k, offset))
+        while fl[0][0] <= k - self._window:
+            fl.pop(0)
+
+    def deadline_ns(self, k: int) -> int:
+        """Deadline ``k`` on the host's clock: the estimated arrival of sample ``k``."""
+        return self._floor[0][1] + k * self.period_ns

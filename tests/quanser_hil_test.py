@@ -8,12 +8,24 @@ call pattern (hardware notes: ``open(board, id)``, ``read_encoder(channels, n, b
 ``close``). It checks each call's shape like the SDK does (channel arrays, counts, buffer
 types and sizes), records every call, and keeps the outputs' state so that the tests can
 assert what the board is left in. It is installed as the module ``quanser.hardware``.
+
+For ``clock=hardware`` it also has the hardware-timed reader of Quanser's Python classes
+(``task_create_encoder_reader(samples_in_buffer, channels, n)``, ``task_start(task,
+Clock.HARDWARE_CLOCK_0, frequency, HIL.INFINITE)``, ``task_read_encoder(task, n, buffer)``,
+which blocks until the board has taken the next sample, ``task_stop``, ``task_delete``) on
+a simulated board clock: sample ``j`` is taken at ``start + (j + 1) / frequency * (1 +
+ppm 1e-6)`` of the host's monotonic clock (``FakeHIL.clock_ppm``, the crystal's error); a
+read more than the buffer behind fails (overflow); test hooks stop the clock for a while
+(``FakeHIL.clock_stall``) or make reads return no sample (``FakeHIL.stale_after``), and
+``FakeHIL.timed_watchdog`` makes the watchdog expire by itself when not reloaded within
+its timeout. The simulated clock and the fake are all that is verified here, not a board.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import time
 import types
 from collections.abc import Iterator
 from typing import Any, ClassVar
@@ -38,12 +50,24 @@ class HILError(Exception):
         return self._message
 
 
+class Clock:
+    """As the SDK's ``quanser.hardware.Clock`` (the one member used)."""
+
+    HARDWARE_CLOCK_0 = 0
+
+
 class FakeHIL:
     """A QFLEX 2 USB board as seen through the HIL API (one instance per ``HIL()``)."""
 
     instances: ClassVar[list[FakeHIL]] = []
     locked = False
     fail: ClassVar[dict[str, HILError]] = {}
+    INFINITE = -1
+    # -- the simulated board clock (clock=hardware)
+    clock_ppm = 0.0
+    clock_stall: ClassVar[tuple[int, float] | None] = None  # (after sample j, for s)
+    stale_after: ClassVar[int | None] = None  # reads after this many samples bring none
+    timed_watchdog = False
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, tuple[Any, ...]]] = []
@@ -56,6 +80,10 @@ class FakeHIL:
         self.tach = (2048.0, -4096.0)
         self.expiry: dict[str, dict[int, float]] = {"analog": {}, "digital": {}, "other": {}}
         self.watchdog = "stopped"  # stopped | running | expired
+        self.watchdog_timeout = 0.0
+        self.last_reload = 0.0
+        self.expiries = 0
+        self.tasks: dict[int, dict[str, Any]] = {}
         FakeHIL.instances.append(self)
 
     # -- helpers
@@ -157,10 +185,73 @@ class FakeHIL:
         self._log("watchdog_start", timeout)
         assert self.watchdog == "stopped", f"watchdog_start while {self.watchdog}"
         self.watchdog = "running"
+        self.watchdog_timeout = float(timeout)
+        self.last_reload = time.monotonic()
 
     def watchdog_reload(self) -> bool:
         self._log("watchdog_reload")
+        now = time.monotonic()
+        if (FakeHIL.timed_watchdog and self.watchdog == "running"
+                and now - self.last_reload > self.watchdog_timeout):
+            self.expire()  # the board's own timer ran out before this reload
+        self.last_reload = now
         return self.watchdog == "running"
+
+    # -- the hardware-timed reader
+    def task_create_encoder_reader(self, samples_in_buffer: int, channels: Any,
+                                   num_channels: int) -> int:
+        self._log("task_create_encoder_reader", samples_in_buffer, channels, num_channels)
+        assert self.is_open, "call on a closed board"
+        assert isinstance(samples_in_buffer, int) and samples_in_buffer >= 1
+        assert isinstance(channels, np.ndarray) and channels.dtype == np.uint32
+        assert num_channels == len(channels)
+        handle = len(self.tasks) + 1
+        self.tasks[handle] = {"buffer": samples_in_buffer, "channels": channels.copy(),
+                              "state": "created", "read": 0}
+        return handle
+
+    def task_start(self, task: int, clock: int, frequency: float, num_samples: int) -> None:
+        self._log("task_start", task, clock, frequency, num_samples)
+        t = self.tasks[task]
+        assert t["state"] == "created", f"task_start while {t['state']}"
+        assert clock == Clock.HARDWARE_CLOCK_0 and num_samples == FakeHIL.INFINITE
+        t.update(state="running", start=time.monotonic(),
+                 period=(1.0 + FakeHIL.clock_ppm * 1e-6) / float(frequency))
+
+    def _sample_time(self, t: dict[str, Any], j: int) -> float:
+        """When the board takes sample ``j`` (0-based), host monotonic s."""
+        at = t["start"] + (j + 1) * t["period"]
+        stall = FakeHIL.clock_stall
+        return at + stall[1] if stall is not None and j > stall[0] else at
+
+    def task_read_encoder(self, task: int, num_samples: int, buffer: Any) -> int:
+        self._log("task_read_encoder", task, num_samples)
+        t = self.tasks[task]
+        assert t["state"] == "running", f"task_read_encoder while {t['state']}"
+        assert num_samples == 1 and isinstance(buffer, np.ndarray) and buffer.dtype == np.int32
+        j = t["read"]
+        if FakeHIL.stale_after is not None and j >= FakeHIL.stale_after:
+            time.sleep(t["period"])
+            return 0  # no new sample
+        due = self._sample_time(t, j)
+        now = time.monotonic()
+        if now < due:
+            time.sleep(due - now)  # blocks until the board takes it
+        elif self._sample_time(t, j + t["buffer"]) <= now:  # the buffer filled up
+            raise HILError(-1, "The task buffer overflowed")
+        for i, c in enumerate(t["channels"]):
+            buffer[i] = self.encoders[int(c)]
+        t["read"] = j + 1
+        return 1
+
+    def task_stop(self, task: int) -> None:
+        self._log("task_stop", task)
+        self.tasks[task]["state"] = "stopped"
+
+    def task_delete(self, task: int) -> None:
+        self._log("task_delete", task)
+        assert self.tasks[task]["state"] != "running", "task_delete of a running task"
+        self.tasks[task]["state"] = "deleted"
 
     def watchdog_is_expired(self) -> bool:
         self._log("watchdog_is_expired")
@@ -177,6 +268,7 @@ class FakeHIL:
 
     # -- test hook: what the board does when the watchdog runs out
     def expire(self) -> None:
+        self.expiries += 1
         self.watchdog = "expired"
         self.analog_out.update(self.expiry["analog"])
         self.digital_out.update({c: int(v) for c, v in self.expiry["digital"].items()})
@@ -189,6 +281,7 @@ def sdk(monkeypatch: pytest.MonkeyPatch) -> Iterator[type[FakeHIL]]:
     hardware = types.ModuleType("quanser.hardware")
     hardware.HIL = FakeHIL  # type: ignore[attr-defined]
     hardware.HILError = HILError  # type: ignore[attr-defined]
+    hardware.Clock = Clock  # type: ignore[attr-defined]
     quanser = types.ModuleType("quanser")
     quanser.hardware = hardware  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, "quanser", quanser)
@@ -196,6 +289,10 @@ def sdk(monkeypatch: pytest.MonkeyPatch) -> Iterator[type[FakeHIL]]:
     FakeHIL.instances = []
     FakeHIL.locked = False
     FakeHIL.fail = {}
+    FakeHIL.clock_ppm = 0.0
+    FakeHIL.clock_stall = None
+    FakeHIL.stale_after = None
+    FakeHIL.timed_watchdog = False
     yield FakeHIL
 
 
@@ -392,3 +489,157 @@ def test_yaw_counter_wrap_is_unwrapped(sdk: type[FakeHIL]) -> None:
         first = drv.read().psi
         card.encoders[3] = -(1 << 23) + 100  # the 24-bit counter rolled over: +200 counts
         assert drv.read().psi - first == pytest.approx(200 * 2 * math.pi / 4096)
+
+
+# --------------------------------------------------------------------------- clock=hardware
+
+
+def _paced_loop(url: str, duration_s: float, period_s: float = 0.002, **safety: Any) -> Any:
+    """The real loop on ``url`` at ``period_s``, on the board's sample clock, with a fake
+    bank (the subject is the timebase and the safety rules, not the controller)."""
+    from loop_fakes import ConstantProfile, FakeBank
+
+    from aero_rt.loop import ControlLoop
+    from aero_rt.model.config import SafetyConfig
+    from aero_rt.safety import Supervisor
+    from drivers.base import DriverContext
+
+    drv = open_driver(url, DriverContext(period_s=period_s, voltage_limit=24.0,
+                                         rest_pitch_deg=0.0))
+    drv.open()
+    clock = drv.sample_clock()
+    assert clock is not None
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0, **safety), max_miss_s=20 * period_s)
+    loop = ControlLoop(drv, FakeBank(volts=(2.0, -1.0)), ConstantProfile(0.0), sup,
+                       period_s=period_s, duration_s=duration_s, clock=clock)
+    return loop, drv
+
+
+def test_hardware_clock_option_creates_the_reader_and_closes_it(sdk: type[FakeHIL]) -> None:
+    drv = open_driver("quanser-hil://0?clock=hardware", _context(0.002))
+    assert drv.describe() == "quanser-hil://0?board=quanser_aero_usb&clock=hardware"
+    drv.open()
+    card = board()
+    assert card.tasks[1]["buffer"] == 50 and list(card.tasks[1]["channels"]) == [2, 3]
+    assert "task_start" not in card.names()  # started by the loop's start, not at open
+    drv.close()
+    names = card.names()
+    assert names[-2:] == ["task_delete", "close"]
+    assert open_driver("quanser-hil://0", _context(0.002)).sample_clock() is None
+
+
+def _context(period_s: float) -> Any:
+    from drivers.base import DriverContext
+
+    return DriverContext(period_s=period_s, voltage_limit=24.0, rest_pitch_deg=0.0)
+
+
+def test_bad_clock_option_one_line() -> None:
+    with pytest.raises(DriverError, match=r"option clock: expected one of host, hardware") as e:
+        open_driver("quanser-hil://0?clock=gps")
+    assert "\n" not in str(e.value)
+
+
+def test_a_500_hz_run_wakes_on_the_boards_samples_with_the_loops_accounting(
+        sdk: type[FakeHIL]) -> None:
+    """1 s at 500 Hz on the board's clock, which runs 2000 ppm slow of the host's: the loop's
+    period is the board's (not the host timer's), its time the board's grid, every tick
+    reloads the watchdog and reads a sample of its own; a 3.5-period host stall at row 200
+    skips the samples of the deadlines it passed, as on the host's timer."""
+    from timing_bounds import assert_grid_exact
+
+    FakeHIL.clock_ppm = 2000.0
+    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 1.0)
+    real_read = drv.read
+    reads = {"n": 0}
+
+    def stalling_read() -> Any:
+        reads["n"] += 1
+        if reads["n"] == 202:  # read 1 is the start-up read: read 202 is row 200
+            time.sleep(3.5 * 0.002)
+        return real_read()
+
+    drv.read = stalling_read
+    with drv:
+        res = loop.run()
+        card = board()
+    assert res.clean, res.reason
+    rec = res.records
+    n_grid = assert_grid_exact(rec, deadlines=500)  # every sample ran or is counted skipped
+    assert n_grid == 500
+    names = card.names()
+    start = card.calls[names.index("task_start")][1]
+    assert start[1:] == (Clock.HARDWARE_CLOCK_0, 500.0, FakeHIL.INFINITE)
+    # the loop's time is the board's grid, and its period the board's: 2000 ppm above 2 ms
+    assert np.allclose(rec["t_s"], rec["tick"] * 0.002)
+    mean = float(np.sum(rec["period_us"][1:]) / (rec["tick"][-1] - rec["tick"][0]))
+    assert abs(mean - 2004.0) < abs(mean - 2000.0), mean
+    # each tick: a watchdog reload and a sample of its own (the skipped ones were read too)
+    ticks = names[names.index("task_start"):]
+    assert ticks.count("watchdog_reload") == len(rec)
+    # one sample per deadline, the skipped ones included: deadline 0 is the start's sample
+    assert ticks.count("task_read_encoder") == card.tasks[1]["read"] == rec["tick"][-1] + 1
+    j = 200  # the stalled row (unless the machine skipped a deadline before it)
+    # 3.5 periods from deadline 200: deadlines 201 and 202 passed, 203 is half a period late
+    assert rec["missed"][j + 1] >= 2 and rec["tick"][j + 1] == rec["tick"][j] + 1 + \
+        rec["missed"][j + 1]
+    assert res.missed == int(rec["missed"].sum()) >= 2
+    assert res.late_ticks >= 1
+    assert_safe(card)
+
+
+def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
+        sdk: type[FakeHIL]) -> None:
+    """After 100 samples the reads return none: the time stamp stops, the stale watchdog
+    trips, and the board is left at 0 V, amplifiers off."""
+    from aero_rt.safety import FAULT_STALE
+
+    FakeHIL.stale_after = 100
+    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 2.0,
+                            stale_s=0.02)
+    with drv:
+        res = loop.run()
+        card = board()
+    assert not res.clean and res.fault & FAULT_STALE, res.reason
+    assert "stale measurement" in res.reason
+    # tripped about stale_s (10 periods) after the last sample
+    last = res.records["tick"][-1]
+    assert 100 <= last < 100 + 30, last
+    assert_safe(card)
+
+
+def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]) -> None:
+    """The board's clock stops for 0.3 s after sample 100: nothing reloads the 0.1 s
+    watchdog meanwhile, so the board applies its expiry state (0 V, amplifiers off, blue)
+    by itself and the next read trips the run."""
+    from aero_rt.safety import FAULT_DRIVER
+
+    FakeHIL.clock_stall = (100, 0.3)
+    FakeHIL.timed_watchdog = True
+    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0&watchdog_s=0.1", 2.0)
+    with drv:
+        res = loop.run()
+        card = board()
+    assert not res.clean and res.fault & FAULT_DRIVER, res.reason
+    assert "hardware watchdog expired" in res.reason
+    assert card.expiries == 1  # the board's own timer put it in its expiry state
+    # flown to the stall; the first read after it tripped (its row, the deadline skipped to)
+    assert np.count_nonzero(res.records["tick"] > 100) == 1
+    assert_safe(card)
+
+
+def test_aero_rt_run_flies_on_the_boards_clock(sdk: type[FakeHIL],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """``aero-rt run --driver quanser-hil://0?clock=hardware`` flies the loop on the board's
+    sample clock (the run's hook: the driver's sample_clock)."""
+    from aero_rt.cli import main
+
+    rc = main(["run", "--driver", "quanser-hil://0?clock=hardware", "--duration", "0.5",
+               "--disturb", "none", "--quiet", "--no-telemetry", "--rt", "none"])
+    out = capsys.readouterr().out
+    card = board()
+    assert "task_start" in card.names(), out
+    # 25 deadlines of 20 ms and the ramp-down's on the board's clock, a sample each
+    assert card.tasks[1]["read"] >= 25 + 25, out
+    assert rc == 0 and "ended cleanly" in out, out
+    assert_safe(card)

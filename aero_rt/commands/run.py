@@ -461,7 +461,9 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"run: telemetry {publisher.last_endpoint}, control {control.last_endpoint}",
                       file=out)
             out.flush()
-            result = loop.run(clock=MonotonicClock(spin), rt_policy=policy)
+            # -- the device's clock where it paces the loop (quanser-hil://...?clock=hardware)
+            device_clock = getattr(driver, "sample_clock", lambda: None)()
+            result = loop.run(clock=device_clock or MonotonicClock(spin), rt_policy=policy)
     finally:
         if rt_restore:
             restore()
