@@ -386,3 +386,46 @@ def test_a_record_of_the_previous_schema_is_read_with_its_new_columns_not_measur
     from aero_rt.loop import late_causes
 
     assert not late_causes(rec, 0.02).measured
+
+
+def test_no_garbage_collection_runs_during_the_loop_whatever_a_tick_allocates() -> None:
+    """The collector is off for the whole loop (frozen after start-up, disabled): a tick that
+    allocates enough container objects to cross generation 0's threshold many times over
+    starts no collection, nothing in the tick re-enables it, and the run restores it."""
+    import gc
+
+    collections: list[tuple[int, bool, int]] = []  # (reads so far, amplifiers on, gen)
+    enabled: list[bool] = []
+
+    def note(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            collections.append((len(enabled), bool(drv.amps and drv.amps[-1]),
+                                info["generation"]))
+
+    def allocate(n: int) -> None:
+        enabled.append(gc.isenabled())
+        junk = [[i] for i in range(5 * gc.get_threshold()[0])]  # containers: counted by gc
+        junk.append(junk)  # a cycle, collectable only by the collector
+        return None
+
+    clock = FakeClock()
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0), max_miss_s=0.1)
+    drv = FakeDriver(on_read=allocate)
+    loop = ControlLoop(drv.open(), FakeBank(),  # type: ignore[arg-type]
+                       ConstantProfile(), sup, period_s=0.02, duration_s=0.5, clock=clock)
+    was = gc.isenabled()
+    gc.enable()
+    gc.callbacks.append(note)
+    try:
+        res = loop.run()
+    finally:
+        gc.callbacks.remove(note)
+        if not was:
+            gc.disable()
+    assert res.clean, res.reason
+    assert len(enabled) == 26 and not any(enabled[1:])  # read 0: start-up, before the loop
+    # the start-up's own full collection (before freezing), none from the first tick to the
+    # end of the flight (the amplifiers off)
+    assert [c for c in collections if c[0] >= 2 and c[1]] == [], collections
+    assert (1, True, 2) in collections
+    assert gc.isenabled()  # restored
