@@ -577,6 +577,13 @@ def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[Plant
     return plant, float(np.max(np.abs(fit.values / truth - 1.0)))
 
 
+def _designed_at(rec: Mapping[str, Any]) -> str | None:
+    """The setting a bank's controllers were designed with: the candidate ``select`` chose
+    (:mod:`controllers.selection`), else the setting itself."""
+    sel = rec.get("selection")
+    return str(sel["chosen"]) if sel else rec.get("setting")
+
+
 def identified_run(ctx: CampaignContext, task: Task,
                    plant: PlantParams | None = None) -> dict[str, Any]:
     """``--identify``: the kind designed at the task's identified plant
@@ -584,8 +591,9 @@ def identified_run(ctx: CampaignContext, task: Task,
     ``[design]`` as configured, ``controller_plant`` included) and flown like the nominal
     bank (:func:`fly_scenario`: the same plant, seed, scenario and twin). Returns the
     identified run's figures, the fitted plant, the largest relative error of the fitted
-    combinations (``nan`` with a given ``plant``), the plant the controllers were designed
-    at (``controller_plant``) and the bank's hash."""
+    combinations (``nan`` with a given ``plant``), the setting the controllers were designed
+    with (``controller_plant``: ``select``'s choice, or the configured setting) and the
+    bank's hash."""
     from aero_rt.model.config import config_to_dict
     from controllers.bankfile import check_bank_data
 
@@ -598,7 +606,7 @@ def identified_run(ctx: CampaignContext, task: Task,
     res, out = fly_scenario(ctx, data, task)
     out.update({"bank_hash": data.get("content_hash"), "reason": res.reason,
                 "plant": config_to_dict(plant),
-                "controller_plant": (data.get("controller_plant") or {}).get("used"),
+                "controller_plant": _designed_at(data.get("controller_plant") or {}),
                 "fit_error": fit_error})
     return out
 
@@ -1105,6 +1113,8 @@ def summarize_identified(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         else math.nan
     errs = [float(r["identified"]["fit_error"]) for r in rows]
     out["fit_error_max"] = max(errs) if errs else math.nan
+    settings = [str(r["identified"].get("controller_plant")) for r in rows]
+    out["designed_with"] = {k: settings.count(k) for k in sorted(set(settings))}
     return out
 
 
@@ -1204,6 +1214,11 @@ def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> st
                 f"{100 * y['median_gain']:+.1f} | {100 * p['worst_gain']:+.1f} / "
                 f"{100 * y['worst_gain']:+.1f} | {_three(p['iae_rad_s'], _deg)} | "
                 f"{_three(y['iae_rad_s'], _deg)} | {100 * d['fit_error_max']:.2f} |")
+        if "dnrc" in ident:
+            counts = ident["dnrc"]["designed_with"].items()
+            lines.append("the identified DNRC's controllers designed with ([design] "
+                         "controller_plant, or select's choice), plants: "
+                         + ", ".join(f"{k} {n}" for k, n in counts))
         lines.append(IDENTIFY_TEXT)
     lines += ["", BOUNDED_TEXT,
               CONTACT_TEXT.format(stop=cfg.sim.pitch_limit_deg,

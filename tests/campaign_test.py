@@ -516,7 +516,7 @@ def test_identified_summary_counts_wins_on_both_axes() -> None:
     1 - identified / nominal, its median over the plants with two clean runs."""
     def row(p: float, y: float, ip: float, iy: float, clean: bool = True) -> dict[str, Any]:
         ident = {**ROW, "pitch_iae_rad_s": ip, "yaw_iae_rad_s": iy, "clean": clean,
-                 "fit_error": 0.01}
+                 "fit_error": 0.01, "controller_plant": "plant" if ip < p else "table1"}
         return {**ROW, "pitch_iae_rad_s": p, "yaw_iae_rad_s": y, "identified": ident}
 
     rows = [row(1.0, 2.0, 0.9, 1.8),  # wins: 10 % on both
@@ -530,6 +530,7 @@ def test_identified_summary_counts_wins_on_both_axes() -> None:
     assert s["yaw"]["median_gain"] == pytest.approx(0.0)  # of 0.1, 0.0, -0.1
     assert s["yaw"]["worst_gain"] == pytest.approx(-0.1)
     assert s["clean_pct"] == 75.0
+    assert s["designed_with"] == {"plant": 3, "table1": 1}
 
 
 def test_identify_campaign_writes_both_designs(tmp_path: Path,
