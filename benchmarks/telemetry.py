@@ -8,8 +8,9 @@ requests. Each call is timed singly in a tight loop, and once more after a 20 ms
 loop's real situation: the virtual CPU has gone idle between ticks).
 
 ``--flood S``: ``aero-rt run --rate-hz 1000 --duration S`` three times: quiet; beside a
-flood process (150 TCP connections a second to the stream, each sending a garbage or
-half-valid greeting and closing: 3000 in 20 s; plus a SUB socket holding 64
+flood process (150 TCP connections a second to the stream, each sending in turn random
+bytes, a greeting of a mechanism not offered, a NULL greeting and garbage, or a SUB's
+handshake and a 1 MiB frame, then closing: 3000 in 20 s; plus a SUB socket holding 64
 subscriptions); then both again with the run pinned to the last CPU (``taskset``), so
 that libzmq's I/O thread goes to the others. Printed per run: missed periods, late ticks
 (later than half a period), lateness p99 and max, and the connections the publisher's
@@ -115,8 +116,12 @@ subs = zmq.Context.instance().socket(zmq.SUB)
 for i in range(64):
     subs.setsockopt(zmq.SUBSCRIBE, b"aero.tick" + bytes([i]))
 subs.connect(f"tcp://{host}:{port}")
-greetings = [os.urandom(64), b"\\xff" + bytes(8) + b"\\x7f\\x03\\x00PLAIN" + bytes(47),
-             b"\\xff" + bytes(8) + b"\\x7f\\x03\\x00NULL" + bytes(48) + os.urandom(200)]
+null = b"\\xff" + bytes(8) + b"\\x7f\\x03\\x00" + b"NULL".ljust(20, b"\\0") + bytes(32)
+body = b"\\x05READY\\x0bSocket-Type" + (3).to_bytes(4, "big") + b"SUB"
+ready = bytes((4, len(body))) + body
+big = b"\\x02" + (1 << 20).to_bytes(8, "big") + bytes(1 << 20)  # over the 4 KiB limit
+greetings = [os.urandom(64), null.replace(b"NULL", b"PLAIN"), null + os.urandom(200),
+             null + ready + big]
 t0, n = time.monotonic(), 0
 while time.monotonic() - t0 < seconds:
     due = t0 + n / 150.0
@@ -124,7 +129,7 @@ while time.monotonic() - t0 < seconds:
         time.sleep(due - time.monotonic())
     try:
         with socket.create_connection((host, port), timeout=1.0) as c:
-            c.sendall(greetings[n % 3])
+            c.sendall(greetings[n % 4])
     except OSError:
         pass
     n += 1
@@ -142,8 +147,10 @@ def _record_timing(csv: Path, period_s: float) -> dict[str, float]:
             "p99_us": float(np.percentile(late, 99)), "max_us": float(late.max())}
 
 
-def flood(seconds: float = 20.0) -> list[tuple[str, dict[str, float], str]]:
-    """The three 1 kHz runs of the module docstring: (name, timing, telemetry line)."""
+def flood(seconds: float = 20.0, repeat: int = 1,
+          pinned: bool = True) -> list[tuple[str, dict[str, float], str]]:
+    """The 1 kHz runs of the module docstring, ``repeat`` rounds alternating quiet and
+    flooded: (name, timing, the monitor's connections)."""
     import re
     import socket
     import subprocess
@@ -153,12 +160,12 @@ def flood(seconds: float = 20.0) -> list[tuple[str, dict[str, float], str]]:
     out = []
     cpus = sorted(os.sched_getaffinity(0))
     variants: list[tuple[str, bool, list[str]]] = [("quiet", False, []), ("flood", True, [])]
-    if len(cpus) > 1:
+    if pinned and len(cpus) > 1:
         pin = ["taskset", "-c", str(cpus[-1])]
         variants += [(f"quiet, run pinned to CPU {cpus[-1]}", False, pin),
                      (f"flood, run pinned to CPU {cpus[-1]}", True, pin)]
     with tempfile.TemporaryDirectory() as tmp:
-        for name, flooded, prefix in variants:
+        for name, flooded, prefix in variants * repeat:
             with socket.socket() as probe:
                 probe.bind(("127.0.0.1", 0))
                 port = probe.getsockname()[1]
@@ -229,6 +236,9 @@ def main() -> None:
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.telemetry")
     p.add_argument("--flood", type=float, metavar="S", help="the flood comparison, S s runs")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="--flood: N rounds, quiet and flooded alternately")
+    p.add_argument("--no-pin", action="store_true", help="--flood: no pinned runs")
     p.add_argument("--rrd", type=float, metavar="S", help="a 1 kHz S s run into an .rrd")
     p.add_argument("--no-calls", action="store_true", help="skip the per-call timings")
     args = p.parse_args()
@@ -236,7 +246,7 @@ def main() -> None:
         for name, (median, p99) in measure().items():
             print(f"{name:45s} median {median:8.2f} us   p99 {p99:8.2f} us")
     if args.flood:
-        for name, t, conns in flood(args.flood):
+        for name, t, conns in flood(args.flood, args.repeat, not args.no_pin):
             print(f"1 kHz {args.flood:g} s, {name}: {t['ticks']} ticks, missed periods "
                   f"{t['missed']}, late ticks {t['late']}, lateness p99 {t['p99_us']:.0f} us, "
                   f"max {t['max_us']:.0f} us; monitor: {conns}")

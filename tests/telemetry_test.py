@@ -527,3 +527,26 @@ def test_curve_off_loopback_serves_the_allowed_key_and_nobody_else(tmp_path: Pat
     assert good.gaps.ended
     assert others == [[], []] and not plain.gaps.ended and not wrong.gaps.ended
     assert pub.handshake_failures >= 1  # the unlisted key, refused by the authenticator
+
+
+def test_a_subscriber_joins_while_40_half_open_handshakes_are_held() -> None:
+    """40 TCP connections that never finish the ZeroMQ handshake (libzmq closes each after
+    its 2 s handshake interval, and they may reconnect): a new subscriber joins meanwhile
+    and gets the ticks."""
+    with Publisher("tcp://127.0.0.1:0") as pub:
+        port = int(pub.last_endpoint.rsplit(":", 1)[1])
+        held = [socket.create_connection(("127.0.0.1", port)) for _ in range(40)]
+        for c in held:
+            c.sendall(b"\xff" + bytes(8))  # the first bytes of a greeting, then silence
+        try:
+            with Subscriber(pub.last_endpoint) as sub:
+                got: list[dict] = []
+                deadline = time.monotonic() + 1.5  # within the held connections' interval
+                while not got and time.monotonic() < deadline:
+                    pub.publish(_row(1))
+                    got = sub.recv_batch(timeout_s=0.01)
+                assert got and got[0]["tick"] == 1
+            assert pub.counts()["connects"] >= 41
+        finally:
+            for c in held:
+                c.close()
