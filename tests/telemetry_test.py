@@ -10,6 +10,7 @@ import re
 import socket
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -550,3 +551,95 @@ def test_a_subscriber_joins_while_40_half_open_handshakes_are_held() -> None:
         finally:
             for c in held:
                 c.close()
+
+
+_NS_READER = """
+import json, sys, time
+from aero_rt.telemetry import Subscriber
+endpoint, keys, wait_s = sys.argv[1], sys.argv[2] or None, float(sys.argv[3])
+sub = Subscriber(endpoint, curve_dir=keys)
+print("ready", flush=True)
+seqs = []
+deadline = time.monotonic() + wait_s
+while not sub.gaps.ended and time.monotonic() < deadline:
+    seqs += [m["seq"] for m in sub.recv_batch(timeout_s=0.05)]
+print(json.dumps({"seqs": seqs, "lost": sub.gaps.lost, "ended": sub.gaps.ended}), flush=True)
+"""
+
+
+def _netns_possible() -> bool:
+    import shutil
+
+    return os.geteuid() == 0 and shutil.which("ip") is not None
+
+
+@pytest.fixture
+def netns() -> Any:
+    """A network namespace joined to this one by a veth pair: 10.211.0.1 here, 10.211.0.2
+    there (root only)."""
+    import subprocess
+
+    name, here, there = f"aero-rt-{os.getpid()}", f"art{os.getpid() % 100000}a", \
+        f"art{os.getpid() % 100000}b"
+    cmds = [["ip", "netns", "add", name],
+            ["ip", "link", "add", here, "type", "veth", "peer", "name", there],
+            ["ip", "link", "set", there, "netns", name],
+            ["ip", "addr", "add", "10.211.0.1/30", "dev", here], ["ip", "link", "set", here, "up"],
+            ["ip", "netns", "exec", name, "ip", "addr", "add", "10.211.0.2/30", "dev", there],
+            ["ip", "netns", "exec", name, "ip", "link", "set", there, "up"],
+            ["ip", "netns", "exec", name, "ip", "link", "set", "lo", "up"]]
+    try:
+        for cmd in cmds:
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                pytest.skip(f"cannot set up a network namespace: {' '.join(cmd)}: "
+                            f"{done.stderr.strip()}")
+        yield name
+    finally:
+        subprocess.run(["ip", "link", "del", here], capture_output=True)
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
+@pytest.mark.skipif(not _netns_possible(), reason="a network namespace needs root and `ip`")
+def test_curve_across_a_network_namespace_allowed_key_only(tmp_path: Path, netns: str) -> None:
+    """Subscribers in another network namespace, over a veth pair (packets on a network
+    device, not the host's own addresses): the allowed key gets every tick; no key and an
+    unlisted key (with the right server key) get nothing."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    from aero_rt.control import generate_keys
+
+    allowed, other = tmp_path / "lab", tmp_path / "stranger"
+    generate_keys(allowed)
+    generate_keys(other)
+    shutil.copy(allowed / "server.key", other / "server.key")
+    with Publisher("tcp://10.211.0.1:0", curve_dir=allowed) as pub:
+        readers = []
+        for keys, wait in ((allowed, 10.0), ("", 2.0), (other, 2.0)):
+            proc = subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-c",
+                                     _NS_READER, pub.last_endpoint, str(keys), str(wait)],
+                                    stdout=subprocess.PIPE, text=True)
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+            readers.append(proc)
+        try:
+            deadline = time.monotonic() + 10.0
+            while pub.counts()["handshakes"] < 1 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.2)  # its subscription follows the handshake
+            for k in range(200):
+                pub.publish(_row(k))
+                time.sleep(0.001)
+            pub.close()
+            got = [json.loads(p.communicate(timeout=30)[0]) for p in readers]
+        finally:
+            for p in readers:
+                if p.poll() is None:
+                    p.kill()
+    good, plain, wrong = got
+    assert good["ended"] and good["seqs"] == list(range(200)) and good["lost"] == 0
+    assert plain["seqs"] == [] and wrong["seqs"] == []
+    assert not plain["ended"] and not wrong["ended"]
+    assert pub.handshakes == 1 and pub.handshake_failures >= 1
