@@ -1,4 +1,4 @@
-"""Where the loop's missed periods come from: three loops of growing weight, each beside
+"""Where the loop's missed periods come from: four loops of growing weight, each beside
 cyclictest at the same interval and at the same time.
 
 Issue 12 asks that the loop, under SCHED_FIFO at 500 Hz and 1 kHz, miss no more periods
@@ -12,14 +12,18 @@ flying, beside cyclictest:
 2. ``nosockets``: the real loop (the simulated AERO in real time, the paper's bank, the
    supervisor) without the telemetry publisher and the control server;
 3. ``loop``: the real loop as ``aero-rt bench`` flies it (both sockets bound, nobody
-   connected).
+   connected);
+4. ``record``: the same writing the CSV record as ``aero-rt run --record`` does (its fsync
+   every 5 s from a child process).
 
 Each variant runs as ``aero-rt bench --together`` runs a configuration: two halves, the
 loop pinned to one CPU and cyclictest to the other, then swapped, the same rule for a miss
 (a wake-up at least one period behind its deadline). Printed per variant: the misses of
-both and the ratio with its exact 95 % interval (``aero_rt.commands.bench.miss_ratio``);
-``--repeats`` runs the three in turn again, so that a change in the machine hits all of
-them. The figures are reported, never asserted. Needs root (SCHED_FIFO) and cyclictest.
+both and the ratio with its exact 95 % interval (``aero_rt.commands.bench.miss_ratio``),
+and what the loop's late wake-ups met (``aero_rt.loop.late_causes``: page faults,
+preemptions, the GIL, other blocks, the host); ``--repeats`` runs the four in turn again,
+so that a change in the machine hits all of them. The figures are reported, never
+asserted. Needs root (SCHED_FIFO) and cyclictest.
 
 Run: ``python -m benchmarks.miss_sources [--rate-hz 1000] [--duration 60] [--load hog]
 [--repeats 1]``.
@@ -96,9 +100,13 @@ def main(argv: list[str] | None = None) -> int:
             totals[v][0] += mine
             totals[v][1] += ref
             p99 = max(r["late_p99_us"] for r in rows[0::2])
+            causes = ", ".join(f"{k} {sum(r.get(f'slow_{k}') or 0 for r in rows[0::2])}"
+                               for k in ("late", "faults", "preempted", "gil", "blocked",
+                                         "unexplained"))
             print(f"  [{rep + 1}/{args.repeats}] {v:9s}: misses {mine:4d} against cyclictest's "
                   f"{ref:4d}; {bench.describe_misses(mine, ref)} (the larger half's loop p99 "
-                  f"{p99:.0f} us; {time.monotonic() - t0:.0f} s elapsed)", flush=True)
+                  f"{p99:.0f} us; late wake-ups: {causes}; "
+                  f"{time.monotonic() - t0:.0f} s elapsed)", flush=True)
     print("all repeats:")
     for v, (mine, ref) in totals.items():
         print(f"  {v:9s}: misses {mine:4d} against cyclictest's {ref:4d}; "
