@@ -429,3 +429,24 @@ def test_no_garbage_collection_runs_during_the_loop_whatever_a_tick_allocates() 
     assert [c for c in collections if c[0] >= 2 and c[1]] == [], collections
     assert (1, True, 2) in collections
     assert gc.isenabled()  # restored
+
+
+def test_late_causes_reads_each_late_wake_ups_row_and_the_one_before() -> None:
+    """A constructed record at 50 Hz (the late threshold 2000 us): each late wake-up's
+    causes come from its row and the previous one; a slow row with none is the host's."""
+    from aero_rt.loop import late_causes
+    from aero_rt.record import RECORD_DTYPE
+
+    rec = np.zeros(8, dtype=RECORD_DTYPE)
+    rec["late_us"] = [0, 5000, 0, 2500, 0, 3000, 10, 1999]
+    rec["missed"][6] = 2  # a skip is late whatever its remainder
+    rec["minflt"][0] = 900  # before row 1: row 1 met page faults
+    rec["preempts"][3] = 1  # row 3 preempted
+    rec["blocks"][4], rec["py_threads"][4] = 2, 1  # before row 5: the GIL
+    rec["blocks"][6] = 1  # row 6 blocked, no other thread
+    c = late_causes(rec, 0.02)
+    assert (c.late, c.threshold_us) == (4, 2000.0)  # rows 1, 3, 5, 6 (row 7: under)
+    assert (c.faults, c.preempted, c.gil, c.blocked, c.unexplained) == (1, 1, 1, 1, 0)
+    rec["blocks"][6] = 0
+    assert late_causes(rec, 0.02).unexplained == 1
+    assert "1 with page faults, 1 preempted" in c.describe()
