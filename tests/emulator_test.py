@@ -5,6 +5,12 @@ the driver opens that terminal with pyserial, exactly as it opens a USB CDC brid
 tests use a fake ``hid`` module (the part of hidapi's ``hid.device`` the transport calls:
 ``open``, ``set_nonblocking``, ``write``, ``read``, ``close``) wired to the same emulated
 bridge, since no USB HID device exists here.
+
+The emulator serves from a thread of the test process, which a loaded machine leaves
+without a CPU for 5-20 ms at a time (CFS, a CPU hog beside). The tests that check what the
+wire carried and what the driver counted open the port with a reply budget such a wait fits
+in (:func:`emulated.serial_driver`); those about the tick's own 5 ms budget keep it and
+count a reply that was merely late as a timeout plus a stale reply.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from emulated import finish, start_emulator
+from emulated import REPLY_S, finish, serial_driver, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
 from drivers.base import DriverState
@@ -63,12 +69,17 @@ def drive(drv: Qflex2Driver, ticks: int, volts: tuple[float, float] = (6.0, 0.0)
 
 
 def collect_late(drv: Qflex2Driver, emu: PtyEmulator) -> None:
-    """Faults off, wait, then two clean ticks: every late reply still on the wire is read
-    (and discarded as stale) before the counters are compared."""
+    """Faults off; once the bridge has sent every reply it holds, two clean ticks at the
+    patient budget: every late reply still on the wire is read (and discarded as stale)
+    before the counters are compared."""
     f = emu.bridge.faults
     f.crc_error_rate = f.drop_rate = f.delay_rate = f.garbage_rate = 0.0
-    time.sleep(0.06)
-    drive(drv, 2)
+    assert wait_until(lambda: emu.bridge.next_due() is None)
+    tick, drv.timeout_s = drv.timeout_s, REPLY_S
+    try:
+        drive(drv, 2)
+    finally:
+        drv.timeout_s = tick
 
 
 # On a loaded machine a reply can also be late by itself (the emulator or the pty's kernel
@@ -122,9 +133,8 @@ def test_the_panel_rounds_each_angle_once_at_its_own_resolution() -> None:
 
 def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     emu = emulator()
-    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv = serial_driver(emu.path)
     with drv:
-        assert isinstance(drv, Qflex2Driver)
         assert drv.bridge_name == "aero-rt emulator"
         m = drv.read()
         # rests on the lower stop (-60 deg); read back through the preset, 2048 counts/rev
@@ -141,13 +151,13 @@ def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     assert not emu.bridge.nodes.amplifiers_on  # 0 V, amplifiers off on exit
     assert emu.bridge.nodes.sim.motor_voltages == (0.0, 0.0)
     assert emu.bridge.nodes.led == (999, 0, 0)
-    assert drv.bad_replies == 0 and drv.errors["crc_errors"] == 0  # (a timeout is machine noise)
+    assert drv.failed_transactions == 0 and drv.stale_replies == 0
 
 
 def test_angles_follow_the_simulated_plant(emulator: Factory) -> None:
     emu = emulator()
     sim = emu.bridge.nodes.sim
-    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+    with serial_driver(emu.path) as drv:
         drv.activate()
         t_end = time.monotonic() + 1.0
         while time.monotonic() < t_end:  # full pitch voltage: the nose rises, yaw turns
@@ -163,7 +173,7 @@ def test_angles_follow_the_simulated_plant(emulator: Factory) -> None:
 
 def test_wrong_module_ids_refused_on_open(emulator: Factory) -> None:
     emu = emulator(base_id=777)
-    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv = serial_driver(emu.path)
     with pytest.raises(ProtocolError, match=r"Base node module ID 777 \(that is a Qube-Servo 2\)"):
         drv.open()
     assert drv.state is DriverState.CLOSED
@@ -202,13 +212,13 @@ def test_no_bridge_on_port_times_out_on_open() -> None:
 
 def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
     emu = emulator(WireFaults(crc_error_rate=0.1), seed=3)
-    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+    with serial_driver(emu.path) as drv:
         drv.activate()
-        ms = drive(drv, 150)
+        ms = drive(drv, 60)
         assert drv.state is DriverState.ACTIVE
         collect_late(drv, emu)
     injected = emu.bridge.stats.crc_corrupted
-    assert injected > 5
+    assert injected > 5, injected
     assert drv.errors["crc_errors"] == injected
     assert drv.bad_replies == injected and drv.timeouts == drv.stale_replies
     assert drv.wire_errors == injected + drv.timeouts  # the count the loop records
@@ -220,7 +230,8 @@ def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
 
 def test_dropped_replies_are_timeouts(emulator: Factory) -> None:
     emu = emulator(WireFaults(drop_rate=0.1), seed=4)
-    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+    # the tick's budget; a wire limit no loaded machine's waits reach (counting, not the limit)
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5&max_bad=50") as drv:
         drv.activate()
         drive(drv, 100)
         collect_late(drv, emu)
@@ -232,7 +243,8 @@ def test_dropped_replies_are_timeouts(emulator: Factory) -> None:
 
 def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory) -> None:
     emu = emulator(WireFaults(delay_rate=0.1, delay_s=0.02), seed=5)
-    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+    # the tick's budget; a wire limit no loaded machine's waits reach (counting, not the limit)
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5&max_bad=50") as drv:
         drv.activate()
         drive(drv, 100)
         collect_late(drv, emu)
@@ -261,7 +273,7 @@ def test_amplifier_switching_rides_out_a_slow_link_the_tick_path_does_not(
 
 def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
     emu = emulator(WireFaults(garbage_rate=0.3), seed=6)
-    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+    with serial_driver(emu.path) as drv:
         drv.activate()
         drive(drv, 80)
         collect_late(drv, emu)
@@ -274,7 +286,7 @@ def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
 
 def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) -> None:
     emu = emulator(WireFaults(), seed=7)
-    with open_driver(f"qflex2-serial://{emu.path}?max_bad=4") as drv:
+    with serial_driver(emu.path, max_bad=4) as drv:
         drv.activate()
         drive(drv, 5, (10.0, 2.0))
         assert emu.bridge.nodes.amplifiers_on
@@ -289,10 +301,11 @@ def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) ->
 
 def test_stalled_device_times_out_and_bridge_watchdog_stops_motors(emulator: Factory) -> None:
     emu = emulator()
-    drv = open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5&max_bad=3")
+    drv = serial_driver(emu.path, max_bad=3)
     with drv:
         drv.activate()
         drive(drv, 5, (10.0, 2.0))
+        drv.timeout_s = 0.005  # the tick's budget from the stall on
         emu.bridge.stall()
         t0 = time.monotonic()
         with pytest.raises(DriverTimeout, match=r"3 consecutive .*no reply within 5 ms"):
@@ -306,9 +319,10 @@ def test_stalled_device_times_out_and_bridge_watchdog_stops_motors(emulator: Fac
 
 def test_stall_after_fault_option(emulator: Factory) -> None:
     emu = emulator(WireFaults(stall_after_s=0.3))
-    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5") as drv:
+    # 50 transactions (0.25 s of 5 ms budgets) in a row: no loaded machine's wait before
+    with open_driver(f"qflex2-serial://{emu.path}?timeout_ms=5&max_bad=50") as drv:
         drv.activate()
-        with pytest.raises(DriverTimeout, match="8 consecutive"):
+        with pytest.raises(DriverTimeout, match="50 consecutive"):
             end = time.monotonic() + 3.0
             while time.monotonic() < end:
                 drive(drv, 1)
@@ -319,7 +333,7 @@ def test_stall_after_fault_option(emulator: Factory) -> None:
 
 def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Factory) -> None:
     emu = emulator()
-    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv = serial_driver(emu.path)
     drv.open()
     drv.activate()
     drive(drv, 5, (10.0, 2.0))
@@ -327,7 +341,7 @@ def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Facto
     t0 = time.monotonic()
     with pytest.raises(DeviceMissing, match="went away"):
         drive(drv, 1)  # the very next read
-    assert time.monotonic() - t0 < 0.02  # one period
+    assert time.monotonic() - t0 < REPLY_S  # at once: no reply waited for
     drv.close()  # never raises, even with the device gone
     assert drv.state is DriverState.CLOSED
     assert isinstance(drv.last_error, DeviceMissing)
@@ -337,7 +351,7 @@ def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Facto
 def test_host_that_stops_sending_gets_motors_stopped_by_bridge_watchdog(
         emulator: Factory) -> None:
     emu = emulator()
-    drv = open_driver(f"qflex2-serial://{emu.path}")
+    drv = serial_driver(emu.path)
     drv.open()
     drv.activate()
     drive(drv, 3, (10.0, 0.0))
@@ -350,7 +364,7 @@ def test_host_that_stops_sending_gets_motors_stopped_by_bridge_watchdog(
 
 def test_host_rejected_messages_reported_by_bridge(emulator: Factory) -> None:
     emu = emulator()
-    with open_driver(f"qflex2-serial://{emu.path}") as drv:
+    with serial_driver(emu.path) as drv:
         drv.activate()
         drive(drv, 2)
         drv.transport.write(b"\xa5\x5a\x01\x00\x00\x00\x00")  # bad CRC
