@@ -49,9 +49,9 @@ def _time(fn: Callable[[], object], n: int, sleep_s: float = 0.0) -> tuple[float
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
-def _subscriber(ctx: zmq.Context, endpoint: str, rcvhwm: int) -> zmq.Socket:  # type: ignore[type-arg]
+def _subscriber(ctx: zmq.Context[Any], endpoint: str, rcvhwm: int) -> zmq.Socket[Any]:
     """A SUB socket on every topic with a receive queue of ``rcvhwm`` (0: unbounded)."""
-    sub = ctx.socket(zmq.SUB)
+    sub: zmq.Socket[Any] = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
     sub.setsockopt(zmq.RCVHWM, rcvhwm)
     sub.connect(endpoint)
@@ -70,7 +70,7 @@ def measure(n: int = 20_000, n_sleep: int = 200) -> dict[str, tuple[float, float
     out: dict[str, tuple[float, float]] = {}
     out["encode + msgpack pack"] = _time(lambda: packer.pack(encode_payload(row, extra)), n)
 
-    ctx = zmq.Context.instance()
+    ctx: zmq.Context[Any] = zmq.Context.instance()
     with Publisher("tcp://127.0.0.1:0") as pub:
         out["publish, no subscriber"] = _time(lambda: pub.publish(row, extra), n)
         out["publish, no subscriber, after 20 ms sleep"] = _time(
