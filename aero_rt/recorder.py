@@ -220,6 +220,10 @@ class CsvRecorder:
         elif line and line[0] == "error":
             self.error = self.error or f"fsync failed ({line[1].strip() if len(line) > 1 else ''})"
             self._syncer = None
+            for pipe in (child.stdin, child.stdout):
+                with contextlib.suppress(OSError):
+                    if pipe is not None:
+                        pipe.close()
             child.wait()
     def _append(self, data: bytes) -> bool:
         """Write ``data`` whole or, on an error, cut the file back to its last whole row."""

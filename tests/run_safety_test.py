@@ -314,6 +314,25 @@ def test_the_record_is_fsynced_by_a_child_process_and_at_close(
     assert len(read_record(tmp_path / "r.csv")) == 200
 
 
+def test_a_failed_fsync_in_the_child_is_found_at_the_next_write(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fsync child says ``error ...`` and ends: the next write_rows finds it, writes
+    nothing more, and the error names it."""
+    monkeypatch.setattr(recorder_mod, "SYNCER", 'print("error Input/output error", flush=True)')
+    rows = np.zeros(10, dtype=RECORD_DTYPE)
+    rec = CsvRecorder(tmp_path / "r.csv", fsync_every_s=0.05)
+    rec.write_rows(rows)
+    deadline = time.monotonic() + 5.0
+    while not rec.error and time.monotonic() < deadline:
+        time.sleep(0.05)
+        rec.write_rows(rows)
+    written = rec.rows
+    rec.write_rows(rows)
+    rec.close()
+    assert rec.error == "fsync failed (Input/output error)"
+    assert rec.rows == written and len(read_record(tmp_path / "r.csv")) == written
+
+
 # --------------------------------------------------------------------------- failed start
 
 
