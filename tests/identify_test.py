@@ -241,69 +241,38 @@ def test_perturbed_sim_combinations_within_3_percent_validation_under_2_counts(
     assert max(res.rms_counts()) < 0.35
 
 
-def test_noise_and_quantisation_two_sigma_intervals_cover_the_truth(
-        nominal_bank: Any, tmp_path: Path) -> None:
-    """Over seeds, with 0.05 deg sensor noise and encoder quantisation: how often the
-    reported 2-sigma interval contains the true combination.
-
-    Measured when written: 36 of 36 (seeds 11-14, 9 combinations each), |z| <= 1.67. The
-    noise is white and the plant is eq. (14) itself, so the least-squares covariance is
-    the right one; an unmodelled effect (motor lag, friction, cable torque on hardware)
-    would make it optimistic.
-    """
+@pytest.mark.parametrize("seed, counts", [(11, None), (21, (2048, 4096))])
+def test_noisy_record_fits_to_the_noise_floor_with_errors_its_standard_errors_cover(
+        nominal_bank: Any, tmp_path: Path, seed: int, counts: tuple[int, int] | None) -> None:
+    """With 0.05 deg sensor noise and encoder quantisation, at ``[sim]``'s 4096 / 8192
+    counts and at the emulated panel's 2048 / 4096 (where the noise is a weak dither, 0.28
+    pitch counts), one fixed seed each on the lockstep sim (deterministic): every
+    combination within 3 % of the truth; the fit's residual RMS at the noise floor
+    ``sqrt(sigma^2 + 1/12)`` counts per axis (``sigma`` the noise in counts; measured
+    0.97-1.00 of it), within 20 %, since the standard errors are ``s^2 (J^T J)^-1`` of that
+    residual ``s``; and each error within 3 of its standard errors (measured: |z| <= 1.66),
+    the joint chi-square of the nine under chi-square(9)'s 99.9 % point, 27.9 (measured
+    6.3 and 9.0). The coverage over many seeds is a benchmark's
+    (``python -m benchmarks.identify_coverage --lockstep``)."""
+    cfg = CFG if counts is None else dataclasses.replace(CFG, sim=dataclasses.replace(
+        CFG.sim, pitch_counts_per_rev=counts[0], yaw_counts_per_rev=counts[1]))
     scales = {"Kpp": 0.88, "m": 1.1, "By": 1.15, "Jy": 0.9}
-    z_all = []
-    for seed in (11, 12, 13, 14):
-        fly(tmp_path / "n.csv", nominal_bank, scales, seed, 30.0, noise_deg=0.05)
-        res = ident.fit([ident.load_record(tmp_path / "n.csv", CFG)], CFG, max_windows=6)
-        z = (res.values - truth(scales)) / res.stderr
-        z_all.append(z)
-        assert np.all(np.abs(res.values / truth(scales) - 1.0) < 0.03)
-    z_all = np.array(z_all)
-    covered = float(np.mean(np.abs(z_all) <= 2.0))
-    print(f"2-sigma coverage {covered:.3f} of {z_all.size}; max |z| {np.abs(z_all).max():.2f}")
-    assert covered >= 0.9  # nominal 95 %; with 36 draws, 90 % still passes by chance
-    # and the errors are not so small that the intervals are uselessly wide
-    assert np.std(z_all) > 0.4
-
-
-def test_panel_counts_two_sigma_intervals_cover_the_truth(nominal_bank: Any,
-                                                          tmp_path: Path) -> None:
-    """The same at the emulated panel's encoder, 2048 / 4096 counts per revolution
-    (:class:`drivers.emulator.AeroNodes`, AERO gen 1), where the 0.05 deg noise is a weak
-    dither (0.28 pitch counts): eight seeds; the coverage of the 72 intervals, and the
-    chi-square ``z' C^-1 z`` of the nine combinations per record (``C`` the reported
-    covariance), whose sum over the records must lie in the central 90 % of chi-square with
-    72 degrees of freedom (above: optimistic standard errors; below: uselessly wide ones).
-
-    Measured when written: 67 of 72 covered, max |z| 2.22, chi-square sum 73.5 (4.0-13.1
-    per record). The same flights with the standard errors 1.17x smaller (the optimism
-    once suspected at these counts) give 100.6, and fail. A Newey-West (Bartlett) sandwich
-    from the fitted residuals on these flights gives 90.0 with a 10-sample bandwidth and 161
-    with 50: narrower intervals, not wider, so the fit keeps ``s^2 (J^T J)^-1``
-    (docs/identify.md, "Standard errors", has the measurements over 48 more flights).
-    """
-    panel = dataclasses.replace(CFG, sim=dataclasses.replace(CFG.sim, pitch_counts_per_rev=2048,
-                                                             yaw_counts_per_rev=4096))
+    fly(tmp_path / "n.csv", nominal_bank, scales, seed, 30.0, noise_deg=0.05, cfg=cfg)
+    rec = ident.load_record(tmp_path / "n.csv", cfg)
+    assert rec.counts_per_rev == (cfg.sim.pitch_counts_per_rev, cfg.sim.yaw_counts_per_rev)
+    res = ident.fit([rec], cfg, max_windows=6)
+    d = res.values - truth(scales)
+    z = d / res.stderr
+    chi = float(d @ np.linalg.solve(res.cov, d))
+    floor = [math.sqrt((0.05 / 360.0 * c) ** 2 + 1.0 / 12.0) for c in rec.counts_per_rev]
+    print(f"z {np.round(z, 2).tolist()}, chi-square {chi:.2f}; residual counts "
+          f"{np.round(res.rms_counts(), 3).tolist()}, floor {np.round(floor, 3).tolist()}")
+    assert np.all(np.abs(res.values / truth(scales) - 1.0) < 0.03)
+    np.testing.assert_allclose(res.rms_counts(), floor, rtol=0.2)
+    assert np.all(np.abs(z) < 3.0), z
     from scipy.stats import chi2
 
-    scales = {"Kpp": 0.88, "m": 1.1, "By": 1.15, "Jy": 0.9}
-    z_all, chi = [], []
-    for seed in range(21, 29):
-        fly(tmp_path / "p.csv", nominal_bank, scales, seed, 30.0, noise_deg=0.05, cfg=panel)
-        rec = ident.load_record(tmp_path / "p.csv", panel)
-        assert rec.counts_per_rev == (2048, 4096)
-        res = ident.fit([rec], panel, max_windows=6)
-        d = res.values - truth(scales)
-        z_all.append(d / res.stderr)
-        chi.append(float(d @ np.linalg.solve(res.cov, d)))
-    z_all = np.array(z_all)
-    covered = float(np.mean(np.abs(z_all) <= 2.0))
-    dof = z_all.size
-    print(f"2-sigma coverage {covered:.3f} of {dof}; max |z| {np.abs(z_all).max():.2f}; "
-          f"chi-square per record {np.round(chi, 2).tolist()}, sum {sum(chi):.1f} on {dof}")
-    assert covered >= 0.9  # as at the sim's default counts
-    assert chi2.ppf(0.05, dof) < sum(chi) < chi2.ppf(0.95, dof)
+    assert chi < chi2.ppf(0.999, 9)
 
 
 # --------------------------------------------------------------------------- bad records
@@ -417,7 +386,7 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     """Identify -> design -> fly on the perturbed sim (the paper scenario with its push).
 
     The identified bank (``aero-rt design`` on the identified plant, ``[design]
-    controller_plant = "table1"``: Table 1's controllers, whose nu-gap ball holds this plant,
+    controller_plant = "select"``: here Table 1's controllers, whose nu-gap ball holds this plant,
     with the identified ``u_eq``) must track as well as the bank designed from the true
     (perturbed) parameters, within 1 % pitch IAE, and at least as well as the nominal
     bank. Measured when written: 163.5 against 172.5 deg s (nominal); the paper's
