@@ -95,6 +95,7 @@ __all__ = [
     "design_hash",
     "design_point",
     "discretise",
+    "dnrc_bank",
     "loop_shape_scales",
     "plant_system",
     "reduce",
@@ -511,10 +512,8 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
         if cfg.design.controller_plant == "select" and cfg.plant != TABLE1:
             from controllers.selection import select_bank
 
-            return select_bank(cfg, blas_threads)  # each candidate back through here
-        bank = design(cfg, blas_threads)
-        with threadpool_limits(limits=blas_threads, user_api="blas"):
-            return bank_dict(bank, cfg)
+            return select_bank(cfg, blas_threads)  # each candidate through dnrc_bank
+        return dnrc_bank(cfg, blas_threads)
     import importlib
 
     from controllers.baseline import feedforward_record
@@ -544,6 +543,16 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
     data["warnings"] = list(data["certificate"]["warnings"])
     data["content_hash"] = content_hash(data)
     return data
+
+
+def dnrc_bank(cfg: Config, blas_threads: int | None = 1) -> dict[str, Any]:
+    """The DNRC bank file's content for ``cfg`` (Algorithm 1 at the plant its ``[design]
+    controller_plant`` names; ``select`` off Table 1 is :func:`design_bank`'s)."""
+    from threadpoolctl import threadpool_limits
+
+    bank = design(cfg, blas_threads)
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        return bank_dict(bank, cfg)
 
 
 def _created_by() -> str:

@@ -74,16 +74,16 @@ def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
     IAE in rad s, and the chosen one), its config and hashes those of ``cfg``."""
     from aero_rt.model.config import config_to_dict
     from controllers.bankfile import content_hash, design_hash
-    from controllers.design import TABLE1, design_bank
+    from controllers.design import TABLE1, dnrc_bank
 
     if cfg.design.controller_plant != "select" or cfg.plant == TABLE1:
-        return design_bank(cfg, blas_threads)
+        return dnrc_bank(cfg, blas_threads)
     banks: dict[str, dict[str, Any]] = {}
     iae: dict[str, tuple[float, float]] = {}
     for name in CANDIDATES:
         ccfg = dataclasses.replace(
             cfg, design=dataclasses.replace(cfg.design, controller_plant=name))
-        banks[name] = design_bank(ccfg, blas_threads)
+        banks[name] = dnrc_bank(ccfg, blas_threads)
         iae[name] = _fly(ccfg, banks[name])
     chosen = min(CANDIDATES, key=lambda n: selection_score(iae, n))
     data = dict(banks[chosen])
