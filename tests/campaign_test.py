@@ -536,11 +536,15 @@ def test_identified_summary_counts_wins_on_both_axes() -> None:
 def test_identify_campaign_writes_both_designs(tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """``--identify`` on two plants: the CSV has the nominal and identified IAE columns, the
-    table the win count that the CSV's figures give, and the fit is close to the truth."""
+    table the win count that the CSV's figures give, and the fit is close to the truth
+    (``controller_plant = "table1"``: one design a plant; ``select`` has its own tests)."""
+    config = tmp_path / "table1.toml"
+    config.write_text('[design]\ncontroller_plant = "table1"\n', encoding="utf-8")
     assert main(["campaign", "--identify", "--samples", "2", "--duration", "8", "--quiet",
-                 "--workers", "1", "--disturb", "none", "--out", str(tmp_path)]) == 0
+                 "--workers", "1", "--disturb", "none", "--config", str(config),
+                 "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
-    rows = _csv_rows(tmp_path)
+    rows = _csv_rows(tmp_path / "out")
     assert len(rows) == 2
     for r in rows:
         for col in ("iae_pitch_nominal", "iae_pitch_identified", "iae_yaw_nominal",
@@ -553,5 +557,5 @@ def test_identify_campaign_writes_both_designs(tmp_path: Path,
                and float(r["iae_yaw_identified"]) <= float(r["iae_yaw_nominal"]) for r in rows)
     line = next(ln for ln in out.splitlines() if ln.startswith("| dnrc | ") and " of 2 " in ln)
     assert line.split(" | ")[1].startswith(f"{wins} of 2 ")
-    journal = json.loads((tmp_path / "samples.jsonl").read_text().splitlines()[0])
+    journal = json.loads((tmp_path / "out" / "samples.jsonl").read_text().splitlines()[0])
     assert journal["identify"]["experiment_s"] == cp.IDENT_DURATION_S
