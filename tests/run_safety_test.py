@@ -173,13 +173,16 @@ def test_a_run_with_unknown_voltages_or_failed_transactions_says_so_last() -> No
 
 
 def test_qflex2_write_without_a_reply_is_unconfirmed() -> None:
+    from emulated import serial_driver
+
     from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
-    from drivers.registry import open_driver
     from drivers.sim import SimDriver
 
     emu = PtyEmulator(BridgeEmulator(AeroNodes(SimDriver(None, realtime=True)))).start()
     try:
-        with open_driver(f"qflex2-serial://{emu.path}") as drv:
+        # a reply budget a loaded machine's emulator thread keeps (emulated.REPLY_S): the
+        # tick's 5 ms left a reply late by load unconfirmed
+        with serial_driver(emu.path) as drv:
             drv.activate()
             drv.read()
             drv.write(6.0, 0.0)
