@@ -558,9 +558,10 @@ def _aero_rt_processes_holding(path: str) -> list[int]:
 def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     import numpy as np
 
-    bank = tmp_path / "bank.json"
-    subprocess.run([sys.executable, "-m", "aero_rt", "design", "--out", str(bank)],
-                   check=True, capture_output=True, cwd=REPO, timeout=120)
+    from aero_rt.model.config import load_config
+    from controllers.bankcache import ensure_bank
+
+    bank = ensure_bank(load_config())  # the paper's bank, designed once and cached
     emu_a, pty_a = start_emulator("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",
                             "--garbage-rate", "0.02")
     # A, B and C are about tracking, counting and a vanished port, not about the limits:
