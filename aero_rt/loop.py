@@ -310,8 +310,9 @@ def late_causes(records: np.ndarray, period_s: float) -> LateCauses:
     gil = blocked & (threads > 0)
     other = blocked & ~gil
     none = ~(faults | preempted | blocked)
-    return LateCauses(nl, thr, *(int(np.count_nonzero(late & m))
-                                 for m in (faults, preempted, gil, other, none)))
+    f, p, g, b, u = (int(np.count_nonzero(late & m))
+                     for m in (faults, preempted, gil, other, none))
+    return LateCauses(nl, thr, f, p, g, b, u)
 
 
 @dataclass

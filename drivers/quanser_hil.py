@@ -438,7 +438,11 @@ class HILSampleClock:
     the least delayed arrivals mark the board's grid on the host's clock, and the window
     follows the two crystals' drift (100 ppm moves the grid 25 us in the window). The
     lateness of a wake-up is its arrival behind that estimate; a wake-up a whole period
-    or more behind skips the samples between, as the host timer's grid does.
+    or more behind skips the samples between, as the host timer's grid does. A sample that
+    comes a period or more behind the estimate although the loop was waiting for it (the
+    board's clock was late, not the host) moves the grid to it (:attr:`resyncs`), so that a
+    hiccup of the board is not taken for the loop falling behind; the row's ``period_us``
+    shows the gap, and a gap past ``watchdog_s`` expires the board's watchdog.
     """
 
     #: The window of the floor, s.
@@ -453,6 +457,7 @@ class HILSampleClock:
         self._base = 0
         self._floor: list[tuple[int, int]] = []  # (k, arrival - k T), increasing values
         self.sleep_calls = 0  # reads of a sample: the loop's accounting counts their waits
+        self.resyncs = 0  # the board's grid moved (its clock was late)
 
     @staticmethod
     def now_ns() -> int:
@@ -488,12 +493,17 @@ class HILSampleClock:
         now = time.monotonic_ns()
         while self._k < k:
             self.sleep_calls += 1
+            asked = now
             got = drv.next_sample() - self._base
             now = time.monotonic_ns()
             if got == self._k:  # a read with no new sample: the stale watchdog's business
                 break
             self._k = got
-            self._note(got, now - got * T)
+            offset = now - got * T
+            if now - asked >= T // 2 and offset - self._floor[0][1] >= T:
+                self._floor = []  # waited for, and a period behind: the board was late
+                self.resyncs += 1
+            self._note(got, offset)
         return now
 
     def _note(self, k: int, offset: int) -> None:

@@ -494,7 +494,8 @@ def test_yaw_counter_wrap_is_unwrapped(sdk: type[FakeHIL]) -> None:
 # --------------------------------------------------------------------------- clock=hardware
 
 
-def _paced_loop(url: str, duration_s: float, period_s: float = 0.002, **safety: Any) -> Any:
+def _paced_loop(url: str, duration_s: float, period_s: float = 0.002,
+                max_miss_s: float | None = None, **safety: Any) -> Any:
     """The real loop on ``url`` at ``period_s``, on the board's sample clock, with a fake
     bank (the subject is the timebase and the safety rules, not the controller)."""
     from loop_fakes import ConstantProfile, FakeBank
@@ -509,7 +510,8 @@ def _paced_loop(url: str, duration_s: float, period_s: float = 0.002, **safety: 
     drv.open()
     clock = drv.sample_clock()
     assert clock is not None
-    sup = Supervisor(SafetyConfig(rampdown_s=0.0, **safety), max_miss_s=20 * period_s)
+    sup = Supervisor(SafetyConfig(rampdown_s=0.0, **safety),
+                     max_miss_s=20 * period_s if max_miss_s is None else max_miss_s)
     loop = ControlLoop(drv, FakeBank(volts=(2.0, -1.0)), ConstantProfile(0.0), sup,
                        period_s=period_s, duration_s=duration_s, clock=clock)
     return loop, drv
@@ -609,14 +611,16 @@ def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
 
 
 def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]) -> None:
-    """The board's clock stops for 0.3 s after sample 100: nothing reloads the 0.1 s
+    """The board's clock stops for 0.5 s after sample 100: nothing reloads the 0.2 s
     watchdog meanwhile, so the board applies its expiry state (0 V, amplifiers off, blue)
-    by itself and the next read trips the run."""
+    by itself and the next read trips the run. (The overrun limit is raised past the
+    stall, so that the watchdog is what trips, whatever a shared machine's host adds.)"""
     from aero_rt.safety import FAULT_DRIVER
 
-    FakeHIL.clock_stall = (100, 0.3)
+    FakeHIL.clock_stall = (100, 0.5)
     FakeHIL.timed_watchdog = True
-    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0&watchdog_s=0.1", 2.0)
+    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0&watchdog_s=0.2", 2.0,
+                            max_miss_s=1.5)
     with drv:
         res = loop.run()
         card = board()
@@ -642,4 +646,25 @@ def test_aero_rt_run_flies_on_the_boards_clock(sdk: type[FakeHIL],
     # 25 deadlines of 20 ms and the ramp-down's on the board's clock, a sample each
     assert card.tasks[1]["read"] >= 25 + 25, out
     assert rc == 0 and "ended cleanly" in out, out
+    assert_safe(card)
+
+
+def test_a_short_hiccup_of_the_boards_clock_moves_the_grid_not_a_miss(
+        sdk: type[FakeHIL]) -> None:
+    """The board's clock stops for 5 periods (10 ms, within the watchdog) after sample 100:
+    the loop waited for that sample, so the grid moves to it (one resync) instead of the
+    loop counting itself behind; the run flies on clean, on time after the hiccup."""
+    FakeHIL.clock_stall = (100, 0.010)
+    loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 0.6)
+    clock = loop.clock
+    with drv:
+        res = loop.run()
+        card = board()
+    assert res.clean, res.reason
+    rec = res.records
+    assert clock.resyncs == 1
+    gap = int(np.argmax(rec["period_us"]))
+    assert rec["period_us"][gap] >= 0.010 * 1e6  # the hiccup shows as the row's gap
+    assert rec["missed"][gap] == 0  # not taken for the loop falling behind
+    assert np.median(rec["late_us"][gap + 1:]) < 0.1 * 2000  # on time on the moved grid
     assert_safe(card)
