@@ -12,14 +12,16 @@ When ``[plant]`` is not Table 1 (an identified helicopter, say), three designs c
     Algorithm 1 at ``[plant]`` with each weight scaled to keep Table 1's shaped gain at
     its crossover (:func:`controllers.design.loop_shape_scales`).
 
-Each candidate's bank flies the selection scenario (:data:`SCENARIO`: the paper profile
-with the default push, 60 s, lockstep, no sensor noise) on ``[plant]``'s model, with the
-config's ``[bank]``, ``[loop]`` and ``[safety]`` and the default ``[sim]`` (no
-``[sim.scale]``: the model, not a perturbed plant). The chosen one has the smallest
-``max(IAE_pitch / IAE_pitch(table1), IAE_yaw / IAE_yaw(table1))`` (a tripped flight
-scores ``inf``): ``table1`` unless another candidate flies better on both axes, the first
-in the order above on a tie. With ``[plant]`` = Table 1 the candidates are one design,
-the paper's, and nothing is flown.
+Each candidate's bank, and the reference (the bank designed for Table 1, ``u_eq`` and
+decoupler included: what the weights give without ``[plant]``), flies the selection
+scenario (:data:`SCENARIO`: the paper profile with the default push, 60 s, lockstep, no
+sensor noise) on ``[plant]``'s model, with the config's ``[bank]``, ``[loop]`` and
+``[safety]`` and the default ``[sim]`` (no ``[sim.scale]``: the model, not a perturbed
+plant). The chosen candidate has the smallest ``max(IAE_pitch / IAE_pitch(reference),
+IAE_yaw / IAE_yaw(reference))`` (a tripped flight scores ``inf``; the first in the order
+above on a tie): the one predicted to beat the design for Table 1 by the most on its
+worse axis. With ``[plant]`` = Table 1 the candidates are one design, the paper's, and
+nothing is flown.
 
 Why (docs/campaign.md, ``python -m benchmarks.controller_plant``): on 24 identified
 perturbed plants no single candidate is no worse than the nominal bank on both axes on
@@ -33,7 +35,7 @@ import dataclasses
 import math
 from typing import Any
 
-__all__ = ["CANDIDATES", "SCENARIO", "select_bank", "selection_score"]
+__all__ = ["CANDIDATES", "REFERENCE", "SCENARIO", "select_bank", "selection_score"]
 
 #: the settings that compete, in tie-breaking order
 CANDIDATES: tuple[str, ...] = ("table1", "plant", "shape")
@@ -42,11 +44,15 @@ CANDIDATES: tuple[str, ...] = ("table1", "plant", "shape")
 SCENARIO: tuple[str, str, float] = ("paper", "17,pitch_torque,-3,0.5", 60.0)
 
 
+#: the key of the reference flight (the bank designed for Table 1) in the record
+REFERENCE = "reference"
+
+
 def selection_score(iae: dict[str, tuple[float, float]], name: str) -> float:
-    """``max`` over the axes of candidate ``name``'s IAE relative to ``table1``'s."""
+    """``max`` over the axes of candidate ``name``'s IAE relative to :data:`REFERENCE`'s."""
     p, y = iae[name]
-    p1, y1 = iae["table1"]
-    return max(p / p1, y / y1)
+    p0, y0 = iae[REFERENCE]
+    return max(p / p0, y / y0)
 
 
 def _fly(cfg: Any, bank: dict[str, Any]) -> tuple[float, float]:
@@ -70,8 +76,9 @@ def _fly(cfg: Any, bank: dict[str, Any]) -> tuple[float, float]:
 def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
     """The bank file's content for ``controller_plant = "select"`` (see the module
     docstring): the chosen candidate's bank, its ``controller_plant`` record holding
-    ``setting = "select"`` and ``selection`` (the scenario, each candidate's pitch and yaw
-    IAE in rad s, and the chosen one), its config and hashes those of ``cfg``."""
+    ``setting = "select"`` and ``selection`` (the scenario, the pitch and yaw IAE in rad s
+    of each candidate and of the reference, and the chosen one), its config and hashes
+    those of ``cfg``."""
     from aero_rt.model.config import config_to_dict
     from controllers.bankfile import content_hash, design_hash
     from controllers.design import TABLE1, dnrc_bank
@@ -80,6 +87,9 @@ def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
         return dnrc_bank(cfg, blas_threads)
     banks: dict[str, dict[str, Any]] = {}
     iae: dict[str, tuple[float, float]] = {}
+    table1 = dataclasses.replace(cfg, plant=TABLE1, design=dataclasses.replace(
+        cfg.design, controller_plant="plant"))
+    iae[REFERENCE] = _fly(cfg, dnrc_bank(table1, blas_threads))
     for name in CANDIDATES:
         ccfg = dataclasses.replace(
             cfg, design=dataclasses.replace(cfg.design, controller_plant=name))

@@ -41,7 +41,8 @@ def test_select_flies_each_candidate_and_keeps_the_best_on_both_axes() -> None:
     check_bank_data(data, cfg.period_s)  # a bank the loader takes
     rec = data["controller_plant"]
     sel = rec["selection"]
-    assert rec["setting"] == "select" and set(sel["iae_rad_s"]) == set(selection.CANDIDATES)
+    assert rec["setting"] == "select" and set(sel["iae_rad_s"]) == {
+        *selection.CANDIDATES, selection.REFERENCE}
     iae = {n: tuple(v) for n, v in sel["iae_rad_s"].items()}
     best = min(selection.CANDIDATES, key=lambda n: selection.selection_score(iae, n))
     assert sel["chosen"] == best == "plant"
@@ -53,11 +54,17 @@ def test_select_flies_each_candidate_and_keeps_the_best_on_both_axes() -> None:
                                                           chosen["points"]]
 
 
-def test_table1_unless_another_is_better_on_both_axes() -> None:
-    iae = {"table1": (1.0, 1.0), "plant": (0.5, 1.01), "shape": (0.9, 0.95)}
-    assert min(selection.CANDIDATES, key=lambda n: selection.selection_score(iae, n)) == "shape"
+def test_the_best_on_its_worse_axis_against_the_design_for_table1() -> None:
+    def chosen(iae: dict[str, tuple[float, float]]) -> str:
+        return min(selection.CANDIDATES, key=lambda n: selection.selection_score(iae, n))
+
+    iae = {selection.REFERENCE: (1.0, 1.0), "table1": (1.001, 0.98), "plant": (0.5, 1.01),
+           "shape": (0.9, 0.95)}
+    assert chosen(iae) == "shape"  # better than the reference on both axes, by 5 % at worst
     iae["shape"] = (0.9, math.inf)  # a tripped flight never wins
-    assert min(selection.CANDIDATES, key=lambda n: selection.selection_score(iae, n)) == "table1"
+    assert chosen(iae) == "table1"  # 0.1 % worse on pitch: the least bad
+    iae["plant"] = (1.001, 0.9)
+    assert chosen(iae) == "table1"  # a tie goes to the first in order
 
 
 def test_design_alone_refuses_select_off_table1() -> None:
