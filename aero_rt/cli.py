@@ -4,7 +4,7 @@ Each subcommand lives in :mod:`aero_rt.commands` as a module with ``HELP`` (one 
 ``add_arguments(parser)`` and ``run(args) -> int``; modules import their heavy
 dependencies inside ``run`` so that ``aero-rt design`` never loads zmq or rerun.
 Errors of the project's families, and argparse's own (an option's value refused by its
-``type=``, :mod:`aero_rt.arguments`), print one line naming the input and what was expected,
+``type=``, :mod:`aero_rt.runtime.arguments`), print one line naming the input and what was expected,
 exit code 2, no traceback unless ``--debug``.
 """
 
@@ -36,14 +36,14 @@ COMMANDS: dict[str, str] = {
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from aero_rt.errors import AeroRtError
+    from aero_rt.drivers.errors import DriverError
     from aero_rt.model.config import ConfigError
     from aero_rt.model.plant import ModelError
-    from drivers.errors import DriverError
+    from aero_rt.runtime.errors import AeroRtError
 
     families: list[type[BaseException]] = [AeroRtError, ConfigError, ModelError, DriverError]
     try:
-        from controllers.errors import DesignError
+        from aero_rt.controllers.errors import DesignError
 
         families.append(DesignError)
     except ImportError:  # pragma: no cover - during bootstrap only

@@ -27,9 +27,10 @@ def _percentiles(ns: np.ndarray) -> tuple[float, float]:
 
 def measure(n: int = 50_000) -> dict[str, tuple[float, float]]:
     """Median and p99 (us) of a bank step, of switching steps alone, and of the products."""
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.bank import SwitchedBank
-    from controllers.design import design_bank
 
     cfg = load_config(None)
     bank = SwitchedBank.from_data(design_bank(cfg), cfg.bank, cfg.period_s)

@@ -25,8 +25,8 @@ def _percentile(xs: list[float], q: float) -> float:
 
 
 def _codec() -> None:
-    from drivers.bridge import TRANSFER, FrameDecoder, encode_message
-    from drivers.qflex2_frame import Command, decode_sensors, encode_command, encode_sensors
+    from aero_rt.drivers.bridge import TRANSFER, FrameDecoder, encode_message
+    from aero_rt.drivers.qflex2_frame import Command, decode_sensors, encode_command, encode_sensors
 
     cmd = Command(12.0, -6.0, True, (0.0, 1.0, 0.0))
     miso = encode_sensors(decode_sensors(bytes(51)))
@@ -50,7 +50,7 @@ def _time_reads(drv: object, n: int) -> list[float]:
 
 
 def main() -> None:
-    from drivers.registry import open_driver
+    from aero_rt.drivers.registry import open_driver
 
     _codec()
     proc = subprocess.Popen([sys.executable, "-m", "aero_rt", "emulate"],

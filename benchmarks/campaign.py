@@ -22,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from aero_rt import campaign as cp
+from aero_rt.analysis import campaign as cp
 from aero_rt.model.config import load_config
-from aero_rt.profiles import DEFAULT_DISTURBANCE
+from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE
 
 __all__ = ["main"]
 

@@ -2,18 +2,18 @@
 
 Rows (:data:`ROWS`): the DNRC with the paper's configuration (``default``), the DNRC of
 the shipped ``tuned`` configuration, and the LQR-I and PID baselines of the default
-configuration. Each is designed for the nominal ``[plant]`` (``controllers.design.
+configuration. Each is designed for the nominal ``[plant]`` (``aero_rt.controllers.design.
 design_bank``) and flown in lockstep through the loop of ``aero-rt run`` in the default
 scenario: the ``paper`` profile for :data:`DURATION_S`, the default pitch push
-(:data:`aero_rt.profiles.DEFAULT_DISTURBANCE`), its recovery measured against the
-undisturbed twin run (:mod:`aero_rt.metrics`). Per row: pitch and yaw IAE, the worst
+(:data:`aero_rt.runtime.profiles.DEFAULT_DISTURBANCE`), its recovery measured against the
+undisturbed twin run (:mod:`aero_rt.analysis.metrics`). Per row: pitch and yaw IAE, the worst
 per-level overshoot on each axis (levels hit by the push left out), the pitch recovery
 from the push, and the certificate's ``b_min`` (Vinnicombe's ``b`` of the loop that flies
-over the scheduled pitch range, :mod:`controllers.certificate`; ``-`` for a kind without
+over the scheduled pitch range, :mod:`aero_rt.controllers.certificate`; ``-`` for a kind without
 one). The same figures as ``aero-rt run --lockstep --duration 60 --config NAME
 [--method KIND]``.
 
-``--samples N`` adds the campaign (:mod:`aero_rt.campaign`, seed 0, the default spread:
+``--samples N`` adds the campaign (:mod:`aero_rt.analysis.campaign`, seed 0, the default spread:
 every Table 1 parameter but g uniform within +-20 %): per row the median and the 95th
 percentile of the IAE over the N plants (nearest rank, a tripped run ranking worst, as in
 the campaign's table) and the share of runs that ended cleanly; ``--workers`` as for
@@ -92,9 +92,10 @@ class Row:
 
 
 def _design(config: str, kind: str) -> tuple[Any, Mapping[str, Any]]:
+    from aero_rt.controllers.bankfile import check_bank_data
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.bankfile import check_bank_data
-    from controllers.design import design_bank
 
     cfg = load_config(config)
     data = design_bank(cfg, method=kind)
@@ -103,9 +104,9 @@ def _design(config: str, kind: str) -> tuple[Any, Mapping[str, Any]]:
 
 def nominal(label: str, config: str, kind: str) -> Row:
     """The default scenario on the nominal plant for one row of :data:`ROWS`."""
-    from aero_rt import metrics
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
-    from aero_rt.scenario import simulate
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg, bank = _design(config, kind)
     res = simulate(cfg, bank, make_profile("paper"), DURATION_S,
@@ -125,10 +126,11 @@ def campaign_figures(config: str, kinds: Sequence[str], samples: int, workers: i
                      ) -> dict[str, dict[str, Any]]:
     """Per kind: median and p95 of each axis's IAE (rad s) over ``samples`` perturbed
     plants and the clean share (%), as the campaign's table states them
-    (:func:`aero_rt.campaign.run_campaign`, :func:`aero_rt.campaign.summarize_kind`)."""
-    from aero_rt import campaign as cp
+    (:func:`aero_rt.analysis.campaign.run_campaign`,
+    :func:`aero_rt.analysis.campaign.summarize_kind`)."""
+    from aero_rt.analysis import campaign as cp
     from aero_rt.model.config import load_config
-    from aero_rt.profiles import DEFAULT_DISTURBANCE
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE
 
     with tempfile.TemporaryDirectory() as tmp:
         camp = cp.Campaign(cfg=load_config(config), samples=samples, seed=0,

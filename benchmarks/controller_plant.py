@@ -4,13 +4,13 @@ benchmarks.controller_plant [--samples N] [--config NAME] [--workers N]``.
 The measurement behind ``[design] controller_plant``'s default (docs/campaign.md). For
 each of ``--samples`` plants of the default campaign (seed 0, every Table 1 parameter but
 g uniform within +-20 %): identify the plant as ``aero-rt campaign --identify`` does
-(:func:`aero_rt.campaign.identify_plant`: the 40 s experiment flown on it with the
+(:func:`aero_rt.analysis.campaign.identify_plant`: the 40 s experiment flown on it with the
 nominal bank, eq. (14) fitted, the scale fixed by the config's ``J_p``), then design the
 DNRC at the fitted plant with each setting of ``controller_plant`` (``table1``: Table 1's
 controllers with the fitted plant's ``u_eq`` and decoupler; ``plant``: Algorithm 1 at the
 fitted plant; ``shape``: the same with each weight scaled to keep Table 1's shaped gain
 at its crossover; ``select``: the one of the three whose bank flies best on the fitted
-model, :mod:`controllers.selection`) and fly each, and the nominal bank, in the default
+model, :mod:`aero_rt.controllers.selection`) and fly each, and the nominal bank, in the default
 scenario (the paper
 profile, the push at 17 s, 60 s, lockstep) on the plant. Prints per setting how often the
 identified design is no worse than the nominal one on both axes, and the median gain
@@ -31,11 +31,12 @@ RULES = ("table1", "plant", "shape", "select")
 
 
 def _context(config: str | None) -> Any:
-    from aero_rt import campaign as cp
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import load_bank
+
+    from aero_rt.analysis import campaign as cp
     from aero_rt.model.config import load_config
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import load_bank
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = load_config(config)
     bank = dict(load_bank(ensure_bank(cfg), expected_period_s=cfg.period_s).data)
@@ -47,7 +48,7 @@ def one_plant(config: str | None, index: int) -> dict[str, Any]:
     """The nominal and the identified designs' IAE (deg s) on campaign sample ``index``."""
     from threadpoolctl import threadpool_limits
 
-    from aero_rt import campaign as cp
+    from aero_rt.analysis import campaign as cp
 
     threadpool_limits(1)
     ctx = _context(config)

@@ -73,17 +73,17 @@ def _load() -> str:
 
 def _unlimited(cfg: Any) -> object:
     """``design_bank`` without its one-thread BLAS limit."""
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
 
     return design_bank(cfg, blas_threads=None)
 
 
 def _load_times(*paths: Path) -> None:
     """``load_bank`` of written banks, and the share of it that checks what the bank claims
-    before it flies (``controllers.bankfile._check_stability``: controller poles, sampled
+    before it flies (``aero_rt.controllers.bankfile._check_stability``: controller poles, sampled
     closed loops, the certificate's b at the points)."""
-    import controllers.bankfile as bankfile
-    from controllers.errors import BankFileError
+    import aero_rt.controllers.bankfile as bankfile
+    from aero_rt.controllers.errors import BankFileError
 
     for path in paths:
         try:
@@ -101,8 +101,9 @@ def _load_times(*paths: Path) -> None:
 
 def main() -> None:
     """Print the timings."""
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config, parse_config
-    from controllers.design import design_bank
 
     paper = load_config()
     grid = parse_config(GRID_TOML)

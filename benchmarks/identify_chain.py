@@ -2,7 +2,7 @@
 
 For each plant (Table 1 perturbed within +-20 %, the factors unknown to the identifier):
 fly the identification experiment (40 s, seed 1, lockstep), fit eq. (14)
-(:func:`aero_rt.identify.fit`, 8 windows), fix the scale with Table 1's ``J_p``, design a
+(:func:`aero_rt.analysis.identify.fit`, 8 windows), fix the scale with Table 1's ``J_p``, design a
 bank for the identified plant as ``aero-rt design --config plant.toml`` does (``[design]
 controller_plant`` at its default, ``table1``), and fly the paper scenario (``paper``
 profile, 30 s, the default push at 17 s) on the perturbed plant with the nominal bank
@@ -35,9 +35,9 @@ PLANTS: tuple[dict[str, float], ...] = (
 
 
 def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
-    from aero_rt import metrics
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
-    from aero_rt.scenario import simulate
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
 
     dist = parse_disturbances([DEFAULT_DISTURBANCE]) or []
     res = simulate(cfg, bank, paper_profile(), 30.0, disturbances=dist, scales=scales)
@@ -47,16 +47,22 @@ def _iae(cfg: Any, bank: Any, scales: dict[str, float]) -> tuple[float, float]:
 
 
 def main() -> None:
-    from aero_rt import identify as ident
-    from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
-    from aero_rt.loop import driver_context
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import check_bank_data, load_bank
+    from aero_rt.controllers.design import design_bank
+    from aero_rt.drivers.sim import SimDriver
+
+    from aero_rt.analysis import identify as ident
+    from aero_rt.analysis.excitation import (
+        ExcitedBank,
+        IdentProfile,
+        PrbsExcitation,
+        fly_experiment,
+    )
     from aero_rt.model.config import load_config
-    from aero_rt.recorder import CsvRecorder
-    from controllers.bank import SwitchedBank
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import check_bank_data, load_bank
-    from controllers.design import design_bank
-    from drivers.sim import SimDriver
+    from aero_rt.runtime.loop import driver_context
+    from aero_rt.runtime.recorder import CsvRecorder
 
     cfg = load_config()
     T = cfg.period_s

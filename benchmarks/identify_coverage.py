@@ -2,7 +2,7 @@
 [--lockstep [--counts sim|panel]] [--flights N] [--first-seed S] [--seconds T] [--keep DIR]``.
 
 One record per seed (seeds ``S``, ``S + 1``, ...), each fitted alone by
-:func:`aero_rt.identify.fit`, on a plant perturbed by factors the identifier is not told:
+:func:`aero_rt.analysis.identify.fit`, on a plant perturbed by factors the identifier is not told:
 
 * over the emulator (default; 12 flights from seed 11, 8 windows a record): ``aero-rt
   identify --fly`` through ``qflex2-serial://`` and a fresh ``aero-rt emulate`` each, 30 s,
@@ -115,13 +115,19 @@ def _fly_lockstep(record: Path, seed: int, seconds: float, counts: tuple[int, in
                   ) -> None:
     """One experiment on the lockstep sim (sim, excitation and profile seed ``seed``), with
     the shipped config's bank."""
-    from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
-    from aero_rt.loop import driver_context
-    from aero_rt.recorder import CsvRecorder
-    from controllers.bank import SwitchedBank
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import load_bank
-    from drivers.sim import SimDriver
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import load_bank
+    from aero_rt.drivers.sim import SimDriver
+
+    from aero_rt.analysis.excitation import (
+        ExcitedBank,
+        IdentProfile,
+        PrbsExcitation,
+        fly_experiment,
+    )
+    from aero_rt.runtime.loop import driver_context
+    from aero_rt.runtime.recorder import CsvRecorder
 
     nominal, cfg = _config(None), _config(counts)
     data = load_bank(ensure_bank(nominal), expected_period_s=cfg.loop.period_s)
@@ -138,7 +144,7 @@ def _fly_lockstep(record: Path, seed: int, seconds: float, counts: tuple[int, in
 def _fit(record: Path, windows: int, counts: tuple[int, int] | None = None
          ) -> tuple[np.ndarray, np.ndarray]:
     """The combinations and their covariance fitted to ``record``."""
-    from aero_rt import identify as ident
+    from aero_rt.analysis import identify as ident
 
     cfg = _config(counts)
     res = ident.fit([ident.load_record(record, cfg)], cfg, max_windows=windows)
@@ -157,7 +163,7 @@ def report(fits: list[tuple[np.ndarray, np.ndarray]], truth: np.ndarray, seeds: 
     """Print the calibration figures of ``fits`` (values, covariance) against ``truth``."""
     from scipy.stats import chi2
 
-    from aero_rt import identify as ident
+    from aero_rt.analysis import identify as ident
 
     z, chi = [], []
     print("| seed | " + " | ".join(ident.COMBINATIONS) + " | chi-square |")
@@ -189,7 +195,7 @@ def report(fits: list[tuple[np.ndarray, np.ndarray]], truth: np.ndarray, seeds: 
 
 
 def main(argv: list[str] | None = None) -> None:
-    from aero_rt import identify as ident
+    from aero_rt.analysis import identify as ident
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.identify_coverage")
     p.add_argument("--lockstep", action="store_true",

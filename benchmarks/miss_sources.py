@@ -20,7 +20,7 @@ Each variant runs as ``aero-rt bench --together`` runs a configuration: two halv
 loop pinned to one CPU and cyclictest to the other, then swapped, the same rule for a miss
 (a wake-up at least one period behind its deadline). Printed per variant: the misses of
 both and the ratio with its exact 95 % interval (``aero_rt.commands.bench.miss_ratio``),
-and what the loop's late wake-ups met (``aero_rt.loop.late_causes``: page faults,
+and what the loop's late wake-ups met (``aero_rt.runtime.loop.late_causes``: page faults,
 preemptions, the GIL, other blocks, the host); ``--repeats`` runs the four in turn again,
 so that a change in the machine hits all of them. The figures are reported, never
 asserted. Needs root (SCHED_FIFO) and cyclictest.
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ns = argparse.Namespace(config=None, rate_hz=args.rate_hz, child_variant="loop")
     cfg = load_run_config(ns)
-    from controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankcache import ensure_bank
 
     ensure_bank(cfg)  # designed once here, not inside a timed child
     period_us = round(cfg.period_s * 1e6)

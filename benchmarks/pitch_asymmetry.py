@@ -5,7 +5,7 @@ the default push) flown by the DNRC of the ``default`` (the paper's) and ``tuned
 configurations, each beside variants that remove one candidate cause at a time:
 
 * the conditioning: none at all (``[bank] conditioning = "none"``), or the ``K_inf``
-  factor conditioned as well as the weight (``"factors"``, :func:`controllers.bank.
+  factor conditioned as well as the weight (``"factors"``, :func:`aero_rt.controllers.bank.
   weight_factored`): if the unconditioned ``K_inf`` caused the down-step overshoot, the
   first would keep it and the second remove it at no cost;
 * the scheduling: one point at 0 deg with the same weights (no switch on any step);
@@ -15,7 +15,7 @@ configurations, each beside variants that remove one candidate cause at a time:
 * ``tuned``'s reference prefilter, on and off.
 
 Per variant: the worst overshoot of the up-steps and of the down-steps (levels hit by the
-push left out, :mod:`aero_rt.metrics`) and the pitch IAE. The figures are printed, never
+push left out, :mod:`aero_rt.analysis.metrics`) and the pitch IAE. The figures are printed, never
 asserted.
 
 Run: ``python -m benchmarks.pitch_asymmetry``.
@@ -73,10 +73,11 @@ def variant_config(config: str, change: str) -> Any:
 
 def _fly(cfg: Any) -> tuple[float, float, float, bool]:
     """(worst up-step overshoot %, worst down-step overshoot %, pitch IAE rad s, clean)."""
-    from aero_rt import metrics
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
-    from aero_rt.scenario import simulate
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
+
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     res = simulate(cfg, design_bank(cfg), make_profile("paper"), DURATION_S,
                    disturbances=parse_disturbances([DEFAULT_DISTURBANCE]) or [])

@@ -16,10 +16,11 @@ import statistics
 import time
 from collections.abc import Callable
 
+from aero_rt.drivers.base import Disturbance
+from aero_rt.drivers.registry import open_driver
+from aero_rt.drivers.sim import SimDriver
+
 from aero_rt.model.plant import equilibrium, rk4_fn, rk4_kernel
-from drivers.base import Disturbance
-from drivers.registry import open_driver
-from drivers.sim import SimDriver
 
 __all__ = ["main", "run_lockstep"]
 

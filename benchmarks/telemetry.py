@@ -60,9 +60,9 @@ def _subscriber(ctx: zmq.Context[Any], endpoint: str, rcvhwm: int) -> zmq.Socket
 
 def measure(n: int = 20_000, n_sleep: int = 200) -> dict[str, tuple[float, float]]:
     """Median and p99 (us) of each call; see the module docstring."""
-    from aero_rt.control import ControlServer
-    from aero_rt.record import RECORD_DTYPE
-    from aero_rt.telemetry import Publisher, encode_payload
+    from aero_rt.runtime.record import RECORD_DTYPE
+    from aero_rt.streams.control import ControlServer
+    from aero_rt.streams.telemetry import Publisher, encode_payload
 
     row = np.zeros(1, RECORD_DTYPE)[0]
     extra = {"rt_policy": "fifo", "tripped": False, "trip_reason": ""}
@@ -138,7 +138,7 @@ print(n, flush=True)
 
 
 def _record_timing(csv: Path, period_s: float) -> dict[str, float]:
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.recorder import read_record
 
     rec = read_record(csv)
     late = rec["late_us"]
@@ -199,8 +199,8 @@ def rrd_every_tick(seconds: float = 60.0) -> dict[str, Any]:
     import sys
     import tempfile
 
-    from aero_rt.recorder import read_record
-    from aero_rt.viewer import read_rrd
+    from aero_rt.runtime.recorder import read_record
+    from aero_rt.streams.viewer import read_rrd
 
     with tempfile.TemporaryDirectory() as tmp:
         ports = []

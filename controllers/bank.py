@@ -2,7 +2,7 @@
 
 This is the on-line half of the paper's global controller ``K_global`` (eq. 13, 29): the
 ``L`` discrete local controllers of a bank file (written by ``aero-rt design``), the
-selection of the active one by pitch (:mod:`controllers.scheduling`), and the three things
+selection of the active one by pitch (:mod:`aero_rt.controllers.scheduling`), and the three things
 the paper leaves open: bumpless transfer, anti-windup and chatter (hysteresis and dwell).
 
 Controllers
@@ -72,7 +72,7 @@ Feedforward and decoupler
     eq. (19) (:meth:`SwitchedBank.feedforward`) and ``Dec`` the optional static
     pitch-to-yaw decoupler. A DNRC bank flies ``[bank] u_eq`` and ``decouple``; a baseline
     bank (``lqri``, ``pid``) flies the bank file's own ``feedforward`` record, the one its
-    controllers were designed for (:mod:`controllers.baseline`), whatever ``[bank]`` says.
+    controllers were designed for (:mod:`aero_rt.controllers.baseline`), whatever ``[bank]`` says.
 
 Reference prefilter
     A DNRC bank may carry a first-order lag per axis on the reference (``prefilter_s``,
@@ -98,11 +98,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.linalg
+from aero_rt.controllers.errors import BankFileError
+from aero_rt.controllers.scheduling import Scheduler
 
 from aero_rt.model.config import DECOUPLERS, FEEDFORWARD_MODES
 from aero_rt.model.plant import PlantParams, equilibrium
-from controllers.errors import BankFileError
-from controllers.scheduling import Scheduler
 
 if TYPE_CHECKING:
     from aero_rt.model.config import BankConfig
@@ -245,7 +245,7 @@ def assemble_blocks(blocks: Sequence[Mapping[str, Any]], n_in: int = 2,
     Realisation
         Block-diagonal ``A``; ``u_j = sum_k K_jk e_k``.
     """
-    from controllers.statespace import StateSpace, assemble
+    from aero_rt.controllers.statespace import StateSpace, assemble
 
     elements = []
     for blk in blocks:
@@ -290,7 +290,7 @@ def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
     ----------
     factors : mapping
         A bank point's ``factors`` (``weights``, ``inf_simplified``, ``inf_full``; see
-        :mod:`controllers.bankfile`).
+        :mod:`aero_rt.controllers.bankfile`).
     simplified : bool
         ``K~_f`` (eq. 8) or the full ``K_f``.
     track_inf : bool
@@ -304,7 +304,7 @@ def weight_factored(factors: Mapping[str, Any], simplified: bool = True,
         ``(n, 2)`` Hanus gain ``[0; B_w D_w^-1]`` (``[L_inf D_w^-1; B_w D_w^-1]`` with
         ``track_inf``).
     """
-    from controllers.statespace import StateSpace, assemble, series
+    from aero_rt.controllers.statespace import StateSpace, assemble, series
 
     w = tuple((int(el["input"]), int(el["output"]), StateSpace.from_dict(el))
               for el in factors["weights"])
@@ -588,7 +588,7 @@ class SwitchedBank:
         ``K_f`` (eq. 9); with ``bank_cfg.conditioning = "weight"`` (or ``"factors"``) each is
         run as the product of its stored factors, ``K_d (-K_inf)`` (:func:`weight_factored`),
         otherwise as the stored minimal realisation. A baseline bank (``lqri``, ``pid``,
-        :mod:`controllers.baseline`): its one controller per point, inputs ``[e; y]``;
+        :mod:`aero_rt.controllers.baseline`): its one controller per point, inputs ``[e; y]``;
         ``conditioning = "weight"`` (or ``"factors"``) then means the design's own
         conditioning gain (its integrators), ``observer`` and ``none`` as for the DNRC;
         its feedforward and decoupler are the bank file's ``feedforward`` record
@@ -596,7 +596,7 @@ class SwitchedBank:
 
         Raises
         ------
-        controllers.errors.BankFileError
+        aero_rt.controllers.errors.BankFileError
             If the bank's period differs from ``period_s`` or a point is malformed.
         """
         bank_period = float(data.get("period_s", math.nan))
@@ -655,8 +655,8 @@ class SwitchedBank:
 
     @classmethod
     def from_file(cls, path: str | Path, bank_cfg: BankConfig, period_s: float) -> SwitchedBank:
-        """Load a bank file (checked by :func:`controllers.bankfile.load_bank`)."""
-        from controllers.bankfile import load_bank
+        """Load a bank file (checked by :func:`aero_rt.controllers.bankfile.load_bank`)."""
+        from aero_rt.controllers.bankfile import load_bank
 
         bank = load_bank(path, expected_period_s=period_s)
         return cls.from_data(_bank_dict(bank), bank_cfg, period_s)
@@ -912,7 +912,7 @@ def baseline_feedforward(data: Mapping[str, Any], kind: str) -> tuple[str, str]:
 
     Raises
     ------
-    controllers.errors.BankFileError
+    aero_rt.controllers.errors.BankFileError
         If the record is missing (a bank written before each kind owned its feedforward
         and decoupler, which flew ``[bank]``'s) or names an unknown mode.
     """
@@ -960,7 +960,7 @@ def prefilter_gains(time_constants: Any, period_s: float) -> tuple[float, float]
 
     Raises
     ------
-    controllers.errors.BankFileError
+    aero_rt.controllers.errors.BankFileError
         If ``prefilter_s`` is not two time constants >= 0.
     """
     if time_constants is None:
@@ -977,7 +977,7 @@ def prefilter_gains(time_constants: Any, period_s: float) -> tuple[float, float]
 
 
 def _bank_dict(bank: Any) -> Mapping[str, Any]:
-    """The plain dict behind a :func:`controllers.bankfile.load_bank` result."""
+    """The plain dict behind a :func:`aero_rt.controllers.bankfile.load_bank` result."""
     if isinstance(bank, Mapping):
         return bank
     for attr in ("data", "raw", "as_dict", "to_dict"):

@@ -2,7 +2,8 @@
 
 ``aero-rt run``, ``report`` and ``bench`` without ``--bank`` fly the bank of their config:
 :func:`ensure_bank` finds it in :func:`cache_dir`, named by the config's design hash
-(:func:`controllers.bankfile.design_hash`), and designs it (:mod:`controllers.design`, imported
+(:func:`aero_rt.controllers.bankfile.design_hash`), and designs it
+(:mod:`aero_rt.controllers.design`, imported
 only then) when it is missing or stale.
 """
 
@@ -12,8 +13,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from controllers.bankfile import design_hash, load_bank, save_bank
-from controllers.errors import BankFileError
+from aero_rt.controllers.bankfile import design_hash, load_bank, save_bank
+from aero_rt.controllers.errors import BankFileError
 
 __all__ = ["cache_dir", "default_bank_path", "ensure_bank"]
 
@@ -38,7 +39,7 @@ def ensure_bank(cfg: Any, path: str | Path | None = None) -> Path:
     a cached file that fails the check is redesigned, an explicit ``path`` that fails it
     is refused (it is the user's file).
     """
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
 
     explicit = path is not None
     p = Path(path) if path is not None else default_bank_path(cfg)

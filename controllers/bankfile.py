@@ -30,7 +30,7 @@ Table 1's and ``config.plant``'s shaped plants and Table 1's margin ``b``, when 
 ``u_eq`` and the run-time feedforward are ``config.plant``'s (version 3; version 2 had no
 such record, its controllers were always designed at ``config.plant``). ``certificate``
 (version 4) is the robustness certificate of the loop that flies
-(:mod:`controllers.certificate`).
+(:mod:`aero_rt.controllers.certificate`).
 
 :func:`load_bank` checks format, version, hash, period and every dimension, and that the
 factors' products equal the stored controllers (frequency responses within
@@ -40,7 +40,7 @@ every discrete controller's poles inside or on the unit circle (:data:`POLE_TOL`
 point's ``stable`` claims, each point's sampled closed loop with its model of
 ``config.plant`` (the certificate's feedforward and decoupler in the loop), and for a
 DNRC bank ``b`` at the points recomputed from the certificate (:data:`B_RTOL`). Loading a
-bank imports no synthesis code; :mod:`controllers.bankcache`
+bank imports no synthesis code; :mod:`aero_rt.controllers.bankcache`
 designs and caches the bank of a config when it is missing.
 """
 
@@ -57,9 +57,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from controllers.errors import BankFileError
-from controllers.statespace import StateSpace, assemble, series
+from aero_rt.controllers.errors import BankFileError
+from aero_rt.controllers.statespace import StateSpace, assemble, series
 
 __all__ = [
     "BANK_FORMAT",
@@ -84,9 +83,9 @@ BANK_VERSION = 4
 #: ``design_points(cfg)``; ``dnrc`` is Algorithm 1, here). A new kind is one module plus
 #: its line here and in ``[design] method``'s choices.
 KINDS: dict[str, str] = {
-    "dnrc": "controllers.design",
-    "lqri": "controllers.lqri",
-    "pid": "controllers.pid",
+    "dnrc": "aero_rt.controllers.design",
+    "lqri": "aero_rt.controllers.lqri",
+    "pid": "aero_rt.controllers.pid",
 }
 INPUT_NAMES = ("V_mp", "V_my")
 OUTPUT_NAMES = ("theta", "psi")
@@ -105,7 +104,7 @@ def content_hash(data: dict[str, Any]) -> str:
 def design_hash(cfg: Any, method: str | None = None) -> str:
     """Hash of what a bank depends on (bank format, ``[plant]``, ``[design]`` and the kind;
     for a DNRC bank also ``[bank] decouple``, ``u_eq`` and ``hysteresis_deg``, the loop its
-    certificate is of, :mod:`controllers.certificate`).
+    certificate is of, :mod:`aero_rt.controllers.certificate`).
 
     The settings of the other kinds (``[design.lqri]`` for a PID bank, ...) are left out,
     so that tuning one kind does not redesign another's cached bank.
@@ -140,7 +139,7 @@ class BankPoint:
 
     A ``dnrc`` point has the simplified and full controllers and their factors; a baseline
     point (``lqri``, ``pid``) has one ``controller`` with inputs ``[e; y]`` and its
-    ``conditioning_gain`` (:mod:`controllers.baseline`).
+    ``conditioning_gain`` (:mod:`aero_rt.controllers.baseline`).
     """
 
     theta_eq: float
@@ -385,7 +384,7 @@ def _controllers(kind: str, pt: BankPoint) -> list[tuple[str, StateSpace]]:
 
 
 def _certificate(data: dict[str, Any], where: str, kind: str, n_pts: int) -> dict[str, Any]:
-    """The stored certificate (:mod:`controllers.certificate`), its form checked."""
+    """The stored certificate (:mod:`aero_rt.controllers.certificate`), its form checked."""
     cert = data.get("certificate")
     if not isinstance(cert, dict) or cert.get("kind") != kind:
         raise _fail(where, f"certificate is missing or not a {kind} certificate")
@@ -434,9 +433,10 @@ def _check_stability(data: dict[str, Any], where: str, points: tuple[BankPoint, 
     bank's own claims (``stable`` per point, the certificate's) true, and for a DNRC bank
     ``b`` at the points recomputed from the certificate's shaped realisations, which
     must discretise to the factors flown."""
+    from aero_rt.controllers.certificate import flown_model
+    from aero_rt.controllers.statespace import closed_loop_poles, zoh
+
     from aero_rt.model.plant import ModelError, PlantParams
-    from controllers.certificate import flown_model
-    from controllers.statespace import closed_loop_poles, zoh
 
     for i, pt in enumerate(points):
         for name, sys in _controllers(kind, pt):
@@ -463,7 +463,7 @@ def _check_stability(data: dict[str, Any], where: str, points: tuple[BankPoint, 
         if kind == "dnrc":
             K = assemble(pt.simplified, n, n)
         else:
-            from controllers.baseline import error_form
+            from aero_rt.controllers.baseline import error_form
 
             assert pt.controller is not None
             K = error_form(pt.controller)
@@ -480,8 +480,8 @@ def _check_margin(data: dict[str, Any], where: str, tag: str, pt: BankPoint,
                   cert: dict[str, Any], i: int, G: StateSpace, n: int, period: float) -> None:
     """``b`` of point ``i`` recomputed from the certificate's shaped ``K_d`` and
     ``diag(-K_inf,jj)``, after checking that they discretise to the factors flown."""
-    from controllers.statespace import four_block, hinf_norm, negative, tustin
-    from controllers.statespace import zoh as _zoh
+    from aero_rt.controllers.statespace import four_block, hinf_norm, negative, tustin
+    from aero_rt.controllers.statespace import zoh as _zoh
 
     rec = cert["shaped"][i]
     if not isinstance(rec, dict):
@@ -510,7 +510,7 @@ def _check_margin(data: dict[str, Any], where: str, tag: str, pt: BankPoint,
                                f"factors flown (relative {err:.3g}, expected <= "
                                f"{FACTOR_RTOL:g})")
     shaped = series(Kd, G)
-    from controllers.statespace import closed_loop_poles
+    from aero_rt.controllers.statespace import closed_loop_poles
 
     poles = closed_loop_poles(shaped, Ki, negative_feedback=True)
     b = 1.0 / hinf_norm(four_block(shaped, negative(Ki))) if np.all(poles.real < 0) else 0.0

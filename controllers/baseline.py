@@ -1,6 +1,6 @@
 """What the baseline controller kinds share: their bank points, checks and file layout.
 
-A baseline kind (:mod:`controllers.lqri`, :mod:`controllers.pid`) designs, at every
+A baseline kind (:mod:`aero_rt.controllers.lqri`, :mod:`aero_rt.controllers.pid`) designs, at every
 equilibrium point of its own ``[design.KIND] theta_eq_deg`` (eq. 19; by default +-25 deg,
 where the shipped profiles fly), one discrete controller from the linear model of eq. (22)
 with the kind's own feedforward and decoupler in the loop (:func:`loop_model`), scheduled
@@ -10,7 +10,7 @@ decoupler (``[design.KIND] u_eq`` and ``decouple``, written into the bank file's
 DNRC's. Its realisation takes the errors AND the measurements,
 ``w = [e_theta, e_psi, theta, psi]`` (``e = r - y``), so that rates and derivatives act on
 the measurement (no derivative kick at a reference step), and it carries its own
-conditioning gain ``L`` (the run-time bank's (*) of :mod:`controllers.bank`): the gain that
+conditioning gain ``L`` (the run-time bank's (*) of :mod:`aero_rt.controllers.bank`): the gain that
 moves its integrators so that its output equals the voltage actually applied, chosen so
 that ``A - L C`` is stable; it tracks the applied voltage while the controller is inactive
 (bumpless transfer). The active controller's anti-windup is conditional integration: each
@@ -31,8 +31,8 @@ Bank-file record of a baseline bank: ``"feedforward": {"u_eq": "design" | "refer
     "gains": {...}                        the kind's design figures, for the report
     "stable", "cross_stable", "stability_margin"
 
-This module imports numpy, scipy and :mod:`controllers.statespace`; its functions import the
-model (:mod:`aero_rt.model.plant`) and :mod:`controllers.certificate` when called.
+This module imports numpy, scipy and :mod:`aero_rt.controllers.statespace`; its functions import the
+model (:mod:`aero_rt.model.plant`) and :mod:`aero_rt.controllers.certificate` when called.
 """
 
 from __future__ import annotations
@@ -43,9 +43,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from controllers.errors import DesignError
-from controllers.statespace import StateSpace, closed_loop_poles, zoh
+from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.statespace import StateSpace, closed_loop_poles, zoh
 
 __all__ = [
     "N_INPUTS",
@@ -92,10 +91,11 @@ def with_feedforward(data: Mapping[str, Any], u_eq: str, decouple: str) -> dict[
 
 def loop_model(theta_eq: float, params: Any, u_eq: str, decouple: str) -> Any:
     """The linear model of eq. (22) at ``theta_eq`` as the kind's feedback sees it, with its
-    feedforward and decoupler in the loop: :func:`controllers.certificate.flown_model` of
+    feedforward and decoupler in the loop: :func:`aero_rt.controllers.certificate.flown_model` of
     the design plant, as a :class:`~aero_rt.model.plant.LinearModel`."""
+    from aero_rt.controllers.certificate import flown_model
+
     from aero_rt.model.plant import LinearModel, linearize
-    from controllers.certificate import flown_model
 
     m = linearize(theta_eq, params)
     G = flown_model(theta_eq, params, params, u_eq, decouple)
@@ -127,7 +127,7 @@ def error_form(controller: StateSpace) -> StateSpace:
     """The regulator ``u = K (0 - y)`` of a ``[e; y]`` controller, in error form.
 
     With ``r = 0`` the error is ``e = -y``, so ``u = C x + (D_e - D_y) e`` and ``x+ = A x +
-    (B_e - B_y) e``: the form :func:`controllers.checks.is_stable` takes.
+    (B_e - B_y) e``: the form :func:`aero_rt.controllers.checks.is_stable` takes.
     """
     B, D = controller.B, controller.D
     return StateSpace(controller.A, B[:, :2] - B[:, 2:], controller.C, D[:, :2] - D[:, 2:],

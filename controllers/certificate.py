@@ -8,14 +8,14 @@ within its stability margin. The loop the bank flies differs from the one design
   coordinates ``diag(-K_inf,jj)``, not the whole ``-K_inf`` (eq. 9);
 * with ``[bank] decouple = "static"`` the static decoupler ``Dec = [[1, 0], [g, 1]]``,
   ``g = -K_yp / K_yy`` of the design plant, sits between the controller and the plant
-  (``u_my += g u_mp``, :class:`controllers.bank.SwitchedBank`), so the shaped plant is
+  (``u_my += g u_mp``, :class:`aero_rt.controllers.bank.SwitchedBank`), so the shaped plant is
   ``G(theta) Dec K_d``;
 * the controller is the one the scheduler selects at the pitch flown (eqs. 13 and 29),
   at every pitch of the scheduled range, not only at its own equilibrium.
 
 The certificate evaluates Vinnicombe's generalised stability margin ``b(G, K)``
 (*Uncertainty and Feedback*, 2001, the same quantity as ``eps`` of Theorem 1 (ii) for
-the designed loop, :func:`controllers.checks.stability_margin`) on exactly that loop.
+the designed loop, :func:`aero_rt.controllers.checks.stability_margin`) on exactly that loop.
 """
 
 
@@ -25,14 +25,15 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from aero_rt.controllers.scheduling import region_boundaries, region_of
+from aero_rt.controllers.statespace import StateSpace, assemble, series, zoh
 
 from aero_rt.model.plant import PlantParams, equilibrium, linearize
-from controllers.scheduling import region_boundaries, region_of
-from controllers.statespace import StateSpace, assemble, series, zoh
 
 if TYPE_CHECKING:
+    from aero_rt.controllers.design import BankDesign
+
     from aero_rt.model.config import Config
-    from controllers.design import BankDesign
 
 __all__ = [
     "CHANNELS",
@@ -69,7 +70,7 @@ def decoupler_matrix(design_plant: PlantParams, decouple: str) -> np.ndarray:
     """The static decoupler ``Dec`` in the plant's input coordinates (``V_mp``, ``V_my``).
 
     ``[[1, 0], [g, 1]]`` with ``g = -K_yp / K_yy`` of the design plant (the gain
-    :class:`controllers.bank.SwitchedBank` applies) for ``decouple = "static"``; the
+    :class:`aero_rt.controllers.bank.SwitchedBank` applies) for ``decouple = "static"``; the
     identity for ``"none"``.
     """
     g = -design_plant.Kyp / design_plant.Kyy if decouple == "static" else 0.0
@@ -103,8 +104,9 @@ def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
     ``scales``: a factor per output's weight (a design whose points scale the weights,
     ``ControllerPlant.weight_scales``); default none.
     """
+    from aero_rt.controllers.design import weighting
+
     from aero_rt.model.config import WeightSpec
-    from controllers.design import weighting
 
     ws: tuple[WeightSpec, ...] = (cfg.design.weights.pitch, cfg.design.weights.yaw)
     if scales is not None:
@@ -115,8 +117,8 @@ def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
 
 def _default_pairs(cfg: Config) -> tuple[tuple[int, int], ...]:
     """The bank's pairing: the RGA (eq. 1-2) of the first design point of ``cfg.plant``."""
-    from controllers.design import plant_system
-    from controllers.rga import pairing, rga
+    from aero_rt.controllers.design import plant_system
+    from aero_rt.controllers.rga import pairing, rga
 
     first = min(cfg.design.theta_eq_deg)
     return tuple(pairing(rga(plant_system(linearize(math.radians(first), cfg.plant)))))
@@ -150,7 +152,7 @@ def flown_shaped_plant(params: PlantParams, theta: float, cfg: Config,
     StateSpace
         Continuous, inputs: the shaped inputs (one per output), outputs ``theta, psi``.
         Its loop with the scheduled point's ``diag(-K_inf,jj)`` (error form) is the loop
-        flown; :func:`controllers.checks.stability_margin` of the two is ``b``.
+        flown; :func:`aero_rt.controllers.checks.stability_margin` of the two is ``b``.
     """
     if weight is None:
         weight = shaping_weight(cfg, pairs if pairs is not None else _default_pairs(cfg))
@@ -173,7 +175,7 @@ def scheduled(theta: float, theta_eq: np.ndarray, hysteresis: float) -> tuple[in
 
     The region's own (eqs. 13, 29: nearest equilibrium, a boundary belonging to the lower
     region) and, within ``hysteresis`` (rad) of a boundary, the neighbour kept by the
-    hysteresis band (:func:`controllers.scheduling.select_index`). The dwell time, which
+    hysteresis band (:func:`aero_rt.controllers.scheduling.select_index`). The dwell time, which
     may keep a controller a little longer during a fast crossing, is not modelled.
     """
     bounds = region_boundaries(theta_eq)
@@ -282,7 +284,7 @@ def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
 
 
 def _closed_loop_stable(G: StateSpace, K: StateSpace) -> bool:
-    from controllers.checks import is_stable
+    from aero_rt.controllers.checks import is_stable
 
     return is_stable(G, K)
 
@@ -308,7 +310,7 @@ def certify(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     computed with (the bank loader recomputes ``b_points`` from them, after checking that
     they discretise to the factors flown); ``b_floor``, ``below_floor`` and ``warnings``.
     """
-    from controllers.checks import nu_gap, stability_margin
+    from aero_rt.controllers.checks import nu_gap, stability_margin
 
     n = 2
     T = bank.period_s
@@ -416,11 +418,11 @@ def certify(bank: BankDesign, cfg: Config) -> dict[str, Any]:
 def certify_baseline(cfg: Config, kind: str, points: list[dict[str, Any]]) -> dict[str, Any]:
     """The certificate of a baseline bank (``lqri``, ``pid``): per point the sampled closed
     loop's stability and margins (:func:`loop_margins`: ZOH model at the period with the
-    kind's feedforward and decoupler in it, ``controllers.baseline.loop_model``, and the
+    kind's feedforward and decoupler in it, ``aero_rt.controllers.baseline.loop_model``, and the
     discrete controller in error form). No ``b``: Vinnicombe's ``b`` in shaped coordinates
     is the DNRC's (a Glover-McFarlane loop shaped by ``K_d``); a baseline has no shaping.
     """
-    from controllers.baseline import error_form
+    from aero_rt.controllers.baseline import error_form
 
     own = getattr(cfg.design, kind)
     T = cfg.design.period_s

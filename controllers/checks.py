@@ -27,8 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from controllers.statespace import (
+from aero_rt.controllers.statespace import (
     StateSpace,
     closed_loop_poles,
     four_block,
@@ -37,7 +36,7 @@ from controllers.statespace import (
     negative,
     series,
 )
-from controllers.statespace import zoh as _zoh
+from aero_rt.controllers.statespace import zoh as _zoh
 
 __all__ = [
     "NU_GAP_OMEGA",
@@ -134,7 +133,7 @@ def nu_gap(G1: StateSpace, G2: StateSpace, omega: np.ndarray = NU_GAP_OMEGA) -> 
     --------
     ``1/s`` against ``1/(s + a)``: ``a / sqrt(1 + a^2)`` (the supremum is at ``w -> 0``).
 
-    >>> from controllers.statespace import tf_to_ss
+    >>> from aero_rt.controllers.statespace import tf_to_ss
     >>> round(nu_gap(tf_to_ss([1.0], [1.0, 0.0]), tf_to_ss([1.0], [1.0, 0.5])), 4)
     0.4472
     """

@@ -4,7 +4,7 @@ robust controllers.
 For every equilibrium point ``theta_eq^i`` (step 2) this module linearises the model
 (step 3, eqs. 19 and 22), computes the RGA and the pairing (step 4, eqs. 1-2), builds the
 decentralised weights ``K_d`` from the config and the shaped plant ``G_sh = G K_d``
-(eq. 7), designs the LSDP controller ``K_inf`` (step 5, eqs. 4-5, :mod:`controllers.lsdp`),
+(eq. 7), designs the LSDP controller ``K_inf`` (step 5, eqs. 4-5, :mod:`aero_rt.controllers.lsdp`),
 forms ``K_f = K_d K_inf`` (step 6, eq. 9) and the simplified controller
 ``K~_f = P (.) K_f`` (step 7, eqs. 8 and 10) as one minimal, balanced SISO realisation
 per kept element, and discretises everything for the loop period.
@@ -14,7 +14,7 @@ The plant the controllers are designed at (``[design] controller_plant``, see
 chosen for, whatever ``[plant]`` holds), ``[plant]`` (``plant``, the paper's Algorithm 1),
 ``[plant]`` with each weight scaled to keep Table 1's shaped gain at its crossover
 (``shape``, :func:`loop_shape_scales`), or the one of these three whose bank flies best on
-``[plant]``'s model (``select``, the default: :mod:`controllers.selection`, through
+``[plant]``'s model (``select``, the default: :mod:`aero_rt.controllers.selection`, through
 :func:`design_bank`). With ``[plant]`` = Table 1 all are the paper's design. The
 equilibrium ``u_eq`` (eq. 19) stored per point, the checks and the run-time feedforward
 and decoupler are always ``[plant]``'s. Why ``select`` is the default: docs/campaign.md
@@ -27,7 +27,7 @@ FORM, ``u = K (r - y)`` in deviation volts (the applied voltage is ``u_eq + u``)
 Discretisation (``[design] discretisation``): Tustin by default. It maps the stable
 left half-plane onto the unit disc, so stability is preserved; it keeps the DC gain
 exactly (the discrete ``K_T(z = 1)`` equals ``K(s = 0)``) and maps the weights'
-integrators ``s = 0`` onto ``z = 1`` exactly (see :func:`controllers.statespace.tustin`),
+integrators ``s = 0`` onto ``z = 1`` exactly (see :func:`aero_rt.controllers.statespace.tustin`),
 so the low-frequency behaviour, zero steady-state error included, is that of the
 continuous design. Its frequency warping, ``tan(w T/2) / (w T/2) - 1``, is below 1 %
 up to 17 rad/s at T = 0.02 s; ``tustin-prewarp`` moves the exact match to
@@ -45,10 +45,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-
-from aero_rt.model.config import Config, DesignConfig, Weights, WeightSpec, config_to_dict
-from aero_rt.model.plant import LinearModel, PlantParams, equilibrium, linearize
-from controllers.bankfile import (
+from aero_rt.controllers.bankfile import (
     BANK_FORMAT,
     BANK_VERSION,
     INPUT_NAMES,
@@ -58,11 +55,11 @@ from controllers.bankfile import (
     content_hash,
     design_hash,
 )
-from controllers.checks import CheckReport, check_bank, nu_gap, stability_margin
-from controllers.errors import DesignError
-from controllers.lsdp import LsdpResult, lsdp
-from controllers.rga import pairing, rga, selection_matrix
-from controllers.statespace import (
+from aero_rt.controllers.checks import CheckReport, check_bank, nu_gap, stability_margin
+from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.lsdp import LsdpResult, lsdp
+from aero_rt.controllers.rga import pairing, rga, selection_matrix
+from aero_rt.controllers.statespace import (
     StateSpace,
     assemble,
     balanced,
@@ -71,8 +68,11 @@ from controllers.statespace import (
     series,
     tf_to_ss,
 )
-from controllers.statespace import tustin as _tustin
-from controllers.statespace import zoh as _zoh
+from aero_rt.controllers.statespace import tustin as _tustin
+from aero_rt.controllers.statespace import zoh as _zoh
+
+from aero_rt.model.config import Config, DesignConfig, Weights, WeightSpec, config_to_dict
+from aero_rt.model.plant import LinearModel, PlantParams, equilibrium, linearize
 
 __all__ = [
     "BANK_FORMAT",
@@ -139,7 +139,7 @@ class Factors:
     ``-K_inf,jj`` of the LSDP controller (eq. 4, error form) and ``inf_full`` the whole
     ``-K_inf`` (``n x n``). The simplified element ``K~_f,kj`` is ``W_j (-K_inf,jj)`` and
     the full ``K_f`` is ``K_d (-K_inf)``; the run-time bank conditions the weight factor
-    (Hanus self-conditioning, :mod:`controllers.bank`), which needs them apart.
+    (Hanus self-conditioning, :mod:`aero_rt.controllers.bank`), which needs them apart.
     """
 
     weights: tuple[tuple[int, int, StateSpace], ...]
@@ -217,7 +217,7 @@ def weighting(weights: tuple[WeightSpec, ...], pairs: tuple[tuple[int, int], ...
 
 
 def reduce(sys: StateSpace) -> StateSpace:
-    """Minimal (SLICOT TB01PD) and balanced (:func:`~controllers.statespace.balanced`)."""
+    """Minimal (SLICOT TB01PD) and balanced (:func:`~aero_rt.controllers.statespace.balanced`)."""
     return balanced(minreal(sys, MINREAL_TOL))
 
 
@@ -386,7 +386,7 @@ def _design(cfg: Config) -> BankDesign:
     kds: list[StateSpace] | None = None  # per point K_d, when it differs from the config's
     if setting == "select" and cfg.plant != TABLE1:
         raise DesignError("design: [design] controller_plant = 'select' chooses among whole "
-                          "banks; expected controllers.design.design_bank (or a candidate "
+                          "banks; expected aero_rt.controllers.design.design_bank (or a candidate "
                           "setting: table1, plant, shape)")
     if setting in ("plant", "select") or cfg.plant == TABLE1:
         first, pairs, points = _points(thetas, cfg.plant, dcfg)
@@ -432,9 +432,9 @@ def _siso(elements: tuple[tuple[int, int, StateSpace], ...]) -> list[dict[str, A
 
 
 def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
-    """The bank file's content (see :mod:`controllers.bankfile`), hash included, with the
-    certificate of the loop that flies (:func:`controllers.certificate.certify`)."""
-    from controllers.certificate import certify
+    """The bank file's content (see :mod:`aero_rt.controllers.bankfile`), hash included, with the
+    certificate of the loop that flies (:func:`aero_rt.controllers.certificate.certify`)."""
+    from aero_rt.controllers.certificate import certify
 
     checks = bank.checks
     cert = certify(bank, cfg)
@@ -500,7 +500,7 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
     ``method`` (default ``cfg.design.method``) names the kind in :data:`KINDS`: ``dnrc``
     runs Algorithm 1 (``blas_threads`` as in :func:`design`); a baseline kind designs its
     points with its module's ``design_points(cfg)`` and records its own feedforward and
-    decoupler (``[design.KIND] u_eq``, ``decouple``; :mod:`controllers.baseline`).
+    decoupler (``[design.KIND] u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
     """
     kind = method or cfg.design.method
     if kind not in KINDS:
@@ -510,13 +510,13 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
 
     if kind == "dnrc":
         if cfg.design.controller_plant == "select" and cfg.plant != TABLE1:
-            from controllers.selection import select_bank
+            from aero_rt.controllers.selection import select_bank
 
             return select_bank(cfg, blas_threads)  # each candidate through dnrc_bank
         return dnrc_bank(cfg, blas_threads)
     import importlib
 
-    from controllers.baseline import feedforward_record
+    from aero_rt.controllers.baseline import feedforward_record
 
     module = importlib.import_module(KINDS[kind])
     data: dict[str, Any] = {
@@ -536,7 +536,7 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
         "feedforward": feedforward_record(getattr(cfg.design, kind)),
         "points": module.design_points(cfg),
     }
-    from controllers.certificate import certify_baseline
+    from aero_rt.controllers.certificate import certify_baseline
 
     with threadpool_limits(limits=blas_threads, user_api="blas"):
         data["certificate"] = certify_baseline(cfg, kind, data["points"])

@@ -4,14 +4,14 @@ The paper's ref. [17] flies LQR / LQR-I on the same helicopter; this is the base
 reviewer asks for. At every equilibrium point of ``[design.lqri] theta_eq_deg`` (+-25 deg
 by default, where the profiles fly; scheduled on ``I_s`` as the DNRC is) the linear model
 of eq. (22) with the kind's feedforward and decoupler in the loop
-(:func:`controllers.baseline.loop_model`), ``x = (theta, psi, theta', psi')`` deviations,
+(:func:`aero_rt.controllers.baseline.loop_model`), ``x = (theta, psi, theta', psi')`` deviations,
 is augmented with the integrals of the tracking errors ``z' = r - y``, held by a
 zero-order hold at the period, and the discrete LQR gain ``K = [K_x K_z]`` minimises ``sum
 x_a' Q x_a + u' R u`` (``Q = diag([design.lqri] q)``, ``R = diag(r)``; scipy's
 ``solve_discrete_are``). The run-time controller is
 
 * the rates from a first-order filter of the measured angles (``a`` =
-  ``rate_filter_rad_s``, :func:`controllers.baseline.rate_filter`: exact on ramps);
+  ``rate_filter_rad_s``, :func:`aero_rt.controllers.baseline.rate_filter`: exact on ramps);
 * the integrators ``z+ = z + T e``;
 * ``u = -K_x [-e; y'_hat] - K_z z`` on top of the kind's own feedforward
   (``[design.lqri] u_eq``, default at the measured pitch: the gravity term of eq. 19
@@ -36,10 +36,15 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-
-from controllers.baseline import BaselinePoint, bank_points, loop_model, poles_rad_s, rate_filter
-from controllers.errors import DesignError
-from controllers.statespace import StateSpace
+from aero_rt.controllers.baseline import (
+    BaselinePoint,
+    bank_points,
+    loop_model,
+    poles_rad_s,
+    rate_filter,
+)
+from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.statespace import StateSpace
 
 __all__ = ["KIND", "design_point", "design_points"]
 
@@ -48,7 +53,7 @@ KIND = "lqri"
 
 def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     """The LQR-I controller at one equilibrium pitch (rad), eq. (19) and (22), for the loop
-    with its own feedforward and decoupler (:func:`controllers.baseline.loop_model`)."""
+    with its own feedforward and decoupler (:func:`aero_rt.controllers.baseline.loop_model`)."""
     lq = cfg.design.lqri
     T = cfg.design.period_s
     m = loop_model(theta_eq, params, lq.u_eq, lq.decouple)
@@ -92,5 +97,5 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
 
 
 def design_points(cfg: Any) -> list[dict[str, Any]]:
-    """The bank file's points (see :mod:`controllers.baseline`)."""
+    """The bank file's points (see :mod:`aero_rt.controllers.baseline`)."""
     return bank_points(cfg, KIND, design_point)

@@ -34,9 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
-
-from controllers.errors import DesignError, RiccatiError
-from controllers.statespace import StateSpace, closed_loop_poles, four_block, hinf_norm
+from aero_rt.controllers.errors import DesignError, RiccatiError
+from aero_rt.controllers.statespace import StateSpace, closed_loop_poles, four_block, hinf_norm
 
 __all__ = ["LsdpResult", "lsdp", "riccati_residual"]
 
@@ -152,7 +151,7 @@ def lsdp(shaped: StateSpace, gamma_factor: float = 1.01) -> LsdpResult:
     --------
     An integrator ``G = 1/s`` has ``X = Z = 1``, so ``gamma_min = sqrt(2)``:
 
-    >>> from controllers.statespace import tf_to_ss
+    >>> from aero_rt.controllers.statespace import tf_to_ss
     >>> res = lsdp(tf_to_ss([1.0], [1.0, 0.0]), gamma_factor=1.1)
     >>> round(res.gamma_min, 6), res.gamma_achieved <= res.gamma
     (1.414214, True)

@@ -2,7 +2,7 @@
 
 At every equilibrium point of ``[design.pid] theta_eq_deg`` (+-25 deg by default, where
 the profiles fly; scheduled on ``I_s``) each channel of the linear model of eq. (22), with
-the kind's feedforward and decoupler in the loop (:func:`controllers.baseline.loop_model`),
+the kind's feedforward and decoupler in the loop (:func:`aero_rt.controllers.baseline.loop_model`),
 is read as ``y'' = b u - a_1 y' - a_0 y`` (the diagonal of the B block and the channel's
 own row of the A block: with the defaults, the feedforward at the measured pitch and the
 static decoupler, pitch ``b = (K_pp - K_py K_yp / K_yy) / (J_p + m l^2)`` = 2.337, ``a_0
@@ -11,7 +11,7 @@ static decoupler, pitch ``b = (K_pp - K_py K_yp / K_yy) / (J_p + m l^2)`` = 2.33
 int e - K_d y'`` puts the closed-loop poles at ``(s + w)^3``: ``K_d = (3 w - a_1) / b``,
 ``K_p = (3 w^2 - a_0) / b``, ``K_i = w^3 / b``. The derivative acts on the measurement
 through a first-order filter (``N`` = ``derivative_filter_rad_s``,
-:func:`controllers.baseline.rate_filter`: exact on ramps) and ``beta`` is the set-point
+:func:`aero_rt.controllers.baseline.rate_filter`: exact on ramps) and ``beta`` is the set-point
 weight. The cross-coupling ``K_py`` is left to the loops, as in the DNRC's decentralised
 simplification, and ``K_yp`` to the decoupler.
 
@@ -32,10 +32,9 @@ import math
 from typing import Any
 
 import numpy as np
-
-from controllers.baseline import BaselinePoint, bank_points, loop_model, rate_filter
-from controllers.errors import DesignError
-from controllers.statespace import StateSpace
+from aero_rt.controllers.baseline import BaselinePoint, bank_points, loop_model, rate_filter
+from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.statespace import StateSpace
 
 __all__ = ["KIND", "design_point", "design_points", "placement"]
 
@@ -51,7 +50,7 @@ def placement(b: float, a1: float, a0: float, w: float) -> tuple[float, float, f
 
 def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
     """The PID pair at one equilibrium pitch (rad), eq. (19) and (22), for the loop with its
-    own feedforward and decoupler (:func:`controllers.baseline.loop_model`)."""
+    own feedforward and decoupler (:func:`aero_rt.controllers.baseline.loop_model`)."""
     pc = cfg.design.pid
     T = cfg.design.period_s
     m = loop_model(theta_eq, params, pc.u_eq, pc.decouple)
@@ -88,5 +87,5 @@ def design_point(theta_eq: float, params: Any, cfg: Any) -> BaselinePoint:
 
 
 def design_points(cfg: Any) -> list[dict[str, Any]]:
-    """The bank file's points (see :mod:`controllers.baseline`)."""
+    """The bank file's points (see :mod:`aero_rt.controllers.baseline`)."""
     return bank_points(cfg, KIND, design_point)

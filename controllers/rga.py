@@ -23,9 +23,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from controllers.errors import DesignError, PairingError
-from controllers.statespace import StateSpace, decouple_blocks, minreal
+from aero_rt.controllers.errors import DesignError, PairingError
+from aero_rt.controllers.statespace import StateSpace, decouple_blocks, minreal
 
 __all__ = [
     "laurent_coefficients",

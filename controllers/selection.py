@@ -10,7 +10,7 @@ When ``[plant]`` is not Table 1 (an identified helicopter, say), three designs c
     Algorithm 1 at ``[plant]``;
 ``shape``
     Algorithm 1 at ``[plant]`` with each weight scaled to keep Table 1's shaped gain at
-    its crossover (:func:`controllers.design.loop_shape_scales`).
+    its crossover (:func:`aero_rt.controllers.design.loop_shape_scales`).
 
 Each candidate's bank, and the reference (the bank designed for Table 1, ``u_eq`` and
 decoupler included: what the weights give without ``[plant]``), flies the selection
@@ -58,10 +58,10 @@ def selection_score(iae: dict[str, tuple[float, float]], name: str) -> float:
 def _fly(cfg: Any, bank: dict[str, Any]) -> tuple[float, float]:
     """Pitch and yaw IAE (rad s) of ``bank`` in :data:`SCENARIO` on ``cfg.plant``'s model;
     ``inf`` for a flight that did not end cleanly."""
-    from aero_rt.metrics import summarize
+    from aero_rt.analysis.metrics import summarize
+    from aero_rt.analysis.scenario import simulate
     from aero_rt.model.config import SimConfig
-    from aero_rt.profiles import make_profile, parse_disturbances
-    from aero_rt.scenario import simulate
+    from aero_rt.runtime.profiles import make_profile, parse_disturbances
 
     profile, disturb, duration = SCENARIO
     model = dataclasses.replace(cfg, sim=SimConfig())
@@ -79,9 +79,10 @@ def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
     ``setting = "select"`` and ``selection`` (the scenario, the pitch and yaw IAE in rad s
     of each candidate and of the reference, and the chosen one), its config and hashes
     those of ``cfg``."""
+    from aero_rt.controllers.bankfile import content_hash, design_hash
+    from aero_rt.controllers.design import TABLE1, dnrc_bank
+
     from aero_rt.model.config import config_to_dict
-    from controllers.bankfile import content_hash, design_hash
-    from controllers.design import TABLE1, dnrc_bank
 
     if cfg.design.controller_plant != "select" or cfg.plant == TABLE1:
         return dnrc_bank(cfg, blas_threads)

@@ -21,8 +21,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-
-from controllers.errors import DesignError
+from aero_rt.controllers.errors import DesignError
 
 __all__ = [
     "StateSpace",

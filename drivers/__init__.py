@@ -1,7 +1,7 @@
-"""AERO drivers: the contract (:mod:`drivers.base`), the error family and the backends."""
+"""AERO drivers: the contract (:mod:`aero_rt.drivers.base`), the error family and the backends."""
 
-from drivers.base import AeroDriver, Disturbance, DriverState, Measurement
-from drivers.errors import (
+from aero_rt.drivers.base import AeroDriver, Disturbance, DriverState, Measurement
+from aero_rt.drivers.errors import (
     DeviceMissing,
     DriverError,
     DriverNotActive,
@@ -10,7 +10,7 @@ from drivers.errors import (
     ProtocolError,
     UnknownDriver,
 )
-from drivers.registry import open_driver
+from aero_rt.drivers.registry import open_driver
 
 __all__ = [
     "AeroDriver",

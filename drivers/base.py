@@ -25,7 +25,7 @@ clamp in the next :class:`Measurement` (``clamped``) and in its return value.
 Backends subclass :class:`AeroDriver` and implement the ``_open``, ``_close``, ``_read``,
 ``_write``, ``_set_amplifiers`` hooks; the base class owns the state machine, clamping
 and the safe exit, so no backend can forget them. Backends are found by URL scheme
-through the ``aero_rt.drivers`` entry-point group (see :mod:`drivers.registry`).
+through the ``aero_rt.drivers`` entry-point group (see :mod:`aero_rt.drivers.registry`).
 """
 
 from __future__ import annotations
@@ -36,12 +36,13 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
+from aero_rt.drivers.errors import DriverNotActive, DriverNotSupported
+
 # MAX_WATCHDOG_S: the longest time a device-side watchdog or a tolerated wire outage may
 # last, s, whatever the period (the loop's own watchdogs' bound, reasoned in the config
 # module); the qflex2 driver's max_bad and the Quanser board's watchdog_s are held to it.
 from aero_rt.model.config import MAX_WATCHDOG_S, BankConfig, LoopConfig, RigConfig, SimConfig
 from aero_rt.model.plant import PlantParams
-from drivers.errors import DriverNotActive, DriverNotSupported
 
 __all__ = [
     "MAX_DISTURBANCE_DURATION_S",
@@ -181,7 +182,8 @@ class Disturbance:
 class DriverContext:
     """What the service tells a backend it builds (:meth:`AeroDriver.from_url`), typed.
 
-    The service builds it from its config in one place (:func:`aero_rt.loop.driver_context`);
+    The service builds it from its config in one place
+    (:func:`aero_rt.runtime.loop.driver_context`);
     every default is the shipped config's (the dataclass defaults of
     :mod:`aero_rt.model.config`, which ``default.toml`` reproduces).
 
@@ -248,9 +250,9 @@ class AeroDriver(ABC):
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_url(cls, parsed: Any, context: DriverContext) -> AeroDriver:
-        """Build (not open) the backend for a parsed URL (:func:`drivers.registry.open_driver`).
+        """Build (not open) the backend for a parsed URL (:func:`.registry.open_driver`).
 
-        ``parsed`` is a :class:`drivers.registry.DriverURL` (scheme, target, options);
+        ``parsed`` is a :class:`aero_rt.drivers.registry.DriverURL` (scheme, target, options);
         ``context`` what the service tells it (:class:`DriverContext`). A backend refuses an
         option it does not know, and a value out of range, with one line naming the URL,
         the option and what it expects.

@@ -37,8 +37,8 @@ from __future__ import annotations
 import binascii
 from typing import NamedTuple
 
-from drivers.errors import ProtocolError
-from drivers.qflex2_frame import FRAME_LEN
+from aero_rt.drivers.errors import ProtocolError
+from aero_rt.drivers.qflex2_frame import FRAME_LEN
 
 __all__ = [
     "BRIDGE_WATCHDOG_MS",

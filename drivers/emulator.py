@@ -3,13 +3,13 @@
 Three layers, each usable on its own:
 
 * :class:`AeroNodes` is the SPI device: the AERO's Base and Core nodes (module IDs 772 and
-  775) in front of a real-time :class:`~drivers.sim.SimDriver`. Each 51-byte MOSI frame is
-  decoded with :mod:`drivers.qflex2_frame`; the sensors are sampled at that instant into
+  775) in front of a real-time :class:`~aero_rt.drivers.sim.SimDriver`. Each 51-byte MOSI frame is
+  decoded with :mod:`aero_rt.drivers.qflex2_frame`; the sensors are sampled at that instant into
   24-bit encoder counters that start at 0 at power-on and honour the frame's presets;
   the motor command words (enable bit, duty) drive the simulated amplifiers.
-* :class:`BridgeEmulator` is the bridge firmware's protocol (:mod:`drivers.bridge`): it
+* :class:`BridgeEmulator` is the bridge firmware's protocol (:mod:`aero_rt.drivers.bridge`): it
   answers ``HELLO`` and ``TRANSFER`` messages, counts messages it rejects, runs the bridge
-  watchdog (motors off after :data:`~drivers.bridge.BRIDGE_WATCHDOG_MS` without a valid
+  watchdog (motors off after :data:`~aero_rt.drivers.bridge.BRIDGE_WATCHDOG_MS` without a valid
   transfer) and injects wire faults (:class:`WireFaults`): corrupted CRCs, dropped and
   delayed replies, garbage bytes before a reply, a stalled device (stops answering; its
   watchdog still stops the motors). Transport-agnostic: bytes in, timed replies out.
@@ -34,8 +34,8 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from drivers.base import Measurement
-from drivers.bridge import (
+from aero_rt.drivers.base import Measurement
+from aero_rt.drivers.bridge import (
     BRIDGE_WATCHDOG_MS,
     ERR_BAD_LENGTH,
     ERR_UNKNOWN_TYPE,
@@ -49,8 +49,8 @@ from drivers.bridge import (
     encode_message,
     encode_transfer_reply,
 )
-from drivers.errors import ProtocolError
-from drivers.qflex2_frame import (
+from aero_rt.drivers.errors import ProtocolError
+from aero_rt.drivers.qflex2_frame import (
     BASE_MODULE_ID,
     CORE_MODULE_ID,
     FRAME_LEN,
@@ -60,7 +60,7 @@ from drivers.qflex2_frame import (
     duty_to_volts,
     encode_sensors,
 )
-from drivers.sim import SimDriver
+from aero_rt.drivers.sim import SimDriver
 
 __all__ = ["AeroNodes", "BridgeEmulator", "EmulatorStats", "PtyEmulator", "WireFaults"]
 

@@ -1,7 +1,7 @@
 """QFLEX 2 Embedded AERO through the aero-rt bridge: ``qflex2-serial://PORT``, ``qflex2-hid://VID:PID``.
 
-The PC sends the public Base/Core SPI frame (:mod:`drivers.qflex2_frame`) wrapped in the
-aero-rt bridge framing (:mod:`drivers.bridge`) to a microcontroller that clocks it onto SPI
+The PC sends the public Base/Core SPI frame (:mod:`aero_rt.drivers.qflex2_frame`) wrapped in the
+aero-rt bridge framing (:mod:`aero_rt.drivers.bridge`) to a microcontroller that clocks it onto SPI
 and sends the answer back. Two transports carry the same bytes: a serial port (pyserial;
 USB CDC-ACM bridges, or the pseudo-terminal of ``aero-rt emulate``) and USB HID reports
 (hidapi, one 64-byte report per message). :class:`Qflex2Driver` holds everything else, so
@@ -14,9 +14,9 @@ request. A missing, corrupted or stale reply is counted (:attr:`Qflex2Driver.err
 tolerated: ``read()`` then returns the last good sample with the same timestamp and
 :data:`STATUS_NO_REPLY` set, so the loop's stale-timestamp watchdog sees it too. After
 ``max_bad`` consecutive failed transactions the next ``read()``/``write()`` raises
-:class:`~drivers.errors.DriverTimeout` (nothing came back) or
-:class:`~drivers.errors.ProtocolError` (replies came back broken) naming the reason. A port
-that disappears (cable pulled, emulator gone) raises :class:`~drivers.errors.DeviceMissing`
+:class:`~aero_rt.drivers.errors.DriverTimeout` (nothing came back) or
+:class:`~aero_rt.drivers.errors.ProtocolError` (replies came back broken) naming the reason. A port
+that disappears (cable pulled, emulator gone) raises :class:`~aero_rt.drivers.errors.DeviceMissing`
 at once, on the same tick. The bridge's own watchdog turns the motors off if the PC stops
 sending (deploy/bridge.md).
 
@@ -24,7 +24,7 @@ On ``open()`` the driver asks the bridge for its protocol version (``HELLO``), t
 one transaction with the amplifiers disabled that presets the pitch encoder so that the
 resting pitch reads ``theta0_deg`` and the yaw encoder to 0, and checks the module IDs
 (772 Base, 775 Core). Angles come from the 24-bit counters through
-:class:`~drivers.encoders.EncoderChannel` (counter wrap handled, yaw multi-turn); time from
+:class:`~aero_rt.drivers.encoders.EncoderChannel` (counter wrap handled, yaw multi-turn); time from
 the bridge's microsecond clock (32-bit wrap handled); rates by differencing successive
 samples. The current, tachometer and accelerometer fields have no public units and are
 not converted (``current_*`` are ``nan``). The LED is green while active, red otherwise.
@@ -55,8 +55,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import Any
 
-from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
-from drivers.bridge import (
+from aero_rt.drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
+from aero_rt.drivers.bridge import (
     HELLO,
     HELLO_REPLY,
     MAX_FRAME,
@@ -68,9 +68,9 @@ from drivers.bridge import (
     parse_hello_reply,
     parse_transfer_reply,
 )
-from drivers.encoders import EncoderChannel
-from drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
-from drivers.qflex2_frame import (
+from aero_rt.drivers.encoders import EncoderChannel
+from aero_rt.drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
+from aero_rt.drivers.qflex2_frame import (
     FRAME_LEN,
     Command,
     Sensors,
@@ -78,8 +78,8 @@ from drivers.qflex2_frame import (
     decode_sensors,
     encode_command,
 )
-from drivers.registry import DriverURL
-from drivers.url_options import URLOptions
+from aero_rt.drivers.registry import DriverURL
+from aero_rt.drivers.url_options import URLOptions
 
 __all__ = [
     "STATUS_NO_REPLY",
@@ -94,7 +94,7 @@ __all__ = [
 ]
 
 #: Longest wire outage tolerated, s, whatever the period: ``max_bad`` consecutive failed
-#: transactions (two a tick) must fit in it (:data:`drivers.base.MAX_WATCHDOG_S`): at
+#: transactions (two a tick) must fit in it (:data:`aero_rt.drivers.base.MAX_WATCHDOG_S`): at
 #: 50 Hz, ``max_bad`` <= 50.
 MAX_WIRE_OUTAGE_S = MAX_WATCHDOG_S
 

@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from drivers.errors import ProtocolError
+from aero_rt.drivers.errors import ProtocolError
 
 __all__ = [
     "BASE_LEN",

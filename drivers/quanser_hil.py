@@ -68,12 +68,11 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-
-from drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
-from drivers.encoders import EncoderChannel
-from drivers.errors import DeviceMissing, DriverError
-from drivers.registry import DriverURL
-from drivers.url_options import URLOptions
+from aero_rt.drivers.base import MAX_WATCHDOG_S, AeroDriver, DriverContext, DriverState, Measurement
+from aero_rt.drivers.encoders import EncoderChannel
+from aero_rt.drivers.errors import DeviceMissing, DriverError
+from aero_rt.drivers.registry import DriverURL
+from aero_rt.drivers.url_options import URLOptions
 
 __all__ = ["BOARDS", "BOARD_LOCKED", "CLOCKS", "HILSampleClock", "QuanserHILDriver"]
 
@@ -464,7 +463,7 @@ class HILSampleClock:
         return time.monotonic_ns()
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
-        """The host's wait (the :class:`aero_rt.loop.Clock` protocol); the loop's ticks
+        """The host's wait (the :class:`aero_rt.runtime.loop.Clock` protocol); the loop's ticks
         wait in :meth:`wait_sample` instead."""
         now = time.monotonic_ns()
         if deadline_ns > now:

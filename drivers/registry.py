@@ -2,7 +2,7 @@
 
 A URL is ``scheme://rest?key=value&...`` (``sim://``, ``sim://?seed=3&realtime=0``,
 ``quanser-hil://0``, ``qflex2-serial:///dev/ttyACM0``, ``qflex2-hid://VID:PID``). The scheme
-names an entry point whose object is an :class:`~drivers.base.AeroDriver` subclass with a
+names an entry point whose object is an :class:`~aero_rt.drivers.base.AeroDriver` subclass with a
 classmethod ``from_url(url: DriverURL, context: DriverContext) -> AeroDriver``. A lab adds a
 backend by declaring an entry point in its own package; the service needs no edit.
 """
@@ -14,8 +14,8 @@ from importlib.metadata import entry_points
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
-from drivers.base import AeroDriver, DriverContext
-from drivers.errors import DriverError, UnknownDriver
+from aero_rt.drivers.base import AeroDriver, DriverContext
+from aero_rt.drivers.errors import DriverError, UnknownDriver
 
 __all__ = ["GROUP", "DriverURL", "known_drivers", "open_driver", "parse_url"]
 
@@ -57,8 +57,9 @@ def open_driver(url: str, context: DriverContext | None = None, **fields: Any) -
 
     ``context`` (or its fields as keywords: ``period_s``, ``voltage_limit``,
     ``rest_pitch_deg``, ``seed``, ``disturbances``, ``plant``, ``sim``) is what the service
-    tells the backend (:class:`~drivers.base.DriverContext`; the service builds it with
-    :func:`aero_rt.loop.driver_context`). Raises :class:`~drivers.errors.UnknownDriver`
+    tells the backend (:class:`~aero_rt.drivers.base.DriverContext`; the service builds it with
+    :func:`aero_rt.runtime.loop.driver_context`). Raises
+    :class:`~aero_rt.drivers.errors.UnknownDriver`
     listing the known schemes.
     """
     if context is None:

@@ -41,7 +41,7 @@ re-seeded at every ``open()``) is rounded to the nearest encoder count, ``2 pi /
 no longer finite (a torque of 1e6 N m overflows the model) reads as NaN, for the
 supervisor to trip on ("measurement not finite").
 
-Sensor faults, for the supervisor's plausibility rules (``aero_rt.safety``):
+Sensor faults, for the supervisor's plausibility rules (``aero_rt.runtime.safety``):
 ``pitch_sign=-1`` / ``yaw_sign=-1`` count the encoder the wrong way round its preset (the
 reading at the initial state is right, every movement reads reversed: a reversed encoder
 on a rig whose encoder is preset at rest), ``pitch_scale=k`` reads every pitch movement
@@ -88,8 +88,8 @@ restart at 0, s) and ``scale_<param>`` for any Table 1 parameter
 (``Jp Jy Bp By Kpp Kyy Kpy Kyp m l g``), multiplied with the config's ``[sim.scale]``
 factor of the same parameter (the flown plant is ``[plant]`` times both; the bank is
 designed for ``[plant]`` alone).
-Unset options come from the context's ``[sim]`` settings (:class:`drivers.base.DriverContext`).
-A bad option raises a one-line :class:`~drivers.errors.DriverError` naming the URL, the
+Unset options come from the context's ``[sim]`` settings (:class:`.base.DriverContext`).
+A bad option raises a one-line :class:`~aero_rt.drivers.errors.DriverError` naming the URL, the
 option and what it expects.
 """
 
@@ -103,6 +103,11 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import fields
 from typing import Any, Self
 
+from aero_rt.drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
+from aero_rt.drivers.errors import DriverError
+from aero_rt.drivers.registry import DriverURL
+from aero_rt.drivers.url_options import URLOptions
+
 from aero_rt.model.config import (
     MAX_MOTOR_TAU_S,
     MAX_NOISE_DEG,
@@ -114,10 +119,6 @@ from aero_rt.model.config import (
     SimConfig,
 )
 from aero_rt.model.plant import ModelError, PlantParams, rk4_fn, rk4_kernel
-from drivers.base import AeroDriver, Disturbance, DriverContext, Measurement
-from drivers.errors import DriverError
-from drivers.registry import DriverURL
-from drivers.url_options import URLOptions
 
 __all__ = ["PLANT_PARAMETER_NAMES", "URL_OPTIONS", "SimDriver"]
 
@@ -339,7 +340,7 @@ class SimDriver(AeroDriver):
         DriverError
             for a target after ``sim://``, an unknown option or a value out of range; the
             one-line message names the URL, the option and what it expects (the same form
-            as every backend's, :class:`drivers.url_options.URLOptions`).
+            as every backend's, :class:`aero_rt.drivers.url_options.URLOptions`).
         """
         where = f"driver URL {parsed.raw!r}"
         if parsed.target.strip("/"):

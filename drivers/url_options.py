@@ -1,7 +1,7 @@
 """Typed access to a driver URL's ``?key=value`` options, with one-line errors.
 
 Shared by the hardware backends (``quanser-hil``, ``qflex2-serial``, ``qflex2-hid``): an
-unknown option or a malformed value raises :class:`~drivers.errors.DriverError` naming the
+unknown option or a malformed value raises :class:`~aero_rt.drivers.errors.DriverError` naming the
 URL, the option and what it expects.
 """
 
@@ -10,9 +10,10 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+from aero_rt.drivers.errors import DriverError
+from aero_rt.drivers.registry import DriverURL
+
 from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV
-from drivers.errors import DriverError
-from drivers.registry import DriverURL
 
 __all__ = ["MAX_REST_PITCH_DEG", "URLOptions"]
 

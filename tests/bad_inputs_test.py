@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from aero_rt.cli import main
-from aero_rt.record import FIELD_NAMES
+from aero_rt.runtime.record import FIELD_NAMES
 
 N_FIELDS = len(FIELD_NAMES)  # the columns of a tick record
 
@@ -306,8 +306,8 @@ def _frames(**change: object) -> list[bytes]:
     import msgpack
     import numpy as np
 
-    from aero_rt.record import RECORD_DTYPE
-    from aero_rt.telemetry import DEFAULT_TOPIC, encode_payload
+    from aero_rt.runtime.record import RECORD_DTYPE
+    from aero_rt.streams.telemetry import DEFAULT_TOPIC, encode_payload
 
     payload = encode_payload(np.zeros(1, dtype=RECORD_DTYPE)[0])
     payload.update(change)
@@ -326,7 +326,7 @@ def test_a_stream_message_the_viewer_cannot_draw_is_malformed(change: dict[str, 
     """The viewer fed ``"theta": "ten"`` or ``t_s = 1e300`` raised in the bridge (a
     ValueError, an int64 overflow of Rerun's time axis); the decoder now refuses such a
     message, which the subscriber skips and counts (``malformed``)."""
-    from aero_rt.telemetry import StreamError, decode_message
+    from aero_rt.streams.telemetry import StreamError, decode_message
 
     assert decode_message(_frames())["theta"] == 0.0  # the message unchanged is fine
     with pytest.raises(StreamError, match=match):
@@ -342,8 +342,8 @@ def test_a_reference_within_the_margin_of_the_soft_limit_is_refused() -> None:
     import math
 
     from aero_rt.model.config import REFERENCE_MARGIN_DEG
-    from aero_rt.operator import Reference
-    from aero_rt.profiles import make_profile
+    from aero_rt.runtime.operator import Reference
+    from aero_rt.runtime.profiles import make_profile
 
     ref = Reference(make_profile("paper"), math.radians(58.0))
     top = 58.0 - REFERENCE_MARGIN_DEG
@@ -376,8 +376,8 @@ def test_a_record_deleted_during_the_run_is_not_reported_as_written(
     import numpy as np
 
     from aero_rt.commands.run import _record_rows
-    from aero_rt.record import RECORD_DTYPE
-    from aero_rt.recorder import CsvRecorder
+    from aero_rt.runtime.record import RECORD_DTYPE
+    from aero_rt.runtime.recorder import CsvRecorder
 
     path = tmp_path / "r.csv"
     rec = CsvRecorder(path, fsync_every_s=0.0)
@@ -398,8 +398,8 @@ def test_a_record_deleted_during_the_run_is_not_reported_as_written(
 def test_a_record_left_alone_keeps_its_rows(tmp_path: Path) -> None:
     import numpy as np
 
-    from aero_rt.record import RECORD_DTYPE
-    from aero_rt.recorder import CsvRecorder, read_record
+    from aero_rt.runtime.record import RECORD_DTYPE
+    from aero_rt.runtime.recorder import CsvRecorder, read_record
 
     path = tmp_path / "r.csv"
     with CsvRecorder(path, fsync_every_s=0.0) as rec:
@@ -418,7 +418,7 @@ def test_the_requests_served_in_a_tick_are_bounded_in_time() -> None:
     import msgpack
     import zmq
 
-    from aero_rt.control import ControlServer
+    from aero_rt.streams.control import ControlServer
 
     def slow(cmd: dict[str, object]) -> dict[str, object]:
         time.sleep(0.002)
@@ -446,7 +446,7 @@ def test_the_requests_served_in_a_tick_are_bounded_in_time() -> None:
 def test_a_control_request_naming_a_key_twice_is_refused() -> None:
     """``{"cmd": "stop", "cmd": "status"}`` (msgpack keeps the last) was served as a status
     request: which of the two was meant? Refused in one line, whatever the key."""
-    from aero_rt.control import RequestError, parse_request
+    from aero_rt.streams.control import RequestError, parse_request
 
     twice = b"\x82\xa3cmd\xa4stop\xa3cmd\xa6status"  # a map of two entries, both "cmd"
     with pytest.raises(RequestError, match=r"^request: key 'cmd' given twice; expected each "):

@@ -1,8 +1,9 @@
 """Closed-loop tests of the switched bank: the real loop, lockstep, on the simulated AERO.
 
-Every run goes through :func:`aero_rt.scenario.simulate` (the real
-:class:`aero_rt.loop.ControlLoop` against :class:`drivers.sim.SimDriver` in lockstep) with
-the paper's bank designed by :func:`controllers.design.design_bank`. Each run takes well
+Every run goes through :func:`aero_rt.analysis.scenario.simulate` (the real
+:class:`aero_rt.runtime.loop.ControlLoop`
+against :class:`aero_rt.drivers.sim.SimDriver` in lockstep) with
+the paper's bank designed by :func:`aero_rt.controllers.design.design_bank`. Each run takes well
 under a second; the whole file runs in a few seconds.
 """
 
@@ -16,16 +17,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.controllers.bank import assemble_blocks
+from aero_rt.controllers.design import design_bank
 from scipy.integrate import solve_ivp
 
-from aero_rt import metrics
+from aero_rt.analysis import metrics
+from aero_rt.analysis.scenario import simulate
 from aero_rt.commands.report import antiwindup_profile
 from aero_rt.model.config import Config, load_config
 from aero_rt.model.plant import derivatives
-from aero_rt.profiles import PiecewiseProfile, paper_profile
-from aero_rt.scenario import simulate
-from controllers.bank import assemble_blocks
-from controllers.design import design_bank
+from aero_rt.runtime.profiles import PiecewiseProfile, paper_profile
 
 
 @pytest.fixture(scope="module")
@@ -230,7 +231,7 @@ def _switch_bumps(cfg: Config, bank: dict[str, Any], profile: Any, duration: flo
     two motors' ``|u(k) - u_stay(k)|``, where ``u_stay(k)`` is what the bank would have
     commanded at that tick, from the same state and measurement, had it kept the outgoing
     controller (a copy of the bank taken just before the tick, its switching held off)."""
-    from controllers.bank import SwitchedBank
+    from aero_rt.controllers.bank import SwitchedBank
 
     bumps: list[float] = []
     step = SwitchedBank.step
@@ -277,7 +278,7 @@ def test_the_switch_itself_adds_ten_times_less_with_bumpless_on_the_aero_encoder
 
 def _largest_pitch_feedthrough(cfg: Config, bank: dict[str, Any]) -> float:
     """Largest ``|D_pp|`` of the run-time controllers, V/rad."""
-    from controllers.bank import SwitchedBank
+    from aero_rt.controllers.bank import SwitchedBank
 
     sb = SwitchedBank.from_data(bank, cfg.bank, cfg.loop.period_s)
     return max(abs(float(rl.D[0, 0])) for rl in sb.realisations)
@@ -414,7 +415,7 @@ def test_five_point_bank_schedules_by_eq_13_without_bumps(cfg: Config) -> None:
     """A bank of L = 5 points (-50, -25, 0, 25, 50 deg), whose u_eq differ (8.1 to 12.5 V),
     on the paper profile: I_s follows eq. (13) (midpoint boundaries, with the band), and
     the transfer also carries the change of u_eq."""
-    from controllers.scheduling import region_boundaries, region_of
+    from aero_rt.controllers.scheduling import region_boundaries, region_of
 
     pts = (-50.0, -25.0, 0.0, 25.0, 50.0)
     c5 = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, theta_eq_deg=pts))
@@ -456,7 +457,7 @@ def test_default_scenario_tracks_every_pitch_level(cfg: Config, bank: dict[str, 
     """``aero-rt run --lockstep --duration 60`` with the default config (the same loop,
     profile, push and seed): every 5 s pitch level ends within 0.5 deg of its reference
     (largest error over its last 0.2 s), pitch IAE <= 190 deg s, yaw IAE <= 600 deg s."""
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, parse_disturbances
 
     dist = parse_disturbances([DEFAULT_DISTURBANCE])
     rec = _cut(simulate(cfg, bank, paper_profile(), 60.0, disturbances=dist), 60.0)
@@ -481,7 +482,7 @@ def test_nominal_bank_on_twelve_perturbed_plants(cfg: Config, bank: dict[str, An
     """12 seeded plants, every parameter of Table 1 but g drawn uniformly within +-20 %
     (``sim://?scale_<param>=``), flown with the nominal bank on the default scenario:
     every pitch level that starts after 25 s ends within 1 deg of its reference."""
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, parse_disturbances
 
     dist = parse_disturbances([DEFAULT_DISTURBANCE])
     iaes, worst = [], []

@@ -1,4 +1,4 @@
-"""Unit tests of controllers.bank on generic realisations (no loop, no plant).
+"""Unit tests of aero_rt.controllers.bank on generic realisations (no loop, no plant).
 
 Test controllers are made with python-control: PI-lead SISO blocks with an integrator,
 ``k (s + z1)(s + z2) / (s (s + p))``, Tustin-discretised at 50 Hz, so that they share the
@@ -17,11 +17,7 @@ from typing import Any
 import control as ct
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from aero_rt.model.config import BankConfig
-from controllers.bank import (
+from aero_rt.controllers.bank import (
     FAULT_MEASUREMENT,
     FAULT_STATE,
     Realisation,
@@ -32,7 +28,11 @@ from controllers.bank import (
     tracking_gain,
     weight_factored,
 )
-from controllers.errors import BankFileError
+from aero_rt.controllers.errors import BankFileError
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aero_rt.model.config import BankConfig
 
 T = 0.02
 U_EQ = [6.7726, -2.06]
@@ -458,9 +458,10 @@ def test_from_data_refuses_a_malformed_point(data: dict[str, Any]) -> None:
 
 
 def test_from_file_loads_a_designed_bank_and_refuses_another_period(tmp_path: Any) -> None:
+    from aero_rt.controllers.bankfile import save_bank
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.bankfile import save_bank
-    from controllers.design import design_bank
 
     cfg = load_config(None)
     path = save_bank(tmp_path / "bank.json", design_bank(cfg))
@@ -483,8 +484,9 @@ def test_a_tick_allocates_less_than_one_state_vector() -> None:
     (what is left is a few Python and numpy scalars)."""
     import sys
 
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.design import design_bank
 
     cfg = load_config(None)
     bank = SwitchedBank.from_data(design_bank(cfg), cfg.bank, T)
@@ -659,8 +661,9 @@ def test_conditioning_none_runs_every_controller_free(data: dict[str, Any]) -> N
 
 @pytest.fixture(scope="module")
 def designed() -> dict[str, Any]:
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.design import design_bank
 
     return design_bank(load_config(None))
 

@@ -9,20 +9,20 @@ import re
 from pathlib import Path
 from typing import Any
 
+import aero_rt.controllers.design as design_module
 import numpy as np
 import pytest
-
-import controllers.design as design_module
-from aero_rt.model.config import load_config, parse_config
-from controllers.bankcache import cache_dir, default_bank_path, ensure_bank
-from controllers.bankfile import (
+from aero_rt.controllers.bankcache import cache_dir, default_bank_path, ensure_bank
+from aero_rt.controllers.bankfile import (
     BankData,
     check_bank_data,
     load_bank,
     save_bank,
 )
-from controllers.design import content_hash, design_bank
-from controllers.errors import BankFileError, DesignError
+from aero_rt.controllers.design import content_hash, design_bank
+from aero_rt.controllers.errors import BankFileError, DesignError
+
+from aero_rt.model.config import load_config, parse_config
 
 CFG = load_config()
 REGEN = "regenerate with `aero-rt design --out FILE`"

@@ -8,15 +8,15 @@ import math
 from pathlib import Path
 
 import pytest
+from aero_rt.drivers.base import MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S, Disturbance
+from aero_rt.drivers.errors import DriverError
+from aero_rt.drivers.qflex2 import MAX_WIRE_OUTAGE_S
+from aero_rt.drivers.registry import open_driver
 
-from aero_rt.control import RequestError, validate_request
 from aero_rt.model.config import MAX_WATCHDOG_S, PITCH_END_STOP_DEG, ConfigError, parse_config
-from aero_rt.profiles import MAX_PSI_REF_DEG, CsvProfile, ProfileError, parse_disturbance
-from aero_rt.safety import Supervisor
-from drivers.base import MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S, Disturbance
-from drivers.errors import DriverError
-from drivers.qflex2 import MAX_WIRE_OUTAGE_S
-from drivers.registry import open_driver
+from aero_rt.runtime.profiles import MAX_PSI_REF_DEG, CsvProfile, ProfileError, parse_disturbance
+from aero_rt.runtime.safety import Supervisor
+from aero_rt.streams.control import RequestError, validate_request
 
 
 def _period(period_s: float) -> str:
@@ -148,7 +148,7 @@ def test_simulated_stops_inside_the_soft_limit_are_a_held_pitch_not_a_config_err
 
 
 def test_device_watchdog_bound_is_the_loops() -> None:
-    from drivers.base import MAX_WATCHDOG_S as DEVICE_MAX
+    from aero_rt.drivers.base import MAX_WATCHDOG_S as DEVICE_MAX
 
     assert DEVICE_MAX is MAX_WATCHDOG_S  # one constant: the drivers import the config's
 

@@ -10,10 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
-
-from drivers.bridge import (
+from aero_rt.drivers.bridge import (
     HELLO,
     MAX_FRAME,
     MAX_PAYLOAD,
@@ -28,7 +25,9 @@ from drivers.bridge import (
     parse_hello_reply,
     parse_transfer_reply,
 )
-from drivers.errors import ProtocolError
+from aero_rt.drivers.errors import ProtocolError
+from hypothesis import given
+from hypothesis import strategies as st
 
 
 def crc_bitwise(data: bytes) -> int:
@@ -199,8 +198,8 @@ def _spi_log(path: Path) -> list[tuple[int, int, bytes]]:
 
 
 def test_firmware_sketch_speaks_the_protocol(bridge_host: Path, tmp_path: Path) -> None:
-    from drivers.qflex2 import Qflex2Driver
-    from drivers.registry import open_driver
+    from aero_rt.drivers.qflex2 import Qflex2Driver
+    from aero_rt.drivers.registry import open_driver
 
     log = tmp_path / "spi.log"
     proc = subprocess.Popen([str(bridge_host), str(log)], stdout=subprocess.PIPE, text=True)

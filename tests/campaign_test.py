@@ -12,21 +12,21 @@ import socket
 from pathlib import Path
 from typing import Any
 
+import aero_rt.controllers.design as design_module
 import numpy as np
 import pytest
+from aero_rt.controllers.bankcache import ensure_bank
+from aero_rt.drivers.registry import open_driver
 
-import controllers.design as design_module
-from aero_rt import campaign as cp
+from aero_rt.analysis import campaign as cp
 from aero_rt.cli import main
-from aero_rt.errors import AeroRtError
-from aero_rt.loop import driver_context
 from aero_rt.model.config import ConfigError, PlantScale, load_config, parse_config
 from aero_rt.model.plant import PlantParams
-from aero_rt.record import RECORD_DTYPE
-from aero_rt.recorder import read_record
-from aero_rt.safety import FAULT_PITCH_LIMIT
-from controllers.bankcache import ensure_bank
-from drivers.registry import open_driver
+from aero_rt.runtime.errors import AeroRtError
+from aero_rt.runtime.loop import driver_context
+from aero_rt.runtime.record import RECORD_DTYPE
+from aero_rt.runtime.recorder import read_record
+from aero_rt.runtime.safety import FAULT_PITCH_LIMIT
 
 CFG = load_config()
 #: a short scenario that still holds the default push (17 s) and its recovery
@@ -224,7 +224,7 @@ def test_run_figures_hold_the_worst_level_overshoot_and_settling() -> None:
 def test_nu_gap_to_the_design_plant_against_the_certificates_b() -> None:
     """Per plant: the largest nu-gap over the points between the flown shaped plants of the
     design plant and of the plant, beside the bank's certificate ``b`` at that point."""
-    from controllers.bankfile import load_bank
+    from aero_rt.controllers.bankfile import load_bank
 
     bank = dict(load_bank(ensure_bank(CFG)).data)
     margins = cp.point_margins(bank)
@@ -428,9 +428,9 @@ WALL_CLOCK = ("late_us", "compute_us", "write_us", "period_us")
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_the_twin_flies_only_as_far_as_the_recovery_reads(kind: str, tmp_path: Path) -> None:
-    from aero_rt.metrics import twin_ticks
-    from aero_rt.profiles import DEFAULT_DISTURBANCE
-    from aero_rt.scenario import simulate, simulate_twin
+    from aero_rt.analysis.metrics import twin_ticks
+    from aero_rt.analysis.scenario import simulate, simulate_twin
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE
 
     # sample 0 in the default scenario: the paper profile, the push at 17 s, 60 s
     camp = cp.Campaign(cfg=CFG, samples=1, seed=5, kinds=(kind,), spreads=cp.parse_spreads(None),
@@ -499,7 +499,7 @@ def _campaign(out: Path, seed: int = 5) -> cp.Campaign:
 def test_a_run_stopped_by_a_signal_is_not_a_result() -> None:
     from types import SimpleNamespace
 
-    from aero_rt.safety import FAULT_SIGNAL
+    from aero_rt.runtime.safety import FAULT_SIGNAL
 
     cp._check_not_interrupted(SimpleNamespace(operator_stop=False, fault=0))
     for stopped in (SimpleNamespace(operator_stop=True, fault=0),  # Ctrl-C: an orderly stop

@@ -1,5 +1,5 @@
-"""The certificate of the loop that flies (controllers.certificate) and the bank loader's
-checks before a bank flies (controllers.bankfile).
+"""The certificate of the loop that flies (aero_rt.controllers.certificate) and the bank loader's
+checks before a bank flies (aero_rt.controllers.bankfile).
 
 Golden values: issue 22's independent computation of the paper's bank (b of the flown
 loop, with the static decoupler, 0.373-0.398 over +-50 deg of pitch; b of the loop
@@ -17,14 +17,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.controllers.bankfile import check_bank_data, content_hash, load_bank, save_bank
+from aero_rt.controllers.certificate import flown_shaped_plant
+from aero_rt.controllers.design import design, design_bank
+from aero_rt.controllers.errors import BankFileError
+from aero_rt.controllers.statespace import StateSpace, assemble, series
 
 from aero_rt.cli import main
 from aero_rt.model.config import load_config, parse_config
-from controllers.bankfile import check_bank_data, content_hash, load_bank, save_bank
-from controllers.certificate import flown_shaped_plant
-from controllers.design import design, design_bank
-from controllers.errors import BankFileError
-from controllers.statespace import StateSpace, assemble, series
 
 CFG = load_config()
 
@@ -86,8 +86,7 @@ def test_sampled_phase_margin_is_below_the_continuous(bank: dict[str, Any]) -> N
 
 def test_disk_margin_is_python_controls() -> None:
     import control
-
-    from controllers.certificate import disk_margin
+    from aero_rt.controllers.certificate import disk_margin
 
     w = np.logspace(-2, 2, 400)
     for L in (control.tf([2.0], [1.0, 1.0, 0.5]), control.tf([30.0, 3.0], [1.0, 4.0, 0.0])):
@@ -248,7 +247,7 @@ def test_an_old_bank_is_refused_with_the_command_to_regenerate(bank: dict[str, A
 def test_grid_includes_the_points_inside_the_range() -> None:
     cfg = dataclasses.replace(CFG, design=dataclasses.replace(
         CFG.design, certificate_range_deg=(-60.0, 60.0), certificate_step_deg=7.0))
-    from controllers.certificate import pitch_grid
+    from aero_rt.controllers.certificate import pitch_grid
 
     deg = np.degrees(pitch_grid(cfg))
     assert deg[0] == pytest.approx(-60.0) and deg[-1] == pytest.approx(60.0)

@@ -12,11 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from aero_rt.model.config import load_config
-from controllers.checks import (
+from aero_rt.controllers.checks import (
     NU_GAP_OMEGA,
     chordal_distance,
     is_stable,
@@ -24,9 +20,13 @@ from controllers.checks import (
     stability_margin,
     winding_condition,
 )
-from controllers.design import design
-from controllers.lsdp import lsdp
-from controllers.statespace import StateSpace, negative, tf_to_ss, zoh
+from aero_rt.controllers.design import design
+from aero_rt.controllers.lsdp import lsdp
+from aero_rt.controllers.statespace import StateSpace, negative, tf_to_ss, zoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aero_rt.model.config import load_config
 
 
 def tf(num: list[float], den: list[float]) -> StateSpace:

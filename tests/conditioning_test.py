@@ -7,10 +7,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from aero_rt.controllers.bank import SwitchedBank, weight_factored
+from aero_rt.controllers.design import design_bank
 
 from aero_rt.model.config import load_config
-from controllers.bank import SwitchedBank, weight_factored
-from controllers.design import design_bank
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from aero_rt.safety import STOP_SIGNALS
+from aero_rt.runtime.safety import STOP_SIGNALS
 
 
 def _ignore(signum: int, frame: Any) -> None:
@@ -19,7 +19,8 @@ def pytest_configure(config: pytest.Config) -> None:
     """A signal the runner was started with ignored (``nohup``: SIGHUP; a background job of
     a non-interactive shell: SIGINT and SIGQUIT) stays ignored in every child process, and
     ``aero-rt run`` leaves an ignored signal ignored (``Supervisor.signals`` in
-    :mod:`aero_rt.safety`): the tests that stop a child run with one would see it fly on to its end.
+    :mod:`aero_rt.runtime.safety`):
+    the tests that stop a child run with one would see it fly on to its end.
     Ignored here by a handler instead, which ``exec`` resets to the default in a child."""
     for sig in STOP_SIGNALS:
         if signal.getsignal(sig) is signal.SIG_IGN:

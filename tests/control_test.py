@@ -1,4 +1,4 @@
-"""The control socket (aero_rt.control), its CLI client (aero-rt inject) and aero-rt keys.
+"""The control socket (aero_rt.streams.control), its CLI client (aero-rt inject) and aero-rt keys.
 
 Real ZeroMQ sockets on loopback throughout; CURVE with keys made by the real command.
 """
@@ -26,7 +26,8 @@ from hypothesis import strategies as st
 
 from aero_rt import cli
 from aero_rt.commands import inject
-from aero_rt.control import (
+from aero_rt.runtime.errors import AeroRtError
+from aero_rt.streams.control import (
     COMMANDS,
     HANDSHAKE_IVL_MS,
     MAX_KICK_RAD_S,
@@ -40,7 +41,6 @@ from aero_rt.control import (
     send_request,
     validate_request,
 )
-from aero_rt.errors import AeroRtError
 
 
 class Handler:
@@ -568,7 +568,7 @@ def test_a_junk_file_in_authorized_clients_is_skipped_with_a_warning_and_good_ke
         (auth / "client.key").read_text(encoding="utf-8")[:60], encoding="utf-8")
     (auth / "notes.txt").write_text("not a key file: ignored", encoding="utf-8")
     handler = Handler()
-    with caplog.at_level("WARNING", logger="aero_rt.control"), \
+    with caplog.at_level("WARNING", logger="aero_rt.streams.control"), \
             ControlServer("tcp://0.0.0.0:0", handler, curve_dir=tmp_path / "keys") as server:
         assert sorted(p.name for p, _why in server.skipped_keys) == ["junk.key", "truncated.key"]
         port = server.last_endpoint.rsplit(":", 1)[1]
@@ -617,7 +617,7 @@ def test_a_reply_to_a_client_that_left_is_counted_not_lost_silently() -> None:
 _IDLE_SERVER = """
 import resource, sys, time
 resource.setrlimit(resource.RLIMIT_NOFILE, (int(sys.argv[1]), int(sys.argv[2])))
-from aero_rt.control import ControlServer
+from aero_rt.streams.control import ControlServer
 srv = ControlServer("tcp://127.0.0.1:0", lambda c: {"ok": True, "cmd": c["cmd"]})
 print(srv.last_endpoint, srv.open_file_limit, flush=True)
 end = time.monotonic() + float(sys.argv[3])

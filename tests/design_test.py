@@ -17,15 +17,15 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from aero_rt.controllers.bankfile import load_bank
+from aero_rt.controllers.design import content_hash, design, design_bank, loop_shape_scales, reduce
+from aero_rt.controllers.errors import BankFileError
+from aero_rt.controllers.statespace import StateSpace, balanced, minreal, tustin, zoh
 from scipy.signal import cont2discrete
 
 from aero_rt.cli import main
 from aero_rt.model.config import load_config, parse_config
 from aero_rt.model.plant import derivatives, linearize
-from controllers.bankfile import load_bank
-from controllers.design import content_hash, design, design_bank, loop_shape_scales, reduce
-from controllers.errors import BankFileError
-from controllers.statespace import StateSpace, balanced, minreal, tustin, zoh
 
 CFG = load_config()
 
@@ -96,8 +96,8 @@ def test_balanced_gramians_equal_and_diagonal(bank) -> None:  # type: ignore[no-
 
 def test_minreal_agrees_with_python_control(bank) -> None:  # type: ignore[no-untyped-def]
     pt = bank.points[0]
-    from controllers.design import weighting
-    from controllers.statespace import negative, series
+    from aero_rt.controllers.design import weighting
+    from aero_rt.controllers.statespace import negative, series
 
     Kd = weighting((CFG.design.weights.pitch, CFG.design.weights.yaw), ((0, 0), (1, 1)))
     Kf = negative(series(pt.lsdp.controller, Kd)).element(0, 0)
@@ -160,7 +160,7 @@ def _stable_independent(G: StateSpace, K: StateSpace, dt: float | None) -> bool:
 
 
 def test_cross_stability_matches_independent_computation(bank) -> None:  # type: ignore[no-untyped-def]
-    from controllers.design import assemble
+    from aero_rt.controllers.design import assemble
 
     pts = bank.points
     c = bank.checks
@@ -425,7 +425,8 @@ def test_unstable_simplification_is_reported(tmp_path: Path,
         load_bank(out)  # but it does not fly
 
 
-@pytest.mark.parametrize("module", ["controllers.rga", "controllers.lsdp", "controllers.checks"])
+@pytest.mark.parametrize("module", ["aero_rt.controllers.rga", "aero_rt.controllers.lsdp",
+                                    "aero_rt.controllers.checks"])
 def test_docstring_examples(module: str) -> None:
     import doctest
     import importlib

@@ -1,4 +1,4 @@
-"""The driver contract (:mod:`drivers.base`): lifecycle, clamping, the safe exit, errors.
+"""The driver contract (:mod:`aero_rt.drivers.base`): lifecycle, clamping, the safe exit, errors.
 
 Every test runs against each backend in :data:`BACKENDS` (the spy, ``sim://``,
 ``qflex2-serial://`` over the emulated AERO on a real pty, ``quanser-hil://`` against the
@@ -26,9 +26,8 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-
-from drivers.base import AeroDriver, Disturbance, DriverState, Measurement
-from drivers.errors import (
+from aero_rt.drivers.base import AeroDriver, Disturbance, DriverState, Measurement
+from aero_rt.drivers.errors import (
     DeviceMissing,
     DriverError,
     DriverNotActive,
@@ -37,8 +36,8 @@ from drivers.errors import (
     ProtocolError,
     UnknownDriver,
 )
-from drivers.registry import open_driver
-from drivers.sim import SimDriver
+from aero_rt.drivers.registry import open_driver
+from aero_rt.drivers.sim import SimDriver
 
 
 class SpyDriver(AeroDriver):
@@ -99,7 +98,7 @@ def _hardware() -> AeroDriver:
 
 def _qflex2_over_the_emulator(request: pytest.FixtureRequest) -> Callable[[], AeroDriver]:
     """``qflex2-serial://`` on a real pseudo-terminal served by the emulated AERO."""
-    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+    from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
 
     emus: list[Any] = []
 
@@ -432,8 +431,8 @@ def test_wire_error_count_is_a_never_decreasing_integer(make: Callable[[], AeroD
 def test_every_registered_driver_defines_from_url() -> None:
     """The contract declares ``from_url`` on the base class; every backend registered
     under the ``aero_rt.drivers`` entry points overrides it."""
-    from drivers.base import AeroDriver
-    from drivers.registry import known_drivers
+    from aero_rt.drivers.base import AeroDriver
+    from aero_rt.drivers.registry import known_drivers
 
     eps = known_drivers()
     assert {"sim", "quanser-hil", "qflex2-serial", "qflex2-hid"} <= set(eps)

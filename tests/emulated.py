@@ -8,12 +8,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from drivers.qflex2 import Qflex2SerialDriver, SerialTransport
+from aero_rt.drivers.qflex2 import Qflex2SerialDriver, SerialTransport
 
 REPO = Path(__file__).resolve().parent.parent
 
 #: Reply budget (and write budget) of :func:`serial_driver`, s, the open handshake's own
-#: (:mod:`drivers.qflex2`). The tick's budget, 5 ms at 50 Hz (``timeout_ms``), is for a loop
+#: (:mod:`aero_rt.drivers.qflex2`). The tick's budget, 5 ms at 50 Hz (``timeout_ms``), is for a loop
 #: under a real-time policy; an emulator thread or process under CFS with a CPU hog beside
 #: it waits 5-20 ms for a CPU, so at 5 ms its replies time out and arrive in the next
 #: transaction as stale ones. Tests that count what the wire did, not how fast it answered,

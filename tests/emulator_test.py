@@ -28,16 +28,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from aero_rt.drivers.base import DriverState
+from aero_rt.drivers.bridge import BRIDGE_WATCHDOG_MS
+from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator, WireFaults
+from aero_rt.drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
+from aero_rt.drivers.qflex2 import STATUS_NO_REPLY, Qflex2Driver
+from aero_rt.drivers.registry import open_driver
+from aero_rt.drivers.sim import SimDriver
 from emulated import REPLY_S, finish, serial_driver, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
-
-from drivers.base import DriverState
-from drivers.bridge import BRIDGE_WATCHDOG_MS
-from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator, WireFaults
-from drivers.errors import DeviceMissing, DriverError, DriverTimeout, ProtocolError
-from drivers.qflex2 import STATUS_NO_REPLY, Qflex2Driver
-from drivers.registry import open_driver
-from drivers.sim import SimDriver
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -107,7 +106,7 @@ def test_the_panel_rounds_each_angle_once_at_its_own_resolution() -> None:
     a half count that ``round`` sends to the even neighbour: errors up to 0.75 count, 0.38
     RMS (measured on noise-free emulator flights: residuals 0.39 counts, against 0.29 on
     the lockstep sim at the same counts, a single rounding's 1/sqrt(12))."""
-    from drivers.qflex2_frame import Command, decode_sensors, encode_command
+    from aero_rt.drivers.qflex2_frame import Command, decode_sensors, encode_command
 
     sim = SimDriver(None, realtime=False, seed=1)  # lockstep: one period a transfer
     nodes = AeroNodes(sim)
@@ -557,9 +556,9 @@ def _aero_rt_processes_holding(path: str) -> list[int]:
 @pytest.mark.realtime
 def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     import numpy as np
+    from aero_rt.controllers.bankcache import ensure_bank
 
     from aero_rt.model.config import load_config
-    from controllers.bankcache import ensure_bank
 
     bank = ensure_bank(load_config())  # the paper's bank, designed once and cached
     emu_a, pty_a = start_emulator("--seed", "1", "--crc-error-rate", "0.02", "--drop-rate", "0.01",

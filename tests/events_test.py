@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 import zmq
 
-from aero_rt.events import EVENT_KINDS, EventLog, events_path, read_events
-from aero_rt.recorder import read_record
-from aero_rt.safety import STOP_COMMAND
-from aero_rt.viewer import read_rrd_text
+from aero_rt.runtime.events import EVENT_KINDS, EventLog, events_path, read_events
+from aero_rt.runtime.recorder import read_record
+from aero_rt.runtime.safety import STOP_COMMAND
+from aero_rt.streams.viewer import read_rrd_text
 
 #: (request, event kind, the text the viewer's TextLog shows for it)
 REQUESTS: tuple[tuple[dict[str, Any], str, str], ...] = (

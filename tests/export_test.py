@@ -9,9 +9,9 @@ import pytest
 import scipy.io
 
 from aero_rt.cli import main
-from aero_rt.events import events_path, read_events
-from aero_rt.record import FIELD_NAMES, SCHEMA_VERSION
-from aero_rt.recorder import read_record
+from aero_rt.runtime.events import events_path, read_events
+from aero_rt.runtime.record import FIELD_NAMES, SCHEMA_VERSION
+from aero_rt.runtime.recorder import read_record
 
 
 @pytest.fixture(scope="module")

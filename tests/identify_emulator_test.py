@@ -30,7 +30,7 @@ import pytest
 from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
-from aero_rt import identify as ident
+from aero_rt.analysis import identify as ident
 from aero_rt.model.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]

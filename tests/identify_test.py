@@ -2,7 +2,7 @@
 
 Golden values are the simulator's known truth: a ``sim://`` plant perturbed by factors the
 identifier is not told (:meth:`PlantParams.scaled`), whose identifiable combinations are
-:func:`aero_rt.identify.combinations_of` of the perturbed parameters.
+:func:`aero_rt.analysis.identify.combinations_of` of the perturbed parameters.
 """
 
 from __future__ import annotations
@@ -15,10 +15,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.controllers.bank import SwitchedBank
+from aero_rt.controllers.bankcache import ensure_bank
+from aero_rt.controllers.bankfile import load_bank
+from aero_rt.drivers.sim import SimDriver
 
-from aero_rt import identify as ident
-from aero_rt.cli import main
-from aero_rt.excitation import (
+from aero_rt.analysis import identify as ident
+from aero_rt.analysis.excitation import (
     ExcitedBank,
     IdentProfile,
     MultisineExcitation,
@@ -27,14 +30,11 @@ from aero_rt.excitation import (
     fly_experiment,
     read_sidecar,
 )
-from aero_rt.loop import driver_context
+from aero_rt.cli import main
 from aero_rt.model.config import load_config
 from aero_rt.model.plant import PlantParams
-from aero_rt.recorder import CsvRecorder
-from controllers.bank import SwitchedBank
-from controllers.bankcache import ensure_bank
-from controllers.bankfile import load_bank
-from drivers.sim import SimDriver
+from aero_rt.runtime.loop import driver_context
+from aero_rt.runtime.recorder import CsvRecorder
 
 CFG = load_config()
 
@@ -303,8 +303,9 @@ def test_qflex2_records_are_fitted_with_the_voltages_the_duty_applies(
         good_record: Path, tmp_path: Path) -> None:
     """A qflex2 device applies the command rounded to its PWM duty (0.024 V); the record
     holds the command. The fit takes the device's rounding from the sidecar's driver."""
-    from aero_rt.excitation import write_sidecar
-    from drivers.qflex2_frame import duty_to_volts, volts_to_duty
+    from aero_rt.drivers.qflex2_frame import duty_to_volts, volts_to_duty
+
+    from aero_rt.analysis.excitation import write_sidecar
 
     path = tmp_path / "q.csv"
     path.write_bytes(good_record.read_bytes())
@@ -393,11 +394,12 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     Algorithm 1 at the identified plant (``controller_plant = "plant"``) gave 195.2
     (``python -m benchmarks.identify_chain``: five plants).
     """
-    from aero_rt import metrics
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
-    from aero_rt.scenario import simulate
-    from controllers.bankfile import check_bank_data
-    from controllers.design import design_bank
+    from aero_rt.controllers.bankfile import check_bank_data
+    from aero_rt.controllers.design import design_bank
+
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
 
     scales = {"Kpp": 0.85, "m": 1.15, "Bp": 1.2, "Jy": 0.8}
     fly(tmp_path / "fit.csv", nominal_bank, scales, 1, 30.0)

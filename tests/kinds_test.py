@@ -3,7 +3,7 @@
 Design figures are checked against independent computations (python-control's ``dlqr``
 on the same augmented model; the closed-loop characteristic polynomial of the PID loop
 multiplied out with numpy). The closed-loop checks fly every kind through the same loop
-code as ``aero-rt run`` (:func:`aero_rt.scenario.simulate`, lockstep) and ask of the
+code as ``aero-rt run`` (:func:`aero_rt.analysis.scenario.simulate`, lockstep) and ask of the
 baselines what the DNRC's tests ask of it: bumpless switching, anti-windup at saturation,
 0 V on a trip, a file that ``aero-rt run --bank`` flies.
 """
@@ -19,18 +19,18 @@ from typing import Any
 import control as ct
 import numpy as np
 import pytest
+from aero_rt.controllers import lqri, pid
+from aero_rt.controllers.bank import SwitchedBank
+from aero_rt.controllers.bankfile import KINDS, check_bank_data, load_bank, save_bank
+from aero_rt.controllers.baseline import loop_model, rate_filter
+from aero_rt.controllers.design import design_bank, design_hash
+from aero_rt.controllers.errors import BankFileError, DesignError
 
-from aero_rt import metrics
+from aero_rt.analysis import metrics
+from aero_rt.analysis.scenario import simulate
 from aero_rt.commands.report import antiwindup_profile
 from aero_rt.model.config import BankConfig, Config, load_config
-from aero_rt.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
-from aero_rt.scenario import simulate
-from controllers import lqri, pid
-from controllers.bank import SwitchedBank
-from controllers.bankfile import KINDS, check_bank_data, load_bank, save_bank
-from controllers.baseline import loop_model, rate_filter
-from controllers.design import design_bank, design_hash
-from controllers.errors import BankFileError, DesignError
+from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_disturbances
 
 T = 0.02
 BASELINES = ("lqri", "pid")
@@ -211,7 +211,7 @@ def test_baseline_points_are_its_own_and_cover_where_the_profiles_fly(
     """A baseline's points are ``[design.KIND] theta_eq_deg``, not the DNRC's ``[design]
     theta_eq_deg`` (+-1 rad); by default they span the pitch references of every shipped
     profile, and no wider than their largest."""
-    from aero_rt.profiles import make_profile
+    from aero_rt.runtime.profiles import make_profile
 
     pts = [p["theta_eq_deg"] for p in banks[kind]["points"]]
     assert pts == pytest.approx(list(getattr(cfg.design, kind).theta_eq_deg))
@@ -243,7 +243,7 @@ def test_the_lqri_tracks_yaw_better_without_the_decoupler(cfg: Config,
     """The LQR-I's cross gains already act on the coupling; the DNRC's static decoupler on
     top of them leaves a larger yaw error at the ends of the levels (paper profile, 30 s,
     the decoupler flown by the bank's own record)."""
-    from controllers.baseline import with_feedforward
+    from aero_rt.controllers.baseline import with_feedforward
 
     ends = {}
     for dec in ("none", "static"):
@@ -374,7 +374,7 @@ def test_baseline_trip_leaves_zero_volts(cfg: Config, banks: dict[str, Any], kin
     """A nose-down push beyond what the motors hold against gravity (4.5 N m with 2.3 N m
     of gravity at +25 deg, against 4.9 N m at 24 V) drives the pitch past the soft limit:
     the run trips, the tripping tick and the ramp-down are 0 V."""
-    from drivers.base import Disturbance
+    from aero_rt.drivers.base import Disturbance
 
     push = [Disturbance("pitch_torque", -4.5, 1.0, t_s=6.0)]
     res = simulate(cfg, banks[kind], paper_profile(), 15.0, disturbances=push)
@@ -387,7 +387,7 @@ def test_run_flies_and_records_a_baseline_bank(tmp_path: Path, banks: dict[str, 
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """``aero-rt run --bank lqri.json`` flies, records and streams like the DNRC."""
     from aero_rt.cli import main
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.recorder import read_record
 
     path = save_bank(tmp_path / "lqri.json", dict(banks["lqri"].data))
     rec_path = tmp_path / "r.csv"

@@ -84,9 +84,9 @@ def test_importing_every_controller_and_driver_loads_no_service_module():
 
 
 def test_loading_a_bank_imports_no_synthesis_code():
-    loaded = _loaded_after("import controllers.bankfile, controllers.bank")
+    loaded = _loaded_after("import aero_rt.controllers.bankfile, aero_rt.controllers.bank")
     synthesis = [m for m in loaded
-                 if m in ("controllers.lsdp", "controllers.rga", "controllers.checks",
-                          "controllers.design")]
+                 if m in ("aero_rt.controllers.lsdp", "aero_rt.controllers.rga", "aero_rt.controllers.checks",
+                          "aero_rt.controllers.design")]
     assert synthesis == []
-    assert "controllers.bankfile" in loaded
+    assert "aero_rt.controllers.bankfile" in loaded

@@ -10,8 +10,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-
-from drivers.base import AeroDriver, Disturbance, Measurement
+from aero_rt.drivers.base import AeroDriver, Disturbance, Measurement
 
 __all__ = ["ConstantProfile", "FakeBank", "FakeClock", "FakeDriver"]
 

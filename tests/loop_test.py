@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from aero_rt.drivers.base import Disturbance, DriverState
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 
-from aero_rt.loop import ControlLoop, driver_context, timing_stats
 from aero_rt.model.config import SafetyConfig
-from aero_rt.record import FIELD_NAMES
-from aero_rt.safety import FAULT_OVERRUN, Supervisor
-from drivers.base import Disturbance, DriverState
+from aero_rt.runtime.loop import ControlLoop, driver_context, timing_stats
+from aero_rt.runtime.record import FIELD_NAMES
+from aero_rt.runtime.safety import FAULT_OVERRUN, Supervisor
 
 T = 20_000_000  # ns
 
@@ -259,11 +259,12 @@ def test_no_allocation_growth_per_tick_with_the_real_sim_and_bank(tmp_path: Path
     import gc
     import tracemalloc
 
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.drivers.registry import open_driver
+
     from aero_rt.model.config import load_config
-    from aero_rt.profiles import paper_profile
-    from controllers.bank import SwitchedBank
-    from controllers.bankcache import ensure_bank
-    from drivers.registry import open_driver
+    from aero_rt.runtime.profiles import paper_profile
 
     cfg = load_config()
     bank = SwitchedBank.from_file(ensure_bank(cfg, tmp_path / "bank.json"), cfg.bank, 0.02)
@@ -372,8 +373,8 @@ def test_the_undisturbed_fork_is_refused_where_it_cannot_be_copied() -> None:
 def test_a_record_of_the_previous_schema_is_read_with_its_new_columns_not_measured(
         tmp_path: Path) -> None:
     """Schema 5 had no thread counters: its record reads back, those columns -1."""
-    from aero_rt.record import OLDER_SCHEMAS
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.record import OLDER_SCHEMAS
+    from aero_rt.runtime.recorder import read_record
 
     old = OLDER_SCHEMAS[5]
     p = tmp_path / "old.csv"
@@ -383,7 +384,7 @@ def test_a_record_of_the_previous_schema_is_read_with_its_new_columns_not_measur
     assert len(rec) == 1 and rec["t_s"][0] == 0.5 and rec["tick"][0] == 3
     for name in ("minflt", "majflt", "preempts", "blocks", "py_threads"):
         assert rec[name][0] == -1
-    from aero_rt.loop import late_causes
+    from aero_rt.runtime.loop import late_causes
 
     assert not late_causes(rec, 0.02).measured
 
@@ -434,8 +435,8 @@ def test_no_garbage_collection_runs_during_the_loop_whatever_a_tick_allocates() 
 def test_late_causes_reads_each_late_wake_ups_row_and_the_one_before() -> None:
     """A constructed record at 50 Hz (the late threshold 2000 us): each late wake-up's
     causes come from its row and the previous one; a slow row with none is the host's."""
-    from aero_rt.loop import late_causes
-    from aero_rt.record import RECORD_DTYPE
+    from aero_rt.runtime.loop import late_causes
+    from aero_rt.runtime.record import RECORD_DTYPE
 
     rec = np.zeros(8, dtype=RECORD_DTYPE)
     rec["late_us"] = [0, 5000, 0, 2500, 0, 3000, 10, 1999]

@@ -16,15 +16,15 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from aero_rt.controllers.design import plant_system, weighting
+from aero_rt.controllers.errors import DesignError, RiccatiError
+from aero_rt.controllers.lsdp import lsdp, riccati_residual
+from aero_rt.controllers.statespace import StateSpace, four_block, series, tf_to_ss
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from aero_rt.model.config import load_config
 from aero_rt.model.plant import linearize
-from controllers.design import plant_system, weighting
-from controllers.errors import DesignError, RiccatiError
-from controllers.lsdp import lsdp, riccati_residual
-from controllers.statespace import StateSpace, four_block, series, tf_to_ss
 
 CFG = load_config()
 

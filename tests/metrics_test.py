@@ -1,4 +1,4 @@
-"""Tests of aero_rt.metrics against closed-form responses.
+"""Tests of aero_rt.analysis.metrics against closed-form responses.
 
 Golden values are analytic: a first-order lag ``1 - exp(-t/tau)`` has IAE ``tau`` and 2 %
 settling time ``tau ln 50``; an underdamped second-order system has overshoot
@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from aero_rt.metrics import (
+from aero_rt.analysis.metrics import (
     axis_metrics,
     disturbance_onsets,
     format_levels,
@@ -26,7 +26,7 @@ from aero_rt.metrics import (
     summarize,
     twin_ticks,
 )
-from aero_rt.record import RECORD_DTYPE
+from aero_rt.runtime.record import RECORD_DTYPE
 
 DT = 1e-3
 

@@ -19,13 +19,17 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.drivers.base import Disturbance
+from aero_rt.drivers.errors import DriverError
+from aero_rt.drivers.registry import open_driver
+from aero_rt.drivers.sim import SimDriver
 from emulated import finish, start_emulator
 from timing_bounds import SHARED_MACHINE_CONFIG
 
-from aero_rt.loop import ControlLoop, LoopResult, driver_context
 from aero_rt.model.config import SafetyConfig, load_config
-from aero_rt.profiles import make_profile
-from aero_rt.safety import (
+from aero_rt.runtime.loop import ControlLoop, LoopResult, driver_context
+from aero_rt.runtime.profiles import make_profile
+from aero_rt.runtime.safety import (
     FAULT_CHATTER,
     FAULT_MEASUREMENT,
     FAULT_MOTION,
@@ -34,10 +38,6 @@ from aero_rt.safety import (
     FAULT_YAW_RATE,
     Supervisor,
 )
-from drivers.base import Disturbance
-from drivers.errors import DriverError
-from drivers.registry import open_driver
-from drivers.sim import SimDriver
 
 REPO = Path(__file__).resolve().parents[1]
 DEG = math.radians(1.0)
@@ -277,7 +277,7 @@ def test_sim_fault_options_bad_values_are_one_line(opt: str, expected: str) -> N
 
 @pytest.fixture(scope="module")
 def bank_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankcache import ensure_bank
 
     return Path(ensure_bank(load_config(), tmp_path_factory.mktemp("bank") / "bank.json"))
 
@@ -285,7 +285,7 @@ def bank_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def fly(bank_path: Path, url: str, duration_s: float = 20.0,
         disturbances: tuple[Disturbance, ...] = ()) -> LoopResult:
     """The real loop, lockstep, on ``url`` with the real bank and the paper profile."""
-    from controllers.bank import SwitchedBank
+    from aero_rt.controllers.bank import SwitchedBank
 
     cfg = load_config()
     bank = SwitchedBank.from_file(bank_path, cfg.bank, 0.02)
@@ -372,7 +372,7 @@ def test_wrong_sign_stuck_encoder_and_held_pitch_trip_within_1_s_over_the_emulat
     """A reversed pitch encoder (`?pitch_sign=-1` on the driver URL), a stuck one and an
     AERO held on a stop, through `aero-rt run` on
     `qflex2-serial://` against `aero-rt emulate`, all three side by side (about 5 s)."""
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.recorder import read_record
 
     # The subject is the plausibility rules: the runs have the shared machine's overrun and
     # stale limits and a wire that tolerates 50 failed transactions, so that a host stall
@@ -429,7 +429,7 @@ def test_every_stop_signal_is_caught_in_process() -> None:
     import os
     import time
 
-    from aero_rt.safety import STOP_SIGNALS, signal_name
+    from aero_rt.runtime.safety import STOP_SIGNALS, signal_name
 
     names = {signal_name(s) for s in STOP_SIGNALS}
     assert {"SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",

@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
+from aero_rt.analysis.plot import DPI, PANELS, TRIP_COLOR, default_plot_path, find_trip, plot_record
 from aero_rt.cli import main
-from aero_rt.events import events_path, read_events
-from aero_rt.plot import DPI, PANELS, TRIP_COLOR, default_plot_path, find_trip, plot_record
-from aero_rt.record import FIELD_NAMES
-from aero_rt.recorder import read_record
-from aero_rt.safety import describe_fault
+from aero_rt.runtime.events import events_path, read_events
+from aero_rt.runtime.record import FIELD_NAMES
+from aero_rt.runtime.recorder import read_record
+from aero_rt.runtime.safety import describe_fault
 
 PUSH = "1.5,pitch_torque,-3,0.5"
 STEP_TICK = 150  # the reference step is served after the 150th tick (tick 149, 2.98 s)
@@ -54,13 +54,14 @@ class ScriptedControl:
 def flown(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
     """An 8 s lockstep flight: push at 1.5 s, reference step at 3 s, the profile's step at
     5 s (a switch), trip at 6.5 s."""
-    from aero_rt.loop import build_loop, driver_context
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.drivers.registry import open_driver
+
     from aero_rt.model.config import load_config
-    from aero_rt.profiles import make_profile, parse_disturbances
-    from aero_rt.recorder import CsvRecorder
-    from controllers.bank import SwitchedBank
-    from controllers.bankcache import ensure_bank
-    from drivers.registry import open_driver
+    from aero_rt.runtime.loop import build_loop, driver_context
+    from aero_rt.runtime.profiles import make_profile, parse_disturbances
+    from aero_rt.runtime.recorder import CsvRecorder
 
     cfg = load_config(None)
     bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, cfg.period_s)
@@ -263,18 +264,18 @@ def test_a_plot_that_cannot_be_written_is_refused_before_the_flight(
 
 def test_the_limit_drawn_is_the_configs(flight: Path, tmp_path: Path,
                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    import aero_rt.plot
+    import aero_rt.analysis.plot
 
     cfg = tmp_path / "lab.toml"
     cfg.write_text("[bank]\nvoltage_limit = 20.0\n")
     drawn: list[Any] = []
-    real = aero_rt.plot.save_figure
+    real = aero_rt.analysis.plot.save_figure
 
     def keep(fig: Any, out: Any, **kw: Any) -> Path:
         drawn.append(fig)
         return real(fig, out, **kw)
 
-    monkeypatch.setattr(aero_rt.plot, "save_figure", keep)
+    monkeypatch.setattr(aero_rt.analysis.plot, "save_figure", keep)
     assert main(["plot", str(flight), "--config", str(cfg), "--out",
                  str(tmp_path / "f.png")]) == 0
     (fig,) = drawn

@@ -11,12 +11,9 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
-
-from drivers.encoders import EncoderChannel
-from drivers.errors import ProtocolError
-from drivers.qflex2_frame import (
+from aero_rt.drivers.encoders import EncoderChannel
+from aero_rt.drivers.errors import ProtocolError
+from aero_rt.drivers.qflex2_frame import (
     DUTY_MAX,
     FRAME_LEN,
     LED_MAX,
@@ -37,6 +34,8 @@ from drivers.qflex2_frame import (
     led_level,
     volts_to_duty,
 )
+from hypothesis import given
+from hypothesis import strategies as st
 
 s24 = st.integers(S24_MIN, S24_MAX)
 s16 = st.integers(-(1 << 15), (1 << 15) - 1)

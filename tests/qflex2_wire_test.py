@@ -11,12 +11,11 @@ from typing import Any
 
 import pytest
 import serial
-
-from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator, WireFaults
-from drivers.errors import ProtocolError
-from drivers.qflex2 import SerialTransport, WriteTimeout
-from drivers.registry import open_driver
-from drivers.sim import SimDriver
+from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator, WireFaults
+from aero_rt.drivers.errors import ProtocolError
+from aero_rt.drivers.qflex2 import SerialTransport, WriteTimeout
+from aero_rt.drivers.registry import open_driver
+from aero_rt.drivers.sim import SimDriver
 
 
 @pytest.fixture

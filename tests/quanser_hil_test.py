@@ -32,10 +32,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
-
-from drivers.errors import DeviceMissing, DriverError
-from drivers.quanser_hil import BOARD_LOCKED, QuanserHILDriver
-from drivers.registry import open_driver
+from aero_rt.drivers.errors import DeviceMissing, DriverError
+from aero_rt.drivers.quanser_hil import BOARD_LOCKED, QuanserHILDriver
+from aero_rt.drivers.registry import open_driver
 
 
 class HILError(Exception):
@@ -498,12 +497,12 @@ def _paced_loop(url: str, duration_s: float, period_s: float = 0.002,
                 max_miss_s: float | None = None, **safety: Any) -> Any:
     """The real loop on ``url`` at ``period_s``, on the board's sample clock, with a fake
     bank (the subject is the timebase and the safety rules, not the controller)."""
+    from aero_rt.drivers.base import DriverContext
     from loop_fakes import ConstantProfile, FakeBank
 
-    from aero_rt.loop import ControlLoop
     from aero_rt.model.config import SafetyConfig
-    from aero_rt.safety import Supervisor
-    from drivers.base import DriverContext
+    from aero_rt.runtime.loop import ControlLoop
+    from aero_rt.runtime.safety import Supervisor
 
     drv = open_driver(url, DriverContext(period_s=period_s, voltage_limit=24.0,
                                          rest_pitch_deg=0.0))
@@ -531,7 +530,7 @@ def test_hardware_clock_option_creates_the_reader_and_closes_it(sdk: type[FakeHI
 
 
 def _context(period_s: float) -> Any:
-    from drivers.base import DriverContext
+    from aero_rt.drivers.base import DriverContext
 
     return DriverContext(period_s=period_s, voltage_limit=24.0, rest_pitch_deg=0.0)
 
@@ -594,7 +593,7 @@ def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
         sdk: type[FakeHIL]) -> None:
     """After 100 samples the reads return none: the time stamp stops, the stale watchdog
     trips, and the board is left at 0 V, amplifiers off."""
-    from aero_rt.safety import FAULT_STALE
+    from aero_rt.runtime.safety import FAULT_STALE
 
     FakeHIL.stale_after = 100
     loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 2.0,
@@ -615,7 +614,7 @@ def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]
     watchdog meanwhile, so the board applies its expiry state (0 V, amplifiers off, blue)
     by itself and the next read trips the run. (The overrun limit is raised past the
     stall, so that the watchdog is what trips, whatever a shared machine's host adds.)"""
-    from aero_rt.safety import FAULT_DRIVER
+    from aero_rt.runtime.safety import FAULT_DRIVER
 
     FakeHIL.clock_stall = (100, 0.5)
     FakeHIL.timed_watchdog = True

@@ -1,4 +1,4 @@
-"""Driver lookup by URL through the ``aero_rt.drivers`` entry-point group (drivers.registry)."""
+"""Driver lookup by URL through the ``aero_rt.drivers`` entry-point group (drivers/registry.py)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from aero_rt.drivers.errors import UnknownDriver
+from aero_rt.drivers.registry import GROUP, DriverURL, known_drivers, open_driver, parse_url
+from aero_rt.drivers.sim import SimDriver
 
 from aero_rt.model.config import load_config
-from drivers.errors import UnknownDriver
-from drivers.registry import GROUP, DriverURL, known_drivers, open_driver, parse_url
-from drivers.sim import SimDriver
 
 #: The schemes the project's own pyproject.toml declares.
 SHIPPED = ("sim", "quanser-hil", "qflex2-serial", "qflex2-hid")
@@ -80,14 +80,15 @@ def test_open_driver_builds_a_closed_sim_with_the_context() -> None:
 def test_the_context_defaults_are_the_shipped_configs() -> None:
     """A driver opened with no context flies what one built from the default config says:
     the context's defaults (the config dataclasses') and default.toml agree."""
-    from aero_rt.loop import driver_context
-    from drivers.base import DriverContext
+    from aero_rt.drivers.base import DriverContext
+
+    from aero_rt.runtime.loop import driver_context
 
     assert DriverContext() == driver_context(load_config(None))
 
 
 LAB_MODULE = '''
-from drivers.sim import SimDriver
+from aero_rt.drivers.sim import SimDriver
 
 
 class LabDriver(SimDriver):

@@ -14,13 +14,8 @@ import math
 import control
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
-
-from aero_rt.model.plant import PlantParams, linearize
-from controllers.errors import DesignError, PairingError
-from controllers.rga import (
+from aero_rt.controllers.errors import DesignError, PairingError
+from aero_rt.controllers.rga import (
     laurent_coefficients,
     low_frequency_limit,
     pairing,
@@ -29,7 +24,12 @@ from controllers.rga import (
     rga_matrix,
     selection_matrix,
 )
-from controllers.statespace import StateSpace, series, tf_to_ss
+from aero_rt.controllers.statespace import StateSpace, series, tf_to_ss
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from aero_rt.model.plant import PlantParams, linearize
 
 P = PlantParams()
 

@@ -18,7 +18,7 @@ import sys
 
 import pytest
 
-from aero_rt.rtpolicy import (
+from aero_rt.runtime.rtpolicy import (
     SCHED_DEADLINE,
     RtPolicyError,
     SchedAttr,
@@ -94,7 +94,7 @@ def test_auto_prefers_fifo() -> None:
 def test_deadline_applies_with_reset_on_fork_and_threads_still_start() -> None:
     code = """
 import json, os, threading
-from aero_rt.rtpolicy import apply_policy, current_policy
+from aero_rt.runtime.rtpolicy import apply_policy, current_policy
 res = apply_policy("deadline", period_ns=20_000_000, runtime_ns=8_000_000, memory_lock=False)
 out = {"policy": res.policy, "now": current_policy(), "detail": res.detail}
 pid = os.fork()
@@ -123,7 +123,7 @@ def test_deadline_runtime_below_one_ticks_work_is_refused() -> None:
 def test_deadline_on_a_pinned_task_says_so() -> None:
     code = """
 import json, os
-from aero_rt.rtpolicy import RtPolicyError, set_deadline
+from aero_rt.runtime.rtpolicy import RtPolicyError, set_deadline
 os.sched_setaffinity(0, {0})
 try:
     set_deadline(8_000_000, 20_000_000); print(json.dumps({"err": ""}))
@@ -140,7 +140,7 @@ except RtPolicyError as e:
 def test_memory_lock_as_root() -> None:
     code = """
 import json
-from aero_rt.rtpolicy import apply_policy
+from aero_rt.runtime.rtpolicy import apply_policy
 res = apply_policy("none", memory_lock=True)
 vm = [l for l in open("/proc/self/status") if l.startswith("VmLck")][0].split()[1]
 print(json.dumps({"locked": res.memory_locked, "vmlck_kb": int(vm)}))
@@ -155,7 +155,7 @@ def test_auto_falls_back_and_says_why_without_the_privilege() -> None:
     # CAP_SYS_NICE removed for real: FIFO and nice -20 are refused by the kernel
     code = """
 import json
-from aero_rt.rtpolicy import RtPolicyError, apply_policy
+from aero_rt.runtime.rtpolicy import RtPolicyError, apply_policy
 res = apply_policy("auto", priority=80, memory_lock=False)
 try:
     apply_policy("fifo", memory_lock=False); fifo_err = ""

@@ -22,9 +22,9 @@ from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt.cli import build_parser
 from aero_rt.commands.run import build_run
-from aero_rt.record import FIELD_NAMES
-from aero_rt.recorder import read_record
-from aero_rt.safety import FAULT_PITCH_RATE, STOP_SIGNAL
+from aero_rt.runtime.record import FIELD_NAMES
+from aero_rt.runtime.recorder import read_record
+from aero_rt.runtime.safety import FAULT_PITCH_RATE, STOP_SIGNAL
 
 TIMING = ("late_us", "compute_us", "write_us", "period_us")
 
@@ -169,8 +169,8 @@ def test_csv_profile_is_followed(env: dict[str, str], tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 def test_realtime_run_streams_and_obeys_control(env: dict[str, str], tmp_path: Path) -> None:
-    from aero_rt.control import send_request
-    from aero_rt.telemetry import Subscriber
+    from aero_rt.streams.control import send_request
+    from aero_rt.streams.telemetry import Subscriber
 
     pub = f"tcp://127.0.0.1:{free_port()}"
     ctl = f"tcp://127.0.0.1:{free_port()}"

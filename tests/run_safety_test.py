@@ -21,18 +21,18 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.drivers.errors import DriverTimeout
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_grid_exact
 
-import aero_rt.recorder as recorder_mod
+import aero_rt.runtime.recorder as recorder_mod
 from aero_rt.cli import main
-from aero_rt.loop import ControlLoop, driver_context
 from aero_rt.model.config import SafetyConfig
-from aero_rt.profiles import make_profile
-from aero_rt.record import RECORD_DTYPE
-from aero_rt.recorder import CsvRecorder, read_record
-from aero_rt.safety import FAULT_DRIVER, FAULT_PITCH_LIMIT, FAULT_RECORD, Supervisor
-from drivers.errors import DriverTimeout
+from aero_rt.runtime.loop import ControlLoop, driver_context
+from aero_rt.runtime.profiles import make_profile
+from aero_rt.runtime.record import RECORD_DTYPE
+from aero_rt.runtime.recorder import CsvRecorder, read_record
+from aero_rt.runtime.safety import FAULT_DRIVER, FAULT_PITCH_LIMIT, FAULT_RECORD, Supervisor
 
 DEG = math.radians(1.0)
 
@@ -173,10 +173,9 @@ def test_a_run_with_unknown_voltages_or_failed_transactions_says_so_last() -> No
 
 
 def test_qflex2_write_without_a_reply_is_unconfirmed() -> None:
+    from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+    from aero_rt.drivers.sim import SimDriver
     from emulated import serial_driver
-
-    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
-    from drivers.sim import SimDriver
 
     emu = PtyEmulator(BridgeEmulator(AeroNodes(SimDriver(None, realtime=True)))).start()
     try:
@@ -421,7 +420,7 @@ def test_a_closed_stdout_does_not_end_or_fail_the_run(tmp_path: Path) -> None:
 
 
 def test_a_stop_command_is_an_operator_stop_and_its_rows_say_so() -> None:
-    from aero_rt.safety import STOP_COMMAND
+    from aero_rt.runtime.safety import STOP_COMMAND
 
     class Control:
         loop: ControlLoop | None = None
@@ -449,12 +448,13 @@ def test_a_stop_during_a_saturated_climb_fades_out_without_tripping() -> None:
     fades the controller out (its output scaled to 0 V over the ramp) instead of holding
     the climb's voltage, which carried the nose past the 58 deg soft limit (59.2 deg,
     measured with a stop 10.2 s into ``aero-rt run --lockstep``)."""
-    from aero_rt.loop import build_loop
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.design import design_bank
+    from aero_rt.drivers.sim import SimDriver
+
     from aero_rt.model.config import load_config
-    from aero_rt.profiles import paper_profile
-    from controllers.bank import SwitchedBank
-    from controllers.design import design_bank
-    from drivers.sim import SimDriver
+    from aero_rt.runtime.loop import build_loop
+    from aero_rt.runtime.profiles import paper_profile
 
     cfg = load_config()
     data = design_bank(cfg)

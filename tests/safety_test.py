@@ -18,12 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from aero_rt.drivers.base import DriverState
+from aero_rt.drivers.errors import DriverTimeout
 from loop_fakes import ConstantProfile, FakeBank, FakeClock, FakeDriver
 
-from aero_rt.loop import ControlLoop
 from aero_rt.model.config import SafetyConfig
-from aero_rt.recorder import CsvRecorder, read_record
-from aero_rt.safety import (
+from aero_rt.runtime.loop import ControlLoop
+from aero_rt.runtime.recorder import CsvRecorder, read_record
+from aero_rt.runtime.safety import (
     FAULT_CONTROLLER,
     FAULT_DRIVER,
     FAULT_EXCEPTION,
@@ -38,8 +40,6 @@ from aero_rt.safety import (
     Supervisor,
     describe_fault,
 )
-from drivers.base import DriverState
-from drivers.errors import DriverTimeout
 
 
 def run_loop(
@@ -299,17 +299,18 @@ def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
 @pytest.fixture(scope="module")
 def paper() -> tuple[object, dict]:
     """The shipped config and its bank (designed and cached on first use)."""
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import load_bank
+
     from aero_rt.model.config import load_config
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import load_bank
 
     cfg = load_config(None)
     return cfg, load_bank(ensure_bank(cfg), expected_period_s=cfg.period_s)
 
 
 def _fly(paper: tuple[object, dict], duration_s: float, **sim_options: object):
-    from aero_rt.profiles import make_profile
-    from aero_rt.scenario import simulate
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import make_profile
 
     cfg, bank = paper
     return simulate(cfg, bank, make_profile("paper"), duration_s, **sim_options)
@@ -342,8 +343,9 @@ def test_counts_per_rev_twice_too_high_trip_once_the_aero_is_on_its_stop(paper) 
     # host 4096 counts/rev over a 2048 panel: every movement reads half; the AERO reaches
     # its +60 deg stop while the reading says 0 deg (the step to +25 deg at 5 s); the
     # motor-against-its-axis rule trips there (window 0.8 s)
-    from aero_rt.loop import driver_context
-    from drivers.sim import SimDriver
+    from aero_rt.drivers.sim import SimDriver
+
+    from aero_rt.runtime.loop import driver_context
 
     cfg, _ = paper
     drv = SimDriver.from_context(driver_context(cfg), realtime=False, pitch_scale=0.5)
@@ -397,10 +399,10 @@ def test_sigabrt_sent_by_another_process_ramps_to_0_v_and_exits_0(tmp_path: Path
 
 _SEGFAULTING_RUN = """
 import ctypes, numpy as np
-from aero_rt.loop import ControlLoop
+from aero_rt.runtime.loop import ControlLoop
 from aero_rt.model.config import SafetyConfig
-from aero_rt.safety import Supervisor
-from drivers.sim import SimDriver
+from aero_rt.runtime.safety import Supervisor
+from aero_rt.drivers.sim import SimDriver
 
 class Bank:
     i_s = fault = n = 0
@@ -443,8 +445,8 @@ def test_a_real_fault_of_the_loop_ends_the_process_at_once() -> None:
     ("pitch_scale=0", "option pitch_scale: expected a factor from 0.1 to 10, got '0'"),
 ])
 def test_the_sim_fault_options_refuse_bad_values(options: str, message: str) -> None:
-    from drivers.errors import DriverError
-    from drivers.registry import open_driver
+    from aero_rt.drivers.errors import DriverError
+    from aero_rt.drivers.registry import open_driver
 
     with pytest.raises(DriverError) as err:
         open_driver(f"sim://?{options}")
@@ -456,9 +458,9 @@ def test_the_emulated_panel_jumps_and_restarts_when_told() -> None:
     """``aero-rt emulate --pitch-jump-deg D --jump-at S`` and ``--panel-reset-at S``: the
     panel's pitch counter jumps by D deg (in its 2048 counts) from S on, the helicopter
     unmoved; a restart puts every counter back at 0 there, presets lost."""
-    from drivers.emulator import AeroNodes
-    from drivers.qflex2_frame import Command, decode_sensors, encode_command
-    from drivers.sim import SimDriver
+    from aero_rt.drivers.emulator import AeroNodes
+    from aero_rt.drivers.qflex2_frame import Command, decode_sensors, encode_command
+    from aero_rt.drivers.sim import SimDriver
 
     def pitch_counts(**faults: float) -> list[int]:
         now = [0.0]

@@ -1,4 +1,4 @@
-"""Tests of controllers.scheduling: eq. (13)/(29), hysteresis band, dwell time."""
+"""Tests of aero_rt.controllers.scheduling: eq. (13)/(29), hysteresis band, dwell time."""
 
 from __future__ import annotations
 
@@ -7,10 +7,9 @@ import math
 
 import numpy as np
 import pytest
+from aero_rt.controllers.scheduling import Scheduler, region_boundaries, region_of, select_index
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from controllers.scheduling import Scheduler, region_boundaries, region_of, select_index
 
 PAPER_POINTS = (-1.0, 1.0)  # +-1 rad, the points behind Table 2 (paper-notes)
 

@@ -1,5 +1,5 @@
 """``[design] controller_plant = "select"``: the candidate whose bank flies best on
-``[plant]``'s model (controllers.selection)."""
+``[plant]``'s model (aero_rt.controllers.selection)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import dataclasses
 import math
 
 import pytest
+from aero_rt.controllers import selection
+from aero_rt.controllers.bankfile import check_bank_data
+from aero_rt.controllers.design import design, design_bank
+from aero_rt.controllers.errors import DesignError
 
 from aero_rt.model.config import load_config
-from controllers import selection
-from controllers.bankfile import check_bank_data
-from controllers.design import design, design_bank
-from controllers.errors import DesignError
 
 CFG = load_config()
 

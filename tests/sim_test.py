@@ -14,18 +14,18 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from aero_rt.drivers.base import Disturbance, DriverContext
+from aero_rt.drivers.errors import DriverError
+from aero_rt.drivers.registry import open_driver, parse_url
+from aero_rt.drivers.sim import SimDriver
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from aero_rt.loop import driver_context
 from aero_rt.model.config import parse_config
 from aero_rt.model.plant import ModelError, PlantParams, derivatives, equilibrium, linearize
-from drivers.base import Disturbance, DriverContext
-from drivers.errors import DriverError
-from drivers.registry import open_driver, parse_url
-from drivers.sim import SimDriver
+from aero_rt.runtime.loop import driver_context
 
 P = PlantParams()
 T = 0.02

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from timing_bounds import SHARED_MACHINE_CONFIG
 
-from aero_rt.status import LEGEND, status_fields, status_line
+from aero_rt.runtime.status import LEGEND, status_fields, status_line
 
 EXTREME = {"t_s": 9999.99, "theta_deg": -65.9, "theta_ref_deg": -55.0, "psi_deg": -3599.9,
            "psi_ref_deg": 3600.0, "i_s": 3, "v_pitch": -24.0, "v_yaw": 24.0,

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_fair_timing
 
-from aero_rt.recorder import read_record
+from aero_rt.runtime.recorder import read_record
 
 T = 0.001  # 1 kHz
 DURATION = 8.0
@@ -33,7 +33,7 @@ FREEZE_S = 5.0
 
 _READER = """
 import json, sys, time
-from aero_rt.telemetry import Subscriber
+from aero_rt.streams.telemetry import Subscriber
 sub = Subscriber(sys.argv[1], rcvbuf_bytes=int(sys.argv[2]))
 print("ready", flush=True)
 ticks = []

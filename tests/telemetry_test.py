@@ -1,4 +1,4 @@
-"""The telemetry stream: real ZeroMQ sockets (aero_rt.telemetry): libzmq's PUB, the sequence
+"""The telemetry stream: real ZeroMQ sockets (aero_rt.streams.telemetry): libzmq's PUB, the sequence
 numbers and what readers count from them, the end-of-run message, the socket monitor's
 counts, CURVE off loopback, libzmq's I/O thread off the loop's CPU."""
 
@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import zmq
 
-from aero_rt.record import FIELD_NAMES, RECORD_DTYPE, SCHEMA_VERSION
-from aero_rt.telemetry import (
+from aero_rt.runtime.record import FIELD_NAMES, RECORD_DTYPE, SCHEMA_VERSION
+from aero_rt.streams.telemetry import (
     DEFAULT_TOPIC,
     STREAM_FIELDS,
     Publisher,
@@ -409,7 +409,7 @@ def test_a_connection_flood_is_served_by_libzmq_without_a_call_from_the_loop() -
 
 
 def test_the_summary_line_says_what_was_sent_and_what_the_monitor_counted() -> None:
-    from aero_rt.telemetry import format_counts
+    from aero_rt.streams.telemetry import format_counts
 
     c = {"sent": 500, "events_sent": 3, "unsent": 0, "connects": 2, "disconnects": 1,
          "handshakes": 1, "handshake_failures": 1}
@@ -458,7 +458,7 @@ def test_io_cpus_put_libzmqs_io_thread_on_other_cpus_under_the_normal_policy() -
 
 
 def test_io_thread_cpus_is_set_only_for_a_real_time_pinned_loop() -> None:
-    from aero_rt.telemetry import io_thread_cpus
+    from aero_rt.streams.telemetry import io_thread_cpus
 
     assert io_thread_cpus(False) is None
     saved = os.sched_getaffinity(0)
@@ -496,7 +496,7 @@ def test_curve_off_loopback_serves_the_allowed_key_and_nobody_else(tmp_path: Pat
     nothing, and the monitor counts their refused handshakes."""
     import shutil
 
-    from aero_rt.control import generate_keys
+    from aero_rt.streams.control import generate_keys
 
     allowed, other = tmp_path / "lab", tmp_path / "stranger"
     generate_keys(allowed)
@@ -555,7 +555,7 @@ def test_a_subscriber_joins_while_40_half_open_handshakes_are_held() -> None:
 
 _NS_READER = """
 import json, sys, time
-from aero_rt.telemetry import Subscriber
+from aero_rt.streams.telemetry import Subscriber
 endpoint, keys, wait_s = sys.argv[1], sys.argv[2] or None, float(sys.argv[3])
 sub = Subscriber(endpoint, curve_dir=keys)
 print("ready", flush=True)
@@ -610,7 +610,7 @@ def test_curve_across_a_network_namespace_allowed_key_only(tmp_path: Path, netns
     import subprocess
     import sys
 
-    from aero_rt.control import generate_keys
+    from aero_rt.streams.control import generate_keys
 
     allowed, other = tmp_path / "lab", tmp_path / "stranger"
     generate_keys(allowed)

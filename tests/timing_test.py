@@ -21,15 +21,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aero_rt.controllers.bank import SwitchedBank
+from aero_rt.controllers.bankcache import ensure_bank
+from aero_rt.drivers.registry import open_driver
 from timing_bounds import assert_fair_timing, assert_grid_exact
 
-from aero_rt.loop import ControlLoop, MonotonicClock, driver_context
 from aero_rt.model.config import Config, SafetyConfig, load_config
-from aero_rt.profiles import paper_profile
-from aero_rt.safety import Supervisor
-from controllers.bank import SwitchedBank
-from controllers.bankcache import ensure_bank
-from drivers.registry import open_driver
+from aero_rt.runtime.loop import ControlLoop, MonotonicClock, driver_context
+from aero_rt.runtime.profiles import paper_profile
+from aero_rt.runtime.safety import Supervisor
 
 pytestmark = pytest.mark.realtime
 
@@ -144,7 +144,7 @@ def test_deadline_loop_drifts_at_least_10x_less_than_a_naive_sleep_loop(
 def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
     """On a tuned lab PC (PREEMPT_RT, isolated CPU): 10 s under SCHED_FIFO with the spin,
     p99 lateness below ``AERO_RT_TUNED_P99_US`` and no late tick."""
-    from aero_rt.rtpolicy import apply_loop_policy, restore
+    from aero_rt.runtime.rtpolicy import apply_loop_policy, restore
 
     limit_us = float(os.environ["AERO_RT_TUNED_P99_US"])
     loop = real_loop(cfg, bank_path, 10.0)
@@ -159,7 +159,7 @@ def test_tuned_target_tail_latency_opt_in(cfg: Config, bank_path: Path) -> None:
     assert st.late_p99_us < limit_us, st
 
 
-# ---- the accounting of late wake-ups (aero_rt.loop.late_causes): causes, not timings
+# ---- the accounting of late wake-ups (aero_rt.runtime.loop.late_causes): causes, not timings
 
 
 def _fake_loop(duration_s: float, on_read: Any = None, period_s: float = 0.01,
@@ -257,7 +257,7 @@ def test_the_loop_shortens_the_switch_interval_and_so_the_wait_for_the_gil() -> 
     import sys
     import threading
 
-    from aero_rt.loop import SWITCH_INTERVAL_S
+    from aero_rt.runtime.loop import SWITCH_INTERVAL_S
 
     seen: list[float] = []
     before = sys.getswitchinterval()

@@ -62,8 +62,8 @@ def test_cli_unknown_name_exit_2_one_line() -> None:
 def test_tuned_certificate_of_the_flown_loop() -> None:
     """The tuned bank's certificate (b of the flown loop over the scheduled range) is at
     least 0.35, the floor the tuned configuration is shipped for."""
-    from controllers.certificate import certify
-    from controllers.design import design
+    from aero_rt.controllers.certificate import certify
+    from aero_rt.controllers.design import design
 
     cfg = load_config("tuned")
     cert = certify(design(cfg), cfg)
@@ -73,10 +73,11 @@ def test_tuned_certificate_of_the_flown_loop() -> None:
 def test_tuned_yaw_step_overshoots_less_than_the_papers() -> None:
     """Structural: the paper's yaw weight has lightly damped zeros near the yaw crossover
     (about 30 % overshoot on a yaw step); the tuned weight's real zero does not."""
-    from aero_rt import metrics
-    from aero_rt.profiles import make_profile
-    from aero_rt.scenario import simulate
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
+
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate
+    from aero_rt.runtime.profiles import make_profile
 
     duration = 17.0  # the paper profile's first yaw step at 7.5 s, before the push
     overshoot = {}
@@ -90,8 +91,8 @@ def test_tuned_yaw_step_overshoots_less_than_the_papers() -> None:
 
 
 def test_prefilter_gains_from_the_bank_file() -> None:
-    from controllers.bank import prefilter_gains
-    from controllers.errors import BankFileError
+    from aero_rt.controllers.bank import prefilter_gains
+    from aero_rt.controllers.errors import BankFileError
 
     assert prefilter_gains(None, 0.02) == (1.0, 1.0)
     a0, a1 = prefilter_gains([0.12, 0.0], 0.02)
@@ -108,9 +109,8 @@ def test_tuned_bank_eases_a_pitch_step_in_and_survives_a_bad_reference() -> None
     is the prefilter's gain times the unfiltered bank's; a NaN reference is refused without
     reaching the prefilter."""
     import numpy as np
-
-    from controllers.bank import FAULT_MEASUREMENT, SwitchedBank, prefilter_gains
-    from controllers.design import design_bank
+    from aero_rt.controllers.bank import FAULT_MEASUREMENT, SwitchedBank, prefilter_gains
+    from aero_rt.controllers.design import design_bank
 
     cfg = load_config("tuned")
     data = design_bank(cfg)

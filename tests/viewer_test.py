@@ -1,4 +1,4 @@
-"""The Rerun bridge (aero_rt.viewer, aero-rt view): real Rerun recordings read back with
+"""The Rerun bridge (aero_rt.streams.viewer, aero-rt view): real Rerun recordings read back with
 Rerun's own reader (rr.chunk.RrdReader), real ZeroMQ sockets, the real `rerun rrd verify`."""
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ import pytest
 import rerun as rr
 
 from aero_rt import cli
-from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
-from aero_rt.telemetry import Publisher, StreamError, Subscriber, encode_payload
-from aero_rt.viewer import (
+from aero_rt.runtime.record import FIELD_NAMES, RECORD_DTYPE
+from aero_rt.streams.telemetry import Publisher, StreamError, Subscriber, encode_payload
+from aero_rt.streams.viewer import (
     SCALAR_ENTITIES,
     Bridge,
     ViewerError,
@@ -383,7 +383,7 @@ def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
     """The stream's period (10 ms here) sets where the Timing view clips the lateness
     (1000 us); the one tick later than it is clipped and marked, and the histogram holds
     every tick."""
-    from aero_rt.viewer import HIST_EDGES_US, timing_range_us
+    from aero_rt.streams.viewer import HIST_EDGES_US, timing_range_us
 
     path = tmp_path / "spike.rrd"
     msgs = _messages(list(range(200)))
@@ -455,7 +455,7 @@ def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Pa
     """`aero-rt view --pub tcp://HOST:PORT --curve DIR`, the publisher on the host's own
     non-loopback address with the keys of `aero-rt keys`: every tick in the .rrd, lost 0;
     a key directory that does not hold the keys is one line, exit 2, and no file."""
-    from aero_rt.control import generate_keys
+    from aero_rt.streams.control import generate_keys
 
     keys = tmp_path / "keys"
     generate_keys(keys)

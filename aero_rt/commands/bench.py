@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.arguments import integer, output_file, seconds
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.arguments import integer, output_file, seconds
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "available_policies", "cyclictest", "run"]
 
@@ -102,7 +102,7 @@ def available_policies() -> tuple[list[str], dict[str, str]]:
     ok = ["none"]
     probe = (
         "import os,sys\n"
-        "from aero_rt.rtpolicy import set_deadline\n"
+        "from aero_rt.runtime.rtpolicy import set_deadline\n"
         "p=sys.argv[1]\n"
         "if p=='nice': os.setpriority(os.PRIO_PROCESS,0,-20)\n"
         "elif p=='fifo': os.sched_setscheduler(0,os.SCHED_FIFO,os.sched_param(1))\n"
@@ -153,12 +153,12 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         return _bare_child(policy, duration_s, args, spin_us)
     sockets = args.child_variant in ("loop", "record")
     from aero_rt.commands.run import load_run_config
-    from aero_rt.loop import driver_context
-    from aero_rt.safety import Supervisor
-    from aero_rt.telemetry import Publisher
-    from controllers.bank import SwitchedBank
-    from controllers.bankcache import ensure_bank
-    from drivers.registry import open_driver
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.drivers.registry import open_driver
+    from aero_rt.runtime.loop import driver_context
+    from aero_rt.runtime.safety import Supervisor
+    from aero_rt.streams.telemetry import Publisher
 
     cfg = load_run_config(args)
     bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, cfg.period_s)
@@ -173,7 +173,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         if args.child_variant == "record":
             import tempfile
 
-            from aero_rt.recorder import CsvRecorder
+            from aero_rt.runtime.recorder import CsvRecorder
 
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="aero-rt-bench-"))
             recorder = stack.enter_context(CsvRecorder(os.path.join(tmp, "record.csv")))
@@ -210,11 +210,11 @@ def _beside_thread() -> Any:
 def _fly_child(policy: str, duration_s: float, spin_us: int, cfg: Any, bank: Any, driver: Any,
                sup: Any, publisher: Any, recorder: Any, sockets: bool) -> tuple[Any, Any, int]:
     """The child's loop, flown under ``policy``: ``(result, RtResult, spin_us)``."""
-    from aero_rt.control import ControlServer
-    from aero_rt.loop import MonotonicClock, build_loop
     from aero_rt.model.config import CONTROL_BUDGET_FRACTION
-    from aero_rt.profiles import paper_profile
-    from aero_rt.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
+    from aero_rt.runtime.loop import MonotonicClock, build_loop
+    from aero_rt.runtime.profiles import paper_profile
+    from aero_rt.runtime.rtpolicy import apply_loop_policy, apply_policy, hold_cpu_latency
+    from aero_rt.streams.control import ControlServer
 
     T = cfg.period_s
     with driver, publisher as pub:
@@ -272,7 +272,7 @@ def _child_row(policy: str, res: Any, rt: Any, spin: int) -> dict[str, Any]:
     }
 
 
-#: The late wake-up accounting's columns of a loop row (:func:`aero_rt.loop.late_causes`).
+#: The late wake-up accounting's columns of a loop row (:func:`aero_rt.runtime.loop.late_causes`).
 _CAUSES = ("late", "faults", "preempted", "gil", "blocked", "unexplained")
 
 
@@ -298,8 +298,8 @@ def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
     """The ``bare`` loop's row: the run's policy and clock, the loop's skipping rule, no
     work at all between the deadlines."""
     from aero_rt.commands.run import load_run_config
-    from aero_rt.loop import MonotonicClock
-    from aero_rt.rtpolicy import apply_loop_policy
+    from aero_rt.runtime.loop import MonotonicClock
+    from aero_rt.runtime.rtpolicy import apply_loop_policy
 
     cfg = load_run_config(args)
     T = round(cfg.period_s * 1e9)
@@ -715,7 +715,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.commands.run import load_run_config
 
     cfg = load_run_config(args)
-    from controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankcache import ensure_bank
 
     ensure_bank(cfg)  # designed once here, not inside a timed child
     period_us = round(cfg.period_s * 1e6)

@@ -10,7 +10,7 @@ fitted plant and flies it beside the nominal design. Writes to ``--out``: ``camp
 ``table.md``, ``iae.png``, ``banks/KIND.json`` and the journal ``samples.jsonl``, appended
 as runs finish: re-running the same command resumes where an interrupted one stopped.
 ``--workers N`` runs a local process pool; ``--scheduler tcp://HOST:PORT`` an existing Dask
-cluster. Definitions: :mod:`aero_rt.campaign`.
+cluster. Definitions: :mod:`aero_rt.analysis.campaign`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import os
 import sys
 from pathlib import Path
 
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -95,7 +95,7 @@ def _seconds(option: str, text: str) -> float:
 
 
 def _kinds(text: str) -> tuple[str, ...]:
-    from aero_rt.campaign import KINDS, kind_available
+    from aero_rt.analysis.campaign import KINDS, kind_available
 
     kinds = tuple(k.strip() for k in text.split(","))
     for k in kinds:
@@ -112,7 +112,7 @@ def _kinds(text: str) -> tuple[str, ...]:
 
 def _disturb(specs: list[str] | None, duration_s: float) -> tuple[str, ...]:
     """The disturbance specs flown: validated; the default push when it falls in the run."""
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, parse_disturbances
 
     ds = parse_disturbances(specs)  # validates, one-line errors
     if ds is None:
@@ -122,10 +122,10 @@ def _disturb(specs: list[str] | None, duration_s: float) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt import campaign as cp
-    from aero_rt.arguments import check_writable
+    from aero_rt.analysis import campaign as cp
     from aero_rt.model.config import check_duration, load_config
-    from aero_rt.profiles import check_reach, make_profile
+    from aero_rt.runtime.arguments import check_writable
+    from aero_rt.runtime.profiles import check_reach, make_profile
 
     samples = _integer("--samples", args.samples, 1)
     seed = _integer("--seed", args.seed, 0)

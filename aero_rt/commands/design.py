@@ -53,11 +53,11 @@ def extra_checks(cfg: Any, bank: dict[str, Any], angles_deg: list[float]) -> lis
     """
     import math
 
+    from aero_rt.controllers.checks import cross_matrix
+    from aero_rt.controllers.design import assemble, plant_system
+    from aero_rt.controllers.errors import DesignError
+    from aero_rt.controllers.statespace import StateSpace
     from aero_rt.model.plant import ModelError, linearize
-    from controllers.checks import cross_matrix
-    from controllers.design import assemble, plant_system
-    from controllers.errors import DesignError
-    from controllers.statespace import StateSpace
 
     T = bank["period_s"]
     n = len(bank["outputs"])
@@ -141,7 +141,7 @@ def controller_plant_text(rec: dict[str, Any]) -> str:
     line = (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
             f"{rec['setting']}); u_eq (eq. 19) and the decoupler from [plant]")
     sel = rec.get("selection")
-    if sel:  # controllers.selection: each candidate flown on [plant]'s model
+    if sel:  # aero_rt.controllers.selection: each candidate flown on [plant]'s model
         sc = sel["scenario"]
         flights = ", ".join(
             f"{n} " + " / ".join("trip" if v is None else f"{math.degrees(v):.1f}"
@@ -236,7 +236,7 @@ def margins_text(margins: list[dict[str, Any]]) -> list[str]:
 
 
 def certificate_text(cert: dict[str, Any]) -> list[str]:
-    """The certificate's lines of the report (``controllers.certificate``)."""
+    """The certificate's lines of the report (``aero_rt.controllers.certificate``)."""
     if cert["kind"] != "dnrc":
         return ["", f"certificate: sampled closed loop stable at each point: "
                     f"{' '.join(f'{i + 1}:{_yes(v)}' for i, v in enumerate(cert['stable']))}"
@@ -272,11 +272,11 @@ def certificate_fails(cert: dict[str, Any]) -> str | None:
 def baseline_checks(cfg: Any, bank: dict[str, Any],
                     angles_deg: list[float]) -> list[dict[str, Any]]:
     """Each baseline controller as the sampled loop with the linear model at each angle (its
-    feedforward and decoupler in the loop, :func:`controllers.baseline.loop_model`)."""
+    feedforward and decoupler in the loop, :func:`aero_rt.controllers.baseline.loop_model`)."""
     import math
 
-    from controllers.baseline import closed_loop_radius, loop_model
-    from controllers.statespace import StateSpace
+    from aero_rt.controllers.baseline import closed_loop_radius, loop_model
+    from aero_rt.controllers.statespace import StateSpace
 
     T = bank["period_s"]
     ctrls = [StateSpace.from_dict(p["controller"], T) for p in bank["points"]]
@@ -320,8 +320,8 @@ def baseline_text(bank: dict[str, Any], path: str | None = None) -> str:
 def _check_angles(angles_deg: list[float]) -> None:
     import math
 
+    from aero_rt.controllers.errors import DesignError
     from aero_rt.model.plant import PITCH_RANGE_RAD
-    from controllers.errors import DesignError
 
     limit = round(math.degrees(PITCH_RANGE_RAD), 9)
     for deg in angles_deg:
@@ -333,10 +333,10 @@ def _check_angles(angles_deg: list[float]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Design, write the bank, print the report; 0 on success (2 on a user error)."""
+    from aero_rt.controllers.bankcache import default_bank_path
+    from aero_rt.controllers.bankfile import save_bank
+    from aero_rt.controllers.design import design_bank
     from aero_rt.model.config import load_config
-    from controllers.bankcache import default_bank_path
-    from controllers.bankfile import save_bank
-    from controllers.design import design_bank
 
     cfg = load_config(args.config)
     if args.method:
@@ -348,14 +348,14 @@ def run(args: argparse.Namespace) -> int:
     bank = design_bank(cfg)
     why = certificate_fails(bank["certificate"])
     if args.strict and why is not None:
-        from controllers.errors import DesignError
+        from aero_rt.controllers.errors import DesignError
 
         raise DesignError(f"design --strict: refused, {why}; no bank written")
     out = args.out if args.out else str(default_bank_path(cfg))
     try:
         save_bank(out, bank)
     except OSError as exc:
-        from controllers.errors import BankFileError
+        from aero_rt.controllers.errors import BankFileError
 
         raise BankFileError(
             f"bank file {out}: cannot be written ({exc.strerror}); expected a writable path"

@@ -18,8 +18,8 @@ import threading
 import time
 from typing import Any
 
-from aero_rt.errors import AeroRtError
 from aero_rt.model.config import MAX_COUNTS_PER_REV, MAX_NOISE_DEG, MIN_COUNTS_PER_REV
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _faults(args: argparse.Namespace) -> Any:
-    from drivers.emulator import WireFaults
+    from aero_rt.drivers.emulator import WireFaults
 
     for name in _RATES:
         v = getattr(args, name)
@@ -122,7 +122,7 @@ def _faults(args: argparse.Namespace) -> Any:
 
 
 def _scales(specs: list[str]) -> dict[str, float]:
-    from drivers.sim import PLANT_PARAMETER_NAMES
+    from aero_rt.drivers.sim import PLANT_PARAMETER_NAMES
 
     out: dict[str, float] = {}
     for spec in specs:
@@ -140,11 +140,11 @@ def _scales(specs: list[str]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until Ctrl-C, SIGTERM, ``--duration`` or a ``--vanish-after``; exit code 0."""
-    from aero_rt.loop import driver_context
+    from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
+    from aero_rt.drivers.sim import SimDriver
     from aero_rt.model.config import load_config
-    from aero_rt.rtpolicy import apply_policy
-    from drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
-    from drivers.sim import SimDriver
+    from aero_rt.runtime.loop import driver_context
+    from aero_rt.runtime.rtpolicy import apply_policy
 
     faults = _faults(args)
     cfg = load_config(args.config)

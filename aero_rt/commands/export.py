@@ -2,11 +2,11 @@
 
 ``aero-rt export RECORD.csv --mat [--out FILE.mat]`` writes a MATLAB file (``scipy.io``,
 format 5, which MATLAB's ``load`` reads, as does Octave): one column vector per record field
-(:data:`aero_rt.record.FIELDS`, SI units as in the CSV), plus ``units`` and
+(:data:`aero_rt.runtime.record.FIELDS`, SI units as in the CSV), plus ``units`` and
 ``descriptions`` (structs of strings keyed by field) and ``schema_version``. When the
-record's event log is beside it (``RECORD.events.csv``, :mod:`aero_rt.events`), the file
+record's event log is beside it (``RECORD.events.csv``, :mod:`aero_rt.runtime.events`), the file
 also holds ``events``: a struct of column vectors, one per event column
-(:data:`aero_rt.events.EVENT_FIELDS`; ``kind`` and ``source`` as cell arrays of strings).
+(:data:`aero_rt.runtime.events.EVENT_FIELDS`; ``kind`` and ``source`` as cell arrays of strings).
 In MATLAB::
 
     r = load('run.mat');
@@ -36,7 +36,7 @@ def mat_dict(records: object) -> dict[str, object]:
     """The variables of the .mat file for a record array (see the module docstring)."""
     import numpy as np
 
-    from aero_rt.record import FIELDS, SCHEMA_VERSION
+    from aero_rt.runtime.record import FIELDS, SCHEMA_VERSION
 
     rec = np.asarray(records)
     out: dict[str, object] = {name: rec[name].astype(float if dt.startswith("f") else np.int64)
@@ -51,7 +51,7 @@ def events_dict(events: list[dict[str, object]]) -> dict[str, object]:
     """The ``events`` struct of the .mat file: one column per event column."""
     import numpy as np
 
-    from aero_rt.events import EVENT_FIELDS
+    from aero_rt.runtime.events import EVENT_FIELDS
 
     out: dict[str, object] = {}
     for name, dt, _, _ in EVENT_FIELDS:
@@ -67,9 +67,9 @@ def events_dict(events: list[dict[str, object]]) -> dict[str, object]:
 def run(args: argparse.Namespace) -> int:
     import scipy.io
 
-    from aero_rt.arguments import check_writable
-    from aero_rt.errors import AeroRtError
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.arguments import check_writable
+    from aero_rt.runtime.errors import AeroRtError
+    from aero_rt.runtime.recorder import read_record
 
     src = Path(args.record)
     if not src.is_file():
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         raise AeroRtError(f"--out {out}: expected a file name ending in .mat")
     check_writable(out, "--out")
     variables = mat_dict(records)
-    from aero_rt.events import events_path, read_events
+    from aero_rt.runtime.events import events_path, read_events
 
     log = events_path(src)
     events = read_events(log) if log.is_file() else None

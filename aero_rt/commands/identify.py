@@ -3,13 +3,13 @@
 Two modes:
 
 ``aero-rt identify --fly RECORD.csv [--driver URL] [--seed N] [--duration S]``
-    Flies the experiment of :mod:`aero_rt.excitation` (the current bank in closed loop,
+    Flies the experiment of :mod:`aero_rt.analysis.excitation` (the current bank in closed loop,
     PRBS on both motor voltages after the controller, pitch levels across the range, yaw
     sweeps; or, with ``--voltages FILE.csv``, open-loop voltages from a file), with the
     supervisor armed, records every tick to ``RECORD.csv`` and writes the sidecar
     ``RECORD.csv.json`` saying which excitation was applied.
 ``aero-rt identify RECORD.csv [RECORD2.csv ...] --out plant.toml [--validate REC.csv]``
-    Fits eq. (14) by output error (:mod:`aero_rt.identify`), prints per-window progress,
+    Fits eq. (14) by output error (:mod:`aero_rt.analysis.identify`), prints per-window progress,
     the identifiable combinations with their standard errors, the residual RMS in encoder
     counts (fit and held-out records), and writes a ``[plant]`` table that
     ``aero-rt design --config plant.toml`` takes.
@@ -27,9 +27,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from aero_rt.arguments import integer, number, output_file, seconds
-from aero_rt.errors import AeroRtError
 from aero_rt.model.config import MAX_COUNTS_PER_REV, MIN_COUNTS_PER_REV, PLANT_BOUNDS
+from aero_rt.runtime.arguments import integer, number, output_file, seconds
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -119,8 +119,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fly(args: argparse.Namespace, cfg: Any) -> int:
-    from aero_rt.commands.run import _driver_url, _Status
-    from aero_rt.excitation import (
+    from aero_rt.analysis.excitation import (
         ExcitedBank,
         IdentProfile,
         MultisineExcitation,
@@ -130,11 +129,12 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         fly_experiment,
         write_sidecar,
     )
-    from aero_rt.loop import MonotonicClock, driver_context
+    from aero_rt.commands.run import _driver_url, _Status
+    from aero_rt.drivers.registry import open_driver
     from aero_rt.model.config import check_duration
-    from aero_rt.recorder import CsvRecorder
-    from aero_rt.rtpolicy import apply_loop_policy, restore
-    from drivers.registry import open_driver
+    from aero_rt.runtime.loop import MonotonicClock, driver_context
+    from aero_rt.runtime.recorder import CsvRecorder
+    from aero_rt.runtime.rtpolicy import apply_loop_policy, restore
 
     out = sys.stdout
     check_duration(args.duration, cfg.period_s, "--duration")
@@ -207,7 +207,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         print(f"identify: experiment ended cleanly ({result.reason}), {result.ticks} ticks",
               file=out)
     else:
-        from aero_rt.safety import describe_fault
+        from aero_rt.runtime.safety import describe_fault
 
         print(f"identify: experiment TRIPPED: {result.reason} "
               f"[fault: {describe_fault(result.fault)}]", file=out)
@@ -257,7 +257,7 @@ def _known(text: str | None) -> tuple[str, float] | None:
 def _fit(args: argparse.Namespace, cfg: Any) -> int:
     import numpy as np
 
-    from aero_rt import identify as ident
+    from aero_rt.analysis import identify as ident
     from aero_rt.model.plant import PlantParams
 
     if args.window_s < 4 * cfg.period_s:

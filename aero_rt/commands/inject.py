@@ -19,7 +19,7 @@ import json
 import sys
 from typing import Any
 
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "TARGETS", "add_arguments", "build_request", "format_reply", "run"]
 
@@ -104,8 +104,8 @@ def format_reply(reply: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Send the request, print the reply; 0 accepted, 1 refused."""
-    from aero_rt.control import send_request
     from aero_rt.model.config import load_config
+    from aero_rt.streams.control import send_request
 
     request = build_request(args)
     if not (0.0 < args.timeout <= MAX_TIMEOUT_S):  # false for nan; inf is refused too

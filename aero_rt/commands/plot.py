@@ -1,4 +1,4 @@
-"""``aero-rt plot RECORD.csv``: a PNG of one flight (:mod:`aero_rt.plot`).
+"""``aero-rt plot RECORD.csv``: a PNG of one flight (:mod:`aero_rt.analysis.plot`).
 
 Pitch and yaw with their references (deg), both voltages against the limit, ``I_s`` with
 its switches; disturbances, the event log's events (``RECORD.events.csv``) and a trip
@@ -22,8 +22,8 @@ HELP = ("draw a flight: pitch, yaw, voltages and I_s of a record, disturbances, 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from aero_rt.arguments import output_file
     from aero_rt.model.config import config_help
+    from aero_rt.runtime.arguments import output_file
 
     p.add_argument("record", metavar="RECORD.csv",
                    help="tick record of `aero-rt run --record` (its RECORD.events.csv beside "
@@ -36,9 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt.arguments import check_writable
+    from aero_rt.analysis.plot import default_plot_path, plot_record
     from aero_rt.model.config import load_config
-    from aero_rt.plot import default_plot_path, plot_record
+    from aero_rt.runtime.arguments import check_writable
 
     cfg = load_config(args.config)
     out = args.out
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 def add_plot_argument(p: argparse.ArgumentParser, default: str) -> None:
     """``--plot [PNG]`` of ``aero-rt run`` and ``aero-rt report``: the flight's plot at the
     end (``default`` says where it goes without a PNG)."""
-    from aero_rt.arguments import output_file
+    from aero_rt.runtime.arguments import output_file
 
     p.add_argument("--plot", nargs="?", const=True, type=output_file(".png"), metavar="PNG",
                    help="at the end, draw the flight (pitch, yaw, voltages, I_s; disturbances, "
@@ -66,8 +66,8 @@ def plot_destination(plot: str | bool | None, record: str | None = None) -> Path
     """Where ``--plot`` goes: its PNG, or without one (``True``) ``RECORD.png`` beside
     ``record``, or ``flight.png``; checked writable now, before the flight (None: no
     ``--plot``)."""
-    from aero_rt.arguments import check_writable
-    from aero_rt.plot import default_plot_path
+    from aero_rt.analysis.plot import default_plot_path
+    from aero_rt.runtime.arguments import check_writable
 
     if plot is None:
         return None
@@ -82,8 +82,8 @@ def write_flight_plot(out: Path, records: Any, events: Any, cfg: Any, *, title: 
     """Draw a flight just flown (its records and event log in memory) to ``out``: a run
     that did not end cleanly is marked tripped at its tripping row (the first with trip
     bits; without one, the last controlled row), with ``reason``."""
-    from aero_rt.events import encode_event
-    from aero_rt.plot import Trip, find_trip, flight_figure, save_figure
+    from aero_rt.analysis.plot import Trip, find_trip, flight_figure, save_figure
+    from aero_rt.runtime.events import encode_event
 
     trip = None
     if not clean and len(records):

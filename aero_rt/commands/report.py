@@ -1,6 +1,6 @@
 """``aero-rt report``: the tracking report of the switched bank on the simulated AERO.
 
-Runs the real loop (:class:`aero_rt.loop.ControlLoop`) in lockstep against the simulated
+Runs the real loop (:class:`aero_rt.runtime.loop.ControlLoop`) in lockstep against the simulated
 device, the paper's scenario (the ``paper`` profile, Figure 6-like, with the default
 manual pitch push, Figure 7-like) for the bank's variants (:func:`variants`): the
 configured ``[bank]`` first, then each conditioning (``weight``, ``observer``, ``none``),
@@ -11,13 +11,14 @@ printed); a baseline bank (``lqri``, ``pid``) starts from its own feedforward an
 decoupler (the bank file's ``feedforward`` record) and its variants change that record,
 flying the controllers designed for the record's setting. It prints per axis IAE,
 overshoot, 2 % settling, error at the levels' ends and recovery after the push
-(:mod:`aero_rt.metrics`; the recovery is measured against a twin run without the push),
+(:mod:`aero_rt.analysis.metrics`; the recovery is measured against a twin run without the push),
 with the switch count and the largest voltage steps at and away from switching ticks;
 ``--levels`` adds every level of the configured bank's run. It then prints the anti-windup
 comparison: a saturating reference step (a two-turn yaw move, which holds the yaw motor at
 its limit for over a second) with anti-windup on and off.
 
-:func:`aero_rt.scenario.simulate` is the one lockstep scenario runner; the closed-loop tests
+:func:`~aero_rt.analysis.scenario.simulate`
+is the one lockstep scenario runner; the closed-loop tests
 use it too.
 """
 
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.scenario import simulate
+from aero_rt.analysis.scenario import simulate
 
 __all__ = [
     "ANTIWINDUP_STEP_DEG",
@@ -56,8 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from aero_rt.commands.run import add_scenario_arguments
 
     add_scenario_arguments(p)
-    from aero_rt.arguments import integer, number, seconds
     from aero_rt.model.config import MAX_NOISE_DEG
+    from aero_rt.runtime.arguments import integer, number, seconds
 
     p.add_argument("--duration", type=seconds(), default=30.0, metavar="S",
                    help="length of the paper scenario, s (default 30: one profile cycle)")
@@ -119,7 +120,7 @@ def variants(bank_cfg: Any, every: bool = False, kind: str = "dnrc") -> dict[str
 
 def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
     """Pitch held at -30 deg; yaw steps from 0 to ``step_deg`` at 5 s (saturates yaw)."""
-    from aero_rt.profiles import PiecewiseProfile
+    from aero_rt.runtime.profiles import PiecewiseProfile
 
     th = math.radians(-30.0)
     return PiecewiseProfile((0.0, 5.0), (th, th), (0.0, math.radians(step_deg)))
@@ -127,8 +128,8 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:
     from aero_rt.commands.run import load_run_config
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import load_bank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import load_bank
 
     cfg = load_run_config(args)
     path = args.bank if args.bank is not None else ensure_bank(cfg)
@@ -136,7 +137,7 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any]:
 
 
 def _disturbances(args: argparse.Namespace) -> list[Any]:
-    from aero_rt.profiles import DEFAULT_DISTURBANCE, parse_disturbances
+    from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, parse_disturbances
 
     ds = parse_disturbances(args.disturb)
     if ds is None:
@@ -160,12 +161,12 @@ def _plain(obj: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aero_rt import metrics
+    from aero_rt.analysis import metrics
     from aero_rt.commands.plot import plot_destination, write_flight_plot
+    from aero_rt.controllers.bank import baseline_feedforward
+    from aero_rt.controllers.baseline import with_feedforward
     from aero_rt.model.config import check_duration
-    from aero_rt.profiles import check_reach, make_profile
-    from controllers.bank import baseline_feedforward
-    from controllers.baseline import with_feedforward
+    from aero_rt.runtime.profiles import check_reach, make_profile
 
     cfg, bank = _load(args)
     check_duration(args.duration, cfg.period_s, "--duration")

@@ -17,8 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from aero_rt.arguments import output_file
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.arguments import output_file
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
            "load_run_config", "run", "wire_warning"]
@@ -106,7 +106,7 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def _driver_url(args: argparse.Namespace) -> str:
-    from drivers.registry import parse_url
+    from aero_rt.drivers.registry import parse_url
 
     url = args.driver
     parsed = parse_url(url)
@@ -126,7 +126,7 @@ def _driver_url(args: argparse.Namespace) -> str:
 
 
 def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
-    from controllers.bank import SwitchedBank
+    from aero_rt.controllers.bank import SwitchedBank
 
     if path is not None:
         if not Path(path).is_file():
@@ -134,7 +134,7 @@ def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
                 f"--bank {path}: not found; expected a bank file from `aero-rt design --out FILE`"
             )
         return SwitchedBank.from_file(path, cfg.bank, period_s), path
-    from controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankcache import ensure_bank
 
     cached = ensure_bank(cfg)
     return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
@@ -175,7 +175,7 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
     """Everything a run needs, validated, nothing started (no sockets, no device I/O)."""
     from aero_rt.model.config import check_duration
-    from aero_rt.profiles import (
+    from aero_rt.runtime.profiles import (
         DEFAULT_DISTURBANCE,
         check_reach,
         make_profile,
@@ -244,7 +244,7 @@ class _Output:
 
 def _record_rows(recorder: Any, result: Any) -> str:
     """The rows the record file holds, and why any are missing (a full disk)."""
-    events = recorder.describe_events()  # the event log beside it (aero_rt.events)
+    events = recorder.describe_events()  # the event log beside it (aero_rt.runtime.events)
     events = f"; {events}" if events else ""
     if recorder.error:
         return (f"{recorder.rows} rows; {recorder.error}, the last "
@@ -254,10 +254,10 @@ def _record_rows(recorder: Any, result: Any) -> str:
 
 class _Status:
     """The live one-line status (carriage return), called a few times a second; cut to
-    the terminal's width (:mod:`aero_rt.status`), its legend printed once above it."""
+    the terminal's width (:mod:`aero_rt.runtime.status`), its legend printed once above it."""
 
     def __init__(self, stream: Any) -> None:
-        from aero_rt import status
+        from aero_rt.runtime import status
 
         self.stream = stream
         self.started = False
@@ -275,7 +275,7 @@ class _Status:
 
 def _print_summary(result: Any, plan: dict[str, Any], out: Any,
                    twin: Any = None) -> None:
-    from aero_rt.safety import describe_fault
+    from aero_rt.runtime.safety import describe_fault
 
     rec = result.records
     print(file=out)
@@ -298,18 +298,18 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any,
         f"missed periods {st.missed}",
         file=out,
     )
-    causes = result.late_causes()  # -- what each late wake-up met (aero_rt.loop.late_causes)
+    causes = result.late_causes()  # -- what each late wake-up met (loop.late_causes)
     if causes.measured:
         print(f"timing: {causes.describe()}", file=out)
 
 
 def _tracking(rec: Any, twin: Any) -> str:
-    """Tracking figures (:mod:`aero_rt.metrics`) of the controlled part of the run.
+    """Tracking figures (:mod:`aero_rt.analysis.metrics`) of the controlled part of the run.
 
     ``twin`` is the undisturbed twin's records (the recovery baseline), or a sentence
     saying why there is none.
     """
-    from aero_rt import metrics
+    from aero_rt.analysis import metrics
 
     if len(rec) < 2:
         return ""
@@ -324,7 +324,7 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     """The undisturbed twin of a lockstep run (its records), or why there is none.
 
     The twin flies the same device URL, seed, bank and profile with no disturbance, as
-    far as the recovery reads it (:func:`aero_rt.scenario.simulate_twin`, never past what
+    far as the recovery reads it (:func:`aero_rt.analysis.scenario.simulate_twin`, never past what
     the run flew under control); a lockstep simulation is deterministic, so it differs
     from the run only by the push. Where the run's references differ from the twin's (a
     reference changed through the control socket), the twin is no baseline and recovery is
@@ -332,11 +332,11 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
     """
     import numpy as np
 
-    from aero_rt import metrics
-    from aero_rt.loop import driver_context
-    from aero_rt.scenario import simulate_twin
-    from controllers.bankfile import load_bank
-    from drivers.registry import open_driver
+    from aero_rt.analysis import metrics
+    from aero_rt.analysis.scenario import simulate_twin
+    from aero_rt.controllers.bankfile import load_bank
+    from aero_rt.drivers.registry import open_driver
+    from aero_rt.runtime.loop import driver_context
 
     rec = result.records[: result.run_ticks]
     if not len(metrics.disturbance_onsets(rec["d_pitch"])):
@@ -359,9 +359,9 @@ def _twin(result: Any, plan: dict[str, Any], args: argparse.Namespace, driver: A
 
 def run(args: argparse.Namespace) -> int:
     """Fly a run (see the module docstring), the fault signals held from before the first
-    thread starts (:func:`aero_rt.safety.hold_fault_signals`): one another process sends
+    thread starts (:func:`aero_rt.runtime.safety.hold_fault_signals`): one another process sends
     during start-up stops the run at its first tick."""
-    from aero_rt.safety import hold_fault_signals
+    from aero_rt.runtime.safety import hold_fault_signals
 
     with hold_fault_signals():
         return _run(args)
@@ -369,11 +369,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from aero_rt.commands.plot import plot_destination
-    from aero_rt.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
+    from aero_rt.drivers.registry import open_driver
     from aero_rt.model.plant import PlantParams
-    from aero_rt.recorder import CsvRecorder
-    from aero_rt.rtpolicy import apply_loop_policy, restore
-    from drivers.registry import open_driver
+    from aero_rt.runtime.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
+    from aero_rt.runtime.recorder import CsvRecorder
+    from aero_rt.runtime.rtpolicy import apply_loop_policy, restore
 
     out = _Output(sys.stdout)
     plan = build_run(args)
@@ -404,9 +404,9 @@ def _run(args: argparse.Namespace) -> int:
         with driver:
             serve = None
             if not args.no_telemetry and cfg.telemetry.enabled:
-                from aero_rt.control import ControlServer
                 from aero_rt.model.config import CONTROL_BUDGET_FRACTION
-                from aero_rt.telemetry import Publisher, io_thread_cpus
+                from aero_rt.streams.control import ControlServer
+                from aero_rt.streams.telemetry import Publisher, io_thread_cpus
 
                 every = LOCKSTEP_SERVE_S if driver.lockstep else 0.0  # real time: every tick
                 realtime = not driver.lockstep and plan["rt"] != "none"
@@ -471,7 +471,7 @@ def _run(args: argparse.Namespace) -> int:
             r.close()
     _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
     if publisher is not None:
-        from aero_rt.telemetry import format_counts
+        from aero_rt.streams.telemetry import format_counts
 
         print(f"run: {format_counts(publisher.counts())}", file=out)
     if control is not None:

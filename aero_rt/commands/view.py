@@ -1,4 +1,4 @@
-"""``aero-rt view``: watch a running loop in Rerun (the bridge of :mod:`aero_rt.viewer`).
+"""``aero-rt view``: watch a running loop in Rerun (the bridge of :mod:`aero_rt.streams.viewer`).
 
 Sinks, in any combination: a local viewer window (the default when a display is
 available), ``--save FILE.rrd``, ``--serve [PORT]`` (a gRPC server on 127.0.0.1 for
@@ -20,7 +20,7 @@ import signal
 import sys
 from typing import Any
 
-from aero_rt.arguments import integer, output_file, seconds, size
+from aero_rt.runtime.arguments import integer, output_file, seconds, size
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -69,8 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Subscribe, bridge to Rerun until stopped, print the counters."""
     from aero_rt.model.config import load_config
-    from aero_rt.telemetry import Subscriber, is_loopback
-    from aero_rt.viewer import (
+    from aero_rt.streams.telemetry import Subscriber, is_loopback
+    from aero_rt.streams.viewer import (
         Bridge,
         ViewerError,
         display_available,

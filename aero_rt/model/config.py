@@ -253,7 +253,7 @@ def _points_spec() -> Any:
 
 @dataclass(frozen=True)
 class LqriConfig:
-    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`): its tuning, its own
+    """``[design.lqri]``: the LQR-I baseline (:mod:`aero_rt.controllers.lqri`): its tuning, its own
     design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
     DNRC's)."""
 
@@ -275,7 +275,7 @@ class LqriConfig:
 
 @dataclass(frozen=True)
 class PidConfig:
-    """``[design.pid]``: the PID baseline (:mod:`controllers.pid`): its tuning, its own
+    """``[design.pid]``: the PID baseline (:mod:`aero_rt.controllers.pid`): its tuning, its own
     design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
     DNRC's)."""
 
@@ -323,7 +323,7 @@ class DesignConfig:
     certificate_range_deg: tuple[float, ...] = spec(
         (-50.0, 50.0), ge=-60.0, le=60.0, min_len=2,
         doc="pitch range [low, high] over which the certificate evaluates b of the loop "
-            "flown, deg (controllers.certificate)",
+            "flown, deg (aero_rt.controllers.certificate)",
     )
     certificate_step_deg: float = spec(1.0, gt=0.0, le=30.0,
                                        doc="grid step of the certificate's pitch range, deg")
@@ -448,7 +448,7 @@ class SafetyConfig:
         doc="time without a new device timestamp before a trip, s (5 ticks at 50 Hz)",
     )
     rampdown_s: float = spec(0.5, ge=0.0, le=10.0, doc="voltage ramp-down on SIGINT/SIGTERM, s")
-    # plausibility supervision (aero_rt.safety): what a wrong, stuck or blocked sensor shows
+    # plausibility supervision (aero_rt.runtime.safety): what a wrong, stuck or blocked sensor shows
     pitch_travel_deg: float = spec(66.0, gt=0.0, le=70.0, doc="measured pitch beyond this "
                                    "trips at once, always armed: the end stops (about +-62 "
                                    "deg) plus 4 deg for the encoder preset")
@@ -513,7 +513,7 @@ class Config:
     def period_s(self) -> float:
         """The run's one period, s: ``[loop] period_s``, the one place it is read.
 
-        Every command, the loop (:func:`aero_rt.loop.build_loop`), the drivers' context,
+        Every command, the loop (:func:`aero_rt.runtime.loop.build_loop`), the drivers' context,
         the real-time policy and the viewer take it from here; the bank's discretisation
         (``design.period_s``) is checked equal to it when the config is loaded, and
         :func:`with_period` moves both.

@@ -1,6 +1,6 @@
 """Tracking metrics of a run: one definition for ``aero-rt run``'s summary and ``aero-rt report``.
 
-Per axis (pitch, yaw), from the tick records (:data:`aero_rt.record.RECORD_DTYPE`). A
+Per axis (pitch, yaw), from the tick records (:data:`aero_rt.runtime.record.RECORD_DTYPE`). A
 *level* is a stretch of constant reference: it begins at a reference step (or at the
 run's start) and ends at the next step (or at the run's end).
 
@@ -321,7 +321,7 @@ def summarize(records: np.ndarray, duration_s: float | None = None,
     Parameters
     ----------
     records : numpy.ndarray
-        Tick records (:data:`aero_rt.record.RECORD_DTYPE`), in time order.
+        Tick records (:data:`aero_rt.runtime.record.RECORD_DTYPE`), in time order.
     duration_s : float, optional
         Only records with ``t_s < duration_s`` count: leaves out the ramp-down ticks that
         follow the run's duration.

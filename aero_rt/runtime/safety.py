@@ -2,7 +2,7 @@
 
 The safe state is 0 V on both motors and the amplifiers off (the driver's
 ``deactivate()``). The supervisor decides and keeps the books; the loop
-(:mod:`aero_rt.loop`) acts on its verdicts at once. Trips (every window and limit is
+(:mod:`aero_rt.runtime.loop`) acts on its verdicts at once. Trips (every window and limit is
 stated in seconds or degrees in ``[safety]``; :meth:`Supervisor.bind` turns windows into
 ticks of the run's period):
 
@@ -67,7 +67,7 @@ controller fault            the bank's ``fault`` bits are non-zero (kept in     
 controller output           a non-finite voltage                                 FAULT_COMMAND
 overruns                    late or skipped deadlines in a row for               FAULT_OVERRUN
                             ``loop.max_miss_s`` (0.1 s)
-driver error / timeout      any :class:`drivers.errors.DriverError`              FAULT_DRIVER
+driver error / timeout      any :class:`~aero_rt.drivers.errors.DriverError`   FAULT_DRIVER
 record write failed         the record cannot be written (a full disk): ramp     FAULT_RECORD
                             down, then stop
 second signal               a stop signal during the ramp-down of the first:     FAULT_SIGNAL
@@ -93,7 +93,7 @@ voltages to 0 over ``safety.rampdown_s``, ends cleanly too (exit code 0) and mar
 ramp-down's rows in the record's ``fault`` with :data:`STOP_SIGNAL` or
 :data:`STOP_COMMAND` (status bits, not trips). Every trip makes the run not clean (exit
 code 1). Bits 0-7 of the record's ``fault`` are the controller's own
-(``controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
+(``aero_rt.controllers.bank.FAULT_MEASUREMENT`` = 1, ``FAULT_STATE`` = 2).
 """
 
 from __future__ import annotations

@@ -10,13 +10,13 @@
 ================ ==============================================================
 
 On every panel the disturbances the device felt (the record's ``d_pitch``, ``d_yaw`` and
-``kick``) are shaded, the events of the event log (:mod:`aero_rt.events`: disturbances,
+``kick``) are shaded, the events of the event log (:mod:`aero_rt.runtime.events`: disturbances,
 reference changes, pauses, stops) are dotted lines, labelled on the ``controller`` panel,
 and a trip is a red line (:data:`TRIP_COLOR`), labelled with its reason on the ``pitch``
 panel. Nothing else is drawn in that red.
 
-:func:`plot_record` reads a record through :func:`aero_rt.recorder.read_record` and its
-event log beside it (:func:`aero_rt.events.events_path`, when present) and writes the
+:func:`plot_record` reads a record through :func:`aero_rt.runtime.recorder.read_record` and its
+event log beside it (:func:`aero_rt.runtime.events.events_path`, when present) and writes the
 figure; ``aero-rt plot`` and ``--plot`` on ``aero-rt run`` and ``aero-rt report`` use it.
 The figure is drawn on matplotlib's Agg canvas (no display, no pyplot state).
 """
@@ -35,7 +35,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.transforms import blended_transform_factory
 
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "DPI",
@@ -68,19 +68,19 @@ class Trip:
 
 
 def _trip_bits(fault: np.ndarray) -> np.ndarray:
-    from aero_rt.safety import STOP_COMMAND, STOP_SIGNAL
+    from aero_rt.runtime.safety import STOP_COMMAND, STOP_SIGNAL
 
     return np.asarray(fault, dtype=np.int64) & ~np.int64(STOP_SIGNAL | STOP_COMMAND)
 
 
 def find_trip(records: np.ndarray, reason: str = "") -> Trip | None:
     """The first row whose ``fault`` holds trip bits (not the status bits of an orderly
-    stop, :data:`aero_rt.safety.STOP_SIGNAL`/``STOP_COMMAND``), or None.
+    stop, :data:`aero_rt.runtime.safety.STOP_SIGNAL`/``STOP_COMMAND``), or None.
 
-    ``reason`` replaces the names of the bits (:func:`aero_rt.safety.describe_fault`) when
+    ``reason`` replaces the names of the bits (:func:`aero_rt.runtime.safety.describe_fault`) when
     given (the run's own one-line reason).
     """
-    from aero_rt.safety import describe_fault
+    from aero_rt.runtime.safety import describe_fault
 
     bits = _trip_bits(records["fault"])
     rows = np.flatnonzero(bits)
@@ -99,7 +99,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _event_label(ev: Mapping[str, Any]) -> str:
-    from aero_rt.events import describe_event
+    from aero_rt.runtime.events import describe_event
 
     return describe_event(dict(ev)).replace(" (schedule)", "").replace(" (control)", "")
 
@@ -112,9 +112,9 @@ def flight_figure(records: np.ndarray, events: Iterable[Mapping[str, Any]] = (),
     Parameters
     ----------
     records : numpy.ndarray
-        Rows of :data:`aero_rt.record.RECORD_DTYPE` (SI).
+        Rows of :data:`aero_rt.runtime.record.RECORD_DTYPE` (SI).
     events : iterable of mappings
-        The flight's events, as :func:`aero_rt.events.read_events` returns them.
+        The flight's events, as :func:`aero_rt.runtime.events.read_events` returns them.
     voltage_limit : float
         The motors' saturation, V (``[bank] voltage_limit`` of the flight's config).
     pitch_limit_deg : float, optional
@@ -262,13 +262,13 @@ def plot_record(record: str | Path, out: str | Path | None = None, *, voltage_li
 
     Raises
     ------
-    aero_rt.errors.RecordError
+    aero_rt.runtime.errors.RecordError
         One line, for a record or an event log that is missing or cannot be read.
     AeroRtError
         A record without rows, or a PNG that cannot be written.
     """
-    from aero_rt.events import events_path, read_events
-    from aero_rt.recorder import read_record
+    from aero_rt.runtime.events import events_path, read_events
+    from aero_rt.runtime.recorder import read_record
 
     p = Path(record)
     if not p.is_file():

@@ -23,7 +23,7 @@ tables below and in CSV files, which are human input):
 
 Disturbances (``--disturb SPEC``): ``time,kind,amplitude,duration`` with ``kind`` one of
 ``pitch_torque`` (N m), ``pitch_kick`` (rad/s, duration 0) or ``yaw_torque`` (N m), within
-the bounds of :func:`drivers.base.check_disturbance` (the control socket's too), e.g.
+the bounds of :func:`aero_rt.drivers.base.check_disturbance` (the control socket's too), e.g.
 ``17,pitch_torque,-1.2,0.4``; ``none`` means no disturbance at all. The default run
 applies :data:`DEFAULT_DISTURBANCE`, a manual-push-like pitch torque part-way through,
 like the paper's Figure 7.
@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aero_rt.errors import AeroRtError
-from drivers.base import Disturbance, check_disturbance
+from aero_rt.drivers.base import Disturbance, check_disturbance
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "DEFAULT_DISTURBANCE",
@@ -246,7 +246,7 @@ def make_profile(spec: str) -> PiecewiseProfile | SineProfile | CsvProfile:
 
 
 def parse_disturbance(spec: str) -> Disturbance:
-    """``time,kind,amplitude,duration`` -> :class:`drivers.base.Disturbance` (t_s = time)."""
+    """``time,kind,amplitude,duration`` -> :class:`~aero_rt.drivers.base.Disturbance`."""
     parts = [p.strip() for p in spec.split(",")]
     form = "time,kind,amplitude,duration (e.g. 17,pitch_torque,-1.2,0.4) or none"
     if len(parts) != 4:

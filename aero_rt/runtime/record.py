@@ -37,7 +37,7 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
      "(NaN on a tick that wrote nothing)"),
     ("missed", "i4", "", "periods skipped before this tick (overrun)"),
     ("fault", "i4", "", "controller/safety fault bits (0 = none), and the operator-stop "
-     "status bits on the rows of an orderly stop (aero_rt.safety)"),
+     "status bits on the rows of an orderly stop (aero_rt.runtime.safety)"),
     ("drops", "i8", "", "telemetry messages the publisher could not hand to libzmq so far"),
     ("period_us", "f8", "us", "wake-up to wake-up time since the previous tick (0 on the first)"),
     ("wire_errors", "i8", "", "driver transactions with no valid reply so far (0 with no wire)"),

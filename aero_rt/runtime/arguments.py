@@ -19,8 +19,8 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
-from aero_rt.errors import AeroRtError
 from aero_rt.model.config import MAX_RUN_S
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["check_writable", "integer", "number", "output_file", "seconds", "size"]
 

@@ -1,6 +1,6 @@
 """The event log: every disturbance and every accepted control request, at its tick.
 
-The tick record (:mod:`aero_rt.record`) holds what the device felt every tick (``d_pitch``,
+The tick record (:mod:`aero_rt.runtime.record`) holds what the device felt every tick (``d_pitch``,
 ``d_yaw``, ``kick``); the event log holds what was *asked for* and when: a scheduled
 disturbance reaching its time, a disturbance, a reference change, a pause, a resume or a
 stop accepted through the control socket. ``status`` requests change nothing and are not
@@ -145,7 +145,7 @@ class EventLog:
         self.n = i + 1
 
     def note_request(self, tick: int, t_s: float, cmd: dict[str, Any]) -> None:
-        """Store an accepted control request (already validated by :mod:`aero_rt.control`);
+        """Store an accepted control request (already validated by :mod:`aero_rt.streams.control`);
         ``status`` changes nothing and is not stored."""
         name = cmd.get("cmd")
         if name == "disturb":
@@ -226,12 +226,12 @@ def read_events(path: str | Path) -> list[dict[str, Any]]:
 
     Raises
     ------
-    aero_rt.errors.RecordError
+    aero_rt.runtime.errors.RecordError
         One line, for a file that is missing, whose header is not :data:`EVENT_FIELDS` or
-        whose rows are not complete rows of its columns (:mod:`aero_rt.csvfiles`).
+        whose rows are not complete rows of its columns (:mod:`aero_rt.runtime.csvfiles`).
     """
-    from aero_rt.csvfiles import read_rows, typed_columns
-    from aero_rt.errors import RecordError
+    from aero_rt.runtime.csvfiles import read_rows, typed_columns
+    from aero_rt.runtime.errors import RecordError
 
     p = Path(path)
     header, rows, lines = read_rows(p, "event log")

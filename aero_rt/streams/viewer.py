@@ -24,7 +24,7 @@ Entities (angles in degrees, the human edge; everything else as in the record):
                             the tick it happened)
 ``/events``                 ``rr.TextLog`` at its tick: every event of the stream's
                             ``aero.event`` topic (disturbances, accepted control requests,
-                            :func:`aero_rt.events.describe_event`) and loop restarts
+                            :func:`aero_rt.runtime.events.describe_event`) and loop restarts
 ``/timing/late_clipped_us`` the lateness clipped at a tenth of the period (2000 us at
                             50 Hz), what the Timing view plots, so that one spike does not
                             flatten it; the real value stays in ``late_us`` (not in that
@@ -65,8 +65,8 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.errors import AeroRtError
-from aero_rt.record import FIELD_NAMES
+from aero_rt.runtime.errors import AeroRtError
+from aero_rt.runtime.record import FIELD_NAMES
 
 __all__ = [
     "SCALAR_ENTITIES",
@@ -353,7 +353,7 @@ class Bridge:
         self._hist_logged = -math.inf  # monotonic time of the last histogram
         self._period_seen = False
         self.events = 0
-        from aero_rt.telemetry import StreamGaps
+        from aero_rt.streams.telemetry import StreamGaps
 
         self.gaps = StreamGaps()
         self._log_styles()
@@ -380,7 +380,7 @@ class Bridge:
 
     def _event(self, msg: dict[str, Any]) -> None:
         """Log one event message as a TextLog at its tick (on the time axis of its run)."""
-        from aero_rt.events import describe_event
+        from aero_rt.runtime.events import describe_event
 
         self.events += 1
         self._at(float(msg["t_s"]) + self._t_offset, int(msg["tick"]))
@@ -395,7 +395,7 @@ class Bridge:
                                     make_default=True)
 
     def add(self, msg: dict[str, Any]) -> None:
-        """Buffer one decoded stream message (see :func:`aero_rt.telemetry.decode_message`);
+        """Buffer one decoded stream message (see :func:`aero_rt.streams.telemetry.decode_message`);
         an event message is logged at once."""
         if "event" in msg:  # an aero.event message
             self.gaps.count(msg)
@@ -433,7 +433,7 @@ class Bridge:
             self.flush()
 
     def end_run(self, payload: dict[str, Any]) -> None:
-        """The run's end-of-run message (:meth:`aero_rt.telemetry.Publisher.end_payload`):
+        """The run's end-of-run message (:meth:`aero_rt.streams.telemetry.Publisher.end_payload`):
         the ticks sent after the last one received are lost; logged as an event."""
         tail = self.gaps.finish(payload)
         st = self.stats
@@ -520,7 +520,7 @@ def pump(
 
     Parameters
     ----------
-    subscriber : aero_rt.telemetry.Subscriber
+    subscriber : aero_rt.streams.telemetry.Subscriber
     bridge : Bridge
     duration_s : float, optional
         Stop after this long.

@@ -2,11 +2,11 @@
 
 Wire format (written down field by field in ``docs/telemetry.md``): two frames
 ``[topic, msgpack(payload)]``; the payload is a map holding ``schema``
-(:data:`aero_rt.record.SCHEMA_VERSION`), a numeric ``timestamp`` in seconds (the tick's
+(:data:`aero_rt.runtime.record.SCHEMA_VERSION`), a numeric ``timestamp`` in seconds (the tick's
 ``t_s``, the field PlotJuggler's ZMQ subscriber can take its time from), ``t_mono`` (the
 publish time on the machine's monotonic clock, which never goes back when the loop
 restarts), every field of
-:data:`aero_rt.record.FIELDS` under its own name, and the loop's state
+:data:`aero_rt.runtime.record.FIELDS` under its own name, and the loop's state
 ``rt_policy``, ``tripped`` and ``trip_reason`` (:data:`EXTRA_FIELDS`).
 
 Every message carries ``seq``, its number on its topic from 0, so that each reader counts
@@ -18,9 +18,9 @@ reached), and the last tick's ``timestamp``.
 subscriber, in its own I/O thread); it binds loopback unless CURVE keys are given.
 
 :class:`Subscriber` is the matching reader, used by the Rerun bridge
-(:mod:`aero_rt.viewer`), ``aero-rt view`` and the tests.
+(:mod:`aero_rt.streams.viewer`), ``aero-rt view`` and the tests.
 
-Events (:mod:`aero_rt.events`: disturbances and accepted control requests) go on a topic
+Events (:mod:`aero_rt.runtime.events`: disturbances and accepted control requests) go on a topic
 of their own, :data:`EVENT_TOPIC`, one message each, right after the message of the tick
 that accepted them (:meth:`Publisher.publish_event`); a reader subscribed to the tick topic
 alone never sees them.
@@ -42,9 +42,9 @@ import msgpack
 import numpy as np
 import zmq
 
-from aero_rt.errors import AeroRtError
 from aero_rt.model.config import MAX_RUN_S
-from aero_rt.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
+from aero_rt.runtime.errors import AeroRtError
+from aero_rt.runtime.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
 
 __all__ = [
     "DEFAULT_TOPIC",
@@ -66,14 +66,14 @@ __all__ = [
 ]
 
 DEFAULT_TOPIC = b"aero.tick"
-#: The topic of event messages (:func:`aero_rt.events.encode_event` payloads).
+#: The topic of event messages (:func:`aero_rt.runtime.events.encode_event` payloads).
 EVENT_TOPIC = b"aero.event"
 #: The topic of the end-of-run message (:meth:`Publisher.end_payload`), sent at close.
 END_TOPIC = b"aero.end"
 
 #: Fields that precede the record fields in every message: (name, type, unit, description).
 HEADER_FIELDS: tuple[tuple[str, str, str, str], ...] = (
-    ("schema", "int", "", "stream schema version (aero_rt.record.SCHEMA_VERSION)"),
+    ("schema", "int", "", "stream schema version (aero_rt.runtime.record.SCHEMA_VERSION)"),
     ("seq", "int", "", "message number on the tick topic, from 0: a reader that sees it jump "
      "lost the messages between"),
     ("timestamp", "float", "s", "the tick's t_s (restarts at 0 with the loop)"),
@@ -116,8 +116,8 @@ def encode_payload(row: Any, extra: Mapping[str, Any] | None = None,
     Parameters
     ----------
     row : numpy.void or Mapping
-        One element of a :data:`aero_rt.record.RECORD_DTYPE` buffer, or a mapping with
-        every name of :data:`aero_rt.record.FIELD_NAMES`.
+        One element of a :data:`aero_rt.runtime.record.RECORD_DTYPE` buffer, or a mapping with
+        every name of :data:`aero_rt.runtime.record.FIELD_NAMES`.
     extra : Mapping, optional
         ``rt_policy``, ``tripped``, ``trip_reason``, ``period_s`` (missing ones get their
         defaults: ``"none"``, false, ``""``, 0.0: not known). Other keys are carried too.
@@ -152,7 +152,7 @@ def decode_message(frames: list[bytes], topic: bytes = DEFAULT_TOPIC) -> dict[st
 
     Checks the topic, the schema version and that every record field is present. An
     event message (topic :data:`EVENT_TOPIC`) is checked for its schema and its columns
-    (:data:`aero_rt.events.EVENT_FIELDS`) instead; its payload holds ``event`` (the kind).
+    (:data:`aero_rt.runtime.events.EVENT_FIELDS`) instead; its payload holds ``event`` (the kind).
     """
     if len(frames) != 2:
         raise StreamError(f"stream message: expected 2 frames [topic, payload], got {len(frames)}")
@@ -200,7 +200,7 @@ def _check_clock(what: str, payload: Mapping[str, Any]) -> None:
 
 
 def _decode_event(data: bytes) -> dict[str, Any]:
-    from aero_rt.events import EVENT_NAMES
+    from aero_rt.runtime.events import EVENT_NAMES
 
     try:
         payload = msgpack.unpackb(data, raw=False)
@@ -359,7 +359,7 @@ class Publisher:
     curve_dir : str or Path, optional
         Keys of ``aero-rt keys DIR``: the stream becomes a CURVE server that admits only
         the client keys of ``DIR/authorized_clients`` (as the control socket,
-        :func:`aero_rt.control.curve_server`).
+        :func:`aero_rt.streams.control.curve_server`).
     io_cpus : frozenset of int, optional
         CPUs for libzmq's I/O thread (:func:`io_thread_cpus`): set with
         ``ZMQ_THREAD_AFFINITY_CPU_ADD`` and ``ZMQ_THREAD_SCHED_POLICY`` = ``SCHED_OTHER``
@@ -428,7 +428,7 @@ class Publisher:
                 "tcp://127.0.0.1:PORT, or create keys with `aero-rt keys DIR` and set "
                 "[telemetry] curve_dir"
             )
-        from aero_rt.control import HANDSHAKE_IVL_MS, curve_server, raise_open_file_limit
+        from aero_rt.streams.control import HANDSHAKE_IVL_MS, curve_server, raise_open_file_limit
 
         raise_open_file_limit()  # every connection holds a descriptor of this process
         self.endpoint = endpoint
@@ -560,7 +560,7 @@ class Publisher:
         return self._send(self.topic, data, tick=True)
 
     def publish_event(self, payload: Mapping[str, Any]) -> bool:
-        """Send one event (:func:`aero_rt.events.encode_event`: its ``seq`` is the event's
+        """Send one event (:func:`aero_rt.runtime.events.encode_event`: its ``seq`` is the event's
         number in the run) on :data:`EVENT_TOPIC`, without blocking.
 
         Parameters
@@ -740,7 +740,7 @@ class Subscriber(_SocketOwner):
         come in the same batches, in stream order.
     curve_dir : str or Path, optional
         Keys of ``aero-rt keys DIR`` (``client.key_secret``, ``server.key``): connect to a
-        publisher with CURVE (:func:`aero_rt.control.curve_client`).
+        publisher with CURVE (:func:`aero_rt.streams.control.curve_client`).
     rcvbuf_bytes : int
         Kernel receive buffer (``ZMQ_RCVBUF``); 0 leaves it to the kernel, whose autotuning
         lets it grow to megabytes (seconds of a 1 kHz stream in flight).
@@ -784,7 +784,7 @@ class Subscriber(_SocketOwner):
             if events:
                 sock.setsockopt(zmq.SUBSCRIBE, EVENT_TOPIC)
             if curve_dir is not None:
-                from aero_rt.control import curve_client
+                from aero_rt.streams.control import curve_client
 
                 curve_client(sock, curve_dir)
             sock.connect(endpoint)

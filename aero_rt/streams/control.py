@@ -27,10 +27,14 @@ from typing import Any
 import msgpack
 import zmq
 
-from aero_rt.errors import AeroRtError
-from aero_rt.profiles import MAX_PSI_REF_DEG
-from aero_rt.telemetry import is_loopback, zmq_reason
-from drivers.base import MAX_DISTURBANCE_DURATION_S, MAX_DISTURBANCE_TORQUE_NM, MAX_KICK_RAD_S
+from aero_rt.drivers.base import (
+    MAX_DISTURBANCE_DURATION_S,
+    MAX_DISTURBANCE_TORQUE_NM,
+    MAX_KICK_RAD_S,
+)
+from aero_rt.runtime.errors import AeroRtError
+from aero_rt.runtime.profiles import MAX_PSI_REF_DEG
+from aero_rt.streams.telemetry import is_loopback, zmq_reason
 
 __all__ = [
     "COMMANDS",
@@ -65,11 +69,11 @@ _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)
 COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop")
 DISTURBANCE_KINDS: tuple[str, ...] = ("pitch_torque", "pitch_kick", "yaw_torque")
 #: Bounds of a manual disturbance, shared with ``--disturb`` (defined once, in
-#: :mod:`drivers.base`): torque pulse (N m), its length (s), pitch kick (rad/s).
+#: :mod:`aero_rt.drivers.base`): torque pulse (N m), its length (s), pitch kick (rad/s).
 MAX_TORQUE_NM = MAX_DISTURBANCE_TORQUE_NM
 MAX_DURATION_S = MAX_DISTURBANCE_DURATION_S
 #: Bounds of a reference request, degrees (the loop's safety limits apply on top); the
-#: yaw bound is the one every profile is held to (:mod:`aero_rt.profiles`).
+#: yaw bound is the one every profile is held to (:mod:`aero_rt.runtime.profiles`).
 _MAX_THETA = 90.0
 _MAX_PSI = MAX_PSI_REF_DEG
 
@@ -473,7 +477,7 @@ class ControlServer:
     serve_every_s : float
         Wall time between two polls that look at the socket; 0: every :meth:`poll`. A
         lockstep run, whose ticks come tens of microseconds apart, looks every millisecond
-        (:data:`aero_rt.loop.LOCKSTEP_SERVE_S`).
+        (:data:`aero_rt.runtime.loop.LOCKSTEP_SERVE_S`).
     context : zmq.Context, optional
         Defaults to the process-wide instance.
 

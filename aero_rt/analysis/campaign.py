@@ -3,7 +3,7 @@
 A campaign draws ``N`` plants around ``[plant]`` (per-parameter spreads, see
 :func:`parse_spreads`), designs the bank of each controller kind ONCE for the nominal
 ``[plant]`` (never per sample), and flies every (sample, kind) pair in lockstep through
-:func:`aero_rt.scenario.simulate`, the real :class:`~aero_rt.loop.ControlLoop` on
+:func:`aero_rt.analysis.scenario.simulate`, the real :class:`~aero_rt.runtime.loop.ControlLoop` on
 the simulated AERO, the code path of ``aero-rt run``. The sample's plant is what the
 simulator flies (the ``scale_<param>`` factors, on top of ``[sim.scale]``); the bank is
 never redesigned for it.
@@ -23,7 +23,7 @@ Figures per run (:func:`run_figures`; SI inside, degrees only in the table and t
 clean
     The run ended as planned (no trip).
 IAE, end error, recovery
-    :func:`aero_rt.metrics.summarize` over ``t < duration`` (the one tracking definition
+    :func:`aero_rt.analysis.metrics.summarize` over ``t < duration`` (the one tracking definition
     of ``aero-rt run`` and ``aero-rt report``), the recovery against an undisturbed twin
     run of the same sample.
 bounded
@@ -66,9 +66,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from aero_rt.errors import AeroRtError
-from aero_rt.metrics import nearest_rank
+from aero_rt.analysis.metrics import nearest_rank
 from aero_rt.model.plant import PlantParams
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "BOUNDED_PITCH_DEG",
@@ -107,7 +107,7 @@ __all__ = [
 CAMPAIGN_FORMAT = "aero-rt-campaign"
 CAMPAIGN_VERSION = 2
 
-#: controller kinds a campaign can fly (``controllers.design.design_bank(cfg, method=...)``)
+#: controller kinds a campaign can fly (``aero_rt.controllers.design.design_bank(cfg, method=...)``)
 KINDS: tuple[str, ...] = ("dnrc", "lqri", "pid")
 
 #: Table 1's parameters, in the order samples draw them
@@ -135,11 +135,11 @@ QUANTILE_TEXT = ("median / p90 / p95: nearest rank over all samples (an observed
                  "run ranks worst (\"trip\"; in recovery it ranks with the runs \"not "
                  "back\"); recovery: the pitch back, for good, within the 2 % band of an "
                  "undisturbed twin run after the push, up to the end of the level after the "
-                 "disturbed one (aero_rt.metrics)")
+                 "disturbed one (aero_rt.analysis.metrics)")
 TRANSIENT_TEXT = ("worst overshoot / settling: per run the largest over the levels that "
                   "follow a step (levels hit by the push left out; a level not settled "
                   "ranks as \"not settled\", and so does a trip); end error: per run the largest "
-                  "|r - y| over a level's last 0.2 s (aero_rt.metrics)")
+                  "|r - y| over a level's last 0.2 s (aero_rt.analysis.metrics)")
 NU_GAP_TEXT = ("nu-gap: per plant the largest over the DNRC's design points of Vinnicombe's "
                "nu-gap between the loop-that-flies shaped plants G(theta) Dec K_d of the "
                "design plant and of the perturbed plant; b: the certificate's stability "
@@ -271,7 +271,7 @@ def draw_sample(seed: int, index: int,
 
 def kind_available(kind: str) -> bool:
     """Whether this build's ``design_bank`` can design ``kind``."""
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
 
     return kind == "dnrc" or "method" in inspect.signature(design_bank).parameters
 
@@ -284,7 +284,7 @@ def _design(cfg: Any, kind: str) -> dict[str, Any]:
     AeroRtError
         For a kind outside :data:`KINDS`, or one this build cannot design yet.
     """
-    from controllers.design import design_bank
+    from aero_rt.controllers.design import design_bank
 
     if kind not in KINDS:
         raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
@@ -299,7 +299,7 @@ def _design(cfg: Any, kind: str) -> dict[str, Any]:
 def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Path]:
     """Design (or take from the cache) the bank of ``kind`` for the nominal ``[plant]``.
 
-    Every kind comes from :func:`controllers.bankcache.ensure_bank`'s cache with ``[design]
+    Every kind comes from :func:`aero_rt.controllers.bankcache.ensure_bank`'s cache with ``[design]
     method`` set to the kind (a build without kinds: the DNRC from the cache, the others
     from :func:`_design`, which refuses them). Every bank is written to
     ``out_dir/banks/KIND.json`` (rewritten only when its content changed), the file the
@@ -310,8 +310,8 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     (dict, Path)
         The checked bank dict and its file.
     """
-    from controllers.bankcache import ensure_bank
-    from controllers.bankfile import load_bank, save_bank
+    from aero_rt.controllers.bankcache import ensure_bank
+    from aero_rt.controllers.bankfile import load_bank, save_bank
 
     period_s = cfg.period_s
     if kind not in KINDS:
@@ -372,7 +372,7 @@ IDENT_MAX_WINDOWS = 8
 
 def flown_params(cfg: Any, factors: Mapping[str, float]) -> PlantParams:
     """The plant a sample's simulator flies: ``[plant]`` times ``[sim.scale]`` times the
-    sample's factors (as :class:`drivers.sim.SimDriver` multiplies them)."""
+    sample's factors (as :class:`aero_rt.drivers.sim.SimDriver` multiplies them)."""
     scales = dict(cfg.sim.scale.factors())
     for name, k in factors.items():
         scales[name] = scales.get(name, 1.0) * float(k)
@@ -382,7 +382,7 @@ def flown_params(cfg: Any, factors: Mapping[str, float]) -> PlantParams:
 def point_margins(bank: Mapping[str, Any]) -> tuple[tuple[float, float], ...]:
     """The DNRC bank's certificate at its design points: ``(theta_eq, b)`` per point, ``b``
     Vinnicombe's stability margin of the loop that flies at the point on the design plant
-    (the bank's ``certificate.b_points``, :func:`controllers.certificate.certify`); empty
+    (the bank's ``certificate.b_points``, :func:`aero_rt.controllers.certificate.certify`); empty
     for a bank without a certificate."""
     cert = bank.get("certificate") or {}
     b_points = cert.get("b_points") or []
@@ -397,16 +397,16 @@ def plant_nu_gap(cfg: Any, bank: Mapping[str, Any], margins: Sequence[tuple[floa
     """A plant's distance to the design plant against the certificate.
 
     At each design point ``theta_eq``: Vinnicombe's nu-gap between the flown shaped plants
-    (:func:`controllers.certificate.flown_shaped_plant`, in the point's weights ``K_d``
+    (:func:`aero_rt.controllers.certificate.flown_shaped_plant`, in the point's weights ``K_d``
     as the certificate holds them) of ``[plant]`` and of ``params``
-    (:func:`controllers.checks.nu_gap`). Returns the largest gap (``nu_gap``), the
+    (:func:`aero_rt.controllers.checks.nu_gap`). Returns the largest gap (``nu_gap``), the
     certificate's ``b`` at that point (``nu_gap_b``) and whether every point's gap is
     below its ``b`` (``covered``: each point's controller is then certified for the plant
     at that point, Vinnicombe's robust stability theorem).
     """
-    from controllers.certificate import flown_shaped_plant
-    from controllers.checks import nu_gap
-    from controllers.statespace import StateSpace
+    from aero_rt.controllers.certificate import flown_shaped_plant
+    from aero_rt.controllers.checks import nu_gap
+    from aero_rt.controllers.statespace import StateSpace
 
     weights = [StateSpace.from_dict(s["weight"]) for s in bank["certificate"]["shaped"]]
     gaps = [float(nu_gap(flown_shaped_plant(cfg.plant, theta, cfg, weight=kd),
@@ -436,10 +436,10 @@ def run_figures(records: np.ndarray, twin: np.ndarray | None, cfg: Any, duration
     duration_s : float
         The scenario's length, s.
     clean, fault : bool, int
-        How the run ended (:class:`aero_rt.loop.LoopResult`).
+        How the run ended (:class:`aero_rt.runtime.loop.LoopResult`).
     """
-    from aero_rt import metrics
-    from aero_rt.safety import FAULT_PITCH_LIMIT
+    from aero_rt.analysis import metrics
+    from aero_rt.runtime.safety import FAULT_PITCH_LIMIT
 
     rec = records[records["t_s"] < duration_s - 1e-9]
     summary = metrics.summarize(rec, duration_s=duration_s, undisturbed=twin)
@@ -489,7 +489,7 @@ def _end_error(m: Any) -> float:
 def _check_not_interrupted(result: Any) -> None:
     """A run cut short by a stop signal (Ctrl-C: an orderly operator stop, or a second
     signal's trip) is no result: raise instead of journaling it."""
-    from aero_rt.safety import FAULT_SIGNAL
+    from aero_rt.runtime.safety import FAULT_SIGNAL
 
     if getattr(result, "operator_stop", False) or result.fault & FAULT_SIGNAL:
         raise _InterruptedError("interrupted")
@@ -499,9 +499,9 @@ def fly_scenario(ctx: CampaignContext, bank: Mapping[str, Any],
                  task: Task) -> tuple[Any, dict[str, Any]]:
     """Fly ``bank`` on a task's plant in the scenario: the run and its undisturbed twin
     (forked from it before the push and flown as far as the recovery reads it,
-    ``aero_rt.scenario.simulate(..., twin=True)``), the twin a baseline only when the run
+    ``aero_rt.analysis.scenario.simulate(..., twin=True)``), the twin a baseline only when the run
     ended cleanly. Returns the loop's result and :func:`run_figures` (SI)."""
-    from aero_rt.scenario import simulate
+    from aero_rt.analysis.scenario import simulate
 
     cfg = ctx.cfg
     res = simulate(cfg, bank, ctx.profile, ctx.duration_s, disturbances=ctx.disturbances,
@@ -540,10 +540,10 @@ def run_task(ctx: CampaignContext, task: Task) -> dict[str, Any]:
 
 def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[PlantParams, float]:
     """Identify a task's plant as ``aero-rt identify`` would on it: fly the identification
-    experiment (:mod:`aero_rt.excitation`: ``bank`` in closed loop, PRBS and level order of
+    experiment (:mod:`aero_rt.analysis.excitation`: ``bank`` in closed loop, PRBS and level order of
     the sample's simulator seed, :data:`IDENT_DURATION_S`, lockstep, the config's sensor
-    noise), fit eq. (14) (:func:`aero_rt.identify.fit`, :data:`IDENT_MAX_WINDOWS` windows)
-    and fix the scale with the config's ``J_p`` (:func:`aero_rt.identify.physical_plant`).
+    noise), fit eq. (14) (:func:`aero_rt.analysis.identify.fit`, :data:`IDENT_MAX_WINDOWS` windows)
+    and fix the scale with the config's ``J_p`` (:func:`aero_rt.analysis.identify.physical_plant`).
 
     Returns
     -------
@@ -553,12 +553,17 @@ def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[Plant
     """
     import tempfile
 
-    from aero_rt import identify as ident
-    from aero_rt.excitation import ExcitedBank, IdentProfile, PrbsExcitation, fly_experiment
-    from aero_rt.loop import driver_context
-    from aero_rt.recorder import CsvRecorder
-    from controllers.bank import SwitchedBank
-    from drivers.sim import SimDriver
+    from aero_rt.analysis import identify as ident
+    from aero_rt.analysis.excitation import (
+        ExcitedBank,
+        IdentProfile,
+        PrbsExcitation,
+        fly_experiment,
+    )
+    from aero_rt.controllers.bank import SwitchedBank
+    from aero_rt.drivers.sim import SimDriver
+    from aero_rt.runtime.loop import driver_context
+    from aero_rt.runtime.recorder import CsvRecorder
 
     factors = dict(task.factors)
     drv = SimDriver.from_context(driver_context(cfg, seed=task.sim_seed), realtime=False,
@@ -579,7 +584,7 @@ def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[Plant
 
 def _designed_at(rec: Mapping[str, Any]) -> str | None:
     """The setting a bank's controllers were designed with: the candidate ``select`` chose
-    (:mod:`controllers.selection`), else the setting itself."""
+    (:mod:`aero_rt.controllers.selection`), else the setting itself."""
     sel = rec.get("selection")
     return str(sel["chosen"]) if sel else rec.get("setting")
 
@@ -594,8 +599,8 @@ def identified_run(ctx: CampaignContext, task: Task,
     combinations (``nan`` with a given ``plant``), the setting the controllers were designed
     with (``controller_plant``: ``select``'s choice, or the configured setting) and the
     bank's hash."""
+    from aero_rt.controllers.bankfile import check_bank_data
     from aero_rt.model.config import config_to_dict
-    from controllers.bankfile import check_bank_data
 
     cfg = ctx.cfg
     fit_error = math.nan
@@ -642,8 +647,9 @@ def _serial(ctx: CampaignContext, tasks: Sequence[Task]) -> Iterator[dict[str, A
 
 def _pool(ctx: CampaignContext, tasks: Sequence[Task], workers: int) -> Iterator[dict[str, Any]]:
     mp = multiprocessing.get_context("forkserver")
-    mp.set_forkserver_preload(["aero_rt.campaign", "aero_rt.scenario", "aero_rt.loop",
-                               "controllers.bank", "drivers.sim"])
+    mp.set_forkserver_preload(["aero_rt.analysis.campaign", "aero_rt.analysis.scenario",
+                               "aero_rt.runtime.loop",
+                               "aero_rt.controllers.bank", "aero_rt.drivers.sim"])
     ex = ProcessPoolExecutor(workers, mp_context=mp, initializer=_init_worker, initargs=(ctx,))
     pending: set[Future[dict[str, Any]]] = set()
     todo = iter(tasks)
@@ -769,8 +775,8 @@ class Campaign:
     # ------------------------------------------------------------------ identity
     def manifest(self) -> dict[str, Any]:
         """What a journal's rows depend on (not ``samples`` nor ``kinds``: those extend)."""
+        from aero_rt.controllers.bankfile import canonical_json
         from aero_rt.model.config import config_to_dict
-        from controllers.bankfile import canonical_json
 
         cfg_hash = hashlib.sha256(canonical_json(config_to_dict(self.cfg)).encode()).hexdigest()
         out: dict[str, Any] = {
@@ -1005,13 +1011,13 @@ def _run(camp: Campaign, client: Any, workers: int, fresh: bool, progress: TextI
 
 
 def _profile(name: str) -> Any:
-    from aero_rt.profiles import make_profile
+    from aero_rt.runtime.profiles import make_profile
 
     return make_profile(name)
 
 
 def _disturbances(specs: Sequence[str]) -> list[Any]:
-    from aero_rt.profiles import parse_disturbances
+    from aero_rt.runtime.profiles import parse_disturbances
 
     return list(parse_disturbances(list(specs)) or []) if specs else []
 
@@ -1393,7 +1399,7 @@ def plot_iae(camp: Campaign, rows: Sequence[Mapping[str, Any]], path: Path) -> b
 def write_outputs(camp: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Write ``campaign.json``, ``samples.csv``, ``table.md`` and ``iae.png``; returns the
     summary by kind."""
-    from controllers.bankfile import load_bank
+    from aero_rt.controllers.bankfile import load_bank
 
     summary = {k: summarize_kind([r for r in rows if r["controller"] == k], bool(camp.disturb))
                for k in camp.kinds}

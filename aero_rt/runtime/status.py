@@ -23,7 +23,7 @@ LEGEND = "status: t s, pitch and yaw measured/reference deg, I_s, V pitch/yaw, l
 
 
 def status_fields(s: Mapping[str, Any]) -> list[str]:
-    """The status fields of a :meth:`aero_rt.loop.ControlLoop.status_dict`, most valuable
+    """The status fields of a :meth:`aero_rt.runtime.loop.ControlLoop.status_dict`, most valuable
     first."""
     return [
         f"t {s['t_s']:7.2f}s",

@@ -1,9 +1,9 @@
-"""The CSV tick record: header = :data:`aero_rt.record.FIELD_NAMES`, one row per tick.
+"""The CSV tick record: header = :data:`aero_rt.runtime.record.FIELD_NAMES`, one row per tick.
 
 The loop hands the recorder slices of its preallocated record buffer from its slack time
 (about once a second) and the remainder on every exit path, including a trip or an
 exception, so the file holds every tick up to the end of the run. Angles in rad, volts in
-V, times as in :mod:`aero_rt.record`.
+V, times as in :mod:`aero_rt.runtime.record`.
 
 Durability:
 
@@ -29,9 +29,9 @@ Durability:
   ``aero-rt run`` opens it only once the device is open and the ports are bound, so a
   start that fails leaves the previous record as it was.
 
-The event log (:mod:`aero_rt.events`), when the loop attaches one
+The event log (:mod:`aero_rt.runtime.events`), when the loop attaches one
 (:meth:`CsvRecorder.attach_events`), goes to ``RECORD.events.csv`` beside the record
-(:func:`aero_rt.events.events_path`): created with its header when the record is, its new
+(:func:`aero_rt.runtime.events.events_path`): created with its header when the record is, its new
 rows appended at every :meth:`CsvRecorder.write_rows` and :meth:`CsvRecorder.flush`, from
 the same slack time. A failure there is kept in :attr:`CsvRecorder.events_error` and does
 not stop the run (the tick record is the one the safety rules need).
@@ -50,13 +50,13 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.arguments import check_writable
-from aero_rt.csvfiles import read_rows, typed_columns
-from aero_rt.errors import AeroRtError, RecordError
-from aero_rt.events import HEADER as EVENTS_HEADER
-from aero_rt.events import events_path
-from aero_rt.events import format_rows as format_events
-from aero_rt.record import FIELD_NAMES, OLDER_SCHEMAS, RECORD_DTYPE, older_schema_defaults
+from aero_rt.runtime.arguments import check_writable
+from aero_rt.runtime.csvfiles import read_rows, typed_columns
+from aero_rt.runtime.errors import AeroRtError, RecordError
+from aero_rt.runtime.events import HEADER as EVENTS_HEADER
+from aero_rt.runtime.events import events_path
+from aero_rt.runtime.events import format_rows as format_events
+from aero_rt.runtime.record import FIELD_NAMES, OLDER_SCHEMAS, RECORD_DTYPE, older_schema_defaults
 
 __all__ = ["SYNCER", "CsvRecorder", "RecordError", "read_record"]
 
@@ -122,7 +122,7 @@ class CsvRecorder:
         self._check()
 
     def attach_events(self, log: Any) -> None:
-        """Write ``log`` (an :class:`aero_rt.events.EventLog`) to ``RECORD.events.csv``."""
+        """Write ``log`` (an :class:`aero_rt.runtime.events.EventLog`) to ``RECORD.events.csv``."""
         self._events = log
         if self._fd is not None:
             self._open_events()
@@ -247,7 +247,7 @@ class CsvRecorder:
         return True
 
     def write_rows(self, rows: np.ndarray) -> None:
-        """Append rows of :data:`~aero_rt.record.RECORD_DTYPE`, straight to the OS.
+        """Append rows of :data:`~aero_rt.runtime.record.RECORD_DTYPE`, straight to the OS.
 
         Raises
         ------
@@ -348,13 +348,13 @@ class CsvRecorder:
 
 
 def read_record(path: str | Path) -> np.ndarray:
-    """Read a CSV record back into a :data:`~aero_rt.record.RECORD_DTYPE` array.
+    """Read a CSV record back into a :data:`~aero_rt.runtime.record.RECORD_DTYPE` array.
 
-    A record of an older schema (a header of :data:`~aero_rt.record.OLDER_SCHEMAS`) is
+    A record of an older schema (a header of :data:`~aero_rt.runtime.record.OLDER_SCHEMAS`) is
     read too, the fields it lacks filled with
-    :func:`~aero_rt.record.older_schema_defaults`. Refuses, with one line
+    :func:`~aero_rt.runtime.record.older_schema_defaults`. Refuses, with one line
     (:class:`RecordError`), a file whose header is none of these or whose rows are not
-    complete rows of numbers (:func:`aero_rt.csvfiles.typed_columns`).
+    complete rows of numbers (:func:`aero_rt.runtime.csvfiles.typed_columns`).
     """
     p = Path(path)
     header, rows, lines = read_rows(p, "record")

@@ -5,9 +5,9 @@ profile's own clock (which a ``pause`` freezes), with a value fixed or an offset
 through the control socket, and the pitch clamped to the soft limit on every tick
 whatever composed it (clamped ticks are counted); the yaw reference is bounded like a
 single request: a request that would compose it (or its offset) beyond
-+-:data:`~aero_rt.profiles.MAX_PSI_REF_DEG` is refused, and every tick clamps it there.
++-:data:`~aero_rt.runtime.profiles.MAX_PSI_REF_DEG` is refused, and every tick clamps it there.
 
-:class:`Operator` serves the control requests (:mod:`aero_rt.control` validates them):
+:class:`Operator` serves the control requests (:mod:`aero_rt.streams.control` validates them):
 ``status`` reports the loop's live state; ``stop`` asks for an orderly stop; ``pause`` and
 ``resume`` freeze and continue the profile's clock (the controller keeps flying: the
 reference holds); ``disturb`` injects into a simulated device now; ``reference`` ``set``
@@ -23,9 +23,9 @@ import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from aero_rt.drivers.base import Disturbance
 from aero_rt.model.config import REFERENCE_MARGIN_DEG
-from aero_rt.profiles import MAX_PSI_REF_DEG
-from drivers.base import Disturbance
+from aero_rt.runtime.profiles import MAX_PSI_REF_DEG
 
 __all__ = ["Operator", "Profile", "Reference"]
 
@@ -156,7 +156,7 @@ class Operator:
     ----------
     reference : Reference
         The reference the requests change.
-    driver : drivers.base.AeroDriver
+    driver : aero_rt.drivers.base.AeroDriver
         Where ``disturb`` requests go (simulated devices only).
     status : callable
         ``status() -> dict``: the loop's live state, for ``status`` requests.

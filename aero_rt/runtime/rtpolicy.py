@@ -44,7 +44,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "POLICIES",

@@ -3,7 +3,7 @@
 :func:`read_rows` reads a file's header and rows; :func:`typed_columns` turns the rows into
 one typed column per name. A file that is not UTF-8, holds a line longer than
 :data:`MAX_FIELD_BYTES`, a row of the wrong length or a cell that is not of its column's
-type raises :class:`~aero_rt.errors.RecordError` naming the file, the line and the column.
+type raises :class:`~aero_rt.runtime.errors.RecordError` naming the file, the line and the column.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import csv
 from collections.abc import Sequence
 from pathlib import Path
 
-from aero_rt.errors import RecordError
+from aero_rt.runtime.errors import RecordError
 
 __all__ = ["MAX_FIELD_BYTES", "read_rows", "typed_columns"]
 

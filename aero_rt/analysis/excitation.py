@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.csvfiles import read_rows, typed_columns
-from aero_rt.errors import AeroRtError
+from aero_rt.runtime.csvfiles import read_rows, typed_columns
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "EXCITATION_FORMAT",
@@ -483,7 +483,7 @@ def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: f
 
     Parameters
     ----------
-    driver : drivers.base.AeroDriver
+    driver : aero_rt.drivers.base.AeroDriver
         A closed driver (opened and closed here).
     bank : bank-like
         :class:`ExcitedBank` (closed loop) or :class:`VoltageReplay` (open loop).
@@ -494,13 +494,13 @@ def fly_experiment(driver: Any, bank: Any, profile: Any, cfg: Any, duration_s: f
     duration_s : float
         Length, s (the loop's ramp-down follows).
     recorder, status, clock, rt_policy
-        As :class:`aero_rt.loop.ControlLoop` takes them.
+        As :class:`aero_rt.runtime.loop.ControlLoop` takes them.
 
     Returns
     -------
-    aero_rt.loop.LoopResult
+    aero_rt.runtime.loop.LoopResult
     """
-    from aero_rt.loop import build_loop
+    from aero_rt.runtime.loop import build_loop
 
     with driver:
         loop = build_loop(cfg, driver, bank, profile, duration_s=duration_s, recorder=recorder,

@@ -95,9 +95,9 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.errors import AeroRtError
 from aero_rt.model.config import MAX_COUNTS_PER_REV, MAX_RUN_S, MIN_COUNTS_PER_REV
 from aero_rt.model.plant import PlantParams, derivatives
+from aero_rt.runtime.errors import AeroRtError
 
 __all__ = [
     "COMBINATIONS",
@@ -213,7 +213,7 @@ def voltage_step(driver_url: str | None) -> float:
 
     The ``qflex2`` backends (``qflex2-serial://``, ``qflex2-hid://``: the AERO's own
     board, and the emulator behind them) send the PWM duty ``round(V * 625 / 15)``
-    (:func:`drivers.qflex2_frame.volts_to_duty`), so the amplifier applies the command
+    (:func:`aero_rt.drivers.qflex2_frame.volts_to_duty`), so the amplifier applies the command
     rounded to 15/625 = 0.024 V, while the record holds the command itself (after the
     clamp). Measured over the emulator: that rounding alone, an input error of up to
     +-0.012 V a tick, put the 9-combination chi-square of the fit at 16 on average instead
@@ -223,7 +223,7 @@ def voltage_step(driver_url: str | None) -> float:
         return 0.0
     scheme = driver_url.split("://", 1)[0]
     if scheme.startswith("qflex2"):
-        from drivers.qflex2_frame import DUTY_PER_VOLT
+        from aero_rt.drivers.qflex2_frame import DUTY_PER_VOLT
 
         return 1.0 / DUTY_PER_VOLT
     return 0.0
@@ -246,11 +246,11 @@ def load_record(path: str | Path, cfg: Any, *, counts_per_rev: tuple[int, int] |
     IdentError
         one line naming what is missing: the file, a column, usable data (too short),
         excitation, or unsaturated voltages.
-    aero_rt.errors.RecordError
-        a file that is not UTF-8 CSV (:func:`aero_rt.csvfiles.read_rows`).
+    aero_rt.runtime.errors.RecordError
+        a file that is not UTF-8 CSV (:func:`aero_rt.runtime.csvfiles.read_rows`).
     """
-    from aero_rt.csvfiles import read_rows
-    from aero_rt.excitation import read_sidecar
+    from aero_rt.analysis.excitation import read_sidecar
+    from aero_rt.runtime.csvfiles import read_rows
 
     p = Path(path)
     where = f"record {p}"

@@ -4,7 +4,7 @@ Each tick, on an absolute deadline grid ``t0 + k T`` kept in integer nanoseconds
 monotonic clock (never a relative sleep of one period)::
 
     driver.read() -> bank.step(t, y, r) -> safety guard -> driver.write()
-      -> row into the preallocated record buffer (aero_rt.record.RECORD_DTYPE)
+      -> row into the preallocated record buffer (aero_rt.runtime.record.RECORD_DTYPE)
       -> publisher.publish(row, extra) -> control.poll()
 
 Overruns: when a tick's deadline has already passed by the time the loop comes to wait for
@@ -14,7 +14,7 @@ and the grid resumes at the most recent deadline. Late-or-skipped deadlines in a
 ``loop.max_miss_s`` (in ticks of the period) trip the safe state.
 
 Device-clocked: a clock with ``paced_by_device`` true (``quanser-hil://...?clock=hardware``:
-:class:`drivers.quanser_hil.HILSampleClock`) wakes the loop on the device's samples
+:class:`aero_rt.drivers.quanser_hil.HILSampleClock`) wakes the loop on the device's samples
 instead of the host's timer: deadline ``k`` is its ``deadline_ns(k)`` (the device's grid
 on the host's clock), ``wait_sample(k)`` takes the samples up to it; lateness, late ticks,
 skipped periods and the consecutive-miss trip are counted as on the host's grid, and the
@@ -24,7 +24,7 @@ Lockstep: when ``driver.lockstep`` is true (the simulator advancing one period p
 the loop never sleeps and takes its time from the device.
 
 Orderly stops (end of the duration, a ``stop`` command, a stop signal: SIGINT, SIGTERM,
-SIGHUP, ... :data:`aero_rt.safety.STOP_SIGNALS`) fade the controller out, its output
+SIGHUP, ... :data:`aero_rt.runtime.safety.STOP_SIGNALS`) fade the controller out, its output
 scaled linearly to 0 over ``safety.rampdown_s``, and then switch the amplifiers off; so
 does a record that can no longer be written (a trip). Other faults go to 0 V at once.
 
@@ -54,7 +54,7 @@ simulator's noise generator included) at the top of a tick shortly before its fi
 scheduled disturbance, into :attr:`ControlLoop.undisturbed` with no disturbance left to
 inject; :meth:`ControlLoop.resume` flies that copy on. A lockstep flight is deterministic,
 so the copy continues the flight the loop would have flown without its disturbances,
-without flying the shared part again (the recovery baseline of :mod:`aero_rt.metrics`).
+without flying the shared part again (the recovery baseline of :mod:`aero_rt.analysis.metrics`).
 """
 
 from __future__ import annotations
@@ -72,9 +72,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from aero_rt.events import EventLog
-from aero_rt.operator import Operator, Profile, Reference
-from aero_rt.record import RECORD_DTYPE
+from aero_rt.runtime.events import EventLog
+from aero_rt.runtime.operator import Operator, Profile, Reference
+from aero_rt.runtime.record import RECORD_DTYPE
 
 try:  # Linux: the calling thread's own counters
     import resource
@@ -82,7 +82,9 @@ try:  # Linux: the calling thread's own counters
     _RUSAGE_THREAD: int | None = resource.RUSAGE_THREAD
 except (ImportError, AttributeError):
     _RUSAGE_THREAD = None
-from aero_rt.safety import (
+from aero_rt.drivers.base import Disturbance, DriverContext
+from aero_rt.drivers.errors import DriverError
+from aero_rt.runtime.safety import (
     FAULT_COMMAND,
     FAULT_CONTROLLER,
     FAULT_DRIVER,
@@ -94,8 +96,6 @@ from aero_rt.safety import (
     STOP_SIGNAL,
     Supervisor,
 )
-from drivers.base import Disturbance, DriverContext
-from drivers.errors import DriverError
 
 __all__ = [
     "FLUSH_S",
@@ -118,7 +118,8 @@ __all__ = [
 
 
 #: Wall time between two services of the telemetry and control sockets in a lockstep run
-#: (:class:`aero_rt.telemetry.Publisher`'s and :class:`aero_rt.control.ControlServer`'s
+#: (:class:`aero_rt.streams.telemetry.Publisher`'s and
+#: :class:`aero_rt.streams.control.ControlServer`'s
 #: ``serve_every_s``): its ticks come some 20 us apart, and serving the sockets on every
 #: one cost about a sixth of the tick. Every tick is still queued for every subscriber.
 LOCKSTEP_SERVE_S = 0.001
@@ -187,7 +188,7 @@ class MonotonicClock:
 
 
 class Bank(Protocol):
-    """The part of :class:`controllers.bank.SwitchedBank` the loop uses."""
+    """The part of :class:`aero_rt.controllers.bank.SwitchedBank` the loop uses."""
 
     i_s: int
     fault: int
@@ -322,7 +323,7 @@ class LoopResult:
     ``clean`` is true when the run ended without a trip: its duration reached, or an
     operator's orderly stop (a ``stop`` command or a stop signal; then ``operator_stop`` is
     true); ``reason`` says why it ended in one line; ``fault`` holds the trip bits of
-    :mod:`aero_rt.safety`; ``records`` is the filled part of the record buffer, of which
+    :mod:`aero_rt.runtime.safety`; ``records`` is the filled part of the record buffer, of which
     the first ``run_ticks`` are the controlled run (the rest is the final ramp-down, or
     the tripping row of a failed read, which has no measurement);
     ``ref_clamped`` counts the ticks whose pitch reference was clamped to the soft limit;
@@ -378,14 +379,14 @@ class ControlLoop:
 
     Parameters
     ----------
-    driver : drivers.base.AeroDriver
+    driver : aero_rt.drivers.base.AeroDriver
         An *open* driver (``INACTIVE``); the loop activates it and always leaves it
         inactive (0 V, amplifiers off).
     bank : SwitchedBank-like
         ``reset(y, r)``, ``step(t_s, y, r) -> (2,) volts``, ``i_s``, ``fault``.
     profile : Profile
         Reference ``at(t_s) -> (theta_ref, psi_ref)``, rad.
-    supervisor : aero_rt.safety.Supervisor
+    supervisor : aero_rt.runtime.safety.Supervisor
         Limits, watchdog, signals; the trip bookkeeping.
     period_s, duration_s : float
         Grid period T and run length; the run has ``round(duration_s / period_s)`` grid
@@ -512,7 +513,7 @@ class ControlLoop:
         self._account = _RUSAGE_THREAD is not None and not self.lockstep
         self._ru_prev = (0, 0, 0, 0)
         self._sleeps_prev = 0
-        # -- event log (aero_rt.events): disturbances and accepted requests at their tick;
+        # -- event log (aero_rt.runtime.events): disturbances and accepted requests at their tick;
         #    the recorder writes it beside the record, the publisher streams it
         self.events = EventLog()
         if recorder is not None and hasattr(recorder, "attach_events"):
@@ -530,7 +531,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ requests
     def handle_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        """Serve one control request (:class:`aero_rt.operator.Operator`); never raises.
+        """Serve one control request (:class:`aero_rt.runtime.operator.Operator`); never raises.
         An accepted one goes to the event log at the last recorded tick."""
         reply = self.operator.handle(cmd)
         if reply.get("ok"):  # -- event log: an accepted request, at the last tick
@@ -999,7 +1000,7 @@ class ControlLoop:
 
 def driver_context(cfg: Any, *, seed: int | None = None,
                    disturbances: Sequence[Disturbance] = ()) -> DriverContext:
-    """What a device of a run of ``cfg`` is told (:class:`drivers.base.DriverContext`): the
+    """What a device of a run of ``cfg`` is told (:class:`aero_rt.drivers.base.DriverContext`): the
     one place a config becomes a driver's settings.
 
     The run's period (:attr:`aero_rt.model.config.Config.period_s`), the voltage limit the
@@ -1017,7 +1018,7 @@ def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_
                supervisor: Supervisor | None = None, **options: Any) -> ControlLoop:
     """The loop of a run of ``cfg``: the one assembly every command that flies uses.
 
-    ``aero-rt run``, ``report`` (:func:`aero_rt.scenario.simulate`), ``bench`` and the
+    ``aero-rt run``, ``report`` (:func:`aero_rt.analysis.scenario.simulate`), ``bench`` and the
     campaign build their loop here: the period is the config's (``cfg.period_s``, which
     the bank was designed for), the supervisor the config's ``[safety]`` with the loop's
     overrun watchdog unless ``supervisor`` is given; ``options`` are the keywords of

@@ -1,0 +1,1 @@
+"""Offline analysis: scenarios, metrics, campaigns, identification, excitation, bench harness."""

@@ -1,0 +1,1 @@
+"""The real-time core: the deadline loop, safety, real-time policy, operator, events, records."""
