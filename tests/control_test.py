@@ -29,18 +29,15 @@ from aero_rt.commands import inject
 from aero_rt.runtime.errors import AeroRtError
 from aero_rt.streams.control import (
     COMMANDS,
-    HANDSHAKE_IVL_MS,
     MAX_KICK_RAD_S,
     MAX_REQUEST_BYTES,
-    ControlError,
     ControlServer,
     RequestError,
-    generate_keys,
-    is_loopback,
     parse_request,
     send_request,
     validate_request,
 )
+from aero_rt.streams.curve import HANDSHAKE_IVL_MS, ControlError, generate_keys, is_loopback
 
 
 class Handler:
@@ -568,7 +565,7 @@ def test_a_junk_file_in_authorized_clients_is_skipped_with_a_warning_and_good_ke
         (auth / "client.key").read_text(encoding="utf-8")[:60], encoding="utf-8")
     (auth / "notes.txt").write_text("not a key file: ignored", encoding="utf-8")
     handler = Handler()
-    with caplog.at_level("WARNING", logger="aero_rt.streams.control"), \
+    with caplog.at_level("WARNING", logger="aero_rt.streams.curve"), \
             ControlServer("tcp://0.0.0.0:0", handler, curve_dir=tmp_path / "keys") as server:
         assert sorted(p.name for p, _why in server.skipped_keys) == ["junk.key", "truncated.key"]
         port = server.last_endpoint.rsplit(":", 1)[1]

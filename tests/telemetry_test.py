@@ -496,7 +496,7 @@ def test_curve_off_loopback_serves_the_allowed_key_and_nobody_else(tmp_path: Pat
     nothing, and the monitor counts their refused handshakes."""
     import shutil
 
-    from aero_rt.streams.control import generate_keys
+    from aero_rt.streams.curve import generate_keys
 
     allowed, other = tmp_path / "lab", tmp_path / "stranger"
     generate_keys(allowed)
@@ -610,7 +610,7 @@ def test_curve_across_a_network_namespace_allowed_key_only(tmp_path: Path, netns
     import subprocess
     import sys
 
-    from aero_rt.streams.control import generate_keys
+    from aero_rt.streams.curve import generate_keys
 
     allowed, other = tmp_path / "lab", tmp_path / "stranger"
     generate_keys(allowed)

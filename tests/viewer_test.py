@@ -455,7 +455,7 @@ def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Pa
     """`aero-rt view --pub tcp://HOST:PORT --curve DIR`, the publisher on the host's own
     non-loopback address with the keys of `aero-rt keys`: every tick in the .rrd, lost 0;
     a key directory that does not hold the keys is one line, exit 2, and no file."""
-    from aero_rt.streams.control import generate_keys
+    from aero_rt.streams.curve import generate_keys
 
     keys = tmp_path / "keys"
     generate_keys(keys)

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the key set and say which file goes where."""
-    from aero_rt.streams.control import generate_keys
+    from aero_rt.streams.curve import generate_keys
 
     paths = generate_keys(args.directory)
     print(f"keys: server (keep with the loop): {paths['server_secret']}")

@@ -29,7 +29,6 @@ alone never sees them.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import math
 import os
 import threading
@@ -45,6 +44,14 @@ import zmq
 from aero_rt.model.config import MAX_RUN_S
 from aero_rt.runtime.errors import AeroRtError
 from aero_rt.runtime.record import FIELD_NAMES, FIELDS, SCHEMA_VERSION
+from aero_rt.streams.curve import (
+    HANDSHAKE_IVL_MS,
+    curve_client,
+    curve_server,
+    is_loopback,
+    raise_open_file_limit,
+    zmq_reason,
+)
 
 __all__ = [
     "DEFAULT_TOPIC",
@@ -61,8 +68,6 @@ __all__ = [
     "encode_payload",
     "format_counts",
     "io_thread_cpus",
-    "is_loopback",
-    "zmq_reason",
 ]
 
 DEFAULT_TOPIC = b"aero.tick"
@@ -237,11 +242,6 @@ def format_counts(c: Mapping[str, int]) -> str:
     return text
 
 
-def zmq_reason(exc: zmq.ZMQError) -> str:
-    """The OS reason of a ZeroMQ error, without pyzmq's address suffix."""
-    return os.strerror(exc.errno) if exc.errno else str(exc)
-
-
 class _SocketOwner:
     """Owns one ZeroMQ socket: ``close()`` (linger 0, idempotent) and context-manager use."""
 
@@ -258,27 +258,6 @@ class _SocketOwner:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-def is_loopback(endpoint: str) -> bool:
-    """True for ``tcp://`` on a loopback address or ``lo``, and for ``ipc://``/``inproc://``."""
-    scheme, sep, rest = endpoint.partition("://")
-    if not sep:
-        return False
-    if scheme in ("ipc", "inproc"):
-        return True
-    if scheme != "tcp":
-        return False
-    host, _, _port = rest.rpartition(":")
-    host = host.split(";")[-1]  # "tcp://src;dst:port" form: the bind side is after ';'
-    host = host.strip("[]")
-    if host in ("localhost", "lo"):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 
 def io_thread_cpus(realtime: bool) -> frozenset[int] | None:
     """The CPUs for libzmq's I/O thread when the loop runs real-time and pinned: every CPU
@@ -359,7 +338,7 @@ class Publisher:
     curve_dir : str or Path, optional
         Keys of ``aero-rt keys DIR``: the stream becomes a CURVE server that admits only
         the client keys of ``DIR/authorized_clients`` (as the control socket,
-        :func:`aero_rt.streams.control.curve_server`).
+        :func:`aero_rt.streams.curve.curve_server`).
     io_cpus : frozenset of int, optional
         CPUs for libzmq's I/O thread (:func:`io_thread_cpus`): set with
         ``ZMQ_THREAD_AFFINITY_CPU_ADD`` and ``ZMQ_THREAD_SCHED_POLICY`` = ``SCHED_OTHER``
@@ -428,7 +407,6 @@ class Publisher:
                 "tcp://127.0.0.1:PORT, or create keys with `aero-rt keys DIR` and set "
                 "[telemetry] curve_dir"
             )
-        from aero_rt.streams.control import HANDSHAKE_IVL_MS, curve_server, raise_open_file_limit
 
         raise_open_file_limit()  # every connection holds a descriptor of this process
         self.endpoint = endpoint
@@ -740,7 +718,7 @@ class Subscriber(_SocketOwner):
         come in the same batches, in stream order.
     curve_dir : str or Path, optional
         Keys of ``aero-rt keys DIR`` (``client.key_secret``, ``server.key``): connect to a
-        publisher with CURVE (:func:`aero_rt.streams.control.curve_client`).
+        publisher with CURVE (:func:`aero_rt.streams.curve.curve_client`).
     rcvbuf_bytes : int
         Kernel receive buffer (``ZMQ_RCVBUF``); 0 leaves it to the kernel, whose autotuning
         lets it grow to megabytes (seconds of a 1 kHz stream in flight).
@@ -784,7 +762,6 @@ class Subscriber(_SocketOwner):
             if events:
                 sock.setsockopt(zmq.SUBSCRIBE, EVENT_TOPIC)
             if curve_dir is not None:
-                from aero_rt.streams.control import curve_client
 
                 curve_client(sock, curve_dir)
             sock.connect(endpoint)
