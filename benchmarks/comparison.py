@@ -95,10 +95,11 @@ def _design(config: str, kind: str) -> tuple[Any, Mapping[str, Any]]:
     from aero_rt.controllers.bankfile import check_bank_data
     from aero_rt.controllers.design import design_bank
 
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.model.config import load_config
 
     cfg = load_config(config)
-    data = design_bank(cfg, method=kind)
+    data = design_bank(cfg, method=kind, select=select_bank)
     return cfg, check_bank_data(data, expected_period_s=cfg.period_s)
 
 

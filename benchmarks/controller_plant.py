@@ -10,7 +10,7 @@ DNRC at the fitted plant with each setting of ``controller_plant`` (``table1``: 
 controllers with the fitted plant's ``u_eq`` and decoupler; ``plant``: Algorithm 1 at the
 fitted plant; ``shape``: the same with each weight scaled to keep Table 1's shaped gain
 at its crossover; ``select``: the one of the three whose bank flies best on the fitted
-model, :mod:`aero_rt.controllers.selection`) and fly each, and the nominal bank, in the default
+model, :mod:`aero_rt.analysis.selection`) and fly each, and the nominal bank, in the default
 scenario (the paper
 profile, the push at 17 s, 60 s, lockstep) on the plant. Prints per setting how often the
 identified design is no worse than the nominal one on both axes, and the median gain
@@ -35,11 +35,13 @@ def _context(config: str | None) -> Any:
     from aero_rt.controllers.bankfile import load_bank
 
     from aero_rt.analysis import campaign as cp
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.model.config import load_config
     from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
     cfg = load_config(config)
-    bank = dict(load_bank(ensure_bank(cfg), expected_period_s=cfg.period_s).data)
+    path = ensure_bank(cfg, select=select_bank)
+    bank = dict(load_bank(path, expected_period_s=cfg.period_s).data)
     return cp.CampaignContext(cfg, {"dnrc": bank}, make_profile("paper"),
                               tuple(parse_disturbances([DEFAULT_DISTURBANCE]) or []), 60.0)
 

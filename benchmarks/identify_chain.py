@@ -60,18 +60,20 @@ def main() -> None:
         PrbsExcitation,
         fly_experiment,
     )
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.model.config import load_config
     from aero_rt.runtime.loop import driver_context
     from aero_rt.runtime.recorder import CsvRecorder
 
     cfg = load_config()
     T = cfg.period_s
-    nominal = load_bank(ensure_bank(cfg), expected_period_s=T)
+    nominal = load_bank(ensure_bank(cfg, select=select_bank), expected_period_s=T)
 
     def bank_for(plant: Any, controller_plant: str) -> Any:
         design = dataclasses.replace(cfg.design, controller_plant=controller_plant)
         return check_bank_data(design_bank(dataclasses.replace(cfg, plant=plant,
-                                                               design=design)), T)
+                                                               design=design),
+                                           select=select_bank), T)
 
     print("| plant (factors on Table 1) | max combination error | nu-gap / b per point | "
           "pitch IAE: nominal bank | identified bank (controllers at) | identified, "

@@ -126,11 +126,12 @@ def _fly_lockstep(record: Path, seed: int, seconds: float, counts: tuple[int, in
         PrbsExcitation,
         fly_experiment,
     )
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.runtime.loop import driver_context
     from aero_rt.runtime.recorder import CsvRecorder
 
     nominal, cfg = _config(None), _config(counts)
-    data = load_bank(ensure_bank(nominal), expected_period_s=cfg.loop.period_s)
+    data = load_bank(ensure_bank(nominal, select=select_bank), expected_period_s=cfg.loop.period_s)
     bank = SwitchedBank.from_data(data, cfg.bank, cfg.loop.period_s)
     drv = SimDriver.from_context(driver_context(cfg, seed=seed), realtime=False,
                                  scales=LOCKSTEP_SCALES, noise_std_deg=NOISE_DEG)

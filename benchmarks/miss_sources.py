@@ -74,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_run_config(ns)
     from aero_rt.controllers.bankcache import ensure_bank
 
-    ensure_bank(cfg)  # designed once here, not inside a timed child
+    from aero_rt.analysis.selection import select_bank
+
+    ensure_bank(cfg, select=select_bank)  # designed once here, not inside a timed child
     period_us = round(cfg.period_s * 1e6)
     prio = cfg.loop.rt_priority
     totals = {v: [0, 0] for v in variants}

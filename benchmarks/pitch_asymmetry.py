@@ -77,9 +77,10 @@ def _fly(cfg: Any) -> tuple[float, float, float, bool]:
 
     from aero_rt.analysis import metrics
     from aero_rt.analysis.scenario import simulate
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, make_profile, parse_disturbances
 
-    res = simulate(cfg, design_bank(cfg), make_profile("paper"), DURATION_S,
+    res = simulate(cfg, design_bank(cfg, select=select_bank), make_profile("paper"), DURATION_S,
                    disturbances=parse_disturbances([DEFAULT_DISTURBANCE]) or [])
     pitch = metrics.summarize(res.records, duration_s=DURATION_S)["pitch"]
     kept = [lv for lv in pitch.levels if not lv.disturbed and not math.isnan(lv.overshoot_pct)]

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from aero_rt.controllers.bankfile import design_hash, load_bank, save_bank
 from aero_rt.controllers.errors import BankFileError
+
+if TYPE_CHECKING:
+    from aero_rt.controllers.design import Selector
 
 __all__ = ["cache_dir", "default_bank_path", "ensure_bank"]
 
@@ -30,14 +33,16 @@ def default_bank_path(cfg: Any) -> Path:
     return cache_dir() / f"bank-{design_hash(cfg)[:16]}.json"
 
 
-def ensure_bank(cfg: Any, path: str | Path | None = None) -> Path:
+def ensure_bank(cfg: Any, path: str | Path | None = None,
+                select: Selector | None = None) -> Path:
     """A path to a valid bank for ``cfg``, designing (and caching) it when missing.
 
     With ``path=None`` the bank lives in :func:`cache_dir`, named by the hash of the
     config's ``[plant]`` and ``[design]`` sections, so a changed config gets a new bank.
     An existing file is checked with :func:`load_bank` (period ``cfg.design.period_s``);
     a cached file that fails the check is redesigned, an explicit ``path`` that fails it
-    is refused (it is the user's file).
+    is refused (it is the user's file). ``select`` designs a ``controller_plant =
+    "select"`` bank (:func:`aero_rt.controllers.design.design_bank`).
     """
     from aero_rt.controllers.design import design_bank
 
@@ -52,5 +57,5 @@ def ensure_bank(cfg: Any, path: str | Path | None = None) -> Path:
         else:
             if explicit or bank.data.get("design_hash") == design_hash(cfg):
                 return p
-    save_bank(p, design_bank(cfg))
+    save_bank(p, design_bank(cfg, select=select))
     return p

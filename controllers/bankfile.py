@@ -433,7 +433,7 @@ def _check_stability(data: dict[str, Any], where: str, points: tuple[BankPoint, 
     bank's own claims (``stable`` per point, the certificate's) true, and for a DNRC bank
     ``b`` at the points recomputed from the certificate's shaped realisations, which
     must discretise to the factors flown."""
-    from aero_rt.controllers.certificate import flown_model
+    from aero_rt.controllers.loopmodel import flown_model
     from aero_rt.controllers.statespace import closed_loop_poles, zoh
 
     from aero_rt.model.plant import ModelError, PlantParams
@@ -463,7 +463,7 @@ def _check_stability(data: dict[str, Any], where: str, points: tuple[BankPoint, 
         if kind == "dnrc":
             K = assemble(pt.simplified, n, n)
         else:
-            from aero_rt.controllers.baseline import error_form
+            from aero_rt.controllers.loopmodel import error_form
 
             assert pt.controller is not None
             K = error_form(pt.controller)

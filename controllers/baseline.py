@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.loopmodel import error_form, flown_model
 from aero_rt.controllers.statespace import StateSpace, closed_loop_poles, zoh
 
 __all__ = [
@@ -51,7 +52,6 @@ __all__ = [
     "BaselinePoint",
     "bank_points",
     "closed_loop_radius",
-    "error_form",
     "feedforward_record",
     "loop_model",
     "poles_rad_s",
@@ -91,9 +91,8 @@ def with_feedforward(data: Mapping[str, Any], u_eq: str, decouple: str) -> dict[
 
 def loop_model(theta_eq: float, params: Any, u_eq: str, decouple: str) -> Any:
     """The linear model of eq. (22) at ``theta_eq`` as the kind's feedback sees it, with its
-    feedforward and decoupler in the loop: :func:`aero_rt.controllers.certificate.flown_model` of
+    feedforward and decoupler in the loop: :func:`aero_rt.controllers.loopmodel.flown_model` of
     the design plant, as a :class:`~aero_rt.model.plant.LinearModel`."""
-    from aero_rt.controllers.certificate import flown_model
 
     from aero_rt.model.plant import LinearModel, linearize
 
@@ -121,17 +120,6 @@ def rate_filter(bandwidth_rad_s: float, period_s: float) -> tuple[float, float]:
     """
     phi = math.exp(-bandwidth_rad_s * period_s)
     return phi, (1.0 - phi) / period_s
-
-
-def error_form(controller: StateSpace) -> StateSpace:
-    """The regulator ``u = K (0 - y)`` of a ``[e; y]`` controller, in error form.
-
-    With ``r = 0`` the error is ``e = -y``, so ``u = C x + (D_e - D_y) e`` and ``x+ = A x +
-    (B_e - B_y) e``: the form :func:`aero_rt.controllers.checks.is_stable` takes.
-    """
-    B, D = controller.B, controller.D
-    return StateSpace(controller.A, B[:, :2] - B[:, 2:], controller.C, D[:, :2] - D[:, 2:],
-                      controller.dt)
 
 
 def closed_loop_radius(model: Any, controller: StateSpace, period_s: float) -> float:

@@ -25,13 +25,14 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from aero_rt.controllers.loopmodel import error_form, flown_model
 from aero_rt.controllers.scheduling import region_boundaries, region_of
 from aero_rt.controllers.statespace import StateSpace, assemble, series, zoh
 
-from aero_rt.model.plant import PlantParams, equilibrium, linearize
+from aero_rt.model.plant import PlantParams, linearize
 
 if TYPE_CHECKING:
-    from aero_rt.controllers.design import BankDesign
+    from aero_rt.controllers.bankdesign import BankDesign
 
     from aero_rt.model.config import Config
 
@@ -42,9 +43,7 @@ __all__ = [
     "broken_loop",
     "certify",
     "certify_baseline",
-    "decoupler_matrix",
     "disk_margin",
-    "flown_model",
     "flown_shaped_plant",
     "loop_margins",
     "pitch_grid",
@@ -66,37 +65,6 @@ MARGINS_DEFINITION = ("loop broken at one controller output (u_mp: pitch, u_my: 
 CONTINUOUS_OMEGA = np.logspace(-3, 3, 401)
 
 
-def decoupler_matrix(design_plant: PlantParams, decouple: str) -> np.ndarray:
-    """The static decoupler ``Dec`` in the plant's input coordinates (``V_mp``, ``V_my``).
-
-    ``[[1, 0], [g, 1]]`` with ``g = -K_yp / K_yy`` of the design plant (the gain
-    :class:`aero_rt.controllers.bank.SwitchedBank` applies) for ``decouple = "static"``; the
-    identity for ``"none"``.
-    """
-    g = -design_plant.Kyp / design_plant.Kyy if decouple == "static" else 0.0
-    return np.array([[1.0, 0.0], [g, 1.0]])
-
-
-def flown_model(theta: float, params: PlantParams, design_plant: PlantParams, u_eq: str,
-                decouple: str) -> StateSpace:
-    """The linear model (eq. 22) at pitch ``theta`` as the bank's feedback sees it.
-
-    The run-time bank applies ``v = u_ff + Dec u`` (``u`` the controller's deviation volts,
-    :func:`decoupler_matrix` of the design plant), so the input matrix is ``B Dec``; with
-    the feedforward at the measured pitch (``u_eq = "measured"``: ``u_ff = cos(theta)
-    u_1``, ``u_1`` the design plant's equilibrium voltages of eq. 19 at 0 deg) the
-    feedforward moves with the state and adds ``-sin(theta) B u_1`` to ``A``'s pitch
-    column. With ``design`` or ``reference`` it is a signal, and ``A`` is eq. (22)'s.
-    ``params`` is the plant flown, ``design_plant`` the bank's (``config.plant``).
-    """
-    m = linearize(theta, params)
-    A = np.array(m.A, dtype=float)
-    if u_eq == "measured":
-        _, u1 = equilibrium(0.0, design_plant)
-        A[:, 0] -= math.sin(theta) * (m.B @ u1)
-    return StateSpace(A, m.B @ decoupler_matrix(design_plant, decouple), m.C, m.D)
-
-
 def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
                    scales: tuple[float, ...] | None = None) -> StateSpace:
     """``K_d`` of eqs. (2), (24) from ``[design.weights]`` on the pairing ``pairs``.
@@ -104,7 +72,7 @@ def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
     ``scales``: a factor per output's weight (a design whose points scale the weights,
     ``ControllerPlant.weight_scales``); default none.
     """
-    from aero_rt.controllers.design import weighting
+    from aero_rt.controllers.loopmodel import weighting
 
     from aero_rt.model.config import WeightSpec
 
@@ -117,7 +85,7 @@ def shaping_weight(cfg: Config, pairs: tuple[tuple[int, int], ...],
 
 def _default_pairs(cfg: Config) -> tuple[tuple[int, int], ...]:
     """The bank's pairing: the RGA (eq. 1-2) of the first design point of ``cfg.plant``."""
-    from aero_rt.controllers.design import plant_system
+    from aero_rt.controllers.loopmodel import plant_system
     from aero_rt.controllers.rga import pairing, rga
 
     first = min(cfg.design.theta_eq_deg)
@@ -422,7 +390,6 @@ def certify_baseline(cfg: Config, kind: str, points: list[dict[str, Any]]) -> di
     discrete controller in error form). No ``b``: Vinnicombe's ``b`` in shaped coordinates
     is the DNRC's (a Glover-McFarlane loop shaped by ``K_d``); a baseline has no shaping.
     """
-    from aero_rt.controllers.baseline import error_form
 
     own = getattr(cfg.design, kind)
     T = cfg.design.period_s

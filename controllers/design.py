@@ -14,7 +14,7 @@ The plant the controllers are designed at (``[design] controller_plant``, see
 chosen for, whatever ``[plant]`` holds), ``[plant]`` (``plant``, the paper's Algorithm 1),
 ``[plant]`` with each weight scaled to keep Table 1's shaped gain at its crossover
 (``shape``, :func:`loop_shape_scales`), or the one of these three whose bank flies best on
-``[plant]``'s model (``select``, the default: :mod:`aero_rt.controllers.selection`, through
+``[plant]``'s model (``select``, the default: :mod:`aero_rt.analysis.selection`, through
 :func:`design_bank`). With ``[plant]`` = Table 1 all are the paper's design. The
 equilibrium ``u_eq`` (eq. 19) stored per point, the checks and the run-time feedforward
 and decoupler are always ``[plant]``'s. Why ``select`` is the default: docs/campaign.md
@@ -40,11 +40,12 @@ the balanced realisations used here keep the controllers well conditioned.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
+from aero_rt.controllers.bankdesign import BankDesign, ControllerPlant, Factors, PointDesign
 from aero_rt.controllers.bankfile import (
     BANK_FORMAT,
     BANK_VERSION,
@@ -55,9 +56,10 @@ from aero_rt.controllers.bankfile import (
     content_hash,
     design_hash,
 )
-from aero_rt.controllers.checks import CheckReport, check_bank, nu_gap, stability_margin
+from aero_rt.controllers.checks import check_bank, nu_gap, stability_margin
 from aero_rt.controllers.errors import DesignError
-from aero_rt.controllers.lsdp import LsdpResult, lsdp
+from aero_rt.controllers.loopmodel import plant_system, weighting
+from aero_rt.controllers.lsdp import lsdp
 from aero_rt.controllers.rga import pairing, rga, selection_matrix
 from aero_rt.controllers.statespace import (
     StateSpace,
@@ -72,7 +74,7 @@ from aero_rt.controllers.statespace import tustin as _tustin
 from aero_rt.controllers.statespace import zoh as _zoh
 
 from aero_rt.model.config import Config, DesignConfig, Weights, WeightSpec, config_to_dict
-from aero_rt.model.plant import LinearModel, PlantParams, equilibrium, linearize
+from aero_rt.model.plant import PlantParams, equilibrium, linearize
 
 __all__ = [
     "BANK_FORMAT",
@@ -81,10 +83,7 @@ __all__ = [
     "KINDS",
     "OUTPUT_NAMES",
     "TABLE1",
-    "BankDesign",
-    "ControllerPlant",
-    "Factors",
-    "PointDesign",
+    "Selector",
     "assemble",
     "bank_dict",
     "canonical_json",
@@ -97,123 +96,17 @@ __all__ = [
     "discretise",
     "dnrc_bank",
     "loop_shape_scales",
-    "plant_system",
     "reduce",
-    "weighting",
 ]
+
+#: chooses a ``controller_plant = "select"`` bank: ``(cfg, blas_threads) -> bank content``
+Selector = Callable[[Config, int | None], dict[str, Any]]
 
 #: rank tolerance of the minimal realisations (SLICOT TB01PD, scaled system)
 MINREAL_TOL = 1e-9
 
 #: Table 1: the plant the paper's weights (eq. 25) were chosen for
 TABLE1 = PlantParams()
-
-
-@dataclass(frozen=True)
-class PointDesign:
-    """Algorithm 1 at one equilibrium point (continuous and discrete controllers).
-
-    Every controller is in negative-feedback error form ``u = K (r - y)``.
-    """
-
-    theta_eq: float
-    model: LinearModel
-    plant: StateSpace
-    rga: np.ndarray
-    shaped: StateSpace
-    lsdp: LsdpResult
-    shaped_simplified: StateSpace
-    full_continuous: StateSpace
-    simplified_continuous: tuple[tuple[int, int, StateSpace], ...]
-    full: StateSpace
-    simplified: tuple[tuple[int, int, StateSpace], ...]
-    factors: Factors
-
-
-@dataclass(frozen=True)
-class Factors:
-    """The discrete factors of one point's controllers, ``K_f = K_d K_inf`` (eq. 9).
-
-    ``weights`` holds the weight ``W_j`` of each pairing element ``(input k, output j)``
-    (eq. 25; biproper, minimum phase), ``inf_simplified`` the kept elements
-    ``-K_inf,jj`` of the LSDP controller (eq. 4, error form) and ``inf_full`` the whole
-    ``-K_inf`` (``n x n``). The simplified element ``K~_f,kj`` is ``W_j (-K_inf,jj)`` and
-    the full ``K_f`` is ``K_d (-K_inf)``; the run-time bank conditions the weight factor
-    (Hanus self-conditioning, :mod:`aero_rt.controllers.bank`), which needs them apart.
-    """
-
-    weights: tuple[tuple[int, int, StateSpace], ...]
-    inf_simplified: tuple[tuple[int, int, StateSpace], ...]
-    inf_full: StateSpace
-
-
-@dataclass(frozen=True)
-class ControllerPlant:
-    """The plant the controllers ``K_d``, ``K_inf`` were designed at (``[design]
-    controller_plant``); ``u_eq`` (eq. 19) and the decoupler always come from ``[plant]``.
-
-    ``used`` is ``"plant"`` (``[plant]``: Algorithm 1 as the paper runs it, or with the
-    weights rescaled, ``shape``) or ``"table1"`` (:data:`TABLE1`, whose loop shape the
-    paper's weights were chosen for). With ``table1``, ``nu_gap[i]`` is Vinnicombe's
-    nu-gap between Table 1's and ``[plant]``'s shaped plants ``G K_d`` at point ``i`` and
-    ``margins[i]`` the stability margin ``b`` of Table 1's simplified loop there (in shaped
-    coordinates): when every gap is below its ``b``, Table 1's controllers are certified
-    for ``[plant]``; both empty otherwise. With ``shape``, ``weight_scales[i]`` holds the
-    factor on each weight ``W_j`` at point ``i`` (:func:`loop_shape_scales`).
-    """
-
-    setting: str
-    used: str
-    params: PlantParams
-    nu_gap: tuple[float, ...] = ()
-    margins: tuple[float, ...] = ()
-    weight_scales: tuple[tuple[float, ...], ...] = ()
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {"setting": self.setting, "used": self.used,
-               "plant": config_to_dict(self.params), "nu_gap": list(self.nu_gap),
-               "margins": list(self.margins)}
-        if self.weight_scales:
-            out["weight_scales"] = [list(s) for s in self.weight_scales]
-        return out
-
-
-@dataclass(frozen=True)
-class BankDesign:
-    """The whole bank: points sorted by ``theta_eq``, pairing, selection and checks.
-
-    The checks are of the controllers on ``[plant]``'s models, the plant flown.
-    """
-
-    points: tuple[PointDesign, ...]
-    rga: np.ndarray
-    pairing: tuple[tuple[int, int], ...]
-    selection: np.ndarray
-    period_s: float
-    discretisation: str
-    checks: CheckReport
-    controller_plant: ControllerPlant
-
-
-def plant_system(model: LinearModel) -> StateSpace:
-    """The linear model ``G_eq`` of eq. (12) as a :class:`StateSpace` (deviation variables)."""
-    return StateSpace(model.A, model.B, model.C, model.D)
-
-
-def weighting(weights: tuple[WeightSpec, ...], pairs: tuple[tuple[int, int], ...]) -> StateSpace:
-    """Decentralised weight ``K_d`` of eqs. (2), (24): ``K_d[k, j] = W_j`` on the pairing.
-
-    ``weights[j]`` is the weight of output ``j``'s loop; ``K_d`` maps the shaped plant's
-    inputs (one per output) to the physical inputs, so ``G_sh = G K_d`` is ``p x p``.
-    """
-    n = len(weights)
-    parts = [tf_to_ss(w.num, w.den) for w in weights]
-    A = sla.block_diag(*[s.A for s in parts])
-    B = sla.block_diag(*[s.B for s in parts])
-    C = sla.block_diag(*[s.C for s in parts])
-    D = sla.block_diag(*[s.D for s in parts])
-    Pi = selection_matrix(list(pairs), n)  # [input][output]
-    return StateSpace(A, B, Pi @ C, Pi @ D)
 
 
 def reduce(sys: StateSpace) -> StateSpace:
@@ -493,14 +386,19 @@ def bank_dict(bank: BankDesign, cfg: Config) -> dict[str, Any]:
     return data
 
 
-def design_bank(cfg: Config, blas_threads: int | None = 1,
-                method: str | None = None) -> dict[str, Any]:
+def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = None,
+                select: Selector | None = None) -> dict[str, Any]:
     """The bank file's content (the dict saved) of a controller kind on ``cfg``.
 
     ``method`` (default ``cfg.design.method``) names the kind in :data:`KINDS`: ``dnrc``
     runs Algorithm 1 (``blas_threads`` as in :func:`design`); a baseline kind designs its
     points with its module's ``design_points(cfg)`` and records its own feedforward and
     decoupler (``[design.KIND] u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
+
+    ``[design] controller_plant = "select"`` off Table 1 chooses among candidate banks by
+    flying them, which synthesis cannot do: ``select(cfg, blas_threads)`` returns the chosen
+    bank's content (the service passes :func:`aero_rt.analysis.selection.select_bank`);
+    without it such a config is refused.
     """
     kind = method or cfg.design.method
     if kind not in KINDS:
@@ -510,9 +408,11 @@ def design_bank(cfg: Config, blas_threads: int | None = 1,
 
     if kind == "dnrc":
         if cfg.design.controller_plant == "select" and cfg.plant != TABLE1:
-            from aero_rt.controllers.selection import select_bank
-
-            return select_bank(cfg, blas_threads)  # each candidate through dnrc_bank
+            if select is None:
+                raise DesignError('design: [design] controller_plant = "select" off Table 1 '
+                                  "flies candidate banks: expected a selector (the service's "
+                                  "aero_rt.analysis.selection.select_bank)")
+            return select(cfg, blas_threads)  # each candidate through dnrc_bank
         return dnrc_bank(cfg, blas_threads)
     import importlib
 

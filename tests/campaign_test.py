@@ -19,6 +19,7 @@ from aero_rt.controllers.bankcache import ensure_bank
 from aero_rt.drivers.registry import open_driver
 
 from aero_rt.analysis import campaign as cp
+from aero_rt.analysis.selection import select_bank
 from aero_rt.cli import main
 from aero_rt.model.config import ConfigError, PlantScale, load_config, parse_config
 from aero_rt.model.plant import PlantParams
@@ -87,7 +88,7 @@ def test_sim_perturbation_reuses_the_bank_plant_change_redesigns(
     assert design_module.design_hash(flown) == design_module.design_hash(CFG)
     assert ensure_bank(flown) == nominal and len(calls) == 1  # cached bank, no redesign
     changed = parse_config("[plant]\nm = 1.5\n")
-    other = ensure_bank(changed)
+    other = ensure_bank(changed, select=select_bank)
     assert other != nominal and len(calls) == 2 and calls[-1].m == 1.5
 
 

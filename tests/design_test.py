@@ -96,7 +96,7 @@ def test_balanced_gramians_equal_and_diagonal(bank) -> None:  # type: ignore[no-
 
 def test_minreal_agrees_with_python_control(bank) -> None:  # type: ignore[no-untyped-def]
     pt = bank.points[0]
-    from aero_rt.controllers.design import weighting
+    from aero_rt.controllers.loopmodel import weighting
     from aero_rt.controllers.statespace import negative, series
 
     Kd = weighting((CFG.design.weights.pitch, CFG.design.weights.yaw), ((0, 0), (1, 1)))

@@ -16,8 +16,8 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from aero_rt.controllers.design import plant_system, weighting
 from aero_rt.controllers.errors import DesignError, RiccatiError
+from aero_rt.controllers.loopmodel import plant_system, weighting
 from aero_rt.controllers.lsdp import lsdp, riccati_residual
 from aero_rt.controllers.statespace import StateSpace, four_block, series, tf_to_ss
 from hypothesis import assume, given, settings

@@ -1,5 +1,5 @@
 """``[design] controller_plant = "select"``: the candidate whose bank flies best on
-``[plant]``'s model (aero_rt.controllers.selection)."""
+``[plant]``'s model (aero_rt.analysis.selection)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import dataclasses
 import math
 
 import pytest
-from aero_rt.controllers import selection
 from aero_rt.controllers.bankfile import check_bank_data
 from aero_rt.controllers.design import design, design_bank
 from aero_rt.controllers.errors import DesignError
 
+from aero_rt.analysis import selection
 from aero_rt.model.config import load_config
 
 CFG = load_config()
@@ -23,7 +23,7 @@ def test_table1_plant_is_the_papers_design_nothing_flown(monkeypatch: pytest.Mon
 
     monkeypatch.setattr(selection, "_fly", no_flight)
     assert CFG.design.controller_plant == "select"
-    data = design_bank(CFG)
+    data = design_bank(CFG, select=selection.select_bank)
     paper = design_bank(dataclasses.replace(
         CFG, design=dataclasses.replace(CFG.design, controller_plant="plant")))
     assert [p["simplified"] for p in data["points"]] == [p["simplified"] for p in
@@ -37,7 +37,7 @@ def test_select_flies_each_candidate_and_keeps_the_best_on_both_axes() -> None:
     perturbed sim) and the yaw no worse, so it is chosen; the record holds every
     candidate's flight, and the bank is the chosen candidate's, with the select config."""
     cfg = dataclasses.replace(CFG, plant=CFG.plant.scaled(Kpp=1.3))
-    data = design_bank(cfg)
+    data = design_bank(cfg, select=selection.select_bank)
     check_bank_data(data, cfg.period_s)  # a bank the loader takes
     rec = data["controller_plant"]
     sel = rec["selection"]

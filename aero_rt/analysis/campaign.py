@@ -284,13 +284,14 @@ def _design(cfg: Any, kind: str) -> dict[str, Any]:
     AeroRtError
         For a kind outside :data:`KINDS`, or one this build cannot design yet.
     """
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.design import design_bank
 
     if kind not in KINDS:
         raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
                           f"{', '.join(KINDS)}")
     if "method" in inspect.signature(design_bank).parameters:
-        return design_bank(cfg, method=kind)  # type: ignore[call-arg,unused-ignore]
+        return design_bank(cfg, method=kind, select=select_bank)
     if kind == "dnrc":
         return design_bank(cfg)
     raise AeroRtError(f"controller kind {kind!r} is not available in this build")
@@ -310,6 +311,7 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     (dict, Path)
         The checked bank dict and its file.
     """
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.bankcache import ensure_bank
     from aero_rt.controllers.bankfile import load_bank, save_bank
 
@@ -319,9 +321,11 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
                           f"{', '.join(KINDS)}")
     if hasattr(cfg.design, "method"):  # the kind is a design setting: ensure_bank caches it
         kcfg = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, method=kind))
-        data = dict(load_bank(ensure_bank(kcfg), expected_period_s=period_s).data)
+        path = ensure_bank(kcfg, select=select_bank)
+        data = dict(load_bank(path, expected_period_s=period_s).data)
     elif kind == "dnrc":  # the default bank: ensure_bank's cache, keyed on the design hash
-        data = dict(load_bank(ensure_bank(cfg), expected_period_s=period_s).data)
+        path = ensure_bank(cfg, select=select_bank)
+        data = dict(load_bank(path, expected_period_s=period_s).data)
     else:
         data = _design(cfg, kind)
     if data.get("kind", "dnrc") != kind:
@@ -584,7 +588,7 @@ def identify_plant(cfg: Any, bank: Mapping[str, Any], task: Task) -> tuple[Plant
 
 def _designed_at(rec: Mapping[str, Any]) -> str | None:
     """The setting a bank's controllers were designed with: the candidate ``select`` chose
-    (:mod:`aero_rt.controllers.selection`), else the setting itself."""
+    (:mod:`aero_rt.analysis.selection`), else the setting itself."""
     sel = rec.get("selection")
     return str(sel["chosen"]) if sel else rec.get("setting")
 

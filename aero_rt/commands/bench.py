@@ -152,6 +152,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     if args.child_variant == "bare":
         return _bare_child(policy, duration_s, args, spin_us)
     sockets = args.child_variant in ("loop", "record")
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.commands.run import load_run_config
     from aero_rt.controllers.bank import SwitchedBank
     from aero_rt.controllers.bankcache import ensure_bank
@@ -161,7 +162,7 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     from aero_rt.streams.telemetry import Publisher
 
     cfg = load_run_config(args)
-    bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, cfg.period_s)
+    bank = SwitchedBank.from_file(ensure_bank(cfg, select=select_bank), cfg.bank, cfg.period_s)
     driver = open_driver("sim://?realtime=1", driver_context(cfg))
     sup = Supervisor(
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
@@ -715,9 +716,10 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.commands.run import load_run_config
 
     cfg = load_run_config(args)
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.bankcache import ensure_bank
 
-    ensure_bank(cfg)  # designed once here, not inside a timed child
+    ensure_bank(cfg, select=select_bank)  # designed once here, not inside a timed child
     period_us = round(cfg.period_s * 1e6)
     use_ct = not args.no_cyclictest and shutil.which("cyclictest") is not None
     print(f"bench: {args.duration:g} s per configuration; policies {', '.join(policies)}; "

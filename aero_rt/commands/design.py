@@ -54,8 +54,9 @@ def extra_checks(cfg: Any, bank: dict[str, Any], angles_deg: list[float]) -> lis
     import math
 
     from aero_rt.controllers.checks import cross_matrix
-    from aero_rt.controllers.design import assemble, plant_system
+    from aero_rt.controllers.design import assemble
     from aero_rt.controllers.errors import DesignError
+    from aero_rt.controllers.loopmodel import plant_system
     from aero_rt.controllers.statespace import StateSpace
     from aero_rt.model.plant import ModelError, linearize
 
@@ -141,7 +142,7 @@ def controller_plant_text(rec: dict[str, Any]) -> str:
     line = (f"controllers K_d, K_inf designed at {at} ([design] controller_plant = "
             f"{rec['setting']}); u_eq (eq. 19) and the decoupler from [plant]")
     sel = rec.get("selection")
-    if sel:  # aero_rt.controllers.selection: each candidate flown on [plant]'s model
+    if sel:  # aero_rt.analysis.selection: each candidate flown on [plant]'s model
         sc = sel["scenario"]
         flights = ", ".join(
             f"{n} " + " / ".join("trip" if v is None else f"{math.degrees(v):.1f}"
@@ -333,6 +334,7 @@ def _check_angles(angles_deg: list[float]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Design, write the bank, print the report; 0 on success (2 on a user error)."""
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.bankcache import default_bank_path
     from aero_rt.controllers.bankfile import save_bank
     from aero_rt.controllers.design import design_bank
@@ -345,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design,
                                                                   method=args.method))
     _check_angles(args.check_deg)
-    bank = design_bank(cfg)
+    bank = design_bank(cfg, select=select_bank)
     why = certificate_fails(bank["certificate"])
     if args.strict and why is not None:
         from aero_rt.controllers.errors import DesignError

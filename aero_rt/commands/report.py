@@ -127,12 +127,13 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.commands.run import load_run_config
     from aero_rt.controllers.bankcache import ensure_bank
     from aero_rt.controllers.bankfile import load_bank
 
     cfg = load_run_config(args)
-    path = args.bank if args.bank is not None else ensure_bank(cfg)
+    path = args.bank if args.bank is not None else ensure_bank(cfg, select=select_bank)
     return cfg, load_bank(path, expected_period_s=cfg.period_s)
 
 

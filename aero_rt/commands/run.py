@@ -134,9 +134,10 @@ def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
                 f"--bank {path}: not found; expected a bank file from `aero-rt design --out FILE`"
             )
         return SwitchedBank.from_file(path, cfg.bank, period_s), path
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.bankcache import ensure_bank
 
-    cached = ensure_bank(cfg)
+    cached = ensure_bank(cfg, select=select_bank)
     return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
 
 

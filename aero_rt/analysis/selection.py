@@ -35,6 +35,13 @@ import dataclasses
 import math
 from typing import Any
 
+from aero_rt.analysis.metrics import summarize
+from aero_rt.analysis.scenario import simulate
+from aero_rt.controllers.bankfile import content_hash, design_hash
+from aero_rt.controllers.design import TABLE1, dnrc_bank
+from aero_rt.model.config import SimConfig, config_to_dict
+from aero_rt.runtime.profiles import make_profile, parse_disturbances
+
 __all__ = ["CANDIDATES", "REFERENCE", "SCENARIO", "select_bank", "selection_score"]
 
 #: the settings that compete, in tie-breaking order
@@ -58,11 +65,6 @@ def selection_score(iae: dict[str, tuple[float, float]], name: str) -> float:
 def _fly(cfg: Any, bank: dict[str, Any]) -> tuple[float, float]:
     """Pitch and yaw IAE (rad s) of ``bank`` in :data:`SCENARIO` on ``cfg.plant``'s model;
     ``inf`` for a flight that did not end cleanly."""
-    from aero_rt.analysis.metrics import summarize
-    from aero_rt.analysis.scenario import simulate
-    from aero_rt.model.config import SimConfig
-    from aero_rt.runtime.profiles import make_profile, parse_disturbances
-
     profile, disturb, duration = SCENARIO
     model = dataclasses.replace(cfg, sim=SimConfig())
     res = simulate(model, bank, make_profile(profile), duration,
@@ -79,11 +81,6 @@ def select_bank(cfg: Any, blas_threads: int | None = 1) -> dict[str, Any]:
     ``setting = "select"`` and ``selection`` (the scenario, the pitch and yaw IAE in rad s
     of each candidate and of the reference, and the chosen one), its config and hashes
     those of ``cfg``."""
-    from aero_rt.controllers.bankfile import content_hash, design_hash
-    from aero_rt.controllers.design import TABLE1, dnrc_bank
-
-    from aero_rt.model.config import config_to_dict
-
     if cfg.design.controller_plant != "select" or cfg.plant == TABLE1:
         return dnrc_bank(cfg, blas_threads)
     banks: dict[str, dict[str, Any]] = {}
