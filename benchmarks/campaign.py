@@ -24,6 +24,7 @@ from pathlib import Path
 
 from aero_rt.analysis import campaign as cp
 from aero_rt.model.config import load_config
+from aero_rt.model.kinds import kind_names
 from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE
 
 __all__ = ["main"]
@@ -52,11 +53,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--samples", type=int, default=SAMPLES)
     args = ap.parse_args(argv if argv is not None else sys.argv[1:] if __name__ == "__main__"
                          else [])
-    kinds = tuple(k for k in cp.KINDS if cp.kind_available(k))
+    kinds = kind_names()
     workers = os.cpu_count() or 1
     print(f"campaign benchmark: {args.samples} plants x {', '.join(kinds)} x {DURATION_S:g} s "
-          f"(paper profile, default push), {workers} workers; kinds not in this build: "
-          f"{', '.join(k for k in cp.KINDS if k not in kinds) or 'none'}")
+          f"(paper profile, default push), {workers} workers")
     print(f"load average (1 / 5 / 15 min) before: {_load()} (a shared machine: other jobs "
           "move every figure below)")
     with tempfile.TemporaryDirectory() as tmp:

@@ -60,11 +60,12 @@ import numpy as np
 from aero_rt.controllers.errors import BankFileError
 from aero_rt.controllers.statespace import StateSpace, assemble, series
 
+from aero_rt.model.kinds import kind_names
+
 __all__ = [
     "BANK_FORMAT",
     "BANK_VERSION",
     "INPUT_NAMES",
-    "KINDS",
     "OUTPUT_NAMES",
     "BankData",
     "BankPoint",
@@ -79,14 +80,6 @@ __all__ = [
 BANK_FORMAT = "aero-rt-bank"
 BANK_VERSION = 4
 
-#: controller kinds: name -> the module that designs it (a baseline kind's module has
-#: ``design_points(cfg)``; ``dnrc`` is Algorithm 1, here). A new kind is one module plus
-#: its line here and in ``[design] method``'s choices.
-KINDS: dict[str, str] = {
-    "dnrc": "aero_rt.controllers.design",
-    "lqri": "aero_rt.controllers.lqri",
-    "pid": "aero_rt.controllers.pid",
-}
 INPUT_NAMES = ("V_mp", "V_my")
 OUTPUT_NAMES = ("theta", "psi")
 
@@ -112,9 +105,10 @@ def design_hash(cfg: Any, method: str | None = None) -> str:
     from aero_rt.model.config import config_to_dict
 
     kind = method or cfg.design.method
+    kinds = kind_names()
     full = config_to_dict(cfg)
     design = {k: v for k, v in full["design"].items()
-              if k not in KINDS or k == kind} | {"method": kind}
+              if k not in kinds or k == kind} | {"method": kind}
     body = {"format": BANK_FORMAT, "version": BANK_VERSION, "plant": full["plant"],
             "design": design}
     if kind == "dnrc":
@@ -318,8 +312,8 @@ def _check(data: Any, where: str, expected_period_s: float | None) -> BankData:
         raise _fail(where, "inputs/outputs are not two lists of the same length")
     n = len(inputs)
     kind = data.get("kind")
-    if kind not in KINDS:
-        raise _fail(where, f"kind is {kind!r}, expected one of {', '.join(KINDS)}")
+    if kind not in (kinds := kind_names()):
+        raise _fail(where, f"kind is {kind!r}, expected one of {', '.join(kinds)}")
     _controller_plant(data, where)
     pts_raw = data.get("points")
     if not isinstance(pts_raw, list) or not pts_raw:

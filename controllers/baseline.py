@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.kinds import kind_settings
 from aero_rt.controllers.loopmodel import error_form, flown_model
 from aero_rt.controllers.statespace import StateSpace, closed_loop_poles, zoh
 
@@ -134,14 +135,15 @@ def bank_points(cfg: Any, kind: str,
                 ) -> list[dict[str, Any]]:
     """The bank file's points of a baseline kind, checked (stability, cross-stability).
 
-    The points are the kind's own ``[design.KIND] theta_eq_deg``; ``design_point(theta_eq,
+    The points are the kind's own settings' ``theta_eq_deg``
+    (:func:`aero_rt.controllers.kinds.kind_settings`); ``design_point(theta_eq,
     params, cfg)`` designs one. Every controller is checked as the sampled loop (ZOH at
     the period) with its own point's :func:`loop_model` (the kind's feedforward and
     decoupler in the loop) and with every other point's; a controller that does not
     stabilise its own point is refused.
     """
     T = cfg.design.period_s
-    own = getattr(cfg.design, kind)
+    own = kind_settings(cfg, kind)
     thetas = sorted(math.radians(t) for t in own.theta_eq_deg)
     models = [loop_model(th, cfg.plant, own.u_eq, own.decouple) for th in thetas]
     designed = [design_point(th, cfg.plant, cfg) for th in thetas]

@@ -25,6 +25,7 @@ import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from aero_rt.controllers.kinds import kind_settings
 from aero_rt.controllers.loopmodel import error_form, flown_model
 from aero_rt.controllers.scheduling import region_boundaries, region_of
 from aero_rt.controllers.statespace import StateSpace, assemble, series, zoh
@@ -391,7 +392,7 @@ def certify_baseline(cfg: Config, kind: str, points: list[dict[str, Any]]) -> di
     is the DNRC's (a Glover-McFarlane loop shaped by ``K_d``); a baseline has no shaping.
     """
 
-    own = getattr(cfg.design, kind)
+    own = kind_settings(cfg, kind)
     T = cfg.design.period_s
     stable, margins = [], []
     for i, p in enumerate(points):

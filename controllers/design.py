@@ -50,7 +50,6 @@ from aero_rt.controllers.bankfile import (
     BANK_FORMAT,
     BANK_VERSION,
     INPUT_NAMES,
-    KINDS,
     OUTPUT_NAMES,
     canonical_json,
     content_hash,
@@ -58,6 +57,7 @@ from aero_rt.controllers.bankfile import (
 )
 from aero_rt.controllers.checks import check_bank, nu_gap, stability_margin
 from aero_rt.controllers.errors import DesignError
+from aero_rt.controllers.kinds import kind_module, kind_settings
 from aero_rt.controllers.loopmodel import plant_system, weighting
 from aero_rt.controllers.lsdp import lsdp
 from aero_rt.controllers.rga import pairing, rga, selection_matrix
@@ -80,7 +80,6 @@ __all__ = [
     "BANK_FORMAT",
     "BANK_VERSION",
     "INPUT_NAMES",
-    "KINDS",
     "OUTPUT_NAMES",
     "TABLE1",
     "Selector",
@@ -390,10 +389,10 @@ def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = 
                 select: Selector | None = None) -> dict[str, Any]:
     """The bank file's content (the dict saved) of a controller kind on ``cfg``.
 
-    ``method`` (default ``cfg.design.method``) names the kind in :data:`KINDS`: ``dnrc``
-    runs Algorithm 1 (``blas_threads`` as in :func:`design`); a baseline kind designs its
-    points with its module's ``design_points(cfg)`` and records its own feedforward and
-    decoupler (``[design.KIND] u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
+    ``method`` (default ``cfg.design.method``) names a registered kind
+    (:mod:`aero_rt.controllers.kinds`): ``dnrc`` runs Algorithm 1 (``blas_threads`` as in
+    :func:`design`); a baseline kind designs its points with its module's
+    ``design_points(cfg)`` and records its own feedforward and decoupler (its settings' ``u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
 
     ``[design] controller_plant = "select"`` off Table 1 chooses among candidate banks by
     flying them, which synthesis cannot do: ``select(cfg, blas_threads)`` returns the chosen
@@ -401,9 +400,7 @@ def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = 
     without it such a config is refused.
     """
     kind = method or cfg.design.method
-    if kind not in KINDS:
-        raise DesignError(f"design: controller kind {kind!r}: expected one of "
-                          f"{', '.join(KINDS)}")
+    module = kind_module(kind)  # DesignError for an unknown kind
     from threadpoolctl import threadpool_limits
 
     if kind == "dnrc":
@@ -414,11 +411,8 @@ def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = 
                                   "aero_rt.analysis.selection.select_bank)")
             return select(cfg, blas_threads)  # each candidate through dnrc_bank
         return dnrc_bank(cfg, blas_threads)
-    import importlib
-
     from aero_rt.controllers.baseline import feedforward_record
 
-    module = importlib.import_module(KINDS[kind])
     data: dict[str, Any] = {
         "format": BANK_FORMAT,
         "version": BANK_VERSION,
@@ -433,7 +427,7 @@ def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = 
         "inputs": list(INPUT_NAMES),
         "outputs": list(OUTPUT_NAMES),
         "warnings": [],
-        "feedforward": feedforward_record(getattr(cfg.design, kind)),
+        "feedforward": feedforward_record(kind_settings(cfg, kind)),
         "points": module.design_points(cfg),
     }
     from aero_rt.controllers.certificate import certify_baseline

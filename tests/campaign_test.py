@@ -22,6 +22,7 @@ from aero_rt.analysis import campaign as cp
 from aero_rt.analysis.selection import select_bank
 from aero_rt.cli import main
 from aero_rt.model.config import ConfigError, PlantScale, load_config, parse_config
+from aero_rt.model.kinds import kind_names
 from aero_rt.model.plant import PlantParams
 from aero_rt.runtime.errors import AeroRtError
 from aero_rt.runtime.loop import driver_context
@@ -337,14 +338,9 @@ def test_unreachable_scheduler_is_one_line_exit_2(capsys: pytest.CaptureFixture[
     assert err.count("\n") == 1
 
 
-@pytest.mark.parametrize("kind", cp.KINDS)
-def test_every_available_kind_flies_a_campaign(kind: str, tmp_path: Path,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
-    if not cp.kind_available(kind):
-        assert main(["campaign", "--controllers", kind, "--out", str(tmp_path)]) == 2
-        assert (f"controller kind {kind!r} is not available in this build"
-                in capsys.readouterr().err)
-        pytest.skip(f"controller kind {kind!r} is not in this build yet")
+@pytest.mark.parametrize("kind", kind_names())
+def test_every_kind_flies_a_campaign(kind: str, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["campaign", "--samples", "1", "--duration", "6", "--controllers", kind,
                  "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 0
     table = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(f"| {kind} |")]
@@ -353,8 +349,8 @@ def test_every_available_kind_flies_a_campaign(kind: str, tmp_path: Path,
     assert (tmp_path / "banks" / f"{kind}.json").is_file()
 
 
-#: every kind this build has
-KINDS = tuple(k for k in cp.KINDS if cp.kind_available(k))
+#: every registered kind
+KINDS = kind_names()
 CAMPAIGN = ["campaign", "--samples", "3", "--duration", DURATION, "--seed", "5", "--quiet",
             "--controllers", ",".join(KINDS)]
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from aero_rt.controllers import lqri, pid
 from aero_rt.controllers.bank import SwitchedBank
-from aero_rt.controllers.bankfile import KINDS, check_bank_data, load_bank, save_bank
+from aero_rt.controllers.bankfile import check_bank_data, load_bank, save_bank
 from aero_rt.controllers.baseline import loop_model, rate_filter
 from aero_rt.controllers.design import design_bank, design_hash
 from aero_rt.controllers.errors import BankFileError, DesignError
@@ -34,6 +34,7 @@ from aero_rt.runtime.profiles import DEFAULT_DISTURBANCE, paper_profile, parse_d
 
 T = 0.02
 BASELINES = ("lqri", "pid")
+KINDS = ("dnrc", *BASELINES)  # the kinds the project ships
 
 
 @pytest.fixture(scope="module")

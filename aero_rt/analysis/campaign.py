@@ -49,7 +49,6 @@ import contextlib
 import csv
 import dataclasses
 import hashlib
-import inspect
 import io
 import json
 import math
@@ -67,6 +66,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from aero_rt.analysis.metrics import nearest_rank
+from aero_rt.model.kinds import kind_names
 from aero_rt.model.plant import PlantParams
 from aero_rt.runtime.errors import AeroRtError
 
@@ -78,7 +78,6 @@ __all__ = [
     "DEFAULT_SPREAD",
     "IDENT_DURATION_S",
     "IDENT_MAX_WINDOWS",
-    "KINDS",
     "PLANT_NAMES",
     "SPREAD_NAMES",
     "Campaign",
@@ -92,7 +91,6 @@ __all__ = [
     "fly_scenario",
     "identified_run",
     "identify_plant",
-    "kind_available",
     "nearest_rank",
     "parse_spreads",
     "plant_nu_gap",
@@ -106,9 +104,6 @@ __all__ = [
 
 CAMPAIGN_FORMAT = "aero-rt-campaign"
 CAMPAIGN_VERSION = 2
-
-#: controller kinds a campaign can fly (``aero_rt.controllers.design.design_bank(cfg, method=...)``)
-KINDS: tuple[str, ...] = ("dnrc", "lqri", "pid")
 
 #: Table 1's parameters, in the order samples draw them
 PLANT_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(PlantParams))
@@ -269,32 +264,21 @@ def draw_sample(seed: int, index: int,
 # --------------------------------------------------------------------------- kinds
 
 
-def kind_available(kind: str) -> bool:
-    """Whether this build's ``design_bank`` can design ``kind``."""
-    from aero_rt.controllers.design import design_bank
-
-    return kind == "dnrc" or "method" in inspect.signature(design_bank).parameters
-
-
 def _design(cfg: Any, kind: str) -> dict[str, Any]:
     """The bank dict of ``kind`` for ``cfg``'s ``[plant]`` (``design_bank(cfg, method=kind)``).
 
     Raises
     ------
     AeroRtError
-        For a kind outside :data:`KINDS`, or one this build cannot design yet.
+        For a kind that is not registered (:func:`aero_rt.model.kinds.kind_names`).
     """
     from aero_rt.analysis.selection import select_bank
     from aero_rt.controllers.design import design_bank
 
-    if kind not in KINDS:
+    if kind not in (kinds := kind_names()):
         raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
-                          f"{', '.join(KINDS)}")
-    if "method" in inspect.signature(design_bank).parameters:
-        return design_bank(cfg, method=kind, select=select_bank)
-    if kind == "dnrc":
-        return design_bank(cfg)
-    raise AeroRtError(f"controller kind {kind!r} is not available in this build")
+                          f"{', '.join(kinds)}")
+    return design_bank(cfg, method=kind, select=select_bank)
 
 
 def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Path]:
@@ -316,9 +300,9 @@ def design_kind(cfg: Any, kind: str, out_dir: Path) -> tuple[dict[str, Any], Pat
     from aero_rt.controllers.bankfile import load_bank, save_bank
 
     period_s = cfg.period_s
-    if kind not in KINDS:
+    if kind not in (kinds := kind_names()):
         raise AeroRtError(f"--controllers: unknown controller kind {kind!r}; expected one of "
-                          f"{', '.join(KINDS)}")
+                          f"{', '.join(kinds)}")
     if hasattr(cfg.design, "method"):  # the kind is a design setting: ensure_bank caches it
         kcfg = dataclasses.replace(cfg, design=dataclasses.replace(cfg.design, method=kind))
         path = ensure_bank(kcfg, select=select_bank)

@@ -95,16 +95,14 @@ def _seconds(option: str, text: str) -> float:
 
 
 def _kinds(text: str) -> tuple[str, ...]:
-    from aero_rt.analysis.campaign import KINDS, kind_available
+    from aero_rt.model.kinds import kind_names
 
+    known = kind_names()
     kinds = tuple(k.strip() for k in text.split(","))
     for k in kinds:
-        if k not in KINDS:
+        if k not in known:
             raise AeroRtError(f"--controllers {text!r}: unknown controller kind {k!r}; expected "
-                              f"one of {', '.join(KINDS)}")
-        if not kind_available(k):
-            raise AeroRtError(f"--controllers {text!r}: controller kind {k!r} is not available "
-                              "in this build")
+                              f"one of {', '.join(known)}")
     if len(set(kinds)) != len(kinds):
         raise AeroRtError(f"--controllers {text!r}: expected each kind once")
     return kinds

@@ -22,6 +22,7 @@ HELP = "design the controller bank (Algorithm 1) from a config and print the rep
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt design``."""
     from aero_rt.model.config import config_help
+    from aero_rt.model.kinds import kind_names
 
     parser.add_argument("--config", metavar="FILE|NAME", help=config_help())
     parser.add_argument(
@@ -29,9 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="bank file to write (default: the cache path that `aero-rt run` loads, "
              "$XDG_CACHE_HOME/aero-rt/bank-<design hash>.json)",
     )
-    parser.add_argument("--method", choices=("dnrc", "lqri", "pid"),
+    parser.add_argument("--method", choices=kind_names(),
                         help="controller kind (default: design.method, dnrc: the paper's "
-                             "DNRC; lqri and pid: the baselines)")
+                             "DNRC; lqri and pid: the baselines; any other registered kind)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
         "--strict", action="store_true",

@@ -24,6 +24,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from aero_rt.model.kinds import DEFAULT_KIND, kind_names
 from aero_rt.model.plant import PlantParams
 
 __all__ = [
@@ -318,8 +319,9 @@ class DesignConfig:
             "to keep Table 1's shaped gain at its crossover; select = the one of the three "
             "whose bank flies the paper scenario best on [plant]'s model",
     )
-    method: str = spec("dnrc", choices=("dnrc", "lqri", "pid"),
-                       doc="controller kind: the paper's DNRC, or the LQR-I / PID baselines")
+    method: str = spec(DEFAULT_KIND, choices=kind_names(),
+                       doc="controller kind (the aero_rt.kinds entry points): the paper's "
+                           "DNRC, the LQR-I / PID baselines, or another registered kind")
     certificate_range_deg: tuple[float, ...] = spec(
         (-50.0, 50.0), ge=-60.0, le=60.0, min_len=2,
         doc="pitch range [low, high] over which the certificate evaluates b of the loop "

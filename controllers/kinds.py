@@ -1,0 +1,51 @@
+"""The controller kinds, found by name through the ``aero_rt.kinds`` entry-point group.
+
+A kind is one module and its entry point (``[project.entry-points."aero_rt.kinds"]`` in a
+distribution's ``pyproject.toml``: ``NAME = "package.module"``). The ``dnrc`` kind is
+Algorithm 1 (:mod:`aero_rt.controllers.design`); every other kind is a baseline whose
+module has
+
+``design_points(cfg) -> list[dict]``
+    the bank file's points (:func:`aero_rt.controllers.baseline.bank_points`), and
+``settings(cfg)`` (optional)
+    its settings: ``theta_eq_deg``, ``u_eq`` and ``decouple`` at least; without it the
+    config's ``[design.NAME]`` section.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import entry_points
+from types import ModuleType
+from typing import Any
+
+from aero_rt.controllers.errors import DesignError
+
+from aero_rt.model.kinds import GROUP, kind_names
+
+__all__ = ["kind_module", "kind_names", "kind_settings"]
+
+
+def kind_module(name: str) -> ModuleType:
+    """The module that designs kind ``name``; :class:`DesignError` for an unknown kind."""
+    found = [ep for ep in entry_points(group=GROUP) if ep.name == name]
+    if not found:
+        raise DesignError(f"design: controller kind {name!r}: expected one of "
+                          f"{', '.join(kind_names())}")
+    module = found[0].load()
+    if not isinstance(module, ModuleType):
+        raise DesignError(f"design: controller kind {name!r}: entry point {found[0].value!r} "
+                          "is not a module")
+    return module
+
+
+def kind_settings(cfg: Any, name: str) -> Any:
+    """A baseline kind's settings: its module's ``settings(cfg)``, else ``[design.NAME]``."""
+    module = kind_module(name)
+    own = getattr(module, "settings", None)
+    if own is not None:
+        return own(cfg)
+    try:
+        return getattr(cfg.design, name)
+    except AttributeError:
+        raise DesignError(f"design: controller kind {name!r} has no [design.{name}] section "
+                          "and its module no settings(cfg)") from None
