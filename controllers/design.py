@@ -392,7 +392,8 @@ def design_bank(cfg: Config, blas_threads: int | None = 1, method: str | None = 
     ``method`` (default ``cfg.design.method``) names a registered kind
     (:mod:`aero_rt.controllers.kinds`): ``dnrc`` runs Algorithm 1 (``blas_threads`` as in
     :func:`design`); a baseline kind designs its points with its module's
-    ``design_points(cfg)`` and records its own feedforward and decoupler (its settings' ``u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
+    ``design_points(cfg)`` and records its own feedforward and decoupler (its settings'
+    ``u_eq``, ``decouple``; :mod:`aero_rt.controllers.baseline`).
 
     ``[design] controller_plant = "select"`` off Table 1 chooses among candidate banks by
     flying them, which synthesis cannot do: ``select(cfg, blas_threads)`` returns the chosen
