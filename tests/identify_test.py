@@ -30,6 +30,7 @@ from aero_rt.analysis.excitation import (
     fly_experiment,
     read_sidecar,
 )
+from aero_rt.analysis.selection import select_bank
 from aero_rt.cli import main
 from aero_rt.model.config import load_config
 from aero_rt.model.plant import PlantParams
@@ -407,8 +408,8 @@ def test_identify_design_fly_tracks_like_the_bank_designed_for_the_truth(
     plant, _, _ = ident.physical_plant(res, CFG)
 
     def bank_for(p: PlantParams) -> Any:
-        return check_bank_data(design_bank(dataclasses.replace(CFG, plant=p)),
-                               CFG.loop.period_s)
+        return check_bank_data(design_bank(dataclasses.replace(CFG, plant=p),
+                                           select=select_bank), CFG.loop.period_s)
 
     dist = parse_disturbances([DEFAULT_DISTURBANCE]) or []
 

@@ -154,16 +154,13 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
     sockets = args.child_variant in ("loop", "record")
     from aero_rt.analysis.selection import select_bank
     from aero_rt.commands.run import load_run_config
-    from aero_rt.controllers.bank import SwitchedBank
-    from aero_rt.controllers.bankcache import ensure_bank
-    from aero_rt.drivers.registry import open_driver
-    from aero_rt.runtime.loop import driver_context
     from aero_rt.runtime.safety import Supervisor
+    from aero_rt.runtime.session import open_bank, open_device
     from aero_rt.streams.telemetry import Publisher
 
     cfg = load_run_config(args)
-    bank = SwitchedBank.from_file(ensure_bank(cfg, select=select_bank), cfg.bank, cfg.period_s)
-    driver = open_driver("sim://?realtime=1", driver_context(cfg))
+    bank, _ = open_bank(cfg, None, cfg.period_s, select=select_bank)
+    driver = open_device("sim://?realtime=1", cfg)
     sup = Supervisor(
         dataclasses.replace(cfg.safety, rampdown_s=0.0),
         max_miss_s=1e9,  # measure, never trip, under load

@@ -129,12 +129,10 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         fly_experiment,
         write_sidecar,
     )
-    from aero_rt.commands.run import _driver_url, _Status
-    from aero_rt.drivers.registry import open_driver
     from aero_rt.model.config import check_duration
-    from aero_rt.runtime.loop import MonotonicClock, driver_context
+    from aero_rt.runtime.loop import MonotonicClock
     from aero_rt.runtime.recorder import CsvRecorder
-    from aero_rt.runtime.rtpolicy import apply_loop_policy, restore
+    from aero_rt.runtime.session import StatusLine, driver_url, open_bank, open_device, scheduling
 
     out = sys.stdout
     check_duration(args.duration, cfg.period_s, "--duration")
@@ -142,7 +140,7 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
     for opt, v in (("--pitch-v", args.pitch_v), ("--yaw-v", args.yaw_v)):
         if not (math.isfinite(v) and 0.0 <= v <= lim / 2):
             raise AeroRtError(f"{opt} {v:g}: expected 0 to {lim / 2:g} V (half the limit)")
-    url = _driver_url(args)
+    url = driver_url(args.driver, lockstep=args.lockstep, seed=args.seed)
     profile = IdentProfile(seed=args.seed)
     soft = cfg.safety.pitch_soft_limit_deg
     if math.degrees(profile.max_abs_theta) >= soft - 10.0:
@@ -155,16 +153,16 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
         bank: Any = VoltageReplay(args.voltages, lim)
         what = bank.describe()
     else:
-        from aero_rt.commands.run import _bank
+        from aero_rt.analysis.selection import select_bank
 
-        inner, bank_src = _bank(cfg, args.bank, cfg.period_s)
+        inner, bank_src = open_bank(cfg, args.bank, cfg.period_s, select=select_bank)
         excitation = (
             PrbsExcitation((args.pitch_v, args.yaw_v), args.clock_s, seed=args.seed)
             if args.excitation == "prbs" else
             MultisineExcitation((args.pitch_v, args.yaw_v), seed=args.seed))
         bank = ExcitedBank(inner, excitation, lim)
         what = excitation.describe()
-    driver = open_driver(url, driver_context(cfg, seed=args.seed))
+    driver = open_device(url, cfg, seed=args.seed)
     recorder = CsvRecorder(args.fly, what="--fly")
     info = describe_all(profile, excitation, {
         "driver": url, "bank": bank_src or None, "duration_s": args.duration,
@@ -180,21 +178,16 @@ def _fly(args: argparse.Namespace, cfg: Any) -> int:
           + f", ident profile (levels {', '.join(f'{v:g}' for v in profile.order_deg)} deg, "
           f"yaw +-{profile.yaw_amp_deg:g} deg), {args.duration:g} s", file=out)
     print(f"identify: excitation described in {side}", file=out, flush=True)
-    rt_restore = False
+    status = None if (args.quiet or not sys.stderr.isatty()) else StatusLine(sys.stderr)
     try:
-        if driver.lockstep:
-            clock, policy = None, "lockstep"
-        else:
-            rt, spin = apply_loop_policy(cfg, args.rt or cfg.loop.rt)
-            rt_restore = True
-            clock, policy = MonotonicClock(spin), rt.policy
-            print(f"identify: scheduling: {rt.describe()}", file=out, flush=True)
-        status = None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr)
-        result = fly_experiment(driver, bank, profile, cfg, args.duration, recorder=recorder,
-                                status=status, clock=clock, rt_policy=policy)
+        with scheduling(cfg, driver.lockstep, args.rt or cfg.loop.rt) as sched:
+            clock = None if driver.lockstep else MonotonicClock(sched.spin_us)
+            if not driver.lockstep:
+                print(f"identify: scheduling: {sched.result.describe()}", file=out, flush=True)
+            result = fly_experiment(driver, bank, profile, cfg, args.duration,
+                                    recorder=recorder, status=status, clock=clock,
+                                    rt_policy=sched.policy)
     finally:
-        if rt_restore:
-            restore()
         recorder.close()
     if status is not None:
         print(file=sys.stderr)

@@ -105,42 +105,6 @@ def _config(args: argparse.Namespace) -> Any:
     return cfg
 
 
-def _driver_url(args: argparse.Namespace) -> str:
-    from aero_rt.drivers.registry import parse_url
-
-    url = args.driver
-    parsed = parse_url(url)
-    extra = []
-    if args.lockstep:
-        if parsed.scheme != "sim":
-            raise AeroRtError(f"--lockstep: expected the sim:// driver, got {url!r}")
-        if parsed.options.get("realtime", "0") not in ("0", "false"):
-            raise AeroRtError(f"--lockstep: the driver URL {url!r} asks for realtime=1")
-        if "realtime" not in parsed.options:
-            extra.append("realtime=0")
-    if args.seed is not None and args.seed < 0:
-        raise AeroRtError(f"--seed {args.seed}: expected an integer >= 0")
-    if extra:
-        url += ("&" if "?" in url else "?") + "&".join(extra)
-    return url
-
-
-def _bank(cfg: Any, path: str | None, period_s: float) -> tuple[Any, str]:
-    from aero_rt.controllers.bank import SwitchedBank
-
-    if path is not None:
-        if not Path(path).is_file():
-            raise AeroRtError(
-                f"--bank {path}: not found; expected a bank file from `aero-rt design --out FILE`"
-            )
-        return SwitchedBank.from_file(path, cfg.bank, period_s), path
-    from aero_rt.analysis.selection import select_bank
-    from aero_rt.controllers.bankcache import ensure_bank
-
-    cached = ensure_bank(cfg, select=select_bank)
-    return SwitchedBank.from_file(cached, cfg.bank, period_s), str(cached)
-
-
 def flown_plant_note(driver: Any, bank_src: str) -> str:
     """How the plant a device flies differs from the plant its bank was designed for.
 
@@ -182,6 +146,7 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
         make_profile,
         parse_disturbances,
     )
+    from aero_rt.runtime.session import driver_url
 
     cfg = _config(args)
     period_s = cfg.period_s  # the config loader checks it equals design.period_s
@@ -202,7 +167,7 @@ def build_run(args: argparse.Namespace) -> dict[str, Any]:
         "profile": profile,
         "disturbances": disturbances,
         "explicit_disturbances": explicit,
-        "url": _driver_url(args),
+        "url": driver_url(args.driver, lockstep=args.lockstep, seed=args.seed),
         "rt": args.rt or cfg.loop.rt,
     }
 
@@ -251,27 +216,6 @@ def _record_rows(recorder: Any, result: Any) -> str:
         return (f"{recorder.rows} rows; {recorder.error}, the last "
                 f"{result.ticks - recorder.rows} rows are not in it{events}")
     return f"{recorder.rows} rows{events}"
-
-
-class _Status:
-    """The live one-line status (carriage return), called a few times a second; cut to
-    the terminal's width (:mod:`aero_rt.runtime.status`), its legend printed once above it."""
-
-    def __init__(self, stream: Any) -> None:
-        from aero_rt.runtime import status
-
-        self.stream = stream
-        self.started = False
-        self._status = status
-
-    def __call__(self, loop: Any) -> None:
-        st = self._status
-        width = st.terminal_width(self.stream)
-        if not self.started:
-            self.stream.write(st.LEGEND[: width - 1] + "\n")
-            self.started = True
-        self.stream.write("\r" + st.status_line(loop.status_dict(), width))
-        self.stream.flush()
 
 
 def _print_summary(result: Any, plan: dict[str, Any], out: Any,
@@ -369,18 +313,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from aero_rt.analysis.selection import select_bank
     from aero_rt.commands.plot import plot_destination
-    from aero_rt.drivers.registry import open_driver
     from aero_rt.model.plant import PlantParams
-    from aero_rt.runtime.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop, driver_context
+    from aero_rt.runtime.loop import LOCKSTEP_SERVE_S, MonotonicClock, build_loop
     from aero_rt.runtime.recorder import CsvRecorder
-    from aero_rt.runtime.rtpolicy import apply_loop_policy, restore
+    from aero_rt.runtime.session import StatusLine, open_bank, open_device, scheduling
 
     out = _Output(sys.stdout)
     plan = build_run(args)
     plot_path = plot_destination(getattr(args, "plot", None), args.record)
     cfg = plan["cfg"]
-    driver = open_driver(plan["url"], driver_context(cfg, seed=args.seed))
+    driver = open_device(plan["url"], cfg, seed=args.seed)
     disturbances = plan["disturbances"]
     if disturbances and not driver.supports_disturbances:
         if plan["explicit_disturbances"]:
@@ -390,7 +334,7 @@ def _run(args: argparse.Namespace) -> int:
             )
         print(f"run: {driver.describe()} cannot inject disturbances; none scheduled", file=out)
         disturbances = []
-    bank, bank_src = _bank(cfg, args.bank, plan["period_s"])
+    bank, bank_src = open_bank(cfg, args.bank, plan["period_s"], select=select_bank)
     try:
         recorder = CsvRecorder(args.record) if args.record else None
     except OSError as exc:  # e.g. the header's flush on a disk that is already full
@@ -400,7 +344,6 @@ def _run(args: argparse.Namespace) -> int:
         ) from None
     publisher = control = None
     resources: list[Any] = [r for r in (recorder,) if r is not None]
-    rt_restore = False
     try:
         with driver:
             serve = None
@@ -430,44 +373,36 @@ def _run(args: argparse.Namespace) -> int:
                 cfg, driver, bank, plan["profile"], duration_s=plan["duration_s"],
                 recorder=recorder, disturbances=disturbances, publisher=publisher,
                 control=serve,
-                status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
+                status=None if (args.quiet or not sys.stderr.isatty()) else StatusLine(sys.stderr),
             )
             control = loop.control
             if recorder is not None:  # created only now: a failed start left the last record
                 recorder.open()
             # the real-time policy comes last: every socket and its threads exist already
-            if driver.lockstep:
-                policy_text, spin = "lockstep (no real-time policy: as fast as possible)", 0
-                policy = "lockstep"
-            else:
-                rt, spin = apply_loop_policy(cfg, plan["rt"])
-                rt_restore = True
-                policy_text = rt.describe() + (f", spin {spin} us" if spin else "")
-                policy = rt.policy
-            dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
-                             for d in disturbances) or "none"
-            print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
-                  f"{bank.n_points} points), profile {args.profile}, "
-                  f"{plan['duration_s']:g} s", file=out)
-            note = flown_plant_note(driver, bank_src)
-            if note:
-                print(f"run: {note}", file=out)
-            if args.bank is None and cfg.plant != PlantParams():
-                print("run: the bank is designed for this config's [plant], not Table 1's; to "
-                      "fly a perturbed plant with the nominal bank use [sim.scale] or "
-                      "sim://?scale_<param>=", file=out)
-            print(f"run: disturbances: {dist}", file=out)
-            print(f"run: scheduling: {policy_text}", file=out)
-            if publisher is not None and control is not None:
-                print(f"run: telemetry {publisher.last_endpoint}, control {control.last_endpoint}",
-                      file=out)
-            out.flush()
-            # -- the device's clock where it paces the loop (quanser-hil://...?clock=hardware)
-            device_clock = getattr(driver, "sample_clock", lambda: None)()
-            result = loop.run(clock=device_clock or MonotonicClock(spin), rt_policy=policy)
+            with scheduling(cfg, driver.lockstep, plan["rt"]) as sched:
+                dist = ", ".join(f"{d.kind} {d.amplitude:g} for {d.duration_s:g} s at {d.t_s:g} s"
+                                 for d in disturbances) or "none"
+                print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
+                      f"{bank.n_points} points), profile {args.profile}, "
+                      f"{plan['duration_s']:g} s", file=out)
+                note = flown_plant_note(driver, bank_src)
+                if note:
+                    print(f"run: {note}", file=out)
+                if args.bank is None and cfg.plant != PlantParams():
+                    print("run: the bank is designed for this config's [plant], not Table 1's; to "
+                          "fly a perturbed plant with the nominal bank use [sim.scale] or "
+                          "sim://?scale_<param>=", file=out)
+                print(f"run: disturbances: {dist}", file=out)
+                print(f"run: scheduling: {sched.text}", file=out)
+                if publisher is not None and control is not None:
+                    print(f"run: telemetry {publisher.last_endpoint}, "
+                          f"control {control.last_endpoint}", file=out)
+                out.flush()
+                # -- the device's clock where it paces the loop (quanser-hil://...?clock=hardware)
+                device_clock = getattr(driver, "sample_clock", lambda: None)()
+                result = loop.run(clock=device_clock or MonotonicClock(sched.spin_us),
+                                  rt_policy=sched.policy)
     finally:
-        if rt_restore:
-            restore()
         for r in resources:
             r.close()
     _print_summary(result, plan, out, _twin(result, plan, args, driver, bank_src))
