@@ -42,7 +42,7 @@ __all__ = ["main"]
 
 def main(argv: list[str] | None = None) -> int:
     from aero_rt.commands import bench
-    from aero_rt.commands.run import load_run_config
+    from aero_rt.runtime.session import load_run_config
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.miss_sources")
     ap.add_argument("--rate-hz", type=float, default=1000.0, help="loop rate (default 1000)")

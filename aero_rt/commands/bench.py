@@ -153,9 +153,8 @@ def _child(policy: str, duration_s: float, args: argparse.Namespace,
         return _bare_child(policy, duration_s, args, spin_us)
     sockets = args.child_variant in ("loop", "record")
     from aero_rt.analysis.selection import select_bank
-    from aero_rt.commands.run import load_run_config
     from aero_rt.runtime.safety import Supervisor
-    from aero_rt.runtime.session import open_bank, open_device
+    from aero_rt.runtime.session import load_run_config, open_bank, open_device
     from aero_rt.streams.telemetry import Publisher
 
     cfg = load_run_config(args)
@@ -295,9 +294,9 @@ def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
                 spin_us: int) -> dict[str, Any]:
     """The ``bare`` loop's row: the run's policy and clock, the loop's skipping rule, no
     work at all between the deadlines."""
-    from aero_rt.commands.run import load_run_config
     from aero_rt.runtime.loop import MonotonicClock
     from aero_rt.runtime.rtpolicy import apply_loop_policy
+    from aero_rt.runtime.session import load_run_config
 
     cfg = load_run_config(args)
     T = round(cfg.period_s * 1e9)
@@ -710,7 +709,7 @@ def run(args: argparse.Namespace) -> int:
         missing = [p for p in policies if p not in ok]
         if missing:
             raise AeroRtError(f"--policies: {missing[0]} is not available here ({why[missing[0]]})")
-    from aero_rt.commands.run import load_run_config
+    from aero_rt.runtime.session import load_run_config
 
     cfg = load_run_config(args)
     from aero_rt.analysis.selection import select_bank

@@ -128,9 +128,9 @@ def antiwindup_profile(step_deg: float = ANTIWINDUP_STEP_DEG) -> Any:
 
 def _load(args: argparse.Namespace) -> tuple[Any, Any]:
     from aero_rt.analysis.selection import select_bank
-    from aero_rt.commands.run import load_run_config
     from aero_rt.controllers.bankcache import ensure_bank
     from aero_rt.controllers.bankfile import load_bank
+    from aero_rt.runtime.session import load_run_config
 
     cfg = load_run_config(args)
     path = args.bank if args.bank is not None else ensure_bank(cfg, select=select_bank)

@@ -21,7 +21,7 @@ from aero_rt.runtime.arguments import output_file
 from aero_rt.runtime.errors import AeroRtError
 
 __all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
-           "load_run_config", "run", "wire_warning"]
+           "run", "wire_warning"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -69,22 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_plot_argument(p, "beside --record as RECORD.png, else flight.png")
 
 
-def load_run_config(args: argparse.Namespace) -> Any:
-    """The config of ``--config`` at the rate of ``--rate-hz`` (one period for the run)."""
-    from aero_rt.model.config import MAX_PERIOD_S, MIN_PERIOD_S, load_config, with_period
-
-    cfg = load_config(args.config)
-    rate = getattr(args, "rate_hz", None)
-    if rate is not None:
-        if not (math.isfinite(rate) and 1.0 / MAX_PERIOD_S <= rate <= 1.0 / MIN_PERIOD_S):
-            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from {1.0 / MAX_PERIOD_S:g} "
-                              f"to {1.0 / MIN_PERIOD_S:g} Hz (the watchdogs need ticks within "
-                              "their 0.1 s)")
-        cfg = with_period(cfg, 1.0 / rate)
-    return cfg
-
 
 def _config(args: argparse.Namespace) -> Any:
+    from aero_rt.runtime.session import load_run_config
+
     cfg = load_run_config(args)
     bank = cfg.bank
     changes: dict[str, Any] = {}

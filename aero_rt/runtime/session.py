@@ -1,6 +1,7 @@
 """The session of a flight: what every command that flies opens around the loop and
 restores after it, in one place (``aero-rt run``, ``identify --fly``, ``bench``'s runs).
 
+- :func:`load_run_config`: the config at the run's one period (``--rate-hz``);
 - :func:`driver_url`: the device URL, checked (``--lockstep`` only on ``sim://``, which then
   runs with ``realtime=0``);
 - :func:`open_device`: the driver for that URL, told the config's facts
@@ -16,6 +17,7 @@ restores after it, in one place (``aero-rt run``, ``identify --fly``, ``bench``'
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +25,23 @@ from typing import Any
 
 from aero_rt.runtime.errors import AeroRtError
 
-__all__ = ["Scheduling", "StatusLine", "driver_url", "open_bank", "open_device", "scheduling"]
+__all__ = ["Scheduling", "StatusLine", "driver_url", "load_run_config", "open_bank", "open_device",
+           "scheduling"]
+
+def load_run_config(args: Any) -> Any:
+    """The config of ``args.config`` at the rate of ``args.rate_hz`` if it has one
+    (``--config``, ``--rate-hz``: one period for the whole run)."""
+    from aero_rt.model.config import MAX_PERIOD_S, MIN_PERIOD_S, load_config, with_period
+
+    cfg = load_config(args.config)
+    rate = getattr(args, "rate_hz", None)
+    if rate is not None:
+        if not (math.isfinite(rate) and 1.0 / MAX_PERIOD_S <= rate <= 1.0 / MIN_PERIOD_S):
+            raise AeroRtError(f"--rate-hz {rate:g}: expected a rate from {1.0 / MAX_PERIOD_S:g} "
+                              f"to {1.0 / MIN_PERIOD_S:g} Hz (the watchdogs need ticks within "
+                              "their 0.1 s)")
+        cfg = with_period(cfg, 1.0 / rate)
+    return cfg
 
 
 def driver_url(url: str, *, lockstep: bool = False, seed: int | None = None) -> str:
