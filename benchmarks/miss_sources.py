@@ -19,7 +19,7 @@ flying, beside cyclictest:
 Each variant runs as ``aero-rt bench --together`` runs a configuration: two halves, the
 loop pinned to one CPU and cyclictest to the other, then swapped, the same rule for a miss
 (a wake-up at least one period behind its deadline). Printed per variant: the misses of
-both and the ratio with its exact 95 % interval (``aero_rt.commands.bench.miss_ratio``),
+both and the ratio with its exact 95 % interval (``aero_rt.analysis.bench.miss_ratio``),
 and what the loop's late wake-ups met (``aero_rt.runtime.loop.late_causes``: page faults,
 preemptions, the GIL, other blocks, the host); ``--repeats`` runs the four in turn again,
 so that a change in the machine hits all of them. The figures are reported, never
@@ -41,7 +41,7 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> int:
-    from aero_rt.commands import bench
+    from aero_rt.analysis import bench
     from aero_rt.runtime.session import load_run_config
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.miss_sources")
@@ -87,16 +87,16 @@ def main(argv: list[str] | None = None) -> int:
     for rep in range(args.repeats):
         for v in variants:
             ns.child_variant = v
-            hogs = bench._start_hogs(len(cpus), args.duration + 30) if args.load == "hog" else []
+            hogs = bench.start_hogs(len(cpus), args.duration + 30) if args.load == "hog" else []
             try:
                 time.sleep(0.2 if hogs else 0.0)
                 half = args.duration / 2.0
-                rows = (bench._side_by_side("fifo", -1, ns, period_us, prio, half, cpus[0],
+                rows = (bench.side_by_side("fifo", -1, ns, period_us, prio, half, cpus[0],
                                             cpus[1])
-                        + bench._side_by_side("fifo", -1, ns, period_us, prio, half, cpus[1],
+                        + bench.side_by_side("fifo", -1, ns, period_us, prio, half, cpus[1],
                                               cpus[0]))
             finally:
-                bench._stop_hogs(hogs)
+                bench.stop_hogs(hogs)
             mine = sum(r["misses"] for r in rows[0::2])
             ref = sum(r["misses"] for r in rows[1::2])
             totals[v][0] += mine

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from aero_rt.commands.bench import cyclictest, format_table
+from aero_rt.analysis.bench import cyclictest, format_table
 
 KEYS = {"source", "policy", "load", "spin_us", "samples", "late_median_us", "late_p99_us",
         "late_p999_us", "late_max_us", "compute_median_us", "compute_p99_us", "misses",
@@ -103,14 +103,14 @@ def test_together_runs_cyclictest_over_the_loops_own_window(env: dict[str, str],
 def test_halves_merge_by_their_histograms() -> None:
     """``--together``'s two halves (the CPUs swapped) make one row: counts summed, the
     quantiles those of the summed histogram (not an average of the halves')."""
-    from aero_rt.commands.bench import _merge
+    from aero_rt.analysis.bench import merge_rows
 
     a = {"source": "cyclictest", "samples": 100, "late_max_us": 50.0, "misses": 1,
          "late_ticks": None, "skipped": None, "compute_median_us": None,
          "compute_p99_us": None, "hist": {"10": 99}, "overflows": 1, "cpu": 0}
     b = {**a, "late_max_us": 30.0, "misses": 0, "hist": {"20": 100}, "overflows": 0,
          "cpu": 1}
-    m = _merge([a, b], 1000)
+    m = merge_rows([a, b], 1000)
     assert m["samples"] == 200 and m["misses"] == 1 and m["late_max_us"] == 50.0
     assert m["late_median_us"] == 20.0  # 99 of 200 at 10 us: the 100th is at 20
     assert m["late_p99_us"] == 20.0 and m["late_p999_us"] == 100_000.0  # the overflow
@@ -159,7 +159,7 @@ def test_miss_ratio_interval_is_the_exact_binomial_one() -> None:
     """Golden: the Clopper-Pearson 95 % interval of 50 successes in 100 is 0.3983-0.6017
     (R's ``binom.test(50, 100)``), so equal counts give a rate ratio of 1 within
     0.662-1.511; the interval is symmetric in the logarithm when the counts swap."""
-    from aero_rt.commands.bench import describe_misses, miss_ratio
+    from aero_rt.analysis.bench import describe_misses, miss_ratio
 
     ratio, lo, hi = miss_ratio(50, 50)
     assert ratio == 1.0
@@ -181,7 +181,7 @@ def test_miss_ratio_interval_is_the_exact_binomial_one() -> None:
 def test_ratios_pool_the_configurations_run_beside_cyclictest() -> None:
     """Each ``--together`` configuration says its miss ratio and interval; with two or more,
     one line pools their counts (the test that has the power to tell)."""
-    from aero_rt.commands.bench import _ratios
+    from aero_rt.analysis.bench import ratio_lines
 
     def pair(load: str, mine: int, ref: int) -> list[dict[str, object]]:
         loop = {"source": "aero-rt loop", "policy": "fifo", "load": load, "spin_us": 300,
@@ -190,13 +190,13 @@ def test_ratios_pool_the_configurations_run_beside_cyclictest() -> None:
         return [loop, {"source": "cyclictest", "policy": "fifo", "load": load,
                        "late_p99_us": 50.0, "misses": ref, "together": True, "cpu": "1+0"}]
 
-    lines = _ratios(pair("idle", 32, 25) + pair("hog", 24, 18))
+    lines = ratio_lines(pair("idle", 32, 25) + pair("hog", 24, 18))
     assert len(lines) == 3
     assert "misses 32 against cyclictest's 25" in lines[0] and "miss ratio 1.28" in lines[0]
     assert lines[2].startswith("SCHED_FIFO, all 2 configurations beside cyclictest: misses "
                                "56 against 43; miss ratio 1.3")
     assert "within the counts' noise" in lines[2]
-    assert len(_ratios(pair("idle", 1, 1))) == 1  # one configuration: nothing to pool
+    assert len(ratio_lines(pair("idle", 1, 1))) == 1  # one configuration: nothing to pool
 
 
 @pytest.mark.parametrize("variant", ["bare", "nosockets"])

@@ -8,11 +8,12 @@ layer (package)        may import (of the project)
 ``aero_rt.drivers``    the model
 ``aero_rt.runtime``    the model, controllers, drivers
 ``aero_rt.streams``    the model, drivers, runtime
-``aero_rt.analysis``   the model, controllers, drivers, runtime
+``aero_rt.analysis``   the model, controllers, drivers, runtime, streams
 ``aero_rt.commands``   everything (also ``aero_rt.cli`` and ``aero_rt.__main__``)
 =====================  =========================================================
 
-A layer imports its own modules freely, but no two modules import each other, directly or
+Analysis sits above the streams: its bench harness flies the loop with its sockets, as
+``aero-rt run`` does. A layer imports its own modules freely, but no two modules import each other, directly or
 round a longer loop. The import statements are read from the source (an import inside a
 function or under ``TYPE_CHECKING`` counts), ``controllers/`` and ``drivers/`` as the
 ``aero_rt.controllers`` and ``aero_rt.drivers`` they install as; what an import really
@@ -38,7 +39,7 @@ MAY_IMPORT: dict[str, frozenset[str]] = {
     "drivers": frozenset({"model"}),
     "runtime": frozenset({"model", "controllers", "drivers"}),
     "streams": frozenset({"model", "drivers", "runtime"}),
-    "analysis": frozenset({"model", "controllers", "drivers", "runtime"}),
+    "analysis": frozenset({"model", "controllers", "drivers", "runtime", "streams"}),
     "commands": frozenset({"model", "controllers", "drivers", "runtime", "streams",
                            "analysis"}),
 }

@@ -1,5 +1,5 @@
-"""``aero-rt bench``: the loop's timing under each available policy, idle and loaded,
-beside ``cyclictest`` (Debian package rt-tests) run in the same invocation.
+"""The bench harness of ``aero-rt bench``: the loop's timing under each available policy,
+idle and loaded, beside ``cyclictest`` (Debian package rt-tests) run in the same invocation.
 
 Each configuration runs in a child process (a policy such as SCHED_DEADLINE or mlockall
 cannot be undone cleanly inside one process): the real loop, the simulated AERO in real
@@ -40,57 +40,18 @@ from typing import Any
 
 import numpy as np
 
-from aero_rt.runtime.arguments import integer, output_file, seconds
 from aero_rt.runtime.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "available_policies", "cyclictest", "run"]
+__all__ = ["MAX_HOGS", "POLICIES", "TABLE_KEY", "VARIANTS", "Progress", "available_policies",
+           "child_row", "cyclictest", "format_table", "merge_rows", "miss_ratio", "ratio_lines",
+           "run_job", "start_hogs", "stop_hogs"]
 
-HELP = "measure the loop's timing per real-time policy, idle and under CPU load, beside cyclictest"
-
-_ALL = ("none", "nice", "fifo", "deadline")
+POLICIES = ("none", "nice", "fifo", "deadline")
 
 #: Most busy processes of the 'hog' load, per CPU: one per CPU saturates them; more only
 #: forks.
-_HOGS_PER_CPU = 4
-_MAX_HOGS = _HOGS_PER_CPU * (os.cpu_count() or 1)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=seconds(), default=10.0, metavar="S",
-                   help="seconds per configuration (default 10)")
-    p.add_argument("--policies", default="available", metavar="LIST",
-                   help="comma-separated from none,nice,fifo,deadline (default: all available)")
-    p.add_argument("--loads", default="idle,hog", metavar="LIST",
-                   help="comma-separated from idle,hog (default both)")
-    p.add_argument("--hogs", type=integer(ge=1, le=_MAX_HOGS), default=os.cpu_count() or 1,
-                   metavar="N", help=f"busy processes for the 'hog' load (default: one per "
-                   f"CPU; at most {_HOGS_PER_CPU} per CPU, {_MAX_HOGS})")
-    p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest rows")
-    p.add_argument("--json", metavar="FILE", type=output_file(stdout=True),
-                   help="also write the table as JSON ('-': stdout)")
-    from aero_rt.model.config import config_help
-
-    p.add_argument("--config", metavar="FILE|NAME", help=config_help())
-    p.add_argument("--rate-hz", type=float, metavar="HZ",
-                   help="loop rate (default: 1 / loop.period_s, 50 Hz); cyclictest runs at "
-                        "the same interval")
-    p.add_argument("--spin", choices=("both", "config", "off"), default="both",
-                   help="under fifo/deadline, run the loop with loop.spin_us, without, or both "
-                   "(default both: cyclictest never spins)")
-    p.add_argument("--together", action="store_true",
-                   help="run cyclictest at the same time as each loop configuration, so that "
-                        "one VM stall hits both (default: one after the other)")
-    p.add_argument("--record", action="store_true",
-                   help="fly the loop with the CSV recorder writing to a temporary file, as "
-                        "`aero-rt run --record` does (its fsync every 5 s)")
-    p.add_argument("--beside-thread", action="store_true",
-                   help="run a Python thread in the loop's process that wakes every 5 ms for "
-                        "100 us of Python work (a reporter's load): the loop against a "
-                        "competitor for the GIL")
-    p.add_argument("--child", metavar="POLICY", help=argparse.SUPPRESS)
-    p.add_argument("--child-spin", type=int, default=-1, help=argparse.SUPPRESS)
-    p.add_argument("--child-cpu", type=int, default=-1, help=argparse.SUPPRESS)
-    p.add_argument("--child-variant", choices=VARIANTS, default="loop", help=argparse.SUPPRESS)
+HOGS_PER_CPU = 4
+MAX_HOGS = HOGS_PER_CPU * (os.cpu_count() or 1)
 
 
 # --------------------------------------------------------------------------- policies
@@ -126,13 +87,13 @@ def _policy_request(policy: str) -> str:
 # --------------------------------------------------------------------------- load
 
 
-def _start_hogs(n: int, seconds: float) -> list[subprocess.Popen[bytes]]:
+def start_hogs(n: int, seconds: float) -> list[subprocess.Popen[bytes]]:
     end = seconds + 5.0
     code = f"import time\nend=time.monotonic()+{end!r}\nwhile time.monotonic()<end: pass\n"
     return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
 
 
-def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
+def stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
     for h in hogs:
         if h.poll() is None:
             h.send_signal(signal.SIGKILL)
@@ -143,7 +104,7 @@ def _stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
 # --------------------------------------------------------------------------- one loop run
 
 
-def _child(policy: str, duration_s: float, args: argparse.Namespace,
+def child_row(policy: str, duration_s: float, args: argparse.Namespace,
            spin_us: int) -> dict[str, Any]:
     """One configuration, in this (child) process; returns the row. ``args.child_variant``
     (:data:`VARIANTS`) says which loop flies."""
@@ -375,28 +336,29 @@ def _loop_row(policy: str, duration_s: float, args: argparse.Namespace, spin_us:
     return row
 
 
-def _run_job(kind: str, policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
+def run_job(kind: str, policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
              priority: int) -> list[dict[str, Any]]:
     """One configuration's rows: the loop, cyclictest, or (``loop+cyclictest``) both at
-    once (:func:`_side_by_side`)."""
+    once (:func:`side_by_side`)."""
     if kind == "loop":
         return [_loop_row(policy, args.duration, args, spin_us)]
     if kind == "cyclictest":
         return [cyclictest(policy, args.duration, period_us, priority)]
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) < 2:  # one CPU: side by side on it
-        return _side_by_side(policy, spin_us, args, period_us, priority, args.duration)
+        return side_by_side(policy, spin_us, args, period_us, priority, args.duration)
     # Two halves with the CPUs swapped: the CPUs of a VM are not alike (measured here:
     # whichever of the two ran on CPU 0 missed more, 53 against 43 and 76 against 46), so
     # each gets the same share of each
     a, b = cpus[0], cpus[1]
     half = args.duration / 2.0
-    first = _side_by_side(policy, spin_us, args, period_us, priority, half, a, b)
-    second = _side_by_side(policy, spin_us, args, period_us, priority, half, b, a)
-    return [_merge([first[0], second[0]], period_us), _merge([first[1], second[1]], period_us)]
+    first = side_by_side(policy, spin_us, args, period_us, priority, half, a, b)
+    second = side_by_side(policy, spin_us, args, period_us, priority, half, b, a)
+    return [merge_rows([first[0], second[0]], period_us),
+            merge_rows([first[1], second[1]], period_us)]
 
 
-def _side_by_side(policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
+def side_by_side(policy: str, spin_us: int, args: argparse.Namespace, period_us: int,
                   priority: int, duration_s: float, loop_cpu: int = -1,
                   ct_cpu: int = -1) -> list[dict[str, Any]]:
     """The loop and cyclictest at the same time (cyclictest in a thread, started when the
@@ -440,7 +402,7 @@ def _histogram(late_us: np.ndarray) -> tuple[dict[str, int], int]:
             int(np.count_nonzero(b >= _HIST_BINS)))
 
 
-def _merge(rows: list[dict[str, Any]], period_us: int) -> dict[str, Any]:
+def merge_rows(rows: list[dict[str, Any]], period_us: int) -> dict[str, Any]:
     """One row from the rows of the same source over parts of a configuration: counts
     summed, lateness quantiles from the summed histograms, the largest maximum; compute
     quantiles, which have no histogram, the larger of the parts'."""
@@ -582,7 +544,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _ratios(rows: list[dict[str, Any]]) -> list[str]:
+def ratio_lines(rows: list[dict[str, Any]]) -> list[str]:
     """The SCHED_FIFO loop rows against cyclictest: the row run beside each (``--together``),
     else the load's cyclictest row."""
     out = []
@@ -656,7 +618,7 @@ def describe_misses(mine: int, ref: int) -> str:
     return f"miss ratio {ratio:.3g} (95 % interval {lo:.2f}-{hi:.3g}): {verdict}"
 
 
-class _Progress:
+class Progress:
     """One line on stderr per configuration: which, how many done, time elapsed of the
     estimated total (each configuration takes ``--duration`` plus its start-up)."""
 
@@ -683,98 +645,3 @@ class _Progress:
 def _clock(s: float) -> str:
     m, sec = divmod(round(s), 60)
     return f"{m}:{sec:02d}"
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.child:
-        if args.child not in _ALL:
-            raise AeroRtError(f"--child {args.child!r}: expected one of {', '.join(_ALL)}")
-        print(json.dumps(_child(args.child, args.duration, args, args.child_spin)))
-        return 0
-    if getattr(args, "record", False):
-        args.child_variant = "record"  # the loop children write the CSV record
-    loads = [s.strip() for s in args.loads.split(",") if s.strip()]
-    bad = [s for s in loads if s not in ("idle", "hog")]
-    if bad or not loads:
-        raise AeroRtError(f"--loads {args.loads!r}: expected a comma-separated list of idle, hog")
-    ok, why = available_policies()
-    if args.policies == "available":
-        policies = ok
-    else:
-        policies = [s.strip() for s in args.policies.split(",") if s.strip()]
-        unknown = [p for p in policies if p not in _ALL]
-        if unknown or not policies:
-            raise AeroRtError(f"--policies {args.policies!r}: expected a comma-separated list "
-                              f"of {', '.join(_ALL)}")
-        missing = [p for p in policies if p not in ok]
-        if missing:
-            raise AeroRtError(f"--policies: {missing[0]} is not available here ({why[missing[0]]})")
-    from aero_rt.runtime.session import load_run_config
-
-    cfg = load_run_config(args)
-    from aero_rt.analysis.selection import select_bank
-    from aero_rt.controllers.bankcache import ensure_bank
-
-    ensure_bank(cfg, select=select_bank)  # designed once here, not inside a timed child
-    period_us = round(cfg.period_s * 1e6)
-    use_ct = not args.no_cyclictest and shutil.which("cyclictest") is not None
-    print(f"bench: {args.duration:g} s per configuration; policies {', '.join(policies)}; "
-          f"loads {', '.join(loads)} ({args.hogs} hog process(es)); cyclictest "
-          f"{'yes' if use_ct else 'no (not installed: apt-get install rt-tests)'}"
-          + ("; the loop writes the CSV record" if args.child_variant == "record" else ""))
-    for pol, reason in why.items():
-        print(f"bench: {pol} not available: {reason}")
-    rows: list[dict[str, Any]] = []
-    plan = []
-    for load in loads:
-        for pol in policies:
-            spins = [-1]  # the config's spin (used only under a real-time policy)
-            if pol in ("fifo", "deadline") and cfg.loop.spin_us:
-                spins = {"both": [-1, 0], "config": [-1], "off": [0]}[args.spin]
-            beside = use_ct and args.together and pol != "deadline"
-            jobs = [("loop+cyclictest" if beside else "loop", pol, sp) for sp in spins]
-            if use_ct and not args.together and pol != "deadline":
-                jobs.append(("cyclictest", pol, 0))  # (cyclictest has no SCHED_DEADLINE mode)
-            plan += [(load, job) for job in jobs]
-    progress = _Progress(len(plan), args.duration)
-    for load, (kind, p, sp) in plan:
-        spin = "" if kind != "loop" or p not in ("fifo", "deadline") else (
-            f" spin {cfg.loop.spin_us if sp < 0 else sp} us")
-        progress.start(f"{kind} {p} {load}{spin}")
-        hogs = _start_hogs(args.hogs, args.duration + 30) if load == "hog" else []
-        try:
-            time.sleep(0.2 if hogs else 0.0)
-            done = _run_job(kind, p, sp, args, period_us, cfg.loop.rt_priority)
-        finally:
-            _stop_hogs(hogs)
-        for row in done:
-            row["load"] = load
-            rows.append(row)
-            print(f"bench: {row['source']:12s} {p:8s} {load:4s} spin {row['spin_us']:3d}: p99 "
-                  f"{row['late_p99_us']:.0f} us, max {row['late_max_us']:.0f} us, "
-                  f"misses {row['misses']}", flush=True)
-    progress.done()
-    print()
-    print(format_table(rows))
-    print(TABLE_KEY)
-    for line in _ratios(rows):
-        print(line)
-    for r in rows:
-        if r.get("clean") is False:  # its figures cover the ticks it flew
-            print(f"bench: the loop {r['policy']} {r['load']} did not fly its whole time: "
-                  f"{r['reason']}")
-    if args.json:
-        doc = {"period_us": period_us, "duration_s": args.duration, "hogs": args.hogs,
-               "cpus": os.cpu_count(), "kernel": os.uname().release, "unavailable": why,
-               "rows": rows}
-        text = json.dumps(doc, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            try:
-                with open(args.json, "w", encoding="utf-8") as f:
-                    f.write(text + "\n")
-            except OSError as exc:
-                raise AeroRtError(f"--json {args.json}: cannot be written ({exc.strerror})") \
-                    from None
-    return 0
