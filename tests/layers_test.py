@@ -13,11 +13,11 @@ layer (package)        may import (of the project)
 =====================  =========================================================
 
 Analysis sits above the streams: its bench harness flies the loop with its sockets, as
-``aero-rt run`` does. A layer imports its own modules freely, but no two modules import each other, directly or
-round a longer loop. The import statements are read from the source (an import inside a
-function or under ``TYPE_CHECKING`` counts), ``controllers/`` and ``drivers/`` as the
-``aero_rt.controllers`` and ``aero_rt.drivers`` they install as; what an import really
-loads is checked in a fresh interpreter.
+``aero-rt run`` does. A layer imports its own modules freely, but no two modules import each
+other, directly or round a longer loop. The import statements are read from the source (an
+import inside a function or under ``TYPE_CHECKING`` counts), ``controllers/`` and
+``drivers/`` as the ``aero_rt.controllers`` and ``aero_rt.drivers`` they install as; what an
+import really loads is checked in a fresh interpreter.
 """
 
 from __future__ import annotations
