@@ -25,8 +25,9 @@ nothing is flown.
 
 Why (docs/campaign.md, ``python -m benchmarks.controller_plant``): on 24 identified
 perturbed plants no single candidate is no worse than the nominal bank on both axes on
-nearly all of them under both shipped configurations, and which one wins depends on the
-weights and the plant; the flight on the identified model picks it.
+nearly all of them under both shipped configurations (``table1`` with the paper's
+weights, ``plant`` with the tuned ones), and which one wins depends on the weights and
+the plant; the flight on the identified model picks it.
 """
 
 from __future__ import annotations
