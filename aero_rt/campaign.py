@@ -22,10 +22,11 @@ Figures per run (:func:`run_figures`; SI inside, degrees only in the table and t
 --------------------------------------------------------------------------------------
 clean
     The run ended as planned (no trip).
-IAE, end error, recovery
+IAE, end error, recovery, worst overshoot and settling
     :func:`aero_rt.metrics.summarize` over ``t < duration`` (the one tracking definition
-    of ``aero-rt run`` and ``aero-rt report``), the recovery against an undisturbed twin
-    run of the same sample.
+    of ``aero-rt run`` and ``aero-rt report``: overshoot and 2 % settling the largest over
+    the levels that follow a step), the recovery against an undisturbed twin run of the
+    same sample.
 bounded
     Clean, and at every level's end (the largest ``|r - y|`` over its last 0.2 s, a last
     level cut short by the run's end left out unless it is the axis's only level) pitch
@@ -39,8 +40,17 @@ max ``|pitch|``
     reference (``theta - theta_ref`` changes sign: the climb from the rest on the stop is
     left out); ``nan`` when it never does.
 
-Aggregates (:func:`summarize_kind`) are nearest-rank quantiles (always an observed
-value) over every sample; a tripped run ranks worst (``inf``) in IAE and recovery.
+nu-gap (DNRC only; :func:`plant_nu_gap`)
+    Per plant, the largest over the design points of Vinnicombe's nu-gap between the
+    flown shaped plants of the design plant and of the sample's plant, beside the bank
+    certificate's ``b`` at that point; ``nan`` for a baseline (no certificate).
+identified (``--identify``; :func:`identified_run`)
+    The same figures for the kind designed at the plant identified on the sample's plant
+    (:func:`identify_plant`), flown in the same scenario.
+
+Aggregates (:func:`summarize_kind`, :func:`summarize_identified`) are nearest-rank
+quantiles (always an observed value) over every sample; a tripped run ranks worst
+(``inf``) in IAE, recovery, overshoot, settling and end error.
 """
 
 from __future__ import annotations
