@@ -861,7 +861,8 @@ class Campaign:
             head = None
         mine = self.manifest()
         if head != mine:
-            keys = sorted(k for k in mine if not isinstance(head, dict) or head.get(k) != mine[k])
+            theirs = head if isinstance(head, dict) else {}
+            keys = sorted(k for k in {*mine, *theirs} if theirs.get(k) != mine.get(k))
             raise AeroRtError(
                 f"--out {self.out_dir}: holds a campaign with other settings (differs in "
                 f"{', '.join(keys) or 'format'}); use another --out, or --fresh to discard it")

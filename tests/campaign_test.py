@@ -487,6 +487,10 @@ def test_interrupted_campaign_resumes_to_the_same_json(serial: Path, tmp_path: P
     with pytest.raises(AeroRtError, match=r"holds a campaign with other settings \(differs in "
                                           r"seed\); use another --out, or --fresh"):
         cp.run_campaign(other, progress=None)
+    identify = _campaign(out)
+    identify.identify = True  # an --identify campaign never resumes a plain one
+    with pytest.raises(AeroRtError, match=r"\(differs in identify\)"):
+        cp.run_campaign(identify, progress=None)
 
 
 def _campaign(out: Path, seed: int = 5) -> cp.Campaign:
