@@ -21,6 +21,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +63,10 @@ _MAX_FRAME_BYTES = 65536
 #: tick, and the enum's arithmetic costs a microsecond a call
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)
 
-COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop")
+COMMANDS: tuple[str, ...] = ("disturb", "reference", "pause", "resume", "status", "stop",
+                             "bank")
+#: Longest bank file path a ``bank`` request carries, characters.
+MAX_PATH_CHARS = 512
 DISTURBANCE_KINDS: tuple[str, ...] = ("pitch_torque", "pitch_kick", "yaw_torque")
 #: Bounds of a manual disturbance, shared with ``--disturb`` (defined once, in
 #: :mod:`drivers.base`): torque pulse (N m), its length (s), pitch kick (rad/s).
@@ -136,7 +140,8 @@ def validate_request(request: Any) -> dict[str, Any]:
     dict
         ``{"cmd": "disturb", "kind", "amplitude", "duration_s"}`` (floats; a kick's
         ``duration_s`` is 0), ``{"cmd": "reference", "mode", "theta_deg", "psi_deg"}``
-        (float or None, at least one given), or ``{"cmd": name}`` for pause, resume,
+        (float or None, at least one given), ``{"cmd": "bank", "path"}`` (an absolute
+        path: the loop's process reads it), or ``{"cmd": name}`` for pause, resume,
         status and stop.
 
     Raises
@@ -196,6 +201,15 @@ def validate_request(request: Any) -> dict[str, Any]:
             "theta_deg": None if theta is None else _number(cmd, "theta_deg", theta, _MAX_THETA),
             "psi_deg": None if psi is None else _number(cmd, "psi_deg", psi, _MAX_PSI),
         }
+    if cmd == "bank":
+        _keys(cmd, request, {"path"}, set())
+        path = request["path"]
+        if not isinstance(path, str) or not path.startswith("/") or "\0" in path:
+            raise RequestError(f"bank: 'path' expected an absolute file path, got {_show(path)}")
+        if len(path) > MAX_PATH_CHARS:
+            raise RequestError(f"bank: 'path' of {len(path)} characters, expected at most "
+                               f"{MAX_PATH_CHARS}")
+        return {"cmd": cmd, "path": path}
     _keys(cmd, request, set(), set())
     return {"cmd": cmd}
 
@@ -458,7 +472,10 @@ class ControlServer:
         ``ipc://``, ``inproc://``) unless ``curve_dir`` is given.
     handler : callable
         The loop's ``handle_command(cmd: dict) -> dict``; receives only validated,
-        normalised requests (see :func:`validate_request`).
+        normalised requests (see :func:`validate_request`). A handler may answer with a
+        :class:`concurrent.futures.Future` of the reply instead (a ``bank`` request,
+        prepared off the tick): its reply is sent by the first :meth:`poll` after it is
+        done, the requests behind it served meanwhile.
     max_per_poll : int
         At most this many requests are served per :meth:`poll`; the rest wait for the
         next tick (so a flood of requests cannot stretch a tick).
@@ -497,7 +514,7 @@ class ControlServer:
     def __init__(
         self,
         endpoint: str,
-        handler: Callable[[dict[str, Any]], dict[str, Any]],
+        handler: Callable[[dict[str, Any]], Any],
         max_per_poll: int = 8,
         *,
         budget_s: float = 0.0,
@@ -564,6 +581,8 @@ class ControlServer:
         self.last_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._sock: zmq.Socket[Any] | None = sock
         self._packer = msgpack.Packer(use_bin_type=True)
+        #: replies still to come: (envelope, future, command)
+        self._deferred: list[tuple[list[bytes], Future[Any], str]] = []
 
     def poll(self) -> int:
         """Serve up to ``max_per_poll`` pending requests, for at most ``budget_s``, without
@@ -582,6 +601,8 @@ class ControlServer:
             if now < self._next_serve_ns:
                 return 0
             self._next_serve_ns = now + self._serve_ns
+        if self._deferred:
+            self._send_deferred(sock)
         n = 0
         end_ns = time.monotonic_ns() + self._budget_ns if self._budget_ns else 0
         while n < self.max_per_poll and int(sock.getsockopt(_EVENTS)) & _POLLIN:
@@ -613,7 +634,29 @@ class ControlServer:
                 self.rejected += 1
                 reply = {"ok": False, "error": str(exc)}
             else:
-                reply = self._handle(request)
+                handled = self._handle(request)
+                if isinstance(handled, Future):
+                    self._deferred.append((envelope, handled, request["cmd"]))
+                    return
+                reply = handled
+        self._reply(sock, envelope, reply)
+
+    def _send_deferred(self, sock: zmq.Socket[Any]) -> None:
+        """Send the replies whose futures are done."""
+        waiting = []
+        for envelope, fut, cmd in self._deferred:
+            if not fut.done():
+                waiting.append((envelope, fut, cmd))
+                continue
+            reply = fut.result()
+            if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
+                self.handler_errors += 1
+                reply = {"ok": False, "error": f"{cmd}: handler returned no ok/error reply"}
+            self._reply(sock, envelope, reply)
+        self._deferred = waiting
+
+    def _reply(self, sock: zmq.Socket[Any], envelope: list[bytes],
+               reply: dict[str, Any]) -> None:
         try:
             data = self._packer.pack(reply)
         except (TypeError, ValueError, OverflowError):
@@ -631,13 +674,16 @@ class ControlServer:
             cause = "client gone" if exc.errno == zmq.EHOSTUNREACH else zmq_reason(exc)
             self.reply_drops_by_cause[cause] = self.reply_drops_by_cause.get(cause, 0) + 1
 
-    def _handle(self, request: dict[str, Any]) -> dict[str, Any]:
+    def _handle(self, request: dict[str, Any]) -> dict[str, Any] | Future[Any]:
         try:
             reply = self.handler(request)
         except Exception as exc:  # the loop must survive a faulty handler
             self.handler_errors += 1
             text = " ".join(str(exc).split())[:200]
             return {"ok": False, "error": f"{request['cmd']}: {type(exc).__name__}: {text}"}
+        if isinstance(reply, Future):
+            self.served += 1
+            return reply
         if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
             self.handler_errors += 1
             return {"ok": False, "error": f"{request['cmd']}: handler returned no ok/error reply"}

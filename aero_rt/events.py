@@ -3,8 +3,9 @@
 The tick record (:mod:`aero_rt.record`) holds what the device felt every tick (``d_pitch``,
 ``d_yaw``, ``kick``); the event log holds what was *asked for* and when: a scheduled
 disturbance reaching its time, a disturbance, a reference change, a pause, a resume or a
-stop accepted through the control socket. ``status`` requests change nothing and are not
-logged.
+stop accepted through the control socket, and the tick at which another bank took over
+(``bank``: the loop's result says which, :attr:`aero_rt.loop.LoopResult.banks`).
+``status`` requests change nothing and are not logged.
 
 :class:`EventLog` lives beside the loop. :meth:`EventLog.note` stores into preallocated
 columns (no list grows, nothing waits); the recorder writes the new rows to
@@ -53,7 +54,7 @@ __all__ = [
 #: Every kind of event, in the order of their codes.
 EVENT_KINDS: tuple[str, ...] = (
     "pitch_torque", "pitch_kick", "yaw_torque", "reference_set", "reference_step",
-    "pause", "resume", "stop",
+    "pause", "resume", "stop", "bank",
 )
 #: Where an event came from.
 EVENT_SOURCES: tuple[str, ...] = ("schedule", "control")

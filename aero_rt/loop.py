@@ -73,7 +73,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from aero_rt.events import EventLog
-from aero_rt.operator import Operator, Profile, Reference
+from aero_rt.operator import BankSwap, Operator, Profile, Reference
 from aero_rt.record import RECORD_DTYPE
 
 try:  # Linux: the calling thread's own counters
@@ -343,6 +343,8 @@ class LoopResult:
     operator_stop: bool = False
     ref_clamped: int = 0
     period_s: float = 0.02
+    #: which bank flew from when (:attr:`aero_rt.operator.BankSwap.history`)
+    banks: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def exit_code(self) -> int:
@@ -412,6 +414,11 @@ class ControlLoop:
     switch_interval_s : float or None
         The interpreter's switch interval during a real-time loop (default
         :data:`SWITCH_INTERVAL_S`; ``None``: left as it is; lockstep: always left).
+    bank_cfg : aero_rt.model.config.BankConfig, optional
+        The ``[bank]`` the loop flies: needed to take another bank over (``bank``
+        requests, :class:`aero_rt.operator.BankSwap`); refused without it.
+    bank_name : str
+        What the first bank is called in :attr:`LoopResult.banks` (its file).
     """
 
     def __init__(
@@ -425,7 +432,7 @@ class ControlLoop:
         duration_s: float = 30.0,
         clock: Clock | None = None,
         publisher: Any = None,
-        control: Callable[[Callable[[dict[str, Any]], dict[str, Any]]], Any] | None = None,
+        control: Callable[[Callable[[dict[str, Any]], Any]], Any] | None = None,
         recorder: Any = None,
         disturbances: Sequence[Disturbance] = (),
         status: Callable[[ControlLoop], None] | None = None,
@@ -435,6 +442,8 @@ class ControlLoop:
         freeze_gc: bool = True,
         fork_undisturbed: bool = False,
         switch_interval_s: float | None = SWITCH_INTERVAL_S,
+        bank_cfg: Any = None,
+        bank_name: str = "",
     ) -> None:
         if not (period_s > 0.0 and math.isfinite(period_s)):
             raise ValueError(f"period_s {period_s!r}: expected a number > 0")
@@ -459,6 +468,8 @@ class ControlLoop:
         self.rt_policy = rt_policy
         self.freeze_gc = freeze_gc
         self.lockstep = bool(getattr(driver, "lockstep", False))
+        self.banks = BankSwap(self.period_s, bank_cfg, self._flying, self.lockstep, bank_name)
+        self.operator.banks = self.banks
         self.switch_interval_s = None if self.lockstep else switch_interval_s
         self._paced = bool(getattr(self.clock, "paced_by_device", False)) and not self.lockstep
         if flush_every_s is None:
@@ -529,11 +540,12 @@ class ControlLoop:
         return self.reference.clamped
 
     # ------------------------------------------------------------------ requests
-    def handle_command(self, cmd: dict[str, Any]) -> dict[str, Any]:
+    def handle_command(self, cmd: dict[str, Any]) -> Any:
         """Serve one control request (:class:`aero_rt.operator.Operator`); never raises.
-        An accepted one goes to the event log at the last recorded tick."""
+        An accepted one goes to the event log at the last recorded tick; a ``bank``
+        request answers with the future of its reply, logged at its switching tick."""
         reply = self.operator.handle(cmd)
-        if reply.get("ok"):  # -- event log: an accepted request, at the last tick
+        if isinstance(reply, dict) and reply.get("ok"):  # -- event log: at the last tick
             self.events.note_request(int(self.buffer["tick"][max(self.n - 1, 0)]), self.t_s,
                                      cmd)
         return reply
@@ -556,6 +568,7 @@ class ControlLoop:
             "late_ticks": self.late_ticks,
             "missed": self.missed,
             "rt_policy": self.rt_policy,
+            "bank_kind": str(getattr(self.bank, "kind", "?")),
             "tripped": bool(self.extra["tripped"]),
             "trip_reason": str(self.extra["trip_reason"]),
         }
@@ -656,6 +669,7 @@ class ControlLoop:
             operator_stop=sup.operator_stop and not sup.tripped,
             ref_clamped=self.ref_clamped,
             period_s=self.period_s,
+            banks=list(self.banks.history),
         )
 
     def _start(self) -> None:
@@ -685,6 +699,7 @@ class ControlLoop:
 
     def _finish(self) -> None:
         sup = self.supervisor
+        self.banks.refuse_ready("the run ended before its switching tick")
         ex = self.extra
         if sup.tripped:
             ex["tripped"] = True
@@ -912,6 +927,8 @@ class ControlLoop:
         """The bank's volts; in a ramp-down the controller fades out (its output scaled
         linearly to 0 V), so that a stop during a saturated climb does not hold the
         climb's voltage (a frozen 24 V carried the nose past the soft limit)."""
+        if self.banks.ready is not None:
+            self._take_bank()
         vp, vy = self.bank.step(self.t_s, self.y, self.r).tolist()  # plain floats
         if self._mode == _RAMP:
             frac = self._ramp_left / self.ramp_ticks if self.ramp_ticks else 0.0
@@ -923,6 +940,31 @@ class ControlLoop:
         if not (math.isfinite(vp) and math.isfinite(vy)):
             raise _TripError(sup.trip(FAULT_COMMAND, "controller output not finite"))
         return vp, vy
+
+    def _flying(self) -> Any:
+        return self.bank
+
+    def _take_bank(self) -> None:
+        """Take the prepared bank over at this tick, before its step (the bumpless
+        transfer of :meth:`controllers.bank.SwitchedBank.take_over`); logged as a ``bank``
+        event. A stopping loop keeps its bank (the request is refused)."""
+        sw = self.banks
+        if self._mode != _RUN:
+            sw.refuse_ready("the loop is stopping; expected a flying loop")
+            return
+        ready = sw.ready
+        assert ready is not None
+        new, path, fut, took = ready
+        try:
+            new.take_over(self.bank, self.y, self.r)
+        except Exception as exc:  # the flying bank flies on
+            sw.refuse_ready(f"transfer failed ({type(exc).__name__}: {exc})")
+            return
+        sw.ready = None
+        self.bank = new
+        tick = int(self._cols["tick"][self.n])
+        self.events.note(tick, self.t_s, "bank")  # -- event log
+        sw.taken(tick, self.t_s, new, path, fut, took)
 
     # ---- write
     def _write(self, vp: float, vy: float) -> tuple[float, float]:
@@ -1025,6 +1067,7 @@ def build_loop(cfg: Any, driver: Any, bank: Bank, profile: Profile, *, duration_
     """
     if supervisor is None:
         supervisor = Supervisor(cfg.safety, cfg.loop.max_miss_s, cfg.plant)
+    options.setdefault("bank_cfg", cfg.bank)
     return ControlLoop(driver, bank, profile, supervisor, period_s=cfg.period_s,
                        duration_s=duration_s, **options)
 

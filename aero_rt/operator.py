@@ -13,21 +13,40 @@ single request: a request that would compose it (or its offset) beyond
 reference holds); ``disturb`` injects into a simulated device now; ``reference`` ``set``
 fixes a channel (deg), ``step`` adds to it, and a request that would take the pitch
 reference within :data:`~aero_rt.model.config.REFERENCE_MARGIN_DEG` of the soft limit (the
-room for the overshoot), now or at any time of the profile, is refused. A request that
-cannot be served gets ``{"ok": False, "error": ...}``; serving never raises.
+room for the overshoot), now or at any time of the profile, is refused; ``bank`` hands a
+bank file to :class:`BankSwap`. A request that cannot be served gets ``{"ok": False,
+"error": ...}``; serving never raises.
+
+:class:`BankSwap` prepares another bank for the flying loop, off the tick: the file is read
+and checked (:func:`controllers.bankfile.load_bank`: format, hash, the loop's period, a
+known kind, closed-loop stability), its voltage limit compared with the loop's, the bank
+built and its transfers from the flying bank precomputed
+(:meth:`controllers.bank.SwitchedBank.prepare_takeover`), in a thread of its own in real
+time (the tick only waits for the interpreter's lock, for at most its switch interval), in
+the request's handling in lockstep (the device waits, the switching tick is exact). The
+loop takes the prepared bank over at the top of its next tick's control
+(:meth:`~controllers.bank.SwitchedBank.take_over`, the bumpless transfer); the request's
+reply is sent once the switch is made (or refused), naming its tick.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
 from typing import Any, Protocol
 
 from aero_rt.model.config import REFERENCE_MARGIN_DEG
 from aero_rt.profiles import MAX_PSI_REF_DEG
 from drivers.base import Disturbance
 
-__all__ = ["Operator", "Profile", "Reference"]
+__all__ = ["PREPARE_LIMIT_S", "BankSwap", "Operator", "Profile", "Reference"]
+
+#: Longest a bank's preparation may take, s; a slower one is refused (nothing switched).
+PREPARE_LIMIT_S = 10.0
 
 
 class Profile(Protocol):
@@ -149,6 +168,112 @@ class Reference:
         return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}
 
 
+class BankSwap:
+    """Another bank into the flying loop (see the module docstring).
+
+    Parameters
+    ----------
+    period_s : float
+        The loop's period: a bank designed for another is refused.
+    bank_cfg : aero_rt.model.config.BankConfig
+        The loop's ``[bank]``: how the new bank is run, and the voltage limit its design
+        must share.
+    flying : callable
+        ``flying() -> SwitchedBank``: the bank flying now.
+    lockstep : bool
+        Prepare within the request's handling instead of a thread.
+
+    Attributes
+    ----------
+    ready : tuple or None
+        ``(bank, path, reply future, prepare_s)`` of a prepared bank the loop takes over
+        at its next tick (then None again).
+    history : list of dict
+        Which bank flew from when: ``{"tick", "t_s", "kind", "bank"}``, the first one at
+        tick 0.
+    """
+
+    def __init__(self, period_s: float, bank_cfg: Any, flying: Callable[[], Any],
+                 lockstep: bool, first: str = "") -> None:
+        self.period_s = float(period_s)
+        self.bank_cfg = bank_cfg
+        self.flying = flying
+        self.lockstep = bool(lockstep)
+        self.ready: tuple[Any, str, Future[dict[str, Any]], float] | None = None
+        self._busy: Future[dict[str, Any]] | None = None
+        self.history: list[dict[str, Any]] = [
+            {"tick": 0, "t_s": 0.0, "kind": str(getattr(flying(), "kind", "?")), "bank": first}]
+
+    def request(self, cmd: dict[str, Any]) -> dict[str, Any] | Future[dict[str, Any]]:
+        """Serve a ``bank`` request: a refusal now, or the future of its reply."""
+        if self.bank_cfg is None:
+            return {"ok": False, "error": "bank: this loop was built without its [bank] "
+                                          "config; expected a loop from `aero-rt run`"}
+        if self._busy is not None and not self._busy.done():
+            return {"ok": False, "error": "bank: another bank is being prepared or waits for "
+                                          "its tick; expected one at a time"}
+        path = str(cmd["path"])
+        fut: Future[dict[str, Any]] = Future()
+        self._busy = fut
+        if self.lockstep:
+            self._prepare(path, fut)
+        else:
+            threading.Thread(target=self._prepare, args=(path, fut), name="aero-rt bank",
+                             daemon=True).start()
+        return fut
+
+    def load(self, path: str) -> Any:
+        """The checked bank of ``path``, built to run after the flying bank.
+
+        Raises
+        ------
+        controllers.errors.BankFileError
+            One line: the bank file's refusal, or a voltage limit other than the loop's.
+        """
+        from controllers.bank import SwitchedBank
+        from controllers.bankfile import load_bank
+        from controllers.errors import BankFileError
+
+        data = load_bank(path, expected_period_s=self.period_s)
+        limit = data.data.get("config", {}).get("bank", {}).get("voltage_limit")
+        ours = float(self.bank_cfg.voltage_limit)
+        if not isinstance(limit, int | float) or not math.isclose(limit, ours, rel_tol=1e-9):
+            raise BankFileError(f"bank file {path}: designed for a voltage limit of {limit!r} "
+                                f"V, the loop flies {ours:g} V")
+        bank = SwitchedBank.from_data(data.data, self.bank_cfg, self.period_s)
+        bank.prepare_takeover(self.flying())
+        return bank
+
+    def _prepare(self, path: str, fut: Future[dict[str, Any]]) -> None:
+        t0 = time.monotonic()
+        try:
+            bank = self.load(path)
+        except Exception as exc:  # a refusal names the file and what is wrong, in one line
+            text = " ".join(str(exc).split())[:300]
+            fut.set_result({"ok": False,
+                            "error": text if text.startswith("bank") else f"bank: {text}"})
+            return
+        took = time.monotonic() - t0
+        if took > PREPARE_LIMIT_S:
+            fut.set_result({"ok": False, "error": f"bank: {path}: preparing it took {took:.1f} "
+                                                  f"s, expected at most {PREPARE_LIMIT_S:g} s"})
+            return
+        self.ready = (bank, str(Path(path)), fut, took)
+
+    def taken(self, tick: int, t_s: float, bank: Any, path: str,
+              fut: Future[dict[str, Any]], took: float) -> None:
+        """The loop took ``bank`` over at ``tick``: the history and the reply."""
+        self.history.append({"tick": tick, "t_s": t_s, "kind": bank.kind, "bank": path})
+        fut.set_result({"ok": True, "tick": tick, "t_s": t_s, "kind": bank.kind,
+                        "points": bank.n_points, "prepare_ms": took * 1e3})
+
+    def refuse_ready(self, why: str) -> None:
+        """Drop the prepared bank (the run stops or ended): its reply says why."""
+        ready, self.ready = self.ready, None
+        if ready is not None:
+            ready[2].set_result({"ok": False, "error": f"bank: {ready[1]}: {why}"})
+
+
 class Operator:
     """Serves the control requests of a running loop (see the module docstring).
 
@@ -160,26 +285,30 @@ class Operator:
         Where ``disturb`` requests go (simulated devices only).
     status : callable
         ``status() -> dict``: the loop's live state, for ``status`` requests.
+    banks : BankSwap, optional
+        Where ``bank`` requests go (refused without one).
     """
 
     def __init__(self, reference: Reference, driver: Any,
-                 status: Callable[[], dict[str, Any]]) -> None:
+                 status: Callable[[], dict[str, Any]], banks: BankSwap | None = None) -> None:
         self.reference = reference
         self.driver = driver
         self.status = status
+        self.banks = banks
         #: the loop's time, s, kept current by the loop (requests act at it)
         self.t_s = 0.0
         #: why an orderly stop was asked for ("" while none was)
         self.stop_requested = ""
 
-    def handle(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        """Serve one request; never raises."""
+    def handle(self, cmd: dict[str, Any]) -> dict[str, Any] | Future[dict[str, Any]]:
+        """Serve one request; never raises. A ``bank`` request may answer with the future
+        of its reply (sent once the switch is made)."""
         try:
             return self._handle(cmd)
         except Exception as exc:  # a bad request must never disturb the loop
             return {"ok": False, "error": f"{cmd.get('cmd', '?')}: {exc}"}
 
-    def _handle(self, cmd: dict[str, Any]) -> dict[str, Any]:
+    def _handle(self, cmd: dict[str, Any]) -> dict[str, Any] | Future[dict[str, Any]]:
         name = cmd.get("cmd")
         ref = self.reference
         if name == "status":
@@ -197,6 +326,10 @@ class Operator:
             return self._disturb(cmd)
         if name == "reference":
             return ref.request(cmd, self.t_s)
+        if name == "bank":
+            if self.banks is None:
+                return {"ok": False, "error": "bank: this loop cannot switch banks"}
+            return self.banks.request(cmd)
         return {"ok": False, "error": f"unknown command {name!r}"}
 
     def _disturb(self, cmd: dict[str, Any]) -> dict[str, Any]:

@@ -907,6 +907,66 @@ class SwitchedBank:
             self._v[h:h + 2] = new_rl.C @ x
 
 
+    # ------------------------------------------------------------------ another bank
+
+    def prepare_takeover(self, old: SwitchedBank) -> None:
+        """Precompute, off the tick, the transfer from every controller of the flying bank
+        ``old`` to every one of this bank: :func:`transfer_maps` per pair, with the
+        feedforward difference kept apart as its linear map (``c = C_d (u_eq_old -
+        u_eq_new)``, the two feedforwards known only at the switching tick).
+        :meth:`take_over` needs it."""
+        z = np.zeros(2)
+        wo = [_with_measurements(rl) for rl in old.realisations]
+        wn = [_with_measurements(rl) for rl in self.realisations]
+        maps = {}
+        for i, a in enumerate(wo):
+            for j, b in enumerate(wn):
+                Mn, Mo, Me, _ = transfer_maps(a, b, z, z, TRANSFER_HORIZON_TICKS)
+                Cd = np.column_stack([transfer_maps(a, b, unit, z, TRANSFER_HORIZON_TICKS)[3]
+                                      for unit in np.eye(2)])
+                maps[(i, j)] = (Mn, Mo, Me, Cd)
+        self._takeover = (id(old), maps)
+
+    def take_over(self, old: SwitchedBank, y: np.ndarray, r: np.ndarray) -> None:
+        """Take over from the flying bank ``old`` at this tick, before this bank's first
+        :meth:`step`: the bumpless transfer between scheduled controllers
+        (:func:`bumpless_transfer`, over :data:`TRANSFER_HORIZON_TICKS`) from ``old``'s
+        active controller to this bank's, chosen from the pitch (eq. 13/29).
+
+        This bank starts afresh (:meth:`reset`) but for its reference prefilter, which
+        continues ``old``'s, and its active controller's state, set so that its voltages
+        match the ones ``old`` would command; each bank's feedforward (eq. 19) and
+        decoupler share at this tick (at ``old``'s last pitch voltage) enter as its
+        ``u_eq``. With ``[bank] bumpless`` off the state stays as :meth:`reset` left it.
+        Needs :meth:`prepare_takeover` with ``old``; small products only.
+        """
+        if getattr(self, "_takeover", (None,))[0] != id(old):
+            raise ValueError("take_over: expected prepare_takeover(old) with this bank first")
+        self.reset(y, r)
+        self._rf0, self._rf1 = old._rf0, old._rf1
+        if not self.bumpless:
+            return
+        y0, y1 = float(y[0]), float(y[1])
+        r0, r1 = float(r[0]), float(r[1])
+        a0, a1 = self.prefilter
+        r0 = self._rf0 + a0 * (r0 - self._rf0)  # as this bank's step will filter it
+        r1 = self._rf1 + a1 * (r1 - self._rf1)
+        w_in = np.array([r0 - y0, r1 - y1, y0, y1])
+        if not np.all(np.isfinite(w_in)):
+            return  # the step reports the measurement fault
+        vp = float(old._out[0])
+        fo, fn = old.feedforward(r0, y0), self.feedforward(r0, y0)
+        du = np.array([fo[0] - fn[0], fo[1] + old.decoupler_gain * (vp - fo[0])
+                       - fn[1] - self.decoupler_gain * (vp - fn[0])])
+        i, j = old.i_s - 1, self.i_s - 1
+        Mn, Mo, Me, Cd = self._takeover[1][(i, j)]
+        sj = self._slices[j]
+        x = Mn @ self._v[sj] + Mo @ old._v[old._slices[i]] + Me @ w_in + Cd @ du
+        self._v[sj] = x
+        h = self._n + 2 * j
+        self._v[h:h + 2] = self.realisations[j].C @ x
+
+
 def baseline_feedforward(data: Mapping[str, Any], kind: str) -> tuple[str, str]:
     """``(u_eq, decouple)`` of a baseline bank's ``feedforward`` record, checked.
 

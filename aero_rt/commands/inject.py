@@ -7,6 +7,7 @@ Examples::
     aero-rt inject yaw --torque 0.1 --duration 0.5      # yaw torque pulse
     aero-rt inject ref --theta-deg 10 [--psi-deg 30] [--step]
     aero-rt inject pause | resume | status | stop
+    aero-rt inject bank lqri.json                       # fly another bank from the next tick
 
 Exit code 0 when the loop accepted the request, 1 when it refused it (the reply's error
 is printed), 2 for usage errors or when no loop answers within ``--timeout``.
@@ -17,15 +18,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from aero_rt.errors import AeroRtError
 
 __all__ = ["HELP", "TARGETS", "add_arguments", "build_request", "format_reply", "run"]
 
-HELP = "send a command (disturbance, reference, pause/resume, status, stop) to a running loop"
+HELP = ("send a command (disturbance, reference, pause/resume, status, stop, another bank) to "
+        "a running loop")
 
-TARGETS = ("pitch", "yaw", "ref", "pause", "resume", "status", "stop")
+TARGETS = ("pitch", "yaw", "ref", "pause", "resume", "status", "stop", "bank")
+
+#: Reply wait of ``inject bank`` when ``--timeout`` is not given, s: the loop's preparation
+#: bound (:data:`aero_rt.operator.PREPARE_LIMIT_S`) and some.
+BANK_TIMEOUT_S = 15.0
 
 #: Longest wait for a reply, s (ZeroMQ's poll takes whole milliseconds in a C int).
 MAX_TIMEOUT_S = 3600.0
@@ -34,6 +41,8 @@ MAX_TIMEOUT_S = 3600.0
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``aero-rt inject``."""
     p.add_argument("target", choices=TARGETS, help="what to send")
+    p.add_argument("file", nargs="?", metavar="FILE",
+                   help="bank: the bank file to fly (read by the loop's process)")
     p.add_argument("--torque", type=float, metavar="NM", help="pitch/yaw: torque pulse, N m")
     p.add_argument("--duration", type=float, metavar="S", help="pitch/yaw: pulse length, s")
     p.add_argument("--kick", type=float, metavar="RAD_S", help="pitch: pitch-rate kick, rad/s")
@@ -47,8 +56,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from aero_rt.model.config import config_help
 
     p.add_argument("--config", metavar="FILE|NAME", help=config_help())
-    p.add_argument("--timeout", type=float, default=2.0, metavar="S",
-                   help="seconds to wait for the reply (default 2)")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help=f"seconds to wait for the reply (default 2; bank: {BANK_TIMEOUT_S:g})")
     p.add_argument("--json", action="store_true", help="print the reply as JSON")
 
 
@@ -62,6 +71,17 @@ def _refuse(args: argparse.Namespace, *names: str) -> None:
 def build_request(args: argparse.Namespace) -> dict[str, Any]:
     """The request dict for the parsed arguments; raises AeroRtError on a bad combination."""
     t = args.target
+    if t != "bank" and getattr(args, "file", None) is not None:
+        raise AeroRtError(f"{args.file}: unexpected argument; only `inject bank FILE` takes a file")
+    if t == "bank":
+        _refuse(args, "torque", "duration", "kick", "theta-deg", "psi-deg", "step")
+        if not args.file:
+            raise AeroRtError("inject bank: expected FILE, a bank file from `aero-rt design`")
+        p = Path(args.file).expanduser()
+        if not p.is_file():
+            raise AeroRtError(f"inject bank {args.file}: not found; expected a bank file from "
+                              "`aero-rt design --out FILE`")
+        return {"cmd": "bank", "path": str(p.resolve())}
     if t in ("pitch", "yaw"):
         _refuse(args, "theta-deg", "psi-deg", "step")
         if t == "pitch" and args.kick is not None:
@@ -108,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.model.config import load_config
 
     request = build_request(args)
+    if args.timeout is None:
+        args.timeout = BANK_TIMEOUT_S if args.target == "bank" else 2.0
     if not (0.0 < args.timeout <= MAX_TIMEOUT_S):  # false for nan; inf is refused too
         raise AeroRtError(
             f"--timeout {args.timeout}: expected a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}"

@@ -289,6 +289,9 @@ def _print_summary(result: Any, plan: dict[str, Any], out: Any,
     tr = _tracking(rec[: result.run_ticks], twin)
     if tr:
         print(tr, file=out)
+    if len(result.banks) > 1:  # `aero-rt inject bank`: which bank flew when
+        print("banks: " + "; ".join(f"{b['kind']} {b['bank']} from {b['t_s']:.2f} s (tick "
+                                    f"{b['tick']})" for b in result.banks), file=out)
     st = result.timing()
     print(
         f"timing ({result.rt_policy}): lateness median {st.late_median_us:.0f} us, "
@@ -428,7 +431,7 @@ def _run(args: argparse.Namespace) -> int:
             loop = build_loop(
                 cfg, driver, bank, plan["profile"], duration_s=plan["duration_s"],
                 recorder=recorder, disturbances=disturbances, publisher=publisher,
-                control=serve,
+                control=serve, bank_name=bank_src,
                 status=None if (args.quiet or not sys.stderr.isatty()) else _Status(sys.stderr),
             )
             control = loop.control

@@ -1,0 +1,290 @@
+"""``aero-rt inject bank FILE``: another bank taken over by a flying loop at one tick.
+
+The flights are the real loop on the lockstep sim (seed 0) with the paper's DNRC bank
+(cached); the ``bank`` request is served by the loop's own request handler after a chosen
+tick (a scripted control server in place of the ZeroMQ socket, so the switching tick is
+exact). The LQR-I bank is designed once for the module (``design_bank(cfg,
+method="lqri")``). One real-socket test flies ``aero-rt run`` in real time for a few
+seconds and sends ``aero-rt inject bank`` to it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from aero_rt.events import events_path, read_events
+from aero_rt.operator import BankSwap
+
+SWAP_TICK = 300  # served after the 300th tick (6 s, the hover after the paper's 5 s step)
+DURATION_S = 12.0  # the paper's profile: scheduled switches near 5.3 s and 10.1 s
+
+
+class ScriptedControl:
+    """A control server that serves one request after the ``at``-th tick and keeps the
+    reply (a bank request's future resolves at its switching tick)."""
+
+    def __init__(self, handler: Callable[[dict[str, Any]], Any], at: int,
+                 cmd: dict[str, Any]) -> None:
+        self.handler, self.at, self.cmd = handler, at, cmd
+        self.polls = 0
+        self.replies: list[Any] = []
+
+    def poll(self) -> None:
+        self.polls += 1
+        if self.polls == self.at:
+            self.replies.append(self.handler(self.cmd))
+
+    def reply(self) -> dict[str, Any]:
+        (r,) = self.replies
+        return r.result(timeout=0) if isinstance(r, Future) else r
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Any:
+    from aero_rt.model.config import load_config
+
+    return load_config(None)
+
+
+@pytest.fixture(scope="module")
+def lqri_data(cfg: Any) -> dict[str, Any]:
+    from controllers.design import design_bank
+
+    return dict(design_bank(cfg, method="lqri"))
+
+
+@pytest.fixture(scope="module")
+def lqri_file(tmp_path_factory: pytest.TempPathFactory, lqri_data: dict[str, Any]) -> Path:
+    from controllers.bankfile import save_bank
+
+    return save_bank(tmp_path_factory.mktemp("banks") / "lqri.json", lqri_data)
+
+
+def _fly(cfg: Any, tmp: Path, cmd: dict[str, Any] | None,
+         duration_s: float = DURATION_S) -> tuple[Any, ScriptedControl | None, Path]:
+    from aero_rt.loop import build_loop, driver_context
+    from aero_rt.profiles import make_profile
+    from aero_rt.recorder import CsvRecorder
+    from controllers.bank import SwitchedBank
+    from controllers.bankcache import ensure_bank
+    from drivers.registry import open_driver
+
+    bank = SwitchedBank.from_file(ensure_bank(cfg), cfg.bank, cfg.period_s)
+    driver = open_driver("sim://?realtime=0", driver_context(cfg, seed=0))
+    servers: list[ScriptedControl] = []
+
+    def control(handler: Callable[[dict[str, Any]], Any]) -> ScriptedControl:
+        servers.append(ScriptedControl(handler, SWAP_TICK, cmd or {"cmd": "status"}))
+        return servers[0]
+
+    path = tmp / "flight.csv"
+    with CsvRecorder(path, fsync_every_s=0.0) as rec, driver:
+        loop = build_loop(cfg, driver, bank, make_profile("paper"), duration_s=duration_s,
+                          recorder=rec, control=control, bank_name="dnrc.json")
+        rec.open()
+        result = loop.run()
+    return result, servers[0] if cmd is not None else None, path
+
+
+def _steps(rec: np.ndarray) -> np.ndarray:
+    """|v[k] - v[k-1]| per tick (row k), both motors; row 0 is 0."""
+    v = np.stack([rec["v_pitch"], rec["v_yaw"]], axis=1)
+    return np.vstack([np.zeros((1, 2)), np.abs(np.diff(v, axis=0))])
+
+
+def _largest_around(steps: np.ndarray, rows: np.ndarray) -> float:
+    """The largest step at a switching row and the next one (the transfer's horizon)."""
+    return float(max(steps[r:r + 2].max() for r in rows))
+
+
+@pytest.fixture(scope="module")
+def swapped(cfg: Any, lqri_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    return _fly(cfg, tmp_path_factory.mktemp("swap"), {"cmd": "bank", "path": str(lqri_file)})
+
+
+def test_lqri_injected_into_a_dnrc_flight_switches_at_one_tick_without_a_bump(
+    swapped: Any, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The LQR-I takes over after tick 300: the reply names the tick, the event log holds
+    a ``bank`` event there, the result says which bank flew when, and the largest voltage
+    step at the switch (its tick and the next) is no larger than the largest step at the
+    DNRC's scheduled switches of the same run (before the swap)."""
+    result, server, path = swapped
+    assert result.clean, result.reason
+    reply = server.reply()
+    assert reply["ok"] and reply["kind"] == "lqri", reply
+    tick = reply["tick"]
+    assert tick == SWAP_TICK  # served after row 299: taken over at the next tick's control
+    assert [(b["kind"], b["tick"]) for b in result.banks] == [("dnrc", 0), ("lqri", tick)]
+    assert result.banks[1]["bank"].endswith("lqri.json")
+    events = read_events(events_path(path))
+    assert [(e["kind"], e["tick"]) for e in events] == [("bank", tick)]
+    rec = result.records
+    row = int(np.nonzero(rec["tick"] == tick)[0][0])
+    steps = _steps(rec)
+    sched = np.nonzero(np.diff(rec["i_s"][:row]))[0] + 1  # the DNRC's switches, rows
+    assert len(sched) >= 1, "the flight has no scheduled switch before the swap"
+    at_swap = _largest_around(steps, np.array([row]))
+    at_sched = _largest_around(steps, sched)
+    with capsys.disabled():
+        print(f"\ninject bank: largest step at the swap {at_swap:.3f} V, at the "
+              f"{len(sched)} scheduled switch(es) {at_sched:.3f} V")
+    assert at_swap <= at_sched
+
+
+def test_the_transfer_is_what_keeps_the_swap_smooth(
+    cfg: Any, lqri_file: Path, swapped: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The same swap with the new bank's transfer switched off (its states as a reset
+    leaves them) steps the voltage ten times more: the bump the transfer removes."""
+    load = BankSwap.load
+
+    def no_transfer(self: BankSwap, p: str) -> Any:
+        bank = load(self, p)
+        bank.bumpless = False
+        return bank
+
+    monkeypatch.setattr(BankSwap, "load", no_transfer)
+    plain, server, _ = _fly(cfg, tmp_path, {"cmd": "bank", "path": str(lqri_file)})
+    assert server is not None and server.reply()["ok"]
+    rows = []
+    for res in (swapped[0], plain):
+        rec = res.records
+        rows.append((_steps(rec), int(np.nonzero(rec["tick"] == SWAP_TICK)[0][0])))
+    smooth = _largest_around(rows[0][0], np.array([rows[0][1]]))
+    bumped = _largest_around(rows[1][0], np.array([rows[1][1]]))
+    with capsys.disabled():
+        print(f"\ninject bank: step at the swap {smooth:.3f} V with the transfer, "
+              f"{bumped:.3f} V without")
+    assert 10.0 * smooth < bumped
+
+
+def _refused_flight(cfg: Any, tmp: Path, bank_file: Path) -> tuple[Any, dict[str, Any]]:
+    result, server, path = _fly(cfg, tmp, {"cmd": "bank", "path": str(bank_file)},
+                                duration_s=8.0)
+    assert server is not None
+    assert read_events(events_path(path)) == []
+    return result, server.reply()
+
+
+@pytest.fixture(scope="module")
+def unharmed(cfg: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """The same 8 s flight with no bank request."""
+    return _fly(cfg, tmp_path_factory.mktemp("plain"), None, duration_s=8.0)[0]
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    ({"period_s": 0.01}, "designed for period 0.01 s, the loop runs at 0.02 s"),
+    ({"config.bank.voltage_limit": 12.0}, "designed for a voltage limit of 12.0 V, the loop "
+                                          "flies 24 V"),
+    ({"kind": "mpc"}, "kind is 'mpc', expected one of"),
+])
+def test_an_incompatible_bank_is_refused_and_the_flight_flies_on(
+    cfg: Any, lqri_data: dict[str, Any], unharmed: Any, tmp_path: Path,
+    change: dict[str, Any], reason: str,
+) -> None:
+    """A bank of another period, another voltage limit or an unknown kind is refused with
+    a one-line reason; the flight is the flight without the request, tick for tick (the
+    DNRC flies on, no trip, no event)."""
+    from controllers.bankfile import save_bank
+
+    data = json.loads(json.dumps(lqri_data))
+    for key, value in change.items():
+        *parents, leaf = key.split(".")
+        d = data
+        for k in parents:
+            d = d[k]
+        d[leaf] = value
+    bad = save_bank(tmp_path / "bad.json", data)
+    result, reply = _refused_flight(cfg, tmp_path, bad)
+    assert reply["ok"] is False and reason in reply["error"], reply
+    assert "\n" not in reply["error"]
+    assert result.clean, result.reason
+    assert [b["kind"] for b in result.banks] == ["dnrc"]
+    a, b = result.records, unharmed.records
+    assert len(a) == len(b)
+    for col in ("v_pitch", "v_yaw", "theta", "psi", "i_s"):
+        np.testing.assert_array_equal(a[col], b[col], err_msg=col)
+
+
+def test_the_bank_request_is_checked_by_the_control_protocol() -> None:
+    """``bank`` carries one absolute path; anything else is refused before the loop."""
+    from aero_rt.control import RequestError, validate_request
+
+    assert validate_request({"cmd": "bank", "path": "/x/lqri.json"}) == {
+        "cmd": "bank", "path": "/x/lqri.json"}
+    for bad, text in (({"cmd": "bank"}, "missing key 'path'"),
+                      ({"cmd": "bank", "path": "lqri.json"}, "expected an absolute file path"),
+                      ({"cmd": "bank", "path": 3}, "expected an absolute file path"),
+                      ({"cmd": "bank", "path": "/a", "x": 1}, "unknown key")):
+        with pytest.raises(RequestError, match=text):
+            validate_request(bad)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.realtime
+def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path: Path) -> None:
+    """``aero-rt run`` in real time (4 s) and ``aero-rt inject bank lqri.json`` through the
+    control socket: the reply names the tick, the run ends cleanly and its summary says
+    which bank flew from when; a bank of another period is refused with exit code 1."""
+    from controllers.bankfile import save_bank
+
+    control = f"tcp://127.0.0.1:{_free_port()}"
+    pub = f"tcp://127.0.0.1:{_free_port()}"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    cli = [sys.executable, "-m", "aero_rt"]
+    other = json.loads(lqri_file.read_text(encoding="utf-8"))
+    other["period_s"] = 0.01
+    bad = save_bank(tmp_path / "fast.json", other)
+    run = subprocess.Popen([*cli, "run", "--duration", "4", "--control", control, "--pub", pub,
+                            "--disturb", "none", "--quiet", "--seed", "0"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 30.0
+        while True:  # the loop answers status once it flies
+            st = subprocess.run([*cli, "inject", "status", "--control", control, "--json",
+                                 "--timeout", "0.5"], capture_output=True, text=True, env=env)
+            if st.returncode == 0:
+                break
+            assert time.monotonic() < deadline and run.poll() is None, "the run never flew"
+            time.sleep(0.2)
+        refused = subprocess.run([*cli, "inject", "bank", str(bad), "--control", control],
+                                 capture_output=True, text=True, env=env)
+        assert refused.returncode == 1, refused.stdout + refused.stderr
+        assert "designed for period 0.01 s" in refused.stderr
+        ok = subprocess.run([*cli, "inject", "bank", str(lqri_file), "--control", control,
+                             "--json"], capture_output=True, text=True, env=env)
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        reply = json.loads(ok.stdout)
+        assert reply["kind"] == "lqri" and reply["tick"] > 0
+        out, err = run.communicate(timeout=30)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 0, out + err
+    line = next(ln for ln in out.splitlines() if ln.startswith("banks: "))
+    assert f"lqri {lqri_file} from" in line and f"(tick {reply['tick']})" in line
+    print(f"\ninject bank (real time): prepared in {reply['prepare_ms']:.1f} ms, "
+          f"switched at tick {reply['tick']}")
