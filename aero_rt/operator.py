@@ -47,6 +47,8 @@ __all__ = ["PREPARE_LIMIT_S", "BankSwap", "Operator", "Profile", "Reference"]
 
 #: Longest a bank's preparation may take, s; a slower one is refused (nothing switched).
 PREPARE_LIMIT_S = 10.0
+#: Stack of the preparation thread, bytes (JSON parsing and the checks need far less).
+PREPARE_STACK_BYTES = 1 << 20
 
 
 class Profile(Protocol):
@@ -218,8 +220,15 @@ class BankSwap:
         if self.lockstep:
             self._prepare(path, fut)
         else:
-            threading.Thread(target=self._prepare, args=(path, fut), name="aero-rt bank",
-                             daemon=True).start()
+            # a small stack: under mlockall(MCL_FUTURE) the creating thread (the loop's)
+            # faults every page of the new thread's stack in (8 MiB by default: 2048
+            # faults, a tick 11-19 ms late)
+            was = threading.stack_size(PREPARE_STACK_BYTES)
+            try:
+                threading.Thread(target=self._prepare, args=(path, fut), name="aero-rt bank",
+                                 daemon=True).start()
+            finally:
+                threading.stack_size(was)
         return fut
 
     def load(self, path: str) -> Any:

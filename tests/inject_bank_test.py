@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 
 from aero_rt.events import events_path, read_events
-from aero_rt.operator import BankSwap
+from aero_rt.operator import PREPARE_STACK_BYTES, BankSwap
+from aero_rt.recorder import read_record
 
 SWAP_TICK = 300  # served after the 300th tick (6 s, the hover after the paper's 5 s step)
 DURATION_S = 12.0  # the paper's profile: scheduled switches near 5.3 s and 10.1 s
@@ -247,7 +248,9 @@ def _free_port() -> int:
 def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path: Path) -> None:
     """``aero-rt run`` in real time (4 s) and ``aero-rt inject bank lqri.json`` through the
     control socket: the reply names the tick, the run ends cleanly and its summary says
-    which bank flew from when; a bank of another period is refused with exit code 1."""
+    which bank flew from when; a bank of another period is refused with exit code 1. The
+    loop thread does not fault in the preparation thread's stack (its rows up to the switch
+    stay below 1024 page faults; a default 8 MiB stack under ``mlockall`` is 2048)."""
     from controllers.bankfile import save_bank
 
     control = f"tcp://127.0.0.1:{_free_port()}"
@@ -257,8 +260,9 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     other = json.loads(lqri_file.read_text(encoding="utf-8"))
     other["period_s"] = 0.01
     bad = save_bank(tmp_path / "fast.json", other)
+    csv = tmp_path / "run.csv"
     run = subprocess.Popen([*cli, "run", "--duration", "4", "--control", control, "--pub", pub,
-                            "--disturb", "none", "--quiet", "--seed", "0"],
+                            "--disturb", "none", "--quiet", "--seed", "0", "--record", str(csv)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 30.0
@@ -286,5 +290,11 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     assert run.returncode == 0, out + err
     line = next(ln for ln in out.splitlines() if ln.startswith("banks: "))
     assert f"lqri {lqri_file} from" in line and f"(tick {reply['tick']})" in line
+    rec = read_record(csv)
+    row = int(np.nonzero(rec["tick"] == reply["tick"])[0][0])
+    faults = rec["minflt"][max(row - 50, 0):row + 1]
+    # the preparation thread's stack is PREPARE_STACK_BYTES (256 pages); the default one
+    # was 2048 faults in one row
+    assert PREPARE_STACK_BYTES // 4096 < 1024 and int(faults.max()) < 1024, faults
     print(f"\ninject bank (real time): prepared in {reply['prepare_ms']:.1f} ms, "
           f"switched at tick {reply['tick']}")
