@@ -298,3 +298,19 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     assert PREPARE_STACK_BYTES // 4096 < 1024 and int(faults.max()) < 1024, faults
     print(f"\ninject bank (real time): prepared in {reply['prepare_ms']:.1f} ms, "
           f"switched at tick {reply['tick']}")
+
+
+@pytest.mark.parametrize(("argv", "text"), [
+    (["inject", "bank"], "inject bank: expected FILE"),
+    (["inject", "bank", "no-such-bank.json"], "inject bank no-such-bank.json: not found"),
+    (["inject", "status", "lqri.json"], "lqri.json: unexpected argument"),
+    (["inject", "bank", "x.json", "--torque", "1"], "--torque: not used by `inject bank`"),
+])
+def test_inject_bank_usage_errors_are_one_line_and_exit_2(
+    argv: list[str], text: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    from aero_rt.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert text in err and len(err.splitlines()) == 1, err
