@@ -314,3 +314,42 @@ def test_inject_bank_usage_errors_are_one_line_and_exit_2(
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert text in err and len(err.splitlines()) == 1, err
+
+
+def test_a_deferred_reply_is_sent_once_done_and_requests_behind_it_are_served() -> None:
+    """The control server keeps a handler's future (a bank being prepared) and sends its
+    reply on the first poll after it is done; a status request sent meanwhile is answered
+    at once."""
+    import threading
+
+    from aero_rt.control import ControlServer, send_request
+
+    pending: Future[dict[str, Any]] = Future()
+
+    def handler(cmd: dict[str, Any]) -> Any:
+        return pending if cmd["cmd"] == "bank" else {"ok": True, "tick": 7}
+
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    replies: dict[str, dict[str, Any]] = {}
+    with ControlServer(endpoint, handler) as server:
+        def ask(name: str, req: dict[str, Any]) -> None:
+            replies[name] = send_request(endpoint, req, 10.0)
+
+        bank = threading.Thread(target=ask, args=("bank", {"cmd": "bank", "path": "/b.json"}))
+        bank.start()
+        status = threading.Thread(target=ask, args=("status", {"cmd": "status"}))
+        status.start()
+        deadline = time.monotonic() + 10.0
+        while status.is_alive() and time.monotonic() < deadline:
+            server.poll()
+            time.sleep(0.005)
+        assert replies.get("status") == {"ok": True, "tick": 7}
+        assert "bank" not in replies and bank.is_alive()
+        pending.set_result({"ok": True, "tick": 9})
+        while bank.is_alive() and time.monotonic() < deadline:
+            server.poll()
+            time.sleep(0.005)
+        status.join()
+        bank.join()
+    assert replies["bank"] == {"ok": True, "tick": 9}
+    assert server.served == 2 and server.handler_errors == 0
