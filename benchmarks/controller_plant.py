@@ -14,7 +14,8 @@ model, :mod:`controllers.selection`) and fly each, and the nominal bank, in the 
 scenario (the paper
 profile, the push at 17 s, 60 s, lockstep) on the plant. Prints per setting how often the
 identified design is no worse than the nominal one on both axes, and the median gain
-(``1 - identified / nominal`` IAE) per axis; then each plant's figures.
+(``1 - identified / nominal`` IAE, nearest rank as in the campaign's table) per axis;
+then each plant's figures.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -64,6 +64,13 @@ def one_plant(config: str | None, index: int) -> dict[str, Any]:
     return out
 
 
+def _median(values: Any) -> float:
+    """The median by nearest rank, as the campaign's table takes it."""
+    from aero_rt.metrics import nearest_rank
+
+    return nearest_rank(list(values), 50)
+
+
 def _iae(figures: dict[str, Any]) -> tuple[float, float]:
     if not figures["clean"]:
         return math.inf, math.inf
@@ -86,18 +93,18 @@ def main(argv: list[str] | None = None) -> None:
           "pitch / yaw (%) | median IAE pitch / yaw (deg s) |")
     print("|---|---|---|---|---|")
     nom = [r["nominal"] for r in rows]
-    print(f"| (nominal bank) | - | - | - | {statistics.median(p for p, _ in nom):.1f} / "
-          f"{statistics.median(y for _, y in nom):.1f} |")
+    print(f"| (nominal bank) | - | - | - | {_median(p for p, _ in nom):.1f} / "
+          f"{_median(y for _, y in nom):.1f} |")
     for rule in RULES:
         got = [r[rule] for r in rows]
         wp = [g[0] <= m[0] for g, m in zip(got, nom, strict=True)]
         wy = [g[1] <= m[1] for g, m in zip(got, nom, strict=True)]
         both = sum(a and b for a, b in zip(wp, wy, strict=True))
-        gp = statistics.median(100 * (1 - g[0] / m[0]) for g, m in zip(got, nom, strict=True))
-        gy = statistics.median(100 * (1 - g[1] / m[1]) for g, m in zip(got, nom, strict=True))
+        gp = _median(100 * (1 - g[0] / m[0]) for g, m in zip(got, nom, strict=True))
+        gy = _median(100 * (1 - g[1] / m[1]) for g, m in zip(got, nom, strict=True))
         print(f"| {rule} | {both} of {n} ({100 * both / n:.1f} %) | {sum(wp)} / {sum(wy)} | "
-              f"{gp:+.1f} / {gy:+.1f} | {statistics.median(g[0] for g in got):.1f} / "
-              f"{statistics.median(g[1] for g in got):.1f} |")
+              f"{gp:+.1f} / {gy:+.1f} | {_median(g[0] for g in got):.1f} / "
+              f"{_median(g[1] for g in got):.1f} |")
     print("")
     print("| plant | fit error (%) | nominal | " + " | ".join(RULES) + " |")
     print("|---|---|---|" + "---|" * len(RULES))
