@@ -395,8 +395,9 @@ def test_report_command_prints_the_three_banks_and_antiwindup(
 
 
 @pytest.mark.parametrize(("argv", "match"), [
-    (["--duration", "-1"], "--duration -1.0: expected a number of seconds > 0"),
-    (["--noise-deg", "nan"], "--noise-deg nan: expected a number >= 0"),
+    (["--duration", "-1"],
+     "argument --duration: expected a number of seconds > 0 and <= 86400, got '-1'"),
+    (["--noise-deg", "nan"], "argument --noise-deg: expected a number >= 0 and <= 10, got 'nan'"),
 ])
 def test_report_refuses_bad_options(argv: list[str], match: str,
                                     capsys: pytest.CaptureFixture[str]) -> None:

@@ -34,6 +34,14 @@ def _unit() -> dict[str, str]:
     return out
 
 
+def _as_started(argv: list[str], state: Path) -> list[str]:
+    """``argv`` as the service sees it: ``StateDirectory=aero-rt`` makes systemd create
+    ``/var/lib/aero-rt`` before ExecStart runs; here ``state`` stands in for it (the run
+    checks that its record can be written)."""
+    assert _unit()["StateDirectory"] == "aero-rt"
+    return [a.replace("/var/lib/aero-rt", str(state)) for a in argv]
+
+
 def test_stop_and_exit_semantics_are_the_loops() -> None:
     unit = _unit()
     # systemctl stop sends the unit's KillSignal: one of the loop's orderly-stop signals
@@ -46,11 +54,11 @@ def test_stop_and_exit_semantics_are_the_loops() -> None:
     assert unit["CPUSchedulingPolicy"] == "fifo" and unit["Type"] == "simple"
 
 
-def test_execstart_is_a_run_command_line_that_aero_rt_accepts() -> None:
+def test_execstart_is_a_run_command_line_that_aero_rt_accepts(tmp_path: Path) -> None:
     from aero_rt.cli import build_parser
     from aero_rt.commands.run import build_run
 
-    argv = shlex.split(_unit()["ExecStart"])
+    argv = _as_started(shlex.split(_unit()["ExecStart"]), tmp_path)
     assert argv[0] == "/opt/aero-rt/.venv/bin/aero-rt" and argv[1] == "run"
     args = build_parser().parse_args(argv[1:])
     assert args.config == "/etc/aero-rt/aero-rt.toml" and args.rt == "fifo"
@@ -150,7 +158,7 @@ def test_every_shell_block_of_the_guide_is_marked_for_the_checker() -> None:
     assert "run_block stop" in script
 
 
-def test_the_guides_sim_first_check_edits_only_the_execstart_driver() -> None:
+def test_the_guides_sim_first_check_edits_only_the_execstart_driver(tmp_path: Path) -> None:
     """Step 7's ``sed`` (the simulated AERO first) matches the unit's ExecStart --driver
     and nothing else, and the edited ExecStart flies sim://."""
     from aero_rt.cli import build_parser
@@ -162,5 +170,6 @@ def test_the_guides_sim_first_check_edits_only_the_execstart_driver() -> None:
     assert text.count(old) == 1
     edited = text.replace(old, new).replace("\\\n", " ")
     execstart = next(line for line in edited.splitlines() if line.startswith("ExecStart="))
-    args = build_parser().parse_args(shlex.split(execstart.removeprefix("ExecStart="))[1:])
+    argv = _as_started(shlex.split(execstart.removeprefix("ExecStart=")), tmp_path)
+    args = build_parser().parse_args(argv[1:])
     assert args.driver == "sim://" and args.rt == "fifo"
