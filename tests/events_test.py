@@ -41,6 +41,7 @@ REQUESTS: tuple[tuple[dict[str, Any], str, str], ...] = (
      "reference_step", "reference_step yaw +20 deg (control)"),
     ({"cmd": "pause"}, "pause", "pause (control)"),
     ({"cmd": "resume"}, "resume", "resume (control)"),
+    ({"cmd": "bank", "path": "LQRI_BANK"}, "bank", "bank (control)"),  # the path: the test's
     ({"cmd": "stop"}, "stop", "stop (control)"),
 )
 SCHEDULED_AT_S = 100.0  # device time of the scheduled yaw push (--disturb)
@@ -68,6 +69,11 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
     tmp_path: Path,
 ) -> None:
     assert {k for _, k, _ in REQUESTS} | {"yaw_torque"} == set(EVENT_KINDS)  # every kind
+    from aero_rt.model.config import load_config
+    from controllers.bankfile import save_bank
+    from controllers.design import design_bank
+
+    lqri = save_bank(tmp_path / "lqri.json", design_bank(load_config(None), method="lqri"))
     pub, control = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
     csv, rrd = tmp_path / "run.csv", tmp_path / "run.rrd"
     flat = tmp_path / "flat.csv"
@@ -104,6 +110,8 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
             assert time.monotonic() < deadline, "the run did not get going"
             time.sleep(0.01)
         for cmd, _kind, _text in REQUESTS:
+            if cmd.get("path") == "LQRI_BANK":
+                cmd = {**cmd, "path": str(lqri)}
             replies.append(_request(req, cmd))
         assert all(r["ok"] for r in replies), replies
         run_out, run_err = run.communicate(timeout=120)
