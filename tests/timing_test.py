@@ -221,9 +221,12 @@ def test_a_competing_python_thread_is_counted_as_the_gil() -> None:
     late."""
     import threading
 
+    # threads that earlier tests of this process left behind (idle daemon threads) count
+    # as other Python threads too
+    others = threading.active_count() - 1
     alone = _fake_loop(0.5).run()
     assert alone.clean, alone.reason
-    assert np.all(alone.records["py_threads"] == 0)
+    assert np.all(alone.records["py_threads"] <= others)
     assert alone.late_causes().gil == 0
 
     stop = threading.Event()
