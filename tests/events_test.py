@@ -69,9 +69,10 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
     tmp_path: Path,
 ) -> None:
     assert {k for _, k, _ in REQUESTS} | {"yaw_torque"} == set(EVENT_KINDS)  # every kind
+    from aero_rt.controllers.bankfile import save_bank
+    from aero_rt.controllers.design import design_bank
+
     from aero_rt.model.config import load_config
-    from controllers.bankfile import save_bank
-    from controllers.design import design_bank
 
     lqri = save_bank(tmp_path / "lqri.json", design_bank(load_config(None), method="lqri"))
     pub, control = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
