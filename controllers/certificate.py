@@ -103,7 +103,7 @@ def flown_shaped_plant(params: PlantParams, theta: float, cfg: Config,
     params : PlantParams
         The plant flown (``cfg.plant`` for the nominal certificate, a perturbed plant for
         a campaign); linearised at ``theta`` (eq. 22) as the feedback sees it
-        (:func:`flown_model`).
+        (:func:`~aero_rt.controllers.loopmodel.flown_model`).
     theta : float
         Pitch, rad.
     cfg : Config
@@ -204,18 +204,18 @@ def disk_margin(lk: np.ndarray) -> tuple[float, float, float]:
 def loop_margins(G: StateSpace, K: StateSpace) -> dict[str, Any]:
     """Gain, phase and disk margins per channel of the loop ``u = -K y``, ``y = G u``.
 
-    ``G`` and ``K`` are both continuous or both discrete (same period). ``G`` is the
-    plant as the feedback sees it (:func:`flown_model`: the decoupler in its input
-    matrix), so each channel's loop is broken at that controller output (``u_mp`` for
-    pitch, ``u_my`` for yaw, before the decoupler shares it out) with the other loop
-    closed (:func:`broken_loop`): the loop-at-a-time margins of each channel's actuator
-    command. Per channel: the upper and lower gain margins (factors; ``None`` where no
-    gain increase, or no gain reduction, destabilises), the phase margin and their
-    crossover frequencies (python-control ``stability_margins`` on the frequency
-    response), and the symmetric disk margin ``alpha`` with its gain (dB) and phase (deg)
-    bounds (:func:`disk_margin`). Frequencies: log-spaced from 1e-3 to 1e3 rad/s, or to
-    just below Nyquist ``pi / T`` for a sampled loop. They are the margins of a stable
-    closed loop only when it is stable (the certificate's ``stable`` flags).
+    ``G`` and ``K`` are both continuous or both discrete (same period). ``G`` is the plant as
+    the feedback sees it (:func:`~aero_rt.controllers.loopmodel.flown_model`: the decoupler in
+    its input matrix), so each channel's loop is broken at that controller output (``u_mp`` for
+    pitch, ``u_my`` for yaw, before the decoupler shares it out) with the other loop closed
+    (:func:`broken_loop`): the loop-at-a-time margins of each channel's actuator command. Per
+    channel: the upper and lower gain margins (factors; ``None`` where no gain increase, or no
+    gain reduction, destabilises), the phase margin and their crossover frequencies
+    (python-control ``stability_margins`` on the frequency response), and the symmetric disk
+    margin ``alpha`` with its gain (dB) and phase (deg) bounds (:func:`disk_margin`).
+    Frequencies: log-spaced from 1e-3 to 1e3 rad/s, or to just below Nyquist ``pi / T`` for a
+    sampled loop. They are the margins of a stable closed loop only when it is stable (the
+    certificate's ``stable`` flags).
     """
     import control as ct
 
