@@ -200,3 +200,16 @@ def test_loading_a_bank_imports_no_synthesis_code():
                                                                 "design", "certificate")]
     assert synthesis == []
     assert "aero_rt.controllers.bankfile" in loaded
+
+
+def test_every_package_folder_is_installed():
+    """``pyproject.toml`` lists each package (a package-dir mapping cannot be found by
+    ``packages.find``): a folder left out would be missing from a wheel."""
+    import tomllib
+
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"][
+        "setuptools"]
+    folders = {m for m, p in SOURCES.items() if p.name == "__init__.py"}
+    assert set(setup["packages"]) == folders
+    assert setup["package-dir"] == {"aero_rt.controllers": "controllers",
+                                    "aero_rt.drivers": "drivers"}
