@@ -252,15 +252,21 @@ def _points_spec() -> Any:
 
 
 @dataclass(frozen=True)
-class LqriConfig:
-    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`): its tuning, its own
-    design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
-    DNRC's)."""
+class BaselineKindConfig:
+    """What every baseline kind's section holds: its own design points and feedforward
+    (``[bank] u_eq`` and ``decouple`` are the DNRC's)."""
 
     theta_eq_deg: tuple[float, ...] = _points_spec()
     u_eq: str = spec("measured", choices=FEEDFORWARD_MODES,
                      doc="feedforward of eq. (19): at the active point, the pitch reference "
                          "or the measured pitch")
+
+
+@dataclass(frozen=True)
+class LqriConfig(BaselineKindConfig):
+    """``[design.lqri]``: the LQR-I baseline (:mod:`controllers.lqri`): its tuning, its own
+    design points, feedforward and decoupler."""
+
     decouple: str = spec("none", choices=DECOUPLERS,
                          doc="static pitch-to-yaw decoupler (the multivariable LQR-I has its "
                              "own cross terms)")
@@ -274,15 +280,10 @@ class LqriConfig:
 
 
 @dataclass(frozen=True)
-class PidConfig:
+class PidConfig(BaselineKindConfig):
     """``[design.pid]``: the PID baseline (:mod:`controllers.pid`): its tuning, its own
-    design points, feedforward and decoupler (``[bank] u_eq`` and ``decouple`` are the
-    DNRC's)."""
+    design points, feedforward and decoupler."""
 
-    theta_eq_deg: tuple[float, ...] = _points_spec()
-    u_eq: str = spec("measured", choices=FEEDFORWARD_MODES,
-                     doc="feedforward of eq. (19): at the active point, the pitch reference "
-                         "or the measured pitch")
     decouple: str = spec("static", choices=DECOUPLERS,
                          doc="static pitch-to-yaw decoupler (the decentralised PID leaves the "
                              "cross-coupling to it)")
