@@ -16,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from hosts import host_address
 
 from aero_rt.record import FIELD_NAMES, RECORD_DTYPE, SCHEMA_VERSION
 from aero_rt.telemetry import (
@@ -474,18 +475,7 @@ def test_io_thread_cpus_is_set_only_for_a_real_time_pinned_loop() -> None:
         os.sched_setaffinity(0, saved)
 
 
-def _host_address() -> str | None:
-    """A non-loopback IPv4 address of this host (the source of its default route)."""
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.connect(("192.0.2.123", 9))  # no packet is sent: a route lookup
-            addr = probe.getsockname()[0]
-    except OSError:
-        return None
-    return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
-
-
-_HOST = _host_address()
+_HOST = host_address()
 
 
 @pytest.mark.skipif(_HOST is None, reason="the host has no non-loopback IPv4 address to bind")

@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
+from hosts import host_address
 
 from aero_rt import cli
 from aero_rt.record import FIELD_NAMES, RECORD_DTYPE
@@ -438,18 +439,7 @@ def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
     assert len(read_rrd(path)["pitch/theta"]) >= 90  # the other sinks carried on
 
 
-def _host_address() -> str | None:
-    """A non-loopback IPv4 address of this host (the source of its default route)."""
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.connect(("192.0.2.123", 9))  # no packet is sent: a route lookup
-            addr = probe.getsockname()[0]
-    except OSError:
-        return None
-    return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
-
-
-@pytest.mark.skipif(_host_address() is None,
+@pytest.mark.skipif(host_address() is None,
                     reason="the host has no non-loopback IPv4 address to bind")
 def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Path) -> None:
     """`aero-rt view --pub tcp://HOST:PORT --curve DIR`, the publisher on the host's own
@@ -459,7 +449,7 @@ def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Pa
 
     keys = tmp_path / "keys"
     generate_keys(keys)
-    host = _host_address()
+    host = host_address()
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     bad = subprocess.run([sys.executable, "-m", "aero_rt", "view", "--pub",
                           f"tcp://{host}:9", "--curve", str(tmp_path), "--save",
