@@ -55,36 +55,43 @@ class _Parser(argparse.ArgumentParser):
     """An argument parser whose usage errors are one line (``aero-rt run: error: ...``),
     exit code 2; ``--help`` still prints the usage."""
 
+    #: the subcommands' parsers by name (on the top-level parser)
+    commands: dict[str, argparse.ArgumentParser]
+
     def error(self, message: str) -> typing.NoReturn:
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> _Parser:
+    from importlib.metadata import version
+
     parser = _Parser(
-        prog="aero-rt",
-        description="DNRC controller service for the Quanser AERO (design, run, view, inject).",
+        prog="aero-rt", allow_abbrev=False,
+        description="DNRC controller service for the Quanser AERO: "
+                    + ", ".join(COMMANDS) + ".",
     )
+    parser.add_argument("--version", action="version", version=f"aero-rt {version('aero-rt')}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.commands = {}
     for name, module_name in COMMANDS.items():
-        try:
-            module = importlib.import_module(f"aero_rt.commands.{module_name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"aero_rt.commands.{module_name}":
-                raise
-            continue  # not built yet
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module = importlib.import_module(f"aero_rt.commands.{module_name}")
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP, allow_abbrev=False)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show tracebacks on errors")
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
+        parser.commands[name] = p
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # named by the subcommand's parser: ``aero-rt run: error: ...``
+            parser.commands.get(getattr(args, "command", None) or "", parser).error(
+                f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # --help, or a usage error already printed in one line
         return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "_run", None):

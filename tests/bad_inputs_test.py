@@ -454,3 +454,27 @@ def test_a_control_request_naming_a_key_twice_is_refused() -> None:
     once = (b"\x83\xa3cmd\xa9reference\xa4mode\xa3set"
             b"\xa9theta_deg\x05")  # each key once: accepted
     assert parse_request(once)["theta_deg"] == 5.0
+
+
+@pytest.mark.parametrize(("argv", "line"), [
+    (["run", "--dur", "1"], "aero-rt run: error: unrecognized arguments: --dur 1"),
+    (["run", "--durations", "5"], "aero-rt run: error: unrecognized arguments: --durations 5"),
+    (["--bogus"], "aero-rt: error: unrecognized arguments: --bogus"),
+])
+def test_unknown_and_abbreviated_options_are_named_by_their_command(
+        argv: list[str], line: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """No prefix is taken for an option (``--dur`` is not ``--duration``), and an option
+    the subcommand does not know is reported by the subcommand, in one line, exit 2."""
+    from aero_rt.cli import main
+
+    assert main(argv) == 2
+    assert capsys.readouterr().err.splitlines() == [line]
+
+
+def test_version_names_the_installed_distribution(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    from aero_rt.cli import main
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"aero-rt {version('aero-rt')}"
