@@ -576,7 +576,8 @@ class ControlServer:
                 self._auth.stop()
             raise ControlError(
                 f"control endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected a free "
-                "endpoint such as tcp://127.0.0.1:9873 (is another aero-rt run using it?)"
+                "endpoint: if another aero-rt run holds it, stop that run or give this one its "
+                "own (--control tcp://127.0.0.1:PORT), or fly without it (--no-telemetry)"
             ) from None
         self.last_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._sock: zmq.Socket[Any] | None = sock

@@ -475,8 +475,9 @@ class Publisher:
             except zmq.ZMQError as exc:
                 raise StreamError(
                     f"telemetry endpoint '{endpoint}': cannot bind ({zmq_reason(exc)}); expected "
-                    "a free endpoint such as tcp://127.0.0.1:9872 (is another aero-rt run using "
-                    "it?)"
+                    "a free endpoint: if another aero-rt run holds it, stop that run or give "
+                    "this one its own (--pub tcp://127.0.0.1:PORT), or fly without the stream "
+                    "(--no-telemetry)"
                 ) from None
         except BaseException:
             self._teardown(0)

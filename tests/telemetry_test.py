@@ -197,7 +197,8 @@ def test_decode_message_rejects_malformed_messages(frames: list[bytes], match: s
 
 def test_binding_a_busy_endpoint_is_one_clear_line() -> None:
     with Publisher("tcp://127.0.0.1:0") as first, \
-            pytest.raises(StreamError, match=r"cannot bind .*expected a free endpoint"):
+            pytest.raises(StreamError, match=r"cannot bind .*expected a free endpoint.*"
+                                             r"--pub tcp://127.0.0.1:PORT.*--no-telemetry"):
         Publisher(first.last_endpoint)
 
 
