@@ -72,13 +72,16 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
 from aero_rt.errors import AeroRtError
 from aero_rt.metrics import nearest_rank
 from aero_rt.model.plant import PlantParams
+
+if TYPE_CHECKING:
+    from aero_rt.model.config import Config
 
 __all__ = [
     "BOUNDED_PITCH_DEG",
@@ -159,9 +162,22 @@ NU_GAP_TEXT = ("nu-gap: per plant the largest over the DNRC's design points of V
 IDENTIFY_TEXT = ("no worse: the identified design's IAE at most the nominal design's on the "
                  "plant (a trip is worse than any clean run); gain: 1 - identified / nominal "
                  "IAE, median and worst over the plants where both runs are clean")
-TUNING_TEXT = ("the LQR-I and PID baselines were tuned on the nominal scenario; the DNRC is "
-               "the paper's design, untuned")
-DNRC_TEXT = "the DNRC is the paper's design, untuned"
+TUNING_TEXT = "the LQR-I and PID baselines were tuned on the nominal scenario"
+
+
+def tuning_note(cfg: Config, kinds: Sequence[str]) -> str:
+    """How each kind flown was tuned: the baselines on the nominal scenario; the DNRC is the
+    paper's design, untuned, when ``cfg``'s ``[design]`` is the shipped default's, else the
+    configuration's own design."""
+    from aero_rt.model.config import load_config
+
+    paper = cfg.design == load_config(None).design
+    dnrc = ("the DNRC is the paper's design, untuned" if paper else
+            "the DNRC is this configuration's own design (its [design] weights at "
+            + ", ".join(f"{t:g}" for t in cfg.design.theta_eq_deg) + " deg)")
+    parts = ([TUNING_TEXT] if any(k != "dnrc" for k in kinds) else []) + (
+        [dnrc] if "dnrc" in kinds else [])
+    return "; ".join(parts)
 
 
 # --------------------------------------------------------------------------- spreads
@@ -1243,7 +1259,7 @@ def format_table(camp: Campaign, summary: Mapping[str, Mapping[str, Any]]) -> st
                 corr.append(f"{kind} {axis} {c['parameter']} (r = {c['r']:+.2f})")
     if corr:
         lines.append("IAE's most correlated parameter over the clean runs: " + "; ".join(corr))
-    lines.append(TUNING_TEXT if any(k != "dnrc" for k in summary) else DNRC_TEXT)
+    lines.append(tuning_note(camp.cfg, list(summary)))
     return "\n".join(lines)
 
 
@@ -1279,8 +1295,7 @@ def campaign_json(camp: Campaign, rows: Sequence[Mapping[str, Any]],
                                      "end_stop_contact": CONTACT_TEXT.format(
                                          stop=camp.cfg.sim.pitch_limit_deg,
                                          soft=camp.cfg.safety.pitch_soft_limit_deg),
-                                     "note": TUNING_TEXT if any(k != "dnrc" for k in camp.kinds)
-                                     else DNRC_TEXT}},
+                                     "note": tuning_note(camp.cfg, camp.kinds)}},
         "summary": summary,
         "samples": [{**{k: v for k, v in r.items() if k != "bank_hash"},
                      "driver": camp.driver_url(r)} for r in rows],

@@ -563,3 +563,13 @@ def test_identify_campaign_writes_both_designs(tmp_path: Path,
     assert line.split(" | ")[1].startswith(f"{wins} of 2 ")
     journal = json.loads((tmp_path / "out" / "samples.jsonl").read_text().splitlines()[0])
     assert journal["identify"]["experiment_s"] == cp.IDENT_DURATION_S
+
+
+def test_the_tuning_note_names_the_configuration_the_dnrc_was_designed_by() -> None:
+    from aero_rt.campaign import tuning_note
+    from aero_rt.model.config import load_config
+
+    assert tuning_note(load_config(None), ["dnrc"]) == "the DNRC is the paper's design, untuned"
+    tuned = tuning_note(load_config("tuned"), ["dnrc", "pid"])
+    assert tuned.startswith("the LQR-I and PID baselines were tuned on the nominal scenario; ")
+    assert "paper's" not in tuned and "-25, 0, 25 deg" in tuned
