@@ -563,7 +563,7 @@ def test_identify_campaign_writes_both_designs(tmp_path: Path,
 
 
 def test_the_tuning_note_names_the_configuration_the_dnrc_was_designed_by() -> None:
-    from aero_rt.campaign import tuning_note
+    from aero_rt.analysis.campaign import tuning_note
     from aero_rt.model.config import load_config
 
     assert tuning_note(load_config(None), ["dnrc"]) == "the DNRC is the paper's design, untuned"
