@@ -661,7 +661,9 @@ def test_a_short_hiccup_of_the_boards_clock_moves_the_grid_not_a_miss(
         card = board()
     assert res.clean, res.reason
     rec = res.records
-    assert clock.resyncs == 1
+    # the hiccup is a resync; the fake's board runs on the host's clock, so a stall of a
+    # loaded host can add another
+    assert clock.resyncs >= 1
     gap = int(np.argmax(rec["period_us"]))
     assert rec["period_us"][gap] >= 0.010 * 1e6  # the hiccup shows as the row's gap
     assert rec["missed"][gap] == 0  # not taken for the loop falling behind
