@@ -651,7 +651,7 @@ def test_aero_rt_run_flies_on_the_boards_clock(sdk: type[FakeHIL],
 def test_a_short_hiccup_of_the_boards_clock_moves_the_grid_not_a_miss(
         sdk: type[FakeHIL]) -> None:
     """The board's clock stops for 5 periods (10 ms, within the watchdog) after sample 100:
-    the loop waited for that sample, so the grid moves to it (one resync) instead of the
+    the loop waited for that sample, so the grid moves to it (a resync) instead of the
     loop counting itself behind; the run flies on clean, on time after the hiccup."""
     FakeHIL.clock_stall = (100, 0.010)
     loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 0.6)
