@@ -253,3 +253,18 @@ def test_grid_includes_the_points_inside_the_range() -> None:
     assert deg[0] == pytest.approx(-60.0) and deg[-1] == pytest.approx(60.0)
     assert any(math.isclose(t, 57.29577951308232) for t in deg)
     assert np.all(np.diff(deg) > 0)
+
+
+def test_a_run_that_flies_another_loop_than_the_certified_one_says_so(
+        bank: dict[str, Any], tmp_path: Path) -> None:
+    """`aero-rt run --bank FILE` with a [bank] decoupler or feedforward other than the one
+    the bank's certificate is of prints a warning; the certified settings print none."""
+    from aero_rt.commands.run import certificate_note
+
+    path = save_bank(tmp_path / "paper.json", bank)
+    assert certificate_note(str(path), CFG.bank) == ""
+    other = dataclasses.replace(CFG.bank, decouple="none", u_eq="design")
+    note = certificate_note(str(path), other)
+    assert note.startswith("WARNING: this run flies a loop the bank's certificate does not cover")
+    assert "decouple = 'none' (certified: 'static')" in note
+    assert "u_eq = 'design' (certified: 'reference')" in note

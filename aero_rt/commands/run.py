@@ -20,8 +20,8 @@ from typing import Any
 from aero_rt.runtime.arguments import output_file
 from aero_rt.runtime.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "flown_plant_note",
-           "run", "wire_warning"]
+__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "certificate_note",
+           "flown_plant_note", "run", "wire_warning"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -123,6 +123,31 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
         return ""
     return ("the flown plant differs from the bank's design plant: " + ", ".join(diffs)
             + " (the bank is not redesigned for it)")
+
+
+def certificate_note(bank_src: str, bank_cfg: Any) -> str:
+    """How the loop this run flies differs from the loop its DNRC bank's certificate is of.
+
+    The certificate (:mod:`aero_rt.controllers.certificate`) records the ``[bank]
+    decouple``, ``u_eq`` and ``hysteresis_deg`` it was computed with; ``bank_cfg`` is what
+    the run flies. Returns ``""`` when they agree, or for a bank without a certificate of
+    its own (the baselines fly their own feedforward and decoupler whatever ``[bank]``
+    says).
+    """
+    import json
+
+    try:
+        data = json.loads(Path(bank_src).read_text(encoding="utf-8"))
+        cert = data["certificate"] if data.get("kind") == "dnrc" else {}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return ""
+    diffs = [f"{key} = {getattr(bank_cfg, key)!r} (certified: {cert[key]!r})"
+             for key in ("decouple", "u_eq", "hysteresis_deg")
+             if key in cert and cert[key] != getattr(bank_cfg, key)]
+    if not diffs:
+        return ""
+    return ("WARNING: this run flies a loop the bank's certificate does not cover: [bank] "
+            + ", ".join(diffs) + "; redesign with `aero-rt design` for a certificate of it")
 
 
 def build_run(args: argparse.Namespace) -> dict[str, Any]:
@@ -376,9 +401,10 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
                       f"{bank.n_points} points), profile {args.profile}, "
                       f"{plan['duration_s']:g} s", file=out)
-                note = flown_plant_note(driver, bank_src)
-                if note:
-                    print(f"run: {note}", file=out)
+                for note in (flown_plant_note(driver, bank_src),
+                             certificate_note(bank_src, cfg.bank)):
+                    if note:
+                        print(f"run: {note}", file=out)
                 if args.bank is None and cfg.plant != PlantParams():
                     print("run: the bank is designed for this config's [plant], not Table 1's; to "
                           "fly a perturbed plant with the nominal bank use [sim.scale] or "
