@@ -24,7 +24,7 @@ filter poles and zeros at the integrators: stable. Active, the anti-windup is co
 integration: the integral of each axis holds while its motor is saturated.
 
 Defaults: ``q = (3e4, 3e4, 1, 1, 9e3, 3e3)``, ``r = (1, 1)``, ``a = 50 rad/s``: the weights
-of the independent LQR-I reference the project compares with (README, "Baselines").
+of the independent LQR-I reference the project compares with (docs/baselines.md).
 The bank file's ``gains`` hold ``Q``, ``R``, the filter, ``K`` and the sampled closed
 loop's poles as ``ln(z) / T``.
 """

@@ -22,7 +22,7 @@ integrator holds while its motor is saturated.
 
 Defaults: ``w = 12 rad/s`` (pitch), ``10 rad/s`` (yaw), ``beta = 0.9``, ``N = 50 rad/s``,
 feedforward at the measured pitch and the static decoupler: the best of a grid (``w``,
-``beta``, feedforward, decoupler) on the nominal scenario (README, "Baselines"). The bank
+``beta``, feedforward, decoupler) on the nominal scenario (docs/baselines.md). The bank
 file's ``gains`` hold every channel's gains, ``b``, ``a_1``, ``a_0`` and poles.
 """
 

@@ -1,4 +1,4 @@
-"""The README's results table is the comparison benchmark's table (its format, its rows);
+"""The results table of docs/results.md is the comparison benchmark's table (its format, its rows);
 the numbers drift with the code and are not asserted here."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+RESULTS = ROOT / "docs" / "results.md"
 
 
 def _benchmark() -> Any:
@@ -29,8 +29,8 @@ def _benchmark() -> Any:
 bench = _benchmark()
 CAMPAIGN_COLUMNS = bench.CAMPAIGN_COLUMNS
 COLUMNS = bench.COLUMNS
-README_BEGIN = bench.README_BEGIN
-README_END = bench.README_END
+TABLE_BEGIN = bench.TABLE_BEGIN
+TABLE_END = bench.TABLE_END
 ROWS = bench.ROWS
 Row = bench.Row
 format_markdown = bench.format_markdown
@@ -63,10 +63,10 @@ def test_markdown_has_one_row_per_controller_and_the_campaign_only_when_flown() 
     assert first[2] == f"{math.degrees(2.25):.1f}" and first[6] == "0.377"
 
 
-def test_readme_table_is_the_benchmarks_format() -> None:
-    text = README.read_text(encoding="utf-8").splitlines()
-    assert text.count(README_BEGIN) == 1 and text.count(README_END) == 1
-    body = [ln for ln in text[text.index(README_BEGIN) + 1:text.index(README_END)] if ln]
+def test_results_table_is_the_benchmarks_format() -> None:
+    text = RESULTS.read_text(encoding="utf-8").splitlines()
+    assert text.count(TABLE_BEGIN) == 1 and text.count(TABLE_END) == 1
+    body = [ln for ln in text[text.index(TABLE_BEGIN) + 1:text.index(TABLE_END)] if ln]
     assert _cells(body[0]) == list(COLUMNS + CAMPAIGN_COLUMNS)
     assert set(body[1].strip("|").split("|")) == {"---"}
     rows = body[2:]

@@ -2,5 +2,5 @@
 (``config``).
 
 It imports numpy and scipy only, and nothing of the service around it, so the controllers
-and the drivers stand on it without importing the service (docs/architecture in the README).
+and the drivers stand on it without importing the service (docs/architecture.md).
 """

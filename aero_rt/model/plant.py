@@ -6,7 +6,7 @@ optional external torques ``(tau_pitch, tau_yaw)`` in N m (disturbances).
 
 The paper's eq. (14) is used with two sign corrections, both derived from the Lagrangian
 ``T = 1/2 (J_p + m l^2) theta_dot^2 + 1/2 (J_y + m l^2 cos^2 theta) psi_dot^2``,
-``V = m g l sin(theta)`` (see README, "reproducing the paper"):
+``V = m g l sin(theta)`` (see docs/paper.md):
 
 * gravity enters the pitch equation as ``-m g l cos(theta)`` (eq. 14 prints ``+``; eqs. 19,
   22 and Table 2 all follow from the minus sign);

@@ -370,7 +370,7 @@ _RUN, _RAMP = 0, 1
 class ControlLoop:
     """The deadline loop; see the module docstring.
 
-    A tick reads like the paragraph of the README's "How it works"::
+    A tick reads like the tick in docs/architecture.md::
 
         wait for the deadline -> read -> orders (requests, signals, the reference)
           -> guard -> control -> write -> record -> chores (publish, serve, flush, status)
