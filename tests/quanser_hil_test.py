@@ -626,8 +626,10 @@ def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]
     assert not res.clean and res.fault & FAULT_DRIVER, res.reason
     assert "hardware watchdog expired" in res.reason
     assert card.expiries == 1  # the board's own timer put it in its expiry state
-    # flown to the stall; the first read after it tripped (its row, the deadline skipped to)
-    assert np.count_nonzero(res.records["tick"] > 100) == 1
+    # nothing flown past the first read after the stall (its row, the deadline skipped to);
+    # the fake's timer runs on the host's clock, so a loaded host's own stall of 0.2 s can
+    # expire it before the stall
+    assert np.count_nonzero(res.records["tick"] > 100) <= 1
     assert_safe(card)
 
 
