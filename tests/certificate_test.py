@@ -259,12 +259,12 @@ def test_a_run_that_flies_another_loop_than_the_certified_one_says_so(
         bank: dict[str, Any], tmp_path: Path) -> None:
     """`aero-rt run --bank FILE` with a [bank] decoupler or feedforward other than the one
     the bank's certificate is of prints a warning; the certified settings print none."""
-    from aero_rt.commands.run import certificate_note
+    from aero_rt.commands.run import bank_file_data, certificate_note
 
-    path = save_bank(tmp_path / "paper.json", bank)
-    assert certificate_note(str(path), CFG.bank) == ""
+    data = bank_file_data(str(save_bank(tmp_path / "paper.json", bank)))
+    assert certificate_note(data, CFG.bank) == ""
     other = dataclasses.replace(CFG.bank, decouple="none", u_eq="design")
-    note = certificate_note(str(path), other)
+    note = certificate_note(data, other)
     assert note.startswith("WARNING: this run flies a loop the bank's certificate does not cover")
     assert "decouple = 'none' (certified: 'static')" in note
     assert "u_eq = 'design' (certified: 'reference')" in note

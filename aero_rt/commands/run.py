@@ -20,8 +20,8 @@ from typing import Any
 from aero_rt.runtime.arguments import output_file
 from aero_rt.runtime.errors import AeroRtError
 
-__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "build_run", "certificate_note",
-           "flown_plant_note", "run", "wire_warning"]
+__all__ = ["HELP", "add_arguments", "add_scenario_arguments", "bank_file_data", "build_run",
+           "certificate_note", "flown_plant_note", "run", "wire_warning"]
 
 HELP = "run the 50 Hz control loop (default: the simulated AERO, the paper's bank, 30 s)"
 
@@ -93,24 +93,34 @@ def _config(args: argparse.Namespace) -> Any:
     return cfg
 
 
-def flown_plant_note(driver: Any, bank_src: str) -> str:
+def bank_file_data(bank_src: str) -> dict[str, Any]:
+    """The bank file's content as plain JSON, for the start-up notes; ``{}`` when it cannot
+    be read again (the bank itself was loaded and checked already)."""
+    import json
+
+    try:
+        data = json.loads(Path(bank_src).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def flown_plant_note(driver: Any, data: dict[str, Any]) -> str:
     """How the plant a device flies differs from the plant its bank was designed for.
 
     Compares a simulated device's ``params`` (``[plant]`` times ``[sim.scale]`` times the
-    URL's ``scale_<param>``) with the ``[plant]`` recorded in the bank file. Returns ``""``
-    when they agree, or when either is unknown (a hardware device, a bank file without its
-    config).
+    URL's ``scale_<param>``) with the ``[plant]`` in the bank file's content ``data``
+    (:func:`bank_file_data`). Returns ``""`` when they agree, or when either is unknown (a
+    hardware device, a bank file without its config).
     """
-    import json
-
     from aero_rt.model.plant import PlantParams
 
     params = getattr(driver, "params", None)
     if not isinstance(params, PlantParams):
         return ""
     try:
-        design = json.loads(Path(bank_src).read_text(encoding="utf-8"))["config"]["plant"]
-    except (OSError, ValueError, KeyError, TypeError):
+        design = data["config"]["plant"]
+    except (KeyError, TypeError):
         return ""
     diffs = []
     for f in dataclasses.fields(PlantParams):
@@ -125,7 +135,7 @@ def flown_plant_note(driver: Any, bank_src: str) -> str:
             + " (the bank is not redesigned for it)")
 
 
-def certificate_note(bank_src: str, bank_cfg: Any) -> str:
+def certificate_note(data: dict[str, Any], bank_cfg: Any) -> str:
     """How the loop this run flies differs from the loop its DNRC bank's certificate is of.
 
     The certificate (:mod:`aero_rt.controllers.certificate`) records the ``[bank]
@@ -134,12 +144,9 @@ def certificate_note(bank_src: str, bank_cfg: Any) -> str:
     its own (the baselines fly their own feedforward and decoupler whatever ``[bank]``
     says).
     """
-    import json
-
     try:
-        data = json.loads(Path(bank_src).read_text(encoding="utf-8"))
         cert = data["certificate"] if data.get("kind") == "dnrc" else {}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+    except (KeyError, TypeError):
         return ""
     diffs = [f"{key} = {getattr(bank_cfg, key)!r} (certified: {cert[key]!r})"
              for key in ("decouple", "u_eq", "hysteresis_deg")
@@ -401,8 +408,8 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"run: {driver.describe()}, bank {bank_src} ({bank.kind}, "
                       f"{bank.n_points} points), profile {args.profile}, "
                       f"{plan['duration_s']:g} s", file=out)
-                for note in (flown_plant_note(driver, bank_src),
-                             certificate_note(bank_src, cfg.bank)):
+                data = bank_file_data(bank_src)
+                for note in (flown_plant_note(driver, data), certificate_note(data, cfg.bank)):
                     if note:
                         print(f"run: {note}", file=out)
                 if args.bank is None and cfg.plant != PlantParams():
