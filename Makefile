@@ -19,8 +19,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(BIN)/aero-rt run
 
+# The tests that assert on wall-clock timing (marker realtime) run alone, after the rest has
+# run on TEST_WORKERS processes.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m 'not realtime'
+	$(BIN)/python -m pytest -q -p no:xdist -m realtime
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

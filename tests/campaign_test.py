@@ -8,7 +8,6 @@ import csv
 import json
 import math
 import shlex
-import socket
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 from aero_rt.controllers.bankcache import ensure_bank
 from aero_rt.drivers.registry import open_driver
+from hosts import free_port
 
 from aero_rt.analysis import campaign as cp
 from aero_rt.analysis import campaign_report as crep
@@ -306,12 +306,6 @@ def _csv_rows(out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.parametrize(("argv", "message"), [
     (["--samples", "0"], "--samples '0': expected an integer >= 1"),
     (["--samples", "many"], "--samples 'many': expected an integer >= 1"),
@@ -334,7 +328,7 @@ def test_campaign_usage_errors_are_one_line_exit_2(argv: list[str], message: str
 
 def test_unreachable_scheduler_is_one_line_exit_2(capsys: pytest.CaptureFixture[str],
                                                   tmp_path: Path) -> None:
-    addr = f"tcp://127.0.0.1:{_free_port()}"
+    addr = f"tcp://127.0.0.1:{free_port()}"
     assert main(["campaign", "--samples", "1", "--duration", "1", "--out", str(tmp_path),
                  "--scheduler", addr, "--connect-timeout", "1"]) == 2
     err = capsys.readouterr().err

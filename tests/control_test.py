@@ -251,6 +251,7 @@ def test_serve_every_s_looks_at_the_socket_only_when_due() -> None:
         ControlServer("tcp://127.0.0.1:0", handler, serve_every_s=-1)
 
 
+@pytest.mark.realtime
 def test_idle_poll_returns_zero_without_waiting() -> None:
     with ControlServer("tcp://127.0.0.1:0", Handler()) as server:
         t0 = time.perf_counter()
@@ -632,6 +633,7 @@ srv.close()
     # no room to raise it: idle connections are closed after the handshake interval
     (256, 256, 256, 2.0 * HANDSHAKE_IVL_MS / 1000.0),
 ])
+@pytest.mark.realtime
 def test_idle_connections_past_the_open_file_limit_do_not_block_status(
     soft: int, hard: int, limit_after: int, wait_s: float
 ) -> None:

@@ -193,6 +193,7 @@ def test_bad_urls_one_line(url: str, exc: type[Exception], match: str) -> None:
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.realtime
 def test_no_bridge_on_port_times_out_on_open() -> None:
     master, slave = os.openpty()  # a terminal nobody answers on
     try:
@@ -298,6 +299,7 @@ def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) ->
     assert isinstance(drv.last_error, DriverTimeout)  # the off switch was never acknowledged
 
 
+@pytest.mark.realtime
 def test_stalled_device_times_out_and_bridge_watchdog_stops_motors(emulator: Factory) -> None:
     emu = emulator()
     drv = serial_driver(emu.path, max_bad=3)
@@ -330,6 +332,7 @@ def test_stall_after_fault_option(emulator: Factory) -> None:
     assert emu.bridge.stats.ignored_stalled > 0
 
 
+@pytest.mark.realtime
 def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Factory) -> None:
     emu = emulator()
     drv = serial_driver(emu.path)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from hosts import free_port
 
 from aero_rt.runtime.events import (
     EVENT_KINDS,
@@ -54,12 +54,6 @@ REQUESTS: tuple[tuple[dict[str, Any], str, str], ...] = (
 SCHEDULED_AT_S = 100.0  # device time of the scheduled yaw push (--disturb)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _cli(*argv: str) -> list[str]:
     return [sys.executable, "-m", "aero_rt", *argv]
 
@@ -82,7 +76,7 @@ def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
     from aero_rt.model.config import load_config
 
     lqri = save_bank(tmp_path / "lqri.json", design_bank(load_config(None), method="lqri"))
-    pub, control = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    pub, control = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     csv, rrd = tmp_path / "run.csv", tmp_path / "run.rrd"
     flat = tmp_path / "flat.csv"
     flat.write_text("t_s,theta_deg,psi_deg\n0,0,0\n100000,0,0\n", encoding="utf-8")

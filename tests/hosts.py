@@ -14,3 +14,10 @@ def host_address() -> str | None:
     except OSError:
         return None
     return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bound to port 0, then closed)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

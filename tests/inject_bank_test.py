@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hosts import free_port
 
 from aero_rt.runtime.events import events_path, read_events
 from aero_rt.runtime.operator import PREPARE_STACK_BYTES, BankSwap
@@ -239,12 +239,6 @@ def test_the_bank_request_is_checked_by_the_control_protocol() -> None:
             validate_request(bad)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.realtime
 def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path: Path) -> None:
     """``aero-rt run`` in real time and ``aero-rt inject bank lqri.json`` through the
@@ -255,8 +249,8 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     stay below 1024 page faults; a default 8 MiB stack under ``mlockall`` is 2048)."""
     from aero_rt.controllers.bankfile import save_bank
 
-    control = f"tcp://127.0.0.1:{_free_port()}"
-    pub = f"tcp://127.0.0.1:{_free_port()}"
+    control = f"tcp://127.0.0.1:{free_port()}"
+    pub = f"tcp://127.0.0.1:{free_port()}"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     cli = [sys.executable, "-m", "aero_rt"]
     other = json.loads(lqri_file.read_text(encoding="utf-8"))
@@ -337,7 +331,7 @@ def test_a_deferred_reply_is_sent_once_done_and_requests_behind_it_are_served() 
     def handler(cmd: dict[str, Any]) -> Any:
         return pending if cmd["cmd"] == "bank" else {"ok": True, "tick": 7}
 
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     replies: dict[str, dict[str, Any]] = {}
     with ControlServer(endpoint, handler) as server:
         def ask(name: str, req: dict[str, Any]) -> None:

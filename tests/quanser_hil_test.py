@@ -544,6 +544,7 @@ def test_bad_clock_option_one_line() -> None:
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.realtime
 def test_a_500_hz_run_wakes_on_the_boards_samples_with_the_loops_accounting(
         sdk: type[FakeHIL]) -> None:
     """1 s at 500 Hz on the board's clock, which runs 2000 ppm slow of the host's: the loop's
@@ -597,6 +598,7 @@ def test_a_500_hz_run_wakes_on_the_boards_samples_with_the_loops_accounting(
     assert_safe(card)
 
 
+@pytest.mark.realtime
 def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
         sdk: type[FakeHIL]) -> None:
     """After 100 samples the reads return none: the time stamp stops, the stale watchdog
@@ -617,6 +619,7 @@ def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
     assert_safe(card)
 
 
+@pytest.mark.realtime
 def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]) -> None:
     """The board's clock stops for 0.5 s after sample 100: nothing reloads the 0.2 s
     watchdog meanwhile, so the board applies its expiry state (0 V, amplifiers off, blue)
@@ -658,6 +661,7 @@ def test_aero_rt_run_flies_on_the_boards_clock(sdk: type[FakeHIL],
     assert_safe(card)
 
 
+@pytest.mark.realtime
 def test_a_short_hiccup_of_the_boards_clock_moves_the_grid_not_a_miss(
         sdk: type[FakeHIL]) -> None:
     """The board's clock stops for 5 periods (10 ms, within the watchdog) after sample 100:

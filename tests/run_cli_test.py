@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hosts import free_port
 from timing_bounds import SHARED_MACHINE_CONFIG
 
 from aero_rt.cli import build_parser
@@ -42,12 +43,6 @@ def aero(env: dict[str, str], *args: str, timeout: float = 120) -> subprocess.Co
         [sys.executable, "-m", "aero_rt", *args], capture_output=True, text=True, env=env,
         timeout=timeout,
     )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_defaults_are_the_paper_run() -> None:

@@ -11,7 +11,6 @@ import itertools
 import json
 import os
 import re
-import socket
 import subprocess
 import sys
 import threading
@@ -23,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from hosts import free_port
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_fair_timing, assert_grid_exact
 
 from aero_rt.runtime.recorder import read_record
@@ -33,12 +33,6 @@ from aero_rt.streams.viewer import SCALAR_ENTITIES
 T = 0.02  # the loop period, s
 DURATION = 10.0
 RAMP_TICKS = 25  # [safety] rampdown_s 0.5 s of the default config, recorded after the run
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cli(*argv: str) -> list[str]:
@@ -52,7 +46,7 @@ def _env() -> dict[str, str]:
 
 @pytest.fixture
 def endpoints() -> tuple[str, str]:
-    return f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    return f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
 
 
 @pytest.fixture
@@ -316,6 +310,7 @@ def test_a_stalled_subscriber_sees_its_losses_from_seq_in_a_lockstep_run(
           f"got {len(got)}, lost {gaps} (from seq)")
 
 
+@pytest.mark.realtime
 def test_view_beside_a_1khz_real_time_run_records_every_tick_and_exits_at_its_end(
     tmp_path: Path, endpoints: tuple[str, str],
 ) -> None:

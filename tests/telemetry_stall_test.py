@@ -16,13 +16,13 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from hosts import free_port
 from timing_bounds import SHARED_MACHINE_CONFIG, assert_fair_timing
 
 from aero_rt.runtime.recorder import read_record
@@ -46,12 +46,6 @@ print(json.dumps({"ticks": ticks, "received": g.received, "lost": g.lost, "ended
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _reader(endpoint: str, rcvbuf: int) -> subprocess.Popen[str]:
     proc = subprocess.Popen([sys.executable, "-c", _READER, endpoint, str(rcvbuf)],
                             stdout=subprocess.PIPE, text=True)
@@ -64,8 +58,8 @@ def _reader(endpoint: str, rcvbuf: int) -> subprocess.Popen[str]:
 def test_a_frozen_subscriber_reports_its_gap_and_the_healthy_one_gets_every_tick(
     tmp_path: Path,
 ) -> None:
-    pub = f"tcp://127.0.0.1:{_free_port()}"
-    control = f"tcp://127.0.0.1:{_free_port()}"
+    pub = f"tcp://127.0.0.1:{free_port()}"
+    control = f"tcp://127.0.0.1:{free_port()}"
     csv = tmp_path / "stall.csv"
     healthy, frozen = _reader(pub, 0), _reader(pub, 4096)
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}

@@ -16,7 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from hosts import host_address
+from hosts import free_port, host_address
 
 from aero_rt.runtime.record import FIELD_NAMES, RECORD_DTYPE, SCHEMA_VERSION
 from aero_rt.streams.message import (
@@ -31,12 +31,6 @@ from aero_rt.streams.subscriber import Subscriber
 
 PERIOD_S = 0.02
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "telemetry.md"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _bind_retrying(endpoint: str) -> Publisher:
@@ -133,7 +127,7 @@ def test_a_subscriber_that_vanishes_changes_nothing_for_the_publisher() -> None:
 
 
 def test_subscriber_reconnects_after_the_publisher_restarts() -> None:
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     with Subscriber(endpoint) as sub:
         for run in range(2):
             with _bind_retrying(endpoint) as pub:
@@ -149,7 +143,7 @@ def test_subscriber_reconnects_after_the_publisher_restarts() -> None:
 
 
 def test_subscriber_started_before_the_publisher_gets_data_once_it_binds() -> None:
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     with Subscriber(endpoint) as sub:
         assert sub.recv_batch(timeout_s=0.05) == []
         with Publisher(endpoint) as pub:
@@ -341,6 +335,7 @@ def test_a_reader_that_stalls_counts_exactly_the_messages_it_lost_from_seq() -> 
     assert sub.gaps.received + lost == start + n - first_seq
 
 
+@pytest.mark.realtime
 def test_publish_never_blocks_with_a_stalled_reader_timed_side_by_side() -> None:
     """Per-publish cost with a stalled reader (its queue full: every message dropped for
     it) against no reader, alternately in the same run: the same order, far below the

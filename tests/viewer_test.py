@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
-from hosts import host_address
+from hosts import free_port, host_address
 
 from aero_rt import cli
 from aero_rt.runtime.record import FIELD_NAMES, RECORD_DTYPE
@@ -32,12 +32,6 @@ from aero_rt.streams.rerun_sinks import ViewerError, make_recording, rerun_execu
 from aero_rt.streams.rrd import read_rrd
 from aero_rt.streams.subscriber import Subscriber
 from aero_rt.streams.viewer import SCALAR_ENTITIES, Bridge, pump
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _messages(ticks: list[int], t0: float = 0.0) -> list[dict[str, Any]]:
@@ -171,7 +165,7 @@ def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None 
 
 
 def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path: Path) -> None:
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     path = tmp_path / "restart.rrd"
     sub = Subscriber(endpoint)  # no publisher yet
 
@@ -195,7 +189,7 @@ def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path
 
 
 def test_a_restarted_bridge_picks_up_a_running_loop(tmp_path: Path) -> None:
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     started = threading.Event()
     th = threading.Thread(target=_publish_ticks, args=(endpoint, range(1500), started))
     th.start()
@@ -211,7 +205,7 @@ def test_a_restarted_bridge_picks_up_a_running_loop(tmp_path: Path) -> None:
 
 
 def test_serve_binds_the_grpc_server_to_loopback_only() -> None:
-    port = _free_port()
+    port = free_port()
     rec = make_recording(serve_port=port)
     try:
         listening = Path("/proc/net/tcp").read_text().splitlines()[1:]
@@ -257,7 +251,7 @@ def test_a_busy_serve_port_is_one_clear_line() -> None:
 
 def test_view_cli_saves_a_run_and_exits_at_its_end_follow_waits_for_sigterm(
         tmp_path: Path) -> None:
-    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     procs = []
     for name, extra in (("once", []), ("follow", ["--follow"])):
@@ -317,7 +311,7 @@ _HEADLESS = shutil.which("xvfb-run") is not None and any(
 def test_with_a_display_view_spawns_a_viewer_that_connects_on_loopback(tmp_path: Path) -> None:
     """A display (Xvfb here) makes `aero-rt view` open the native viewer as a client of
     its gRPC server; both listen on 127.0.0.1 only, and the bridge still writes --save."""
-    endpoint, port = f"tcp://127.0.0.1:{_free_port()}", _free_port()
+    endpoint, port = f"tcp://127.0.0.1:{free_port()}", free_port()
     marker = f"127.0.0.1:{port}/proxy"
     proc = subprocess.Popen(
         ["xvfb-run", "-a", sys.executable, "-m", "aero_rt", "view", "--pub", endpoint,
@@ -412,7 +406,7 @@ def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
     """No display: the real `rerun` viewer exits 1 (winit finds no display). Its error
     used to vanish into /dev/null; now `aero-rt view` prints it with the exit code, keeps
     writing --save, and exits 1."""
-    endpoint, port = f"tcp://127.0.0.1:{_free_port()}", _free_port()
+    endpoint, port = f"tcp://127.0.0.1:{free_port()}", free_port()
     path = tmp_path / "f.rrd"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     proc = subprocess.Popen(
