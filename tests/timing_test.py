@@ -475,6 +475,37 @@ def test_a_timer_firing_late_is_time_lost_and_counts_as_a_stopped_cpu() -> None:
     assert np.median(rec["lost_us"]) < 1000.0
 
 
+def test_cpu_time_charged_across_the_sleeps_counts_as_the_run_queue() -> None:
+    """The CPU time the clock saw charged across its sleeps (``slept_cpu_ns``: the wait for
+    the CPU after a wake-up whose preemption the kernel deferred, charged as CPU time and
+    left out of schedstat's run-queue wait) moves in the row from the thread's CPU time to
+    its run-queue wait; the time lost is unchanged. The real clock counts it per sleep."""
+    from aero_rt.runtime.record import RECORD_DTYPE
+    from aero_rt.runtime.timing import ThreadAccount
+
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        pytest.skip("no /proc/thread-self/schedstat (a kernel without CONFIG_SCHED_INFO)")
+    buf = np.zeros(2, dtype=RECORD_DTYPE)
+    cols = {name: buf[name] for name in RECORD_DTYPE.names or ()}
+    clock = MonotonicClock(0)
+    acct = ThreadAccount(0.01)
+    try:
+        acct.start(clock, cols)
+        end = time.thread_time_ns() + 3_000_000
+        while time.thread_time_ns() < end:  # 3 ms of this thread's CPU time
+            pass
+        clock.slept_cpu_ns += 2_000_000  # 2 ms of it charged across a sleep
+        acct.count(cols, 0, clock)
+        clock.sleep_until_ns(clock.now_ns() + 2_000_000)
+        acct.count(cols, 1, clock)
+    finally:
+        acct.close()
+    assert cols["runq_us"][0] >= 2000.0, buf[0]
+    assert 900.0 <= cols["cpu_us"][0] < 2000.0, buf[0]
+    assert abs(cols["lost_us"][0]) < 1000.0, buf[0]
+    assert clock.sleep_calls == 1 and 0 <= clock.slept_cpu_ns - 2_000_000 < 2_000_000
+
+
 def test_the_proc_lines_parse_on_fixed_text() -> None:
     """schedstat's run and wait times, /proc/stat's steal column per CPU (0 where a kernel
     has none) and /proc/softirqs' device softirqs per CPU, from text as Linux prints it."""

@@ -64,12 +64,15 @@ class MonotonicClock:
     """The real clock: ``time.monotonic_ns`` and an absolute wait (``time.sleep`` of the
     time left to the deadline, recomputed each wait), busy-waiting its last ``spin_us``
     microseconds (for a real-time policy only; 0 otherwise). ``sleep_calls`` and
-    ``slept_ns`` count its sleeps and the time they asked for."""
+    ``slept_ns`` count its sleeps and the time they asked for, ``slept_cpu_ns`` the CPU
+    time the kernel charged the calling thread across them (its wait for its CPU after a
+    wake-up whose preemption the kernel deferred, and the sleeps' own system calls)."""
 
     def __init__(self, spin_us: int = 0) -> None:
         self.spin_ns = int(spin_us) * 1000
         self.sleep_calls = 0  # each one a voluntary context switch of the calling thread
         self.slept_ns = 0  # the sleeps asked for, ns
+        self.slept_cpu_ns = 0  # the thread's CPU time across them, ns
 
     @staticmethod
     def now_ns() -> int:
@@ -81,7 +84,9 @@ class MonotonicClock:
         if wake > now:
             self.sleep_calls += 1
             self.slept_ns += wake - now
+            cpu = time.thread_time_ns()
             time.sleep((wake - now) * 1e-9)
+            self.slept_cpu_ns += time.thread_time_ns() - cpu
         if self.spin_ns:
             mono = time.monotonic_ns
             while mono() < deadline_ns:
@@ -212,8 +217,9 @@ def cpu_getter() -> Callable[[], int]:
 class ThreadAccount:
     """The loop thread's counters in its rows (``minflt`` to ``irqs`` of
     :data:`aero_rt.runtime.record.FIELDS`), read by :meth:`count` after each tick's work:
-    every row ``getrusage(RUSAGE_THREAD)``, the run-queue wait, the thread's CPU time and
-    the time lost (with the clock's ``slept_ns`` where it has one); a late row (as
+    every row ``getrusage(RUSAGE_THREAD)``, the run-queue wait (with the CPU time the clock's
+    ``slept_cpu_ns`` saw charged across its sleeps, taken from the CPU time), the thread's
+    CPU time and the time lost (with the clock's ``slept_ns`` where it has one); a late row (as
     :func:`late_causes` counts one) and the first row :data:`FOLLOW_S` after it also the
     steal and :data:`DEVICE_SOFTIRQS` of the late row's CPU since the previous such reading
     (-1 on other rows, and where a file cannot be read). :meth:`start` in the loop's thread."""
@@ -227,6 +233,7 @@ class ThreadAccount:
         self._sleeps = 0
         self._runq = 0
         self._times = (0, 0, -1)  # monotonic, thread CPU time, the clock's slept_ns (-1: none)
+        self._slept_cpu = 0  # the clock's slept_cpu_ns
         self._fds = [-1, -1, -1]  # schedstat (the starting thread's), stat, softirqs
         self._cpu_prev: tuple[Mapping[int, int], Mapping[int, int]] = ({}, {})
         self._late_row = -1  # the late row whose follow-up reading is due
@@ -251,6 +258,7 @@ class ThreadAccount:
         self._runq = self._runq_ns() if self._fds[0] >= 0 else 0
         self._cpu_prev = self._cpu_counts()
         self._late_row = -1
+        self._slept_cpu = getattr(clock, "slept_cpu_ns", 0)
         self._times = (time.monotonic_ns(), time.thread_time_ns(), getattr(clock, "slept_ns", -1))
 
     def close(self) -> None:
@@ -302,7 +310,13 @@ class ThreadAccount:
             getattr(clock, "slept_ns", -1)
         w0, c0, s0 = self._times
         self._times = (wall, cpu, slept)
-        cols["cpu_us"][i] = (cpu - c0) * 1e-3
+        # CPU time charged across the sleeps: a wait for the CPU after the wake-up, which a
+        # kernel that defers the wake-up's preemption (preempt=none) charges as CPU time
+        # and leaves out of schedstat's run-queue wait (its clock update skipped)
+        sc = getattr(clock, "slept_cpu_ns", 0)
+        charged = max(0, sc - self._slept_cpu)
+        self._slept_cpu = sc
+        cols["cpu_us"][i] = (cpu - c0 - charged) * 1e-3
         cols["runq_us"][i] = cols["lost_us"][i] = -1.0
         if self._fds[0] >= 0:
             try:
@@ -310,7 +324,7 @@ class ThreadAccount:
             except (OSError, ValueError, IndexError):  # never the run's fault: not measured
                 self.close()
             else:
-                cols["runq_us"][i] = (q - self._runq) * 1e-3
+                cols["runq_us"][i] = (q - self._runq + charged) * 1e-3
                 if slept >= 0 and s0 >= 0:
                     lost = (wall - w0) - (cpu - c0) - (q - self._runq) - (slept - s0)
                     cols["lost_us"][i] = lost * 1e-3
