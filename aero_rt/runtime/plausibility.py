@@ -41,9 +41,11 @@ class _Window:
 
 
 class _Chatter:
-    """Running total variation of one motor voltage over the last ``n`` ticks."""
+    """Running total variation of one motor voltage over the last ``n`` ticks; each time
+    the ring wraps, the total restarts from the sum of the ring's entries accumulated as
+    they were written (no drift, and no pass over the ring in one tick)."""
 
-    __slots__ = ("count", "d", "i", "n", "total", "v")
+    __slots__ = ("count", "d", "fresh", "i", "n", "total", "v")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -51,6 +53,7 @@ class _Chatter:
         self.i = 0
         self.count = 0
         self.total = 0.0
+        self.fresh = 0.0  # the entries written since the ring last wrapped
         self.v = 0.0
 
     def push(self, v: float) -> float:
@@ -59,9 +62,10 @@ class _Chatter:
         i = self.i
         self.total += dv - self.d[i]
         self.d[i] = dv
+        self.fresh += dv
         self.i = (i + 1) % self.n
         if self.i == 0:
-            self.total = math.fsum(self.d)  # no drift from the running sum
+            self.total, self.fresh = self.fresh, 0.0
         if self.count < self.n:
             self.count += 1
         return self.total
