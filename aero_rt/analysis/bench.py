@@ -244,6 +244,7 @@ def _child_row(policy: str, res: Any, rt: Any, spin: int) -> dict[str, Any]:
         "skipped": st.missed,
         "clean": res.clean,
         "reason": res.reason,
+        "t0_ns": res.t0_ns,
     }
 
 

@@ -335,6 +335,7 @@ class ControlLoop(TickPhases):
             ref_clamped=self.ref_clamped,
             period_s=self.period_s,
             banks=list(self.banks.history),
+            t0_ns=self._t0,
         )
 
     def _start(self) -> None:

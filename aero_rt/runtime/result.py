@@ -19,7 +19,8 @@ class LoopResult:
     or an operator's stop, then ``operator_stop``), ``reason`` in one line, ``fault`` the
     bits of :mod:`aero_rt.runtime.faults`, ``records`` the filled rows, of which the first
     ``run_ticks`` are the controlled run; ``ref_clamped`` ticks had their pitch reference
-    clamped; ``period_s`` is the loop's period, s."""
+    clamped; ``period_s`` is the loop's period, s; ``t0_ns`` its grid's origin (deadline 0) on
+    its clock, ns."""
 
     clean: bool
     reason: str
@@ -37,6 +38,7 @@ class LoopResult:
     period_s: float = DEFAULT_PERIOD_S
     #: which bank flew from when (:attr:`aero_rt.runtime.operator.BankSwap.history`)
     banks: list[dict[str, Any]] = field(default_factory=list)
+    t0_ns: int = 0
 
     @property
     def exit_code(self) -> int:
