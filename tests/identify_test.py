@@ -608,13 +608,11 @@ class _JitteredSim(_DelayedOffsetSim):
 def test_the_write_timing_of_each_tick_is_taken_from_a_real_time_record(
         nominal_bank: Any, tmp_path: Path) -> None:
     """A clock-paced record says when each write was issued (``late_us + write_us`` after
-    the deadline); a write late by milliseconds at a voltage step moves the yaw by counts
-    (measured over the emulator on a loaded machine: ``ml2/Jy0`` 8 % off, residuals
-    doubled). Here the sim applies each write 0.5-6 ms after its read and the record's
-    columns say so, as a real-time loop's would; the fit uses them, not the write's return
-    (``compute_us``), which a reply held up on the way back makes late without the write
-    being late (over the emulator, one such row put a record's chi-square at 67). A
-    record without ``write_us`` (before schema 5) falls back to the return."""
+    the deadline), and the fit simulates each write from then: here the sim applies each
+    write 0.5-6 ms after its read and the record's columns say so, as a real-time loop's
+    would. The fit uses them, not the write's return (``compute_us``), which a reply held
+    up on the way back makes late without the write being late. A record without
+    ``write_us`` (before schema 5) falls back to the return."""
     scales = {"Kpp": 0.9, "m": 1.1}
     rng = np.random.default_rng(5)
     delays = 0.0005 + rng.choice([0.0, 0.0055], size=2000, p=[0.9, 0.1])  # 10 % slow writes
@@ -694,11 +692,9 @@ class _LateSampleSim(SimDriver):
 def test_each_sample_is_simulated_at_its_own_instant_on_a_real_time_record(
         nominal_bank: Any, tmp_path: Path) -> None:
     """A clock-paced tick that wakes ``late_us`` after its deadline reads the device then:
-    its angles are the plant's at that instant, not at the grid time (over the emulator
-    under a CPU hog, wake-ups up to 15 ms late left a yaw group outside its 2-sigma
-    interval while only the writes' timing was modelled). Here 15 % of the samples are
-    taken 6 ms late and each write acts 0.5 ms after its sample; the record's columns
-    say so, as a real-time loop's would, and the fit uses them."""
+    its angles are the plant's at that instant, not at the grid time. Here 15 % of the
+    samples are taken 6 ms late and each write acts 0.5 ms after its sample; the record's
+    columns say so, as a real-time loop's would, and the fit uses them."""
     scales = {"Kpp": 0.9, "m": 1.1}
     rng = np.random.default_rng(6)
     late = 0.0002 + rng.choice([0.0, 0.006], size=2000, p=[0.85, 0.15])
