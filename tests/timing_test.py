@@ -497,6 +497,7 @@ def test_cpu_time_charged_across_the_sleeps_counts_as_the_run_queue() -> None:
         clock.slept_cpu_ns += 2_000_000  # 2 ms of it charged across a sleep
         acct.count(cols, 0, clock)
         clock.sleep_until_ns(clock.now_ns() + 2_000_000)
+        clock.now_ns()  # as the loop reads the time after its wait (the CPU time then)
         acct.count(cols, 1, clock)
     finally:
         acct.close()

@@ -66,17 +66,23 @@ class MonotonicClock:
     microseconds (for a real-time policy only; 0 otherwise). ``sleep_calls`` and
     ``slept_ns`` count its sleeps and the time they asked for, ``slept_cpu_ns`` the CPU
     time the kernel charged the calling thread across them (its wait for its CPU after a
-    wake-up whose preemption the kernel deferred, and the sleeps' own system calls)."""
+    wake-up whose preemption the kernel deferred, and the sleeps' own system calls): read
+    after the spin begins, or without a spin at the first :meth:`now_ns` after the sleep,
+    once it has read the time."""
 
     def __init__(self, spin_us: int = 0) -> None:
         self.spin_ns = int(spin_us) * 1000
         self.sleep_calls = 0  # each one a voluntary context switch of the calling thread
         self.slept_ns = 0  # the sleeps asked for, ns
         self.slept_cpu_ns = 0  # the thread's CPU time across them, ns
+        self._cpu_asleep = -1  # the thread's CPU time as the last sleep began (-1: counted)
 
-    @staticmethod
-    def now_ns() -> int:
-        return time.monotonic_ns()
+    def now_ns(self) -> int:
+        t = time.monotonic_ns()
+        if self._cpu_asleep >= 0:  # off the wake-up's path: after its time is read
+            self.slept_cpu_ns += time.thread_time_ns() - self._cpu_asleep
+            self._cpu_asleep = -1
+        return t
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
         wake = deadline_ns - self.spin_ns
@@ -84,9 +90,11 @@ class MonotonicClock:
         if wake > now:
             self.sleep_calls += 1
             self.slept_ns += wake - now
-            cpu = time.thread_time_ns()
+            self._cpu_asleep = time.thread_time_ns()
             time.sleep((wake - now) * 1e-9)
-            self.slept_cpu_ns += time.thread_time_ns() - cpu
+            if self.spin_ns:
+                self.slept_cpu_ns += time.thread_time_ns() - self._cpu_asleep
+                self._cpu_asleep = -1
         if self.spin_ns:
             mono = time.monotonic_ns
             while mono() < deadline_ns:
