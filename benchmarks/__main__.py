@@ -94,7 +94,7 @@ def rewrite(text: str, path: str, only: Sequence[str] = (),
     if missing:
         raise SystemExit(f"{path}: no generated section {missing[0]!r}")
     body = [ln for ln in out if not ln.startswith(NOTE.split("{path}")[0])]
-    head = body[:1] if body and body[0].startswith("# ") else []
+    head = body[:1] if body and body[0].startswith("#") else []
     rest = body[len(head):]
     while rest and rest[0] == "":
         rest.pop(0)

@@ -1,20 +1,22 @@
 """Lockstep speed of the simulated AERO: 60 s of simulated time at 50 Hz.
 
-Target (issue 3): at least 500x faster than real time, i.e. 60 s in under 0.12 s, with the
+Target: at least 500x faster than real time, i.e. 60 s in under 0.12 s, with the
 integrator's default settings (RK4, 4 substeps per 20 ms period). The figure is reported,
-never asserted. Also printed: where a tick's time goes (the RK4 steps with eq. 14 in their
-stages, :func:`aero_rt.model.plant.rk4_fn`, compiled by numba when it is installed; the
-driver's read/write), and the cost of the options (the Python kernel among them).
+never asserted. Printed as a markdown table (the one in docs/sim.md): the cost of each
+setting (the Python kernel among them), then where a default tick's time goes (the RK4
+steps with eq. 14 in their stages, :func:`aero_rt.model.plant.rk4_fn`, compiled by numba
+when it is installed; the driver's read/write).
 
-Run: ``python -m benchmarks.sim``.
+Run: ``python -m benchmarks.sim [--repeats N]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from aero_rt.drivers.base import Disturbance
 from aero_rt.drivers.registry import open_driver
@@ -68,27 +70,24 @@ def _time_integrator(ticks: int) -> float:
     return time.perf_counter() - t0
 
 
-def main() -> None:
-    repeats = 7
-    best, median = _best_and_median(lambda: run_lockstep()[0], repeats)
+def main(argv: Sequence[str] | None = None) -> None:
+    """Print the lockstep speed as a markdown table: one row per setting (per-tick best and
+    median, the median's real-time factor against the target), then the share of a
+    default tick that the RK4 loop alone takes."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.sim")
+    ap.add_argument("--repeats", type=int, default=7, metavar="N",
+                    help="runs of each setting (default 7)")
+    args = ap.parse_args(argv)
+    repeats = args.repeats
     _, ticks = run_lockstep()
     print(f"lockstep {URL}, {SIM_SECONDS:g} s simulated at 50 Hz ({ticks} ticks), "
-          f"RK4 4 substeps, {rk4_kernel()[1]} kernel, best/median of {repeats}:")
-    print(f"  wall time      {best * 1e3:8.1f} ms / {median * 1e3:.1f} ms")
-    print(f"  per tick       {best / ticks * 1e6:8.1f} us / {median / ticks * 1e6:.1f} us")
-    verdict = "met" if SIM_SECONDS / median >= TARGET_FACTOR else "NOT met"
-    print(f"  real-time x    {SIM_SECONDS / best:8.0f} / {SIM_SECONDS / median:.0f}  "
-          f"(target >= {TARGET_FACTOR:g} on the median: {verdict})")
-
-    t_i, _ = _best_and_median(lambda: _time_integrator(ticks), repeats)
-    print("where a tick goes (best of each, per tick):")
-    print(f"  RK4 on eq. (14), 4 steps, stops  {t_i / ticks * 1e6:6.1f} us "
-          f"({100 * t_i / best:.0f} %)")
-    print(f"  read + write (contract, sensors) {(best - t_i) / ticks * 1e6:6.1f} us "
-          f"({100 * (best - t_i) / best:.0f} %)")
-
-    print("options (median of 5, real-time x):")
+          f"best and median of {repeats} runs per setting; target: the default at least "
+          f"{TARGET_FACTOR:g}x real time on the median")
+    print()
+    print("| setting | per tick, best (us) | per tick, median (us) | real time x, median |")
+    print("|---|---|---|---|")
     variants: list[tuple[str, str, dict[str, object]]] = [
+        (f"default: RK4, 4 substeps, {rk4_kernel()[1]} kernel", "", {}),
         ("the Python RK4 kernel", "", {"kernel": "python"}),
         ("noise_deg=0.05", "&noise_deg=0.05", {}),
         ("lag_s=0.01", "&lag_s=0.01", {}),
@@ -96,13 +95,22 @@ def main() -> None:
         ("a pulse pending at t = 59 s", "",
          {"disturbances": [Disturbance("pitch_torque", 0.1, 0.5, t_s=59.0)]}),
     ]
+    default_best = math.nan
     for name, opts, ctx in variants:
 
         def one(o: str = opts, c: dict[str, object] = ctx) -> float:
             return run_lockstep(o, **c)[0]  # type: ignore[arg-type]
 
-        _, med = _best_and_median(one, 5)
-        print(f"  {name:30s} {SIM_SECONDS / med:6.0f}x  ({med / ticks * 1e6:.1f} us/tick)")
+        best, med = _best_and_median(one, repeats)
+        if math.isnan(default_best):
+            default_best = best
+        print(f"| {name} | {best / ticks * 1e6:.1f} | {med / ticks * 1e6:.1f} "
+              f"| {SIM_SECONDS / med:.0f} |")
+    t_i, _ = _best_and_median(lambda: _time_integrator(ticks), repeats)
+    print()
+    print(f"of a default tick (best of each): the RK4 steps on eq. (14) with the stop checks "
+          f"{100 * t_i / default_best:.0f} %, read() and write() through the contract and "
+          f"the sensor model {100 * (default_best - t_i) / default_best:.0f} %")
 
 
 if __name__ == "__main__":
