@@ -361,9 +361,9 @@ class ThreadAccount:
 LATE_FRACTION = 0.1
 
 #: A late wake-up "waited runnable" when the run-queue wait of its row and the previous
-#: one is at least this fraction of how far behind it woke; its CPU "stopped" when the
-#: time lost over those rows is, and it did not block beyond its sleeps; it "ran long"
-#: when their CPU time is that much above the run's median.
+#: one is at least this fraction of how far behind it woke above the run's median; its
+#: CPU "stopped" when the time lost over those rows is, and it did not block beyond its
+#: sleeps; it "ran long" when their CPU time is that much above the run's median.
 RUNQ_COVER = 0.5
 
 #: A late wake-up met "an interrupt storm" when its CPU's device softirqs since the
@@ -437,6 +437,9 @@ def late_cause_masks(records: np.ndarray, period_s: float) -> dict[str, np.ndarr
         v = np.maximum(records[name].astype(np.float64), 0)
         return v + np.concatenate(([0], v[:-1]))
 
+    def above_median(v: np.ndarray) -> np.ndarray:
+        return v - np.median(v)
+
     faults = (window("minflt") + window("majflt")) > 0
     preempted = window("preempts") > 0
     blocked = window("blocks") > 0
@@ -445,9 +448,10 @@ def late_cause_masks(records: np.ndarray, period_s: float) -> dict[str, np.ndarr
     steal, irqs, storm = _late_readings(records, late, period_s)
     m = {"late": late, "faults": faults, "preempted": preempted,
          "gil": blocked & (threads > 0), "blocked": blocked & (threads <= 0),
-         "runnable": window("runq_us") >= RUNQ_COVER * behind, "steal": steal > 0,
+         "runnable": above_median(window("runq_us")) >= RUNQ_COVER * behind,
+         "steal": steal > 0,
          "irq": storm, "stopped": (window("lost_us") >= RUNQ_COVER * behind) & ~blocked,
-         "busy": window("cpu_us") - np.median(window("cpu_us")) >= RUNQ_COVER * behind}
+         "busy": above_median(window("cpu_us")) >= RUNQ_COVER * behind}
     met = np.zeros(n, dtype=bool)
     for k in CAUSES:
         m[k] = m[k] & late
