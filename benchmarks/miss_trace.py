@@ -109,7 +109,7 @@ def span_summary(events: list[Event], lo: int, hi: int, loop_pid: int) -> dict[s
         f = before[-1].fields
         cur = "loop" if f.get("next_pid") == str(loop_pid) else f.get("next_comm", "?")
     gap, gap_at, last = 0, lo, lo
-    woken, held = -1, ("-", 0)
+    woken, held = -1, ("no switch to it traced", -1)
     timers: list[tuple[int, int]] = []
     starts: dict[str, int] = {}
     for e in inside:
@@ -155,7 +155,8 @@ def span_summary(events: list[Event], lo: int, hi: int, loop_pid: int) -> dict[s
 def wake_delays(events: list[Event], loop_pid: int) -> list[tuple[int, int, str]]:
     """Each wake-up of ``loop_pid``: ``(woken, ns until it ran, the task it took the CPU
     from with that task's state)``."""
-    out, woken, me = [], -1, str(loop_pid)
+    out: list[tuple[int, int, str]] = []
+    woken, me = -1, str(loop_pid)
     for e in events:
         if e.name == "sched_wakeup" and e.fields.get("pid") == me:
             woken = e.t_ns
@@ -164,6 +165,22 @@ def wake_delays(events: list[Event], loop_pid: int) -> list[tuple[int, int, str]
             out.append((woken, e.t_ns - woken,
                         f"{f.get('prev_comm')} {f.get('prev_state')}"))
             woken = -1
+    return out
+
+
+def late_timers(events: list[Event], late_ns: int = 300_000) -> list[tuple[int, int, str]]:
+    """Each hrtimer that fired at least ``late_ns`` after its expiry: ``(expiry, ns late,
+    the task the interrupt came in)``; a timer due while its CPU did not run fires late."""
+    due: dict[str, int] = {}
+    out: list[tuple[int, int, str]] = []
+    for e in events:
+        f = e.fields
+        if e.name == "hrtimer_start":
+            due[f.get("hrtimer", "")] = int(f.get("softexpires", f.get("expires", "0")))
+        elif e.name == "hrtimer_expire_entry" and f.get("hrtimer", "") in due:
+            t, now = due.pop(f.get("hrtimer", "")), int(f.get("now", "0"))
+            if now - t >= late_ns and (not out or out[-1][0] + out[-1][1] != now):
+                out.append((t, now - t, f"{e.comm}-{e.pid}"))
     return out
 
 
@@ -181,8 +198,9 @@ class Tracing:
     """ftrace on CPU ``cpu`` for the events of :data:`EVENTS` (a context manager: the
     clock, buffer size, CPU mask and events are restored on exit)."""
 
-    def __init__(self, cpu: int, buffer_kb: int = 262144) -> None:
+    def __init__(self, cpu: int, buffer_kb: int = 262144, also: int = -1) -> None:
         self.cpu, self.buffer_kb = cpu, buffer_kb
+        self.also = 1 << also if also >= 0 else 0  # another CPU's trace, for read()
         self.saved: dict[str, str] = {}
 
     def __enter__(self) -> Tracing:
@@ -204,7 +222,7 @@ class Tracing:
         _write("trace", "")
         _write("trace_clock", "mono")
         _write("buffer_size_kb", str(self.buffer_kb))
-        _write("tracing_cpumask", f"{1 << self.cpu:x}")
+        _write("tracing_cpumask", f"{(1 << self.cpu) | self.also:x}")
         have = set(_read("available_events").split())
         _write("set_event", "")
         for ev in EVENTS:
@@ -214,7 +232,12 @@ class Tracing:
 
     def stop(self) -> list[str]:
         _write("tracing_on", "0")
-        with open(os.path.join(TRACEFS, f"per_cpu/cpu{self.cpu}/trace")) as f:
+        return self.read(self.cpu)
+
+    @staticmethod
+    def read(cpu: int) -> list[str]:
+        """CPU ``cpu``'s trace lines."""
+        with open(os.path.join(TRACEFS, f"per_cpu/cpu{cpu}/trace")) as f:
             return f.readlines()
 
     def __exit__(self, *exc: object) -> None:
@@ -267,8 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cpu", type=int, default=1, help="the loop's CPU (default 1)")
     ap.add_argument("--show", type=int, default=0, metavar="N",
                     help="print the trace lines of the first N late wake-ups")
-    ap.add_argument("--keep", metavar="FILE", help="write the loop CPU's trace to FILE and "
-                    "the child's row to FILE.row.json")
+    ap.add_argument("--keep", metavar="FILE", help="write the loop CPU's trace to FILE, "
+                    "the child's row to FILE.row.json (and with --cyclictest the other CPU's "
+                    "trace to FILE.other)")
     args = ap.parse_args(argv)
     cpus = sorted(os.sched_getaffinity(0))
     if os.geteuid() != 0 or len(cpus) < 2 or not os.path.isdir(TRACEFS):
@@ -279,9 +303,13 @@ def main(argv: list[str] | None = None) -> int:
     other = next(c for c in cpus if c != args.cpu)
     hogs = bench.start_hogs(len(cpus), args.duration + 30) if args.load == "hog" else []
     try:
-        with Tracing(args.cpu) as tr:
+        also = other if args.cyclictest and args.keep else -1
+        with Tracing(args.cpu, also=also) as tr:
             row, pid = _fly(args, args.cpu, other)
             lines = tr.stop()
+            if also >= 0:
+                with open(args.keep + ".other", "w") as f:
+                    f.writelines(tr.read(also))
     finally:
         bench.stop_hogs(hogs)
     if args.keep:
@@ -306,19 +334,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  the loop's wake-ups in the trace: {len(delays)}, {len(slow)} of them 50 us or "
           f"more from its wake-up to its run (the CPU then held by: "
           + (", ".join(f"{k} {n}" for k, n in who.most_common(8)) or "-") + ")")
+    lt = late_timers(events)
+    print(f"  timers that fired 300 us or more after their expiry: {len(lt)}"
+          + "".join(f"; {(t - t0) / 1e9:.3f} s +{d / 1e3:.0f} us ({who})"
+                    for t, d, who in lt[:12]))
     for n, w in enumerate(row["late_rows"]):
         behind = round(w["behind_us"] * 1e3)  # from the deadline before any skip
         deadline = t0 + round(w["t_s"] * 1e9) - (behind // T) * T
         wake = deadline + behind
         s = span_summary(events, deadline - T, wake, pid)
-        late_timers = [(f - d) / 1e3 for d, f in s["timers"] if d > 0]
+        fired = [(f - d) / 1e3 for d, f in s["timers"] if d > 0]
         print(f"- t {w['t_s']:.4f} s: behind {w['behind_us']:.0f} us, {'+'.join(w['causes'])} "
               f"(cpu {w['cpu_us']:.0f}, lost {w['lost_us']:.0f}, runq {w['runq_us']:.0f} us); "
               f"trace: run {_fmt(s['run_us'])}; in it {_fmt(s['spent_us'])}; "
               f"woken to run {s['wake_to_run_us']:.0f} us (the CPU's task then "
               f"{s['held_by']}); no event for {s['gap_us']:.0f} us from "
               f"{(s['gap_at_ns'] - deadline) / 1e3:+.0f} us; sleep timer fired "
-              + (", ".join(f"{x:+.0f}" for x in late_timers) or "-") + " us after due")
+              + (", ".join(f"{x:+.0f}" for x in fired) or "-") + " us after due")
         if n < args.show:
             for e in s["events"]:
                 print(f"    {(e.t_ns - deadline) / 1e3:+8.0f} {e.line.strip()[:150]}")
