@@ -351,7 +351,7 @@ def test_a_failed_start_leaves_the_previous_record_alone(tmp_path: Path,
     path.write_text("the record of the last trip\n")
     # the device cannot be opened
     out = _aero(bank_cache, "--driver", "qflex2-serial:///dev/does-not-exist", "--disturb",
-                "none", "--record", str(path))
+                "none", "--no-telemetry", "--record", str(path))
     assert out.returncode == 2 and "cannot open" in out.stderr, out.stderr
     assert path.read_text() == "the record of the last trip\n"
     # the telemetry port is taken
