@@ -9,8 +9,10 @@ import pytest
 import scipy.io
 
 from aero_rt.cli import main
+from aero_rt.commands.export import mat_dict
 from aero_rt.runtime.events import events_path, read_events
-from aero_rt.runtime.record import FIELD_NAMES, SCHEMA_VERSION
+from aero_rt.runtime.faults import FAULT_PITCH_LIMIT, FAULT_STALE, STOP_SIGNAL
+from aero_rt.runtime.record import FIELD_NAMES, RECORD_DTYPE, SCHEMA_VERSION
 from aero_rt.runtime.recorder import read_record
 
 
@@ -60,3 +62,16 @@ def test_default_output_name_and_bad_inputs(record: Path, tmp_path: Path,
     bad.write_text("a,b\n1,2\n")
     assert main(["export", str(bad), "--mat"]) == 2
     assert "expected the header" in capsys.readouterr().err
+
+
+def test_each_rows_faults_are_named_beside_the_bits(tmp_path: Path) -> None:
+    """``fault`` keeps the bits; ``fault_names`` holds each row's faults by name, as the
+    CSV writes them (``|``-joined, empty for none)."""
+    rec = np.zeros(3, dtype=RECORD_DTYPE)
+    rec["fault"] = [0, FAULT_STALE, FAULT_PITCH_LIMIT | STOP_SIGNAL]
+    out = tmp_path / "f.mat"
+    scipy.io.savemat(out, mat_dict(rec), format="5", oned_as="column")
+    mat = scipy.io.loadmat(out, squeeze_me=False)
+    np.testing.assert_array_equal(mat["fault"][:, 0], rec["fault"])
+    names = [str(c[0]) if c.size else "" for c in mat["fault_names"][:, 0]]
+    assert names == ["", "FAULT_STALE", "FAULT_PITCH_LIMIT|STOP_SIGNAL"]

@@ -1,7 +1,8 @@
 """``aero-rt export RECORD.csv --mat``: a tick record as a MATLAB file (format 5).
 
-One column vector per record field (:data:`aero_rt.runtime.record.FIELDS`, SI units),
-``units``, ``descriptions``, ``schema_version``, and, when ``RECORD.events.csv`` is beside
+One column vector per record field (:data:`aero_rt.runtime.record.FIELDS`, SI units; ``fault``
+the bits), ``fault_names`` (a cell array: each row's faults by name, ``|``-joined, as in the
+CSV), ``units``, ``descriptions``, ``schema_version``, and, when ``RECORD.events.csv`` is beside
 it, ``events``: a struct of columns (:data:`aero_rt.runtime.events.EVENT_FIELDS`; ``kind``
 and ``source`` as cell arrays). In MATLAB: ``r = load('run.mat'); plot(r.t_s, r.theta)``.
 """
@@ -28,11 +29,16 @@ def mat_dict(records: object) -> dict[str, object]:
     """The variables of the .mat file for a record array (see the module docstring)."""
     import numpy as np
 
+    from aero_rt.runtime.faults import fault_names
     from aero_rt.runtime.record import FIELDS, SCHEMA_VERSION
 
     rec = np.asarray(records)
     out: dict[str, object] = {name: rec[name].astype(float if dt.startswith("f") else np.int64)
                                     .reshape(-1, 1) for name, dt, _, _ in FIELDS}
+    names: dict[int, str] = {}
+    out["fault_names"] = np.array([names.setdefault(b, fault_names(b)) for b in
+                                   rec["fault"].astype(int).tolist()],
+                                  dtype=object).reshape(-1, 1)  # a cell array
     out["units"] = {name: unit for name, _, unit, _ in FIELDS}
     out["descriptions"] = {name: doc for name, _, _, doc in FIELDS}
     out["schema_version"] = SCHEMA_VERSION
@@ -84,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
         scipy.io.savemat(out, variables, format="5", do_compression=True, oned_as="column")
     except OSError as exc:
         raise AeroRtError(f"--out {out}: cannot be written ({exc.strerror})") from None
-    n_fields = len(variables) - 3 - (events is not None)
+    from aero_rt.runtime.record import FIELD_NAMES
+
+    n_fields = len(FIELD_NAMES)
     with_events = f", {len(events)} events from {log.name}" if events is not None else ""
     print(f"export: {len(records)} ticks, {n_fields} fields{with_events} -> {out}")
     return 0
