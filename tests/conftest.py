@@ -35,10 +35,10 @@ def bank_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(autouse=True)
 def _normal_scheduler_after_each_test() -> Iterator[None]:
     """Fail a test that leaves this process under a real-time policy or its memory locked
-    (``aero-rt emulate`` run in-process keeps the SCHED_FIFO it applies), and restore the
-    normal scheduler: every later test and every child it starts would inherit the policy,
-    and SCHED_FIFO children at one priority spin against each other (OpenBLAS's threads
-    wait by spinning) until the machine hangs."""
+    (a policy applied in-process and not taken back), and restore the normal scheduler:
+    every later test and every child it starts would inherit the policy, and SCHED_FIFO
+    children at one priority spin against each other (OpenBLAS's threads wait by spinning)
+    until the machine hangs."""
     yield
     policy = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
     with open("/proc/self/status", encoding="ascii") as f:

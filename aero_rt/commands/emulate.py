@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     from aero_rt.drivers.sim import SimDriver
     from aero_rt.model.config import load_config
     from aero_rt.runtime.loop import driver_context
-    from aero_rt.runtime.rtpolicy import apply_policy
+    from aero_rt.runtime.rtpolicy import apply_policy, restore
 
     faults = _faults(args)
     cfg = load_config(args.config)
@@ -203,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
         if timer is not None:
             timer.cancel()
         emu.stop()
+        restore()  # the normal scheduler again, memory unlocked: run in-process, it goes on
         if args.link and os.path.islink(args.link):
             os.unlink(args.link)
     how = "port closed (vanish)" if emu.vanished else "stopped"
