@@ -601,8 +601,10 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     while (not all(_flying(tmp_path / f"{k}.csv") for k in "AB") and time.monotonic() < deadline
            and all(p.poll() is None for p in procs.values())):
         time.sleep(0.05)
-    emu_c, pty_c = start_emulator("--vanish-after", "3")
-    emu_d, pty_d = start_emulator("--stall-after", "3")
+    # the faults 5 s into 10 s runs: a loaded host's start-up after the port's first
+    # message (bank, policy, memory lock) takes seconds, and each run must fly before them
+    emu_c, pty_c = start_emulator("--vanish-after", "5")
+    emu_d, pty_d = start_emulator("--stall-after", "5")
     procs["C"] = _run(f"qflex2-serial://{pty_c}", bank, tmp_path / "C.csv", 10.0, *shared)
     procs["D"] = _run(f"qflex2-serial://{pty_d}", bank, tmp_path / "D.csv", 10.0)
     out = {k: finish(p) for k, p in procs.items()}
