@@ -355,3 +355,36 @@ def test_a_deferred_reply_is_sent_once_done_and_requests_behind_it_are_served() 
         bank.join()
     assert replies["bank"] == {"ok": True, "tick": 9}
     assert server.served == 2 and server.handler_errors == 0
+
+
+def test_the_preparation_thread_runs_one_real_time_priority_below_the_loop() -> None:
+    """A thread the loop's SCHED_FIFO thread starts (it inherits the loop's priority) drops
+    one priority below it; under the normal scheduler nothing changes."""
+    import threading
+
+    from aero_rt.runtime.operator import below_the_loop
+
+    seen: dict[str, tuple[int, int]] = {}
+
+    def prepare(name: str) -> None:
+        below_the_loop()
+        seen[name] = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+
+    def loop() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+        except OSError:
+            seen["refused"] = (0, 0)
+            return
+        t = threading.Thread(target=prepare, args=("fifo",))
+        t.start()
+        t.join()
+
+    t = threading.Thread(target=loop)
+    t.start()
+    t.join()
+    if "refused" in seen:
+        pytest.skip("SCHED_FIFO needs root or an rtprio limit here")
+    assert seen["fifo"] == (os.SCHED_FIFO, 79)
+    prepare("normal")  # this thread: the normal scheduler
+    assert seen["normal"] == (os.SCHED_OTHER, 0)

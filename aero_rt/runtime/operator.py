@@ -11,7 +11,9 @@ limit every tick, the yaw to +-:data:`~aero_rt.runtime.profiles.MAX_PSI_REF_DEG`
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -23,7 +25,7 @@ from aero_rt.drivers.base import Disturbance
 from aero_rt.model.config import REFERENCE_MARGIN_DEG, BankConfig
 from aero_rt.runtime.profiles import MAX_PSI_REF_DEG
 
-__all__ = ["PREPARE_LIMIT_S", "BankSwap", "Operator", "Profile", "Reference"]
+__all__ = ["PREPARE_LIMIT_S", "BankSwap", "Operator", "Profile", "Reference", "below_the_loop"]
 
 #: Longest a bank's preparation may take, s; a slower one is refused (nothing switched).
 PREPARE_LIMIT_S = 10.0
@@ -143,6 +145,19 @@ class Reference:
         return {"ok": True, "theta_ref_deg": math.degrees(th), "psi_ref_deg": math.degrees(ps)}
 
 
+def below_the_loop() -> None:
+    """Lower the calling thread, started by the loop's thread with its SCHED_FIFO or SCHED_RR
+    priority, to one priority below it (nothing under another policy). The loop then
+    preempts it at once on its CPU and takes the GIL from it within a switch interval, and
+    nothing under the normal scheduler (a CPU hog) preempts it while it holds the GIL. At
+    the loop's own priority it would hold the loop off its CPU until it blocks."""
+    policy = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
+    if policy in (os.SCHED_FIFO, os.SCHED_RR):
+        prio = os.sched_getparam(0).sched_priority
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, os.sched_param(max(prio - 1, 1)))
+
+
 class BankSwap:
     """Another bank into the flying loop (see the module docstring).
 
@@ -210,6 +225,7 @@ class BankSwap:
         return bank
 
     def _prepare(self, path: str, fut: Future[dict[str, Any]]) -> None:
+        below_the_loop()
         t0 = time.monotonic()
         try:
             bank = self.load(path)
