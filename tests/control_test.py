@@ -54,6 +54,9 @@ class Handler:
 def _dealer(endpoint: str, **curve: bytes) -> zmq.Socket:
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
+    # a send has nowhere to go once a refused handshake dropped the connection (until it
+    # reconnects): it raises zmq.Again after 2 s instead of blocking the test
+    sock.setsockopt(zmq.SNDTIMEO, 2000)
     for key, value in curve.items():
         setattr(sock, key, value)
     sock.connect(endpoint)
@@ -62,8 +65,12 @@ def _dealer(endpoint: str, **curve: bytes) -> zmq.Socket:
 
 def _exchange(server: ControlServer, client: zmq.Socket, frames: list[bytes],
               timeout_s: float = 2.0) -> dict[str, Any] | None:
-    """Send one request, serve it with poll() (the loop's call), return the reply."""
-    client.send_multipart(frames)
+    """Send one request, serve it with poll() (the loop's call), return the reply; None
+    when none came within ``timeout_s``, or the request could not be sent (no connection)."""
+    try:
+        client.send_multipart(frames)
+    except zmq.Again:
+        return None
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         server.poll()
