@@ -316,23 +316,27 @@ def test_a_reader_that_stalls_counts_exactly_the_messages_it_lost_from_seq() -> 
             pub.publish(_row(0))  # until it has joined
         start = pub.sent
         ok = [pub.publish(_row(k)) for k in range(n)]  # nobody reads meanwhile
-        got = []
-        while True:
-            batch = sub.recv_batch(timeout_s=0.3)
-            if not batch:
-                break
+        # read until a message sent after the burst arrives (no more of the burst is queued
+        # for the reader, whatever pauses its delivery had), then what follows it: the
+        # end-of-run message then finds room in the reader's queue
+        got: list[int] = []
+        deadline = time.monotonic() + 30.0
+        while (not got or got[-1] < start + n) and time.monotonic() < deadline:
+            pub.publish(_row(0))
+            got += [m["seq"] for m in sub.recv_batch(timeout_s=0.02)]
+        while batch := sub.recv_batch(timeout_s=0.3):
             got += [m["seq"] for m in batch]
         pub.close()
-        _ticks(sub)
+        got += _ticks(sub)
         sub.close()
     assert all(ok) and pub.drops == 0  # a PUB takes every message: the drops are the reader's
-    assert got == sorted(set(got)) and got[-1] < start + n
+    assert got == sorted(set(got)) and got[-1] >= start + n
     assert sub.gaps.ended
     lost = sub.gaps.lost
     assert lost > n // 2  # most of the burst was dropped for it
     # received + lost covers every seq from its first message to the last one sent
     first_seq = start - (sub.gaps.received - len(got))
-    assert sub.gaps.received + lost == start + n - first_seq
+    assert sub.gaps.received + lost == pub.sent - first_seq
 
 
 @pytest.mark.realtime
