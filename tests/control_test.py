@@ -225,11 +225,12 @@ def test_poll_serves_at_most_max_per_poll_and_the_rest_on_later_polls() -> None:
                 counts.append(n)
             time.sleep(0.01)  # one "tick"
         replies = 0
-        while client.poll(200):
+        while replies < 10 and client.poll(5000):  # then any eleventh one
             client.recv()
             replies += 1
+        extra = client.poll(200)
         client.close()
-    assert sum(counts) == 10 and max(counts) == 3 and replies == 10
+    assert sum(counts) == 10 and max(counts) == 3 and replies == 10 and not extra
     assert server.poll() == 0
 
 
