@@ -201,6 +201,7 @@ def test_ratios_pool_the_configurations_run_beside_cyclictest() -> None:
     assert len(ratio_lines(pair("idle", 1, 1))) == 1  # one configuration: nothing to pool
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("variant", ["bare", "nosockets"])
 def test_the_lighter_child_loops_keep_the_grid_and_the_rule(env: dict[str, str],
                                                            variant: str) -> None:

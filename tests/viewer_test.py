@@ -144,7 +144,10 @@ def test_memory_is_bounded_by_the_column_capacity() -> None:
     bridge.close()
 
 
-def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None = None) -> None:
+def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None = None,
+                   reader: bool = False) -> None:
+    """Publish ``ticks`` on ``endpoint``, one per 2 ms; ``reader``: first wait (up to 5 s)
+    for a subscriber's connection, so that only its subscription's slow join loses ticks."""
     deadline = time.monotonic() + 5.0
     while True:  # ZeroMQ frees a listening port asynchronously after a close
         try:
@@ -156,6 +159,8 @@ def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None 
             time.sleep(0.05)
     if started is not None:
         started.set()
+    while reader and not pub.connected and time.monotonic() < deadline:
+        time.sleep(0.01)
     buf = np.zeros(1, RECORD_DTYPE)
     for k in ticks:
         buf["tick"], buf["t_s"] = k, 0.02 * k
@@ -171,9 +176,9 @@ def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path
 
     def two_runs() -> None:
         time.sleep(0.3)
-        _publish_ticks(endpoint, range(200))
+        _publish_ticks(endpoint, range(200), reader=True)
         time.sleep(0.3)
-        _publish_ticks(endpoint, range(200))
+        _publish_ticks(endpoint, range(200), reader=True)
 
     th = threading.Thread(target=two_runs)
     th.start()

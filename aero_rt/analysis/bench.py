@@ -296,7 +296,8 @@ VARIANTS = ("loop", "nosockets", "bare", "record")
 def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
                 spin_us: int) -> dict[str, Any]:
     """The ``bare`` loop's row: the run's policy and clock, the loop's skipping rule, no
-    work at all between the deadlines."""
+    work at all between the deadlines; a wake-up past the window's last deadline ends it,
+    the deadlines it passed counted as skipped."""
     from aero_rt.runtime.rtpolicy import apply_loop_policy
     from aero_rt.runtime.session import load_run_config
     from aero_rt.runtime.timing import MonotonicClock
@@ -315,18 +316,21 @@ def _bare_child(policy: str, duration_s: float, args: argparse.Namespace,
     gc.disable()
     print(_STARTING, file=sys.stderr, flush=True)
     t0 = clock.now_ns() + T
-    k = i = 0
+    k = i = tail = 0
     while k < n:
         deadline = t0 + k * T
         if clock.now_ns() < deadline:
             clock.sleep_until_ns(deadline)
         behind = clock.now_ns() - deadline
         skip = behind // T
+        if k + skip >= n:  # woke past the window's last deadline: the rest of it was skipped
+            tail = n - k
+            break
         late[i], skipped[i] = behind * 1e-3 - skip * T * 1e-3, skip
         i += 1
         k += skip + 1
     gc.enable()
-    late, skipped = late[:i], skipped[:i]
+    late, skipped = late[:i], np.append(skipped[:i], tail)
     hist, overflows = late_histogram(late)
     return {
         "hist": hist, "overflows": overflows, "source": "bare loop", "policy": policy,
