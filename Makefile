@@ -19,19 +19,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(BIN)/aero-rt run
 
-# The tests that assert on wall-clock timing (marker realtime) run in one process at the
-# normal priority; the rest run beside them on TEST_WORKERS processes at nice 19, on the CPU
-# time the timing tests leave. The rest's output is printed live, the timing tests' after it.
+# The tests that assert on wall-clock timing (marker realtime) run alone, after the rest has
+# run on TEST_WORKERS processes.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	@tmp=$$(mktemp -d); trap 'kill $$rt 2>/dev/null; rm -rf "$$tmp"' INT TERM; \
-	$(BIN)/python -m pytest -q -p no:xdist -m realtime --basetemp "$$tmp/realtime" \
-		> "$$tmp/realtime.log" 2>&1 & rt=$$!; \
-	nice -n 19 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m 'not realtime' \
-		--basetemp "$$tmp/rest"; rest=$$?; \
-	wait $$rt; realtime=$$?; \
-	echo "--- the realtime tests (pytest -m realtime):"; cat "$$tmp/realtime.log"; \
-	rm -rf "$$tmp"; test $$rest -eq 0 && test $$realtime -eq 0
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m 'not realtime'
+	$(BIN)/python -m pytest -q -p no:xdist -m realtime
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
