@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -277,7 +278,13 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
         assert "designed for period 0.01 s" in refused.stderr
         ok = subprocess.run([*cli, "inject", "bank", str(lqri_file), "--control", control,
                              "--json"], capture_output=True, text=True, env=env)
-        assert ok.returncode == 0, ok.stdout + ok.stderr
+        if ok.returncode != 0:  # what the run says of it: its status, then its output
+            st = subprocess.run([*cli, "inject", "status", "--control", control, "--json",
+                                 "--timeout", "2"], capture_output=True, text=True, env=env)
+            run.send_signal(signal.SIGINT)
+            out, err = run.communicate(timeout=30)
+            pytest.fail(f"inject bank: {ok.stderr.strip()}\nstatus: {st.stdout}{st.stderr}"
+                        f"\nrun: {out[-1500:]}{err[-1500:]}")
         reply = json.loads(ok.stdout)
         assert reply["kind"] == "lqri" and reply["tick"] > 0
         time.sleep(0.5)  # the new bank flies a while
