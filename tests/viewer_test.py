@@ -159,7 +159,8 @@ def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None 
             time.sleep(0.05)
     if started is not None:
         started.set()
-    while reader and not pub.connected and time.monotonic() < deadline:
+    joined_by = time.monotonic() + 5.0
+    while reader and not pub.connected and time.monotonic() < joined_by:
         time.sleep(0.01)
     buf = np.zeros(1, RECORD_DTYPE)
     for k in ticks:
