@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -43,13 +44,16 @@ def _normal_scheduler_after_each_test() -> Iterator[None]:
     policy = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
     with open("/proc/self/status", encoding="ascii") as f:
         locked_kb = next((int(ln.split()[1]) for ln in f if ln.startswith("VmLck:")), 0)
-    if policy != os.SCHED_OTHER or locked_kb:
+    rtpolicy = sys.modules.get("aero_rt.runtime.rtpolicy")
+    blas_limited = getattr(rtpolicy, "_blas_limits", None) is not None
+    if policy != os.SCHED_OTHER or locked_kb or blas_limited:
         from aero_rt.runtime.rtpolicy import restore
 
         restore()
         pytest.fail(f"the test left this process under scheduling policy {policy} with "
-                    f"{locked_kb} kB of memory locked (restored to SCHED_OTHER, unlocked)",
-                    pytrace=False)
+                    f"{locked_kb} kB of memory locked"
+                    f"{' and its BLAS pools at one thread' if blas_limited else ''} "
+                    "(restored to SCHED_OTHER, unlocked)", pytrace=False)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

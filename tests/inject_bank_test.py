@@ -10,6 +10,7 @@ seconds and sends ``aero-rt inject bank`` to it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -240,6 +241,34 @@ def test_the_bank_request_is_checked_by_the_control_protocol() -> None:
             validate_request(bad)
 
 
+CLI = [sys.executable, "-m", "aero_rt"]
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+
+
+def _real_time_run(csv: Path) -> tuple[str, subprocess.Popen[str]]:
+    """``aero-rt run`` in real time (60 s, stopped by the test), its control endpoint, once
+    the loop answers ``status``; on a loaded host the CLI starts slower than a short run
+    lives."""
+    from aero_rt.streams.control import ControlError, send_request
+
+    control = f"tcp://127.0.0.1:{free_port()}"
+    pub = f"tcp://127.0.0.1:{free_port()}"
+    run = subprocess.Popen([*CLI, "run", "--duration", "60", "--control", control, "--pub", pub,
+                            "--disturb", "none", "--quiet", "--seed", "0", "--record", str(csv)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    deadline = time.monotonic() + 30.0
+    while True:
+        try:
+            send_request(control, {"cmd": "status"}, timeout_s=0.5)
+            return control, run
+        except ControlError:
+            if time.monotonic() > deadline or run.poll() is not None:
+                run.kill()
+                out, err = run.communicate()
+                pytest.fail(f"the run never flew: {out[-1500:]}{err[-1500:]}")
+            time.sleep(0.2)
+
+
 @pytest.mark.realtime
 def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path: Path) -> None:
     """``aero-rt run`` in real time and ``aero-rt inject bank lqri.json`` through the
@@ -250,37 +279,21 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     stay below 1024 page faults; a default 8 MiB stack under ``mlockall`` is 2048)."""
     from aero_rt.controllers.bankfile import save_bank
 
-    control = f"tcp://127.0.0.1:{free_port()}"
-    pub = f"tcp://127.0.0.1:{free_port()}"
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    cli = [sys.executable, "-m", "aero_rt"]
     other = json.loads(lqri_file.read_text(encoding="utf-8"))
     other["period_s"] = 0.01
     bad = save_bank(tmp_path / "fast.json", other)
     csv = tmp_path / "run.csv"
-    # a long run, stopped once the bank is switched: on a loaded host the CLI starts before
-    # the switch took longer than a 4 s run lives
-    run = subprocess.Popen([*cli, "run", "--duration", "60", "--control", control, "--pub", pub,
-                            "--disturb", "none", "--quiet", "--seed", "0", "--record", str(csv)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    control, run = _real_time_run(csv)
     try:
-        deadline = time.monotonic() + 30.0
-        while True:  # the loop answers status once it flies
-            st = subprocess.run([*cli, "inject", "status", "--control", control, "--json",
-                                 "--timeout", "0.5"], capture_output=True, text=True, env=env)
-            if st.returncode == 0:
-                break
-            assert time.monotonic() < deadline and run.poll() is None, "the run never flew"
-            time.sleep(0.2)
-        refused = subprocess.run([*cli, "inject", "bank", str(bad), "--control", control],
-                                 capture_output=True, text=True, env=env)
+        refused = subprocess.run([*CLI, "inject", "bank", str(bad), "--control", control],
+                                 capture_output=True, text=True, env=ENV)
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert "designed for period 0.01 s" in refused.stderr
-        ok = subprocess.run([*cli, "inject", "bank", str(lqri_file), "--control", control,
-                             "--json"], capture_output=True, text=True, env=env)
+        ok = subprocess.run([*CLI, "inject", "bank", str(lqri_file), "--control", control,
+                             "--json"], capture_output=True, text=True, env=ENV)
         if ok.returncode != 0:  # what the run says of it: its status, then its output
-            st = subprocess.run([*cli, "inject", "status", "--control", control, "--json",
-                                 "--timeout", "2"], capture_output=True, text=True, env=env)
+            st = subprocess.run([*CLI, "inject", "status", "--control", control, "--json",
+                                 "--timeout", "2"], capture_output=True, text=True, env=ENV)
             run.send_signal(signal.SIGINT)
             out, err = run.communicate(timeout=30)
             pytest.fail(f"inject bank: {ok.stderr.strip()}\nstatus: {st.stdout}{st.stderr}"
@@ -288,8 +301,8 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
         reply = json.loads(ok.stdout)
         assert reply["kind"] == "lqri" and reply["tick"] > 0
         time.sleep(0.5)  # the new bank flies a while
-        stop = subprocess.run([*cli, "inject", "stop", "--control", control],
-                              capture_output=True, text=True, env=env)
+        stop = subprocess.run([*CLI, "inject", "stop", "--control", control],
+                              capture_output=True, text=True, env=ENV)
         assert stop.returncode == 0, stop.stdout + stop.stderr
         out, err = run.communicate(timeout=30)
     finally:
@@ -307,6 +320,55 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
     assert PREPARE_STACK_BYTES // 4096 < 1024 and int(faults.max()) < 1024, faults
     print(f"\ninject bank (real time): prepared in {reply['prepare_ms']:.1f} ms, "
           f"switched at tick {reply['tick']}")
+
+
+@pytest.mark.realtime
+def test_banks_prepared_beside_cpu_hogs_leave_the_loop_on_time(cfg: Any, tmp_path: Path) -> None:
+    """Two CPU hogs beside a real-time run, and the paper's bank swapped in and out back to
+    back for 6 s (a copy of it, and it): every request is answered, and the loop misses no
+    more than 1 % of its deadlines and is not tripped: the preparation, which holds the GIL
+    through its LAPACK calls, does their work on its own thread, not in a worker pool under
+    the normal scheduler that the hogs keep off the CPUs."""
+    import shutil
+
+    from aero_rt.controllers.bankcache import ensure_bank
+
+    from aero_rt.streams.control import ControlError, send_request
+
+    banks = [str(ensure_bank(cfg)), str(shutil.copy(ensure_bank(cfg), tmp_path / "dnrc.json"))]
+    csv = tmp_path / "run.csv"
+    control, run = _real_time_run(csv)
+    hogs = [subprocess.Popen(["sh", "-c", "while :; do :; done"]) for _ in range(2)]
+    replies: list[dict[str, Any]] = []
+    lost = ""
+    try:
+        end = time.monotonic() + 6.0
+        while time.monotonic() < end and not lost:
+            try:
+                replies.append(send_request(control, {"cmd": "bank",
+                                                      "path": banks[len(replies) % 2]},
+                                            timeout_s=5.0))
+            except ControlError as exc:
+                lost = str(exc)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+        if run.poll() is None:
+            with contextlib.suppress(Exception):
+                send_request(control, {"cmd": "stop"}, timeout_s=5.0)
+        try:
+            out, err = run.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            run.kill()
+            out, err = run.communicate()
+    assert run.returncode == 0 and not lost, f"{lost}\n{out[-1500:]}{err[-1500:]}"
+    assert all(r["ok"] for r in replies), [r for r in replies if not r["ok"]][:1]
+    rec = read_record(csv)
+    assert len(replies) >= 20 and int(rec["missed"].sum()) <= len(rec) // 100, (
+        len(replies), int(rec["missed"].sum()), len(rec))
+    print(f"\n{len(replies)} banks swapped beside two CPU hogs: {int(rec['missed'].sum())} "
+          f"deadlines missed in {len(rec)} ticks")
 
 
 @pytest.mark.parametrize(("argv", "text"), [

@@ -64,9 +64,36 @@ def test_unknown_policy_is_refused() -> None:
 
 def test_none_leaves_scheduling_alone() -> None:
     before = current_policy()
-    res = apply_policy("none", memory_lock=False)
-    assert res.policy == "normal" and not res.realtime
-    assert current_policy() == before
+    try:
+        res = apply_policy("none", memory_lock=False)
+        assert res.policy == "normal" and not res.realtime
+        assert current_policy() == before
+    finally:
+        restore()
+
+
+def test_every_policy_runs_blas_on_its_calling_thread_until_restored() -> None:
+    """Both BLAS pools (numpy's and scipy's OpenBLAS) at 2 threads in a fresh interpreter:
+    one thread each under the policy, the result and its line say of how many, and
+    :func:`restore` gives the pools their threads back."""
+    code = """
+import json, os
+os.environ["OPENBLAS_NUM_THREADS"] = "2"
+import numpy, scipy.linalg
+from threadpoolctl import threadpool_info
+from aero_rt.runtime.rtpolicy import apply_policy, restore
+sizes = lambda: sorted(p["num_threads"] for p in threadpool_info())
+before = sizes()
+res = apply_policy("none", memory_lock=False, cpu_latency=False)
+during = sizes()
+restore()
+print(json.dumps({"before": before, "during": during, "after": sizes(),
+                  "reported": res.blas_threads, "text": res.describe()}))
+"""
+    out = child(code)
+    assert out["before"] == [2, 2] and out["after"] == [2, 2], out
+    assert out["during"] == [1, 1] and out["reported"] == 2, out
+    assert "BLAS 1 thread (of 2)" in str(out["text"])
 
 
 @needs_root
@@ -192,8 +219,11 @@ def test_cpu_latency_request_is_held_and_withdrawn() -> None:
     finally:
         restore()
     assert current() == before
-    res = apply_policy("none", memory_lock=False)  # --rt none leaves the machine alone
-    assert not res.cpu_latency_held and current() == before
+    try:
+        res = apply_policy("none", memory_lock=False)  # --rt none leaves the machine alone
+        assert not res.cpu_latency_held and current() == before
+    finally:
+        restore()
 
 
 def test_deadline_runtime_follows_the_period() -> None:

@@ -4,7 +4,8 @@
 ``fifo`` and ``deadline`` (SCHED_DEADLINE, a runtime of ``loop.deadline_runtime_fraction``
 of the period) are that or an error saying why. Memory is locked first when
 ``loop.lock_memory`` allows, and unless ``none`` ``/dev/cpu_dma_latency`` is held at 0.
-:func:`restore` undoes it all.
+Under every policy BLAS, LAPACK and OpenMP run on their calling thread
+(:func:`single_thread_blas`). :func:`restore` undoes it all.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import platform
 import struct
 import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from aero_rt.runtime.errors import AeroRtError
 
@@ -39,6 +40,7 @@ __all__ = [
     "restore",
     "sched_setattr_syscall_number",
     "set_deadline",
+    "single_thread_blas",
 ]
 
 POLICIES = ("auto", "fifo", "deadline", "none")
@@ -49,6 +51,7 @@ _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _SCHED_RESET_ON_FORK = 0x40000000  # or'ed into sched_getscheduler()'s result
 _CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
 _latency_fd: int | None = None  # held open while the request is to stay in force
+_blas_limits: Any = None  # threadpoolctl's limits while they are in force
 
 
 class RtPolicyError(AeroRtError):
@@ -86,6 +89,8 @@ class RtResult:
     threads: int = 1
     cpu_latency_held: bool = False
     cpu_latency_note: str = ""
+    blas_threads: int = 1  # the largest BLAS/OpenMP pool before it was limited to one
+
 
     @property
     def realtime(self) -> bool:
@@ -102,6 +107,8 @@ class RtResult:
             text += ", cpu_dma_latency 0"
         elif self.cpu_latency_note:
             text += f", cpu_dma_latency not held: {self.cpu_latency_note}"
+        if self.blas_threads > 1:
+            text += f", BLAS 1 thread (of {self.blas_threads})"
         return text
 
 
@@ -224,6 +231,24 @@ def _try_fifo(priority: int) -> str | None:
         return f"SCHED_FIFO {priority}: {exc.strerror} (needs root or LimitRTPRIO >= {priority})"
 
 
+def single_thread_blas() -> int:
+    """Limit every BLAS, LAPACK and OpenMP pool of the process to its calling thread until
+    :func:`restore`; returns the largest pool's threads before (1 when none was larger).
+
+    Their worker threads were started at import under the normal scheduler. A thread
+    under a real-time policy that calls a threaded LAPACK routine holding the GIL (scipy's
+    ``expm``, a bank's preparation) busy-waits for those workers at its own priority, so
+    CPU load can keep them off the CPUs for a long time, and the loop waits for the GIL
+    that long."""
+    global _blas_limits
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    before = max((int(p.get("num_threads", 1)) for p in threadpool_info()), default=1)
+    if _blas_limits is None:
+        _blas_limits = threadpool_limits(limits=1)
+    return before
+
+
 def _try_nice() -> str | None:
     try:
         os.setpriority(os.PRIO_PROCESS, 0, -20)
@@ -288,7 +313,7 @@ def apply_policy(
             else:
                 failures.append(err)
                 res = RtResult(requested, "normal", "normal scheduling", failures)
-    res.threads = threads
+    res.threads, res.blas_threads = threads, single_thread_blas()
     res.memory_locked, res.memory_note = locked, note
     if cpu_latency and requested != "none":
         res.cpu_latency_held, res.cpu_latency_note = hold_cpu_latency()
@@ -296,7 +321,13 @@ def apply_policy(
 
 
 def restore() -> None:
-    """Back to SCHED_OTHER, nice 0, memory unlocked (best effort, never raises)."""
+    """Back to SCHED_OTHER, nice 0, memory unlocked, the BLAS pools at their sizes (best
+    effort, never raises)."""
+    global _blas_limits, _latency_fd
+    if _blas_limits is not None:
+        with contextlib.suppress(Exception):  # threadpoolctl's own errors: best effort
+            _blas_limits.restore_original_limits()
+        _blas_limits = None
     try:
         attr = SchedAttr(size=ctypes.sizeof(SchedAttr), sched_policy=os.SCHED_OTHER)
         libc = _libc()
@@ -313,7 +344,6 @@ def restore() -> None:
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, 0)
     _libc().munlockall()
-    global _latency_fd
     if _latency_fd is not None:
         with contextlib.suppress(OSError):
             os.close(_latency_fd)  # closing the file withdraws the request
