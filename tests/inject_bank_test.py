@@ -245,6 +245,13 @@ CLI = [sys.executable, "-m", "aero_rt"]
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 
 
+def _said(out: str, err: str) -> str:
+    """A run's output for a failure message: its lines but the key and the bank list (a
+    trip's reason is among the first lines, ahead of the long ones)."""
+    lines = (out + err).splitlines()
+    return "\n".join(ln[:300] for ln in lines if not ln.startswith(("key:", "banks:")))
+
+
 def _real_time_run(csv: Path) -> tuple[str, subprocess.Popen[str]]:
     """``aero-rt run`` in real time (60 s, stopped by the test), its control endpoint, once
     the loop answers ``status``; on a loaded host the CLI starts slower than a short run
@@ -265,7 +272,7 @@ def _real_time_run(csv: Path) -> tuple[str, subprocess.Popen[str]]:
             if time.monotonic() > deadline or run.poll() is not None:
                 run.kill()
                 out, err = run.communicate()
-                pytest.fail(f"the run never flew: {out[-1500:]}{err[-1500:]}")
+                pytest.fail(f"the run never flew: {_said(out, err)}")
             time.sleep(0.2)
 
 
@@ -297,7 +304,7 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
             run.send_signal(signal.SIGINT)
             out, err = run.communicate(timeout=30)
             pytest.fail(f"inject bank: {ok.stderr.strip()}\nstatus: {st.stdout}{st.stderr}"
-                        f"\nrun: {out[-1500:]}{err[-1500:]}")
+                        f"\nrun: {_said(out, err)}")
         reply = json.loads(ok.stdout)
         assert reply["kind"] == "lqri" and reply["tick"] > 0
         time.sleep(0.5)  # the new bank flies a while
@@ -362,7 +369,7 @@ def test_banks_prepared_beside_cpu_hogs_leave_the_loop_on_time(cfg: Any, tmp_pat
         except subprocess.TimeoutExpired:
             run.kill()
             out, err = run.communicate()
-    assert run.returncode == 0 and not lost, f"{lost}\n{out[-1500:]}{err[-1500:]}"
+    assert run.returncode == 0 and not lost, f"{lost}\n{_said(out, err)}"
     assert all(r["ok"] for r in replies), [r for r in replies if not r["ok"]][:1]
     rec = read_record(csv)
     assert len(replies) >= 20 and int(rec["missed"].sum()) <= len(rec) // 100, (
