@@ -225,6 +225,7 @@ class EmulatorStats:
         return (f"{self.requests} requests, {self.replies} replies; injected: "
                 f"{self.crc_corrupted} bad CRC, {self.dropped} dropped, {self.delayed} delayed, "
                 f"{self.garbage} garbage; {self.rejected} host messages rejected, "
+                f"{self.ignored_stalled} ignored while stalled, "
                 f"{self.watchdog_stops} watchdog stops; longest loop gap "
                 f"{self.max_loop_gap_ms:.1f} ms, longest service {self.max_service_ms:.1f} ms")
 

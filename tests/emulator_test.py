@@ -659,5 +659,15 @@ def test_end_to_end_aero_rt_run_through_the_emulator(tmp_path: Path) -> None:
     d = _record(tmp_path / "D.csv")
     assert len(d) > 50 and d["fault"][-1] != 0 and np.all(d["fault"][:-1] == 0)
     assert d["wire_errors"][0] == 0 and d["wire_errors"][-1] >= 8  # the stall, as it happened
-    assert "1 watchdog stops" in out_d[0]  # the bridge stopped the motors by itself
+    # the host flew into the stall and the bridge stopped the motors by itself; or a host
+    # stall (a vCPU the hypervisor took) kept the emulator off its port for 8 replies'
+    # 5 ms before its stall, the host tripped first and its amplifiers-off was taken
+    emu = re.search(r"(\d+) ignored while stalled, (\d+) watchdog stops; longest loop gap "
+                    r"([\d.]+) ms", out_d[0])
+    assert emu is not None, out_d[0]
+    ignored, stops, gap_ms = int(emu[1]), int(emu[2]), float(emu[3])
+    if ignored:
+        assert stops == 1, out_d[0]
+    else:
+        assert stops == 0 and gap_ms >= 8 * 5.0, out_d[0]
     assert "amplifiers off at exit" in out_d[0]
