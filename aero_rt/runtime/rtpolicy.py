@@ -91,7 +91,6 @@ class RtResult:
     cpu_latency_note: str = ""
     blas_threads: int = 1  # the largest BLAS/OpenMP pool before it was limited to one
 
-
     @property
     def realtime(self) -> bool:
         """True under SCHED_FIFO or SCHED_DEADLINE (spinning before a deadline pays off)."""
@@ -241,12 +240,11 @@ def single_thread_blas() -> int:
     CPU load can keep them off the CPUs for a long time, and the loop waits for the GIL
     that long."""
     global _blas_limits
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-    before = max((int(p.get("num_threads", 1)) for p in threadpool_info()), default=1)
     if _blas_limits is None:
         _blas_limits = threadpool_limits(limits=1)
-    return before
+    return max((n for n in _blas_limits.get_original_num_threads().values() if n), default=1)
 
 
 def _try_nice() -> str | None:
