@@ -29,6 +29,7 @@ from hosts import free_port
 from aero_rt.runtime.events import events_path, read_events
 from aero_rt.runtime.operator import PREPARE_STACK_BYTES, BankSwap
 from aero_rt.runtime.recorder import read_record
+from aero_rt.runtime.timing import late_cause_masks
 
 SWAP_TICK = 300  # served after the 300th tick (6 s, the hover after the paper's 5 s step)
 DURATION_S = 12.0  # the paper's profile: scheduled switches near 5.3 s and 10.1 s
@@ -333,9 +334,11 @@ def test_aero_rt_inject_bank_switches_a_real_time_run(lqri_file: Path, tmp_path:
 def test_banks_prepared_beside_cpu_hogs_leave_the_loop_on_time(cfg: Any, tmp_path: Path) -> None:
     """Two CPU hogs beside a real-time run, and the paper's bank swapped in and out back to
     back for 6 s (a copy of it, and it): every request is answered, and the loop misses no
-    more than 1 % of its deadlines and is not tripped: the preparation, which holds the GIL
-    through its LAPACK calls, does their work on its own thread, not in a worker pool under
-    the normal scheduler that the hogs keep off the CPUs."""
+    more than 1 % of its deadlines and is not tripped, and no late wake-up waited with
+    another Python thread alive: the preparation, which holds the GIL through its LAPACK
+    calls, does their work on its own thread, not in a worker pool under the normal
+    scheduler that the hogs keep off the CPUs. A trip is accepted only when every late
+    wake-up was the host's (steal time, a stopped CPU)."""
     import shutil
 
     from aero_rt.controllers.bankcache import ensure_bank
@@ -369,11 +372,19 @@ def test_banks_prepared_beside_cpu_hogs_leave_the_loop_on_time(cfg: Any, tmp_pat
         except subprocess.TimeoutExpired:
             run.kill()
             out, err = run.communicate()
-    assert run.returncode == 0 and not lost, f"{lost}\n{_said(out, err)}"
     assert all(r["ok"] for r in replies), [r for r in replies if not r["ok"]][:1]
     rec = read_record(csv)
-    assert len(replies) >= 20 and int(rec["missed"].sum()) <= len(rec) // 100, (
-        len(replies), int(rec["missed"].sum()), len(rec))
+    causes = late_cause_masks(rec, 0.02)
+    # no late wake-up spent waiting with another Python thread alive: the preparation never
+    # held the loop off the GIL
+    assert not causes["gil"].any(), (np.flatnonzero(causes["gil"]), _said(out, err))
+    host = causes["steal"] | causes["stopped"]  # the hypervisor or a stopped CPU, not us
+    if run.returncode != 0 or lost:  # a trip is the host's only: every late row its stall
+        assert (causes["late"] <= host).all() and "deadlines missed" in out, (
+            f"{lost}\n{_said(out, err)}")
+    else:
+        assert len(replies) >= 20 and int(rec["missed"].sum()) <= len(rec) // 100, (
+            len(replies), int(rec["missed"].sum()), len(rec))
     print(f"\n{len(replies)} banks swapped beside two CPU hogs: {int(rec['missed'].sum())} "
           f"deadlines missed in {len(rec)} ticks")
 
