@@ -137,5 +137,10 @@ def test_write_timeouts_count_as_failed_transactions_up_to_max_bad(emu: PtyEmula
         assert drv.errors["write_timeouts"] == 2  # type: ignore[attr-defined]
         assert drv.failed_transactions == 2  # type: ignore[attr-defined]
         assert m.status != 0
-        _drive(drv, 2, (2.0, 0.0))
+        # a good transaction resets the count; the emulator serves from a thread of this
+        # process, which a loaded host can keep past a 5 ms reply, so drive until one is good
+        for _ in range(50):
+            _drive(drv, 1, (2.0, 0.0))
+            if drv.consecutive_bad == 0:  # type: ignore[attr-defined]
+                break
         assert drv.consecutive_bad == 0  # type: ignore[attr-defined]
