@@ -503,13 +503,15 @@ def test_emulate_command_vanish_after() -> None:
 def test_emulate_run_in_process_ends_under_the_normal_scheduler(
         capsys: pytest.CaptureFixture[str]) -> None:
     """``aero-rt emulate`` called in-process applies its real-time policy and memory lock for
-    its run and takes them back at its end: the caller goes on under SCHED_OTHER, unlocked."""
+    its run and takes them back at its end: the caller goes on under SCHED_OTHER at the nice
+    value it had, unlocked."""
     from aero_rt.cli import main
 
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
     assert main(["emulate", "--duration", "0.3", "--rt", "auto"]) == 0
     assert "aero-rt emulate: scheduling:" in capsys.readouterr().out
     assert os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK == os.SCHED_OTHER
-    assert os.getpriority(os.PRIO_PROCESS, 0) == 0
+    assert os.getpriority(os.PRIO_PROCESS, 0) == nice
     with open("/proc/self/status", encoding="ascii") as f:
         assert next(int(ln.split()[1]) for ln in f if ln.startswith("VmLck:")) == 0
 

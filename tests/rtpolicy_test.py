@@ -108,6 +108,35 @@ def test_fifo_is_applied_and_restored() -> None:
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
+def test_restore_gives_back_the_nice_value_and_policy_it_found() -> None:
+    """A process started at nice 7 (a lab's batch slot, or a test suite run at low priority)
+    is back at nice 7 and SCHED_OTHER after every policy and :func:`restore`, not raised to
+    nice 0; a second policy applied on top does not replace what the first found."""
+    code = """
+import json, os
+from aero_rt.runtime.rtpolicy import apply_policy, restore
+os.setpriority(os.PRIO_PROCESS, 0, 7)
+state = lambda: [os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)]
+out = {}
+for requested in ("none", "auto"):
+    apply_policy(requested, memory_lock=False, cpu_latency=False)
+    out[requested] = state()
+    restore()
+    out[requested + " restored"] = state()
+apply_policy("auto", memory_lock=False, cpu_latency=False)
+apply_policy("none", memory_lock=False, cpu_latency=False)
+restore()
+out["twice restored"] = state()
+print(json.dumps(out))
+"""
+    out = child(code)
+    assert out["none"] == [os.SCHED_OTHER, 7], out
+    for key in ("none restored", "auto restored", "twice restored"):
+        assert out[key] == [os.SCHED_OTHER, 7], (key, out)
+    if os.geteuid() == 0:  # auto got SCHED_FIFO: it was taken back
+        assert out["auto"][0] == os.SCHED_FIFO, out
+
+
 @needs_root
 def test_auto_prefers_fifo() -> None:
     try:

@@ -52,6 +52,7 @@ _SCHED_RESET_ON_FORK = 0x40000000  # or'ed into sched_getscheduler()'s result
 _CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
 _latency_fd: int | None = None  # held open while the request is to stay in force
 _blas_limits: Any = None  # threadpoolctl's limits while they are in force
+_before: tuple[int, int, int] | None = None  # policy, priority and nice that apply_policy found
 
 
 class RtPolicyError(AeroRtError):
@@ -271,6 +272,7 @@ def apply_policy(
     if requested not in POLICIES:
         raise RtPolicyError(f"--rt {requested!r}: expected one of {', '.join(POLICIES)}")
     threads = _native_threads()
+    _remember_scheduling()
     # Lock memory first, still under the normal scheduler: mlockall pages in the whole
     # process (about 260 MB, 86 ms of kernel work for `aero-rt run` here), and at a real-time
     # priority that would hold a CPU against everything else real-time on the machine (a
@@ -318,10 +320,25 @@ def apply_policy(
     return res
 
 
+def _remember_scheduling() -> None:
+    """Keep the calling thread's policy, priority and nice value for :func:`restore` (the
+    first call after a restore only: a second policy applied on top keeps the first's)."""
+    global _before
+    if _before is None:
+        with contextlib.suppress(OSError):
+            _before = (os.sched_getscheduler(0) & ~_SCHED_RESET_ON_FORK,
+                       os.sched_getparam(0).sched_priority, os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def restore() -> None:
-    """Back to SCHED_OTHER, nice 0, memory unlocked, the BLAS pools at their sizes (best
-    effort, never raises)."""
-    global _blas_limits, _latency_fd
+    """Back to the policy, priority and nice value :func:`apply_policy` found (SCHED_OTHER,
+    nice 0 when it found none or a SCHED_DEADLINE), memory unlocked, the BLAS pools at their
+    sizes (best effort, never raises)."""
+    global _blas_limits, _latency_fd, _before
+    policy, priority, nice = _before or (os.SCHED_OTHER, 0, 0)
+    if policy == SCHED_DEADLINE:
+        policy, priority, nice = os.SCHED_OTHER, 0, 0
+    _before = None
     if _blas_limits is not None:
         with contextlib.suppress(Exception):  # threadpoolctl's own errors: best effort
             _blas_limits.restore_original_limits()
@@ -335,12 +352,11 @@ def restore() -> None:
                 ctypes.c_long(sched_setattr_syscall_number()), 0, ctypes.byref(attr),
                 ctypes.c_uint(0),
             )
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
     except (OSError, RtPolicyError):
         pass
     with contextlib.suppress(OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, 0)
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
     _libc().munlockall()
     if _latency_fd is not None:
         with contextlib.suppress(OSError):
