@@ -197,6 +197,7 @@ def _spi_log(path: Path) -> list[tuple[int, int, bytes]]:
     return rows
 
 
+@pytest.mark.realtime
 def test_firmware_sketch_speaks_the_protocol(bridge_host: Path, tmp_path: Path) -> None:
     from aero_rt.drivers.qflex2 import Qflex2Driver
     from aero_rt.drivers.registry import open_driver

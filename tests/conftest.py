@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from aero_rt.runtime.signals import STOP_SIGNALS
 
@@ -23,6 +24,12 @@ def pytest_configure(config: pytest.Config) -> None:
         if signal.getsignal(sig) is signal.SIG_IGN:
             signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT
                           else signal.SIG_DFL)
+
+
+# Hypothesis's per-example deadline and its too-slow check are wall-clock bounds: the tests
+# not marked realtime run at nice 19 beside the real-time ones and may wait for a CPU.
+settings.register_profile("suite", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("suite")
 
 
 @pytest.fixture(scope="session")

@@ -234,6 +234,7 @@ def test_poll_serves_at_most_max_per_poll_and_the_rest_on_later_polls() -> None:
     assert server.poll() == 0
 
 
+@pytest.mark.realtime
 def test_serve_every_s_looks_at_the_socket_only_when_due() -> None:
     """A lockstep run's cadence: polls between two services return 0 at once, the request
     waits (not lost) and the first poll after the interval serves it."""
@@ -344,6 +345,7 @@ def test_binding_off_loopback_without_keys_is_refused_saying_why(endpoint: str) 
         ControlServer(endpoint, Handler())
 
 
+@pytest.mark.realtime
 def test_curve_off_loopback_serves_key_holders_only(tmp_path: Path) -> None:
     good = generate_keys(tmp_path / "keys")
     other = generate_keys(tmp_path / "other")
@@ -600,6 +602,7 @@ def test_authorized_clients_with_no_good_key_is_one_clear_line(tmp_path: Path) -
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.realtime
 def test_a_reply_to_a_client_that_left_is_counted_not_lost_silently() -> None:
     """ROUTER_MANDATORY: the reply to a client that disconnected between its request and
     the loop's poll raises EHOSTUNREACH instead of vanishing, and is counted."""

@@ -137,7 +137,8 @@ def _hil_fake(request: pytest.FixtureRequest) -> Callable[[], AeroDriver]:
 BACKENDS = [
     pytest.param(lambda _request: _spy, id="spy"),
     pytest.param(lambda _request: _sim, id="sim"),
-    pytest.param(_qflex2_over_the_emulator, id="qflex2-emulator"),
+    # an emulator thread of this process replies within the wire's 5 ms: wall-clock bound
+    pytest.param(_qflex2_over_the_emulator, id="qflex2-emulator", marks=pytest.mark.realtime),
     pytest.param(_hil_fake, id="hil-fake"),
     pytest.param(lambda _request: _hardware, id="hardware", marks=pytest.mark.hardware),
 ]

@@ -130,6 +130,7 @@ def test_the_panel_rounds_each_angle_once_at_its_own_resolution() -> None:
     nodes.close()
 
 
+@pytest.mark.realtime
 def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     emu = emulator()
     drv = serial_driver(emu.path)
@@ -153,6 +154,7 @@ def test_open_handshake_presets_and_reads_rest_angle(emulator: Factory) -> None:
     assert drv.failed_transactions == 0 and drv.stale_replies == 0
 
 
+@pytest.mark.realtime
 def test_angles_follow_the_simulated_plant(emulator: Factory) -> None:
     emu = emulator()
     sim = emu.bridge.nodes.sim
@@ -210,6 +212,7 @@ def test_no_bridge_on_port_times_out_on_open() -> None:
 # --------------------------------------------------------------------------- wire faults
 
 
+@pytest.mark.realtime
 def test_corrupted_crcs_counted_and_tolerated(emulator: Factory) -> None:
     emu = emulator(WireFaults(crc_error_rate=0.1), seed=3)
     with serial_driver(emu.path) as drv:
@@ -254,6 +257,7 @@ def test_delayed_replies_time_out_then_are_discarded_as_stale(emulator: Factory)
     assert drv.stale_replies == drv.timeouts  # each late reply arrived later, thrown away
 
 
+@pytest.mark.realtime
 def test_amplifier_switching_rides_out_a_slow_link_the_tick_path_does_not(
     emulator: Factory,
 ) -> None:
@@ -284,6 +288,7 @@ def test_garbage_between_replies_is_skipped(emulator: Factory) -> None:
     assert drv.bad_replies == 0 and drv.timeouts == drv.stale_replies
 
 
+@pytest.mark.realtime
 def test_bad_frames_beyond_the_limit_raise_then_safe_state(emulator: Factory) -> None:
     emu = emulator(WireFaults(), seed=7)
     with serial_driver(emu.path, max_bad=4) as drv:
@@ -318,6 +323,7 @@ def test_stalled_device_times_out_and_bridge_watchdog_stops_motors(emulator: Fac
     assert emu.bridge.stats.watchdog_stops == 1
 
 
+@pytest.mark.realtime
 def test_stall_after_fault_option(emulator: Factory) -> None:
     emu = emulator(WireFaults(stall_after_s=0.3))
     # 50 transactions (0.25 s of 5 ms budgets) in a row: no loaded machine's wait before
@@ -350,6 +356,7 @@ def test_vanished_port_raises_on_the_same_tick_and_close_is_safe(emulator: Facto
     assert wait_until(lambda: not emu.bridge.nodes.amplifiers_on, 0.5)  # gone device is safe
 
 
+@pytest.mark.realtime
 def test_host_that_stops_sending_gets_motors_stopped_by_bridge_watchdog(
         emulator: Factory) -> None:
     emu = emulator()
@@ -434,6 +441,7 @@ def fake_hid(monkeypatch: pytest.MonkeyPatch) -> Iterator[BridgeEmulator]:
     bridge.nodes.close()
 
 
+@pytest.mark.realtime
 def test_hid_transport_same_frames_one_report_each(fake_hid: BridgeEmulator) -> None:
     drv = open_driver("qflex2-hid://2341:8036")
     with drv:
@@ -465,6 +473,7 @@ def test_hid_crc_faults_counted(fake_hid: BridgeEmulator) -> None:
 # --------------------------------------------------------------------------- aero-rt emulate
 
 
+@pytest.mark.realtime
 def test_emulate_command_serves_prints_path_and_stops_on_sigint() -> None:
     proc, path = start_emulator("--seed", "3")
     try:
@@ -480,6 +489,7 @@ def test_emulate_command_serves_prints_path_and_stops_on_sigint() -> None:
     assert "requests" in out and "0 bad CRC" in out
 
 
+@pytest.mark.realtime
 def test_emulate_command_vanish_after() -> None:
     proc, path = start_emulator("--vanish-after", "0.5")
     try:

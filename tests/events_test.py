@@ -66,6 +66,7 @@ def _request(sock: zmq.Socket[Any], cmd: dict[str, Any]) -> dict[str, Any]:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_every_event_kind_is_in_the_record_the_stream_and_the_rerun_recording(
     tmp_path: Path,
 ) -> None:

@@ -17,6 +17,9 @@ from aero_rt.drivers.qflex2_transport import SerialTransport, WriteTimeout
 from aero_rt.drivers.registry import open_driver
 from aero_rt.drivers.sim import SimDriver
 
+# Every test talks to an emulator thread of this process that must reply within 5 ms.
+pytestmark = pytest.mark.realtime
+
 
 @pytest.fixture
 def emu() -> Iterator[PtyEmulator]:

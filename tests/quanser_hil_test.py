@@ -644,6 +644,7 @@ def test_a_stalled_board_clock_expires_the_watchdog_and_trips(sdk: type[FakeHIL]
     assert_safe(card)
 
 
+@pytest.mark.realtime
 def test_aero_rt_run_flies_on_the_boards_clock(sdk: type[FakeHIL],
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """``aero-rt run --driver quanser-hil://0?clock=hardware`` flies the loop on the board's

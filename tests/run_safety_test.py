@@ -173,6 +173,7 @@ def test_a_run_with_unknown_voltages_or_failed_transactions_says_so_last() -> No
     assert wire_warning(clean_driver, loop.run()) == ""
 
 
+@pytest.mark.realtime
 def test_qflex2_write_without_a_reply_is_unconfirmed() -> None:
     from aero_rt.drivers.emulator import AeroNodes, BridgeEmulator, PtyEmulator
     from aero_rt.drivers.sim import SimDriver
@@ -290,6 +291,7 @@ def test_the_run_summary_counts_the_rows_the_file_holds(
 # --------------------------------------------------------------------------- fsync
 
 
+@pytest.mark.realtime
 def test_the_record_is_fsynced_by_a_child_process_and_at_close(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The periodic fsync runs in a child process: the writer's process calls fsync only at

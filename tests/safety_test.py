@@ -242,6 +242,7 @@ def _signal_after(sig: int, delay_s: float) -> threading.Timer:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.realtime
 def test_signal_ramps_down_then_stops(sig: int) -> None:
     driver = FakeDriver(on_read=None)
     # real clock, 50 Hz, a 0.2 s ramp (10 ticks); the signal arrives ~0.3 s in
@@ -272,6 +273,7 @@ def test_signal_ramps_down_then_stops(sig: int) -> None:
     assert signal.getsignal(sig) is not sup._on_signal  # handlers restored
 
 
+@pytest.mark.realtime
 def test_a_second_signal_during_the_ramp_stops_at_once() -> None:
     import time
 

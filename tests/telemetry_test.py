@@ -520,6 +520,7 @@ def test_curve_off_loopback_serves_the_allowed_key_and_nobody_else(tmp_path: Pat
     assert pub.handshake_failures >= 1  # the unlisted key, refused by the authenticator
 
 
+@pytest.mark.realtime
 def test_a_subscriber_joins_while_40_half_open_handshakes_are_held() -> None:
     """40 TCP connections that never finish the ZeroMQ handshake (libzmq closes each after
     its 2 s handshake interval, and they may reconnect): a new subscriber joins meanwhile
@@ -591,6 +592,7 @@ def netns() -> Any:
 
 
 @pytest.mark.skipif(not _netns_possible(), reason="a network namespace needs root and `ip`")
+@pytest.mark.realtime
 def test_curve_across_a_network_namespace_allowed_key_only(tmp_path: Path, netns: str) -> None:
     """Subscribers in another network namespace, over a veth pair (packets on a network
     device, not the host's own addresses): the allowed key gets every tick; no key and an

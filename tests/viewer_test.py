@@ -69,6 +69,7 @@ class _CountingRecording:
         return getattr(self._rec, name)
 
 
+@pytest.mark.realtime
 def test_bridge_batches_and_the_rrd_holds_every_tick_with_equal_values(tmp_path: Path) -> None:
     path = tmp_path / "x.rrd"
     msgs = _messages(list(range(300)))
@@ -170,6 +171,7 @@ def _publish_ticks(endpoint: str, ticks: range, started: threading.Event | None 
     pub.close()
 
 
+@pytest.mark.realtime
 def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path: Path) -> None:
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     path = tmp_path / "restart.rrd"
@@ -194,6 +196,7 @@ def test_bridge_started_before_the_loop_and_a_loop_restart_both_recover(tmp_path
     assert len(read_rrd(path)["pitch/theta"]) >= 190
 
 
+@pytest.mark.realtime
 def test_a_restarted_bridge_picks_up_a_running_loop(tmp_path: Path) -> None:
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     started = threading.Event()
@@ -255,6 +258,7 @@ def test_a_busy_serve_port_is_one_clear_line() -> None:
             make_recording(serve_port=port)
 
 
+@pytest.mark.realtime
 def test_view_cli_saves_a_run_and_exits_at_its_end_follow_waits_for_sigterm(
         tmp_path: Path) -> None:
     endpoint = f"tcp://127.0.0.1:{free_port()}"
@@ -314,6 +318,7 @@ _HEADLESS = shutil.which("xvfb-run") is not None and any(
 @pytest.mark.slow
 @pytest.mark.skipif(not _HEADLESS, reason="needs a headless display and renderer: Debian "
                     "packages xvfb and mesa-vulkan-drivers")
+@pytest.mark.realtime
 def test_with_a_display_view_spawns_a_viewer_that_connects_on_loopback(tmp_path: Path) -> None:
     """A display (Xvfb here) makes `aero-rt view` open the native viewer as a client of
     its gRPC server; both listen on 127.0.0.1 only, and the bridge still writes --save."""
@@ -407,6 +412,7 @@ def test_one_lateness_spike_is_a_marker_and_the_histogram_counts_every_tick(
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
         tmp_path: Path) -> None:
     """No display: the real `rerun` viewer exits 1 (winit finds no display). Its error
@@ -438,6 +444,7 @@ def test_a_viewer_window_that_fails_is_reported_in_one_line_and_view_exits_1(
 
 @pytest.mark.skipif(host_address() is None,
                     reason="the host has no non-loopback IPv4 address to bind")
+@pytest.mark.realtime
 def test_view_reads_a_curve_stream_off_loopback_with_its_client_key(tmp_path: Path) -> None:
     """`aero-rt view --pub tcp://HOST:PORT --curve DIR`, the publisher on the host's own
     non-loopback address with the keys of `aero-rt keys`: every tick in the .rrd, lost 0;
