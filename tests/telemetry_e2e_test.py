@@ -32,6 +32,7 @@ from aero_rt.streams.viewer import SCALAR_ENTITIES
 
 T = 0.02  # the loop period, s
 DURATION = 10.0
+PUSH_NM = 1.0  # the injected pitch push, N m for 0.2 s: about 2.5 deg, 30 encoder counts
 RAMP_TICKS = 25  # [safety] rampdown_s 0.5 s of the default config, recorded after the run
 
 
@@ -94,7 +95,7 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
         _wait_flying(control, 5.0)
         injected = subprocess.run(
-            _cli("inject", "pitch", "--torque", "0.4", "--width", "0.2", "--control",
+            _cli("inject", "pitch", "--torque", str(PUSH_NM), "--width", "0.2", "--control",
                  control, "--json"), capture_output=True, text=True, env=_env(), timeout=10)
         assert injected.returncode == 0, injected.stderr
         reply = json.loads(injected.stdout)
@@ -139,7 +140,7 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
     t_on = rec["t_s"][on]
     assert reply["t_s"] <= t_on[0] <= reply["t_s"] + 3 * T
     assert 0.2 - 2 * T <= t_on[-1] - t_on[0] <= 0.2 + 2 * T  # 0.2 s pulse
-    assert rec["d_pitch"][on].max() == pytest.approx(0.4, rel=1e-6)
+    assert rec["d_pitch"][on].max() == pytest.approx(PUSH_NM, rel=1e-6)
 
     # -- and the pitch recovers: back onto an undisturbed twin (lockstep, same sim)
     twin = subprocess.run(
@@ -151,18 +152,24 @@ def test_run_with_view_and_inject_rrd_matches_the_record_and_the_pitch_recovers(
     assert list(tw["tick"][: n]) == list(range(n))  # lockstep: row k is tick k
     # compare tick by tick (a loaded machine may skip a deadline in the real-time run: the
     # simulated AERO still moves on real time, so tick k is t = k T in both)
+    # The push is measured from the real-time run's deviation just before it: what late
+    # wake-ups did to the run before the push (a steady few counts, decaying with the loop)
+    # is not the push's.
     flying = rec[rec["tick"] < n]
-    dev = np.degrees(np.abs(flying["theta"] - tw["theta"][flying["tick"]]))
+    dev = np.degrees(flying["theta"] - tw["theta"][flying["tick"]])
     t = flying["tick"] * T
     t0 = t_on[0]
     before, during = dev[(t >= t0 - 1.0) & (t < t0)], dev[(t >= t0) & (t < t0 + 1.0)]
-    after = dev[t >= t0 + 3.0]
-    print(f"pitch vs undisturbed twin (deg): before {before.max():.3f}, during "
-          f"{during.max():.3f}, from 3 s after {after.max():.3f}; pulse at {t0:.2f} s, "
-          f"acknowledged at {reply['t_s']:.2f} s")
-    assert during.max() > 0.5  # the push moved the pitch visibly (deg)
-    assert during.max() > 5 * before.max()
-    assert after.size > 0 and after.max() < 0.25 * during.max()
+    level = before[-1]  # the deviation at the last tick before the push
+    wander, moved = np.abs(before - level).max(), np.abs(during - level).max()
+    after = np.abs(dev[t >= t0 + 3.0])
+    print(f"pitch vs undisturbed twin (deg): {level:.3f} before the push (wandering "
+          f"{wander:.3f} in its last second), moved {moved:.3f} by it, at most {after.max():.3f} "
+          f"from 3 s after; pulse at {t0:.2f} s, acknowledged at {reply['t_s']:.2f} s")
+    timing = next((ln for ln in run_out.splitlines() if ln.startswith("timing")), run_out[-300:])
+    assert moved > 0.5, timing  # the push moved the pitch visibly (deg)
+    assert moved > 5 * wander, timing
+    assert after.size > 0 and after.max() < 0.25 * moved, timing  # back onto the twin
 
 
 def _tick_subscriber(endpoint: str, **options: int) -> zmq.Socket[Any]:
