@@ -14,8 +14,10 @@ Each test runs 1.5-10 s of wall time.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -322,6 +324,20 @@ def _fifo_refused() -> str:
     return why[0] if why else ""
 
 
+@contextlib.contextmanager
+def _above_the_machines_load() -> Iterator[None]:
+    """This thread at SCHED_FIFO 10 where allowed (else as it is): the CPU hogs and the rest
+    of the suite beside it wait, so a late wake-up's only cause is the one a test injects."""
+    if _fifo_refused():
+        yield
+        return
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def test_a_higher_priority_thread_holding_the_cpu_is_counted_as_the_run_queue() -> None:
     """A SCHED_FIFO thread on the loop's CPU spins from 1 ms before three deadlines to 2 ms
     after them: the loop's thread, woken at each, waits about 2 ms behind it on the run
@@ -362,7 +378,8 @@ def test_a_higher_priority_thread_holding_the_cpu_is_counted_as_the_run_queue() 
     os.sched_setaffinity(0, {cpu})  # the loop's thread (this one) on the hog's CPU
     try:
         th.start()
-        res = loop.run()
+        with _above_the_machines_load():  # below the hog thread's 50
+            res = loop.run()
     finally:
         os.sched_setaffinity(0, saved)
         th.join(10.0)
@@ -462,7 +479,8 @@ def test_a_timer_firing_late_is_time_lost_and_counts_as_a_stopped_cpu() -> None:
                 self.sleep_calls += 1  # a sleep of the clock's, not asked for in slept_ns
                 time.sleep(0.003)
 
-    res = _fake_loop(0.6).run(clock=LateTimer())
+    with _above_the_machines_load():
+        res = _fake_loop(0.6).run(clock=LateTimer())
     assert res.clean, res.reason
     rec = res.records
     m = late_cause_masks(rec, 0.01)
