@@ -251,6 +251,15 @@ STOP_SIGNALS_TESTED = ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SI
                        "SIGRTMIN+2")
 
 
+def _size(path: Path) -> int:
+    """The file's size, 0 while it is not there: the start-up check that the record can be
+    written creates the path and removes it again before the run opens it."""
+    try:
+        return path.stat().st_size
+    except FileNotFoundError:
+        return 0
+
+
 def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path) -> None:
     procs = {}
     for name in STOP_SIGNALS_TESTED:
@@ -266,8 +275,7 @@ def test_every_stop_signal_ends_like_sigint(env: dict[str, str], tmp_path: Path)
         deadline = time.monotonic() + 60
         while waiting and time.monotonic() < deadline:  # signal each once it has rows
             for name, (path, proc) in list(waiting.items()):
-                if proc.poll() is None and not (path.exists()
-                                                and path.stat().st_size > 40_000):
+                if proc.poll() is None and _size(path) <= 40_000:
                     continue  # (200 rows are about 30 kB)
                 proc.send_signal(signal.SIGRTMIN + 2 if name == "SIGRTMIN+2"
                                  else getattr(signal, name))
