@@ -22,17 +22,19 @@ run: $(STAMP)
 # The tests that assert on wall-clock timing (marker realtime) run one at a time at normal
 # priority; the rest run beside them on TEST_WORKERS processes at nice 19, so they take only
 # the CPU time the real-time tests leave (those hold beside a CPU hog). The rest's report is
-# written to runs/test-rest.log and printed after the real-time one.
+# written to runs/test-rest.log and printed after the real-time one. The tests marked alone
+# (real-time statistics) run last, on a machine the suite has left.
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	@mkdir -p runs; \
 	nice -n 19 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m 'not realtime' \
 	  >runs/test-rest.log 2>&1 & rest=$$!; \
-	$(BIN)/python -m pytest -q -p no:xdist -m realtime; realtime=$$?; \
+	$(BIN)/python -m pytest -q -p no:xdist -m 'realtime and not alone'; realtime=$$?; \
 	wait $$rest; others=$$?; \
 	echo "== the rest of the suite ($(TEST_WORKERS) processes at nice 19; runs/test-rest.log) =="; \
 	cat runs/test-rest.log; \
-	test $$realtime = 0 && test $$others = 0
+	$(BIN)/python -m pytest -q -p no:xdist -m alone; alone=$$?; \
+	test $$realtime = 0 && test $$others = 0 && test $$alone = 0
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

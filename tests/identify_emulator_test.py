@@ -77,6 +77,7 @@ def test_null_bounds_match_the_independent_and_the_fully_correlated_cases() -> N
 
 @pytest.mark.slow
 @pytest.mark.realtime
+@pytest.mark.alone  # the fit's bias grows with what else the machine runs
 def test_identify_through_the_emulator_over_qflex2_serial(tmp_path: Path) -> None:
     record, out = tmp_path / "e.csv", tmp_path / "plant.toml"
     scales = [a for k, v in SCALES.items() for a in ("--scale", f"{k}={v}")]
