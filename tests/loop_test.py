@@ -98,6 +98,34 @@ def test_stall_skips_missed_periods_without_a_burst_and_the_grid_resumes() -> No
     assert len(rec) == 49  # 50 grid deadlines, one skipped
 
 
+@pytest.mark.parametrize("rampdown_s", [0.0, 0.1])
+def test_a_wait_that_wakes_past_the_last_deadline_stops_the_run_there(rampdown_s: float) -> None:
+    """A stall in the second-to-last tick (k = 48 of 50) skips the last deadline: the row
+    after it, at deadline 50, is the stop's (the first of the ramp-down, or 0 V with nothing
+    to ramp), never a controlled tick past the run's grid."""
+    clock = FakeClock()
+
+    def on_read(n: int) -> None:
+        if n == 49:  # read #0 is start-up; read 49 is tick k = 48
+            clock.advance(int(2.5 * T))
+
+    loop, _, _ = make_loop(FakeDriver(on_read=on_read), duration_s=1.0, clock=clock,
+                           rampdown_s=rampdown_s, bank=FakeBank((10.0, -4.0)))
+    res = loop.run()
+    assert res.clean and res.reason.startswith("completed 1 s"), res.reason
+    rec = res.records
+    run = rec[: res.run_ticks]
+    assert list(run["tick"]) == list(range(49))  # the run's rows: deadlines 0-48
+    assert np.allclose(run["v_pitch"], 10.0)
+    stop = rec[res.run_ticks:]
+    assert stop["tick"][0] == 50 and stop["missed"][0] == 1  # deadline 49 counted skipped
+    if rampdown_s:
+        assert np.allclose(stop["v_pitch"], [10.0, 8.0, 6.0, 4.0, 2.0, 0.0])
+    else:
+        assert len(stop) == 1 and stop["v_pitch"][0] == 0.0 == stop["v_yaw"][0]
+    assert res.missed == 1
+
+
 def test_overrun_into_next_period_is_a_late_tick_without_skip() -> None:
     clock = FakeClock()
 

@@ -570,8 +570,7 @@ def test_a_500_hz_run_wakes_on_the_boards_samples_with_the_loops_accounting(
         card = board()
     assert res.clean, res.reason
     rec = res.records
-    n_grid = assert_grid_exact(rec, deadlines=500)  # every sample ran or is counted skipped
-    assert n_grid == 500
+    assert_grid_exact(rec, deadlines=500)  # every sample ran or is counted skipped
     names = card.names()
     start = card.calls[names.index("task_start")][1]
     assert start[1:] == (Clock.HARDWARE_CLOCK_0, 500.0, FakeHIL.INFINITE)

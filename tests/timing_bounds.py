@@ -38,7 +38,9 @@ def late_deadlines(rec: np.ndarray, period_s: float) -> int:
 
 def assert_grid_exact(rec: np.ndarray, deadlines: int | None = None) -> int:
     """Every deadline of the grid either ran or is counted as skipped; returns the grid's
-    length. ``deadlines``, when given, is its exact expected length."""
+    length. ``deadlines``, when given, is the exact length of the run's grid (a run without
+    a ramp-down): its rows end on its last deadline, or, when a wait woke past it, the one
+    row after them is the stop's, at 0 V, and counts the deadlines skipped up to it."""
     tick = rec["tick"].astype(np.int64)
     missed = rec["missed"].astype(np.int64)
     assert len(rec) >= 2, "a timing record needs at least two ticks"
@@ -49,6 +51,11 @@ def assert_grid_exact(rec: np.ndarray, deadlines: int | None = None) -> int:
     n_grid = int(tick[-1]) + 1
     assert n_grid == len(rec) + int(missed.sum())
     if deadlines is not None:
+        past = np.flatnonzero(tick >= deadlines)
+        if past.size:  # the stop's row: the last, alone past the grid, at 0 V
+            assert past.tolist() == [len(rec) - 1], (tick[past[:5]], deadlines)
+            assert rec["v_pitch"][-1] == 0.0 == rec["v_yaw"][-1], rec[-1]
+            return deadlines
         assert n_grid == deadlines, (n_grid, deadlines)
     return n_grid
 

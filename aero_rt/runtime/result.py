@@ -18,9 +18,9 @@ class LoopResult:
     """How a run ended and what it recorded: ``clean`` without a trip (its duration reached
     or an operator's stop, then ``operator_stop``), ``reason`` in one line, ``fault`` the
     bits of :mod:`aero_rt.runtime.faults`, ``records`` the filled rows, of which the first
-    ``run_ticks`` are the controlled run; ``ref_clamped`` ticks had their pitch reference
-    clamped; ``period_s`` is the loop's period, s; ``t0_ns`` its grid's origin (deadline 0) on
-    its clock, ns."""
+    ``run_ticks`` are the controlled run (the rest: its ramp-down, or its stop's row at 0 V);
+    ``ref_clamped`` ticks had their pitch reference clamped; ``period_s`` is the loop's
+    period, s; ``t0_ns`` its grid's origin (deadline 0) on its clock, ns."""
 
     clean: bool
     reason: str

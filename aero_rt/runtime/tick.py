@@ -97,6 +97,7 @@ class TickPhases:
     _pending: list[Disturbance]
     # -- live state
     n: int
+    n_grid: int
     t_s: float
     n_run: int
     late_ticks: int
@@ -243,10 +244,13 @@ class TickPhases:
 
     # ---- orders: scheduled disturbances, the reference, signals and stop requests
     def _orders(self, i: int) -> None:
-        """This tick's disturbances and reference; a signal, a stop request or a failed
-        record turns the run into an orderly ramp-down (or ends it when there is nothing
-        to ramp)."""
+        """This tick's disturbances and reference; a wait that woke past the run's last
+        deadline, a signal, a stop request or a failed record turns the run into an orderly
+        ramp-down (or ends it when there is nothing to ramp)."""
         t_s, sup, pending = self.t_s, self.supervisor, self._pending
+        if self._mode == MODE_RUN and 0 <= self.n_grid <= self._cols["tick"][i]:
+            sup.stopping(f"completed {self.n_grid * self.period_s:g} s")
+            self._stop(i)  # the grid's end was skipped: this row is the stop's, not the run's
         while pending and (pending[0].t_s or 0.0) <= t_s:
             d = pending.pop(0)
             self.driver.inject(Disturbance(d.kind, d.amplitude, d.duration_s))
@@ -275,8 +279,10 @@ class TickPhases:
             self._stop(i)
 
     def _stop(self, i: int) -> None:
-        """An orderly stop at row ``i``: the ramp-down, or the end if nothing is to ramp."""
+        """An orderly stop at row ``i``: the ramp-down, or the end at 0 V if nothing is to
+        ramp; either way the run's rows end before row ``i``."""
         if self._mode == MODE_RUN and not self._begin_ramp(i):
+            self.n_run = i
             raise _StopError
 
     def _begin_ramp(self, i: int) -> bool:
