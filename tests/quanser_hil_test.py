@@ -601,20 +601,24 @@ def test_a_500_hz_run_wakes_on_the_boards_samples_with_the_loops_accounting(
 def test_a_board_clock_that_brings_no_new_sample_trips_the_stale_watchdog(
         sdk: type[FakeHIL]) -> None:
     """After 100 samples the reads return none: the time stamp stops, the stale watchdog
-    trips, and the board is left at 0 V, amplifiers off."""
+    trips on the 10th row after the last sample's (``stale_s`` = 10 periods), and the board
+    is left at 0 V, amplifiers off. Each read that brings no sample waits a period, so the
+    grid counts missed deadlines meanwhile: the overrun limit (tested on its own) is set out
+    of the stale watchdog's way."""
     from aero_rt.runtime.faults import FAULT_STALE
 
     FakeHIL.stale_after = 100
     loop, drv = _paced_loop("quanser-hil://0?clock=hardware&theta0_deg=0", 2.0,
-                            stale_s=0.02)
+                            max_miss_s=0.5, stale_s=0.02)
     with drv:
         res = loop.run()
         card = board()
     assert not res.clean and res.fault & FAULT_STALE, res.reason
-    assert "stale measurement" in res.reason
-    # tripped about stale_s (10 periods) after the last sample
-    last = res.records["tick"][-1]
-    assert 100 <= last < 100 + 30, last
+    assert "stale measurement" in res.reason and "for 10 ticks" in res.reason, res.reason
+    # one watchdog reload per row: the last sample's row, then the 10 stale ones
+    names = card.names()
+    reads = [j for j, name in enumerate(names) if name == "task_read_encoder"]
+    assert names[reads[FakeHIL.stale_after - 1]:].count("watchdog_reload") == 1 + 10
     assert_safe(card)
 
 

@@ -248,7 +248,8 @@ def test_sleeping_reader_and_request_flood_leave_the_loop_timing_within_bounds(
     run = subprocess.Popen(
         _cli("run", "--duration", str(DURATION), "--record", str(csv), "--pub", pub,
              "--control", control, "--profile", str(flat_profile), "--disturb", "none",
-             "--quiet"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+             "--quiet", "--config", SHARED_MACHINE_CONFIG),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
         reader.start()
         _wait_flying(control, 0.5)

@@ -10,7 +10,10 @@ deadline either ran (a row with that tick number) or is counted as skipped in th
 after it, with nothing lost and nothing counted twice. A skipped deadline is a deadline
 served more than a period late, so it counts against the 1 % budget of late deadlines,
 together with the ticks that ran more than half a period late. One rare stall of the
-shared machine therefore passes; a loop that skips or drifts systematically does not.
+shared machine therefore passes; a loop that skips or drifts systematically does not. The
+deadlines the loop's own accounting gives to the host (its CPU's steal time, or time the
+thread spent neither running, queued nor asleep) are not counted against that budget:
+nothing a test flies can cause them.
 
 Every run the tests make here covers at least 500 deadlines, so the 1 % budget is an
 allowance of a few late deadlines, never of zero.
@@ -22,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aero_rt.runtime.timing import late_cause_masks
+
 __all__ = ["SHARED_MACHINE_CONFIG", "assert_fair_timing", "assert_grid_exact", "late_deadlines"]
 
 #: The config for end-to-end real-time runs whose subject is not the supervisor's limits:
@@ -30,10 +35,15 @@ __all__ = ["SHARED_MACHINE_CONFIG", "assert_fair_timing", "assert_grid_exact", "
 SHARED_MACHINE_CONFIG = str(Path(__file__).with_name("shared_machine.toml"))
 
 
-def late_deadlines(rec: np.ndarray, period_s: float) -> int:
-    """Deadlines served more than half a period late: late ticks plus skipped deadlines."""
-    half_us = 0.5 * period_s * 1e6
-    return int(np.count_nonzero(rec["late_us"] > half_us) + np.sum(rec["missed"]))
+def late_deadlines(rec: np.ndarray, period_s: float, *, host: bool = True) -> int:
+    """Deadlines served more than half a period late: late ticks plus skipped deadlines.
+    ``host=False`` leaves out the rows whose lateness the loop's own accounting gives to
+    the host (steal time, a stopped CPU: :func:`aero_rt.runtime.timing.late_cause_masks`)."""
+    late = (rec["late_us"] > 0.5 * period_s * 1e6).astype(np.int64) + rec["missed"]
+    if not host:
+        causes = late_cause_masks(rec, period_s)
+        late = np.where(causes["steal"] | causes["stopped"], 0, late)
+    return int(np.sum(late))
 
 
 def assert_grid_exact(rec: np.ndarray, deadlines: int | None = None) -> int:
@@ -75,5 +85,6 @@ def assert_fair_timing(rec: np.ndarray, period_s: float, deadlines: int | None =
     mean_us = span_us / float(rec["tick"][-1] - rec["tick"][0])
     assert abs(mean_us - T_us) < 1e-3 * T_us, mean_us
     assert np.median(rec["late_us"]) < 0.1 * T_us, np.median(rec["late_us"])
-    late = late_deadlines(rec, period_s)
-    assert late < 0.01 * n_grid, f"{late} of {n_grid} deadlines served > T/2 late"
+    late, ours = late_deadlines(rec, period_s), late_deadlines(rec, period_s, host=False)
+    assert ours < 0.01 * n_grid, (f"{late} of {n_grid} deadlines served > T/2 late, "
+                                  f"{late - ours} of them the host's")

@@ -26,7 +26,7 @@ import pytest
 from aero_rt.controllers.bank import SwitchedBank
 from aero_rt.controllers.bankcache import ensure_bank
 from aero_rt.drivers.registry import open_driver
-from timing_bounds import assert_fair_timing, assert_grid_exact
+from timing_bounds import assert_fair_timing, assert_grid_exact, late_deadlines
 
 from aero_rt.model.config import Config, SafetyConfig, load_config
 from aero_rt.model.rig import Rig
@@ -403,6 +403,24 @@ def test_a_higher_priority_thread_holding_the_cpu_is_counted_as_the_run_queue() 
         for j in set(read) - set(late):  # a follow-up reading: a late row before it
             assert m["late"][max(0, j - follow):j].any(), j
         assert np.all(rec["steal_us"][read] >= 0.0)
+
+
+def test_the_late_deadline_budget_leaves_out_the_hosts_rows_and_only_them() -> None:
+    """The fair-timing budget counts late ticks (> T/2) and skipped deadlines; without the
+    host's it leaves out a row with steal time and a row whose CPU stopped, and keeps a row
+    that waited on the run queue (a constructed 50 Hz record)."""
+    from aero_rt.runtime.record import RECORD_DTYPE
+
+    rec = np.zeros(500, dtype=RECORD_DTYPE)
+    rec["t_s"] = np.arange(500) * 0.02
+    rec["steal_us"], rec["irqs"] = -1.0, -1
+    rec["late_us"][[100, 200, 300]] = 15000.0
+    rec["missed"][[200, 300]] = 4  # 95 ms behind their deadlines
+    rec["lost_us"][100] = 12000.0  # >= half of 15 ms: its CPU stopped
+    rec["steal_us"][[200, 201]], rec["irqs"][[200, 201]] = (0.0, 90000.0), (30, 0)  # steal
+    rec["runq_us"][300] = 60000.0  # >= half of 95 ms: it waited runnable
+    assert late_deadlines(rec, T_S) == 3 + 4 + 4
+    assert late_deadlines(rec, T_S, host=False) == 1 + 4  # row 300's, the run queue's
 
 
 def test_late_causes_name_the_run_queue_steal_an_interrupt_storm_and_a_stopped_cpu() -> None:
