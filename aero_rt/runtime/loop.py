@@ -387,10 +387,8 @@ class ControlLoop(TickPhases):
         while True:
             if self._fork_at_s is not None and self._t_last >= self._fork_at_s:
                 self._fork(k, i)  # before this tick's read: no disturbance injected yet
-            if self._mode == MODE_RUN and k >= self.n_grid:
-                self.supervisor.stopping(f"completed {self.n_grid * self.period_s:g} s")
-                if not self._begin_ramp(i):
-                    break
+            if self._completes(k) and not self._begin_ramp(i):
+                break
             k, deadline, wake = self._wait(i, k)
             fault, recorded, done = self._tick(i, deadline)
             self._record(i, wake, fault, recorded)

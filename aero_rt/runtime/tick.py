@@ -248,8 +248,7 @@ class TickPhases:
         deadline, a signal, a stop request or a failed record turns the run into an orderly
         ramp-down (or ends it when there is nothing to ramp)."""
         t_s, sup, pending = self.t_s, self.supervisor, self._pending
-        if self._mode == MODE_RUN and 0 <= self.n_grid <= self._cols["tick"][i]:
-            sup.stopping(f"completed {self.n_grid * self.period_s:g} s")
+        if self._completes(int(self._cols["tick"][i])):
             self._stop(i)  # the grid's end was skipped: this row is the stop's, not the run's
         while pending and (pending[0].t_s or 0.0) <= t_s:
             d = pending.pop(0)
@@ -277,6 +276,13 @@ class TickPhases:
             self._stop_bits |= STOP_COMMAND
             sup.operator(self.operator.stop_requested, STOP_COMMAND)
             self._stop(i)
+
+    def _completes(self, k: int) -> bool:
+        """Whether deadline ``k`` lies past the run's grid (then the stop's reason is noted)."""
+        if self._mode != MODE_RUN or k < self.n_grid:
+            return False
+        self.supervisor.stopping(f"completed {self.n_grid * self.period_s:g} s")
+        return True
 
     def _stop(self, i: int) -> None:
         """An orderly stop at row ``i``: the ramp-down, or the end at 0 V if nothing is to
